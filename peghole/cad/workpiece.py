@@ -1,0 +1,99 @@
+"""The workpiece: a triangle mesh in metres plus named holes, all in the part (CAD) frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from peghole import spatial
+from peghole.errors import WorkpieceError
+
+
+@dataclass(frozen=True)
+class Hole:
+    """A hole in the part frame (metres).
+
+    center: (3,) centre of the hole's entry circle, on the entry face.
+    axis: (3,) unit vector pointing out of the material; the peg goes in along -axis.
+    diameter, depth: metres.
+    """
+
+    name: str
+    center: np.ndarray
+    axis: np.ndarray
+    diameter: float
+    depth: float
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.center, dtype=np.float64).reshape(-1)
+        a = np.asarray(self.axis, dtype=np.float64).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise WorkpieceError(f"hole {self.name!r}: center must be 3 finite numbers, got {self.center!r}")
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise WorkpieceError(f"hole {self.name!r}: axis must be 3 finite numbers, got {self.axis!r}")
+        n = np.linalg.norm(a)
+        if n < 1e-9:
+            raise WorkpieceError(f"hole {self.name!r}: axis is zero; give the unit vector pointing out of the material")
+        if abs(n - 1.0) > 1e-3:
+            raise WorkpieceError(
+                f"hole {self.name!r}: axis {a.tolist()} has length {n:.4f}, not 1; give a unit vector"
+            )
+        if not (self.diameter > 0 and self.depth > 0):
+            raise WorkpieceError(f"hole {self.name!r}: diameter and depth must be positive")
+        object.__setattr__(self, "center", c)
+        object.__setattr__(self, "axis", a / n)
+        object.__setattr__(self, "diameter", float(self.diameter))
+        object.__setattr__(self, "depth", float(self.depth))
+
+    def transformed(self, T_to_part: np.ndarray) -> "Hole":
+        """The same hole expressed in another frame."""
+        return Hole(self.name, spatial.apply(T_to_part, self.center[None])[0],
+                    spatial.rotate(T_to_part, self.axis), self.diameter, self.depth)
+
+    def frame(self) -> np.ndarray:
+        """T_part_hole: origin at the entry centre, z along the axis (out of the material)."""
+        return spatial.frame_from_axis(self.axis, self.center)
+
+
+@dataclass
+class Workpiece:
+    """A part: mesh (metres, part frame) and its holes. ``approach`` is the side the part is seen
+    and worked from (unit vector, part frame)."""
+
+    name: str
+    mesh: trimesh.Trimesh
+    holes: list[Hole]
+    approach: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+
+    def __post_init__(self) -> None:
+        if len(self.mesh.faces) == 0:
+            raise WorkpieceError(f"workpiece {self.name!r}: the mesh has no triangles")
+        if not self.holes:
+            raise WorkpieceError(f"workpiece {self.name!r}: no holes; annotate at least one hole "
+                                 "or use hole detection (peghole.cad.detect)")
+        names = [h.name for h in self.holes]
+        if len(set(names)) != len(names):
+            raise WorkpieceError(f"workpiece {self.name!r}: duplicate hole names {names}")
+
+    def hole(self, name: str) -> Hole:
+        for h in self.holes:
+            if h.name == name:
+                return h
+        raise WorkpieceError(f"workpiece {self.name!r} has no hole {name!r}; holes: {[h.name for h in self.holes]}")
+
+    @property
+    def extent(self) -> float:
+        """Largest bounding-box side, metres."""
+        return float(np.max(self.mesh.extents))
+
+    def sample_points(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) points uniformly on the surface and their (n, 3) face normals (part frame)."""
+        pts, fid = trimesh.sample.sample_surface(self.mesh, n, seed=int(rng.integers(2**31)))
+        return np.asarray(pts), np.asarray(self.mesh.face_normals[fid])
+
+    def distance_to_surface(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance (m) from (N, 3) part-frame points to the mesh surface."""
+        _, d, _ = trimesh.proximity.closest_point(self.mesh, np.asarray(points, float))
+        return np.asarray(d)
