@@ -1,0 +1,172 @@
+"""Hole detection from a triangle mesh alone, so a user's CAD without hole annotations works.
+
+Method (pure functions over the mesh arrays, part frame, metres):
+
+1. Split the surface into smooth patches: faces joined across edges whose dihedral angle is
+   below ``crease_angle`` (default 40 deg, so cylinders tessellated with >= 10 sections stay in
+   one patch while the sharp rim of a hole separates its wall from the faces around it).
+2. Keep the patches that are full cylinders: the face normals all lie in one plane (the axis is
+   the normal-scatter eigenvector of smallest eigenvalue), they cover the whole circle, and the
+   vertices fit a circle in the plane across the axis.
+3. Keep inner walls only: every face normal points towards the axis (material outside the
+   cylinder). A boss's or pin's outer surface points away and is rejected.
+4. Look at both ends of the wall. An end is *open* when the faces just beyond its rim face away
+   from the hole (their normals agree with the end's outward direction): the part surface around
+   an opening. A closed end is the floor of a blind hole (its normal points back into the hole).
+   The entry is the open end whose outward direction has the larger dot product with ``approach``
+   (for a through hole the end on the approach side; for a blind hole its only open end).
+5. Describe the hole: axis = the entry end's outward direction (out of the material); centre =
+   the fitted circle centre on the axis, at the entry rim (a plane fitted to the rim vertices,
+   evaluated on the axis, so a rim on a sloped or curved face still gives the on-axis point);
+   diameter = fitted circle through the wall vertices (the vertices of a tessellated cylinder lie
+   on the true circle, so this is the circumscribed diameter, not the polygon's inscribed one);
+   depth = wall length along the axis at the axis (entry rim to the other rim).
+
+Accuracy on the built-in parts (64-section cylinders): centre < 0.5 mm, axis < 0.5 deg and
+diameter < 0.2 mm from the annotations (measured far better; see tests/test_cad_detect.py).
+A chamfer or counterbore at the entry is a separate patch: the centre is then reported at the
+top of the cylindrical wall, below the chamfer.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from peghole import spatial
+from peghole.cad.workpiece import Hole
+from peghole.errors import WorkpieceError
+
+MAX_COVERAGE_GAP = np.radians(60.0)  # largest angular gap between wall faces around the axis
+
+
+def smooth_patches(mesh: trimesh.Trimesh, crease_angle: float) -> list[np.ndarray]:
+    """Step 1: face-index arrays of the patches joined across edges flatter than crease_angle (rad)."""
+    smooth = mesh.face_adjacency[mesh.face_adjacency_angles < crease_angle]
+    comps = trimesh.graph.connected_components(smooth, nodes=np.arange(len(mesh.faces)), min_len=8)
+    return [np.sort(np.asarray(c)) for c in comps]
+
+
+def fit_axis(normals: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Step 2a: (unit axis (3,), ascending eigenvalues (3,)) of the weighted normal scatter.
+
+    For a full cylinder the eigenvalues are (0, 0.5, 0.5) and the axis is the first eigenvector."""
+    S = (normals * weights[:, None]).T @ normals / weights.sum()
+    ev, vec = np.linalg.eigh(S)
+    return vec[:, 0], ev
+
+
+def fit_circle(points_2d: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Step 2b: algebraic (Kasa) least-squares circle of (N, 2) points: (centre (2,), radius, rms)."""
+    A = np.column_stack([2.0 * points_2d, np.ones(len(points_2d))])
+    b = (points_2d**2).sum(axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = sol[:2]
+    r = float(np.sqrt(max(sol[2] + c @ c, 0.0)))
+    rms = float(np.sqrt(np.mean((np.linalg.norm(points_2d - c, axis=1) - r) ** 2)))
+    return c, r, rms
+
+
+def max_angular_gap(angles: np.ndarray) -> float:
+    """Step 2c: largest gap (rad) between sorted angles on the circle."""
+    a = np.sort(np.mod(angles, 2 * np.pi))
+    return float(np.max(np.diff(np.concatenate([a, [a[0] + 2 * np.pi]]))))
+
+
+def rim_height(points_2d: np.ndarray, t: np.ndarray, centre_2d: np.ndarray) -> float:
+    """Step 5a: axial coordinate of a rim at the axis: plane t = a + b.u fitted to the rim points."""
+    A = np.column_stack([np.ones(len(t)), points_2d - centre_2d])
+    sol, *_ = np.linalg.lstsq(A, t, rcond=None)
+    return float(sol[0])
+
+
+def wall_ends(mesh: trimesh.Trimesh, faces: np.ndarray, axis: np.ndarray) -> list[dict]:
+    """Step 4: the two ends of a wall patch, each {"dir": outward unit direction (3,),
+    "open": bool, "verts": rim vertex indices}. Rim edges are the patch's border edges; an edge
+    belongs to the end nearer to it along the axis."""
+    in_wall = np.zeros(len(mesh.faces), bool)
+    in_wall[faces] = True
+    adj = mesh.face_adjacency
+    border = in_wall[adj[:, 0]] != in_wall[adj[:, 1]]
+    pairs, edges = adj[border], mesh.face_adjacency_edges[border]
+    outside = np.where(in_wall[pairs[:, 0]], pairs[:, 1], pairs[:, 0])
+    v = mesh.vertices
+    t_edge = 0.5 * (v[edges[:, 0]] + v[edges[:, 1]]) @ axis
+    t_wall = v[np.unique(mesh.faces[faces])] @ axis
+    high = t_edge > 0.5 * (t_wall.min() + t_wall.max())
+    lengths = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    ends = []
+    for sel, d in ((high, axis), (~high, -axis)):
+        if not sel.any():
+            return []
+        agree = mesh.face_normals[outside[sel]] @ d
+        ends.append({"dir": d, "open": float(np.average(agree, weights=lengths[sel])) > 0.0,
+                     "verts": np.unique(edges[sel])})
+    return ends
+
+
+def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: float = 0.002,
+                 max_diameter: float = 0.05, crease_angle: float = np.radians(40.0),
+                 max_fit_rms: float = 0.02) -> list[Hole]:
+    """Cylindrical holes of a mesh (metres, part frame), named ``hole1..N`` by centre x, then y.
+
+    approach: (3,) side the part is worked from (picks the entry of a through hole).
+    min_diameter, max_diameter: metres; walls outside this range are ignored.
+    crease_angle: rad; edges sharper than this end a smooth patch (step 1).
+    max_fit_rms: circle-fit residual allowed, as a fraction of the radius (step 2).
+    Returns [] when the mesh has no hole; see the module docstring for the method and accuracy."""
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise WorkpieceError("detect_holes needs a non-empty trimesh.Trimesh; load the mesh first")
+    approach = np.asarray(approach, float)
+    if approach.shape != (3,) or not np.isfinite(approach).all() or np.linalg.norm(approach) < 1e-9:
+        raise WorkpieceError(f"detect_holes: approach {approach.tolist()} must be a non-zero 3-vector")
+    approach = approach / np.linalg.norm(approach)
+    found = []
+    for faces in smooth_patches(mesh, crease_angle):
+        holes = _hole_from_patch(mesh, faces, approach, max_fit_rms)
+        if holes is not None and min_diameter <= holes[2] <= max_diameter:
+            found.append(holes)
+    found.sort(key=lambda h: (round(float(h[0][0]), 6), round(float(h[0][1]), 6)))
+    return [Hole(f"hole{i + 1}", c, a, d, depth) for i, (c, a, d, depth) in enumerate(found)]
+
+
+def _hole_from_patch(mesh: trimesh.Trimesh, faces: np.ndarray, approach: np.ndarray,
+                     max_fit_rms: float) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+    """Steps 2-5 for one patch: (centre (3,), axis (3,), diameter, depth) or None if no hole."""
+    normals, areas = mesh.face_normals[faces], mesh.area_faces[faces]
+    if areas.sum() <= 0:
+        return None
+    axis, ev = fit_axis(normals, areas)
+    if ev[0] > 1e-3 or ev[1] < 0.3:  # normals not coplanar, or not spread around the axis
+        return None
+    T_part_cyl = spatial.frame_from_axis(axis)
+    verts = np.unique(mesh.faces[faces])
+    p_cyl = spatial.apply(spatial.invert(T_part_cyl), mesh.vertices[verts])
+    centre_2d, r, rms = fit_circle(p_cyl[:, :2])
+    if r <= 0 or rms > max_fit_rms * r:
+        return None
+    # Step 3: inner wall: normals point towards the axis; the wall goes all the way round.
+    c_cyl = spatial.apply(spatial.invert(T_part_cyl), mesh.triangles_center[faces])
+    radial = c_cyl[:, :2] - centre_2d
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    n_cyl = spatial.rotate(spatial.invert(T_part_cyl), normals)[:, :2]
+    if np.average((n_cyl * radial).sum(axis=1), weights=areas) > -0.9:
+        return None
+    if max_angular_gap(np.arctan2(radial[:, 1], radial[:, 0])) > MAX_COVERAGE_GAP:
+        return None
+    ends = wall_ends(mesh, faces, axis)
+    open_ends = [e for e in ends if e["open"]]
+    if not open_ends:
+        return None
+    entry = max(open_ends, key=lambda e: float(e["dir"] @ approach))
+    other = ends[1] if entry is ends[0] else ends[0]
+    # Step 5: centre on the axis at the entry rim; depth between the rims at the axis.
+    heights = []
+    for e in (entry, other):
+        q = spatial.apply(spatial.invert(T_part_cyl), mesh.vertices[e["verts"]])
+        heights.append(rim_height(q[:, :2], q[:, 2], centre_2d))
+    centre = spatial.apply(T_part_cyl, np.array([[*centre_2d, heights[0]]]))[0]
+    depth = abs(heights[0] - heights[1])
+    if depth <= 0:
+        return None
+    return centre, entry["dir"].copy(), 2.0 * r, depth
