@@ -1,0 +1,233 @@
+"""User workpieces from YAML: a mesh file plus hole annotations, in mm or m.
+
+Format (lengths in ``units``; the axis is unitless)::
+
+    name: bracket            # optional, default: the YAML file's stem
+    mesh: bracket.stl        # STL / OBJ / PLY, relative to the YAML file
+    units: mm                # required: mm or m
+    approach: [0, 0, 1]      # optional: the side the part is worked from (default +z)
+    holes:                   # optional: when absent or empty, holes are detected from the mesh
+      - {name: h1, center: [10, 20, 0], axis: [0, 0, 1], diameter: 8, depth: 12}
+
+``center`` is the centre of the hole's entry circle; ``axis`` the unit vector out of the material.
+Everything is converted to metres on load; every refusal is a WorkpieceError naming the file and
+the fix.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import trimesh
+import yaml
+from pydantic import BaseModel, ConfigDict, PositiveFloat, ValidationError
+
+from peghole.cad.workpiece import Hole, Workpiece
+from peghole.errors import WorkpieceError
+
+log = logging.getLogger(__name__)
+
+UNIT_SCALE = {"mm": 1e-3, "m": 1.0}  # metres per unit
+EXTENT_RANGE_M = (0.005, 5.0)  # plausible largest bounding-box side of a part, metres
+CENTER_SLACK_M = 0.002  # a hole centre may lie at most 0.5 * diameter + this from the surface
+
+Vec3 = tuple[float, float, float]
+
+
+class HoleSpec(BaseModel):
+    """One annotated hole, lengths in the file's units."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    center: Vec3
+    axis: Vec3
+    diameter: PositiveFloat
+    depth: PositiveFloat
+
+
+class WorkpieceSpec(BaseModel):
+    """The YAML file's top level."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str | None = None
+    mesh: str
+    units: Literal["mm", "m"]
+    approach: Vec3 | None = None
+    holes: list[HoleSpec] | None = None
+
+
+def _validation_message(path: Path, err: ValidationError) -> str:
+    """One line per problem, each with the fix."""
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        if e["loc"] == ("units",):
+            fix = "add `units: mm` or `units: m` (the unit of the mesh and of every hole length)"
+        elif e["type"] == "extra_forbidden":
+            fix = ("unknown key (a typo?); allowed keys: name, mesh, units, approach, holes; "
+                   "per hole: name, center, axis, diameter, depth")
+        elif e["type"] == "missing":
+            fix = "this key is required"
+        else:
+            fix = e["msg"]
+        lines.append(f"  {loc}: {fix}")
+    return f"{path}: invalid workpiece YAML:\n" + "\n".join(lines)
+
+
+def _read_spec(path: Path) -> WorkpieceSpec:
+    if not path.is_file():
+        raise WorkpieceError(f"workpiece YAML {path} not found; give the path of an existing file "
+                             "or a built-in part name (panel, plate)")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise WorkpieceError(f"{path}: not readable as YAML ({e}); fix the syntax") from e
+    if not isinstance(raw, dict):
+        raise WorkpieceError(f"{path}: the YAML must be a mapping with keys mesh, units, holes; "
+                             f"got {type(raw).__name__}")
+    try:
+        return WorkpieceSpec.model_validate(raw)
+    except ValidationError as e:
+        raise WorkpieceError(_validation_message(path, e)) from e
+
+
+def _load_mesh(yaml_path: Path, mesh_path: Path) -> trimesh.Trimesh:
+    """The mesh file as one Trimesh in file units (a scene's geometries are merged)."""
+    where = f"{yaml_path}: mesh {mesh_path}"
+    if not mesh_path.is_file():
+        raise WorkpieceError(f"{where} not found; `mesh:` is relative to the YAML file's folder")
+    try:
+        loaded = trimesh.load(str(mesh_path), process=True)
+    except Exception as e:  # trimesh raises many kinds on a corrupt or unknown file
+        raise WorkpieceError(f"{where} could not be read ({type(e).__name__}: {e}); "
+                             "export it again as STL, OBJ or PLY") from e
+    if isinstance(loaded, trimesh.Scene):
+        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+        if not geoms:
+            raise WorkpieceError(f"{where} contains no triangle geometry (an empty or unreadable "
+                                 "file, or a scene with no meshes); export the part's solid body "
+                                 "as a triangle mesh (STL, OBJ or PLY)")
+        loaded = trimesh.util.concatenate(geoms)
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise WorkpieceError(f"{where} has no triangles (empty mesh or a point cloud); "
+                             "export the part's solid body as a triangle mesh")
+    if not np.isfinite(loaded.vertices).all():
+        raise WorkpieceError(f"{where} has NaN or infinite vertices; repair or re-export the mesh")
+    return loaded
+
+
+def _check_extent(yaml_path: Path, mesh: trimesh.Trimesh, units: str) -> None:
+    """Refuse a mesh (already in metres) whose size is implausible for a part: the mm/m mix-up."""
+    lo, hi = EXTENT_RANGE_M
+    ext = float(np.max(mesh.extents))
+    if ext > hi:
+        fix = "the mesh is probably in mm: set `units: mm`" if units == "m" else "check the mesh scale"
+    elif ext < lo:
+        fix = "the mesh is probably in metres: set `units: m`" if units == "mm" else "check the mesh scale"
+    else:
+        return
+    raise WorkpieceError(f"{yaml_path}: with `units: {units}` the mesh's largest extent is {ext:.4g} m, "
+                         f"outside the plausible {lo * 1e3:.0f} mm .. {hi:.0f} m; {fix}")
+
+
+def _make_hole(yaml_path: Path, spec: HoleSpec, scale: float, units: str) -> Hole:
+    axis = np.asarray(spec.axis, float)
+    n = float(np.linalg.norm(axis))
+    if n < 1e-9:
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: axis is zero; give the unit vector "
+                             "pointing out of the material, e.g. [0, 0, 1]")
+    if abs(n - 1.0) > 1e-3:
+        unit = np.round(axis / n, 6).tolist()
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: axis {axis.tolist()} has length {n:.4f}, "
+                             f"not 1 (the axis is unitless, not in {units}); use {unit}")
+    try:
+        return Hole(spec.name, np.asarray(spec.center, float) * scale, axis,
+                    spec.diameter * scale, spec.depth * scale)
+    except WorkpieceError as e:
+        raise WorkpieceError(f"{yaml_path}: {e}") from e
+
+
+def _check_centers(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole], units: str) -> None:
+    """Each entry centre lies in its opening, so the nearest surface point (the rim) is about one
+    radius away: refuse a centre farther than 0.5 * diameter + CENTER_SLACK_M from the surface."""
+    centers = np.array([h.center for h in holes])
+    _, dist, _ = trimesh.proximity.closest_point(mesh, centers)
+    scale = UNIT_SCALE[units]
+    for h, d in zip(holes, dist):
+        allowed = 0.5 * h.diameter + CENTER_SLACK_M
+        if d > allowed:
+            raise WorkpieceError(
+                f"{yaml_path}: hole {h.name!r}: center {np.round(h.center / scale, 4).tolist()} {units} is "
+                f"{d / scale:.4g} {units} from the mesh surface (allowed {allowed / scale:.4g}); "
+                f"give the centre of the hole's entry circle in the mesh's frame and units ({units})")
+
+
+def load_yaml(path: str | os.PathLike) -> Workpiece:
+    """A Workpiece (metres, part frame) from a YAML file (format in the module docstring).
+
+    Without ``holes:`` the holes are detected from the mesh (peghole.cad.detect.detect_holes)
+    and a warning is logged; detection finding none is an error."""
+    path = Path(path)
+    spec = _read_spec(path)
+    scale = UNIT_SCALE[spec.units]
+    mesh = _load_mesh(path, path.parent / spec.mesh)
+    mesh.apply_scale(scale)
+    _check_extent(path, mesh, spec.units)
+    approach = np.array([0.0, 0.0, 1.0] if spec.approach is None else spec.approach, float)
+    if np.linalg.norm(approach) < 1e-9:
+        raise WorkpieceError(f"{path}: approach is zero; give the direction the part is worked "
+                             "from, e.g. [0, 0, 1]")
+    approach /= np.linalg.norm(approach)
+    if spec.holes:
+        holes = [_make_hole(path, h, scale, spec.units) for h in spec.holes]
+        _check_centers(path, mesh, holes, spec.units)
+    else:
+        from peghole.cad.detect import detect_holes
+
+        holes = detect_holes(mesh, approach)
+        if not holes:
+            raise WorkpieceError(f"{path}: no holes annotated and none detected in mesh {spec.mesh}; "
+                                 "add a `holes:` list (name, center, axis, diameter, depth)")
+        log.warning("%s: no holes annotated; detected %d from the mesh: %s — check them and add a "
+                    "`holes:` list to make them explicit", path, len(holes),
+                    ", ".join(f"{h.name} (d={h.diameter * 1e3:.1f} mm)" for h in holes))
+    try:
+        return Workpiece(spec.name or path.stem, mesh, holes, approach)
+    except WorkpieceError as e:
+        raise WorkpieceError(f"{path}: {e}") from e
+
+
+def save_yaml(workpiece: Workpiece, path: str | os.PathLike, mesh_filename: str | None = None,
+              units: str = "mm") -> Path:
+    """Write ``workpiece`` as a YAML file plus its mesh (binary STL) that load_yaml reads back.
+
+    mesh_filename: the STL's path, relative to the YAML's folder (default: ``<yaml stem>.stl``).
+    units: ``mm`` or ``m``, for the mesh and every hole length. Returns the YAML path."""
+    if units not in UNIT_SCALE:
+        raise WorkpieceError(f"save_yaml: units {units!r} must be 'mm' or 'm'")
+    path = Path(path)
+    mesh_filename = mesh_filename or f"{path.stem}.stl"
+    mesh_path = path.parent / mesh_filename
+    mesh_path.parent.mkdir(parents=True, exist_ok=True)
+    k = 1.0 / UNIT_SCALE[units]  # units per metre
+    mesh = workpiece.mesh.copy()
+    mesh.apply_scale(k)
+    mesh.export(str(mesh_path), file_type="stl")
+
+    def vec(v: np.ndarray, f: float = 1.0) -> list[float]:
+        return [float(x) * f for x in v]
+
+    doc = {
+        "name": workpiece.name,
+        "mesh": Path(mesh_filename).as_posix(),
+        "units": units,
+        "approach": vec(workpiece.approach),
+        "holes": [{"name": h.name, "center": vec(h.center, k), "axis": vec(h.axis),
+                   "diameter": h.diameter * k, "depth": h.depth * k} for h in workpiece.holes],
+    }
+    path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+    return path
