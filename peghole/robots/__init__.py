@@ -1,0 +1,16 @@
+"""Robot models: the ``RobotModel`` protocol and the FR3 (Pinocchio) implementation."""
+
+from peghole.robots.fr3 import FR3_ARMATURE, FR3_LIMITS, Q_HOME, T_FLANGE_HAND_TCP, FR3Model, Payload
+from peghole.robots.model import JointLimits, RobotModel, check_joint_vector
+
+__all__ = [
+    "FR3_ARMATURE",
+    "FR3_LIMITS",
+    "FR3Model",
+    "JointLimits",
+    "Payload",
+    "Q_HOME",
+    "RobotModel",
+    "T_FLANGE_HAND_TCP",
+    "check_joint_vector",
+]
