@@ -1,0 +1,1 @@
+"""Compliant insertion control after the seed's section 4: observer, admittance, CLIK, search."""
