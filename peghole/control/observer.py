@@ -118,13 +118,14 @@ class ContactThresholds(BaseModel):
     """Franka-like thresholds (libfranka ``setCollisionBehavior``: the defaults of its examples).
     Above *contact* a flag is raised; above *collision* the real arm stops with a reflex."""
 
-    model_config = ConfigDict(frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     joint_contact_Nm: list[float] = Field(default=[20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0], min_length=1)
     joint_collision_Nm: list[float] = Field(default=[20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0], min_length=1)
-    cartesian_contact: list[float] = Field(default=[20.0, 20.0, 20.0, 25.0, 25.0, 25.0], min_length=6, max_length=6)
-    cartesian_collision: list[float] = Field(default=[20.0, 20.0, 20.0, 25.0, 25.0, 25.0], min_length=6,
-                                             max_length=6)
+    cartesian_contact_N_Nm: list[float] = Field(default=[20.0, 20.0, 20.0, 25.0, 25.0, 25.0], min_length=6,
+                                                max_length=6)
+    cartesian_collision_N_Nm: list[float] = Field(default=[20.0, 20.0, 20.0, 25.0, 25.0, 25.0], min_length=6,
+                                                  max_length=6)
 
     def joint_contact(self, tau_ext: np.ndarray) -> np.ndarray:
         return np.abs(tau_ext) > np.asarray(self.joint_contact_Nm)
@@ -133,10 +134,10 @@ class ContactThresholds(BaseModel):
         return np.abs(tau_ext) > np.asarray(self.joint_collision_Nm)
 
     def cartesian_contact_flags(self, h_ext: np.ndarray) -> np.ndarray:
-        return np.abs(h_ext) > np.asarray(self.cartesian_contact)
+        return np.abs(h_ext) > np.asarray(self.cartesian_contact_N_Nm)
 
     def cartesian_collision_flags(self, h_ext: np.ndarray) -> np.ndarray:
-        return np.abs(h_ext) > np.asarray(self.cartesian_collision)
+        return np.abs(h_ext) > np.asarray(self.cartesian_collision_N_Nm)
 
 
 class ContactDetector:

@@ -1,0 +1,154 @@
+"""Admittance filter at the peg tip (seed eq. 13–14, gains of Table 1).
+
+The filter turns the estimated contact wrench into a compliant reference pose ``T_base_ref``
+around the desired one ``T_base_des``. Its state is the displacement of the reference from the
+desired pose, in the desired (peg-tip) frame::
+
+    Δ = [ R_dᵀ (p_r − p_d) ;  φ ],   exp([φ]×) = R_dᵀ R_r          (eq. 14)
+    M_p Δ̈ + D_p Δ̇ + K_p Δ = T_A(φ)ᵀ h^d                             (eq. 13)
+
+with ``h^d`` the wrench *on the peg* in desired-frame axes. This is the seed's eq. 13 with its
+``x_dr = x_d − x_r`` and its ``h_e`` (the wrench the peg exerts) both negated, which is the same
+equation, written so that the peg yields to the push it feels. Orientation follows the seed's
+ref. [42] (Caccavale et al., six-DOF impedance on angle/axis representations): the relative
+orientation is expressed in the peg frame, where it stays small, as a rotation vector φ, whose
+``T(φ)`` (the left Jacobian of SO(3), ω^d = T(φ) φ̇) is singular only at |φ| = 2π — no Euler
+representation singularity. For a rotation about a fixed axis T(φ)ᵀ μ = μ, so each axis is the
+linear second-order system of Table 1's gains.
+
+Integration is the exact zero-order-hold discretization of the linear part at ``dt`` (the wrench
+held over each period), so a step response is the analytic one to rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from scipy.linalg import expm
+from scipy.spatial.transform import Rotation
+
+from peghole.errors import ControlError
+from peghole.spatial import check_transform
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """S(v), (3, 3): S(v) w = v × w."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """T(φ), (3, 3): the angular velocity ``Ṙ Rᵀ = [T(φ) φ̇]×`` of ``R = exp([φ]×)``."""
+    theta = float(np.linalg.norm(phi))
+    S = skew(phi)
+    if theta < 1e-6:  # series: I + S/2 + S²/6
+        return np.eye(3) + 0.5 * S + S @ S / 6.0
+    return (np.eye(3) + (1.0 - np.cos(theta)) / theta**2 * S
+            + (theta - np.sin(theta)) / theta**3 * S @ S)
+
+
+class AdmittanceGains(BaseModel):
+    """Diagonals of M_p, D_p, K_p (seed Table 1 by default): three translational entries along
+    the peg frame's x, y, z, then three rotational ones about them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    M_p: tuple[float, float, float, float, float, float] = Field(
+        (15.0, 15.0, 15.0, 0.5, 0.5, 0.5), description="virtual inertia: kg, then kg·m²")
+    D_p: tuple[float, float, float, float, float, float] = Field(
+        (30.0, 30.0, 30.0, 1.0, 1.0, 1.0), description="virtual damping: N·s/m, then N·m·s/rad")
+    K_p: tuple[float, float, float, float, float, float] = Field(
+        (45.0, 45.0, 150.0, 1.5, 1.5, 1.5), description="virtual stiffness: N/m, then N·m/rad")
+
+    @field_validator("M_p", "D_p")
+    @classmethod
+    def _positive(cls, v):
+        if any(not x > 0.0 for x in v):
+            raise ValueError(f"every entry must be positive, got {v}")
+        return v
+
+    @field_validator("K_p")
+    @classmethod
+    def _non_negative(cls, v):
+        if any(not x >= 0.0 for x in v):
+            raise ValueError(f"stiffness entries must be ≥ 0 (0 = pure damping along that axis), got {v}")
+        return v
+
+    def natural_frequency(self) -> np.ndarray:
+        """ω_n = √(K/M) per axis, rad/s."""
+        return np.sqrt(np.asarray(self.K_p) / np.asarray(self.M_p))
+
+    def damping_ratio(self) -> np.ndarray:
+        """ζ = D / (2 √(K M)) per axis (inf where K = 0)."""
+        with np.errstate(divide="ignore"):
+            return np.asarray(self.D_p) / (2.0 * np.sqrt(np.asarray(self.K_p) * np.asarray(self.M_p)))
+
+
+class AdmittanceFilter:
+    """Discrete eq. 13 at a fixed ``dt``; ``step`` takes the wrench on the peg and returns the
+    compliant reference pose."""
+
+    def __init__(self, gains: AdmittanceGains | None = None, dt: float = 1e-3) -> None:
+        if not dt > 0.0:
+            raise ControlError(f"admittance dt={dt} s must be positive (the control period)")
+        self.gains = gains or AdmittanceGains()
+        self.dt = float(dt)
+        M, D, K = (np.diag(np.asarray(g, dtype=np.float64)) for g in (self.gains.M_p, self.gains.D_p, self.gains.K_p))
+        # ṡ = A s + B u with s = [Δ; Δ̇], u = T_Aᵀ h; exact ZOH: expm([[A, B], [0, 0]] dt)
+        Minv = np.linalg.inv(M)
+        A = np.block([[np.zeros((6, 6)), np.eye(6)], [-Minv @ K, -Minv @ D]])
+        B = np.vstack([np.zeros((6, 6)), Minv])
+        E = expm(np.block([[A, B], [np.zeros((6, 18))]]) * self.dt)
+        self._Ad, self._Bd = E[:12, :12], E[:12, 12:]
+        self.reset()
+
+    def reset(self) -> None:
+        """Reference = desired, at rest."""
+        self._s = np.zeros(12)
+        self._T_base_des = np.eye(4)
+        self._twist_des = np.zeros(6)
+
+    @property
+    def displacement(self) -> np.ndarray:
+        """Δ (6,): [R_dᵀ(p_r − p_d) (m); φ (rad)], in the desired frame."""
+        return self._s[:6].copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Δ̇ (6,): m/s and rad/s (rates of the rotation-vector coordinates)."""
+        return self._s[6:].copy()
+
+    def step(self, h_ext: np.ndarray, T_base_des: np.ndarray, twist_des: np.ndarray | None = None) -> np.ndarray:
+        """One period. ``h_ext`` (6,) [f; m] on the peg at its tip, base axes (N, N·m) — the
+        observer's eq. 12 estimate; ``T_base_des`` the desired tip pose; ``twist_des`` (6,) its
+        base-aligned [v; ω]. Returns T_base_ref (4, 4)."""
+        h_ext = np.asarray(h_ext, dtype=np.float64)
+        if h_ext.shape != (6,) or not np.all(np.isfinite(h_ext)):
+            raise ControlError(f"h_ext must be a finite (6,) wrench [f; m] in N and N·m, got {h_ext}")
+        self._T_base_des = check_transform(T_base_des, "T_base_des")
+        self._twist_des = np.zeros(6) if twist_des is None else np.asarray(twist_des, dtype=np.float64).reshape(6)
+        R_d = self._T_base_des[:3, :3]
+        phi = self._s[3:6]
+        # eq. 13 right-hand side: the wrench in the desired frame, its moment mapped by T(φ)ᵀ
+        u = np.concatenate([R_d.T @ h_ext[:3], so3_left_jacobian(phi).T @ (R_d.T @ h_ext[3:])])
+        # eq. 13 integrated over dt with u held
+        self._s = self._Ad @ self._s + self._Bd @ u
+        return self.T_base_ref
+
+    @property
+    def T_base_ref(self) -> np.ndarray:
+        """eq. 14 inverted: p_r = p_d + R_d Δp, R_r = R_d exp([φ]×)."""
+        T = np.eye(4)
+        R_d, p_d = self._T_base_des[:3, :3], self._T_base_des[:3, 3]
+        T[:3, :3] = R_d @ Rotation.from_rotvec(self._s[3:6]).as_matrix()
+        T[:3, 3] = p_d + R_d @ self._s[:3]
+        return T
+
+    @property
+    def twist_ref(self) -> np.ndarray:
+        """ẋ_r (6,) base-aligned [v; ω] of the reference: the desired twist plus the filter's."""
+        R_d = self._T_base_des[:3, :3]
+        v_d, w_d = self._twist_des[:3], self._twist_des[3:]
+        dp_base = R_d @ self._s[:3]
+        v = v_d + np.cross(w_d, dp_base) + R_d @ self._s[6:9]
+        w = w_d + R_d @ (so3_left_jacobian(self._s[3:6]) @ self._s[9:12])
+        return np.concatenate([v, w])
