@@ -89,7 +89,8 @@ def test_static_wrench_estimated_within_a_few_percent(inertia):
     err_f = np.linalg.norm(h_hat[:3] - H_APPLIED[:3]) / np.linalg.norm(H_APPLIED[:3])
     err_m = np.linalg.norm(h_hat[3:] - H_APPLIED[3:])
     err_tau = np.abs(tau_hat - tau_true).max()
-    print(f"\n[{inertia}] static push: |Δf|/|f| = {err_f:.2%}, |Δm| = {err_m:.3f} N·m, max |Δτ| = {err_tau:.3f} N·m")
+    print(f"\n[{inertia}] static push: |Δf|/|f| = {err_f:.2%}, |Δm| = {err_m:.3f} N·m, "
+          f"max |Δτ| = {err_tau:.3f} N·m")
     assert err_f < 0.03 and err_m < 0.05
     # eq. 10: a first-order response, 1/K_O = 20 ms: ~63 % after one time constant.
     k_push = int(round(0.6 / DT))

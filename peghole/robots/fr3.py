@@ -138,9 +138,7 @@ class FR3Model:
             self._add_payload(payload)
         self.data = self.model.createData()
         self.T_flange_tool = T_flange_tool
-        if inertia == "mjcf":
-            import mujoco  # noqa: F401  (the MJCF's friction data, same order as the arm joints)
-
+        if inertia == "mjcf":  # the MJCF's joint damping and frictionloss, same joint order
             m = load_fr3_mjcf().compile()
             self._viscous = np.array(m.dof_damping[:NQ])
             self._coulomb = np.array(m.dof_frictionloss[:NQ])
