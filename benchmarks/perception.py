@@ -1,0 +1,119 @@
+"""Perception benchmark: random placements of the panel, simulated D435 scans, localization.
+
+Prints hole position error (with and without the direct hole measurement), axis error, gross
+failures, stage timings and peak memory for peghole's default pipeline and, in the same run, for
+the seed's configuration (camera-0 anchoring, CAD transfer only, RANSAC only) as the baseline.
+
+    python benchmarks/perception.py --trials 20             # perception alone (no hand-eye error)
+    python benchmarks/perception.py --trials 20 --hand-eye  # plus 1 mm / 0.3 deg shared error
+    python benchmarks/perception.py --trials 20 --seed-size # 8 x 480x240 = 921,600 points
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from peghole.cad import load_workpiece  # noqa: E402
+from peghole.config import LocalizeJob  # noqa: E402
+from peghole.errors import PegholeError  # noqa: E402
+from peghole.perception.evaluate import score  # noqa: E402
+from peghole.perception.pipeline import STAGES, localize  # noqa: E402
+from peghole.sim.scan import simulate_scan  # noqa: E402
+
+GROSS_MM = 5.0
+
+
+def seed_config(job: LocalizeJob) -> LocalizeJob:
+    j = job.model_copy(deep=True)
+    j.perception.reconstruct.anchor = "view0"
+    j.perception.localize.holes.enabled = False
+    j.perception.localize.global_method = "ransac"
+    return j
+
+
+def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
+    wp = load_workpiece(workpiece)
+    err, cad_err, axis, gross, times = [], [], [], 0, {s: [] for s in (*STAGES, "total")}
+    for k in range(trials):
+        seed = seed0 + k
+        rng = np.random.default_rng(seed)
+        scan = simulate_scan(wp, job.scene, job.camera, job.scan, rng)
+        try:
+            res = localize(scan.views, wp, scan.T_base_part_nominal, job.scene.table_z_m, job.perception, seed)
+        except PegholeError as e:
+            gross += len(wp.holes)
+            print(f"  trial {k}: failed: {str(e)[:120]}", file=sys.stderr)
+            continue
+        for s in times:
+            times[s].append(res.timings_s[s])
+        for h in score(res, scan, wp):
+            if not h.localized or h.error_mm > GROSS_MM:
+                gross += 1
+            if h.localized:
+                err.append(h.error_mm)
+                axis.append(h.axis_error_deg)
+            cad_err.append(h.cad_error_mm)
+    return dict(err=np.array(err), cad=np.array(cad_err), axis=np.array(axis), gross=gross,
+                times={s: np.array(v) for s, v in times.items()})
+
+
+def row(name: str, a: np.ndarray) -> str:
+    if len(a) == 0:
+        return f"{name:<34} {'-':>8} {'-':>8} {'-':>8}"
+    return f"{name:<34} {a.mean():8.2f} {np.median(a):8.2f} {a.max():8.2f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--seed0", type=int, default=1000)
+    ap.add_argument("--workpiece", default="panel")
+    ap.add_argument("--hand-eye", action="store_true", help="add the shared 1 mm / 0.3 deg camera error")
+    ap.add_argument("--seed-size", action="store_true", help="8 views of 480x240 (921,600 points, the seed's size)")
+    ap.add_argument("--no-baseline", action="store_true")
+    args = ap.parse_args()
+    job = LocalizeJob()
+    if not args.hand_eye:
+        job.scene.shared_error_m, job.scene.shared_error_deg = 0.0, 0.0
+    if args.seed_size:
+        job.camera.width, job.camera.height = 480, 240
+    print(f"perception benchmark: {args.trials} placements of {args.workpiece} (+-{job.scene.max_offset_m * 1e3:.0f} mm, "
+          f"+-{job.scene.max_tilt_deg:.0f} deg), fabrication {job.scene.fabrication_m * 1e3:.1f} mm, "
+          f"{job.scan.n_views} x {job.camera.width}x{job.camera.height} views, light {job.camera.light}, camera error "
+          f"shared {job.scene.shared_error_m * 1e3:.1f} mm/{job.scene.shared_error_deg:.2f} deg + per view "
+          f"{job.scene.view_error_m * 1e3:.1f} mm/{job.scene.view_error_deg:.2f} deg")
+    modes = [("peghole", job)] + ([] if args.no_baseline else [("seed-like baseline", seed_config(job))])
+    results = {}
+    for name, j in modes:
+        t0 = time.perf_counter()
+        results[name] = run(j, args.trials, args.seed0, args.workpiece)
+        print(f"  [{name}: {time.perf_counter() - t0:.0f} s wall]", file=sys.stderr)
+    for name, r in results.items():
+        print(f"\n== {name}")
+        print(f"{'metric':<34} {'mean':>8} {'median':>8} {'max':>8}")
+        print(row("hole position error (mm)", r["err"]))
+        print(row("  CAD transfer only (mm)", r["cad"]))
+        print(row("axis error (deg)", r["axis"]))
+        for s, v in r["times"].items():
+            print(row(f"time {s} (s)", v))
+        print(f"gross failures (> {GROSS_MM:.0f} mm or not localized): {r['gross']} of {args.trials * 3}")
+    if len(results) == 2:
+        a, b = results["peghole"], results["seed-like baseline"]
+        print("\n== ratios peghole / baseline (same run)")
+        for key, label in (("err", "mean hole error"), ("axis", "mean axis error")):
+            if len(a[key]) and len(b[key]):
+                print(f"{label:<34} {a[key].mean() / b[key].mean():8.2f}")
+        print(f"{'median total time':<34} {np.median(a['times']['total']) / np.median(b['times']['total']):8.2f}")
+    print(f"\npeak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

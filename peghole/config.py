@@ -1,0 +1,162 @@
+"""Typed configuration: one pydantic model per concern, nested under a root per job.
+
+YAML in (``load_config``), effective config out (``write_config``) next to every result. Field
+names carry their unit (``_m``, ``_deg``, ``_s``); values are SI except where the name says deg.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from peghole.errors import ConfigError
+from peghole.sensors.noise import DepthNoise
+
+
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class CameraConfig(_Cfg):
+    """An eye-in-hand D435-like depth camera."""
+
+    width: int = Field(640, ge=16)
+    height: int = Field(480, ge=16)
+    hfov_deg: float = Field(87.0, gt=10, lt=170)
+    light: Literal["normal", "dim", "bright"] = "normal"
+    noise: DepthNoise | None = Field(None, description="overrides the light preset when given")
+
+    def depth_noise(self) -> DepthNoise:
+        return self.noise if self.noise is not None else DepthNoise.for_light(self.light)
+
+
+class SceneConfig(_Cfg):
+    """Where the part lies and how wrong the robot's camera poses are."""
+
+    workpiece: str = "panel"
+    nominal_xy_m: tuple[float, float] = (0.55, 0.0)
+    nominal_yaw_deg: float = 0.0
+    table_z_m: float = 0.0
+    max_offset_m: float = Field(0.15, ge=0)
+    max_tilt_deg: float = Field(20.0, ge=0, le=90)
+    fabrication_m: float = Field(0.0015, ge=0, description="max hole displacement of the real part vs CAD")
+    # Camera-pose error: shared by all views (hand-eye calibration) and per view (robot repeatability).
+    shared_error_m: float = Field(0.001, ge=0)
+    shared_error_deg: float = Field(0.3, ge=0)
+    view_error_m: float = Field(0.0005, ge=0)
+    view_error_deg: float = Field(0.15, ge=0)
+
+
+class ScanPlanConfig(_Cfg):
+    """n camera poses on an arc above the nominal part (seed 000 sec. 5.2: linear interpolation
+    between a first and a last pose), all looking at the part's nominal centre."""
+
+    n_views: int = Field(8, ge=2, le=64)
+    distance_m: float = Field(0.50, gt=0.1, description="camera to nominal part centre")
+    arc_deg: float = Field(60.0, ge=0, lt=170, description="total sweep of the arc")
+    elevation_deg: float = Field(75.0, gt=10, le=90, description="elevation of the arc's middle")
+    sweep_axis: Literal["x", "y"] = "x"
+
+
+class PreprocessConfig(_Cfg):
+    crop_margin_m: float = Field(0.03, ge=0, description="added to the part radius + max offset")
+    table_threshold_m: float = Field(0.004, gt=0, description="points this close above the table are removed")
+    table_noise_per_m2: float = Field(0.015, ge=0, description="plus this times range^2: stereo noise grows with z^2")
+    fit_table_plane: bool = Field(False, description="fit the table by RANSAC instead of using table_z_m")
+    voxel_m: float = Field(0.004, gt=0)
+    sor_neighbors: int = Field(16, ge=2)
+    sor_std_ratio: float = Field(2.0, gt=0)
+    normal_radius_m: float = Field(0.012, gt=0)
+    min_points: int = Field(200, ge=10, description="fewer points in a view after preprocessing is an error")
+
+
+class ReconstructConfig(_Cfg):
+    icp_max_corr_m: tuple[float, ...] = Field((0.008, 0.003), description="coarse-to-fine ICP passes")
+    icp_iterations: int = Field(30, ge=1)
+    loop_closure_gap: int = Field(2, ge=1, description="also register views i and i+k for k up to this")
+    min_overlap: float = Field(0.3, ge=0, le=1, description="fitness below this drops a loop-closure edge")
+    edge_prune_threshold: float = 0.25
+    anchor: Literal["robot_prior", "fit", "view0"] = Field(
+        "robot_prior", description="how the pose graph is tied to the robot's camera poses")
+    robot_sigma_m: float = Field(0.0005, gt=0, description="camera-pose accuracy of the robot, per view")
+    robot_sigma_deg: float = Field(0.15, gt=0)
+    icp_noise_m: float = Field(0.01, gt=0, description="effective noise per ICP correspondence (correlated)")
+    merge_voxel_m: float = Field(0.003, gt=0)
+
+
+class HoleMeasureConfig(_Cfg):
+    enabled: bool = True
+    annulus_m: float = Field(0.008, gt=0, description="width of the surface ring around the rim that is used")
+    plane_band_m: float = Field(0.0015, gt=0, description="points farther from the local plane are not surface")
+    min_cos_view: float = Field(0.55, ge=0, le=1, description="views that see the hole face more obliquely are skipped")
+    min_views: int = Field(2, ge=1)
+    min_coverage: float = Field(0.6, ge=0, le=1, description="share of the rim's angle bins that must be seen")
+    max_shift_m: float = Field(0.004, gt=0, description="a rim further from the transferred hole is rejected")
+    max_residual_m: float = Field(0.0008, gt=0, description="RMS of evidence on the wrong side of the fitted rim")
+    bins: int = Field(36, ge=8)
+
+
+class LocalizeConfig(_Cfg):
+    global_method: Literal["auto", "ransac", "prior"] = Field(
+        "auto", description="RANSAC on FPFH, nominal-pose hypotheses, or both (best verified wins)")
+    global_voxel_m: float = Field(0.010, gt=0)
+    yaw_step_deg: float = Field(10.0, gt=0, description="grid of the nominal-pose hypotheses")
+    fpfh_radius_factor: float = Field(5.0, gt=0)
+    ransac_iterations: int = Field(200000, ge=100)
+    ransac_confidence: float = Field(0.9999, gt=0, lt=1)
+    retries: int = Field(2, ge=1, description="RANSAC runs with different seeds")
+    min_fitness: float = Field(0.6, ge=0, le=1, description="inlier share after ICP to accept a registration")
+    max_rmse_m: float = Field(0.0025, gt=0)
+    icp_max_corr_m: tuple[float, ...] = (0.010, 0.004, 0.002)
+    icp_iterations: int = Field(40, ge=1)
+    model_spacing_m: float = Field(0.002, gt=0, description="spacing of the CAD's visible-side cloud")
+    max_offset_m: float = Field(0.15, ge=0, description="plausible distance from the nominal pose")
+    max_tilt_deg: float = Field(20.0, ge=0)
+    pose_margin_m: float = 0.05
+    pose_margin_deg: float = 10.0
+    holes: HoleMeasureConfig = HoleMeasureConfig()
+
+
+class PerceptionConfig(_Cfg):
+    preprocess: PreprocessConfig = PreprocessConfig()
+    reconstruct: ReconstructConfig = ReconstructConfig()
+    localize: LocalizeConfig = LocalizeConfig()
+
+
+class LocalizeJob(_Cfg):
+    """``peghole localize``: a simulated scan of a randomly placed part, localized."""
+
+    seed: int = 0
+    scene: SceneConfig = SceneConfig()
+    camera: CameraConfig = CameraConfig()
+    scan: ScanPlanConfig = ScanPlanConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def load_config(path: str | Path, model: type[M]) -> M:
+    """Read a YAML file into ``model``; unknown keys and bad values are errors naming the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(f"config file {path}: {e}") from e
+
+
+def write_config(cfg: BaseModel, path: str | Path) -> Path:
+    """Write the effective config as YAML."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    return path

@@ -1,0 +1,200 @@
+"""Measure each hole directly: fit its rim in every view that sees it (DESIGN.md error source 3).
+
+Transfer from the CAD (Algorithm 1) carries the CAD-to-part fabrication deviation. Here, for each
+view facing the hole, the full-resolution pixels around the transferred centre are
+back-projected, expressed in the hole frame, the local surface plane is fitted outside the rim,
+the innermost surface point of each angle bin is taken as a rim point and a circle is fitted to
+them. The per-view centres are combined robustly; a hole whose rim is not seen well keeps the
+CAD transfer, with a lower confidence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from peghole import spatial
+from peghole.cad.workpiece import Hole
+from peghole.config import HoleMeasureConfig
+from peghole.perception.preprocess import View
+from peghole.sensors.camera import points_from_depth
+
+
+@dataclass
+class RimFit:
+    view: int
+    center_base: np.ndarray  # (3,) metres
+    radius: float
+    residual: float  # RMS of rim points about the circle (m)
+    coverage: float  # share of angle bins with a rim point
+
+
+def fit_circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
+    """Algebraic (Kasa) circle fit to (N, 2) points: centre (2,), radius."""
+    A = np.column_stack([2 * xy, np.ones(len(xy))])
+    b = (xy**2).sum(1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = sol[:2]
+    return c, float(np.sqrt(max(sol[2] + c @ c, 0.0)))
+
+
+def _pixels_near(view: View, T_cam_base: np.ndarray, center_base: np.ndarray, radius: float) -> np.ndarray:
+    """Camera-frame points of the pixels whose rays pass within ``radius`` of the centre."""
+    K = view.K
+    c_cam = spatial.apply(T_cam_base, center_base[None])[0]
+    if c_cam[2] <= 0.05:
+        return np.zeros((0, 3))
+    uv = K.project(c_cam[None])[0]
+    r_px = K.fx * radius / c_cam[2] * 1.6 + 2  # margin for oblique views
+    u0, u1 = int(max(0, uv[0] - r_px)), int(min(K.width, uv[0] + r_px + 1))
+    v0, v1 = int(max(0, uv[1] - r_px)), int(min(K.height, uv[1] + r_px + 1))
+    if u1 <= u0 or v1 <= v0:
+        return np.zeros((0, 3))
+    window = np.zeros_like(view.depth)
+    window[v0:v1, u0:u1] = np.nan_to_num(view.depth[v0:v1, u0:u1], nan=0.0, posinf=0.0)
+    pts, _ = points_from_depth(window, K)
+    return pts
+
+
+def _separating_circle(q: np.ndarray, is_hole: np.ndarray, radius: float, max_shift: float,
+                       margin: float, step: float = 0.00025) -> np.ndarray:
+    """Centre (2,) of the circle of the given radius that separates hole evidence (inside) from
+    surface evidence (outside) with the widest margin (a squared hinge, as a soft-margin SVM):
+    with evidence one pixel apart, the boundary lands midway between the two sets instead of
+    anywhere in the gap. Coarse grid over +-max_shift, then Gauss-Newton on the active terms."""
+    sign = np.where(is_hole, 1.0, -1.0)  # hole points want d < r - margin, surface d > r + margin
+
+    def cost(C: np.ndarray) -> np.ndarray:
+        d = np.linalg.norm(q[None, :, :] - C[:, None, :], axis=2)
+        return (np.maximum(0.0, sign * (d - radius) + margin) ** 2).sum(1)
+
+    g = np.arange(-max_shift, max_shift + 1e-12, 4 * step)
+    G = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    G = G[np.linalg.norm(G, axis=1) <= max_shift]
+    c = G[np.argmin(cost(G))]
+    for _ in range(20):  # Gauss-Newton on the points on their wrong side
+        d = q - c
+        r = np.linalg.norm(d, axis=1)
+        viol = sign * (r - radius) + margin > 0
+        if viol.sum() < 3:
+            break
+        J = -sign[viol, None] * d[viol] / np.maximum(r[viol, None], 1e-9)
+        e = sign[viol] * (r[viol] - radius) + margin
+        dc, *_ = np.linalg.lstsq(J, -e, rcond=None)
+        c = c + dc
+        if np.linalg.norm(dc) < 1e-6:
+            break
+    return c
+
+
+def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMeasureConfig, index: int) -> RimFit | None:
+    """The hole's entry circle as seen in one view, or None when the view does not show it well.
+
+    1. Back-project the pixels around the transferred centre into the hole frame.
+    2. Fit the local surface (a quadric) on the ring outside the rim (robust, three passes).
+    3. Intersect every pixel's ray with that plane: a return deeper than the plane (the ray went
+       into the hole and hit its wall or what lies below) is hole evidence at the crossing point;
+       a return on the plane is surface evidence where it lies. Dropouts are no evidence.
+    4. The circle of the hole's diameter that separates the two sets widest is the rim.
+    """
+    r_nom = 0.5 * hole.diameter
+    cam = T_base_cam[:3, 3]
+    to_cam = cam - hole.center
+    if hole.axis @ to_cam / np.linalg.norm(to_cam) < cfg.min_cos_view:
+        return None
+    outer = r_nom + cfg.max_shift_m + cfg.annulus_m
+    p_cam = _pixels_near(view, spatial.invert(T_base_cam), hole.center, outer)
+    if len(p_cam) < 50:
+        return None
+    T_base_hole = hole.frame()
+    T_hole_cam = spatial.invert(T_base_hole) @ T_base_cam
+    p = spatial.apply(T_hole_cam, p_cam)
+    o = T_hole_cam[:3, 3]  # camera centre in the hole frame
+    rho = np.linalg.norm(p[:, :2], axis=1)
+    ring = (rho > r_nom + cfg.max_shift_m + 0.001) & (rho < outer) & (np.abs(p[:, 2]) < 0.01)
+    sel = ring
+    x, y = p[:, 0], p[:, 1]
+    basis = np.column_stack([x, y, np.ones(len(p)), x * x, x * y, y * y])  # quadric: curved parts
+    for _ in range(3):
+        if sel.sum() < 30:
+            return None
+        quad, *_ = np.linalg.lstsq(basis[sel], p[sel, 2], rcond=None)
+        dz = p[:, 2] - basis @ quad
+        sigma = max(1.4826 * np.median(np.abs(dz[sel])), 2e-4)
+        sel = ring & (np.abs(dz) < 3 * sigma)
+    coef = quad[:3]  # tangent plane at the transferred centre
+    band = max(cfg.plane_band_m, 3 * sigma)
+    # Ray-plane crossing: n.x = d with n = (-a, -b, 1), d = c.
+    n = np.array([-coef[0], -coef[1], 1.0])
+    ray = p - o
+    t = (coef[2] - n @ o) / (ray @ n)
+    q = o + t[:, None] * ray
+    beyond = (1.0 - t) * np.linalg.norm(ray, axis=1) / np.linalg.norm(n)  # depth behind the plane along the ray
+    is_hole = beyond > band
+    is_surf = np.abs(dz) < band
+    # Hole evidence sits where the ray crossed the entry plane; surface evidence where the
+    # point is (a return from the top of the wall is surface at the rim, not inside it).
+    xy = np.where(is_hole[:, None], q[:, :2], p[:, :2])
+    use = (is_hole | is_surf) & (np.linalg.norm(xy, axis=1) < outer)
+    q2, hole_flag = xy[use], is_hole[use]
+    if hole_flag.sum() < 8 or (~hole_flag).sum() < 30:
+        return None
+    footprint = float(np.median(p_cam[:, 2])) / view.K.fx  # pixel size on the surface (m)
+    c = _separating_circle(q2, hole_flag, r_nom, cfg.max_shift_m, 0.5 * footprint)
+    # Diagnostics: angular coverage of surface evidence near the rim, and misfit.
+    d = q2 - c
+    r = np.linalg.norm(d, axis=1)
+    near = (~hole_flag) & (r < r_nom + 0.003)
+    ang = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / (2 * np.pi) * cfg.bins).astype(int) % cfg.bins
+    coverage = len(np.unique(ang)) / cfg.bins
+    wrong = np.where(hole_flag, r - r_nom, r_nom - r)
+    resid = float(np.sqrt(np.mean(np.maximum(wrong, 0.0) ** 2)))
+    # Radius estimate: mean of the innermost surface evidence and outermost hole evidence per bin.
+    radius = float(np.median(r[near])) if near.any() else float("nan")
+    z = np.array([c[0], c[1], 1.0, c[0] ** 2, c[0] * c[1], c[1] ** 2]) @ quad
+    center_base = spatial.apply(T_base_hole, np.array([[c[0], c[1], z]]))[0]
+    return RimFit(index, center_base, radius, resid, coverage)
+
+
+@dataclass
+class HoleEstimate:
+    name: str
+    hole: Hole  # best estimate in the base frame
+    source: str  # "rim" (measured) or "cad" (transferred only) or "not_covered"
+    confidence: float  # 0..1
+    n_views: int
+    spread: float  # std of per-view centres (m)
+    note: str = ""
+
+    @property
+    def localized(self) -> bool:
+        return self.source != "not_covered"
+
+
+def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole, cfg: HoleMeasureConfig) -> HoleEstimate:
+    """Combine per-view rim fits of one (transferred) hole into the final estimate."""
+    fits = []
+    for i, (v, T) in enumerate(zip(views, T_base_cam)):
+        f = fit_rim_in_view(v, T, hole_cad, cfg, i)
+        if f is None or f.coverage < cfg.min_coverage or f.residual > cfg.max_residual_m:
+            continue
+        if np.linalg.norm(f.center_base - hole_cad.center) > cfg.max_shift_m:
+            continue
+        fits.append(f)
+    if len(fits) < cfg.min_views:
+        return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(fits), float("nan"),
+                            f"rim seen well in {len(fits)} view(s) (need {cfg.min_views}); CAD transfer kept")
+    C = np.array([f.center_base for f in fits])
+    med = np.median(C, axis=0)
+    inl = np.linalg.norm(C - med, axis=1) < 0.0015
+    C = C[inl]
+    if len(C) < cfg.min_views:
+        return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(C), float("nan"),
+                            f"rim fits of {len(fits)} views disagree; CAD transfer kept")
+    center = C.mean(0)
+    spread = float(np.sqrt(np.mean(np.sum((C - center) ** 2, axis=1))))
+    conf = float(np.clip(len(C) / 4, 0, 1) * np.exp(-spread / 0.001))
+    hole = Hole(hole_cad.name, center, hole_cad.axis, hole_cad.diameter, hole_cad.depth)
+    return HoleEstimate(hole_cad.name, hole, "rim", conf, int(len(C)), spread,
+                        f"rim fitted in {len(C)} view(s)")

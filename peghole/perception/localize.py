@@ -1,0 +1,166 @@
+"""Register the reconstruction to the CAD and transfer the holes (seed 000 Algorithm 1).
+
+FPFH features on both clouds, RANSAC on feature matches at a coarse voxel (lines 1-11), the
+result verified (inlier share, distance from the nominal pose) and retried with another seed
+when it fails, ICP refinement (line 12), and the holes mapped into the base frame (lines 13-16).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from peghole import spatial
+from peghole.cad.workpiece import Hole, Workpiece
+from peghole.config import LocalizeConfig
+from peghole.errors import RegistrationError
+from peghole.perception.reconstruct import icp_point_to_plane
+
+
+@dataclass
+class Registration:
+    T_base_part: np.ndarray
+    fitness: float  # share of scene points within the finest ICP distance of the model
+    rmse: float  # inlier RMS (m)
+    attempts: int  # candidates tried
+    global_fitness: float
+    method: str = ""  # which candidate won
+
+
+def model_cloud(workpiece: Workpiece, spacing: float, max_angle_deg: float = 45.0):
+    """The CAD's visible side as a point cloud with normals (part frame): orthographic rays from
+    directions within ``max_angle_deg`` of the approach side, on a grid of the given spacing.
+    Sampling only what a camera can see keeps FPFH of model and scene alike."""
+    import open3d as o3d
+
+    mesh = workpiece.mesh
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    a = workpiece.approach / np.linalg.norm(workpiece.approach)
+    dirs = [a]
+    t = np.radians(max_angle_deg)
+    for phi in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        T = spatial.frame_from_axis(a)
+        dirs.append(spatial.rotate(T, np.array([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)])))
+    center = mesh.bounds.mean(0)
+    radius = 0.5 * np.linalg.norm(mesh.extents) + 0.01
+    g = np.arange(-radius, radius, spacing)
+    U, V = np.meshgrid(g, g)
+    pts, nrm = [], []
+    for d in dirs:
+        F = spatial.frame_from_axis(d, center)
+        origins = spatial.apply(F, np.column_stack([U.ravel(), V.ravel(), np.full(U.size, radius)]))
+        rays = np.hstack([origins, np.tile(-d, (len(origins), 1))]).astype(np.float32)
+        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        t_hit = ans["t_hit"].numpy()
+        hit = np.isfinite(t_hit)
+        pts.append(origins[hit] - np.outer(t_hit[hit], d))
+        n = ans["primitive_normals"].numpy()[hit].astype(np.float64)
+        n *= np.sign(n @ d)[:, None] + (n @ d == 0)[:, None]  # towards the viewer
+        nrm.append(n)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack(pts)))
+    pcd.normals = o3d.utility.Vector3dVector(np.vstack(nrm))
+    pcd = pcd.voxel_down_sample(spacing)
+    pcd.normalize_normals()
+    return pcd
+
+
+def _fpfh(pcd, voxel: float, radius_factor: float):
+    import open3d as o3d
+
+    down = pcd.voxel_down_sample(voxel)
+    down.normalize_normals()
+    feat = o3d.pipelines.registration.compute_fpfh_feature(
+        down, o3d.geometry.KDTreeSearchParamHybrid(radius=radius_factor * voxel, max_nn=100))
+    return down, feat
+
+
+def plausible(T_base_part: np.ndarray, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> tuple[bool, str]:
+    """Is the pose one a person could have dropped the part in? (offset and tilt bounds)."""
+    dxy = np.abs(T_base_part[:2, 3] - T_base_nominal[:2, 3]).max()
+    ang = np.degrees(spatial.rotation_angle(T_base_nominal[:3, :3].T @ T_base_part[:3, :3]))
+    ok = dxy <= cfg.max_offset_m + cfg.pose_margin_m and ang <= cfg.max_tilt_deg + cfg.pose_margin_deg
+    return ok, f"offset {dxy * 1e3:.0f} mm, rotation {ang:.1f} deg from nominal"
+
+
+def _ransac(src, dst, src_f, dst_f, voxel: float, cfg: LocalizeConfig, seed: int) -> np.ndarray:
+    """Algorithm 1 lines 4-11: RANSAC on FPFH matches; returns T_part_base."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(seed)  # RANSAC is repeatable only with this set
+    g = reg.registration_ransac_based_on_feature_matching(
+        src, dst, src_f, dst_f, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(cfg.ransac_iterations, cfg.ransac_confidence))
+    return np.asarray(g.transformation)
+
+
+def _prior_hypotheses(src, dst, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> list[np.ndarray]:
+    """T_part_base guesses from what the cell knows: the part lies near its nominal pose, turned
+    about the table normal by at most max_tilt. Centroids aligned, yaw on a grid."""
+    c_src = np.asarray(src.points).mean(0)
+    c_dst = np.asarray(dst.points).mean(0)
+    lim = cfg.max_tilt_deg + cfg.pose_margin_deg
+    out = []
+    for yaw in np.radians(np.arange(-lim, lim + 1e-9, cfg.yaw_step_deg)):
+        R = spatial.rotvec_to_matrix([0.0, 0.0, yaw]) @ T_base_nominal[:3, :3]
+        out.append(spatial.invert(spatial.transform_from(R, c_src - R @ c_dst)))
+    return out
+
+
+def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: LocalizeConfig, seed: int) -> Registration:
+    """T_base_part from the merged scene cloud (base frame) and the model cloud (part frame).
+
+    Candidates: RANSAC on FPFH matches (the seed's method; ``retries`` seeds) and, unless
+    ``global_method`` is ``ransac``, the nominal-pose hypotheses (a smooth, nearly symmetric part
+    defeats FPFH: on the panel RANSAC alone found the right basin in 1 of 10 scans, the
+    hypotheses in 10 of 10 - benchmarks/perception.py). Each candidate is refined by a coarse ICP
+    and checked for plausibility; the best-scoring one gets the fine ICP (line 12) and is
+    accepted only if enough of the scene lies on the model.
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if len(scene_base.points) < 100:
+        raise RegistrationError(f"the reconstruction has only {len(scene_base.points)} points; "
+                                "the part was not seen - check the scan plan and the nominal pose")
+    v = cfg.global_voxel_m
+    src, src_f = _fpfh(scene_base, v, cfg.fpfh_radius_factor)
+    dst, dst_f = _fpfh(model_part, v, cfg.fpfh_radius_factor)
+    candidates: list[tuple[str, np.ndarray]] = []
+    if cfg.global_method in ("auto", "ransac"):
+        candidates += [(f"ransac{k}", _ransac(src, dst, src_f, dst_f, v, cfg, seed * 7919 + k)) for k in range(cfg.retries)]
+    if cfg.global_method in ("auto", "prior"):
+        candidates += [(f"prior{k}", T) for k, T in enumerate(_prior_hypotheses(src, dst, T_base_nominal, cfg))]
+    best, reasons = None, []
+    for name, T in candidates:
+        ok, why = plausible(spatial.invert(T), T_base_nominal, cfg)
+        if not ok:
+            reasons.append(f"{name}: implausible ({why})")
+            continue
+        r = icp_point_to_plane(src, dst, T, (3 * v, 1.5 * v), 30)
+        ok, why = plausible(spatial.invert(r.transformation), T_base_nominal, cfg)
+        score = r.fitness - r.inlier_rmse / v
+        if ok and (best is None or score > best[0]):
+            best = (score, name, np.asarray(r.transformation), r.fitness)
+    if best is None:
+        raise RegistrationError("no plausible registration to the CAD: " + "; ".join(reasons[:6])
+                                + ". Check the nominal pose, the workpiece and that the scan covers the part")
+    _, name, T, coarse_fit = best
+    res = icp_point_to_plane(scene_base, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
+    T_base_part = spatial.invert(res.transformation)
+    ok, why = plausible(T_base_part, T_base_nominal, cfg)
+    if res.fitness < cfg.min_fitness or res.inlier_rmse > cfg.max_rmse_m or not ok:
+        raise RegistrationError(f"registration to the CAD did not converge: best candidate {name} ends with "
+                                f"ICP fitness {res.fitness:.2f} (need {cfg.min_fitness}), rmse "
+                                f"{res.inlier_rmse * 1e3:.2f} mm (max {cfg.max_rmse_m * 1e3:.1f}), {why}. "
+                                "Check that the workpiece matches the scanned part")
+    return Registration(T_base_part, float(res.fitness), float(res.inlier_rmse), len(candidates), float(coarse_fit), name)
+
+
+def transfer_holes(holes: list[Hole], T_base_part: np.ndarray) -> list[Hole]:
+    """Algorithm 1 lines 13-16: hole centres and axes in the base frame."""
+    return [h.transformed(T_base_part) for h in holes]

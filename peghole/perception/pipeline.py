@@ -1,0 +1,111 @@
+"""The perception pipeline for n depth views: preprocess -> reconstruct -> localize -> measure."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from peghole import spatial
+from peghole.cad.workpiece import Workpiece
+from peghole.config import PerceptionConfig
+from peghole.errors import PerceptionError, SensorError
+from peghole.perception import holes as holes_mod
+from peghole.perception.localize import Registration, model_cloud, register_to_cad, transfer_holes
+from peghole.perception.preprocess import Region, View, preprocess_view
+from peghole.perception.reconstruct import Reconstruction, reconstruct
+
+log = logging.getLogger(__name__)
+STAGES = ("preprocess", "reconstruct", "register", "holes")
+
+
+@dataclass
+class LocalizationResult:
+    holes: list[holes_mod.HoleEstimate]
+    registration: Registration
+    reconstruction: Reconstruction
+    used_views: list[int]
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def T_base_part(self) -> np.ndarray:
+        return self.registration.T_base_part
+
+    def failed(self) -> list[holes_mod.HoleEstimate]:
+        return [h for h in self.holes if not h.localized]
+
+    def require_all(self) -> "LocalizationResult":
+        """Raise PerceptionError when any hole could not be localized."""
+        bad = self.failed()
+        if bad:
+            raise PerceptionError("holes not localized: " + "; ".join(f"{h.name}: {h.note}" for h in bad))
+        return self
+
+
+def part_region(workpiece: Workpiece, T_base_nominal: np.ndarray, max_offset: float, margin: float, table_z: float) -> Region:
+    """Vertical cylinder (base frame) that holds the part wherever a person may have dropped it."""
+    lo, hi = workpiece.mesh.bounds
+    center = spatial.apply(T_base_nominal, ((lo + hi) / 2)[None])[0]
+    radius = 0.5 * np.linalg.norm((hi - lo)[:2]) + np.sqrt(2) * max_offset + margin
+    return Region(center, float(radius), table_z - 0.01, table_z + float(np.linalg.norm(hi - lo)) + 0.05)
+
+
+def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray, table_z: float,
+             cfg: PerceptionConfig, seed: int = 0, progress: Callable[[str], None] | None = None) -> LocalizationResult:
+    """Holes of ``workpiece`` in the base frame from n views with believed camera poses."""
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    if not views:
+        raise SensorError("no views given; the scan captured nothing")
+    say = progress or (lambda s: None)
+    t = {}
+    # 1. Preprocess every view.
+    t0 = time.perf_counter()
+    say("preprocess")
+    region = part_region(workpiece, T_base_nominal, cfg.localize.max_offset_m, cfg.preprocess.crop_margin_m, table_z)
+    clouds, used, errors = [], [], []
+    for i, v in enumerate(views):
+        try:
+            clouds.append(preprocess_view(v, region, table_z, cfg.preprocess, i))
+            used.append(i)
+        except SensorError as e:
+            errors.append(str(e))
+    if len(used) < max(1, len(views) // 2):
+        raise SensorError(f"only {len(used)} of {len(views)} views show the part: " + "; ".join(errors))
+    for e in errors:
+        log.warning("view skipped: %s", e)
+    t["preprocess"] = time.perf_counter() - t0
+    # 2. Reconstruct (multiway ICP + pose graph, re-anchored to the robot poses).
+    t0 = time.perf_counter()
+    say("reconstruct")
+    rec = reconstruct(clouds, [views[i].T_base_cam for i in used], cfg.reconstruct)
+    t["reconstruct"] = time.perf_counter() - t0
+    # 3. Register to the CAD and transfer the holes (Algorithm 1).
+    t0 = time.perf_counter()
+    say("register")
+    model = model_cloud(workpiece, cfg.localize.model_spacing_m)
+    registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed)
+    transferred = transfer_holes(workpiece.holes, registration.T_base_part)
+    t["register"] = time.perf_counter() - t0
+    # 4. Measure each hole directly; fall back to the transfer; flag holes the scan missed.
+    t0 = time.perf_counter()
+    say("holes")
+    merged = np.asarray(rec.cloud.points)
+    used_views = [views[i] for i in used]
+    estimates = []
+    for h in transferred:
+        near = np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012
+        if near.sum() < 20:
+            estimates.append(holes_mod.HoleEstimate(h.name, h, "not_covered", 0.0, 0, float("nan"),
+                                                    "the scan has no points around this hole; add a view that sees it"))
+        elif cfg.localize.holes.enabled:
+            estimates.append(holes_mod.measure_hole(used_views, rec.T_base_cam, h, cfg.localize.holes))
+        else:
+            estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off"))
+    t["holes"] = time.perf_counter() - t0
+    t["total"] = sum(t[s] for s in STAGES)
+    return LocalizationResult(estimates, registration, rec, used, t)

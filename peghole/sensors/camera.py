@@ -1,0 +1,54 @@
+"""Pinhole intrinsics and depth-image <-> point-cloud conversion."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from peghole.errors import SensorError
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole camera: focal lengths and principal point in pixels, image size."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @staticmethod
+    def from_fov(width: int, height: int, hfov_deg: float) -> "Intrinsics":
+        """Square pixels, principal point at the image centre, given horizontal field of view."""
+        f = 0.5 * width / np.tan(0.5 * np.radians(hfov_deg))
+        return Intrinsics(width, height, f, f, 0.5 * width - 0.5, 0.5 * height - 0.5)
+
+    def project(self, p_cam: np.ndarray) -> np.ndarray:
+        """(N, 3) camera-frame points -> (N, 2) pixel coordinates (u, v)."""
+        z = p_cam[:, 2]
+        return np.column_stack([self.fx * p_cam[:, 0] / z + self.cx, self.fy * p_cam[:, 1] / z + self.cy])
+
+
+def points_from_depth(depth: np.ndarray, K: Intrinsics, min_z: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project a z-depth image (H, W) in metres to (N, 3) camera-frame points.
+
+    Pixels that are 0, NaN or below ``min_z`` are invalid (no return). Also returns the (N,) flat
+    pixel indices of the valid pixels.
+    """
+    depth = np.asarray(depth)
+    if depth.shape != (K.height, K.width):
+        raise SensorError(f"depth image has shape {depth.shape}, the intrinsics say {(K.height, K.width)}")
+    flat = depth.reshape(-1)
+    idx = np.flatnonzero(np.isfinite(flat) & (flat > min_z))
+    z = flat[idx]
+    v, u = np.divmod(idx, K.width)
+    x = (u - K.cx) * z / K.fx
+    y = (v - K.cy) * z / K.fy
+    return np.column_stack([x, y, z]), idx

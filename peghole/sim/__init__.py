@@ -1,0 +1,1 @@
+"""Simulation: randomisers (pure functions) and, later, the one stateful MuJoCo wrapper."""

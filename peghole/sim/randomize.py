@@ -1,0 +1,53 @@
+"""Randomisers as pure functions of a generator: where the part lands, how it was made."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from peghole import spatial
+from peghole.cad.workpiece import Hole, Workpiece
+
+
+def resting_pose(workpiece: Workpiece, xy: np.ndarray, yaw: float, table_z: float = 0.0) -> np.ndarray:
+    """T_base_part of the part lying on the table (lowest point on z = table_z) at (x, y), yaw."""
+    R = spatial.rotvec_to_matrix([0.0, 0.0, yaw])
+    zmin = float((workpiece.mesh.vertices @ R.T)[:, 2].min())
+    return spatial.transform_from(R, [xy[0], xy[1], table_z - zmin])
+
+
+def random_placement(workpiece: Workpiece, T_base_nominal: np.ndarray, rng: np.random.Generator,
+                     max_offset: float, max_yaw: float, table_z: float = 0.0) -> np.ndarray:
+    """A person drops the part roughly where planned: uniform offset in a square of half-size
+    ``max_offset`` (m) and yaw uniform in +-``max_yaw`` (rad) about the table normal."""
+    yaw0 = np.arctan2(T_base_nominal[1, 0], T_base_nominal[0, 0])
+    xy = T_base_nominal[:2, 3] + rng.uniform(-max_offset, max_offset, size=2)
+    return resting_pose(workpiece, xy, yaw0 + rng.uniform(-max_yaw, max_yaw), table_z)
+
+
+def fabricate(workpiece: Workpiece, rng: np.random.Generator, max_deviation: float) -> Workpiece:
+    """The part as made: each hole moved within its entry plane by up to ``max_deviation`` (m).
+
+    The mesh is deformed around each hole (vertices within the boss move rigidly with the hole,
+    a smooth falloff blends into the unchanged surface 15 mm further out), so the real rim moves
+    while the CAD stays as drawn - the deviation that only a direct hole measurement removes.
+    """
+    if max_deviation <= 0:
+        return Workpiece(workpiece.name, workpiece.mesh.copy(), list(workpiece.holes), workpiece.approach)
+    V = np.array(workpiece.mesh.vertices, dtype=np.float64)
+    holes = []
+    for h in workpiece.holes:
+        T = h.frame()
+        # Uniform in the disc of radius max_deviation, in the hole's entry plane.
+        r = max_deviation * np.sqrt(rng.uniform())
+        phi = rng.uniform(0, 2 * np.pi)
+        delta = spatial.rotate(T, np.array([r * np.cos(phi), r * np.sin(phi), 0.0]))
+        rel = V - h.center
+        radial = np.linalg.norm(rel - np.outer(rel @ h.axis, h.axis), axis=1)
+        r_in, r_out = 0.5 * h.diameter + 0.008, 0.5 * h.diameter + 0.023
+        s = np.clip((r_out - radial) / (r_out - r_in), 0.0, 1.0)
+        w = s * s * (3 - 2 * s)  # smoothstep falloff
+        V += w[:, None] * delta
+        holes.append(Hole(h.name, h.center + delta, h.axis, h.diameter, h.depth))
+    mesh = trimesh.Trimesh(V, np.array(workpiece.mesh.faces), process=False)
+    return Workpiece(workpiece.name, mesh, holes, workpiece.approach)
