@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -29,6 +30,7 @@ from peghole.perception.pipeline import STAGES, localize  # noqa: E402
 from peghole.sim.scan import simulate_scan  # noqa: E402
 
 GROSS_MM = 5.0
+args_verbose = False
 
 
 def seed_config(job: LocalizeJob) -> LocalizeJob:
@@ -57,6 +59,9 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
         for h in score(res, scan, wp):
             if not h.localized or h.error_mm > GROSS_MM:
                 gross += 1
+            if args_verbose and (not h.localized or h.error_mm > 2.0):
+                print(f"  trial {k} {h.name}: {h.source} error {h.error_mm:.2f} mm, CAD {h.cad_error_mm:.2f} mm, "
+                      f"confidence {h.confidence:.2f}", file=sys.stderr)
             if h.localized:
                 err.append(h.error_mm)
                 axis.append(h.axis_error_deg)
@@ -79,12 +84,24 @@ def main() -> None:
     ap.add_argument("--hand-eye", action="store_true", help="add the shared 1 mm / 0.3 deg camera error")
     ap.add_argument("--seed-size", action="store_true", help="8 views of 480x240 (921,600 points, the seed's size)")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                    help="override a config field, e.g. perception.reconstruct.anchor=fit")
+    ap.add_argument("-v", "--verbose", action="store_true", help="print every hole worse than 2 mm")
     args = ap.parse_args()
+    global args_verbose
+    args_verbose = args.verbose
     job = LocalizeJob()
     if not args.hand_eye:
         job.scene.shared_error_m, job.scene.shared_error_deg = 0.0, 0.0
     if args.seed_size:
         job.camera.width, job.camera.height = 480, 240
+    for item in args.set:
+        path, value = item.split("=", 1)
+        *parents, leaf = path.split(".")
+        obj = job
+        for name in parents:
+            obj = getattr(obj, name)
+        setattr(obj, leaf, yaml.safe_load(value))
     print(f"perception benchmark: {args.trials} placements of {args.workpiece} (+-{job.scene.max_offset_m * 1e3:.0f} mm, "
           f"+-{job.scene.max_tilt_deg:.0f} deg), fabrication {job.scene.fabrication_m * 1e3:.1f} mm, "
           f"{job.scan.n_views} x {job.camera.width}x{job.camera.height} views, light {job.camera.light}, camera error "

@@ -67,15 +67,17 @@ class PreprocessConfig(_Cfg):
     table_noise_per_m2: float = Field(0.015, ge=0, description="plus this times range^2: stereo noise grows with z^2")
     fit_table_plane: bool = Field(False, description="fit the table by RANSAC instead of using table_z_m")
     voxel_m: float = Field(0.004, gt=0)
-    sor_neighbors: int = Field(16, ge=2)
+    sor_neighbors: int = Field(10, ge=2)
     sor_std_ratio: float = Field(2.0, gt=0)
-    normal_radius_m: float = Field(0.012, gt=0)
     min_points: int = Field(200, ge=10, description="fewer points in a view after preprocessing is an error")
 
 
 class ReconstructConfig(_Cfg):
-    icp_max_corr_m: tuple[float, ...] = Field((0.008, 0.003), description="coarse-to-fine ICP passes")
-    icp_iterations: int = Field(30, ge=1)
+    voxel_m: float = Field(0.006, gt=0, description="the views are registered at this resolution")
+    normal_radius_m: float = Field(0.015, gt=0)
+    normal_max_nn: int = Field(16, ge=3)
+    icp_max_corr_m: tuple[float, ...] = Field((0.010, 0.004), description="coarse-to-fine ICP passes")
+    icp_iterations: int = Field(20, ge=1)
     loop_closure_gap: int = Field(2, ge=1, description="also register views i and i+k for k up to this")
     min_overlap: float = Field(0.3, ge=0, le=1, description="fitness below this drops a loop-closure edge")
     edge_prune_threshold: float = 0.25
@@ -83,8 +85,8 @@ class ReconstructConfig(_Cfg):
         "robot_prior", description="how the pose graph is tied to the robot's camera poses")
     robot_sigma_m: float = Field(0.0005, gt=0, description="camera-pose accuracy of the robot, per view")
     robot_sigma_deg: float = Field(0.15, gt=0)
-    icp_noise_m: float = Field(0.01, gt=0, description="effective noise per ICP correspondence (correlated)")
-    merge_voxel_m: float = Field(0.003, gt=0)
+    icp_noise_m: float = Field(0.1, gt=0, description="effective noise per ICP correspondence: 0.1 m over ~10k correspondences gives an edge ~1 mm, the relative error ICP shows on the smooth panel")
+    merge_voxel_m: float = Field(0.004, gt=0)
 
 
 class HoleMeasureConfig(_Cfg):
@@ -108,10 +110,12 @@ class LocalizeConfig(_Cfg):
     ransac_iterations: int = Field(200000, ge=100)
     ransac_confidence: float = Field(0.9999, gt=0, lt=1)
     retries: int = Field(2, ge=1, description="RANSAC runs with different seeds")
-    min_fitness: float = Field(0.6, ge=0, le=1, description="inlier share after ICP to accept a registration")
+    skip_ransac_fitness: float = Field(0.9, ge=0, le=1, description="auto: a hypothesis this good makes RANSAC unnecessary")
+    min_fitness: float = Field(0.7, ge=0, le=1, description="share of the scene within verify_distance of the model to accept")
+    verify_distance_m: float = Field(0.004, gt=0)
     max_rmse_m: float = Field(0.0025, gt=0)
     icp_max_corr_m: tuple[float, ...] = (0.010, 0.004, 0.002)
-    icp_iterations: int = Field(40, ge=1)
+    icp_iterations: int = Field(25, ge=1)
     model_spacing_m: float = Field(0.002, gt=0, description="spacing of the CAD's visible-side cloud")
     max_offset_m: float = Field(0.15, ge=0, description="plausible distance from the nominal pose")
     max_tilt_deg: float = Field(20.0, ge=0)

@@ -7,6 +7,7 @@ when it fails, ICP refinement (line 12), and the holes mapped into the base fram
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,7 @@ from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.config import LocalizeConfig
 from peghole.errors import RegistrationError
+from peghole.perception.preprocess import estimate_normals
 from peghole.perception.reconstruct import icp_point_to_plane
 
 
@@ -67,14 +69,34 @@ def model_cloud(workpiece: Workpiece, spacing: float, max_angle_deg: float = 45.
     return pcd
 
 
-def _fpfh(pcd, voxel: float, radius_factor: float):
+def _fpfh(pcd, voxel: float, radius_factor: float, viewpoint: np.ndarray | None = None):
+    """Downsample to ``voxel`` and compute FPFH (Algorithm 1 lines 1-3). Normals are estimated
+    at this resolution and oriented to ``viewpoint`` when given, else the cloud's own are kept."""
     import open3d as o3d
 
     down = pcd.voxel_down_sample(voxel)
-    down.normalize_normals()
+    if viewpoint is not None:
+        estimate_normals(down, 2.5 * voxel, 30, viewpoint)
+    else:
+        down.normalize_normals()
     feat = o3d.pipelines.registration.compute_fpfh_feature(
         down, o3d.geometry.KDTreeSearchParamHybrid(radius=radius_factor * voxel, max_nn=100))
     return down, feat
+
+
+_MODEL_CACHE: dict[tuple, object] = {}
+
+
+def cached_model_cloud(workpiece: Workpiece, spacing: float):
+    """``model_cloud`` memoised on the mesh's content, so repeated scans of a part pay once."""
+    mesh = workpiece.mesh
+    key = (hashlib.sha1(np.ascontiguousarray(mesh.vertices).tobytes() + np.ascontiguousarray(mesh.faces).tobytes()).hexdigest(),
+           tuple(np.round(workpiece.approach, 9)), spacing)
+    if key not in _MODEL_CACHE:
+        if len(_MODEL_CACHE) > 8:
+            _MODEL_CACHE.clear()
+        _MODEL_CACHE[key] = model_cloud(workpiece, spacing)
+    return _MODEL_CACHE[key]
 
 
 def plausible(T_base_part: np.ndarray, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> tuple[bool, str]:
@@ -111,15 +133,17 @@ def _prior_hypotheses(src, dst, T_base_nominal: np.ndarray, cfg: LocalizeConfig)
     return out
 
 
-def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: LocalizeConfig, seed: int) -> Registration:
+def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: LocalizeConfig, seed: int,
+                    viewpoint_base: np.ndarray | None = None) -> Registration:
     """T_base_part from the merged scene cloud (base frame) and the model cloud (part frame).
 
-    Candidates: RANSAC on FPFH matches (the seed's method; ``retries`` seeds) and, unless
-    ``global_method`` is ``ransac``, the nominal-pose hypotheses (a smooth, nearly symmetric part
-    defeats FPFH: on the panel RANSAC alone found the right basin in 1 of 10 scans, the
-    hypotheses in 10 of 10 - benchmarks/perception.py). Each candidate is refined by a coarse ICP
-    and checked for plausibility; the best-scoring one gets the fine ICP (line 12) and is
-    accepted only if enough of the scene lies on the model.
+    Candidates: the nominal-pose hypotheses (unless ``global_method`` is ``ransac``) and RANSAC
+    on FPFH matches (the seed's method; ``retries`` seeds) - in ``auto`` mode only when no
+    hypothesis reaches ``skip_ransac_fitness`` after its coarse ICP. A smooth, nearly symmetric
+    part defeats FPFH: on the panel RANSAC alone found the right basin in 1 of 10 scans, the
+    hypotheses in 10 of 10 (docs/architecture.md). Each candidate is refined by a coarse ICP and
+    checked for plausibility; the best one gets the fine ICP (line 12) and is accepted only if
+    enough of the scene lies on the model.
     """
     import open3d as o3d
 
@@ -128,24 +152,33 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
         raise RegistrationError(f"the reconstruction has only {len(scene_base.points)} points; "
                                 "the part was not seen - check the scan plan and the nominal pose")
     v = cfg.global_voxel_m
-    src, src_f = _fpfh(scene_base, v, cfg.fpfh_radius_factor)
+    if viewpoint_base is None:
+        viewpoint_base = np.asarray(scene_base.points).mean(0) + [0.0, 0.0, 1.0]
+    src, src_f = _fpfh(scene_base, v, cfg.fpfh_radius_factor, viewpoint_base)
     dst, dst_f = _fpfh(model_part, v, cfg.fpfh_radius_factor)
-    candidates: list[tuple[str, np.ndarray]] = []
-    if cfg.global_method in ("auto", "ransac"):
-        candidates += [(f"ransac{k}", _ransac(src, dst, src_f, dst_f, v, cfg, seed * 7919 + k)) for k in range(cfg.retries)]
-    if cfg.global_method in ("auto", "prior"):
-        candidates += [(f"prior{k}", T) for k, T in enumerate(_prior_hypotheses(src, dst, T_base_nominal, cfg))]
-    best, reasons = None, []
-    for name, T in candidates:
+    best, reasons, tried = None, [], 0
+
+    def consider(name: str, T: np.ndarray) -> None:
+        nonlocal best, tried
+        tried += 1
         ok, why = plausible(spatial.invert(T), T_base_nominal, cfg)
         if not ok:
             reasons.append(f"{name}: implausible ({why})")
-            continue
+            return
         r = icp_point_to_plane(src, dst, T, (3 * v, 1.5 * v), 30)
         ok, why = plausible(spatial.invert(r.transformation), T_base_nominal, cfg)
         score = r.fitness - r.inlier_rmse / v
         if ok and (best is None or score > best[0]):
-            best = (score, name, np.asarray(r.transformation), r.fitness)
+            best = (score, name, np.asarray(r.transformation), float(r.fitness))
+
+    if cfg.global_method in ("auto", "prior"):
+        for k, T in enumerate(_prior_hypotheses(src, dst, T_base_nominal, cfg)):
+            consider(f"prior{k}", T)
+    need_ransac = cfg.global_method == "ransac" or (
+        cfg.global_method == "auto" and (best is None or best[3] < cfg.skip_ransac_fitness))
+    if need_ransac:
+        for k in range(cfg.retries):
+            consider(f"ransac{k}", _ransac(src, dst, src_f, dst_f, v, cfg, seed * 7919 + k))
     if best is None:
         raise RegistrationError("no plausible registration to the CAD: " + "; ".join(reasons[:6])
                                 + ". Check the nominal pose, the workpiece and that the scan covers the part")
@@ -153,12 +186,14 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
     res = icp_point_to_plane(scene_base, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
     T_base_part = spatial.invert(res.transformation)
     ok, why = plausible(T_base_part, T_base_nominal, cfg)
+    # Verify: the share of the scene within verify_distance of the model, and its RMS.
+    res = reg.evaluate_registration(scene_base, model_part, cfg.verify_distance_m, res.transformation)
     if res.fitness < cfg.min_fitness or res.inlier_rmse > cfg.max_rmse_m or not ok:
         raise RegistrationError(f"registration to the CAD did not converge: best candidate {name} ends with "
-                                f"ICP fitness {res.fitness:.2f} (need {cfg.min_fitness}), rmse "
+                                f"fitness {res.fitness:.2f} (need {cfg.min_fitness}), rmse "
                                 f"{res.inlier_rmse * 1e3:.2f} mm (max {cfg.max_rmse_m * 1e3:.1f}), {why}. "
                                 "Check that the workpiece matches the scanned part")
-    return Registration(T_base_part, float(res.fitness), float(res.inlier_rmse), len(candidates), float(coarse_fit), name)
+    return Registration(T_base_part, float(res.fitness), float(res.inlier_rmse), tried, coarse_fit, name)
 
 
 def transfer_holes(holes: list[Hole], T_base_part: np.ndarray) -> list[Hole]:

@@ -14,7 +14,7 @@ from peghole.cad.workpiece import Workpiece
 from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, SensorError
 from peghole.perception import holes as holes_mod
-from peghole.perception.localize import Registration, model_cloud, register_to_cad, transfer_holes
+from peghole.perception.localize import Registration, cached_model_cloud, register_to_cad, transfer_holes
 from peghole.perception.preprocess import Region, View, preprocess_view
 from peghole.perception.reconstruct import Reconstruction, reconstruct
 
@@ -87,8 +87,9 @@ def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray
     # 3. Register to the CAD and transfer the holes (Algorithm 1).
     t0 = time.perf_counter()
     say("register")
-    model = model_cloud(workpiece, cfg.localize.model_spacing_m)
-    registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed)
+    model = cached_model_cloud(workpiece, cfg.localize.model_spacing_m)
+    viewpoint = np.mean([T[:3, 3] for T in rec.T_base_cam], axis=0)
+    registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed, viewpoint)
     transferred = transfer_holes(workpiece.holes, registration.T_base_part)
     t["register"] = time.perf_counter() - t0
     # 4. Measure each hole directly; fall back to the transfer; flag holes the scan missed.

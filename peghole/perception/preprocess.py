@@ -1,5 +1,6 @@
-"""Preprocess one depth view: back-project, crop to the part's region, remove the table,
-downsample, remove statistical outliers, estimate normals oriented to the camera."""
+"""Preprocess one depth view: back-project, remove the table, crop to the part's region,
+downsample, remove statistical outliers. Normals (oriented to the camera) come later, at the
+resolution each stage registers at."""
 
 from __future__ import annotations
 
@@ -52,18 +53,20 @@ def preprocess_view(view: View, region: Region, table_z: float, cfg: PreprocessC
 
     Crop and table removal are done in the base frame with the believed camera pose; the cloud
     is returned in the camera frame so that reconstruction can move it by its own pose estimate.
+    Normals are estimated later, at the resolution each stage registers at.
     """
     import open3d as o3d
 
     p_cam = check_view(view, index)
-    p_base = spatial.apply(view.T_base_cam, p_cam)
-    # Crop to the region where the part can lie.
-    dxy = np.linalg.norm(p_base[:, :2] - region.center[:2], axis=1)
-    keep = (dxy <= region.radius) & (p_base[:, 2] >= region.z_min) & (p_base[:, 2] <= region.z_max)
-    # Remove the table: everything within the threshold above the plane z = table_z; the
-    # threshold grows with range^2 as the stereo depth noise does.
-    keep &= p_base[:, 2] > table_z + cfg.table_threshold_m + cfg.table_noise_per_m2 * p_cam[:, 2] ** 2
-    pts = p_cam[keep]
+    R, t = view.T_base_cam[:3, :3], view.T_base_cam[:3, 3]
+    # Remove the table first (most of the image): everything within the threshold above the
+    # plane z = table_z; the threshold grows with range^2 as the stereo depth noise does.
+    z_base = p_cam @ R[2] + t[2]
+    keep = (z_base > table_z + cfg.table_threshold_m + cfg.table_noise_per_m2 * p_cam[:, 2] ** 2) & (z_base <= region.z_max)
+    p_cam = p_cam[keep]
+    # Crop to the cylinder where the part can lie.
+    xy_base = p_cam @ R[:2].T + t[:2]
+    pts = p_cam[np.sum((xy_base - region.center[:2]) ** 2, axis=1) <= region.radius**2]
     if len(pts) < cfg.min_points:
         raise SensorError(f"view {index}: only {len(pts)} points remain inside the part's region "
                           f"(need {cfg.min_points}); the part is not in this view - check the "
@@ -73,9 +76,15 @@ def preprocess_view(view: View, region: Region, table_z: float, cfg: PreprocessC
     pcd, _ = pcd.remove_statistical_outlier(cfg.sor_neighbors, cfg.sor_std_ratio)
     if len(pcd.points) < cfg.min_points:
         raise SensorError(f"view {index}: {len(pcd.points)} points after filtering (need {cfg.min_points})")
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius_m, max_nn=30))
-    pcd.orient_normals_towards_camera_location(np.zeros(3))
     return pcd
+
+
+def estimate_normals(pcd, radius: float, max_nn: int, viewpoint: np.ndarray) -> None:
+    """Normals in place, oriented towards the viewpoint (the camera that saw the points)."""
+    import open3d as o3d
+
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    pcd.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
 
 
 def fit_table_plane(points_base: np.ndarray, threshold: float, rng_seed: int) -> float:

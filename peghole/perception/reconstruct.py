@@ -15,11 +15,12 @@ import numpy as np
 from peghole import spatial
 from peghole.config import ReconstructConfig
 from peghole.errors import RegistrationError
+from peghole.perception.preprocess import estimate_normals
 
 
 @dataclass
 class Reconstruction:
-    cloud: object  # open3d.geometry.PointCloud, base frame, with normals
+    cloud: object  # open3d.geometry.PointCloud, base frame (no normals)
     T_base_cam: list[np.ndarray]  # refined camera poses
     edges: list[tuple[int, int, float, float]]  # (source, target, fitness, inlier rmse)
 
@@ -35,7 +36,7 @@ def icp_point_to_plane(source, target, T_init: np.ndarray, max_corr: tuple[float
     for d in max_corr:
         est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
         result = reg.registration_icp(source, target, d, T, est,
-                                      reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                      reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                                                  max_iteration=iterations))
         T = result.transformation
     return result
@@ -63,6 +64,12 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
     n = len(clouds_cam)
     if n == 0:
         raise RegistrationError("no views to reconstruct")
+    full = clouds_cam
+    clouds_cam = []
+    for pcd in full:  # register at a coarser resolution than the merge; normals towards the camera
+        down = pcd.voxel_down_sample(cfg.voxel_m)
+        estimate_normals(down, cfg.normal_radius_m, cfg.normal_max_nn, np.zeros(3))
+        clouds_cam.append(down)
     graph = reg.PoseGraph()
     for T in T_base_cam_robot:  # nodes map camera -> base, initialised at the robot's poses
         graph.nodes.append(reg.PoseGraphNode(np.asarray(T)))
@@ -109,8 +116,7 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
         T_fix = fit_poses_rigidly(T_opt, T_base_cam_robot)
         T_opt = [T_fix @ T for T in T_opt]
     merged = o3d.geometry.PointCloud()
-    for pcd, T in zip(clouds_cam, T_opt):
+    for pcd, T in zip(full, T_opt):
         merged += o3d.geometry.PointCloud(pcd).transform(T)
     merged = merged.voxel_down_sample(cfg.merge_voxel_m)
-    merged.normalize_normals()
     return Reconstruction(merged, T_opt, edges)

@@ -1,0 +1,54 @@
+"""`peghole localize`: a simulated scan of a randomly placed part, localized and scored."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from peghole.cad import load_workpiece
+from peghole.config import LocalizeJob, write_config
+from peghole.perception.evaluate import score
+from peghole.perception.pipeline import localize
+
+
+def run_localize(job: LocalizeJob, progress: Callable[[str], None] | None = None, save: Path | None = None) -> dict:
+    """Run the job; returns the report (JSON-ready). ``save`` writes clouds, config and result."""
+    say = progress or (lambda s: None)
+    workpiece = load_workpiece(job.scene.workpiece)
+    # Keep the pipeline's plausibility bounds in step with the scene's placement range.
+    job.perception.localize.max_offset_m = max(job.perception.localize.max_offset_m, job.scene.max_offset_m)
+    job.perception.localize.max_tilt_deg = max(job.perception.localize.max_tilt_deg, job.scene.max_tilt_deg)
+    from peghole.sim.scan import simulate_scan
+
+    say("scan")
+    t0 = time.perf_counter()
+    scan = simulate_scan(workpiece, job.scene, job.camera, job.scan, np.random.default_rng(job.seed))
+    t_scan = time.perf_counter() - t0
+    result = localize(scan.views, workpiece, scan.T_base_part_nominal, job.scene.table_z_m, job.perception,
+                      job.seed, progress=say)
+    scores = score(result, scan, workpiece)
+    notes = {h.name: h.note for h in result.holes}
+    report = {
+        "workpiece": workpiece.name,
+        "seed": job.seed,
+        "holes": [asdict(s) | {"note": notes[s.name]} for s in scores],
+        "registration": {"fitness": result.registration.fitness, "rmse_mm": result.registration.rmse * 1e3,
+                         "candidates": result.registration.attempts, "winner": result.registration.method},
+        "views_used": result.used_views,
+        "timings_s": result.timings_s | {"simulated_scan": t_scan},
+        "T_base_part_estimated": result.T_base_part.tolist(),
+        "T_base_part_true": scan.T_base_part_true.tolist(),
+    }
+    if save is not None:
+        import open3d as o3d
+
+        save.mkdir(parents=True, exist_ok=True)
+        write_config(job, save / "config.yaml")
+        o3d.io.write_point_cloud(str(save / "reconstruction.ply"), result.reconstruction.cloud)
+        (save / "result.json").write_text(json.dumps(report, indent=2))
+    return report

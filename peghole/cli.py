@@ -1,0 +1,92 @@
+"""peghole's command line (typer). Heavy modules are imported inside the commands."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Vision-guided peg-in-hole assembly: scan, localize holes against CAD, insert compliantly.")
+
+
+@app.callback()
+def main() -> None:
+    """peghole: vision-guided peg-in-hole assembly."""
+
+
+class Light(str, Enum):
+    normal = "normal"
+    dim = "dim"
+    bright = "bright"
+
+
+def _fail(e: Exception) -> None:
+    from rich.console import Console
+
+    Console(stderr=True).print(f"[bold red]error:[/] {e}")
+    raise typer.Exit(code=2)
+
+
+@app.command()
+def localize(
+    workpiece: str = typer.Option("panel", help="built-in part (panel, plate) or a part YAML file"),
+    seed: int = typer.Option(0, help="random seed: placement, fabrication, noise, registration"),
+    views: int = typer.Option(8, help="number of scan views"),
+    max_offset_mm: float = typer.Option(150.0, help="placement offset range (+-, mm)"),
+    max_tilt_deg: float = typer.Option(20.0, help="placement rotation range (+-, deg)"),
+    fabrication_mm: float = typer.Option(1.5, help="max hole deviation of the real part from its CAD (mm)"),
+    light: Light = typer.Option(Light.normal, help="lighting: depth noise and dropouts"),
+    config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
+    json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON"),
+    save: Path | None = typer.Option(None, help="folder for clouds (PLY), effective config and result"),
+) -> None:
+    """Scan a randomly placed part in simulation and localize every hole in the base frame."""
+    from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from peghole.cell.localize_job import run_localize
+    from peghole.config import LocalizeJob, load_config
+    from peghole.errors import PegholeError
+
+    console = Console()
+    try:
+        job = load_config(config, LocalizeJob) if config else LocalizeJob()
+        job.seed = seed
+        job.scene.workpiece = workpiece
+        job.scan.n_views = views
+        job.scene.max_offset_m = max_offset_mm * 1e-3
+        job.scene.max_tilt_deg = max_tilt_deg
+        job.scene.fabrication_m = fabrication_mm * 1e-3
+        job.camera.light = light.value
+        labels = {"scan": "simulating the scan", "preprocess": "preprocessing views",
+                  "reconstruct": "multiway reconstruction", "register": "registering to the CAD",
+                  "holes": "measuring the holes"}
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                      console=console, transient=True) as bar:
+            task = bar.add_task("starting", total=None)
+            report = run_localize(job, lambda s: bar.update(task, description=labels.get(s, s)), save)
+    except PegholeError as e:
+        _fail(e)
+    table = Table(title=f"{report['workpiece']}: holes in the base frame (seed {seed})")
+    for col in ("hole", "estimate (mm)", "truth (mm)", "error (mm)", "CAD only (mm)", "axis (deg)", "source", "conf."):
+        table.add_column(col, justify="right")
+    for h in report["holes"]:
+        fmt = lambda v: " ".join(f"{x * 1e3:7.1f}" for x in v)  # noqa: E731
+        table.add_row(h["name"], fmt(h["estimate_m"]), fmt(h["truth_m"]),
+                      f"{h['error_mm']:.2f}" if h["localized"] else "not localized",
+                      f"{h['cad_error_mm']:.2f}", f"{h['axis_error_deg']:.3f}", h["source"], f"{h['confidence']:.2f}")
+    console.print(table)
+    t = report["timings_s"]
+    console.print("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(report, indent=2))
+        console.print(f"wrote {json_path}")
+
+
+if __name__ == "__main__":
+    app()
