@@ -39,13 +39,15 @@ def localize(
     max_tilt_deg: float = typer.Option(20.0, help="placement rotation range (+-, deg)"),
     fabrication_mm: float = typer.Option(1.5, help="max hole deviation of the real part from its CAD (mm)"),
     light: Light = typer.Option(Light.normal, help="lighting: depth noise and dropouts"),
+    hand_eye_error_mm: float | None = typer.Option(None, help="RMS translation error of the believed hand-eye (mm)"),
+    hand_eye_error_deg: float | None = typer.Option(None, help="RMS rotation error of the believed hand-eye (deg)"),
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
     json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON"),
     save: Path | None = typer.Option(None, help="folder for clouds (PLY), effective config and result"),
 ) -> None:
     """Scan a randomly placed part in simulation and localize every hole in the base frame."""
     from rich.console import Console
-    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from peghole.cell.localize_job import run_localize
@@ -62,13 +64,22 @@ def localize(
         job.scene.max_tilt_deg = max_tilt_deg
         job.scene.fabrication_m = fabrication_mm * 1e-3
         job.camera.light = light.value
+        if hand_eye_error_mm is not None:
+            job.scene.shared_error_m = hand_eye_error_mm * 1e-3
+        if hand_eye_error_deg is not None:
+            job.scene.shared_error_deg = hand_eye_error_deg
         labels = {"scan": "simulating the scan", "preprocess": "preprocessing views",
                   "reconstruct": "multiway reconstruction", "register": "registering to the CAD",
                   "holes": "measuring the holes"}
-        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+        with Progress(SpinnerColumn(), TextColumn("{task.description:<28}"), BarColumn(), TimeElapsedColumn(),
                       console=console, transient=True) as bar:
-            task = bar.add_task("starting", total=None)
-            report = run_localize(job, lambda s: bar.update(task, description=labels.get(s, s)), save)
+            task = bar.add_task("starting", total=len(labels))
+            order = list(labels)
+
+            def step(stage: str) -> None:
+                bar.update(task, description=labels.get(stage, stage), completed=order.index(stage) if stage in order else 0)
+
+            report = run_localize(job, step, save)
     except PegholeError as e:
         _fail(e)
     table = Table(title=f"{report['workpiece']}: holes in the base frame (seed {seed})")
@@ -80,6 +91,10 @@ def localize(
                       f"{h['error_mm']:.2f}" if h["localized"] else "not localized",
                       f"{h['cad_error_mm']:.2f}", f"{h['axis_error_deg']:.3f}", h["source"], f"{h['confidence']:.2f}")
     console.print(table)
+    sc = job.scene
+    console.print(f"simulated camera-pose error: hand-eye {sc.shared_error_m * 1e3:.1f} mm / {sc.shared_error_deg:.2f} deg "
+                  f"(shared), robot {sc.view_error_m * 1e3:.1f} mm / {sc.view_error_deg:.2f} deg per view; "
+                  f"registration fitness {report['registration']['fitness']:.2f}, rmse {report['registration']['rmse_mm']:.2f} mm")
     t = report["timings_s"]
     console.print("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
     if json_path:

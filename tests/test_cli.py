@@ -1,0 +1,43 @@
+import json
+
+from typer.testing import CliRunner
+
+from peghole.cli import app
+from peghole.config import LocalizeJob, load_config, write_config
+
+
+def test_localize_cli_writes_json_and_save_folder(tmp_path):
+    out = tmp_path / "loc.json"
+    r = CliRunner().invoke(app, ["localize", "--workpiece", "plate", "--seed", "1", "--hand-eye-error-mm", "0",
+                                 "--hand-eye-error-deg", "0", "--json", str(out), "--save", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert [h["name"] for h in rep["holes"]] == ["p1", "p2", "p3"]
+    for h in rep["holes"]:
+        assert h["localized"] and h["error_mm"] < 3.0 and h["axis_error_deg"] < 0.5
+    assert set(rep["timings_s"]) >= {"preprocess", "reconstruct", "register", "holes", "total"}
+    saved = {p.name for p in (tmp_path / "run").iterdir()}
+    assert {"config.yaml", "reconstruction.ply", "result.json", "cad_at_estimated_pose.ply"} <= saved
+    # the effective config written next to the result loads back as the same job
+    job = load_config(tmp_path / "run" / "config.yaml", LocalizeJob)
+    assert job.seed == 1 and job.scene.workpiece == "plate" and job.scene.shared_error_m == 0.0
+
+
+def test_localize_cli_bad_workpiece_is_a_clear_error(tmp_path):
+    r = CliRunner().invoke(app, ["localize", "--workpiece", str(tmp_path / "missing.yaml")])
+    assert r.exit_code == 2
+    assert "missing.yaml" in r.output
+
+
+def test_config_roundtrip_and_unknown_key(tmp_path):
+    job = LocalizeJob()
+    job.perception.reconstruct.anchor = "fit"
+    p = write_config(job, tmp_path / "c.yaml")
+    assert load_config(p, LocalizeJob) == job
+    (tmp_path / "bad.yaml").write_text("scene:\n  max_ofset_m: 0.1\n")
+    import pytest
+
+    from peghole.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="max_ofset_m"):
+        load_config(tmp_path / "bad.yaml", LocalizeJob)
