@@ -4,7 +4,7 @@
 shell about 400 x 300 mm, 4 mm thick, with a bent-down flange on one long edge and a ramp that
 rises at one end, so the part has no symmetry. Three through holes of 10, 12 and 14 mm sit in
 bosses under the shell (18 mm deep, enough for an 8 mm insertion); their axes follow the surface
-normal and differ by 16-27 degrees; hole ``h3`` lies on the ramp, tilted 19 degrees (the seed's tilted hole 3).
+normal and differ by 16.6-28.8 degrees; hole ``h3`` lies on the ramp, tilted 17.6 degrees (the seed's tilted hole 3).
 
 ``plate`` is a flat 180 x 120 x 12 mm plate with three holes and a corner block, for tests.
 """
@@ -19,7 +19,10 @@ import trimesh
 from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
 
-# Panel surface: z = f(x, y), metres. Doubly curved bowl plus a cubic ramp for x > RAMP_X0.
+# Panel surface: z = f(x, y), metres. A doubly curved shell with unequal, rotated principal
+# curvatures (no axis of revolution: a paraboloid of revolution lets registration slide and spin
+# on it) plus a cubic ramp for x > RAMP_X0.
+SURF_A, SURF_B, SURF_C = 1.0, 0.45, 0.35
 PANEL_HALF = (0.200, 0.150)
 PANEL_THICKNESS = 0.004
 RAMP_X0, RAMP_K = 0.04, 8.0
@@ -28,22 +31,22 @@ BOSS_LENGTH = 0.018
 BOSS_WALL = 0.007
 
 PANEL_HOLES = (  # name, (x, y) on the surface, diameter (m)
-    ("h1", (-0.080, -0.080), 0.010),
-    ("h2", (-0.005, 0.085), 0.012),
-    ("h3", (0.120, -0.015), 0.014),
+    ("h1", (-0.080, -0.090), 0.010),
+    ("h2", (0.000, 0.090), 0.012),
+    ("h3", (0.110, -0.060), 0.014),
 )
 
 
 def panel_height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Top-surface height f(x, y) of the panel (m)."""
     ramp = RAMP_K * np.maximum(0.0, x - RAMP_X0) ** 3
-    return 0.8 * x**2 + 0.8 * y**2 + ramp
+    return SURF_A * x**2 + SURF_B * y**2 + SURF_C * x * y + ramp
 
 
 def panel_normal(x: float, y: float) -> np.ndarray:
     """Unit upward normal of the top surface at (x, y)."""
-    fx = 1.6 * x + 3 * RAMP_K * max(0.0, x - RAMP_X0) ** 2
-    fy = 1.6 * y
+    fx = 2 * SURF_A * x + SURF_C * y + 3 * RAMP_K * max(0.0, x - RAMP_X0) ** 2
+    fy = 2 * SURF_B * y + SURF_C * x
     n = np.array([-fx, -fy, 1.0])
     return n / np.linalg.norm(n)
 

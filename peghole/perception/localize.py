@@ -28,6 +28,7 @@ class Registration:
     attempts: int  # candidates tried
     global_fitness: float
     method: str = ""  # which candidate won
+    scene_noise: float = 0.0  # local surface noise of the scan (m)
 
 
 def model_cloud(workpiece: Workpiece, spacing: float, max_angle_deg: float = 45.0):
@@ -133,6 +134,26 @@ def _prior_hypotheses(src, dst, T_base_nominal: np.ndarray, cfg: LocalizeConfig)
     return out
 
 
+def surface_noise(pcd, samples: int = 2000, k: int = 16, seed: int = 0) -> float:
+    """Median local surface noise of a cloud (m): the RMS distance of each sampled point's k
+    nearest neighbours from their best-fit plane (smallest PCA eigenvalue)."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(pcd.points)
+    if len(P) <= k:
+        return 0.0
+    idx = np.random.default_rng(seed).choice(len(P), min(samples, len(P)), replace=False)
+    _, nn = cKDTree(P).query(P[idx], k)
+    Q = P[nn] - P[nn].mean(axis=1, keepdims=True)
+    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", Q, Q) / k)[:, 0]
+    return float(np.sqrt(np.median(np.maximum(lam, 0.0))))
+
+
+def _close(T_a: np.ndarray, T_b: np.ndarray, dist: float = 0.004, angle_deg: float = 1.0) -> bool:
+    dt, dr = spatial.pose_error(T_a, T_b)
+    return dt < dist and np.degrees(dr) < angle_deg
+
+
 def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: LocalizeConfig, seed: int,
                     viewpoint_base: np.ndarray | None = None) -> Registration:
     """T_base_part from the merged scene cloud (base frame) and the model cloud (part frame).
@@ -156,10 +177,11 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
         viewpoint_base = np.asarray(scene_base.points).mean(0) + [0.0, 0.0, 1.0]
     src, src_f = _fpfh(scene_base, v, cfg.fpfh_radius_factor, viewpoint_base)
     dst, dst_f = _fpfh(model_part, v, cfg.fpfh_radius_factor)
-    best, reasons, tried = None, [], 0
+    coarse: list[tuple[float, str, np.ndarray, float]] = []  # (score, name, T_part_base, fitness)
+    reasons, tried = [], 0
 
     def consider(name: str, T: np.ndarray) -> None:
-        nonlocal best, tried
+        nonlocal tried
         tried += 1
         ok, why = plausible(spatial.invert(T), T_base_nominal, cfg)
         if not ok:
@@ -167,33 +189,59 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
             return
         r = icp_point_to_plane(src, dst, T, (3 * v, 1.5 * v), 30)
         ok, why = plausible(spatial.invert(r.transformation), T_base_nominal, cfg)
-        score = r.fitness - r.inlier_rmse / v
-        if ok and (best is None or score > best[0]):
-            best = (score, name, np.asarray(r.transformation), float(r.fitness))
+        if ok:
+            coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness)))
 
     if cfg.global_method in ("auto", "prior"):
         for k, T in enumerate(_prior_hypotheses(src, dst, T_base_nominal, cfg)):
             consider(f"prior{k}", T)
     need_ransac = cfg.global_method == "ransac" or (
-        cfg.global_method == "auto" and (best is None or best[3] < cfg.skip_ransac_fitness))
+        cfg.global_method == "auto" and (not coarse or max(c[3] for c in coarse) < cfg.skip_ransac_fitness))
     if need_ransac:
         for k in range(cfg.retries):
             consider(f"ransac{k}", _ransac(src, dst, src_f, dst_f, v, cfg, seed * 7919 + k))
-    if best is None:
+    if not coarse:
         raise RegistrationError("no plausible registration to the CAD: " + "; ".join(reasons[:6])
                                 + ". Check the nominal pose, the workpiece and that the scan covers the part")
-    _, name, T, coarse_fit = best
-    res = icp_point_to_plane(scene_base, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
+    # Line 12: fine ICP from the best distinct coarse results. On a smooth part a coarse ICP can
+    # slide into a shifted basin whose coarse score is as good; at full resolution the edges,
+    # holes and flange decide (fitness and RMS at the finest correspondence distance).
+    finalists: list[tuple[float, str, object, float]] = []
+    d = cfg.icp_max_corr_m[-1]
+
+    def refine(name: str, T: np.ndarray, fit: float) -> None:
+        r = icp_point_to_plane(scene_base, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
+        finalists.append((r.fitness - r.inlier_rmse / d, name, r, fit))
+
+    starts: list[tuple[str, np.ndarray, float]] = []
+    for score, name, T, fit in sorted(coarse, key=lambda c: -c[0]):
+        if len(starts) == cfg.finalists:
+            break
+        if not any(_close(T, s[1]) for s in starts):
+            starts.append((name, T, fit))
+    for name, T, fit in starts:
+        refine(name, T, fit)
+    # Basin hopping around the winner: slid by +-slide_m along the part's x and y (a smooth
+    # shell lets ICP settle a couple of centimetres off), re-refined at full resolution.
+    _, name0, r0, fit0 = max(finalists, key=lambda f: f[0])
+    for k, (dx, dy) in enumerate(((1, 0), (-1, 0), (0, 1), (0, -1))):
+        slide = spatial.transform_from(p=[dx * cfg.slide_m, dy * cfg.slide_m, 0.0])
+        refine(f"{name0}+hop{k}", slide @ np.asarray(r0.transformation), fit0)
+    _, name, res, coarse_fit = max(finalists, key=lambda f: f[0])
     T_base_part = spatial.invert(res.transformation)
     ok, why = plausible(T_base_part, T_base_nominal, cfg)
-    # Verify: the share of the scene within verify_distance of the model, and its RMS.
-    res = reg.evaluate_registration(scene_base, model_part, cfg.verify_distance_m, res.transformation)
-    if res.fitness < cfg.min_fitness or res.inlier_rmse > cfg.max_rmse_m or not ok:
+    # Verify: the share of the scene within verify_distance of the model, and its RMS; both
+    # bounds widen with the scan's own surface noise (measured on the scan, not against the CAD).
+    sigma = surface_noise(scene_base)
+    d_verify = max(cfg.verify_distance_m, cfg.verify_noise_factor * sigma)
+    max_rmse = max(cfg.max_rmse_m, cfg.rmse_noise_factor * sigma)
+    res = reg.evaluate_registration(scene_base, model_part, d_verify, res.transformation)
+    if res.fitness < cfg.min_fitness or res.inlier_rmse > max_rmse or not ok:
         raise RegistrationError(f"registration to the CAD did not converge: best candidate {name} ends with "
-                                f"fitness {res.fitness:.2f} (need {cfg.min_fitness}), rmse "
-                                f"{res.inlier_rmse * 1e3:.2f} mm (max {cfg.max_rmse_m * 1e3:.1f}), {why}. "
-                                "Check that the workpiece matches the scanned part")
-    return Registration(T_base_part, float(res.fitness), float(res.inlier_rmse), tried, coarse_fit, name)
+                                f"fitness {res.fitness:.2f} within {d_verify * 1e3:.1f} mm (need {cfg.min_fitness}), "
+                                f"rmse {res.inlier_rmse * 1e3:.2f} mm (max {max_rmse * 1e3:.1f}; scan noise "
+                                f"{sigma * 1e3:.2f} mm), {why}. Check that the workpiece matches the scanned part")
+    return Registration(T_base_part, float(res.fitness), float(res.inlier_rmse), tried, coarse_fit, name, float(sigma))
 
 
 def transfer_holes(holes: list[Hole], T_base_part: np.ndarray) -> list[Hole]:
