@@ -19,18 +19,18 @@ Jacobian keeps full row rank, whereas eq. 17's sum lets each task disturb the ot
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.optimize import lsq_linear
-from scipy.spatial.transform import Rotation
 
-from peghole.control.admittance import skew
+from peghole.control.admittance import checked_pose, skew, so3_log
 from peghole.errors import ControlError
 from peghole.robots.model import JointLimits, RobotModel, check_joint_vector
-from peghole.spatial import check_transform
 
 
 class ClikGains(BaseModel):
@@ -59,8 +59,9 @@ def _unit(v: np.ndarray, name: str) -> np.ndarray:
 
 
 def _vec(v, n: int, name: str) -> np.ndarray:
-    v = np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()
-    if not np.all(np.isfinite(v)):
+    v = np.asarray(v, dtype=np.float64)
+    v = v.copy() if v.shape == (n,) else np.broadcast_to(v, (n,)).copy()
+    if not math.isfinite(float(v @ v)) and not np.isfinite(v).all():
         raise ControlError(f"{name} must be finite, got {v}")
     return v
 
@@ -124,9 +125,9 @@ class PoseTask:
 
     def error(self, model: RobotModel, q: np.ndarray) -> np.ndarray:
         """x_r − x_e (6,): [p_r − p_e (m); rotation vector of R_r R_eᵀ (rad)], base axes."""
-        T_r = check_transform(self.T_base_ref, "PoseTask.T_base_ref")
+        T_r = checked_pose(self.T_base_ref, "PoseTask.T_base_ref")
         T_e = model.fk(q, self.frame)
-        e_o = Rotation.from_matrix(T_r[:3, :3] @ T_e[:3, :3].T).as_rotvec()
+        e_o = so3_log(T_r[:3, :3] @ T_e[:3, :3].T)
         return np.concatenate([T_r[:3, 3] - T_e[:3, 3], e_o])
 
     def rows(self, model: RobotModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -144,6 +145,13 @@ class PostureTask:
 
     def rows(self, model: RobotModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.eye(model.nq), self.gain * (check_joint_vector(self.q_target, model.nq, "q_target") - q)
+
+
+@lru_cache(maxsize=16)
+def _eye(n: int) -> np.ndarray:
+    eye = np.eye(n)
+    eye.setflags(write=False)
+    return eye
 
 
 def damped_pinv(J: np.ndarray, damping: float) -> np.ndarray:
@@ -217,10 +225,10 @@ def solve_clik(model: RobotModel, q: np.ndarray, tasks: list[Task], dt: float, *
     if not tasks:
         raise ControlError("solve_clik needs at least one task (e.g. PositionTask and AlignmentTask)")
     rows = [task.rows(model, q) for task in tasks]
-    J = np.vstack([r[0] for r in rows])
-    rhs = np.concatenate([r[1] for r in rows])
-    if method == "stack":
-        dq = damped_pinv(J, damping) @ rhs
+    J = rows[0][0] if len(rows) == 1 else np.vstack([r[0] for r in rows])
+    rhs = rows[0][1] if len(rows) == 1 else np.concatenate([r[1] for r in rows])
+    if method == "stack":  # damped_pinv(J) @ rhs, as one solve
+        dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * _eye(J.shape[0]), rhs)
     elif method == "sum":  # eq. 17: q̇_r = J_a^†(−k σ_a) + J_p^†(ṗ_r + K (p_r − p_e))
         dq = sum(damped_pinv(Ji, damping) @ ri for Ji, ri in rows)
     else:
@@ -232,7 +240,7 @@ def solve_clik(model: RobotModel, q: np.ndarray, tasks: list[Task], dt: float, *
         return dq
     lim = limits or model.limits
     lb, ub = joint_velocity_bounds(lim, q, dt, position_gain)
-    if np.all(dq >= lb) and np.all(dq <= ub):
+    if (dq >= lb).all() and (dq <= ub).all():
         return dq
     # only velocity limits bind: slow every joint alike, which keeps every task's direction
     over = np.abs(dq) > lim.dq_max

@@ -15,6 +15,7 @@ part that is constant while the arm approaches slowly, right before contact.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -22,6 +23,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from peghole.errors import ControlError
 from peghole.robots.model import RobotModel, check_joint_vector
+
+
+_EYE6 = np.eye(6)
 
 
 class MomentumObserver:
@@ -104,14 +108,14 @@ def wrench_from_torque(J: np.ndarray, tau: np.ndarray, damping: float = 1e-3) ->
     if J.ndim != 2 or J.shape[0] != 6 or tau.shape != (J.shape[1],):
         raise ControlError(f"wrench_from_torque needs J (6, nq) and tau (nq,), got {J.shape} and {tau.shape}")
     # eq. 11 inverted in the least-squares sense: τ = Jᵀ h
-    return np.linalg.solve(J @ J.T + damping**2 * np.eye(6), J @ tau)
+    return np.linalg.solve(J @ J.T + damping**2 * _EYE6, J @ tau)
 
 
 def normal_force(h_ext: np.ndarray, n_hat: np.ndarray) -> float:
     """The force (N, ≥ 0 when pressing) with which the peg presses along n̂ (the hole axis, pointing
     into the surface): the surface pushes back along −n̂, so it is ``−f_ext · n̂``."""
     n_hat = np.asarray(n_hat, dtype=np.float64)
-    return float(-np.asarray(h_ext, dtype=np.float64)[:3] @ (n_hat / np.linalg.norm(n_hat)))
+    return float(-np.asarray(h_ext, dtype=np.float64)[:3] @ n_hat) / math.sqrt(float(n_hat @ n_hat))
 
 
 class ContactThresholds(BaseModel):

@@ -50,6 +50,8 @@ FR3_LIMITS = JointLimits(
     dtau_max=np.full(7, 1000.0),
 )
 
+_LOWER = np.tril_indices(NQ, -1)
+
 #: A comfortable configuration, the franky-sim / MJCF "home" (rad).
 Q_HOME = np.array([0.0, 0.0, 0.0, -1.57079, 0.0, 1.57079, -0.7853])
 
@@ -167,8 +169,9 @@ class FR3Model:
                                         pin.LOCAL_WORLD_ALIGNED).copy()
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        M = pin.crba(self.model, self.data, check_joint_vector(q, NQ))
-        return np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle only
+        M = pin.crba(self.model, self.data, check_joint_vector(q, NQ)).copy()
+        M[_LOWER] = M.T[_LOWER]  # crba fills the upper triangle only
+        return M
 
     def coriolis(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         return pin.computeCoriolisMatrix(self.model, self.data, check_joint_vector(q, NQ),

@@ -8,6 +8,7 @@ are (6, nq), rows ``[v; ω]`` of the frame origin, expressed in (aligned with) t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -98,6 +99,7 @@ def check_joint_vector(x: np.ndarray, nq: int, name: str = "q") -> np.ndarray:
     if x.shape != (nq,):
         raise RobotError(f"{name} must have shape ({nq},) (one entry per arm joint), got {x.shape}; "
                          "drop finger joints and pass arm joints only")
-    if not np.all(np.isfinite(x)):
+    # x·x is finite for every finite joint vector (a 1 kHz hot path: ~1 µs, np.all(isfinite) ~5 µs)
+    if not math.isfinite(float(x @ x)) and not np.all(np.isfinite(x)):
         raise RobotError(f"{name} contains NaN or inf: {x}; check the state read from the robot")
     return x
