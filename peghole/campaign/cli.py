@@ -1,0 +1,92 @@
+"""``peghole campaign``: the command function; peghole.cli registers it
+(``app.command("campaign")(campaign_command)``)."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+
+import typer
+
+
+class Backend(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+def campaign_command(
+    trials: int | None = typer.Option(None, help="number of trials (default: the config's, else 35)"),
+    workers: int | None = typer.Option(None, help="trials run at once (default: CPUs / threads_per_trial)"),
+    config: Path | None = typer.Option(None, help="campaign YAML (kind, trials, seed, trial: the kind's config)"),
+    out: Path = typer.Option(Path("campaign"), help="output folder: campaign.yaml, trials.jsonl, report.html"),
+    resume: bool = typer.Option(False, "--resume", help="continue the campaign stored in --out; runs only missing trials"),
+    backend: Backend = typer.Option(Backend.local, help="local processes or a Ray cluster"),
+    ray_address: str | None = typer.Option(None, help="Ray cluster address (e.g. auto, ray://host:10001); "
+                                                      "default: a local cluster for this campaign"),
+    seed: int | None = typer.Option(None, help="trial i runs with seed + i (default: the config's, else 0)"),
+    kind: str | None = typer.Option(None, help="trial kind (localize, probe) (default: the config's, else localize)"),
+) -> None:
+    """Run many randomized trials (placement, light, fabrication ...) and report them like seed
+    000 sec. 5.2: Table 2, success rate, Fig. 9, Fig. 11, report.html. Each trial is stored as
+    soon as it finishes; a killed campaign continues with --resume."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from peghole.campaign.config import CampaignConfig
+    from peghole.campaign.report import summarize
+    from peghole.campaign.runner import run_campaign
+    from peghole.campaign.store import TrialStore
+    from peghole.config import load_config
+    from peghole.errors import PegholeError
+
+    console, err = Console(), Console(stderr=True)
+    try:
+        if config is not None:
+            cfg = load_config(config, CampaignConfig)
+        elif resume and (stored := TrialStore(out).stored_config()) is not None:
+            cfg = stored
+        else:
+            cfg = CampaignConfig()
+        overrides = {k: v for k, v in (("trials", trials), ("seed", seed), ("kind", kind)) if v is not None}
+        if overrides:
+            data = cfg.model_dump(mode="json") | overrides
+            if "kind" in overrides and overrides["kind"] != cfg.kind and config is None:
+                data["trial"] = {}  # the default trial config belongs to the default kind
+            cfg = CampaignConfig.model_validate(data)
+        done = len(TrialStore(out).done()) if resume else 0
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console, transient=True) as bar:
+            task = bar.add_task(f"{cfg.kind} trials", total=cfg.trials, completed=min(done, cfg.trials))
+
+            def on_record(r: dict) -> None:
+                ok = sum(h["success"] for h in r["holes"])
+                res = r.get("resources", {})
+                line = (f"trial {r['trial']:3d} (seed {r['seed']}): {r['status']}, {ok}/{len(r['holes'])} holes, "
+                        f"{res.get('wall_s', 0):.1f} s, peak {res.get('peak_rss_mb') or 0:.0f} MiB")
+                if r["status"] != "ok":
+                    line = f"[red]{line}: {r['failure_reason']}[/]"
+                bar.console.print(line)
+                bar.advance(task)
+
+            records = run_campaign(cfg, out, workers=workers, resume=resume, backend=backend.value,
+                                   ray_address=ray_address, on_record=on_record)
+    except PegholeError as e:
+        err.print(f"[bold red]error:[/] {e}")
+        raise typer.Exit(code=2)
+    except KeyboardInterrupt:
+        err.print(f"interrupted: {len(TrialStore(out).done())} trial(s) are stored in {out}; "
+                  "continue with --resume")
+        raise typer.Exit(code=130)
+    except ValueError as e:  # pydantic's ValidationError for a bad override
+        err.print(f"[bold red]error:[/] bad option: {e}")
+        raise typer.Exit(code=2)
+    s = summarize(records)
+    rate = "–" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
+    e = s["position_error_mm"]
+    console.print(f"{s['trials']} trials: success rate {rate} ({s['holes_succeeded']}/{s['holes']} holes)"
+                  + (f", position error mean {e['mean']:.2f} mm (max {e['max']:.2f})" if e else ""))
+    console.print(f"report: {out / 'report.html'}")
+
+
+if __name__ == "__main__":  # python -m peghole.campaign.cli ... (peghole campaign once registered)
+    typer.run(campaign_command)
