@@ -65,7 +65,11 @@ class PreprocessConfig(_Cfg):
     crop_margin_m: float = Field(0.03, ge=0, description="added to the part radius + max offset")
     table_threshold_m: float = Field(0.004, gt=0, description="points this close above the table are removed")
     table_noise_per_m2: float = Field(0.015, ge=0, description="plus this times range^2: stereo noise grows with z^2")
-    fit_table_plane: bool = Field(False, description="fit the table by RANSAC instead of using table_z_m")
+    fit_table_plane: bool = Field(False, description="fit the table by RANSAC instead of using table_z_m (disables leveling)")
+    level_on_table: bool = Field(True, description="correct each view's tilt and height so the table it sees lies on z = table_z")
+    level_band_m: float = Field(0.02, gt=0, description="points this close to the believed table plane are table candidates")
+    level_min_points: int = Field(3000, ge=100)
+    level_tukey_m: float = Field(0.006, gt=0, description="robust scale of the table-plane fit")
     voxel_m: float = Field(0.004, gt=0)
     sor_neighbors: int = Field(10, ge=2)
     sor_std_ratio: float = Field(2.0, gt=0)
@@ -99,6 +103,8 @@ class HoleMeasureConfig(_Cfg):
     max_shift_m: float = Field(0.004, gt=0, description="a rim further from the transferred hole is rejected")
     max_residual_m: float = Field(0.0008, gt=0, description="RMS of evidence on the wrong side of the fitted rim")
     bins: int = Field(36, ge=8)
+    rim_floor_sigma_m: float = Field(0.0003, gt=0, description="error the views' rim fits share (camera poses)")
+    cad_prior_sigma_m: float = Field(0.0012, gt=0, description="hole position scatter of the CAD transfer: fabrication + registration")
 
 
 class LocalizeConfig(_Cfg):

@@ -192,9 +192,15 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
     if len(C) < cfg.min_views:
         return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(C), float("nan"),
                             f"rim fits of {len(fits)} views disagree; CAD transfer kept")
-    center = C.mean(0)
-    spread = float(np.sqrt(np.mean(np.sum((C - center) ** 2, axis=1))))
-    conf = float(np.clip(len(C) / 4, 0, 1) * np.exp(-spread / 0.001))
+    rim = C.mean(0)
+    spread = float(np.sqrt(np.mean(np.sum((C - rim) ** 2, axis=1))))
+    # Fuse the measurement with the CAD transfer, each weighted by its variance: the rim's from
+    # the scatter of its views (plus a floor for the error they share), the transfer's from the
+    # part's fabrication tolerance. A rim seen in few, scattered views moves the estimate less.
+    var_rim = spread**2 / len(C) + cfg.rim_floor_sigma_m**2
+    var_cad = cfg.cad_prior_sigma_m**2
+    w = var_cad / (var_cad + var_rim)
+    center = w * rim + (1.0 - w) * hole_cad.center
     hole = Hole(hole_cad.name, center, hole_cad.axis, hole_cad.diameter, hole_cad.depth)
-    return HoleEstimate(hole_cad.name, hole, "rim", conf, int(len(C)), spread,
-                        f"rim fitted in {len(C)} view(s)")
+    return HoleEstimate(hole_cad.name, hole, "rim", float(w), int(len(C)), spread,
+                        f"rim fitted in {len(C)} view(s), weight {w:.2f} against the CAD transfer")

@@ -15,7 +15,7 @@ from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, SensorError
 from peghole.perception import holes as holes_mod
 from peghole.perception.localize import Registration, cached_model_cloud, register_to_cad, transfer_holes
-from peghole.perception.preprocess import Region, View, preprocess_view
+from peghole.perception.preprocess import Region, View, check_view, fit_table_plane, level_on_table, preprocess_view
 from peghole.perception.reconstruct import Reconstruction, reconstruct
 
 log = logging.getLogger(__name__)
@@ -66,11 +66,23 @@ def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray
     # 1. Preprocess every view.
     t0 = time.perf_counter()
     say("preprocess")
-    region = part_region(workpiece, T_base_nominal, cfg.localize.max_offset_m, cfg.preprocess.crop_margin_m, table_z)
+    pp = cfg.preprocess
+    if pp.fit_table_plane:  # a cell that does not know its table: the dominant plane of view 0
+        p0 = check_view(views[0], 0)
+        table_z = fit_table_plane(spatial.apply(views[0].T_base_cam, p0), pp.table_threshold_m, seed)
+    if pp.level_on_table and not pp.fit_table_plane:
+        leveled = []
+        for i, v in enumerate(views):
+            T, lev = level_on_table(v, table_z, pp, i)
+            leveled.append(View(v.depth, v.K, T))
+            if lev is not None:
+                log.debug("view %d leveled: %.3f deg, %.2f mm", i, lev.tilt_deg, lev.height_m * 1e3)
+        views = leveled
+    region = part_region(workpiece, T_base_nominal, cfg.localize.max_offset_m, pp.crop_margin_m, table_z)
     clouds, used, errors = [], [], []
     for i, v in enumerate(views):
         try:
-            clouds.append(preprocess_view(v, region, table_z, cfg.preprocess, i))
+            clouds.append(preprocess_view(v, region, table_z, pp, i))
             used.append(i)
         except SensorError as e:
             errors.append(str(e))

@@ -79,6 +79,53 @@ def preprocess_view(view: View, region: Region, table_z: float, cfg: PreprocessC
     return pcd
 
 
+@dataclass
+class Leveling:
+    """What ``level_on_table`` changed in one view (for reports)."""
+
+    tilt_deg: float  # rotation applied about the camera centre
+    height_m: float  # camera height change
+    points: int  # table points used
+
+
+def level_on_table(view: View, table_z: float, cfg: PreprocessConfig, index: int) -> tuple[np.ndarray, Leveling | None]:
+    """T_base_cam corrected so that the table seen in the view lies on the known plane z = table_z.
+
+    A free reference: the table's plane fixes 3 of the 6 pose errors of every view (the two tilts
+    and the height) - the part of a hand-eye or robot error that shifts the scene most. The plane
+    is fitted robustly in the believed base frame, its normal turned onto +z about the camera
+    centre, and the camera put at the measured height above it. Returns the pose unchanged (and
+    None) when the view sees too little table. Assumes the table is flat and its plane known in
+    the base frame (the robot stands on it); switch it off otherwise.
+    """
+    p_cam = check_view(view, index)
+    R, t = view.T_base_cam[:3, :3], view.T_base_cam[:3, 3]
+    p_base = p_cam @ R.T + t
+    near = np.abs(p_base[:, 2] - table_z) < cfg.level_band_m
+    if near.sum() < cfg.level_min_points:
+        return view.T_base_cam, None
+    P = p_base[near][:: max(1, int(near.sum()) // 20000)]
+    # Robust plane z = a x + b y + c in the believed base frame (Tukey-weighted least squares
+    # started from the known table, deterministic): the part's feet in the band get no weight.
+    A = np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
+    coef = np.array([0.0, 0.0, table_z])
+    for _ in range(8):
+        r = P[:, 2] - A @ coef
+        u = r / cfg.level_tukey_m
+        w = np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+        coef = np.linalg.lstsq(A * w[:, None], P[:, 2] * w, rcond=None)[0]
+    n_base = np.array([-coef[0], -coef[1], 1.0]) / np.linalg.norm([coef[0], coef[1], 1.0])
+    if n_base[2] < np.cos(np.radians(10.0)):
+        return view.T_base_cam, None  # not the table: a > 10 deg tilt is no pose error
+    height = float(t[2] - (coef[0] * t[0] + coef[1] * t[1] + coef[2])) * n_base[2]  # camera above the plane
+    # Minimal rotation taking the observed normal onto +z, about the camera centre.
+    axis = np.cross(n_base, [0.0, 0.0, 1.0])
+    angle = float(np.arcsin(np.clip(np.linalg.norm(axis), 0.0, 1.0)))
+    R_c = spatial.rotvec_to_matrix(axis / max(np.linalg.norm(axis), 1e-12) * angle)
+    T = spatial.transform_from(R_c @ R, [t[0], t[1], table_z + height])
+    return T, Leveling(float(np.degrees(angle)), float(table_z + height - t[2]), int((w > 0).sum()))
+
+
 def estimate_normals(pcd, radius: float, max_nn: int, viewpoint: np.ndarray) -> None:
     """Normals in place, oriented towards the viewpoint (the camera that saw the points)."""
     import open3d as o3d
