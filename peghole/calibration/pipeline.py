@@ -1,0 +1,189 @@
+"""Hand–eye calibration from named images and robot poses — real data and simulation alike.
+
+1. detect the target in every image (views without it are dropped with a warning naming them);
+2. intrinsics: given, or calibrated from the same images (``intrinsics.calibrate_intrinsics``);
+3. PnP per view: T_cam_target (views whose PnP RMS is large are named as bad detections);
+4. check the rotation diversity of the robot poses (degenerate sets: an error saying why);
+5. every method of ``handeye.METHODS`` on all samples, then the seed's filtering (Fig. 4) of each;
+   E (eq. 3) before and after;
+6. the result: the method whose filtered X gives the lowest E on the samples that every method
+   kept, optionally refined on the image;
+   samples whose residual stands out are named in a warning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from peghole.calibration import handeye as he
+from peghole.calibration.diagnostics import warn
+from peghole.calibration.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate_intrinsics, target_pose
+from peghole.calibration.targets import Detection
+from peghole.errors import CalibrationError
+
+
+class HandEyeConfig(BaseModel):
+    """Solvers, filtering and the thresholds of the warnings."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    methods: tuple[str, ...] = he.METHODS
+    method: str = Field("auto", description="the result's method, or 'auto': lowest E after filtering")
+    filter_max_removed: int = Field(5, ge=0, description="k: at most this many samples removed (seed: 5)")
+    filter_min_samples: int = Field(8, ge=3)
+    filter_min_relative_improvement: float = Field(0.1, ge=0.0, lt=1.0, description="0 = the seed's E_min <= E")
+    e_points: str = Field("centre", pattern="^(centre|all)$", description="p of eq. 2: the target centre or all points")
+    refine: bool = Field(False, description="refine the chosen X on the pixel reprojection through the chain")
+    min_rotation_deg: float = Field(10.0, ge=0.0)
+    max_pnp_rms_px: float = Field(1.5, gt=0.0, description="PnP RMS above this: a bad detection (warning)")
+    warn_E_mm: float = Field(1.0, gt=0.0, description="warn when the final E is above this")
+    outlier_abs_mm: float = Field(1.0, gt=0.0)
+    outlier_factor: float = Field(4.0, gt=1.0)
+
+
+@dataclass
+class MethodResult:
+    """One method: X on all samples and after filtering, E (m) both ways, the samples removed."""
+
+    method: str
+    solution: he.HandEyeSolution
+    E_m: float
+    filtered: he.HandEyeSolution
+    E_filtered_m: float
+    removed: tuple[str, ...]
+    E_history_m: tuple[float, ...]
+
+
+@dataclass
+class HandEyeReport:
+    """Everything one calibration produced. ``result`` is the chosen solution."""
+
+    mount: str
+    names: list[str]
+    T_base_flange: np.ndarray
+    T_cam_target: np.ndarray
+    intrinsics: IntrinsicsResult | None
+    K: np.ndarray
+    dist: np.ndarray
+    pnp_rms_px: dict[str, float]
+    methods: dict[str, MethodResult]
+    method: str
+    result: he.HandEyeSolution
+    E_m: float
+    removed: tuple[str, ...]
+    deviation_m: dict[str, float]
+    diversity: he.DiversityReport
+    dropped: dict[str, str] = field(default_factory=dict)
+    refine: he.RefineResult | None = None
+    detections: dict[str, Detection] = field(default_factory=dict)
+
+
+def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange: Mapping[str, np.ndarray],
+                       mount: he.Mount, *, image_size: tuple[int, int] | None = None,
+                       K: np.ndarray | None = None, dist: np.ndarray | None = None,
+                       intrinsics_cfg: IntrinsicsConfig = IntrinsicsConfig(),
+                       cfg: HandEyeConfig = HandEyeConfig(), points_target: np.ndarray | None = None) -> HandEyeReport:
+    """Hand–eye calibration from per-image detections and the robot's flange poses, both keyed by
+    image name. Without ``K``/``dist`` the intrinsics are calibrated from the same detections
+    (``image_size`` = (width, height) is then required)."""
+    he.check_mount(mount)
+    missing_pose = sorted(set(detections) - set(T_base_flange))
+    missing_img = sorted(set(T_base_flange) - set(detections))
+    if missing_pose or missing_img:
+        raise CalibrationError(
+            f"{len(detections)} images but {len(T_base_flange)} robot poses; images without a pose: "
+            f"{missing_pose or 'none'}; poses without an image: {missing_img or 'none'}")
+    dropped = {n: "target not found" for n, d in detections.items() if d is None}
+    if dropped:
+        warn(f"target not found in {len(dropped)} image(s): {', '.join(sorted(dropped))}; their poses are skipped")
+    intr = None
+    if K is None:
+        if image_size is None:
+            raise CalibrationError("give the intrinsics (K, dist) or the image size to calibrate them")
+        intr = calibrate_intrinsics(detections, image_size, intrinsics_cfg)
+        K, dist = intr.K, intr.dist
+        for n, why in intr.rejected.items():
+            dropped.setdefault(n, f"intrinsics rejected the view: {why}")
+    K = np.asarray(K, np.float64)
+    dist = np.zeros(5) if dist is None else np.asarray(dist, np.float64)
+    names = [n for n in detections if n not in dropped]
+    dets = {n: detections[n] for n in names}
+    poses, rms = {}, {}
+    for n in names:
+        poses[n], rms[n] = target_pose(dets[n], K, dist)
+    bad = [n for n in names if rms[n] > cfg.max_pnp_rms_px]
+    if bad:
+        warn("bad detections (PnP RMS above %.1f px): " % cfg.max_pnp_rms_px
+             + ", ".join(f"{n} ({rms[n]:.2f} px)" for n in bad))
+    A = np.array([np.asarray(T_base_flange[n], np.float64) for n in names])
+    B = np.array([poses[n] for n in names])
+    div = he.check_rotation_diversity(A, min_angle_deg=cfg.min_rotation_deg, names=names)
+    obj = next(iter(dets.values())).object_points if points_target is None else points_target
+    P = he.target_centre(obj) if cfg.e_points == "centre" else np.asarray(obj)
+    results: dict[str, MethodResult] = {}
+    for m in cfg.methods:
+        sol = he.solve_hand_eye(A, B, mount, m)
+        E, _ = he.reprojection_error(sol.X, A, B, mount, P)
+        f = he.filter_samples(A, B, mount, m, P, max_removed=cfg.filter_max_removed,
+                              min_samples=cfg.filter_min_samples,
+                              min_relative_improvement=cfg.filter_min_relative_improvement)
+        results[m] = MethodResult(m, sol, E, f.solution, f.E_m, tuple(names[i] for i in f.removed), f.E_history_m)
+    # the method: lowest E of its filtered X, all compared on the samples every method kept (a
+    # method that removed more samples would otherwise look better on less data)
+    common = [i for i, n in enumerate(names) if not any(n in r.removed for r in results.values())]
+    score = {m: he.reprojection_error(r.filtered.X, A[common], B[common], mount, P)[0] for m, r in results.items()}
+    if cfg.method == "auto":
+        best = results[min(score, key=score.get)]
+    elif cfg.method in results:
+        best = results[cfg.method]
+    else:
+        raise CalibrationError(f"method {cfg.method!r} is not among the methods run {list(results)}; use 'auto' "
+                               f"or one of {list(he.METHODS)}")
+    chosen, E_best = best.filtered, best.E_filtered_m
+    kept = [i for i, n in enumerate(names) if n not in best.removed]
+    ref = None
+    if cfg.refine:
+        ref = he.refine_reprojection(chosen, A[kept], [dets[names[i]].image_points for i in kept],
+                                     [dets[names[i]].object_points for i in kept], K, dist)
+        chosen = ref.solution
+        E_best, _ = he.reprojection_error(chosen.X, A[kept], B[kept], mount, P)
+    _, dev = he.reprojection_error(chosen.X, A, B, mount, P)
+    deviation = {n: float(d) for n, d in zip(names, dev)}
+    if best.removed:
+        warn(f"data filtering removed {len(best.removed)} sample(s) ({best.method}): "
+             + ", ".join(f"{n} (deviation {deviation[n] * 1e3:.2f} mm)" for n in best.removed)
+             + " — check these images and robot poses")
+    flagged = he.flag_bad_samples(dev[kept], [names[i] for i in kept], abs_threshold_m=cfg.outlier_abs_mm * 1e-3,
+                                  factor=cfg.outlier_factor)
+    if flagged:
+        warn("large hand-eye residuals at " + ", ".join(f"{n} ({deviation[n] * 1e3:.2f} mm)" for n in flagged)
+             + "; re-take these images and poses")
+    if E_best > cfg.warn_E_mm * 1e-3:
+        worst = sorted(kept, key=lambda i: -dev[i])[:3]
+        warn(f"hand-eye reprojection error E = {E_best * 1e3:.2f} mm is above {cfg.warn_E_mm} mm; largest "
+             "deviations: " + ", ".join(f"{names[i]} ({dev[i] * 1e3:.2f} mm)" for i in worst))
+    return HandEyeReport(mount, names, A, B, intr, K, dist, rms, results, chosen.method, chosen, E_best,
+                         best.removed, deviation, div, dropped, ref, dets)
+
+
+def report_figures(rep: HandEyeReport) -> dict:
+    """The numbers of a hand-eye calibration, in mm / deg / px, for the YAML file and ``--json``."""
+    chosen = rep.methods[rep.method.split("+")[0]]
+    return {
+        "method": rep.method,
+        "reprojection_error_mm": rep.E_m * 1e3,
+        "reprojection_error_unfiltered_mm": chosen.E_m * 1e3,
+        "removed_samples": list(rep.removed),
+        "deviation_mm": {n: d * 1e3 for n, d in rep.deviation_m.items()},
+        "pnp_rms_px": dict(rep.pnp_rms_px),
+        "dropped_images": dict(rep.dropped),
+        "max_relative_rotation_deg": float(np.degrees(rep.diversity.max_relative_angle_rad)),
+        "rotation_axis_spread": rep.diversity.axis_spread,
+        "methods": {m: {"reprojection_error_mm": r.E_m * 1e3, "filtered_reprojection_error_mm": r.E_filtered_m * 1e3,
+                        "removed_samples": list(r.removed)} for m, r in rep.methods.items()},
+        **({"chain_reprojection_rms_px": rep.refine.rms_px} if rep.refine is not None else {}),
+    }
