@@ -113,6 +113,16 @@ def test_ray_local_cluster_equals_local_backend(reference, tmp_path):
     assert [strip_timing(r) for r in records] == [strip_timing(r) for r in reference[1][:2]]
 
 
+def test_ray_refuses_workers_that_run_other_code(tmp_path, monkeypatch):
+    pytest.importorskip("ray", reason="covered by the failing Ray test above")
+    import peghole.campaign.execute as execute
+
+    monkeypatch.setattr(execute, "_CODE", ("0123456789abcdef", "/elsewhere/peghole"))
+    with pytest.raises(ConfigError, match="Ray workers import peghole from"):
+        run_campaign(CampaignConfig(kind="probe", trials=1), tmp_path / "c", workers=1, backend="ray")
+    assert not (tmp_path / "c" / "trials.jsonl").exists()
+
+
 def _probe_campaign(out: Path, **kw) -> list[dict]:
     cfg = CampaignConfig(kind="probe", trials=6, trial_timeout_s=2.0,
                          trial={"exit_seeds": [1], "segfault_seeds": [2], "raise_seeds": [3], "hang_seeds": [4],

@@ -85,6 +85,9 @@ def campaign_command(
     e = s["position_error_mm"]
     console.print(f"{s['trials']} trials: success rate {rate} ({s['holes_succeeded']}/{s['holes']} holes)"
                   + (f", position error mean {e['mean']:.2f} mm (max {e['max']:.2f})" if e else ""))
+    if len(s["code_versions"]) > 1:
+        err.print(f"[yellow]warning:[/] the trials ran with {len(s['code_versions'])} different versions of the "
+                  "peghole code (edited between run and resume?); their results may not be comparable")
     console.print(f"report: {out / 'report.html'}")
 
 

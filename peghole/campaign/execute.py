@@ -65,6 +65,26 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+_CODE: tuple[str, str] | None = None
+
+
+def code_fingerprint() -> tuple[str, str]:
+    """(sha1 of the peghole package's .py and .yaml files, the package's folder) of the code this
+    process imports, without importing it: results are comparable only between equal fingerprints."""
+    global _CODE
+    if _CODE is None:
+        import hashlib
+        import importlib.util
+        from pathlib import Path
+
+        root = Path(importlib.util.find_spec("peghole").origin).parent
+        h = hashlib.sha1()
+        for f in sorted(p for p in root.rglob("*") if p.suffix in (".py", ".yaml") and "__pycache__" not in p.parts):
+            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+        _CODE = (h.hexdigest()[:16], str(root))
+    return _CODE
+
+
 def _json_safe(x):
     if isinstance(x, float):
         return x if math.isfinite(x) else None
@@ -113,7 +133,7 @@ def execute_trial(spec: dict) -> dict:
                    traceback=traceback.format_exc(limit=-6))
     rec["resources"] = {"wall_s": time.perf_counter() - t0, "peak_rss_mb": peak_rss_mb(), "peak_rss_scope": scope,
                         "pid": os.getpid(), "host": socket.gethostname(),
-                        "cpus": len(os.sched_getaffinity(0))}
+                        "cpus": len(os.sched_getaffinity(0)), "code": code_fingerprint()[0]}
     return rec
 
 
@@ -152,6 +172,9 @@ class RayTrialWorker:
     def __init__(self, slot: int, threads: int):
         pin_process(slot_cpus(slot, threads))
         self.heavy_before_pin = sorted(m for m in ("open3d", "numpy") if m in sys.modules)
+
+    def code(self) -> tuple[str, str]:
+        return code_fingerprint()
 
     def run(self, spec: dict) -> dict:
         rec = execute_trial(spec)

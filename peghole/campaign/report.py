@@ -64,6 +64,7 @@ def summarize(records: list[dict]) -> dict:
         "search_s": stats(searches),
         "compute_s": stats(compute),
         "peak_rss_mb": stats(rss),
+        "code_versions": sorted({c for r in records if (c := r.get("resources", {}).get("code"))}),
     }
 
 
@@ -257,6 +258,8 @@ def write_report(out: str | Path, cfg: CampaignConfig, records: list[dict]) -> P
         ["compute per trial [s] mean / max", DASH if comp is None else f"{comp['mean']:.2f} / {comp['max']:.2f}"],
         ["peak resident memory per trial [MiB] max", DASH if rss is None else f"{rss['max']:.0f}"],
         ["seeds", f"{cfg.seed} … {cfg.seed + cfg.trials - 1} (trial i runs with seed {cfg.seed} + i)"],
+        ["peghole code", ", ".join(s["code_versions"]) + (" — WARNING: the trials ran with different code"
+                                                          if len(s["code_versions"]) > 1 else "")],
     ]
     cond_rows = by_condition(records)
     fig_search = figs["fig9_search_duration"][1] is not None

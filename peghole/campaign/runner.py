@@ -182,12 +182,15 @@ def run_ray(specs: list[dict], workers: int | None, threads: int, timeout_s: flo
         import ray
     except ImportError as e:
         raise ConfigError("--backend ray needs Ray: pip install 'ray==2.60.0'") from e
-    from peghole.campaign.execute import RayTrialWorker
+    from peghole.campaign.execute import RayTrialWorker, code_fingerprint
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     env = {v: str(threads) for v in THREAD_VARS}
+    code, package_dir = code_fingerprint()
     started_here = not ray.is_initialized()
     if started_here:
+        if not address:  # a local cluster's workers import the very package this process runs
+            env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(package_dir).parent), os.environ.get("PYTHONPATH")) if p)
         kw = dict(runtime_env={"env_vars": env}, include_dashboard=False, log_to_driver=False,
                   logging_level="ERROR", configure_logging=True)
         if address:
@@ -201,6 +204,16 @@ def run_ray(specs: list[dict], workers: int | None, threads: int, timeout_s: flo
         Actor = ray.remote(num_cpus=threads, max_restarts=0, max_task_retries=0)(RayTrialWorker)
         n_slots = max(1, min(workers, len(specs)))
         actors = {k: Actor.remote(k, threads) for k in range(n_slots)}
+        try:
+            codes = ray.get([a.code.remote() for a in actors.values()])
+        except ray.exceptions.RayError as e:
+            raise ConfigError("Ray workers could not start: " + _first_line(e)) from e
+        for theirs, where in codes:
+            # A local cluster must import the same package; a remote one must hold the same code.
+            if (where != package_dir) if not address else (theirs != code):
+                raise ConfigError(f"Ray workers import peghole from {where} (code {theirs}), this campaign runs "
+                                  f"{package_dir} (code {code}): their results would not be this code's; install "
+                                  "the same peghole on every node")
         queue = deque(specs)
         running: dict = {}  # object ref -> (slot, spec, t0)
         while queue or running:
