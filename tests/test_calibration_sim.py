@@ -113,7 +113,11 @@ def test_large_residuals_name_the_sample(fr3):
     dets = {s.name: cfg.target.detect(s.image) for s in data.samples}
     poses = {s.name: s.T_base_flange for s in data.samples}
     poses["view_04"] = spatial.transform_from(p=[0.005, 0, 0]) @ poses["view_04"]
-    with pytest.warns(CalibrationWarning, match="large hand-eye residuals at view_04"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         rep = calibrate_hand_eye(dets, poses, "in-hand", K=data.K_true.K, dist=data.dist_true,
                                  cfg=HandEyeConfig(filter_max_removed=0, methods=("tsai",)))
+    msgs = [str(w.message) for w in caught if issubclass(w.category, CalibrationWarning)]
+    assert any(m.startswith("large hand-eye residuals at view_04") for m in msgs)
+    assert any("E = " in m and "largest deviations: view_04" in m for m in msgs)
     assert rep.removed == () and rep.deviation_m["view_04"] > 2e-3

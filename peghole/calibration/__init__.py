@@ -5,3 +5,7 @@ calibration files.
 The cycle needs only ``load_calibration(path)`` → ``Calibration`` with ``.T_flange_cam`` (eye-in-
 hand) or ``.T_base_cam`` (eye-to-hand), ``.intrinsics`` and ``.dist``.
 """
+
+from peghole.calibration.io import Calibration, load_calibration, save_calibration
+
+__all__ = ["Calibration", "load_calibration", "save_calibration"]

@@ -228,6 +228,15 @@ def reprojection_error(X: np.ndarray, T_base_flange: np.ndarray, T_cam_target: n
     return float(np.sqrt(d2.mean())), np.sqrt(d2.mean(axis=1))
 
 
+def sample_deviations(X: np.ndarray, T_base_flange: np.ndarray, T_cam_target: np.ndarray, mount: Mount,
+                      points_target: np.ndarray, reference: Sequence[int] | None = None) -> np.ndarray:
+    """‖p_i − p̄‖ (M,) m, RMS over the points, with p̄ the mean over the samples ``reference``
+    (all by default; after filtering, the kept ones — so a removed sample shows how far off it is)."""
+    p = loop_points(X, T_base_flange, T_cam_target, mount, points_target)
+    ref = slice(None) if reference is None else list(reference)
+    return np.sqrt(((p - p[ref].mean(axis=0)) ** 2).sum(axis=2).mean(axis=1))
+
+
 def target_centre(points_target: np.ndarray) -> np.ndarray:
     """The point p of eq. 2: the centre of the target's features, (1, 3)."""
     return np.asarray(points_target, np.float64).reshape(-1, 3).mean(axis=0, keepdims=True)

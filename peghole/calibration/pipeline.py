@@ -151,7 +151,7 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
                                      [dets[names[i]].object_points for i in kept], K, dist)
         chosen = ref.solution
         E_best, _ = he.reprojection_error(chosen.X, A[kept], B[kept], mount, P)
-    _, dev = he.reprojection_error(chosen.X, A, B, mount, P)
+    dev = he.sample_deviations(chosen.X, A, B, mount, P, reference=kept)
     deviation = {n: float(d) for n, d in zip(names, dev)}
     if best.removed:
         warn(f"data filtering removed {len(best.removed)} sample(s) ({best.method}): "
@@ -173,7 +173,10 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
 def report_figures(rep: HandEyeReport) -> dict:
     """The numbers of a hand-eye calibration, in mm / deg / px, for the YAML file and ``--json``."""
     chosen = rep.methods[rep.method.split("+")[0]]
+    agree_m, agree_rad, _ = pnp_agreement(rep)
     return {
+        "pnp_agreement_mm": agree_m * 1e3,
+        "pnp_agreement_deg": float(np.degrees(agree_rad)),
         "method": rep.method,
         "reprojection_error_mm": rep.E_m * 1e3,
         "reprojection_error_unfiltered_mm": chosen.E_m * 1e3,
@@ -187,3 +190,28 @@ def report_figures(rep: HandEyeReport) -> dict:
                         "removed_samples": list(r.removed)} for m, r in rep.methods.items()},
         **({"chain_reprojection_rms_px": rep.refine.rms_px} if rep.refine is not None else {}),
     }
+
+
+def pnp_agreement(rep: HandEyeReport) -> tuple[float, float, np.ndarray]:
+    """How well the calibrated chain explains each view: the target pose it predicts,
+    X⁻¹ G_i⁻¹ Y, against the view's own PnP pose. Returns the mean position difference (m), the
+    mean orientation difference (rad) and the per-view (M, 2) differences."""
+    chain = he.chain_target_poses(rep.result.X, rep.result.Y, rep.T_base_flange, rep.mount)
+    d = np.array([spatial_pose_error(a, b) for a, b in zip(chain, rep.T_cam_target)])
+    return float(d[:, 0].mean()), float(d[:, 1].mean()), d
+
+
+def spatial_pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    from peghole import spatial
+
+    return spatial.pose_error(a, b)
+
+
+def check_target_scale(rep: HandEyeReport) -> he.RefineResult:
+    """Refine X, Y and one scale of the target on the image through the chain (all kept samples):
+    a scale ≠ 1 beyond its uncertainty means the target's printed size is not the specified one
+    (the robot's translations carry the metric scale)."""
+    kept = [i for i, n in enumerate(rep.names) if n not in rep.removed]
+    dets = [rep.detections[rep.names[i]] for i in kept]
+    return he.refine_reprojection(rep.result, rep.T_base_flange[kept], [d.image_points for d in dets],
+                                  [d.object_points for d in dets], rep.K, rep.dist, estimate_scale=True)
