@@ -3,18 +3,23 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PEGHOLE := $(VENV)/bin/peghole
 
-.PHONY: setup run test bench clean
+.PHONY: setup setup-dev run test bench clean
 
 setup: $(VENV)/.installed
+setup-dev: $(VENV)/.installed-dev
 
 $(VENV)/.installed: pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh $(VENV)
 	touch $@
 
+$(VENV)/.installed-dev: pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh $(VENV) --dev
+	touch $@ $(VENV)/.installed
+
 run: setup
 	$(PEGHOLE) localize
 
-test: setup
+test: setup-dev
 	$(PY) -m pytest
 
 bench: setup

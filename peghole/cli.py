@@ -103,5 +103,14 @@ def localize(
         console.print(f"wrote {json_path}")
 
 
+def _register_subcommands() -> None:
+    """Commands that live with their stage; their modules import heavy libraries lazily."""
+    from peghole.campaign.cli import campaign_command
+
+    app.command("campaign")(campaign_command)
+
+
+_register_subcommands()
+
 if __name__ == "__main__":
     app()

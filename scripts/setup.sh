@@ -1,17 +1,26 @@
 #!/usr/bin/env bash
 # Installs what peghole needs on a fresh Debian machine: the system library open3d loads
-# (libusb-1.0-0) and every Python package into a virtual environment.
+# (libusb-1.0-0) and every Python package into a virtual environment. With --dev also what the
+# tests need: pytest and Ray (Python), headless Chromium (Debian) for the report test.
 set -euo pipefail
 VENV=${1:-.venv}
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-  echo "[setup] installing Debian package libusb-1.0-0 (needed by open3d)"
-  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+DEV=${2:-}
+SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+apt_packages=()
+ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || apt_packages+=(libusb-1.0-0)
+if [ "$DEV" = "--dev" ] && ! command -v chromium >/dev/null 2>&1; then apt_packages+=(chromium); fi
+if [ ${#apt_packages[@]} -gt 0 ]; then
+  echo "[setup] installing Debian packages: ${apt_packages[*]}"
   $SUDO apt-get update -qq
-  $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
+  $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${apt_packages[@]}" >/dev/null
 fi
 if [ ! -x "$VENV/bin/python" ]; then
   python3.11 -m venv "$VENV" 2>/dev/null || python3 -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
-"$VENV/bin/python" -m pip install -q -e ".[dev]"
-echo "[setup] done: $VENV"
+if [ "$DEV" = "--dev" ]; then
+  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+else
+  "$VENV/bin/python" -m pip install -q -e .
+fi
+echo "[setup] done: $VENV $DEV"

@@ -51,10 +51,7 @@ def _pixels_near(view: View, T_cam_base: np.ndarray, center_base: np.ndarray, ra
     v0, v1 = int(max(0, uv[1] - r_px)), int(min(K.height, uv[1] + r_px + 1))
     if u1 <= u0 or v1 <= v0:
         return np.zeros((0, 3))
-    window = np.zeros_like(view.depth)
-    window[v0:v1, u0:u1] = np.nan_to_num(view.depth[v0:v1, u0:u1], nan=0.0, posinf=0.0)
-    pts, _ = points_from_depth(window, K)
-    return pts
+    return points_from_depth(view.depth, K, window=(u0, u1, v0, v1))[0]
 
 
 def _separating_circle(q: np.ndarray, is_hole: np.ndarray, radius: float, max_shift: float,

@@ -36,19 +36,23 @@ class Intrinsics:
         return np.column_stack([self.fx * p_cam[:, 0] / z + self.cx, self.fy * p_cam[:, 1] / z + self.cy])
 
 
-def points_from_depth(depth: np.ndarray, K: Intrinsics, min_z: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+def points_from_depth(depth: np.ndarray, K: Intrinsics, min_z: float = 1e-3,
+                      window: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Back-project a z-depth image (H, W) in metres to (N, 3) camera-frame points.
 
-    Pixels that are 0, NaN or below ``min_z`` are invalid (no return). Also returns the (N,) flat
-    pixel indices of the valid pixels.
+    Pixels that are 0, NaN or below ``min_z`` are invalid (no return). ``window`` = (u0, u1, v0,
+    v1) restricts to the pixels u0 <= u < u1, v0 <= v < v1. Also returns the (N,) flat pixel
+    indices (into the whole image) of the valid pixels.
     """
     depth = np.asarray(depth)
     if depth.shape != (K.height, K.width):
         raise SensorError(f"depth image has shape {depth.shape}, the intrinsics say {(K.height, K.width)}")
-    flat = depth.reshape(-1)
-    idx = np.flatnonzero(np.isfinite(flat) & (flat > min_z))
-    z = flat[idx]
-    v, u = np.divmod(idx, K.width)
+    u0, u1, v0, v1 = window if window is not None else (0, K.width, 0, K.height)
+    sub = depth[v0:v1, u0:u1]
+    with np.errstate(invalid="ignore"):
+        vs, us = np.nonzero(np.isfinite(sub) & (sub > min_z))
+    z = sub[vs, us].astype(np.float64)
+    u, v = us + u0, vs + v0
     x = (u - K.cx) * z / K.fx
     y = (v - K.cy) * z / K.fy
-    return np.column_stack([x, y, z]), idx
+    return np.column_stack([x, y, z]), v * K.width + u
