@@ -99,7 +99,8 @@ def test_corrupted_session_meets_the_accuracy_targets_after_filtering(mount, fr3
 
 
 def test_pose_and_image_counts_must_match():
-    with pytest.raises(CalibrationError, match="images without a pose: \\['b.png'\\].*poses without an image: \\['c.png'\\]"):
+    msg = "images without a pose: \\['b.png'\\].*poses without an image: \\['c.png'\\]"
+    with pytest.raises(CalibrationError, match=msg):
         calibrate_hand_eye({"a.png": None, "b.png": None}, {"a.png": np.eye(4), "c.png": np.eye(4)}, "in-hand",
                            K=np.eye(3))
 

@@ -305,7 +305,8 @@ def hand_eye_command(
             doc["methods"][m].update(t)
         fig.update({k: v for k, v in truth.items() if k != "methods"})
         console.print(f"against the true mount: {truth['translation_error_mm']:.3f} mm, "
-                      f"{truth['rotation_error_deg']:.4f}° (nominal CAD mount: {truth['nominal_translation_error_mm']:.2f} mm, "
+                      f"{truth['rotation_error_deg']:.4f}° (nominal CAD mount: "
+                      f"{truth['nominal_translation_error_mm']:.2f} mm, "
                       f"{truth['nominal_rotation_error_deg']:.3f}°)")
     if not sim:  # real data: is the target's printed size right? (the robot carries the metric scale)
         from peghole.calibration.pipeline import check_target_scale

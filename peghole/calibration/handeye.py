@@ -110,10 +110,8 @@ class DiversityReport:
 def rotation_diversity(T_base_flange: np.ndarray) -> DiversityReport:
     R = Rotation.from_matrix(np.asarray(T_base_flange)[:, :3, :3])
     n = len(R)
-    rv = []
-    for i in range(n):
-        rv.append((R[i].inv() * R[i + 1:]).as_rotvec()) if i + 1 < n else None
-    rv = np.concatenate(rv) if rv else np.zeros((0, 3))
+    # the relative rotation of every pair of poses, as a rotation vector (the motions A_ij of eq. 1)
+    rv = np.concatenate([(R[i].inv() * R[i + 1:]).as_rotvec() for i in range(n - 1)]) if n > 1 else np.zeros((0, 3))
     ang = np.linalg.norm(rv, axis=1)
     if len(ang) == 0 or ang.max() < 1e-9:
         return DiversityReport(n, 0.0, 0.0)

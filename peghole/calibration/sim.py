@@ -28,7 +28,7 @@ from peghole.calibration.handeye import Mount, check_mount
 from peghole.calibration.poses import PosePlan, PosePlanConfig, plan_poses
 from peghole.calibration.render import RenderConfig, render_target
 from peghole.calibration.targets import ChessboardTarget, Target
-from peghole.robots.fr3 import FR3Model
+from peghole.robots.fr3 import Q_HOME, FR3Model
 from peghole.sensors.camera import Intrinsics
 
 #: The seed-000 cell's nominal (CAD) eye-in-hand mount: the camera beside the hand, its optical
@@ -80,7 +80,8 @@ class SimCalibrationConfig(BaseModel):
     target_standoff_m: float = Field(0.015, ge=0.0, description="eye-to-hand: target face in front of the flange")
     mount_error_m: float = Field(0.003, ge=0.0, description="true mount vs nominal: translation")
     mount_error_deg: float = Field(0.3, ge=0.0, description="true mount vs nominal: rotation")
-    robot_noise_m: float = Field(2e-5, ge=0.0, description="reported flange pose: per-axis sigma (FR3 ISO 9283 repeatability ±0.1 mm)")
+    robot_noise_m: float = Field(2e-5, ge=0.0, description="reported flange pose: per-axis sigma "
+                                 "(FR3 ISO 9283 repeatability ±0.1 mm)")
     robot_noise_deg: float = Field(0.003, ge=0.0)
     corrupt_fraction: float = Field(0.0, ge=0.0, le=0.5, description="share of corrupted samples")
     corrupt_pose_m: tuple[float, float] = Field((0.002, 0.006), description="robot pose offset range")
@@ -127,7 +128,7 @@ class KinematicCell:
         self.rng = rng
         self.robot_noise_m, self.robot_noise_rad = robot_noise_m, robot_noise_rad
         self.texture = target.texture(render.texture_px_per_m)
-        self.T_base_flange_true = model.fk(np.zeros(7), "flange")
+        self.T_base_flange_true = model.fk(Q_HOME, "flange")
 
     def move(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self.T_base_flange_true = self.model.fk(q, "flange")
