@@ -182,7 +182,13 @@ class CharucoTarget(_Spec):
         ids = ids.ravel().astype(int)
         if board.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
             return None
-        return Detection(ids, corners.reshape(-1, 2).astype(np.float64), self.object_points()[ids])
+        # sub-pixel refinement in a small window (the markers come within half a square of a corner)
+        uv = corners.reshape(-1, 2).astype(np.float32)
+        d = np.linalg.norm(uv[:, None] - uv[None], axis=2) + np.eye(len(uv)) * 1e9
+        w = int(np.clip(0.12 * d.min(axis=1).min(), 2, 6))
+        uv = cv2.cornerSubPix(_to_gray(image), uv.reshape(-1, 1, 2).copy(), (w, w), (-1, -1),
+                              (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)).reshape(-1, 2)
+        return Detection(ids, uv.astype(np.float64), self.object_points()[ids])
 
     def texture(self, px_per_m: float) -> Texture:
         n = max(4, int(round(self.square_m * px_per_m)))
