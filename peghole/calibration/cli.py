@@ -91,7 +91,7 @@ TARGET_HELP = "calibration target"
 def intrinsics_command(
     sim: bool = typer.Option(False, "--sim", help="simulate: the FR3 moves the eye-in-hand camera over a table target"),
     images: Path | None = typer.Option(None, help="folder of images of the target (real data)"),
-    views: int = typer.Option(20, help="simulation: number of views"),
+    views: int = typer.Option(20, "--views", "--poses", help="simulation: number of views (robot poses)"),
     target: TargetOpt | None = typer.Option(None, help=TARGET_HELP + " (default chessboard)"),
     cols: int | None = typer.Option(None, help="chessboard inner corners / ChArUco squares / dots per row"),
     rows: int | None = typer.Option(None, help="... per column"),
