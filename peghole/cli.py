@@ -105,9 +105,11 @@ def localize(
 
 def _register_subcommands() -> None:
     """Commands that live with their stage; their modules import heavy libraries lazily."""
+    from peghole.calibration.cli import calibrate_app
     from peghole.campaign.cli import campaign_command
 
     app.command("campaign")(campaign_command)
+    app.add_typer(calibrate_app, name="calibrate", help="Camera intrinsics and hand-eye calibration.")
 
 
 _register_subcommands()

@@ -32,6 +32,8 @@ def real_data_root() -> Path | None:
 
 
 ROOT = real_data_root()
+if ROOT is None and os.environ.get("CI"):  # CI always has shared/ beside the clone: never skip there
+    raise RuntimeError("real data not found at <repo>/../shared/data/real; set PEGHOLE_REAL_DATA")
 pytestmark = pytest.mark.skipif(ROOT is None, reason="real data not found (set PEGHOLE_REAL_DATA)")
 
 

@@ -6,6 +6,13 @@ The cycle needs only ``load_calibration(path)`` → ``Calibration`` with ``.T_fl
 hand) or ``.T_base_cam`` (eye-to-hand), ``.intrinsics`` and ``.dist``.
 """
 
-from peghole.calibration.io import Calibration, load_calibration, save_calibration
-
 __all__ = ["Calibration", "load_calibration", "save_calibration"]
+
+
+def __getattr__(name: str):
+    """Lazy re-exports, so ``peghole --help`` does not pay for OpenCV and SciPy."""
+    if name in __all__:
+        from peghole.calibration import io
+
+        return getattr(io, name)
+    raise AttributeError(name)
