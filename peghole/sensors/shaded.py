@@ -70,8 +70,10 @@ class Camera:
 Mesh = tuple[np.ndarray, np.ndarray, float, str]  # (vertices (V, 3) world, faces (F, 3), albedo, name)
 
 
-def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: np.random.Generator) -> np.ndarray:
-    """(H, W) uint8 image of the meshes seen by ``cam`` (true intrinsics, distortion and pose)."""
+def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: np.random.Generator,
+                  roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """(H, W) uint8 image of the meshes seen by ``cam`` (true intrinsics, distortion and pose);
+    ``roi`` = (u0, v0, u1, v1) renders only that window (same pixels as in the full image)."""
     import open3d as o3d
 
     if not meshes:
@@ -84,6 +86,11 @@ def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: 
         albedo.append(a)
     albedo = np.array(albedo + [0.0], np.float64)
     xn = _rays(K.width, K.height, tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel()), ss)
+    u0, v0, u1, v1 = roi if roi is not None else (0, 0, K.width, K.height)
+    if not (0 <= u0 < u1 <= K.width and 0 <= v0 < v1 <= K.height):
+        raise SensorError(f"roi {roi} is outside the {K.width}x{K.height} image")
+    xn = xn[v0 * ss:v1 * ss, u0 * ss:u1 * ss]
+    W, H = u1 - u0, v1 - v0
     d_cam = np.concatenate([xn, np.ones(xn.shape[:2] + (1,))], axis=2).reshape(-1, 3)
     valid = np.all(np.isfinite(d_cam), axis=1)
     d_cam[~valid] = [0.0, 0.0, 1.0]
@@ -101,15 +108,15 @@ def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: 
     L /= np.linalg.norm(L)
     shade = cfg.ambient + cfg.diffuse * np.clip(n @ L, 0.0, None)
     gray = np.where(hit, cfg.white_gray * albedo[gid] * shade, cfg.background_gray)
-    gray = gray.reshape(K.height * ss, K.width * ss).astype(np.float32)
+    gray = gray.reshape(H * ss, W * ss).astype(np.float32)
     if ss > 1:
-        gray = gray.reshape(K.height, ss, K.width, ss).mean(axis=(1, 3))
+        gray = gray.reshape(H, ss, W, ss).mean(axis=(1, 3))
     if cfg.blur_sigma_px > 0:
         gray = cv2.GaussianBlur(gray, (0, 0), cfg.blur_sigma_px)
     gain = rng.uniform(*cfg.gain_range)
     offset = rng.uniform(*cfg.offset_range_gray)
     light = RenderConfig(light_gradient=cfg.light_gradient, vignetting=cfg.vignetting)
-    gray = gain * gray * _illumination(K.width, K.height, light, rng) + offset
+    gray = gain * gray * _illumination(K.width, K.height, light, rng)[v0:v1, u0:u1] + offset
     if cfg.noise_sigma_gray > 0:
         gray = gray + rng.normal(0.0, cfg.noise_sigma_gray, gray.shape)
     return np.clip(np.rint(gray), 0, 255).astype(np.uint8)
