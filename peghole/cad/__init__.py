@@ -5,12 +5,20 @@ from peghole.cad.workpiece import Hole, Workpiece
 __all__ = ["Hole", "Workpiece", "load_workpiece"]
 
 
+CAD_SUFFIXES = (".step", ".stp", ".iges", ".igs")  # read through OpenCascade (the ``cad`` extra)
+
+
 def load_workpiece(spec: str) -> Workpiece:
-    """A built-in part by name (``panel``, ``plate``) or a user's part from a YAML file."""
+    """A built-in part by name (``panel``, ``plate``), a STEP/IGES file (holes read from the
+    B-rep, see peghole.cad.step), or a user's part from a YAML file."""
     from peghole.cad import builtin
 
     if spec in builtin.BUILTIN:
         return builtin.BUILTIN[spec]()
+    if str(spec).lower().endswith(CAD_SUFFIXES):
+        from peghole.cad.step import load_step
+
+        return load_step(spec)
     from peghole.cad.loader import load_yaml
 
     return load_yaml(spec)
