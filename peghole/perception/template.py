@@ -170,9 +170,11 @@ def _quad_peak(s: np.ndarray, i: int, j: int) -> tuple[float, float]:
 
 
 def match_template(image: np.ndarray, template: Template, cfg: MatchConfig = MatchConfig(),
-                   pyramid: list[np.ndarray] | None = None) -> Match:
+                   pyramid: list[np.ndarray] | None = None,
+                   exclude: Sequence[tuple[float, float, float]] = ()) -> Match:
     """Find ``template`` in a grayscale ``image`` (any dtype): coarse-to-fine over the pyramid and
-    the template's angles; raises ``TemplateNotFound`` below ``cfg.min_score``."""
+    the template's angles; raises ``TemplateNotFound`` below ``cfg.min_score``. ``exclude``:
+    (u, v, radius) full-resolution discs where the object's centre may not be (claimed by others)."""
     if pyramid is None:
         pyramid = build_pyramid(image, cfg.levels)
     L = len(pyramid) - 1
@@ -183,6 +185,9 @@ def match_template(image: np.ndarray, template: Template, cfg: MatchConfig = Mat
         if t.shape[0] >= pyramid[L].shape[0] or t.shape[1] >= pyramid[L].shape[1]:
             raise PerceptionError(f"template {template.name!r} is larger than the image at pyramid level {L}")
         s = _score_map(pyramid[L], t, cfg.method)
+        h = t.shape[0] // 2
+        for (eu, ev, er) in exclude:
+            cv2.circle(s, (int(round(eu / 2**L)) - h, int(round(ev / 2**L)) - h), int(np.ceil(er / 2**L)), -1e30, -1)
         _, mx, _, loc = cv2.minMaxLoc(s)
         if mx > best[0]:
             best = (mx, np.array(loc, np.float64) + t.shape[0] // 2, a)
@@ -258,12 +263,55 @@ def match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig
     ``TemplateNotFound`` instead of raising."""
     pyr = build_pyramid(image, cfg.levels)
     out: dict[str, Match | TemplateNotFound] = {}
-    for t in templates:
-        try:
-            out[t.name] = match_template(image, t, cfg, pyr)
-        except TemplateNotFound as e:
-            out[t.name] = e
+    excl: dict[str, list] = {t.name: [] for t in templates}
+    by_name = {t.name: t for t in templates}
+    todo = list(by_name)
+    for _round in range(4):
+        for n in todo:
+            try:
+                out[n] = match_template(image, by_name[n], cfg, pyr, excl[n])
+            except TemplateNotFound as e:
+                out[n] = e
+        # two templates claiming one object: the higher score keeps it, the other searches again
+        todo = []
+        found = [n for n in out if isinstance(out[n], Match)]
+        for i, a in enumerate(found):
+            for b in found[i + 1:]:
+                ma, mb = out[a], out[b]
+                r = 0.5 * min(by_name[a].half, by_name[b].half)
+                if np.linalg.norm(ma.centre_px - mb.centre_px) < r:
+                    lose, win = (a, ma) if ma.score < mb.score else (b, mb)
+                    excl[lose].append((win.centre_px[0], win.centre_px[1], r))
+                    todo.append(lose)
+        todo = list(dict.fromkeys(todo))
+        if not todo:
+            break
+    # two similar objects (round vs keyed) may each take the other: keep the better assignment
+    names = [n for n in out if isinstance(out[n], Match)]
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if a.split("_")[0] != b.split("_")[0]:
+                continue
+            ma, mb = out[a], out[b]
+            ab = _match_near(image, by_name[a], mb.centre_px, cfg)
+            ba = _match_near(image, by_name[b], ma.centre_px, cfg)
+            if ab is not None and ba is not None and ab.score + ba.score > ma.score + mb.score + 1e-4:
+                out[a], out[b] = ab, ba
     return out
+
+
+def _match_near(image: np.ndarray, template: Template, centre: np.ndarray, cfg: MatchConfig) -> Match | None:
+    """The template's best match with its centre near ``centre`` (a crop of the image)."""
+    m = 8 * 2**cfg.levels
+    H, W = image.shape[:2]
+    u0, v0 = max(0, int(centre[0]) - template.half - m), max(0, int(centre[1]) - template.half - m)
+    u1, v1 = min(W, int(centre[0]) + template.half + m + 1), min(H, int(centre[1]) + template.half + m + 1)
+    try:
+        r = match_template(image[v0:v1, u0:u1], template, cfg.model_copy(update={"min_score": -1.0}))
+    except PerceptionError:
+        return None
+    r.centre_px = r.centre_px + [u0, v0]
+    return r
 
 
 def pair_pegs_holes(matches: dict[str, Match | TemplateNotFound], shapes: Sequence[str]) -> list[tuple[str, Match | None, Match | None]]:

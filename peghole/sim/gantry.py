@@ -47,8 +47,8 @@ class GantrySceneConfig(BaseModel):
     peg_length_m: float = Field(0.035, gt=0.01)
     chamfer_m: float = Field(0.001, gt=0)
     clearance_m: float = Field(0.0005, gt=0, description="diametral clearance of every hole")
-    key_width_m: float = 0.004
-    key_protrusion_m: float = 0.003
+    key_width_m: float = 0.005
+    key_protrusion_m: float = 0.0045
     hole_depth_m: float = 0.015
     ring_width_m: float = 0.006
     patch_half_m: float = 0.024
