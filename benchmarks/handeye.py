@@ -109,7 +109,7 @@ def simulation(mounts: list[str], seeds: int, seed0: int, workers: int) -> bool:
 def real_data() -> None:
     from peghole import spatial
     from peghole.calibration import io
-    from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, check_target_scale, pnp_agreement
+    from peghole.calibration.pipeline import check_target_scale, hand_eye_at_pitches, pnp_agreement
 
     env = os.environ.get("PEGHOLE_REAL_DATA")
     root = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
@@ -119,13 +119,7 @@ def real_data() -> None:
         print("   not found (set PEGHOLE_REAL_DATA)")
         return
     imgs, poses, target = io.load_rct(path)
-    reps = {}
-    for pitch in (0.0254, 0.020):
-        t = target.model_copy(update={"pitch_m": pitch, "dot_diameter_m": pitch / 2, "origin_dot_diameter_m": pitch})
-        dets = {n: t.detect(im) for n, im in imgs.items()}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            reps[pitch] = calibrate_hand_eye(dets, poses, "in-hand", image_size=(640, 480), cfg=HandEyeConfig())
+    reps = hand_eye_at_pitches(imgs, poses, target, (0.0254, 0.020), (640, 480))
     rep = reps[0.0254]
     intr = rep.intrinsics
     K = intr.intrinsics

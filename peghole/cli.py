@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from peghole.cli_common import fail as _fail
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Vision-guided peg-in-hole assembly: scan, localize holes against CAD, insert compliantly.")
 
@@ -23,11 +25,6 @@ class Light(str, Enum):
     bright = "bright"
 
 
-def _fail(e: Exception) -> None:
-    from rich.console import Console
-
-    Console(stderr=True).print(f"[bold red]error:[/] {e}")
-    raise typer.Exit(code=2)
 
 
 @app.command()

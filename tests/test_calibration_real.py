@@ -9,7 +9,6 @@ translations put the pitch at ≈ 24.8 mm.
 """
 
 import os
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ import pytest
 from peghole import spatial
 from peghole.calibration import handeye as he
 from peghole.calibration import io
-from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, check_target_scale, pnp_agreement
+from peghole.calibration.pipeline import check_target_scale, hand_eye_at_pitches, pnp_agreement
 
 
 def real_data_root() -> Path | None:
@@ -46,14 +45,7 @@ def rct():
 @pytest.fixture(scope="module")
 def reports(rct):
     imgs, poses, target = rct
-    out = {}
-    for pitch in (0.0254, 0.020):
-        t = target.model_copy(update={"pitch_m": pitch, "dot_diameter_m": pitch / 2, "origin_dot_diameter_m": pitch})
-        dets = {n: t.detect(im) for n, im in imgs.items()}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            out[pitch] = calibrate_hand_eye(dets, poses, "in-hand", image_size=(640, 480), cfg=HandEyeConfig())
-    return out
+    return hand_eye_at_pitches(imgs, poses, target, (0.0254, 0.020), (640, 480))
 
 
 def test_rct_set_loads_with_its_target(rct):

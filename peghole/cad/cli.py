@@ -13,6 +13,8 @@ from pathlib import Path
 
 import typer
 
+from peghole.cli_common import fail as _fail
+
 cad_app = typer.Typer(add_completion=False, no_args_is_help=True,
                       help="CAD parts: STEP/IGES import with holes read from the B-rep.")
 
@@ -22,11 +24,6 @@ def main() -> None:
     """CAD parts (STEP/IGES through OpenCascade, the ``cad`` extra)."""
 
 
-def _fail(e: Exception) -> None:
-    from rich.console import Console
-
-    Console(stderr=True).print(f"[bold red]error:[/] {e}")
-    raise typer.Exit(code=2)
 
 
 def _approach(text: str) -> tuple[float, float, float]:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import typer
 
+from peghole.cli_common import fail as _fail
+
 calibrate_app = typer.Typer(add_completion=False, no_args_is_help=True,
                             help="Camera intrinsics and hand-eye calibration (AX = XB with seed 002's data filtering).")
 
@@ -34,11 +36,6 @@ class DistortionOpt(str, Enum):
     k1k2 = "k1k2"
 
 
-def _fail(e: Exception) -> None:
-    from rich.console import Console
-
-    Console(stderr=True).print(f"[bold red]error:[/] {e}")
-    raise typer.Exit(code=2)
 
 
 def _target(kind: TargetOpt | None, cols: int | None, rows: int | None, square_mm: float | None,

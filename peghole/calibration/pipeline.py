@@ -215,3 +215,20 @@ def check_target_scale(rep: HandEyeReport) -> he.RefineResult:
     dets = [rep.detections[rep.names[i]] for i in kept]
     return he.refine_reprojection(rep.result, rep.T_base_flange[kept], [d.image_points for d in dets],
                                   [d.object_points for d in dets], rep.K, rep.dist, estimate_scale=True)
+
+
+def hand_eye_at_pitches(images: Mapping[str, np.ndarray], T_base_flange: Mapping[str, np.ndarray], target,
+                        pitches: tuple[float, ...], image_size: tuple[int, int],
+                        cfg: "HandEyeConfig | None" = None) -> dict[float, "HandEyeReport"]:
+    """Eye-in-hand calibration of the same images with the circle grid's pitch set to each
+    candidate (dots scaled with it): the right scale is the one whose hand-eye loop closes."""
+    import warnings
+
+    out = {}
+    for pitch in pitches:
+        t = target.model_copy(update={"pitch_m": pitch, "dot_diameter_m": pitch / 2, "origin_dot_diameter_m": pitch})
+        dets = {n: t.detect(im) for n, im in images.items()}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out[pitch] = calibrate_hand_eye(dets, T_base_flange, "in-hand", image_size=image_size, cfg=cfg or HandEyeConfig())
+    return out

@@ -1,0 +1,13 @@
+"""What every command module of the CLI shares (kept free of heavy imports)."""
+
+from __future__ import annotations
+
+import typer
+
+
+def fail(e: Exception) -> None:
+    """Print a PegholeError as one red line on stderr and exit with status 2."""
+    from rich.console import Console
+
+    Console(stderr=True).print(f"[bold red]error:[/] {e}")
+    raise typer.Exit(code=2)
