@@ -240,6 +240,40 @@ def test_hole_features(split, feature_steps):
 
 
 @needs_ocp
+def test_located_instances_of_one_solid(tmp_path):
+    """Two instances of the plate (the second rotated 90 deg about x and moved 300 mm): the STEP
+    stores the solid once, the holes of both come back in place, named after the faces."""
+    from OCP.BRep import BRep_Builder
+    from OCP.gp import gp_Ax1, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.TopoDS import TopoDS_Compound
+
+    from peghole.cad.occ_parts import _name_hole_faces, plate_shape, write_step
+    from peghole.cad.step import read_step
+
+    solid, holes = plate_shape()
+    rot, move = gp_Trsf(), gp_Trsf()
+    rot.SetRotation(gp_Ax1(gp_Pnt(0, 0, 0), gp_Dir(1, 0, 0)), math.pi / 2)
+    move.SetTranslation(gp_Vec(300, 0, 0))
+    comp, b = TopoDS_Compound(), BRep_Builder()
+    b.MakeCompound(comp)
+    b.Add(comp, solid)
+    b.Add(comp, solid.Moved(TopLoc_Location(move.Multiplied(rot))))
+    path = write_step(comp, tmp_path / "two.step", "two", _name_hole_faces(solid, holes))
+    assert path.read_text().count("MANIFOLD_SOLID_BREP") == 1
+    part = read_step(path, approach=(0, -1, 1))
+    T = spatial.transform_from_rotvec(np.array([math.pi / 2, 0, 0]), np.array([0.3, 0, 0]))
+    ref = builtin.plate().holes
+    want = {h.name: h for h in ref} | {f"{h.name}_2": h.transformed(T) for h in ref}
+    assert sorted(f.hole.name for f in part.features) == sorted(want)
+    for f in part.features:
+        w = want[f.hole.name]
+        assert np.linalg.norm(f.hole.center - w.center) < READBACK_TOL_M, f.hole.name
+        assert spatial.angle_between(f.hole.axis, w.axis) < 1e-9 and f.face_names == (f.hole.name[:2],)
+    assert part.workpiece.mesh.is_watertight
+
+
+@needs_ocp
 def test_approach_picks_the_entry_of_through_holes(builtin_steps):
     from peghole.cad.step import load_step
 

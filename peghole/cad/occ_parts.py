@@ -229,18 +229,25 @@ def write_step(solid, path: Path, part_name: str, face_names: list) -> Path:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    settings = {"write.step.unit": "MM", "write.step.product.name": part_name}
     with quiet_kernel():
-        w = STEPControl_Writer()
-        Interface_Static.SetCVal_s("write.step.unit", "MM")
-        Interface_Static.SetCVal_s("write.step.product.name", part_name)
-        if w.Transfer(solid, STEPControl_AsIs) != IFSelect_RetDone:
-            raise WorkpieceError(f"STEP export of {part_name!r} failed in the transfer")
-        fp = w.WS().TransferWriter().FinderProcess()
-        for shape, name in [(solid, part_name), *face_names]:
-            ent = STEPConstruct.FindEntity_s(fp, shape, TopLoc_Location())
-            if ent is not None:
-                ent.SetName(TCollection_HAsciiString(name))
-        status = w.Write(str(tmp))
+        w = STEPControl_Writer()  # first: creating it initialises the translator's settings
+        before = {k: Interface_Static.CVal_s(k) for k in settings}
+        try:
+            for k, v in settings.items():
+                Interface_Static.SetCVal_s(k, v)
+            if w.Transfer(solid, STEPControl_AsIs) != IFSelect_RetDone:
+                raise WorkpieceError(f"STEP export of {part_name!r} failed in the transfer")
+            fp = w.WS().TransferWriter().FinderProcess()
+            for shape, name in [(solid, part_name), *face_names]:
+                ent = STEPConstruct.FindEntity_s(fp, shape, TopLoc_Location())
+                if ent is not None:
+                    ent.SetName(TCollection_HAsciiString(name))
+            status = w.Write(str(tmp))
+        finally:
+            for k, v in before.items():
+                if v is not None:
+                    Interface_Static.SetCVal_s(k, v)
     if status != IFSelect_RetDone:
         raise WorkpieceError(f"could not write STEP file {path}; check the folder is writable")
     os.replace(tmp, path)

@@ -28,7 +28,10 @@ everything returned is in metres, part frame = the file's frame):
 6. Keep holes with ``min_diameter <= diameter <= max_diameter`` and, if ``names`` is given,
    those whose face names, hole name or solid name match one of the glob patterns. Names come
    from the STEP's ``ADVANCED_FACE('name', ...)`` / solid names; holes without a face name are
-   ``hole1..N`` by centre x, then y.
+   ``hole1..N`` by centre x, then y, then z. A second instance of a named hole gets ``_2`` etc.
+
+Not handled as one feature: a counterbore is reported as two coaxial holes (the bore, blind, its
+floor the step; and the hole below, its entry on the step); threads are only their cylinder.
 
 The mesh is ``BRepMesh_IncrementalMesh`` of the solids with linear deflection
 ``MESH_DEFLECTION_FRACTION * tolerance_m`` (the mesher overshoots its deflection by up to ~1.2x,
@@ -191,7 +194,9 @@ def _step_names(reader, shape) -> dict:
         ex = TopExp_Explorer(shape, kind)
         while ex.More():
             s = ex.Current()
-            ent = tr.EntityFromShapeResult(s, 1)
+            ent = tr.EntityFromShapeResult(s, 1)  # as located here, else (an assembly instance)
+            if ent is None:  # the representation's shape, without the instance's location
+                ent = tr.EntityFromShapeResult(s, -1)
             if ent is not None and hasattr(ent, "Name"):
                 n = ent.Name()
                 text = n.ToCString() if n is not None else ""
