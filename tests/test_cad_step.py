@@ -322,6 +322,30 @@ def test_file_units_are_converted(builtin_steps, tmp_path):
 
 
 @needs_ocp
+def test_inch_file(tmp_path):
+    """A file written in inches (CONVERSION_BASED_UNIT('INCH', 25.4 mm)) reads back in metres."""
+    from OCP.Interface import Interface_Static
+    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer
+
+    from peghole.cad.occ_parts import plate_shape
+    from peghole.cad.step import quiet_kernel, read_step
+
+    path = tmp_path / "plate_inch.step"
+    with quiet_kernel():
+        w = STEPControl_Writer()
+        Interface_Static.SetCVal_s("write.step.unit", "INCH")
+        w.Transfer(plate_shape()[0], STEPControl_AsIs)
+        w.Write(str(path))
+        Interface_Static.SetCVal_s("write.step.unit", "MM")
+    assert "CONVERSION_BASED_UNIT('INCH'" in path.read_text()
+    part = read_step(path)
+    assert part.length_units == ("INCH",)
+    for f, a in zip(part.features, builtin.plate().holes):
+        assert np.linalg.norm(f.hole.center - a.center) < READBACK_TOL_M
+        assert abs(f.hole.diameter - a.diameter) < READBACK_TOL_M and abs(f.hole.depth - a.depth) < READBACK_TOL_M
+
+
+@needs_ocp
 def test_iges_solid_and_surface_model(tmp_path):
     """IGES where the kernel reads it: a B-rep solid (mode 1), and trimmed surfaces (mode 0) that
     are sewn into a solid, with revolved surfaces recognised as cylinders."""
