@@ -36,6 +36,11 @@ def _approach(text: str) -> tuple[float, float, float]:
     return v  # type: ignore[return-value]
 
 
+def _z(x: float, eps: float) -> float:
+    """``x`` with values that print as -0 shown as 0."""
+    return 0.0 if abs(x) < eps else float(x)
+
+
 def default_yaml_path(part: Path) -> Path:
     """Where ``inspect`` writes the workpiece YAML by default: next to the part, ``<stem>.holes.yaml``."""
     return part.with_name(f"{part.stem}.holes.yaml")
@@ -79,7 +84,8 @@ def inspect_command(
     for f in info.features:
         h = f.hole
         chamfer = (f"{f.chamfer_m * 1e3:.3f} mm x {math.degrees(f.chamfer_angle_rad):.1f}°" if f.chamfer_m > 0 else "-")
-        table.add_row(h.name, ", ".join(f"{x * 1e3:.4f}" for x in h.center), ", ".join(f"{x:.5f}" for x in h.axis),
+        table.add_row(h.name, ", ".join(f"{_z(x * 1e3, 5e-5):.4f}" for x in h.center),
+                      ", ".join(f"{_z(x, 5e-6):.5f}" for x in h.axis),
                       f"{h.diameter * 1e3:.4f}", f"{h.depth * 1e3:.4f}", "through" if f.through else "blind",
                       chamfer, ", ".join(f.face_names) or str(f.n_faces))
         rows.append({"name": h.name, "center_mm": [x * 1e3 for x in h.center], "axis": h.axis.tolist(),
