@@ -100,13 +100,40 @@ def localize(
         console.print(f"wrote {json_path}")
 
 
+class Cell(str, Enum):
+    arm = "arm"
+    gantry = "gantry"
+
+
+@app.command()
+def run(
+    cell: Cell = typer.Option(Cell.arm, help="arm: the FR3 eye-in-hand cell (seed 000); gantry: the 2D cell (seed 001)"),
+    seed: int = typer.Option(0, help="trial seed"),
+    json_path: Path | None = typer.Option(None, "--json", help="write the report as JSON"),
+) -> None:
+    """Run one whole assembly cycle in simulation."""
+    from peghole.errors import PegholeError
+
+    if cell is Cell.arm:
+        _fail(PegholeError("the FR3 assembly cycle (scan, localize, pick, insert every hole) is not built yet "
+                           "(issue #4); run its stages with `peghole localize`, or `peghole run --cell gantry`"))
+    from peghole.cell.gantry_job import gantry_command
+
+    try:
+        gantry_command(seed=seed, json_path=json_path)
+    except PegholeError as e:
+        _fail(e)
+
+
 def _register_subcommands() -> None:
     """Commands that live with their stage; their modules import heavy libraries lazily."""
+    from peghole.cad.cli import cad_app
     from peghole.calibration.cli import calibrate_app
     from peghole.campaign.cli import campaign_command
 
     app.command("campaign")(campaign_command)
     app.add_typer(calibrate_app, name="calibrate", help="Camera intrinsics and hand-eye calibration.")
+    app.add_typer(cad_app, name="cad", help="Workpieces: inspect a STEP/mesh part and write its holes YAML.")
 
 
 _register_subcommands()

@@ -41,3 +41,20 @@ def test_config_roundtrip_and_unknown_key(tmp_path):
 
     with pytest.raises(ConfigError, match="max_ofset_m"):
         load_config(tmp_path / "bad.yaml", LocalizeJob)
+
+
+def test_run_arm_cycle_not_built_is_a_clear_error():
+    r = CliRunner().invoke(app, ["run", "--cell", "arm"])
+    assert r.exit_code == 2 and "issue #4" in r.output
+
+
+def test_help_lists_every_command_and_starts_fast():
+    import subprocess
+    import sys
+    import time
+
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "peghole.cli", "--help"], capture_output=True, text=True, check=True).stdout
+    assert time.perf_counter() - t0 < 5.0  # heavy libraries are imported inside the commands
+    for cmd in ("localize", "run", "campaign", "calibrate", "cad"):
+        assert cmd in out

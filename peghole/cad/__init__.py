@@ -1,8 +1,22 @@
 """Workpieces: meshes with holes, user YAML loading, built-in parts, hole detection."""
 
-from peghole.cad.workpiece import Hole, Workpiece
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from peghole.cad.workpiece import Hole, Workpiece
 
 __all__ = ["Hole", "Workpiece", "load_workpiece"]
+
+
+def __getattr__(name: str):
+    """Lazy re-exports: importing a ``peghole.cad`` submodule (the CLI) does not load trimesh."""
+    if name in ("Hole", "Workpiece"):
+        from peghole.cad import workpiece
+
+        return getattr(workpiece, name)
+    raise AttributeError(name)
 
 
 CAD_SUFFIXES = (".step", ".stp", ".iges", ".igs")  # read through OpenCascade (the ``cad`` extra)
