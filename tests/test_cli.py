@@ -48,13 +48,13 @@ def test_run_arm_cycle_not_built_is_a_clear_error():
     assert r.exit_code == 2 and "issue #4" in r.output
 
 
-def test_help_lists_every_command_and_starts_fast():
+def test_help_lists_every_command_without_heavy_imports():
     import subprocess
     import sys
-    import time
 
-    t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "peghole.cli", "--help"], capture_output=True, text=True, check=True).stdout
-    assert time.perf_counter() - t0 < 5.0  # heavy libraries are imported inside the commands
+    code = ("import sys, peghole.cli; heavy = [m for m in ('open3d', 'mujoco', 'pinocchio', 'cv2', 'trimesh', 'torch') "
+            "if m in sys.modules]; print(heavy)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+    out = CliRunner().invoke(app, ["--help"]).output
     for cmd in ("localize", "run", "campaign", "calibrate", "cad"):
         assert cmd in out
