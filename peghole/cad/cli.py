@@ -24,8 +24,6 @@ def main() -> None:
     """CAD parts (STEP/IGES through OpenCascade, the ``cad`` extra)."""
 
 
-
-
 def _approach(text: str) -> tuple[float, float, float]:
     try:
         v = tuple(float(x) for x in text.replace(" ", "").split(","))
