@@ -77,7 +77,7 @@ def inspect_command(
     wp = info.workpiece
     table = Table(title=f"{part}: {len(info.features)} hole(s) from the B-rep (unit: {', '.join(info.length_units)})")
     for col in ("hole", "centre x, y, z (mm)", "axis", "d (mm)", "depth (mm)", "kind", "chamfer", "faces"):
-        table.add_column(col, justify="right" if col in ("d (mm)", "depth (mm)") else "left")
+        table.add_column(col, justify="right" if col in ("d (mm)", "depth (mm)") else "left", overflow="fold")
     rows = []
     for f in info.features:
         h = f.hole
