@@ -29,7 +29,7 @@ class Light(str, Enum):
 
 @app.command()
 def localize(
-    workpiece: str = typer.Option("panel", help="built-in part (panel, plate) or a part YAML file"),
+    workpiece: str = typer.Option("panel", help="built-in part (panel, plate), a part YAML file or a STEP/IGES file"),
     seed: int = typer.Option(0, help="random seed: placement, fabrication, noise, registration"),
     views: int = typer.Option(8, help="number of scan views"),
     max_offset_mm: float = typer.Option(150.0, help="placement offset range (+-, mm)"),
@@ -133,7 +133,7 @@ def _register_subcommands() -> None:
 
     app.command("campaign")(campaign_command)
     app.add_typer(calibrate_app, name="calibrate", help="Camera intrinsics and hand-eye calibration.")
-    app.add_typer(cad_app, name="cad", help="Workpieces: inspect a STEP/mesh part and write its holes YAML.")
+    app.add_typer(cad_app, name="cad", help="Workpieces: inspect a STEP/IGES part and write its holes YAML.")
 
 
 _register_subcommands()
