@@ -158,6 +158,7 @@ class AdmittanceFilter:
     def reset(self) -> None:
         """Reference = desired, at rest."""
         self._s = np.zeros(12)
+        self._T_phi_cache = None
         self._T_base_des = np.eye(4)
         self._twist_des = np.zeros(6)
 
@@ -181,12 +182,18 @@ class AdmittanceFilter:
         self._T_base_des = checked_pose(T_base_des, "T_base_des")
         self._twist_des = np.zeros(6) if twist_des is None else np.asarray(twist_des, dtype=np.float64).reshape(6)
         R_d = self._T_base_des[:3, :3]
-        phi = self._s[3:6]
         # eq. 13 right-hand side: the wrench in the desired frame, its moment mapped by T(φ)ᵀ
-        u = np.concatenate([R_d.T @ h_ext[:3], so3_left_jacobian(phi).T @ (R_d.T @ h_ext[3:])])
+        u = np.concatenate([R_d.T @ h_ext[:3], self._T_phi().T @ (R_d.T @ h_ext[3:])])
         # eq. 13 integrated over dt with u held
         self._s = self._Ad @ self._s + self._Bd @ u
+        self._T_phi_cache = None
         return self.T_base_ref
+
+    def _T_phi(self) -> np.ndarray:
+        """T(φ) of the current state (computed once per period: step and twist_ref share it)."""
+        if self._T_phi_cache is None:
+            self._T_phi_cache = so3_left_jacobian(self._s[3:6])
+        return self._T_phi_cache
 
     @property
     def T_base_ref(self) -> np.ndarray:
@@ -204,5 +211,5 @@ class AdmittanceFilter:
         v_d, w_d = self._twist_des[:3], self._twist_des[3:]
         dp_base = R_d @ self._s[:3]
         v = v_d + skew(w_d) @ dp_base + R_d @ self._s[6:9]  # ω_d × R_d Δp
-        w = w_d + R_d @ (so3_left_jacobian(self._s[3:6]) @ self._s[9:12])
+        w = w_d + R_d @ (self._T_phi() @ self._s[9:12])
         return np.concatenate([v, w])

@@ -47,6 +47,7 @@ class MomentumObserver:
         self.F = np.zeros(model.nq) if viscous_friction is None else check_joint_vector(
             viscous_friction, model.nq, "viscous_friction")
         self._history: deque[np.ndarray] = deque(maxlen=max(1, int(rezero_window)))
+        self._dynamics = getattr(model, "dynamics", None)
         self._ready = False
 
     def reset(self, q: np.ndarray, dq: np.ndarray) -> None:
@@ -71,10 +72,14 @@ class MomentumObserver:
         n = self.model.nq
         q, dq = check_joint_vector(q, n), check_joint_vector(dq, n, "dq")
         tau = check_joint_vector(tau_measured, n, "tau_measured")
+        if self._dynamics is not None:  # M, C, g in one call where the model offers it
+            M, C, g = self._dynamics(q, dq)
+        else:
+            M, C, g = self.model.mass_matrix(q), self.model.coriolis(q, dq), self.model.gravity(q)
         # eq. 8: generalized momentum v = M(q) q̇
-        p = self.model.mass_matrix(q) @ dq
+        p = M @ dq
         # eq. 9: integrate Cᵀ q̇ − F q̇ − g + τ + τ̂ (the model's momentum rate plus the estimate)
-        beta = self.model.coriolis(q, dq).T @ dq - self.F * dq - self.model.gravity(q)
+        beta = C.T @ dq - self.F * dq - g
         self._integral += (beta + tau + self._r) * self.dt
         self._r = self.K * (p - self._p0 - self._integral)
         self._history.append(self._r.copy())

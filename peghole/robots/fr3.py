@@ -181,6 +181,20 @@ class FR3Model:
         return pin.computeGeneralizedGravity(self.model, self.data, check_joint_vector(q, NQ)).copy()
 
     # --- extras -----------------------------------------------------------------------------------
+    def kinematics(self, q: np.ndarray, frame: str = "tool") -> tuple[np.ndarray, np.ndarray]:
+        """``(fk(q, frame), jacobian(q, frame))`` from one kinematics pass (the 1 kHz loop)."""
+        fid = self._frame_id(frame)
+        J = pin.computeFrameJacobian(self.model, self.data, check_joint_vector(q, NQ), fid, pin.LOCAL_WORLD_ALIGNED)
+        return self.data.oMf[fid].homogeneous.copy(), J.copy()
+
+    def dynamics(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(mass_matrix(q), coriolis(q, dq), gravity(q))`` with one check of the inputs."""
+        q, dq = check_joint_vector(q, NQ), check_joint_vector(dq, NQ, "dq")
+        M = pin.crba(self.model, self.data, q).copy()
+        M[_LOWER] = M.T[_LOWER]
+        C = pin.computeCoriolisMatrix(self.model, self.data, q, dq).copy()
+        return M, C, pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+
     def nonlinear_effects(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """C(q, q̇) q̇ + g(q), (nq,) N·m (MuJoCo's ``qfrc_bias``)."""
         return pin.nonLinearEffects(self.model, self.data, check_joint_vector(q, NQ),
