@@ -1,0 +1,752 @@
+"""The compliant insertion skill (seed section 4) as an explicit state machine.
+
+    approach → contact → search → engage (hole detected: +1 mm) → insert (7 mm) → release → retract
+
+It is pure of MuJoCo: it talks to a ``RobotInterface`` (``state()`` → q, q̇, τ_J; ``command``
+a joint position and velocity; ``step``; ``release``) that the simulated workcell implements and
+a Franka driver will, and it computes everything from q, q̇, τ_J and a ``RobotModel``:
+
+* the momentum observer (eq. 8–10) and the wrench at the peg tip (eq. 11–12) every period;
+* approach: CLIK with the alignment task (eq. 15–16), the position task (eq. 17) and a posture
+  task in their null space, along a straight path to a point above the estimated hole;
+* every phase in contact: the admittance filter (eq. 13–14) around a desired tip pose, and the
+  CLIK pose task (eq. 20) on its output;
+* contact when the estimated force along n̂ (the estimated hole axis, into the surface) exceeds
+  a threshold (section 4.3); the search presses "some millimetres under" the surface: the
+  desired tip runs ``F / K_z`` below the contact point while it follows the pattern (eq. 19 or
+  the spiral); the hole is detected when the tip drops ``drop_m`` below the surface plane,
+  fitted to the tip's own path while it slides (an axis error of 2° tilts the estimated plane
+  by 0.2 mm over the pattern). A first sign of a hole (a 0.1 mm dip, or the pressing force
+  collapsing) pauses the pattern and lets the desired follow the tip sideways, so the chamfer
+  can centre the peg; then +1 mm at once and 7 mm along the estimated axis (section 4.4).
+
+The joint impedance below gets the joint velocity of the planned motion only in free motion;
+in contact phases only positions (feeding the compliant reference's velocity forward gives the
+impedance a derivative kick that makes the contact bounce).
+
+Every phase has a timeout, and in contact the skill watches force, moment, workspace and speed
+limits, jamming and loss of contact; on any failure it retracts along the estimated axis to a
+safe pose and returns the reason. It never ends in contact (the last phase checks it).
+
+Gains (``SkillConfig``) differ from the seed's Table 1 where the simulated FR3 demanded it; the
+reasons are on the fields.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Literal, NamedTuple, Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from peghole.control.admittance import AdmittanceFilter, AdmittanceGains, so3_log
+from peghole.control.clik import (AlignmentTask, ClikGains, PoseTask, PositionTask, PostureTask,
+                                  joint_velocity_bounds, solve_clik)
+from peghole.control.observer import MomentumObserver, normal_force, wrench_from_torque
+from peghole.control.search import LissajousParams, SpiralParams, lissajous, spiral
+from peghole.errors import ControlError
+from peghole.robots.model import RobotModel
+
+
+# --- the robot, as the skill sees it ----------------------------------------------------------------
+class RobotState(NamedTuple):
+    """One sample of the robot: q, q̇ (nq,) rad, rad/s; τ_J (nq,) N·m link-side torques; t (s)."""
+
+    q: np.ndarray
+    dq: np.ndarray
+    tau_J: np.ndarray
+    t: float
+
+
+class RobotInterface(Protocol):
+    """What the skill needs from a robot: a 1 kHz joint position interface and torque sensors."""
+
+    @property
+    def dt(self) -> float:
+        """Control period, s."""
+        ...
+
+    def state(self) -> RobotState: ...
+
+    def command(self, q_d: np.ndarray, dq_d: np.ndarray | None = None) -> None:
+        """Joint positions (rad) and velocities (rad/s) to track over the next period."""
+        ...
+
+    def step(self) -> None:
+        """Let one control period pass (a simulator steps; a real driver waits for the tick)."""
+        ...
+
+    def release(self) -> None:
+        """Open the gripper."""
+        ...
+
+
+# --- configuration ------------------------------------------------------------------------------------
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _default_admittance() -> AdmittanceGains:
+    # Table 1 (M 15, D 30, K 45/45/150 N/m; 0.5, 1, 1.5 rotational) bounces on the simulated FR3:
+    # its joint impedance is ~30-40 kN/m at the tip, and the loop through the observer needs
+    # D ≳ k_servo / bandwidth. Laterally, 45 N/m is stalled by friction (μF ≈ 0.6-1.2 N against
+    # 45 N/m × 6 mm); along z, 150 N/m turns "a few mm under" into < 1 N, too close to the
+    # observer's residual. So: 1000 N/m (3 mm under the surface = 3 N), D = 100 N·s/m, a light
+    # virtual mass for a quick drop into the hole; rotation soft (3 N·m/rad) so the peg aligns.
+    return AdmittanceGains(M_p=(1.0, 1.0, 1.0, 0.05, 0.05, 0.05),
+                           D_p=(100.0, 100.0, 100.0, 3.0, 3.0, 3.0),
+                           K_p=(1000.0, 1000.0, 1000.0, 3.0, 3.0, 3.0))
+
+
+class ApproachConfig(_Cfg):
+    above_m: float = Field(0.05, gt=0.0, description="first waypoint: this far above the hole along its axis, m")
+    standoff_m: float = Field(0.003, gt=0.0, description="where the guarded descent starts, above the surface, m")
+    speed_m_s: float = Field(0.4, gt=0.0, le=1.0, description="peak tip speed, m/s")
+    settle_s: float = Field(0.15, ge=0.05, description="hold before re-zeroing the observer, s")
+    tolerance_m: float = Field(2e-4, gt=0.0)
+    tolerance_deg: float = Field(0.2, gt=0.0)
+    collision_N: float = Field(15.0, gt=0.0, description="estimated force that means an unexpected collision")
+    timeout_s: float = Field(8.0, gt=0.0)
+
+
+class ContactConfig(_Cfg):
+    speed_m_s: float = Field(0.005, gt=0.0, le=0.1, description="guarded descent speed, m/s: the arm's ~12 kg "
+                                                                "effective mass hits the surface with a short spike")
+    threshold_N: float = Field(1.0, gt=0.0, description="contact: estimated force along n̂ above this (seed 4.3)")
+    n_confirm: int = Field(5, ge=1)
+    overtravel_m: float = Field(0.006, gt=0.0, description="descend at most this far past the expected surface")
+    probe_m: float = Field(0.0015, gt=0.0, description="then probe this far sideways for a bore wall")
+    timeout_s: float = Field(4.0, gt=0.0)
+
+
+class SearchConfig(_Cfg):
+    pattern: Literal["lissajous", "spiral"] = "lissajous"
+    # eq. 19 over ±6 mm (5 mm estimate error + 1 mm grasp offset) at 1.0 / 1.1 Hz: 99 % of such
+    # errors pass within 0.6 mm of the path in 10 s (2.7 s mean); peak speed ~55 mm/s.
+    lissajous: LissajousParams = Field(default_factory=lambda: LissajousParams(
+        a_x_m=0.006, a_y_m=0.006, omega_x_rad_s=2 * np.pi * 1.0, omega_y_rad_s=2 * np.pi * 1.1))
+    # the same disc by an Archimedean spiral of 1 mm pitch (the capture window is ±0.75 mm) at 30 mm/s
+    spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.001, speed_m_s=0.03,
+                                                                      max_radius_m=0.0075))
+    press_force_N: float = Field(3.0, gt=0.0, description="pressing force: the desired tip runs F/K_z under the "
+                                                          "surface ('some millimetres', seed 4.4)")
+    ramp_s: float = Field(0.3, gt=0.0, description="the pattern's amplitude ramps in over this time")
+    press_ramp_s: float = Field(0.6, gt=0.0, description="the press builds up over this time after contact (a "
+                                                        "full press from the first moment of a fast pattern stalls it)")
+    drop_m: float = Field(0.001, gt=0.0, description="hole detected: tip this far below the contact plane")
+    pause_drop_m: float = Field(0.0001, gt=0.0, description="a smaller drop pauses the pattern (possible hole)")
+    pause_s: float = Field(0.25, ge=0.0, description="pause per suspected hole (longer while the peg still sinks)")
+    cooldown_s: float = Field(0.1, ge=0.0, description="the pattern runs at least this long between pauses, s")
+    ceiling_m: float = Field(0.0003, ge=0.0, description="the compliant reference stays at most this far above "
+                             "the surface (a knock on the rim does not launch the peg)")
+    pause_force_ratio: float = Field(0.3, ge=0.0, lt=1.0, description="…or when the force along n̂ falls "
+                                     "below this share of the press force")
+    n_confirm: int = Field(5, ge=1)
+    lost_contact_N: float = Field(0.4, gt=0.0, description="below this force for lost_contact_s = contact lost")
+    lost_contact_s: float = Field(0.4, gt=0.0)
+    timeout_s: float = Field(10.0, gt=0.0)
+
+
+class InsertConfig(_Cfg):
+    engage_m: float = Field(0.001, ge=0.0, description="on detection the peg goes this much deeper at once (seed 4.4)")
+    depth_m: float = Field(0.007, gt=0.0, description="then this much along the estimated axis (seed 4.4)")
+    speed_m_s: float = Field(0.025, gt=0.0, description="peak insertion speed, m/s")
+    push_force_N: float = Field(3.0, ge=0.0, description="the desired leads the peg by F/K_z along the axis")
+    tolerance_m: float = Field(5e-4, gt=0.0, description="reached when within this of the target depth")
+    jam_s: float = Field(0.6, gt=0.0, description="no progress for this long after the ramp = jammed")
+    timeout_s: float = Field(4.0, gt=0.0)
+
+
+class ReleaseConfig(_Cfg):
+    relax_s: float = Field(0.15, ge=0.0, description="desired = actual before opening, to relax the force")
+    open_s: float = Field(0.1, ge=0.0)
+
+
+class RetractConfig(_Cfg):
+    distance_m: float = Field(0.04, gt=0.0, description="back out this far along the estimated axis")
+    speed_m_s: float = Field(0.1, gt=0.0, description="peak retract speed, m/s")
+    clear_N: float = Field(1.5, gt=0.0, description="out of contact: estimated force below this")
+    timeout_s: float = Field(5.0, gt=0.0)
+
+
+class LimitsConfig(_Cfg):
+    """Checked on the estimates low-passed over ``filter_s`` (an impact's millisecond spike is
+    not a sustained excessive force)."""
+
+    filter_s: float = Field(0.02, gt=0.0)
+    force_N: float = Field(30.0, gt=0.0, description="estimated contact force magnitude")
+    moment_Nm: float = Field(3.0, gt=0.0, description="estimated contact moment magnitude at the tip")
+    workspace_m: float = Field(0.015, gt=0.0, description="tip distance from the estimated axis")
+    speed_m_s: float = Field(0.3, gt=0.0, description="tip speed in contact phases")
+
+
+class SkillConfig(_Cfg):
+    """All of the insertion skill's settings (SI units)."""
+
+    observer_gain_per_s: float = Field(500.0, gt=0.0, description="K_O of eq. 9-10 (1/s)")
+    rezero_window: int = Field(50, ge=1)
+    admittance: AdmittanceGains = Field(default_factory=_default_admittance)
+    clik: ClikGains = Field(default_factory=ClikGains)
+    posture_gain: float = Field(2.0, ge=0.0)
+    planned_feedforward: bool = Field(False, description="in contact, feed the planned motion's velocity to the "
+                                      "joint impedance")
+    approach: ApproachConfig = Field(default_factory=ApproachConfig)
+    contact: ContactConfig = Field(default_factory=ContactConfig)
+    search: SearchConfig = Field(default_factory=SearchConfig)
+    insert: InsertConfig = Field(default_factory=InsertConfig)
+    release: ReleaseConfig = Field(default_factory=ReleaseConfig)
+    retract: RetractConfig = Field(default_factory=RetractConfig)
+    limits: LimitsConfig = Field(default_factory=LimitsConfig)
+
+
+# --- results ------------------------------------------------------------------------------------------
+PHASES = ("approach", "contact", "search", "engage", "insert", "release", "retract", "done")
+
+
+@dataclass
+class PhaseRecord:
+    phase: str
+    t_start: float
+    t_end: float = float("nan")
+    note: str = ""
+
+
+@dataclass
+class SkillLog:
+    """Per-period samples (lists while running, arrays after): t (s), phase index into PHASES,
+    f_n (estimated force along n̂, N), f_abs (|f̂|, N), tip (3,) measured tip position (base, m),
+    depth (below the contact plane along n̂, m)."""
+
+    t: list = field(default_factory=list)
+    phase: list = field(default_factory=list)
+    f_n: list = field(default_factory=list)
+    f_abs: list = field(default_factory=list)
+    tip: list = field(default_factory=list)
+    depth: list = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class SkillResult:
+    success: bool
+    failure_reason: str | None
+    timeline: list[PhaseRecord]
+    search_s: float  # time from contact to hole detection (nan if none)
+    depth_m: float  # depth below the contact plane the controller measured at the end of insert
+    peak_force_N: float  # peak estimated contact force magnitude
+    log: SkillLog
+    retracted: bool = False  # ended at the safe pose, out of contact (estimated)
+
+
+class _Failure(Exception):
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v @ v))
+
+
+def min_jerk(s: float) -> tuple[float, float]:
+    """Minimum-jerk profile on [0, 1]: (position, d/ds) at s."""
+    s = min(max(s, 0.0), 1.0)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5, 30 * s**2 - 60 * s**3 + 30 * s**4
+
+
+class SurfacePlane:
+    """Least-squares plane through tip positions: height h = a + b x + c y along n̂ (into the
+    surface) over the contact frame's (x, y), with a weak prior on the estimated plane (a = b =
+    c = 0: through the contact point, normal n̂) so that it is defined from the first sample."""
+
+    def __init__(self, origin: np.ndarray, ex: np.ndarray, ey: np.ndarray, n_hat: np.ndarray,
+                 prior_samples: float = 50.0, prior_spread_m: float = 1e-3) -> None:
+        self.origin, self.E = np.asarray(origin, float), np.vstack([ex, ey, n_hat])
+        self.A = np.diag([prior_samples, prior_samples * prior_spread_m**2, prior_samples * prior_spread_m**2])
+        self.b = np.zeros(3)
+        self.coef = np.zeros(3)
+        self._n = 0
+
+    def coordinates(self, p: np.ndarray) -> tuple[float, float, float]:
+        """(x, y, depth below the plane along n̂), metres."""
+        x, y, z = (self.E @ (p - self.origin)).tolist()
+        a, b, c = self.coef.tolist()
+        return x, y, z - (a + b * x + c * y)
+
+    def add(self, p: np.ndarray) -> None:
+        x, y, z = (self.E @ (p - self.origin)).tolist()
+        phi = np.array([1.0, x, y])
+        self.A += np.outer(phi, phi)
+        self.b += phi * z
+        self._n += 1
+        if self._n % 50 == 0:
+            self.coef = np.linalg.solve(self.A, self.b)
+
+    def normal(self) -> np.ndarray:
+        """Unit normal of the fitted plane (pointing into the surface, like n̂), base frame."""
+        _, b, c = self.coef
+        n = self.E.T @ np.array([-b, -c, 1.0])
+        return n / np.linalg.norm(n)
+
+
+# --- the skill -----------------------------------------------------------------------------------------
+class InsertionSkill:
+    """One insertion into one estimated hole. ``run`` returns a ``SkillResult``.
+
+    ``hole_center`` (3,) and ``hole_axis`` (3,) are the *estimate*, base frame; the axis points out
+    of the material (as ``Hole.axis``), so the peg goes in along n̂ = −axis.
+    """
+
+    def __init__(self, robot: RobotInterface, model: RobotModel, hole_center: np.ndarray, hole_axis: np.ndarray,
+                 config: SkillConfig | None = None, monitor: Callable[[str], None] | None = None) -> None:
+        self.robot, self.model = robot, model
+        self.cfg = config or SkillConfig()
+        c = np.asarray(hole_center, dtype=np.float64).reshape(-1)
+        a = np.asarray(hole_axis, dtype=np.float64).reshape(-1)
+        if c.shape != (3,) or a.shape != (3,) or not np.all(np.isfinite(c)) or not np.all(np.isfinite(a)):
+            raise ControlError(f"InsertionSkill needs a hole centre and axis of 3 finite numbers each (base frame, "
+                               f"metres), got {hole_center!r} and {hole_axis!r}")
+        if np.linalg.norm(c) > 3.0:
+            raise ControlError(f"hole centre {c} is {np.linalg.norm(c):.1f} m from the base; lengths are metres")
+        if abs(np.linalg.norm(a) - 1.0) > 1e-3:
+            raise ControlError(f"hole axis {a} must be a unit vector (out of the material)")
+        self.center, self.n_hat = c, -a / np.linalg.norm(a)
+        self.dt = float(robot.dt)
+        self.monitor = monitor
+        self.observer = MomentumObserver(model, self.dt, self.cfg.observer_gain_per_s,
+                                         rezero_window=self.cfg.rezero_window)
+        self.admittance = AdmittanceFilter(self.cfg.admittance, self.dt)
+        self.pose_gain = np.asarray(self.cfg.clik.Lambda, dtype=np.float64)
+        self.log = SkillLog()
+        self.timeline: list[PhaseRecord] = []
+        self.phase = "approach"
+        self.peak_force = 0.0
+        self.h = np.zeros(6)
+        self.h_slow = np.zeros(6)  # low-passed wrench for the limits
+        self.plane: SurfacePlane | None = None
+        self.p_surface: np.ndarray | None = None
+        kin = getattr(model, "kinematics", None)  # one pass for fk and J where the model offers it
+        self._kinematics = (lambda q: kin(q, "tool")) if kin is not None else self._kinematics_generic
+        self._damping2 = 1e-6 * np.eye(6)  # λ² I of solve_clik's damped least squares (λ = 1e-3)
+        self._pattern_table: np.ndarray | None = None
+        self._alpha = min(1.0, self.dt / self.cfg.limits.filter_s)
+        self.t = 0.0
+
+    # --- one control period -------------------------------------------------------------------------
+    def _sense(self) -> None:
+        """Read the robot; eq. 9 and eq. 12: τ̂ and ĥ at the tip; the measured tip pose."""
+        s = self.robot.state()
+        self.t, self.q, self.dq = s.t, s.q, s.dq
+        tau_hat = self.observer.update(s.q, s.dq, s.tau_J)
+        self.T_tip, J = self._kinematics(s.q)
+        self.h = wrench_from_torque(J, tau_hat)
+        self.v_tip = J[:3] @ s.dq
+        self.f_abs = _norm(self.h[:3])
+        self.f_n = normal_force(self.h, self.n_hat)
+        self.h_slow += self._alpha * (self.h - self.h_slow)
+
+    def _act(self, dq_r: np.ndarray, dq_ff: np.ndarray | None) -> None:
+        """Integrate q̇_r, command q_r with the velocity ``dq_ff`` (rad/s) fed forward."""
+        self.q_r = self.q_r + dq_r * self.dt
+        self.robot.command(self.q_r, dq_ff)
+        self._record()
+        self.robot.step()
+        self._sense()
+
+    def _record(self) -> None:
+        lg = self.log
+        lg.t.append(self.t)
+        lg.phase.append(PHASES.index(self.phase))
+        lg.f_n.append(self.f_n)
+        lg.f_abs.append(self.f_abs)
+        lg.tip.append(self.T_tip[:3, 3].copy())
+        lg.depth.append(self._depth() if self.p_surface is not None else np.nan)
+        if self.monitor is not None:
+            self.monitor(self.phase)
+
+    def _free_step(self, p_target: np.ndarray, v_target: np.ndarray) -> None:
+        """Free motion (eq. 17): alignment + position tasks, posture in their null space."""
+        tasks = [AlignmentTask(self.n_hat, self.cfg.clik.k), PositionTask(p_target, v_target, np.asarray(self.cfg.clik.K))]
+        dq_r = solve_clik(self.model, self.q_r, tasks, self.dt,
+                          posture=PostureTask(self.q_posture, self.cfg.posture_gain))
+        self._act(dq_r, dq_r)  # free motion: the whole reference velocity
+
+    def _compliant_step(self, T_des: np.ndarray, twist_des: np.ndarray | None = None,
+                        ceiling: float | None = None) -> None:
+        """In contact: eq. 13 around T_des, then eq. 20 on the reference. Eq. 20 is written out
+        (``solve_clik`` with one ``PoseTask``, from one kinematics pass); when a joint limit
+        would bind, ``solve_clik`` itself takes over. ``ceiling`` (m): the reference may rise at
+        most this far above the surface plane (a knock on the rim must not launch the peg)."""
+        T_ref = self.admittance.step(self.h, T_des, twist_des)
+        twist_ref = self.admittance.twist_ref
+        if ceiling is not None and self.plane is not None:
+            above = -self.plane.coordinates(T_ref[:3, 3])[2] - ceiling
+            if above > 0.0:
+                T_ref = T_ref.copy()
+                T_ref[:3, 3] += self.n_hat * above
+                twist_ref = twist_ref.copy()
+                twist_ref[:3] -= (twist_ref[:3] @ self.n_hat) * self.n_hat * (twist_ref[:3] @ self.n_hat < 0)
+        T_e, J = self._kinematics(self.q_r)
+        # eq. 20: q̇_r = J^† (ẋ_r + Λ (x_r − x_e)), orientation error as the rotation vector of R_r R_eᵀ
+        e = np.concatenate([T_ref[:3, 3] - T_e[:3, 3], so3_log(T_ref[:3, :3] @ T_e[:3, :3].T)])
+        JJt = J @ J.T + self._damping2
+        dq_r = J.T @ np.linalg.solve(JJt, twist_ref + self.pose_gain * e)
+        lb, ub = joint_velocity_bounds(self.model.limits, self.q_r, self.dt)
+        if not ((dq_r >= lb).all() and (dq_r <= ub).all()):
+            dq_r = solve_clik(self.model, self.q_r, [PoseTask(T_ref, twist_ref, self.pose_gain)], self.dt)
+        # the joint impedance gets the velocity of the planned motion only (J^† of the desired
+        # twist): the filter's own reaction velocity fed forward kicks the contact into bouncing
+        dq_ff = None if (twist_des is None or not self.cfg.planned_feedforward) else J.T @ np.linalg.solve(JJt, twist_des)
+        self._act(dq_r, dq_ff)
+
+    def _kinematics_generic(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.model.fk(q, "tool"), self.model.jacobian(q, "tool")
+
+    def _check_limits(self) -> None:
+        lim = self.cfg.limits
+        f = _norm(self.h_slow[:3])
+        if f > lim.force_N:
+            raise _Failure(f"excessive_force ({f:.1f} N > {lim.force_N} N in {self.phase})")
+        m = _norm(self.h_slow[3:])
+        if m > lim.moment_Nm:
+            raise _Failure(f"excessive_moment ({m:.2f} N·m > {lim.moment_Nm} N·m in {self.phase})")
+        if self._lateral() > lim.workspace_m:
+            raise _Failure(f"workspace (tip {self._lateral() * 1e3:.1f} mm from the estimated axis in {self.phase})")
+        v = _norm(self.v_tip)
+        if v > lim.speed_m_s:
+            raise _Failure(f"velocity ({v:.2f} m/s in {self.phase})")
+
+    def _lateral(self) -> float:
+        d = self.T_tip[:3, 3] - self.center
+        return _norm(d - (d @ self.n_hat) * self.n_hat)
+
+    def _depth(self) -> float:
+        """Measured tip below the surface: the plane fitted during the search, or before it the
+        plane through the expected/contact point with normal n̂, m."""
+        if self.plane is not None:
+            return self.plane.coordinates(self.T_tip[:3, 3])[2]
+        return float((self.T_tip[:3, 3] - self.p_surface) @ self.n_hat)
+
+    def _enter(self, phase: str, note: str = "") -> float:
+        if self.timeline:
+            self.timeline[-1].t_end = self.t
+        self.timeline.append(PhaseRecord(phase, self.t, note=note))
+        self.phase = phase
+        return self.t
+
+    def _commanded_tip(self) -> np.ndarray:
+        return self.model.fk(self.q_r, "tool")
+
+    # --- phases -------------------------------------------------------------------------------------
+    def _line(self, p0: np.ndarray, p1: np.ndarray, speed: float, timeout: float, tol: float | None) -> None:
+        """Free motion of the tip from p0 to p1 on a minimum-jerk straight line (eq. 17)."""
+        L = float(np.linalg.norm(p1 - p0))
+        T = max(1.875 * L / speed, 0.1)  # min-jerk peak speed is 1.875 L / T
+        t0 = self.t
+        tol_rad = np.radians(self.cfg.approach.tolerance_deg)
+        while True:
+            s, ds = min_jerk((self.t - t0) / T)
+            p, v = p0 + s * (p1 - p0), (p1 - p0) * ds / T
+            if self.t - t0 >= T and tol is not None:
+                err = np.linalg.norm(self.T_tip[:3, 3] - p1)
+                ang = np.arccos(np.clip(self.T_tip[:3, 2] @ self.n_hat, -1.0, 1.0))
+                if err < tol and ang < tol_rad:
+                    return
+            elif self.t - t0 >= T:
+                return
+            if self.t - t0 > T + timeout:
+                raise _Failure(f"timeout (approach did not converge within {timeout} s)")
+            if self.f_abs > self.cfg.approach.collision_N and self.t - t0 > 0.05:
+                raise _Failure(f"unexpected_contact ({self.f_abs:.1f} N during {self.phase})")
+            self._free_step(p, v)
+
+    def _approach(self) -> None:
+        a = self.cfg.approach
+        self._enter("approach")
+        p_above = self.center - self.n_hat * a.above_m
+        p_standoff = self.center - self.n_hat * a.standoff_m
+        self._line(self.T_tip[:3, 3].copy(), p_above, a.speed_m_s, a.timeout_s, tol=None)
+        self._line(p_above, p_standoff, a.speed_m_s, a.timeout_s, tol=a.tolerance_m)
+        t0 = self.t  # settle, then re-zero the observer: the residual of the still arm becomes the bias
+        while self.t - t0 < a.settle_s:
+            self._free_step(p_standoff, np.zeros(3))
+        self.observer.rezero()
+        self.admittance.reset()
+
+    def _contact(self) -> None:
+        """Guarded descent along n̂ under the admittance until the force along n̂ says contact."""
+        c = self.cfg.contact
+        t0 = self._enter("contact")
+        T0 = self._commanded_tip()
+        self.T_start = T0
+        self.p_surface = self.center.copy()  # the expected surface, until contact says otherwise
+        travel_max = self.cfg.approach.standoff_m + c.overtravel_m
+        ramp = 0.05
+        count = 0
+        while True:
+            tau = self.t - t0
+            s = c.speed_m_s * (tau**2 / (2 * ramp) if tau < ramp else tau - ramp / 2)
+            v = c.speed_m_s * min(tau / ramp, 1.0)
+            T_des = T0.copy()
+            T_des[:3, 3] += self.n_hat * s
+            count = count + 1 if self.f_n > c.threshold_N else 0
+            if count >= c.n_confirm:
+                self.p_surface = self.T_tip[:3, 3].copy()
+                self.s_contact, self.T_contact_des = s, T_des
+                return
+            if s > travel_max:
+                # no surface where one was expected: either the peg went straight into the bore,
+                # or there is nothing there — a sideways probe tells (the bore's wall pushes back)
+                self.s_contact, self.T_contact_des = s, T_des
+                if self._probe_bore(T_des):
+                    raise _HoleFound()
+                raise _Failure(f"no_contact (descended {s * 1e3:.1f} mm along the estimated axis, "
+                               "no wall sideways)")
+            if tau > c.timeout_s:
+                raise _Failure("timeout (contact)")
+            self._check_limits()
+            twist = np.concatenate([self.n_hat * v, np.zeros(3)])
+            self._compliant_step(T_des, twist)
+
+    def _probe_bore(self, T_des: np.ndarray) -> bool:
+        """Move the desired ``probe_m`` sideways along x_e and back; True when the estimated
+        lateral force exceeds ``threshold_N`` on the way (a wall: the peg is in the bore)."""
+        c = self.cfg.contact
+        t0, T_half = self.t, 0.15
+        ex = T_des[:3, 0]
+        while self.t - t0 < 2 * T_half:
+            s = min_jerk(min((self.t - t0) / T_half, 2.0 - (self.t - t0) / T_half))[0] * c.probe_m
+            lateral = float(-self.h[:3] @ ex)  # the wall pushes the peg back, against +x_e
+            if lateral > c.threshold_N:
+                return True
+            self._check_limits()
+            T = T_des.copy()
+            T[:3, 3] += ex * s
+            self._compliant_step(T)
+        return False
+
+    def _pattern(self, tau: float) -> np.ndarray:
+        """The pattern's offset (2,) at its own clock τ, from a table computed once per search
+        (τ advances in whole periods; the spiral's arc-length inversion is too slow per step)."""
+        k = int(round(tau / self.dt))
+        if self._pattern_table is None or k >= len(self._pattern_table):
+            sc = self.cfg.search
+            taus = np.arange(0, int(round((sc.timeout_s + 1.0) / self.dt)) + max(k, 0) + 1) * self.dt
+            if sc.pattern == "lissajous":
+                self._pattern_table = lissajous(taus, sc.lissajous)
+            else:  # out to the outer radius, back in along the same path, and out again
+                T = sc.spiral.duration_s()
+                phase = np.mod(taus, 2 * T)
+                self._pattern_table = spiral(np.where(phase <= T, phase, 2 * T - phase), sc.spiral)
+        return self._pattern_table[k]
+
+    def _search(self) -> float:
+        """Slide along the pattern, pressing; return the time of hole detection.
+
+        The tip's drop is measured against the surface plane fitted to the tip's own path while it
+        slides (the estimated axis may be off by a few degrees: over the pattern that is tenths of a
+        millimetre). A small drop pauses the pattern and lets the desired follow the tip sideways,
+        so the chamfer can centre the peg on the hole; a drop of ``drop_m`` is the hole."""
+        sc = self.cfg.search
+        t0 = self._enter("search")
+        k_z = self.cfg.admittance.K_p[2]
+        press = sc.press_force_N / k_z
+        T_c = self.T_contact_des
+        ex, ey = T_c[:3, 0], T_c[:3, 1]
+        self.plane = SurfacePlane(self.p_surface, ex, ey, self.n_hat)
+        s_press = 0.0
+        tau = 0.0  # the pattern's own clock: it stops while a suspected hole is probed
+        pause = cooldown = best = t_best = 0.0
+        w = 0.0  # 0: the desired follows the pattern; 1: it follows the tip sideways
+        count = low = 0
+        settled = False
+        xy_prev, tau_prev, xy_pause = np.zeros(2), -1.0, np.zeros(2)
+        while True:
+            x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
+            if not settled and s_press >= press and tau >= sc.ramp_s:
+                # the press has built up: a slightly compliant surface has given way a little
+                # under it; that is no drop — the surface is where the tip rests now
+                settled = True
+                if abs(depth) < 0.5 * sc.drop_m:
+                    self.plane = SurfacePlane(self.T_tip[:3, 3], ex, ey, self.n_hat)
+                    x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
+            count = count + 1 if depth > sc.drop_m else 0
+            if count >= sc.n_confirm:
+                return self.t
+            # a possible hole: the tip dips, or the surface under it gives way (the force along
+            # n̂ collapses while sliding, ~20 ms before the dip shows)
+            f_press = k_z * s_press  # the press force built up so far
+            # (a force that collapses while the tip lifts is a bounce, not a hole)
+            suspect = depth > sc.pause_drop_m or (f_press > 2 * self.cfg.contact.threshold_N and depth > -2e-5
+                                                   and self.f_n < sc.pause_force_ratio * f_press)
+            # a pause episode lasts pause_s, longer while the peg keeps going down (at most 1 s);
+            # after one the pattern runs at least cooldown_s before the next
+            if suspect and cooldown <= 0.0:
+                if pause == 0.0:
+                    best, t_best = depth, self.t
+                elif depth > best + 2e-5:
+                    best, t_best = depth, self.t
+                pause += self.dt
+                progressing = depth > sc.pause_drop_m and self.t - t_best < 0.1
+                if pause > 1.0 or (pause > sc.pause_s and not progressing):
+                    pause, cooldown = 0.0, sc.cooldown_s
+            else:
+                pause = 0.0
+                cooldown -= self.dt
+            if pause > 0.0:  # possible hole: hold the pattern, relax sideways, let it drop
+                if w == 0.0:
+                    xy_pause = np.array([x, y])
+                w = min(w + self.dt / 0.005, 1.0)
+            else:
+                tau += self.dt
+                w = max(w - self.dt / 0.05, 0.0)
+            pressing = self.f_n > 0.5 * sc.press_force_N
+            if pressing and not suspect and w == 0.0 and tau > sc.ramp_s:
+                self.plane.add(self.T_tip[:3, 3])
+            low = low + 1 if self.f_n < sc.lost_contact_N and depth < sc.pause_drop_m and self.t - t0 > 0.3 else 0
+            if low * self.dt > sc.lost_contact_s:
+                raise _Failure(f"lost_contact (estimated force along the axis below {sc.lost_contact_N} N "
+                               f"for {sc.lost_contact_s} s during search)")
+            if self.t - t0 > sc.timeout_s:
+                raise _Failure(f"timeout (search, {sc.timeout_s} s)")
+            self._check_limits()
+            s_press = min(s_press + press * self.dt / sc.press_ramp_s, press)
+            ramp = min(tau / sc.ramp_s, 1.0)
+            xy = self._pattern(tau) * ramp
+            moving = tau_prev != tau
+            v_xy = (xy - xy_prev) / self.dt if moving else np.zeros(2)
+            xy_prev, tau_prev = xy, tau
+            if w > 0.0:  # the desired onto the tip (within 1.5 mm of where the pause began)
+                tip_xy = np.array([x, y])
+                off = tip_xy - xy_pause
+                r_off = _norm(off)
+                if r_off > 0.0015:
+                    tip_xy = xy_pause + off * (0.0015 / r_off)
+                xy = xy + w * (tip_xy - xy)
+            T_des = T_c.copy()
+            # eq. 19 in the x_e–y_e plane, F / K_z under the surface (while pausing over a possible
+            # hole, as deep under the tip: the press follows the peg down)
+            T_des[:3, 3] += ex * xy[0] + ey * xy[1] + self.n_hat * (s_press + w * max(depth, 0.0))
+            v = (1.0 - w) * (ex * v_xy[0] + ey * v_xy[1])
+            self._compliant_step(T_des, np.concatenate([v, np.zeros(3)]), ceiling=sc.ceiling_m)
+
+    def _engage_and_insert(self) -> float:
+        """Hole detected: +engage_m at once, then depth_m along the estimated axis (seed 4.4)."""
+        ic = self.cfg.insert
+        k_z = self.cfg.admittance.K_p[2]
+        push = ic.push_force_N / k_z
+        self._enter("engage")
+        # the desired: laterally where the peg is now, orientation as planned, depth below it
+        T0 = self.T_contact_des.copy()
+        d_lat = self.T_tip[:3, 3] - self.p_surface
+        T0[:3, 3] = self.p_surface + d_lat - (d_lat @ self.n_hat) * self.n_hat
+        depth0 = max(self._depth(), 0.0)
+        # +engage_m now, then depth_m more, from the depth where a search detects the hole
+        target = max(depth0 + ic.engage_m, self.cfg.search.drop_m + ic.engage_m + ic.depth_m)
+        t0 = self.t
+        T_move = 0.05 + max(1.875 * (ic.engage_m + ic.depth_m) / ic.speed_m_s, 0.1)
+        best, t_best = self._depth(), self.t
+        entered_insert = False
+        while True:
+            tau = self.t - t0
+            if not entered_insert and self._depth() >= depth0 + ic.engage_m - ic.tolerance_m:
+                self._enter("insert")
+                entered_insert = True
+            # +engage at once (a fast ramp), then the rest on a minimum-jerk ramp
+            s_eng = min(tau / 0.05, 1.0) * ic.engage_m
+            s_ins, ds_ins = min_jerk((tau - 0.05) / (T_move - 0.05))
+            s = depth0 + s_eng + s_ins * ic.depth_m
+            v = ds_ins * ic.depth_m / (T_move - 0.05) if tau > 0.05 else ic.engage_m / 0.05
+            depth = self._depth()
+            if depth > best + 1e-4:
+                best, t_best = depth, self.t
+            if depth >= target - ic.tolerance_m and tau >= T_move:
+                if not entered_insert:
+                    self._enter("insert")
+                return depth
+            if tau > T_move and self.t - t_best > ic.jam_s:
+                raise _Failure(f"jammed (stuck at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm)")
+            if tau > ic.timeout_s:
+                raise _Failure(f"timeout (insert, at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm)")
+            self._check_limits()
+            T_des = T0.copy()
+            # the desired leads by F/K_z to push through wall friction, never past the target
+            s_des = s + min(tau / 0.1, 1.0) * push
+            if s_des >= target:
+                s_des, v = target, 0.0
+            T_des[:3, 3] += self.n_hat * s_des
+            self._compliant_step(T_des, np.concatenate([self.n_hat * v, np.zeros(3)]))
+
+    def _release(self) -> None:
+        rc = self.cfg.release
+        t0 = self._enter("release")
+        T_hold = self.T_tip.copy()  # desired = where the peg is: the admittance relaxes the push
+        while self.t - t0 < rc.relax_s:
+            self._compliant_step(T_hold)
+        self.robot.release()
+        self.observer.rezero()  # the peg's weight left the hand
+        t1 = self.t
+        while self.t - t1 < rc.open_s:
+            self._compliant_step(T_hold)
+
+    def _retract(self) -> bool:
+        """Back out along the estimated axis, compliant, to the safe pose; True when out of
+        contact there."""
+        rc = self.cfg.retract
+        t0 = self._enter("retract")
+        T0 = self._commanded_tip()
+        T_move = max(1.875 * rc.distance_m / rc.speed_m_s, 0.2)
+        while True:
+            tau = self.t - t0
+            s, ds = min_jerk(tau / T_move)
+            T_des = T0.copy()
+            T_des[:3, 3] -= self.n_hat * (s * rc.distance_m)
+            v = -self.n_hat * ds * rc.distance_m / T_move
+            if tau >= T_move + 0.1 and self.f_abs < rc.clear_N:
+                return True
+            if tau > T_move + rc.timeout_s:
+                return False
+            self._compliant_step(T_des, np.concatenate([v, np.zeros(3)]))
+
+    # --- the state machine ---------------------------------------------------------------------------
+    def run(self) -> SkillResult:
+        s = self.robot.state()
+        self.observer.reset(s.q, s.dq)
+        self.q_r = s.q.copy()
+        self.q_posture = s.q.copy()
+        self.robot.command(self.q_r, np.zeros_like(self.q_r))
+        self._sense()
+        failure = None
+        search_s = depth = float("nan")
+        try:
+            self._approach()
+            try:
+                self._contact()
+                t_found = self._search()
+                search_s = t_found - self.timeline[-1].t_start
+            except _HoleFound:
+                search_s = 0.0
+            depth = self._engage_and_insert()
+            self._release()
+        except _Failure as f:
+            failure = f.reason
+            if self.timeline:
+                self.timeline[-1].note = f.reason
+        retracted = self._retract()
+        if not retracted and failure is None:
+            failure = "retract (still in contact at the safe pose)"
+        self._enter("done")
+        self.timeline[-1].t_end = self.t
+        self.timeline.pop()
+        return SkillResult(success=failure is None, failure_reason=failure, timeline=self.timeline,
+                           search_s=search_s, depth_m=depth,
+                           peak_force_N=float(np.max(self.log.f_abs)) if self.log.f_abs else 0.0,
+                           log=self.log, retracted=retracted)
+
+
+class _HoleFound(Exception):
+    """The guarded descent went straight into the hole (no search needed)."""

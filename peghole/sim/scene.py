@@ -1,0 +1,229 @@
+"""The workcell's MjSpec: the FR3 of franky-sim on a table, holding a peg, in front of a part.
+
+Built once per trial from a ``SceneSpec`` (pure data, SI units) and compiled by the workcell.
+
+* The arm is franky-sim's ``fr3.xml`` with its finger joints removed (the fingers are fixed at
+  the grasp width: the peg is held rigidly) and its actuators replaced by the real FR3's low
+  level, a 1 kHz joint impedance that tracks a joint position and velocity command,
+  ``τ = K (q_d − q) + D (q̇_d − q̇) + g(q)``: one position (K) and one velocity (D) actuator per
+  joint, both integrated implicitly, and MuJoCo's gravity compensation routed through the
+  actuators (the robot compensates gravity, and its torque limits clip the sum).
+* Sites: ``flange`` (Franka's F frame), ``peg_tip`` (the peg's true tip frame, z out of the
+  tip), ``camera`` (the eye-in-hand mount).
+* The part: a heightfield of its top surface (the part frame's z up), with a pocket under each
+  hole module, and one hole module per hole at the hole's *true* pose (``modules.py``).
+* Contact options of DESIGN.md: 1 ms step, Newton, ``ccd_tolerance`` 1e-10, stiff
+  solref/solimp, margin = gap = 0.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from peghole import spatial
+from peghole.cad.workpiece import Hole, Workpiece
+from peghole.errors import ConfigError
+from peghole.robots.fr3 import T_FLANGE_HAND_TCP, load_fr3_mjcf
+from peghole.sim.modules import (PEG_BIT, ROBOT_BIT, SURFACE_BIT, WORK_BIT, ContactMaterial, HoleModuleGeometry, PegGeometry,
+                                 add_hole_module, add_peg, quat_wxyz)
+
+ARM_BODIES = ("fr3_link1", "fr3_link2", "fr3_link3", "fr3_link4", "fr3_link5", "fr3_link6", "fr3_link7", "hand",
+              "left_finger", "right_finger")
+#: T_hand_flange: the hand body of the MJCF sits at the flange, rotated −45° about its z.
+T_FLANGE_HAND = spatial.transform_from(T_FLANGE_HAND_TCP[:3, :3])
+
+
+@dataclass
+class SceneSpec:
+    """Everything the scene depends on (metres, radians, base frame = MuJoCo world)."""
+
+    workpiece: Workpiece
+    T_base_part: np.ndarray
+    peg: PegGeometry
+    T_flange_peg: np.ndarray  # the true peg tip frame in the flange frame (grasp error included)
+    joint_stiffness: np.ndarray  # (7,) N·m/rad
+    joint_damping: np.ndarray  # (7,) N·m·s/rad
+    material: ContactMaterial = field(default_factory=ContactMaterial)
+    module_depth_max: float = 0.020
+    n_segments: int = 32
+    finger_opening: float = 0.005  # each finger's opening, m
+    T_flange_camera: np.ndarray = field(default_factory=lambda: spatial.transform_from(
+        spatial.rotvec_to_matrix([0.0, 0.0, -np.pi / 4]), [0.05, -0.05, 0.03]))
+    table_z: float = 0.0
+    hfield_cell: float = 0.002
+    dt: float = 1e-3
+    friction_residual: float = 1.0  # joint frictionloss kept (the rest the robot compensates)
+    visual: bool = False  # the arm's visual meshes (rendering only; compiling them takes ~1-2 s)
+
+
+def module_geometry(hole: Hole, spec: SceneSpec) -> HoleModuleGeometry:
+    return HoleModuleGeometry(radius=0.5 * hole.diameter, depth=min(hole.depth, spec.module_depth_max),
+                              n_segments=spec.n_segments)
+
+
+_HEIGHT_CACHE: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def top_surface(workpiece: Workpiece, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Height map of the part's top surface in its own frame: (xs (ncol,), ys (nrow,),
+    heights (nrow, ncol)), metres; cells the part does not cover get the part's lowest z.
+    Cached per mesh and cell size (ray casting the panel takes ~1 s)."""
+    mesh = workpiece.mesh
+    key = hashlib.sha1(np.asarray(mesh.vertices).tobytes() + np.asarray(mesh.faces).tobytes()
+                       + np.float64(cell).tobytes()).hexdigest()
+    if key not in _HEIGHT_CACHE:
+        lo, hi = mesh.bounds
+        xs = np.arange(lo[0] - cell, hi[0] + 1.5 * cell, cell)
+        ys = np.arange(lo[1] - cell, hi[1] + 1.5 * cell, cell)
+        X, Y = np.meshgrid(xs, ys)
+        origins = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, hi[2] + 0.01)])
+        loc, ray_idx, _ = mesh.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (len(origins), 1)),
+                                                       multiple_hits=False)
+        H = np.full(X.size, lo[2])
+        H[ray_idx] = loc[:, 2]
+        _HEIGHT_CACHE[key] = (xs, ys, H.reshape(X.shape))
+    xs, ys, H = _HEIGHT_CACHE[key]
+    return xs, ys, H.copy()
+
+
+def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
+    """Lower the height map under each hole module to below the module's deepest point, so the
+    module is the only surface near the hole (part frame)."""
+    X, Y = np.meshgrid(xs, ys)
+    for hole in workpiece.holes:
+        geo = module_geometry(hole, spec)
+        T = hole.frame()
+        corners = []
+        for half, centre, R in geo.ring_boxes() + geo.patch_boxes():
+            signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+            corners.append(spatial.apply(T, (signs * half) @ R.T + centre))
+        corners = np.vstack(corners)
+        c = hole.center
+        reach = np.hypot(corners[:, 0] - c[0], corners[:, 1] - c[1]).max() + 2 * spec.hfield_cell
+        inside = np.hypot(X - c[0], Y - c[1]) <= reach
+        H[inside] = np.minimum(H[inside], corners[:, 2].min() - 0.002)
+    return H
+
+
+def _set_arm(spec_mj, scene: SceneSpec) -> None:
+    """Fingers fixed at the grasp, joint impedance actuators, gravity compensation."""
+    import mujoco
+
+    if not scene.visual:
+        for g in list(spec_mj.geoms):
+            if g.group == 2 and not (g.contype or g.conaffinity):
+                spec_mj.delete(g)
+        used = {g.meshname for g in spec_mj.geoms}
+        for mesh in list(spec_mj.meshes):
+            if mesh.name not in used:
+                spec_mj.delete(mesh)
+    for e in list(spec_mj.equalities):
+        spec_mj.delete(e)
+    for t in list(spec_mj.tendons):
+        spec_mj.delete(t)
+    for k in list(spec_mj.keys):
+        spec_mj.delete(k)
+    for a in list(spec_mj.actuators):
+        spec_mj.delete(a)
+    for j in list(spec_mj.joints):
+        if "finger" in j.name:
+            spec_mj.delete(j)
+    if not 0.0 <= scene.finger_opening <= 0.04:
+        raise ConfigError(f"finger_opening={scene.finger_opening} m is outside [0, 0.04] (each finger, metres)")
+    spec_mj.body("left_finger").pos = [0.0, scene.finger_opening, 0.0584]
+    spec_mj.body("right_finger").pos = [0.0, -scene.finger_opening, 0.0584]
+    for name in ARM_BODIES:
+        spec_mj.body(name).gravcomp = 1.0
+    K = np.asarray(scene.joint_stiffness, float)
+    D = np.asarray(scene.joint_damping, float)
+    if K.shape != (7,) or D.shape != (7,) or np.any(K <= 0) or np.any(D < 0):
+        raise ConfigError("joint_stiffness and joint_damping must be 7 positive numbers (N·m/rad, N·m·s/rad)")
+    for i in range(7):
+        j = spec_mj.joint(f"fr3_joint{i + 1}")
+        j.actgravcomp = True
+        j.frictionloss = j.frictionloss * scene.friction_residual
+        lim = j.actfrcrange
+        for kind, gain in (("position", K[i]), ("velocity", D[i])):
+            a = spec_mj.add_actuator()
+            a.name = f"{kind}{i + 1}"
+            a.target = j.name
+            a.trntype = mujoco.mjtTrn.mjTRN_JOINT
+            if kind == "position":
+                a.set_to_position(kp=float(gain), kv=0.0)
+            else:
+                a.set_to_velocity(kv=float(gain))
+            a.ctrllimited = 0
+            a.forcelimited = 1
+            a.forcerange = list(lim)
+    for g in spec_mj.geoms:  # arm links: no self-collision; hand and fingers may touch the part
+        if g.contype or g.conaffinity:
+            body = g.parent.name
+            if body in ("hand", "left_finger", "right_finger"):
+                g.contype, g.conaffinity = ROBOT_BIT, WORK_BIT
+            else:
+                g.contype, g.conaffinity = 0, 0
+
+
+def build_spec(scene: SceneSpec):
+    """The MjSpec of the workcell (uncompiled)."""
+    import mujoco
+
+    spec = load_fr3_mjcf()
+    spec.option.timestep = scene.dt
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    spec.option.ccd_tolerance = 1e-10
+    _set_arm(spec, scene)
+
+    link7, hand = spec.body("fr3_link7"), spec.body("hand")
+    site = link7.add_site()
+    site.name, site.pos = "flange", [0.0, 0.0, 0.107]
+    T_hand_peg = spatial.invert(T_FLANGE_HAND) @ scene.T_flange_peg
+    peg_body = hand.add_body()
+    peg_body.name = "peg"
+    peg_body.gravcomp = 1.0
+    add_peg(spec, peg_body, scene.peg, scene.material, T_hand_peg)
+    tip = peg_body.add_site()
+    tip.name, tip.pos, tip.quat = "peg_tip", T_hand_peg[:3, 3], quat_wxyz(T_hand_peg[:3, :3])
+    T_hand_cam = spatial.invert(T_FLANGE_HAND) @ scene.T_flange_camera
+    cam = hand.add_site()
+    cam.name, cam.pos, cam.quat = "camera", T_hand_cam[:3, 3], quat_wxyz(T_hand_cam[:3, :3])
+
+    world = spec.worldbody
+    table = world.add_geom()
+    table.name, table.type = "table", mujoco.mjtGeom.mjGEOM_BOX
+    table.size, table.pos = [0.6, 0.6, 0.02], [0.5, 0.0, scene.table_z - 0.02]
+    table.contype, table.conaffinity = WORK_BIT, ROBOT_BIT
+    table.rgba = (0.45, 0.35, 0.25, 1.0)
+
+    # the rest of the part: its top surface as a heightfield, pocketed under the modules
+    wp = scene.workpiece
+    xs, ys, H = top_surface(wp, scene.hfield_cell)
+    H = _pocket(xs, ys, H, wp, scene)
+    z0, z1 = float(H.min()), float(H.max())
+    hf = spec.add_hfield()
+    hf.name = "part_surface"
+    hf.nrow, hf.ncol = H.shape
+    base = 0.005
+    hf.size = [0.5 * (xs[-1] - xs[0]), 0.5 * (ys[-1] - ys[0]), max(z1 - z0, 1e-4), base]
+    hf.userdata = ((H - z0) / max(z1 - z0, 1e-4)).ravel().tolist()
+    part = world.add_body()
+    part.name = "part"
+    part.pos = scene.T_base_part[:3, 3]
+    part.quat = quat_wxyz(scene.T_base_part[:3, :3])
+    g = part.add_geom()
+    g.name, g.type, g.hfieldname = "part_surface", mujoco.mjtGeom.mjGEOM_HFIELD, hf.name
+    g.pos = [0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1]), z0]
+    g.contype, g.conaffinity = SURFACE_BIT, PEG_BIT
+    g.rgba = (0.25, 0.25, 0.3, 1.0)
+    scene.material.apply(g)
+    for hole in wp.holes:
+        T_part_hole = hole.frame()
+        b = part.add_body()
+        b.name = f"hole_{hole.name}"
+        b.pos, b.quat = T_part_hole[:3, 3], quat_wxyz(T_part_hole[:3, :3])
+        add_hole_module(b, module_geometry(hole, scene), scene.material, b.name)
+    return spec
