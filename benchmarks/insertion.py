@@ -1,0 +1,143 @@
+"""Randomized insertions into the three ``panel`` holes, Lissajous and spiral side by side.
+
+Per trial (the same draws for both patterns): a hole (h1, h2, h3 in turn), the estimate off by a
+position error uniform in a 5 mm disc and an axis error uniform in [0, 2]°, a grasp error (offset
+uniform in [0, 1] mm, tilt in [0, 1]°), friction uniform in [0.1, 0.4] and the clearance within
+±10 % of its nominal value. Prints success rate, search time mean / median / max, peak estimated
+and true force, the real-time factor of the contact phases, and the failures.
+
+    .venv/bin/python benchmarks/insertion.py --trials 100 --clearances 0.5 0.2 --workers 2
+
+The arm starts above the estimated hole (``start='above'``): the approach from home is the same
+for every trial and is not what is measured. Real-time factors are simulated seconds per wall
+second (and per CPU second of the worker process) over contact → release.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+HOLES = ("h1", "h2", "h3")
+
+
+def trial_params(i: int, clearance_mm: float, seed: int) -> dict:
+    rng = np.random.default_rng([seed, i, int(round(clearance_mm * 1000))])
+    return {
+        "workpiece": "panel",
+        "hole": HOLES[i % 3],
+        "position_error_mm": float(5.0 * np.sqrt(rng.uniform())),
+        "axis_error_deg": float(rng.uniform(0.0, 2.0)),
+        "grasp_offset_mm": float(rng.uniform(0.0, 1.0)),
+        "grasp_tilt_deg": float(rng.uniform(0.0, 1.0)),
+        "friction": float(rng.uniform(0.1, 0.4)),
+        "clearance_mm": float(clearance_mm * rng.uniform(0.9, 1.1)),
+        "clearance_nominal_mm": clearance_mm,
+        "seed": int(seed * 100_003 + i),
+        "start": "above",
+        "record": False,
+    }
+
+
+def run_one(args: tuple[dict, str]) -> dict:
+    params, pattern = args
+    from peghole.cell.insert_job import InsertJob, run_insert
+
+    t0 = time.perf_counter()
+    job_params = {k: v for k, v in params.items() if k != "clearance_nominal_mm"}
+    try:
+        r = run_insert(InsertJob(**job_params, pattern=pattern))
+        out = r.summary()
+    except Exception as e:  # a crash is a failed trial, reported as such
+        out = {"success": False, "failure_reason": f"crash: {type(e).__name__}: {e}", "search_s": float("nan"),
+               "peak_force_n": float("nan"), "peak_true_force_n": float("nan"), "contact_real_time_factor": float("nan"),
+               "contact_cpu_real_time_factor": float("nan"), "depth_mm": float("nan")}
+    out.update(params=params, pattern=pattern, trial_wall_s=time.perf_counter() - t0)
+    return out
+
+
+def summarize(rows: list[dict]) -> dict:
+    ok = [r for r in rows if r["success"]]
+    s = np.array([r["search_s"] for r in ok]) if ok else np.array([np.nan])
+    pf = np.array([r["peak_force_n"] for r in rows], float)
+    pt = np.array([r["peak_true_force_n"] for r in rows], float)
+    rtf = np.array([r["contact_real_time_factor"] for r in rows], float)
+    rtf_cpu = np.array([r["contact_cpu_real_time_factor"] for r in rows], float)
+    reasons = Counter((r["failure_reason"] or "").split(" (")[0] for r in rows if not r["success"])
+    return {"n": len(rows), "success_rate": len(ok) / max(len(rows), 1),
+            "search_mean_s": float(np.nanmean(s)), "search_median_s": float(np.nanmedian(s)),
+            "search_max_s": float(np.nanmax(s)), "peak_force_mean_n": float(np.nanmean(pf)),
+            "peak_force_max_n": float(np.nanmax(pf)), "peak_true_force_mean_n": float(np.nanmean(pt)),
+            "peak_true_force_max_n": float(np.nanmax(pt)), "rtf_wall_median": float(np.nanmedian(rtf)),
+            "rtf_cpu_median": float(np.nanmedian(rtf_cpu)), "failures": dict(reasons)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=100, help="trials per clearance (each run with both patterns)")
+    ap.add_argument("--clearances", type=float, nargs="+", default=[0.5, 0.2], help="nominal clearances, mm")
+    ap.add_argument("--patterns", nargs="+", default=["lissajous", "spiral"])
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", type=Path, help="write every trial and the summary here")
+    ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                    help="override a job setting, e.g. skill.search.spiral.speed_m_s=0.02 (repeatable)")
+    args = ap.parse_args()
+    overrides: dict = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        node = overrides
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
+
+    jobs = [(trial_params(i, c, args.seed) | overrides, p) for c in args.clearances for i in range(args.trials)
+            for p in args.patterns]
+    t0 = time.perf_counter()
+    rows: list[dict] = []
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        for k, r in enumerate(pool.map(run_one, jobs, chunksize=1)):
+            rows.append(r)
+            if not r["success"]:
+                p = r["params"]
+                print(f"  fail {r['pattern']:9s} c={p['clearance_mm']:.2f} {p['hole']} e={p['position_error_mm']:.1f} mm "
+                      f"a={p['axis_error_deg']:.1f}° μ={p['friction']:.2f} seed={p['seed']}: {r['failure_reason']}",
+                      flush=True)
+            if (k + 1) % 20 == 0:
+                print(f"  {k + 1}/{len(jobs)} trials, {time.perf_counter() - t0:.0f} s", flush=True)
+    wall = time.perf_counter() - t0
+
+    table = {}
+    hdr = (f"{'clearance':>9} {'pattern':>9} {'n':>4} {'success':>8} {'search mean':>11} {'median':>7} {'max':>6} "
+           f"{'peak f̂ mean/max':>16} {'peak f true mean/max':>21} {'RTF wall':>8} {'RTF cpu':>7}")
+    print(f"\n{len(jobs)} insertions in {wall:.0f} s on {args.workers} worker(s)\n" + hdr)
+    for c in args.clearances:
+        for p in args.patterns:
+            sel = [r for r in rows if r["pattern"] == p and r["params"]["clearance_nominal_mm"] == c]
+            s = summarize(sel)
+            table[f"{c}mm/{p}"] = s
+            print(f"{c:>7.2f}mm {p:>9} {s['n']:>4} {100 * s['success_rate']:>7.1f}% {s['search_mean_s']:>10.2f}s "
+                  f"{s['search_median_s']:>6.2f}s {s['search_max_s']:>5.2f}s "
+                  f"{s['peak_force_mean_n']:>7.1f} / {s['peak_force_max_n']:>5.1f} N "
+                  f"{s['peak_true_force_mean_n']:>9.1f} / {s['peak_true_force_max_n']:>5.1f} N "
+                  f"{s['rtf_wall_median']:>8.2f} {s['rtf_cpu_median']:>7.2f}")
+            if s["failures"]:
+                print(f"{'':>20} failures: {s['failures']}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"summary": table, "trials": rows, "wall_s": wall}, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

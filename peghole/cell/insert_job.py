@@ -1,0 +1,305 @@
+"""`peghole insert`: one compliant insertion in the simulated workcell, against a hole whose
+estimate is off by a given position and axis error, with the truth recorded beside it.
+
+``run_insert(job)`` builds the cell (the hole module at the hole's true pose), perturbs the
+estimate (random directions from the seed), runs the insertion skill on the robot interface,
+and returns an ``InsertResult``: the phase timeline, search time, peak estimated and true contact
+force, final depth, outcome, and the real-time factor. ``write_json`` and ``write_plots`` put it
+on disk. Every draw comes from ``job.seed``: the same job gives the same result.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from peghole.control.skill import PHASES, SkillConfig
+from peghole.sim.workcell import WorkcellConfig
+
+CONTACT_PHASES = ("contact", "search", "engage", "insert", "release")
+
+
+class InsertJob(BaseModel):
+    """One insertion. Lengths at this edge are millimetres where the name says ``_mm``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    workpiece: str = Field("panel", description="built-in part (panel, plate) or a part YAML file")
+    hole: str | None = Field(None, description="hole name; the part's first hole when None")
+    position_error_mm: float = Field(3.0, ge=0.0, le=30.0, description="estimate off in the entry plane, mm")
+    axis_error_deg: float = Field(1.0, ge=0.0, le=15.0, description="estimated axis tilted by, deg")
+    clearance_mm: float = Field(0.5, gt=0.0, lt=3.0, description="diametral peg-hole clearance, mm")
+    pattern: Literal["lissajous", "spiral"] = "lissajous"
+    seed: int = 0
+    grasp_offset_mm: float = Field(0.0, ge=0.0, le=5.0, description="true grasp off the nominal one, mm")
+    grasp_tilt_deg: float = Field(0.0, ge=0.0, le=5.0, description="true peg axis tilt in the hand, deg")
+    friction: float | None = Field(None, gt=0.0, le=1.5, description="peg-part friction (workcell default if None)")
+    min_depth_mm: float = Field(7.0, gt=0.0, description="true depth that counts as inserted, mm")
+    workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
+    skill: SkillConfig = Field(default_factory=SkillConfig)
+    start: Literal["home", "above"] = Field("home", description="the arm starts at the FR3 home pose, or "
+                                            "(benchmarks) already above the estimated hole")
+    start_above_mm: float = Field(60.0, gt=5.0, description="for start='above': this far along the axis, mm")
+    record: bool = Field(True, description="keep the per-period traces (plots); off for benchmarks")
+
+
+@dataclass
+class InsertResult:
+    success: bool  # the skill said so, the truth agrees (depth), and the robot ended out of contact
+    failure_reason: str | None
+    skill_success: bool
+    hole: str
+    search_s: float
+    depth_mm: float  # true depth of the tip below the entry face, along the true axis, at release / end
+    depth_estimated_mm: float  # what the controller measured
+    peak_force_n: float  # estimated (observer) contact force magnitude, contact to release
+    peak_true_force_n: float  # from MuJoCo's constraint forces (truth)
+    out_of_contact: bool
+    timeline: list[dict]
+    position_error_mm: float
+    axis_error_deg: float
+    sim_s: float
+    wall_s: float
+    cpu_s: float
+    real_time_factor: float  # simulated / wall seconds, whole run
+    contact_real_time_factor: float  # the same over contact .. release
+    contact_cpu_real_time_factor: float  # simulated / CPU seconds over contact .. release
+    traces: dict = field(default_factory=dict, repr=False)
+
+    def summary(self) -> dict:
+        """JSON-ready fields (no traces)."""
+        return {k: v for k, v in self.__dict__.items() if k != "traces"}
+
+
+def _rng_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """Independent generators for the cell (grasp, sensors) and the hole estimate."""
+    a, b = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(a), np.random.default_rng(b)
+
+
+def run_insert(job: InsertJob) -> InsertResult:
+    """Build the cell, perturb the estimate, run the skill, collect the truth (see module doc)."""
+    from peghole.cad import load_workpiece
+    from peghole.control.skill import InsertionSkill
+    from peghole.robots import Q_HOME, FR3Model, Payload
+    from peghole.sim.workcell import Workcell
+
+    workpiece = load_workpiece(job.workpiece)
+    hole_name = job.hole or workpiece.holes[0].name
+    workpiece.hole(hole_name)  # refuses unknown names with the list of holes
+    wcfg = job.workcell.model_copy(deep=True)
+    wcfg.clearance_m = job.clearance_mm * 1e-3
+    wcfg.grasp.offset_m = job.grasp_offset_mm * 1e-3
+    wcfg.grasp.tilt_deg = job.grasp_tilt_deg
+    if job.friction is not None:
+        wcfg.friction = job.friction
+    skill_cfg = job.skill.model_copy(deep=True)
+    skill_cfg.search.pattern = job.pattern
+    rng_cell, rng_est = _rng_streams(job.seed)
+
+    cell = Workcell(workpiece, hole_name, wcfg, rng_cell)
+    estimate = cell.estimated_hole(job.position_error_mm * 1e-3, job.axis_error_deg, rng_est)
+    # the controller's model: the URDF arm (as on the real robot) with the nominal peg as payload
+    peg_mass = 7850.0 * np.pi * cell.scene.peg.radius**2 * cell.scene.peg.length
+    com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) \
+        + cell.T_flange_tip_nominal[:3, 3]
+    model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(peg_mass, com))
+    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_mm * 1e-3)
+    cell.reset(q0)
+
+    rec = _Recorder(cell, job.record)
+    skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    res = skill.run()
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    rec.close()
+
+    depth_true = cell.released_depth if cell.released else cell.hole_depth()
+    out_of_contact = not cell.robot_in_contact()
+    inserted = res.success and cell.released and depth_true >= job.min_depth_mm * 1e-3
+    failure = res.failure_reason
+    if res.success and not inserted:
+        failure = f"not inserted (true depth {depth_true * 1e3:.2f} mm < {job.min_depth_mm} mm)"
+    if not out_of_contact:
+        failure = (failure + "; " if failure else "") + "robot still in contact at the end"
+    lg = res.log.arrays()
+    in_contact = np.isin(lg["phase"], [PHASES.index(p) for p in CONTACT_PHASES]) if len(lg["t"]) else np.zeros(0, bool)
+    peak_est = float(lg["f_abs"][in_contact].max()) if in_contact.any() else 0.0
+    sim_contact = rec.sim_s(CONTACT_PHASES)
+    return InsertResult(
+        success=bool(inserted and out_of_contact), failure_reason=failure, skill_success=res.success,
+        hole=hole_name, search_s=float(res.search_s), depth_mm=float(depth_true * 1e3),
+        depth_estimated_mm=float(res.depth_m * 1e3), peak_force_n=peak_est, peak_true_force_n=rec.peak_true_force,
+        out_of_contact=out_of_contact,
+        timeline=[{"phase": p.phase, "t_start_s": p.t_start, "t_end_s": p.t_end, "note": p.note} for p in res.timeline],
+        position_error_mm=job.position_error_mm, axis_error_deg=job.axis_error_deg,
+        sim_s=cell.time, wall_s=wall, cpu_s=cpu, real_time_factor=cell.time / wall,
+        contact_real_time_factor=sim_contact / max(rec.wall_s(CONTACT_PHASES), 1e-9),
+        contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
+        traces=rec.traces(lg, estimate) if job.record else {})
+
+
+def _ik_above(model, estimate, height: float) -> np.ndarray:
+    """A joint configuration with the (believed) tip ``height`` above the estimated hole along its
+    axis, peg aligned (eq. 17 iterated offline from the home pose)."""
+    from peghole.control.clik import AlignmentTask, PositionTask, PostureTask, solve_clik
+    from peghole.robots import Q_HOME
+
+    q = Q_HOME.copy()
+    tasks = [AlignmentTask(-estimate.axis, gain=20.0), PositionTask(estimate.center + height * estimate.axis,
+                                                                      gain=np.full(3, 20.0))]
+    for _ in range(600):
+        q = q + 0.01 * solve_clik(model, q, tasks, 0.01, posture=PostureTask(Q_HOME, 1.0))
+    return q
+
+
+class _Recorder:
+    """The skill's per-period monitor: the truth beside the controller's view, and the time
+    spent per phase (wall and CPU)."""
+
+    def __init__(self, cell, record: bool) -> None:
+        self.cell, self.record = cell, record
+        self.peak_true_force = 0.0
+        self._time: dict[str, list[float]] = {}
+        self._last: tuple[str, float, float, float] | None = None
+        self.f_true: list[float] = []
+        self.depth_true: list[float] = []
+        self.tip_true: list[np.ndarray] = []
+
+    def __call__(self, phase: str) -> None:
+        now_w, now_c, now_s = time.perf_counter(), time.process_time(), self.cell.time
+        if self._last is not None:
+            p, w, c, s = self._last
+            acc = self._time.setdefault(p, [0.0, 0.0, 0.0])
+            acc[0] += now_w - w
+            acc[1] += now_c - c
+            acc[2] += now_s - s
+        self._last = (phase, now_w, now_c, now_s)
+        f = self.cell.contact_force() if self.cell.data.ncon else 0.0
+        self.peak_true_force = max(self.peak_true_force, f)
+        if self.record:
+            self.f_true.append(f)
+            self.depth_true.append(self.cell.hole_depth() if not self.cell.released else self.cell.released_depth)
+            self.tip_true.append(self.cell.true_tip_pose()[:3, 3])
+
+    def close(self) -> None:
+        self(self._last[0] if self._last else "done")
+
+    def wall_s(self, phases) -> float:
+        return sum(self._time.get(p, [0.0] * 3)[0] for p in phases)
+
+    def cpu_s(self, phases) -> float:
+        return sum(self._time.get(p, [0.0] * 3)[1] for p in phases)
+
+    def sim_s(self, phases) -> float:
+        return sum(self._time.get(p, [0.0] * 3)[2] for p in phases)
+
+    def traces(self, lg: dict, estimate) -> dict:
+        n = min(len(lg["t"]), len(self.f_true))
+        T_base_hole = self.cell.T_base_hole
+        tip = np.asarray(self.tip_true[:n]) if n else np.zeros((0, 3))
+        tip_hole = (tip - T_base_hole[:3, 3]) @ T_base_hole[:3, :3]  # true tip in the true hole frame
+        est_hole = T_base_hole[:3, :3].T @ (estimate.center - T_base_hole[:3, 3])
+        return {"t": lg["t"][:n], "phase": lg["phase"][:n], "f_est_n": lg["f_n"][:n], "f_est_abs": lg["f_abs"][:n],
+                "f_true": np.asarray(self.f_true[:n]), "depth_true": np.asarray(self.depth_true[:n]),
+                "depth_est": lg["depth"][:n], "tip_hole": tip_hole, "estimate_hole": est_hole,
+                "hole_radius": 0.5 * self.cell.hole.diameter, "peg_radius": self.cell.scene.peg.radius}
+
+
+def write_json(result: InsertResult, path: str | Path) -> None:
+    """The summary as JSON (``success``, ``search_s``, ``depth_mm``, ``peak_force_n``,
+    ``failure_reason`` and the rest of the summary)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def clean(v):
+        if isinstance(v, float) and not np.isfinite(v):
+            return None
+        if isinstance(v, (np.floating, np.integer, np.bool_)):
+            return v.item()
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        return v
+
+    path.write_text(json.dumps(clean(result.summary()), indent=2))
+
+
+def write_plots(result: InsertResult, folder: str | Path) -> list[Path]:
+    """force_time.png, search_path.png, depth_time.png in ``folder``; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr = result.traces
+    if not tr or not len(tr["t"]):
+        from peghole.errors import ConfigError
+
+        raise ConfigError("write_plots needs the traces: run the job with record=True")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    t = tr["t"]
+    shown = tr["phase"] >= PHASES.index("contact")
+    t0 = t[shown][0] - 0.2 if shown.any() else t[0]
+    keep = t >= t0
+    out = []
+
+    def shade(ax):
+        for rec in result.timeline:
+            if rec["phase"] in ("approach",):
+                continue
+            ax.axvspan(rec["t_start_s"], rec["t_end_s"], alpha=0.08,
+                       color=f"C{PHASES.index(rec['phase']) % 10}")
+            ax.text(rec["t_start_s"], 1.0, rec["phase"], transform=ax.get_xaxis_transform(), fontsize=7,
+                    va="bottom", rotation=30)
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(t[keep], tr["f_true"][keep], lw=0.6, color="0.6", label="true |f| (MuJoCo)")
+    ax.plot(t[keep], tr["f_est_abs"][keep], lw=0.9, label="estimated |f̂| (observer)")
+    ax.plot(t[keep], tr["f_est_n"][keep], lw=0.9, label="estimated f̂ along n̂")
+    shade(ax)
+    ax.set(xlabel="time (s)", ylabel="force (N)", ylim=(min(-1.0, float(np.min(tr["f_est_n"][keep]))),
+                                                        max(5.0, 1.1 * float(np.percentile(tr["f_true"][keep], 99.5)))))
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    out.append(folder / "force_time.png")
+    fig.savefig(out[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    srch = (tr["phase"] == PHASES.index("search")) | (tr["phase"] == PHASES.index("engage"))
+    xy = tr["tip_hole"][:, :2] * 1e3
+    ax.plot(xy[srch, 0], xy[srch, 1], lw=0.7, label="true tip during search")
+    th = np.linspace(0, 2 * np.pi, 200)
+    R, r = tr["hole_radius"] * 1e3, tr["peg_radius"] * 1e3
+    ax.plot(R * np.cos(th), R * np.sin(th), "k", lw=1.2, label="hole (truth)")
+    ax.plot((R - r) * np.cos(th), (R - r) * np.sin(th), "k:", lw=0.8, label="peg centre fits")
+    e = tr["estimate_hole"] * 1e3
+    ax.plot(e[0], e[1], "rx", ms=9, label="estimated centre")
+    ax.set(xlabel="x in the hole frame (mm)", ylabel="y (mm)", aspect="equal",
+           title=f"search path ({result.search_s:.2f} s)" if np.isfinite(result.search_s) else "search path")
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    out.append(folder / "search_path.png")
+    fig.savefig(out[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(t[keep], tr["depth_true"][keep] * 1e3, label="true depth below the entry face")
+    ax.plot(t[keep], tr["depth_est"][keep] * 1e3, "--", label="measured depth below the contact plane")
+    shade(ax)
+    ax.set(xlabel="time (s)", ylabel="depth (mm)")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    out.append(folder / "depth_time.png")
+    fig.savefig(out[-1], dpi=120)
+    plt.close(fig)
+    return out

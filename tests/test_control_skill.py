@@ -1,0 +1,177 @@
+"""The insertion skill: its state machine on an ideal kinematic robot (pure: no MuJoCo), and
+whole insertions in the simulated workcell (plate: success; a hole 20 mm off: timeout, retract)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from peghole.cell.insert_job import InsertJob, run_insert
+from peghole.control.skill import InsertionSkill, RobotState, SkillConfig, SurfacePlane
+from peghole.errors import ControlError
+from peghole.robots import Q_HOME, FR3Model
+
+
+class KinematicRobot:
+    """An ideal position-controlled arm (q follows the command exactly) whose torque sensors read
+    the model's dynamics minus Jᵀ h_ext, with h_ext from a force field ``field(T_tip) -> f (3,)``."""
+
+    def __init__(self, model: FR3Model, q0: np.ndarray, field=None, dt: float = 1e-3) -> None:
+        self.model, self.field, self.dt = model, field, dt
+        self.q, self.dq = q0.copy(), np.zeros(7)
+        self.t, self.q_cmd, self.released = 0.0, q0.copy(), False
+        self.tau = model.gravity(q0)
+
+    def state(self) -> RobotState:
+        return RobotState(self.q.copy(), self.dq.copy(), self.tau.copy(), self.t)
+
+    def command(self, q_d, dq_d=None) -> None:
+        self.q_cmd = np.asarray(q_d, float).copy()
+
+    def step(self) -> None:
+        dq_new = (self.q_cmd - self.q) / self.dt
+        ddq = (dq_new - self.dq) / self.dt
+        self.q, self.dq, self.t = self.q_cmd.copy(), dq_new, self.t + self.dt
+        tau = self.model.mass_matrix(self.q) @ ddq + self.model.nonlinear_effects(self.q, self.dq)
+        if self.field is not None:
+            f = self.field(self.model.fk(self.q))
+            tau = tau - self.model.jacobian(self.q)[:3].T @ f
+        self.tau = tau
+
+    def release(self) -> None:
+        self.released = True
+
+
+@pytest.fixture(scope="module")
+def fr3():
+    return FR3Model()
+
+
+def _start_above(model, center, axis, height=0.02):
+    from peghole.cell.insert_job import _ik_above
+
+    class Est:
+        pass
+
+    est = Est()
+    est.center, est.axis = center, axis
+    return _ik_above(model, est, height)
+
+
+CENTER = np.array([0.5, 0.05, 0.05])
+AXIS = np.array([0.0, 0.0, 1.0])
+
+
+def test_no_surface_fails_no_contact_and_retracts(fr3):
+    robot = KinematicRobot(fr3, _start_above(fr3, CENTER, AXIS))
+    res = InsertionSkill(robot, fr3, CENTER, AXIS).run()
+    phases = [p.phase for p in res.timeline]
+    assert phases == ["approach", "contact", "retract"]
+    assert not res.success and res.failure_reason.startswith("no_contact")
+    assert res.retracted and not robot.released
+    z_end = fr3.fk(robot.q)[2, 3]
+    cfg = SkillConfig()
+    # the guarded descent went standoff + overtravel below the standoff point, then retract_m back up
+    assert z_end == pytest.approx(CENTER[2] + cfg.approach.standoff_m - cfg.approach.standoff_m
+                                  - cfg.contact.overtravel_m + cfg.retract.distance_m, abs=2e-3)
+
+
+def test_excessive_force_fails_and_retracts_out_of_contact(fr3):
+    """Pressing harder (8 N) than the force limit allows (6 N, low-passed): the limit stops the
+    search in contact; the skill retracts and ends with no force."""
+    def floor(T):
+        pen = CENTER[2] - T[2, 3]
+        return np.array([0.0, 0.0, 10000.0 * pen]) if pen > 0 else np.zeros(3)
+
+    cfg = SkillConfig()
+    cfg.search.press_force_N = 8.0
+    cfg.limits.force_N = 6.0
+    robot = KinematicRobot(fr3, _start_above(fr3, CENTER, AXIS), floor)
+    res = InsertionSkill(robot, fr3, CENTER, AXIS, cfg).run()
+    assert not res.success and res.failure_reason.startswith("excessive_force")
+    assert [p.phase for p in res.timeline] == ["approach", "contact", "search", "retract"]
+    assert res.retracted and not robot.released
+    assert fr3.fk(robot.q)[2, 3] > CENTER[2] + 0.02
+    assert 6.0 < res.peak_force_N < 12.0
+
+
+def test_search_on_a_surface_without_a_hole_times_out(fr3):
+    """A preloaded spring floor (2.5 N + 2 kN/m: it gives way 0.25 mm under the press; the ideal
+    robot has no compliance of its own, so the floor supplies it) at the expected surface:
+    contact is detected from the observer's force along n̂, the search presses and slides,
+    never drops, and times out."""
+    def floor(T):
+        pen = CENTER[2] - T[2, 3]
+        return np.array([0.0, 0.0, 2.5 + 2000.0 * pen]) if pen > 0 else np.zeros(3)
+
+    cfg = SkillConfig()
+    cfg.search.timeout_s = 1.5
+    robot = KinematicRobot(fr3, _start_above(fr3, CENTER, AXIS), floor)
+    res = InsertionSkill(robot, fr3, CENTER, AXIS, cfg).run()
+    assert [p.phase for p in res.timeline] == ["approach", "contact", "search", "retract"]
+    assert res.failure_reason.startswith("timeout (search")
+    lg = res.log.arrays()
+    srch = lg["phase"] == 2
+    # pressing: the estimated force along n̂ settles near the set 3 N (F = K_z · depth)
+    f_late = lg["f_n"][srch][-500:]
+    assert 1.5 < np.median(f_late) < 4.5
+    # the pattern moved the tip around the estimate by millimetres
+    lateral = np.linalg.norm(lg["tip"][srch][:, :2] - CENTER[:2], axis=1)
+    assert 0.002 < lateral.max() < 0.0085
+    assert res.retracted
+
+
+def test_surface_plane_fit_recovers_a_tilted_surface():
+    rng = np.random.default_rng(2)
+    n_true = np.array([np.sin(0.03), 0.0, -np.cos(0.03)])  # into the surface, 1.7° off -z
+    origin = np.zeros(3)
+    plane = SurfacePlane(origin, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, -1.0]))
+    for _ in range(500):
+        x, y = rng.uniform(-0.005, 0.005, 2)
+        z = -(n_true[0] * x) / n_true[2]  # on the plane n·p = 0
+        plane.add(np.array([x, y, z]) + rng.normal(0, 2e-6, 3))
+    assert np.degrees(np.arccos(plane.normal() @ n_true)) < 0.05
+    # 1 mm below the true plane (z = x tan 0.03) along the estimate's n̂ = −z
+    _, _, depth = plane.coordinates(np.array([0.004, 0.0, 0.004 * np.tan(0.03) - 0.001]))
+    assert depth == pytest.approx(0.001, abs=2e-5)
+
+
+def test_skill_refuses_bad_estimates(fr3):
+    robot = KinematicRobot(fr3, Q_HOME)
+    with pytest.raises(ControlError, match="unit"):
+        InsertionSkill(robot, fr3, CENTER, np.array([0.0, 0.0, 2.0]))
+    with pytest.raises(ControlError, match="metres"):
+        InsertionSkill(robot, fr3, CENTER * 1000.0, AXIS)
+
+
+# --- in the simulated workcell ---------------------------------------------------------------------------
+PLATE_JOB = dict(workpiece="plate", hole="p2", position_error_mm=3.0, axis_error_deg=1.0, seed=0,
+                 grasp_offset_mm=0.5, grasp_tilt_deg=0.5, start="above", record=False)
+
+
+def test_deterministic_insertion_into_the_plate_succeeds():
+    r1 = run_insert(InsertJob(**PLATE_JOB))
+    print(f"\nplate p2: {r1.success} search {r1.search_s:.2f} s, depth {r1.depth_mm:.2f} mm, peak f̂ "
+          f"{r1.peak_force_n:.1f} N (true {r1.peak_true_force_n:.1f} N), RTF contact {r1.contact_real_time_factor:.2f}")
+    assert r1.success and r1.failure_reason is None
+    assert [p["phase"] for p in r1.timeline] == ["approach", "contact", "search", "engage", "insert", "release",
+                                                 "retract"]
+    assert 7.0 <= r1.depth_mm <= 10.5  # +1 mm on detection, then 7 mm, from where the peg dropped
+    assert abs(r1.depth_estimated_mm - r1.depth_mm) < 0.6  # the controller's own depth agrees
+    assert 0.0 < r1.search_s < 10.0
+    # peaks are the millisecond knocks of the chamfer on the rim at search speed (the arm's ~10 kg)
+    assert 1.0 < r1.peak_force_n < 120.0 and 1.0 < r1.peak_true_force_n < 150.0
+    assert r1.out_of_contact
+    r2 = run_insert(InsertJob(**PLATE_JOB))
+    assert (r2.search_s, r2.depth_mm, r2.peak_force_n) == (r1.search_s, r1.depth_mm, r1.peak_force_n)
+
+
+def test_hole_20_mm_away_times_out_and_ends_retracted():
+    job = InsertJob(**(PLATE_JOB | {"position_error_mm": 20.0, "pattern": "spiral"}))
+    job.skill.search.timeout_s = 3.0
+    r = run_insert(job)
+    assert not r.success and r.failure_reason.startswith("timeout (search")
+    assert [p["phase"] for p in r.timeline] == ["approach", "contact", "search", "retract"]
+    assert r.out_of_contact
+    assert r.depth_mm < -20.0  # the tip ended well above the entry face (retracted 40 mm)
+    assert r.peak_true_force_n < 40.0
