@@ -100,6 +100,60 @@ def localize(
         console.print(f"wrote {json_path}")
 
 
+class Pattern(str, Enum):
+    lissajous = "lissajous"
+    spiral = "spiral"
+
+
+@app.command()
+def insert(
+    workpiece: str = typer.Option("panel", help="built-in part (panel, plate) or a part YAML file"),
+    hole: str | None = typer.Option(None, help="hole name (default: the part's first hole)"),
+    position_error_mm: float = typer.Option(3.0, help="the hole estimate is off by this, in the entry plane (mm)"),
+    axis_error_deg: float = typer.Option(1.0, help="the estimated axis is tilted by this (deg)"),
+    clearance_mm: float = typer.Option(0.5, help="diametral peg-hole clearance (mm)"),
+    pattern: Pattern = typer.Option(Pattern.lissajous, help="search pattern: Lissajous (eq. 19) or spiral"),
+    seed: int = typer.Option(0, help="random seed: error directions, grasp, sensor noise"),
+    json_path: Path | None = typer.Option(None, "--json", help="write success, search_s, depth_mm, peak_force_n, "
+                                                              "failure_reason (and more) as JSON"),
+    plot: Path | None = typer.Option(None, help="folder for force/time, search-path and depth/time plots"),
+) -> None:
+    """One compliant insertion in the simulated workcell into a hole whose estimate is off."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from peghole.cell.insert_job import InsertJob, run_insert, write_json, write_plots
+    from peghole.errors import PegholeError
+
+    console = Console()
+    try:
+        job = InsertJob(workpiece=workpiece, hole=hole, position_error_mm=position_error_mm,
+                        axis_error_deg=axis_error_deg, clearance_mm=clearance_mm, pattern=pattern.value, seed=seed,
+                        record=plot is not None)
+        with console.status("simulating the insertion"):
+            r = run_insert(job)
+    except (PegholeError, ValueError) as e:
+        _fail(e)
+    table = Table(title=f"{workpiece} / {r.hole}: {pattern.value} search, estimate off by {position_error_mm:g} mm "
+                        f"and {axis_error_deg:g}°, clearance {clearance_mm:g} mm")
+    for col in ("phase", "start (s)", "end (s)", "note"):
+        table.add_column(col)
+    for p in r.timeline:
+        table.add_row(p["phase"], f"{p['t_start_s']:.3f}", f"{p['t_end_s']:.3f}", p["note"])
+    console.print(table)
+    search = f"{r.search_s:.2f} s" if r.search_s == r.search_s else "-"
+    console.print(f"search {search}; peak contact force {r.peak_force_n:.1f} N estimated, {r.peak_true_force_n:.1f} N "
+                  f"true; final depth {r.depth_mm:.2f} mm (controller {r.depth_estimated_mm:.2f} mm); "
+                  f"real-time factor {r.real_time_factor:.1f}")
+    console.print("[bold green]inserted[/]" if r.success else f"[bold red]failed:[/] {r.failure_reason}")
+    if json_path:
+        write_json(r, json_path)
+        console.print(f"wrote {json_path}")
+    if plot:
+        for f in write_plots(r, plot):
+            console.print(f"wrote {f}")
+
+
 class Cell(str, Enum):
     arm = "arm"
     gantry = "gantry"

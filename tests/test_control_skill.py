@@ -175,3 +175,21 @@ def test_hole_20_mm_away_times_out_and_ends_retracted():
     assert r.out_of_contact
     assert r.depth_mm < -20.0  # the tip ended well above the entry face (retracted 40 mm)
     assert r.peak_true_force_n < 40.0
+
+
+def test_cli_insert_writes_the_json_fields(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from peghole.cli import app
+
+    out = tmp_path / "r.json"
+    res = CliRunner().invoke(app, ["insert", "--workpiece", "plate", "--hole", "p3", "--position-error-mm", "2",
+                                   "--axis-error-deg", "0.5", "--pattern", "spiral", "--seed", "4", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "inserted" in res.output and "search" in res.output
+    r = json.loads(out.read_text())
+    assert {"success", "search_s", "depth_mm", "peak_force_n", "failure_reason"} <= set(r)
+    assert r["success"] is True and r["failure_reason"] is None
+    assert 7.0 <= r["depth_mm"] <= 10.5 and 0.0 < r["search_s"] < 10.0 and r["peak_force_n"] > 1.0

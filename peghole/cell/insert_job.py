@@ -293,7 +293,7 @@ def write_plots(result: InsertResult, folder: str | Path) -> list[Path]:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(9, 4))
-    ax.plot(t[keep], tr["depth_true"][keep] * 1e3, label="true depth below the entry face")
+    ax.plot(t[keep], tr["depth_true"][keep] * 1e3, label="true depth below the entry face (after release: the peg left)")
     ax.plot(t[keep], tr["depth_est"][keep] * 1e3, "--", label="measured depth below the contact plane")
     shade(ax)
     ax.set(xlabel="time (s)", ylabel="depth (mm)")
