@@ -41,7 +41,7 @@ from typing import Callable, Literal, NamedTuple, Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from peghole.control.admittance import AdmittanceFilter, AdmittanceGains, so3_log
+from peghole.control.admittance import AdmittanceFilter, AdmittanceGains, so3_exp, so3_log
 from peghole.control.clik import (AlignmentTask, ClikGains, PoseTask, PositionTask, PostureTask,
                                   joint_velocity_bounds, solve_clik)
 from peghole.control.observer import MomentumObserver, normal_force, wrench_from_torque
@@ -143,6 +143,12 @@ class SearchConfig(_Cfg):
                              "the surface (a knock on the rim does not launch the peg)")
     pause_force_ratio: float = Field(0.3, ge=0.0, lt=1.0, description="…or when the force along n̂ falls "
                                      "below this share of the press force")
+    local_spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.0004, speed_m_s=0.01,
+                                                                            max_radius_m=0.0012),
+                                       description="after a dip that did not go in: a small spiral around it")
+    local_max: int = Field(3, ge=0, description="at most this many local looks per search")
+    align_to_surface: bool = Field(False, description="once the surface fit is good, turn the peg flush with it "
+                                   "(and insert along it); off: it did not raise the success rate")
     n_confirm: int = Field(5, ge=1)
     lost_contact_N: float = Field(0.4, gt=0.0, description="below this force for lost_contact_s = contact lost")
     lost_contact_s: float = Field(0.4, gt=0.0)
@@ -187,7 +193,11 @@ class SkillConfig(_Cfg):
 
     observer_gain_per_s: float = Field(500.0, gt=0.0, description="K_O of eq. 9-10 (1/s)")
     rezero_window: int = Field(50, ge=1)
-    admittance: AdmittanceGains = Field(default_factory=_default_admittance)
+    admittance: AdmittanceGains = Field(default_factory=_default_admittance,
+                                        description="eq. 13 gains from hole detection on (engage, insert, ...)")
+    admittance_search: AdmittanceGains | None = Field(
+        None, description="other gains until the hole is found (None: the same as ``admittance``), e.g. stiffer "
+                          "in rotation; 30 N·m/rad did not raise the success rate")
     clik: ClikGains = Field(default_factory=ClikGains)
     posture_gain: float = Field(2.0, ge=0.0)
     planned_feedforward: bool = Field(False, description="in contact, feed the planned motion's velocity to the "
@@ -248,6 +258,16 @@ class _Failure(Exception):
         self.reason = reason
 
 
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) taking unit vector a onto unit vector b (not antiparallel)."""
+    a, b = a / _norm(a), b / _norm(b)
+    axis = np.cross(a, b)
+    s, c = _norm(axis), float(a @ b)
+    if s < 1e-12:
+        return np.eye(3)
+    return so3_exp(axis / s * math.atan2(s, c))
+
+
 def _norm(v: np.ndarray) -> float:
     return math.sqrt(float(v @ v))
 
@@ -270,6 +290,7 @@ class SurfacePlane:
         self.b = np.zeros(3)
         self.coef = np.zeros(3)
         self._n = 0
+        self._lo, self._hi = np.full(2, np.inf), np.full(2, -np.inf)
 
     def coordinates(self, p: np.ndarray) -> tuple[float, float, float]:
         """(x, y, depth below the plane along n̂), metres."""
@@ -279,12 +300,18 @@ class SurfacePlane:
 
     def add(self, p: np.ndarray) -> None:
         x, y, z = (self.E @ (p - self.origin)).tolist()
+        self._lo = np.minimum(self._lo, (x, y))
+        self._hi = np.maximum(self._hi, (x, y))
         phi = np.array([1.0, x, y])
         self.A += np.outer(phi, phi)
         self.b += phi * z
         self._n += 1
         if self._n % 50 == 0:
             self.coef = np.linalg.solve(self.A, self.b)
+
+    def well_posed(self, min_samples: int = 300, min_spread_m: float = 0.002) -> bool:
+        """Enough samples, spread over at least ``min_spread_m`` in both x and y, to trust the tilt."""
+        return self._n >= min_samples and bool(np.all(self._hi - self._lo >= min_spread_m))
 
     def normal(self) -> np.ndarray:
         """Unit normal of the fitted plane (pointing into the surface, like n̂), base frame."""
@@ -319,7 +346,10 @@ class InsertionSkill:
         self.monitor = monitor
         self.observer = MomentumObserver(model, self.dt, self.cfg.observer_gain_per_s,
                                          rezero_window=self.cfg.rezero_window)
-        self.admittance = AdmittanceFilter(self.cfg.admittance, self.dt)
+        # eq. 13 with the search's gains until the hole is found, then with the insertion's
+        self._insert_admittance = AdmittanceFilter(self.cfg.admittance, self.dt)
+        self.admittance = (AdmittanceFilter(self.cfg.admittance_search, self.dt)
+                           if self.cfg.admittance_search is not None else self._insert_admittance)
         self.pose_gain = np.asarray(self.cfg.clik.Lambda, dtype=np.float64)
         self.log = SkillLog()
         self.timeline: list[PhaseRecord] = []
@@ -329,6 +359,8 @@ class InsertionSkill:
         self.h_slow = np.zeros(6)  # low-passed wrench for the limits
         self.plane: SurfacePlane | None = None
         self.p_surface: np.ndarray | None = None
+        self.n_surface: np.ndarray | None = None  # the fitted surface normal (into it), once known
+        self.R_search: np.ndarray | None = None  # the desired orientation at the end of the search
         kin = getattr(model, "kinematics", None)  # one pass for fk and J where the model offers it
         self._kinematics = (lambda q: kin(q, "tool")) if kin is not None else self._kinematics_generic
         self._damping2 = 1e-6 * np.eye(6)  # λ² I of solve_clik's damped least squares (λ = 1e-3)
@@ -565,6 +597,11 @@ class InsertionSkill:
         count = low = 0
         settled = False
         xy_prev, tau_prev, xy_pause = np.zeros(2), -1.0, np.zeros(2)
+        xy_global = np.zeros(2)
+        local, n_local = None, 0  # [centre (2,), clock (s), where the pattern was] of a local look
+        local_T = sc.local_spiral.duration_s()
+        R_target = None  # the orientation flush with the fitted surface, once the fit is good
+        realigned = False
         while True:
             x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
             if not settled and s_press >= press and tau >= sc.ramp_s:
@@ -574,6 +611,8 @@ class InsertionSkill:
                 if abs(depth) < 0.5 * sc.drop_m:
                     self.plane = SurfacePlane(self.T_tip[:3, 3], ex, ey, self.n_hat)
                     x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
+            if R_target is not None and not realigned:
+                depth = min(depth, 0.0)  # turning flush: the tip settles, that is no drop
             count = count + 1 if depth > sc.drop_m else 0
             if count >= sc.n_confirm:
                 return self.t
@@ -594,6 +633,10 @@ class InsertionSkill:
                 progressing = depth > sc.pause_drop_m and self.t - t_best < 0.1
                 if pause > 1.0 or (pause > sc.pause_s and not progressing):
                     pause, cooldown = 0.0, sc.cooldown_s
+                    if best > sc.pause_drop_m and n_local < sc.local_max and local is None:
+                        # the peg dipped but did not go in: the hole is within a millimetre or so;
+                        # look there on a small, slow spiral before the pattern goes on
+                        local, n_local = [xy_pause.copy(), 0.0, xy_global.copy()], n_local + 1
             else:
                 pause = 0.0
                 cooldown -= self.dt
@@ -602,7 +645,10 @@ class InsertionSkill:
                     xy_pause = np.array([x, y])
                 w = min(w + self.dt / 0.005, 1.0)
             else:
-                tau += self.dt
+                if local is not None:
+                    local[1] += self.dt  # the local spiral's clock
+                else:
+                    tau += self.dt
                 w = max(w - self.dt / 0.05, 0.0)
             pressing = self.f_n > 0.5 * sc.press_force_N
             if pressing and not suspect and w == 0.0 and tau > sc.ramp_s:
@@ -616,8 +662,17 @@ class InsertionSkill:
             self._check_limits()
             s_press = min(s_press + press * self.dt / sc.press_ramp_s, press)
             ramp = min(tau / sc.ramp_s, 1.0)
-            xy = self._pattern(tau) * ramp
-            moving = tau_prev != tau
+            xy = xy_global = self._pattern(tau) * ramp
+            if local is not None:  # around the dip, then back to the pattern within 0.15 s
+                lt = local[1]
+                if lt <= local_T:
+                    xy = local[0] + spiral(lt, sc.local_spiral)
+                elif lt <= local_T + 0.15:
+                    b = min_jerk((lt - local_T) / 0.15)[0]
+                    xy = (1 - b) * (local[0] + spiral(local_T, sc.local_spiral)) + b * xy_global
+                else:
+                    local = None
+            moving = tau_prev != tau or local is not None
             v_xy = (xy - xy_prev) / self.dt if moving else np.zeros(2)
             xy_prev, tau_prev = xy, tau
             if w > 0.0:  # the desired onto the tip (within 1.5 mm of where the pause began)
@@ -627,21 +682,43 @@ class InsertionSkill:
                 if r_off > 0.0015:
                     tip_xy = xy_pause + off * (0.0015 / r_off)
                 xy = xy + w * (tip_xy - xy)
+            if sc.align_to_surface and R_target is None and self.plane.well_posed():
+                # the fitted surface says how the estimated axis is tilted: turn the peg flush with
+                # it (a tilted face dips its low edge into the hole and hooks the far wall)
+                n_fit = self.plane.normal()
+                R_target = _rotation_between(T_c[:3, 2], n_fit) @ T_c[:3, :3]
+                phi_align, t_align = so3_log(T_c[:3, :3].T @ R_target), self.t
+                self.n_surface = n_fit
             T_des = T_c.copy()
+            if R_target is not None:
+                T_des[:3, :3] = T_c[:3, :3] @ so3_exp(phi_align * min_jerk((self.t - t_align) / 0.3)[0])
+                if not realigned and self.t - t_align > 0.4:
+                    # turned flush: the tip rests a little lower (the face's low edge no longer
+                    # holds it up) — measure the surface afresh from here
+                    realigned = True
+                    self.plane = SurfacePlane(self.T_tip[:3, 3], ex, ey, self.n_hat)
             # eq. 19 in the x_e–y_e plane, F / K_z under the surface (while pausing over a possible
             # hole, as deep under the tip: the press follows the peg down)
             T_des[:3, 3] += ex * xy[0] + ey * xy[1] + self.n_hat * (s_press + w * max(depth, 0.0))
             v = (1.0 - w) * (ex * v_xy[0] + ey * v_xy[1])
+            self.R_search = T_des[:3, :3]
             self._compliant_step(T_des, np.concatenate([v, np.zeros(3)]), ceiling=sc.ceiling_m)
 
     def _engage_and_insert(self) -> float:
-        """Hole detected: +engage_m at once, then depth_m along the estimated axis (seed 4.4)."""
+        """Hole detected: +engage_m at once, then depth_m along the estimated axis (seed 4.4) —
+        or, once the search has measured the surface, along its normal (``align_to_surface``)."""
         ic = self.cfg.insert
         k_z = self.cfg.admittance.K_p[2]
         push = ic.push_force_N / k_z
         self._enter("engage")
-        # the desired: laterally where the peg is now, orientation as planned, depth below it
+        if self.admittance is not self._insert_admittance:  # softer in rotation: the peg aligns
+            self.admittance = self._insert_admittance
+            self.admittance.reset()
+        # the desired: laterally where the peg is now, oriented as the search left it, depth below
         T0 = self.T_contact_des.copy()
+        if self.R_search is not None:
+            T0[:3, :3] = self.R_search
+        n_in = T0[:3, 2]  # the insertion direction: the peg's axis
         d_lat = self.T_tip[:3, 3] - self.p_surface
         T0[:3, 3] = self.p_surface + d_lat - (d_lat @ self.n_hat) * self.n_hat
         depth0 = max(self._depth(), 0.0)
@@ -678,8 +755,8 @@ class InsertionSkill:
             s_des = s + min(tau / 0.1, 1.0) * push
             if s_des >= target:
                 s_des, v = target, 0.0
-            T_des[:3, 3] += self.n_hat * s_des
-            self._compliant_step(T_des, np.concatenate([self.n_hat * v, np.zeros(3)]))
+            T_des[:3, 3] += n_in * s_des
+            self._compliant_step(T_des, np.concatenate([n_in * v, np.zeros(3)]))
 
     def _release(self) -> None:
         rc = self.cfg.release
