@@ -30,6 +30,7 @@ from peghole.cad.workpiece import Hole, Workpiece
 from peghole.control.skill import RobotState
 from peghole.errors import ConfigError, RobotError
 from peghole.robots.fr3 import NQ, T_FLANGE_HAND_TCP
+from peghole.sim.randomize import resting_pose
 from peghole.sim.modules import ROBOT_BIT, ContactMaterial, PegGeometry
 from peghole.sim.scene import SceneSpec, build_spec, module_geometry
 
@@ -103,13 +104,6 @@ class WorkcellConfig(_Cfg):
         if self.clearance_m > 0.003:
             raise ValueError(f"clearance_m={self.clearance_m} looks like millimetres; give metres (0.0005)")
         return self
-
-
-def resting_pose(workpiece: Workpiece, xy, yaw: float, table_z: float) -> np.ndarray:
-    """T_base_part of the part lying on the table (lowest vertex on z = table_z) at (x, y), yaw."""
-    R = spatial.rotvec_to_matrix([0.0, 0.0, yaw])
-    zmin = float((np.asarray(workpiece.mesh.vertices) @ R.T)[:, 2].min())
-    return spatial.transform_from(R, [xy[0], xy[1], table_z - zmin])
 
 
 class Workcell:
