@@ -1,1 +1,2 @@
-"""Simulation: randomisers (pure functions) and, later, the one stateful MuJoCo wrapper."""
+"""Simulation: randomisers and the scan (pure functions), and the one stateful MuJoCo wrapper,
+``peghole.sim.workcell.Workcell`` (scene in ``scene``, hole modules and pegs in ``modules``)."""

@@ -1,0 +1,143 @@
+"""Settings of the insertion skill (``peghole.control.skill``), SI units, pydantic (extra forbidden).
+
+Gains differ from the seed's Table 1 where the simulated FR3 demanded it; the reasons are on the
+fields.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from peghole.control.admittance import AdmittanceGains
+from peghole.control.clik import ClikGains
+from peghole.control.search import LissajousParams, SpiralParams
+
+
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _default_admittance() -> AdmittanceGains:
+    # Table 1 (M 15, D 30, K 45/45/150 N/m; 0.5, 1, 1.5 rotational) bounces on the simulated FR3:
+    # its joint impedance is ~30-40 kN/m at the tip, and the loop through the observer needs
+    # D ≳ k_servo / bandwidth. Laterally, 45 N/m is stalled by friction (μF ≈ 0.6-1.2 N against
+    # 45 N/m × 6 mm); along z, 150 N/m turns "a few mm under" into < 1 N, too close to the
+    # observer's residual. So: 1000 N/m (3 mm under the surface = 3 N), D = 100 N·s/m, a light
+    # virtual mass for a quick drop into the hole; rotation soft (3 N·m/rad) so the peg aligns.
+    return AdmittanceGains(M_p=(1.0, 1.0, 1.0, 0.05, 0.05, 0.05),
+                           D_p=(100.0, 100.0, 100.0, 3.0, 3.0, 3.0),
+                           K_p=(1000.0, 1000.0, 1000.0, 3.0, 3.0, 3.0))
+
+
+class ApproachConfig(_Cfg):
+    above_m: float = Field(0.05, gt=0.0, description="first waypoint: this far above the hole along its axis, m")
+    standoff_m: float = Field(0.003, gt=0.0, description="where the guarded descent starts, above the surface, m")
+    speed_m_s: float = Field(0.4, gt=0.0, le=1.0, description="peak tip speed, m/s")
+    settle_s: float = Field(0.15, ge=0.05, description="hold before re-zeroing the observer, s")
+    tolerance_m: float = Field(2e-4, gt=0.0)
+    tolerance_deg: float = Field(0.2, gt=0.0)
+    collision_N: float = Field(15.0, gt=0.0, description="estimated force that means an unexpected collision")
+    timeout_s: float = Field(8.0, gt=0.0)
+
+
+class ContactConfig(_Cfg):
+    speed_m_s: float = Field(0.005, gt=0.0, le=0.1, description="guarded descent speed, m/s: the arm's ~12 kg "
+                                                                "effective mass hits the surface with a short spike")
+    threshold_N: float = Field(1.0, gt=0.0, description="contact: estimated force along n̂ above this (seed 4.3)")
+    n_confirm: int = Field(5, ge=1)
+    overtravel_m: float = Field(0.006, gt=0.0, description="descend at most this far past the expected surface")
+    probe_m: float = Field(0.0015, gt=0.0, description="then probe this far sideways for a bore wall")
+    timeout_s: float = Field(4.0, gt=0.0)
+
+
+class SearchConfig(_Cfg):
+    pattern: Literal["lissajous", "spiral"] = "lissajous"
+    # eq. 19 over ±6 mm (5 mm estimate error + 1 mm grasp offset) at 1.0 / 1.1 Hz: 99 % of such
+    # errors pass within 0.6 mm of the path in 10 s (2.7 s mean); peak speed ~55 mm/s.
+    lissajous: LissajousParams = Field(default_factory=lambda: LissajousParams(
+        a_x_m=0.006, a_y_m=0.006, omega_x_rad_s=2 * np.pi * 1.0, omega_y_rad_s=2 * np.pi * 1.1))
+    # the same disc by an Archimedean spiral of 1 mm pitch (the capture window is ±0.75 mm) at 30 mm/s
+    spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.001, speed_m_s=0.03,
+                                                                      max_radius_m=0.0075))
+    press_force_N: float = Field(3.0, gt=0.0, description="pressing force: the desired tip runs F/K_z under the "
+                                                          "surface ('some millimetres', seed 4.4)")
+    ramp_s: float = Field(0.3, gt=0.0, description="the pattern's amplitude ramps in over this time")
+    press_ramp_s: float = Field(0.6, gt=0.0, description="the press builds up over this time after contact (a "
+                                                        "full press from the first moment of a fast pattern stalls it)")
+    drop_m: float = Field(0.001, gt=0.0, description="hole detected: tip this far below the contact plane")
+    pause_drop_m: float = Field(0.0001, gt=0.0, description="a smaller drop pauses the pattern (possible hole)")
+    pause_s: float = Field(0.25, ge=0.0, description="pause per suspected hole (longer while the peg still sinks)")
+    cooldown_s: float = Field(0.1, ge=0.0, description="the pattern runs at least this long between pauses, s")
+    ceiling_m: float = Field(0.0003, ge=0.0, description="the compliant reference stays at most this far above "
+                             "the surface (a knock on the rim does not launch the peg)")
+    pause_force_ratio: float = Field(0.3, ge=0.0, lt=1.0, description="…or when the force along n̂ falls "
+                                     "below this share of the press force")
+    local_spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.0004, speed_m_s=0.01,
+                                                                            max_radius_m=0.0012),
+                                       description="after a dip that did not go in: a small spiral around it")
+    local_max: int = Field(3, ge=0, description="at most this many local looks per search")
+    align_to_surface: bool = Field(False, description="once the surface fit is good, turn the peg flush with it "
+                                   "(and insert along it); off: it did not raise the success rate")
+    n_confirm: int = Field(5, ge=1)
+    lost_contact_N: float = Field(0.4, gt=0.0, description="below this force for lost_contact_s = contact lost")
+    lost_contact_s: float = Field(0.4, gt=0.0)
+    timeout_s: float = Field(10.0, gt=0.0)
+
+
+class InsertConfig(_Cfg):
+    engage_m: float = Field(0.001, ge=0.0, description="on detection the peg goes this much deeper at once (seed 4.4)")
+    depth_m: float = Field(0.007, gt=0.0, description="then this much along the estimated axis (seed 4.4)")
+    speed_m_s: float = Field(0.025, gt=0.0, description="peak insertion speed, m/s")
+    push_force_N: float = Field(3.0, ge=0.0, description="the desired leads the peg by F/K_z along the axis")
+    tolerance_m: float = Field(5e-4, gt=0.0, description="reached when within this of the target depth")
+    jam_s: float = Field(0.6, gt=0.0, description="no progress for this long after the ramp = jammed")
+    timeout_s: float = Field(4.0, gt=0.0)
+
+
+class ReleaseConfig(_Cfg):
+    relax_s: float = Field(0.15, ge=0.0, description="desired = actual before opening, to relax the force")
+    open_s: float = Field(0.1, ge=0.0)
+
+
+class RetractConfig(_Cfg):
+    distance_m: float = Field(0.04, gt=0.0, description="back out this far along the estimated axis")
+    speed_m_s: float = Field(0.1, gt=0.0, description="peak retract speed, m/s")
+    clear_N: float = Field(1.5, gt=0.0, description="out of contact: estimated force below this")
+    timeout_s: float = Field(5.0, gt=0.0)
+
+
+class LimitsConfig(_Cfg):
+    """Checked on the estimates low-passed over ``filter_s`` (an impact's millisecond spike is
+    not a sustained excessive force)."""
+
+    filter_s: float = Field(0.02, gt=0.0)
+    force_N: float = Field(30.0, gt=0.0, description="estimated contact force magnitude")
+    moment_Nm: float = Field(3.0, gt=0.0, description="estimated contact moment magnitude at the tip")
+    workspace_m: float = Field(0.015, gt=0.0, description="tip distance from the estimated axis")
+    speed_m_s: float = Field(0.3, gt=0.0, description="tip speed in contact phases")
+
+
+class SkillConfig(_Cfg):
+    """All of the insertion skill's settings (SI units)."""
+
+    observer_gain_per_s: float = Field(500.0, gt=0.0, description="K_O of eq. 9-10 (1/s)")
+    rezero_window: int = Field(50, ge=1)
+    admittance: AdmittanceGains = Field(default_factory=_default_admittance,
+                                        description="eq. 13 gains from hole detection on (engage, insert, ...)")
+    admittance_search: AdmittanceGains | None = Field(
+        None, description="other gains until the hole is found (None: the same as ``admittance``), e.g. stiffer "
+                          "in rotation; 30 N·m/rad did not raise the success rate")
+    clik: ClikGains = Field(default_factory=ClikGains)
+    posture_gain: float = Field(2.0, ge=0.0)
+    planned_feedforward: bool = Field(False, description="in contact, feed the planned motion's velocity to the "
+                                      "joint impedance")
+    approach: ApproachConfig = Field(default_factory=ApproachConfig)
+    contact: ContactConfig = Field(default_factory=ContactConfig)
+    search: SearchConfig = Field(default_factory=SearchConfig)
+    insert: InsertConfig = Field(default_factory=InsertConfig)
+    release: ReleaseConfig = Field(default_factory=ReleaseConfig)
+    retract: RetractConfig = Field(default_factory=RetractConfig)
+    limits: LimitsConfig = Field(default_factory=LimitsConfig)
