@@ -107,7 +107,7 @@ class Pattern(str, Enum):
 
 @app.command()
 def insert(
-    workpiece: str = typer.Option("panel", help="built-in part (panel, plate) or a part YAML file"),
+    workpiece: str = typer.Option("panel", help="built-in part (panel, plate), a part YAML file or a STEP/IGES file"),
     hole: str | None = typer.Option(None, help="hole name (default: the part's first hole)"),
     position_error_mm: float = typer.Option(3.0, help="the hole estimate is off by this, in the entry plane (mm)"),
     axis_error_deg: float = typer.Option(1.0, help="the estimated axis is tilted by this (deg)"),
