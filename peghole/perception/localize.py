@@ -209,8 +209,10 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
     finalists: list[tuple[float, str, object, float]] = []
     d = cfg.icp_max_corr_m[-1]
 
+    scene_mid = scene_base.voxel_down_sample(cfg.finalist_voxel_m) if cfg.finalist_voxel_m > 0 else scene_base
+
     def refine(name: str, T: np.ndarray, fit: float) -> None:
-        r = icp_point_to_plane(scene_base, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
+        r = icp_point_to_plane(scene_mid, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
         finalists.append((r.fitness - r.inlier_rmse / d, name, r, fit))
 
     starts: list[tuple[str, np.ndarray, float]] = []
@@ -222,12 +224,14 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
     for name, T, fit in starts:
         refine(name, T, fit)
     # Basin hopping around the winner: slid by +-slide_m along the part's x and y (a smooth
-    # shell lets ICP settle a couple of centimetres off), re-refined at full resolution.
+    # shell lets ICP settle a couple of centimetres off), re-refined (finalists and hops at ``finalist_voxel_m``, the winner at full resolution).
     _, name0, r0, fit0 = max(finalists, key=lambda f: f[0])
     for k, (dx, dy) in enumerate(((1, 0), (-1, 0), (0, 1), (0, -1))):
         slide = spatial.transform_from(p=[dx * cfg.slide_m, dy * cfg.slide_m, 0.0])
         refine(f"{name0}+hop{k}", slide @ np.asarray(r0.transformation), fit0)
     _, name, res, coarse_fit = max(finalists, key=lambda f: f[0])
+    if scene_mid is not scene_base:  # the winner, refined on the full-resolution scene
+        res = icp_point_to_plane(scene_base, model_part, res.transformation, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
     T_base_part = spatial.invert(res.transformation)
     ok, why = plausible(T_base_part, T_base_nominal, cfg)
     # Verify: the share of the scene within verify_distance of the model, and its RMS; both
