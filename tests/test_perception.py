@@ -145,3 +145,14 @@ def test_perception_config_rejects_unknown_keys():
 
     with pytest.raises(ValidationError):
         PerceptionConfig.model_validate({"preprocess": {"voxel": 0.004}})
+
+
+def test_one_bad_view_is_skipped_not_fatal(panel, panel_scan):
+    """Leveling and preprocessing both skip a view without data; the others still localize."""
+    job, scan = panel_scan
+    views = list(scan.views)
+    views[3] = View(np.full_like(views[3].depth, np.nan), views[3].K, views[3].T_base_cam)
+    res = localize(views, panel, scan.T_base_part_nominal, 0.0, job.perception, seed=5).require_all()
+    assert res.used_views == [0, 1, 2, 4, 5, 6, 7]
+    truth = {h.name: h for h in scan.holes_true}
+    assert max(np.linalg.norm(h.hole.center - truth[h.name].center) for h in res.holes) < 2.5e-3

@@ -70,19 +70,18 @@ def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray
     if pp.fit_table_plane:  # a cell that does not know its table: the dominant plane of view 0
         p0 = check_view(views[0], 0)
         table_z = fit_table_plane(spatial.apply(views[0].T_base_cam, p0), pp.table_threshold_m, seed)
-    if pp.level_on_table and not pp.fit_table_plane:
-        leveled = []
-        for i, v in enumerate(views):
-            T, lev = level_on_table(v, table_z, pp, i)
-            leveled.append(View(v.depth, v.K, T))
-            if lev is not None:
-                log.debug("view %d leveled: %.3f deg, %.2f mm", i, lev.tilt_deg, lev.height_m * 1e3)
-        views = leveled
     region = part_region(workpiece, T_base_nominal, cfg.localize.max_offset_m, pp.crop_margin_m, table_z)
-    clouds, used, errors = [], [], []
+    level = pp.level_on_table and not pp.fit_table_plane
+    clouds, used, errors, views = [], [], [], list(views)
     for i, v in enumerate(views):
-        try:
-            clouds.append(preprocess_view(v, region, table_z, pp, i))
+        try:  # a view that fails is skipped (with a warning), the others go on
+            p_cam = check_view(v, i)  # back-projected once, for leveling and preprocessing
+            if level:
+                T, lev = level_on_table(v, table_z, pp, i, p_cam)
+                views[i] = v = View(v.depth, v.K, T)
+                if lev is not None:
+                    log.debug("view %d leveled: %.3f deg, %.2f mm", i, lev.tilt_deg, lev.height_m * 1e3)
+            clouds.append(preprocess_view(v, region, table_z, pp, i, p_cam))
             used.append(i)
         except SensorError as e:
             errors.append(str(e))

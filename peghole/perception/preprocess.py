@@ -48,16 +48,19 @@ def check_view(view: View, index: int) -> np.ndarray:
     return pts
 
 
-def preprocess_view(view: View, region: Region, table_z: float, cfg: PreprocessConfig, index: int = 0):
+def preprocess_view(view: View, region: Region, table_z: float, cfg: PreprocessConfig, index: int = 0,
+                    p_cam: np.ndarray | None = None):
     """An open3d PointCloud of the part's points in the view, in the *camera* frame.
 
     Crop and table removal are done in the base frame with the believed camera pose; the cloud
     is returned in the camera frame so that reconstruction can move it by its own pose estimate.
-    Normals are estimated later, at the resolution each stage registers at.
+    Normals are estimated later, at the resolution each stage registers at. ``p_cam``: the view's
+    points from ``check_view``, when the caller has them already.
     """
     import open3d as o3d
 
-    p_cam = check_view(view, index)
+    spatial.check_transform(view.T_base_cam, f"view {index} T_base_cam")
+    p_cam = check_view(view, index) if p_cam is None else p_cam
     R, t = view.T_base_cam[:3, :3], view.T_base_cam[:3, 3]
     # Remove the table first (most of the image): everything within the threshold above the
     # plane z = table_z; the threshold grows with range^2 as the stereo depth noise does.
@@ -88,7 +91,8 @@ class Leveling:
     points: int  # table points used
 
 
-def level_on_table(view: View, table_z: float, cfg: PreprocessConfig, index: int) -> tuple[np.ndarray, Leveling | None]:
+def level_on_table(view: View, table_z: float, cfg: PreprocessConfig, index: int,
+                   p_cam: np.ndarray | None = None) -> tuple[np.ndarray, Leveling | None]:
     """T_base_cam corrected so that the table seen in the view lies on the known plane z = table_z.
 
     A free reference: the table's plane fixes 3 of the 6 pose errors of every view (the two tilts
@@ -98,7 +102,7 @@ def level_on_table(view: View, table_z: float, cfg: PreprocessConfig, index: int
     None) when the view sees too little table. Assumes the table is flat and its plane known in
     the base frame (the robot stands on it); switch it off otherwise.
     """
-    p_cam = check_view(view, index)
+    p_cam = check_view(view, index) if p_cam is None else p_cam
     R, t = view.T_base_cam[:3, :3], view.T_base_cam[:3, 3]
     p_base = p_cam @ R.T + t
     near = np.abs(p_base[:, 2] - table_z) < cfg.level_band_m
