@@ -111,15 +111,6 @@ def frame_from_axis(axis: np.ndarray, origin: np.ndarray | None = None) -> np.nd
     return transform_from(np.column_stack([x, y, z]), origin)
 
 
-def random_rotation_about(rng: np.random.Generator, max_angle: float, axis: np.ndarray | None = None) -> np.ndarray:
-    """A rotation matrix of angle uniform in [-max_angle, max_angle] about ``axis``
-    (a random unit axis when None)."""
-    if axis is None:
-        axis = rng.normal(size=3)
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    return rotvec_to_matrix(axis * rng.uniform(-max_angle, max_angle))
-
-
 def perturb(T: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_r: float) -> np.ndarray:
     """T composed with a small random motion: Gaussian translation (m) and rotation vector (rad)
     of the given per-axis standard deviations, applied in T's own frame."""

@@ -88,11 +88,6 @@ class Workpiece:
         """Largest bounding-box side, metres."""
         return float(np.max(self.mesh.extents))
 
-    def sample_points(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """(n, 3) points uniformly on the surface and their (n, 3) face normals (part frame)."""
-        pts, fid = trimesh.sample.sample_surface(self.mesh, n, seed=int(rng.integers(2**31)))
-        return np.asarray(pts), np.asarray(self.mesh.face_normals[fid])
-
     def distance_to_surface(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance (m) from (N, 3) part-frame points to the mesh surface."""
         _, d, _ = trimesh.proximity.closest_point(self.mesh, np.asarray(points, float))

@@ -49,17 +49,16 @@ def run_localize(job: LocalizeJob, progress: Callable[[str], None] | None = None
 
         save.mkdir(parents=True, exist_ok=True)
         write_config(job, save / "config.yaml")
-        o3d.io.write_point_cloud(str(save / "reconstruction.ply"), result.reconstruction.cloud)
         from peghole import spatial
         from peghole.perception.localize import cached_model_cloud
+        from peghole.sensors.camera import points_from_depth
 
+        o3d.io.write_point_cloud(str(save / "reconstruction.ply"), result.reconstruction.cloud)
         model = o3d.geometry.PointCloud(cached_model_cloud(workpiece, job.perception.localize.model_spacing_m))
         o3d.io.write_point_cloud(str(save / "cad_at_estimated_pose.ply"), model.transform(result.T_base_part))
-        for i, (v, T) in enumerate(zip([scan.views[k] for k in result.used_views], result.reconstruction.T_base_cam)):
-            from peghole.sensors.camera import points_from_depth
-
-            pts = spatial.apply(T, points_from_depth(np.nan_to_num(v.depth), v.K)[0][::4])
-            o3d.io.write_point_cloud(str(save / f"view_{result.used_views[i]:02d}.ply"),
-                                     o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+        for k, T in zip(result.used_views, result.reconstruction.T_base_cam):  # every 4th point, refined pose
+            v = scan.views[k]
+            pts = spatial.apply(T, points_from_depth(v.depth, v.K)[0][::4])
+            o3d.io.write_point_cloud(str(save / f"view_{k:02d}.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
         (save / "result.json").write_text(json.dumps(report, indent=2))
     return report

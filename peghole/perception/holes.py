@@ -30,15 +30,6 @@ class RimFit:
     coverage: float  # share of angle bins with a rim point
 
 
-def fit_circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
-    """Algebraic (Kasa) circle fit to (N, 2) points: centre (2,), radius."""
-    A = np.column_stack([2 * xy, np.ones(len(xy))])
-    b = (xy**2).sum(1)
-    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
-    c = sol[:2]
-    return c, float(np.sqrt(max(sol[2] + c @ c, 0.0)))
-
-
 def _pixels_near(view: View, T_cam_base: np.ndarray, center_base: np.ndarray, radius: float) -> np.ndarray:
     """Camera-frame points of the pixels whose rays pass within ``radius`` of the centre."""
     K = view.K
@@ -147,7 +138,7 @@ def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMea
     coverage = len(np.unique(ang)) / cfg.bins
     wrong = np.where(hole_flag, r - r_nom, r_nom - r)
     resid = float(np.sqrt(np.mean(np.maximum(wrong, 0.0) ** 2)))
-    # Radius estimate: mean of the innermost surface evidence and outermost hole evidence per bin.
+    # Radius estimate (a diagnostic): median distance of the surface evidence within 3 mm of the rim.
     radius = float(np.median(r[near])) if near.any() else float("nan")
     z = np.array([c[0], c[1], 1.0, c[0] ** 2, c[0] * c[1], c[1] ** 2]) @ quad
     center_base = spatial.apply(T_base_hole, np.array([[c[0], c[1], z]]))[0]
