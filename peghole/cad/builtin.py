@@ -143,3 +143,12 @@ def plate() -> Workpiece:
 
 
 BUILTIN = {"panel": panel, "plate": plate}
+
+
+def _plug(name: str) -> Workpiece:  # the plug pair of seed 002's cell lives in cad/plugs.py
+    from peghole.cad import plugs
+
+    return plugs.PLUGS[name]()
+
+
+BUILTIN.update({n: (lambda n=n: _plug(n)) for n in ("plug_a", "plug_b")})

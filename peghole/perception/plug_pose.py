@@ -1,0 +1,270 @@
+"""6D pose of workpiece B from its segmented points (seed 002 section 3.2).
+
+Pipeline on the camera-frame points of the mask: points near the known table plane removed,
+statistical outlier removal (eq. 5), voxel-grid down-sampling to voxel centroids (eq. 6,
+Open3D's ``voxel_down_sample``), FPFH features (Open3D), coarse registration by SAC-IA
+(Rusu et al. 2009, implemented here on Open3D's features: samples at least ``min_sample_dist``
+apart, each matched to a random one of its ``k_similar`` nearest FPFH neighbours in the model,
+Kabsch, Huber-penalised nearest-neighbour error, best of ``iterations``) or by Open3D's
+feature-matching RANSAC (mutual-filter off, edge-length and distance checkers: a different
+algorithm), then point-to-point ICP (eq. 8, Open3D's k-d tree) from coarse to fine.
+
+Registration maps scene -> model (every scene point has its correspondence on the full model
+surface); the result is inverted to T_cam_part.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+from peghole import spatial
+from peghole.errors import PerceptionError
+
+
+class PoseConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    table_margin_m: float = Field(0.0015, ge=0.0, description="drop points this close to the table plane")
+    sor_neighbors: int = Field(20, ge=2)
+    sor_std_ratio: float = Field(2.0, gt=0)
+    sor_two_sided: bool = Field(False, description="eq. 5 literally (also drops the densest points); off: "
+                                "only the upper bound, as PCL/Open3D")
+    voxel_m: float = Field(0.0015, gt=0, description="coarse stage voxel (FPFH, SAC-IA)")
+    fine_voxel_m: float = Field(0.0005, gt=0, description="ICP stage voxel of the scene")
+    fpfh_radius_m: float = Field(0.0075, gt=0)
+    normal_radius_m: float = Field(0.003, gt=0)
+    method: Literal["sac_ia", "ransac"] = "sac_ia"
+    iterations: int = Field(1000, ge=10)
+    hypotheses: int = Field(10, ge=1, description="best SAC-IA results refined by a coarse ICP each")
+    samples: int = Field(3, ge=3)
+    k_similar: int = Field(5, ge=1)
+    min_sample_dist_m: float = Field(0.008, ge=0)
+    huber_m: float = Field(0.002, gt=0, description="Huber threshold t_e of the SAC-IA error metric")
+    score_points: int = Field(150, ge=20)
+    icp_distances_m: tuple[float, ...] = (0.003, 0.001, 0.0005)
+    icp_iterations: int = Field(60, ge=1)
+    hop_deg: tuple[float, ...] = Field((90.0, 180.0, 270.0), description="turns of the best coarse result about "
+                                       "the part's approach axis, each re-fitted (symmetry hops)")
+    fine_icp: Literal["point_to_point", "point_to_plane"] = Field("point_to_plane", description="eq. 8 is "
+                                                                  "point-to-point; it stalls at 0.3-11 deg on B")
+    model_points: int = Field(40000, ge=1000)
+    seed: int = 0
+
+
+@dataclass
+class PoseResult:
+    T_cam_part: np.ndarray
+    T_cam_part_coarse: np.ndarray
+    fitness: float  # share of scene points within the last ICP distance of the model
+    rmse_m: float
+    n_points: dict
+    timings_s: dict = field(default_factory=dict)
+
+
+def statistical_outlier_removal(points: np.ndarray, k: int, std_ratio: float, two_sided: bool = False) -> np.ndarray:
+    """Boolean keep mask of eq. 5: the mean distance d of each point to its k nearest neighbours
+    within mu_k + std_ratio sigma_k (and above mu_k - std_ratio sigma_k when ``two_sided``)."""
+    if len(points) <= k:
+        return np.ones(len(points), bool)
+    dist, _ = cKDTree(points).query(points, k=k + 1)
+    d = dist[:, 1:].mean(axis=1)
+    mu, sigma = d.mean(), d.std()
+    keep = d <= mu + std_ratio * sigma
+    if two_sided:
+        keep &= d >= mu - std_ratio * sigma
+    return keep
+
+
+def _pcd(points: np.ndarray, normals: np.ndarray | None = None):
+    import open3d as o3d
+
+    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    if normals is not None:
+        p.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    return p
+
+
+def _fpfh(pcd, cfg: PoseConfig):
+    import open3d as o3d
+
+    if not pcd.has_normals():
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius_m, max_nn=30))
+        pcd.orient_normals_towards_camera_location(np.zeros(3))
+    f = o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius_m, max_nn=100))
+    return np.asarray(f.data).T.copy(), f
+
+
+@lru_cache(maxsize=4)
+def _model(workpiece_name: str, n: int, voxel: float, fpfh_radius: float, normal_radius: float):
+    """Model clouds of a built-in part: dense (ICP target) and coarse (FPFH), part frame; faces
+    that look away from the part's approach side by more than 60 deg are left out (never seen)."""
+    from peghole.cad import load_workpiece
+
+    wp = load_workpiece(workpiece_name)
+    pts, fi = wp.mesh.sample(n * 2, return_index=True, seed=0) if _sample_has_seed() else _sample(wp.mesh, n * 2)
+    nrm = wp.mesh.face_normals[fi]
+    keep = nrm @ wp.approach > -0.5
+    pts, nrm = pts[keep][:n], nrm[keep][:n]
+    dense = _pcd(pts, nrm)
+    coarse = dense.voxel_down_sample(voxel)
+    cfg = PoseConfig(fpfh_radius_m=fpfh_radius, normal_radius_m=normal_radius)
+    feat, _ = _fpfh(coarse, cfg)
+    return dense, coarse, feat, np.asarray(wp.approach, float)
+
+
+def _sample_has_seed() -> bool:
+    import inspect
+
+    import trimesh
+
+    return "seed" in inspect.signature(trimesh.sample.sample_surface).parameters
+
+
+def _sample(mesh, n):
+    import trimesh
+
+    return trimesh.sample.sample_surface(mesh, n)
+
+
+def _kabsch_batch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(M, 4, 4) rigid transforms mapping point sets A (M, s, 3) onto B (M, s, 3)."""
+    ca, cb = A.mean(axis=1, keepdims=True), B.mean(axis=1, keepdims=True)
+    H = np.einsum("msi,msj->mij", A - ca, B - cb)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("mij,mjk->mik", U, Vt)))
+    D = np.tile(np.eye(3), (len(A), 1, 1))
+    D[:, 2, 2] = d
+    R = np.einsum("mji,mjk,mlk->mil", Vt, D, U)  # V D U^T
+    T = np.tile(np.eye(4), (len(A), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = cb[:, 0] - np.einsum("mij,mj->mi", R, ca[:, 0])
+    return T
+
+
+def sac_ia(src: np.ndarray, src_feat: np.ndarray, tgt: np.ndarray, tgt_feat: np.ndarray, cfg: PoseConfig,
+           rng: np.random.Generator, top: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """SAC-IA (Rusu et al. 2009, sec. IV): the ``top`` best T_tgt_src (top, 4, 4), best first,
+    and their mean Huber errors."""
+    if len(src) < cfg.samples or len(tgt) < cfg.samples:
+        raise PerceptionError(f"SAC-IA needs at least {cfg.samples} points on each side, got {len(src)} and {len(tgt)}")
+    _, similar = cKDTree(tgt_feat).query(src_feat, k=cfg.k_similar)
+    similar = similar.reshape(len(src), -1)
+    tree = cKDTree(tgt)
+    score_idx = rng.choice(len(src), size=min(cfg.score_points, len(src)), replace=False)
+    S = src[score_idx]
+    M, s = cfg.iterations, cfg.samples
+    # samples: s distinct source points pairwise >= min_sample_dist apart (rejection, vectorised)
+    picks = np.stack([rng.choice(len(src), size=s, replace=False) for _ in range(M)])
+    P = src[picks]
+    dmin = np.min([np.linalg.norm(P[:, i] - P[:, j], axis=1) for i in range(s) for j in range(i + 1, s)], axis=0)
+    ok = dmin >= cfg.min_sample_dist_m
+    picks = picks[ok]
+    if not len(picks):
+        raise PerceptionError("SAC-IA found no sample points far enough apart; lower min_sample_dist_m")
+    choice = rng.integers(0, similar.shape[1], size=picks.shape)
+    Q = tgt[similar[picks, choice]]
+    T = _kabsch_batch(src[picks], Q)
+    L = np.empty(len(T))
+    t = cfg.huber_m
+    for c in range(0, len(T), 256):
+        Tc = T[c:c + 256]
+        moved = np.einsum("mij,nj->mni", Tc[:, :3, :3], S) + Tc[:, None, :3, 3]
+        e, _ = tree.query(moved.reshape(-1, 3))
+        e = e.reshape(len(Tc), -1)
+        L[c:c + 256] = np.where(e <= t, 0.5 * e**2, 0.5 * t * (2 * e - t)).mean(axis=1)
+    order = np.argsort(L)[:top]
+    return T[order], L[order]
+
+
+def _ransac(src_pcd, src_f, tgt_pcd, tgt_f, cfg: PoseConfig) -> np.ndarray:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    d = 1.5 * cfg.voxel_m
+    res = reg.registration_ransac_based_on_feature_matching(
+        src_pcd, tgt_pcd, src_f, tgt_f, False, d, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    return np.asarray(res.transformation)
+
+
+def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpiece: str = "plug_b",
+                  table_plane_cam: np.ndarray | None = None) -> PoseResult:
+    """T_cam_part of ``workpiece`` from its (N, 3) camera-frame points (metres);
+    ``table_plane_cam`` (4,) = (n, d) with n.p + d = height above the table, camera frame."""
+    import open3d as o3d
+
+    cfg = cfg or PoseConfig()
+    t = {}
+    t0 = time.perf_counter()
+    pts = np.asarray(points_cam, np.float64)
+    n0 = len(pts)
+    if table_plane_cam is not None:
+        pts = pts[pts @ table_plane_cam[:3] + table_plane_cam[3] > cfg.table_margin_m]
+    pts = pts[statistical_outlier_removal(pts, cfg.sor_neighbors, cfg.sor_std_ratio, cfg.sor_two_sided)]
+    if len(pts) < 50:
+        raise PerceptionError(f"only {len(pts)} of {n0} segmented points are left after table and outlier removal; "
+                              "is workpiece B in view and segmented?")
+    scene = _pcd(pts)
+    fine = scene.voxel_down_sample(cfg.fine_voxel_m)
+    coarse = scene.voxel_down_sample(cfg.voxel_m)
+    t["preprocess"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    dense_m, coarse_m, feat_m, approach = _model(workpiece, cfg.model_points, cfg.voxel_m, cfg.fpfh_radius_m,
+                                                 cfg.normal_radius_m)
+    feat_s, f_s = _fpfh(coarse, cfg)
+    t["features"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    if cfg.method == "sac_ia":
+        cands, _ = sac_ia(np.asarray(coarse.points), feat_s, np.asarray(coarse_m.points), feat_m, cfg,
+                          np.random.default_rng(cfg.seed), top=cfg.hypotheses)
+    else:
+        o3d.utility.random.seed(cfg.seed)
+        f_m = o3d.pipelines.registration.Feature()
+        f_m.data = feat_m.T.copy()
+        cands = _ransac(coarse, f_s, coarse_m, f_m, cfg)[None]
+    t["coarse"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    reg = o3d.pipelines.registration
+    crit = reg.ICPConvergenceCriteria(1e-9, 1e-9, cfg.icp_iterations)
+    est = reg.TransformationEstimationPointToPoint()
+    # each coarse hypothesis gets a coarse ICP; the best fitness (then RMSE) goes on to the fine stages
+    best = None
+    for T0 in cands:
+        r = reg.registration_icp(coarse, coarse_m, cfg.icp_distances_m[0], T0, est, crit)
+        key = (round(r.fitness, 3), -r.inlier_rmse)
+        if best is None or key > best[0]:
+            best = (key, np.asarray(r.transformation), T0)
+    # near-symmetric parts (B's housing under a half turn): hop the winner about the approach axis
+    for ang in cfg.hop_deg:
+        Rz = spatial.transform_from(spatial.rotvec_to_matrix(np.radians(ang) * approach))
+        r = reg.registration_icp(coarse, coarse_m, cfg.icp_distances_m[0], Rz @ best[1], est, crit)
+        key = (round(r.fitness, 3), -r.inlier_rmse)
+        if key > best[0]:
+            best = (key, np.asarray(r.transformation), best[2])
+    T_part_cam, T_coarse = best[1], best[2]
+    res = None
+    fine_est = reg.TransformationEstimationPointToPlane() if cfg.fine_icp == "point_to_plane" else est
+    for d in cfg.icp_distances_m[1:]:
+        res = reg.registration_icp(fine, dense_m, d, T_part_cam, fine_est, crit)
+        T_part_cam = np.asarray(res.transformation)
+    t["icp"] = time.perf_counter() - t1
+    t["total"] = time.perf_counter() - t0
+    return PoseResult(spatial.invert(T_part_cam), spatial.invert(T_coarse), float(res.fitness), float(res.inlier_rmse),
+                      {"segmented": n0, "after_filters": len(pts), "coarse": len(coarse.points),
+                       "fine": len(fine.points)}, t)
+
+
+def table_plane_in_camera(T_base_cam: np.ndarray, table_z_m: float = 0.0) -> np.ndarray:
+    """(n, d) of the table plane z = table_z in the camera frame, n towards the camera side."""
+    n_cam = T_base_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    p_cam = spatial.apply(spatial.invert(T_base_cam), np.array([[0.0, 0.0, table_z_m]]))[0]
+    return np.r_[n_cam, -n_cam @ p_cam]

@@ -1,0 +1,96 @@
+"""Segmenters behind one interface, ``segment(depth (H, W) m) -> mask (H, W) bool``, on the
+net's image size (the sensor image sampled by ``downsample``), and the way up to the sensor's
+full resolution.
+
+``load_segmenter("attention_unet" | "unet" | "geometric", path=None)``: the nets load a
+checkpoint (default: the model shipped in ``peghole/perception/segment/models/``); torch
+missing or the file missing raise ``PerceptionError`` saying what to do, and the geometric
+segmenter needs neither.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from peghole.errors import PerceptionError
+from peghole.sensors.camera import Intrinsics
+
+MODELS_DIR = Path(__file__).parent / "models"
+DEFAULT_MODEL = MODELS_DIR / "attention_unet.pt"
+TRAIN_HINT = ("train one with `peghole dataset segmentation --n 500 --out data/seg && peghole segment train "
+              "--data data/seg --out PATH`, or use --segmenter geometric")
+
+
+def require_torch():
+    try:
+        import torch
+    except ImportError as e:
+        raise PerceptionError("the U-net segmenters need torch: pip install 'peghole[learn]' (torch==2.13.0); "
+                              "the geometric segmenter (--segmenter geometric) works without it") from e
+    return torch
+
+
+class NetSegmenter:
+    """A trained net (checkpoint of ``train.train``); CPU, ``threads`` torch threads."""
+
+    def __init__(self, path: str | Path | None = None, threads: int | None = 1) -> None:
+        torch = require_torch()
+        path = Path(path) if path is not None else DEFAULT_MODEL
+        if not path.is_file():
+            raise PerceptionError(f"no segmentation model at {path}; {TRAIN_HINT}")
+        from peghole.perception.segment.models import build_model
+
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001 - any unreadable file
+            raise PerceptionError(f"{path} is not a readable segmentation checkpoint ({e}); {TRAIN_HINT}") from e
+        if not isinstance(ckpt, dict) or ckpt.get("format") != "peghole-segment-net-1":
+            raise PerceptionError(f"{path} is not a peghole segmentation checkpoint; {TRAIN_HINT}")
+        if threads:
+            torch.set_num_threads(threads)
+        self._torch = torch
+        self.path, self.checkpoint = path, ckpt
+        self.name = ckpt["arch"]
+        self.downsample = int(ckpt["downsample"])
+        self.model = build_model(ckpt["arch"], ckpt["in_channels"], ckpt["base_channels"])
+        self.model.load_state_dict(ckpt["state_dict"])
+        self.model.eval()
+
+    def segment(self, depth: np.ndarray) -> np.ndarray:
+        from peghole.perception.segment.dataset import net_input
+
+        w, h = self.checkpoint["image_size"]
+        if depth.shape != (h, w):
+            raise PerceptionError(f"the net was trained on {w}x{h} images, got {depth.shape[1]}x{depth.shape[0]}; "
+                                  f"sample the sensor image with downsample {self.downsample} first")
+        with self._torch.no_grad():
+            logit = self.model(self._torch.from_numpy(net_input(depth)[None]))
+        return logit.numpy()[0, 0] >= 0.0
+
+
+def load_segmenter(kind: str = "attention_unet", path: str | Path | None = None, K: Intrinsics | None = None,
+                   threads: int | None = 1):
+    """A segmenter by name; ``K`` (the net-size image's intrinsics) is needed by the geometric one."""
+    if kind == "geometric":
+        from peghole.perception.segment.geometric import GeometricSegmenter
+        from peghole.sensors.structured_light import StructuredLightConfig
+
+        return GeometricSegmenter(K or StructuredLightConfig().intrinsics(8))
+    if kind not in ("attention_unet", "unet"):
+        raise PerceptionError(f"unknown segmenter {kind!r}; choose attention_unet, unet or geometric")
+    if path is None and kind == "unet":
+        path = MODELS_DIR / "unet.pt"
+    seg = NetSegmenter(path, threads)
+    return seg
+
+
+def segment_full(segmenter, depth_full: np.ndarray, downsample: int) -> np.ndarray:
+    """Segment a full-resolution image through the net-size image; the mask comes back at full
+    resolution (each net pixel covers its downsample x downsample block) and only on returns."""
+    from peghole.sensors.structured_light import downsample_depth
+
+    small = segmenter.segment(downsample_depth(depth_full, downsample))
+    big = np.kron(small, np.ones((downsample, downsample), bool))[: depth_full.shape[0], : depth_full.shape[1]]
+    return big & (depth_full > 0)
