@@ -157,6 +157,7 @@ def insert(
 class Cell(str, Enum):
     arm = "arm"
     gantry = "gantry"
+    plug = "plug"  # seed 002's eye-to-hand plug cell (peghole.cell.plug_job)
 
 
 @app.command()
@@ -168,6 +169,9 @@ def run(
     """Run one whole assembly cycle in simulation."""
     from peghole.errors import PegholeError
 
+    if cell is Cell.plug:  # seed 002's plug cell (plug_command reports its own errors)
+        from peghole.cell.plug_job import plug_command
+        return plug_command(seed=seed, json_path=json_path)
     if cell is Cell.arm:
         _fail(PegholeError("the FR3 assembly cycle (scan, localize, pick, insert every hole) is not built yet "
                            "(issue #4); run its stages with `peghole localize`, or `peghole run --cell gantry`"))
@@ -188,6 +192,10 @@ def _register_subcommands() -> None:
     app.command("campaign")(campaign_command)
     app.add_typer(calibrate_app, name="calibrate", help="Camera intrinsics and hand-eye calibration.")
     app.add_typer(cad_app, name="cad", help="Workpieces: inspect a STEP/IGES part and write its holes YAML.")
+    from peghole.segment_cli import dataset_app, segment_app  # seed 002: depth segmentation
+
+    app.add_typer(segment_app, name="segment", help="Depth segmentation of workpiece B: train, eval, predict.")
+    app.add_typer(dataset_app, name="dataset", help="Rendered data sets (segmentation).")
 
 
 _register_subcommands()

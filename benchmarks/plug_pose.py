@@ -1,0 +1,97 @@
+"""Pose and assembly benchmark of the plug cell (seed 002 Table 2 and sec. 4.2).
+
+For the scenes of the data set's test split (scene i re-rendered at the full 1280 x 1024
+sensor resolution), segment with the shipped attention U-net, then estimate B's pose with
+SAC-IA + ICP and with Open3D's RANSAC + ICP on the same points; print translation / rotation
+errors (camera frame) and times. With ``--assembly N``, run N whole cycles (``run_plug``, one
+simulated eye-to-hand calibration shared by all: the cell is calibrated once) and print the
+success rate.
+
+    python benchmarks/plug_pose.py --scenes 20 [--assembly 50] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", type=int, default=20)
+    ap.add_argument("--first", type=int, default=450, help="first scene index (450 = the test split of 500)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--assembly", type=int, default=0)
+    ap.add_argument("--segmenter", default="attention_unet")
+    a = ap.parse_args()
+
+    from peghole import spatial
+    from peghole.perception.plug_pose import PoseConfig, estimate_pose, table_plane_in_camera
+    from peghole.perception.segment.dataset import render_sample
+    from peghole.perception.segment.predict import load_segmenter, segment_full
+    from peghole.perception.segment.scene import PlugSceneConfig
+    from peghole.sensors.camera import points_from_depth
+
+    cfg = PlugSceneConfig()
+    K = cfg.camera.intrinsics()
+    seg = load_segmenter(a.segmenter, None, cfg.camera.intrinsics(8))
+    res = {"sac_ia": [], "ransac": []}
+    seg_ms = []
+    for i in range(a.first, a.first + a.scenes):
+        depth, label, T_cam_part, _ = render_sample(cfg, a.seed, i, 1)
+        t0 = time.perf_counter()
+        mask = segment_full(seg, depth, 8)
+        seg_ms.append((time.perf_counter() - t0) * 1e3)
+        pts, idx = points_from_depth(depth, K)
+        P = pts[mask.ravel()[idx]]
+        for m in res:
+            t0 = time.perf_counter()
+            try:
+                r = estimate_pose(P, PoseConfig(method=m), table_plane_cam=table_plane_in_camera(cfg.T_base_cam()))
+                et, er = spatial.pose_error(T_cam_part, r.T_cam_part)
+                res[m].append((et * 1e3, np.degrees(er), time.perf_counter() - t0))
+            except Exception as e:  # noqa: BLE001 - count it as a failure
+                res[m].append((np.inf, np.inf, time.perf_counter() - t0))
+                print(f"scene {i} {m}: {e}")
+    print(f"{a.scenes} test scenes (1280x1024 structured light), segmenter {a.segmenter} "
+          f"({np.mean(seg_ms):.1f} ms/image incl. sampling and upsampling)")
+    print(f"{'coarse method':14s} {'trans mean/med/max (mm)':>26s} {'rot mean/med/max (deg)':>25s} "
+          f"{'<=0.5mm&0.5deg':>15s} {'time mean/max (s)':>18s}")
+    for m, v in res.items():
+        v = np.array(v)
+        ok = np.mean((v[:, 0] <= 0.5) & (v[:, 1] <= 0.5))
+        print(f"{m:14s} {v[:,0].mean():8.3f} {np.median(v[:,0]):8.3f} {v[:,0].max():8.3f} "
+              f"{v[:,1].mean():8.3f} {np.median(v[:,1]):7.3f} {v[:,1].max():8.3f} {ok:15.2%} "
+              f"{v[:,2].mean():8.2f} {v[:,2].max():8.2f}")
+    print("seed 002 Table 2 (its method): 1.19 mm, 1.27 deg, 7.5 s")
+    if a.assembly:
+        from peghole.cell.plug_job import PlugJob, believed_camera, run_plug
+
+        job0 = PlugJob(seed=a.seed)
+        T_bel, cal = believed_camera(job0, np.random.default_rng(a.seed))
+        print(f"eye-to-hand calibration (simulated session): camera off by {cal['camera_translation_error_mm']:.3f} mm / "
+              f"{cal['camera_rotation_error_deg']:.4f} deg")
+        ok, hole_err, walls, fails = 0, [], [], []
+        for k in range(a.assembly):
+            t0 = time.perf_counter()
+            try:
+                rep = run_plug(PlugJob(seed=1000 + k, segmenter=a.segmenter), segmenter=seg, T_base_cam_believed=T_bel)
+                ok += bool(rep["success"])
+                hole_err.append(rep["hole_error_mm"])
+                if not rep["success"]:
+                    fails.append((1000 + k, rep["insertion"]["failure_reason"]))
+            except Exception as e:  # noqa: BLE001
+                fails.append((1000 + k, str(e)))
+            walls.append(time.perf_counter() - t0)
+        print(f"assembly: {ok}/{a.assembly} inserted ({ok / a.assembly:.1%}); bore error mean "
+              f"{np.mean(hole_err):.3f} / max {np.max(hole_err):.3f} mm (base frame); {np.mean(walls):.1f} s per cycle")
+        for s, f in fails:
+            print(f"  seed {s}: {f}")
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

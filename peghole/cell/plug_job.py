@@ -1,0 +1,224 @@
+"""``peghole run --cell plug``: seed 002's cell. A fixed structured-light camera sees workpiece B
+among distractors; the depth image is segmented (attention U-net by default), B's 6D pose
+estimated (SAC-IA + ICP), taken to the base frame through the eye-to-hand calibration, and the
+robot mates A (the held peg) into B's bore with the insertion skill in the MuJoCo workcell.
+
+Eye-to-hand calibration (``calibration``): ``simulated`` runs a whole simulated eye-to-hand
+session (``peghole.calibration.sim.calibrate_in_sim``, mount "to-hand": the board on the flange,
+20 views, OpenCV AX = ZB, leave-one-out filtering) and carries its error in the calibrated
+camera's frame, D = X_true^-1 X_est, over to the structured-light camera (believed T_base_cam =
+true T_base_cam D); ``error`` draws D with the given RMS translation / rotation (cheaper, for
+tests and benchmarks that calibrate once). The workcell holds only B (the distractors are not in
+MuJoCo) and B's bore is round there (19.5 mm; the key slot is not modelled: the skill does not
+turn the peg about its axis; the key angle the plug needs is reported).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from peghole import spatial
+from peghole.control.skill import SkillConfig
+from peghole.perception.plug_pose import PoseConfig
+from peghole.perception.segment.scene import PlugSceneConfig
+from peghole.sim.workcell import WorkcellConfig
+
+
+class PlugJob(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = 0
+    segmenter: Literal["attention_unet", "unet", "geometric"] = "attention_unet"
+    model_path: str | None = Field(None, description="checkpoint; the shipped default when None")
+    scene: PlugSceneConfig = Field(default_factory=PlugSceneConfig)
+    pose: PoseConfig = Field(default_factory=PoseConfig)
+    calibration: Literal["simulated", "error"] = "simulated"
+    calibration_error_mm: float = Field(0.1, ge=0.0, description="for calibration='error': RMS translation, mm")
+    calibration_error_deg: float = Field(0.02, ge=0.0, description="for calibration='error': RMS rotation, deg")
+    clearance_mm: float = Field(0.5, gt=0.0, lt=3.0)
+    min_depth_mm: float = Field(7.0, gt=0.0)
+    insert: bool = Field(True, description="run the insertion (False: perception only)")
+    workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
+    skill: SkillConfig = Field(default_factory=SkillConfig)
+    start_above_mm: float = Field(60.0, gt=5.0)
+
+
+def believed_camera(job: PlugJob, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """(believed T_base_cam, calibration report) of the cell's structured-light camera."""
+    T_true = job.scene.T_base_cam()
+    if job.calibration == "simulated":
+        from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
+
+        rep, data, truth = calibrate_in_sim(SimCalibrationConfig(mount="to-hand"), rng)
+        D = spatial.invert(data.T_mount_true) @ rep.result.X
+        info = {"method": "simulated eye-to-hand session", "translation_error_mm": truth["translation_error_mm"],
+                "rotation_error_deg": truth["rotation_error_deg"]}
+    else:
+        D = spatial.perturb(np.eye(4), rng, job.calibration_error_mm * 1e-3 / np.sqrt(3),
+                            np.radians(job.calibration_error_deg) / np.sqrt(3))
+        info = {"method": "drawn error"}
+    T_bel = T_true @ D
+    t, r = spatial.pose_error(T_true, T_bel)
+    info.update({"camera_translation_error_mm": t * 1e3, "camera_rotation_error_deg": float(np.degrees(r))})
+    return T_bel, info
+
+
+def perceive(job: PlugJob, segmenter, T_base_cam_believed: np.ndarray, rng: np.random.Generator) -> dict:
+    """Render, segment, estimate the pose; the scene and all truth-vs-estimate numbers."""
+    from peghole.cad.plugs import bore_hole
+    from peghole.perception.plug_pose import estimate_pose, table_plane_in_camera
+    from peghole.perception.segment.metrics import confusion, dice
+    from peghole.perception.segment.predict import segment_full
+    from peghole.perception.segment.scene import render_scene, sample_scene
+    from peghole.sensors.camera import points_from_depth
+
+    cfg = job.scene
+    t = {}
+    t0 = time.perf_counter()
+    scene = sample_scene(cfg, rng)
+    depth, label = render_scene(cfg, scene, rng, 1)
+    t["render"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mask = segment_full(segmenter, depth, 8)
+    t["segment"] = time.perf_counter() - t0
+    K = cfg.camera.intrinsics(1)
+    pts, idx = points_from_depth(depth, K)
+    sel = mask.ravel()[idx]
+    pose = estimate_pose(pts[sel], job.pose, "plug_b", table_plane_in_camera(T_base_cam_believed))
+    t["pose"] = pose.timings_s["total"]
+    T_cam_part_true = spatial.invert(cfg.T_base_cam()) @ scene.T_base_part
+    et, er = spatial.pose_error(T_cam_part_true, pose.T_cam_part)
+    T_base_part_est = T_base_cam_believed @ pose.T_cam_part
+    hole = bore_hole()
+    c_est = spatial.apply(T_base_part_est, hole.center[None])[0]
+    c_true = spatial.apply(scene.T_base_part, hole.center[None])[0]
+    a_est, a_true = spatial.rotate(T_base_part_est, hole.axis), spatial.rotate(scene.T_base_part, hole.axis)
+    from peghole.cad.plugs import key_direction_b
+
+    k_est, k_true = spatial.rotate(T_base_part_est, key_direction_b()), spatial.rotate(scene.T_base_part, key_direction_b())
+    return {"scene": scene, "T_base_part_est": T_base_part_est, "mask_dice": dice(*confusion(mask, label > 0)),
+            "objects": [o[0] for o in scene.objects], "pose_translation_error_mm": et * 1e3,
+            "pose_rotation_error_deg": float(np.degrees(er)), "pose_fitness": pose.fitness,
+            "hole_error_mm": float(np.linalg.norm(c_est - c_true) * 1e3),
+            "axis_error_deg": float(np.degrees(spatial.angle_between(a_est, a_true))),
+            "key_angle_deg": float(np.degrees(np.arctan2(k_est[1], k_est[0]))),
+            "key_error_deg": float(np.degrees(spatial.angle_between(k_est, k_true))),
+            "hole_estimate_m": c_est.tolist(), "axis_estimate": a_est.tolist(), "points": pose.n_points,
+            "timings_s": {**t, **{f"pose_{k}": v for k, v in pose.timings_s.items()}}}
+
+
+def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, hole_axis: np.ndarray,
+         rng: np.random.Generator) -> dict:
+    """The insertion of A into B's bore in the workcell from the perceived bore."""
+    from peghole.cad.plugs import plug_b
+    from peghole.cad.workpiece import Hole
+    from peghole.cell.insert_job import _ik_above, _Recorder
+    from peghole.control.skill import InsertionSkill
+    from peghole.robots import FR3Model, Payload
+    from peghole.sim.workcell import Workcell
+
+    wcfg = job.workcell.model_copy(deep=True)
+    wcfg.clearance_m = job.clearance_mm * 1e-3
+    b = plug_b()
+    cell = Workcell(b, "bore", wcfg, rng, T_base_part=T_base_part_true)
+    est = Hole("bore", np.asarray(hole_center), np.asarray(hole_axis) / np.linalg.norm(hole_axis),
+               b.holes[0].diameter, b.holes[0].depth)
+    peg = cell.scene.peg
+    com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * peg.length]) + cell.T_flange_tip_nominal[:3, 3]
+    model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(7850.0 * np.pi * peg.radius**2 * peg.length, com))
+    cell.reset(_ik_above(model, est, job.start_above_mm * 1e-3))
+    rec = _Recorder(cell, False)
+    w0 = time.perf_counter()
+    res = InsertionSkill(cell, model, est.center, est.axis, job.skill, monitor=rec).run()
+    rec.close()
+    depth = cell.released_depth if cell.released else cell.hole_depth()
+    out_of_contact = not cell.robot_in_contact()
+    ok = bool(res.success and cell.released and depth >= job.min_depth_mm * 1e-3 and out_of_contact)
+    reason = res.failure_reason
+    if res.success and not ok:
+        reason = f"not inserted (true depth {depth * 1e3:.2f} mm, out of contact {out_of_contact})"
+    return {"success": ok, "failure_reason": reason, "search_s": float(res.search_s), "depth_mm": float(depth * 1e3),
+            "sim_s": cell.time, "wall_s": time.perf_counter() - w0,
+            "timeline": [{"phase": p.phase, "t_start_s": p.t_start, "t_end_s": p.t_end, "note": p.note}
+                         for p in res.timeline]}
+
+
+def run_plug(job: PlugJob, step: Callable[[str], None] | None = None, out: str | Path | None = None,
+             segmenter=None, T_base_cam_believed: np.ndarray | None = None) -> dict:
+    """One cycle (module docstring); ``segmenter`` / ``T_base_cam_believed`` reuse a loaded net and
+    an existing calibration (benchmarks). Writes report.json and config.json into ``out``."""
+    from peghole.perception.segment.predict import load_segmenter
+
+    step = step or (lambda s: None)
+    r_cal, r_scene, r_cell = (np.random.default_rng(s) for s in np.random.SeedSequence(job.seed).spawn(3))
+    t0 = time.perf_counter()
+    cal = {"method": "given"}
+    if T_base_cam_believed is None:
+        step("calibrate")
+        T_base_cam_believed, cal = believed_camera(job, r_cal)
+    t_cal = time.perf_counter() - t0
+    step("segment")
+    if segmenter is None:
+        segmenter = load_segmenter(job.segmenter, job.model_path, job.scene.camera.intrinsics(8))
+    p = perceive(job, segmenter, T_base_cam_believed, r_scene)
+    rep = {"cell": "plug", "seed": job.seed, "segmenter": getattr(segmenter, "name", job.segmenter),
+           "calibration": cal, **{k: v for k, v in p.items() if k not in ("scene", "T_base_part_est")}}
+    rep["timings_s"]["calibrate"] = t_cal
+    if job.insert:
+        step("insert")
+        rep["insertion"] = mate(job, p["scene"].T_base_part, np.array(p["hole_estimate_m"]), np.array(p["axis_estimate"]),
+                                r_cell)
+        rep["success"] = rep["insertion"]["success"]
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps(rep, indent=2, default=float))
+        (out / "config.json").write_text(job.model_dump_json(indent=2))
+    return rep
+
+
+def format_report(rep: dict) -> str:
+    lines = [f"plug cell, seed {rep['seed']}: segmenter {rep['segmenter']}, objects {', '.join(rep['objects'])}",
+             f"calibration ({rep['calibration']['method']}): camera pose off by "
+             f"{rep['calibration'].get('camera_translation_error_mm', 0):.3f} mm / "
+             f"{rep['calibration'].get('camera_rotation_error_deg', 0):.4f} deg",
+             f"segmentation Dice {rep['mask_dice']:.3f}; pose error {rep['pose_translation_error_mm']:.3f} mm / "
+             f"{rep['pose_rotation_error_deg']:.3f} deg (camera frame, fitness {rep['pose_fitness']:.2f}); bore "
+             f"{rep['hole_error_mm']:.3f} mm / axis {rep['axis_error_deg']:.3f} deg (base frame); key at "
+             f"{rep['key_angle_deg']:.1f} deg (off {rep['key_error_deg']:.2f} deg)"]
+    t = rep["timings_s"]
+    lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items() if not k.startswith("pose_")))
+    if "insertion" in rep:
+        ins = rep["insertion"]
+        lines.append(f"{'phase':10s} {'start (s)':>10s} {'end (s)':>10s}  note")
+        for p in ins["timeline"]:
+            lines.append(f"{p['phase']:10s} {p['t_start_s']:10.3f} {p['t_end_s']:10.3f}  {p['note']}")
+        lines.append(("inserted" if ins["success"] else f"FAILED: {ins['failure_reason']}")
+                     + f" (depth {ins['depth_mm']:.2f} mm, search {ins['search_s']:.2f} s, wall {ins['wall_s']:.1f} s)")
+    return "\n".join(lines)
+
+
+def plug_command(seed: int = 0, json_path: Path | None = None, segmenter: str = "attention_unet",
+                 out: Path | None = None) -> dict:
+    """``peghole run --cell plug``: one cycle, printed; the run folder and JSON on request."""
+    import typer
+
+    from peghole.cli_common import fail
+    from peghole.errors import PegholeError
+
+    try:
+        job = PlugJob(seed=seed, segmenter=segmenter)
+        rep = run_plug(job, lambda s: typer.echo(f"[{s}]", err=True), out)
+    except PegholeError as e:
+        fail(e)
+    typer.echo(format_report(rep))
+    if json_path is not None:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(rep, indent=2, default=float))
+    return rep

@@ -1,0 +1,142 @@
+"""Segmentation: focal loss, attention modules, a tiny training run, metrics, missing model /
+torch, the geometric baseline, the CLI."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+torch = pytest.importorskip("torch")
+
+from peghole.errors import PerceptionError  # noqa: E402
+from peghole.perception.segment import metrics  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from peghole.perception.segment.dataset import write_dataset
+
+    return write_dataset(tmp_path_factory.mktemp("seg"), n=12, seed=3)
+
+
+def test_focal_loss_matches_hand_computed_value():
+    from peghole.perception.segment.loss import focal_loss
+
+    logits = torch.tensor([0.0, 2.0, -1.0])
+    y = torch.tensor([1.0, 0.0, 1.0])
+    a, g = 0.75, 2.0
+    p = [0.5, 1 / (1 + math.exp(-2.0)), 1 / (1 + math.exp(1.0))]
+    pt = [p[0], 1 - p[1], p[2]]
+    at = [a, 1 - a, a]
+    want = sum(-at[i] * (1 - pt[i]) ** g * math.log(pt[i]) for i in range(3)) / 3
+    assert float(focal_loss(logits, y, a, g)) == pytest.approx(want, rel=1e-6)
+    # gamma = 0: alpha-weighted binary cross entropy
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, weight=torch.tensor(at))
+    assert float(focal_loss(logits, y, a, 0.0)) == pytest.approx(float(bce), rel=1e-6)
+
+
+def test_attention_modules_keep_shapes_and_attend():
+    from peghole.perception.segment.models import (AttentionFusion, AttentionUNet, ChannelAttention, PlainUNet,
+                                                   SpatialAttention)
+
+    torch.manual_seed(0)
+    x = torch.rand(2, 8, 16, 20)
+    for m in (ChannelAttention(8), SpatialAttention(), AttentionFusion(8)):
+        y = m(x, x) if isinstance(m, AttentionFusion) else m(x)
+        assert y.shape == x.shape
+    cam, sam = ChannelAttention(8)(x), SpatialAttention()(x)
+    # weights in (0, 1): the attended maps are smaller than the input but not zero, and differ per channel / pixel
+    assert torch.all(cam < x + 1e-7) and torch.all(sam < x + 1e-7) and float(cam.sum()) > 0
+    ratio_c = (cam / x)[:, :, 0, 0]
+    assert float(ratio_c.std()) > 1e-4  # one weight per channel
+    ratio_s = (sam / x)[:, 0]
+    assert float(ratio_s.std()) > 1e-4  # one weight per pixel
+    with pytest.raises(ValueError, match="one shape"):
+        AttentionFusion(8)(x, torch.rand(2, 8, 8, 10))
+    for net in (AttentionUNet(base=4), PlainUNet(base=4)):
+        net.eval()
+        assert net(torch.rand(1, 2, 128, 160)).shape == (1, 1, 128, 160)
+
+
+def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path):
+    from peghole.perception.segment.predict import NetSegmenter
+    from peghole.perception.segment.train import TrainConfig, train
+
+    r = train(TrainConfig(base_channels=4, epochs=5, lr=3e-3, seed=0), tiny_data, tmp_path / "tiny.pt")
+    losses = [h["train_loss"] for h in r["history"]]
+    assert losses[-1] < 0.85 * losses[0] and all(b < a for a, b in zip(losses, losses[1:])), losses
+    ckpt = torch.load(tmp_path / "tiny.pt", weights_only=False)
+    assert ckpt["config"]["base_channels"] == 4 and "val" in ckpt["metrics"] and len(ckpt["history"]) == 5
+    seg = NetSegmenter(tmp_path / "tiny.pt")
+    assert seg.segment(np.full((128, 160), 0.45, np.float32)).shape == (128, 160)
+
+
+def test_metrics_by_hand():
+    t = np.zeros((4, 4), bool)
+    t[:2, :2] = True
+    p = np.zeros((4, 4), bool)
+    p[:2, :3] = True  # 4 TP, 2 FP
+    tp, tn, fp, fn = metrics.confusion(p, t)
+    assert (tp, tn, fp, fn) == (4, 10, 2, 0)
+    assert metrics.accuracy(tp, tn, fp, fn) == pytest.approx(14 / 16)
+    assert metrics.dice(tp, tn, fp, fn) == pytest.approx(8 / 10)
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    from peghole.perception.segment.predict import load_segmenter
+
+    with pytest.raises(PerceptionError, match="peghole segment train"):
+        load_segmenter("attention_unet", tmp_path / "nope.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(PerceptionError, match="not a readable"):
+        load_segmenter("attention_unet", tmp_path / "junk.pt")
+
+
+def test_without_torch_a_clear_message_and_geometric_still_works():
+    code = """
+import importlib.abc, sys
+class NoTorch(importlib.abc.MetaPathFinder):  # torch not installed
+    def find_spec(self, name, path, target=None):
+        if name == 'torch' or name.startswith('torch.'):
+            raise ImportError('No module named torch')
+sys.meta_path.insert(0, NoTorch())
+import numpy as np
+from peghole.errors import PerceptionError
+from peghole.perception.segment.predict import load_segmenter
+from peghole.perception.segment.dataset import render_sample
+from peghole.perception.segment.scene import PlugSceneConfig
+from peghole.perception.segment.metrics import confusion, dice
+try:
+    load_segmenter('attention_unet')
+except PerceptionError as e:
+    print('ERR', e)
+d, lab, _, _ = render_sample(PlugSceneConfig(), 0, 1)
+m = load_segmenter('geometric').segment(d)
+print('DICE', dice(*confusion(m, lab > 0)))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "peghole[learn]" in out and "geometric" in out
+    assert float(out.split("DICE")[1]) > 0.7
+
+
+def test_dataset_format_and_cli_eval(tiny_data, tmp_path):
+    from peghole.cli import app
+    from peghole.perception.segment.dataset import load_meta, load_split
+
+    meta = load_meta(tiny_data)
+    assert meta["splits"] == {"train": 10, "val": 1, "test": 1} and meta["intrinsics"]["width"] == 160
+    s = load_split(tiny_data, "train")
+    assert s["depth"].shape == (10, 128, 160) and s["label"].dtype == np.uint8 and s["T_cam_part"].shape == (10, 4, 4)
+    assert 100 < s["label"].sum(axis=(1, 2)).min()  # B is in every image
+    out = tmp_path / "eval.json"
+    r = CliRunner().invoke(app, ["segment", "eval", "--data", str(tiny_data), "--segmenter", "geometric",
+                                 "--split", "train", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert {"accuracy", "dice", "ms_per_image"} <= set(rep) and rep["accuracy"] > 0.95
+    r = CliRunner().invoke(app, ["segment", "eval", "--data", str(tmp_path / "none")])
+    assert r.exit_code == 2 and "peghole dataset segmentation" in r.output
