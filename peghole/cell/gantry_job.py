@@ -87,6 +87,7 @@ class GantryCellConfig(_Cfg):
     calib_views: int = Field(12, ge=5)
     calib_seed: int = 12345
     template_half_px: int = Field(34, ge=8)
+    template_views: int = Field(9, ge=1, description="renders fused into each template (sub-pixel jitter)")
     use_side_height: bool = True
     missing: tuple[str, ...] = Field((), description="object names left out of the scene (tests: 'not found')")
 
@@ -192,26 +193,44 @@ def _object_centre_z(obj: ObjectPose, sc: GantrySceneConfig) -> float:
 
 @lru_cache(maxsize=4)
 def _templates(cfg_json: str) -> dict[str, Template]:
+    """One fused template per object, learned from ``template_views`` renders of the object alone
+    at yaw 0 on the optical axis (its centre on the principal point's ray), each with its own
+    brightness and noise draw, so that no side wall (peg) or inner wall (hole) is baked in."""
     cfg = GantryCellConfig.model_validate_json(cfg_json)
     top_cal, _, _ = _calibrated_cell(cfg_json)
     top_true = cfg.top.camera()
     sc = cfg.scene
-    # reference layout: pegs in a row above holes, all at yaw 0, around the image centre
-    xs = 0.2 + 0.068 * (np.arange(len(sc.shapes)) - 0.5 * (len(sc.shapes) - 1))
-    pegs = [ObjectPose(f"peg_{s}", s, "peg", np.array([x, 0.205]), 0.0) for s, x in zip(sc.shapes, xs)]
-    holes = [ObjectPose(f"hole_{s}", s, "hole", np.array([x, 0.125]), 0.0) for s, x in zip(sc.shapes, xs)]
-    sim = GantrySim(GantryScene(sc, pegs, holes), cfg.kinematics, settle_s=0.01)
-    meshes = sim.geoms_for_render()
     rng = np.random.default_rng(cfg.calib_seed + 1)
-    images = [_undistort(render_shaded(meshes, top_true, cfg.shading, rng), top_cal) for _ in range(3)]
+    r = int(np.ceil(cfg.template_half_px * np.sqrt(2.0))) + 12
+    cx, cy = top_cal.K.cx, top_cal.K.cy
+    roi = (int(cx) - r, int(cy) - r, int(cx) + r + 1, int(cy) + r + 1)
+    shading = cfg.shading.model_copy(update={"supersample": 4})
     out = {}
-    for o in pegs + holes:
-        z = _object_centre_z(o, sc)
-        p = np.array([[o.xy[0], o.xy[1], z], [o.xy[0] + 0.005, o.xy[1], z]])
-        uv = top_cal.project_ideal(p)
-        a0 = float(np.arctan2(*(uv[1] - uv[0])[::-1]))
-        period = 360.0 / SYMMETRY[o.shape] if SYMMETRY[o.shape] else 0.0
-        out[o.name] = learn_template(o.name, images, [uv[0]] * 3, cfg.template_half_px, period, a0)
+    for kind in ("peg", "hole"):
+        for s in sc.shapes:
+            name = f"{kind}_{s}"
+            probe = ObjectPose(name, s, kind, np.zeros(2), 0.0)
+            z = _object_centre_z(probe, sc)
+            xy_c = ideal_pixels_to_plane(top_cal, np.array([[cx, cy]]), _plane_z(z))[0, :2]
+            images, centres = [], []
+            for k in range(cfg.template_views):
+                # sub-pixel jitter on a grid over one pixel, so the renderer's edge quantisation
+                # (super-samples) averages out instead of biasing the template's centre
+                jit = (np.array([k % 3, (k // 3) % 3]) / 3.0 + rng.uniform(0, 1 / 3.0, 2) - 0.5) / top_cal.K.fx * (
+                    top_cal.T_world_cam[2, 3] - z)
+                o = ObjectPose(name, s, kind, xy_c + jit, 0.0)
+                sim = GantrySim(GantryScene(sc, [o] if kind == "peg" else [], [o] if kind == "hole" else []),
+                                cfg.kinematics, settle_s=0.0)
+                img = np.full((top_true.K.height, top_true.K.width), 0, np.uint8)
+                img[roi[1]:roi[3], roi[0]:roi[2]] = render_shaded(sim.geoms_for_render(), top_true, shading, rng, roi)
+                images.append(_undistort(img, top_cal))
+                centres.append(top_cal.project_ideal(np.array([[o.xy[0], o.xy[1], z]]))[0])
+            p = np.array([[xy_c[0], xy_c[1], z], [xy_c[0] + 0.005, xy_c[1], z]])
+            uv = top_cal.project_ideal(p)
+            a0 = float(np.arctan2(*(uv[1] - uv[0])[::-1]))
+            period = 360.0 / SYMMETRY[s] if SYMMETRY[s] else 0.0
+            out[name] = learn_template(name, images, centres, cfg.template_half_px, period, a0)
+            out[name].warm(cfg.match)
     return out
 
 
@@ -273,7 +292,7 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
     for name, m in matches.items():
         o = truth[name]
         if isinstance(m, TemplateNotFound):
-            est[name] = {"found": False, "best_score": m.best_score}
+            est[name] = {"found": False, "best_score": m.best_score, "reason": str(m)}
             continue
         z = _object_centre_z(o, sc)
         if o.kind == "peg" and cfg.use_side_height:
@@ -306,8 +325,7 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
             except PegholeError as e:
                 entry["error"] = str(e)
         else:
-            entry["error"] = "not found: " + ", ".join(f"{n} (best score {est[n]['best_score']:.3f})"
-                                                     for n in (pn, hn) if not est[n]["found"])
+            entry["error"] = "not found: " + "; ".join(est[n]["reason"] for n in (pn, hn) if not est[n]["found"])
         per_peg.append(entry)
         for n in (pn, hn):
             o, e = truth[n], est[n]

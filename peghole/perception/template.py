@@ -2,23 +2,38 @@
 
 NCC (OpenCV's ``TM_CCOEFF_NORMED``) subtracts the local mean and divides by the local energy,
 so a global brightness gain and offset leave the score unchanged; plain cross-correlation
-(``TM_CCORR``) is kept for the benchmark. The search:
+(``TM_CCORR``, method ``"cc"``) is kept as the seed's baseline. The search, full 360°:
 
-1. *learning* — several views of the object (different brightness) are cropped around the
-   object's centre, each normalised to zero mean and unit variance, and averaged: the fused
-   template of the seed (Fig. 5). The crop is ``√2`` larger than the template so that every
-   rotated template is cut from real pixels (no empty corners); rotated templates are made for
-   each coarse and fine angle step over one symmetry period, with their image pyramids;
-2. *coarse* — at the top pyramid level the whole image is searched with every coarse angle;
-3. *fine* — at each lower level only a window around the candidate is searched, with angles
-   around the candidate's; at full resolution the angle step is ``fine_step_deg``;
-4. *sub-pixel / sub-degree* — a parabola through the score at the best angle and its two
-   neighbours gives the angle; a 2D quadratic through the 3×3 scores around the peak of the
-   template rotated to that angle gives the position.
+1. *learning* — several views of the object (brightness, noise and sub-pixel position drawn per
+   view) are cropped around the object's centre, each normalised to zero mean and unit
+   variance, and averaged: the seed's fused template (Fig. 5). The crop is ``√2`` larger than
+   the matched window so that every rotated template is cut from real pixels. Rotated templates
+   (and their pyramid levels) are cached per object on the angle grid.
+2. *candidates* — at the top pyramid level (``levels`` halvings) the whole image is correlated
+   once with the template averaged over its rotations (a rotation-invariant proxy); the
+   ``top_k`` best peaks, kept apart by non-maximum suppression, are the candidates.
+3. *angle sweep* — at each candidate every coarse angle (``coarse_step_deg`` over one symmetry
+   period: 90° square, 60° hex, 360° keyed, none for round) is tried in a small window, at the
+   top level, or one level finer for a one-fold part whose key the top level blurs away.
+   Candidates far below the template's best are dropped.
+4. *refinement* — the angle at ``mid_step_deg`` then ``fine_step_deg`` around the best, each
+   in a ±``window_px`` window at the next finer level, down to full resolution.
+5. *sub-degree / sub-pixel* — a parabola through the score at the best angle and its two
+   neighbours, twice (1°, then 0.25°), gives the angle; a 2D quadratic through the 3×3 scores
+   around the peak gives the position. With ``subpixel="gradient"`` these last scores are NCC of
+   the (x, y) gradient images (``TM_CCORR_NORMED`` over two channels): an edge of lower contrast
+   on one side (a peg's lit side wall, a hole's inner wall) does not pull the peak the way it
+   pulls an intensity NCC, whose zero-mean template is not zero at the edges. The reported
+   score is always the intensity NCC at the final pose.
 
-An object whose best score is below ``min_score`` raises ``TemplateNotFound`` with that score.
-Angles are in the image (radians, counter-clockwise on the screen, i.e. with v pointing down, the
-object's reference direction turns from ``a0`` to ``a0 − angle``).
+``match_all`` matches every template in one image and assigns templates to locations jointly
+(``scipy.optimize.linear_sum_assignment`` on the refined scores), so that two look-alike objects
+(round and keyed) cannot both take one object, nor swap: an assignment whose score margin over
+the swapped or displaced alternative is below ``min_margin`` is rejected as ambiguous. A template
+whose best score is below ``min_score`` is "not found" with that score.
+
+Angles are in the image (degrees, counter-clockwise on the screen, i.e. with v pointing down,
+the object's reference direction turns from ``a0`` to ``a0 − angle``).
 """
 
 from __future__ import annotations
@@ -36,12 +51,24 @@ from peghole.errors import PerceptionError
 class TemplateNotFound(PerceptionError):
     """No match above the score threshold; ``best_score`` says how close it came."""
 
-    def __init__(self, name: str, best_score: float, min_score: float, centre_px=None) -> None:
+    def __init__(self, name: str, best_score: float, min_score: float, centre_px=None, reason: str | None = None) -> None:
         self.name, self.best_score, self.min_score = name, float(best_score), float(min_score)
         self.centre_px = centre_px
-        super().__init__(f"template {name!r} not found: best score {best_score:.3f} < {min_score:.3f} "
-                         f"(at pixel {None if centre_px is None else np.round(centre_px, 1).tolist()}); check that "
-                         "the object is in view, or lower min_score if the images are very noisy")
+        where = None if centre_px is None else np.round(np.asarray(centre_px, float), 1).tolist()
+        super().__init__(reason or (
+            f"template {name!r} not found: best score {best_score:.3f} < {min_score:.3f} (at pixel {where}); "
+            "check that the object is in view, or lower min_score if the images are very noisy"))
+
+
+class TemplateAmbiguous(TemplateNotFound):
+    """The best location is not clearly better than another one (look-alike objects)."""
+
+    def __init__(self, name: str, best_score: float, other_score: float, min_margin: float, centre_px, other: str) -> None:
+        self.other_score = float(other_score)
+        where = np.round(np.asarray(centre_px, float), 1).tolist()
+        super().__init__(name, best_score, min_margin, centre_px, reason=(
+            f"template {name!r} ambiguous: best score {best_score:.3f} at pixel {where}, but {other} scores "
+            f"{other_score:.3f} (margin < {min_margin:.3f}); the objects look too much alike at this resolution"))
 
 
 class MatchConfig(BaseModel):
@@ -50,20 +77,28 @@ class MatchConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     method: Literal["ncc", "cc"] = Field("ncc", description="ncc: TM_CCOEFF_NORMED; cc: plain TM_CCORR")
-    levels: int = Field(2, ge=0, le=4, description="pyramid levels above full resolution")
-    coarse_step_deg: float = Field(8.0, gt=0)
-    mid_step_deg: float = Field(3.0, gt=0, description="angle step at the levels between")
+    levels: int = Field(2, ge=0, le=4, description="pyramid levels above full resolution (top = candidates)")
+    top_k: int = Field(4, ge=1, description="candidate peaks per template at the top level")
+    coarse_step_deg: float = Field(10.0, gt=0, description="angle sweep step at the candidates")
+    mid_step_deg: float = Field(2.5, gt=0)
     fine_step_deg: float = Field(1.0, gt=0)
-    window_px: int = Field(3, ge=1, description="search half-window at each finer level (that level's pixels)")
-    min_score: float = Field(0.6, description="below this the object is reported not found")
+    window_px: int = Field(2, ge=1, description="search half-window at each finer level (that level's pixels)")
+    prune: float = Field(0.15, ge=0, description="drop candidates whose sweep score is this far below the best")
+    keep: int = Field(2, ge=1, description="candidates per template refined at full resolution")
+    subpixel: Literal["gradient", "intensity"] = "gradient"
+    min_score: float = Field(0.6, description="below this the object is reported not found (ncc)")
+    min_margin: float = Field(0.02, ge=0, description="score margin below which a match is ambiguous (ncc)")
+
+
+_GRID = 0.25  # rotated templates on multiples of this angle (deg) are cached
 
 
 @dataclass
 class Template:
     """A fused template: ``master`` (S, S) float32, zero mean / unit variance, centred on the
-    object's centre; ``half`` the half size of the matched (rotated) template; ``period_deg``
-    the symmetry period (360 keyed, 90 square, 60 hex; 0 round); ``a0`` the image angle of the
-    object's reference (+x) direction when learned."""
+    object's centre; ``half`` the half size of the matched (rotated) window; ``period_deg``
+    the symmetry period (360 keyed, 90 square, 60 hex; 0 round); ``a0`` the image angle
+    (radians, atan2(dv, du)) of the object's reference (+x) direction when learned."""
 
     name: str
     master: np.ndarray
@@ -72,35 +107,58 @@ class Template:
     a0: float = 0.0
     _cache: dict = field(default_factory=dict, repr=False)
 
-    def rotated(self, angle_deg: float) -> np.ndarray:
-        """(2 half + 1)² template turned by ``angle_deg`` (cv2 convention: CCW on screen)."""
-        key = round(float(angle_deg), 6)
-        t = self._cache.get(key)
+    def _rotate(self, angle_deg: float) -> np.ndarray:
+        S = self.master.shape[0]
+        c = (S - 1) / 2.0
+        M = cv2.getRotationMatrix2D((c, c), float(angle_deg), 1.0)
+        M[:, 2] += self.half - c  # centre of the master -> centre of the output
+        n = 2 * self.half + 1
+        return cv2.warpAffine(self.master, M, (n, n), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+    def rotated(self, angle_deg: float, level: int = 0) -> np.ndarray:
+        """(2 half + 1)² template turned by ``angle_deg`` (cv2 convention: CCW on screen), at a
+        pyramid level; cached on the angle grid."""
+        a = float(angle_deg) % 360.0
+        on_grid = abs(a / _GRID - round(a / _GRID)) < 1e-9
+        key = ("r", round(a, 6), level)
+        t = self._cache.get(key) if on_grid else None
         if t is None:
-            S = self.master.shape[0]
-            c = (S - 1) / 2.0
-            M = cv2.getRotationMatrix2D((c, c), float(angle_deg), 1.0)
-            M[:, 2] += self.half - c  # centre of the master -> centre of the output
-            n = 2 * self.half + 1
-            t = cv2.warpAffine(self.master, M, (n, n), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
-            self._cache[key] = t
+            t = self._rotate(a) if level == 0 else cv2.pyrDown(self.rotated(a, level - 1))
+            if on_grid:
+                self._cache[key] = t
         return t
 
-    def pyramid(self, angle_deg: float, level: int) -> np.ndarray:
-        key = (round(float(angle_deg), 6), level)
+    def gradient(self, angle_deg: float) -> np.ndarray:
+        """(n, n, 2) Sobel gradient of the full-resolution rotated template."""
+        return _gradient(self.rotated(angle_deg))
+
+    def mean_over_rotations(self, level: int) -> np.ndarray:
+        """The template averaged over its rotations (one period), at a level: rotation invariant."""
+        key = ("mean", level)
         t = self._cache.get(key)
         if t is None:
-            t = self.rotated(angle_deg)
+            angs = self.angles(self.period_deg / 36.0 if self.period_deg > 0 else 1.0)
+            t = np.mean([self.rotated(a) for a in angs], axis=0).astype(np.float32)
             for _ in range(level):
                 t = cv2.pyrDown(t)
             self._cache[key] = t
         return t
 
     def angles(self, step_deg: float) -> np.ndarray:
+        """Angles (deg) over one symmetry period at about ``step_deg``."""
         if self.period_deg <= 0:
             return np.array([0.0])
         n = max(1, int(round(self.period_deg / step_deg)))
         return np.arange(n) * (self.period_deg / n)
+
+    def warm(self, cfg: "MatchConfig") -> None:
+        """Fill the cache of rotated templates the coarse stages use (learning time, not search time)."""
+        for L in range(cfg.levels + 1):
+            self.mean_over_rotations(L)
+        for a in self.angles(cfg.coarse_step_deg):
+            self.rotated(a, cfg.levels)
+        for a in self.angles(cfg.mid_step_deg):
+            self.rotated(a, max(cfg.levels - 1, 0))
 
 
 def learn_template(name: str, images: Sequence[np.ndarray], centres_px: Sequence[Sequence[float]], half_px: int,
@@ -126,7 +184,7 @@ def learn_template(name: str, images: Sequence[np.ndarray], centres_px: Sequence
 @dataclass
 class Match:
     """One match: ``centre_px`` (2,) sub-pixel (u, v) of the object's centre, ``angle_deg`` of
-    the template rotation, ``score`` in [-1, 1] (NCC) or raw (cc)."""
+    the template rotation (modulo the symmetry period), ``score`` in [-1, 1] (NCC) or raw (cc)."""
 
     name: str
     centre_px: np.ndarray
@@ -138,119 +196,6 @@ class Match:
         return template.a0 - np.radians(self.angle_deg)
 
 
-def _score_map(image: np.ndarray, tmpl: np.ndarray, method: str) -> np.ndarray:
-    return cv2.matchTemplate(image, tmpl, cv2.TM_CCOEFF_NORMED if method == "ncc" else cv2.TM_CCORR)
-
-
-def _window(image: np.ndarray, centre: np.ndarray, half_t: int, w: int) -> tuple[np.ndarray, int, int]:
-    """Image window around ``centre`` where a template of half size ``half_t`` can be placed at
-    ±w pixels; returns (window, u0, v0) with u0, v0 the window's top-left."""
-    H, W = image.shape
-    u, v = int(round(centre[0])), int(round(centre[1]))
-    u0, v0 = max(0, u - half_t - w), max(0, v - half_t - w)
-    u1, v1 = min(W, u + half_t + w + 1), min(H, v + half_t + w + 1)
-    return image[v0:v1, u0:u1], u0, v0
-
-
-def _quad_peak(s: np.ndarray, i: int, j: int) -> tuple[float, float]:
-    """Sub-pixel offset (dx, dy) of the maximum of a 3×3 neighbourhood by a 2D quadratic fit."""
-    if not (0 < i < s.shape[0] - 1 and 0 < j < s.shape[1] - 1):
-        return 0.0, 0.0
-    z = s[i - 1:i + 2, j - 1:j + 2].astype(np.float64)
-    dx = 0.5 * (z[1, 2] - z[1, 0])
-    dy = 0.5 * (z[2, 1] - z[0, 1])
-    dxx = z[1, 2] - 2 * z[1, 1] + z[1, 0]
-    dyy = z[2, 1] - 2 * z[1, 1] + z[0, 1]
-    dxy = 0.25 * (z[2, 2] - z[2, 0] - z[0, 2] + z[0, 0])
-    Hm = np.array([[dxx, dxy], [dxy, dyy]])
-    if np.linalg.det(Hm) <= 0 or dxx >= 0:
-        return 0.0, 0.0
-    off = -np.linalg.solve(Hm, [dx, dy])
-    return tuple(np.clip(off, -1.0, 1.0))
-
-
-def match_template(image: np.ndarray, template: Template, cfg: MatchConfig = MatchConfig(),
-                   pyramid: list[np.ndarray] | None = None,
-                   exclude: Sequence[tuple[float, float, float]] = ()) -> Match:
-    """Find ``template`` in a grayscale ``image`` (any dtype): coarse-to-fine over the pyramid and
-    the template's angles; raises ``TemplateNotFound`` below ``cfg.min_score``. ``exclude``:
-    (u, v, radius) full-resolution discs where the object's centre may not be (claimed by others)."""
-    if pyramid is None:
-        pyramid = build_pyramid(image, cfg.levels)
-    L = len(pyramid) - 1
-    # coarse: whole image, every coarse angle
-    best = (-np.inf, None, 0.0)
-    for a in template.angles(cfg.coarse_step_deg):
-        t = template.pyramid(a, L)
-        if t.shape[0] >= pyramid[L].shape[0] or t.shape[1] >= pyramid[L].shape[1]:
-            raise PerceptionError(f"template {template.name!r} is larger than the image at pyramid level {L}")
-        s = _score_map(pyramid[L], t, cfg.method)
-        h = t.shape[0] // 2
-        for (eu, ev, er) in exclude:
-            cv2.circle(s, (int(round(eu / 2**L)) - h, int(round(ev / 2**L)) - h), int(np.ceil(er / 2**L)), -1e30, -1)
-        _, mx, _, loc = cv2.minMaxLoc(s)
-        if mx > best[0]:
-            best = (mx, np.array(loc, np.float64) + t.shape[0] // 2, a)
-    score, centre, angle = best
-    step_prev = cfg.coarse_step_deg
-    for level in range(L - 1, -1, -1):
-        centre = centre * 2.0
-        step = cfg.fine_step_deg if level == 0 else cfg.mid_step_deg
-        if template.period_deg <= 0:
-            cands = np.array([0.0])
-        elif level == L - 1 and template.period_deg >= 360:
-            # a one-fold part's angle rests on a small feature the coarsest level blurs away
-            cands = np.arange(0.0, 360.0, step)
-        else:
-            cands = angle + np.arange(-step_prev, step_prev + 1e-9, step)
-        best = (-np.inf, centre, angle, None, 0, 0)
-        for a in cands:
-            t = template.pyramid(a, level)
-            h = t.shape[0] // 2
-            win, u0, v0 = _window(pyramid[level], centre, h, cfg.window_px + (2 if level == L - 1 else 0))
-            if win.shape[0] < t.shape[0] or win.shape[1] < t.shape[1]:
-                continue
-            s = _score_map(win, t, cfg.method)
-            _, mx, _, loc = cv2.minMaxLoc(s)
-            if mx > best[0]:
-                best = (mx, np.array([u0 + loc[0] + h, v0 + loc[1] + h], np.float64), a, s, loc, (u0, v0, h))
-        score, centre, angle = best[0], best[1], best[2]
-        step_prev = step
-    # sub-degree: parabolas through the interpolated peak scores at angle ± step, halving the step
-    if template.period_deg > 0:
-        step = cfg.fine_step_deg
-        for _ in range(3):
-            sc = [_peak(pyramid[0], template, a, centre, cfg.method)[0] for a in (angle - step, angle, angle + step)]
-            denom = sc[0] - 2 * sc[1] + sc[2]
-            if np.all(np.isfinite(sc)) and denom < 0:
-                angle = angle + step * float(np.clip(0.5 * (sc[0] - sc[2]) / denom, -1, 1))
-            step *= 0.5
-    # sub-pixel at the refined angle
-    mx, centre = _peak(pyramid[0], template, angle, centre, cfg.method)
-    if cfg.method == "ncc" and mx < cfg.min_score:
-        raise TemplateNotFound(template.name, mx, cfg.min_score, centre)
-    if template.period_deg > 0:
-        angle = float(angle % template.period_deg)
-    return Match(template.name, centre, float(angle), float(mx))
-
-
-def _peak(image: np.ndarray, template: Template, angle: float, centre: np.ndarray, method: str) -> tuple[float, np.ndarray]:
-    """Sub-pixel peak (interpolated score, centre (2,)) of the template turned by ``angle`` near ``centre``."""
-    t = template.rotated(angle)
-    h = t.shape[0] // 2
-    win, u0, v0 = _window(image, centre, h, 2)
-    if win.shape[0] < t.shape[0] or win.shape[1] < t.shape[1]:
-        return -np.inf, centre
-    s = _score_map(win, t, method)
-    _, mx, _, loc = cv2.minMaxLoc(s)
-    dx, dy = _quad_peak(s, loc[1], loc[0])
-    i, j = loc[1], loc[0]
-    if 0 < i < s.shape[0] - 1 and 0 < j < s.shape[1] - 1:  # value of the fitted quadratic at its peak
-        gx, gy = 0.5 * (s[i, j + 1] - s[i, j - 1]), 0.5 * (s[i + 1, j] - s[i - 1, j])
-        mx = mx + 0.5 * (gx * dx + gy * dy)
-    return float(mx), np.array([u0 + j + h + dx, v0 + i + h + dy])
-
-
 def build_pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
     pyr = [np.asarray(image, np.float32)]
     for _ in range(levels):
@@ -258,60 +203,300 @@ def build_pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
     return pyr
 
 
-def match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig = MatchConfig()) -> dict[str, Match | TemplateNotFound]:
-    """Match every template in one image (one shared pyramid); a missing object maps to its
-    ``TemplateNotFound`` instead of raising."""
-    pyr = build_pyramid(image, cfg.levels)
-    out: dict[str, Match | TemplateNotFound] = {}
-    excl: dict[str, list] = {t.name: [] for t in templates}
-    by_name = {t.name: t for t in templates}
-    todo = list(by_name)
-    for _round in range(4):
-        for n in todo:
-            try:
-                out[n] = match_template(image, by_name[n], cfg, pyr, excl[n])
-            except TemplateNotFound as e:
-                out[n] = e
-        # two templates claiming one object: the higher score keeps it, the other searches again
-        todo = []
-        found = [n for n in out if isinstance(out[n], Match)]
-        for i, a in enumerate(found):
-            for b in found[i + 1:]:
-                ma, mb = out[a], out[b]
-                r = 0.5 * min(by_name[a].half, by_name[b].half)
-                if np.linalg.norm(ma.centre_px - mb.centre_px) < r:
-                    lose, win = (a, ma) if ma.score < mb.score else (b, mb)
-                    excl[lose].append((win.centre_px[0], win.centre_px[1], r))
-                    todo.append(lose)
-        todo = list(dict.fromkeys(todo))
-        if not todo:
-            break
-    # two similar objects (round vs keyed) may each take the other: keep the better assignment
-    names = [n for n in out if isinstance(out[n], Match)]
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            if a.split("_")[0] != b.split("_")[0]:
-                continue
-            ma, mb = out[a], out[b]
-            ab = _match_near(image, by_name[a], mb.centre_px, cfg)
-            ba = _match_near(image, by_name[b], ma.centre_px, cfg)
-            if ab is not None and ba is not None and ab.score + ba.score > ma.score + mb.score + 1e-4:
-                out[a], out[b] = ab, ba
-    return out
+def _gradient(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, np.float32)
+    return cv2.merge([cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3)])
 
 
-def _match_near(image: np.ndarray, template: Template, centre: np.ndarray, cfg: MatchConfig) -> Match | None:
-    """The template's best match with its centre near ``centre`` (a crop of the image)."""
-    m = 8 * 2**cfg.levels
+def _score_map(image: np.ndarray, tmpl: np.ndarray, method: str) -> np.ndarray:
+    return cv2.matchTemplate(image, tmpl, cv2.TM_CCOEFF_NORMED if method == "ncc" else cv2.TM_CCORR)
+
+
+def _window(image: np.ndarray, centre: np.ndarray, half_t: int, w: int) -> tuple[np.ndarray, int, int]:
+    """Image window around ``centre`` where a template of half size ``half_t`` can be placed at
+    ±w pixels; returns (window, u0, v0) with u0, v0 the window's top-left."""
     H, W = image.shape[:2]
-    u0, v0 = max(0, int(centre[0]) - template.half - m), max(0, int(centre[1]) - template.half - m)
-    u1, v1 = min(W, int(centre[0]) + template.half + m + 1), min(H, int(centre[1]) + template.half + m + 1)
-    try:
-        r = match_template(image[v0:v1, u0:u1], template, cfg.model_copy(update={"min_score": -1.0}))
-    except PerceptionError:
-        return None
-    r.centre_px = r.centre_px + [u0, v0]
-    return r
+    u, v = int(round(centre[0])), int(round(centre[1]))
+    u0, v0 = max(0, u - half_t - w), max(0, v - half_t - w)
+    u1, v1 = min(W, u + half_t + w + 1), min(H, v + half_t + w + 1)
+    return image[v0:v1, u0:u1], u0, v0
+
+
+def _quad_peak(s: np.ndarray, i: int, j: int) -> tuple[float, float, float]:
+    """Sub-pixel offset (dx, dy) and value of the maximum of a 2D quadratic through the 3×3
+    scores around (row i, column j); no offset at the border or for a non-peak."""
+    if not (0 < i < s.shape[0] - 1 and 0 < j < s.shape[1] - 1):
+        return 0.0, 0.0, float(s[i, j])
+    z = s[i - 1:i + 2, j - 1:j + 2].astype(np.float64)
+    gx, gy = 0.5 * (z[1, 2] - z[1, 0]), 0.5 * (z[2, 1] - z[0, 1])
+    dxx = z[1, 2] - 2 * z[1, 1] + z[1, 0]
+    dyy = z[2, 1] - 2 * z[1, 1] + z[0, 1]
+    dxy = 0.25 * (z[2, 2] - z[2, 0] - z[0, 2] + z[0, 0])
+    det = dxx * dyy - dxy * dxy
+    if det <= 0 or dxx >= 0:
+        return 0.0, 0.0, float(z[1, 1])
+    dx = float(np.clip(-(dyy * gx - dxy * gy) / det, -1.0, 1.0))
+    dy = float(np.clip(-(dxx * gy - dxy * gx) / det, -1.0, 1.0))
+    return dx, dy, float(z[1, 1] + 0.5 * (gx * dx + gy * dy))
+
+
+def _best_in_window(img: np.ndarray, t: np.ndarray, centre: np.ndarray, w: int, method: str):
+    """(score, integer centre (2,)) of the best placement of ``t`` within ±w of ``centre``."""
+    h = t.shape[0] // 2
+    win, u0, v0 = _window(img, centre, h, w)
+    if win.shape[0] < t.shape[0] or win.shape[1] < t.shape[1]:
+        return -np.inf, centre
+    _, mx, _, loc = cv2.minMaxLoc(_score_map(win, t, method))
+    return mx, np.array([u0 + loc[0] + h, v0 + loc[1] + h], np.float64)
+
+
+class _Image:
+    """One image prepared for matching: its pyramid and (once, lazily) its gradient image."""
+
+    def __init__(self, image: np.ndarray, cfg: MatchConfig) -> None:
+        self.pyr = build_pyramid(image, cfg.levels)
+        self.cfg = cfg
+        self._grad: np.ndarray | None = None
+
+    @property
+    def grad(self) -> np.ndarray:
+        if self._grad is None:
+            self._grad = _gradient(self.pyr[0])
+        return self._grad
+
+    def scores3(self, template: Template, angle: float, c: np.ndarray) -> np.ndarray | None:
+        """3×3 scores of the template turned by ``angle`` placed at the integer centre ``c`` ± 1 px
+        (full resolution): gradient NCC (``subpixel="gradient"``, ncc) or the method's score."""
+        cfg, h = self.cfg, template.half
+        u, v = int(c[0]), int(c[1])
+        H, W = self.pyr[0].shape
+        if u - h - 1 < 1 or v - h - 1 < 1 or u + h + 2 > W - 1 or v + h + 2 > H - 1:
+            return None
+        if cfg.subpixel == "gradient" and cfg.method == "ncc":
+            win = self.grad[v - h - 1:v + h + 2, u - h - 1:u + h + 2]
+            t = template.gradient(angle)
+            V = np.lib.stride_tricks.sliding_window_view(win, t.shape)[:, :, 0].reshape(9, -1)
+            den = np.sqrt(np.einsum("ij,ij->i", V, V)) * np.linalg.norm(t)
+            return (V @ t.ravel() / np.maximum(den, 1e-12)).reshape(3, 3)
+        win = self.pyr[0][v - h - 1:v + h + 2, u - h - 1:u + h + 2]
+        return _score_map(win, template.rotated(angle), cfg.method)
+
+    def subpixel(self, template: Template, angle: float, centre: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """(interpolated peak score, sub-pixel centre, integer centre) near the integer ``centre``;
+        the 3×3 neighbourhood follows the peak (at most two steps)."""
+        c = np.rint(centre).astype(int)
+        for _ in range(3):
+            s = self.scores3(template, angle, c)
+            if s is None:
+                return -np.inf, centre, c
+            i, j = np.unravel_index(int(np.argmax(s)), s.shape)
+            if (i, j) == (1, 1):
+                break
+            c = c + [j - 1, i - 1]
+        dx, dy, mx = _quad_peak(s, 1, 1)
+        return mx, np.array([c[0] + dx, c[1] + dy], np.float64), c
+
+
+def _sweep(im: _Image, template: Template, centre_top: np.ndarray) -> tuple[float, list[float], np.ndarray, int]:
+    """Every coarse angle at a candidate at the top level: (best score, the angles to refine,
+    centre, level). A one-fold part (keyed) keeps the two best local maxima of its angular
+    profile, for its key is blurred at the top level."""
+    cfg, L = im.cfg, len(im.pyr) - 1
+    angs = template.angles(cfg.coarse_step_deg)
+    prof = np.full(len(angs), -np.inf)
+    cents = [centre_top] * len(angs)
+    for k, a in enumerate(angs):
+        prof[k], cents[k] = _best_in_window(im.pyr[L], template.rotated(a, L), centre_top, cfg.window_px, cfg.method)
+    k = int(np.argmax(prof))
+    if template.period_deg >= 360 and len(angs) > 2:
+        peaks = [i for i in range(len(angs)) if prof[i] >= prof[i - 1] and prof[i] >= prof[(i + 1) % len(angs)]]
+        peaks = sorted(peaks, key=lambda i: -prof[i])[:2]
+        return float(prof[k]), [float(angs[i]) for i in peaks], cents[k], L
+    return float(prof[k]), [float(angs[k])], cents[k], L
+
+
+def _refine_mid(im: _Image, template: Template, angles: list[float], centre: np.ndarray, level: int):
+    """The angle at ``mid_step_deg`` within ± ``coarse_step_deg`` of each sweep angle, one level
+    finer than the sweep: (score, angle, centre, level)."""
+    cfg = im.cfg
+    lv = max(level - 1, 0)
+    centre = centre * 2.0 ** (level - lv)
+    w = cfg.window_px + (level - lv)
+    if template.period_deg <= 0:
+        s, c = _best_in_window(im.pyr[lv], template.rotated(0.0, lv), centre, w, cfg.method)
+        return s, 0.0, c, lv
+    best = (-np.inf, angles[0], centre)
+    for a0 in angles:
+        for a in a0 + np.arange(-cfg.coarse_step_deg, cfg.coarse_step_deg + 1e-9, cfg.mid_step_deg):
+            s, c = _best_in_window(im.pyr[lv], template.rotated(a, lv), centre, w, cfg.method)
+            if s > best[0]:
+                best = (s, float(a), c)
+    return best[0], best[1], best[2], lv
+
+
+def _refine_fine(im: _Image, template: Template, angle: float, centre: np.ndarray, level: int) -> Match:
+    """Down to full resolution (there the angle ± ``fine_step_deg``), then sub-degree (parabolas
+    through the sub-pixel peak scores at angle ± ``fine_step_deg``, then ± a quarter of it) and
+    sub-pixel; the score is the intensity NCC (or cc) at the final pose."""
+    cfg, P = im.cfg, template.period_deg
+    for lv in range(level - 1, -1, -1):
+        centre = centre * 2.0
+        # a one-fold part's angle rests on its key, which the mid level resolves poorly
+        span = cfg.mid_step_deg if P >= 360 else cfg.fine_step_deg
+        angs = [angle] if (P <= 0 or lv > 0) else angle + np.arange(-span, span + 1e-9, cfg.fine_step_deg)
+        best = (-np.inf, angle, centre)
+        for a in angs:
+            s, c = _best_in_window(im.pyr[lv], template.rotated(a, lv), centre, cfg.window_px, cfg.method)
+            if s > best[0]:
+                best = (s, float(a), c)
+        _, angle, centre = best
+    if P > 0:
+        for step in (cfg.fine_step_deg, 0.25 * cfg.fine_step_deg):
+            sc = []
+            for a in (angle - step, angle, angle + step):
+                mx, _, centre = im.subpixel(template, a, centre)
+                sc.append(mx)
+            denom = sc[0] - 2 * sc[1] + sc[2]
+            if np.all(np.isfinite(sc)) and denom < 0:
+                angle += step * float(np.clip(0.5 * (sc[0] - sc[2]) / denom, -1.0, 1.0))
+    _, centre, _ = im.subpixel(template, angle, centre)
+    score, _ = _best_in_window(im.pyr[0], template.rotated(angle), centre, 1, cfg.method)
+    if P > 0:
+        angle = float(angle % P)
+    return Match(template.name, centre, float(angle), float(score))
+
+
+def _candidates(im: _Image, template: Template, exclude: Sequence[tuple[float, float, float]] = ()) -> list[Match]:
+    """Refined matches at the template's top-k candidate peaks, best first. Candidates are
+    dropped after the sweep and again after the mid-level refinement when they score more than
+    ``prune`` (then ``prune / 3``) below the template's best."""
+    cfg, L = im.cfg, len(im.pyr) - 1
+    top = im.pyr[L]
+    t = template.mean_over_rotations(L)
+    if t.shape[0] >= top.shape[0] or t.shape[1] >= top.shape[1]:
+        raise PerceptionError(f"template {template.name!r} is larger than the image at pyramid level {L}; "
+                              "use fewer pyramid levels or a smaller template")
+    s = _score_map(top, t, cfg.method)
+    h = t.shape[0] // 2
+    f = 2.0 ** -L
+    for (eu, ev, er) in exclude:  # full-resolution discs (u, v, radius) where the centre may not be
+        cv2.circle(s, (int(round(eu * f)) - h, int(round(ev * f)) - h), int(np.ceil(er * f)), -1e30, -1)
+    r = max(2, int(round(0.75 * h)))
+    peaks = []
+    for _ in range(cfg.top_k):
+        _, mx, _, loc = cv2.minMaxLoc(s)
+        if not np.isfinite(mx) or mx <= -1e29:
+            break
+        peaks.append(np.array(loc, np.float64) + h)
+        cv2.circle(s, loc, r, -1e30, -1)
+
+    def prune(c: list, margin: float) -> list:
+        if not c or cfg.method != "ncc":
+            return c
+        best = max(x[0] for x in c)
+        return [x for x in c if x[0] >= best - margin]
+
+    swept = prune([_sweep(im, template, p) for p in peaks], cfg.prune)
+    mid = prune([_refine_mid(im, template, a, c, lv) for (_, a, c, lv) in swept], cfg.prune / 3.0)
+    mid = sorted(mid, key=lambda x: -x[0])[:cfg.keep]
+    out = [_refine_fine(im, template, a, c, lv) for (_, a, c, lv) in mid]
+    return sorted(out, key=lambda m: -m.score)
+
+
+def match_template(image: np.ndarray, template: Template, cfg: MatchConfig = MatchConfig()) -> Match:
+    """Find ``template`` in a grayscale ``image`` (any dtype) over 360°; raises
+    ``TemplateNotFound`` (with the best score) below ``cfg.min_score``."""
+    cands = _candidates(_Image(image, cfg), template)
+    if not cands:
+        raise TemplateNotFound(template.name, -1.0, cfg.min_score)
+    m = cands[0]
+    if cfg.method == "ncc" and m.score < cfg.min_score:
+        raise TemplateNotFound(template.name, m.score, cfg.min_score, m.centre_px)
+    return m
+
+
+def match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig = MatchConfig()) -> dict[str, Match | TemplateNotFound]:
+    """Match every template in one image (one shared pyramid) and assign templates to distinct
+    locations by the best total score; a missing object maps to its ``TemplateNotFound`` (best
+    score), an ambiguous one to ``TemplateAmbiguous``, instead of raising."""
+    from scipy.optimize import linear_sum_assignment
+
+    im = _Image(image, cfg)
+    cands = {t.name: _candidates(im, t) for t in templates}
+    names = [t.name for t in templates]
+    r_same = 0.5 * min(t.half for t in templates)
+    locs: list[np.ndarray] = []  # distinct locations over all candidates
+    S = {}  # (template, location) -> Match
+    for n in names:
+        for m in cands[n]:
+            d = [np.linalg.norm(m.centre_px - p) for p in locs]
+            j = int(np.argmin(d)) if d and min(d) < r_same else -1
+            if j < 0:
+                locs.append(m.centre_px)
+                j = len(locs) - 1
+            if (n, j) not in S or S[(n, j)].score < m.score:
+                S[(n, j)] = m
+    ncc = cfg.method == "ncc"
+    out: dict[str, Match | TemplateNotFound] = {}
+    if locs:
+        big = 1e6
+        C = np.full((len(names), len(locs)), big)
+        for (n, j), m in S.items():
+            if not ncc or m.score >= cfg.min_score:
+                C[names.index(n), j] = -m.score
+        rows, cols = linear_sum_assignment(C)
+        owner = {j: i for i, j in zip(rows, cols) if C[i, j] < big}
+        for j, i in owner.items():
+            out[names[i]] = S[(names[i], j)]
+    else:
+        owner = {}
+    # a template left out may have its object beyond its top-k peaks: search again where no
+    # other object is; what it finds there is its match (above min_score) or its best score
+    taken = [(locs[j][0], locs[j][1], r_same) for j in owner]
+    for n in names:
+        if n in out:
+            continue
+        t = next(t for t in templates if t.name == n)
+        again = [m for m in _candidates(im, t, taken) if min((np.linalg.norm(m.centre_px - np.array(e[:2])) for e in taken),
+                                                              default=np.inf) >= r_same]
+        if again and (not ncc or again[0].score >= cfg.min_score):
+            out[n] = again[0]
+            locs.append(again[0].centre_px)
+            S[(n, len(locs) - 1)] = again[0]
+            owner[len(locs) - 1] = names.index(n)
+            taken.append((again[0].centre_px[0], again[0].centre_px[1], r_same))
+        else:
+            best = again[0] if again else None
+            cl = max(cands[n], key=lambda m: m.score, default=None)
+            note = ""
+            if cl is not None:
+                j = min(range(len(locs)), key=lambda j: np.linalg.norm(locs[j] - cl.centre_px))
+                if j in owner:
+                    note = (f"; it scores {cl.score:.3f} at pixel {np.round(cl.centre_px, 1).tolist()}, which "
+                            f"{names[owner[j]]!r} fits better")
+            bs = best.score if best else -1.0
+            out[n] = TemplateNotFound(n, bs, cfg.min_score, best.centre_px if best else None, reason=(
+                f"template {n!r} not found: best score {bs:.3f} < {cfg.min_score:.3f} where no other object is"
+                f"{note}; check that the object is in view, or lower min_score if the images are very noisy"))
+    score = lambda n, j: S[(n, j)].score if (n, j) in S else -np.inf  # noqa: E731
+    if ncc:
+        assigned = {names[i]: j for j, i in owner.items()}
+        ambiguous: dict[str, TemplateAmbiguous] = {}
+        for n, j in assigned.items():
+            s = score(n, j)
+            for (n2, j2), m2 in S.items():
+                if n2 != n or j2 == j:
+                    continue
+                if j2 not in owner:  # the same template fits elsewhere almost as well
+                    alt, other = m2.score, f"another location {np.round(m2.centre_px, 1).tolist()}"
+                else:  # swapping with the owner of that location
+                    o = names[owner[j2]]
+                    alt = m2.score + score(o, j) - score(o, j2) if np.isfinite(score(o, j)) else -np.inf
+                    other = f"the swap with {o!r}"
+                if alt > s - cfg.min_margin and alt > -np.inf:
+                    ambiguous[n] = TemplateAmbiguous(n, s, alt, cfg.min_margin, out[n].centre_px, other)
+        out.update(ambiguous)
+    return {n: out[n] for n in names}
 
 
 def pair_pegs_holes(matches: dict[str, Match | TemplateNotFound], shapes: Sequence[str]) -> list[tuple[str, Match | None, Match | None]]:
