@@ -6,13 +6,17 @@ import cv2
 import numpy as np
 import pytest
 
-from peghole.perception.template import MatchConfig, TemplateNotFound, learn_template, match_all, match_template
+from peghole.perception.template import (Match, MatchConfig, TemplateAmbiguous, TemplateNotFound, learn_template,
+                                        match_all, match_template)
 
 SS = 8  # super-sampling of the synthetic drawing
 
 
-def keyed_outline(r_px: float, angle_deg: float) -> np.ndarray:
-    """(N, 2) outline of a round part with a key along its +x, turned CCW on screen (v down)."""
+def keyed_outline(r_px: float, angle_deg: float, key: bool = True) -> np.ndarray:
+    """(N, 2) outline of a round part with a key along its +x (or none), turned CCW on screen (v down)."""
+    if not key:
+        th = np.radians(np.linspace(0, 360, 120, endpoint=False))
+        return np.column_stack([r_px * np.cos(th), r_px * np.sin(th)])
     th = np.radians(np.linspace(12, 348, 80))
     pts = [np.column_stack([r_px * np.cos(th), r_px * np.sin(th)])]
     key = np.array([[r_px * 0.97, r_px * 0.2], [r_px * 1.35, r_px * 0.2], [r_px * 1.35, -r_px * 0.2], [r_px * 0.97, -r_px * 0.2]])
@@ -25,10 +29,10 @@ def keyed_outline(r_px: float, angle_deg: float) -> np.ndarray:
 def draw(centre, angle_deg, size=(320, 240), r_px=18.0, gain=1.0, offset=0.0, noise=2.0, rng=None, extra=None):
     W, H = size
     canvas = np.full((H * SS, W * SS), 60, np.uint8)
-    for c, a in [(centre, angle_deg)] + ([extra] if extra else []):
+    for c, a, *k in [(centre, angle_deg)] + list(extra or []):
         if c is None:
             continue
-        pts = (keyed_outline(r_px, a) + np.asarray(c)) * SS + (SS - 1) / 2.0  # pixel centres at integers
+        pts = (keyed_outline(r_px, a, *k) + np.asarray(c)) * SS + (SS - 1) / 2.0  # pixel centres at integers
         cv2.fillPoly(canvas, [np.rint(pts * 16).astype(np.int32)], 200, lineType=cv2.LINE_8, shift=4)
     img = cv2.resize(canvas.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
     img = cv2.GaussianBlur(img, (0, 0), 0.6)
@@ -79,3 +83,30 @@ def test_plain_cross_correlation_is_fooled_by_a_bright_region(template):
     m_cc = match_template(img, template, MatchConfig(method="cc"))
     assert np.linalg.norm(m_ncc.centre_px - [100, 120]) < 0.5
     assert np.linalg.norm(m_cc.centre_px - [100, 120]) > 5.0
+
+
+@pytest.fixture(scope="module")
+def round_template():
+    rng = np.random.default_rng(2)
+    imgs = [draw(None, 0.0, gain=g, rng=rng, extra=[((160.0, 120.0), 0.0, False)]) for g in (0.8, 1.0, 1.2)]
+    return learn_template("round", imgs, [(160.0, 120.0)] * 3, half_px=26, period_deg=0.0)
+
+
+def test_look_alikes_are_assigned_not_swapped(template, round_template):
+    """A round part and a keyed one side by side: each template takes its own part, whichever
+    is first, at both orders of placement."""
+    for keyed_at, round_at in (((90.0, 110.0), (225.0, 130.0)), ((225.0, 130.0), (90.0, 110.0))):
+        img = draw(keyed_at, 200.0, extra=[(round_at, 0.0, False)], rng=np.random.default_rng(3))
+        res = match_all(img, [round_template, template])
+        assert isinstance(res["keyed"], Match) and isinstance(res["round"], Match), res
+        assert np.linalg.norm(res["keyed"].centre_px - keyed_at) < 0.5
+        assert np.linalg.norm(res["round"].centre_px - round_at) < 0.5
+        assert abs((res["keyed"].angle_deg - 200.0 + 180) % 360 - 180) < 1.0
+
+
+def test_two_equal_parts_for_one_template_are_ambiguous(template):
+    """Two keyed parts and one keyed template: no silent pick of either."""
+    img = draw((90.0, 110.0), 40.0, extra=[((225.0, 130.0), 300.0)], rng=np.random.default_rng(4))
+    res = match_all(img, [template])
+    assert isinstance(res["keyed"], TemplateAmbiguous), res
+    assert "ambiguous" in str(res["keyed"]) and res["keyed"].other_score > 0.9

@@ -283,10 +283,10 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
     meshes = sim.geoms_for_render()
     img_top = render_shaded(meshes, cfg.top.camera(), cfg.shading, rng)
     img_side = render_shaded(meshes, cfg.side.camera(), cfg.shading, rng)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     und = _undistort(img_top, top_cal)
     matches = match_all(und, list(templates.values()), cfg.match)
-    t_match = time.perf_counter() - t0
+    t_match, c_match = time.perf_counter() - t0, time.process_time() - c0
     truth = {o.name: o for o in full_scene.pegs + full_scene.holes}
     est: dict[str, dict] = {}
     for name, m in matches.items():
@@ -303,7 +303,6 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
         uv = np.array([m.centre_px, m.centre_px + 8.0 * np.array([np.cos(d), np.sin(d)])])
         w = ideal_pixels_to_plane(top_cal, uv, _plane_z(z))
         yaw = float(np.arctan2(*(w[1] - w[0])[:2][::-1]))
-        uv_true = top_cal.project_ideal(np.array([[o.xy[0], o.xy[1], _object_centre_z(o, sc)]]))[0]
         est[name] = {"found": True, "xy": w[0, :2], "z": z, "yaw": yaw, "score": m.score, "uv": m.centre_px,
                      "px_error": float(np.linalg.norm(m.centre_px - cfg_true_uv(cfg, o, sc)))}
     driver = LoggingDriver(sink=sim)
@@ -341,7 +340,7 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
                 row.update(position_error_mm=None, angle_error_deg=None, best_score=e["best_score"])
             objects.append(row)
     return {"seed": cfg.seed, "objects": objects, "pegs": per_peg, "pulse_totals": driver.pulse_totals(),
-            "n_commands": len(driver.log), "match_time_s": t_match, "calibration": cal_info,
+            "n_commands": len(driver.log), "match_time_s": t_match, "match_cpu_s": c_match, "calibration": cal_info,
             "sim_steps": sim.steps, "wall_s": time.perf_counter() - t_start}
 
 

@@ -13,14 +13,17 @@ so a global brightness gain and offset leave the score unchanged; plain cross-co
    once with the template averaged over its rotations (a rotation-invariant proxy); the
    ``top_k`` best peaks, kept apart by non-maximum suppression, are the candidates.
 3. *angle sweep* — at each candidate every coarse angle (``coarse_step_deg`` over one symmetry
-   period: 90° square, 60° hex, 360° keyed, none for round) is tried in a small window, at the
-   top level, or one level finer for a one-fold part whose key the top level blurs away.
-   Candidates far below the template's best are dropped.
-4. *refinement* — the angle at ``mid_step_deg`` then ``fine_step_deg`` around the best, each
-   in a ±``window_px`` window at the next finer level, down to full resolution.
+   period: 90° square, 60° hex, 360° keyed, none for round) is tried in a small window at the
+   top level; a one-fold part (keyed) keeps the two best local maxima of that angular profile,
+   since its key is only a few pixels there, and the finer level decides between them.
+   Candidates more than ``prune`` below the template's best are dropped.
+4. *refinement* — the angle at ``mid_step_deg`` around the sweep's, one level finer; candidates
+   more than ``prune / 3`` below the best are dropped, at most ``keep`` go on to full
+   resolution, where the angle is searched at ``fine_step_deg`` (± ``mid_step_deg`` for a
+   keyed part, whose angle rests on the key).
 5. *sub-degree / sub-pixel* — a parabola through the score at the best angle and its two
-   neighbours, twice (1°, then 0.25°), gives the angle; a 2D quadratic through the 3×3 scores
-   around the peak gives the position. With ``subpixel="gradient"`` these last scores are NCC of
+   neighbours, twice (``fine_step_deg``, then a quarter of it), gives the angle; a 2D quadratic
+   through the 3×3 scores around the peak gives the position. With ``subpixel="gradient"`` these last scores are NCC of
    the (x, y) gradient images (``TM_CCORR_NORMED`` over two channels): an edge of lower contrast
    on one side (a peg's lit side wall, a hole's inner wall) does not pull the peak the way it
    pulls an intensity NCC, whose zero-mean template is not zero at the edges. The reported
