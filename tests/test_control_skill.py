@@ -96,13 +96,13 @@ def test_excessive_force_fails_and_retracts_out_of_contact(fr3):
 
 
 def test_search_on_a_surface_without_a_hole_times_out(fr3):
-    """A preloaded spring floor (2.5 N + 2 kN/m: it gives way 0.25 mm under the press; the ideal
+    """A preloaded spring floor (2.5 N + 20 kN/m: it gives way 0.2 mm under the press; the ideal
     robot has no compliance of its own, so the floor supplies it) at the expected surface:
     contact is detected from the observer's force along n̂, the search presses and slides,
     never drops, and times out."""
     def floor(T):
         pen = CENTER[2] - T[2, 3]
-        return np.array([0.0, 0.0, 2.5 + 2000.0 * pen]) if pen > 0 else np.zeros(3)
+        return np.array([0.0, 0.0, 2.5 + 20000.0 * pen]) if pen > 0 else np.zeros(3)
 
     cfg = SkillConfig()
     cfg.search.timeout_s = 1.5
@@ -112,9 +112,9 @@ def test_search_on_a_surface_without_a_hole_times_out(fr3):
     assert res.failure_reason.startswith("timeout (search")
     lg = res.log.arrays()
     srch = lg["phase"] == 2
-    # pressing: the estimated force along n̂ settles near the set 3 N (F = K_z · depth)
+    # pressing: the estimated force along n̂ settles near the set press force (F = K_z · depth)
     f_late = lg["f_n"][srch][-500:]
-    assert 1.5 < np.median(f_late) < 4.5
+    assert 0.6 * cfg.search.press_force_N < np.median(f_late) < 1.4 * cfg.search.press_force_N
     # the pattern moved the tip around the estimate by millimetres
     lateral = np.linalg.norm(lg["tip"][srch][:, :2] - CENTER[:2], axis=1)
     assert 0.002 < lateral.max() < 0.0085

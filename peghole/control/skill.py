@@ -412,6 +412,7 @@ class InsertionSkill:
         local, n_local = None, 0  # [centre (2,), clock (s), where the pattern was] of a local look
         local_T = sc.local_spiral.duration_s()
         R_target = None  # the orientation flush with the fitted surface, once the fit is good
+        tabu: list[np.ndarray] = []  # where pauses found nothing (plane coordinates, m)
         realigned = False
         while True:
             x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
@@ -433,6 +434,10 @@ class InsertionSkill:
             # (a force that collapses while the tip lifts is a bounce, not a hole)
             suspect = depth > sc.pause_drop_m or (f_press > 2 * self.cfg.contact.threshold_N and depth > -2e-5
                                                    and self.f_n < sc.pause_force_ratio * f_press)
+            # where a pause already looked and found no hole, a new one is not worth the time (a peg
+            # straddling the rim dips at every step: the pattern would never run)
+            if suspect and pause == 0.0 and tabu and min(norm(np.array([x, y]) - q) for q in tabu) < sc.tabu_m:
+                suspect = False
             # a pause episode lasts pause_s, longer while the peg keeps going down (at most 1 s);
             # after one the pattern runs at least cooldown_s before the next
             if suspect and cooldown <= 0.0:
@@ -444,6 +449,7 @@ class InsertionSkill:
                 progressing = depth > sc.pause_drop_m and self.t - t_best < 0.1
                 if pause > 1.0 or (pause > sc.pause_s and not progressing):
                     pause, cooldown = 0.0, sc.cooldown_s
+                    tabu.append(xy_pause.copy())
                     if best > sc.pause_drop_m and n_local < sc.local_max and local is None:
                         # the peg dipped but did not go in: the hole is within a millimetre or so;
                         # look there on a small, slow spiral before the pattern goes on

@@ -32,6 +32,17 @@ def _default_admittance() -> AdmittanceGains:
                            K_p=(1000.0, 1000.0, 1000.0, 3.0, 3.0, 3.0))
 
 
+def _default_search_admittance() -> AdmittanceGains:
+    # while sliding: 4000 N/m sideways (D 200) keeps the pattern's shape against friction (at 1000 N/m
+    # μF of 1-3 N bends it by millimetres and the tip sticks and slips); along z and in rotation as
+    # ``_default_admittance`` (a lower D_z, for a quicker drop, makes the contact bounce).
+    # 30 benchmark trials (benchmarks/insertion.py --seed 1, 0.5 mm): 26/30 -> 27/30, mean search
+    # 2.14 -> 1.84 s, with the press at 6 N.
+    return AdmittanceGains(M_p=(1.0, 1.0, 1.0, 0.05, 0.05, 0.05),
+                           D_p=(200.0, 200.0, 100.0, 3.0, 3.0, 3.0),
+                           K_p=(4000.0, 4000.0, 1000.0, 3.0, 3.0, 3.0))
+
+
 class ApproachConfig(_Cfg):
     above_m: float = Field(0.05, gt=0.0, description="first waypoint: this far above the hole along its axis, m")
     standoff_m: float = Field(0.003, gt=0.0, description="where the guarded descent starts, above the surface, m")
@@ -62,7 +73,7 @@ class SearchConfig(_Cfg):
     # the same disc by an Archimedean spiral of 1 mm pitch (the capture window is ±0.75 mm) at 30 mm/s
     spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.001, speed_m_s=0.03,
                                                                       max_radius_m=0.0075))
-    press_force_N: float = Field(3.0, gt=0.0, description="pressing force: the desired tip runs F/K_z under the "
+    press_force_N: float = Field(6.0, gt=0.0, description="pressing force: the desired tip runs F/K_z under the "
                                                           "surface ('some millimetres', seed 4.4)")
     ramp_s: float = Field(0.3, gt=0.0, description="the pattern's amplitude ramps in over this time")
     press_ramp_s: float = Field(0.6, gt=0.0, description="the press builds up over this time after contact (a "
@@ -78,6 +89,7 @@ class SearchConfig(_Cfg):
     local_spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.0004, speed_m_s=0.01,
                                                                             max_radius_m=0.0012),
                                        description="after a dip that did not go in: a small spiral around it")
+    tabu_m: float = Field(0.001, ge=0.0, description="no new pause within this of one that found nothing, m")
     local_max: int = Field(3, ge=0, description="at most this many local looks per search")
     align_to_surface: bool = Field(False, description="once the surface fit is good, turn the peg flush with it "
                                    "(and insert along it); off: it did not raise the success rate")
@@ -128,8 +140,9 @@ class SkillConfig(_Cfg):
     admittance: AdmittanceGains = Field(default_factory=_default_admittance,
                                         description="eq. 13 gains from hole detection on (engage, insert, ...)")
     admittance_search: AdmittanceGains | None = Field(
-        None, description="other gains until the hole is found (None: the same as ``admittance``), e.g. stiffer "
-                          "in rotation; 30 N·m/rad did not raise the success rate")
+        default_factory=_default_search_admittance,
+        description="other gains until the hole is found (None: the same as ``admittance``); 30 N·m/rad in "
+                    "rotation did not raise the success rate")
     clik: ClikGains = Field(default_factory=ClikGains)
     posture_gain: float = Field(2.0, ge=0.0)
     planned_feedforward: bool = Field(False, description="in contact, feed the planned motion's velocity to the "
