@@ -69,3 +69,18 @@ def test_sequence_inserts_in_a_deterministic_scene():
 def test_sequence_fails_when_the_hole_is_missed():
     res, *_ = _sequence(3, 0.003)  # hole estimate 3 mm off: the peg lands on the plate
     assert all(depth < 0.005 for depth, _ in res)
+
+
+def test_keyed_peg_needing_half_a_turn_is_turned_in_place_first():
+    """The roll servo covers 296.67°: a keyed peg at 165.7° for a hole at -16.2° cannot be carried
+    over in one grasp; a turn in place makes it reachable."""
+    from peghole.robots.gantry import regrasp_turn
+
+    peg, hole = np.radians(165.7), np.radians(-16.2)
+    with pytest.raises(RobotError):
+        grasp_and_insert_rolls(peg, hole, 1, KIN)
+    turn = regrasp_turn(peg, hole, 1, KIN)
+    assert turn not in (None, 0.0)
+    g, i = grasp_and_insert_rolls(peg + turn, hole, 1, KIN)
+    assert abs((i - g) - ((hole - peg - turn) % (2 * np.pi))) < 1e-9 or abs((i - g) - ((hole - peg - turn) % (2 * np.pi) - 2 * np.pi)) < 1e-9
+    assert regrasp_turn(np.radians(10.0), np.radians(40.0), 1, KIN) == 0.0

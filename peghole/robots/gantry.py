@@ -202,6 +202,29 @@ def grasp_and_insert_rolls(peg_yaw: float, hole_yaw: float, symmetry: int, cfg: 
     return best
 
 
+def regrasp_turn(peg_yaw: float, hole_yaw: float, symmetry: int, cfg: GantryKinematicsConfig) -> float | None:
+    """0 when the peg can be grasped and inserted directly; otherwise the turn (radians) to give
+    the peg in place first (grasp, lift, roll, set down, release) so that it can — the roll
+    servo covers less than a full turn, so a one-fold part that needs about half a turn cannot
+    be carried over in one grasp. None when no turn helps."""
+    try:
+        grasp_and_insert_rolls(peg_yaw, hole_yaw, symmetry, cfg)
+        return 0.0
+    except RobotError:
+        pass
+    roll_max = np.radians(cfg.servo_max_unit * cfg.servo_deg_per_unit)
+    for turn in np.radians([90.0, -90.0, 60.0, -60.0, 120.0, -120.0]):
+        for k in range(-2, 3):
+            g = peg_yaw + k * np.pi
+            if 0 <= g <= roll_max and 0 <= g + turn <= roll_max:
+                try:
+                    grasp_and_insert_rolls(peg_yaw + turn, hole_yaw, symmetry, cfg)
+                    return float(turn)
+                except RobotError:
+                    break
+    return None
+
+
 class SequenceConfig(BaseModel):
     """Heights of the pick-and-insert sequence (metres, table frame; TCP = finger-pad centre)."""
 
@@ -211,6 +234,7 @@ class SequenceConfig(BaseModel):
     carry_tcp_z_m: float = Field(0.085, description="TCP height for every horizontal move")
     grasp_below_top_m: float = Field(0.008, description="TCP (pad centre) below the peg's top face when grasping")
     insert_tip_z_m: float = Field(0.001, description="peg tip height above the hole's floor at the end of the insertion")
+    regrasp_lift_m: float = Field(0.002, description="lift while turning a peg in place (regrasp)")
 
 
 @dataclass
@@ -231,12 +255,42 @@ def pick_and_insert(gantry: Gantry, task: PegTask, seq: SequenceConfig = Sequenc
     """Seed 001's steps (i)-(v) for one peg, all through the gantry's pulse driver:
     (i) to the peg, (ii) align (roll) and grasp, (iii) carry to the hole, (iv) align and insert,
     (v) release and return home. Returns the pulses sent per step and axis."""
-    roll_grasp, roll_insert = grasp_and_insert_rolls(task.peg_yaw, task.hole_yaw, task.symmetry, gantry.cfg)
     z_axis = lambda tcp_z: seq.z_home_m - tcp_z  # noqa: E731  (Z moves down from home)
     grasp_tcp = task.peg_top_z - seq.grasp_below_top_m
+    turn = regrasp_turn(task.peg_yaw, task.hole_yaw, task.symmetry, gantry.cfg)
+    if turn is None:
+        raise RobotError(f"peg {task.name}: no grasp roll reaches peg {np.degrees(task.peg_yaw):.1f}° and hole "
+                         f"{np.degrees(task.hole_yaw):.1f}°, not even after turning the peg in place")
+    peg_yaw = task.peg_yaw
+    pre: dict[str, int] = {a: 0 for a in AXES}
+    if turn != 0.0:  # (ii') turn the peg in place: grasp, lift, roll, set down, release
+        roll_max = np.radians(gantry.cfg.servo_max_unit * gantry.cfg.servo_deg_per_unit)
+        g = next(peg_yaw + k * np.pi for k in range(-2, 3) if 0 <= peg_yaw + k * np.pi <= roll_max
+                 and 0 <= peg_yaw + k * np.pi + turn <= roll_max)
+        now = gantry.position_m()
+        for d in (gantry.move_to([now[0], now[1], z_axis(seq.carry_tcp_z_m)], "ii'", order=("z",)),
+                  gantry.move_to([task.peg_xy[0], task.peg_xy[1], z_axis(seq.carry_tcp_z_m)], "ii'", order=("x", "y"))):
+            for k, v in d.items():
+                pre[k] += abs(int(v))
+        gantry.grip(False, "ii'")
+        gantry.roll_to(g, "ii'")
+        for d in (gantry.move_to([task.peg_xy[0], task.peg_xy[1], z_axis(grasp_tcp)], "ii'", order=("z",)),):
+            for k, v in d.items():
+                pre[k] += abs(int(v))
+        gantry.grip(True, "ii'")
+        lift = gantry.move_to([task.peg_xy[0], task.peg_xy[1], z_axis(grasp_tcp + seq.regrasp_lift_m)], "ii'", order=("z",))
+        gantry.roll_to(g + turn, "ii'")
+        down = gantry.move_to([task.peg_xy[0], task.peg_xy[1], z_axis(grasp_tcp)], "ii'", order=("z",))
+        gantry.grip(False, "ii'")
+        up = gantry.move_to([task.peg_xy[0], task.peg_xy[1], z_axis(seq.carry_tcp_z_m)], "ii'", order=("z",))
+        for d in (lift, down, up):
+            for k, v in d.items():
+                pre[k] += abs(int(v))
+        peg_yaw = peg_yaw + turn
+    roll_grasp, roll_insert = grasp_and_insert_rolls(peg_yaw, task.hole_yaw, task.symmetry, gantry.cfg)
     peg_len = task.peg_top_z  # the peg stands on the table
     insert_tcp = task.hole_floor_z + seq.insert_tip_z_m + peg_len - seq.grasp_below_top_m
-    sent: dict[str, dict[str, int]] = {}
+    sent: dict[str, dict[str, int]] = {"ii'": pre} if turn != 0.0 else {}
 
     def add(step: str, d: dict[str, int]) -> None:
         acc = sent.setdefault(step, {a: 0 for a in AXES})
