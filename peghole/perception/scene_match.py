@@ -1,50 +1,132 @@
-"""Find a CAD model in a recorded scan of a cluttered scene (a user's own data).
+"""Find a CAD model in a recorded scan of a cluttered scene (a user's own data, issue #9).
 
-The scan is cropped to an optional region of interest, the support plane is removed (RANSAC,
-deterministic with the given generator), the rest split into Euclidean clusters, and the model
-registered to every cluster of a plausible size: rotation hypotheses (uniform on SO(3)) with
-centroids aligned, coarse-to-fine point-to-plane ICP, plus FPFH + RANSAC candidates. A match is
-judged by its *support* (share of the cluster's points within ``verify`` of the model), its
-inlier RMS and its *overlap* (share of the model's side that faces the sensor that the scan
-covers); all three must pass, so a wrong or wrongly scaled model is reported as not found
-instead of being forced into the scene.
+1. Crop to the region of interest; fit the support plane (a deterministic RANSAC, the same for
+   every seed) and drop it; split the rest into Euclidean clusters (Open3D DBSCAN). Clusters
+   merge with their neighbours on a coarse scan, so only clusters *smaller* than the model are
+   ruled out.
+2. Hypotheses, for every plausible cluster: the model resting on the plane in each of its stable
+   poses (trimesh, on the convex hull), turned about the plane normal on a fixed yaw grid, at
+   positions spread over the cluster; plus FPFH + RANSAC candidates (the seed drives them) for
+   parts that do not rest on the plane. Without a plane, random rotations replace the stable
+   poses. The grid is fixed on purpose: sharp ICP from starts inside one basin stops up to 8 mm
+   / 9 deg apart on the SICK scan (the scan pins the pose only that well), so a random grid would
+   make the answer depend on the seed.
+3. Every hypothesis is scored cheaply against a distance field of the scan (the share of the
+   model's sensor-facing samples that lie on scanned surface; under the table counts against
+   it); the best distinct ones per cluster get a coarse-to-fine point-to-plane ICP of the scan
+   onto the model (exact normals, Tukey kernel, only scan points near the model), kept above the
+   support plane.
+4. Each finalist is verified at full resolution:
+   *support*    - of the scan points in the object's region (their ray from the sensor meets the
+                  posed model, or they lie within ``verify`` of it), the share within ``verify``
+                  of the model surface;
+   *RMS*        - of those inliers;
+   *overlap*    - the share of the model's visible side (ray-cast from the sensor, above the
+                  support plane band, inside the ROI) with a scan point within max(verify, spacing);
+   *free space* - the share of region points that lie behind the model surface (the sensor could
+                  not have seen them if the model were there).
+   The best (support + overlap - free space) is settled (a wide Cauchy ICP on the points it
+   explains, then the sharp stages) and must pass every bound, so a wrong or wrongly scaled
+   model is reported as not found instead of being forced into the scene. *consensus* counts
+   the finalists (independent starts) that ended at the winning pose.
 
-Status (issue #9, in progress): not wired into the CLI yet. On the SICK table scan
-(../shared/data/real/sick_pointcloud_matching, ROI of the vendor's sample) no cluster passes yet:
-the best has support 0.40 with overlap 0.53 (the housing merges with neighbouring points at the
-scan's 7.8 mm spacing), small clusters reach support 0.95 with overlap < 0.2.
+The sensor position matters for what "visible" means: a depth image or a multi-view scan knows
+it; a bare point cloud does not, and the default puts the sensor ``sensor_distance_m`` above the
+plane's centroid along its normal (on the objects' side).
 """
 
 from __future__ import annotations
 
+import hashlib
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from peghole import spatial
-from peghole.errors import PerceptionError, SensorError
+from peghole.errors import SensorError
+
+Vec3 = tuple[float, float, float]
 
 
 class SceneMatchConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    roi_center_m: tuple[float, float, float] | None = None
-    roi_size_m: tuple[float, float, float] | None = None
-    plane_threshold_m: float = Field(0.015, gt=0, description="support-plane RANSAC inlier distance")
-    plane_iterations: int = Field(500, ge=10)
+    roi_m: tuple[float, float, float, float, float, float] | None = Field(
+        None, description="xmin, xmax, ymin, ymax, zmin, zmax of the region of interest (scan frame, m)")
     remove_plane: bool = True
+    plane_threshold_m: float = Field(0.012, gt=0, description="support-plane RANSAC inlier distance")
+    plane_iterations: int = Field(400, ge=10)
+    plane_seed: int = Field(0, description="the plane fit's own seed: the scene is prepared alike for every search seed")
+    sensor_origin_m: Vec3 | None = Field(None, description="where the sensor was (scan frame); default: see sensor_distance_m")
+    sensor_distance_m: float = Field(1.0, gt=0, description="default sensor position: this far above the plane's centroid")
     cluster_distance_m: float | None = Field(None, description="Euclidean clustering distance; default 2.5 x point spacing")
     min_cluster_points: int = Field(30, ge=3)
-    size_ratio: tuple[float, float] = Field((0.35, 1.6), description="cluster extent / model extent that is plausible")
-    rotations: int = Field(96, ge=1, description="rotation hypotheses per cluster")
-    model_points: int = Field(6000, ge=100)
-    verify_m: float | None = Field(None, description="support distance; default max(1.5 x scan noise, 0.75 x spacing)")
+    size_ratio: tuple[float, float] = Field((0.3, 4.0), description="cluster extent / model extent that is plausible (clusters merge with neighbours: a generous upper bound)")
+    model_spacing_m: float | None = Field(None, description="model sampling for ICP and verification; default 0.6 x scan spacing")
+    coarse_spacing_m: float | None = Field(None, description="model sampling for hypothesis scoring; default 2 x scan spacing")
+    yaw_step_deg: float = Field(15.0, gt=0, description="yaw grid of the resting hypotheses")
+    position_step_m: float = Field(0.015, gt=0, description="spacing of the hypothesis positions over a cluster")
+    stable_poses: int = Field(8, ge=1, description="most probable resting poses tried")
+    min_stable_probability: float = Field(0.01, ge=0, le=1)
+    random_rotations: int = Field(64, ge=1, description="rotations tried per position when there is no plane")
+    ransac_runs: int = Field(4, ge=0, description="FPFH + RANSAC candidates (one seed each)")
+    ransac_iterations: int = Field(50000, ge=100)
+    finalists_per_cluster: int = Field(6, ge=1, description="best distinct hypotheses per cluster refined by ICP and verified")
+    icp_iterations: int = Field(30, ge=1)
+    settle_distance: float = Field(5.0, gt=0, description="settling ICP: correspondence distance / scan spacing")
+    settle_kernel: float = Field(1.5, gt=0, description="settling ICP: Cauchy kernel width / scan spacing")
+    verify_m: float | None = Field(None, description="inlier distance of support and RMS; default max(4 mm, 2.5 x scan noise)")
     min_support: float = Field(0.75, ge=0, le=1)
     min_overlap: float = Field(0.45, ge=0, le=1)
-    max_rmse_m: float = Field(0.006, gt=0)
-    sensor_origin_m: tuple[float, float, float] | None = Field(
-        None, description="where the sensor was; default: 3 m above the support plane, on the objects' side")
+    max_rmse_m: float = Field(0.004, gt=0)
+    max_free_space: float = Field(0.15, ge=0, le=1, description="most region points the model may hide (would be behind it)")
+    min_inside_roi: float = Field(0.6, ge=0, le=1, description="share of the model's visible side that must lie in the ROI")
+    consensus_m: float = Field(0.005, gt=0, description="finalists this close to the winner count as agreeing")
+    consensus_deg: float = Field(5.0, gt=0)
+
+
+@dataclass
+class PreparedScene:
+    points: np.ndarray  # (N, 3) the scan inside the ROI (m)
+    objects: np.ndarray  # (M, 3) the points off the support plane
+    plane: np.ndarray | None  # (4,) n.p + d = 0, n towards the sensor; None without plane removal
+    origin: np.ndarray  # (3,) sensor position
+    spacing: float  # median nearest-neighbour distance (m)
+    noise: float  # median local surface noise (m)
+    clusters: list[np.ndarray]  # index arrays into ``objects``, largest first
+    origin_known: bool = False
+
+
+@dataclass
+class PreparedModel:
+    vertices: np.ndarray
+    faces: np.ndarray
+    samples: np.ndarray  # (K, 3) fine surface samples, model frame
+    normals: np.ndarray
+    coarse: np.ndarray  # (k, 3) coarse samples for hypothesis scoring
+    coarse_normals: np.ndarray
+    raycast: object  # open3d.t.geometry.RaycastingScene of the mesh, model frame
+    stable: list[np.ndarray]  # rotations that rest the model on z = 0 (+z up), most probable first
+    stable_probability: list[float]
+    extent: float  # bounding-box diagonal (m)
+    cloud: object = None  # open3d PointCloud of the samples with normals (ICP target)
+    centre: np.ndarray = None  # bounding-box centre (model frame)
+
+    def __post_init__(self) -> None:
+        self.centre = 0.5 * (self.vertices.min(0) + self.vertices.max(0))
+
+
+@dataclass
+class Verification:
+    support: float
+    rmse: float
+    overlap: float
+    free_space: float  # share of region points behind the model surface (the model would hide them)
+    region_points: int
+    visible_points: int
+    inside_roi: float = 1.0  # share of the visible side inside the ROI (the rest cannot be covered)
 
 
 @dataclass
@@ -54,9 +136,17 @@ class MatchResult:
     support: float
     rmse: float
     overlap: float
-    cluster_points: int
+    free_space: float
+    consensus: int  # finalists that agree with the winner
+    finalists: int
+    region_points: int
     verdict: str
+    scene: dict = field(default_factory=dict)  # spacing, noise, plane, points, clusters
     candidates: list[dict] = field(default_factory=list)
+    timings_s: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- scene
 
 
 def point_spacing(points: np.ndarray, samples: int = 2000, seed: int = 0) -> float:
@@ -69,136 +159,506 @@ def point_spacing(points: np.ndarray, samples: int = 2000, seed: int = 0) -> flo
 
 
 def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Dominant plane (n, d) with n.p + d = 0 and its inlier mask; a numpy RANSAC driven by
-    ``rng`` (Open3D's multithreaded segment_plane is not repeatable), refined by least squares."""
-    best = None
+    """Dominant plane (n, d) with n.p + d = 0 and its inlier mask; a vectorised numpy RANSAC
+    driven by ``rng`` (Open3D's multithreaded segment_plane is not repeatable), refined by least
+    squares on the inliers."""
     n_pts = len(points)
-    for _ in range(iterations):
-        a, b, c = points[rng.choice(n_pts, 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        if np.linalg.norm(n) < 1e-12:
-            continue
-        n /= np.linalg.norm(n)
-        inl = np.abs(points @ n - n @ a) < threshold
-        if best is None or inl.sum() > best.sum():
-            best = inl
-    if best is None:
+    if n_pts < 3:
+        raise SensorError("no plane found in the scan: fewer than 3 points")
+    tri = points[rng.integers(0, n_pts, (iterations, 3))]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ln = np.linalg.norm(nrm, axis=1)
+    ok = ln > 1e-12
+    if not ok.any():
         raise SensorError("no plane found in the scan: the points are degenerate")
-    P = points[best]
-    centroid = P.mean(0)
-    n = np.linalg.svd(P - centroid, full_matrices=False)[2][2]
-    inl = np.abs((points - centroid) @ n) < threshold
-    return np.append(n, -n @ centroid), inl
+    nrm, tri = nrm[ok] / ln[ok, None], tri[ok]
+    best, best_count = None, -1
+    for i in range(0, len(nrm), 64):  # chunks keep memory small
+        dist = np.abs(points @ nrm[i:i + 64].T - np.sum(nrm[i:i + 64] * tri[i:i + 64, 0], axis=1))
+        counts = (dist < threshold).sum(0)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count, best = int(counts[k]), dist[:, k] < threshold
+    for _ in range(2):  # least squares on the inliers, then the inliers of that plane
+        P = points[best]
+        centroid = P.mean(0)
+        n = np.linalg.svd(P - centroid, full_matrices=False)[2][2]
+        best = np.abs((points - centroid) @ n) < threshold
+    return np.append(n, -n @ centroid), best
 
 
 def euclidean_clusters(points: np.ndarray, distance: float, min_points: int) -> list[np.ndarray]:
-    """Index arrays of the connected components of the ``distance`` graph, largest first."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(points).query_pairs(distance, output_type="ndarray")
-    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
-    _, labels = connected_components(g, directed=False)
-    clusters = [np.flatnonzero(labels == k) for k in np.unique(labels)]
-    clusters = [c for c in clusters if len(c) >= min_points]
-    return sorted(clusters, key=lambda c: -len(c))
-
-
-def _visible_model_points(mesh_vertices, mesh_faces, T_scene_model, origin, samples: np.ndarray) -> np.ndarray:
-    """The model sample points (scan frame) a sensor at ``origin`` sees (not self-occluded)."""
+    """Index arrays of the connected components of the ``distance`` graph (Open3D DBSCAN with
+    one neighbour = single linkage), at least ``min_points`` each, largest first."""
     import open3d as o3d
 
+    if len(points) == 0:
+        return []
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    labels = np.asarray(pcd.cluster_dbscan(distance, 1, print_progress=False))
+    clusters = [np.flatnonzero(labels == k) for k in range(labels.max() + 1)]
+    return sorted((c for c in clusters if len(c) >= min_points), key=lambda c: -len(c))
+
+
+def crop_roi(points: np.ndarray, roi: tuple[float, ...] | None) -> np.ndarray:
+    P = np.asarray(points, dtype=np.float64)
+    P = P[np.all(np.isfinite(P), axis=1)]
+    if roi is None:
+        return P
+    lo, hi = np.array(roi[0::2]), np.array(roi[1::2])
+    if np.any(hi <= lo):
+        raise SensorError(f"the region of interest {roi} is empty: each max must exceed its min")
+    return P[np.all((P >= lo) & (P <= hi), axis=1)]
+
+
+def prepare_scene(points: np.ndarray, cfg: SceneMatchConfig, origin: np.ndarray | None = None,
+                  model_extent: float | None = None) -> PreparedScene:
+    """ROI, support plane, off-plane points and clusters; deterministic (``cfg.plane_seed``)."""
+    from peghole.perception.localize import surface_noise
+
+    import open3d as o3d
+
+    n_all = int(np.sum(np.all(np.isfinite(np.asarray(points, float)), axis=1))) if len(points) else 0
+    if n_all < cfg.min_cluster_points:
+        raise SensorError(f"the scan has {n_all} finite points; it is empty or all NaN")
+    P = crop_roi(points, cfg.roi_m)
+    if len(P) < cfg.min_cluster_points:
+        raise SensorError(f"only {len(P)} of {n_all} scan points lie inside the region of interest {cfg.roi_m} (m); "
+                          "check --roi (in the scan's units) and --units")
+    spacing = point_spacing(P)
+    noise = surface_noise(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P)))
+    plane = None
+    objects = P
+    known = origin is not None
+    if cfg.sensor_origin_m is not None:
+        origin, known = np.asarray(cfg.sensor_origin_m, float), True
+    if cfg.remove_plane:
+        plane, on_plane = fit_plane_ransac(P, cfg.plane_threshold_m, cfg.plane_iterations,
+                                           np.random.default_rng(cfg.plane_seed))
+        if origin is not None:
+            side = np.sign(origin @ plane[:3] + plane[3])
+        else:
+            h = P[~on_plane] @ plane[:3] + plane[3]
+            side = np.sign(np.median(h)) if len(h) else 1.0
+        plane = plane * (side or 1.0)  # normal towards the sensor (or the objects)
+        objects = P[(P @ plane[:3] + plane[3]) > cfg.plane_threshold_m]
+        if origin is None:
+            origin = P[on_plane].mean(0) + cfg.sensor_distance_m * plane[:3]
+    if origin is None:
+        origin = P.mean(0) + np.array([0.0, 0.0, cfg.sensor_distance_m])
+    dist = cfg.cluster_distance_m or 2.5 * spacing
+    clusters = euclidean_clusters(objects, dist, cfg.min_cluster_points)
+    return PreparedScene(P, objects, plane, np.asarray(origin, float), spacing, noise, clusters, known)
+
+
+# ----------------------------------------------------------------------------- model
+
+_MODEL_CACHE: dict[tuple, PreparedModel] = {}
+
+
+def _sample_surface(mesh, spacing: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Even samples (about one per spacing^2) with triangle normals; a fixed seed."""
+    import open3d as o3d
+
+    n = int(np.clip(4.0 * mesh.get_surface_area() / spacing**2, 500, 400_000))
+    o3d.utility.random.seed(seed)
+    pcd = mesh.sample_points_uniformly(n, use_triangle_normal=True).voxel_down_sample(spacing)
+    pcd.normalize_normals()
+    return np.asarray(pcd.points), np.asarray(pcd.normals)
+
+
+def prepare_model(vertices: np.ndarray, faces: np.ndarray, spacing: float, coarse_spacing: float,
+                  cfg: SceneMatchConfig) -> PreparedModel:
+    """Samples, ray-casting scene and stable resting poses of a mesh (metres); memoised."""
+    import open3d as o3d
+    import trimesh
+
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    F = np.ascontiguousarray(faces, dtype=np.int64)
+    key = (hashlib.sha1(V.tobytes() + F.tobytes()).hexdigest(), round(spacing, 6), round(coarse_spacing, 6),
+           cfg.stable_poses, cfg.min_stable_probability)
+    if key in _MODEL_CACHE:
+        return _MODEL_CACHE[key]
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    mesh.compute_triangle_normals()
+    samples, normals = _sample_surface(mesh, spacing)
+    coarse, coarse_n = _sample_surface(mesh, coarse_spacing)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(spatial.apply(T_scene_model, mesh_vertices).astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh_faces, dtype=np.uint32)))
-    d = samples - origin
-    dist = np.linalg.norm(d, axis=1)
-    rays = np.hstack([np.tile(origin, (len(samples), 1)), d / dist[:, None]]).astype(np.float32)
-    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    return samples[np.abs(t_hit - dist) < 1e-3]
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    # Stable poses on the hull of the samples (a few hundred faces; the full hull takes seconds).
+    tm = trimesh.Trimesh(V, F, process=False)
+    com = tm.center_mass if tm.is_volume else samples.mean(0)
+    hull = trimesh.convex.convex_hull(coarse)
+    Ts, prob = hull.compute_stable_poses(center_mass=com, n_samples=1, threshold=0.0)
+    order = [i for i in np.argsort(-prob) if prob[i] >= cfg.min_stable_probability][:cfg.stable_poses]
+    if not order:
+        order = [int(np.argmax(prob))]
+    model = PreparedModel(V, F, samples, normals, coarse, coarse_n, scene, [Ts[i][:3, :3] for i in order],
+                          [float(prob[i]) for i in order], float(np.linalg.norm(V.max(0) - V.min(0))))
+    model.cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
+    model.cloud.normals = o3d.utility.Vector3dVector(normals)
+    if len(_MODEL_CACHE) > 8:
+        _MODEL_CACHE.clear()
+    _MODEL_CACHE[key] = model
+    return model
 
 
-def match_model(scan_points: np.ndarray, mesh_vertices: np.ndarray, mesh_faces: np.ndarray,
-                cfg: SceneMatchConfig, rng: np.random.Generator) -> MatchResult:
-    """Find the model (vertices in metres, model frame) in the scan (N, 3) metres, scan frame."""
+# ----------------------------------------------------------------------------- scoring
+
+
+class DistanceField:
+    """Distance (m) from any point to the nearest scan point, on a voxel grid (scipy EDT)."""
+
+    def __init__(self, points: np.ndarray, cell: float, margin: float):
+        from scipy import ndimage
+
+        self.lo = points.min(0) - margin
+        self.cell = cell
+        shape = np.ceil((points.max(0) + margin - self.lo) / cell).astype(int) + 1
+        occ = np.zeros(shape, bool)
+        occ[tuple(((points - self.lo) / cell).astype(int).T)] = True
+        self.d = (ndimage.distance_transform_edt(~occ) * cell).astype(np.float32)
+        self.shape = np.array(shape)
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        idx = np.floor((p - self.lo) / self.cell).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < self.shape), axis=-1)
+        idx = np.where(inside[..., None], idx, 0)
+        out = self.d[idx[..., 0], idx[..., 1], idx[..., 2]]
+        return np.where(inside, out, np.inf)
+
+
+def _yaw(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _plane_frame(n: np.ndarray) -> np.ndarray:
+    """A rotation whose z axis is ``n`` (scan frame)."""
+    return spatial.frame_from_axis(n)[:3, :3]
+
+
+def _hypotheses(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
+                rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(rotations (R, 3, 3), translations per rotation and position (R, P, 3)) for each cluster."""
     import open3d as o3d
-    from scipy.spatial import cKDTree
     from scipy.spatial.transform import Rotation
 
-    reg = o3d.pipelines.registration
-    P = np.asarray(scan_points, dtype=np.float64)
-    P = P[np.all(np.isfinite(P), axis=1)]
-    if len(P) < cfg.min_cluster_points:
-        raise SensorError(f"the scan has {len(P)} finite points; it is empty or all NaN")
-    # 1. Region of interest.
-    if cfg.roi_center_m is not None and cfg.roi_size_m is not None:
-        P = P[np.all(np.abs(P - np.array(cfg.roi_center_m)) <= 0.5 * np.array(cfg.roi_size_m), axis=1)]
-        if len(P) < cfg.min_cluster_points:
-            raise SensorError(f"only {len(P)} scan points inside the region of interest; check --roi and --units")
-    spacing = point_spacing(P)
-    # 2. Support plane removal.
-    origin = None if cfg.sensor_origin_m is None else np.array(cfg.sensor_origin_m)
-    if cfg.remove_plane:
-        plane, on_plane = fit_plane_ransac(P, cfg.plane_threshold_m, cfg.plane_iterations, rng)
-        P = P[~on_plane]
-        n_up = plane[:3] * np.sign(np.median(P @ plane[:3] + plane[3]) or 1.0)  # towards the objects
-        if origin is None:
-            origin = P.mean(0) + 3.0 * n_up
-    if origin is None:
-        origin = P.mean(0) + np.array([0.0, 0.0, 3.0])
-    # 3. Euclidean clusters of a plausible size.
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh_vertices), o3d.utility.Vector3iVector(mesh_faces))
-    mesh.compute_triangle_normals()
-    o3d.utility.random.seed(int(rng.integers(2**31)))
-    model = mesh.sample_points_uniformly(cfg.model_points, use_triangle_normal=True)
-    M = np.asarray(model.points)
-    model_extent = float(np.linalg.norm(M.max(0) - M.min(0)))
-    clusters = euclidean_clusters(P, cfg.cluster_distance_m or 2.5 * spacing, cfg.min_cluster_points)
-    verify = cfg.verify_m or max(0.75 * spacing, 0.004)
-    tree_model = cKDTree(M)
-    candidates = []
-    best = None
-    R_hyp = Rotation.random(cfg.rotations, random_state=int(rng.integers(2**31))).as_matrix()
-    for ci, idx in enumerate(clusters):
-        C = P[idx]
+    out = []
+    lo_r, hi_r = cfg.size_ratio
+    for idx in scene.clusters:
+        C = scene.objects[idx]
         extent = float(np.linalg.norm(C.max(0) - C.min(0)))
-        if not (cfg.size_ratio[0] * model_extent <= extent <= cfg.size_ratio[1] * model_extent):
-            candidates.append({"cluster": ci, "points": len(idx), "extent_m": extent, "rejected": "size"})
+        if not (lo_r * model.extent <= extent <= hi_r * model.extent):
             continue
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(C))
-        top = None
-        # 4. Rotation hypotheses, centroids aligned, coarse-to-fine ICP (scan -> model).
-        for R in R_hyp:
-            T_model_scene = spatial.invert(spatial.transform_from(R, C.mean(0) - R @ M.mean(0)))
-            r = reg.registration_icp(src, model, 3 * verify, T_model_scene, reg.TransformationEstimationPointToPlane(),
-                                     reg.ICPConvergenceCriteria(max_iteration=20))
-            r = reg.registration_icp(src, model, verify, r.transformation, reg.TransformationEstimationPointToPlane(),
-                                     reg.ICPConvergenceCriteria(max_iteration=30))
-            score = r.fitness - r.inlier_rmse / verify
-            if top is None or score > top[0]:
-                top = (score, np.asarray(r.transformation))
-        T_scene_model = spatial.invert(top[1])
-        # 5. Verify: support, RMS, overlap of the sensor-facing side.
-        d, _ = tree_model.query(spatial.apply(top[1], C))
-        support = float(np.mean(d < verify))
-        rmse = float(np.sqrt(np.mean(d[d < verify] ** 2))) if support > 0 else float("inf")
-        vis = _visible_model_points(np.asarray(mesh_vertices), np.asarray(mesh_faces), T_scene_model,
-                                    origin, spatial.apply(T_scene_model, M))
-        dv, _ = cKDTree(C).query(vis) if len(vis) else (np.array([np.inf]), None)
-        overlap = float(np.mean(dv < max(verify, spacing)))
-        cand = {"cluster": ci, "points": len(idx), "extent_m": extent, "support": support, "rmse_m": rmse,
-                "overlap": overlap}
-        candidates.append(cand)
-        ok = support >= cfg.min_support and overlap >= cfg.min_overlap and rmse <= cfg.max_rmse_m
-        key = (ok, support + overlap)
-        if best is None or key > best[0]:
-            best = (key, T_scene_model, support, rmse, overlap, len(idx), ok)
-    if best is None:
-        raise PerceptionError(f"no cluster of the scan has the model's size ({model_extent * 1e3:.0f} mm across); "
-                              f"{len(clusters)} clusters found - check --units and --roi")
-    _, T, support, rmse, overlap, n, ok = best
-    verdict = ("found" if ok else
-               f"not found: best candidate has support {support:.2f} (need {cfg.min_support}), overlap "
-               f"{overlap:.2f} (need {cfg.min_overlap}), rmse {rmse * 1e3:.1f} mm (max {cfg.max_rmse_m * 1e3:.1f})")
-    return MatchResult(ok, T, support, rmse, overlap, n, verdict, candidates)
+        pos = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(C)).voxel_down_sample(cfg.position_step_m).points)
+        if scene.plane is not None:
+            n, d = scene.plane[:3], scene.plane[3]
+            Rp = _plane_frame(n)
+            yaws = np.arange(0.0, 2 * np.pi - 1e-9, np.radians(cfg.yaw_step_deg))
+            R = np.array([Rp @ _yaw(a) @ Rs for Rs in model.stable for a in yaws])
+            Q = np.einsum("rij,kj->rki", R, model.coarse)  # rotated coarse samples
+            h = Q @ n  # height above a plane through the origin
+            lift = -h.min(1) - d  # along n, so that the lowest sample touches the plane
+            centre = Q.mean(1)
+            centre -= (centre @ n)[:, None] * n  # in-plane centre of the rotated model
+            pos_in = pos - (pos @ n)[:, None] * n
+            t = pos_in[None, :, :] - centre[:, None, :] + lift[:, None, None] * n
+        else:
+            R = Rotation.random(cfg.random_rotations, random_state=int(rng.integers(2**31))).as_matrix()
+            centre = np.einsum("rij,j->ri", R, model.coarse.mean(0))
+            t = pos[None, :, :] - centre[:, None, :]
+        out.append((R, t))
+    return out
+
+
+def coarse_scores(R: np.ndarray, t: np.ndarray, scene: PreparedScene, model: PreparedModel, field_: DistanceField,
+                  tau: float, plane_band: float) -> np.ndarray:
+    """(R, P) scores: share of the sensor-facing model samples that lie on scanned surface;
+    samples below the support plane count as uncovered, those on it (removed from the scan) are
+    left out."""
+    Q = np.einsum("rij,kj->rki", R, model.coarse)  # (R, K, 3)
+    N = np.einsum("rij,kj->rki", R, model.coarse_normals)
+    out = np.zeros(t.shape[:2])
+    for j in range(t.shape[1]):
+        P = Q + t[:, j, None, :]
+        front = np.einsum("rki,rki->rk", N, scene.origin - P) > 0
+        covered = field_(P) < tau
+        if scene.plane is not None:
+            h = P @ scene.plane[:3] + scene.plane[3]
+            on_table = np.abs(h) < plane_band
+            covered &= h > plane_band
+            front &= ~on_table
+        out[:, j] = (covered & front).sum(1) / np.maximum(front.sum(1), 1)
+    return out
+
+
+def _visible(model: PreparedModel, T_scene_model: np.ndarray, scene: PreparedScene, plane_band: float,
+             raycast: bool, points: np.ndarray | None = None, normals: np.ndarray | None = None) -> np.ndarray:
+    """Mask of model samples the sensor sees at this pose (ray-cast, or back-face culling when
+    ``raycast`` is False) that are not on or under the support plane."""
+    import open3d as o3d
+
+    M = model.samples if points is None else points
+    Nm = model.normals if normals is None else normals
+    P = spatial.apply(T_scene_model, M)
+    if raycast:
+        o = spatial.apply(spatial.invert(T_scene_model), scene.origin[None])[0]
+        d = M - o
+        dist = np.linalg.norm(d, axis=1)
+        rays = np.hstack([np.broadcast_to(o, M.shape), d / dist[:, None]]).astype(np.float32)
+        t_hit = model.raycast.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        vis = np.abs(t_hit - dist) < max(1e-3, 0.02 * model.extent)
+    else:
+        vis = np.sum(spatial.rotate(T_scene_model, Nm) * (scene.origin - P), axis=1) > 0
+    if scene.plane is not None:
+        vis &= P @ scene.plane[:3] + scene.plane[3] > plane_band
+    return vis
+
+
+def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_cloud, model: PreparedModel, cfg: SceneMatchConfig,
+           stages: tuple[float, ...]) -> np.ndarray:
+    """Coarse-to-fine point-to-plane ICP (Tukey kernel) of the scan onto the model surface (exact
+    normals); only scan points within each stage's distance of the model take part, so clutter
+    beside the part does not pull. After each stage the part is kept above the support plane."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = np.asarray(T_scene_model, float)
+    P = np.asarray(scan_cloud.points)
+    for corr in stages:
+        centre = spatial.apply(T, model.centre[None])[0]
+        near = np.flatnonzero(np.linalg.norm(P - centre, axis=1) < 0.5 * model.extent + corr)
+        if len(near) < 10:
+            return T
+        src = scan_cloud.select_by_index(near)
+        r = reg.registration_icp(src, model.cloud, corr, spatial.invert(T),
+                                 reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=corr)),
+                                 reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                                            max_iteration=cfg.icp_iterations))
+        T = _above_plane(spatial.invert(np.asarray(r.transformation)), model, scene, cfg.plane_threshold_m)
+    return T
+
+
+def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_cloud, model: PreparedModel, cfg: SceneMatchConfig,
+           stages: tuple[float, ...], verify_m: float) -> np.ndarray:
+    """On the scan points the winner explains (within 2 x verify of it), an ICP with a wide
+    Cauchy kernel run to convergence - a minimum that does not depend on where in the basin it
+    starts - then the sharp ``refine`` stages from there."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = np.asarray(T_scene_model, float)
+    P = np.asarray(scan_cloud.points)
+    d = model.raycast.compute_distance(o3d.core.Tensor(spatial.apply(spatial.invert(T), P).astype(np.float32))).numpy()
+    own = np.flatnonzero(d < 2.0 * verify_m)
+    if len(own) < 10:
+        return T
+    src = scan_cloud.select_by_index(own)
+    k = cfg.settle_kernel * scene.spacing
+    r = reg.registration_icp(src, model.cloud, cfg.settle_distance * scene.spacing, spatial.invert(T),
+                             reg.TransformationEstimationPointToPlane(reg.CauchyLoss(k=k)),
+                             reg.ICPConvergenceCriteria(1e-10, 1e-10, 1000))
+    T = _above_plane(spatial.invert(np.asarray(r.transformation)), model, scene, cfg.plane_threshold_m)
+    return refine(T, scene, scan_cloud, model, cfg, stages)
+
+
+def _above_plane(T_scene_model: np.ndarray, model: PreparedModel, scene: PreparedScene, band: float) -> np.ndarray:
+    """Lift the model along the plane normal until no sample lies below the support plane (ICP
+    only sees the visible side and may sink the part into the table)."""
+    if scene.plane is None:
+        return T_scene_model
+    n, d = scene.plane[:3], scene.plane[3]
+    low = float(np.min(spatial.apply(T_scene_model, model.coarse) @ n + d))
+    tol = 0.5 * band
+    if low >= -tol:
+        return T_scene_model
+    return spatial.transform_from(p=(-low - tol) * n) @ T_scene_model
+
+
+def verify(T_scene_model: np.ndarray, scene: PreparedScene, model: PreparedModel, verify_m: float,
+           plane_band: float, tree=None, roi: tuple[float, ...] | None = None) -> Verification:
+    """Support, inlier RMS, overlap and free-space share of the model at this pose (module doc)."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    tree = tree or cKDTree(scene.objects)
+    T_model_scene = spatial.invert(T_scene_model)
+    # Overlap: the visible side covered by scan points.
+    vis = _visible(model, T_scene_model, scene, plane_band, raycast=True)
+    Pv = spatial.apply(T_scene_model, model.samples[vis])
+    inside = 1.0
+    if roi is not None and len(Pv):  # what lies outside the crop cannot be covered
+        keep = np.all((Pv >= np.array(roi[0::2])) & (Pv <= np.array(roi[1::2])), axis=1)
+        inside, Pv = float(keep.mean()), Pv[keep]
+    dv, _ = tree.query(Pv, distance_upper_bound=1.0) if len(Pv) else (np.array([np.inf]), None)
+    overlap = float(np.mean(dv < max(verify_m, scene.spacing))) if len(Pv) else 0.0
+    # Support: scan points in the object's region (ray meets the model, or close to it).
+    centre = spatial.apply(T_scene_model, model.centre[None])[0]
+    near = np.linalg.norm(scene.objects - centre, axis=1) < 0.5 * model.extent + 2 * verify_m
+    S = spatial.apply(T_model_scene, scene.objects[near])
+    if len(S) == 0:
+        return Verification(0.0, float("inf"), overlap, 0.0, 0, len(Pv), inside)
+    o = spatial.apply(T_model_scene, scene.origin[None])[0]
+    d = S - o
+    rng_ = np.linalg.norm(d, axis=1)
+    rays = np.hstack([np.broadcast_to(o, S.shape), d / rng_[:, None]]).astype(np.float32)
+    t_hit = model.raycast.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    dist = model.raycast.compute_distance(o3d.core.Tensor(S.astype(np.float32))).numpy()
+    hit = np.isfinite(t_hit)
+    inl = dist < verify_m
+    region = hit | inl
+    n_region = int(region.sum())
+    if n_region == 0:
+        return Verification(0.0, float("inf"), overlap, 0.0, 0, len(Pv), inside)
+    support = float(inl.sum() / n_region)
+    rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("inf")
+    behind = hit & ~inl & (rng_ > t_hit + verify_m)
+    return Verification(support, rmse, overlap, float(behind.sum() / n_region), n_region, len(Pv), inside)
+
+
+def _ransac_candidates(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
+                       rng: np.random.Generator) -> list[np.ndarray]:
+    """T_scene_model from FPFH + RANSAC (model samples -> off-plane scan), one per seed."""
+    import open3d as o3d
+
+    from peghole.perception.preprocess import estimate_normals
+
+    if cfg.ransac_runs == 0 or len(scene.objects) < 30:
+        return []
+    reg = o3d.pipelines.registration
+    v = 1.3 * scene.spacing
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.objects)).voxel_down_sample(v)
+    estimate_normals(tgt, 2.5 * v, 30, scene.origin)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.samples))
+    src.normals = o3d.utility.Vector3dVector(model.normals)
+    src = src.voxel_down_sample(v)
+    src.normalize_normals()
+    param = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
+    fs, ft = reg.compute_fpfh_feature(src, param), reg.compute_fpfh_feature(tgt, param)
+    out = []
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        for _ in range(cfg.ransac_runs):
+            o3d.utility.random.seed(int(rng.integers(2**31)))
+            r = reg.registration_ransac_based_on_feature_matching(
+                src, tgt, fs, ft, True, 1.5 * v, reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
+                reg.RANSACConvergenceCriteria(cfg.ransac_iterations, 0.999))
+            if r.fitness > 0:
+                out.append(np.asarray(r.transformation))
+    return out
+
+
+def pose_difference(T_a: np.ndarray, T_b: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+    """(distance (m) between where the two poses put the model's centre, rotation angle (deg))."""
+    c = np.asarray(centre, float)[None]
+    dt = float(np.linalg.norm(spatial.apply(T_a, c) - spatial.apply(T_b, c)))
+    return dt, float(np.degrees(spatial.rotation_angle(T_a[:3, :3].T @ T_b[:3, :3])))
+
+
+def _close(T_a: np.ndarray, T_b: np.ndarray, centre: np.ndarray, dist: float, angle_deg: float) -> bool:
+    dt, dr = pose_difference(T_a, T_b, centre)
+    return dt < dist and dr < angle_deg
+
+
+def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
+                rng: np.random.Generator) -> MatchResult:
+    """Find the prepared model in the prepared scene (module docstring)."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    t, t0 = {}, time.perf_counter()
+    verify_m = cfg.verify_m or max(0.004, 2.5 * scene.noise)
+    band = cfg.plane_threshold_m
+    info = {"points_roi": len(scene.points), "points_off_plane": len(scene.objects), "clusters": len(scene.clusters),
+            "spacing_mm": scene.spacing * 1e3, "noise_mm": scene.noise * 1e3, "verify_mm": verify_m * 1e3,
+            "plane": None if scene.plane is None else scene.plane.tolist(), "sensor_origin_m": scene.origin.tolist(),
+            "sensor_origin_known": scene.origin_known, "model_extent_mm": model.extent * 1e3}
+
+    def none(why: str) -> MatchResult:
+        return MatchResult(False, np.eye(4), 0.0, float("inf"), 0.0, 0.0, 0, 0, 0, f"not found: {why}", info, [],
+                           t | {"total": time.perf_counter() - t0})
+
+    if len(scene.objects) < cfg.min_cluster_points:
+        return none(f"only {len(scene.objects)} scan points off the support plane")
+    # 1. Hypotheses, scored against the scan's distance field.
+    tau = max(verify_m, scene.spacing)
+    field_ = DistanceField(scene.objects, 0.5 * tau, 0.5 * model.extent + 2 * tau)
+    starts: list[tuple[float, np.ndarray, str]] = []  # (coarse score, T_scene_model, origin)
+
+    def distinct(T: np.ndarray) -> bool:
+        return not any(_close(T, s[1], model.centre, 0.5 * cfg.position_step_m, 0.5 * cfg.yaw_step_deg) for s in starts)
+
+    for k, (R, tr) in enumerate(_hypotheses(scene, model, cfg, rng)):
+        s = coarse_scores(R, tr, scene, model, field_, tau, band)
+        taken = 0  # every plausible cluster gets its own finalists (a big cluster would crowd out the rest)
+        for f in np.argsort(-s, axis=None)[: 20 * cfg.finalists_per_cluster]:
+            i, j = np.unravel_index(f, s.shape)
+            T = spatial.transform_from(R[i], tr[i, j])
+            if distinct(T):
+                starts.append((float(s[i, j]), T, f"cluster{k}"))
+                taken += 1
+                if taken == cfg.finalists_per_cluster:
+                    break
+    t["hypotheses"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    starts += [(float("nan"), T, "ransac") for T in _ransac_candidates(scene, model, cfg, rng)]
+    t["ransac"] = time.perf_counter() - t1
+    if not starts:
+        return none(f"no cluster of the scan has the model's size ({model.extent * 1e3:.0f} mm across; "
+                    f"{len(scene.clusters)} clusters) - check --units, --roi and the workpiece")
+    # 2. ICP from every start, then verification.
+    t1 = time.perf_counter()
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.objects))
+    stages = (3.0 * scene.spacing, 2.0 * scene.spacing, max(verify_m, scene.spacing))
+    tree = cKDTree(scene.objects)
+    finals = []
+    for score, T, name in starts:
+        T = refine(T, scene, target, model, cfg, stages)
+        v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)
+        finals.append((v.support + v.overlap - v.free_space, T, v, name, score))
+    t["refine"] = time.perf_counter() - t1
+    finals.sort(key=lambda f: -f[0])
+    _, T, v, name, _ = finals[0]
+    # 3. Settle: from the winner, a wide smooth ICP (Cauchy kernel) whose minimum does not depend
+    #    on where in the basin it starts, then the sharp stages again from there - so the answer
+    #    does not depend on which start (seed) won. The scan pins the pose only loosely at this
+    #    resolution: sharp ICP from starts in one basin stops up to 8 mm / 9 deg apart.
+    t1 = time.perf_counter()
+    T = settle(T, scene, target, model, cfg, stages, verify_m)
+    v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)
+    t["settle"] = time.perf_counter() - t1
+    consensus = sum(_close(T, f[1], model.centre, cfg.consensus_m, cfg.consensus_deg) for f in finals)
+    checks = [(v.support >= cfg.min_support, f"support {v.support:.2f} (need {cfg.min_support})"),
+              (v.overlap >= cfg.min_overlap, f"overlap {v.overlap:.2f} (need {cfg.min_overlap})"),
+              (v.rmse <= cfg.max_rmse_m, f"rmse {v.rmse * 1e3:.1f} mm (max {cfg.max_rmse_m * 1e3:.1f})"),
+              (v.free_space <= cfg.max_free_space, f"free-space share {v.free_space:.2f} (max {cfg.max_free_space})"),
+              (v.inside_roi >= cfg.min_inside_roi, f"{v.inside_roi:.0%} of the visible side inside the ROI "
+                                                   f"(need {cfg.min_inside_roi:.0%})")]
+    ok = all(c[0] for c in checks)
+    verdict = "found" if ok else "not found: best candidate fails " + ", ".join(c[1] for c in checks if not c[0])
+    cands = [{"start": f[3], "coarse_score": None if np.isnan(f[4]) else round(f[4], 3),
+              "support": round(f[2].support, 3), "overlap": round(f[2].overlap, 3), "rmse_mm": round(f[2].rmse * 1e3, 2),
+              "free_space": round(f[2].free_space, 3), "centre_m": np.round(spatial.apply(f[1], model.centre[None])[0], 4).tolist(),
+              "T_scene_model": np.round(f[1], 6).tolist()} for f in finals]
+    t["total"] = time.perf_counter() - t0
+    return MatchResult(ok, T, v.support, v.rmse, v.overlap, v.free_space, consensus, len(finals), v.region_points,
+                       verdict, info | {"inside_roi": v.inside_roi, "visible_points": v.visible_points}, cands, t)
+
+
+def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg: SceneMatchConfig,
+               rng: np.random.Generator, origin: np.ndarray | None = None) -> MatchResult:
+    """Scan (N, 3) and model mesh (metres) -> MatchResult: prepare both, then match."""
+    t0 = time.perf_counter()
+    V = np.asarray(vertices, float)
+    extent = float(np.linalg.norm(V.max(0) - V.min(0)))
+    scene = prepare_scene(points, cfg, origin, extent)
+    t_scene = time.perf_counter() - t0
+    spacing = cfg.model_spacing_m or max(0.002, 0.6 * scene.spacing)
+    coarse = cfg.coarse_spacing_m or max(0.003, 2.0 * scene.spacing)
+    t0 = time.perf_counter()
+    model = prepare_model(V, faces, spacing, coarse, cfg)
+    t_model = time.perf_counter() - t0
+    r = match_model(scene, model, cfg, rng)
+    r.timings_s = {"scene": t_scene, "model": t_model} | r.timings_s
+    return r
