@@ -120,14 +120,7 @@ def run_insert(job: InsertJob) -> InsertResult:
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     rec.close()
 
-    depth_true = cell.released_depth if cell.released else cell.hole_depth()
-    out_of_contact = not cell.robot_in_contact()
-    inserted = res.success and cell.released and depth_true >= job.min_depth_mm * 1e-3
-    failure = res.failure_reason
-    if res.success and not inserted:
-        failure = f"not inserted (true depth {depth_true * 1e3:.2f} mm < {job.min_depth_mm} mm)"
-    if not out_of_contact:
-        failure = (failure + "; " if failure else "") + "robot still in contact at the end"
+    inserted, out_of_contact, failure, depth_true = judge_insertion(cell, res, job.min_depth_mm)
     lg = res.log.arrays()
     in_contact = np.isin(lg["phase"], [PHASES.index(p) for p in CONTACT_PHASES]) if len(lg["t"]) else np.zeros(0, bool)
     peak_est = float(lg["f_abs"][in_contact].max()) if in_contact.any() else 0.0
@@ -143,6 +136,21 @@ def run_insert(job: InsertJob) -> InsertResult:
         contact_real_time_factor=sim_contact / max(rec.wall_s(CONTACT_PHASES), 1e-9),
         contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
         traces=rec.traces(lg, estimate) if job.record else {})
+
+
+def judge_insertion(cell, res, min_depth_mm: float) -> tuple[bool, bool, str | None, float]:
+    """The truth on one skill run: (inserted, out_of_contact, failure_reason, true depth m).
+    Inserted: the skill succeeded, the peg was released and its true tip lies at least
+    ``min_depth_mm`` below the hole's entry face; the robot must end out of contact."""
+    depth_true = cell.released_depth if cell.released else cell.hole_depth()
+    out_of_contact = not cell.robot_in_contact()
+    inserted = bool(res.success and cell.released and depth_true >= min_depth_mm * 1e-3)
+    failure = res.failure_reason
+    if res.success and not inserted:
+        failure = f"not inserted (true depth {depth_true * 1e3:.2f} mm < {min_depth_mm} mm)"
+    if not out_of_contact:
+        failure = (failure + "; " if failure else "") + "robot still in contact at the end"
+    return inserted, out_of_contact, failure, float(depth_true)
 
 
 def _ik_above(model, estimate, height: float) -> np.ndarray:

@@ -313,7 +313,7 @@ class InsertionSkill:
         p_above = self.center - self.n_hat * a.above_m
         p_standoff = self.center - self.n_hat * a.standoff_m
         self._line(self.T_tip[:3, 3].copy(), p_above, a.speed_m_s, a.timeout_s, tol=None)
-        self._line(p_above, p_standoff, a.speed_m_s, a.timeout_s, tol=a.tolerance_m)
+        self._line(p_above, p_standoff, a.final_speed_m_s, a.timeout_s, tol=a.tolerance_m)
         t0 = self.t  # settle, then re-zero the observer: the residual of the still arm becomes the bias
         while self.t - t0 < a.settle_s:
             self._free_step(p_standoff, np.zeros(3))

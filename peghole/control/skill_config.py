@@ -47,6 +47,8 @@ class ApproachConfig(_Cfg):
     above_m: float = Field(0.05, gt=0.0, description="first waypoint: this far above the hole along its axis, m")
     standoff_m: float = Field(0.003, gt=0.0, description="where the guarded descent starts, above the surface, m")
     speed_m_s: float = Field(0.4, gt=0.0, le=1.0, description="peak tip speed, m/s")
+    final_speed_m_s: float = Field(0.1, gt=0.0, le=1.0, description="peak tip speed of the last segment, down to "
+                                   "the standoff: on a stretched arm 0.4 m/s overshoots it by ~3 mm")
     settle_s: float = Field(0.15, ge=0.05, description="hold before re-zeroing the observer, s")
     tolerance_m: float = Field(2e-4, gt=0.0)
     tolerance_deg: float = Field(0.2, gt=0.0)

@@ -110,7 +110,10 @@ class Workcell:
     """MuJoCo model + data of one trial, stepped by the controller (``RobotInterface``)."""
 
     def __init__(self, workpiece: Workpiece, hole_name: str, config: WorkcellConfig | None = None,
-                 rng: np.random.Generator | None = None, T_base_part: np.ndarray | None = None) -> None:
+                 rng: np.random.Generator | None = None, T_base_part: np.ndarray | None = None,
+                 T_flange_tip_true: np.ndarray | None = None) -> None:
+        """``T_flange_tip_true``: the grasp as a pick left it (the cycle); None draws it from
+        ``config.grasp`` (offset and tilt in random directions)."""
         import mujoco
 
         self._mj = mujoco
@@ -125,7 +128,8 @@ class Workcell:
             raise ConfigError(f"clearance_m={cfg.clearance_m} leaves no peg for hole {hole_name!r} "
                               f"(diameter {self.hole.diameter} m)")
         self.T_flange_tip_nominal = cfg.grasp.nominal_T_flange_tip()
-        self.T_flange_tip_true = cfg.grasp.true_T_flange_tip(rng)
+        self.T_flange_tip_true = (cfg.grasp.true_T_flange_tip(rng) if T_flange_tip_true is None
+                                  else spatial.check_transform(T_flange_tip_true, "T_flange_tip_true"))
         self.scene = SceneSpec(
             workpiece=workpiece, T_base_part=self.T_base_part,
             peg=PegGeometry(peg_radius, cfg.peg_length_m, cfg.chamfer_m),
@@ -144,6 +148,7 @@ class Workcell:
         self._vel_act = np.array([m.actuator(f"velocity{i + 1}").id for i in range(NQ)])
         self._peg_body = m.body("peg").id
         self._tip_site = m.site("peg_tip").id
+        self._flange_site = m.site("flange").id
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_contype[g] & ROBOT_BIT])
         self._peg_geoms = np.array([m.geom("peg_tip").id, m.geom("peg_shaft").id])
         self._tau_bias = rng.uniform(-1.0, 1.0, NQ) * cfg.torque_sensor.bias_Nm
@@ -170,8 +175,9 @@ class Workcell:
     def time(self) -> float:
         return float(self.data.time)
 
-    def reset(self, q: np.ndarray) -> None:
-        """Put the arm at rest at q (7,), commanding q."""
+    def reset(self, q: np.ndarray, t0: float = 0.0) -> None:
+        """Put the arm at rest at q (7,), commanding q; the clock starts at ``t0`` (s: a cycle
+        that rebuilds the cell for the next peg keeps its robot time)."""
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (NQ,):
             raise RobotError(f"Workcell.reset needs q of shape ({NQ},), got {q.shape}")
@@ -179,6 +185,7 @@ class Workcell:
         self.data.qpos[:NQ] = q
         self.data.ctrl[self._pos_act] = q
         self.data.ctrl[self._vel_act] = 0.0
+        self.data.time = float(t0)
         self._mj.mj_forward(self.model, self.data)
         if self.robot_in_contact():
             raise RobotError("Workcell.reset: the arm or peg starts in contact with the part; start higher up")
@@ -247,6 +254,11 @@ class Workcell:
         """T_base_tip of the true peg tip (z out of the tip)."""
         d = self.data
         return spatial.transform_from(d.site_xmat[self._tip_site].reshape(3, 3), d.site_xpos[self._tip_site])
+
+    def true_flange_pose(self) -> np.ndarray:
+        """T_base_flange of the simulated arm (the truth the eye-in-hand camera hangs from)."""
+        d = self.data
+        return spatial.transform_from(d.site_xmat[self._flange_site].reshape(3, 3), d.site_xpos[self._flange_site])
 
     def hole_depth(self) -> float:
         """How far the true tip is below the hole's entry face, along the true axis (m; < 0 above)."""

@@ -1,0 +1,430 @@
+"""The whole assembly cycle (seed 000 Fig. 1–2) in the simulated FR3 cell — ``peghole run``.
+
+1. The part lands at a random pose (±15 cm, ±20°) and is fabricated with its holes off the CAD.
+2. Scan: the arm moves the eye-in-hand camera through the scan plan (joint-space minimum-jerk
+   moves within the FR3's velocity and acceleration limits, streamed to the 1 kHz joint
+   interface) and captures at each pose. The depth image is ray cast from the *true* camera
+   (the simulated flange and the true mount); the pose handed to perception is the one the cell
+   believes: forward kinematics of the *measured* joints and the *believed* hand-eye transform.
+3. Perception localizes every hole (``peghole.perception.pipeline.localize``).
+4. Per hole: pick its peg from the rack (pre-grasp, down, close, up — the grasp keeps the play
+   the peg had in its slot, see ``RackConfig``), move above the estimated hole, and run the
+   insertion skill (approach, contact, search, insert, release, retract). A hole that is not
+   localized, not reachable or not inserted is recorded with its reason and the cycle goes on.
+5. Return home.
+
+The workcell is rebuilt for each peg (MuJoCo compiles the new peg in ~0.1 s) and the arm's state
+and clock carry over, so robot time adds up over the whole cycle. Every draw comes from the
+job's seed through independent streams.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from peghole import spatial
+from peghole.cad import load_workpiece
+from peghole.cad.workpiece import Hole, Workpiece
+from peghole.cell.cycle_config import CycleJob
+from peghole.control.motion import ik, joint_move, move_duration
+from peghole.errors import PegholeError, RobotError
+from peghole.robots.fr3 import T_FLANGE_HAND_TCP
+
+#: independent random streams of one cycle, by purpose
+_STREAMS = ("placement", "fabrication", "hand_eye", "camera", "cell", "grasp", "friction")
+
+
+@dataclass
+class HoleOutcome:
+    name: str
+    localized: bool
+    inserted: bool = False
+    error_mm: float = float("nan")  # 3D distance of the estimated entry centre from the true one
+    plane_error_mm: float = float("nan")  # its part in the hole's entry plane
+    axis_error_deg: float = float("nan")
+    source: str = ""  # rim (measured) / cad (transferred) / not_covered
+    search_s: float = float("nan")
+    depth_mm: float = float("nan")  # true depth at release
+    peak_force_n: float = float("nan")  # estimated (observer)
+    peak_true_force_n: float = float("nan")
+    grasp_offset_mm: float = float("nan")
+    grasp_tilt_deg: float = float("nan")
+    failure_reason: str | None = None
+    timeline: list[dict] = field(default_factory=list)  # the skill's phases, robot time (s)
+    traces: dict = field(default_factory=dict, repr=False)
+
+
+@dataclass
+class CycleResult:
+    job: CycleJob
+    workpiece: Workpiece  # the CAD
+    part_true: Workpiece  # as fabricated (part frame)
+    T_base_part_true: np.ndarray
+    T_base_part_estimated: np.ndarray | None
+    holes: list[HoleOutcome]
+    timeline: list[dict]  # {phase, hole, t_start_s, t_end_s} in robot time, the whole cycle
+    robot_s: dict[str, float]  # robot time per phase
+    compute_s: dict[str, float]  # wall time per stage (perception stages, simulation)
+    localization: object | None = None  # peghole.perception.pipeline.LocalizationResult
+    views: list = field(default_factory=list)
+    draws: dict = field(default_factory=dict)
+
+    @property
+    def robot_total_s(self) -> float:
+        return float(self.timeline[-1]["t_end_s"]) if self.timeline else 0.0
+
+    def metrics(self) -> dict:
+        """metrics.json: ``holes`` and ``timings_s`` (robot and compute, per phase)."""
+        def num(x):
+            return None if x is None or not np.isfinite(x) else round(float(x), 4)
+
+        first = next((h for h in self.holes if h.inserted), None)
+        t_first = None
+        if first is not None:
+            t_first = max(r["t_end_s"] for r in self.timeline if r["hole"] == first.name)
+        return {
+            "workpiece": self.workpiece.name, "seed": self.job.seed,
+            "inserted": sum(h.inserted for h in self.holes), "holes_total": len(self.holes),
+            "holes": [{"name": h.name, "inserted": h.inserted, "localized": h.localized,
+                       "error_mm": num(h.error_mm), "plane_error_mm": num(h.plane_error_mm),
+                       "axis_error_deg": num(h.axis_error_deg), "source": h.source,
+                       "search_s": num(h.search_s), "depth_mm": num(h.depth_mm),
+                       "peak_force_n": num(h.peak_force_n), "peak_true_force_n": num(h.peak_true_force_n),
+                       "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
+                       "failure_reason": h.failure_reason} for h in self.holes],
+            "timings_s": {"robot": {k: round(v, 3) for k, v in self.robot_s.items()},
+                          "robot_total": round(self.robot_total_s, 3),
+                          "robot_to_first_peg": None if t_first is None else round(t_first, 3),
+                          "compute": {k: round(v, 3) for k, v in self.compute_s.items()}},
+            "draws": self.draws,
+        }
+
+
+class _Arm:
+    """The simulated FR3 of the cycle: the current workcell (rebuilt per peg), free moves streamed
+    to its joint interface, and the robot-time timeline."""
+
+    def __init__(self, job: CycleJob, part_true: Workpiece, T_base_part: np.ndarray, rng_cell, say) -> None:
+        from peghole.robots import Q_HOME, FR3Model
+
+        self.job, self.part, self.T_base_part, self.rng, self.say = job, part_true, T_base_part, rng_cell, say
+        self.model_free = FR3Model()  # the hand TCP as tool: free moves and the camera chain
+        self.limits = self.model_free.limits
+        self.timeline: list[dict] = []
+        self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME, t0=0.0)
+        self.sim_wall = 0.0
+
+    def build(self, hole_name: str, T_flange_tip_true, q, t0):
+        from peghole.sim.workcell import Workcell
+
+        wcfg = self.job.workcell.model_copy(deep=True)
+        wcfg.clearance_m = self.job.clearance_mm * 1e-3
+        if self.job.friction is not None:
+            wcfg.friction = self.job.friction
+        cell = Workcell(self.part, hole_name, wcfg, self.rng, T_base_part=self.T_base_part,
+                        T_flange_tip_true=T_flange_tip_true)
+        cell.reset(q, t0)
+        return cell
+
+    @property
+    def t(self) -> float:
+        return self.cell.time
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.cell.state().q
+
+    def phase(self, name: str, hole: str | None, t0: float) -> None:
+        self.timeline.append({"phase": name, "hole": hole, "t_start_s": round(t0, 4), "t_end_s": round(self.t, 4)})
+
+    def move(self, q1: np.ndarray, what: str) -> None:
+        """Joint-space minimum-jerk move to q1 at the configured share of the FR3 limits; refuses
+        to start towards a configuration outside the joint limits, stops on a collision."""
+        lim = self.limits
+        if np.any(q1 < lim.q_min) or np.any(q1 > lim.q_max):
+            raise RobotError(f"{what}: target configuration outside the FR3 joint limits")
+        q0 = self.q
+        T = move_duration(q0, q1, lim, self.job.motion.speed_factor)
+        t0, w0 = self.t, time.perf_counter()
+        while self.t - t0 < T:
+            q, dq = joint_move(q0, q1, T, self.t - t0 + self.cell.dt)
+            self.cell.command(q, dq)
+            self.cell.step()
+            if self.cell.data.ncon and self.cell.robot_in_contact():
+                self.hold(0.05)
+                raise RobotError(f"{what}: the arm touched the part or the table (move stopped)")
+        self.sim_wall += time.perf_counter() - w0
+
+    def hold(self, seconds: float) -> None:
+        q = self.cell.data.ctrl[self.cell._pos_act].copy()
+        t0, w0 = self.t, time.perf_counter()
+        while self.t - t0 < seconds:
+            self.cell.command(q, np.zeros_like(q))
+            self.cell.step()
+        self.sim_wall += time.perf_counter() - w0
+
+
+def _draw_streams(seed: int) -> dict[str, np.random.Generator]:
+    seqs = np.random.SeedSequence(seed).spawn(len(_STREAMS))
+    return {name: np.random.default_rng(s) for name, s in zip(_STREAMS, seqs)}
+
+
+def _random_rotation(rng: np.random.Generator, angle_rad: float) -> np.ndarray:
+    a = rng.normal(size=3)
+    return spatial.rotvec_to_matrix(a / np.linalg.norm(a) * angle_rad)
+
+
+def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.random.Generator) -> np.ndarray:
+    """T_flange_cam the cell believes: from the calibration file, or the truth off by the
+    configured error (exact magnitudes, random directions)."""
+    if job.hand_eye.calibration_file:
+        from peghole.calibration.io import load_calibration
+
+        return np.asarray(load_calibration(job.hand_eye.calibration_file).T_flange_cam, float)
+    d = rng.normal(size=3)
+    E = spatial.transform_from(_random_rotation(rng, np.radians(job.hand_eye.error_deg)),
+                               d / np.linalg.norm(d) * job.hand_eye.error_m)
+    return T_flange_cam_true @ E
+
+
+def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, job: CycleJob,
+                    rng: np.random.Generator) -> tuple[np.ndarray, float, float]:
+    """T_flange_tip of a peg picked from its slot (``RackConfig``): play along the pads (TCP x),
+    a centred remainder across them (TCP y, the closing direction), a tilt about the closing axis
+    (the pads leave that rotation free). Returns (T_flange_tip, offset m, tilt deg)."""
+    rc = job.rack
+    r, phi = rc.play_m * np.sqrt(rng.uniform()), rng.uniform(0.0, 2 * np.pi)
+    off = np.array([r * np.cos(phi), rc.centring * r * np.sin(phi), 0.0])
+    tilt = rng.uniform(-1.0, 1.0) * np.radians(rc.max_tilt_deg)
+    T = (T_flange_tcp @ spatial.transform_from(p=off) @ spatial.transform_from(spatial.rotvec_to_matrix([0.0, tilt, 0.0]))
+         @ spatial.transform_from(p=[0.0, 0.0, stickout_m]))
+    nominal_tip = T_flange_tcp @ spatial.transform_from(p=[0.0, 0.0, stickout_m])
+    return T, float(np.linalg.norm(T[:3, 3] - nominal_tip[:3, 3])), float(np.degrees(abs(tilt)))
+
+
+def _tool_pose_along(center: np.ndarray, axis: np.ndarray, height: float, R_hint: np.ndarray) -> np.ndarray:
+    """Tool pose ``height`` above ``center`` along ``axis`` (out of the material), z into it,
+    x as close to ``R_hint``'s x as the axis allows."""
+    z = -axis / np.linalg.norm(axis)
+    x = R_hint[:, 0] - (R_hint[:, 0] @ z) * z
+    x /= np.linalg.norm(x)
+    return spatial.transform_from(np.column_stack([x, np.cross(z, x), z]), center + height * axis)
+
+
+def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> CycleResult:
+    """One cycle (module doc). Raises ``PegholeError`` only when the cycle cannot start
+    (bad part, scan impossible); per-hole failures are outcomes."""
+    from peghole.cell.insert_job import _Recorder, judge_insertion
+    from peghole.control.skill import InsertionSkill
+    from peghole.perception.pipeline import localize
+    from peghole.perception.preprocess import View
+    from peghole.perception.scan_plan import plan_scan
+    from peghole.robots import Q_HOME, FR3Model, Payload
+    from peghole.sensors.noise import apply_depth_noise
+    from peghole.sim.randomize import fabricate, random_placement
+    from peghole.sim.scan import nominal_pose
+
+    say = progress or (lambda s: None)
+    wall0 = time.perf_counter()
+    compute: dict[str, float] = {}
+    rng = _draw_streams(job.seed)
+    workpiece = load_workpiece(job.workpiece)
+    sc = job.scene
+    T_nom = nominal_pose(workpiece, sc)
+    T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_tilt_deg),
+                              sc.table_z_m)
+    part = fabricate(workpiece, rng["fabrication"], sc.fabrication_m)
+    if job.friction is None:
+        job = job.model_copy(deep=True)
+        job.friction = float(rng["friction"].uniform(*job.friction_range))
+    draws = {"offset_mm": [round(float(v), 2) for v in (T_true[:2, 3] - T_nom[:2, 3]) * 1e3],
+             "yaw_deg": round(float(np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0])
+                                               - np.arctan2(T_nom[1, 0], T_nom[0, 0]))), 2),
+             "friction": round(job.friction, 3), "light": job.camera.light}
+
+    t = time.perf_counter()
+    arm = _Arm(job, part, T_true, rng["cell"], say)
+    compute["build_cell"] = time.perf_counter() - t
+    T_flange_cam_true = arm.cell.scene.T_flange_camera
+    T_flange_cam = believed_hand_eye(T_flange_cam_true, job, rng["hand_eye"])
+    draws["hand_eye_error_mm"] = round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_flange_cam_true[:3, 3]) * 1e3), 3)
+
+    # --- 2. scan --------------------------------------------------------------------------------------
+    say("scan")
+    scene, K, noise = _camera_scene(part, T_true, job)
+    views, skipped = [], []
+    t_scan0 = arm.t
+    for k, T_base_cam in enumerate(plan_scan(T_nom, workpiece.mesh.bounds.mean(0), job.scan)):
+        sol = ik(arm.model_free, T_base_cam @ spatial.invert(T_flange_cam), arm.q, frame="flange", q_posture=Q_HOME)
+        if not sol.converged:
+            skipped.append(k)
+            continue
+        arm.move(sol.q, f"scan pose {k}")
+        arm.hold(job.motion.settle_s)
+        t = time.perf_counter()
+        T_cam_true = arm.cell.true_flange_pose() @ T_flange_cam_true  # where the camera really is
+        T_cam_believed = arm.model_free.fk(arm.q, "flange") @ T_flange_cam  # where the cell thinks it is
+        depth, cos, _ = scene.render(T_cam_true, K)
+        views.append(View(apply_depth_noise(depth, cos, K.fx, noise, rng["camera"]), K, T_cam_believed))
+        compute["capture"] = compute.get("capture", 0.0) + time.perf_counter() - t
+    arm.phase("scan", None, t_scan0)
+    if len(views) < 2:
+        raise PegholeError(f"scan: only {len(views)} of {job.scan.n_views} scan poses reachable "
+                           f"(skipped {skipped}); move the part closer or change the scan plan")
+    draws["views"] = len(views)
+
+    # --- 3. localize ----------------------------------------------------------------------------------
+    pc = job.perception.model_copy(deep=True)
+    pc.localize.max_offset_m = max(pc.localize.max_offset_m, sc.max_offset_m)
+    pc.localize.max_tilt_deg = max(pc.localize.max_tilt_deg, sc.max_tilt_deg)
+    t = time.perf_counter()
+    loc = None
+    try:
+        loc = localize(views, workpiece, T_nom, sc.table_z_m, pc, job.seed, progress=lambda s: say(f"localize: {s}"))
+        estimates = {h.name: h for h in loc.holes}
+        compute.update({f"perception_{k}": v for k, v in loc.timings_s.items()})
+    except PegholeError as e:
+        estimates, loc_error = {}, str(e)
+    compute["perception"] = time.perf_counter() - t
+
+    # --- 4. per hole: pick, insert ------------------------------------------------------------------------
+    truth = {h.name: h.transformed(T_true) for h in part.holes}
+    outcomes = []
+    R_down = arm.model_free.fk(Q_HOME, "tool")[:3, :3]
+    for i, hole in enumerate(workpiece.holes):
+        est = estimates.get(hole.name)
+        out = HoleOutcome(hole.name, localized=bool(est is not None and est.localized))
+        outcomes.append(out)
+        if est is None:
+            out.failure_reason = f"not localized ({loc_error})"
+            continue
+        _score(out, est, truth[hole.name])
+        if not est.localized:
+            out.failure_reason = f"not localized ({est.note})"
+            continue
+        say(f"{hole.name}: pick")
+        try:
+            inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, InsertionSkill,
+                                        FR3Model, Payload, _Recorder, judge_insertion, say)
+        except RobotError as e:
+            out.failure_reason = f"robot: {e}"
+            inserted = False
+        out.inserted = inserted
+        say(f"{hole.name}: {'inserted' if inserted else 'not inserted: ' + str(out.failure_reason)}")
+
+    # --- 5. home -----------------------------------------------------------------------------------------
+    say("home")
+    t0 = arm.t
+    try:
+        arm.move(_lift(arm, 0.05), "lift")
+        arm.move(Q_HOME, "home")
+    except RobotError as e:
+        say(f"home: {e}")
+    arm.phase("home", None, t0)
+    robot_s: dict[str, float] = {}
+    for r in arm.timeline:
+        robot_s[r["phase"]] = robot_s.get(r["phase"], 0.0) + r["t_end_s"] - r["t_start_s"]
+    compute["simulation"] = arm.sim_wall
+    compute["total"] = time.perf_counter() - wall0
+    return CycleResult(job, workpiece, part, T_true, None if loc is None else loc.T_base_part, outcomes,
+                       arm.timeline, robot_s, compute, loc, views, draws)
+
+
+def _score(out: HoleOutcome, est, true_hole: Hole) -> None:
+    d = est.hole.center - true_hole.center
+    out.error_mm = float(np.linalg.norm(d) * 1e3)
+    out.plane_error_mm = float(np.linalg.norm(d - (d @ true_hole.axis) * true_hole.axis) * 1e3)
+    out.axis_error_deg = float(np.degrees(spatial.angle_between(est.hole.axis, true_hole.axis)))
+    out.source = est.source
+
+
+def _lift(arm: _Arm, height: float) -> np.ndarray:
+    """The configuration with the tool ``height`` straight up from where it is."""
+    T = arm.model_free.fk(arm.q, "tool")
+    T[2, 3] += height
+    sol = ik(arm.model_free, T, arm.q)
+    return sol.q if sol.converged else arm.q
+
+
+def _pick_and_insert(arm: _Arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
+                     rng_grasp, R_down, InsertionSkill, FR3Model, Payload, Recorder, judge, say) -> bool:
+    rc, mc = job.rack, job.motion
+    grasp = job.workcell.grasp
+    T_flange_tip_nominal = grasp.nominal_T_flange_tip()
+    tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal)
+    # the hole must be reachable before a peg is picked for it
+    T_above = _tool_pose_along(estimate.center, estimate.axis, mc.start_above_m, R_down)
+    T_at = _tool_pose_along(estimate.center, estimate.axis, -job.skill.insert.depth_m, R_down)
+    sol_above = ik(tip_model, T_above, arm.q)
+    if not (sol_above.converged and ik(tip_model, T_at, sol_above.q).converged):
+        out.failure_reason = (f"unreachable (the tip cannot reach {mc.start_above_m * 1e3:.0f} mm above the hole "
+                              f"or its bottom; closest {sol_above.position_error_m * 1e3:.1f} mm)")
+        return False
+    # pick: pre-grasp, down, close, up
+    t0 = arm.t
+    x, y = rc.first_slot_xy_m[0] + slot * rc.slot_pitch_m, rc.first_slot_xy_m[1]
+    T_grasp = spatial.transform_from(R_down, [x, y, rc.floor_z_m])
+    T_pre = spatial.transform_from(R_down, [x, y, rc.floor_z_m + rc.above_m])
+    q_pre, q_grasp = ik(tip_model, T_pre, arm.q), None
+    if q_pre.converged:
+        q_grasp = ik(tip_model, T_grasp, q_pre.q)
+    if q_grasp is None or not q_grasp.converged:
+        raise RobotError(f"rack slot {slot} at ({x:.3f}, {y:.3f}) m is out of reach")
+    arm.move(q_pre.q, "to the rack")
+    arm.move(q_grasp.q, "down to the peg")
+    arm.hold(rc.close_s)
+    T_flange_tip_true, off, tilt = grasp_from_rack(T_FLANGE_HAND_TCP, grasp.stickout_m, job, rng_grasp)
+    out.grasp_offset_mm, out.grasp_tilt_deg = off * 1e3, tilt
+    arm.cell = arm.build(hole_cad.name, T_flange_tip_true, arm.q, arm.t)  # the peg is in the hand now
+    arm.move(q_pre.q, "up from the rack")
+    arm.phase("pick", hole_cad.name, t0)
+    # transfer above the estimated hole
+    t0 = arm.t
+    arm.move(ik(tip_model, T_above, arm.q).q, "to the hole")
+    arm.phase("transfer", hole_cad.name, t0)
+    # the insertion skill, on the controller's model of the arm with the nominal peg as payload
+    peg = arm.cell.scene.peg
+    peg_mass = 7850.0 * np.pi * peg.radius**2 * peg.length
+    com = T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * peg.length]) + T_flange_tip_nominal[:3, 3]
+    model = FR3Model(T_flange_tool=T_flange_tip_nominal, payload=Payload(peg_mass, com))
+    skill_cfg = job.skill.model_copy(deep=True)
+    skill_cfg.search.pattern = job.pattern
+    rec = Recorder(arm.cell, job.record)
+    say(f"{hole_cad.name}: insert")
+    w0 = time.perf_counter()
+    res = InsertionSkill(arm.cell, model, estimate.center, estimate.axis, skill_cfg,
+                         monitor=rec).run()
+    arm.sim_wall += time.perf_counter() - w0
+    rec.close()
+    for p in res.timeline:
+        arm.timeline.append({"phase": p.phase, "hole": hole_cad.name, "t_start_s": round(p.t_start, 4),
+                             "t_end_s": round(p.t_end, 4)})
+    inserted, _, failure, depth = judge(arm.cell, res, job.min_depth_mm)
+    out.failure_reason, out.search_s, out.depth_mm = failure, float(res.search_s), depth * 1e3
+    lg = res.log.arrays()
+    out.peak_force_n = float(res.peak_force_N)
+    out.peak_true_force_n = float(rec.peak_true_force)
+    out.timeline = [{"phase": p.phase, "t_start_s": p.t_start, "t_end_s": p.t_end, "note": p.note}
+                    for p in res.timeline]
+    if job.record:
+        out.traces = rec.traces(lg, estimate)
+    return inserted
+
+
+def _camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
+    """The ray-cast world of the camera (table + the fabricated part), intrinsics, noise."""
+    import trimesh
+
+    from peghole.sensors.camera import Intrinsics
+    from peghole.sensors.render import RaycastScene
+
+    rs = RaycastScene()
+    table = trimesh.creation.box((2.0, 2.0, 0.05))
+    rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, job.scene.table_z_m - 0.025]), "table")
+    rs.add(part.mesh.vertices, part.mesh.faces, T_base_part, "part")
+    cam = job.camera
+    return rs, Intrinsics.from_fov(cam.width, cam.height, cam.hfov_deg), cam.depth_noise()

@@ -1,0 +1,71 @@
+"""Settings of the whole assembly cycle (``peghole run``), SI units unless a name says ``_mm``;
+pydantic, unknown keys rejected, loaded from YAML with ``peghole.config.load_config``."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from peghole.config import CameraConfig, PerceptionConfig, ScanPlanConfig, SceneConfig, _Cfg
+from peghole.control.skill_config import SkillConfig
+from peghole.sim.workcell import WorkcellConfig
+
+
+class HandEyeBelief(_Cfg):
+    """The hand-eye transform the cell believes in: the true mount perturbed by a calibration
+    error of this size (random directions from the trial seed), or read from a calibration file
+    (``peghole calibrate hand-eye`` output) when ``calibration_file`` is given."""
+
+    error_m: float = Field(0.001, ge=0.0, le=0.02, description="believed vs true camera position, m")
+    error_deg: float = Field(0.3, ge=0.0, le=5.0, description="believed vs true camera rotation, deg")
+    calibration_file: str | None = Field(None, description="YAML/JSON from `peghole calibrate hand-eye`: its "
+                                                          "T_flange_cam is believed instead")
+
+
+class RackConfig(_Cfg):
+    """The peg rack: one vertical slot per hole, in a row along base x, tips resting on the slot
+    floors. A peg stands in its slot with radial play; the Franka hand's parallel pads centre it
+    across the fingers (closing direction) and square it about the pad normal, so what the grasp
+    keeps is the play along the pads and a tilt about the closing axis."""
+
+    first_slot_xy_m: tuple[float, float] = (0.30, -0.42)
+    slot_pitch_m: float = Field(0.05, gt=0.02)
+    floor_z_m: float = Field(0.02, description="height of the slot floors (the peg tips) above the base")
+    play_m: float = Field(0.001, ge=0.0, le=0.003, description="radial play of a peg in its slot, m")
+    centring: float = Field(0.1, ge=0.0, le=1.0, description="share of the play left across the fingers")
+    max_tilt_deg: float = Field(1.0, ge=0.0, le=3.0, description="tilt about the closing axis after the grasp")
+    above_m: float = Field(0.10, gt=0.02, description="pre-grasp height above the peg tip's grasp pose")
+    close_s: float = Field(0.4, gt=0.0, description="gripper closing time (the arm holds still)")
+
+
+class MotionConfig(_Cfg):
+    speed_factor: float = Field(0.5, gt=0.0, le=1.0, description="share of the FR3 joint velocity and "
+                                                                 "acceleration limits for free moves")
+    settle_s: float = Field(0.15, ge=0.0, description="hold before each capture")
+    start_above_m: float = Field(0.08, gt=0.01, description="each insertion starts this far above the "
+                                                            "estimated hole, along its axis")
+
+
+class CycleJob(_Cfg):
+    """One full cycle: scan, localize, pick each peg, insert it, return home."""
+
+    seed: int = 0
+    workpiece: str = Field("panel", description="built-in part or a part YAML/STEP file")
+    clearance_mm: float = Field(0.5, gt=0.0, lt=3.0, description="diametral peg-hole clearance, mm")
+    friction: float | None = Field(None, gt=0.0, le=1.5, description="peg-part friction; None: drawn in "
+                                                                     "friction_range from the seed")
+    friction_range: tuple[float, float] = (0.1, 0.4)
+    pattern: Literal["lissajous", "spiral"] = "lissajous"
+    min_depth_mm: float = Field(7.0, gt=0.0, description="true depth that counts as inserted, mm")
+    scene: SceneConfig = Field(default_factory=lambda: SceneConfig(shared_error_m=0.0, shared_error_deg=0.0,
+                                                                   view_error_m=0.0, view_error_deg=0.0))
+    camera: CameraConfig = CameraConfig()
+    scan: ScanPlanConfig = ScanPlanConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    hand_eye: HandEyeBelief = HandEyeBelief()
+    workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
+    skill: SkillConfig = Field(default_factory=SkillConfig)
+    rack: RackConfig = RackConfig()
+    motion: MotionConfig = MotionConfig()
+    record: bool = Field(True, description="keep per-period traces for the plots")
