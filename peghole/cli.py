@@ -29,9 +29,18 @@ class Light(str, Enum):
 
 @app.command()
 def localize(
-    workpiece: str = typer.Option("panel", help="built-in part (panel, plate), a part YAML file or a STEP/IGES file"),
+    workpiece: str = typer.Option("panel", help="built-in part (panel, plate), a part YAML file or a STEP/IGES file"
+                                  " (with --cloud/--views also a bare mesh file: pose only)"),
     seed: int = typer.Option(0, help="random seed: placement, fabrication, noise, registration"),
-    views: int = typer.Option(8, help="number of scan views"),
+    views: str = typer.Option("8", help="number of simulated scan views, or a folder of recorded views "
+                                        "(poses.yaml: per view a cloud file and T_base_cam in metres)"),
+    cloud: Path | None = typer.Option(None, help="a recorded scan instead of a simulated one: PLY, PCD, XYZ, NPY "
+                                                 "or a depth PNG with --intrinsics"),
+    units: str | None = typer.Option(None, help="units of the recorded scan: mm or m (default m; views: poses.yaml)"),
+    roi: str | None = typer.Option(None, help="recorded scan: region of interest xmin,xmax,ymin,ymax,zmin,zmax "
+                                              "in the scan's units"),
+    intrinsics: Path | None = typer.Option(None, help="depth-image intrinsics: YAML with fx, fy, cx, cy, width, "
+                                                      "height, or a peghole calibration file"),
     max_offset_mm: float = typer.Option(150.0, help="placement offset range (+-, mm)"),
     max_tilt_deg: float = typer.Option(20.0, help="placement rotation range (+-, deg)"),
     fabrication_mm: float = typer.Option(1.5, help="max hole deviation of the real part from its CAD (mm)"),
@@ -42,7 +51,15 @@ def localize(
     json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON"),
     save: Path | None = typer.Option(None, help="folder for clouds (PLY), effective config and result"),
 ) -> None:
-    """Scan a randomly placed part in simulation and localize every hole in the base frame."""
+    """Scan a randomly placed part in simulation and localize every hole in the base frame; or, with
+    --cloud/--views, find the part in a recorded scan (pose, support, RMS, overlap, verdict; exit
+    status 1 when it is not found) and localize its holes."""
+    if cloud is not None or not views.isdigit():
+        from peghole.cell.localize_file_job import localize_file_command
+
+        localize_file_command(workpiece, cloud, None if views.isdigit() else Path(views), units, roi, intrinsics,
+                              seed, config, json_path)
+        return
     from rich.console import Console
     from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
     from rich.table import Table
@@ -56,7 +73,7 @@ def localize(
         job = load_config(config, LocalizeJob) if config else LocalizeJob()
         job.seed = seed
         job.scene.workpiece = workpiece
-        job.scan.n_views = views
+        job.scan.n_views = int(views)
         job.scene.max_offset_m = max_offset_mm * 1e-3
         job.scene.max_tilt_deg = max_tilt_deg
         job.scene.fabrication_m = fabrication_mm * 1e-3

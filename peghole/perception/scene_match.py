@@ -65,7 +65,7 @@ class SceneMatchConfig(BaseModel):
     min_cluster_points: int = Field(30, ge=3)
     size_ratio: tuple[float, float] = Field((0.3, 4.0), description="cluster extent / model extent that is plausible (clusters merge with neighbours: a generous upper bound)")
     model_spacing_m: float | None = Field(None, description="model sampling for ICP and verification; default 0.6 x scan spacing")
-    coarse_spacing_m: float | None = Field(None, description="model sampling for hypothesis scoring; default 2 x scan spacing")
+    coarse_spacing_m: float | None = Field(None, description="model sampling for hypothesis scoring; default max(2 x scan spacing, model diagonal / 40)")
     yaw_step_deg: float = Field(15.0, gt=0, description="yaw grid of the resting hypotheses")
     position_step_m: float = Field(0.015, gt=0, description="spacing of the hypothesis positions over a cluster")
     stable_poses: int = Field(8, ge=1, description="most probable resting poses tried")
@@ -85,6 +85,8 @@ class SceneMatchConfig(BaseModel):
     min_inside_roi: float = Field(0.6, ge=0, le=1, description="share of the model's visible side that must lie in the ROI")
     consensus_m: float = Field(0.005, gt=0, description="finalists this close to the winner count as agreeing")
     consensus_deg: float = Field(5.0, gt=0)
+    distinct_m: float = Field(0.015, gt=0, description="a finalist this far from the winner (or distinct_deg) is a rival pose")
+    distinct_deg: float = Field(15.0, gt=0)
 
 
 @dataclass
@@ -144,6 +146,7 @@ class MatchResult:
     scene: dict = field(default_factory=dict)  # spacing, noise, plane, points, clusters
     candidates: list[dict] = field(default_factory=list)
     timings_s: dict = field(default_factory=dict)
+    runner_up: dict | None = None  # best finalist at a clearly different pose, and the score margin
 
 
 # ----------------------------------------------------------------------------- scene
@@ -307,25 +310,35 @@ def prepare_model(vertices: np.ndarray, faces: np.ndarray, spacing: float, coars
 
 
 class DistanceField:
-    """Distance (m) from any point to the nearest scan point, on a voxel grid (scipy EDT)."""
+    """Distance (m) from any point to the nearest scan point, on a voxel grid (scipy EDT); a
+    one-cell border of +inf answers every point outside the grid."""
 
     def __init__(self, points: np.ndarray, cell: float, margin: float):
         from scipy import ndimage
 
-        self.lo = points.min(0) - margin
-        self.cell = cell
-        shape = np.ceil((points.max(0) + margin - self.lo) / cell).astype(int) + 1
+        self.lo = points.min(0) - margin - cell
+        self.inv = 1.0 / cell
+        shape = np.ceil((points.max(0) + margin - self.lo) / cell).astype(int) + 2
         occ = np.zeros(shape, bool)
-        occ[tuple(((points - self.lo) / cell).astype(int).T)] = True
-        self.d = (ndimage.distance_transform_edt(~occ) * cell).astype(np.float32)
+        occ[tuple(((points - self.lo) * self.inv).astype(int).T)] = True
+        d = (ndimage.distance_transform_edt(~occ) * cell).astype(np.float32)
+        d[[0, -1]], d[:, [0, -1]], d[:, :, [0, -1]] = np.inf, np.inf, np.inf
+        self.d = d
+        self.flat = d.ravel()
         self.shape = np.array(shape)
+        self.strides = np.array([shape[1] * shape[2], shape[2], 1])
 
     def __call__(self, p: np.ndarray) -> np.ndarray:
-        idx = np.floor((p - self.lo) / self.cell).astype(np.int64)
-        inside = np.all((idx >= 0) & (idx < self.shape), axis=-1)
-        idx = np.where(inside[..., None], idx, 0)
-        out = self.d[idx[..., 0], idx[..., 1], idx[..., 2]]
-        return np.where(inside, out, np.inf)
+        idx = ((p - self.lo) * self.inv).astype(np.int64)
+        np.clip(idx, 0, self.shape - 1, out=idx)
+        return self.flat[idx @ self.strides]
+
+    def within(self, tau: float) -> "DistanceField":
+        """The same lookup answering ``distance < tau`` as a boolean."""
+        out = object.__new__(DistanceField)
+        out.__dict__.update(self.__dict__)
+        out.flat = self.flat < tau
+        return out
 
 
 def _yaw(a: float) -> np.ndarray:
@@ -372,24 +385,29 @@ def _hypotheses(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
     return out
 
 
-def coarse_scores(R: np.ndarray, t: np.ndarray, scene: PreparedScene, model: PreparedModel, field_: DistanceField,
-                  tau: float, plane_band: float) -> np.ndarray:
-    """(R, P) scores: share of the sensor-facing model samples that lie on scanned surface;
-    samples below the support plane count as uncovered, those on it (removed from the scan) are
-    left out."""
+def coarse_scores(R: np.ndarray, t: np.ndarray, scene: PreparedScene, model: PreparedModel, covered_at: DistanceField,
+                  plane_band: float) -> np.ndarray:
+    """(R, P) scores: share of the sensor-facing model samples that lie on scanned surface
+    (``covered_at``: the scan's distance field thresholded); samples below the support plane
+    count as uncovered, those on it (removed from the scan) are left out. Facing is judged from
+    the direction to the sensor at the positions' centre."""
     Q = np.einsum("rij,kj->rki", R, model.coarse)  # (R, K, 3)
     N = np.einsum("rij,kj->rki", R, model.coarse_normals)
+    u = scene.origin - t.reshape(-1, 3).mean(0)
+    front = N @ (u / np.linalg.norm(u)) > 0  # (R, K)
+    if scene.plane is not None:
+        n, d = scene.plane[:3], scene.plane[3]
+        hQ = Q @ n  # (R, K)
+        ht = t @ n + d  # (R, P)
     out = np.zeros(t.shape[:2])
     for j in range(t.shape[1]):
-        P = Q + t[:, j, None, :]
-        front = np.einsum("rki,rki->rk", N, scene.origin - P) > 0
-        covered = field_(P) < tau
+        covered = covered_at(Q + t[:, j, None, :])
+        f = front
         if scene.plane is not None:
-            h = P @ scene.plane[:3] + scene.plane[3]
-            on_table = np.abs(h) < plane_band
-            covered &= h > plane_band
-            front &= ~on_table
-        out[:, j] = (covered & front).sum(1) / np.maximum(front.sum(1), 1)
+            h = hQ + ht[:, j, None]
+            covered = covered & (h > plane_band)
+            f = front & (np.abs(h) >= plane_band)
+        out[:, j] = (covered & f).sum(1) / np.maximum(f.sum(1), 1)
     return out
 
 
@@ -583,14 +601,14 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
         return none(f"only {len(scene.objects)} scan points off the support plane")
     # 1. Hypotheses, scored against the scan's distance field.
     tau = max(verify_m, scene.spacing)
-    field_ = DistanceField(scene.objects, 0.5 * tau, 0.5 * model.extent + 2 * tau)
+    covered_at = DistanceField(scene.objects, 0.5 * tau, 0.5 * model.extent + 2 * tau).within(tau)
     starts: list[tuple[float, np.ndarray, str]] = []  # (coarse score, T_scene_model, origin)
 
     def distinct(T: np.ndarray) -> bool:
         return not any(_close(T, s[1], model.centre, 0.5 * cfg.position_step_m, 0.5 * cfg.yaw_step_deg) for s in starts)
 
     for k, (R, tr) in enumerate(_hypotheses(scene, model, cfg, rng)):
-        s = coarse_scores(R, tr, scene, model, field_, tau, band)
+        s = coarse_scores(R, tr, scene, model, covered_at, band)
         taken = 0  # every plausible cluster gets its own finalists (a big cluster would crowd out the rest)
         for f in np.argsort(-s, axis=None)[: 20 * cfg.finalists_per_cluster]:
             i, j = np.unravel_index(f, s.shape)
@@ -629,6 +647,15 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
     v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)
     t["settle"] = time.perf_counter() - t1
     consensus = sum(_close(T, f[1], model.centre, cfg.consensus_m, cfg.consensus_deg) for f in finals)
+    # The best finalist at a clearly different pose: how unique the answer is.
+    runner = None
+    for f in finals:
+        dt, dr = pose_difference(T, f[1], model.centre)
+        if dt > cfg.distinct_m or dr > cfg.distinct_deg:
+            runner = {"support": f[2].support, "overlap": f[2].overlap, "free_space": f[2].free_space,
+                      "score_margin": (v.support + v.overlap - v.free_space) - f[0],
+                      "distance_mm": dt * 1e3, "angle_deg": dr}
+            break
     checks = [(v.support >= cfg.min_support, f"support {v.support:.2f} (need {cfg.min_support})"),
               (v.overlap >= cfg.min_overlap, f"overlap {v.overlap:.2f} (need {cfg.min_overlap})"),
               (v.rmse <= cfg.max_rmse_m, f"rmse {v.rmse * 1e3:.1f} mm (max {cfg.max_rmse_m * 1e3:.1f})"),
@@ -643,7 +670,7 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
               "T_scene_model": np.round(f[1], 6).tolist()} for f in finals]
     t["total"] = time.perf_counter() - t0
     return MatchResult(ok, T, v.support, v.rmse, v.overlap, v.free_space, consensus, len(finals), v.region_points,
-                       verdict, info | {"inside_roi": v.inside_roi, "visible_points": v.visible_points}, cands, t)
+                       verdict, info | {"inside_roi": v.inside_roi, "visible_points": v.visible_points}, cands, t, runner)
 
 
 def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg: SceneMatchConfig,
@@ -655,7 +682,7 @@ def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg:
     scene = prepare_scene(points, cfg, origin, extent)
     t_scene = time.perf_counter() - t0
     spacing = cfg.model_spacing_m or max(0.002, 0.6 * scene.spacing)
-    coarse = cfg.coarse_spacing_m or max(0.003, 2.0 * scene.spacing)
+    coarse = cfg.coarse_spacing_m or max(0.003, 2.0 * scene.spacing, extent / 40)
     t0 = time.perf_counter()
     model = prepare_model(V, faces, spacing, coarse, cfg)
     t_model = time.perf_counter() - t0
