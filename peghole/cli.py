@@ -213,6 +213,9 @@ def _register_subcommands() -> None:
 
     app.add_typer(segment_app, name="segment", help="Depth segmentation of workpiece B: train, eval, predict.")
     app.add_typer(dataset_app, name="dataset", help="Rendered data sets (segmentation).")
+    from peghole.doctor import doctor_command  # issue #8: environment and hardware checks
+
+    app.command("doctor")(doctor_command)
 
 
 _register_subcommands()
