@@ -71,6 +71,10 @@ def test_housing_found_with_support_and_overlap(cli_report):
 
 @needs_sick
 def test_same_pose_for_three_seeds(sick, cli_report):
+    """Seeds 1 and 2 (in-process) give the CLI's seed-0 pose. With a support plane the hypothesis
+    grid is fixed and the ICP deterministic, so this holds by construction; it guards against
+    randomness creeping back in (a random grid phase or Open3D's ICP made the winner jump 2-5 cm
+    between runs on this ambiguous scan)."""
     points, V, F = sick
     T0 = np.asarray(cli_report["T_scan_part"])
     centre = 0.5 * (V.min(0) + V.max(0))

@@ -6,9 +6,10 @@
    ruled out.
 2. Hypotheses, for every plausible cluster: the model resting on the plane in each of its stable
    poses (trimesh, on the convex hull), turned about the plane normal on a fixed yaw grid, at
-   positions spread over the cluster; plus FPFH + RANSAC candidates (the seed drives them) for
-   parts that do not rest on the plane. Without a plane, random rotations replace the stable
-   poses. The grid is fixed on purpose: sharp ICP from starts inside one basin stops up to 8 mm
+   positions spread over the cluster. Without a plane (or with ``ransac_with_plane``), FPFH +
+   RANSAC candidates (the seed drives them) and random rotations take part; they are off by
+   default with a plane because Open3D's RANSAC is not repeatable run to run (multithreaded),
+   and on the SICK scan a RANSAC candidate then took the win in some runs and not in others. The grid is fixed on purpose: sharp ICP from starts inside one basin stops up to 8 mm
    / 9 deg apart on the SICK scan (the scan pins the pose only that well), so a random grid would
    make the answer depend on the seed.
 3. Every hypothesis is scored cheaply against a distance field of the scan (the share of the
@@ -68,10 +69,14 @@ class SceneMatchConfig(BaseModel):
     coarse_spacing_m: float | None = Field(None, description="model sampling for hypothesis scoring; default max(2 x scan spacing, model diagonal / 40)")
     yaw_step_deg: float = Field(15.0, gt=0, description="yaw grid of the resting hypotheses")
     position_step_m: float = Field(0.015, gt=0, description="spacing of the hypothesis positions over a cluster")
+    resting_hypotheses: bool = Field(True, description="the resting-pose grid; off = FPFH + RANSAC candidates only")
     stable_poses: int = Field(8, ge=1, description="most probable resting poses tried")
     min_stable_probability: float = Field(0.01, ge=0, le=1)
     random_rotations: int = Field(64, ge=1, description="rotations tried per position when there is no plane")
     ransac_runs: int = Field(4, ge=0, description="FPFH + RANSAC candidates (one seed each)")
+    ransac_with_plane: bool = Field(False, description="also add RANSAC candidates when the resting grid runs: "
+                                    "Open3D's RANSAC is multithreaded and not repeatable even with a seed, and on "
+                                    "an ambiguous scan a RANSAC candidate can take the win from run to run")
     ransac_iterations: int = Field(50000, ge=100)
     finalists_per_cluster: int = Field(6, ge=1, description="best distinct hypotheses per cluster refined by ICP and verified")
     icp_iterations: int = Field(30, ge=1)
@@ -113,7 +118,7 @@ class PreparedModel:
     stable: list[np.ndarray]  # rotations that rest the model on z = 0 (+z up), most probable first
     stable_probability: list[float]
     extent: float  # bounding-box diagonal (m)
-    cloud: object = None  # open3d PointCloud of the samples with normals (ICP target)
+    tree: object = None  # scipy cKDTree of the samples (ICP)
     centre: np.ndarray = None  # bounding-box centre (model frame)
 
     def __post_init__(self) -> None:
@@ -200,7 +205,7 @@ def euclidean_clusters(points: np.ndarray, distance: float, min_points: int) -> 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     labels = np.asarray(pcd.cluster_dbscan(distance, 1, print_progress=False))
     clusters = [np.flatnonzero(labels == k) for k in range(labels.max() + 1)]
-    return sorted((c for c in clusters if len(c) >= min_points), key=lambda c: -len(c))
+    return sorted((c for c in clusters if len(c) >= min_points), key=lambda c: (-len(c), int(c[0])))
 
 
 def crop_roi(points: np.ndarray, roi: tuple[float, ...] | None) -> np.ndarray:
@@ -298,8 +303,9 @@ def prepare_model(vertices: np.ndarray, faces: np.ndarray, spacing: float, coars
         order = [int(np.argmax(prob))]
     model = PreparedModel(V, F, samples, normals, coarse, coarse_n, scene, [Ts[i][:3, :3] for i in order],
                           [float(prob[i]) for i in order], float(np.linalg.norm(V.max(0) - V.min(0))))
-    model.cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
-    model.cloud.normals = o3d.utility.Vector3dVector(normals)
+    from scipy.spatial import cKDTree
+
+    model.tree = cKDTree(samples)
     if len(_MODEL_CACHE) > 8:
         _MODEL_CACHE.clear()
     _MODEL_CACHE[key] = model
@@ -434,51 +440,69 @@ def _visible(model: PreparedModel, T_scene_model: np.ndarray, scene: PreparedSce
     return vis
 
 
-def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_cloud, model: PreparedModel, cfg: SceneMatchConfig,
-           stages: tuple[float, ...]) -> np.ndarray:
+def icp_point_to_plane(src: np.ndarray, model: PreparedModel, T_model_scene: np.ndarray, max_corr: float,
+                       kernel: str, k: float, iterations: int) -> np.ndarray:
+    """Robust point-to-plane ICP of scan points onto the model samples (exact normals), Gauss-Newton
+    in numpy with a scipy KD-tree: bit-for-bit repeatable. Open3D's ICP sums in parallel, so its
+    result changes in the last bits from run to run, and on the flat basins of a coarse real scan
+    the next stage amplified that into answers centimetres apart (2 of 18 runs on the SICK scan).
+    ``kernel``: 'tukey' or 'cauchy' with width ``k``. Returns T_model_scene."""
+    from scipy.spatial.transform import Rotation
+
+    X = np.asarray(T_model_scene, float)
+    for _ in range(iterations):
+        Y = src @ X[:3, :3].T + X[:3, 3]
+        d, idx = model.tree.query(Y, distance_upper_bound=max_corr)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            break
+        Y, n = Y[ok], model.normals[idx[ok]]
+        r = np.sum((Y - model.samples[idx[ok]]) * n, axis=1)
+        u = r / k
+        w = np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0) if kernel == "tukey" else 1.0 / (1.0 + u**2)
+        J = np.hstack([np.cross(Y, n), n])  # d r / d (rotation vector, translation), left-multiplied
+        H = (J * w[:, None]).T @ J + 1e-12 * np.eye(6)
+        delta = -np.linalg.solve(H, (J * w[:, None]).T @ r)
+        X = spatial.transform_from(Rotation.from_rotvec(delta[:3]).as_matrix(), delta[3:]) @ X
+        if np.linalg.norm(delta) < 1e-9:
+            break
+    return X
+
+
+def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndarray, model: PreparedModel,
+           cfg: SceneMatchConfig, stages: tuple[float, ...]) -> np.ndarray:
     """Coarse-to-fine point-to-plane ICP (Tukey kernel) of the scan onto the model surface (exact
     normals); only scan points within each stage's distance of the model take part, so clutter
     beside the part does not pull. After each stage the part is kept above the support plane."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
     T = np.asarray(T_scene_model, float)
-    P = np.asarray(scan_cloud.points)
+    P = np.asarray(scan_points)
     for corr in stages:
         centre = spatial.apply(T, model.centre[None])[0]
-        near = np.flatnonzero(np.linalg.norm(P - centre, axis=1) < 0.5 * model.extent + corr)
-        if len(near) < 10:
+        near = np.linalg.norm(P - centre, axis=1) < 0.5 * model.extent + corr
+        if near.sum() < 10:
             return T
-        src = scan_cloud.select_by_index(near)
-        r = reg.registration_icp(src, model.cloud, corr, spatial.invert(T),
-                                 reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=corr)),
-                                 reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
-                                                            max_iteration=cfg.icp_iterations))
-        T = _above_plane(spatial.invert(np.asarray(r.transformation)), model, scene, cfg.plane_threshold_m)
+        X = icp_point_to_plane(P[near], model, spatial.invert(T), corr, "tukey", corr, cfg.icp_iterations)
+        T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
     return T
 
 
-def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_cloud, model: PreparedModel, cfg: SceneMatchConfig,
-           stages: tuple[float, ...], verify_m: float) -> np.ndarray:
+def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndarray, model: PreparedModel,
+           cfg: SceneMatchConfig, stages: tuple[float, ...], verify_m: float) -> np.ndarray:
     """On the scan points the winner explains (within 2 x verify of it), an ICP with a wide
     Cauchy kernel run to convergence - a minimum that does not depend on where in the basin it
     starts - then the sharp ``refine`` stages from there."""
     import open3d as o3d
 
-    reg = o3d.pipelines.registration
     T = np.asarray(T_scene_model, float)
-    P = np.asarray(scan_cloud.points)
+    P = np.asarray(scan_points)
     d = model.raycast.compute_distance(o3d.core.Tensor(spatial.apply(spatial.invert(T), P).astype(np.float32))).numpy()
-    own = np.flatnonzero(d < 2.0 * verify_m)
-    if len(own) < 10:
+    own = d < 2.0 * verify_m
+    if own.sum() < 10:
         return T
-    src = scan_cloud.select_by_index(own)
-    k = cfg.settle_kernel * scene.spacing
-    r = reg.registration_icp(src, model.cloud, cfg.settle_distance * scene.spacing, spatial.invert(T),
-                             reg.TransformationEstimationPointToPlane(reg.CauchyLoss(k=k)),
-                             reg.ICPConvergenceCriteria(1e-10, 1e-10, 1000))
-    T = _above_plane(spatial.invert(np.asarray(r.transformation)), model, scene, cfg.plane_threshold_m)
-    return refine(T, scene, scan_cloud, model, cfg, stages)
+    X = icp_point_to_plane(P[own], model, spatial.invert(T), cfg.settle_distance * scene.spacing, "cauchy",
+                           cfg.settle_kernel * scene.spacing, 500)
+    T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
+    return refine(T, scene, P, model, cfg, stages)
 
 
 def _above_plane(T_scene_model: np.ndarray, model: PreparedModel, scene: PreparedScene, band: float) -> np.ndarray:
@@ -601,13 +625,13 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
         return none(f"only {len(scene.objects)} scan points off the support plane")
     # 1. Hypotheses, scored against the scan's distance field.
     tau = max(verify_m, scene.spacing)
-    covered_at = DistanceField(scene.objects, 0.5 * tau, 0.5 * model.extent + 2 * tau).within(tau)
+    covered_at = DistanceField(scene.objects, 0.5 * tau, 2 * tau).within(tau)  # farther is uncovered anyway
     starts: list[tuple[float, np.ndarray, str]] = []  # (coarse score, T_scene_model, origin)
 
     def distinct(T: np.ndarray) -> bool:
         return not any(_close(T, s[1], model.centre, 0.5 * cfg.position_step_m, 0.5 * cfg.yaw_step_deg) for s in starts)
 
-    for k, (R, tr) in enumerate(_hypotheses(scene, model, cfg, rng)):
+    for k, (R, tr) in enumerate(_hypotheses(scene, model, cfg, rng) if cfg.resting_hypotheses else []):
         s = coarse_scores(R, tr, scene, model, covered_at, band)
         taken = 0  # every plausible cluster gets its own finalists (a big cluster would crowd out the rest)
         for f in np.argsort(-s, axis=None)[: 20 * cfg.finalists_per_cluster]:
@@ -620,14 +644,15 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
                     break
     t["hypotheses"] = time.perf_counter() - t0
     t1 = time.perf_counter()
-    starts += [(float("nan"), T, "ransac") for T in _ransac_candidates(scene, model, cfg, rng)]
+    if not (cfg.resting_hypotheses and scene.plane is not None) or cfg.ransac_with_plane:
+        starts += [(float("nan"), T, "ransac") for T in _ransac_candidates(scene, model, cfg, rng)]
     t["ransac"] = time.perf_counter() - t1
     if not starts:
         return none(f"no cluster of the scan has the model's size ({model.extent * 1e3:.0f} mm across; "
                     f"{len(scene.clusters)} clusters) - check --units, --roi and the workpiece")
     # 2. ICP from every start, then verification.
     t1 = time.perf_counter()
-    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.objects))
+    target = scene.objects
     stages = (3.0 * scene.spacing, 2.0 * scene.spacing, max(verify_m, scene.spacing))
     tree = cKDTree(scene.objects)
     finals = []
