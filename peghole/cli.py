@@ -129,7 +129,7 @@ def insert(
     position_error_mm: float = typer.Option(3.0, help="the hole estimate is off by this, in the entry plane (mm)"),
     axis_error_deg: float = typer.Option(1.0, help="the estimated axis is tilted by this (deg)"),
     clearance_mm: float = typer.Option(0.5, help="diametral peg-hole clearance (mm)"),
-    pattern: Pattern = typer.Option(Pattern.lissajous, help="search pattern: Lissajous (eq. 19) or spiral"),
+    pattern: Pattern = typer.Option(Pattern.spiral, help="search pattern: spiral (default, the more reliable here) or Lissajous (eq. 19)"),
     seed: int = typer.Option(0, help="random seed: error directions, grasp, sensor noise"),
     json_path: Path | None = typer.Option(None, "--json", help="write success, search_s, depth_mm, peak_force_n, "
                                                               "failure_reason (and more) as JSON"),
@@ -179,8 +179,16 @@ class Cell(str, Enum):
 
 @app.command()
 def run(
-    cell: Cell = typer.Option(Cell.arm, help="arm: the FR3 eye-in-hand cell (seed 000); gantry: the 2D cell (seed 001)"),
-    seed: int = typer.Option(0, help="trial seed"),
+    cell: Cell = typer.Option(Cell.arm, help="arm: the FR3 eye-in-hand cell (seed 000); gantry: the 2D cell "
+                                             "(seed 001); plug: the eye-to-hand plug cell (seed 002)"),
+    seed: int = typer.Option(0, help="trial seed (placement, fabrication, grasp, friction, noise)"),
+    workpiece: str | None = typer.Option(None, help="arm: built-in part (panel, plate) or a part YAML/STEP file"),
+    config: Path | None = typer.Option(None, "--config", help="arm: a CycleJob YAML (see config.yaml of a run)"),
+    out: Path | None = typer.Option(None, "--out", help="arm: the run folder (default runs/cycle-<seed>)"),
+    clearance_mm: float | None = typer.Option(None, "--clearance-mm", help="arm: diametral clearance, mm"),
+    light: Light | None = typer.Option(None, help="arm: light preset of the depth camera"),
+    views: int | None = typer.Option(None, help="arm: number of scan views"),
+    rerun: bool = typer.Option(False, "--rerun", help="arm: also write a Rerun recording (needs rerun-sdk)"),
     json_path: Path | None = typer.Option(None, "--json", help="write the report as JSON"),
 ) -> None:
     """Run one whole assembly cycle in simulation."""
@@ -190,8 +198,14 @@ def run(
         from peghole.cell.plug_job import plug_command
         return plug_command(seed=seed, json_path=json_path)
     if cell is Cell.arm:
-        _fail(PegholeError("the FR3 assembly cycle (scan, localize, pick, insert every hole) is not built yet "
-                           "(issue #4); run its stages with `peghole localize`, or `peghole run --cell gantry`"))
+        from peghole.cell.cycle_cli import cycle_command
+
+        try:
+            return cycle_command(seed=seed, workpiece=workpiece, config=config, out=out, clearance_mm=clearance_mm,
+                                 light=None if light is None else light.value, views=views, rerun=rerun,
+                                 json_path=json_path)
+        except (PegholeError, ValueError) as e:
+            _fail(e)
     from peghole.cell.gantry_job import gantry_command
 
     try:

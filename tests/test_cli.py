@@ -43,9 +43,27 @@ def test_config_roundtrip_and_unknown_key(tmp_path):
         load_config(tmp_path / "bad.yaml", LocalizeJob)
 
 
-def test_run_arm_cycle_not_built_is_a_clear_error():
-    r = CliRunner().invoke(app, ["run", "--cell", "arm"])
-    assert r.exit_code == 2 and "issue #4" in r.output
+def test_run_arm_cycle_writes_the_run_folder(tmp_path):
+    """`peghole run` on a reduced plate cycle: the table, the timeline and the run folder."""
+    cfg = tmp_path / "cycle.yaml"
+    cfg.write_text("workpiece: plate\nscan: {n_views: 4}\ncamera: {width: 320, height: 240}\n"
+                   "perception: {localize: {ransac_iterations: 20000}}\n")
+    out = tmp_path / "run"
+    r = CliRunner().invoke(app, ["run", "--config", str(cfg), "--out", str(out), "--seed", "1"])
+    assert r.exit_code == 0, r.output
+    assert "inserted" in r.output and "timeline" in r.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["inserted"] == m["holes_total"] == 3
+    assert {"name", "inserted", "error_mm", "axis_error_deg", "search_s", "failure_reason"} <= set(m["holes"][0])
+    assert m["timings_s"]["robot"]["scan"] > 0 and "perception" in m["timings_s"]["compute"]
+    assert (out / "config.yaml").is_file() and (out / "timeline.png").is_file()
+
+
+def test_run_arm_rejects_a_bad_config_naming_the_field(tmp_path):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("motion: {speed_factr: 0.5}\n")
+    r = CliRunner().invoke(app, ["run", "--config", str(cfg)])
+    assert r.exit_code == 2 and "speed_factr" in r.output
 
 
 def test_help_lists_every_command_without_heavy_imports():

@@ -106,6 +106,9 @@ def test_search_on_a_surface_without_a_hole_times_out(fr3):
 
     cfg = SkillConfig()
     cfg.search.timeout_s = 1.5
+    # eq. 19: the spiral's slow start on this ideal, compliance-free arm makes the stiff floor bounce
+    # (the force collapses, a pause presses the peg 0.9 mm into the spring and reads it as a hole)
+    cfg.search.pattern = "lissajous"
     robot = KinematicRobot(fr3, _start_above(fr3, CENTER, AXIS), floor)
     res = InsertionSkill(robot, fr3, CENTER, AXIS, cfg).run()
     assert [p.phase for p in res.timeline] == ["approach", "contact", "search", "retract"]

@@ -4,7 +4,7 @@ are rejected with their full path, e.g. ``trial.scene.max_ofset_m``).
 
 YAML::
 
-    kind: localize        # a key of peghole.campaign.trials.TRIALS
+    kind: cycle           # a key of peghole.campaign.trials.TRIALS
     trials: 35
     seed: 0               # trial i runs with seed + i (the seed `peghole localize --seed` takes)
     threads_per_trial: 1  # CPUs per trial; 1 makes results bit-identical on every machine
@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 class CampaignConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    kind: str = Field("localize", description="trial kind, a key of peghole.campaign.trials.TRIALS")
+    kind: str = Field("cycle", description="trial kind, a key of peghole.campaign.trials.TRIALS")
     trials: int = Field(35, ge=1, le=100_000, description="number of trials")
     seed: int = Field(0, ge=0, description="trial i runs with seed + i")
     threads_per_trial: int = Field(1, ge=1, le=256, description="CPUs a trial may use; results are bit-identical only for 1")

@@ -33,12 +33,17 @@ LIGHTS = ("normal", "dim", "bright")
 
 @dataclass(frozen=True)
 class TrialKind:
-    config: type[BaseModel]
+    config_model: type[BaseModel] | Callable[[], type[BaseModel]]  # the class, or a function importing it
     run: Callable[[Any, int], dict]
     hole_names: Callable[[Any], list[str]]
     doc: str
     # What the seed decides that is known before the trial runs (shown for failed trials too).
     draws: Callable[[Any, int], dict] = lambda cfg, seed: {}
+
+    @property
+    def config(self) -> type[BaseModel]:
+        m = self.config_model
+        return m if isinstance(m, type) else m()
 
 
 def _num(x: float | None, digits: int = 6) -> float | None:
@@ -178,10 +183,51 @@ def probe_trial(cfg: ProbeConfig, seed: int) -> dict:
             "timings_s": {"trial": time.perf_counter() - t0}}
 
 
+# --- cycle: the whole assembly cycle (peghole run) ---
+
+def cycle_trial(job, seed: int) -> dict:
+    """One full cycle (scan, localize, pick and insert every hole, home) with placement,
+    fabrication, hand-eye error direction, grasp, friction and the light drawn from ``seed``."""
+    from peghole.cell.cycle import run_cycle
+
+    t0 = time.perf_counter()
+    job = job.model_copy(deep=True)
+    job.seed = seed
+    job.camera.light = draw_light(seed)
+    job.record = False
+    m = run_cycle(job).metrics()
+    holes = [hole_result(h["name"], h["inserted"], localized=h["localized"], inserted=h["inserted"],
+                         error_mm=h["error_mm"], plane_error_mm=h["plane_error_mm"],
+                         axis_error_deg=h["axis_error_deg"], search_s=h["search_s"],
+                         failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
+                         peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"])
+             for h in m["holes"]]
+    t = m["timings_s"]
+    return {"holes": holes, "draws": m["draws"],
+            "detail": {"robot_s": t["robot"], "robot_total_s": t["robot_total"],
+                       "robot_to_first_peg_s": t["robot_to_first_peg"]},
+            "timings_s": t["compute"] | {"trial": time.perf_counter() - t0}}
+
+
+def _cycle_config():
+    from peghole.cell.cycle_config import CycleJob
+
+    return CycleJob
+
+
+def cycle_hole_names(job) -> list[str]:
+    from peghole.cad import load_workpiece
+
+    return [h.name for h in load_workpiece(job.workpiece).holes]
+
+
 TRIALS: dict[str, TrialKind] = {
     "localize": TrialKind(LocalizeJob, localize_trial, localize_hole_names,
                           "simulated scan + hole localization of a randomly placed part (peghole localize)",
                           lambda job, seed: {"light": draw_light(seed)}),
+    "cycle": TrialKind(_cycle_config, cycle_trial, cycle_hole_names,
+                       "the whole assembly cycle: scan, localize, pick and insert every hole (peghole run)",
+                       lambda job, seed: {"light": draw_light(seed)}),
     "probe": TrialKind(ProbeConfig, probe_trial, lambda cfg: list(cfg.holes),
                        "synthetic outcomes and chosen faults, to test the campaign machinery",
                        lambda cfg, seed: {"light": LIGHTS[seed % 3]}),

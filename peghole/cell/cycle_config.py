@@ -56,7 +56,7 @@ class CycleJob(_Cfg):
     friction: float | None = Field(None, gt=0.0, le=1.5, description="peg-part friction; None: drawn in "
                                                                      "friction_range from the seed")
     friction_range: tuple[float, float] = (0.1, 0.4)
-    pattern: Literal["lissajous", "spiral"] = "lissajous"
+    pattern: Literal["lissajous", "spiral"] = Field("spiral", description="search pattern (spiral: see SearchConfig.pattern)")
     min_depth_mm: float = Field(7.0, gt=0.0, description="true depth that counts as inserted, mm")
     scene: SceneConfig = Field(default_factory=lambda: SceneConfig(shared_error_m=0.0, shared_error_deg=0.0,
                                                                    view_error_m=0.0, view_error_deg=0.0))

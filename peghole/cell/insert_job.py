@@ -35,7 +35,7 @@ class InsertJob(BaseModel):
     position_error_mm: float = Field(3.0, ge=0.0, le=30.0, description="estimate off in the entry plane, mm")
     axis_error_deg: float = Field(1.0, ge=0.0, le=15.0, description="estimated axis tilted by, deg")
     clearance_mm: float = Field(0.5, gt=0.0, lt=3.0, description="diametral peg-hole clearance, mm")
-    pattern: Literal["lissajous", "spiral"] = "lissajous"
+    pattern: Literal["lissajous", "spiral"] = "spiral"
     seed: int = 0
     grasp_offset_mm: float = Field(0.0, ge=0.0, le=5.0, description="true grasp off the nominal one, mm")
     grasp_tilt_deg: float = Field(0.0, ge=0.0, le=5.0, description="true peg axis tilt in the hand, deg")

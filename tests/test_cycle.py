@@ -1,0 +1,85 @@
+"""The whole assembly cycle (issue #4): a reduced cycle on `plate` inserts every peg, with the
+camera poses from the arm's kinematics and a believed hand-eye transform that is off."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from peghole.cell.cycle import believed_hand_eye, grasp_from_rack, run_cycle
+from peghole.cell.cycle_config import CycleJob
+from peghole.errors import ConfigError
+from peghole.robots.fr3 import T_FLANGE_HAND_TCP
+
+
+def small_job(**kw) -> CycleJob:
+    job = CycleJob(workpiece="plate", seed=kw.pop("seed", 1), **kw)
+    job.scan.n_views = 4
+    job.camera.width, job.camera.height = 320, 240
+    job.perception.localize.ransac_iterations = 20000
+    return job
+
+
+@pytest.fixture(scope="module")
+def plate_cycle():
+    return run_cycle(small_job())
+
+
+def test_reduced_cycle_on_plate_inserts_every_peg(plate_cycle, tmp_path):
+    r = plate_cycle
+    m = r.metrics()
+    assert m["holes_total"] == len(r.workpiece.holes) >= 2
+    for h in m["holes"]:
+        assert h["inserted"], h
+        assert h["error_mm"] < 4.0  # 4 views of 320x240 and a 1 mm / 0.3° hand-eye error believed
+        assert h["depth_mm"] >= 7.0
+    # robot time adds up phase by phase, and the timeline is continuous and ends at home
+    tl = r.timeline
+    assert tl[0]["phase"] == "scan" and tl[-1]["phase"] == "home"
+    assert all(abs(a["t_end_s"] - b["t_start_s"]) < 2e-3 for a, b in zip(tl, tl[1:]))
+    assert sum(m["timings_s"]["robot"].values()) == pytest.approx(m["timings_s"]["robot_total"], abs=0.01)
+    assert 5.0 < m["timings_s"]["robot_total"] < 60.0
+    from peghole.cell.cycle_report import write_run_folder
+
+    files = write_run_folder(r, tmp_path / "run")
+    names = {f.name for f in files}
+    assert {"metrics.json", "config.yaml", "reconstruction.ply", "reconstruction_error.png", "timeline.png"} <= names
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["inserted"] == m["holes_total"]
+    # the effective config reloads into the same job
+    from peghole.config import load_config
+
+    assert load_config(tmp_path / "run" / "config.yaml", CycleJob) == r.job
+
+
+def test_believed_hand_eye_is_off_by_the_configured_error():
+    job = CycleJob()
+    job.hand_eye.error_m, job.hand_eye.error_deg = 0.002, 0.5
+    T_true = np.eye(4)
+    T_true[:3, 3] = [0.05, -0.05, 0.03]
+    T = believed_hand_eye(T_true, job, np.random.default_rng(3))
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) == pytest.approx(0.002 * np.sqrt(1.0), abs=3e-4)
+    angle = np.degrees(np.arccos(np.clip((np.trace(T_true[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle == pytest.approx(0.5, abs=1e-6)
+
+
+def test_grasp_from_rack_stays_within_the_slot_play():
+    job = CycleJob()
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        T, off, tilt = grasp_from_rack(T_FLANGE_HAND_TCP, 0.03, job, rng)
+        assert off <= job.rack.play_m + 0.03 * np.radians(job.rack.max_tilt_deg) + 1e-9
+        assert tilt <= job.rack.max_tilt_deg + 1e-9
+
+
+def test_cycle_config_rejects_unknown_keys_and_bad_values(tmp_path):
+    from peghole.config import load_config
+
+    p = tmp_path / "c.yaml"
+    p.write_text("rack:\n  play_mm: 1\n")
+    with pytest.raises(ConfigError, match="play_mm"):
+        load_config(p, CycleJob)
+    p.write_text("clearance_mm: -1\n")
+    with pytest.raises(ConfigError, match="clearance_mm"):
+        load_config(p, CycleJob)
