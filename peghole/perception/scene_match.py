@@ -606,7 +606,6 @@ def _close(T_a: np.ndarray, T_b: np.ndarray, centre: np.ndarray, dist: float, an
 def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
                 rng: np.random.Generator) -> MatchResult:
     """Find the prepared model in the prepared scene (module docstring)."""
-    import open3d as o3d
     from scipy.spatial import cKDTree
 
     t, t0 = {}, time.perf_counter()
