@@ -17,7 +17,7 @@ $(VENV)/.installed-dev: pyproject.toml scripts/setup.sh
 	touch $@ $(VENV)/.installed
 
 run: setup
-	$(PEGHOLE) localize
+	$(PEGHOLE) run
 
 test: setup-dev
 	$(PY) -m pytest

@@ -189,6 +189,10 @@ def run(
     light: Light | None = typer.Option(None, help="arm: light preset of the depth camera"),
     views: int | None = typer.Option(None, help="arm: number of scan views"),
     rerun: bool = typer.Option(False, "--rerun", help="arm: also write a Rerun recording (needs rerun-sdk)"),
+    hand_eye: str | None = typer.Option(None, "--hand-eye", help="arm: assumed (the true mount off by 1 mm / 0.3°), "
+                                        "calibrate (a simulated calibration run first) or file"),
+    calibration: Path | None = typer.Option(None, "--calibration", help="arm: hand-eye file from `peghole calibrate "
+                                            "hand-eye` (implies --hand-eye file)"),
     json_path: Path | None = typer.Option(None, "--json", help="write the report as JSON"),
 ) -> None:
     """Run one whole assembly cycle in simulation."""
@@ -203,7 +207,7 @@ def run(
         try:
             return cycle_command(seed=seed, workpiece=workpiece, config=config, out=out, clearance_mm=clearance_mm,
                                  light=None if light is None else light.value, views=views, rerun=rerun,
-                                 json_path=json_path)
+                                 json_path=json_path, hand_eye=hand_eye, calibration=calibration)
         except (PegholeError, ValueError) as e:
             _fail(e)
     from peghole.cell.gantry_job import gantry_command

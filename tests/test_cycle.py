@@ -58,7 +58,8 @@ def test_believed_hand_eye_is_off_by_the_configured_error():
     job.hand_eye.error_m, job.hand_eye.error_deg = 0.002, 0.5
     T_true = np.eye(4)
     T_true[:3, 3] = [0.05, -0.05, 0.03]
-    T = believed_hand_eye(T_true, job, np.random.default_rng(3))
+    T, info = believed_hand_eye(T_true, job, np.random.default_rng(3))
+    assert info["source"] == "assumed"
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) == pytest.approx(0.002 * np.sqrt(1.0), abs=3e-4)
     angle = np.degrees(np.arccos(np.clip((np.trace(T_true[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
     assert angle == pytest.approx(0.5, abs=1e-6)
@@ -83,3 +84,22 @@ def test_cycle_config_rejects_unknown_keys_and_bad_values(tmp_path):
     p.write_text("clearance_mm: -1\n")
     with pytest.raises(ConfigError, match="clearance_mm"):
         load_config(p, CycleJob)
+
+
+def test_cycle_calibrates_its_hand_eye_against_a_mount_off_the_drawing():
+    """hand_eye.mode = calibrate: the true mount is 3 mm / 0.3° off the nominal one and the
+    simulated eye-in-hand calibration (chessboard, leave-one-out filter) recovers it."""
+    from peghole.calibration.sim import NOMINAL_T_FLANGE_CAM
+    from peghole.cell.cycle import true_hand_eye
+
+    job = CycleJob()
+    job.hand_eye.mode = "calibrate"
+    rng = np.random.default_rng(4)
+    T_true = true_hand_eye(NOMINAL_T_FLANGE_CAM, job, rng)
+    assert np.linalg.norm(T_true[:3, 3] - NOMINAL_T_FLANGE_CAM[:3, 3]) == pytest.approx(0.003, abs=1e-9)
+    T, info = believed_hand_eye(T_true, job, rng)
+    assert info["source"] == "calibrate"
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 3e-4
+    angle = np.degrees(np.arccos(np.clip((np.trace(T_true[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 0.05
+    assert info["E_mm"] < 0.2

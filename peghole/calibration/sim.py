@@ -206,13 +206,17 @@ def nominal_mount(mount: Mount) -> np.ndarray:
     return NOMINAL_T_FLANGE_CAM.copy() if mount == "in-hand" else NOMINAL_T_BASE_CAM.copy()
 
 
-def simulate_hand_eye(cfg: SimCalibrationConfig, rng: np.random.Generator, model: FR3Model | None = None) -> SimHandEyeData:
-    """Plan, drive, capture (and corrupt) a hand-eye session in the kinematic cell."""
+def simulate_hand_eye(cfg: SimCalibrationConfig, rng: np.random.Generator, model: FR3Model | None = None,
+                      T_mount_true: np.ndarray | None = None) -> SimHandEyeData:
+    """Plan, drive, capture (and corrupt) a hand-eye session in the kinematic cell. The true mount
+    is the nominal one off by ``mount_error_m``/``_deg``, or ``T_mount_true`` when the caller (the
+    assembly cycle) owns the truth."""
     model = model or FR3Model()
     K, dist = cfg.camera.intrinsics(), cfg.camera.dist()
     mount = cfg.mount
     T_nom = nominal_mount(mount)
-    T_true = offset_pose(T_nom, rng, cfg.mount_error_m, np.radians(cfg.mount_error_deg))
+    T_true = (offset_pose(T_nom, rng, cfg.mount_error_m, np.radians(cfg.mount_error_deg)) if T_mount_true is None
+              else spatial.check_transform(T_mount_true, "T_mount_true"))
     if mount == "in-hand":
         T_target = table_target_pose(cfg.target, cfg.target_xy_m, cfg.target_yaw_deg, cfg.table_z_m)
         T_base_target_plan, T_flange_target_plan = T_target, None
@@ -315,13 +319,14 @@ def evaluate_against_truth(rep, data: SimHandEyeData) -> dict:
 
 
 def calibrate_in_sim(cfg: SimCalibrationConfig, rng: np.random.Generator, *, he_cfg=None, K: np.ndarray | None = None,
-                     dist: np.ndarray | None = None, model: FR3Model | None = None):
+                     dist: np.ndarray | None = None, model: FR3Model | None = None,
+                     T_mount_true: np.ndarray | None = None):
     """A whole simulated hand-eye calibration: simulate the session, detect, calibrate (intrinsics
     from the same images unless ``K``/``dist`` are given) and compare with the truth. Returns
     (``pipeline.HandEyeReport``, ``SimHandEyeData``, truth figures)."""
     from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye
 
-    data = simulate_hand_eye(cfg, rng, model)
+    data = simulate_hand_eye(cfg, rng, model, T_mount_true)
     dets = {s.name: cfg.target.detect(s.image) for s in data.samples}
     poses = {s.name: s.T_base_flange for s in data.samples}
     rep = calibrate_hand_eye(dets, poses, cfg.mount, image_size=(data.K_true.width, data.K_true.height), K=K,

@@ -178,17 +178,41 @@ def _random_rotation(rng: np.random.Generator, angle_rad: float) -> np.ndarray:
     return spatial.rotvec_to_matrix(a / np.linalg.norm(a) * angle_rad)
 
 
-def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.random.Generator) -> np.ndarray:
-    """T_flange_cam the cell believes: from the calibration file, or the truth off by the
-    configured error (exact magnitudes, random directions)."""
-    if job.hand_eye.calibration_file:
-        from peghole.calibration.io import load_calibration
+def true_hand_eye(T_flange_cam_nominal: np.ndarray, job: CycleJob, rng: np.random.Generator) -> np.ndarray:
+    """T_flange_cam of the simulated camera: the nominal CAD mount, off by ``mount_error`` when the
+    cell calibrates (a real mount never sits where the drawing says)."""
+    if job.hand_eye.mode != "calibrate":
+        return T_flange_cam_nominal.copy()
+    from peghole.calibration.sim import offset_pose
 
-        return np.asarray(load_calibration(job.hand_eye.calibration_file).T_flange_cam, float)
+    return offset_pose(T_flange_cam_nominal, rng, job.hand_eye.mount_error_m, np.radians(job.hand_eye.mount_error_deg))
+
+
+def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """T_flange_cam the cell believes, and what the calibration reported: from the calibration
+    file, from a simulated calibration run, or the truth off by the configured error (exact
+    magnitudes, random directions)."""
+    he_cfg = job.hand_eye
+    if he_cfg.mode == "file":
+        from peghole.calibration.io import load_calibration
+        from peghole.errors import ConfigError
+
+        if not he_cfg.calibration_file:
+            raise ConfigError("hand_eye.mode: file needs hand_eye.calibration_file")
+        return np.asarray(load_calibration(he_cfg.calibration_file).T_flange_cam, float), {"source": "file"}
+    if he_cfg.mode == "calibrate":
+        from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
+
+        rep, _, truth = calibrate_in_sim(SimCalibrationConfig(mount="in-hand"), rng, T_mount_true=T_flange_cam_true)
+        return np.asarray(rep.result.X, float), {
+            "source": "calibrate", "method": rep.method, "E_mm": round(float(rep.E_m * 1e3), 4),
+            "removed": list(rep.removed),
+            "translation_error_mm": round(truth["translation_error_mm"], 4),
+            "rotation_error_deg": round(truth["rotation_error_deg"], 4)}
     d = rng.normal(size=3)
     E = spatial.transform_from(_random_rotation(rng, np.radians(job.hand_eye.error_deg)),
                                d / np.linalg.norm(d) * job.hand_eye.error_m)
-    return T_flange_cam_true @ E
+    return T_flange_cam_true @ E, {"source": "assumed"}
 
 
 def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, job: CycleJob,
@@ -249,9 +273,13 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> C
     t = time.perf_counter()
     arm = _Arm(job, part, T_true, rng["cell"], say)
     compute["build_cell"] = time.perf_counter() - t
-    T_flange_cam_true = arm.cell.scene.T_flange_camera
-    T_flange_cam = believed_hand_eye(T_flange_cam_true, job, rng["hand_eye"])
-    draws["hand_eye_error_mm"] = round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_flange_cam_true[:3, 3]) * 1e3), 3)
+    T_flange_cam_true = true_hand_eye(arm.cell.scene.T_flange_camera, job, rng["hand_eye"])
+    t = time.perf_counter()
+    T_flange_cam, he_info = believed_hand_eye(T_flange_cam_true, job, rng["hand_eye"])
+    if job.hand_eye.mode == "calibrate":
+        compute["hand_eye_calibration"] = time.perf_counter() - t
+    draws["hand_eye"] = he_info | {"error_mm": round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_flange_cam_true[:3, 3])
+                                                           * 1e3), 3)}
 
     # --- 2. scan --------------------------------------------------------------------------------------
     say("scan")

@@ -10,7 +10,8 @@ from pathlib import Path
 
 def cycle_command(seed: int = 0, workpiece: str | None = None, config: Path | None = None, out: Path | None = None,
                   clearance_mm: float | None = None, light: str | None = None, views: int | None = None,
-                  rerun: bool = False, json_path: Path | None = None) -> None:
+                  rerun: bool = False, json_path: Path | None = None, hand_eye: str | None = None,
+                  calibration: Path | None = None) -> None:
     from rich.console import Console
 
     from peghole.cell.cycle import run_cycle
@@ -28,6 +29,10 @@ def cycle_command(seed: int = 0, workpiece: str | None = None, config: Path | No
         job.camera.light = light
     if views is not None:
         job.scan.n_views = views
+    if calibration is not None:
+        job.hand_eye.calibration_file, job.hand_eye.mode = str(calibration), "file"
+    if hand_eye is not None:
+        job.hand_eye.mode = hand_eye
     job = CycleJob.model_validate(job.model_dump())  # the options are checked like the file
     if rerun:
         _require_rerun()

@@ -13,14 +13,20 @@ from peghole.sim.workcell import WorkcellConfig
 
 
 class HandEyeBelief(_Cfg):
-    """The hand-eye transform the cell believes in: the true mount perturbed by a calibration
-    error of this size (random directions from the trial seed), or read from a calibration file
-    (``peghole calibrate hand-eye`` output) when ``calibration_file`` is given."""
+    """The hand-eye transform the cell believes in.
 
+    ``assumed``: the true mount (the nominal CAD mount) perturbed by ``error_m``/``error_deg`` in
+    random directions; ``file``: read from ``calibration_file`` (``peghole calibrate hand-eye``);
+    ``calibrate``: the true mount differs from the nominal CAD mount by ``mount_error_m`` /
+    ``mount_error_deg`` and a simulated eye-in-hand calibration (chessboard on the table, the
+    seed's leave-one-out filter) at the start of the run gives the believed one."""
+
+    mode: Literal["assumed", "file", "calibrate"] = "assumed"
+    mount_error_m: float = Field(0.003, ge=0.0, le=0.02, description="calibrate: true vs nominal mount, m")
+    mount_error_deg: float = Field(0.3, ge=0.0, le=5.0, description="calibrate: true vs nominal mount, deg")
     error_m: float = Field(0.001, ge=0.0, le=0.02, description="believed vs true camera position, m")
     error_deg: float = Field(0.3, ge=0.0, le=5.0, description="believed vs true camera rotation, deg")
-    calibration_file: str | None = Field(None, description="YAML/JSON from `peghole calibrate hand-eye`: its "
-                                                          "T_flange_cam is believed instead")
+    calibration_file: str | None = Field(None, description="file: YAML from `peghole calibrate hand-eye`")
 
 
 class RackConfig(_Cfg):

@@ -585,6 +585,9 @@ class InsertionSkill:
                     self._enter("insert")
                 return depth
             if tau > T_move and self.t - t_best > ic.jam_s:
+                if depth >= ic.seated_m:  # stuck, but past the depth the task asks for: seated
+                    self.timeline[-1].note = f"stopped at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm (seated)"
+                    return depth
                 raise _Failure(f"jammed (stuck at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm)")
             if tau > ic.timeout_s:
                 raise _Failure(f"timeout (insert, at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm)")

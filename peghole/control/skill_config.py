@@ -119,6 +119,8 @@ class InsertConfig(_Cfg):
     push_force_N: float = Field(3.0, ge=0.0, description="the desired leads the peg by F/K_z along the axis")
     tolerance_m: float = Field(5e-4, gt=0.0, description="reached when within this of the target depth")
     jam_s: float = Field(0.6, gt=0.0, description="no progress for this long after the ramp = jammed")
+    seated_m: float = Field(0.0075, gt=0.0, description="…unless the peg is at least this deep below the surface: "
+                            "then it is seated (the target is drop + engage + depth_m = 9 mm, the task 7 mm)")
     timeout_s: float = Field(4.0, gt=0.0)
 
 
