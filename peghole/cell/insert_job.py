@@ -181,14 +181,10 @@ class _Recorder:
         self.tip_true: list[np.ndarray] = []
 
     def __call__(self, phase: str) -> None:
-        now_w, now_c, now_s = time.perf_counter(), time.process_time(), self.cell.time
-        if self._last is not None:
-            p, w, c, s = self._last
-            acc = self._time.setdefault(p, [0.0, 0.0, 0.0])
-            acc[0] += now_w - w
-            acc[1] += now_c - c
-            acc[2] += now_s - s
-        self._last = (phase, now_w, now_c, now_s)
+        # the clocks are read only when the phase changes: process_time is a system call that
+        # costs ~0.8 ms in this sandbox, more than a physics step
+        if self._last is None or phase != self._last[0]:
+            self._close_phase(phase)
         f = self.cell.contact_force() if self.cell.data.ncon else 0.0
         self.peak_true_force = max(self.peak_true_force, f)
         if self.record:
@@ -196,8 +192,18 @@ class _Recorder:
             self.depth_true.append(self.cell.hole_depth() if not self.cell.released else self.cell.released_depth)
             self.tip_true.append(self.cell.true_tip_pose()[:3, 3])
 
+    def _close_phase(self, next_phase: str) -> None:
+        now_w, now_c, now_s = time.perf_counter(), time.process_time(), self.cell.time
+        if self._last is not None:
+            p, w, c, s = self._last
+            acc = self._time.setdefault(p, [0.0, 0.0, 0.0])
+            acc[0] += now_w - w
+            acc[1] += now_c - c
+            acc[2] += now_s - s
+        self._last = (next_phase, now_w, now_c, now_s)
+
     def close(self) -> None:
-        self(self._last[0] if self._last else "done")
+        self._close_phase("done")
 
     def wall_s(self, phases) -> float:
         return sum(self._time.get(p, [0.0] * 3)[0] for p in phases)
