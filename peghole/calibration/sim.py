@@ -207,10 +207,13 @@ def nominal_mount(mount: Mount) -> np.ndarray:
 
 
 def simulate_hand_eye(cfg: SimCalibrationConfig, rng: np.random.Generator, model: FR3Model | None = None,
-                      T_mount_true: np.ndarray | None = None) -> SimHandEyeData:
-    """Plan, drive, capture (and corrupt) a hand-eye session in the kinematic cell. The true mount
-    is the nominal one off by ``mount_error_m``/``_deg``, or ``T_mount_true`` when the caller (the
-    assembly cycle) owns the truth."""
+                      T_mount_true: np.ndarray | None = None,
+                      drive: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> SimHandEyeData:
+    """Plan, drive, capture (and corrupt) a hand-eye session. The true mount is the nominal one
+    off by ``mount_error_m``/``_deg``, or ``T_mount_true`` when the caller (the assembly cycle)
+    owns the truth. ``drive(q) -> (T_base_flange_true, T_base_flange_reported)`` moves a real
+    (simulated) arm there — the MuJoCo workcell of the cycle; by default the kinematic stand-in
+    jumps there and reports its pose with ``robot_noise``."""
     model = model or FR3Model()
     K, dist = cfg.camera.intrinsics(), cfg.camera.dist()
     mount = cfg.mount
@@ -235,7 +238,11 @@ def simulate_hand_eye(cfg: SimCalibrationConfig, rng: np.random.Generator, model
     state = {"k": 0}
 
     def move(q):
-        T_t, T_r = cell.move(q)
+        if drive is None:
+            T_t, T_r = cell.move(q)
+        else:
+            T_t, T_r = drive(q)
+            cell.T_base_flange_true = T_t
         if kinds.get(state["k"]) == "robot_pose":  # the reported pose is off
             T_r = offset_pose(T_r, rng, rng.uniform(*cfg.corrupt_pose_m), np.radians(rng.uniform(*cfg.corrupt_pose_deg)))
         return T_t, T_r
@@ -320,13 +327,13 @@ def evaluate_against_truth(rep, data: SimHandEyeData) -> dict:
 
 def calibrate_in_sim(cfg: SimCalibrationConfig, rng: np.random.Generator, *, he_cfg=None, K: np.ndarray | None = None,
                      dist: np.ndarray | None = None, model: FR3Model | None = None,
-                     T_mount_true: np.ndarray | None = None):
+                     T_mount_true: np.ndarray | None = None, drive=None):
     """A whole simulated hand-eye calibration: simulate the session, detect, calibrate (intrinsics
     from the same images unless ``K``/``dist`` are given) and compare with the truth. Returns
     (``pipeline.HandEyeReport``, ``SimHandEyeData``, truth figures)."""
     from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye
 
-    data = simulate_hand_eye(cfg, rng, model, T_mount_true)
+    data = simulate_hand_eye(cfg, rng, model, T_mount_true, drive)
     dets = {s.name: cfg.target.detect(s.image) for s in data.samples}
     poses = {s.name: s.T_base_flange for s in data.samples}
     rep = calibrate_hand_eye(dets, poses, cfg.mount, image_size=(data.K_true.width, data.K_true.height), K=K,

@@ -75,7 +75,8 @@ class CycleResult:
 
     @property
     def robot_total_s(self) -> float:
-        return float(self.timeline[-1]["t_end_s"]) if self.timeline else 0.0
+        """Robot time of the assembly cycle (a hand-eye calibration run before it not counted)."""
+        return float(sum(r["t_end_s"] - r["t_start_s"] for r in self.timeline if r["phase"] != "calibration"))
 
     def metrics(self) -> dict:
         """metrics.json: ``holes`` and ``timings_s`` (robot and compute, per phase)."""
@@ -85,7 +86,8 @@ class CycleResult:
         first = next((h for h in self.holes if h.inserted), None)
         t_first = None
         if first is not None:
-            t_first = max(r["t_end_s"] for r in self.timeline if r["hole"] == first.name)
+            t_cal = sum(r["t_end_s"] - r["t_start_s"] for r in self.timeline if r["phase"] == "calibration")
+            t_first = max(r["t_end_s"] for r in self.timeline if r["hole"] == first.name) - t_cal
         return {
             "workpiece": self.workpiece.name, "seed": self.job.seed,
             "inserted": sum(h.inserted for h in self.holes), "holes_total": len(self.holes),
@@ -159,6 +161,13 @@ class _Arm:
                 raise RobotError(f"{what}: the arm touched the part or the table (move stopped)")
         self.sim_wall += time.perf_counter() - w0
 
+    def drive_and_report(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For a calibration session: move to q, settle, and return the true flange pose (the
+        simulator's) and the one the robot reports (its kinematics at the measured joints)."""
+        self.move(np.asarray(q, float), "calibration pose")
+        self.hold(self.job.motion.settle_s)
+        return self.cell.true_flange_pose(), self.model_free.fk(self.q, "flange")
+
     def hold(self, seconds: float) -> None:
         q = self.cell.data.ctrl[self.cell._pos_act].copy()
         t0, w0 = self.t, time.perf_counter()
@@ -188,7 +197,8 @@ def true_hand_eye(T_flange_cam_nominal: np.ndarray, job: CycleJob, rng: np.rando
     return offset_pose(T_flange_cam_nominal, rng, job.hand_eye.mount_error_m, np.radians(job.hand_eye.mount_error_deg))
 
 
-def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.random.Generator,
+                      drive=None) -> tuple[np.ndarray, dict]:
     """T_flange_cam the cell believes, and what the calibration reported: from the calibration
     file, from a simulated calibration run, or the truth off by the configured error (exact
     magnitudes, random directions)."""
@@ -203,7 +213,8 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.rand
     if he_cfg.mode == "calibrate":
         from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
 
-        rep, _, truth = calibrate_in_sim(SimCalibrationConfig(mount="in-hand"), rng, T_mount_true=T_flange_cam_true)
+        rep, _, truth = calibrate_in_sim(SimCalibrationConfig(mount="in-hand"), rng, T_mount_true=T_flange_cam_true,
+                                         drive=drive)
         return np.asarray(rep.result.X, float), {
             "source": "calibrate", "method": rep.method, "E_mm": round(float(rep.E_m * 1e3), 4),
             "removed": list(rep.removed),
@@ -275,9 +286,11 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> C
     compute["build_cell"] = time.perf_counter() - t
     T_flange_cam_true = true_hand_eye(arm.cell.scene.T_flange_camera, job, rng["hand_eye"])
     t = time.perf_counter()
-    T_flange_cam, he_info = believed_hand_eye(T_flange_cam_true, job, rng["hand_eye"])
+    t_cal0 = arm.t
+    T_flange_cam, he_info = believed_hand_eye(T_flange_cam_true, job, rng["hand_eye"], drive=arm.drive_and_report)
     if job.hand_eye.mode == "calibrate":
         compute["hand_eye_calibration"] = time.perf_counter() - t
+        arm.phase("calibration", None, t_cal0)
     draws["hand_eye"] = he_info | {"error_mm": round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_flange_cam_true[:3, 3])
                                                            * 1e3), 3)}
 
