@@ -7,7 +7,13 @@ Open3D's ``voxel_down_sample``), FPFH features (Open3D), coarse registration by 
 apart, each matched to a random one of its ``k_similar`` nearest FPFH neighbours in the model,
 Kabsch, Huber-penalised nearest-neighbour error, best of ``iterations``) or by Open3D's
 feature-matching RANSAC (mutual-filter off, edge-length and distance checkers: a different
-algorithm), then point-to-point ICP (eq. 8, Open3D's k-d tree) from coarse to fine.
+algorithm; the default, see docs/architecture.md), then ICP (Open3D, k-d tree): a coarse
+point-to-plane ICP of each hypothesis and of its turns about B's axis (symmetry hops) on the
+coarse clouds, and a fine point-to-plane ICP of the fine scene cloud on the dense model (eq. 8
+is point-to-point, which stalls on B; ``fine_icp``). For speed the fine voxel grid runs before
+the SOR (the SOR sees voxel centroids, a third of the points) and each ICP stops at a relative
+change of ``icp_relative``. A final fitness below ``retry_below_fitness`` re-runs the coarse
+stage with the next seed.
 
 Registration maps scene -> model (every scene point has its correspondence on the full model
 surface); the result is inverted to T_cam_part.
@@ -36,24 +42,36 @@ class PoseConfig(BaseModel):
     sor_std_ratio: float = Field(2.0, gt=0)
     sor_two_sided: bool = Field(False, description="eq. 5 literally (also drops the densest points); off: "
                                 "only the upper bound, as PCL/Open3D")
-    voxel_m: float = Field(0.0015, gt=0, description="coarse stage voxel (FPFH, SAC-IA)")
-    fine_voxel_m: float = Field(0.0005, gt=0, description="ICP stage voxel of the scene")
+    voxel_m: float = Field(0.0015, gt=0, description="coarse stage voxel (FPFH, SAC-IA / RANSAC, coarse ICP)")
+    fine_voxel_m: float = Field(0.0005, gt=0, description="fine stage voxel of the scene (taken before the SOR)")
     fpfh_radius_m: float = Field(0.0075, gt=0)
     normal_radius_m: float = Field(0.003, gt=0)
-    method: Literal["sac_ia", "ransac"] = "sac_ia"
-    iterations: int = Field(1000, ge=10)
-    hypotheses: int = Field(10, ge=1, description="best SAC-IA results refined by a coarse ICP each")
+    method: Literal["sac_ia", "ransac"] = Field("ransac", description="coarse registration; RANSAC (Open3D) is the "
+                                                 "default: no half-turn flips where SAC-IA had some (docs)")
+    iterations: int = Field(1000, ge=10, description="SAC-IA samples")
+    hypotheses: int = Field(5, ge=1, description="best SAC-IA results refined by a coarse ICP each")
     samples: int = Field(3, ge=3)
     k_similar: int = Field(5, ge=1)
     min_sample_dist_m: float = Field(0.008, ge=0)
     huber_m: float = Field(0.002, gt=0, description="Huber threshold t_e of the SAC-IA error metric")
     score_points: int = Field(150, ge=20)
-    icp_distances_m: tuple[float, ...] = (0.003, 0.001, 0.0005)
-    icp_iterations: int = Field(60, ge=1)
+    ransac_iterations: int = Field(20000, ge=100, description="Open3D RANSAC max iterations")
+    ransac_confidence: float = Field(0.999, gt=0, lt=1)
+    icp_distances_m: tuple[float, ...] = Field((0.003, 0.001), description="max correspondence distance of the "
+                                               "coarse ICP (coarse clouds), then of each fine ICP (fine scene, "
+                                               "dense model)")
+    icp_iterations: int = Field(30, ge=1, description="per ICP stage; each stops earlier at icp_relative")
+    icp_relative: float = Field(1e-6, gt=0, description="relative fitness / RMSE change that ends an ICP")
     hop_deg: tuple[float, ...] = Field((90.0, 180.0, 270.0), description="turns of the best coarse result about "
                                        "the part's approach axis, each re-fitted (symmetry hops)")
+    hop_iterations: int = Field(15, ge=1, description="coarse ICP iterations of each hop")
+    coarse_icp: Literal["point_to_point", "point_to_plane"] = Field("point_to_plane", description="ICP of the "
+                                                                    "coarse hypotheses and hops")
     fine_icp: Literal["point_to_point", "point_to_plane"] = Field("point_to_plane", description="eq. 8 is "
                                                                   "point-to-point; it stalls at 0.3-11 deg on B")
+    retry_below_fitness: float = Field(0.95, ge=0, le=1, description="a final fitness below this (a flipped or "
+                                       "slid fit) re-runs the coarse stage with the next seed")
+    retries: int = Field(1, ge=0)
     model_points: int = Field(40000, ge=1000)
     seed: int = 0
 
@@ -192,7 +210,7 @@ def _ransac(src_pcd, src_f, tgt_pcd, tgt_f, cfg: PoseConfig) -> np.ndarray:
     res = reg.registration_ransac_based_on_feature_matching(
         src_pcd, tgt_pcd, src_f, tgt_f, False, d, reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-        reg.RANSACConvergenceCriteria(100000, 0.999))
+        reg.RANSACConvergenceCriteria(cfg.ransac_iterations, cfg.ransac_confidence))
     return np.asarray(res.transformation)
 
 
@@ -209,13 +227,15 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
     n0 = len(pts)
     if table_plane_cam is not None:
         pts = pts[pts @ table_plane_cam[:3] + table_plane_cam[3] > cfg.table_margin_m]
-    pts = pts[statistical_outlier_removal(pts, cfg.sor_neighbors, cfg.sor_std_ratio, cfg.sor_two_sided)]
-    if len(pts) < 50:
-        raise PerceptionError(f"only {len(pts)} of {n0} segmented points are left after table and outlier removal; "
+    # voxel grid first (eq. 6 at the fine voxel: ~1/3 of the 1280x1024 returns), then the SOR (eq. 5) on the
+    # centroids: the same outliers go for a third of the k-NN work
+    fine = _pcd(pts).voxel_down_sample(cfg.fine_voxel_m)
+    keep = statistical_outlier_removal(np.asarray(fine.points), cfg.sor_neighbors, cfg.sor_std_ratio, cfg.sor_two_sided)
+    if keep.sum() < 50:
+        raise PerceptionError(f"only {keep.sum()} of {n0} segmented points are left after table and outlier removal; "
                               "is workpiece B in view and segmented?")
-    scene = _pcd(pts)
-    fine = scene.voxel_down_sample(cfg.fine_voxel_m)
-    coarse = scene.voxel_down_sample(cfg.voxel_m)
+    fine = fine.select_by_index(np.nonzero(keep)[0])
+    coarse = fine.voxel_down_sample(cfg.voxel_m)
     t["preprocess"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     dense_m, coarse_m, feat_m, approach = _model(workpiece, cfg.model_points, cfg.voxel_m, cfg.fpfh_radius_m,
@@ -234,33 +254,48 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
     t["coarse"] = time.perf_counter() - t1
     t1 = time.perf_counter()
     reg = o3d.pipelines.registration
-    crit = reg.ICPConvergenceCriteria(1e-9, 1e-9, cfg.icp_iterations)
-    est = reg.TransformationEstimationPointToPoint()
+    p2p, p2l = reg.TransformationEstimationPointToPoint(), reg.TransformationEstimationPointToPlane()
+    est = p2l if cfg.coarse_icp == "point_to_plane" else p2p
+
+    def icp(src, tgt, d, T0, iters, estimation=est):
+        crit = reg.ICPConvergenceCriteria(cfg.icp_relative, cfg.icp_relative, iters)
+        r = reg.registration_icp(src, tgt, d, T0, estimation, crit)
+        return r, (round(r.fitness, 3), -r.inlier_rmse)
+
     # each coarse hypothesis gets a coarse ICP; the best fitness (then RMSE) goes on to the fine stages
     best = None
     for T0 in cands:
-        r = reg.registration_icp(coarse, coarse_m, cfg.icp_distances_m[0], T0, est, crit)
-        key = (round(r.fitness, 3), -r.inlier_rmse)
+        r, key = icp(coarse, coarse_m, cfg.icp_distances_m[0], T0, cfg.icp_iterations)
         if best is None or key > best[0]:
             best = (key, np.asarray(r.transformation), T0)
     # near-symmetric parts (B's housing under a half turn): hop the winner about the approach axis
+    T_win = best[1]
     for ang in cfg.hop_deg:
         Rz = spatial.transform_from(spatial.rotvec_to_matrix(np.radians(ang) * approach))
-        r = reg.registration_icp(coarse, coarse_m, cfg.icp_distances_m[0], Rz @ best[1], est, crit)
-        key = (round(r.fitness, 3), -r.inlier_rmse)
+        r, key = icp(coarse, coarse_m, cfg.icp_distances_m[0], Rz @ T_win, cfg.hop_iterations)
         if key > best[0]:
             best = (key, np.asarray(r.transformation), best[2])
     T_part_cam, T_coarse = best[1], best[2]
     res = None
-    fine_est = reg.TransformationEstimationPointToPlane() if cfg.fine_icp == "point_to_plane" else est
-    for d in cfg.icp_distances_m[1:]:
-        res = reg.registration_icp(fine, dense_m, d, T_part_cam, fine_est, crit)
+    fine_est = p2l if cfg.fine_icp == "point_to_plane" else p2p
+    for d in cfg.icp_distances_m[1:] or cfg.icp_distances_m[:1]:
+        res, _ = icp(fine, dense_m, d, T_part_cam, cfg.icp_iterations, fine_est)
         T_part_cam = np.asarray(res.transformation)
     t["icp"] = time.perf_counter() - t1
     t["total"] = time.perf_counter() - t0
-    return PoseResult(spatial.invert(T_part_cam), spatial.invert(T_coarse), float(res.fitness), float(res.inlier_rmse),
-                      {"segmented": n0, "after_filters": len(pts), "coarse": len(coarse.points),
-                       "fine": len(fine.points)}, t)
+    out = PoseResult(spatial.invert(T_part_cam), spatial.invert(T_coarse), float(res.fitness), float(res.inlier_rmse),
+                     {"segmented": n0, "above_table": len(pts), "after_filters": int(keep.sum()),
+                      "coarse": len(coarse.points), "fine": len(fine.points)}, t)
+    if out.fitness < cfg.retry_below_fitness and cfg.retries > 0:
+        again = estimate_pose(points_cam, cfg.model_copy(update={"seed": cfg.seed + 1, "retries": cfg.retries - 1}),
+                              workpiece, table_plane_cam)
+        again.timings_s["total"] += t["total"]
+        again.n_points["retries"] = again.n_points.get("retries", 0) + 1
+        if again.fitness > out.fitness:
+            return again
+        out.timings_s["total"] = again.timings_s["total"]
+        out.n_points["retries"] = again.n_points["retries"]
+    return out
 
 
 def table_plane_in_camera(T_base_cam: np.ndarray, table_z_m: float = 0.0) -> np.ndarray:
