@@ -184,7 +184,8 @@ def run(
     seed: int = typer.Option(0, help="trial seed (placement, fabrication, grasp, friction, noise)"),
     workpiece: str | None = typer.Option(None, help="arm: built-in part (panel, plate) or a part YAML/STEP file"),
     config: Path | None = typer.Option(None, "--config", help="arm: a CycleJob YAML (see config.yaml of a run)"),
-    out: Path | None = typer.Option(None, "--out", help="arm: the run folder (default runs/cycle-<seed>)"),
+    out: Path | None = typer.Option(None, "--out", help="the run folder (arm: default runs/cycle-<seed>; "
+                                     "plug: default runs/plug-<seed>, report.json + config.yaml)"),
     clearance_mm: float | None = typer.Option(None, "--clearance-mm", help="arm: diametral clearance, mm"),
     light: Light | None = typer.Option(None, help="arm: light preset of the depth camera"),
     views: int | None = typer.Option(None, help="arm: number of scan views"),
@@ -200,7 +201,7 @@ def run(
 
     if cell is Cell.plug:  # seed 002's plug cell (plug_command reports its own errors)
         from peghole.cell.plug_job import plug_command
-        return plug_command(seed=seed, json_path=json_path)
+        return plug_command(seed=seed, json_path=json_path, out=out)
     if cell is Cell.arm:
         from peghole.cell.cycle_cli import cycle_command
 

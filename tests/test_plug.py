@@ -115,3 +115,7 @@ def test_plug_cycle_inserts_and_writes_its_run_folder(tmp_path):
     assert rep["success"], rep["insertion"]["failure_reason"]
     assert [p["phase"] for p in rep["insertion"]["timeline"]][-1] == "retract"
     assert json.loads((tmp_path / "report.json").read_text())["cell"] == "plug"
+    import yaml
+
+    job = PlugJob(**yaml.safe_load((tmp_path / "config.yaml").read_text()))  # the run folder's config loads back
+    assert job.seed == 1 and job.segmenter == "geometric" and job.pose.method == "ransac"

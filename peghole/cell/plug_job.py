@@ -152,7 +152,8 @@ def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, ho
 def run_plug(job: PlugJob, step: Callable[[str], None] | None = None, out: str | Path | None = None,
              segmenter=None, T_base_cam_believed: np.ndarray | None = None) -> dict:
     """One cycle (module docstring); ``segmenter`` / ``T_base_cam_believed`` reuse a loaded net and
-    an existing calibration (benchmarks). Writes report.json and config.json into ``out``."""
+    an existing calibration (benchmarks). Writes the run folder ``out``: report.json (this report)
+    and config.yaml (the effective PlugJob, loadable with ``PlugJob(**yaml.safe_load(...))``)."""
     from peghole.perception.segment.predict import load_segmenter
 
     step = step or (lambda s: None)
@@ -176,10 +177,12 @@ def run_plug(job: PlugJob, step: Callable[[str], None] | None = None, out: str |
                                 r_cell)
         rep["success"] = rep["insertion"]["success"]
     if out is not None:
+        from peghole.config import write_config
+
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(rep, indent=2, default=float))
-        (out / "config.json").write_text(job.model_dump_json(indent=2))
+        write_config(job, out / "config.yaml")
     return rep
 
 
@@ -206,7 +209,8 @@ def format_report(rep: dict) -> str:
 
 def plug_command(seed: int = 0, json_path: Path | None = None, segmenter: str = "attention_unet",
                  out: Path | None = None) -> dict:
-    """``peghole run --cell plug``: one cycle, printed; the run folder and JSON on request."""
+    """``peghole run --cell plug``: one cycle, printed; the run folder ``out`` (default
+    runs/plug-<seed>: report.json, config.yaml) and a JSON copy of the report on request."""
     import typer
 
     from peghole.cli_common import fail
@@ -214,10 +218,12 @@ def plug_command(seed: int = 0, json_path: Path | None = None, segmenter: str = 
 
     try:
         job = PlugJob(seed=seed, segmenter=segmenter)
+        out = Path(out) if out is not None else Path("runs") / f"plug-{seed}"
         rep = run_plug(job, lambda s: typer.echo(f"[{s}]", err=True), out)
     except PegholeError as e:
         fail(e)
     typer.echo(format_report(rep))
+    typer.echo(f"run folder {out}: report.json, config.yaml")
     if json_path is not None:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(rep, indent=2, default=float))
