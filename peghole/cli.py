@@ -194,9 +194,13 @@ def run(
                                         "calibrate (a simulated calibration run first) or file"),
     calibration: Path | None = typer.Option(None, "--calibration", help="arm: hand-eye file from `peghole calibrate "
                                             "hand-eye` (implies --hand-eye file)"),
+    robot: str = typer.Option("sim", "--robot", help="arm: sim (the MuJoCo cell) or franka://HOST (a real FR3 "
+                              "through franky; needs --calibration and --camera)"),
+    camera: str | None = typer.Option(None, "--camera", help="arm on a real robot: realsense, realsense:SERIAL "
+                                      "or bag:PATH (a recorded scan)"),
     json_path: Path | None = typer.Option(None, "--json", help="write the report as JSON"),
 ) -> None:
-    """Run one whole assembly cycle in simulation."""
+    """Run one whole assembly cycle (in simulation unless --robot says otherwise)."""
     from peghole.errors import PegholeError
 
     if cell is Cell.plug:  # seed 002's plug cell (plug_command reports its own errors)
@@ -208,7 +212,8 @@ def run(
         try:
             return cycle_command(seed=seed, workpiece=workpiece, config=config, out=out, clearance_mm=clearance_mm,
                                  light=None if light is None else light.value, views=views, rerun=rerun,
-                                 json_path=json_path, hand_eye=hand_eye, calibration=calibration)
+                                 json_path=json_path, hand_eye=hand_eye, calibration=calibration,
+                                 robot=robot, camera=camera)
         except (PegholeError, ValueError) as e:
             _fail(e)
     from peghole.cell.gantry_job import gantry_command

@@ -76,3 +76,18 @@ def test_help_lists_every_command_without_heavy_imports():
     out = CliRunner().invoke(app, ["--help"]).output
     for cmd in ("localize", "run", "campaign", "calibrate", "cad"):
         assert cmd in out
+
+
+def test_run_on_a_real_robot_checks_its_inputs_before_connecting(tmp_path):
+    """`peghole run --robot franka://HOST` needs a camera and a hand-eye calibration file; each
+    missing piece is named before anything connects."""
+    r = CliRunner().invoke(app, ["run", "--robot", "franka://127.0.0.1"])
+    assert r.exit_code == 2 and "--camera" in r.output
+    r = CliRunner().invoke(app, ["run", "--robot", "franka://127.0.0.1", "--camera", "realsense"])
+    assert r.exit_code == 2 and "--calibration" in " ".join(r.output.split())
+    r = CliRunner().invoke(app, ["run", "--robot", "franka://127.0.0.1", "--camera", "realsense",
+                                 "--calibration", str(tmp_path / "none.yaml")])
+    out = " ".join(r.output.split())
+    assert r.exit_code == 2 and "none.yaml not found" in out
+    r = CliRunner().invoke(app, ["run", "--camera", "realsense"])
+    assert r.exit_code == 2 and "real cell" in " ".join(r.output.split())

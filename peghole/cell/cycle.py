@@ -30,9 +30,8 @@ from peghole import spatial
 from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.cell.cycle_config import CycleJob
-from peghole.control.motion import ik, joint_move, move_duration
+from peghole.control.motion import ik
 from peghole.errors import PegholeError, RobotError
-from peghole.robots.fr3 import T_FLANGE_HAND_TCP
 
 #: independent random streams of one cycle, by purpose
 _STREAMS = ("placement", "fabrication", "hand_eye", "camera", "cell", "grasp", "friction")
@@ -104,77 +103,6 @@ class CycleResult:
                           "compute": {k: round(v, 3) for k, v in self.compute_s.items()}},
             "draws": self.draws,
         }
-
-
-class _Arm:
-    """The simulated FR3 of the cycle: the current workcell (rebuilt per peg), free moves streamed
-    to its joint interface, and the robot-time timeline."""
-
-    def __init__(self, job: CycleJob, part_true: Workpiece, T_base_part: np.ndarray, rng_cell, say) -> None:
-        from peghole.robots import Q_HOME, FR3Model
-
-        self.job, self.part, self.T_base_part, self.rng, self.say = job, part_true, T_base_part, rng_cell, say
-        self.model_free = FR3Model()  # the hand TCP as tool: free moves and the camera chain
-        self.limits = self.model_free.limits
-        self.timeline: list[dict] = []
-        self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME, t0=0.0)
-        self.sim_wall = 0.0
-
-    def build(self, hole_name: str, T_flange_tip_true, q, t0):
-        from peghole.sim.workcell import Workcell
-
-        wcfg = self.job.workcell.model_copy(deep=True)
-        wcfg.clearance_m = self.job.clearance_mm * 1e-3
-        if self.job.friction is not None:
-            wcfg.friction = self.job.friction
-        cell = Workcell(self.part, hole_name, wcfg, self.rng, T_base_part=self.T_base_part,
-                        T_flange_tip_true=T_flange_tip_true)
-        cell.reset(q, t0)
-        return cell
-
-    @property
-    def t(self) -> float:
-        return self.cell.time
-
-    @property
-    def q(self) -> np.ndarray:
-        return self.cell.state().q
-
-    def phase(self, name: str, hole: str | None, t0: float) -> None:
-        self.timeline.append({"phase": name, "hole": hole, "t_start_s": round(t0, 4), "t_end_s": round(self.t, 4)})
-
-    def move(self, q1: np.ndarray, what: str) -> None:
-        """Joint-space minimum-jerk move to q1 at the configured share of the FR3 limits; refuses
-        to start towards a configuration outside the joint limits, stops on a collision."""
-        lim = self.limits
-        if np.any(q1 < lim.q_min) or np.any(q1 > lim.q_max):
-            raise RobotError(f"{what}: target configuration outside the FR3 joint limits")
-        q0 = self.q
-        T = move_duration(q0, q1, lim, self.job.motion.speed_factor)
-        t0, w0 = self.t, time.perf_counter()
-        while self.t - t0 < T:
-            q, dq = joint_move(q0, q1, T, self.t - t0 + self.cell.dt)
-            self.cell.command(q, dq)
-            self.cell.step()
-            if self.cell.data.ncon and self.cell.robot_in_contact():
-                self.hold(0.05)
-                raise RobotError(f"{what}: the arm touched the part or the table (move stopped)")
-        self.sim_wall += time.perf_counter() - w0
-
-    def drive_and_report(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For a calibration session: move to q, settle, and return the true flange pose (the
-        simulator's) and the one the robot reports (its kinematics at the measured joints)."""
-        self.move(np.asarray(q, float), "calibration pose")
-        self.hold(self.job.motion.settle_s)
-        return self.cell.true_flange_pose(), self.model_free.fk(self.q, "flange")
-
-    def hold(self, seconds: float) -> None:
-        q = self.cell.data.ctrl[self.cell._pos_act].copy()
-        t0, w0 = self.t, time.perf_counter()
-        while self.t - t0 < seconds:
-            self.cell.command(q, np.zeros_like(q))
-            self.cell.step()
-        self.sim_wall += time.perf_counter() - w0
 
 
 def _draw_streams(seed: int) -> dict[str, np.random.Generator]:
@@ -250,16 +178,14 @@ def _tool_pose_along(center: np.ndarray, axis: np.ndarray, height: float, R_hint
     return spatial.transform_from(np.column_stack([x, np.cross(z, x), z]), center + height * axis)
 
 
-def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> CycleResult:
-    """One cycle (module doc). Raises ``PegholeError`` only when the cycle cannot start
-    (bad part, scan impossible); per-hole failures are outcomes."""
-    from peghole.cell.insert_job import _Recorder, judge_insertion
-    from peghole.control.skill import InsertionSkill
+def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hardware=None) -> CycleResult:
+    """One cycle (module doc). ``hardware``: ``(robot, camera)`` of a real cell (``peghole.hardware``)
+    instead of the simulated one. Raises ``PegholeError`` only when the cycle cannot start (bad
+    part, scan impossible); per-hole failures are outcomes."""
+    from peghole.cell.cycle_arms import HardwareArm, SimArm
     from peghole.perception.pipeline import localize
-    from peghole.perception.preprocess import View
     from peghole.perception.scan_plan import plan_scan
-    from peghole.robots import Q_HOME, FR3Model, Payload
-    from peghole.sensors.noise import apply_depth_noise
+    from peghole.robots import Q_HOME
     from peghole.sim.randomize import fabricate, random_placement
     from peghole.sim.scan import nominal_pose
 
@@ -270,33 +196,43 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> C
     workpiece = load_workpiece(job.workpiece)
     sc = job.scene
     T_nom = nominal_pose(workpiece, sc)
-    T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_tilt_deg),
-                              sc.table_z_m)
-    part = fabricate(workpiece, rng["fabrication"], sc.fabrication_m)
-    if job.friction is None:
-        job = job.model_copy(deep=True)
-        job.friction = float(rng["friction"].uniform(*job.friction_range))
-    draws = {"offset_mm": [round(float(v), 2) for v in (T_true[:2, 3] - T_nom[:2, 3]) * 1e3],
-             "yaw_deg": round(float(np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0])
-                                               - np.arctan2(T_nom[1, 0], T_nom[0, 0]))), 2),
-             "friction": round(job.friction, 3), "light": job.camera.light}
+    t = time.perf_counter()
+    if hardware is None:  # the simulated cell: the part lands and is made at random
+        T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_tilt_deg),
+                                  sc.table_z_m)
+        part = fabricate(workpiece, rng["fabrication"], sc.fabrication_m)
+        if job.friction is None:
+            job = job.model_copy(deep=True)
+            job.friction = float(rng["friction"].uniform(*job.friction_range))
+        draws = {"offset_mm": [round(float(v), 2) for v in (T_true[:2, 3] - T_nom[:2, 3]) * 1e3],
+                 "yaw_deg": round(float(np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0])
+                                                   - np.arctan2(T_nom[1, 0], T_nom[0, 0]))), 2),
+                 "friction": round(job.friction, 3), "light": job.camera.light}
+        arm = SimArm(job, part, T_true, rng["cell"], rng["camera"])
+        arm.T_flange_cam_true = true_hand_eye(arm.T_flange_cam_true, job, rng["hand_eye"])
+        truth = {h.name: h.transformed(T_true) for h in part.holes}
+    else:  # a real cell: where the part lies is for perception to say
+        if job.hand_eye.mode != "file":
+            from peghole.errors import ConfigError
 
-    t = time.perf_counter()
-    arm = _Arm(job, part, T_true, rng["cell"], say)
+            raise ConfigError("a real cell needs its hand-eye from a calibration file: --calibration FILE "
+                              "(`peghole calibrate hand-eye --images DIR --robot-poses FILE --out FILE`)")
+        T_true, part, draws, truth = None, workpiece, {}, {}
+        arm = HardwareArm(job, *hardware)
     compute["build_cell"] = time.perf_counter() - t
-    T_flange_cam_true = true_hand_eye(arm.cell.scene.T_flange_camera, job, rng["hand_eye"])
-    t = time.perf_counter()
-    t_cal0 = arm.t
-    T_flange_cam, he_info = believed_hand_eye(T_flange_cam_true, job, rng["hand_eye"], drive=arm.drive_and_report)
+    t, t_cal0 = time.perf_counter(), arm.t
+    T_flange_cam, he_info = believed_hand_eye(getattr(arm, "T_flange_cam_true", None), job, rng["hand_eye"],
+                                              drive=arm.drive_and_report)
     if job.hand_eye.mode == "calibrate":
         compute["hand_eye_calibration"] = time.perf_counter() - t
         arm.phase("calibration", None, t_cal0)
-    draws["hand_eye"] = he_info | {"error_mm": round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_flange_cam_true[:3, 3])
-                                                           * 1e3), 3)}
+    if hardware is None:
+        T_true_mount = arm.T_flange_cam_true
+        he_info["error_mm"] = round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_true_mount[:3, 3]) * 1e3), 3)
+    draws["hand_eye"] = he_info
 
     # --- 2. scan --------------------------------------------------------------------------------------
     say("scan")
-    scene, K, noise = _camera_scene(part, T_true, job)
     views, skipped = [], []
     t_scan0 = arm.t
     for k, T_base_cam in enumerate(plan_scan(T_nom, workpiece.mesh.bounds.mean(0), job.scan)):
@@ -307,10 +243,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> C
         arm.move(sol.q, f"scan pose {k}")
         arm.hold(job.motion.settle_s)
         t = time.perf_counter()
-        T_cam_true = arm.cell.true_flange_pose() @ T_flange_cam_true  # where the camera really is
-        T_cam_believed = arm.model_free.fk(arm.q, "flange") @ T_flange_cam  # where the cell thinks it is
-        depth, cos, _ = scene.render(T_cam_true, K)
-        views.append(View(apply_depth_noise(depth, cos, K.fx, noise, rng["camera"]), K, T_cam_believed))
+        views.append(arm.capture(T_flange_cam))
         compute["capture"] = compute.get("capture", 0.0) + time.perf_counter() - t
     arm.phase("scan", None, t_scan0)
     if len(views) < 2:
@@ -333,7 +266,6 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> C
     compute["perception"] = time.perf_counter() - t
 
     # --- 4. per hole: pick, insert ------------------------------------------------------------------------
-    truth = {h.name: h.transformed(T_true) for h in part.holes}
     outcomes = []
     R_down = arm.model_free.fk(Q_HOME, "tool")[:3, :3]
     for i, hole in enumerate(workpiece.holes):
@@ -343,14 +275,15 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None) -> C
         if est is None:
             out.failure_reason = f"not localized ({loc_error})"
             continue
-        _score(out, est, truth[hole.name])
+        if hole.name in truth:
+            _score(out, est, truth[hole.name])
+        out.source = est.source
         if not est.localized:
             out.failure_reason = f"not localized ({est.note})"
             continue
         say(f"{hole.name}: pick")
         try:
-            inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, InsertionSkill,
-                                        FR3Model, Payload, _Recorder, judge_insertion, say)
+            inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, say)
         except RobotError as e:
             out.failure_reason = f"robot: {e}"
             inserted = False
@@ -383,7 +316,7 @@ def _score(out: HoleOutcome, est, true_hole: Hole) -> None:
     out.source = est.source
 
 
-def _lift(arm: _Arm, height: float) -> np.ndarray:
+def _lift(arm, height: float) -> np.ndarray:
     """The configuration with the tool ``height`` straight up from where it is."""
     T = arm.model_free.fk(arm.q, "tool")
     T[2, 3] += height
@@ -391,11 +324,13 @@ def _lift(arm: _Arm, height: float) -> np.ndarray:
     return sol.q if sol.converged else arm.q
 
 
-def _pick_and_insert(arm: _Arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
-                     rng_grasp, R_down, InsertionSkill, FR3Model, Payload, Recorder, judge, say) -> bool:
+def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
+                     rng_grasp, R_down, say) -> bool:
+    from peghole.control.skill import InsertionSkill
+    from peghole.robots import FR3Model, Payload
+
     rc, mc = job.rack, job.motion
-    grasp = job.workcell.grasp
-    T_flange_tip_nominal = grasp.nominal_T_flange_tip()
+    T_flange_tip_nominal = job.workcell.grasp.nominal_T_flange_tip()
     tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal)
     # the hole must be reachable before a peg is picked for it
     T_above = _tool_pose_along(estimate.center, estimate.axis, mc.start_above_m, R_down)
@@ -417,10 +352,7 @@ def _pick_and_insert(arm: _Arm, job: CycleJob, slot: int, hole_cad: Hole, estima
         raise RobotError(f"rack slot {slot} at ({x:.3f}, {y:.3f}) m is out of reach")
     arm.move(q_pre.q, "to the rack")
     arm.move(q_grasp.q, "down to the peg")
-    arm.hold(rc.close_s)
-    T_flange_tip_true, off, tilt = grasp_from_rack(T_FLANGE_HAND_TCP, grasp.stickout_m, job, rng_grasp)
-    out.grasp_offset_mm, out.grasp_tilt_deg = off * 1e3, tilt
-    arm.cell = arm.build(hole_cad.name, T_flange_tip_true, arm.q, arm.t)  # the peg is in the hand now
+    arm.close_on_peg(hole_cad, out, rng_grasp)
     arm.move(q_pre.q, "up from the rack")
     arm.phase("pick", hole_cad.name, t0)
     # transfer above the estimated hole
@@ -428,44 +360,23 @@ def _pick_and_insert(arm: _Arm, job: CycleJob, slot: int, hole_cad: Hole, estima
     arm.move(ik(tip_model, T_above, arm.q).q, "to the hole")
     arm.phase("transfer", hole_cad.name, t0)
     # the insertion skill, on the controller's model of the arm with the nominal peg as payload
-    peg = arm.cell.scene.peg
-    peg_mass = 7850.0 * np.pi * peg.radius**2 * peg.length
-    com = T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * peg.length]) + T_flange_tip_nominal[:3, 3]
+    r, length = arm.peg_radius(hole_cad), job.workcell.peg_length_m
+    peg_mass = 7850.0 * np.pi * r**2 * length
+    com = T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * length]) + T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=T_flange_tip_nominal, payload=Payload(peg_mass, com))
     skill_cfg = job.skill.model_copy(deep=True)
     skill_cfg.search.pattern = job.pattern
-    rec = Recorder(arm.cell, job.record)
+    rec = arm.recorder(job.record)
     say(f"{hole_cad.name}: insert")
     w0 = time.perf_counter()
-    res = InsertionSkill(arm.cell, model, estimate.center, estimate.axis, skill_cfg,
-                         monitor=rec).run()
+    res = InsertionSkill(arm.robot, model, estimate.center, estimate.axis, skill_cfg, monitor=rec).run()
     arm.sim_wall += time.perf_counter() - w0
-    rec.close()
+    if rec is not None:
+        rec.close()
     for p in res.timeline:
         arm.timeline.append({"phase": p.phase, "hole": hole_cad.name, "t_start_s": round(p.t_start, 4),
                              "t_end_s": round(p.t_end, 4)})
-    inserted, _, failure, depth = judge(arm.cell, res, job.min_depth_mm)
-    out.failure_reason, out.search_s, out.depth_mm = failure, float(res.search_s), depth * 1e3
-    lg = res.log.arrays()
-    out.peak_force_n = float(res.peak_force_N)
-    out.peak_true_force_n = float(rec.peak_true_force)
+    out.search_s, out.peak_force_n = float(res.search_s), float(res.peak_force_N)
     out.timeline = [{"phase": p.phase, "t_start_s": p.t_start, "t_end_s": p.t_end, "note": p.note}
                     for p in res.timeline]
-    if job.record:
-        out.traces = rec.traces(lg, estimate)
-    return inserted
-
-
-def _camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
-    """The ray-cast world of the camera (table + the fabricated part), intrinsics, noise."""
-    import trimesh
-
-    from peghole.sensors.camera import Intrinsics
-    from peghole.sensors.render import RaycastScene
-
-    rs = RaycastScene()
-    table = trimesh.creation.box((2.0, 2.0, 0.05))
-    rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, job.scene.table_z_m - 0.025]), "table")
-    rs.add(part.mesh.vertices, part.mesh.faces, T_base_part, "part")
-    cam = job.camera
-    return rs, Intrinsics.from_fov(cam.width, cam.height, cam.hfov_deg), cam.depth_noise()
+    return arm.judge(res, rec, estimate, out)

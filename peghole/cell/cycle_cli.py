@@ -11,7 +11,7 @@ from pathlib import Path
 def cycle_command(seed: int = 0, workpiece: str | None = None, config: Path | None = None, out: Path | None = None,
                   clearance_mm: float | None = None, light: str | None = None, views: int | None = None,
                   rerun: bool = False, json_path: Path | None = None, hand_eye: str | None = None,
-                  calibration: Path | None = None) -> None:
+                  calibration: Path | None = None, robot: str = "sim", camera: str | None = None) -> None:
     from rich.console import Console
 
     from peghole.cell.cycle import run_cycle
@@ -39,13 +39,18 @@ def cycle_command(seed: int = 0, workpiece: str | None = None, config: Path | No
     console = Console()
     folder = out or Path("runs") / f"cycle-{seed}"
     t0 = time.perf_counter()
-    with console.status("starting") as status:
-        def progress(stage: str) -> None:
-            status.update(f"[{time.perf_counter() - t0:5.1f} s] {stage}")
-            if ":" in stage and not stage.startswith("localize"):
-                console.log(stage)
+    hardware = _open_hardware(robot, camera, job)
+    try:
+        with console.status("starting") as status:
+            def progress(stage: str) -> None:
+                status.update(f"[{time.perf_counter() - t0:5.1f} s] {stage}")
+                if ":" in stage and not stage.startswith("localize"):
+                    console.log(stage)
 
-        result = run_cycle(job, progress)
+            result = run_cycle(job, progress, hardware=hardware)
+    finally:
+        for device in hardware or ():
+            device.close()
     print_summary(result, console)
     files = write_run_folder(result, folder)
     if rerun:
@@ -54,6 +59,32 @@ def cycle_command(seed: int = 0, workpiece: str | None = None, config: Path | No
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result.metrics(), indent=2))
+
+
+def _open_hardware(robot: str, camera: str | None, job):
+    """(robot, camera) of a real cell, or None for the simulated one. Checked before anything
+    connects: a real robot needs a camera and a hand-eye calibration file."""
+    from peghole.errors import ConfigError
+
+    if robot == "sim" or robot.startswith("sim://"):
+        if camera is not None:
+            raise ConfigError("--camera is for a real cell (--robot franka://HOST); the simulated cell has its own")
+        return None
+    if camera is None:
+        raise ConfigError(f"--robot {robot} needs --camera (realsense, realsense:SERIAL or bag:PATH)")
+    if job.hand_eye.mode != "file" or not job.hand_eye.calibration_file:
+        raise ConfigError("a real cell needs its hand-eye from a calibration file: --calibration FILE")
+    from peghole.calibration.io import load_calibration
+    from peghole.hardware import open_camera, open_robot
+
+    load_calibration(job.hand_eye.calibration_file)  # a missing or broken file fails before anything connects
+
+    cam = open_camera(camera)
+    try:
+        return open_robot(robot), cam
+    except Exception:
+        cam.close()
+        raise
 
 
 def _require_rerun() -> None:

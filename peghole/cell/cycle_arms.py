@@ -1,0 +1,231 @@
+"""The two arms the cycle drives through the same methods: the simulated FR3 (the MuJoCo
+workcell, rebuilt per peg, with the truth beside it) and a real one (``peghole.hardware``: a
+Franka through franky and a RealSense).
+
+    q, t                       measured joints, robot clock (s)
+    move(q, what), hold(s)     free motion within the FR3 limits; standing still
+    phase(name, hole, t0)      one entry of the robot-time timeline
+    capture(T_flange_cam)      one depth view, posed by the kinematics and the believed hand-eye
+    close_on_peg(...)          the gripper closes on the peg in its rack slot
+    robot                      the RobotInterface the insertion skill runs on
+    recorder(record), judge()  the monitor of one insertion and the verdict on it
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from peghole import spatial
+from peghole.cad.workpiece import Hole, Workpiece
+from peghole.cell.cycle_config import CycleJob
+from peghole.control.motion import joint_move, move_duration
+from peghole.errors import RobotError
+
+
+class _Timeline:
+    def __init__(self) -> None:
+        from peghole.robots import FR3Model
+
+        self.model_free = FR3Model()  # the hand TCP as tool: free moves and the camera chain
+        self.limits = self.model_free.limits
+        self.timeline: list[dict] = []
+        self.sim_wall = 0.0
+
+    def phase(self, name: str, hole: str | None, t0: float) -> None:
+        self.timeline.append({"phase": name, "hole": hole, "t_start_s": round(t0, 4), "t_end_s": round(self.t, 4)})
+
+    def _check_target(self, q1: np.ndarray, what: str) -> None:
+        lim = self.limits
+        if np.any(q1 < lim.q_min) or np.any(q1 > lim.q_max):
+            raise RobotError(f"{what}: target configuration outside the FR3 joint limits")
+
+
+class SimArm(_Timeline):
+    """The simulated FR3: the current workcell (rebuilt per peg), free moves streamed to its 1 kHz
+    joint interface, the camera ray cast from the true pose."""
+
+    def __init__(self, job: CycleJob, part_true: Workpiece, T_base_part: np.ndarray, rng_cell, rng_camera) -> None:
+        from peghole.robots import Q_HOME
+
+        super().__init__()
+        self.job, self.part, self.T_base_part, self.rng, self.rng_camera = job, part_true, T_base_part, rng_cell, rng_camera
+        self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME, t0=0.0)
+        self.T_flange_cam_true = self.cell.scene.T_flange_camera
+        self._camera = None
+
+    def build(self, hole_name: str, T_flange_tip_true, q, t0):
+        from peghole.sim.workcell import Workcell
+
+        wcfg = self.job.workcell.model_copy(deep=True)
+        wcfg.clearance_m = self.job.clearance_mm * 1e-3
+        if self.job.friction is not None:
+            wcfg.friction = self.job.friction
+        cell = Workcell(self.part, hole_name, wcfg, self.rng, T_base_part=self.T_base_part,
+                        T_flange_tip_true=T_flange_tip_true)
+        cell.reset(q, t0)
+        return cell
+
+    @property
+    def t(self) -> float:
+        return self.cell.time
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.cell.state().q
+
+    @property
+    def robot(self):
+        return self.cell
+
+    def move(self, q1: np.ndarray, what: str) -> None:
+        """Joint-space minimum-jerk move to q1 at the configured share of the FR3 limits; refuses
+        to start towards a configuration outside the joint limits, stops on a collision."""
+        self._check_target(q1, what)
+        q0 = self.q
+        T = move_duration(q0, q1, self.limits, self.job.motion.speed_factor)
+        t0, w0 = self.t, time.perf_counter()
+        while self.t - t0 < T:
+            q, dq = joint_move(q0, q1, T, self.t - t0 + self.cell.dt)
+            self.cell.command(q, dq)
+            self.cell.step()
+            if self.cell.data.ncon and self.cell.robot_in_contact():
+                self.hold(0.05)
+                raise RobotError(f"{what}: the arm touched the part or the table (move stopped)")
+        self.sim_wall += time.perf_counter() - w0
+
+    def hold(self, seconds: float) -> None:
+        q = self.cell.data.ctrl[self.cell._pos_act].copy()
+        t0, w0 = self.t, time.perf_counter()
+        while self.t - t0 < seconds:
+            self.cell.command(q, np.zeros_like(q))
+            self.cell.step()
+        self.sim_wall += time.perf_counter() - w0
+
+    def drive_and_report(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For a calibration session: move to q, settle, and return the true flange pose (the
+        simulator's) and the one the robot reports (its kinematics at the measured joints)."""
+        self.move(np.asarray(q, float), "calibration pose")
+        self.hold(self.job.motion.settle_s)
+        return self.cell.true_flange_pose(), self.model_free.fk(self.q, "flange")
+
+    def capture(self, T_flange_cam: np.ndarray):
+        """Ray cast from where the camera really is (the simulated flange and the true mount); the
+        view carries where the cell believes it is (kinematics at the measured joints, believed
+        hand-eye)."""
+        from peghole.perception.preprocess import View
+        from peghole.sensors.noise import apply_depth_noise
+
+        if self._camera is None:
+            self._camera = camera_scene(self.part, self.T_base_part, self.job)
+        scene, K, noise = self._camera
+        T_cam_true = self.cell.true_flange_pose() @ self.T_flange_cam_true
+        T_cam_believed = self.model_free.fk(self.q, "flange") @ T_flange_cam
+        depth, cos, _ = scene.render(T_cam_true, K)
+        return View(apply_depth_noise(depth, cos, K.fx, noise, self.rng_camera), K, T_cam_believed)
+
+    def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
+        """The fingers close (the arm holds still) and the peg is in the hand as the slot left it
+        (``grasp_from_rack``): the workcell is rebuilt with it, q and the clock carried over."""
+        from peghole.cell.cycle import grasp_from_rack
+        from peghole.robots.fr3 import T_FLANGE_HAND_TCP
+
+        self.hold(self.job.rack.close_s)
+        T_flange_tip_true, off, tilt = grasp_from_rack(T_FLANGE_HAND_TCP, self.job.workcell.grasp.stickout_m,
+                                                       self.job, rng_grasp)
+        out.grasp_offset_mm, out.grasp_tilt_deg = off * 1e3, tilt
+        self.cell = self.build(hole.name, T_flange_tip_true, self.q, self.t)
+
+    def peg_radius(self, hole: Hole) -> float:
+        return self.cell.scene.peg.radius
+
+    def recorder(self, record: bool):
+        from peghole.cell.insert_job import _Recorder
+
+        return _Recorder(self.cell, record)
+
+    def judge(self, res, rec, estimate: Hole, out) -> bool:
+        """The truth on the insertion: depth, released, out of contact."""
+        from peghole.cell.insert_job import judge_insertion
+
+        inserted, _, failure, depth = judge_insertion(self.cell, res, self.job.min_depth_mm)
+        out.failure_reason, out.depth_mm = failure, depth * 1e3
+        out.peak_true_force_n = float(rec.peak_true_force)
+        if self.job.record:
+            out.traces = rec.traces(res.log.arrays(), estimate)
+        return inserted
+
+
+class HardwareArm(_Timeline):
+    """A real cell: ``robot`` (``peghole.hardware.franka.FrankaRobot``: RobotInterface + gripper +
+    ``move_joints``) and ``camera`` (``peghole.hardware.realsense.RealSenseCamera``). The same
+    cycle, the same skill; no truth, so a hole's verdict is the skill's own."""
+
+    def __init__(self, job: CycleJob, robot, camera) -> None:
+        super().__init__()
+        self.job, self._robot, self.camera = job, robot, camera
+        self._t0 = time.perf_counter()
+
+    @property
+    def t(self) -> float:
+        return time.perf_counter() - self._t0  # the wall clock is the robot's time here
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._robot.state().q
+
+    @property
+    def robot(self):
+        return self._robot
+
+    def move(self, q1: np.ndarray, what: str) -> None:
+        self._check_target(q1, what)
+        try:
+            self._robot.move_joints(np.asarray(q1, float), speed_factor=self.job.motion.speed_factor)
+        except RobotError as e:
+            raise RobotError(f"{what}: {e}") from e
+
+    def hold(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+    def drive_and_report(self, q: np.ndarray):
+        raise RobotError("hand_eye.mode 'calibrate' is simulation only; on a real cell run `peghole calibrate "
+                         "hand-eye --images DIR --robot-poses FILE` and pass --calibration FILE")
+
+    def capture(self, T_flange_cam: np.ndarray):
+        from peghole.perception.preprocess import View
+
+        depth = self.camera.capture()
+        return View(depth, self.camera.intrinsics, self.model_free.fk(self.q, "flange") @ T_flange_cam)
+
+    def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
+        peg_d = hole.diameter - self.job.clearance_mm * 1e-3
+        if not self._robot.grasp(peg_d, 20.0):
+            raise RobotError(f"no peg for {hole.name} in its rack slot (the gripper closed on nothing)")
+
+    def peg_radius(self, hole: Hole) -> float:
+        return 0.5 * (hole.diameter - self.job.clearance_mm * 1e-3)
+
+    def recorder(self, record: bool):
+        return None
+
+    def judge(self, res, rec, estimate: Hole, out) -> bool:
+        out.failure_reason = res.failure_reason
+        out.depth_mm = float(res.depth_m * 1e3)
+        return bool(res.success)
+
+
+def camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
+    """The ray-cast world of the simulated camera (table + the fabricated part), intrinsics, noise."""
+    import trimesh
+
+    from peghole.sensors.camera import Intrinsics
+    from peghole.sensors.render import RaycastScene
+
+    rs = RaycastScene()
+    table = trimesh.creation.box((2.0, 2.0, 0.05))
+    rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, job.scene.table_z_m - 0.025]), "table")
+    rs.add(part.mesh.vertices, part.mesh.faces, T_base_part, "part")
+    cam = job.camera
+    return rs, Intrinsics.from_fov(cam.width, cam.height, cam.hfov_deg), cam.depth_noise()
