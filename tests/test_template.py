@@ -62,7 +62,7 @@ def test_rotated_brightened_subpixel(template):
         aerrs.append(abs((m.angle_deg - a + 180) % 360 - 180))
         assert m.score > 0.9
     assert max(errs) < 0.3, errs
-    assert max(aerrs) < 0.5, aerrs
+    assert max(aerrs) < 0.3, aerrs
 
 
 def test_missing_object_is_not_found_with_best_score(template):
@@ -110,3 +110,18 @@ def test_two_equal_parts_for_one_template_are_ambiguous(template):
     res = match_all(img, [template])
     assert isinstance(res["keyed"], TemplateAmbiguous), res
     assert "ambiguous" in str(res["keyed"]) and res["keyed"].other_score > 0.9
+
+
+def test_stacked_scores_equal_opencv_ncc(template):
+    """One matrix product over a stack of rotated templates gives OpenCV's TM_CCOEFF_NORMED."""
+    from peghole.perception.template import _batch_scores, _unit_rows
+
+    img = draw((150.3, 110.6), 33.0, rng=np.random.default_rng(5)).astype(np.float32)
+    ts = [template.rotated(a) for a in (30.0, 33.0, 36.5)]
+    n = ts[0].shape[0]
+    win = img[110 - n // 2 - 3:110 + n // 2 + 4, 150 - n // 2 - 3:150 + n // 2 + 4]
+    got = _batch_scores(win, _unit_rows(ts, "ncc"), n, "ncc")
+    ref = np.stack([cv2.matchTemplate(win, t, cv2.TM_CCOEFF_NORMED) for t in ts])
+    assert got.shape == ref.shape == (3, 7, 7)
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+    assert np.argmax(got.max(axis=(1, 2))) == 1  # the true angle scores best

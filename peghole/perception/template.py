@@ -50,6 +50,18 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from peghole.errors import PerceptionError
 
+_BLAS = None
+
+
+def _one_blas_thread():
+    """BLAS limited to one thread while matching: the products here are small, and OpenBLAS's
+    threads cost more than they give on a loaded machine (measured 0.4 ms vs 0.03 ms)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
+
 
 class TemplateNotFound(PerceptionError):
     """No match above the score threshold; ``best_score`` says how close it came."""
@@ -88,12 +100,22 @@ class MatchConfig(BaseModel):
     window_px: int = Field(2, ge=1, description="search half-window at each finer level (that level's pixels)")
     prune: float = Field(0.15, ge=0, description="drop candidates whose sweep score is this far below the best")
     keep: int = Field(2, ge=1, description="candidates per template refined at full resolution")
-    subpixel: Literal["gradient", "intensity"] = "gradient"
+    subpixel: Literal["gradient", "clipped", "intensity"] = "gradient"
+    clip_band: tuple[float, float] = Field((0.55, 0.9), description="clipped: the band of the dark-to-face range kept")
     min_score: float = Field(0.6, description="below this the object is reported not found (ncc)")
     min_margin: float = Field(0.02, ge=0, description="score margin below which a match is ambiguous (ncc)")
 
 
 _GRID = 0.25  # rotated templates on multiples of this angle (deg) are cached
+
+
+def _unit_rows(ts: Sequence[np.ndarray], method: str) -> np.ndarray:
+    """(A, n²) float32 rows of the templates: zero mean and unit norm (ncc), raw (cc)."""
+    F = np.stack([np.asarray(t, np.float32).ravel() for t in ts])
+    if method == "ncc":
+        F = F - F.mean(axis=1, keepdims=True)
+        F /= np.maximum(np.linalg.norm(F, axis=1, keepdims=True), 1e-12)
+    return np.ascontiguousarray(F, np.float32)
 
 
 @dataclass
@@ -116,7 +138,12 @@ class Template:
         M = cv2.getRotationMatrix2D((c, c), float(angle_deg), 1.0)
         M[:, 2] += self.half - c  # centre of the master -> centre of the output
         n = 2 * self.half + 1
-        return cv2.warpAffine(self.master, M, (n, n), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        # sampled on a grid twice as fine, then pyrDown: the interpolation's smoothing depends on
+        # the angle (none at 0° and 90°, most at 45°), which shifted the NCC peak in angle by
+        # up to ±1.2° (a sharp template prefers the smoothed turn); the pyramid's own filter,
+        # the same at every angle, now dominates it
+        return cv2.pyrDown(cv2.warpAffine(self.master, 2.0 * M, (2 * n, 2 * n), flags=cv2.INTER_CUBIC,
+                                          borderMode=cv2.BORDER_REFLECT), dstsize=(n, n))
 
     def rotated(self, angle_deg: float, level: int = 0) -> np.ndarray:
         """(2 half + 1)² template turned by ``angle_deg`` (cv2 convention: CCW on screen), at a
@@ -132,8 +159,36 @@ class Template:
         return t
 
     def gradient(self, angle_deg: float) -> np.ndarray:
-        """(n, n, 2) Sobel gradient of the full-resolution rotated template."""
-        return _gradient(self.rotated(angle_deg))
+        """(n, n, 2) Sobel gradient of the full-resolution rotated template (cached on the grid)."""
+        a = float(angle_deg) % 360.0
+        key = ("g", round(a, 6))
+        g = self._cache.get(key)
+        if g is None:
+            g = _gradient(self.rotated(a))
+            if abs(a / _GRID - round(a / _GRID)) < 1e-9:
+                self._cache[key] = g
+        return g
+
+    def levels(self) -> tuple[float, float]:
+        """(dark, bright) levels of the master: its 10th and 90th percentiles (object or plate
+        face vs what lies around or inside it)."""
+        key = ("levels",)
+        if key not in self._cache:
+            lo, hi = np.percentile(self.master, [10, 90])
+            self._cache[key] = (float(lo), float(hi))
+        return self._cache[key]
+
+    def clipped(self, angle_deg: float, band: tuple[float, float]) -> np.ndarray:
+        """The rotated template clipped to the fraction ``band`` of its dark-to-bright range."""
+        lo, hi = self.levels()
+        key = ("c", round(float(angle_deg) % 360.0, 6), band)
+        t = self._cache.get(key)
+        if t is None:
+            t = np.clip(self.rotated(angle_deg), lo + band[0] * (hi - lo), lo + band[1] * (hi - lo))
+            a = float(angle_deg) % 360.0
+            if abs(a / _GRID - round(a / _GRID)) < 1e-9:
+                self._cache[key] = t
+        return t
 
     def mean_over_rotations(self, level: int) -> np.ndarray:
         """The template averaged over its rotations (one period), at a level: rotation invariant."""
@@ -147,6 +202,16 @@ class Template:
             self._cache[key] = t
         return t
 
+    def stack(self, step_deg: float, level: int, method: str) -> tuple[np.ndarray, np.ndarray]:
+        """(angles (A,), rows (A, n²)) of the template turned over one period at ``step_deg``
+        (a single angle 0 for a round part), at a pyramid level, as ``_unit_rows``: every angle
+        of a sweep is then one matrix product (cached)."""
+        key = ("stack", float(step_deg), level, method)
+        if key not in self._cache:
+            angs = self.angles(step_deg)
+            self._cache[key] = (angs, _unit_rows([self.rotated(a, level) for a in angs], method))
+        return self._cache[key]
+
     def angles(self, step_deg: float) -> np.ndarray:
         """Angles (deg) over one symmetry period at about ``step_deg``."""
         if self.period_deg <= 0:
@@ -155,13 +220,13 @@ class Template:
         return np.arange(n) * (self.period_deg / n)
 
     def warm(self, cfg: "MatchConfig") -> None:
-        """Fill the cache of rotated templates the coarse stages use (learning time, not search time)."""
+        """Fill the caches the search uses (learning time, not search time): the rotation
+        averages and the stacks of rotated templates at every level's angle step."""
         for L in range(cfg.levels + 1):
             self.mean_over_rotations(L)
-        for a in self.angles(cfg.coarse_step_deg):
-            self.rotated(a, cfg.levels)
-        for a in self.angles(cfg.mid_step_deg):
-            self.rotated(a, max(cfg.levels - 1, 0))
+        self.stack(cfg.coarse_step_deg, cfg.levels, cfg.method)
+        self.stack(cfg.mid_step_deg, max(cfg.levels - 1, 0), cfg.method)
+        self.stack(cfg.fine_step_deg, 0, cfg.method)
 
 
 def learn_template(name: str, images: Sequence[np.ndarray], centres_px: Sequence[Sequence[float]], half_px: int,
@@ -253,19 +318,73 @@ def _best_in_window(img: np.ndarray, t: np.ndarray, centre: np.ndarray, w: int, 
     return mx, np.array([u0 + loc[0] + h, v0 + loc[1] + h], np.float64)
 
 
+def _batch_scores(win: np.ndarray, F: np.ndarray, n: int, method: str) -> np.ndarray | None:
+    """(A, ph, pw) scores of every placement of the A templates ``F`` (rows, ``_unit_rows``) of
+    size n × n in ``win``: TM_CCOEFF_NORMED (ncc) or TM_CCORR (cc), as one matrix product."""
+    if win.shape[0] < n or win.shape[1] < n:
+        return None
+    w = np.asarray(win, np.float32)
+    if method == "ncc":
+        w = w - np.float32(w.mean())
+    V = np.lib.stride_tricks.sliding_window_view(w, (n, n))
+    ph, pw = V.shape[:2]
+    P = V.reshape(ph * pw, n * n)
+    num = P @ F.T
+    if method == "ncc":  # the patches' sums and sums of squares from the integral images
+        S, Q = cv2.integral2(w, sdepth=cv2.CV_64F)
+        box = lambda I: (I[n:, n:] - I[:-n, n:] - I[n:, :-n] + I[:-n, :-n]).ravel()  # noqa: E731
+        s1, s2 = box(S), box(Q)
+        num = num / np.sqrt(np.maximum(s2 - s1 * s1 / (n * n), 1e-6))[:, None].astype(np.float32)
+    return num.T.reshape(-1, ph, pw)
+
+
+def _grid_index(grid: np.ndarray, angles, period: float) -> np.ndarray:
+    """Indices of the grid angles (one period) nearest to ``angles`` (deg), unique, in order."""
+    if len(grid) <= 1:
+        return np.zeros(1, int)
+    step = period / len(grid)
+    k = np.rint(np.asarray(angles, np.float64) % period / step).astype(int) % len(grid)
+    return np.array(list(dict.fromkeys(k.tolist())), int)
+
+
+def _best_of_stack(img: np.ndarray, F: np.ndarray, centre: np.ndarray, w: int, method: str):
+    """(scores (A,), integer centres (A, 2)) of the best placement of each template row within
+    ±w of ``centre`` (one matrix product for all rows)."""
+    n = int(round(np.sqrt(F.shape[1])))
+    h = n // 2
+    win, u0, v0 = _window(img, centre, h, w)
+    s = _batch_scores(win, F, n, method)
+    if s is None:
+        return np.full(len(F), -np.inf), np.tile(np.asarray(centre, np.float64), (len(F), 1))
+    flat = s.reshape(len(F), -1)
+    pos = flat.argmax(axis=1)
+    pw = s.shape[2]
+    cent = np.column_stack([u0 + pos % pw + h, v0 + pos // pw + h]).astype(np.float64)
+    return flat[np.arange(len(F)), pos].astype(np.float64), cent
+
+
 class _Image:
-    """One image prepared for matching: its pyramid and (once, lazily) its gradient image."""
+    """One image prepared for matching: its pyramid and (once, lazily) its gradient image and a
+    border-padded copy of full resolution."""
+
+    PAD = 2
 
     def __init__(self, image: np.ndarray, cfg: MatchConfig) -> None:
         self.pyr = build_pyramid(image, cfg.levels)
         self.cfg = cfg
         self._grad: np.ndarray | None = None
+        self._padded: dict[int, np.ndarray] = {}
 
     @property
     def grad(self) -> np.ndarray:
         if self._grad is None:
             self._grad = _gradient(self.pyr[0])
         return self._grad
+
+    def padded(self, pad: int) -> np.ndarray:
+        if pad not in self._padded:
+            self._padded[pad] = cv2.copyMakeBorder(self.pyr[0], pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+        return self._padded[pad]
 
     def scores3(self, template: Template, angle: float, c: np.ndarray) -> np.ndarray | None:
         """3×3 scores of the template turned by ``angle`` placed at the integer centre ``c`` ± 1 px
@@ -299,17 +418,53 @@ class _Image:
         dx, dy, mx = _quad_peak(s, 1, 1)
         return mx, np.array([c[0] + dx, c[1] + dy], np.float64), c
 
+    def clipped_window(self, template: Template, angle: float, c: np.ndarray) -> np.ndarray:
+        """The image around the integer centre ``c`` (room for ± PAD px placements), clipped to
+        the fraction ``clip_band`` of the range from the dark level around the object to its
+        bright face level, both measured under the template turned by ``angle``: a side wall or an
+        inner wall, darker than a face seen head-on, drops to the floor of the band with the
+        background, so only the face's outline is left (it is a similarity of the object's
+        shape wherever it stands; the walls change with perspective)."""
+        h, p = template.half, self.PAD
+        u, v = int(c[0]) + p, int(c[1]) + p
+        img = self.padded(p)
+        win = img[v - h - p:v + h + p + 1, u - h - p:u + h + p + 1]
+        if win.shape != (2 * (h + p) + 1,) * 2:
+            return None
+        core = win[p:-p, p:-p]
+        t = template.rotated(angle)
+        lo_t, hi_t = template.levels()
+        inner = t > lo_t + 0.8 * (hi_t - lo_t)
+        outer = t < lo_t + 0.2 * (hi_t - lo_t)
+        if inner.sum() < 4 or outer.sum() < 4:
+            return None
+        top = float(np.median(core[inner]))
+        dark = float(np.percentile(core[outer], 25))
+        b0, b1 = self.cfg.clip_band
+        return np.clip(win, dark + b0 * (top - dark), dark + b1 * (top - dark))
+
+    def clipped_peaks(self, template: Template, angles: Sequence[float], win: np.ndarray, c: np.ndarray):
+        """For each angle: (interpolated peak score, sub-pixel centre) of the clipped template
+        in the clipped window around the integer centre ``c`` (peak within ± PAD - 1 px)."""
+        p = self.PAD
+        F = _unit_rows([template.clipped(a, self.cfg.clip_band) for a in angles], "ncc")
+        s = _batch_scores(win, F, 2 * template.half + 1, "ncc")
+        out = []
+        for k in range(len(angles)):
+            sk = s[k][1:-1, 1:-1]
+            i, j = np.unravel_index(int(np.argmax(sk)), sk.shape)
+            dx, dy, mx = _quad_peak(s[k], i + 1, j + 1)
+            out.append((mx, np.array([c[0] + j + 1 - p + dx, c[1] + i + 1 - p + dy], np.float64)))
+        return out
+
 
 def _sweep(im: _Image, template: Template, centre_top: np.ndarray) -> tuple[float, list[float], np.ndarray, int]:
-    """Every coarse angle at a candidate at the top level: (best score, the angles to refine,
-    centre, level). A one-fold part (keyed) keeps the two best local maxima of its angular
-    profile, for its key is blurred at the top level."""
+    """Every coarse angle at a candidate at the top level, one matrix product: (best score, the
+    angles to refine, centre, level). A one-fold part (keyed) keeps the two best local maxima of
+    its angular profile, for its key is blurred at the top level."""
     cfg, L = im.cfg, len(im.pyr) - 1
-    angs = template.angles(cfg.coarse_step_deg)
-    prof = np.full(len(angs), -np.inf)
-    cents = [centre_top] * len(angs)
-    for k, a in enumerate(angs):
-        prof[k], cents[k] = _best_in_window(im.pyr[L], template.rotated(a, L), centre_top, cfg.window_px, cfg.method)
+    angs, F = template.stack(cfg.coarse_step_deg, L, cfg.method)
+    prof, cents = _best_of_stack(im.pyr[L], F, centre_top, cfg.window_px, cfg.method)
     k = int(np.argmax(prof))
     if template.period_deg >= 360 and len(angs) > 2:
         peaks = [i for i in range(len(angs)) if prof[i] >= prof[i - 1] and prof[i] >= prof[(i + 1) % len(angs)]]
@@ -320,49 +475,81 @@ def _sweep(im: _Image, template: Template, centre_top: np.ndarray) -> tuple[floa
 
 def _refine_mid(im: _Image, template: Template, angles: list[float], centre: np.ndarray, level: int):
     """The angle at ``mid_step_deg`` within ± ``coarse_step_deg`` of each sweep angle, one level
-    finer than the sweep: (score, angle, centre, level)."""
+    finer than the sweep (one matrix product): (score, angle, centre, level)."""
     cfg = im.cfg
     lv = max(level - 1, 0)
     centre = centre * 2.0 ** (level - lv)
     w = cfg.window_px + (level - lv)
-    if template.period_deg <= 0:
-        s, c = _best_in_window(im.pyr[lv], template.rotated(0.0, lv), centre, w, cfg.method)
-        return s, 0.0, c, lv
-    best = (-np.inf, angles[0], centre)
-    for a0 in angles:
-        for a in a0 + np.arange(-cfg.coarse_step_deg, cfg.coarse_step_deg + 1e-9, cfg.mid_step_deg):
-            s, c = _best_in_window(im.pyr[lv], template.rotated(a, lv), centre, w, cfg.method)
-            if s > best[0]:
-                best = (s, float(a), c)
-    return best[0], best[1], best[2], lv
+    grid, F = template.stack(cfg.mid_step_deg, lv, cfg.method)
+    want = np.concatenate([a0 + np.arange(-cfg.coarse_step_deg, cfg.coarse_step_deg + 1e-9, cfg.mid_step_deg)
+                           for a0 in angles])
+    idx = _grid_index(grid, want, template.period_deg)
+    s, c = _best_of_stack(im.pyr[lv], F[idx], centre, w, cfg.method)
+    k = int(np.argmax(s))
+    return float(s[k]), float(grid[idx[k]]), c[k], lv
+
+
+def _sub_degree(peaks, angle: float, step: float) -> float:
+    """Sub-degree angle: the peak score at angle ± ``step`` (climbing while the best is at an
+    end, at most 3 steps), a parabola through the three, then the same at a quarter step on the
+    ``_GRID`` (cached rotations). ``peaks(angles)`` gives (score, centre) per angle."""
+    seen: dict[float, float] = {}
+
+    def score(angles):
+        need = [a for a in angles if round(a, 6) not in seen]
+        for a, (mx, _) in zip(need, peaks(need) if need else []):
+            seen[round(a, 6)] = mx
+        return [seen[round(a, 6)] for a in angles]
+
+    for h in (step, 0.25 * step):
+        if h < step:
+            angle = round(angle / _GRID) * _GRID
+        for _ in range(3):
+            sc = score([angle - h, angle, angle + h])
+            if not np.all(np.isfinite(sc)):
+                return angle
+            k = int(np.argmax(sc))
+            if k == 1:
+                break
+            angle += h * (k - 1)
+        denom = sc[0] - 2 * sc[1] + sc[2]
+        if denom < 0:
+            angle += h * float(np.clip(0.5 * (sc[0] - sc[2]) / denom, -1.0, 1.0))
+    return angle
 
 
 def _refine_fine(im: _Image, template: Template, angle: float, centre: np.ndarray, level: int) -> Match:
-    """Down to full resolution (there the angle ± ``fine_step_deg``), then sub-degree (parabolas
-    through the sub-pixel peak scores at angle ± ``fine_step_deg``, then ± a quarter of it) and
-    sub-pixel; the score is the intensity NCC (or cc) at the final pose."""
+    """Down to full resolution (there the angle ± ``fine_step_deg``, ± ``mid_step_deg`` for a
+    keyed part), then sub-degree (parabolas through the peak scores at angle ± ``fine_step_deg``,
+    then ± a quarter of it) and sub-pixel, on the clipped images (``subpixel="clipped"``) or the
+    gradient images; the score is the intensity NCC (or cc) at the final pose."""
     cfg, P = im.cfg, template.period_deg
     for lv in range(level - 1, -1, -1):
         centre = centre * 2.0
+        if P <= 0 or lv > 0:
+            s, centre = _best_in_window(im.pyr[lv], template.rotated(angle, lv), centre, cfg.window_px, cfg.method)
+            continue
         # a one-fold part's angle rests on its key, which the mid level resolves poorly
         span = cfg.mid_step_deg if P >= 360 else cfg.fine_step_deg
-        angs = [angle] if (P <= 0 or lv > 0) else angle + np.arange(-span, span + 1e-9, cfg.fine_step_deg)
-        best = (-np.inf, angle, centre)
-        for a in angs:
-            s, c = _best_in_window(im.pyr[lv], template.rotated(a, lv), centre, cfg.window_px, cfg.method)
-            if s > best[0]:
-                best = (s, float(a), c)
-        _, angle, centre = best
+        grid, F = template.stack(cfg.fine_step_deg, 0, cfg.method)
+        k0 = angle / cfg.fine_step_deg
+        idx = _grid_index(grid, np.arange(np.ceil(k0 - span / cfg.fine_step_deg - 1e-9), np.floor(k0 + span / cfg.fine_step_deg + 1e-9) + 1) * cfg.fine_step_deg, P)
+        s, c = _best_of_stack(im.pyr[0], F[idx], centre, cfg.window_px, cfg.method)
+        k = int(np.argmax(s))
+        angle, centre = float(grid[idx[k]]), c[k]
+    clip = cfg.subpixel == "clipped" and cfg.method == "ncc"
+    win = im.clipped_window(template, angle, centre) if clip else None
+    if win is not None:
+        c_int = np.rint(centre).astype(int)
+
+        def peaks(angles):
+            return im.clipped_peaks(template, angles, win, c_int)
+    else:
+        def peaks(angles):
+            return [im.subpixel(template, a, centre)[:2] for a in angles]
     if P > 0:
-        for step in (cfg.fine_step_deg, 0.25 * cfg.fine_step_deg):
-            sc = []
-            for a in (angle - step, angle, angle + step):
-                mx, _, centre = im.subpixel(template, a, centre)
-                sc.append(mx)
-            denom = sc[0] - 2 * sc[1] + sc[2]
-            if np.all(np.isfinite(sc)) and denom < 0:
-                angle += step * float(np.clip(0.5 * (sc[0] - sc[2]) / denom, -1.0, 1.0))
-    _, centre, _ = im.subpixel(template, angle, centre)
+        angle = _sub_degree(peaks, angle, cfg.fine_step_deg)
+    centre = peaks([angle])[0][1]
     score, _ = _best_in_window(im.pyr[0], template.rotated(angle), centre, 1, cfg.method)
     if P > 0:
         angle = float(angle % P)
@@ -409,7 +596,8 @@ def _candidates(im: _Image, template: Template, exclude: Sequence[tuple[float, f
 def match_template(image: np.ndarray, template: Template, cfg: MatchConfig = MatchConfig()) -> Match:
     """Find ``template`` in a grayscale ``image`` (any dtype) over 360°; raises
     ``TemplateNotFound`` (with the best score) below ``cfg.min_score``."""
-    cands = _candidates(_Image(image, cfg), template)
+    with _one_blas_thread():
+        cands = _candidates(_Image(image, cfg), template)
     if not cands:
         raise TemplateNotFound(template.name, -1.0, cfg.min_score)
     m = cands[0]
@@ -422,6 +610,11 @@ def match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig
     """Match every template in one image (one shared pyramid) and assign templates to distinct
     locations by the best total score; a missing object maps to its ``TemplateNotFound`` (best
     score), an ambiguous one to ``TemplateAmbiguous``, instead of raising."""
+    with _one_blas_thread():
+        return _match_all(image, templates, cfg)
+
+
+def _match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig) -> dict[str, Match | TemplateNotFound]:
     from scipy.optimize import linear_sum_assignment
 
     im = _Image(image, cfg)
