@@ -584,12 +584,13 @@ class InsertionSkill:
                 if not entered_insert:
                     self._enter("insert")
                 return depth
-            if tau > T_move and self.t - t_best > ic.jam_s:
-                if depth >= ic.seated_m:  # stuck, but past the depth the task asks for: seated
-                    self.timeline[-1].note = f"stopped at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm (seated)"
-                    return depth
+            stuck, late = tau > T_move and self.t - t_best > ic.jam_s, tau > ic.timeout_s
+            if (stuck or late) and depth >= ic.seated_m:  # short of the target, past what the task asks: seated
+                self.timeline[-1].note = f"stopped at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm (seated)"
+                return depth
+            if stuck:
                 raise _Failure(f"jammed (stuck at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm)")
-            if tau > ic.timeout_s:
+            if late:
                 raise _Failure(f"timeout (insert, at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm)")
             self._check_limits()
             T_des = T0.copy()
