@@ -35,6 +35,13 @@ so a global brightness gain and offset leave the score unchanged; plain cross-co
 the swapped or displaced alternative is below ``min_margin`` is rejected as ambiguous. A template
 whose best score is below ``min_score`` is "not found" with that score.
 
+Speed: the rotated templates of every level's angle step are cached as stacks of unit rows, so
+each sweep (all angles at all ±w placements) is one matrix product (``_batch_scores``, equal to
+``TM_CCOEFF_NORMED`` to 1e-6) instead of one ``matchTemplate`` call per angle; BLAS is held to one
+thread while matching. ``subpixel="clipped"`` (refine on the image clipped to the band between
+the dark surroundings and the face, so side walls drop out) is kept as an option: measured worse
+than the gradient NCC (docs/architecture.md).
+
 Angles are in the image (degrees, counter-clockwise on the screen, i.e. with v pointing down,
 the object's reference direction turns from ``a0`` to ``a0 − angle``).
 """
@@ -100,6 +107,8 @@ class MatchConfig(BaseModel):
     window_px: int = Field(2, ge=1, description="search half-window at each finer level (that level's pixels)")
     prune: float = Field(0.15, ge=0, description="drop candidates whose sweep score is this far below the best")
     keep: int = Field(2, ge=1, description="candidates per template refined at full resolution")
+    prune_full: float = Field(0.03, ge=0, description="sub-degree/sub-pixel only within this of the template's "
+                              "best full-resolution score (keep it above min_margin)")
     subpixel: Literal["gradient", "clipped", "intensity"] = "gradient"
     clip_band: tuple[float, float] = Field((0.55, 0.9), description="clipped: the band of the dark-to-face range kept")
     min_score: float = Field(0.6, description="below this the object is reported not found (ncc)")
@@ -139,9 +148,8 @@ class Template:
         M[:, 2] += self.half - c  # centre of the master -> centre of the output
         n = 2 * self.half + 1
         # sampled on a grid twice as fine, then pyrDown: the interpolation's smoothing depends on
-        # the angle (none at 0° and 90°, most at 45°), which shifted the NCC peak in angle by
-        # up to ±1.2° (a sharp template prefers the smoothed turn); the pyramid's own filter,
-        # the same at every angle, now dominates it
+        # the angle (none at 0° and 90°, most at 45°); the pyramid's own filter, the same at every
+        # angle, dominates it (keyed peg p95 0.56° -> 0.52°, square 0.075° -> 0.064°)
         return cv2.pyrDown(cv2.warpAffine(self.master, 2.0 * M, (2 * n, 2 * n), flags=cv2.INTER_CUBIC,
                                           borderMode=cv2.BORDER_REFLECT), dstsize=(n, n))
 
@@ -375,10 +383,13 @@ class _Image:
         self._grad: np.ndarray | None = None
         self._padded: dict[int, np.ndarray] = {}
 
+    GPAD = 48  # the gradient image is padded (replicated border) so that an object near the
+    # image border still gets its sub-pixel / sub-degree refinement
+
     @property
     def grad(self) -> np.ndarray:
         if self._grad is None:
-            self._grad = _gradient(self.pyr[0])
+            self._grad = _gradient(self.padded(self.GPAD))
         return self._grad
 
     def padded(self, pad: int) -> np.ndarray:
@@ -392,14 +403,17 @@ class _Image:
         cfg, h = self.cfg, template.half
         u, v = int(c[0]), int(c[1])
         H, W = self.pyr[0].shape
-        if u - h - 1 < 1 or v - h - 1 < 1 or u + h + 2 > W - 1 or v + h + 2 > H - 1:
-            return None
         if cfg.subpixel == "gradient" and cfg.method == "ncc":
-            win = self.grad[v - h - 1:v + h + 2, u - h - 1:u + h + 2]
+            g = self.GPAD
+            if min(u, v) + g - h - 1 < 0 or u + h + 2 > W + g or v + h + 2 > H + g:
+                return None
+            win = self.grad[v + g - h - 1:v + g + h + 2, u + g - h - 1:u + g + h + 2]
             t = template.gradient(angle)
             V = np.lib.stride_tricks.sliding_window_view(win, t.shape)[:, :, 0].reshape(9, -1)
             den = np.sqrt(np.einsum("ij,ij->i", V, V)) * np.linalg.norm(t)
             return (V @ t.ravel() / np.maximum(den, 1e-12)).reshape(3, 3)
+        if u - h - 1 < 0 or v - h - 1 < 0 or u + h + 2 > W or v + h + 2 > H:
+            return None
         win = self.pyr[0][v - h - 1:v + h + 2, u - h - 1:u + h + 2]
         return _score_map(win, template.rotated(angle), cfg.method)
 
@@ -489,41 +503,49 @@ def _refine_mid(im: _Image, template: Template, angles: list[float], centre: np.
     return float(s[k]), float(grid[idx[k]]), c[k], lv
 
 
-def _sub_degree(peaks, angle: float, step: float) -> float:
+def _sub_degree(peaks, angle: float, step: float) -> tuple[float, float, np.ndarray | None]:
     """Sub-degree angle: the peak score at angle ± ``step`` (climbing while the best is at an
     end, at most 3 steps), a parabola through the three, then the same at a quarter step on the
-    ``_GRID`` (cached rotations). ``peaks(angles)`` gives (score, centre) per angle."""
-    seen: dict[float, float] = {}
+    ``_GRID`` (cached rotations). ``peaks(angles)`` gives (score, centre) per angle. Returns the
+    angle, the grid angle nearest to it and the centre interpolated between the last three
+    (no rotation off the grid is needed)."""
+    seen: dict[float, tuple] = {}
 
-    def score(angles):
+    def look(angles):
         need = [a for a in angles if round(a, 6) not in seen]
-        for a, (mx, _) in zip(need, peaks(need) if need else []):
-            seen[round(a, 6)] = mx
+        for a, r in zip(need, peaks(need) if need else []):
+            seen[round(a, 6)] = r
         return [seen[round(a, 6)] for a in angles]
 
+    centre = None
     for h in (step, 0.25 * step):
         if h < step:
             angle = round(angle / _GRID) * _GRID
         for _ in range(3):
-            sc = score([angle - h, angle, angle + h])
+            r = look([angle - h, angle, angle + h])
+            sc = [x[0] for x in r]
             if not np.all(np.isfinite(sc)):
-                return angle
+                return angle, angle, None
             k = int(np.argmax(sc))
             if k == 1:
                 break
             angle += h * (k - 1)
         denom = sc[0] - 2 * sc[1] + sc[2]
-        if denom < 0:
-            angle += h * float(np.clip(0.5 * (sc[0] - sc[2]) / denom, -1.0, 1.0))
-    return angle
+        x = float(np.clip(0.5 * (sc[0] - sc[2]) / denom, -1.0, 1.0)) if denom < 0 else 0.0
+        c3 = np.array([r[0][1], r[1][1], r[2][1]])
+        centre = c3[1] + 0.5 * x * (c3[2] - c3[0]) + 0.5 * x * x * (c3[2] - 2 * c3[1] + c3[0])
+        grid_angle = angle
+        angle += h * x
+    return angle, grid_angle, centre
 
 
-def _refine_fine(im: _Image, template: Template, angle: float, centre: np.ndarray, level: int) -> Match:
+def _refine_full(im: _Image, template: Template, angle: float, centre: np.ndarray, level: int):
     """Down to full resolution (there the angle ± ``fine_step_deg``, ± ``mid_step_deg`` for a
     keyed part), then sub-degree (parabolas through the peak scores at angle ± ``fine_step_deg``,
     then ± a quarter of it) and sub-pixel, on the clipped images (``subpixel="clipped"``) or the
     gradient images; the score is the intensity NCC (or cc) at the final pose."""
     cfg, P = im.cfg, template.period_deg
+    s = -np.inf
     for lv in range(level - 1, -1, -1):
         centre = centre * 2.0
         if P <= 0 or lv > 0:
@@ -537,6 +559,12 @@ def _refine_fine(im: _Image, template: Template, angle: float, centre: np.ndarra
         s, c = _best_of_stack(im.pyr[0], F[idx], centre, cfg.window_px, cfg.method)
         k = int(np.argmax(s))
         angle, centre = float(grid[idx[k]]), c[k]
+    return float(np.max(s)), angle, centre
+
+
+def _refine_sub(im: _Image, template: Template, angle: float, centre: np.ndarray) -> Match:
+    """Sub-degree and sub-pixel at full resolution from the grid angle and integer centre."""
+    cfg, P = im.cfg, template.period_deg
     clip = cfg.subpixel == "clipped" and cfg.method == "ncc"
     win = im.clipped_window(template, angle, centre) if clip else None
     if win is not None:
@@ -547,10 +575,11 @@ def _refine_fine(im: _Image, template: Template, angle: float, centre: np.ndarra
     else:
         def peaks(angles):
             return [im.subpixel(template, a, centre)[:2] for a in angles]
+    a_grid, c = angle, None
     if P > 0:
-        angle = _sub_degree(peaks, angle, cfg.fine_step_deg)
-    centre = peaks([angle])[0][1]
-    score, _ = _best_in_window(im.pyr[0], template.rotated(angle), centre, 1, cfg.method)
+        angle, a_grid, c = _sub_degree(peaks, angle, cfg.fine_step_deg)
+    centre = peaks([angle])[0][1] if c is None else c
+    score, _ = _best_in_window(im.pyr[0], template.rotated(a_grid), centre, 1, cfg.method)
     if P > 0:
         angle = float(angle % P)
     return Match(template.name, centre, float(angle), float(score))
@@ -589,7 +618,8 @@ def _candidates(im: _Image, template: Template, exclude: Sequence[tuple[float, f
     swept = prune([_sweep(im, template, p) for p in peaks], cfg.prune)
     mid = prune([_refine_mid(im, template, a, c, lv) for (_, a, c, lv) in swept], cfg.prune / 3.0)
     mid = sorted(mid, key=lambda x: -x[0])[:cfg.keep]
-    out = [_refine_fine(im, template, a, c, lv) for (_, a, c, lv) in mid]
+    full = prune([_refine_full(im, template, a, c, lv) for (_, a, c, lv) in mid], cfg.prune_full)
+    out = [_refine_sub(im, template, a, c) for (_, a, c) in full]
     return sorted(out, key=lambda m: -m.score)
 
 
