@@ -8,22 +8,11 @@ import time
 import numpy as np
 from typer.testing import CliRunner
 
+from conftest import free_loopback
 from peghole import doctor
 from peghole.calibration.io import save_calibration
 from peghole.cli import app
 from peghole.sensors.camera import Intrinsics
-
-
-def _free_loopback() -> str:
-    for k in range(2, 250):
-        host = f"127.0.{200 + os.getpid() % 50}.{k}"
-        try:
-            with socket.socket() as s:
-                s.bind((host, 1337))
-        except OSError:
-            continue
-        return host
-    raise RuntimeError("no free loopback address")
 
 
 def _calibration(path, age_days: float):
@@ -50,7 +39,7 @@ def test_libraries_are_checked_against_the_pins(monkeypatch):
 
 
 def test_robot_probe_and_calibration_files(tmp_path):
-    host = _free_loopback()
+    host = free_loopback()
     down = doctor.check_robot(host, timeout_s=0.5)
     assert down[0].status == "fail" and "FCI is not enabled" in down[0].detail
     with socket.socket() as srv:

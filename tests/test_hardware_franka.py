@@ -42,51 +42,9 @@ from peghole.errors import ConfigError, RobotError  # noqa: E402
 from peghole.hardware import open_robot  # noqa: E402
 from peghole.hardware.franka import FrankaConfig, FrankaRobot, probe_fci  # noqa: E402
 from peghole.robots.fr3 import Q_HOME, FR3Model  # noqa: E402
+from conftest import free_loopback  # noqa: E402
 
 SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02)
-
-
-def _free_loopback() -> str:
-    """A 127.x.y.z address whose libfranka ports are free."""
-    base = 50 + os.getpid() % 150
-    for k in range(1, 200):
-        host = f"127.0.{base}.{k}"
-        try:
-            for port in (1337, 1338):
-                with socket.socket() as s:
-                    s.bind((host, port))
-        except OSError:
-            continue
-        return host
-    pytest.skip("no free loopback address for franky-sim")
-
-
-@pytest.fixture(scope="module")
-def sim_host():
-    host = _free_loopback()
-    proc = subprocess.Popen([sys.executable, "-m", "franky_sim.run_server", "-s", "mujoco", "--hostname", host],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    ready = threading.Event()
-    lines: list[str] = []
-
-    def pump():
-        for line in proc.stdout:
-            lines.append(line)
-            if "Connect to the server" in line:
-                ready.set()
-
-    threading.Thread(target=pump, daemon=True).start()
-    try:
-        if not ready.wait(60.0):
-            pytest.fail("franky-sim did not start:\n" + "".join(lines[-20:]))
-        yield host
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @pytest.fixture
@@ -102,7 +60,7 @@ def test_urls_and_unreachable_robots_fail_fast_with_a_clear_message():
     with pytest.raises(ConfigError, match="needs the robot's address"):
         open_robot("franka://")
     t0 = time.monotonic()
-    host = _free_loopback()  # a reachable address with nothing on the FCI port
+    host = free_loopback()  # a reachable address with nothing on the FCI port
     with pytest.raises(RobotError, match="FCI is not enabled"):
         FrankaRobot(host, FrankaConfig(realtime="ignore"))
     # a host that never answers: a listener whose accept queue is full drops the SYN

@@ -1,0 +1,68 @@
+"""The whole cycle on the real-hardware path: `HardwareArm` over a FrankaRobot connected to
+franky-sim (its own process, the libfranka protocol) and a RealSense camera replaying a recording
+of the scan. franky-sim's gaps are listed in tests/test_hardware_franka.py; here: its gripper
+closes on nothing, so every pick reports no peg and the cycle goes on to the next hole — what is
+asserted is the path itself: the arm's moves through the scan plan, the views from the camera
+posed by the robot's kinematics and the calibration file, localization, one outcome per hole
+with its reason, and the arm back home."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("franky", reason="franky-control (peghole[franka]) is not installed")
+pytest.importorskip("franky_sim", reason="franky-sim is not installed")
+pytest.importorskip("pyrealsense2", reason="pyrealsense2 (peghole[realsense]) is not installed")
+
+from peghole import spatial  # noqa: E402
+from peghole.calibration.io import save_calibration  # noqa: E402
+from peghole.calibration.sim import NOMINAL_T_FLANGE_CAM  # noqa: E402
+from peghole.cell.cycle import run_cycle  # noqa: E402
+from peghole.cell.cycle_config import CycleJob  # noqa: E402
+from peghole.hardware import open_camera, open_robot  # noqa: E402
+from peghole.hardware.franka import FrankaConfig  # noqa: E402
+from peghole.hardware.realsense import FilterConfig, RealSenseConfig, write_recording  # noqa: E402
+from peghole.perception.scan_plan import plan_scan  # noqa: E402
+from peghole.robots.fr3 import Q_HOME  # noqa: E402
+from peghole.sim.scan import nominal_pose, simulate_scan  # noqa: E402
+
+
+def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_path):
+    job = CycleJob(workpiece="plate", seed=0)
+    job.scan.n_views, job.scan.arc_deg = 3, 30.0  # the default 60° arc's far end is beyond the FR3's reach
+    job.camera.width, job.camera.height = 320, 240
+    job.motion.settle_s = 0.05
+    cal = save_calibration(tmp_path / "cal.yaml", intrinsics=None, dist=None, mount="in-hand", method="sim",
+                           X=NOMINAL_T_FLANGE_CAM)
+    job.hand_eye.mode, job.hand_eye.calibration_file = "file", str(cal)
+    # the recording: the plate where the cell expects it, seen from the plan's camera poses
+    T_nom = nominal_pose(plate, job.scene)
+    sc = job.scene.model_copy(update={"shared_error_m": 0.0, "shared_error_deg": 0.0, "view_error_m": 0.0,
+                                      "view_error_deg": 0.0, "fabrication_m": 0.0})
+    plan = plan_scan(T_nom, plate.mesh.bounds.mean(0), job.scan)
+    scan = simulate_scan(plate, sc, job.camera, job.scan, np.random.default_rng(0), T_base_part_true=T_nom,
+                         T_base_cam_planned=plan)
+    rec = write_recording(tmp_path / "scan.db3", [v.depth for v in scan.views], scan.views[0].K)
+    camera = open_camera(f"bag:{rec}", RealSenseConfig(frames_per_capture=1, filters=FilterConfig(spatial=False, temporal=False,
+                                                                                                  hole_filling=False)))
+    robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02))
+    try:
+        r = run_cycle(job, hardware=(robot, camera))
+        q_end = robot.state().q
+    finally:
+        robot.close()
+        camera.close()
+    assert len(r.views) == 3
+    # the views are posed by the robot's kinematics and the file's hand-eye: the plate is found
+    # where it lies, and every hole is localized near its CAD position there
+    d = spatial.invert(T_nom) @ r.T_base_part_estimated
+    assert np.linalg.norm(d[:3, 3]) < 0.003
+    est = {h.name: h for h in r.localization.holes}
+    for h in plate.holes:
+        assert est[h.name].localized
+        assert np.linalg.norm(est[h.name].hole.center - h.transformed(T_nom).center) < 0.003
+    # one outcome per hole, each with its reason (franky-sim's gripper holds nothing)
+    assert [h.name for h in r.holes] == [h.name for h in plate.holes]
+    for h in r.holes:
+        assert not h.inserted and "no peg" in h.failure_reason
+    assert [t["phase"] for t in r.timeline][:1] == ["scan"] and r.timeline[-1]["phase"] == "home"
+    assert np.abs(q_end - Q_HOME).max() < 0.03
