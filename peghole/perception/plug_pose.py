@@ -242,59 +242,60 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
                                                  cfg.normal_radius_m)
     feat_s, f_s = _fpfh(coarse, cfg)
     t["features"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    if cfg.method == "sac_ia":
-        cands, _ = sac_ia(np.asarray(coarse.points), feat_s, np.asarray(coarse_m.points), feat_m, cfg,
-                          np.random.default_rng(cfg.seed), top=cfg.hypotheses)
-    else:
-        o3d.utility.random.seed(cfg.seed)
-        f_m = o3d.pipelines.registration.Feature()
-        f_m.data = feat_m.T.copy()
-        cands = _ransac(coarse, f_s, coarse_m, f_m, cfg)[None]
-    t["coarse"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
     reg = o3d.pipelines.registration
     p2p, p2l = reg.TransformationEstimationPointToPoint(), reg.TransformationEstimationPointToPlane()
     est = p2l if cfg.coarse_icp == "point_to_plane" else p2p
+    fine_est = p2l if cfg.fine_icp == "point_to_plane" else p2p
 
     def icp(src, tgt, d, T0, iters, estimation=est):
         crit = reg.ICPConvergenceCriteria(cfg.icp_relative, cfg.icp_relative, iters)
         r = reg.registration_icp(src, tgt, d, T0, estimation, crit)
         return r, (round(r.fitness, 3), -r.inlier_rmse)
 
-    # each coarse hypothesis gets a coarse ICP; the best fitness (then RMSE) goes on to the fine stages
-    best = None
-    for T0 in cands:
-        r, key = icp(coarse, coarse_m, cfg.icp_distances_m[0], T0, cfg.icp_iterations)
-        if best is None or key > best[0]:
-            best = (key, np.asarray(r.transformation), T0)
-    # near-symmetric parts (B's housing under a half turn): hop the winner about the approach axis
-    T_win = best[1]
-    for ang in cfg.hop_deg:
-        Rz = spatial.transform_from(spatial.rotvec_to_matrix(np.radians(ang) * approach))
-        r, key = icp(coarse, coarse_m, cfg.icp_distances_m[0], Rz @ T_win, cfg.hop_iterations)
-        if key > best[0]:
-            best = (key, np.asarray(r.transformation), best[2])
-    T_part_cam, T_coarse = best[1], best[2]
-    res = None
-    fine_est = p2l if cfg.fine_icp == "point_to_plane" else p2p
-    for d in cfg.icp_distances_m[1:] or cfg.icp_distances_m[:1]:
-        res, _ = icp(fine, dense_m, d, T_part_cam, cfg.icp_iterations, fine_est)
-        T_part_cam = np.asarray(res.transformation)
-    t["icp"] = time.perf_counter() - t1
+    t["coarse"] = t["icp"] = 0.0
+    out = None
+    # the clouds and features are computed once; a retry re-runs only the coarse stage and the ICPs
+    for attempt in range(cfg.retries + 1):
+        seed = cfg.seed + attempt
+        t1 = time.perf_counter()
+        if cfg.method == "sac_ia":
+            cands, _ = sac_ia(np.asarray(coarse.points), feat_s, np.asarray(coarse_m.points), feat_m, cfg,
+                              np.random.default_rng(seed), top=cfg.hypotheses)
+        else:
+            o3d.utility.random.seed(seed)
+            f_m = o3d.pipelines.registration.Feature()
+            f_m.data = feat_m.T.copy()
+            cands = _ransac(coarse, f_s, coarse_m, f_m, cfg)[None]
+        t["coarse"] += time.perf_counter() - t1
+        t1 = time.perf_counter()
+        # each coarse hypothesis gets a coarse ICP; the best fitness (then RMSE) goes on to the fine stages
+        best = None
+        for T0 in cands:
+            r, key = icp(coarse, coarse_m, cfg.icp_distances_m[0], T0, cfg.icp_iterations)
+            if best is None or key > best[0]:
+                best = (key, np.asarray(r.transformation), T0)
+        # near-symmetric parts (B's housing under a half turn): hop the winner about the approach axis
+        T_win = best[1]
+        for ang in cfg.hop_deg:
+            Rz = spatial.transform_from(spatial.rotvec_to_matrix(np.radians(ang) * approach))
+            r, key = icp(coarse, coarse_m, cfg.icp_distances_m[0], Rz @ T_win, cfg.hop_iterations)
+            if key > best[0]:
+                best = (key, np.asarray(r.transformation), best[2])
+        T_part_cam, T_coarse = best[1], best[2]
+        res = None
+        for d in cfg.icp_distances_m[1:] or cfg.icp_distances_m[:1]:
+            res, _ = icp(fine, dense_m, d, T_part_cam, cfg.icp_iterations, fine_est)
+            T_part_cam = np.asarray(res.transformation)
+        t["icp"] += time.perf_counter() - t1
+        if out is None or res.fitness > out.fitness:
+            out = PoseResult(spatial.invert(T_part_cam), spatial.invert(T_coarse), float(res.fitness),
+                             float(res.inlier_rmse), {"segmented": n0, "above_table": len(pts),
+                                                      "after_filters": int(keep.sum()), "coarse": len(coarse.points),
+                                                      "fine": len(fine.points)}, t)
+        out.n_points["retries"] = attempt
+        if out.fitness >= cfg.retry_below_fitness:
+            break
     t["total"] = time.perf_counter() - t0
-    out = PoseResult(spatial.invert(T_part_cam), spatial.invert(T_coarse), float(res.fitness), float(res.inlier_rmse),
-                     {"segmented": n0, "above_table": len(pts), "after_filters": int(keep.sum()),
-                      "coarse": len(coarse.points), "fine": len(fine.points)}, t)
-    if out.fitness < cfg.retry_below_fitness and cfg.retries > 0:
-        again = estimate_pose(points_cam, cfg.model_copy(update={"seed": cfg.seed + 1, "retries": cfg.retries - 1}),
-                              workpiece, table_plane_cam)
-        again.timings_s["total"] += t["total"]
-        again.n_points["retries"] = again.n_points.get("retries", 0) + 1
-        if again.fitness > out.fitness:
-            return again
-        out.timings_s["total"] = again.timings_s["total"]
-        out.n_points["retries"] = again.n_points["retries"]
     return out
 
 
