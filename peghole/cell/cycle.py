@@ -208,7 +208,10 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
                  "yaw_deg": round(float(np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0])
                                                    - np.arctan2(T_nom[1, 0], T_nom[0, 0]))), 2),
                  "friction": round(job.friction, 3), "light": job.camera.light}
-        arm = SimArm(job, part, T_true, rng["cell"], rng["camera"])
+        if job.hand_eye.mode == "calibrate":  # on the empty table, before the part arrives (it lies 3 m away)
+            arm = SimArm(job, part, spatial.transform_from(p=[3.0, 0.0, sc.table_z_m - 1.0]), rng["cell"], rng["camera"])
+        else:
+            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"])
         arm.T_flange_cam_true = true_hand_eye(arm.T_flange_cam_true, job, rng["hand_eye"])
         truth = {h.name: h.transformed(T_true) for h in part.holes}
     else:  # a real cell: where the part lies is for perception to say
@@ -226,6 +229,10 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     if job.hand_eye.mode == "calibrate":
         compute["hand_eye_calibration"] = time.perf_counter() - t
         arm.phase("calibration", None, t_cal0)
+        if hardware is None:  # now the part is put down; the arm and its clock go on
+            cal = arm
+            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t)
+            arm.T_flange_cam_true, arm.timeline, arm.sim_wall = cal.T_flange_cam_true, cal.timeline, cal.sim_wall
     if hardware is None:
         T_true_mount = arm.T_flange_cam_true
         he_info["error_mm"] = round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_true_mount[:3, 3]) * 1e3), 3)

@@ -46,12 +46,13 @@ class SimArm(_Timeline):
     """The simulated FR3: the current workcell (rebuilt per peg), free moves streamed to its 1 kHz
     joint interface, the camera ray cast from the true pose."""
 
-    def __init__(self, job: CycleJob, part_true: Workpiece, T_base_part: np.ndarray, rng_cell, rng_camera) -> None:
+    def __init__(self, job: CycleJob, part_true: Workpiece, T_base_part: np.ndarray, rng_cell, rng_camera,
+                 q0: np.ndarray | None = None, t0: float = 0.0) -> None:
         from peghole.robots import Q_HOME
 
         super().__init__()
         self.job, self.part, self.T_base_part, self.rng, self.rng_camera = job, part_true, T_base_part, rng_cell, rng_camera
-        self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME, t0=0.0)
+        self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME if q0 is None else q0, t0=t0)
         self.T_flange_cam_true = self.cell.scene.T_flange_camera
         self._camera = None
 
