@@ -50,7 +50,9 @@ def train_cmd(data: Path = typer.Option(..., help="data-set folder (peghole data
               out: Path = typer.Option(..., help="checkpoint path (.pt)"),
               arch: Arch = typer.Option(Arch.attention_unet),
               epochs: int = typer.Option(25), base_channels: int = typer.Option(8),
-              threads: int = typer.Option(1, help="torch CPU threads"), seed: int = typer.Option(0)) -> None:
+              threads: int = typer.Option(1, help="torch CPU threads"), seed: int = typer.Option(0),
+              fp16_weights: bool = typer.Option(False, "--fp16-weights", help="store the weights as float16 "
+                                                "(half the file; the net runs in float32)")) -> None:
     """Train a segmentation net (Adam 1e-3, batch 4, focal loss, ReduceLROnPlateau)."""
     from rich.progress import Progress
 
@@ -68,7 +70,7 @@ def train_cmd(data: Path = typer.Option(..., help="data-set folder (peghole data
                 bar.update(task, completed=e, description=f"epoch {e}: loss {rec['train_loss']:.4f} "
                                                           f"val Dice {rec['val_dice']:.3f}")
 
-            r = train(cfg, data, out, progress)
+            r = train(cfg, data, out, progress, fp16_weights=fp16_weights)
     except PegholeError as e:
         fail(e)
     typer.echo(json.dumps(r["metrics"], indent=2))

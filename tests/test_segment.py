@@ -73,6 +73,26 @@ def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path):
     assert ckpt["config"]["base_channels"] == 4 and "val" in ckpt["metrics"] and len(ckpt["history"]) == 5
     seg = NetSegmenter(tmp_path / "tiny.pt")
     assert seg.segment(np.full((128, 160), 0.45, np.float32)).shape == (128, 160)
+    # float16 weights: half the file, loaded back into the float32 net
+    train(TrainConfig(base_channels=4, epochs=1, seed=0), tiny_data, tmp_path / "half.pt", fp16_weights=True)
+    half = torch.load(tmp_path / "half.pt", weights_only=False)
+    assert half["weights_dtype"] == "float16" and half["state_dict"]["head.weight"].dtype == torch.float16
+    assert (tmp_path / "half.pt").stat().st_size < 0.8 * (tmp_path / "tiny.pt").stat().st_size
+    seg = NetSegmenter(tmp_path / "half.pt")
+    assert next(seg.model.parameters()).dtype == torch.float32
+    assert seg.segment(np.full((128, 160), 0.45, np.float32)).shape == (128, 160)
+
+
+@pytest.mark.parametrize("kind", ["attention_unet", "unet"])
+def test_shipped_nets_segment_a_test_scene(kind):
+    from peghole.perception.segment.dataset import render_sample
+    from peghole.perception.segment.predict import load_segmenter
+    from peghole.perception.segment.scene import PlugSceneConfig
+
+    depth, label, _, _ = render_sample(PlugSceneConfig(), 0, 451, 8)  # test split scene, net size
+    seg = load_segmenter(kind)
+    assert seg.checkpoint["config"]["epochs"] == 25 and seg.checkpoint["arch"] == kind
+    assert metrics.dice(*metrics.confusion(seg.segment(depth), label > 0)) > 0.9
 
 
 def test_metrics_by_hand():
@@ -139,4 +159,4 @@ def test_dataset_format_and_cli_eval(tiny_data, tmp_path):
     rep = json.loads(out.read_text())
     assert {"accuracy", "dice", "ms_per_image"} <= set(rep) and rep["accuracy"] > 0.95
     r = CliRunner().invoke(app, ["segment", "eval", "--data", str(tmp_path / "none")])
-    assert r.exit_code == 2 and "peghole dataset segmentation" in r.output
+    assert r.exit_code == 2 and "peghole dataset segmentation" in " ".join(r.output.split())  # wrapped to the terminal

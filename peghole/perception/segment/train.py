@@ -56,9 +56,11 @@ def predict_masks(model, x, batch: int = 8) -> np.ndarray:
 
 
 def train(cfg: TrainConfig, data: str | Path, out: str | Path,
-          progress: Callable[[int, int, dict], None] | None = None) -> dict:
+          progress: Callable[[int, int, dict], None] | None = None, fp16_weights: bool = False) -> dict:
     """Train on ``data``'s train split, select on val, save the best checkpoint at ``out``;
-    returns the checkpoint's metrics (val and test Acc / Dice) and history."""
+    returns the checkpoint's metrics (val and test Acc / Dice) and history. ``fp16_weights``
+    stores the floating-point weights as float16 (half the file; they load back into the float32
+    net, and the stored metrics are those of the loaded weights)."""
     import torch
 
     from peghole.perception.segment.loss import focal_loss
@@ -103,7 +105,9 @@ def train(cfg: TrainConfig, data: str | Path, out: str | Path,
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         if progress:
             progress(epoch + 1, cfg.epochs, rec)
-    model.load_state_dict(best_state)
+    if fp16_weights:
+        best_state = {k: v.half() if v.is_floating_point() else v for k, v in best_state.items()}
+    model.load_state_dict(best_state)  # float16 values are copied into the float32 parameters
     metrics = {"val": scores(predict_masks(model, xva), yva.numpy()[:, 0] > 0.5)}
     try:
         metrics["test"] = evaluate_model(model, data)
@@ -112,7 +116,8 @@ def train(cfg: TrainConfig, data: str | Path, out: str | Path,
     ckpt = {"format": "peghole-segment-net-1", "arch": cfg.arch, "base_channels": cfg.base_channels,
             "in_channels": int(xtr.shape[1]), "image_size": [int(xtr.shape[3]), int(xtr.shape[2])],
             "downsample": meta["downsample"], "config": cfg.model_dump(), "metrics": metrics, "history": history,
-            "train_s": time.perf_counter() - t0, "state_dict": best_state}
+            "train_s": time.perf_counter() - t0,
+            "weights_dtype": "float16" if fp16_weights else "float32", "state_dict": best_state}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(ckpt, out)
