@@ -154,15 +154,22 @@ class LocalizeJob(_Cfg):
 M = TypeVar("M", bound=BaseModel)
 
 
+def read_yaml(path: str | Path, error: type[Exception], what: str, hint: str = ""):
+    """The parsed YAML (or JSON) document at ``path``; ``error`` (naming ``what`` and the path,
+    plus ``hint``) when the file is missing or not YAML."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what} {path} not found{hint}")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise error(f"{what} {path} is not valid YAML: {e}") from None
+
+
 def load_config(path: str | Path, model: type[M]) -> M:
     """Read a YAML file into ``model``; unknown keys and bad values are errors naming the field."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
+    data = read_yaml(path, ConfigError, "config file") or {}
     try:
         return model.model_validate(data)
     except ValidationError as e:

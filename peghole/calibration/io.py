@@ -161,13 +161,10 @@ def save_calibration(path: str | Path, *, intrinsics: Intrinsics | None, dist: n
 def load_calibration(path: str | Path) -> Calibration:
     """Read a calibration file: ``.T_flange_cam`` (eye-in-hand) or ``.T_base_cam`` (eye-to-hand),
     ``.intrinsics`` and ``.dist`` — what the assembly cycle needs."""
+    from peghole.config import read_yaml
+
     path = Path(path)
-    if not path.is_file():
-        raise CalibrationError(f"calibration file {path} not found; run `peghole calibrate hand-eye --out {path}`")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise CalibrationError(f"{path} is not valid YAML: {e}") from None
+    doc = read_yaml(path, CalibrationError, "calibration file", f"; run `peghole calibrate hand-eye --out {path}`")
     if not isinstance(doc, dict) or doc.get("peghole_calibration") != FORMAT_VERSION:
         raise CalibrationError(f"{path} is not a peghole calibration file (no 'peghole_calibration: {FORMAT_VERSION}')")
     known = {"peghole_calibration", "mount", "method", "intrinsics", "figures", "samples",

@@ -59,15 +59,10 @@ def _scale(units: str) -> float:
 def read_intrinsics(path: str | Path) -> Intrinsics:
     """Pinhole intrinsics from a peghole calibration file (``peghole calibrate``) or a plain
     YAML/JSON mapping with fx, fy, cx, cy, width, height (pixels)."""
-    import yaml
+    from peghole.config import read_yaml
 
     path = Path(path)
-    if not path.is_file():
-        raise SensorError(f"intrinsics file {path} not found")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise SensorError(f"{path}: not YAML/JSON ({e})") from None
+    doc = read_yaml(path, SensorError, "intrinsics file")
     if isinstance(doc, dict) and "peghole_calibration" in doc:
         from peghole.calibration.io import load_calibration
 
