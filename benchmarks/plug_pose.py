@@ -2,8 +2,10 @@
 
 For the scenes of the data set's test split (scene i re-rendered at the full 1280 x 1024
 sensor resolution), segment with the shipped attention U-net, then estimate B's pose with
-SAC-IA + ICP and with Open3D's RANSAC + ICP on the same points; print translation / rotation
-errors (camera frame) and times. With ``--assembly N``, run N whole cycles (``run_plug``, one
+Open3D's RANSAC + ICP (the default) and with our SAC-IA + ICP on the same points; print
+translation / rotation errors (camera frame), the share within 0.5 mm / 0.5 deg, the coarse
+stage's own error (before the ICPs and symmetry hops), retries, and times per stage with the
+time ratio to SAC-IA. With ``--assembly N``, run N whole cycles (``run_plug``, one
 simulated eye-to-hand calibration shared by all: the cell is calibrated once) and print the
 success rate.
 
@@ -38,7 +40,8 @@ def main() -> None:
     cfg = PlugSceneConfig()
     K = cfg.camera.intrinsics()
     seg = load_segmenter(a.segmenter, None, cfg.camera.intrinsics(8))
-    res = {"sac_ia": [], "ransac": []}
+    res = {"ransac": [], "sac_ia": []}
+    stages = {m: [] for m in res}
     seg_ms = []
     for i in range(a.first, a.first + a.scenes):
         depth, label, T_cam_part, _ = render_sample(cfg, a.seed, i, 1)
@@ -51,21 +54,35 @@ def main() -> None:
             t0 = time.perf_counter()
             try:
                 r = estimate_pose(P, PoseConfig(method=m), table_plane_cam=table_plane_in_camera(cfg.T_base_cam()))
+                dt = time.perf_counter() - t0
                 et, er = spatial.pose_error(T_cam_part, r.T_cam_part)
-                res[m].append((et * 1e3, np.degrees(er), time.perf_counter() - t0))
+                ec, erc = spatial.pose_error(T_cam_part, r.T_cam_part_coarse)
+                res[m].append((et * 1e3, np.degrees(er), dt, ec * 1e3, np.degrees(erc), r.n_points.get("retries", 0)))
+                stages[m].append([r.timings_s[k] for k in ("preprocess", "features", "coarse", "icp")])
             except Exception as e:  # noqa: BLE001 - count it as a failure
-                res[m].append((np.inf, np.inf, time.perf_counter() - t0))
+                res[m].append((np.inf, np.inf, time.perf_counter() - t0, np.inf, np.inf, 0))
                 print(f"scene {i} {m}: {e}")
     print(f"{a.scenes} test scenes (1280x1024 structured light), segmenter {a.segmenter} "
           f"({np.mean(seg_ms):.1f} ms/image incl. sampling and upsampling)")
     print(f"{'coarse method':14s} {'trans mean/med/max (mm)':>26s} {'rot mean/med/max (deg)':>25s} "
-          f"{'<=0.5mm&0.5deg':>15s} {'time mean/max (s)':>18s}")
+          f"{'<=0.5mm&0.5deg':>15s} {'time mean/max (s)':>18s} {'vs sac_ia':>9s} {'coarse-only ok':>14s} "
+          f"{'flips>90deg':>11s} {'retries':>7s}")
+    t_ref = np.mean(np.array(res["sac_ia"])[:, 2])
     for m, v in res.items():
         v = np.array(v)
         ok = np.mean((v[:, 0] <= 0.5) & (v[:, 1] <= 0.5))
+        ok_coarse = np.mean((v[:, 3] <= 5.0) & (v[:, 4] <= 10.0))  # within the coarse ICP's reach
         print(f"{m:14s} {v[:,0].mean():8.3f} {np.median(v[:,0]):8.3f} {v[:,0].max():8.3f} "
               f"{v[:,1].mean():8.3f} {np.median(v[:,1]):7.3f} {v[:,1].max():8.3f} {ok:15.2%} "
-              f"{v[:,2].mean():8.2f} {v[:,2].max():8.2f}")
+              f"{v[:,2].mean():8.2f} {v[:,2].max():8.2f} {v[:,2].mean() / t_ref:9.2f} {ok_coarse:14.0%} "
+              f"{int(np.sum(v[:, 4] > 90)):11d} {int(v[:, 5].sum()):7d}")
+    print("coarse-only ok: the coarse stage's own result within 5 mm / 10 deg; flips: coarse result > 90 deg off "
+          "(the symmetry hops and the coarse ICP recover those)")
+    for m, st in stages.items():
+        if st:
+            st = np.mean(st, axis=0)
+            print(f"{m} time per stage (mean s): preprocess {st[0]:.3f}, features {st[1]:.3f}, coarse {st[2]:.3f}, "
+                  f"icp {st[3]:.3f}")
     print("seed 002 Table 2 (its method): 1.19 mm, 1.27 deg, 7.5 s")
     if a.assembly:
         from peghole.cell.plug_job import PlugJob, believed_camera, run_plug

@@ -1,6 +1,8 @@
 """Segmentation benchmark (seed 002 Table 1): Acc / Dice (eq. 9-10) on the same test split for
-the attention U-net (the shipped model), the plain U-net and the geometric baseline, with CPU
-ms per image (batch 1, input preparation included, torch threads as given).
+the attention U-net and the plain U-net (both shipped, trained the same way: 25 epochs, focal
+loss, Adam 1e-3, batch 4, on ``peghole dataset segmentation --n 500`` seed 0) and the
+geometric baseline, with CPU ms per image (batch 1, input preparation included, torch threads
+as given).
 
     python benchmarks/segmentation.py --data DIR [--unet PATH] [--threads 1]
 
@@ -21,7 +23,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--model", type=Path, default=None, help="attention U-net checkpoint (default: shipped)")
-    ap.add_argument("--unet", type=Path, default=None, help="plain U-net checkpoint")
+    ap.add_argument("--unet", type=Path, default=None, help="plain U-net checkpoint (default: shipped)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--split", default="test")
     a = ap.parse_args()
