@@ -182,8 +182,16 @@ def _calibrated_cell(cfg_json: str) -> tuple[Camera, Camera, dict]:
 
 # ---------------------------------------------------------------- templates
 
+@lru_cache(maxsize=8)
+def _undistort_maps(K: tuple, dist: tuple, size: tuple[int, int]):
+    Km = np.array(K, np.float64).reshape(3, 3)
+    return cv2.initUndistortRectifyMap(Km, np.array(dist), None, Km, size, cv2.CV_32FC1)
+
+
 def _undistort(img: np.ndarray, cam: Camera) -> np.ndarray:
-    m1, m2 = cv2.initUndistortRectifyMap(cam.K.K, cam.dist, None, cam.K.K, (cam.K.width, cam.K.height), cv2.CV_32FC1)
+    """The image as an ideal pinhole would see it (maps computed once per camera)."""
+    m1, m2 = _undistort_maps(tuple(np.asarray(cam.K.K, float).ravel()), tuple(np.asarray(cam.dist, float).ravel()),
+                             (cam.K.width, cam.K.height))
     return cv2.remap(img, m1, m2, cv2.INTER_LINEAR)
 
 
