@@ -1,7 +1,8 @@
 """``peghole run --cell plug``: seed 002's cell. A fixed structured-light camera sees workpiece B
 among distractors; the depth image is segmented (attention U-net by default), B's 6D pose
-estimated (SAC-IA + ICP), taken to the base frame through the eye-to-hand calibration, and the
-robot mates A (the held peg) into B's bore with the insertion skill in the MuJoCo workcell.
+estimated (Open3D RANSAC + ICP by default, SAC-IA optional), taken to the base frame through the
+eye-to-hand calibration, and the robot mates A (the held peg) into B's bore with the insertion
+skill in the MuJoCo workcell.
 
 Eye-to-hand calibration (``calibration``): ``simulated`` runs a whole simulated eye-to-hand
 session (``peghole.calibration.sim.calibrate_in_sim``, mount "to-hand": the board on the flange,
