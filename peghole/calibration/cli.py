@@ -177,6 +177,9 @@ def hand_eye_command(
                                    "to-hand: fixed camera, target on the flange (seed 002)"),
     poses: int = typer.Option(20, help="simulation: number of robot poses M"),
     sim: bool = typer.Option(False, "--sim", help="simulate: plan poses, drive the FR3, render, solve"),
+    arm: str = typer.Option("mujoco", help="simulation: mujoco (the FR3 of the workcell moves, 1 kHz joint "
+                                           "interface, reported pose = kinematics at the measured joints) or "
+                                           "kinematic (jumps to each pose, reported with ISO 9283 noise)"),
     images: Path | None = typer.Option(None, help="folder of images (real data)"),
     robot_poses: Path | None = typer.Option(None, help="T_base_flange per image: YAML, CSV or an rct cal_data.yaml"),
     intrinsics: Path | None = typer.Option(None, help="calibration YAML with intrinsics (default: calibrate "
@@ -234,7 +237,8 @@ def hand_eye_command(
                 tgt = _target(target, cols, rows, square_mm, marker_mm, pitch_mm)
                 cfg = SimCalibrationConfig(mount=mount.value, target=tgt, poses=PosePlanConfig(n_poses=poses),
                                            corrupt_fraction=corrupt)
-                rep, data, truth = calibrate_in_sim(cfg, np.random.default_rng(seed), he_cfg=he_cfg, K=K, dist=dist)
+                rep, data, truth = calibrate_in_sim(cfg, np.random.default_rng(seed), he_cfg=he_cfg, K=K, dist=dist,
+                                                    drive=_sim_arm_drive(arm, seed))
                 if save_images is not None:
                     import cv2
 
@@ -334,3 +338,25 @@ def hand_eye_command(
         png = io.plot_report(rep, out.with_suffix(".png"))
         console.print(f"wrote {out} and {png}")
     _write_json(json_path, doc)
+
+
+def _sim_arm_drive(arm: str, seed: int):
+    """``drive(q)`` of the simulated FR3 (the MuJoCo workcell on an empty table), or None for the
+    kinematic stand-in."""
+    from peghole.errors import PegholeError
+
+    if arm == "kinematic":
+        return None
+    if arm != "mujoco":
+        raise PegholeError(f"--arm {arm!r}: use mujoco or kinematic")
+    import numpy as np
+
+    from peghole import spatial
+    from peghole.cad import load_workpiece
+    from peghole.cell.cycle_arms import SimArm
+    from peghole.cell.cycle_config import CycleJob
+
+    part = load_workpiece("plate")  # the workcell needs a part: it lies 3 m away, off the table
+    rng_cell, rng_cam = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xCA1,))).spawn(2)
+    return SimArm(CycleJob(workpiece="plate"), part, spatial.transform_from(p=[3.0, 0.0, -1.0]), rng_cell,
+                  rng_cam).drive_and_report
