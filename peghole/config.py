@@ -9,11 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal, TypeVar
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from peghole.errors import ConfigError
-from peghole.sensors.noise import DepthNoise
+from peghole.sensors.noise import DepthNoise, TofNoise
 
 
 class _Cfg(BaseModel):
@@ -28,9 +29,20 @@ class CameraConfig(_Cfg):
     hfov_deg: float = Field(87.0, gt=10, lt=170)
     light: Literal["normal", "dim", "bright"] = "normal"
     noise: DepthNoise | None = Field(None, description="overrides the light preset when given")
+    tof: TofNoise | None = Field(None, description="a time-of-flight camera instead (the real SICK scan's noise, "
+                                                  "mixed edge pixels, depth bias); the stereo noise is then unused")
 
     def depth_noise(self) -> DepthNoise:
         return self.noise if self.noise is not None else DepthNoise.for_light(self.light)
+
+    def noisy(self, depth: np.ndarray, cos_incidence: np.ndarray, focal_px: float,
+              rng: np.random.Generator) -> np.ndarray:
+        """The depth image this camera returns for the ideal one (0 = no return)."""
+        from peghole.sensors.noise import apply_depth_noise, apply_tof_noise
+
+        if self.tof is not None:
+            return apply_tof_noise(depth, self.tof, rng)
+        return apply_depth_noise(depth, cos_incidence, focal_px, self.depth_noise(), rng)
 
 
 class SceneConfig(_Cfg):

@@ -66,3 +66,36 @@ def test_points_from_depth_rejects_wrong_shape():
     K = Intrinsics.from_fov(64, 48, 87.0)
     with pytest.raises(SensorError, match="shape"):
         points_from_depth(np.zeros((10, 10)), K)
+
+
+def test_tof_noise_reproduces_the_real_scans_figures():
+    """The ToF preset (issue #9: fed back from the SICK scan): 2.15 mm of pixel noise at 0.7 m, a
+    4 mm slowly varying bias, 3.7 % missing returns, and mixed pixels between fore- and background
+    on a depth edge (the scan's streaks), none away from it."""
+    from peghole.sensors.noise import TofNoise, apply_tof_noise
+
+    rng = np.random.default_rng(0)
+    z = np.full((144, 176), 0.7)
+    z[:, 100:] = 0.8  # a 10 cm step: a depth edge at column 100
+    out = apply_tof_noise(z, TofNoise(), rng)
+    ok = out > 0
+    assert abs((~ok).mean() - 0.037) < 0.01
+    flat = out[:, 10:90]
+    both = (flat[:, 1:] > 0) & (flat[:, :-1] > 0)
+    pixel_noise = np.std((flat[:, 1:] - flat[:, :-1])[both]) / np.sqrt(2)
+    assert 0.0018 < pixel_noise < 0.0026  # 2.17 mm at 0.7 m
+    dev = (flat - 0.7)[flat > 0]
+    assert 0.0035 < np.std(dev) < 0.0056  # sqrt(4^2 + 2.2^2) mm: the bias dominates
+    between = ok & (out > 0.735) & (out < 0.765)
+    cols = np.nonzero(between)[1]
+    assert between.sum() > 20 and set(cols.tolist()) <= {99, 100}
+
+
+def test_camera_config_uses_the_tof_model_when_given():
+    from peghole.config import CameraConfig
+    from peghole.sensors.noise import TofNoise
+
+    z = np.full((48, 64), 0.7)
+    cam = CameraConfig(width=64, height=48, tof=TofNoise(bias_std_m=0.0, dropout_base=0.0))
+    out = cam.noisy(z, np.ones_like(z), 50.0, np.random.default_rng(1))
+    assert np.all(out > 0) and 0.0015 < np.std(out - 0.7) < 0.003

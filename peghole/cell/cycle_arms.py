@@ -116,15 +116,14 @@ class SimArm(_Timeline):
         view carries where the cell believes it is (kinematics at the measured joints, believed
         hand-eye)."""
         from peghole.perception.preprocess import View
-        from peghole.sensors.noise import apply_depth_noise
 
         if self._camera is None:
             self._camera = camera_scene(self.part, self.T_base_part, self.job)
-        scene, K, noise = self._camera
+        scene, K = self._camera
         T_cam_true = self.cell.true_flange_pose() @ self.T_flange_cam_true
         T_cam_believed = self.model_free.fk(self.q, "flange") @ T_flange_cam
         depth, cos, _ = scene.render(T_cam_true, K)
-        return View(apply_depth_noise(depth, cos, K.fx, noise, self.rng_camera), K, T_cam_believed)
+        return View(self.job.camera.noisy(depth, cos, K.fx, self.rng_camera), K, T_cam_believed)
 
     def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
         """The fingers close (the arm holds still) and the peg is in the hand as the slot left it
@@ -218,7 +217,7 @@ class HardwareArm(_Timeline):
 
 
 def camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
-    """The ray-cast world of the simulated camera (table + the fabricated part), intrinsics, noise."""
+    """The ray-cast world of the simulated camera (table + the fabricated part) and its intrinsics."""
     import trimesh
 
     from peghole.sensors.camera import Intrinsics
@@ -229,4 +228,4 @@ def camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
     rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, job.scene.table_z_m - 0.025]), "table")
     rs.add(part.mesh.vertices, part.mesh.faces, T_base_part, "part")
     cam = job.camera
-    return rs, Intrinsics.from_fov(cam.width, cam.height, cam.hfov_deg), cam.depth_noise()
+    return rs, Intrinsics.from_fov(cam.width, cam.height, cam.hfov_deg)

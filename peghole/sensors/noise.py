@@ -68,3 +68,42 @@ def apply_depth_noise(depth: np.ndarray, cos_incidence: np.ndarray, focal_px: fl
         d = np.round(d / noise.disparity_step_px) * noise.disparity_step_px
     out = np.where(keep & (d > 0), fB / np.maximum(d, 1e-9), 0.0)
     return out
+
+
+class TofNoise(BaseModel):
+    """A time-of-flight camera as the real SICK scan of ``../shared/data/real`` shows one (issue #9,
+    docs/architecture.md "What the real scan shows"): noise that grows with range, a slowly
+    varying depth bias (the table was not one plane to better than ±8 mm), *mixed* ("flying")
+    pixels at depth edges instead of dropouts, and 3.7 % of pixels without a return. Defaults
+    are the figures measured on that scan (176 × 144 px, 0.7 m above the table)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    sigma_per_m: float = Field(0.0031, ge=0, description="noise std per metre of range (2.15 mm at 0.7 m)")
+    bias_std_m: float = Field(0.004, ge=0, description="std of the low-frequency depth bias (m)")
+    bias_corr_px: float = Field(8.0, gt=0, description="correlation length of the bias, pixels (~4 cm at 5 mm/px)")
+    edge_jump_m: float = Field(0.01, gt=0, description="depth jump that counts as a depth edge (m)")
+    mixed_edge: float = Field(0.5, ge=0, le=1, description="probability an edge pixel returns a mixed depth")
+    dropout_base: float = Field(0.037, ge=0, le=1, description="probability a valid pixel returns nothing")
+    min_range_m: float = Field(0.10, ge=0)
+    max_range_m: float = Field(4.0, gt=0)
+
+
+def apply_tof_noise(depth: np.ndarray, noise: TofNoise, rng: np.random.Generator) -> np.ndarray:
+    """Noisy z-depth image (H, W) of a ToF camera from the ideal one; 0 marks no return."""
+    z = np.where(np.isfinite(depth), depth, 0.0)
+    valid = (z >= noise.min_range_m) & (z <= noise.max_range_m)
+    # mixed pixels: on a depth edge the pixel integrates fore- and background light, so its depth
+    # lies anywhere between the nearest and the farthest neighbour (the streaks along the rays)
+    zmax = ndimage.maximum_filter(np.where(valid, z, 0.0), size=3)
+    zmin = ndimage.minimum_filter(np.where(valid, z, 1e3), size=3)
+    edge = valid & (zmax - zmin > noise.edge_jump_m) & (zmax > 0) & (zmin < 1e3)
+    mixed = edge & (rng.random(z.shape) < noise.mixed_edge)
+    out = np.where(mixed, zmin + rng.random(z.shape) * (zmax - zmin), z)
+    # the slowly varying bias: white noise low-passed to the correlation length, scaled to its std
+    if noise.bias_std_m > 0:
+        field = ndimage.gaussian_filter(rng.normal(size=z.shape), noise.bias_corr_px, mode="reflect")
+        out = out + field * (noise.bias_std_m / max(float(field.std()), 1e-12))
+    out = out + rng.normal(size=z.shape) * noise.sigma_per_m * out  # range-proportional noise
+    keep = valid & (rng.random(z.shape) >= noise.dropout_base)
+    return np.where(keep & (out > 0), out, 0.0)

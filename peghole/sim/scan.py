@@ -1,5 +1,5 @@
 """A simulated eye-in-hand depth scan: the true (fabricated) part on a table, ray cast from the
-true camera poses, D435-like noise; the robot believes slightly different camera poses."""
+true camera poses, D435-like (or ToF) noise; the robot believes slightly different camera poses."""
 
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ from peghole.config import CameraConfig, ScanPlanConfig, SceneConfig
 from peghole.perception.preprocess import View
 from peghole.perception.scan_plan import plan_scan
 from peghole.sensors.camera import Intrinsics
-from peghole.sensors.noise import apply_depth_noise
 from peghole.sensors.render import RaycastScene
 from peghole.sim.randomize import fabricate, random_placement, resting_pose
 
@@ -48,7 +47,6 @@ def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig
     rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, scene.table_z_m - 0.025]), "table")
     rs.add(part.mesh.vertices, part.mesh.faces, T_base_part_true, "part")
     K = Intrinsics.from_fov(camera.width, camera.height, camera.hfov_deg)
-    noise = camera.depth_noise()
     if T_base_cam_planned is None:
         T_base_cam_planned = plan_scan(T_nom, workpiece.mesh.bounds.mean(0), plan)
     # The robot believes it is at the planned poses; the truth differs by a shared (hand-eye)
@@ -58,7 +56,7 @@ def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig
     for T_b in T_base_cam_planned:
         T_t = spatial.perturb(T_b @ E_shared, rng, scene.view_error_m / np.sqrt(3), np.radians(scene.view_error_deg) / np.sqrt(3))
         depth, cos, _ = rs.render(T_t, K)
-        views.append(View(apply_depth_noise(depth, cos, K.fx, noise, rng), K, T_b))
+        views.append(View(camera.noisy(depth, cos, K.fx, rng), K, T_b))
         T_true.append(T_t)
     holes_true = [h.transformed(T_base_part_true) for h in part.holes]
     return SimulatedScan(views, T_true, T_base_part_true, T_nom, holes_true, part, E_shared)
