@@ -60,7 +60,8 @@ def main() -> int:
     ok = [r for r in records if r["status"] == "ok"]
     holes = [h for r in ok for h in r["holes"]]
     inserted = sum(bool(h["inserted"]) for h in holes)
-    n_holes = sum(len(r["holes"]) for r in records) + 3 * sum(r["status"] != "ok" for r in records)
+    n_part = max((len(r["holes"]) for r in records), default=3)  # a trial that died may list none
+    n_holes = sum(len(r["holes"]) or n_part for r in records)
     search = np.array([h["search_s"] for h in holes if h["inserted"] and h["search_s"] is not None])
     err = np.array([h["error_mm"] for h in holes if h["error_mm"] is not None])
     vision = np.array([r["timings_s"].get("perception", np.nan) for r in ok])

@@ -30,7 +30,7 @@ from peghole import spatial
 from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.cell.cycle_config import CycleJob
-from peghole.control.motion import ik
+from peghole.control.motion import ik, ik_any
 from peghole.errors import PegholeError, RobotError
 
 #: independent random streams of one cycle, by purpose
@@ -243,7 +243,8 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     views, skipped = [], []
     t_scan0 = arm.t
     for k, T_base_cam in enumerate(plan_scan(T_nom, workpiece.mesh.bounds.mean(0), job.scan)):
-        sol = ik(arm.model_free, T_base_cam @ spatial.invert(T_flange_cam), arm.q, frame="flange", q_posture=Q_HOME)
+        sol = ik_any(arm.model_free, T_base_cam @ spatial.invert(T_flange_cam), [arm.q, Q_HOME], frame="flange",
+                     q_posture=Q_HOME)
         if not sol.converged:
             skipped.append(k)
             continue
@@ -342,7 +343,9 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     # the hole must be reachable before a peg is picked for it
     T_above = _tool_pose_along(estimate.center, estimate.axis, mc.start_above_m, R_down)
     T_at = _tool_pose_along(estimate.center, estimate.axis, -job.skill.insert.depth_m, R_down)
-    sol_above = ik(tip_model, T_above, arm.q)
+    from peghole.robots import Q_HOME
+
+    sol_above = ik_any(tip_model, T_above, [arm.q, Q_HOME])
     if not (sol_above.converged and ik(tip_model, T_at, sol_above.q).converged):
         out.failure_reason = (f"unreachable (the tip cannot reach {mc.start_above_m * 1e3:.0f} mm above the hole "
                               f"or its bottom; closest {sol_above.position_error_m * 1e3:.1f} mm)")
@@ -352,7 +355,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     x, y = rc.first_slot_xy_m[0] + slot * rc.slot_pitch_m, rc.first_slot_xy_m[1]
     T_grasp = spatial.transform_from(R_down, [x, y, rc.floor_z_m])
     T_pre = spatial.transform_from(R_down, [x, y, rc.floor_z_m + rc.above_m])
-    q_pre, q_grasp = ik(tip_model, T_pre, arm.q), None
+    q_pre, q_grasp = ik_any(tip_model, T_pre, [arm.q, Q_HOME]), None
     if q_pre.converged:
         q_grasp = ik(tip_model, T_grasp, q_pre.q)
     if q_grasp is None or not q_grasp.converged:
@@ -364,7 +367,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     arm.phase("pick", hole_cad.name, t0)
     # transfer above the estimated hole
     t0 = arm.t
-    arm.move(ik(tip_model, T_above, arm.q).q, "to the hole")
+    arm.move(ik_any(tip_model, T_above, [arm.q, sol_above.q]).q, "to the hole")
     arm.phase("transfer", hole_cad.name, t0)
     # the insertion skill, on the controller's model of the arm with the nominal peg as payload
     r, length = arm.peg_radius(hole_cad), job.workcell.peg_length_m

@@ -53,6 +53,20 @@ def ik(model: RobotModel, T_base_target: np.ndarray, q_seed: np.ndarray, *, fram
     return IKResult(q, p_err, a_err, bool(p_err < tol_m and a_err < tol_deg))
 
 
+def ik_any(model: RobotModel, T_base_target: np.ndarray, seeds: list[np.ndarray], **kw) -> IKResult:
+    """``ik`` from each seed in turn (the current configuration first, then e.g. home); the first
+    that converges, else the closest. A local solver from one seed misses reachable poses when
+    the arm stands far from them in joint space."""
+    best = None
+    for q in seeds:
+        sol = ik(model, T_base_target, q, **kw)
+        if sol.converged:
+            return sol
+        if best is None or sol.position_error_m < best.position_error_m:
+            best = sol
+    return best
+
+
 def move_duration(q0: np.ndarray, q1: np.ndarray, limits: JointLimits, speed_factor: float = 0.5,
                   minimum_s: float = 0.1) -> float:
     """Shortest minimum-jerk duration (s) from q0 to q1 within ``speed_factor`` × (q̇_max, q̈_max)."""
