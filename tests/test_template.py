@@ -125,3 +125,22 @@ def test_stacked_scores_equal_opencv_ncc(template):
     assert got.shape == ref.shape == (3, 7, 7)
     np.testing.assert_allclose(got, ref, atol=1e-4)
     assert np.argmax(got.max(axis=(1, 2))) == 1  # the true angle scores best
+
+
+def test_recentre_puts_the_template_on_the_centre_of_rotation():
+    """A template learned with its centre 0.3 px off the part's (the centre came through a
+    slightly wrong camera model) errs by 0.3 px in a direction that turns with it; one view
+    turned by half a period tells the offset, and the recentred template is right at every turn."""
+    from peghole.perception.template import recentre
+
+    rng = np.random.default_rng(11)
+    c = np.array([160.0, 120.0])
+    imgs = [draw(c, 0.0, gain=g, rng=rng) for g in (0.9, 1.1)]
+    off = learn_template("keyed", imgs, [c + [0.0, 0.3]] * 2, half_px=26, period_deg=360.0)
+    m180 = match_template(draw(c, 180.0, rng=rng), off)
+    fixed = recentre(off, m180.centre_px - (c + [0.0, 0.3]), m180.angle_deg)
+    for a in (90.0, 180.0, 250.0):
+        img = draw(c, a, rng=np.random.default_rng(int(a)))
+        e_off = np.linalg.norm(match_template(img, off).centre_px - c)
+        e_fix = np.linalg.norm(match_template(img, fixed).centre_px - c)
+        assert e_off > 0.2 and e_fix < 0.1, (a, e_off, e_fix)

@@ -39,7 +39,8 @@ from peghole.calibration.intrinsics import IntrinsicsConfig, calibrate_intrinsic
 from peghole.calibration.render import RenderConfig, render_target
 from peghole.calibration.targets import ChessboardTarget
 from peghole.errors import CalibrationError, PegholeError
-from peghole.perception.template import Match, MatchConfig, Template, TemplateNotFound, learn_template, match_all
+from peghole.perception.template import (Match, MatchConfig, Template, TemplateNotFound, learn_template, match_all,
+                                         match_template, recentre)
 from peghole.robots.gantry import Gantry, GantryKinematicsConfig, LoggingDriver, PegTask, SequenceConfig, pick_and_insert
 from peghole.sensors.camera import Intrinsics
 from peghole.sensors.shaded import Camera, ShadingConfig, render_shaded
@@ -88,6 +89,8 @@ class GantryCellConfig(_Cfg):
     calib_seed: int = 12345
     template_half_px: int = Field(34, ge=8)
     template_views: int = Field(9, ge=1, description="renders fused into each template (sub-pixel jitter)")
+    template_turn_views: int = Field(3, ge=0, description="renders turned by half a period that put the template's "
+                                     "centre on the object's centre of rotation (0: off)")
     use_side_height: bool = True
     missing: tuple[str, ...] = Field((), description="object names left out of the scene (tests: 'not found')")
 
@@ -237,8 +240,27 @@ def _templates(cfg_json: str) -> dict[str, Template]:
             uv = top_cal.project_ideal(p)
             a0 = float(np.arctan2(*(uv[1] - uv[0])[::-1]))
             period = 360.0 / SYMMETRY[s] if SYMMETRY[s] else 0.0
-            out[name] = learn_template(name, images, centres, cfg.template_half_px, period, a0)
-            out[name].warm(cfg.match)
+            t = learn_template(name, images, centres, cfg.template_half_px, period, a0)
+            if period > 0 and cfg.template_turn_views > 0:
+                # the object turned by half a period (180° keyed, 45° square, 30° hex): where the
+                # turned template finds it says how far the template's centre is off its centre
+                # of rotation (the calibrated camera's projection at the face's height is ~0.13 px
+                # off the true one, and a turned template would carry that offset round)
+                t.warm(cfg.match)
+                offs, angs = [], []
+                for k in range(cfg.template_turn_views):
+                    jit = (rng.uniform(-0.5, 0.5, 2)) / top_cal.K.fx * (top_cal.T_world_cam[2, 3] - z)
+                    o = ObjectPose(name, s, kind, xy_c + jit, np.radians(0.5 * period))
+                    sim = GantrySim(GantryScene(sc, [o] if kind == "peg" else [], [o] if kind == "hole" else []),
+                                    cfg.kinematics, settle_s=0.0)
+                    img = np.full((top_true.K.height, top_true.K.width), 0, np.uint8)
+                    img[roi[1]:roi[3], roi[0]:roi[2]] = render_shaded(sim.geoms_for_render(), top_true, shading, rng, roi)
+                    m = match_template(_undistort(img, top_cal), t, cfg.match)
+                    offs.append(m.centre_px - top_cal.project_ideal(np.array([[o.xy[0], o.xy[1], z]]))[0])
+                    angs.append(m.angle_deg)
+                t = recentre(t, np.mean(offs, axis=0), float(np.mean(angs)))
+            t.warm(cfg.match)
+            out[name] = t
     return out
 
 

@@ -257,6 +257,27 @@ def learn_template(name: str, images: Sequence[np.ndarray], centres_px: Sequence
     return Template(name, master, int(half_px), float(period_deg), float(a0))
 
 
+def recentre(template: Template, turned_offset_px: Sequence[float], angle_deg: float) -> Template:
+    """The template with its centre moved onto the object's centre of rotation.
+
+    ``turned_offset_px`` is where the template, turned by ``angle_deg`` (what ``match_template``
+    returned), found the object in a view turned by that angle, minus where the object's centre
+    was expected: a template whose centre sits ``d`` off the object's centre (e.g. the expected
+    centre came through a camera model that is off by a tenth of a pixel at that height) is found
+    ``R d - d`` off, and once turned its error would turn with it (up to ``2 |d|`` at half a turn,
+    and a keyed part pays it in angle as well). Solves for ``d`` and shifts the master by it."""
+    a = np.radians(angle_deg)
+    R = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])  # cv2's turn of an image vector
+    A = R - np.eye(2)
+    if abs(np.linalg.det(A)) < 0.1:
+        raise PerceptionError(f"recentre {template.name!r}: turn by {angle_deg:.1f}° is too close to none")
+    d = np.linalg.solve(A, np.asarray(turned_offset_px, np.float64))
+    M = np.float32([[1, 0, d[0]], [0, 1, d[1]]])  # content moves by d: the rotation centre to the middle
+    S = template.master.shape[0]
+    master = cv2.warpAffine(template.master, M, (S, S), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    return Template(template.name, master, template.half, template.period_deg, template.a0)
+
+
 @dataclass
 class Match:
     """One match: ``centre_px`` (2,) sub-pixel (u, v) of the object's centre, ``angle_deg`` of
