@@ -107,6 +107,8 @@ class MatchConfig(BaseModel):
     window_px: int = Field(2, ge=1, description="search half-window at each finer level (that level's pixels)")
     prune: float = Field(0.15, ge=0, description="drop candidates whose sweep score is this far below the best")
     keep: int = Field(2, ge=1, description="candidates per template refined at full resolution")
+    quarter_step: bool = Field(False, description="a second sub-degree parabola at fine_step / 4 (rotations "
+                               "at new angles at match time; measured no better over 20 images: p95 0.355° vs 0.329°)")
     prune_full: float = Field(0.03, ge=0, description="sub-degree/sub-pixel only within this of the template's "
                               "best full-resolution score (keep it above min_margin)")
     subpixel: Literal["gradient", "clipped", "intensity"] = "gradient"
@@ -524,10 +526,10 @@ def _refine_mid(im: _Image, template: Template, angles: list[float], centre: np.
     return float(s[k]), float(grid[idx[k]]), c[k], lv
 
 
-def _sub_degree(peaks, angle: float, step: float) -> tuple[float, float, np.ndarray | None]:
+def _sub_degree(peaks, angle: float, step: float, quarter: bool = True) -> tuple[float, float, np.ndarray | None]:
     """Sub-degree angle: the peak score at angle ± ``step`` (climbing while the best is at an
-    end, at most 3 steps), a parabola through the three, then the same at a quarter step on the
-    ``_GRID`` (cached rotations). ``peaks(angles)`` gives (score, centre) per angle. Returns the
+    end, at most 3 steps), a parabola through the three, then (``quarter``) the same at a quarter
+    step on the ``_GRID``. ``peaks(angles)`` gives (score, centre) per angle. Returns the
     angle, the grid angle nearest to it and the centre interpolated between the last three
     (no rotation off the grid is needed)."""
     seen: dict[float, tuple] = {}
@@ -539,7 +541,7 @@ def _sub_degree(peaks, angle: float, step: float) -> tuple[float, float, np.ndar
         return [seen[round(a, 6)] for a in angles]
 
     centre = None
-    for h in (step, 0.25 * step):
+    for h in (step, 0.25 * step) if quarter else (step,):
         if h < step:
             angle = round(angle / _GRID) * _GRID
         for _ in range(3):
@@ -598,7 +600,7 @@ def _refine_sub(im: _Image, template: Template, angle: float, centre: np.ndarray
             return [im.subpixel(template, a, centre)[:2] for a in angles]
     a_grid, c = angle, None
     if P > 0:
-        angle, a_grid, c = _sub_degree(peaks, angle, cfg.fine_step_deg)
+        angle, a_grid, c = _sub_degree(peaks, angle, cfg.fine_step_deg, cfg.quarter_step)
     centre = peaks([angle])[0][1] if c is None else c
     score, _ = _best_in_window(im.pyr[0], template.rotated(a_grid), centre, 1, cfg.method)
     if P > 0:
