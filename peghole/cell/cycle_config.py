@@ -67,7 +67,10 @@ class CycleJob(_Cfg):
     scene: SceneConfig = Field(default_factory=lambda: SceneConfig(shared_error_m=0.0, shared_error_deg=0.0,
                                                                    view_error_m=0.0, view_error_deg=0.0))
     camera: CameraConfig = CameraConfig()
-    scan: ScanPlanConfig = ScanPlanConfig()
+    # the arc sweeps sideways (base y): swept along x, as `peghole localize` does, its last two of 8
+    # poses lie beyond the FR3's reach (0.72-0.78 m from the shoulder); sideways all 8 are reachable
+    # and the holes come out as well (12 placements, benchmarks/perception.py: 0.59 vs 0.69 mm mean)
+    scan: ScanPlanConfig = Field(default_factory=lambda: ScanPlanConfig(sweep_axis="y"))
     perception: PerceptionConfig = PerceptionConfig()
     hand_eye: HandEyeBelief = HandEyeBelief()
     workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
