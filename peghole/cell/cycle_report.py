@@ -52,9 +52,13 @@ def _clouds(result: CycleResult, folder: Path) -> list[Path]:
     spacing = result.job.perception.localize.model_spacing_m
     model = o3d.geometry.PointCloud(cached_model_cloud(result.workpiece, spacing)).transform(result.T_base_part_estimated)
     o3d.io.write_point_cloud(str(folder / "cad_at_estimated_pose.ply"), model)
-    # seed Fig. 8: each reconstructed point's distance to the registered CAD
-    d = np.asarray(pcd.compute_point_cloud_distance(model)) * 1e3
+    # seed Fig. 8: each reconstructed point's distance to the registered CAD's surface
     P = np.asarray(pcd.points)
+    mesh = result.workpiece.mesh
+    scene = o3d.t.geometry.RaycastingScene()
+    V = (np.asarray(mesh.vertices) @ result.T_base_part_estimated[:3, :3].T + result.T_base_part_estimated[:3, 3])
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(P.astype(np.float32))).numpy() * 1e3
     import matplotlib
 
     matplotlib.use("Agg")
