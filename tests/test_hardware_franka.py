@@ -152,6 +152,7 @@ def test_control_loop_hold_then_the_insertion_skill_unchanged(robot):
 
 
 def test_ctrl_c_stops_the_stream_and_a_ptp_move(robot):
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN when run in the background
     robot.move_joints(Q_HOME, speed_factor=0.5)
     q_hold = robot.state().q.copy()
     with pytest.raises(KeyboardInterrupt):
@@ -161,7 +162,7 @@ def test_ctrl_c_stops_the_stream_and_a_ptp_move(robot):
             if i == 50:
                 signal.raise_signal(signal.SIGINT)
     assert not robot.streaming
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before  # the driver put the caller's handler back
     # a slow PTP move interrupted after 0.5 s stops short of its target
     q_far = Q_HOME + np.r_[0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))

@@ -106,8 +106,19 @@ class SimArm(_Timeline):
 
     def drive_and_report(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For a calibration session: move to q, settle, and return the true flange pose (the
-        simulator's) and the one the robot reports (its kinematics at the measured joints)."""
-        self.move(np.asarray(q, float), "calibration pose")
+        simulator's) and the one the robot reports (its kinematics at the measured joints).
+        Between poses the hand goes up, across and down (a straight joint-space move between two
+        views of a board on the table can sweep the fingers into the table)."""
+        from peghole.control.motion import ik_any
+
+        q = np.asarray(q, float)
+        for T_from in (self.model_free.fk(self.q, "tool"), self.model_free.fk(q, "tool")):
+            T_up = T_from.copy()
+            T_up[2, 3] = max(T_up[2, 3] + 0.10, 0.45)
+            sol = ik_any(self.model_free, T_up, [self.q, q])
+            if sol.converged:
+                self.move(sol.q, "calibration: up")
+        self.move(q, "calibration pose")
         self.hold(self.job.motion.settle_s)
         return self.cell.true_flange_pose(), self.model_free.fk(self.q, "flange")
 
