@@ -372,27 +372,11 @@ class InsertionSkill:
             self._compliant_step(T)
         return False
 
-    def _pattern_rate(self, tau: float) -> float:
-        """How fast the pattern's clock runs (≤ 1): eq. 19 is fastest where the hole most likely
-        is, near the estimate; there its clock slows so the path speed stays under
-        ``max_speed_m_s`` (the peg needs ~30-40 ms over the hole to drop in)."""
-        v_max = self.cfg.search.max_speed_m_s
-        if v_max is None or self.cfg.search.pattern != "lissajous":
-            return 1.0
-        k = int(round(tau / self.dt))
-        table = self._pattern_table
-        if table is None or k + 1 >= len(table):
-            self._pattern(tau + self.dt)
-            table = self._pattern_table
-        v = norm(table[k + 1] - table[k]) / self.dt
-        return min(1.0, v_max / v) if v > 0.0 else 1.0
-
     def _pattern(self, tau: float) -> np.ndarray:
         """The pattern's offset (2,) at its own clock τ, from a table computed once per search
-        (interpolated between periods where the clock runs slow; the spiral's arc-length inversion
-        is too slow per step)."""
+        (τ advances in whole periods; the spiral's arc-length inversion is too slow per step)."""
         k = int(round(tau / self.dt))
-        if self._pattern_table is None or k + 1 >= len(self._pattern_table):
+        if self._pattern_table is None or k >= len(self._pattern_table):
             sc = self.cfg.search
             taus = np.arange(0, int(round((sc.timeout_s + 1.0) / self.dt)) + max(k, 0) + 1) * self.dt
             if sc.pattern == "lissajous":
@@ -401,11 +385,7 @@ class InsertionSkill:
                 T = sc.spiral.duration_s()
                 phase = np.mod(taus, 2 * T)
                 self._pattern_table = spiral(np.where(phase <= T, phase, 2 * T - phase), sc.spiral)
-        f = tau / self.dt  # between table samples (a slowed clock): linear interpolation
-        k0 = int(np.floor(f))
-        a = f - k0
-        T = self._pattern_table
-        return T[k0] if a < 1e-9 else (1.0 - a) * T[k0] + a * T[k0 + 1]
+        return self._pattern_table[k]
 
     def _search(self) -> float:
         """Slide along the pattern, pressing; return the time of hole detection.
@@ -485,7 +465,7 @@ class InsertionSkill:
                 if local is not None:
                     local[1] += self.dt  # the local spiral's clock
                 else:
-                    tau += self.dt * self._pattern_rate(tau)
+                    tau += self.dt
                 w = max(w - self.dt / 0.05, 0.0)
             pressing = self.f_n > 0.5 * sc.press_force_N
             if pressing and not suspect and w == 0.0 and tau > sc.ramp_s:
@@ -512,15 +492,13 @@ class InsertionSkill:
             moving = tau_prev != tau or local is not None
             v_xy = (xy - xy_prev) / self.dt if moving else np.zeros(2)
             xy_prev, tau_prev = xy, tau
-            if w > 0.0:
-                # the desired back between where the dip began and where the tip is now: the arm's
-                # lag carries the peg on to the far wall, whose edge lifts it out again; the hole's
-                # centre lies between the two
-                off = sc.hold_back * (np.array([x, y]) - xy_pause)
+            if w > 0.0:  # the desired onto the tip (within 1.5 mm of where the pause began)
+                tip_xy = np.array([x, y])
+                off = tip_xy - xy_pause
                 r_off = norm(off)
-                if r_off > sc.hold_max_m:
-                    off *= sc.hold_max_m / r_off
-                xy = xy + w * (xy_pause + off - xy)
+                if r_off > 0.0015:
+                    tip_xy = xy_pause + off * (0.0015 / r_off)
+                xy = xy + w * (tip_xy - xy)
             if sc.align_to_surface and R_target is None and self.plane.well_posed():
                 # the fitted surface says how the estimated axis is tilted: turn the peg flush with
                 # it (a tilted face dips its low edge into the hole and hooks the far wall)

@@ -78,10 +78,6 @@ class SearchConfig(_Cfg):
     # the same disc by an Archimedean spiral of 1 mm pitch (the capture window is ±0.75 mm) at 30 mm/s
     spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.001, speed_m_s=0.03,
                                                                       max_radius_m=0.0075))
-    max_speed_m_s: float | None = Field(None, gt=0.0, description="Lissajous: its clock slows where the path "
-                                        "would run faster than this (None: eq. 19 as written). 0.03 m/s gave 5/30: "
-                                        "eq. 19 crosses the centre fast and dwells at the edges, so a cap there "
-                                        "starves the coverage where the hole most likely is")
     press_force_N: float = Field(6.0, gt=0.0, description="pressing force: the desired tip runs F/K_z under the "
                                                           "surface ('some millimetres', seed 4.4)")
     ramp_s: float = Field(0.3, gt=0.0, description="the pattern's amplitude ramps in over this time")
@@ -89,10 +85,6 @@ class SearchConfig(_Cfg):
                                                         "full press from the first moment of a fast pattern stalls it)")
     drop_m: float = Field(0.001, gt=0.0, description="hole detected: tip this far below the contact plane")
     pause_drop_m: float = Field(0.0001, gt=0.0, description="a smaller drop pauses the pattern (possible hole)")
-    hold_back: float = Field(1.0, ge=0.0, le=1.0, description="during a pause the desired goes to this share "
-                             "of the way from where the dip began to the tip (1: follow the tip; 0.5 gave 25/30 "
-                             "Lissajous insertions against 27/30)")
-    hold_max_m: float = Field(0.0015, gt=0.0, description="…at most this far from where the dip began, m")
     pause_s: float = Field(0.25, ge=0.0, description="pause per suspected hole (longer while the peg still sinks)")
     cooldown_s: float = Field(0.1, ge=0.0, description="the pattern runs at least this long between pauses, s")
     ceiling_m: float = Field(0.0003, ge=0.0, description="the compliant reference stays at most this far above "
