@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from peghole.cell.cycle import believed_hand_eye, grasp_from_rack, run_cycle
+from peghole.cell.cycle import believed_hand_eye, run_cycle
+from peghole.cell.cycle_arms import grasp_from_rack
 from peghole.cell.cycle_config import CycleJob
 from peghole.errors import ConfigError
 from peghole.robots.fr3 import T_FLANGE_HAND_TCP

@@ -154,21 +154,6 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.rand
     return T_flange_cam_true @ E, {"source": "assumed"}
 
 
-def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, job: CycleJob,
-                    rng: np.random.Generator) -> tuple[np.ndarray, float, float]:
-    """T_flange_tip of a peg picked from its slot (``RackConfig``): play along the pads (TCP x),
-    a centred remainder across them (TCP y, the closing direction), a tilt about the closing axis
-    (the pads leave that rotation free). Returns (T_flange_tip, offset m, tilt deg)."""
-    rc = job.rack
-    r, phi = rc.play_m * np.sqrt(rng.uniform()), rng.uniform(0.0, 2 * np.pi)
-    off = np.array([r * np.cos(phi), rc.centring * r * np.sin(phi), 0.0])
-    tilt = rng.uniform(-1.0, 1.0) * np.radians(rc.max_tilt_deg)
-    T = (T_flange_tcp @ spatial.transform_from(p=off) @ spatial.transform_from(spatial.rotvec_to_matrix([0.0, tilt, 0.0]))
-         @ spatial.transform_from(p=[0.0, 0.0, stickout_m]))
-    nominal_tip = T_flange_tcp @ spatial.transform_from(p=[0.0, 0.0, stickout_m])
-    return T, float(np.linalg.norm(T[:3, 3] - nominal_tip[:3, 3])), float(np.degrees(abs(tilt)))
-
-
 def _tool_pose_along(center: np.ndarray, axis: np.ndarray, height: float, R_hint: np.ndarray) -> np.ndarray:
     """Tool pose ``height`` above ``center`` along ``axis`` (out of the material), z into it,
     x as close to ``R_hint``'s x as the axis allows."""
@@ -321,7 +306,6 @@ def _score(out: HoleOutcome, est, true_hole: Hole) -> None:
     out.error_mm = float(np.linalg.norm(d) * 1e3)
     out.plane_error_mm = float(np.linalg.norm(d - (d @ true_hole.axis) * true_hole.axis) * 1e3)
     out.axis_error_deg = float(np.degrees(spatial.angle_between(est.hole.axis, true_hole.axis)))
-    out.source = est.source
 
 
 def _lift(arm, height: float) -> np.ndarray:

@@ -139,7 +139,6 @@ class SimArm(_Timeline):
     def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
         """The fingers close (the arm holds still) and the peg is in the hand as the slot left it
         (``grasp_from_rack``): the workcell is rebuilt with it, q and the clock carried over."""
-        from peghole.cell.cycle import grasp_from_rack
         from peghole.robots.fr3 import T_FLANGE_HAND_TCP
 
         self.hold(self.job.rack.close_s)
@@ -225,6 +224,21 @@ class HardwareArm(_Timeline):
         out.failure_reason = res.failure_reason
         out.depth_mm = float(res.depth_m * 1e3)
         return bool(res.success)
+
+
+def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, job: CycleJob,
+                    rng: np.random.Generator) -> tuple[np.ndarray, float, float]:
+    """T_flange_tip of a peg picked from its slot (``RackConfig``): play along the pads (TCP x),
+    a centred remainder across them (TCP y, the closing direction), a tilt about the closing axis
+    (the pads leave that rotation free). Returns (T_flange_tip, offset m, tilt deg)."""
+    rc = job.rack
+    r, phi = rc.play_m * np.sqrt(rng.uniform()), rng.uniform(0.0, 2 * np.pi)
+    off = np.array([r * np.cos(phi), rc.centring * r * np.sin(phi), 0.0])
+    tilt = rng.uniform(-1.0, 1.0) * np.radians(rc.max_tilt_deg)
+    T = (T_flange_tcp @ spatial.transform_from(p=off) @ spatial.transform_from(spatial.rotvec_to_matrix([0.0, tilt, 0.0]))
+         @ spatial.transform_from(p=[0.0, 0.0, stickout_m]))
+    nominal_tip = T_flange_tcp @ spatial.transform_from(p=[0.0, 0.0, stickout_m])
+    return T, float(np.linalg.norm(T[:3, 3] - nominal_tip[:3, 3])), float(np.degrees(abs(tilt)))
 
 
 def camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
