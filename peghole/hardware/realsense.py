@@ -169,6 +169,11 @@ class RealSenseCamera:
                 rsc.enable_record_to_file(cfg.record)
         self._pipe = rs.pipeline()
         try:
+            if cfg.playback is not None:
+                # non-real-time before the first frame: set after start, the playback has already
+                # run ahead in real time and drops frames while no one reads (a cycle captures
+                # seconds apart); the device the config resolves is the one start uses
+                rsc.resolve(rs.pipeline_wrapper(self._pipe)).get_device().as_playback().set_real_time(False)
             self._profile = self._pipe.start(rsc)
         except RuntimeError as e:
             where = f"recording {cfg.playback}" if cfg.playback else f"camera {cfg.serial or '(any)'}"
@@ -177,8 +182,6 @@ class RealSenseCamera:
                                  f"check the mode {cfg.width}x{cfg.height}@{cfg.fps} is supported; "
                                  + HOW_TO_CONNECT)) from None
         dev = self._profile.get_device()
-        if cfg.playback is not None:
-            dev.as_playback().set_real_time(False)
         try:
             depth_sensor = dev.first_depth_sensor()
             self.depth_scale = float(depth_sensor.get_depth_scale())
