@@ -8,6 +8,20 @@ p2, k3 of OpenCV — seed 001's radial model), the rays are cast into an Open3D
 averaged (area anti-aliasing), then the optics blur, a global brightness gain and offset, an
 uneven illumination field, sensor noise and 8-bit quantisation are applied.
 
+Super-sampling is adaptive: one ray per pixel centre first; only pixels whose 8 neighbours do
+not all see the same gray — the pixels an edge crosses — get their ss²
+sub-samples. Flat shading makes a pixel inside one face exactly its centre's value, so the
+image equals the full ss² grid's at a fraction of the rays (5-10x faster on the gantry scene),
+except where a sliver narrower than a pixel (a wall seen nearly edge-on) touches no pixel
+centre: 4-7 of the 307,200 pixels of a gantry image differ from the full grid (up to 19 gray
+levels; none at ss = 4 in the top view). 16 samples (ss = 4) are the default: with 4 (ss = 2) an edge's position in the image is
+off by up to 1/4 px, coherently along an edge near a pixel row, and that bias turned a hex
+hole seen through the distorted lens and undistorted by 0.40° against the same hole seen by an
+ideal pinhole (0.04° at ss = 4; docs/architecture.md, gantry cell).
+
+``render_window`` draws a small ideal-pinhole window centred on a sub-pixel point with the same
+rays and shading, without the sensor effects: the gantry cell's render-and-compare refinement.
+
 MuJoCo's offscreen renderer is not used: it needs an OpenGL context (EGL/OSMesa) that CI and
 these machines lack, and it has no lens-distortion model; this ray caster is the one path.
 """
@@ -21,7 +35,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from peghole.calibration.render import RenderConfig, _illumination, _rays
+from peghole.calibration.render import RenderConfig, _illumination, _rays, distort_normalized, undistort_normalized
 from peghole.errors import SensorError
 from peghole.sensors.camera import Intrinsics
 
@@ -31,7 +45,7 @@ class ShadingConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    supersample: int = Field(2, ge=1, le=4)
+    supersample: int = Field(4, ge=1, le=8, description="samples per pixel side at edges (adaptive)")
     light_dir: tuple[float, float, float] = Field((-0.25, -0.45, 1.0), description="towards the light, world frame")
     ambient: float = Field(0.25, ge=0, le=1)
     diffuse: float = Field(0.75, ge=0, le=1)
@@ -70,47 +84,103 @@ class Camera:
 Mesh = tuple[np.ndarray, np.ndarray, float, str]  # (vertices (V, 3) world, faces (F, 3), albedo, name)
 
 
-def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: np.random.Generator,
-                  roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
-    """(H, W) uint8 image of the meshes seen by ``cam`` (true intrinsics, distortion and pose);
-    ``roi`` = (u0, v0, u1, v1) renders only that window (same pixels as in the full image)."""
+@dataclass(frozen=True)
+class RayScene:
+    """Meshes built once for ray casting (Open3D ``RaycastingScene``) with one albedo per mesh
+    (the last entry, 0, is the background's)."""
+
+    scene: object
+    albedo: np.ndarray
+
+
+def ray_scene(meshes: Sequence[Mesh]) -> RayScene:
     import open3d as o3d
 
     if not meshes:
         raise SensorError("render_shaded got no meshes; build the scene first")
-    K, ss = cam.K, cfg.supersample
     scene = o3d.t.geometry.RaycastingScene()
-    albedo = []
-    for V, F, a, _name in meshes:
+    for V, F, _a, _name in meshes:
         scene.add_triangles(o3d.core.Tensor(np.asarray(V, np.float32)), o3d.core.Tensor(np.asarray(F, np.uint32)))
-        albedo.append(a)
-    albedo = np.array(albedo + [0.0], np.float64)
-    xn = _rays(K.width, K.height, tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel()), ss)
+    return RayScene(scene, np.array([m[2] for m in meshes] + [0.0], np.float64))
+
+
+def _cast(rs: RayScene, R: np.ndarray, t: np.ndarray, xn: np.ndarray, cfg: ShadingConfig):
+    """Gray of the rays through normalized image points ``xn`` (..., 2) (NaN: no ray, background),
+    of the same leading shape. Column arithmetic in float32, not BLAS products: a threaded BLAS's
+    workers spin on for ~0.1 s after tall products and took a core from whatever ran next (the
+    matcher measured twice its own CPU time)."""
+    import open3d as o3d
+
+    shape = xn.shape[:-1]
+    x, y = xn[..., 0].ravel(), xn[..., 1].ravel()
+    valid = np.isfinite(x) & np.isfinite(y)
+    x, y = np.where(valid, x, 0.0).astype(np.float32), np.where(valid, y, 0.0).astype(np.float32)
+    R = np.asarray(R, np.float32)
+    rays = np.empty((len(x), 6), np.float32)
+    rays[:, :3] = np.asarray(t, np.float32)
+    for k in range(3):  # world direction R · (x, y, 1)
+        rays[:, 3 + k] = R[k, 0] * x + R[k, 1] * y + R[k, 2]
+    ans = rs.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=0)
+    hit = np.isfinite(ans["t_hit"].numpy()) & valid
+    gid = ans["geometry_ids"].numpy().astype(np.int64)
+    gid[~hit] = len(rs.albedo) - 1
+    n = ans["primitive_normals"].numpy()
+    L = np.asarray(cfg.light_dir, np.float64)
+    L = (L / np.linalg.norm(L)).astype(np.float32)
+    towards = n[:, 0] * rays[:, 3] + n[:, 1] * rays[:, 4] + n[:, 2] * rays[:, 5]
+    nl = (n[:, 0] * L[0] + n[:, 1] * L[1] + n[:, 2] * L[2]) * np.where(towards > 0, -1.0, 1.0)  # the face seen
+    shade = cfg.ambient + cfg.diffuse * np.clip(nl, 0.0, None)
+    gray = np.where(hit, cfg.white_gray * rs.albedo[gid] * shade, cfg.background_gray)
+    return gray.reshape(shape)
+
+
+def _edge_pixels(gray: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels with an 8-neighbour of another gray, and the border. Flat shading
+    gives every face one gray, so a pixel whose neighbours' centres all see its own gray lies in
+    one face (or in faces that look alike: coplanar boxes of a hole module); a straight edge
+    through a pixel always leaves one of its 8 neighbours' centres on the other side."""
+    H, W = gray.shape
+    pad = np.pad(gray, 1, mode="edge")
+    edge = np.zeros((H, W), bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if du or dv:
+                edge |= np.abs(pad[1 + dv:1 + dv + H, 1 + du:1 + du + W] - gray) > 1e-6
+    edge[[0, -1], :] = True
+    edge[:, [0, -1]] = True
+    return edge
+
+
+def _adaptive(rs: RayScene, R, t, centres: np.ndarray, subs, cfg: ShadingConfig) -> np.ndarray:
+    """(H, W) gray: one ray per pixel centre (``centres`` (H, W, 2) normalized), the mean of the
+    ss² sub-sample rays ``subs(rows, cols)`` -> (k, ss², 2) at the pixels an edge crosses."""
+    gray = _cast(rs, R, t, centres, cfg)
+    if cfg.supersample > 1:
+        rows, cols = np.nonzero(_edge_pixels(gray))
+        if len(rows):
+            gray[rows, cols] = _cast(rs, R, t, subs(rows, cols), cfg).mean(axis=1)
+    return gray.astype(np.float32)
+
+
+def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: np.random.Generator,
+                  roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """(H, W) uint8 image of the meshes seen by ``cam`` (true intrinsics, distortion and pose);
+    ``roi`` = (u0, v0, u1, v1) renders only that window (same pixels as in the full image)."""
+    K, ss = cam.K, cfg.supersample
     u0, v0, u1, v1 = roi if roi is not None else (0, 0, K.width, K.height)
     if not (0 <= u0 < u1 <= K.width and 0 <= v0 < v1 <= K.height):
         raise SensorError(f"roi {roi} is outside the {K.width}x{K.height} image")
-    xn = xn[v0 * ss:v1 * ss, u0 * ss:u1 * ss]
-    W, H = u1 - u0, v1 - v0
-    d_cam = np.concatenate([xn, np.ones(xn.shape[:2] + (1,))], axis=2).reshape(-1, 3)
-    valid = np.all(np.isfinite(d_cam), axis=1)
-    d_cam[~valid] = [0.0, 0.0, 1.0]
-    R, t = cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3]
-    d_w = d_cam @ R.T
-    rays = np.concatenate([np.broadcast_to(t, d_w.shape), d_w], axis=1).astype(np.float32)
-    ans = scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
-    hit = np.isfinite(ans["t_hit"].numpy()) & valid
-    gid = ans["geometry_ids"].numpy().astype(np.int64)
-    gid[~hit] = len(albedo) - 1
-    n = ans["primitive_normals"].numpy().astype(np.float64)
-    flip = np.sum(n * d_w, axis=1) > 0
-    n[flip] *= -1
-    L = np.asarray(cfg.light_dir, np.float64)
-    L /= np.linalg.norm(L)
-    shade = cfg.ambient + cfg.diffuse * np.clip(n @ L, 0.0, None)
-    gray = np.where(hit, cfg.white_gray * albedo[gid] * shade, cfg.background_gray)
-    gray = gray.reshape(H * ss, W * ss).astype(np.float32)
-    if ss > 1:
-        gray = gray.reshape(H, ss, W, ss).mean(axis=(1, 3))
+    rs = ray_scene(meshes)
+    kk, dd = tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel())
+    centres = _rays(K.width, K.height, kk, dd, 1)[v0:v1, u0:u1]
+    fine = _rays(K.width, K.height, kk, dd, ss) if ss > 1 else None
+
+    def subs(rows, cols):
+        i = (rows + v0)[:, None] * ss + np.arange(ss)[None, :]
+        j = (cols + u0)[:, None] * ss + np.arange(ss)[None, :]
+        return fine[i[:, :, None], j[:, None, :]].reshape(len(rows), ss * ss, 2)
+
+    gray = _adaptive(rs, cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3], centres, subs, cfg)
     if cfg.blur_sigma_px > 0:
         gray = cv2.GaussianBlur(gray, (0, 0), cfg.blur_sigma_px)
     gain = rng.uniform(*cfg.gain_range)
@@ -121,3 +191,72 @@ def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: 
         gray = gray + rng.normal(0.0, cfg.noise_sigma_gray, gray.shape)
     return np.clip(np.rint(gray), 0, 255).astype(np.uint8)
 
+
+def render_window(rs: RayScene, K: Intrinsics, T_scene_cam: np.ndarray, cfg: ShadingConfig,
+                  centre_px: Sequence[float], half: int, margin: int = 3,
+                  dist: Sequence[float] | None = None) -> np.ndarray:
+    """(2 half + 1)² float32 window of a built scene in the ideal-pinhole image of a camera
+    (``K`` at ``T_scene_cam``), its middle pixel on the sub-pixel point ``centre_px``: light
+    (``cfg.light_dir`` in the scene's frame), super-sampling and blur as ``cfg``; no gain,
+    illumination field or noise.
+
+    ``dist`` None: drawn directly by the pinhole. ``dist`` given (OpenCV's k1 k2 p1 p2 k3): drawn as
+    that lens sees it — super-sampled and blurred in the distorted image, then resampled
+    bilinearly at the window's pixels, the way an undistorted camera image is made — so that the
+    lens's local stretch (radial ≠ tangential at the corners) blurs the view as it blurs the image.
+    Rendered ``margin`` px larger, so that the blur sees real pixels at the window's border."""
+    n = 2 * half + 1
+    cu, cv = float(centre_px[0]), float(centre_px[1])
+    if dist is None or not np.any(dist):
+        gray = _pinhole_block(rs, K, T_scene_cam, cfg, cu - half - margin, cv - half - margin, n + 2 * margin)
+        return np.ascontiguousarray(gray[margin:margin + n, margin:margin + n])
+    d = np.asarray(dist, np.float64)
+    # where the window's ideal pixels lie in the distorted image
+    g = np.arange(n, dtype=np.float64) - half
+    U, V = np.meshgrid(cu + g, cv + g)
+    xn = np.column_stack([(U.ravel() - K.cx) / K.fx, (V.ravel() - K.cy) / K.fy])
+    xd = distort_normalized(xn, d)
+    ud, vd = xd[:, 0] * K.fx + K.cx, xd[:, 1] * K.fy + K.cy
+    u0, v0 = int(np.floor(ud.min())) - margin, int(np.floor(vd.min())) - margin
+    W, H = int(np.ceil(ud.max())) + margin + 1 - u0, int(np.ceil(vd.max())) + margin + 1 - v0
+    # the rays of that block of distorted pixels (centres and a one-pixel border), inverted exactly;
+    # sub-samples interpolated between them (as ``calibration.render._rays``)
+    gu, gv = np.meshgrid(np.arange(u0 - 1, u0 + W + 1, dtype=np.float64), np.arange(v0 - 1, v0 + H + 1, dtype=np.float64))
+    rays = undistort_normalized(np.column_stack([(gu.ravel() - K.cx) / K.fx, (gv.ravel() - K.cy) / K.fy]), d)
+    rays = rays.reshape(H + 2, W + 2, 2)
+    ss = cfg.supersample
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+
+    def subs(rows, cols):  # bilinear between the pixel-centre rays (index 1 = the block's first pixel)
+        x = (cols[:, None, None] + 1 + off[None, None, :] + 0.0 * off[None, :, None]).ravel()
+        y = (rows[:, None, None] + 1 + off[None, :, None] + 0.0 * off[None, None, :]).ravel()
+        i, j = np.floor(y).astype(int), np.floor(x).astype(int)
+        fy, fx = (y - i)[:, None], (x - j)[:, None]
+        r = ((1 - fy) * ((1 - fx) * rays[i, j] + fx * rays[i, j + 1]) + fy * ((1 - fx) * rays[i + 1, j] + fx * rays[i + 1, j + 1]))
+        return r.reshape(len(rows), ss * ss, 2)
+
+    gray = _adaptive(rs, T_scene_cam[:3, :3], T_scene_cam[:3, 3], rays[1:-1, 1:-1], subs, cfg)
+    if cfg.blur_sigma_px > 0:
+        gray = cv2.GaussianBlur(gray, (0, 0), cfg.blur_sigma_px)
+    mx, my = (ud - u0).astype(np.float32).reshape(n, n), (vd - v0).astype(np.float32).reshape(n, n)
+    return np.ascontiguousarray(cv2.remap(gray, mx, my, cv2.INTER_LINEAR))
+
+
+def _pinhole_block(rs: RayScene, K: Intrinsics, T_scene_cam: np.ndarray, cfg: ShadingConfig, u0: float, v0: float,
+                   n: int) -> np.ndarray:
+    """n × n gray block of the ideal pinhole image whose top-left pixel is (u0, v0) (sub-pixel),
+    super-sampled and blurred."""
+    ss = cfg.supersample
+    grid = np.arange(n, dtype=np.float64)
+    U, V = np.meshgrid((grid + u0 - K.cx) / K.fx, (grid + v0 - K.cy) / K.fy)
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+
+    def subs(rows, cols):
+        x = (cols[:, None, None] + u0 + off[None, None, :] - K.cx) / K.fx + 0.0 * off[None, :, None]
+        y = (rows[:, None, None] + v0 + off[None, :, None] - K.cy) / K.fy + 0.0 * off[None, None, :]
+        return np.stack([x, y], axis=-1).reshape(len(rows), ss * ss, 2)
+
+    gray = _adaptive(rs, T_scene_cam[:3, :3], T_scene_cam[:3, 3], np.stack([U, V], axis=-1), subs, cfg)
+    if cfg.blur_sigma_px > 0:
+        gray = cv2.GaussianBlur(gray, (0, 0), cfg.blur_sigma_px)
+    return gray
