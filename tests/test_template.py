@@ -144,3 +144,30 @@ def test_recentre_puts_the_template_on_the_centre_of_rotation():
         e_off = np.linalg.norm(match_template(img, off).centre_px - c)
         e_fix = np.linalg.norm(match_template(img, fixed).centre_px - c)
         assert e_off > 0.2 and e_fix < 0.1, (a, e_off, e_fix)
+
+
+def test_refine_ecc_recovers_a_known_turn_and_shift():
+    """A view drawn at the believed pose against the part drawn up to 0.4 px and 0.6° away,
+    brighter, noisy: the ECC alignment returns the true centre and the turn. (The drawing's own
+    1/8 px rasterisation moves the key's short edges by up to 1/16 px: ~0.08° at its radius.)"""
+    from peghole.perception.template import refine_ecc
+
+    c0, a0 = np.array([160.0, 120.0]), 30.0
+    view = draw(c0, a0, noise=0.0).astype(np.float32)[120 - 26:120 + 27, 160 - 26:160 + 27]
+    for k, (d, turn) in enumerate((((0.31, -0.25), 0.45), ((-0.2, 0.35), -0.6), ((0.0, 0.0), 0.2))):
+        c = c0 + d
+        img = draw(c, a0 + turn, gain=1.2, offset=-20.0, rng=np.random.default_rng(k)).astype(np.float32)
+        rho, centre, got = refine_ecc(img, view, c0)
+        assert rho > 0.98
+        assert np.linalg.norm(centre - c) < 0.05, (centre, c)
+        assert abs(got - turn) < 0.1, (got, turn)
+
+
+def test_refine_ecc_gives_up_on_a_view_that_does_not_fit():
+    from peghole.perception.template import refine_ecc
+
+    view = draw((160.0, 120.0), 0.0, noise=0.0).astype(np.float32)[94:147, 134:187]
+    elsewhere = draw((60.0, 60.0), 0.0).astype(np.float32)  # the part is 100 px away
+    assert refine_ecc(elsewhere, view, (160.0, 120.0)) is None
+    with pytest.raises(Exception, match="odd side"):
+        refine_ecc(elsewhere, view[:-1, :-1], (160.0, 120.0))

@@ -49,11 +49,13 @@ the object's reference direction turns from ``a0`` to ``a0 − angle``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Literal, Sequence
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.optimize import linear_sum_assignment  # at import, not in the first match (~0.1 s)
 
 from peghole.errors import PerceptionError
 
@@ -232,6 +234,7 @@ class Template:
     def warm(self, cfg: "MatchConfig") -> None:
         """Fill the caches the search uses (learning time, not search time): the rotation
         averages and the stacks of rotated templates at every level's angle step."""
+        _one_blas_thread()  # the thread-pool controller inspects the loaded libraries once
         for L in range(cfg.levels + 1):
             self.mean_over_rotations(L)
         self.stack(cfg.coarse_step_deg, cfg.levels, cfg.method)
@@ -608,7 +611,8 @@ def _refine_sub(im: _Image, template: Template, angle: float, centre: np.ndarray
     return Match(template.name, centre, float(angle), float(score))
 
 
-def _candidates(im: _Image, template: Template, exclude: Sequence[tuple[float, float, float]] = ()) -> list[Match]:
+def _candidates(im: _Image, template: Template, exclude: Sequence[tuple[float, float, float]] = (),
+                sub: bool = True) -> list[Match]:
     """Refined matches at the template's top-k candidate peaks, best first. Candidates are
     dropped after the sweep and again after the mid-level refinement when they score more than
     ``prune`` (then ``prune / 3``) below the template's best."""
@@ -642,7 +646,12 @@ def _candidates(im: _Image, template: Template, exclude: Sequence[tuple[float, f
     mid = prune([_refine_mid(im, template, a, c, lv) for (_, a, c, lv) in swept], cfg.prune / 3.0)
     mid = sorted(mid, key=lambda x: -x[0])[:cfg.keep]
     full = prune([_refine_full(im, template, a, c, lv) for (_, a, c, lv) in mid], cfg.prune_full)
-    out = [_refine_sub(im, template, a, c) for (_, a, c) in full]
+    if sub:
+        out = [_refine_sub(im, template, a, c) for (_, a, c) in full]
+    else:  # the full-resolution grid (1 px, fine_step_deg): a later stage refines it
+        P = template.period_deg
+        out = [Match(template.name, np.asarray(c, np.float64), float(a % P) if P > 0 else float(a), sc)
+               for (sc, a, c) in full]
     return sorted(out, key=lambda m: -m.score)
 
 
@@ -659,19 +668,21 @@ def match_template(image: np.ndarray, template: Template, cfg: MatchConfig = Mat
     return m
 
 
-def match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig = MatchConfig()) -> dict[str, Match | TemplateNotFound]:
+def match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig = MatchConfig(),
+              coarse: Sequence[str] = ()) -> dict[str, Match | TemplateNotFound]:
     """Match every template in one image (one shared pyramid) and assign templates to distinct
     locations by the best total score; a missing object maps to its ``TemplateNotFound`` (best
-    score), an ambiguous one to ``TemplateAmbiguous``, instead of raising."""
+    score), an ambiguous one to ``TemplateAmbiguous``, instead of raising. The templates named
+    in ``coarse`` skip the sub-degree / sub-pixel stage (their match is the full-resolution grid
+    pose, for a later refinement such as ``refine_ecc``)."""
     with _one_blas_thread():
-        return _match_all(image, templates, cfg)
+        return _match_all(image, templates, cfg, frozenset(coarse))
 
 
-def _match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig) -> dict[str, Match | TemplateNotFound]:
-    from scipy.optimize import linear_sum_assignment
-
+def _match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfig,
+               coarse: frozenset = frozenset()) -> dict[str, Match | TemplateNotFound]:
     im = _Image(image, cfg)
-    cands = {t.name: _candidates(im, t) for t in templates}
+    cands = {t.name: _candidates(im, t, sub=t.name not in coarse) for t in templates}
     names = [t.name for t in templates]
     r_same = 0.5 * min(t.half for t in templates)
     locs: list[np.ndarray] = []  # distinct locations over all candidates
@@ -706,7 +717,7 @@ def _match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfi
         if n in out:
             continue
         t = next(t for t in templates if t.name == n)
-        again = [m for m in _candidates(im, t, taken) if min((np.linalg.norm(m.centre_px - np.array(e[:2])) for e in taken),
+        again = [m for m in _candidates(im, t, taken, sub=n not in coarse) if min((np.linalg.norm(m.centre_px - np.array(e[:2])) for e in taken),
                                                               default=np.inf) >= r_same]
         if again and (not ncc or again[0].score >= cfg.min_score):
             out[n] = again[0]
@@ -746,6 +757,59 @@ def _match_all(image: np.ndarray, templates: Sequence[Template], cfg: MatchConfi
                     ambiguous[n] = TemplateAmbiguous(n, s, alt, cfg.min_margin, out[n].centre_px, other)
         out.update(ambiguous)
     return {n: out[n] for n in names}
+
+
+@lru_cache(maxsize=4)
+def _disc(n: int) -> np.ndarray:
+    r = (n - 1) / 2.0
+    yy, xx = np.mgrid[0:n, 0:n]
+    return (((xx - r) ** 2 + (yy - r) ** 2 <= (r + 0.5) ** 2) * 255).astype(np.uint8)
+
+
+@lru_cache(maxsize=16)
+def _all_valid(shape: tuple[int, int]) -> np.ndarray:
+    return np.full(shape, 255, np.uint8)
+
+
+def refine_ecc(image: np.ndarray, view: np.ndarray, centre_px: Sequence[float], max_shift_px: float = 2.0,
+               max_turn_deg: float = 2.0, iterations: int = 50, eps: float = 1e-6) -> tuple[float, np.ndarray, float] | None:
+    """Continuous sub-pixel / sub-degree alignment of a template drawn at a match's pose.
+
+    ``view`` (n × n, n odd) shows the object as the match believes it lies — its centre on the
+    window's middle pixel, turned as matched (e.g. rendered there from the object's model). The
+    rotation and translation that maximise the enhanced correlation coefficient between ``view``
+    and ``image`` (OpenCV's ``findTransformECC``, ``MOTION_EUCLIDEAN``: zero-mean normalised like
+    NCC, so invariant to brightness gain and offset; Gauss-Newton on exact warps, no grid, no
+    parabola) say how far the match is off. Starts from no rotation: OpenCV reads the angle of a
+    Euclidean warp with ``asin``, so a start beyond ±90° is folded. Returns (correlation, centre
+    (2,) in ``image`` pixels, turn in degrees, cv2's sense as ``Match.angle_deg``), or None when
+    it does not converge or leaves ``max_shift_px`` / ``max_turn_deg``. Only the disc inscribed in
+    the window counts (``findTransformECCWithMask``): its corners reach what lies around the part
+    (a hole's square plate), which need not share the part's symmetry — a hex bore matched
+    modulo 60° in a plate that repeats every 90° put the plate's corners in the wrong place,
+    0.3° of error at the image corners."""
+    n = view.shape[0]
+    if view.ndim != 2 or view.shape[1] != n or n % 2 == 0:
+        raise PerceptionError(f"refine_ecc: the view must be square with an odd side, got {view.shape}")
+    h = (n - 1) / 2.0
+    c = np.asarray(centre_px, np.float64)
+    # the image around the window only (room for the shift and the turned corners): ECC takes
+    # the gradient of its whole input image at every call
+    r = int(np.ceil(h * np.sqrt(2.0) + max_shift_px)) + 3
+    u0, v0 = max(0, int(c[0]) - r), max(0, int(c[1]) - r)
+    crop = np.ascontiguousarray(image[v0:int(c[1]) + r + 1, u0:int(c[0]) + r + 1], np.float32)
+    W = np.float32([[1, 0, c[0] - h - u0], [0, 1, c[1] - h - v0]])
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(iterations), float(eps))
+    try:
+        rho, W = cv2.findTransformECCWithMask(np.ascontiguousarray(view, np.float32), crop, _disc(n),
+                                              _all_valid(crop.shape[:2]), W, cv2.MOTION_EUCLIDEAN, crit, 1)
+    except cv2.error:
+        return None
+    turn = float(np.degrees(np.arctan2(W[0, 1], W[0, 0])))
+    centre = W[:, :2].astype(np.float64) @ [h, h] + W[:, 2] + [u0, v0]
+    if np.linalg.norm(centre - c) > max_shift_px or abs(turn) > max_turn_deg:
+        return None
+    return float(rho), centre, turn
 
 
 def pair_pegs_holes(matches: dict[str, Match | TemplateNotFound], shapes: Sequence[str]) -> list[tuple[str, Match | None, Match | None]]:

@@ -374,7 +374,7 @@ class GantrySim:
             p = d.geom_xpos[gid]
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
             if m.geom_type[gid] == mujoco.mjtGeom.mjGEOM_BOX:
-                V, F = _box_mesh(m.geom_size[gid])
+                V, F = box_mesh(m.geom_size[gid])
             elif m.geom_type[gid] == mujoco.mjtGeom.mjGEOM_MESH:
                 mid = m.geom_dataid[gid]
                 va, vn = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
@@ -387,7 +387,7 @@ class GantrySim:
         return out
 
 
-def _box_mesh(half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def box_mesh(half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
     V = s * np.asarray(half)[:3]
     F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
