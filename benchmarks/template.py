@@ -8,7 +8,9 @@ Images: the cell's ray-cast top views of random layouts (4 pegs + 4 holes, rando
 brightness gain 0.7-1.25, offset ±15, uneven light, noise), undistorted with the calibrated model;
 pixel error against the true camera's ideal projection of each object's centre, angle error in
 the image modulo the shape's symmetry (round left out). Both methods run the same coarse-to-fine
-360° search (``perception.template``), only the score differs (TM_CCOEFF_NORMED vs TM_CCORR).
+360° search (``perception.template``), only the score differs (TM_CCOEFF_NORMED vs TM_CCORR); the third row is
+the cell's default, NCC then the render-and-compare refinement of the hex and keyed parts
+(``cell/gantry_refine.py``).
 Calibration: table-plane points over the whole workspace are projected by the true camera (with
 its lens distortion) and mapped back by (a) the seed's "point coordinates" model, a homography
 from the four outer corners of the board lying on the table, no distortion, and (b) the grid
@@ -30,7 +32,7 @@ import numpy as np
 from peghole import spatial
 from peghole.calibration.render import RenderConfig, render_target
 from peghole.cell.gantry_job import (GantryCellConfig, _board, _calibrated_cell, _object_centre_z, _templates,
-                                     _undistort, pixels_to_plane)
+                                     _undistort, find_objects, pixels_to_plane, refined_names)
 from peghole.perception.template import Match, MatchConfig, match_all
 from peghole.sensors.shaded import render_shaded
 from peghole.sim.gantry import SYMMETRY, GantryScene, GantrySim
@@ -61,15 +63,21 @@ def matching(n_images: int) -> None:
     tmpl = _templates(key)
     data = _images(cfg, n_images, top_cal)
     res = {}
-    for method in ("ncc", "cc"):
-        mc = MatchConfig(method=method)
+    refined = refined_names(cfg, tmpl)
+    for method in ("ncc", "cc", "ncc + render"):
+        mc = MatchConfig(method=method.split()[0])
         for t in tmpl.values():
             t.warm(mc)
         match_all(data[0][0], list(tmpl.values()), mc)  # warm the lazily cached rotations
+
+        def find(img):
+            if method == "ncc + render":  # the cell's default: hex and keyed parts refined
+                return find_objects(img, tmpl, top_cal, cfg, refined)
+            return match_all(img, list(tmpl.values()), mc)
         r = {"px": [], "deg": [], "wrong": 0, "t": [], "cpu": []}
         for img, truth in data:
             t0, c0 = time.perf_counter(), time.process_time()
-            out = match_all(img, list(tmpl.values()), mc)
+            out = find(img)
             r["t"].append(time.perf_counter() - t0)
             r["cpu"].append(time.process_time() - c0)
             for name, (uv, d, sym) in truth.items():
@@ -97,9 +105,12 @@ def matching(n_images: int) -> None:
               f"{q(r['px'], lambda a: np.percentile(a, 95)):.3f} | {q(r['px'], np.max):.3f} | {q(r['deg'], np.mean):.3f} | "
               f"{q(r['deg'], lambda a: np.percentile(a, 95)):.3f} | {q(r['deg'], np.max):.3f} | "
               f"{1e3 * np.median(r['t']):.1f} | {1e3 * np.median(r['cpu']):.1f} |")
-    a, b = res["cc"], res["ncc"]
+    a, b, c = res["cc"], res["ncc"], res["ncc + render"]
     print(f"\nratios cc / ncc: wrong {a['wrong']} / {b['wrong']}, px mean {q(a['px'], np.mean) / q(b['px'], np.mean):.2f}, "
           f"angle mean {q(a['deg'], np.mean) / q(b['deg'], np.mean):.2f}, time {np.median(a['t']) / np.median(b['t']):.2f}")
+    print(f"ratios ncc / ncc + render: px mean {q(b['px'], np.mean) / q(c['px'], np.mean):.2f}, angle p95 "
+          f"{q(b['deg'], lambda x: np.percentile(x, 95)) / q(c['deg'], lambda x: np.percentile(x, 95)):.2f}, "
+          f"time {np.median(b['t']) / np.median(c['t']):.2f}")
     mm_px = (cfg.top.eye_m[2] - cfg.scene.peg_length_m) / top_cal.K.fx * 1e3
     print(f"(1 px ≈ {mm_px:.3f} mm on a peg's top face; targets ≤ 0.3 px, ≤ 0.3°, ≤ 50 ms)")
 

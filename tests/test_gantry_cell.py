@@ -24,9 +24,9 @@ def test_calibration_of_both_cameras(report):
 def test_cell_finds_everything_and_inserts_every_peg(report):
     objs = report["objects"]
     assert len(objs) == 8 and all(o["found"] for o in objs)
-    assert max(o["position_error_mm"] for o in objs) < 0.3
-    assert max(o["px_error"] for o in objs) < 0.6
-    assert max(o["angle_error_deg"] for o in objs if o["angle_defined"]) < 0.6
+    assert max(o["position_error_mm"] for o in objs) < 0.2  # the issue's targets
+    assert max(o["px_error"] for o in objs) < 0.3
+    assert max(o["angle_error_deg"] for o in objs if o["angle_defined"]) < 0.3
     assert all(abs(o["height_mm"] - 35.0) < 2.0 for o in objs if o["name"].startswith("peg"))
     assert all(p["inserted"] for p in report["pegs"])
     assert sum(report["pulse_totals"].values()) > 0
@@ -48,3 +48,32 @@ def test_command_writes_json(tmp_path, capsys):
     row = data["objects"][0]
     assert {"name", "position_error_mm", "angle_error_deg", "inserted"} <= set(row)
     assert "pulses sent" in capsys.readouterr().out
+
+
+def test_render_refinement_corrects_the_keyed_and_hex_parts():
+    """Seed 47: a keyed peg at the workspace's far corner shows its side walls; NCC alone errs
+    by 0.36°, the views rendered at its pose bring it under 0.2°."""
+    err = {}
+    for refine in ("none", "render"):
+        rep = run_gantry(GantryCellConfig(seed=47, refine=refine))
+        err[refine] = {o["name"]: o["angle_error_deg"] for o in rep["objects"] if o["angle_defined"]}
+    assert err["none"]["peg_keyed"] > 0.3
+    assert err["render"]["peg_keyed"] < 0.2
+    assert max(err["render"].values()) < 0.3
+
+
+def test_a_peg_hidden_in_the_side_view_keeps_its_model_height():
+    """Seed 29: the round peg stands behind another peg as the side camera sees it; the silhouette's
+    top edge would read 36.6 mm and move the peg 0.37 mm through the top camera's ray."""
+    from peghole.cell.gantry_job import _calibrated_cell, hidden_in_side
+
+    rep = run_gantry(GantryCellConfig(seed=29))
+    peg = next(o for o in rep["objects"] if o["name"] == "peg_round")
+    assert peg["height_from"] == "model" and peg["position_error_mm"] < 0.1
+    assert any(o["height_from"] == "side camera" for o in rep["objects"] if o["name"].startswith("peg"))
+    cfg = GantryCellConfig()
+    _, side, _ = _calibrated_cell(cfg.model_dump_json())
+    near, far = np.array([0.20, 0.10]), np.array([0.205, 0.22])  # the side camera looks along +y
+    assert hidden_in_side(side, far, [near], cfg.scene)
+    assert not hidden_in_side(side, near, [far], cfg.scene)
+    assert not hidden_in_side(side, far, [near + [0.08, 0.0]], cfg.scene)  # beside it, not in front

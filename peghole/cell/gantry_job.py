@@ -27,7 +27,7 @@ import json
 import time
 from functools import lru_cache
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import cv2
 import numpy as np
@@ -38,6 +38,7 @@ from peghole import spatial
 from peghole.calibration.intrinsics import IntrinsicsConfig, calibrate_intrinsics, target_pose
 from peghole.calibration.render import RenderConfig, render_target
 from peghole.calibration.targets import ChessboardTarget
+from peghole.cell.gantry_refine import prepare_views, refine_by_render
 from peghole.errors import CalibrationError, PegholeError
 from peghole.perception.template import (Match, MatchConfig, Template, TemplateNotFound, learn_template, match_all,
                                          match_template, recentre)
@@ -92,6 +93,15 @@ class GantryCellConfig(_Cfg):
     template_turn_views: int = Field(3, ge=0, description="renders turned by half a period that put the template's "
                                      "centre on the object's centre of rotation (0: off)")
     use_side_height: bool = True
+    refine: Literal["render", "none"] = Field("render", description="render: matches corrected against a view of "
+                                              "the object rendered at its pose (cell/gantry_refine.py); none: NCC only")
+    refine_supersample: int = Field(4, ge=1, le=8, description="samples per pixel side at the rendered view's edges")
+    refine_passes: int = Field(2, ge=1, description="renders per object at most (again after a large correction)")
+    refine_again_px: float = Field(0.6, ge=0, description="a first correction larger than this renders again")
+    refine_again_deg: float = Field(0.6, ge=0, description="(the second pass turned a keyed peg by up to 0.27° "
+                                    "after first turns of 0.9-1.6°; 0.11° after 0.45°)")
+    refine_shapes: tuple[str, ...] = Field(("hex", "keyed"), description="shapes refined (~6 ms each): the NCC angle "
+                                           "of a square part is already within 0.15° and a round one has none")
     missing: tuple[str, ...] = Field((), description="object names left out of the scene (tests: 'not found')")
 
 
@@ -199,7 +209,20 @@ def _undistort(img: np.ndarray, cam: Camera) -> np.ndarray:
 
 
 def _object_centre_z(obj: ObjectPose, sc: GantrySceneConfig) -> float:
-    return sc.peg_length_m if obj.kind == "peg" else sc.hole_depth_m
+    return _face_z(obj.name, sc)
+
+
+def _face_z(name: str, sc: GantrySceneConfig) -> float:
+    """Height of the face the top camera matches: a peg's top, a hole's entry."""
+    return sc.peg_length_m if name.startswith("peg_") else sc.hole_depth_m
+
+
+def table_pose(top_cal: Camera, m: Match, template: Template, z: float) -> tuple[np.ndarray, float]:
+    """(x, y) and yaw on the plane at height ``z`` of a match in the undistorted top image."""
+    d = m.direction_img(template)
+    uv = np.array([m.centre_px, m.centre_px + 8.0 * np.array([np.cos(d), np.sin(d)])])
+    w = ideal_pixels_to_plane(top_cal, uv, _plane_z(z))
+    return w[0, :2], float(np.arctan2(*(w[1] - w[0])[:2][::-1]))
 
 
 @lru_cache(maxsize=4)
@@ -289,11 +312,65 @@ def side_height(side: Camera, img_side: np.ndarray, xy: np.ndarray, apothem: flo
     return float(zs[i] + f * (zs[i + 1] - zs[i]))
 
 
+def hidden_in_side(side: Camera, xy: np.ndarray, others_xy: list[np.ndarray], sc: GantrySceneConfig) -> bool:
+    """Whether another peg (found by the top camera at ``others_xy``) stands nearer to the side
+    camera and overlaps this peg's columns in the side image: its top edge, seen from below the
+    pegs' tops, is higher in the image than this peg's and would read as a taller peg (1-2.3 mm
+    over 50 trials, 0.2-0.37 mm of table error through the top camera's ray)."""
+    r = sc.peg_apothem_m + sc.key_protrusion_m
+    eye = side.T_world_cam[:3, 3]
+
+    def columns(p):
+        u = side.project(np.array([[p[0] - r, p[1], sc.peg_length_m], [p[0] + r, p[1], sc.peg_length_m]]))[:, 0]
+        return min(u), max(u)
+
+    a0, a1 = columns(xy)
+    d = np.linalg.norm(np.asarray(xy) - eye[:2])
+    for q in others_xy:
+        b0, b1 = columns(q)
+        if np.linalg.norm(np.asarray(q) - eye[:2]) < d and b0 < a1 and a0 < b1:
+            return True
+    return False
+
+
 def _angle_err_deg(est: float, true: float, symmetry: int) -> float:
     if symmetry == 0:
         return 0.0
     p = 2 * np.pi / symmetry
     return float(np.degrees(abs((est - true + 0.5 * p) % p - 0.5 * p)))
+
+
+def find_objects(und: np.ndarray, templates: dict[str, Template], top_cal: Camera, cfg: GantryCellConfig,
+                 refined: list[str]) -> dict[str, Match | TemplateNotFound]:
+    """The cell's vision on the undistorted top image: the NCC search over 360° for every
+    template, then the objects ``refined`` corrected against views rendered at their poses."""
+    matches = match_all(und, list(templates.values()), cfg.match, coarse=refined)
+    und_f = und.astype(np.float32) if refined else None
+    view_shading = cfg.shading.model_copy(update={"supersample": cfg.refine_supersample})
+    for name in refined:
+        m = matches[name]
+        t, z = templates[name], _face_z(name, cfg.scene)
+        for _ in range(cfg.refine_passes if isinstance(m, Match) else 0):
+            xy, yaw = table_pose(top_cal, m, t, z)
+            r = refine_by_render(und_f, m, name, xy, yaw, z, top_cal, cfg.scene, view_shading, t.half, t.period_deg)
+            if r is None:
+                break
+            # a view rendered where the object is not shows its walls from a slightly other side:
+            # after a large correction the next pass renders it again at the corrected pose
+            P = t.period_deg or 360.0
+            moved = np.linalg.norm(r.centre_px - m.centre_px) > cfg.refine_again_px or \
+                abs((r.angle_deg - m.angle_deg + 0.5 * P) % P - 0.5 * P) > cfg.refine_again_deg
+            matches[name] = m = r
+            if not moved:
+                break
+    return matches
+
+
+def refined_names(cfg: GantryCellConfig, templates: dict[str, Template]) -> list[str]:
+    """The objects the render-and-compare stage refines (their models built here, once)."""
+    names = [n for n in templates if n.split("_", 1)[1] in cfg.refine_shapes] if cfg.refine == "render" else []
+    prepare_views(cfg.scene, names)
+    return names
 
 
 def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
@@ -311,30 +388,32 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
                             [h for h in scene.holes if h.name not in cfg.missing])
     sim = GantrySim(scene, cfg.kinematics)
     meshes = sim.geoms_for_render()
+    refined = refined_names(cfg, templates)  # the parts' models, built once per cell like the templates
     img_top = render_shaded(meshes, cfg.top.camera(), cfg.shading, rng)
     img_side = render_shaded(meshes, cfg.side.camera(), cfg.shading, rng)
     t0, c0 = time.perf_counter(), time.process_time()
     und = _undistort(img_top, top_cal)
-    matches = match_all(und, list(templates.values()), cfg.match)
+    matches = find_objects(und, templates, top_cal, cfg, refined)
     t_match, c_match = time.perf_counter() - t0, time.process_time() - c0
     truth = {o.name: o for o in full_scene.pegs + full_scene.holes}
     est: dict[str, dict] = {}
+    pegs_xy = {n: ideal_pixels_to_plane(top_cal, m.centre_px, _plane_z(_face_z(n, sc)))[0, :2]
+               for n, m in matches.items() if n.startswith("peg_") and isinstance(m, Match)}
     for name, m in matches.items():
         o = truth[name]
         if isinstance(m, TemplateNotFound):
             est[name] = {"found": False, "best_score": m.best_score, "reason": str(m)}
             continue
-        z = _object_centre_z(o, sc)
-        if o.kind == "peg" and cfg.use_side_height:
-            xy0 = ideal_pixels_to_plane(top_cal, m.centre_px, _plane_z(z))[0, :2]
-            h = side_height(side_cal, img_side, xy0, sc.peg_apothem_m)
-            z = h if h is not None and abs(h - z) < 0.01 else z
-        d = m.direction_img(templates[name])
-        uv = np.array([m.centre_px, m.centre_px + 8.0 * np.array([np.cos(d), np.sin(d)])])
-        w = ideal_pixels_to_plane(top_cal, uv, _plane_z(z))
-        yaw = float(np.arctan2(*(w[1] - w[0])[:2][::-1]))
-        est[name] = {"found": True, "xy": w[0, :2], "z": z, "yaw": yaw, "score": m.score, "uv": m.centre_px,
-                     "px_error": float(np.linalg.norm(m.centre_px - cfg_true_uv(cfg, o, sc)))}
+        z, z_source = _face_z(name, sc), "model"
+        if name in pegs_xy and cfg.use_side_height:
+            xy0 = pegs_xy[name]
+            others = [p for n, p in pegs_xy.items() if n != name]
+            h = None if hidden_in_side(side_cal, xy0, others, sc) else side_height(side_cal, img_side, xy0, sc.peg_apothem_m)
+            if h is not None and abs(h - z) < 0.01:
+                z, z_source = h, "side camera"
+        xy, yaw = table_pose(top_cal, m, templates[name], z)
+        est[name] = {"found": True, "xy": xy, "z": z, "z_source": z_source, "yaw": yaw, "score": m.score,
+                     "uv": m.centre_px, "px_error": float(np.linalg.norm(m.centre_px - cfg_true_uv(cfg, o, sc)))}
     driver = LoggingDriver(sink=sim)
     gantry = Gantry(driver, cfg.kinematics)
     objects, per_peg = [], []
@@ -365,7 +444,7 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
                            true_angle_deg=float(np.degrees(o.yaw) % 360), detected_angle_deg=float(np.degrees(e["yaw"]) % 360),
                            angle_error_deg=_angle_err_deg(e["yaw"], o.yaw, SYMMETRY[o.shape]),
                            angle_defined=SYMMETRY[o.shape] != 0, px_error=e["px_error"], score=e["score"],
-                           height_mm=1e3 * e["z"])
+                           height_mm=1e3 * e["z"], height_from=e["z_source"])
             else:
                 row.update(position_error_mm=None, angle_error_deg=None, best_score=e["best_score"])
             objects.append(row)
