@@ -100,8 +100,10 @@ class GantryCellConfig(_Cfg):
     refine_again_px: float = Field(0.6, ge=0, description="a first correction larger than this renders again")
     refine_again_deg: float = Field(0.6, ge=0, description="(the second pass turned a keyed peg by up to 0.27° "
                                     "after first turns of 0.9-1.6°; 0.11° after 0.45°)")
-    refine_shapes: tuple[str, ...] = Field(("hex", "keyed"), description="shapes refined (~6 ms each): the NCC angle "
-                                           "of a square part is already within 0.15° and a round one has none")
+    refine_objects: tuple[str, ...] = Field(("peg_round", "peg_hex", "hole_hex", "peg_keyed", "hole_keyed"),
+                                            description="objects refined (~5 ms each; a round part in translation "
+                                            "only): a square part's NCC pose is already within 0.22° and 0.27 px, "
+                                            "a round hole's within 0.2 px; a round peg's lit wall pulled it 0.3 px")
     missing: tuple[str, ...] = Field((), description="object names left out of the scene (tests: 'not found')")
 
 
@@ -368,7 +370,7 @@ def find_objects(und: np.ndarray, templates: dict[str, Template], top_cal: Camer
 
 def refined_names(cfg: GantryCellConfig, templates: dict[str, Template]) -> list[str]:
     """The objects the render-and-compare stage refines (their models built here, once)."""
-    names = [n for n in templates if n.split("_", 1)[1] in cfg.refine_shapes] if cfg.refine == "render" else []
+    names = [n for n in templates if n in cfg.refine_objects] if cfg.refine == "render" else []
     prepare_views(cfg.scene, names)
     return names
 

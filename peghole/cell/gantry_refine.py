@@ -76,8 +76,8 @@ def refine_by_render(image_f32: np.ndarray, m: Match, name: str, xy: np.ndarray,
     flat = shading.model_copy(update={"gain_range": (1.0, 1.0), "offset_range_gray": (0.0, 0.0), "light_gradient": 0.0,
                                       "vignetting": 0.0, "noise_sigma_gray": 0.0, "light_dir": tuple(light)})
     view = render_window(_object_scene(scene.model_dump_json(), name), cam.K, np.linalg.inv(T_wo) @ cam.T_world_cam,
-                         flat, centre, half, dist=None)
-    r = refine_ecc(image_f32, view, m.centre_px, max_shift_px, max_turn_deg)
+                         flat, centre, half)
+    r = refine_ecc(image_f32, view, m.centre_px, max_shift_px, max_turn_deg, turn=period_deg > 0)
     if r is None:
         return None
     rho, c, turn = r
