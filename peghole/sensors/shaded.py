@@ -134,8 +134,9 @@ def _cast(rs: RayScene, R: np.ndarray, t: np.ndarray, xn: np.ndarray, cfg: Shadi
     return gray.reshape(shape)
 
 
-def _edge_pixels(gray: np.ndarray) -> np.ndarray:
-    """(H, W) bool: pixels with an 8-neighbour of another gray, and the border. Flat shading
+def _edge_pixels(gray: np.ndarray, border: bool = True) -> np.ndarray:
+    """(H, W) bool: pixels with an 8-neighbour of another gray, and (``border``) the border,
+    whose outer neighbours are unknown. Flat shading
     gives every face one gray, so a pixel whose neighbours' centres all see its own gray lies in
     one face (or in faces that look alike: coplanar boxes of a hole module); a straight edge
     through a pixel always leaves one of its 8 neighbours' centres on the other side."""
@@ -146,17 +147,19 @@ def _edge_pixels(gray: np.ndarray) -> np.ndarray:
         for du in (-1, 0, 1):
             if du or dv:
                 edge |= np.abs(pad[1 + dv:1 + dv + H, 1 + du:1 + du + W] - gray) > 1e-6
-    edge[[0, -1], :] = True
-    edge[:, [0, -1]] = True
+    if border:
+        edge[[0, -1], :] = True
+        edge[:, [0, -1]] = True
     return edge
 
 
-def _adaptive(rs: RayScene, R, t, centres: np.ndarray, subs, cfg: ShadingConfig) -> np.ndarray:
+def _adaptive(rs: RayScene, R, t, centres: np.ndarray, subs, cfg: ShadingConfig, border: bool = True) -> np.ndarray:
     """(H, W) gray: one ray per pixel centre (``centres`` (H, W, 2) normalized), the mean of the
-    ss² sub-sample rays ``subs(rows, cols)`` -> (k, ss², 2) at the pixels an edge crosses."""
+    ss² sub-sample rays ``subs(rows, cols)`` -> (k, ss², 2) at the pixels an edge crosses (and at
+    the border unless ``border`` is False: a block whose margin is cut away after the blur)."""
     gray = _cast(rs, R, t, centres, cfg)
     if cfg.supersample > 1:
-        rows, cols = np.nonzero(_edge_pixels(gray))
+        rows, cols = np.nonzero(_edge_pixels(gray, border))
         if len(rows):
             gray[rows, cols] = _cast(rs, R, t, subs(rows, cols), cfg).mean(axis=1)
     return gray.astype(np.float32)
@@ -221,7 +224,7 @@ def _pinhole_block(rs: RayScene, K: Intrinsics, T_scene_cam: np.ndarray, cfg: Sh
         y = (rows[:, None, None] + v0 + off[None, :, None] - K.cy) / K.fy + 0.0 * off[None, None, :]
         return np.stack([x, y], axis=-1).reshape(len(rows), ss * ss, 2)
 
-    gray = _adaptive(rs, T_scene_cam[:3, :3], T_scene_cam[:3, 3], np.stack([U, V], axis=-1), subs, cfg)
+    gray = _adaptive(rs, T_scene_cam[:3, :3], T_scene_cam[:3, 3], np.stack([U, V], axis=-1), subs, cfg, border=False)
     if cfg.blur_sigma_px > 0:
         gray = cv2.GaussianBlur(gray, (0, 0), cfg.blur_sigma_px)
     return gray
