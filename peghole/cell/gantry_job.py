@@ -114,13 +114,25 @@ def _board() -> ChessboardTarget:
 
 
 def _intrinsic_views(cam: Camera, board: ChessboardTarget, rng: np.random.Generator, n: int, dist_m: tuple[float, float]):
+    """``n`` random board poses (camera frame) with the whole board in the image, 10 px inside
+    its border, as an operator takes them (drawn poses with a corner outside are skipped)."""
     size = np.array([(board.cols + 1) * board.square_m, (board.rows + 1) * board.square_m, 0.0])
-    for _ in range(n):
+    corners = np.array([[0, 0, 0], [size[0], 0, 0], [0, size[1], 0], [size[0], size[1], 0]])
+    cam0 = Camera(cam.K, cam.dist, np.eye(4))
+    kept = 0
+    for _ in range(50 * n):
         d = rng.uniform(*dist_m)
         tilt = spatial.rotvec_to_matrix(np.r_[rng.uniform(-0.6, 0.6, 2), rng.uniform(-0.4, 0.4)])
         off = np.array([rng.uniform(-0.25, 0.25) * d * cam.K.width / cam.K.fx,
                         rng.uniform(-0.25, 0.25) * d * cam.K.height / cam.K.fy, d])
-        yield spatial.transform_from(tilt, off - tilt @ (0.5 * size))
+        T = spatial.transform_from(tilt, off - tilt @ (0.5 * size))
+        uv = cam0.project(spatial.apply(T, corners))
+        if np.all((uv >= 10) & (uv <= [cam.K.width - 11, cam.K.height - 11])):
+            kept += 1
+            yield T
+            if kept == n:
+                return
+    raise CalibrationError(f"drew no {n} board poses inside the image at {dist_m} m; move the board closer or farther")
 
 
 def calibrate_cell_camera(cam_true: Camera, T_world_board: np.ndarray, n_views: int, rng: np.random.Generator,
@@ -469,8 +481,9 @@ def format_report(rep: dict) -> str:
         if o["found"]:
             lines.append(f"{o['name']:12s} {o['true_xy_mm'][0]:8.2f},{o['true_xy_mm'][1]:8.2f} "
                          f"{o['detected_xy_mm'][0]:8.2f},{o['detected_xy_mm'][1]:8.2f} {o['position_error_mm']:7.3f} "
-                         f"{o['true_angle_deg']:7.2f} {o['detected_angle_deg']:7.2f} "
-                         f"{o['angle_error_deg'] if o['angle_defined'] else float('nan'):6.2f} {str(o['inserted']):>8s}")
+                         + (f"{o['true_angle_deg']:7.2f} {o['detected_angle_deg']:7.2f} {o['angle_error_deg']:6.2f} "
+                            if o["angle_defined"] else f"{'-':>7s} {'-':>7s} {'-':>6s} ")  # a round part has no angle
+                         + f"{str(o['inserted']):>8s}")
         else:
             lines.append(f"{o['name']:12s} NOT FOUND (best score {o['best_score']:.3f})")
     for p in rep["pegs"]:
