@@ -1,7 +1,7 @@
 """The gantry cell over many randomized trials (issue 7): insertion success, position / angle
 error of every object, matching time per image, peak memory.
 
-    .venv/bin/python benchmarks/gantry.py [--trials 50] [--first-seed 0]
+    .venv/bin/python benchmarks/gantry.py [--trials 50] [--first-seed 0] [--renderer raycast|mujoco]
 
 Each trial is ``peghole run --cell gantry --seed N`` (``run_gantry``): a new random layout of
 four pegs and four holes (round, square, hex, keyed) at random yaws, new brightness / noise,
@@ -24,11 +24,11 @@ import numpy as np
 from peghole.cell.gantry_job import GantryCellConfig, run_gantry
 
 
-def main(trials: int, first_seed: int) -> None:
+def main(trials: int, first_seed: int, renderer: str = "raycast") -> None:
     rows, pegs, tm, tcpu, wall = [], [], [], [], []
     t0 = time.perf_counter()
     for seed in range(first_seed, first_seed + trials):
-        rep = run_gantry(GantryCellConfig(seed=seed))
+        rep = run_gantry(GantryCellConfig(seed=seed, renderer=renderer))
         rows += [dict(o, seed=seed) for o in rep["objects"]]
         pegs += [dict(p, seed=seed) for p in rep["pegs"]]
         tm.append(rep["match_time_s"])
@@ -42,7 +42,7 @@ def main(trials: int, first_seed: int) -> None:
     def stats(a: np.ndarray) -> str:
         return f"{a.mean():.3f} | {np.percentile(a, 95):.3f} | {a.max():.3f}" if len(a) else "- | - | -"
 
-    print(f"\n## Gantry cell: {trials} trials (seeds {first_seed}..{first_seed + trials - 1}) x 4 pegs, "
+    print(f"\n## Gantry cell ({renderer} camera images): {trials} trials (seeds {first_seed}..{first_seed + trials - 1}) x 4 pegs, "
           f"{time.perf_counter() - t0:.0f} s")
     print(f"insertions: {int(ins.sum())}/{len(ins)} = {100 * ins.mean():.1f} %   (target ≥ 99 %)")
     print(f"objects found: {len(found)}/{len(rows)}")
@@ -70,6 +70,8 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--renderer", choices=("raycast", "mujoco"), default="raycast",
+                    help="mujoco: MuJoCo's OpenGL renderer through EGL (templates learned from its images too)")
     a = ap.parse_args()
     warnings.simplefilter("ignore")
-    main(a.trials, a.first_seed)
+    main(a.trials, a.first_seed, a.renderer)

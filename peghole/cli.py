@@ -199,6 +199,8 @@ def run(
     camera: str | None = typer.Option(None, "--camera", help="arm on a real robot: realsense, realsense:SERIAL "
                                       "or bag:PATH (a recorded scan)"),
     json_path: Path | None = typer.Option(None, "--json", help="write the report as JSON"),
+    renderer: str = typer.Option("raycast", "--renderer", help="gantry cell: the cameras' images ray cast (raycast, "
+                                 "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
 ) -> None:
     """Run one whole assembly cycle (in simulation unless --robot says otherwise)."""
     from peghole.errors import PegholeError
@@ -219,7 +221,7 @@ def run(
     from peghole.cell.gantry_job import gantry_command
 
     try:
-        gantry_command(seed=seed, json_path=json_path)
+        gantry_command(seed=seed, json_path=json_path, renderer=renderer)
     except PegholeError as e:
         _fail(e)
 

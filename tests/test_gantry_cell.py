@@ -50,16 +50,32 @@ def test_command_writes_json(tmp_path, capsys):
     assert "pulses sent" in capsys.readouterr().out
 
 
-def test_render_refinement_corrects_the_keyed_and_hex_parts():
-    """Seed 47: a keyed peg at the workspace's far corner shows its side walls; NCC alone errs
-    by 0.36°, the views rendered at its pose bring it under 0.2°."""
+@pytest.mark.parametrize("seed, name", [(4, "peg_keyed"), (1, "hole_hex")])
+def test_render_refinement_corrects_the_keyed_and_hex_parts(seed, name):
+    """NCC alone (the template learned on the optical axis, no walls) errs by 0.46° on these
+    parts; the views rendered at their poses bring them, and every part, under 0.1° / 0.3°."""
     err = {}
     for refine in ("none", "render"):
-        rep = run_gantry(GantryCellConfig(seed=47, refine=refine))
+        rep = run_gantry(GantryCellConfig(seed=seed, refine=refine))
         err[refine] = {o["name"]: o["angle_error_deg"] for o in rep["objects"] if o["angle_defined"]}
-    assert err["none"]["peg_keyed"] > 0.3
-    assert err["render"]["peg_keyed"] < 0.2
+    assert err["none"][name] > 0.4
+    assert err["render"][name] < 0.1
     assert max(err["render"].values()) < 0.3
+
+
+def test_the_cell_on_mujocos_renderer():
+    """Where EGL is present, the whole cell on MuJoCo's OpenGL images (templates learned from
+    them too): every peg inserted, the issue's targets met."""
+    from peghole.sensors.mujoco_gray import gl_unavailable
+
+    reason = gl_unavailable()
+    if reason is not None:
+        pytest.skip(reason)
+    rep = run_gantry(GantryCellConfig(seed=2, renderer="mujoco"))
+    objs = rep["objects"]
+    assert all(o["found"] for o in objs) and all(p["inserted"] for p in rep["pegs"])
+    assert max(o["position_error_mm"] for o in objs) < 0.2 and max(o["px_error"] for o in objs) < 0.3
+    assert max(o["angle_error_deg"] for o in objs if o["angle_defined"]) < 0.3
 
 
 def test_a_peg_hidden_in_the_side_view_keeps_its_model_height():

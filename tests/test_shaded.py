@@ -2,6 +2,7 @@
 refinement's window equals the same pixels of a full image."""
 
 import numpy as np
+import pytest
 
 from peghole.calibration.render import _rays
 from peghole.sensors import shaded
@@ -70,3 +71,35 @@ def test_render_window_equals_the_pixels_of_a_full_image():
     win2 = render_window(ray_scene(meshes), cam.K, cam.T_world_cam, cfg, (u + 0.4, v - 0.3), h)
     assert np.abs(win2 - full2[v - h:v + h + 1, u - h:u + h + 1]).max() <= 0.51
     assert np.abs(win2 - win).max() > 5  # and it is not the same window
+
+
+def test_mujoco_renderer_draws_the_same_image_as_the_ray_caster():
+    """Where EGL is present: the gantry scene by MuJoCo's OpenGL renderer (a centred pinhole at 2x,
+    resampled through the true lens) against the ray caster, with no sensor effects. Without EGL
+    the renderer must refuse with the reason, not fail later."""
+    from peghole.cell.gantry_job import GantryCellConfig
+    from peghole.errors import SensorError
+    from peghole.sensors.mujoco_gray import MujocoGrayCamera, gl_unavailable, rig
+    from peghole.sim.gantry import GantryScene, GantrySim
+
+    cfg = GantryCellConfig()
+    flat = cfg.shading.model_copy(update=FLAT)
+    cams = {"top": cfg.top.camera()}
+    sim = GantrySim(GantryScene.random(cfg.scene, np.random.default_rng(3)), cfg.kinematics, settle_s=0.0,
+                    rig=rig(cams, flat))
+    reason = gl_unavailable()
+    if reason is not None:
+        with pytest.raises(SensorError, match="EGL"):
+            MujocoGrayCamera(sim.model)
+        pytest.skip(reason)
+    cam = MujocoGrayCamera(sim.model)
+    try:
+        a = cam.render(sim.data, "top", cams["top"], flat, np.random.default_rng(0)).astype(np.float64)
+        with pytest.raises(SensorError, match="not in the model"):
+            cam.render(sim.data, "side", cfg.side.camera(), flat, np.random.default_rng(0))
+    finally:
+        cam.close()
+    b = render_shaded(sim.geoms_for_render(), cams["top"], flat, np.random.default_rng(0)).astype(np.float64)
+    d = np.abs(a - b)
+    assert np.median(d) <= 0.5 and d.mean() < 0.5, (np.median(d), d.mean())  # same geometry, light and lens
+    assert np.percentile(d, 99) < 10  # edges: 2x2 bilinear samples against 16 exact ones

@@ -39,7 +39,7 @@ from peghole.calibration.intrinsics import IntrinsicsConfig, calibrate_intrinsic
 from peghole.calibration.render import RenderConfig, render_target
 from peghole.calibration.targets import ChessboardTarget
 from peghole.cell.gantry_refine import prepare_views, refine_by_render
-from peghole.errors import CalibrationError, PegholeError
+from peghole.errors import CalibrationError, ConfigError, PegholeError
 from peghole.perception.template import (Match, MatchConfig, Template, TemplateNotFound, learn_template, match_all,
                                          match_template, recentre)
 from peghole.robots.gantry import Gantry, GantryKinematicsConfig, LoggingDriver, PegTask, SequenceConfig, pick_and_insert
@@ -93,6 +93,8 @@ class GantryCellConfig(_Cfg):
     template_turn_views: int = Field(3, ge=0, description="renders turned by half a period that put the template's "
                                      "centre on the object's centre of rotation (0: off)")
     use_side_height: bool = True
+    renderer: Literal["raycast", "mujoco"] = Field("raycast", description="the cameras' images: ray cast and shaded "
+                                                   "(every machine, CI) or MuJoCo's OpenGL renderer (needs EGL)")
     refine: Literal["render", "none"] = Field("render", description="render: matches corrected against a view of "
                                               "the object rendered at its pose (cell/gantry_refine.py); none: NCC only")
     refine_supersample: int = Field(4, ge=1, le=8, description="samples per pixel side at the rendered view's edges")
@@ -222,6 +224,41 @@ def _undistort(img: np.ndarray, cam: Camera) -> np.ndarray:
     return cv2.remap(img, m1, m2, cv2.INTER_LINEAR)
 
 
+def _sim(scene: GantryScene, cfg: "GantryCellConfig", settle_s: float = 0.3) -> GantrySim:
+    """The MuJoCo gantry of a scene; with ``renderer="mujoco"`` its model carries the cameras."""
+    rig = None
+    if cfg.renderer == "mujoco":
+        from peghole.sensors.mujoco_gray import rig as mujoco_rig
+
+        rig = mujoco_rig({"top": cfg.top.camera(), "side": cfg.side.camera()}, cfg.shading)
+    return GantrySim(scene, cfg.kinematics, settle_s=settle_s, rig=rig)
+
+
+def _render(sim: GantrySim, which: str, cfg: "GantryCellConfig", rng: np.random.Generator,
+            shading: ShadingConfig | None = None, roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """The true ``which`` camera's (top, side) uint8 image of the sim's scene (zero outside ``roi``)."""
+    cam = (cfg.top if which == "top" else cfg.side).camera()
+    sh = shading or cfg.shading
+    if cfg.renderer == "raycast":
+        if roi is None:
+            return render_shaded(sim.geoms_for_render(), cam, sh, rng)
+        img = np.zeros((cam.K.height, cam.K.width), np.uint8)
+        img[roi[1]:roi[3], roi[0]:roi[2]] = render_shaded(sim.geoms_for_render(), cam, sh, rng, roi)
+        return img
+    from peghole.sensors.mujoco_gray import MujocoGrayCamera
+
+    r = MujocoGrayCamera(sim.model)
+    try:
+        img = r.render(sim.data, which, cam, sh, rng)
+    finally:
+        r.close()
+    if roi is not None:
+        out = np.zeros_like(img)
+        out[roi[1]:roi[3], roi[0]:roi[2]] = img[roi[1]:roi[3], roi[0]:roi[2]]
+        img = out
+    return img
+
+
 def _object_centre_z(obj: ObjectPose, sc: GantrySceneConfig) -> float:
     return _face_z(obj.name, sc)
 
@@ -246,7 +283,6 @@ def _templates(cfg_json: str) -> dict[str, Template]:
     brightness and noise draw, so that no side wall (peg) or inner wall (hole) is baked in."""
     cfg = GantryCellConfig.model_validate_json(cfg_json)
     top_cal, _, _ = _calibrated_cell(cfg_json)
-    top_true = cfg.top.camera()
     sc = cfg.scene
     rng = np.random.default_rng(cfg.calib_seed + 1)
     r = int(np.ceil(cfg.template_half_px * np.sqrt(2.0))) + 12
@@ -267,11 +303,8 @@ def _templates(cfg_json: str) -> dict[str, Template]:
                 jit = (np.array([k % 3, (k // 3) % 3]) / 3.0 + rng.uniform(0, 1 / 3.0, 2) - 0.5) / top_cal.K.fx * (
                     top_cal.T_world_cam[2, 3] - z)
                 o = ObjectPose(name, s, kind, xy_c + jit, 0.0)
-                sim = GantrySim(GantryScene(sc, [o] if kind == "peg" else [], [o] if kind == "hole" else []),
-                                cfg.kinematics, settle_s=0.0)
-                img = np.full((top_true.K.height, top_true.K.width), 0, np.uint8)
-                img[roi[1]:roi[3], roi[0]:roi[2]] = render_shaded(sim.geoms_for_render(), top_true, shading, rng, roi)
-                images.append(_undistort(img, top_cal))
+                sim = _sim(GantryScene(sc, [o] if kind == "peg" else [], [o] if kind == "hole" else []), cfg, 0.0)
+                images.append(_undistort(_render(sim, "top", cfg, rng, shading, roi), top_cal))
                 centres.append(top_cal.project_ideal(np.array([[o.xy[0], o.xy[1], z]]))[0])
             p = np.array([[xy_c[0], xy_c[1], z], [xy_c[0] + 0.005, xy_c[1], z]])
             uv = top_cal.project_ideal(p)
@@ -288,11 +321,8 @@ def _templates(cfg_json: str) -> dict[str, Template]:
                 for k in range(cfg.template_turn_views):
                     jit = (rng.uniform(-0.5, 0.5, 2)) / top_cal.K.fx * (top_cal.T_world_cam[2, 3] - z)
                     o = ObjectPose(name, s, kind, xy_c + jit, np.radians(0.5 * period))
-                    sim = GantrySim(GantryScene(sc, [o] if kind == "peg" else [], [o] if kind == "hole" else []),
-                                    cfg.kinematics, settle_s=0.0)
-                    img = np.full((top_true.K.height, top_true.K.width), 0, np.uint8)
-                    img[roi[1]:roi[3], roi[0]:roi[2]] = render_shaded(sim.geoms_for_render(), top_true, shading, rng, roi)
-                    m = match_template(_undistort(img, top_cal), t, cfg.match)
+                    sim = _sim(GantryScene(sc, [o] if kind == "peg" else [], [o] if kind == "hole" else []), cfg, 0.0)
+                    m = match_template(_undistort(_render(sim, "top", cfg, rng, shading, roi), top_cal), t, cfg.match)
                     offs.append(m.centre_px - top_cal.project_ideal(np.array([[o.xy[0], o.xy[1], z]]))[0])
                     angs.append(m.angle_deg)
                 t = recentre(t, np.mean(offs, axis=0), float(np.mean(angs)))
@@ -400,11 +430,10 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
     if cfg.missing:
         scene = GantryScene(sc, [p for p in scene.pegs if p.name not in cfg.missing],
                             [h for h in scene.holes if h.name not in cfg.missing])
-    sim = GantrySim(scene, cfg.kinematics)
-    meshes = sim.geoms_for_render()
+    sim = _sim(scene, cfg)
     refined = refined_names(cfg, templates)  # the parts' models, built once per cell like the templates
-    img_top = render_shaded(meshes, cfg.top.camera(), cfg.shading, rng)
-    img_side = render_shaded(meshes, cfg.side.camera(), cfg.shading, rng)
+    img_top = _render(sim, "top", cfg, rng)
+    img_side = _render(sim, "side", cfg, rng)
     t0, c0 = time.perf_counter(), time.process_time()
     und = _undistort(img_top, top_cal)
     matches = find_objects(und, templates, top_cal, cfg, refined)
@@ -495,11 +524,15 @@ def format_report(rep: dict) -> str:
 
 
 def gantry_command(seed: Annotated[int, typer.Option("--seed", help="trial seed")] = 0,
-                   json_path: Annotated[Optional[Path], typer.Option("--json", help="write the report here")] = None) -> dict:
-    """``peghole run --cell gantry [--seed N] [--json PATH]``: one trial, printed; with a path,
-    writes ``objects`` (name, position_error_mm, angle_error_deg, inserted) and the rest."""
+                   json_path: Annotated[Optional[Path], typer.Option("--json", help="write the report here")] = None,
+                   renderer: str = "raycast") -> dict:
+    """``peghole run --cell gantry [--seed N] [--json PATH] [--renderer raycast|mujoco]``: one
+    trial, printed; with a path, writes ``objects`` (name, position_error_mm, angle_error_deg,
+    inserted) and the rest."""
     echo = typer.echo
-    rep = run_gantry(GantryCellConfig(seed=seed))
+    if renderer not in ("raycast", "mujoco"):
+        raise ConfigError(f"--renderer {renderer!r}: use raycast or mujoco")
+    rep = run_gantry(GantryCellConfig(seed=seed, renderer=renderer))
     echo(format_report(rep))
     if json_path is not None:
         Path(json_path).write_text(json.dumps(rep, indent=2, default=_jsonable))

@@ -22,8 +22,10 @@ ideal pinhole (0.04° at ss = 4; docs/architecture.md, gantry cell).
 ``render_window`` draws a small ideal-pinhole window centred on a sub-pixel point with the same
 rays and shading, without the sensor effects: the gantry cell's render-and-compare refinement.
 
-MuJoCo's offscreen renderer is not used: it needs an OpenGL context (EGL/OSMesa) that CI and
-these machines lack, and it has no lens-distortion model; this ray caster is the one path.
+This ray caster is the default camera everywhere (it needs no GL driver, models the lens, and
+gives the same image on every machine). MuJoCo's own OpenGL renderer, where EGL is present, is
+``sensors.mujoco_gray`` (the gantry cell's ``renderer="mujoco"``): the same image to 0.07 gray
+levels on average in the gantry's top view.
 """
 
 from __future__ import annotations
@@ -184,6 +186,15 @@ def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: 
         return fine[i[:, :, None], j[:, None, :]].reshape(len(rows), ss * ss, 2)
 
     gray = _adaptive(rs, cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3], centres, subs, cfg)
+    return sensor_effects(gray, K, cfg, rng, (u0, v0, u1, v1))
+
+
+def sensor_effects(gray: np.ndarray, K: Intrinsics, cfg: ShadingConfig, rng: np.random.Generator,
+                   roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """The optics and the sensor on a float gray image (or its ``roi`` of the full frame): blur,
+    a global gain and offset, the illumination field, noise, 8 bits (the draws in that order)."""
+    u0, v0, u1, v1 = roi if roi is not None else (0, 0, K.width, K.height)
+    gray = np.asarray(gray, np.float32)
     if cfg.blur_sigma_px > 0:
         gray = cv2.GaussianBlur(gray, (0, 0), cfg.blur_sigma_px)
     gain = rng.uniform(*cfg.gain_range)

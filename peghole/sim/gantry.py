@@ -177,8 +177,9 @@ def _yaw_quat(yaw: float) -> np.ndarray:
     return np.array([np.cos(0.5 * yaw), 0.0, 0.0, np.sin(0.5 * yaw)])
 
 
-def build_model(scene: GantryScene):
-    """Compile the MuJoCo model of a scene; returns (model, names)."""
+def build_model(scene: GantryScene, rig=None):
+    """Compile the MuJoCo model of a scene; ``rig(spec)`` adds what a renderer needs (cameras,
+    light, materials: ``sensors.mujoco_gray.rig``) before the compile."""
     import mujoco
 
     cfg = scene.cfg
@@ -268,6 +269,8 @@ def build_model(scene: GantryScene):
         a.biasprm[1] = -2000.0
         a.forcelimited = True
         a.forcerange = [-cfg.grip_force_n, cfg.grip_force_n]
+    if rig is not None:
+        rig(spec)
     return spec.compile()
 
 
@@ -275,13 +278,13 @@ class GantrySim:
     """The stateful simulation of one scene: executes driver commands, reports the truth."""
 
     def __init__(self, scene: GantryScene, kin: GantryKinematicsConfig = GantryKinematicsConfig(),
-                 settle_s: float = 0.3) -> None:
+                 settle_s: float = 0.3, rig=None) -> None:
         import mujoco
 
         self._mj = mujoco
         self.scene = scene
         self.kin = kin
-        self.model = build_model(scene)
+        self.model = build_model(scene, rig)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._act = {n: m.actuator(n).id for n in ("x", "y", "z", "roll", "finger_left", "finger_right")}
