@@ -11,10 +11,10 @@ uneven illumination field, sensor noise and 8-bit quantisation are applied.
 Super-sampling is adaptive: one ray per pixel centre first; only pixels whose 8 neighbours do
 not all see the same gray — the pixels an edge crosses — get their ss²
 sub-samples. Flat shading makes a pixel inside one face exactly its centre's value, so the
-image equals the full ss² grid's at a fraction of the rays (5-10x faster on the gantry scene),
+image equals the full ss² grid's at a fraction of the rays (57-67 ms instead of 0.85-2.3 s per gantry view),
 except where a sliver narrower than a pixel (a wall seen nearly edge-on) touches no pixel
-centre: 4-7 of the 307,200 pixels of a gantry image differ from the full grid (up to 19 gray
-levels; none at ss = 4 in the top view). 16 samples (ss = 4) are the default: with 4 (ss = 2) an edge's position in the image is
+centre: 1-7 of the 307,200 pixels of a gantry image differ from the full grid (up to 19 gray
+levels at ss = 2, 10 at ss = 4). 16 samples (ss = 4) are the default: with 4 (ss = 2) an edge's position in the image is
 off by up to 1/4 px, coherently along an edge near a pixel row, and that bias turned a hex
 hole seen through the distorted lens and undistorted by 0.40° against the same hole seen by an
 ideal pinhole (0.04° at ss = 4; docs/architecture.md, gantry cell).
