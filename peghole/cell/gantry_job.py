@@ -45,7 +45,7 @@ from peghole.perception.template import (Match, MatchConfig, Template, TemplateN
 from peghole.robots.gantry import Gantry, GantryKinematicsConfig, LoggingDriver, PegTask, SequenceConfig, pick_and_insert
 from peghole.sensors.camera import Intrinsics
 from peghole.sensors.shaded import Camera, ShadingConfig, render_shaded
-from peghole.sim.gantry import SHAPES, SYMMETRY, GantryScene, GantrySceneConfig, GantrySim, ObjectPose
+from peghole.sim.gantry import SYMMETRY, GantryScene, GantrySceneConfig, GantrySim, ObjectPose
 
 
 class _Cfg(BaseModel):
