@@ -31,7 +31,7 @@ import numpy as np
 
 from peghole import spatial
 from peghole.calibration.render import RenderConfig, render_target
-from peghole.cell.gantry_job import (GantryCellConfig, _board, _calibrated_cell, _object_centre_z, _templates,
+from peghole.cell.gantry_job import (GantryCellConfig, _board, _calibrated_cell, _face_z, _templates,
                                      _undistort, find_objects, pixels_to_plane, refined_names)
 from peghole.perception.template import Match, MatchConfig, match_all
 from peghole.sensors.shaded import render_shaded
@@ -48,7 +48,7 @@ def _images(cfg: GantryCellConfig, n: int, top_cal) -> list:
         img = _undistort(render_shaded(sim.geoms_for_render(), cam, cfg.shading, rng), top_cal)
         truth = {}
         for o in scene.pegs + scene.holes:
-            z = _object_centre_z(o, cfg.scene)
+            z = _face_z(o.name, cfg.scene)
             uv = cam.project_ideal(np.array([[o.xy[0], o.xy[1], z],
                                              [o.xy[0] + 0.005 * np.cos(o.yaw), o.xy[1] + 0.005 * np.sin(o.yaw), z]]))
             truth[o.name] = (uv[0], float(np.arctan2(*(uv[1] - uv[0])[::-1])), SYMMETRY[o.shape])

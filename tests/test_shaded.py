@@ -22,19 +22,9 @@ def _scene():
                                          ((0.012, 0.02, 0.015), (0.01, -0.005, 0.015), 0.37, 0.0, 0.9),
                                          ((0.015, 0.01, 0.002), (-0.03, 0.02, 0.01), 1.1, 0.4, 0.7)):
         V, F = box_mesh(np.array(half))
-        R = _rz(yaw) @ _rx(tilt)
+        R = spatial.rotvec_to_matrix([0.0, 0.0, yaw]) @ spatial.rotvec_to_matrix([tilt, 0.0, 0.0])
         out.append((V @ R.T + pos, F, albedo, f"b{len(out)}"))
     return out
-
-
-def _rz(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
 
 
 def _camera(dist=(0.0,) * 5):

@@ -259,10 +259,6 @@ def _render(sim: GantrySim, which: str, cfg: "GantryCellConfig", rng: np.random.
     return img
 
 
-def _object_centre_z(obj: ObjectPose, sc: GantrySceneConfig) -> float:
-    return _face_z(obj.name, sc)
-
-
 def _face_z(name: str, sc: GantrySceneConfig) -> float:
     """Height of the face the top camera matches: a peg's top, a hole's entry."""
     return sc.peg_length_m if name.startswith("peg_") else sc.hole_depth_m
@@ -293,8 +289,7 @@ def _templates(cfg_json: str) -> dict[str, Template]:
     for kind in ("peg", "hole"):
         for s in sc.shapes:
             name = f"{kind}_{s}"
-            probe = ObjectPose(name, s, kind, np.zeros(2), 0.0)
-            z = _object_centre_z(probe, sc)
+            z = _face_z(name, sc)
             xy_c = ideal_pixels_to_plane(top_cal, np.array([[cx, cy]]), _plane_z(z))[0, :2]
             images, centres = [], []
             for k in range(cfg.template_views):
@@ -498,7 +493,7 @@ def run_gantry(cfg: GantryCellConfig = GantryCellConfig()) -> dict:
 
 def cfg_true_uv(cfg: GantryCellConfig, o: ObjectPose, sc: GantrySceneConfig) -> np.ndarray:
     """Where the object's centre truly lies in the undistorted top image (true camera, ideal pinhole)."""
-    return cfg.top.camera().project_ideal(np.array([[o.xy[0], o.xy[1], _object_centre_z(o, sc)]]))[0]
+    return cfg.top.camera().project_ideal(np.array([[o.xy[0], o.xy[1], _face_z(o.name, sc)]]))[0]
 
 
 def format_report(rep: dict) -> str:

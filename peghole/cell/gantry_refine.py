@@ -8,10 +8,11 @@ its calibrated top camera and its light, so each match is checked against a view
 drawn where the match puts it:
 
 1. the match (image centre, angle) becomes a table pose (x, y, yaw) through the calibrated top
-   camera at the height of the object's face (``GantryCell.table_pose``);
+   camera at the height of the object's face (``cell.gantry_job.table_pose``);
 2. the object alone on the table (its model built once, in its own frame) is ray cast from the
-   calibrated camera's pose relative to that table pose, as an ideal pinhole (``sensors.shaded.render_window``: the same shading, super-sampling and blur as the
-   cell's camera model, no gain, illumination field or noise), a window of the template's size
+   calibrated camera's pose relative to that table pose, as an ideal pinhole
+   (``sensors.shaded.render_window``: the same shading, super-sampling and blur as the cell's
+   camera model, no gain, illumination field or noise), a window of the template's size
    centred on the pose's projection;
 3. ``perception.template.refine_ecc`` aligns that window with the undistorted image (rotation
    and translation, enhanced correlation coefficient): the turn and shift it needs are the
@@ -28,6 +29,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from peghole import spatial
 from peghole.perception.template import Match, refine_ecc
 from peghole.sensors.shaded import Camera, RayScene, ShadingConfig, ray_scene, render_window
 from peghole.sim.gantry import GantryScene, GantrySceneConfig, GantrySim, ObjectPose, box_mesh
@@ -55,15 +57,6 @@ def prepare_views(scene: GantrySceneConfig, names) -> None:
         _object_scene(scene.model_dump_json(), n)
 
 
-def T_world_object(xy: np.ndarray, yaw: float) -> np.ndarray:
-    """Pose of an object standing on the table at (x, y) turned by ``yaw`` about the vertical."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:2, 3] = xy
-    return T
-
-
 def refine_by_render(image_f32: np.ndarray, m: Match, name: str, xy: np.ndarray, yaw: float, z: float,
                      cam: Camera, scene: GantrySceneConfig, shading: ShadingConfig, half: int,
                      period_deg: float, max_shift_px: float = 2.0, max_turn_deg: float = 2.0) -> Match | None:
@@ -71,13 +64,13 @@ def refine_by_render(image_f32: np.ndarray, m: Match, name: str, xy: np.ndarray,
     (``xy``, ``yaw``; face at height ``z``) by the calibrated camera ``cam`` (its pinhole part:
     ``image_f32`` is the undistorted image). None where the alignment fails."""
     centre = cam.project_ideal(np.array([[xy[0], xy[1], z]]))[0]
-    T_wo = T_world_object(xy, yaw)
+    T_wo = spatial.transform_from_rotvec([0.0, 0.0, yaw], [xy[0], xy[1], 0.0])  # the object on the table
     light = T_wo[:3, :3].T @ np.asarray(shading.light_dir, np.float64)  # the light in the object's frame
     flat = shading.model_copy(update={"gain_range": (1.0, 1.0), "offset_range_gray": (0.0, 0.0), "light_gradient": 0.0,
                                       "vignetting": 0.0, "noise_sigma_gray": 0.0, "light_dir": tuple(light)})
-    view = render_window(_object_scene(scene.model_dump_json(), name), cam.K, np.linalg.inv(T_wo) @ cam.T_world_cam,
+    view = render_window(_object_scene(scene.model_dump_json(), name), cam.K, spatial.invert(T_wo) @ cam.T_world_cam,
                          flat, centre, half)
-    r = refine_ecc(image_f32, view, m.centre_px, max_shift_px, max_turn_deg, turn=period_deg > 0)
+    r = refine_ecc(image_f32, view, m.centre_px, max_shift_px, max_turn_deg, rotate=period_deg > 0)
     if r is None:
         return None
     rho, c, turn = r

@@ -773,7 +773,7 @@ def _all_valid(shape: tuple[int, int]) -> np.ndarray:
 
 def refine_ecc(image: np.ndarray, view: np.ndarray, centre_px: Sequence[float], max_shift_px: float = 2.0,
                max_turn_deg: float = 2.0, iterations: int = 50, eps: float = 1e-6,
-               turn: bool = True) -> tuple[float, np.ndarray, float] | None:
+               rotate: bool = True) -> tuple[float, np.ndarray, float] | None:
     """Continuous sub-pixel / sub-degree alignment of a template drawn at a match's pose.
 
     ``view`` (n × n, n odd) shows the object as the match believes it lies — its centre on the
@@ -788,7 +788,7 @@ def refine_ecc(image: np.ndarray, view: np.ndarray, centre_px: Sequence[float], 
     the window counts (``findTransformECCWithMask``): its corners reach what lies around the part
     (a hole's square plate), which need not share the part's symmetry — a hex bore matched
     modulo 60° in a plate that repeats every 90° put the plate's corners in the wrong place,
-    0.3° of error at the image corners. ``turn=False``: translation only (a round part)."""
+    0.3° of error at the image corners. ``rotate=False``: translation only (a round part)."""
     n = view.shape[0]
     if view.ndim != 2 or view.shape[1] != n or n % 2 == 0:
         raise PerceptionError(f"refine_ecc: the view must be square with an odd side, got {view.shape}")
@@ -804,7 +804,7 @@ def refine_ecc(image: np.ndarray, view: np.ndarray, centre_px: Sequence[float], 
     try:
         rho, W = cv2.findTransformECCWithMask(np.ascontiguousarray(view, np.float32), crop, _disc(n),
                                               _all_valid(crop.shape[:2]), W,
-                                              cv2.MOTION_EUCLIDEAN if turn else cv2.MOTION_TRANSLATION, crit, 1)
+                                              cv2.MOTION_EUCLIDEAN if rotate else cv2.MOTION_TRANSLATION, crit, 1)
     except cv2.error:
         return None
     turn = float(np.degrees(np.arctan2(W[0, 1], W[0, 0])))

@@ -215,27 +215,18 @@ def render_window(rs: RayScene, K: Intrinsics, T_scene_cam: np.ndarray, cfg: Sha
     ``margin`` px larger, so that the blur sees real pixels at the window's border. (Drawing it
     through the lens and resampling it as the image is undistorted was tried: over 50 gantry
     trials no angle p95 moved by more than 0.04°, and matching took 73 ms per image, not 64.)"""
-    n = 2 * half + 1
-    gray = _pinhole_block(rs, K, T_scene_cam, cfg, float(centre_px[0]) - half - margin,
-                          float(centre_px[1]) - half - margin, n + 2 * margin)
-    return np.ascontiguousarray(gray[margin:margin + n, margin:margin + n])
-
-
-def _pinhole_block(rs: RayScene, K: Intrinsics, T_scene_cam: np.ndarray, cfg: ShadingConfig, u0: float, v0: float,
-                   n: int) -> np.ndarray:
-    """n × n gray block of the ideal pinhole image whose top-left pixel is (u0, v0) (sub-pixel),
-    super-sampled and blurred."""
-    ss = cfg.supersample
-    grid = np.arange(n, dtype=np.float64)
+    ss, n, big = cfg.supersample, 2 * half + 1, 2 * (half + margin) + 1
+    u0, v0 = float(centre_px[0]) - half - margin, float(centre_px[1]) - half - margin  # the block's top-left pixel
+    grid = np.arange(big, dtype=np.float64)
     U, V = np.meshgrid((grid + u0 - K.cx) / K.fx, (grid + v0 - K.cy) / K.fy)
     off = (np.arange(ss) + 0.5) / ss - 0.5
 
     def subs(rows, cols):
-        x = (cols[:, None, None] + u0 + off[None, None, :] - K.cx) / K.fx + 0.0 * off[None, :, None]
-        y = (rows[:, None, None] + v0 + off[None, :, None] - K.cy) / K.fy + 0.0 * off[None, None, :]
-        return np.stack([x, y], axis=-1).reshape(len(rows), ss * ss, 2)
+        x = (cols[:, None, None] + u0 + off[None, None, :] - K.cx) / K.fx  # (k, 1, ss): along a row
+        y = (rows[:, None, None] + v0 + off[None, :, None] - K.cy) / K.fy  # (k, ss, 1): down a column
+        return np.stack(np.broadcast_arrays(x, y), axis=-1).reshape(len(rows), ss * ss, 2)
 
     gray = _adaptive(rs, T_scene_cam[:3, :3], T_scene_cam[:3, 3], np.stack([U, V], axis=-1), subs, cfg, border=False)
     if cfg.blur_sigma_px > 0:
         gray = cv2.GaussianBlur(gray, (0, 0), cfg.blur_sigma_px)
-    return gray
+    return np.ascontiguousarray(gray[margin:margin + n, margin:margin + n])
