@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 
 from peghole import spatial
-from peghole.calibration.render import RenderConfig, render_target
+from peghole.calibration.render import render_target
+from peghole.sensors.optics import RenderConfig
 from peghole.cell.gantry_job import (GantryCellConfig, _board, _calibrated_cell, _face_z, _templates,
                                      _undistort, find_objects, pixels_to_plane, refined_names)
 from peghole.perception.template import Match, MatchConfig, match_all

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from peghole import spatial
-from peghole.calibration.render import RenderConfig, distort_normalized, project_target, render_target, \
-    undistort_normalized
+from peghole.calibration.render import project_target, render_target
+from peghole.sensors.optics import RenderConfig, distort_normalized, undistort_normalized
 from peghole.calibration.targets import ChessboardTarget, CharucoTarget, CircleGridTarget, make_target
 from peghole.errors import CalibrationError
 from peghole.sensors.camera import Intrinsics

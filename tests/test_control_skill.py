@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from peghole.cell.insert_job import InsertJob, run_insert
-from peghole.control.skill import InsertionSkill, RobotState, SkillConfig, SurfacePlane
+from peghole.control.skill import InsertionSkill, SkillConfig, SurfacePlane
+from peghole.robots.interface import RobotState
 from peghole.errors import ControlError
 from peghole.robots import Q_HOME, FR3Model
 

@@ -19,7 +19,8 @@ from peghole.hardware import open_camera  # noqa: E402
 from peghole.hardware.realsense import (FilterConfig, RealSenseCamera, RealSenseConfig, list_devices,  # noqa: E402
                                         write_recording)
 from peghole.perception.pipeline import part_region  # noqa: E402
-from peghole.perception.preprocess import View, check_view, preprocess_view  # noqa: E402
+from peghole.perception.preprocess import check_view, preprocess_view  # noqa: E402
+from peghole.sensors.camera import View  # noqa: E402
 from peghole.sim.scan import simulate_scan  # noqa: E402
 
 NO_FILTERS = FilterConfig(spatial=False, temporal=False, hole_filling=False)

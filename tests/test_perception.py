@@ -9,7 +9,8 @@ from peghole.config import LocalizeConfig, LocalizeJob, PerceptionConfig, Recons
 from peghole.errors import PegholeError, RegistrationError, SensorError
 from peghole.perception.localize import model_cloud, register_to_cad
 from peghole.perception.pipeline import localize, part_region
-from peghole.perception.preprocess import View, preprocess_view
+from peghole.perception.preprocess import preprocess_view
+from peghole.sensors.camera import View
 from peghole.perception.reconstruct import reconstruct
 from peghole.sim.scan import nominal_pose, simulate_scan
 

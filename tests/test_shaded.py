@@ -4,7 +4,7 @@ refinement's window equals the same pixels of a full image."""
 import numpy as np
 import pytest
 
-from peghole.calibration.render import _rays
+from peghole.sensors.optics import pixel_rays
 from peghole.sensors import shaded
 from peghole.sensors.camera import Intrinsics
 from peghole.sensors.shaded import Camera, ShadingConfig, ray_scene, render_shaded, render_window
@@ -37,7 +37,7 @@ def test_adaptive_supersampling_equals_the_full_grid():
     cfg = ShadingConfig(supersample=4, **FLAT)
     img = render_shaded(meshes, cam, cfg, np.random.default_rng(0)).astype(np.float64)
     K = cam.K  # every pixel's 16 sub-samples, shaded and averaged
-    xn = _rays(K.width, K.height, tuple(K.K.ravel()), tuple(cam.dist), 4)
+    xn = pixel_rays(K.width, K.height, tuple(K.K.ravel()), tuple(cam.dist), 4)
     full = shaded._cast(ray_scene(meshes), cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3], xn, cfg)
     full = full.reshape(K.height, 4, K.width, 4).mean(axis=(1, 3))
     d = np.abs(img - np.rint(full))

@@ -233,12 +233,13 @@ def hand_eye_command(
             if sim:
                 from peghole.calibration.poses import PosePlanConfig
                 from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
+                from peghole.cell.calibrate_arm import sim_arm_drive
 
                 tgt = _target(target, cols, rows, square_mm, marker_mm, pitch_mm)
                 cfg = SimCalibrationConfig(mount=mount.value, target=tgt, poses=PosePlanConfig(n_poses=poses),
                                            corrupt_fraction=corrupt)
                 rep, data, truth = calibrate_in_sim(cfg, np.random.default_rng(seed), he_cfg=he_cfg, K=K, dist=dist,
-                                                    drive=_sim_arm_drive(arm, seed))
+                                                    drive=sim_arm_drive(arm, seed))
                 if save_images is not None:
                     import cv2
 
@@ -338,25 +339,3 @@ def hand_eye_command(
         png = io.plot_report(rep, out.with_suffix(".png"))
         console.print(f"wrote {out} and {png}")
     _write_json(json_path, doc)
-
-
-def _sim_arm_drive(arm: str, seed: int):
-    """``drive(q)`` of the simulated FR3 (the MuJoCo workcell on an empty table), or None for the
-    kinematic stand-in."""
-    from peghole.errors import PegholeError
-
-    if arm == "kinematic":
-        return None
-    if arm != "mujoco":
-        raise PegholeError(f"--arm {arm!r}: use mujoco or kinematic")
-    import numpy as np
-
-    from peghole import spatial
-    from peghole.cad import load_workpiece
-    from peghole.cell.cycle_arms import SimArm
-    from peghole.cell.cycle_config import CycleJob
-
-    part = load_workpiece("plate")  # the workcell needs a part: it lies 3 m away, off the table
-    rng_cell, rng_cam = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xCA1,))).spawn(2)
-    return SimArm(CycleJob(workpiece="plate"), part, spatial.transform_from(p=[3.0, 0.0, -1.0]), rng_cell,
-                  rng_cam).drive_and_report

@@ -326,7 +326,7 @@ def refine_reprojection(sol: HandEyeSolution, T_base_flange: np.ndarray, image_p
     translations fix the metric scale that a single image cannot."""
     from scipy.optimize import least_squares
 
-    from peghole.calibration.render import distort_normalized
+    from peghole.sensors.optics import distort_normalized
 
     G = _loop_inputs(np.asarray(T_base_flange, np.float64), sol.mount)
     Ginv = np.array([spatial.invert(g) for g in G])

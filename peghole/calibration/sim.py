@@ -26,7 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from peghole import spatial
 from peghole.calibration.handeye import Mount, check_mount
 from peghole.calibration.poses import PosePlan, PosePlanConfig, plan_poses
-from peghole.calibration.render import RenderConfig, render_target
+from peghole.calibration.render import render_target
+from peghole.sensors.optics import RenderConfig
 from peghole.calibration.targets import ChessboardTarget, Target
 from peghole.robots.fr3 import Q_HOME, FR3Model
 from peghole.sensors.camera import Intrinsics

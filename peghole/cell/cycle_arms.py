@@ -126,7 +126,7 @@ class SimArm(_Timeline):
         """Ray cast from where the camera really is (the simulated flange and the true mount); the
         view carries where the cell believes it is (kinematics at the measured joints, believed
         hand-eye)."""
-        from peghole.perception.preprocess import View
+        from peghole.sensors.camera import View
 
         if self._camera is None:
             self._camera = camera_scene(self.part, self.T_base_part, self.job)
@@ -204,7 +204,7 @@ class HardwareArm(_Timeline):
                          "hand-eye --images DIR --robot-poses FILE` and pass --calibration FILE")
 
     def capture(self, T_flange_cam: np.ndarray):
-        from peghole.perception.preprocess import View
+        from peghole.sensors.camera import View
 
         depth = self.camera.capture()
         return View(depth, self.camera.intrinsics, self.model_free.fk(self.q, "flange") @ T_flange_cam)

@@ -36,7 +36,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from peghole import spatial
 from peghole.calibration.intrinsics import IntrinsicsConfig, calibrate_intrinsics, target_pose
-from peghole.calibration.render import RenderConfig, render_target
+from peghole.calibration.render import render_target
+from peghole.sensors.optics import RenderConfig
 from peghole.calibration.targets import ChessboardTarget
 from peghole.cell.gantry_refine import prepare_views, refine_by_render
 from peghole.errors import CalibrationError, ConfigError, PegholeError

@@ -90,7 +90,7 @@ def localize_holes(workpiece, T_scan_part: np.ndarray, points: np.ndarray, depth
 
 def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | None = None) -> dict:
     """Run the job; returns the report (JSON-ready)."""
-    from peghole.perception.preprocess import View
+    from peghole.sensors.camera import View
 
     from scipy.spatial.transform import Rotation
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from peghole.cad import load_workpiece
 from peghole.config import LocalizeJob, write_config
-from peghole.perception.evaluate import score
+from peghole.sim.evaluate import score
 from peghole.perception.pipeline import localize
 
 

@@ -9,7 +9,8 @@ from peghole.control.observer import (ContactDetector, ContactThresholds, Moment
                                       wrench_from_torque)
 from peghole.control.search import (LissajousParams, SpiralParams, lissajous, press_depth_m, search_target,
                                     spiral)
-from peghole.control.skill import InsertionSkill, RobotInterface, RobotState, SkillResult
+from peghole.control.skill import InsertionSkill, SkillResult
+from peghole.robots.interface import RobotInterface, RobotState
 from peghole.control.skill_config import SkillConfig
 
 __all__ = [

@@ -35,7 +35,7 @@ reasons are on the fields.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple, Protocol
+from typing import Callable
 
 import numpy as np
 
@@ -48,40 +48,8 @@ from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertC
                                           ReleaseConfig, RetractConfig, SearchConfig, SkillConfig)
 from peghole.control.surface import SurfacePlane, min_jerk, norm, rotation_between
 from peghole.errors import ControlError
+from peghole.robots.interface import RobotInterface
 from peghole.robots.model import RobotModel
-
-
-# --- the robot, as the skill sees it ----------------------------------------------------------------
-class RobotState(NamedTuple):
-    """One sample of the robot: q, q̇ (nq,) rad, rad/s; τ_J (nq,) N·m link-side torques; t (s)."""
-
-    q: np.ndarray
-    dq: np.ndarray
-    tau_J: np.ndarray
-    t: float
-
-
-class RobotInterface(Protocol):
-    """What the skill needs from a robot: a 1 kHz joint position interface and torque sensors."""
-
-    @property
-    def dt(self) -> float:
-        """Control period, s."""
-        ...
-
-    def state(self) -> RobotState: ...
-
-    def command(self, q_d: np.ndarray, dq_d: np.ndarray | None = None) -> None:
-        """Joint positions (rad) and velocities (rad/s) to track over the next period."""
-        ...
-
-    def step(self) -> None:
-        """Let one control period pass (a simulator steps; a real driver waits for the tick)."""
-        ...
-
-    def release(self) -> None:
-        """Open the gripper."""
-        ...
 
 
 # --- results ------------------------------------------------------------------------------------------

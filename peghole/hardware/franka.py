@@ -70,7 +70,7 @@ from typing import Any, Iterator
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from peghole.control.skill import RobotState
+from peghole.robots.interface import RobotState
 from peghole.errors import RobotError
 
 NQ = 7

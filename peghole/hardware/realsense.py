@@ -321,7 +321,7 @@ class RealSenseCamera:
     def view(self, T_base_flange: np.ndarray):
         """One capture as perception's ``View``: T_base_cam = T_base_flange · T_flange_cam."""
         from peghole import spatial
-        from peghole.perception.preprocess import View
+        from peghole.sensors.camera import View
 
         T = spatial.check_transform(np.asarray(T_base_flange, dtype=np.float64), "T_base_flange")
         depth = self.capture()

@@ -17,7 +17,7 @@ import numpy as np
 from peghole import spatial
 from peghole.cad.workpiece import Hole
 from peghole.config import HoleMeasureConfig
-from peghole.perception.preprocess import View
+from peghole.sensors.camera import View
 from peghole.sensors.camera import points_from_depth
 
 

@@ -15,7 +15,8 @@ from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, SensorError
 from peghole.perception import holes as holes_mod
 from peghole.perception.localize import Registration, cached_model_cloud, register_to_cad, transfer_holes
-from peghole.perception.preprocess import Region, View, check_view, fit_table_plane, level_on_table, preprocess_view
+from peghole.perception.preprocess import Region, check_view, fit_table_plane, level_on_table, preprocess_view
+from peghole.sensors.camera import View
 from peghole.perception.reconstruct import Reconstruction, reconstruct
 
 log = logging.getLogger(__name__)

@@ -11,17 +11,7 @@ import numpy as np
 from peghole import spatial
 from peghole.config import PreprocessConfig
 from peghole.errors import SensorError
-from peghole.sensors.camera import Intrinsics, points_from_depth
-
-
-@dataclass
-class View:
-    """One depth capture: z-depth image (H, W) in metres (0/NaN = no return), the camera's
-    intrinsics and the pose the robot believes the camera had, T_base_cam."""
-
-    depth: np.ndarray
-    K: Intrinsics
-    T_base_cam: np.ndarray
+from peghole.sensors.camera import View, points_from_depth
 
 
 @dataclass

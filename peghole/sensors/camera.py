@@ -1,4 +1,4 @@
-"""Pinhole intrinsics and depth-image <-> point-cloud conversion."""
+"""Pinhole intrinsics, one depth capture (``View``) and depth-image <-> point-cloud conversion."""
 
 from __future__ import annotations
 
@@ -34,6 +34,16 @@ class Intrinsics:
         """(N, 3) camera-frame points -> (N, 2) pixel coordinates (u, v)."""
         z = p_cam[:, 2]
         return np.column_stack([self.fx * p_cam[:, 0] / z + self.cx, self.fy * p_cam[:, 1] / z + self.cy])
+
+
+@dataclass
+class View:
+    """One depth capture: z-depth image (H, W) in metres (0/NaN = no return), the camera's
+    intrinsics and the pose the robot believes the camera had, T_base_cam."""
+
+    depth: np.ndarray
+    K: Intrinsics
+    T_base_cam: np.ndarray
 
 
 def points_from_depth(depth: np.ndarray, K: Intrinsics, min_z: float = 1e-3,

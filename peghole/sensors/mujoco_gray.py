@@ -5,7 +5,7 @@ MuJoCo's cameras are pinholes with the principal point at the image centre and s
 and no lens. So each camera of the rig is rendered as a centred pinhole at twice the image's
 resolution, wide enough to hold the whole distorted image, and the image is then resampled from
 it: every super-sample (2 × 2 per pixel) of the true camera is undistorted to its ray (OpenCV's
-k1 k2 p1 p2 k3, the cached ray grid of ``calibration.render``), projected into the render,
+k1 k2 p1 p2 k3, the cached ray grid of ``sensors.optics``), projected into the render,
 read bilinearly, and the four are averaged. Then the same sensor effects as the ray-cast camera
 (``shaded.sensor_effects``: blur, gain and offset, illumination field, noise, 8 bits).
 
@@ -25,7 +25,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from peghole.calibration.render import _rays
+from peghole.sensors.optics import pixel_rays
 from peghole.errors import SensorError
 from peghole.sensors.shaded import Camera, ShadingConfig, sensor_effects
 
@@ -54,7 +54,7 @@ def gl_unavailable() -> str | None:
 def _render_pinhole(cam: Camera) -> tuple[int, int, float, float]:
     """(width, height, fovy degrees, focal px) of the centred pinhole that holds the distorted image."""
     K = cam.K
-    xn = _rays(K.width, K.height, tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel()), 1)
+    xn = pixel_rays(K.width, K.height, tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel()), 1)
     W, H = SS * K.width, SS * K.height
     x_max, y_max = np.nanmax(np.abs(xn[..., 0])), np.nanmax(np.abs(xn[..., 1]))
     f = min((0.5 * W - 2.0) / x_max, (0.5 * H - 2.0) / y_max)
@@ -156,7 +156,7 @@ class MujocoGrayCamera:
         mj.mjr_readPixels(rgb, None, vp, self._con)
         big = np.flipud(rgb).astype(np.float32).mean(axis=2) * (cfg.white_gray / 255.0)
         K = cam.K
-        xn = _rays(K.width, K.height, tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel()), SS)
+        xn = pixel_rays(K.width, K.height, tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel()), SS)
         mx = (f * xn[..., 0] + 0.5 * W - 0.5).astype(np.float32)
         my = (f * xn[..., 1] + 0.5 * H - 0.5).astype(np.float32)
         fine = cv2.remap(big, np.nan_to_num(mx, nan=-10.0), np.nan_to_num(my, nan=-10.0), cv2.INTER_LINEAR,

@@ -1,7 +1,7 @@
 """Grayscale camera images of a triangle-mesh scene by ray casting and shading (no OpenGL).
 
 The same path runs everywhere (CI has no EGL/OSMesa): each super-sampled pixel is undistorted
-to its ray by inverting the lens model (``calibration.render``'s cached ray grid: k1, k2, p1,
+to its ray by inverting the lens model (``sensors.optics``' cached ray grid: k1, k2, p1,
 p2, k3 of OpenCV — seed 001's radial model), the rays are cast into an Open3D
 ``RaycastingScene`` of the scene's geoms, and each hit is shaded Lambertian,
 ``albedo · (ambient + diffuse · max(0, n·l))`` for one directional light. Super-samples are
@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from peghole.calibration.render import RenderConfig, _illumination, _rays
+from peghole.sensors.optics import RenderConfig, illumination_field, pixel_rays
 from peghole.errors import SensorError
 from peghole.sensors.camera import Intrinsics
 
@@ -177,8 +177,8 @@ def render_shaded(meshes: Sequence[Mesh], cam: Camera, cfg: ShadingConfig, rng: 
         raise SensorError(f"roi {roi} is outside the {K.width}x{K.height} image")
     rs = ray_scene(meshes)
     kk, dd = tuple(K.K.ravel()), tuple(np.asarray(cam.dist, np.float64).ravel())
-    centres = _rays(K.width, K.height, kk, dd, 1)[v0:v1, u0:u1]
-    fine = _rays(K.width, K.height, kk, dd, ss) if ss > 1 else None
+    centres = pixel_rays(K.width, K.height, kk, dd, 1)[v0:v1, u0:u1]
+    fine = pixel_rays(K.width, K.height, kk, dd, ss) if ss > 1 else None
 
     def subs(rows, cols):
         i = (rows + v0)[:, None] * ss + np.arange(ss)[None, :]
@@ -200,7 +200,7 @@ def sensor_effects(gray: np.ndarray, K: Intrinsics, cfg: ShadingConfig, rng: np.
     gain = rng.uniform(*cfg.gain_range)
     offset = rng.uniform(*cfg.offset_range_gray)
     light = RenderConfig(light_gradient=cfg.light_gradient, vignetting=cfg.vignetting)
-    gray = gain * gray * _illumination(K.width, K.height, light, rng)[v0:v1, u0:u1] + offset
+    gray = gain * gray * illumination_field(K.width, K.height, light, rng)[v0:v1, u0:u1] + offset
     if cfg.noise_sigma_gray > 0:
         gray = gray + rng.normal(0.0, cfg.noise_sigma_gray, gray.shape)
     return np.clip(np.rint(gray), 0, 255).astype(np.uint8)

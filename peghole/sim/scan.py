@@ -11,7 +11,7 @@ import trimesh
 from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.config import CameraConfig, ScanPlanConfig, SceneConfig
-from peghole.perception.preprocess import View
+from peghole.sensors.camera import View
 from peghole.perception.scan_plan import plan_scan
 from peghole.sensors.camera import Intrinsics
 from peghole.sensors.render import RaycastScene

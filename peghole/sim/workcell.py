@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
-from peghole.control.skill import RobotState
+from peghole.robots.interface import RobotState
 from peghole.errors import ConfigError, RobotError
 from peghole.robots.fr3 import NQ, T_FLANGE_HAND_TCP
 from peghole.sim.randomize import resting_pose
