@@ -21,7 +21,8 @@ import warnings
 
 import numpy as np
 
-from peghole.cell.gantry_job import GantryCellConfig, run_gantry
+from peghole.cell.gantry_config import GantryCellConfig
+from peghole.cell.gantry_job import run_gantry
 
 
 def main(trials: int, first_seed: int, renderer: str = "raycast") -> None:

@@ -31,10 +31,11 @@ import numpy as np
 
 from peghole import spatial
 from peghole.calibration.render import render_target
-from peghole.sensors.optics import RenderConfig
-from peghole.cell.gantry_job import (GantryCellConfig, _board, _calibrated_cell, _face_z, _templates,
-                                     _undistort, find_objects, pixels_to_plane, refined_names)
+from peghole.cell.gantry_calibrate import calibrated_cell, calibration_board, pixels_to_plane, undistort
+from peghole.cell.gantry_config import GantryCellConfig
+from peghole.cell.gantry_vision import face_z, find_objects, learned_templates, refined_names
 from peghole.perception.template import Match, MatchConfig, match_all
+from peghole.sensors.optics import RenderConfig
 from peghole.sensors.shaded import render_shaded
 from peghole.sim.gantry import SYMMETRY, GantryScene, GantrySim
 
@@ -46,10 +47,10 @@ def _images(cfg: GantryCellConfig, n: int, top_cal) -> list:
         rng = np.random.default_rng(1000 + seed)
         scene = GantryScene.random(cfg.scene, rng)
         sim = GantrySim(scene, settle_s=0.01)
-        img = _undistort(render_shaded(sim.geoms_for_render(), cam, cfg.shading, rng), top_cal)
+        img = undistort(render_shaded(sim.geoms_for_render(), cam, cfg.shading, rng), top_cal)
         truth = {}
         for o in scene.pegs + scene.holes:
-            z = _face_z(o.name, cfg.scene)
+            z = face_z(o.name, cfg.scene)
             uv = cam.project_ideal(np.array([[o.xy[0], o.xy[1], z],
                                              [o.xy[0] + 0.005 * np.cos(o.yaw), o.xy[1] + 0.005 * np.sin(o.yaw), z]]))
             truth[o.name] = (uv[0], float(np.arctan2(*(uv[1] - uv[0])[::-1])), SYMMETRY[o.shape])
@@ -60,8 +61,8 @@ def _images(cfg: GantryCellConfig, n: int, top_cal) -> list:
 def matching(n_images: int) -> None:
     cfg = GantryCellConfig()
     key = cfg.model_dump_json()
-    top_cal, _, _ = _calibrated_cell(key)
-    tmpl = _templates(key)
+    top_cal, _, _ = calibrated_cell(key)
+    tmpl = learned_templates(key)
     data = _images(cfg, n_images, top_cal)
     res = {}
     refined = refined_names(cfg, tmpl)
@@ -118,9 +119,9 @@ def matching(n_images: int) -> None:
 
 def calibration() -> None:
     cfg = GantryCellConfig()
-    top_cal, side_cal, info = _calibrated_cell(cfg.model_dump_json())
+    top_cal, side_cal, info = calibrated_cell(cfg.model_dump_json())
     cam = cfg.top.camera()
-    board = _board()
+    board = calibration_board()
     size = np.array([(board.cols + 1) * board.square_m, (board.rows + 1) * board.square_m])
     T_wb = spatial.transform_from(np.diag([1.0, -1.0, -1.0]), [0.2 - 0.5 * size[0], 0.16 + 0.5 * size[1], 0.0])
     rng = np.random.default_rng(7)

@@ -218,7 +218,7 @@ def run(
                                  robot=robot, camera=camera)
         except (PegholeError, ValueError) as e:
             _fail(e)
-    from peghole.cell.gantry_job import gantry_command
+    from peghole.cell.gantry_report import gantry_command
 
     try:
         gantry_command(seed=seed, json_path=json_path, renderer=renderer)

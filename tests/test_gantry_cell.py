@@ -5,7 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from peghole.cell.gantry_job import GantryCellConfig, gantry_command, run_gantry
+from peghole.cell.gantry_config import GantryCellConfig
+from peghole.cell.gantry_job import run_gantry
+from peghole.cell.gantry_report import gantry_command
 
 
 @pytest.fixture(scope="module")
@@ -81,14 +83,15 @@ def test_the_cell_on_mujocos_renderer():
 def test_a_peg_hidden_in_the_side_view_keeps_its_model_height():
     """Seed 29: the round peg stands behind another peg as the side camera sees it; the silhouette's
     top edge would read 36.6 mm and move the peg 0.37 mm through the top camera's ray."""
-    from peghole.cell.gantry_job import _calibrated_cell, hidden_in_side
+    from peghole.cell.gantry_calibrate import calibrated_cell
+    from peghole.cell.gantry_vision import hidden_in_side
 
     rep = run_gantry(GantryCellConfig(seed=29))
     peg = next(o for o in rep["objects"] if o["name"] == "peg_round")
     assert peg["height_from"] == "model" and peg["position_error_mm"] < 0.1
     assert any(o["height_from"] == "side camera" for o in rep["objects"] if o["name"].startswith("peg"))
     cfg = GantryCellConfig()
-    _, side, _ = _calibrated_cell(cfg.model_dump_json())
+    _, side, _ = calibrated_cell(cfg.model_dump_json())
     near, far = np.array([0.20, 0.10]), np.array([0.205, 0.22])  # the side camera looks along +y
     assert hidden_in_side(side, far, [near], cfg.scene)
     assert not hidden_in_side(side, near, [far], cfg.scene)

@@ -67,7 +67,7 @@ def test_mujoco_renderer_draws_the_same_image_as_the_ray_caster():
     """Where EGL is present: the gantry scene by MuJoCo's OpenGL renderer (a centred pinhole at 2x,
     resampled through the true lens) against the ray caster, with no sensor effects. Without EGL
     the renderer must refuse with the reason, not fail later."""
-    from peghole.cell.gantry_job import GantryCellConfig
+    from peghole.cell.gantry_config import GantryCellConfig
     from peghole.errors import SensorError
     from peghole.sensors.mujoco_gray import MujocoGrayCamera, gl_unavailable, rig
     from peghole.sim.gantry import GantryScene, GantrySim

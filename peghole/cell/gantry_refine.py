@@ -8,7 +8,7 @@ its calibrated top camera and its light, so each match is checked against a view
 drawn where the match puts it:
 
 1. the match (image centre, angle) becomes a table pose (x, y, yaw) through the calibrated top
-   camera at the height of the object's face (``cell.gantry_job.table_pose``);
+   camera at the height of the object's face (``cell.gantry_vision.table_pose``);
 2. the object alone on the table (its model built once, in its own frame) is ray cast from the
    calibrated camera's pose relative to that table pose, as an ideal pinhole
    (``sensors.shaded.render_window``: the same shading, super-sampling and blur as the cell's
