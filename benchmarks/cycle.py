@@ -51,8 +51,10 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", help="override a CycleJob setting")
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="peghole-cycle-bench-"))
-    trial = {"pattern": a.pattern} | _overrides(a.set)
-    cfg = CampaignConfig(kind="cycle", trials=a.trials, seed=a.seed, trial=trial)
+    trial = {"skill": {"search": {"pattern": a.pattern}}}
+    for k, v in _overrides(a.set).items():  # merged one level deep (skill.* keeps the pattern)
+        trial[k] = trial[k] | v if isinstance(v, dict) and isinstance(trial.get(k), dict) else v
+    cfg = CampaignConfig(kind="arm", trials=a.trials, seed=a.seed, trial=trial)
     t0 = time.perf_counter()
     records = run_campaign(cfg, out, workers=a.workers, resume=a.resume)
     wall = time.perf_counter() - t0

@@ -21,15 +21,15 @@ import warnings
 
 import numpy as np
 
-from peghole.cell.gantry_config import GantryCellConfig
-from peghole.cell.gantry_job import run_gantry
+from peghole.cell.registry import load
 
 
 def main(trials: int, first_seed: int, renderer: str = "raycast") -> None:
     rows, pegs, tm, tcpu, wall = [], [], [], [], []
     t0 = time.perf_counter()
     for seed in range(first_seed, first_seed + trials):
-        rep = run_gantry(GantryCellConfig(seed=seed, renderer=renderer))
+        cell = load("gantry")  # `peghole run --cell gantry`
+        rep = cell.run(cell.configure(options={"--renderer": renderer}), seed)
         rows += [dict(o, seed=seed) for o in rep["objects"]]
         pegs += [dict(p, seed=seed) for p in rep["pegs"]]
         tm.append(rep["match_time_s"])

@@ -51,13 +51,19 @@ def trial_params(i: int, clearance_mm: float, seed: int) -> dict:
 
 def run_one(args: tuple[dict, str]) -> dict:
     params, pattern = args
-    from peghole.cell.insert_job import InsertJob, run_insert
+    from peghole.cell.registry import load
 
+    cell = load("insert")  # the insert cell of `peghole run --cell insert`
     t0 = time.perf_counter()
-    job_params = {k: v for k, v in params.items() if k != "clearance_nominal_mm"}
+    p = params
     try:
-        r = run_insert(InsertJob(**job_params, pattern=pattern))
-        out = r.summary()
+        cfg = cell.configure(sets={
+            "workpiece": p["workpiece"], "hole": p["hole"],
+            "position_error_m": p["position_error_mm"] * 1e-3, "axis_error_deg": p["axis_error_deg"],
+            "workcell.grasp.offset_m": p["grasp_offset_mm"] * 1e-3, "workcell.grasp.tilt_deg": p["grasp_tilt_deg"],
+            "workcell.friction": p["friction"], "workcell.clearance_m": p["clearance_mm"] * 1e-3,
+            "skill.search.pattern": pattern, "start": p["start"], "record": p["record"]})
+        out = cell.summary(cell.run(cfg, p["seed"]))
     except Exception as e:  # a crash is a failed trial, reported as such
         out = {"success": False, "failure_reason": f"crash: {type(e).__name__}: {e}", "search_s": float("nan"),
                "peak_force_n": float("nan"), "peak_true_force_n": float("nan"), "contact_real_time_factor": float("nan"),

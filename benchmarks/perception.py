@@ -23,7 +23,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from peghole.cad import load_workpiece  # noqa: E402
-from peghole.config import LocalizeJob  # noqa: E402
+from peghole.config import LocalizeJob, PoseError  # noqa: E402
 from peghole.errors import PegholeError  # noqa: E402
 from peghole.sim.evaluate import score  # noqa: E402
 from peghole.perception.pipeline import STAGES, localize  # noqa: E402
@@ -47,7 +47,7 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
     for k in range(trials):
         seed = seed0 + k
         rng = np.random.default_rng(seed)
-        scan = simulate_scan(wp, job.scene, job.camera, job.scan, rng)
+        scan = simulate_scan(wp, job.scene, job.camera, job.scan, rng, pose_errors=job.camera_pose)
         try:
             res = localize(scan.views, wp, scan.T_base_part_nominal, job.scene.table_z_m, job.perception, seed)
         except PegholeError as e:
@@ -92,7 +92,7 @@ def main() -> None:
     args_verbose = args.verbose
     job = LocalizeJob()
     if not args.hand_eye:
-        job.scene.shared_error_m, job.scene.shared_error_deg = 0.0, 0.0
+        job.camera_pose.hand_eye = PoseError()
     if args.seed_size:
         job.camera.width, job.camera.height = 480, 240
     for item in args.set:
@@ -103,10 +103,11 @@ def main() -> None:
             obj = getattr(obj, name)
         setattr(obj, leaf, yaml.safe_load(value))
     print(f"perception benchmark: {args.trials} placements of {args.workpiece} (+-{job.scene.max_offset_m * 1e3:.0f} mm, "
-          f"+-{job.scene.max_tilt_deg:.0f} deg), fabrication {job.scene.fabrication_m * 1e3:.1f} mm, "
+          f"+-{job.scene.max_yaw_deg:.0f} deg), fabrication {job.scene.fabrication_m * 1e3:.1f} mm, "
           f"{job.scan.n_views} x {job.camera.width}x{job.camera.height} views, light {job.camera.light}, camera error "
-          f"shared {job.scene.shared_error_m * 1e3:.1f} mm/{job.scene.shared_error_deg:.2f} deg + per view "
-          f"{job.scene.view_error_m * 1e3:.1f} mm/{job.scene.view_error_deg:.2f} deg")
+          f"shared {job.camera_pose.hand_eye.translation_m * 1e3:.1f} mm/{job.camera_pose.hand_eye.rotation_deg:.2f} deg"
+          f" + per view {job.camera_pose.per_view.translation_m * 1e3:.1f} mm/{job.camera_pose.per_view.rotation_deg:.2f}"
+          " deg (RMS)")
     modes = [("peghole", job)] + ([] if args.no_baseline else [("seed-like baseline", seed_config(job))])
     results = {}
     for name, j in modes:

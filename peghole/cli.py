@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from enum import Enum
 from pathlib import Path
 
 import typer
 
-from peghole.cli_common import fail as _fail
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Vision-guided peg-in-hole assembly: scan, localize holes against CAD, insert compliantly.")
@@ -41,80 +39,39 @@ def localize(
                                               "in the scan's units"),
     intrinsics: Path | None = typer.Option(None, help="depth-image intrinsics: YAML with fx, fy, cx, cy, width, "
                                                       "height, or a peghole calibration file"),
-    max_offset_mm: float = typer.Option(150.0, help="placement offset range (+-, mm)"),
-    max_tilt_deg: float = typer.Option(20.0, help="placement rotation range (+-, deg)"),
-    fabrication_mm: float = typer.Option(1.5, help="max hole deviation of the real part from its CAD (mm)"),
-    light: Light = typer.Option(Light.normal, help="lighting: depth noise and dropouts"),
+    max_offset_mm: float | None = typer.Option(None, help="placement offset range (+-, mm; default 150)"),
+    max_yaw_deg: float | None = typer.Option(None, help="placement yaw range about the table normal (+-, deg; "
+                                                        "default 20)"),
+    fabrication_mm: float | None = typer.Option(None, help="max hole deviation of the real part from its CAD "
+                                                           "(mm; default 1.5)"),
+    light: Light | None = typer.Option(None, help="lighting: depth noise and dropouts"),
     hand_eye_error_mm: float | None = typer.Option(None, help="RMS translation error of the believed hand-eye (mm)"),
     hand_eye_error_deg: float | None = typer.Option(None, help="RMS rotation error of the believed hand-eye (deg)"),
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
-    json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON"),
-    save: Path | None = typer.Option(None, help="folder for clouds (PLY), effective config and result"),
+    json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON (- for stdout)"),
+    out: Path | None = typer.Option(None, "--out", "--save", help="the run folder: clouds (PLY), effective config "
+                                                                  "and result (default runs/localize-<seed>)"),
 ) -> None:
     """Scan a randomly placed part in simulation and localize every hole in the base frame; or, with
     --cloud/--views, find the part in a recorded scan (pose, support, RMS, overlap, verdict; exit
     status 1 when it is not found) and localize its holes."""
-    if cloud is not None or not views.isdigit():
-        from peghole.cell.localize_file_job import localize_file_command
+    if cloud is not None or not views.lstrip("-").isdigit():
+        from peghole.localize_cli import localize_file_command
 
         localize_file_command(workpiece, cloud, None if views.isdigit() else Path(views), units, roi, intrinsics,
                               seed, config, json_path)
         return
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-    from rich.table import Table
+    from peghole.run_cli import run_command
 
-    from peghole.cell.localize_job import run_localize
-    from peghole.config import LocalizeJob, load_config
-    from peghole.errors import PegholeError
+    if seed < 0:
+        from peghole.cli_common import fail
+        from peghole.errors import ConfigError
 
-    console = Console()
-    try:
-        job = load_config(config, LocalizeJob) if config else LocalizeJob()
-        job.seed = seed
-        job.scene.workpiece = workpiece
-        job.scan.n_views = int(views)
-        job.scene.max_offset_m = max_offset_mm * 1e-3
-        job.scene.max_tilt_deg = max_tilt_deg
-        job.scene.fabrication_m = fabrication_mm * 1e-3
-        job.camera.light = light.value
-        if hand_eye_error_mm is not None:
-            job.scene.shared_error_m = hand_eye_error_mm * 1e-3
-        if hand_eye_error_deg is not None:
-            job.scene.shared_error_deg = hand_eye_error_deg
-        labels = {"scan": "simulating the scan", "preprocess": "preprocessing views",
-                  "reconstruct": "multiway reconstruction", "register": "registering to the CAD",
-                  "holes": "measuring the holes"}
-        with Progress(SpinnerColumn(), TextColumn("{task.description:<28}"), BarColumn(), TimeElapsedColumn(),
-                      console=console, transient=True) as bar:
-            task = bar.add_task("starting", total=len(labels))
-            order = list(labels)
-
-            def step(stage: str) -> None:
-                bar.update(task, description=labels.get(stage, stage), completed=order.index(stage) if stage in order else 0)
-
-            report = run_localize(job, step, save)
-    except PegholeError as e:
-        _fail(e)
-    table = Table(title=f"{report['workpiece']}: holes in the base frame (seed {seed})")
-    for col in ("hole", "estimate (mm)", "truth (mm)", "error (mm)", "CAD only (mm)", "axis (deg)", "source", "conf."):
-        table.add_column(col, justify="right")
-    for h in report["holes"]:
-        fmt = lambda v: " ".join(f"{x * 1e3:7.1f}" for x in v)  # noqa: E731
-        table.add_row(h["name"], fmt(h["estimate_m"]), fmt(h["truth_m"]),
-                      f"{h['error_mm']:.2f}" if h["localized"] else "not localized",
-                      f"{h['cad_error_mm']:.2f}", f"{h['axis_error_deg']:.3f}", h["source"], f"{h['confidence']:.2f}")
-    console.print(table)
-    sc = job.scene
-    console.print(f"simulated camera-pose error: hand-eye {sc.shared_error_m * 1e3:.1f} mm / {sc.shared_error_deg:.2f} deg "
-                  f"(shared), robot {sc.view_error_m * 1e3:.1f} mm / {sc.view_error_deg:.2f} deg per view; "
-                  f"registration fitness {report['registration']['fitness']:.2f}, rmse {report['registration']['rmse_mm']:.2f} mm")
-    t = report["timings_s"]
-    console.print("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
-    if json_path:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(report, indent=2))
-        console.print(f"wrote {json_path}")
+        fail(ConfigError(f"--seed {seed}: a seed is a non-negative integer"))
+    options = {"--workpiece": workpiece, "--views": int(views), "--light": None if light is None else light.value,
+               "--max-offset-mm": max_offset_mm, "--max-yaw-deg": max_yaw_deg, "--fabrication-mm": fabrication_mm,
+               "--hand-eye-error-mm": hand_eye_error_mm, "--hand-eye-error-deg": hand_eye_error_deg}
+    run_command("localize", seed, config, out, json_path, [], options, {})
 
 
 class Pattern(str, Enum):
@@ -129,101 +86,68 @@ def insert(
     position_error_mm: float = typer.Option(3.0, help="the hole estimate is off by this, in the entry plane (mm)"),
     axis_error_deg: float = typer.Option(1.0, help="the estimated axis is tilted by this (deg)"),
     clearance_mm: float = typer.Option(0.5, help="diametral peg-hole clearance (mm)"),
-    pattern: Pattern = typer.Option(Pattern.spiral, help="search pattern: spiral (default, the more reliable here) or Lissajous (eq. 19)"),
-    seed: int = typer.Option(0, help="random seed: error directions, grasp, sensor noise"),
+    pattern: Pattern = typer.Option(Pattern.spiral, help="search pattern: spiral (default, the more reliable here) "
+                                                         "or Lissajous"),
+    seed: int = typer.Option(0, min=0, help="random seed: error directions, grasp, sensor noise"),
+    config: Path | None = typer.Option(None, "--config", help="an insert-cell config YAML"),
     json_path: Path | None = typer.Option(None, "--json", help="write success, search_s, depth_mm, peak_force_n, "
-                                                              "failure_reason (and more) as JSON"),
-    plot: Path | None = typer.Option(None, help="folder for force/time, search-path and depth/time plots"),
+                                                              "failure_reason (and more) as JSON (- for stdout)"),
+    out: Path | None = typer.Option(None, "--out", help="the run folder: config, result, force/time, search-path "
+                                                         "and depth/time plots (default runs/insert-<seed>)"),
 ) -> None:
-    """One compliant insertion in the simulated workcell into a hole whose estimate is off."""
-    from rich.console import Console
-    from rich.table import Table
+    """One compliant insertion in the simulated workcell into a hole whose estimate is off (the
+    insert cell of `peghole run --cell insert`). Exit status 1 when the peg was not inserted."""
+    from peghole.run_cli import run_command
 
-    from peghole.cell.insert_job import InsertJob, run_insert, write_json, write_plots
-    from peghole.errors import PegholeError
-
-    console = Console()
-    try:
-        job = InsertJob(workpiece=workpiece, hole=hole, position_error_mm=position_error_mm,
-                        axis_error_deg=axis_error_deg, clearance_mm=clearance_mm, pattern=pattern.value, seed=seed,
-                        record=plot is not None)
-        with console.status("simulating the insertion"):
-            r = run_insert(job)
-    except (PegholeError, ValueError) as e:
-        _fail(e)
-    table = Table(title=f"{workpiece} / {r.hole}: {pattern.value} search, estimate off by {position_error_mm:g} mm "
-                        f"and {axis_error_deg:g}°, clearance {clearance_mm:g} mm")
-    for col in ("phase", "start (s)", "end (s)", "note"):
-        table.add_column(col)
-    for p in r.timeline:
-        table.add_row(p["phase"], f"{p['t_start_s']:.3f}", f"{p['t_end_s']:.3f}", p["note"])
-    console.print(table)
-    search = f"{r.search_s:.2f} s" if r.search_s == r.search_s else "-"
-    console.print(f"search {search}; peak contact force {r.peak_force_n:.1f} N estimated, {r.peak_true_force_n:.1f} N "
-                  f"true; final depth {r.depth_mm:.2f} mm (controller {r.depth_estimated_mm:.2f} mm); "
-                  f"real-time factor {r.real_time_factor:.1f}")
-    console.print("[bold green]inserted[/]" if r.success else f"[bold red]failed:[/] {r.failure_reason}")
-    if json_path:
-        write_json(r, json_path)
-        console.print(f"wrote {json_path}")
-    if plot:
-        for f in write_plots(r, plot):
-            console.print(f"wrote {f}")
-
-
-class Cell(str, Enum):
-    arm = "arm"
-    gantry = "gantry"
-    plug = "plug"  # seed 002's eye-to-hand plug cell (peghole.cell.plug_job)
+    options = {"--workpiece": workpiece, "--hole": hole, "--position-error-mm": position_error_mm,
+               "--axis-error-deg": axis_error_deg, "--clearance-mm": clearance_mm, "--pattern": pattern.value}
+    run_command("insert", seed, config, out, json_path, [], options, {})
 
 
 @app.command()
 def run(
-    cell: Cell = typer.Option(Cell.arm, help="arm: the FR3 eye-in-hand cell (seed 000); gantry: the 2D cell "
-                                             "(seed 001); plug: the eye-to-hand plug cell (seed 002)"),
-    seed: int = typer.Option(0, help="trial seed (placement, fabrication, grasp, friction, noise)"),
-    workpiece: str | None = typer.Option(None, help="arm: built-in part (panel, plate) or a part YAML/STEP file"),
-    config: Path | None = typer.Option(None, "--config", help="arm: a CycleJob YAML (see config.yaml of a run)"),
-    out: Path | None = typer.Option(None, "--out", help="the run folder (arm: default runs/cycle-<seed>; "
-                                     "plug: default runs/plug-<seed>, report.json + config.yaml)"),
-    clearance_mm: float | None = typer.Option(None, "--clearance-mm", help="arm: diametral clearance, mm"),
-    light: Light | None = typer.Option(None, help="arm: light preset of the depth camera"),
-    views: int | None = typer.Option(None, help="arm: number of scan views"),
-    rerun: bool = typer.Option(False, "--rerun", help="arm: also write a Rerun recording (needs rerun-sdk)"),
+    cell: str = typer.Option("arm", help="the cell: arm (the FR3 eye-in-hand cell), insert (one insertion), gantry "
+                                         "(the 2D cell), plug (the eye-to-hand plug cell), localize (perception alone)"),
+    seed: int = typer.Option(0, min=0, help="trial seed (placement, fabrication, grasp, friction, noise)"),
+    config: Path | None = typer.Option(None, "--config", help="the cell's config YAML (see config.yaml of a run)"),
+    out: Path | None = typer.Option(None, "--out", help="the run folder (default runs/<cell>-<seed>; arm: "
+                                                         "runs/cycle-<seed>)"),
+    json_path: Path | None = typer.Option(None, "--json", help="write the report as JSON (- for stdout)"),
+    sets: list[str] = typer.Option([], "--set", help="FIELD=VALUE: any config field, e.g. skill.search.pattern=lissajous"),
+    workpiece: str | None = typer.Option(None, help="arm, insert, localize: built-in part (panel, plate) or a part "
+                                                    "YAML/STEP file"),
+    clearance_mm: float | None = typer.Option(None, "--clearance-mm", help="arm, insert, plug: diametral clearance, mm"),
+    light: Light | None = typer.Option(None, help="arm, localize: light preset of the depth camera"),
+    views: int | None = typer.Option(None, help="arm, localize: number of scan views"),
     hand_eye: str | None = typer.Option(None, "--hand-eye", help="arm: assumed (the true mount off by 1 mm / 0.3°), "
                                         "calibrate (a simulated calibration run first) or file"),
     calibration: Path | None = typer.Option(None, "--calibration", help="arm: hand-eye file from `peghole calibrate "
-                                            "hand-eye` (implies --hand-eye file)"),
+                                            "hand-eye` (with --hand-eye file)"),
     robot: str = typer.Option("sim", "--robot", help="arm: sim (the MuJoCo cell) or franka://HOST (a real FR3 "
                               "through franky; needs --calibration and --camera)"),
     camera: str | None = typer.Option(None, "--camera", help="arm on a real robot: realsense, realsense:SERIAL "
                                       "or bag:PATH (a recorded scan)"),
-    json_path: Path | None = typer.Option(None, "--json", help="write the report as JSON"),
-    renderer: str = typer.Option("raycast", "--renderer", help="gantry cell: the cameras' images ray cast (raycast, "
-                                 "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
+    rerun: bool = typer.Option(False, "--rerun", help="arm: also write a Rerun recording (needs rerun-sdk)"),
+    hole: str | None = typer.Option(None, help="insert: hole name (default: the part's first hole)"),
+    position_error_mm: float | None = typer.Option(None, help="insert: the hole estimate is off by this, mm"),
+    axis_error_deg: float | None = typer.Option(None, help="insert: the estimated axis is tilted by this, deg"),
+    pattern: Pattern | None = typer.Option(None, help="insert: search pattern"),
+    renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
+                                        "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
+    segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
 ) -> None:
-    """Run one whole assembly cycle (in simulation unless --robot says otherwise)."""
-    from peghole.errors import PegholeError
+    """Run one trial of a cell (in simulation unless --robot says otherwise). Exit status 0: it did
+    what was asked (every peg inserted, every hole localized); 1: it did not; 2: bad input."""
+    from peghole.run_cli import run_command
 
-    if cell is Cell.plug:  # seed 002's plug cell (plug_command reports its own errors)
-        from peghole.cell.plug_job import plug_command
-        return plug_command(seed=seed, json_path=json_path, out=out)
-    if cell is Cell.arm:
-        from peghole.cell.cycle_cli import cycle_command
-
-        try:
-            return cycle_command(seed=seed, workpiece=workpiece, config=config, out=out, clearance_mm=clearance_mm,
-                                 light=None if light is None else light.value, views=views, rerun=rerun,
-                                 json_path=json_path, hand_eye=hand_eye, calibration=calibration,
-                                 robot=robot, camera=camera)
-        except (PegholeError, ValueError) as e:
-            _fail(e)
-    from peghole.cell.gantry_report import gantry_command
-
-    try:
-        gantry_command(seed=seed, json_path=json_path, renderer=renderer)
-    except PegholeError as e:
-        _fail(e)
+    options = {"--workpiece": workpiece, "--clearance-mm": clearance_mm, "--light": None if light is None else light.value,
+               "--views": views, "--hand-eye": hand_eye, "--hole": hole, "--position-error-mm": position_error_mm,
+               "--axis-error-deg": axis_error_deg, "--pattern": None if pattern is None else pattern.value,
+               "--renderer": renderer, "--segmenter": segmenter,
+               "--calibration": None if calibration is None else str(calibration)}
+    if calibration is not None and hand_eye is None:
+        options["--hand-eye"] = "file"
+    run_command(cell, seed, config, out, json_path, sets, options, {"--robot": robot, "--camera": camera, "--rerun": rerun})
 
 
 def _register_subcommands() -> None:

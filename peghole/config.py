@@ -45,21 +45,50 @@ class CameraConfig(_Cfg):
         return apply_depth_noise(depth, cos_incidence, focal_px, self.depth_noise(), rng)
 
 
+class PoseError(_Cfg):
+    """How wrong a pose that a cell believes is: believed = true · E, one meaning everywhere
+    (hand-eye, camera poses, a fixed camera's calibration).
+
+    E moves by ``translation_m`` and turns by ``rotation_deg`` in random directions; ``spread``
+    says how large each draw is: ``fixed`` — exactly these sizes; ``gaussian`` — every axis
+    N(0, size/√3), so that these are the RMS sizes."""
+
+    translation_m: float = Field(0.0, ge=0, le=0.05)
+    rotation_deg: float = Field(0.0, ge=0, le=10.0)
+    spread: Literal["fixed", "gaussian"] = "gaussian"
+
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """E (4, 4): believed = true @ E."""
+        from peghole import spatial
+
+        if self.spread == "fixed":
+            d = rng.normal(size=3)
+            R = spatial.random_rotation(rng, np.radians(self.rotation_deg))
+            return spatial.transform_from(R, d / np.linalg.norm(d) * self.translation_m)
+        # the inverse of a Gaussian perturbation: the same distribution, drawn so that the
+        # simulated scans keep their stream of draws (true = believed · perturbation)
+        return spatial.invert(spatial.perturb(np.eye(4), rng, self.translation_m / np.sqrt(3),
+                                              np.radians(self.rotation_deg) / np.sqrt(3)))
+
+
+class CameraPoseErrors(_Cfg):
+    """How wrong the robot's camera poses are in a simulated eye-in-hand scan: one error shared
+    by all views (the hand-eye calibration) and one per view (the robot's positioning)."""
+
+    hand_eye: PoseError = PoseError(translation_m=0.001, rotation_deg=0.3)
+    per_view: PoseError = PoseError(translation_m=0.0005, rotation_deg=0.15)
+
+
 class SceneConfig(_Cfg):
-    """Where the part lies and how wrong the robot's camera poses are."""
+    """Where the part lies: a nominal place, and how far a person may drop it from there."""
 
     workpiece: str = "panel"
     nominal_xy_m: tuple[float, float] = (0.55, 0.0)
     nominal_yaw_deg: float = 0.0
     table_z_m: float = 0.0
-    max_offset_m: float = Field(0.15, ge=0)
-    max_tilt_deg: float = Field(20.0, ge=0, le=90)
-    fabrication_m: float = Field(0.0015, ge=0, description="max hole displacement of the real part vs CAD")
-    # Camera-pose error: shared by all views (hand-eye calibration) and per view (robot repeatability).
-    shared_error_m: float = Field(0.001, ge=0)
-    shared_error_deg: float = Field(0.3, ge=0)
-    view_error_m: float = Field(0.0005, ge=0)
-    view_error_deg: float = Field(0.15, ge=0)
+    max_offset_m: float = Field(0.15, ge=0, description="offset from the nominal place, uniform in +-this (x, y)")
+    max_yaw_deg: float = Field(20.0, ge=0, le=180, description="yaw about the table normal, uniform in +-this")
+    fabrication_m: float = Field(0.0015, ge=0, le=0.01, description="max hole displacement of the real part vs CAD")
 
 
 class ScanPlanConfig(_Cfg):
@@ -156,9 +185,10 @@ class PerceptionConfig(_Cfg):
 class LocalizeJob(_Cfg):
     """``peghole localize``: a simulated scan of a randomly placed part, localized."""
 
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     scene: SceneConfig = SceneConfig()
     camera: CameraConfig = CameraConfig()
+    camera_pose: CameraPoseErrors = CameraPoseErrors()
     scan: ScanPlanConfig = ScanPlanConfig()
     perception: PerceptionConfig = PerceptionConfig()
 

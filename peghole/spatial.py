@@ -116,3 +116,9 @@ def perturb(T: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_r: fl
     of the given per-axis standard deviations, applied in T's own frame."""
     dT = transform_from_rotvec(rng.normal(scale=sigma_r, size=3), rng.normal(scale=sigma_t, size=3))
     return T @ dT
+
+
+def random_rotation(rng: np.random.Generator, angle_rad: float) -> np.ndarray:
+    """A rotation (3, 3) by exactly ``angle_rad`` about an axis drawn uniformly on the sphere."""
+    axis = rng.normal(size=3)
+    return rotvec_to_matrix(axis / np.linalg.norm(axis) * angle_rad)

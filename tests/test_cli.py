@@ -20,7 +20,7 @@ def test_localize_cli_writes_json_and_save_folder(tmp_path):
     assert {"config.yaml", "reconstruction.ply", "result.json", "cad_at_estimated_pose.ply"} <= saved
     # the effective config written next to the result loads back as the same job
     job = load_config(tmp_path / "run" / "config.yaml", LocalizeJob)
-    assert job.seed == 1 and job.scene.workpiece == "plate" and job.scene.shared_error_m == 0.0
+    assert job.seed == 1 and job.scene.workpiece == "plate" and job.camera_pose.hand_eye.translation_m == 0.0
 
 
 def test_localize_cli_bad_workpiece_is_a_clear_error(tmp_path):

@@ -149,8 +149,8 @@ def test_skill_refuses_bad_estimates(fr3):
 
 
 # --- in the simulated workcell ---------------------------------------------------------------------------
-PLATE_JOB = dict(workpiece="plate", hole="p2", position_error_mm=3.0, axis_error_deg=1.0, seed=0,
-                 grasp_offset_mm=0.5, grasp_tilt_deg=0.5, start="above", record=False)
+PLATE_JOB = dict(workpiece="plate", hole="p2", position_error_m=0.003, axis_error_deg=1.0, seed=0,
+                 workcell={"grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}, start="above", record=False)
 
 
 def test_deterministic_insertion_into_the_plate_succeeds():
@@ -171,7 +171,7 @@ def test_deterministic_insertion_into_the_plate_succeeds():
 
 
 def test_hole_20_mm_away_times_out_and_ends_retracted():
-    job = InsertJob(**(PLATE_JOB | {"position_error_mm": 20.0, "pattern": "spiral"}))
+    job = InsertJob(**(PLATE_JOB | {"position_error_m": 0.020, "skill": {"search": {"pattern": "spiral"}}}))
     job.skill.search.timeout_s = 3.0
     r = run_insert(job)
     assert not r.success and r.failure_reason.startswith("timeout (search")

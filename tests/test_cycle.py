@@ -16,7 +16,7 @@ from peghole.robots.fr3 import T_FLANGE_HAND_TCP
 
 
 def small_job(**kw) -> CycleJob:
-    job = CycleJob(workpiece="plate", seed=kw.pop("seed", 1), **kw)
+    job = CycleJob(scene={"workpiece": "plate"}, seed=kw.pop("seed", 1), **kw)
     job.scan.n_views = 4
     job.camera.width, job.camera.height = 320, 240
     job.perception.localize.ransac_iterations = 20000

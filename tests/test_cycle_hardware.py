@@ -18,6 +18,7 @@ from peghole.calibration.io import save_calibration  # noqa: E402
 from peghole.calibration.sim import NOMINAL_T_FLANGE_CAM  # noqa: E402
 from peghole.cell.cycle import run_cycle  # noqa: E402
 from peghole.cell.cycle_config import CycleJob  # noqa: E402
+from peghole.config import CameraPoseErrors, PoseError  # noqa: E402
 from peghole.hardware import open_camera, open_robot  # noqa: E402
 from peghole.hardware.franka import FrankaConfig  # noqa: E402
 from peghole.hardware.realsense import FilterConfig, RealSenseConfig, write_recording  # noqa: E402
@@ -27,7 +28,7 @@ from peghole.sim.scan import nominal_pose, simulate_scan  # noqa: E402
 
 
 def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_path):
-    job = CycleJob(workpiece="plate", seed=0)
+    job = CycleJob(scene={"workpiece": "plate"}, seed=0)
     job.scan.n_views, job.scan.arc_deg = 3, 30.0  # the default 60° arc's far end is beyond the FR3's reach
     job.camera.width, job.camera.height = 320, 240
     job.motion.settle_s = 0.05
@@ -36,11 +37,10 @@ def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_pa
     job.hand_eye.mode, job.hand_eye.calibration_file = "file", str(cal)
     # the recording: the plate where the cell expects it, seen from the plan's camera poses
     T_nom = nominal_pose(plate, job.scene)
-    sc = job.scene.model_copy(update={"shared_error_m": 0.0, "shared_error_deg": 0.0, "view_error_m": 0.0,
-                                      "view_error_deg": 0.0, "fabrication_m": 0.0})
+    sc = job.scene.model_copy(update={"fabrication_m": 0.0})
     plan = plan_scan(T_nom, plate.mesh.bounds.mean(0), job.scan)
     scan = simulate_scan(plate, sc, job.camera, job.scan, np.random.default_rng(0), T_base_part_true=T_nom,
-                         T_base_cam_planned=plan)
+                         T_base_cam_planned=plan, pose_errors=CameraPoseErrors(hand_eye=PoseError(), per_view=PoseError()))
     rec = write_recording(tmp_path / "scan.db3", [v.depth for v in scan.views], scan.views[0].K)
     camera = open_camera(f"bag:{rec}", RealSenseConfig(frames_per_capture=1, filters=FilterConfig(spatial=False, temporal=False,
                                                                                                   hole_filling=False)))

@@ -7,7 +7,6 @@ import pytest
 
 from peghole.cell.gantry_config import GantryCellConfig
 from peghole.cell.gantry_job import run_gantry
-from peghole.cell.gantry_report import gantry_command
 
 
 @pytest.fixture(scope="module")
@@ -43,13 +42,28 @@ def test_missing_object_reports_not_found_not_a_wrong_match():
     assert next(p for p in rep["pegs"] if p["shape"] == "square")["inserted"]
 
 
-def test_command_writes_json(tmp_path, capsys):
+def test_command_writes_json_and_the_run_folder(tmp_path):
+    from typer.testing import CliRunner
+
+    from peghole.cli import app
+
     path = tmp_path / "g.json"
-    gantry_command(seed=2, json_path=path)
+    r = CliRunner().invoke(app, ["run", "--cell", "gantry", "--seed", "2", "--json", str(path), "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
     data = json.loads(path.read_text())
     row = data["objects"][0]
     assert {"name", "position_error_mm", "angle_error_deg", "inserted"} <= set(row)
-    assert "pulses sent" in capsys.readouterr().out
+    assert "pulses sent" in r.output
+    assert {"config.yaml", "report.json"} <= {f.name for f in (tmp_path / "run").iterdir()}
+
+
+def test_an_option_the_gantry_cell_does_not_have_is_refused():
+    from typer.testing import CliRunner
+
+    from peghole.cli import app
+
+    r = CliRunner().invoke(app, ["run", "--cell", "gantry", "--views", "4"])
+    assert r.exit_code == 2 and "--views is not an option of the gantry cell" in r.output
 
 
 @pytest.mark.parametrize("seed, name", [(4, "peg_keyed"), (1, "hole_hex")])

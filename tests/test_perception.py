@@ -12,6 +12,7 @@ from peghole.perception.pipeline import localize, part_region
 from peghole.perception.preprocess import preprocess_view
 from peghole.sensors.camera import View
 from peghole.perception.reconstruct import reconstruct
+from peghole.config import PoseError
 from peghole.sim.scan import nominal_pose, simulate_scan
 
 
@@ -19,14 +20,14 @@ def _job(workpiece="panel", shared=False) -> LocalizeJob:
     job = LocalizeJob()
     job.scene.workpiece = workpiece
     if not shared:  # perception alone: no hand-eye error shared by all views
-        job.scene.shared_error_m, job.scene.shared_error_deg = 0.0, 0.0
+        job.camera_pose.hand_eye = PoseError()
     return job
 
 
 @pytest.fixture(scope="module")
 def panel_scan(panel):
     job = _job()
-    return job, simulate_scan(panel, job.scene, job.camera, job.scan, np.random.default_rng(7))
+    return job, simulate_scan(panel, job.scene, job.camera, job.scan, np.random.default_rng(7), pose_errors=job.camera_pose)
 
 
 def test_registration_recovers_known_transform(panel):
@@ -71,7 +72,7 @@ def test_reconstruction_aligns_views(panel, panel_scan):
 def test_localization_finds_every_hole(request, workpiece, seed):
     wp = request.getfixturevalue(workpiece)
     job = _job(workpiece)
-    scan = simulate_scan(wp, job.scene, job.camera, job.scan, np.random.default_rng(seed))
+    scan = simulate_scan(wp, job.scene, job.camera, job.scan, np.random.default_rng(seed), pose_errors=job.camera_pose)
     res = localize(scan.views, wp, scan.T_base_part_nominal, 0.0, job.perception, seed).require_all()
     truth = {h.name: h for h in scan.holes_true}
     errors = [np.linalg.norm(h.hole.center - truth[h.name].center) for h in res.holes]
@@ -125,7 +126,7 @@ def test_hole_outside_scan_is_reported_not_localized(panel):
     """Views that miss one end of the part: that hole is reported, the others still returned."""
     job = _job()
     job.scan.arc_deg = 20.0
-    scan = simulate_scan(panel, job.scene, job.camera, job.scan, np.random.default_rng(4))
+    scan = simulate_scan(panel, job.scene, job.camera, job.scan, np.random.default_rng(4), pose_errors=job.camera_pose)
     for v in scan.views:  # blank the image columns that see h3's end of the part (x > 0.06 m in the part)
         from peghole.sensors.camera import points_from_depth
 

@@ -24,7 +24,7 @@ def campaign_command(
     ray_address: str | None = typer.Option(None, help="Ray cluster address (e.g. auto, ray://host:10001); "
                                                       "default: a local cluster for this campaign"),
     seed: int | None = typer.Option(None, help="trial i runs with seed + i (default: the config's, else 0)"),
-    kind: str | None = typer.Option(None, help="trial kind (cycle, localize, probe) (default: the config's, else cycle)"),
+    kind: str | None = typer.Option(None, help="trial kind: a cell (arm, insert, gantry, plug, localize) or probe (default: the config's, else arm)"),
 ) -> None:
     """Run many randomized trials (placement, light, fabrication ...) and report them like seed
     000 sec. 5.2: Table 2, success rate, Fig. 9, Fig. 11, report.html. Each trial is stored as

@@ -4,7 +4,7 @@ are rejected with their full path, e.g. ``trial.scene.max_ofset_m``).
 
 YAML::
 
-    kind: cycle           # a key of peghole.campaign.trials.TRIALS
+    kind: arm             # a cell of peghole.cell.registry, or probe
     trials: 35
     seed: 0               # trial i runs with seed + i (the seed `peghole localize --seed` takes)
     threads_per_trial: 1  # CPUs per trial; 1 makes results bit-identical on every machine
@@ -23,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 class CampaignConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    kind: str = Field("cycle", description="trial kind, a key of peghole.campaign.trials.TRIALS")
+    kind: str = Field("arm", description="trial kind: a cell of peghole.cell.registry (arm, insert, gantry, plug, "
+                      "localize) or probe")
     trials: int = Field(35, ge=1, le=100_000, description="number of trials")
     seed: int = Field(0, ge=0, description="trial i runs with seed + i")
     threads_per_trial: int = Field(1, ge=1, le=256, description="CPUs a trial may use; results are bit-identical only for 1")
@@ -35,7 +36,8 @@ class CampaignConfig(BaseModel):
         from peghole.campaign.trials import TRIALS
 
         if self.kind not in TRIALS:
-            raise ValueError(f"kind: unknown trial kind {self.kind!r}; known kinds: {', '.join(TRIALS)}")
+            hint = " (the whole cycle is the arm cell now: kind: arm)" if self.kind == "cycle" else ""
+            raise ValueError(f"kind: unknown trial kind {self.kind!r}{hint}; known kinds: {', '.join(TRIALS)}")
         model = TRIALS[self.kind].config
         if "seed" in model.model_fields and "seed" in self.trial:
             raise ValueError("trial.seed: each trial's seed is the campaign's `seed` + the trial index; "

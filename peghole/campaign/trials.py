@@ -1,8 +1,8 @@
-"""The trial registry: name -> (config model, trial function), an explicit dict.
+"""The trial kinds of a campaign: every cell of ``peghole.cell.registry`` and ``probe``.
 
-A trial function is pure: ``run(config, seed) -> dict`` draws everything random from ``seed``
-(placement, light, fabrication deviation, and in the full cycle grasp and friction) and returns
-a JSON-ready dict::
+A trial is pure: ``run(config, seed) -> dict`` draws everything random from ``seed``
+(placement, light, fabrication deviation, and in the arm cell grasp and friction) and returns a
+JSON-ready record::
 
     holes:     [hole_result(...), ...]   one per hole of the part, in the part's order
     draws:     {name: value}             what was drawn for this trial (shown in the report)
@@ -13,12 +13,12 @@ A hole that cannot be done (unreachable, not seen) is returned with ``success=Fa
 ``failure_reason``; the trial goes on with the next hole. A trial that cannot go on raises (a
 ``PegholeError`` for foreseen causes); the runner records it and the campaign goes on.
 
-To add a trial kind (the assembly cycle), add one entry to ``TRIALS``.
+A campaign's arm and localize trials draw the light from the seed (``draw_light``); the arm
+cell's trials keep no per-period traces. A new kind is a new cell in the registry.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,9 +26,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from peghole.config import LocalizeJob
-
-LIGHTS = ("normal", "dim", "bright")
+from peghole.cell.registry import LIGHTS, CELLS, draw_light, hole_result, run_trial  # noqa: F401  (re-exported)
 
 
 @dataclass(frozen=True)
@@ -44,88 +42,6 @@ class TrialKind:
     def config(self) -> type[BaseModel]:
         m = self.config_model
         return m if isinstance(m, type) else m()
-
-
-def _num(x: float | None, digits: int = 6) -> float | None:
-    """A JSON-safe float (NaN and inf become None)."""
-    if x is None or not math.isfinite(x):
-        return None
-    return round(float(x), digits)
-
-
-def hole_result(name: str, success: bool, *, localized: bool | None = None, inserted: bool | None = None,
-                error_mm: float | None = None, plane_error_mm: float | None = None,
-                axis_error_deg: float | None = None, search_s: float | None = None,
-                failure_reason: str | None = None, **extra: Any) -> dict:
-    """One hole's outcome. ``success`` is what the success rate counts (localized for the
-    perception trial, inserted for the cycle); ``error_mm`` the 3D distance of the estimated hole
-    centre from the true one, ``plane_error_mm`` its part in the plane of the hole neighbourhood
-    (seed 000's position error, Table 2 / Fig. 11); ``search_s`` the duration of the search
-    phase (None where there is none)."""
-    return {"name": name, "success": bool(success), "localized": localized, "inserted": inserted,
-            "error_mm": _num(error_mm), "plane_error_mm": _num(plane_error_mm),
-            "axis_error_deg": _num(axis_error_deg), "search_s": _num(search_s),
-            "failure_reason": failure_reason, **extra}
-
-
-# --- localize: the perception job on a randomly placed, fabricated part under a random light ---
-
-def draw_light(seed: int) -> str:
-    """The light of trial ``seed``, uniform over normal/dim/bright, from a stream independent of
-    the job's own ``default_rng(seed)`` (which places and fabricates the part)."""
-    import numpy as np
-
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x119,)))
-    return LIGHTS[int(rng.integers(len(LIGHTS)))]
-
-
-def localize_trial(job: LocalizeJob, seed: int) -> dict:
-    """Scan a part placed (offset, yaw) and fabricated (hole deviation) at random by ``seed``,
-    under a light drawn from ``seed``, and localize its holes. ``camera.noise``, when given,
-    overrides the light's noise preset (the drawn light is then only a label)."""
-    import numpy as np
-
-    from peghole.cad import load_workpiece
-    from peghole.cell.localize_job import run_localize
-    from peghole.sim.scan import nominal_pose
-
-    t0 = time.perf_counter()
-    job = job.model_copy(deep=True)
-    job.seed = seed
-    job.camera.light = draw_light(seed)
-    report = run_localize(job)
-    workpiece = load_workpiece(job.scene.workpiece)
-    T_true = np.array(report["T_base_part_true"])
-    T_nom = nominal_pose(workpiece, job.scene)
-    holes = []
-    for h in report["holes"]:
-        cad_true = workpiece.hole(h["name"]).transformed(T_true)  # the CAD hole where the part lies
-        truth, axis = np.array(h["truth_m"]), cad_true.axis
-        d = np.array(h["estimate_m"]) - truth
-        plane = d - (d @ axis) * axis
-        holes.append(hole_result(
-            h["name"], h["localized"], localized=h["localized"], error_mm=h["error_mm"] if h["localized"] else None,
-            plane_error_mm=float(np.linalg.norm(plane)) * 1e3 if h["localized"] else None,
-            axis_error_deg=h["axis_error_deg"], failure_reason=None if h["localized"] else (h["note"] or "not localized"),
-            source=h["source"], cad_error_mm=_num(h["cad_error_mm"]), confidence=_num(h["confidence"]),
-            fabrication_mm=_num(float(np.linalg.norm(truth - cad_true.center)) * 1e3), note=h["note"]))
-    dxy = (T_true[:2, 3] - T_nom[:2, 3]) * 1e3
-    dyaw = np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0]) - np.arctan2(T_nom[1, 0], T_nom[0, 0]))
-    return {
-        "holes": holes,
-        "draws": {"light": job.camera.light, "offset_mm": [_num(v, 2) for v in dxy],
-                  "yaw_deg": _num((dyaw + 180.0) % 360.0 - 180.0, 2)},
-        "detail": {"workpiece": report["workpiece"], "registration": report["registration"],
-                   "views_used": report["views_used"], "T_base_part_true": report["T_base_part_true"],
-                   "T_base_part_estimated": report["T_base_part_estimated"]},
-        "timings_s": report["timings_s"] | {"trial": time.perf_counter() - t0},
-    }
-
-
-def localize_hole_names(job: LocalizeJob) -> list[str]:
-    from peghole.cad import load_workpiece
-
-    return [h.name for h in load_workpiece(job.scene.workpiece).holes]
 
 
 # --- probe: a synthetic trial that exercises the campaign machinery (not a measurement) ---
@@ -183,51 +99,21 @@ def probe_trial(cfg: ProbeConfig, seed: int) -> dict:
             "timings_s": {"trial": time.perf_counter() - t0}}
 
 
-# --- cycle: the whole assembly cycle (peghole run) ---
+def _cell_kind(name: str) -> TrialKind:
+    cell = CELLS[name]
 
-def cycle_trial(job, seed: int) -> dict:
-    """One full cycle (scan, localize, pick and insert every hole, home) with placement,
-    fabrication, hand-eye error direction, grasp, friction and the light drawn from ``seed``."""
-    from peghole.cell.cycle import run_cycle
+    def run(cfg, seed: int) -> dict:
+        if name in ("arm", "localize"):  # a campaign draws the light of every trial
+            cfg = cfg.model_copy(deep=True)
+            cfg.camera.light = draw_light(seed)
+        if name == "arm":
+            cfg.record = False
+        return run_trial(cell, cfg, seed)
 
-    t0 = time.perf_counter()
-    job = job.model_copy(deep=True)
-    job.seed = seed
-    job.camera.light = draw_light(seed)
-    job.record = False
-    m = run_cycle(job).metrics()
-    holes = [hole_result(h["name"], h["inserted"], localized=h["localized"], inserted=h["inserted"],
-                         error_mm=h["error_mm"], plane_error_mm=h["plane_error_mm"],
-                         axis_error_deg=h["axis_error_deg"], search_s=h["search_s"],
-                         failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
-                         peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"])
-             for h in m["holes"]]
-    t = m["timings_s"]
-    return {"holes": holes, "draws": m["draws"],
-            "detail": {"robot_s": t["robot"], "robot_total_s": t["robot_total"],
-                       "robot_to_first_peg_s": t["robot_to_first_peg"]},
-            "timings_s": t["compute"] | {"trial": time.perf_counter() - t0}}
+    return TrialKind(cell.config_model, run, cell.hole_names, cell.doc, cell.draws)
 
 
-def _cycle_config():
-    from peghole.cell.cycle_config import CycleJob
-
-    return CycleJob
-
-
-def cycle_hole_names(job) -> list[str]:
-    from peghole.cad import load_workpiece
-
-    return [h.name for h in load_workpiece(job.workpiece).holes]
-
-
-TRIALS: dict[str, TrialKind] = {
-    "localize": TrialKind(LocalizeJob, localize_trial, localize_hole_names,
-                          "simulated scan + hole localization of a randomly placed part (peghole localize)",
-                          lambda job, seed: {"light": draw_light(seed)}),
-    "cycle": TrialKind(_cycle_config, cycle_trial, cycle_hole_names,
-                       "the whole assembly cycle: scan, localize, pick and insert every hole (peghole run)",
-                       lambda job, seed: {"light": draw_light(seed)}),
+TRIALS: dict[str, TrialKind] = {name: _cell_kind(name) for name in CELLS} | {
     "probe": TrialKind(ProbeConfig, probe_trial, lambda cfg: list(cfg.holes),
                        "synthetic outcomes and chosen faults, to test the campaign machinery",
                        lambda cfg, seed: {"light": LIGHTS[seed % 3]}),

@@ -26,5 +26,5 @@ def sim_arm_drive(arm: str, seed: int):
 
     part = load_workpiece("plate")  # the workcell needs a part: it lies 3 m away, off the table
     rng_cell, rng_cam = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xCA1,))).spawn(2)
-    return SimArm(CycleJob(workpiece="plate"), part, spatial.transform_from(p=[3.0, 0.0, -1.0]), rng_cell,
+    return SimArm(CycleJob(scene={"workpiece": "plate"}), part, spatial.transform_from(p=[3.0, 0.0, -1.0]), rng_cell,
                   rng_cam).drive_and_report

@@ -110,11 +110,6 @@ def _draw_streams(seed: int) -> dict[str, np.random.Generator]:
     return {name: np.random.default_rng(s) for name, s in zip(_STREAMS, seqs)}
 
 
-def _random_rotation(rng: np.random.Generator, angle_rad: float) -> np.ndarray:
-    a = rng.normal(size=3)
-    return spatial.rotvec_to_matrix(a / np.linalg.norm(a) * angle_rad)
-
-
 def true_hand_eye(T_flange_cam_nominal: np.ndarray, job: CycleJob, rng: np.random.Generator) -> np.ndarray:
     """T_flange_cam of the simulated camera: the nominal CAD mount, off by ``mount_error`` when the
     cell calibrates (a real mount never sits where the drawing says)."""
@@ -148,10 +143,7 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.rand
             "removed": list(rep.removed),
             "translation_error_mm": round(truth["translation_error_mm"], 4),
             "rotation_error_deg": round(truth["rotation_error_deg"], 4)}
-    d = rng.normal(size=3)
-    E = spatial.transform_from(_random_rotation(rng, np.radians(job.hand_eye.error_deg)),
-                               d / np.linalg.norm(d) * job.hand_eye.error_m)
-    return T_flange_cam_true @ E, {"source": "assumed"}
+    return T_flange_cam_true @ job.hand_eye.error.draw(rng), {"source": "assumed"}
 
 
 def _tool_pose_along(center: np.ndarray, axis: np.ndarray, height: float, R_hint: np.ndarray) -> np.ndarray:
@@ -178,12 +170,12 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     wall0 = time.perf_counter()
     compute: dict[str, float] = {}
     rng = _draw_streams(job.seed)
-    workpiece = load_workpiece(job.workpiece)
+    workpiece = load_workpiece(job.scene.workpiece)
     sc = job.scene
     T_nom = nominal_pose(workpiece, sc)
     t = time.perf_counter()
     if hardware is None:  # the simulated cell: the part lands and is made at random
-        T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_tilt_deg),
+        T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_yaw_deg),
                                   sc.table_z_m)
         part = fabricate(workpiece, rng["fabrication"], sc.fabrication_m)
         if job.friction is None:
@@ -247,7 +239,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     # --- 3. localize ----------------------------------------------------------------------------------
     pc = job.perception.model_copy(deep=True)
     pc.localize.max_offset_m = max(pc.localize.max_offset_m, sc.max_offset_m)
-    pc.localize.max_tilt_deg = max(pc.localize.max_tilt_deg, sc.max_tilt_deg)
+    pc.localize.max_tilt_deg = max(pc.localize.max_tilt_deg, sc.max_yaw_deg)
     t = time.perf_counter()
     loc = None
     try:
@@ -359,7 +351,6 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     com = T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * length]) + T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=T_flange_tip_nominal, payload=Payload(peg_mass, com))
     skill_cfg = job.skill.model_copy(deep=True)
-    skill_cfg.search.pattern = job.pattern
     rec = arm.recorder(job.record)
     say(f"{hole_cad.name}: insert")
     w0 = time.perf_counter()

@@ -60,7 +60,6 @@ class SimArm(_Timeline):
         from peghole.sim.workcell import Workcell
 
         wcfg = self.job.workcell.model_copy(deep=True)
-        wcfg.clearance_m = self.job.clearance_mm * 1e-3
         if self.job.friction is not None:
             wcfg.friction = self.job.friction
         cell = Workcell(self.part, hole_name, wcfg, self.rng, T_base_part=self.T_base_part,
@@ -159,7 +158,7 @@ class SimArm(_Timeline):
         """The truth on the insertion: depth, released, out of contact."""
         from peghole.cell.insert_job import judge_insertion
 
-        inserted, _, failure, depth = judge_insertion(self.cell, res, self.job.min_depth_mm)
+        inserted, _, failure, depth = judge_insertion(self.cell, res, self.job.min_depth_m)
         out.failure_reason, out.depth_mm = failure, depth * 1e3
         out.peak_true_force_n = float(rec.peak_true_force)
         if self.job.record:
@@ -210,12 +209,12 @@ class HardwareArm(_Timeline):
         return View(depth, self.camera.intrinsics, self.model_free.fk(self.q, "flange") @ T_flange_cam)
 
     def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
-        peg_d = hole.diameter - self.job.clearance_mm * 1e-3
+        peg_d = hole.diameter - self.job.workcell.clearance_m
         if not self._robot.grasp(peg_d, 20.0):
             raise RobotError(f"no peg for {hole.name} in its rack slot (the gripper closed on nothing)")
 
     def peg_radius(self, hole: Hole) -> float:
-        return 0.5 * (hole.diameter - self.job.clearance_mm * 1e-3)
+        return 0.5 * (hole.diameter - self.job.workcell.clearance_m)
 
     def recorder(self, record: bool):
         return None

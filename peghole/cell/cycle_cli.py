@@ -1,64 +1,9 @@
-"""`peghole run` (the FR3 cell): one full cycle with live progress, the per-hole table, the
-timeline, and the run folder (``cycle_report``)."""
+"""What `peghole run --cell arm` needs besides the cell itself: the real robot and camera opened
+(checked before anything connects) and the Rerun recording."""
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
-
-
-def cycle_command(seed: int = 0, workpiece: str | None = None, config: Path | None = None, out: Path | None = None,
-                  clearance_mm: float | None = None, light: str | None = None, views: int | None = None,
-                  rerun: bool = False, json_path: Path | None = None, hand_eye: str | None = None,
-                  calibration: Path | None = None, robot: str = "sim", camera: str | None = None) -> None:
-    from rich.console import Console
-
-    from peghole.cell.cycle import run_cycle
-    from peghole.cell.cycle_config import CycleJob
-    from peghole.cell.cycle_report import print_summary, write_run_folder
-    from peghole.config import load_config
-
-    job = load_config(config, CycleJob) if config else CycleJob()
-    job.seed = seed
-    if workpiece is not None:
-        job.workpiece = workpiece
-    if clearance_mm is not None:
-        job.clearance_mm = clearance_mm
-    if light is not None:
-        job.camera.light = light
-    if views is not None:
-        job.scan.n_views = views
-    if calibration is not None:
-        job.hand_eye.calibration_file, job.hand_eye.mode = str(calibration), "file"
-    if hand_eye is not None:
-        job.hand_eye.mode = hand_eye
-    job = CycleJob.model_validate(job.model_dump())  # the options are checked like the file
-    if rerun:
-        _require_rerun()
-    console = Console()
-    folder = out or Path("runs") / f"cycle-{seed}"
-    t0 = time.perf_counter()
-    hardware = _open_hardware(robot, camera, job)
-    try:
-        with console.status("starting") as status:
-            def progress(stage: str) -> None:
-                status.update(f"[{time.perf_counter() - t0:5.1f} s] {stage}")
-                if ":" in stage and not stage.startswith("localize"):
-                    console.log(stage)
-
-            result = run_cycle(job, progress, hardware=hardware)
-    finally:
-        for device in hardware or ():
-            device.close()
-    print_summary(result, console)
-    files = write_run_folder(result, folder)
-    if rerun:
-        files.append(_write_rerun(result, folder / "cycle.rrd"))
-    console.print(f"run folder: {folder} ({len(files)} files); wall time {time.perf_counter() - t0:.0f} s")
-    if json_path:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(result.metrics(), indent=2))
 
 
 def _open_hardware(robot: str, camera: str | None, job):

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from peghole.config import CameraConfig, PerceptionConfig, ScanPlanConfig, SceneConfig, _Cfg
+from peghole.config import CameraConfig, PerceptionConfig, PoseError, ScanPlanConfig, SceneConfig, _Cfg
 from peghole.control.skill_config import SkillConfig
 from peghole.sim.workcell import WorkcellConfig
 
@@ -15,8 +15,8 @@ from peghole.sim.workcell import WorkcellConfig
 class HandEyeBelief(_Cfg):
     """The hand-eye transform the cell believes in.
 
-    ``assumed``: the true mount (the nominal CAD mount) perturbed by ``error_m``/``error_deg`` in
-    random directions; ``file``: read from ``calibration_file`` (``peghole calibrate hand-eye``);
+    ``assumed``: the true mount off by ``error`` (believed = true · E; by default exactly 1 mm and
+    0.3° in random directions); ``file``: read from ``calibration_file`` (``peghole calibrate hand-eye``);
     ``calibrate``: the true mount differs from the nominal CAD mount by ``mount_error_m`` /
     ``mount_error_deg`` and a simulated eye-in-hand calibration (chessboard on the table, the
     seed's leave-one-out filter) at the start of the run gives the believed one."""
@@ -24,8 +24,8 @@ class HandEyeBelief(_Cfg):
     mode: Literal["assumed", "file", "calibrate"] = "assumed"
     mount_error_m: float = Field(0.003, ge=0.0, le=0.02, description="calibrate: true vs nominal mount, m")
     mount_error_deg: float = Field(0.3, ge=0.0, le=5.0, description="calibrate: true vs nominal mount, deg")
-    error_m: float = Field(0.001, ge=0.0, le=0.02, description="believed vs true camera position, m")
-    error_deg: float = Field(0.3, ge=0.0, le=5.0, description="believed vs true camera rotation, deg")
+    error: PoseError = Field(PoseError(translation_m=0.001, rotation_deg=0.3, spread="fixed"),
+                             description="assumed: believed vs true hand-eye")
     calibration_file: str | None = Field(None, description="file: YAML from `peghole calibrate hand-eye`")
 
 
@@ -54,18 +54,17 @@ class MotionConfig(_Cfg):
 
 
 class CycleJob(_Cfg):
-    """One full cycle: scan, localize, pick each peg, insert it, return home."""
+    """One full cycle: scan, localize, pick each peg, insert it, return home. The peg-hole clearance
+    is ``workcell.clearance_m`` and the search pattern ``skill.search.pattern``; the friction is
+    ``friction`` (or drawn from ``friction_range``; ``workcell.friction`` is refused), the part
+    ``scene.workpiece``."""
 
-    seed: int = 0
-    workpiece: str = Field("panel", description="built-in part or a part YAML/STEP file")
-    clearance_mm: float = Field(0.5, gt=0.0, lt=3.0, description="diametral peg-hole clearance, mm")
+    seed: int = Field(0, ge=0)
     friction: float | None = Field(None, gt=0.0, le=1.5, description="peg-part friction; None: drawn in "
                                                                      "friction_range from the seed")
     friction_range: tuple[float, float] = (0.1, 0.4)
-    pattern: Literal["lissajous", "spiral"] = Field("spiral", description="search pattern (spiral: see SearchConfig.pattern)")
-    min_depth_mm: float = Field(7.0, gt=0.0, description="true depth that counts as inserted, mm")
-    scene: SceneConfig = Field(default_factory=lambda: SceneConfig(shared_error_m=0.0, shared_error_deg=0.0,
-                                                                   view_error_m=0.0, view_error_deg=0.0))
+    min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
+    scene: SceneConfig = SceneConfig()
     camera: CameraConfig = CameraConfig()
     # the arc sweeps sideways (base y): swept along x, as `peghole localize` does, its last two of 8
     # poses lie beyond the FR3's reach (0.72-0.78 m from the shoulder); sideways all 8 are reachable
@@ -78,3 +77,9 @@ class CycleJob(_Cfg):
     rack: RackConfig = RackConfig()
     motion: MotionConfig = MotionConfig()
     record: bool = Field(True, description="keep per-period traces for the plots")
+
+    @model_validator(mode="after")
+    def _one_knob_each(self) -> "CycleJob":
+        if self.workcell.friction != WorkcellConfig.model_fields["friction"].default:
+            raise ValueError("workcell.friction: a cycle's friction is `friction` (or drawn from friction_range)")
+        return self

@@ -2,16 +2,9 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-from typing import Annotated, Optional
 
 import numpy as np
-import typer
 
-from peghole.cell.gantry_config import GantryCellConfig
-from peghole.cell.gantry_job import run_gantry
-from peghole.errors import ConfigError
 
 
 def format_report(rep: dict) -> str:
@@ -34,22 +27,6 @@ def format_report(rep: dict) -> str:
                      + " ".join(f"{k}:{v}" for k, v in pulses.items()) + (f"  {p['error']}" if p["error"] else ""))
     lines.append("pulses sent: " + ", ".join(f"{k} {v}" for k, v in rep["pulse_totals"].items()))
     return "\n".join(lines)
-
-
-def gantry_command(seed: Annotated[int, typer.Option("--seed", help="trial seed")] = 0,
-                   json_path: Annotated[Optional[Path], typer.Option("--json", help="write the report here")] = None,
-                   renderer: str = "raycast") -> dict:
-    """``peghole run --cell gantry [--seed N] [--json PATH] [--renderer raycast|mujoco]``: one
-    trial, printed; with a path, writes ``objects`` (name, position_error_mm, angle_error_deg,
-    inserted) and the rest."""
-    echo = typer.echo
-    if renderer not in ("raycast", "mujoco"):
-        raise ConfigError(f"--renderer {renderer!r}: use raycast or mujoco")
-    rep = run_gantry(GantryCellConfig(seed=seed, renderer=renderer))
-    echo(format_report(rep))
-    if json_path is not None:
-        Path(json_path).write_text(json.dumps(rep, indent=2, default=jsonable))
-    return rep
 
 
 def jsonable(x):

@@ -26,26 +26,22 @@ CONTACT_PHASES = ("contact", "search", "engage", "insert", "release")
 
 
 class InsertJob(BaseModel):
-    """One insertion. Lengths at this edge are millimetres where the name says ``_mm``."""
+    """One insertion, SI units (the unit in each name). The cell itself (clearance, grasp,
+    friction) is ``workcell``; the controller (the search pattern among it) is ``skill``."""
 
     model_config = ConfigDict(extra="forbid")
 
     workpiece: str = Field("panel", description="built-in part (panel, plate) or a part YAML file")
     hole: str | None = Field(None, description="hole name; the part's first hole when None")
-    position_error_mm: float = Field(3.0, ge=0.0, le=30.0, description="estimate off in the entry plane, mm")
+    position_error_m: float = Field(0.003, ge=0.0, le=0.03, description="estimate off in the entry plane, m")
     axis_error_deg: float = Field(1.0, ge=0.0, le=15.0, description="estimated axis tilted by, deg")
-    clearance_mm: float = Field(0.5, gt=0.0, lt=3.0, description="diametral peg-hole clearance, mm")
-    pattern: Literal["lissajous", "spiral"] = "spiral"
-    seed: int = 0
-    grasp_offset_mm: float = Field(0.0, ge=0.0, le=5.0, description="true grasp off the nominal one, mm")
-    grasp_tilt_deg: float = Field(0.0, ge=0.0, le=5.0, description="true peg axis tilt in the hand, deg")
-    friction: float | None = Field(None, gt=0.0, le=1.5, description="peg-part friction (workcell default if None)")
-    min_depth_mm: float = Field(7.0, gt=0.0, description="true depth that counts as inserted, mm")
+    seed: int = Field(0, ge=0)
+    min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
     workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
     skill: SkillConfig = Field(default_factory=SkillConfig)
     start: Literal["home", "above"] = Field("home", description="the arm starts at the FR3 home pose, or "
                                             "(benchmarks) already above the estimated hole")
-    start_above_mm: float = Field(60.0, gt=5.0, description="for start='above': this far along the axis, mm")
+    start_above_m: float = Field(0.06, gt=0.005, description="for start='above': this far along the axis, m")
     record: bool = Field(True, description="keep the per-period traces (plots); off for benchmarks")
 
 
@@ -93,24 +89,18 @@ def run_insert(job: InsertJob) -> InsertResult:
     workpiece = load_workpiece(job.workpiece)
     hole_name = job.hole or workpiece.holes[0].name
     workpiece.hole(hole_name)  # refuses unknown names with the list of holes
-    wcfg = job.workcell.model_copy(deep=True)
-    wcfg.clearance_m = job.clearance_mm * 1e-3
-    wcfg.grasp.offset_m = job.grasp_offset_mm * 1e-3
-    wcfg.grasp.tilt_deg = job.grasp_tilt_deg
-    if job.friction is not None:
-        wcfg.friction = job.friction
-    skill_cfg = job.skill.model_copy(deep=True)
-    skill_cfg.search.pattern = job.pattern
+    wcfg = job.workcell
+    skill_cfg = job.skill
     rng_cell, rng_est = _rng_streams(job.seed)
 
     cell = Workcell(workpiece, hole_name, wcfg, rng_cell)
-    estimate = cell.estimated_hole(job.position_error_mm * 1e-3, job.axis_error_deg, rng_est)
+    estimate = cell.estimated_hole(job.position_error_m, job.axis_error_deg, rng_est)
     # the controller's model: the URDF arm (as on the real robot) with the nominal peg as payload
     peg_mass = 7850.0 * np.pi * cell.scene.peg.radius**2 * cell.scene.peg.length
     com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) \
         + cell.T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(peg_mass, com))
-    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_mm * 1e-3)
+    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m)
     cell.reset(q0)
 
     rec = _Recorder(cell, job.record)
@@ -120,7 +110,7 @@ def run_insert(job: InsertJob) -> InsertResult:
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     rec.close()
 
-    inserted, out_of_contact, failure, depth_true = judge_insertion(cell, res, job.min_depth_mm)
+    inserted, out_of_contact, failure, depth_true = judge_insertion(cell, res, job.min_depth_m)
     lg = res.log.arrays()
     in_contact = np.isin(lg["phase"], [PHASES.index(p) for p in CONTACT_PHASES]) if len(lg["t"]) else np.zeros(0, bool)
     peak_est = float(lg["f_abs"][in_contact].max()) if in_contact.any() else 0.0
@@ -131,23 +121,23 @@ def run_insert(job: InsertJob) -> InsertResult:
         depth_estimated_mm=float(res.depth_m * 1e3), peak_force_n=peak_est, peak_true_force_n=rec.peak_true_force,
         out_of_contact=out_of_contact,
         timeline=[{"phase": p.phase, "t_start_s": p.t_start, "t_end_s": p.t_end, "note": p.note} for p in res.timeline],
-        position_error_mm=job.position_error_mm, axis_error_deg=job.axis_error_deg,
+        position_error_mm=job.position_error_m * 1e3, axis_error_deg=job.axis_error_deg,
         sim_s=cell.time, wall_s=wall, cpu_s=cpu, real_time_factor=cell.time / wall,
         contact_real_time_factor=sim_contact / max(rec.wall_s(CONTACT_PHASES), 1e-9),
         contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
         traces=rec.traces(lg, estimate) if job.record else {})
 
 
-def judge_insertion(cell, res, min_depth_mm: float) -> tuple[bool, bool, str | None, float]:
+def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | None, float]:
     """The truth on one skill run: (inserted, out_of_contact, failure_reason, true depth m).
     Inserted: the skill succeeded, the peg was released and its true tip lies at least
-    ``min_depth_mm`` below the hole's entry face; the robot must end out of contact."""
+    ``min_depth_m`` below the hole's entry face; the robot must end out of contact."""
     depth_true = cell.released_depth if cell.released else cell.hole_depth()
     out_of_contact = not cell.robot_in_contact()
-    inserted = bool(res.success and cell.released and depth_true >= min_depth_mm * 1e-3)
+    inserted = bool(res.success and cell.released and depth_true >= min_depth_m)
     failure = res.failure_reason
     if res.success and not inserted:
-        failure = f"not inserted (true depth {depth_true * 1e3:.2f} mm < {min_depth_mm} mm)"
+        failure = f"not inserted (true depth {depth_true * 1e3:.2f} mm < {min_depth_m * 1e3:g} mm)"
     if not out_of_contact:
         failure = (failure + "; " if failure else "") + "robot still in contact at the end"
     return inserted, out_of_contact, failure, float(depth_true)

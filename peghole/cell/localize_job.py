@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,18 +16,38 @@ from peghole.sim.evaluate import score
 from peghole.perception.pipeline import localize
 
 
+@dataclass
+class LocalizeRun:
+    """One localize trial: the JSON-ready ``report`` and what its run folder draws from."""
+
+    report: dict
+    job: LocalizeJob
+    workpiece: object
+    scan: object
+    result: object
+
+
 def run_localize(job: LocalizeJob, progress: Callable[[str], None] | None = None, save: Path | None = None) -> dict:
     """Run the job; returns the report (JSON-ready). ``save`` writes clouds, config and result."""
+    run = localize_trial(job, progress)
+    if save is not None:
+        save_localization(run, save)
+    return run.report
+
+
+def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = None) -> LocalizeRun:
+    """Scan the part placed by ``job.seed``, localize its holes, score them against the truth."""
     say = progress or (lambda s: None)
     workpiece = load_workpiece(job.scene.workpiece)
     # Keep the pipeline's plausibility bounds in step with the scene's placement range.
     job.perception.localize.max_offset_m = max(job.perception.localize.max_offset_m, job.scene.max_offset_m)
-    job.perception.localize.max_tilt_deg = max(job.perception.localize.max_tilt_deg, job.scene.max_tilt_deg)
+    job.perception.localize.max_tilt_deg = max(job.perception.localize.max_tilt_deg, job.scene.max_yaw_deg)
     from peghole.sim.scan import simulate_scan
 
     say("scan")
     t0 = time.perf_counter()
-    scan = simulate_scan(workpiece, job.scene, job.camera, job.scan, np.random.default_rng(job.seed))
+    scan = simulate_scan(workpiece, job.scene, job.camera, job.scan, np.random.default_rng(job.seed),
+                         pose_errors=job.camera_pose)
     t_scan = time.perf_counter() - t0
     result = localize(scan.views, workpiece, scan.T_base_part_nominal, job.scene.table_z_m, job.perception,
                       job.seed, progress=say)
@@ -43,22 +63,31 @@ def run_localize(job: LocalizeJob, progress: Callable[[str], None] | None = None
         "timings_s": result.timings_s | {"simulated_scan": t_scan},
         "T_base_part_estimated": result.T_base_part.tolist(),
         "T_base_part_true": scan.T_base_part_true.tolist(),
+        "config": job.model_dump(mode="json"),
     }
-    if save is not None:
-        import open3d as o3d
+    return LocalizeRun(report, job, workpiece, scan, result)
 
-        save.mkdir(parents=True, exist_ok=True)
-        write_config(job, save / "config.yaml")
-        from peghole import spatial
-        from peghole.perception.localize import cached_model_cloud
-        from peghole.sensors.camera import points_from_depth
 
-        o3d.io.write_point_cloud(str(save / "reconstruction.ply"), result.reconstruction.cloud)
-        model = o3d.geometry.PointCloud(cached_model_cloud(workpiece, job.perception.localize.model_spacing_m))
-        o3d.io.write_point_cloud(str(save / "cad_at_estimated_pose.ply"), model.transform(result.T_base_part))
-        for k, T in zip(result.used_views, result.reconstruction.T_base_cam):  # every 4th point, refined pose
-            v = scan.views[k]
-            pts = spatial.apply(T, points_from_depth(v.depth, v.K)[0][::4])
-            o3d.io.write_point_cloud(str(save / f"view_{k:02d}.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
-        (save / "result.json").write_text(json.dumps(report, indent=2))
-    return report
+def save_localization(run: LocalizeRun, save: Path) -> list[Path]:
+    """The run folder: effective config, result.json, the reconstruction and the CAD at the
+    estimated pose, every view at its refined pose (every 4th point), as PLY."""
+    import open3d as o3d
+
+    from peghole import spatial
+    from peghole.perception.localize import cached_model_cloud
+    from peghole.sensors.camera import points_from_depth
+
+    job, result, scan, workpiece = run.job, run.result, run.scan, run.workpiece
+    save.mkdir(parents=True, exist_ok=True)
+    out = [write_config(job, save / "config.yaml")]
+    o3d.io.write_point_cloud(str(save / "reconstruction.ply"), result.reconstruction.cloud)
+    model = o3d.geometry.PointCloud(cached_model_cloud(workpiece, job.perception.localize.model_spacing_m))
+    o3d.io.write_point_cloud(str(save / "cad_at_estimated_pose.ply"), model.transform(result.T_base_part))
+    out += [save / "reconstruction.ply", save / "cad_at_estimated_pose.ply"]
+    for k, T in zip(result.used_views, result.reconstruction.T_base_cam):  # every 4th point, refined pose
+        v = scan.views[k]
+        pts = spatial.apply(T, points_from_depth(v.depth, v.K)[0][::4])
+        o3d.io.write_point_cloud(str(save / f"view_{k:02d}.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+        out.append(save / f"view_{k:02d}.ply")
+    (save / "result.json").write_text(json.dumps(run.report, indent=2))
+    return out + [save / "result.json"]

@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from peghole import spatial
+from peghole.config import PoseError
 from peghole.control.skill import SkillConfig
 from peghole.perception.plug_pose import PoseConfig
 from peghole.perception.segment.scene import PlugSceneConfig
@@ -40,14 +41,13 @@ class PlugJob(BaseModel):
     scene: PlugSceneConfig = Field(default_factory=PlugSceneConfig)
     pose: PoseConfig = Field(default_factory=PoseConfig)
     calibration: Literal["simulated", "error"] = "simulated"
-    calibration_error_mm: float = Field(0.1, ge=0.0, description="for calibration='error': RMS translation, mm")
-    calibration_error_deg: float = Field(0.02, ge=0.0, description="for calibration='error': RMS rotation, deg")
-    clearance_mm: float = Field(0.5, gt=0.0, lt=3.0)
-    min_depth_mm: float = Field(7.0, gt=0.0)
+    calibration_error: PoseError = Field(PoseError(translation_m=0.0001, rotation_deg=0.02),
+                                         description="for calibration='error': believed vs true camera pose")
+    min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
     insert: bool = Field(True, description="run the insertion (False: perception only)")
     workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
     skill: SkillConfig = Field(default_factory=SkillConfig)
-    start_above_mm: float = Field(60.0, gt=5.0)
+    start_above_m: float = Field(0.06, gt=0.005, description="the insertion starts this far above the bore, m")
 
 
 def believed_camera(job: PlugJob, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
@@ -61,8 +61,7 @@ def believed_camera(job: PlugJob, rng: np.random.Generator) -> tuple[np.ndarray,
         info = {"method": "simulated eye-to-hand session", "translation_error_mm": truth["translation_error_mm"],
                 "rotation_error_deg": truth["rotation_error_deg"]}
     else:
-        D = spatial.perturb(np.eye(4), rng, job.calibration_error_mm * 1e-3 / np.sqrt(3),
-                            np.radians(job.calibration_error_deg) / np.sqrt(3))
+        D = job.calibration_error.draw(rng)
         info = {"method": "drawn error"}
     T_bel = T_true @ D
     t, r = spatial.pose_error(T_true, T_bel)
@@ -125,7 +124,6 @@ def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, ho
     from peghole.sim.workcell import Workcell
 
     wcfg = job.workcell.model_copy(deep=True)
-    wcfg.clearance_m = job.clearance_mm * 1e-3
     b = plug_b()
     cell = Workcell(b, "bore", wcfg, rng, T_base_part=T_base_part_true)
     est = Hole("bore", np.asarray(hole_center), np.asarray(hole_axis) / np.linalg.norm(hole_axis),
@@ -133,14 +131,14 @@ def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, ho
     peg = cell.scene.peg
     com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * peg.length]) + cell.T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(7850.0 * np.pi * peg.radius**2 * peg.length, com))
-    cell.reset(_ik_above(model, est, job.start_above_mm * 1e-3))
+    cell.reset(_ik_above(model, est, job.start_above_m))
     rec = _Recorder(cell, False)
     w0 = time.perf_counter()
     res = InsertionSkill(cell, model, est.center, est.axis, job.skill, monitor=rec).run()
     rec.close()
     depth = cell.released_depth if cell.released else cell.hole_depth()
     out_of_contact = not cell.robot_in_contact()
-    ok = bool(res.success and cell.released and depth >= job.min_depth_mm * 1e-3 and out_of_contact)
+    ok = bool(res.success and cell.released and depth >= job.min_depth_m and out_of_contact)
     reason = res.failure_reason
     if res.success and not ok:
         reason = f"not inserted (true depth {depth * 1e3:.2f} mm, out of contact {out_of_contact})"
@@ -206,26 +204,3 @@ def format_report(rep: dict) -> str:
         lines.append(("inserted" if ins["success"] else f"FAILED: {ins['failure_reason']}")
                      + f" (depth {ins['depth_mm']:.2f} mm, search {ins['search_s']:.2f} s, wall {ins['wall_s']:.1f} s)")
     return "\n".join(lines)
-
-
-def plug_command(seed: int = 0, json_path: Path | None = None, segmenter: str = "attention_unet",
-                 out: Path | None = None) -> dict:
-    """``peghole run --cell plug``: one cycle, printed; the run folder ``out`` (default
-    runs/plug-<seed>: report.json, config.yaml) and a JSON copy of the report on request."""
-    import typer
-
-    from peghole.cli_common import fail
-    from peghole.errors import PegholeError
-
-    try:
-        job = PlugJob(seed=seed, segmenter=segmenter)
-        out = Path(out) if out is not None else Path("runs") / f"plug-{seed}"
-        rep = run_plug(job, lambda s: typer.echo(f"[{s}]", err=True), out)
-    except PegholeError as e:
-        fail(e)
-    typer.echo(format_report(rep))
-    typer.echo(f"run folder {out}: report.json, config.yaml")
-    if json_path is not None:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(rep, indent=2, default=float))
-    return rep

@@ -10,7 +10,7 @@ import trimesh
 
 from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
-from peghole.config import CameraConfig, ScanPlanConfig, SceneConfig
+from peghole.config import CameraConfig, CameraPoseErrors, ScanPlanConfig, SceneConfig
 from peghole.sensors.camera import View
 from peghole.perception.scan_plan import plan_scan
 from peghole.sensors.camera import Intrinsics
@@ -35,12 +35,16 @@ def nominal_pose(workpiece: Workpiece, scene: SceneConfig) -> np.ndarray:
 
 def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig, plan: ScanPlanConfig,
                   rng: np.random.Generator, T_base_part_true: np.ndarray | None = None,
-                  T_base_cam_planned: list[np.ndarray] | None = None) -> SimulatedScan:
-    """Place, fabricate, scan. Every random draw comes from ``rng`` in a fixed order."""
+                  T_base_cam_planned: list[np.ndarray] | None = None,
+                  pose_errors: CameraPoseErrors | None = None) -> SimulatedScan:
+    """Place, fabricate, scan. Every random draw comes from ``rng`` in a fixed order. The camera
+    poses the robot believes are the planned ones; the true ones differ by ``pose_errors`` (by
+    default ``CameraPoseErrors()``: 1 mm / 0.3° hand-eye, 0.5 mm / 0.15° per view, RMS)."""
+    pose_errors = CameraPoseErrors() if pose_errors is None else pose_errors
     T_nom = nominal_pose(workpiece, scene)
     if T_base_part_true is None:
         T_base_part_true = random_placement(workpiece, T_nom, rng, scene.max_offset_m,
-                                            np.radians(scene.max_tilt_deg), scene.table_z_m)
+                                            np.radians(scene.max_yaw_deg), scene.table_z_m)
     part = fabricate(workpiece, rng, scene.fabrication_m)
     rs = RaycastScene()
     table = trimesh.creation.box((2.0, 2.0, 0.05))
@@ -49,12 +53,11 @@ def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig
     K = Intrinsics.from_fov(camera.width, camera.height, camera.hfov_deg)
     if T_base_cam_planned is None:
         T_base_cam_planned = plan_scan(T_nom, workpiece.mesh.bounds.mean(0), plan)
-    # The robot believes it is at the planned poses; the truth differs by a shared (hand-eye)
-    # and a per-view (robot) error.
-    E_shared = spatial.perturb(np.eye(4), rng, scene.shared_error_m / np.sqrt(3), np.radians(scene.shared_error_deg) / np.sqrt(3))
+    # believed = true · E for the shared (hand-eye) and the per-view (robot) error: true = believed · E⁻¹
+    E_shared = spatial.invert(pose_errors.hand_eye.draw(rng))  # true = believed · E_shared
     views, T_true = [], []
     for T_b in T_base_cam_planned:
-        T_t = spatial.perturb(T_b @ E_shared, rng, scene.view_error_m / np.sqrt(3), np.radians(scene.view_error_deg) / np.sqrt(3))
+        T_t = T_b @ E_shared @ spatial.invert(pose_errors.per_view.draw(rng))
         depth, cos, _ = rs.render(T_t, K)
         views.append(View(camera.noisy(depth, cos, K.fx, rng), K, T_b))
         T_true.append(T_t)

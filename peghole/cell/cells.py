@@ -1,0 +1,296 @@
+"""Each cell's job module behind the one cell interface of ``cell.registry``: run(config, seed,
+progress), its campaign record, its JSON summary, its terminal table, its run folder.
+
+The job modules keep their own cores (``cycle.run_cycle``, ``insert_job.run_insert``,
+``gantry_job.run_gantry``, ``plug_job.run_plug``, ``localize_job.run_localize``); this module
+only adapts them, and imports each only when its cell runs.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from peghole.cell.registry import _num, hole_result
+
+# --------------------------------------------------------------------------- arm: the FR3 cycle
+
+
+def arm_run(job, seed: int, progress=None, hardware=None):
+    from peghole.cell.cycle import run_cycle
+
+    return run_cycle(job.model_copy(update={"seed": seed}, deep=True), progress, hardware=hardware)
+
+
+def arm_summary(result) -> dict:
+    return result.metrics()
+
+
+def arm_record(result) -> dict:
+    m = result.metrics()
+    holes = [hole_result(h["name"], h["inserted"], localized=h["localized"], inserted=h["inserted"],
+                         error_mm=h["error_mm"], plane_error_mm=h["plane_error_mm"],
+                         axis_error_deg=h["axis_error_deg"], search_s=h["search_s"],
+                         failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
+                         peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"])
+             for h in m["holes"]]
+    t = m["timings_s"]
+    return {"holes": holes, "draws": m["draws"],
+            "detail": {"robot_s": t["robot"], "robot_total_s": t["robot_total"],
+                       "robot_to_first_peg_s": t["robot_to_first_peg"]},
+            "timings_s": dict(t["compute"])}
+
+
+def arm_show(result, console) -> None:
+    from peghole.cell.cycle_report import print_summary
+
+    print_summary(result, console)
+
+
+def arm_write(result, job, folder: Path) -> list[Path]:
+    from peghole.cell.cycle_report import write_run_folder
+
+    return write_run_folder(result, folder)
+
+
+def arm_success(result) -> bool:
+    return all(h.inserted for h in result.holes)
+
+
+def arm_hole_names(job) -> list[str]:
+    from peghole.cad import load_workpiece
+
+    return [h.name for h in load_workpiece(job.scene.workpiece).holes]
+
+
+# --------------------------------------------------------------------------- insert: one insertion
+
+
+def first_hole(workpiece: str) -> str:
+    from peghole.cad import load_workpiece
+
+    return load_workpiece(workpiece).holes[0].name
+
+
+def insert_run(job, seed: int, progress=None):
+    from peghole.cell.insert_job import run_insert
+
+    if progress:
+        progress("simulating the insertion")
+    return run_insert(job.model_copy(update={"seed": seed}, deep=True))
+
+
+def insert_summary(result) -> dict:
+    return result.summary()
+
+
+def insert_record(result) -> dict:
+    r = result
+    hole = hole_result(r.hole, r.success, inserted=r.success, search_s=r.search_s, failure_reason=r.failure_reason,
+                       depth_mm=_num(r.depth_mm), peak_force_n=_num(r.peak_force_n),
+                       peak_true_force_n=_num(r.peak_true_force_n), position_error_mm=_num(r.position_error_mm),
+                       axis_error_deg_given=_num(r.axis_error_deg))
+    return {"holes": [hole], "draws": {}, "detail": {"real_time_factor": _num(r.real_time_factor),
+                                                     "contact_cpu_real_time_factor": _num(r.contact_cpu_real_time_factor)},
+            "timings_s": {"sim": r.sim_s, "wall": r.wall_s, "cpu": r.cpu_s}}
+
+
+def insert_show(r, console) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"{r.hole}: estimate off by {r.position_error_mm:g} mm and {r.axis_error_deg:g}°")
+    for col in ("phase", "start (s)", "end (s)", "note"):
+        table.add_column(col)
+    for p in r.timeline:
+        table.add_row(p["phase"], f"{p['t_start_s']:.3f}", f"{p['t_end_s']:.3f}", p["note"])
+    console.print(table)
+    search = f"{r.search_s:.2f} s" if r.search_s == r.search_s else "-"
+    console.print(f"search {search}; peak contact force {r.peak_force_n:.1f} N estimated, {r.peak_true_force_n:.1f} N "
+                  f"true; final depth {r.depth_mm:.2f} mm (controller {r.depth_estimated_mm:.2f} mm); "
+                  f"real-time factor {r.real_time_factor:.1f}")
+    console.print("[bold green]inserted[/]" if r.success else f"[bold red]failed:[/] {r.failure_reason}")
+
+
+def insert_write(result, job, folder: Path) -> list[Path]:
+    from peghole.cell.insert_job import write_json, write_plots
+
+    out = _write_config(job, folder)
+    write_json(result, folder / "result.json")
+    out.append(folder / "result.json")
+    if result.traces:
+        out += write_plots(result, folder)
+    return out
+
+
+# --------------------------------------------------------------------------- gantry: the 2D cell
+
+
+def gantry_run(cfg, seed: int, progress=None):
+    from peghole.cell.gantry_job import run_gantry
+
+    if progress:
+        progress("calibrating, learning templates, matching, inserting")
+    return run_gantry(cfg.model_copy(update={"seed": seed}))
+
+
+def gantry_summary(rep: dict) -> dict:
+    from peghole.cell.gantry_report import jsonable
+
+    return json.loads(json.dumps(rep, default=jsonable))
+
+
+def gantry_record(rep: dict) -> dict:
+    objects = {o["name"]: o for o in rep["objects"]}
+    holes = []
+    for p in rep["pegs"]:
+        peg, hole = objects[f"peg_{p['shape']}"], objects[f"hole_{p['shape']}"]
+        holes.append(hole_result(f"peg_{p['shape']}", p["inserted"], localized=peg["found"] and hole["found"],
+                                 inserted=p["inserted"], error_mm=peg["position_error_mm"],
+                                 plane_error_mm=peg["position_error_mm"], failure_reason=p["error"],
+                                 angle_error_deg=_num(peg.get("angle_error_deg")),
+                                 hole_error_mm=_num(hole.get("position_error_mm"))))
+    return {"holes": holes, "draws": {}, "detail": {"n_commands": rep["n_commands"]},
+            "timings_s": {"match": rep["match_time_s"], "wall": rep["wall_s"]}}
+
+
+def gantry_show(rep: dict, console) -> None:
+    from peghole.cell.gantry_report import format_report
+
+    console.print(format_report(rep), markup=False, highlight=False)
+
+
+def gantry_write(rep: dict, cfg, folder: Path) -> list[Path]:
+    out = _write_config(cfg, folder)
+    (folder / "report.json").write_text(json.dumps(gantry_summary(rep), indent=2))
+    return out + [folder / "report.json"]
+
+
+# --------------------------------------------------------------------------- plug: the eye-to-hand cell
+
+
+def plug_run(job, seed: int, progress=None):
+    from peghole.cell.plug_job import run_plug
+
+    return run_plug(job.model_copy(update={"seed": seed}, deep=True), progress)
+
+
+def plug_record(rep: dict) -> dict:
+    ins = rep.get("insertion") or {}
+    hole = hole_result("bore", bool(rep.get("success", False)), localized=True, inserted=rep.get("success"),
+                       error_mm=rep["hole_error_mm"], axis_error_deg=rep["axis_error_deg"],
+                       search_s=ins.get("search_s"), failure_reason=ins.get("failure_reason"),
+                       pose_error_mm=_num(rep["pose_translation_error_mm"]),
+                       pose_error_deg=_num(rep["pose_rotation_error_deg"]), mask_dice=_num(rep["mask_dice"]))
+    return {"holes": [hole], "draws": {}, "detail": {"segmenter": rep["segmenter"]},
+            "timings_s": dict(rep["timings_s"])}
+
+
+def plug_show(rep: dict, console) -> None:
+    from peghole.cell.plug_job import format_report
+
+    console.print(format_report(rep), markup=False, highlight=False)
+
+
+def plug_write(rep: dict, job, folder: Path) -> list[Path]:
+    out = _write_config(job, folder)
+    (folder / "report.json").write_text(json.dumps(rep, indent=2, default=float))
+    return out + [folder / "report.json"]
+
+
+# --------------------------------------------------------------------------- localize: perception alone
+
+
+def localize_run(job, seed: int, progress=None):
+    from peghole.cell.localize_job import localize_trial
+
+    return localize_trial(job.model_copy(update={"seed": seed}, deep=True), progress)
+
+
+def localize_summary(run) -> dict:
+    return run.report
+
+
+def localize_success(run) -> bool:
+    return all(h["localized"] for h in run.report["holes"])
+
+
+def localize_record(run) -> dict:
+    report = run.report
+    from peghole.cad import load_workpiece
+    from peghole.sim.scan import nominal_pose
+
+    workpiece = load_workpiece(report["config"]["scene"]["workpiece"])
+    scene = report["config"]["scene"]
+    T_true = np.array(report["T_base_part_true"])
+    from peghole.config import SceneConfig
+
+    T_nom = nominal_pose(workpiece, SceneConfig.model_validate(scene))
+    holes = []
+    for h in report["holes"]:
+        cad_true = workpiece.hole(h["name"]).transformed(T_true)  # the CAD hole where the part lies
+        truth, axis = np.array(h["truth_m"]), cad_true.axis
+        d = np.array(h["estimate_m"]) - truth
+        plane = d - (d @ axis) * axis
+        holes.append(hole_result(
+            h["name"], h["localized"], localized=h["localized"], error_mm=h["error_mm"] if h["localized"] else None,
+            plane_error_mm=float(np.linalg.norm(plane)) * 1e3 if h["localized"] else None,
+            axis_error_deg=h["axis_error_deg"], failure_reason=None if h["localized"] else (h["note"] or "not localized"),
+            source=h["source"], cad_error_mm=_num(h["cad_error_mm"]), confidence=_num(h["confidence"]),
+            fabrication_mm=_num(float(np.linalg.norm(truth - cad_true.center)) * 1e3), note=h["note"]))
+    dxy = (T_true[:2, 3] - T_nom[:2, 3]) * 1e3
+    dyaw = np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0]) - np.arctan2(T_nom[1, 0], T_nom[0, 0]))
+    return {
+        "holes": holes,
+        "draws": {"light": report["config"]["camera"]["light"], "offset_mm": [_num(v, 2) for v in dxy],
+                  "yaw_deg": _num((dyaw + 180.0) % 360.0 - 180.0, 2)},
+        "detail": {"workpiece": report["workpiece"], "registration": report["registration"],
+                   "views_used": report["views_used"], "T_base_part_true": report["T_base_part_true"],
+                   "T_base_part_estimated": report["T_base_part_estimated"]},
+        "timings_s": dict(report["timings_s"]),
+    }
+
+
+def localize_show(run, console) -> None:
+    from rich.table import Table
+
+    report = run.report
+    table = Table(title=f"{report['workpiece']}: holes in the base frame (seed {report['seed']})")
+    for col in ("hole", "estimate (mm)", "truth (mm)", "error (mm)", "CAD only (mm)", "axis (deg)", "source", "conf."):
+        table.add_column(col, justify="right")
+    for h in report["holes"]:
+        fmt = lambda v: " ".join(f"{x * 1e3:7.1f}" for x in v)  # noqa: E731
+        table.add_row(h["name"], fmt(h["estimate_m"]), fmt(h["truth_m"]),
+                      f"{h['error_mm']:.2f}" if h["localized"] else "not localized",
+                      f"{h['cad_error_mm']:.2f}", f"{h['axis_error_deg']:.3f}", h["source"], f"{h['confidence']:.2f}")
+    console.print(table)
+    cp = report["config"]["camera_pose"]
+    he, pv = cp["hand_eye"], cp["per_view"]
+    console.print(f"simulated camera-pose error: hand-eye {he['translation_m'] * 1e3:.1f} mm / {he['rotation_deg']:.2f} deg "
+                  f"(shared, {he['spread']}), robot {pv['translation_m'] * 1e3:.1f} mm / {pv['rotation_deg']:.2f} deg per "
+                  f"view; registration fitness {report['registration']['fitness']:.2f}, "
+                  f"rmse {report['registration']['rmse_mm']:.2f} mm")
+    console.print("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in report["timings_s"].items()))
+
+
+def localize_write(run, job, folder: Path) -> list[Path]:
+    from peghole.cell.localize_job import save_localization
+
+    return save_localization(run, folder)
+
+
+def localize_hole_names(job) -> list[str]:
+    from peghole.cad import load_workpiece
+
+    return [h.name for h in load_workpiece(job.scene.workpiece).holes]
+
+
+# ---------------------------------------------------------------------------
+
+
+def _write_config(cfg, folder: Path) -> list[Path]:
+    from peghole.config import write_config
+
+    folder.mkdir(parents=True, exist_ok=True)
+    return [write_config(cfg, folder / "config.yaml")]

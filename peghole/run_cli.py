@@ -1,0 +1,117 @@
+"""`peghole run --cell X`: any cell of ``cell.registry`` — its config, the options it has (any
+other is refused by name), live progress, its table, its run folder, its JSON, and an exit code
+that says whether it did what was asked (0 done, 1 not done, 2 bad input)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import typer
+
+# options that are not config fields: what the arm cell runs on and what else it writes
+_ARM_RUNTIME = ("--robot", "--camera", "--rerun")
+
+
+def run_command(cell: str, seed: int, config: Path | None, out: Path | None, json_path: Path | None,
+                sets: list[str], options: dict[str, Any], runtime: dict[str, Any]) -> None:
+    """``options``: the given cell options (name -> value, None = not given); ``runtime``: the
+    given --robot/--camera/--rerun (only the arm cell has them)."""
+    from rich.console import Console
+
+    from peghole.cell.registry import load
+    from peghole.cli_common import fail
+    from peghole.config import load_config
+    from peghole.errors import PegholeError
+
+    console = Console()
+    try:
+        c = load(cell)
+        given = {k: v for k, v in options.items() if v is not None}
+        extra = [k for k, v in runtime.items() if v not in (None, False, "sim")]
+        if extra and c.name != "arm":
+            raise _refuse(extra[0], c)
+        base = load_config(config, c.config) if config else None
+        cfg = c.configure(base, given, dict(_parse_set(s) for s in sets))
+        folder = out or Path(c.default_folder.format(cell=c.name, seed=seed))
+        hardware = None
+        if c.name == "arm":
+            from peghole.cell.cycle_cli import _open_hardware, _require_rerun
+
+            if runtime.get("--rerun"):
+                _require_rerun()
+            hardware = _open_hardware(runtime.get("--robot") or "sim", runtime.get("--camera"), cfg)
+        t0 = time.perf_counter()
+        try:
+            result = _run_with_progress(c, cfg, seed, console, hardware)
+        finally:
+            for device in hardware or ():
+                device.close()
+    except (PegholeError, ValueError) as e:
+        fail(e)
+    c.show(result, console)
+    files = c.write(result, cfg, folder)
+    if c.name == "arm" and runtime.get("--rerun"):
+        from peghole.cell.cycle_cli import _write_rerun
+
+        files.append(_write_rerun(result, folder / "cycle.rrd"))
+    console.print(f"run folder: {folder} ({len(files)} files); wall time {time.perf_counter() - t0:.0f} s")
+    if json_path:
+        doc = json.dumps(c.summary(result), indent=2, default=_plain)
+        if str(json_path) == "-":
+            sys.stdout.write(doc + "\n")
+        else:
+            json_path.parent.mkdir(parents=True, exist_ok=True)
+            json_path.write_text(doc)
+    if not c.success(result):
+        raise typer.Exit(code=1)
+
+
+def _refuse(option: str, cell):
+    from peghole.errors import ConfigError
+
+    have = ", ".join(sorted(cell.options)) or "none"
+    return ConfigError(f"{option} is not an option of the {cell.name} cell (its options: {have})")
+
+
+def _parse_set(item: str) -> tuple[str, Any]:
+    import yaml
+
+    from peghole.errors import ConfigError
+
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: give FIELD=VALUE, e.g. --set skill.search.pattern=lissajous")
+    path, value = item.split("=", 1)
+    return path.strip(), yaml.safe_load(value)
+
+
+def _run_with_progress(c, cfg, seed: int, console, hardware):
+    """The cell run with its current stage shown: a live status line on a terminal, one plain
+    line per stage otherwise."""
+    t0 = time.perf_counter()
+    kwargs = {"hardware": hardware} if c.name == "arm" else {}
+    if not console.is_terminal:
+        def plain(stage: str) -> None:
+            print(f"[{time.perf_counter() - t0:6.1f} s] {stage}", file=sys.stderr, flush=True)
+
+        return c.run(cfg, seed, plain, **kwargs)
+    with console.status("starting") as status:
+        def live(stage: str) -> None:
+            status.update(f"[{time.perf_counter() - t0:5.1f} s] {stage}")
+            if ":" in stage and not stage.startswith("localize"):
+                console.log(stage)
+
+        return c.run(cfg, seed, live, **kwargs)
+
+
+def _plain(x):
+    import numpy as np
+
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return str(x)
