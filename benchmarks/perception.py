@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from peghole.cad import load_workpiece  # noqa: E402
 from peghole.config import LocalizeJob, PoseError  # noqa: E402
 from peghole.errors import PegholeError  # noqa: E402
-from peghole.sim.evaluate import score  # noqa: E402
 from peghole.perception.pipeline import STAGES, localize  # noqa: E402
+from peghole.sim.evaluate import score  # noqa: E402
 from peghole.sim.scan import simulate_scan  # noqa: E402
 
 GROSS_MM = 5.0

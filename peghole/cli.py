@@ -7,7 +7,6 @@ from pathlib import Path
 
 import typer
 
-
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Vision-guided peg-in-hole assembly: scan, localize holes against CAD, insert compliantly.")
 
@@ -51,6 +50,7 @@ def localize(
     json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON (- for stdout)"),
     out: Path | None = typer.Option(None, "--out", "--save", help="the run folder: clouds (PLY), effective config "
                                                                   "and result (default runs/localize-<seed>)"),
+    force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),
 ) -> None:
     """Scan a randomly placed part in simulation and localize every hole in the base frame; or, with
     --cloud/--views, find the part in a recorded scan (pose, support, RMS, overlap, verdict; exit
@@ -71,7 +71,7 @@ def localize(
     options = {"--workpiece": workpiece, "--views": int(views), "--light": None if light is None else light.value,
                "--max-offset-mm": max_offset_mm, "--max-yaw-deg": max_yaw_deg, "--fabrication-mm": fabrication_mm,
                "--hand-eye-error-mm": hand_eye_error_mm, "--hand-eye-error-deg": hand_eye_error_deg}
-    run_command("localize", seed, config, out, json_path, [], options, {})
+    run_command("localize", seed, config, out, json_path, [], options, {}, force)
 
 
 class Pattern(str, Enum):
@@ -94,6 +94,7 @@ def insert(
                                                               "failure_reason (and more) as JSON (- for stdout)"),
     out: Path | None = typer.Option(None, "--out", help="the run folder: config, result, force/time, search-path "
                                                          "and depth/time plots (default runs/insert-<seed>)"),
+    force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),
 ) -> None:
     """One compliant insertion in the simulated workcell into a hole whose estimate is off (the
     insert cell of `peghole run --cell insert`). Exit status 1 when the peg was not inserted."""
@@ -101,7 +102,7 @@ def insert(
 
     options = {"--workpiece": workpiece, "--hole": hole, "--position-error-mm": position_error_mm,
                "--axis-error-deg": axis_error_deg, "--clearance-mm": clearance_mm, "--pattern": pattern.value}
-    run_command("insert", seed, config, out, json_path, [], options, {})
+    run_command("insert", seed, config, out, json_path, [], options, {}, force)
 
 
 @app.command()
@@ -135,6 +136,7 @@ def run(
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
     segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
+    force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),
 ) -> None:
     """Run one trial of a cell (in simulation unless --robot says otherwise). Exit status 0: it did
     what was asked (every peg inserted, every hole localized); 1: it did not; 2: bad input."""
@@ -147,7 +149,8 @@ def run(
                "--calibration": None if calibration is None else str(calibration)}
     if calibration is not None and hand_eye is None:
         options["--hand-eye"] = "file"
-    run_command(cell, seed, config, out, json_path, sets, options, {"--robot": robot, "--camera": camera, "--rerun": rerun})
+    run_command(cell, seed, config, out, json_path, sets, options, {"--robot": robot, "--camera": camera, "--rerun": rerun},
+                force)
 
 
 def _register_subcommands() -> None:

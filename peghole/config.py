@@ -208,14 +208,27 @@ def read_yaml(path: str | Path, error: type[Exception], what: str, hint: str = "
         raise error(f"{what} {path} is not valid YAML: {e}") from None
 
 
+def validation_message(e: ValidationError) -> str:
+    """A pydantic error as one line per wrong field: ``field.path: what (got value)``."""
+    out = []
+    for err in e.errors():
+        where = ".".join(str(x) for x in err["loc"]) or "(top level)"
+        got = err.get("input")
+        got = "" if isinstance(got, dict) else f" (got {got!r})"
+        out.append(f"{where}: {err['msg']}{got}")
+    return "; ".join(out)
+
+
 def load_config(path: str | Path, model: type[M]) -> M:
     """Read a YAML file into ``model``; unknown keys and bad values are errors naming the field."""
     path = Path(path)
     data = read_yaml(path, ConfigError, "config file") or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: expected a mapping of fields, got {type(data).__name__}")
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(f"config file {path}: {e}") from e
+        raise ConfigError(f"config file {path}: {validation_message(e)}") from None
 
 
 def write_config(cfg: BaseModel, path: str | Path) -> Path:

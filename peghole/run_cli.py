@@ -17,17 +17,21 @@ _ARM_RUNTIME = ("--robot", "--camera", "--rerun")
 
 
 def run_command(cell: str, seed: int, config: Path | None, out: Path | None, json_path: Path | None,
-                sets: list[str], options: dict[str, Any], runtime: dict[str, Any]) -> None:
+                sets: list[str], options: dict[str, Any], runtime: dict[str, Any], force: bool = False) -> None:
     """``options``: the given cell options (name -> value, None = not given); ``runtime``: the
-    given --robot/--camera/--rerun (only the arm cell has them)."""
+    given --robot/--camera/--rerun (only the arm cell has them). Every input and output path is
+    checked before the work; the run folder is claimed, written whole and marked complete
+    (``cell.run_folder``)."""
     from rich.console import Console
 
     from peghole.cell.registry import load
+    from peghole.cell.run_folder import RunFolder, check_output_file, write_text_atomic
     from peghole.cli_common import fail
     from peghole.config import load_config
     from peghole.errors import PegholeError
 
     console = Console()
+    run_folder = None
     try:
         c = load(cell)
         given = {k: v for k, v in options.items() if v is not None}
@@ -37,6 +41,8 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
         base = load_config(config, c.config) if config else None
         cfg = c.configure(base, given, dict(_parse_set(s) for s in sets))
         folder = out or Path(c.default_folder.format(cell=c.name, seed=seed))
+        check_output_file(json_path)
+        run_folder = RunFolder(folder, force).claim()
         hardware = None
         if c.name == "arm":
             from peghole.cell.cycle_cli import _open_hardware, _require_rerun
@@ -51,21 +57,31 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
             for device in hardware or ():
                 device.close()
     except (PegholeError, ValueError) as e:
+        if run_folder is not None:
+            run_folder.abort()
         fail(e)
+    except BaseException:  # Ctrl-C, a crash: nothing half-written stays behind
+        if run_folder is not None:
+            run_folder.abort()
+        raise
     c.show(result, console)
-    files = c.write(result, cfg, folder)
-    if c.name == "arm" and runtime.get("--rerun"):
-        from peghole.cell.cycle_cli import _write_rerun
+    try:
+        files = c.write(result, cfg, run_folder.staging)
+        if c.name == "arm" and runtime.get("--rerun"):
+            from peghole.cell.cycle_cli import _write_rerun
 
-        files.append(_write_rerun(result, folder / "cycle.rrd"))
+            files.append(_write_rerun(result, run_folder.staging / "cycle.rrd"))
+        doc = json.dumps(c.summary(result), indent=2, default=_plain)
+        run_folder.commit({"cell": c.name, "seed": seed, "success": bool(c.success(result)), "files": len(files)})
+    except BaseException:
+        run_folder.abort()
+        raise
     console.print(f"run folder: {folder} ({len(files)} files); wall time {time.perf_counter() - t0:.0f} s")
     if json_path:
-        doc = json.dumps(c.summary(result), indent=2, default=_plain)
         if str(json_path) == "-":
             sys.stdout.write(doc + "\n")
         else:
-            json_path.parent.mkdir(parents=True, exist_ok=True)
-            json_path.write_text(doc)
+            write_text_atomic(json_path, doc)
     if not c.success(result):
         raise typer.Exit(code=1)
 

@@ -6,10 +6,10 @@ import pytest
 
 from peghole import spatial
 from peghole.calibration.render import project_target, render_target
-from peghole.sensors.optics import RenderConfig, distort_normalized, undistort_normalized
-from peghole.calibration.targets import ChessboardTarget, CharucoTarget, CircleGridTarget, make_target
+from peghole.calibration.targets import CharucoTarget, ChessboardTarget, CircleGridTarget, make_target
 from peghole.errors import CalibrationError
 from peghole.sensors.camera import Intrinsics
+from peghole.sensors.optics import RenderConfig, distort_normalized, undistort_normalized
 
 K = Intrinsics(640, 480, 600.0, 602.0, 318.0, 243.0)
 DIST = np.array([-0.12, 0.09, 0.001, -0.0005, -0.02])

@@ -46,7 +46,7 @@ def test_config_roundtrip_and_unknown_key(tmp_path):
 def test_run_arm_cycle_writes_the_run_folder(tmp_path):
     """`peghole run` on a reduced plate cycle: the table, the timeline and the run folder."""
     cfg = tmp_path / "cycle.yaml"
-    cfg.write_text("workpiece: plate\nscan: {n_views: 4}\ncamera: {width: 320, height: 240}\n"
+    cfg.write_text("scene: {workpiece: plate}\nscan: {n_views: 4}\ncamera: {width: 320, height: 240}\n"
                    "perception: {localize: {ransac_iterations: 20000}}\n")
     out = tmp_path / "run"
     r = CliRunner().invoke(app, ["run", "--config", str(cfg), "--out", str(out), "--seed", "1"])

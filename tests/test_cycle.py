@@ -8,9 +8,11 @@ import json
 import numpy as np
 import pytest
 
+from peghole import spatial
 from peghole.cell.cycle import believed_hand_eye, run_cycle
 from peghole.cell.cycle_arms import grasp_from_rack
 from peghole.cell.cycle_config import CycleJob
+from peghole.config import PoseError
 from peghole.errors import ConfigError
 from peghole.robots.fr3 import T_FLANGE_HAND_TCP
 
@@ -56,7 +58,7 @@ def test_reduced_cycle_on_plate_inserts_every_peg(plate_cycle, tmp_path):
 
 def test_believed_hand_eye_is_off_by_the_configured_error():
     job = CycleJob()
-    job.hand_eye.error_m, job.hand_eye.error_deg = 0.002, 0.5
+    job.hand_eye.error = PoseError(translation_m=0.002, rotation_deg=0.5, spread="fixed")
     T_true = np.eye(4)
     T_true[:3, 3] = [0.05, -0.05, 0.03]
     T, info = believed_hand_eye(T_true, job, np.random.default_rng(3))
@@ -82,9 +84,30 @@ def test_cycle_config_rejects_unknown_keys_and_bad_values(tmp_path):
     p.write_text("rack:\n  play_mm: 1\n")
     with pytest.raises(ConfigError, match="play_mm"):
         load_config(p, CycleJob)
-    p.write_text("clearance_mm: -1\n")
-    with pytest.raises(ConfigError, match="clearance_mm"):
+    p.write_text("workcell: {clearance_m: -1}\n")
+    with pytest.raises(ConfigError, match="workcell.clearance_m"):
         load_config(p, CycleJob)
+    p.write_text("clearance_mm: 0.5\n")  # the old second knob for the clearance is gone
+    with pytest.raises(ConfigError, match="clearance_mm: Extra inputs"):
+        load_config(p, CycleJob)
+    p.write_text("workcell: {friction: 0.5}\n")  # the cycle draws its friction: this key would be ignored
+    with pytest.raises(ConfigError, match="workcell.friction"):
+        load_config(p, CycleJob)
+
+
+def test_pose_error_has_one_meaning():
+    """believed = true · E; fixed: exactly the sizes; gaussian: the sizes are the RMS."""
+    rng = np.random.default_rng(0)
+    fixed = PoseError(translation_m=0.001, rotation_deg=0.3, spread="fixed")
+    for _ in range(20):
+        E = fixed.draw(rng)
+        assert np.linalg.norm(E[:3, 3]) == pytest.approx(0.001, abs=1e-12)
+        assert np.degrees(spatial.rotation_angle(E[:3, :3])) == pytest.approx(0.3, abs=1e-9)
+    gauss = PoseError(translation_m=0.001, rotation_deg=0.3, spread="gaussian")
+    Es = [gauss.draw(rng) for _ in range(4000)]
+    rms_t = np.sqrt(np.mean([np.sum(E[:3, 3] ** 2) for E in Es]))
+    rms_r = np.sqrt(np.mean([np.degrees(spatial.rotation_angle(E[:3, :3])) ** 2 for E in Es]))
+    assert rms_t == pytest.approx(0.001, rel=0.05) and rms_r == pytest.approx(0.3, rel=0.05)
 
 
 def test_cycle_calibrates_its_hand_eye_against_a_mount_off_the_drawing():

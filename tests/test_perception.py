@@ -5,14 +5,13 @@ import open3d as o3d
 import pytest
 
 from peghole import spatial
-from peghole.config import LocalizeConfig, LocalizeJob, PerceptionConfig, ReconstructConfig
+from peghole.config import LocalizeConfig, LocalizeJob, PerceptionConfig, PoseError, ReconstructConfig
 from peghole.errors import PegholeError, RegistrationError, SensorError
 from peghole.perception.localize import model_cloud, register_to_cad
 from peghole.perception.pipeline import localize, part_region
 from peghole.perception.preprocess import preprocess_view
-from peghole.sensors.camera import View
 from peghole.perception.reconstruct import reconstruct
-from peghole.config import PoseError
+from peghole.sensors.camera import View
 from peghole.sim.scan import nominal_pose, simulate_scan
 
 

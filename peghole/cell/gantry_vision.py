@@ -12,8 +12,15 @@ import numpy as np
 from peghole.cell.gantry_calibrate import calibrated_cell, ideal_pixels_to_plane, plane_at_z, undistort
 from peghole.cell.gantry_config import GantryCellConfig
 from peghole.cell.gantry_refine import prepare_views, refine_by_render
-from peghole.perception.template import (Match, Template, TemplateNotFound, learn_template, match_all,
-                                         match_template, recentre)
+from peghole.perception.template import (
+    Match,
+    Template,
+    TemplateNotFound,
+    learn_template,
+    match_all,
+    match_template,
+    recentre,
+)
 from peghole.sensors.shaded import Camera, ShadingConfig, render_shaded
 from peghole.sim.gantry import SYMMETRY, GantryScene, GantrySceneConfig, GantrySim, ObjectPose
 

@@ -90,9 +90,9 @@ def localize_holes(workpiece, T_scan_part: np.ndarray, points: np.ndarray, depth
 
 def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | None = None) -> dict:
     """Run the job; returns the report (JSON-ready)."""
-    from peghole.sensors.camera import View
-
     from scipy.spatial.transform import Rotation
+
+    from peghole.sensors.camera import View
 
     say = progress or (lambda s: None)
     if (job.cloud is None) == (job.views is None):

@@ -12,8 +12,8 @@ import numpy as np
 
 from peghole.cad import load_workpiece
 from peghole.config import LocalizeJob, write_config
-from peghole.sim.evaluate import score
 from peghole.perception.pipeline import localize
+from peghole.sim.evaluate import score
 
 
 @dataclass

@@ -86,13 +86,9 @@ class Cell:
         try:
             return self.config.model_validate(doc)
         except ValidationError as e:
-            raise ConfigError(f"{self.name} cell: {_first_error(e)}") from None
+            from peghole.config import validation_message
 
-
-def _first_error(e: ValidationError) -> str:
-    err = e.errors()[0]
-    where = ".".join(str(x) for x in err["loc"])
-    return f"{where}: {err['msg']} (got {err.get('input')!r})"
+            raise ConfigError(f"{self.name} cell: {validation_message(e)}") from None
 
 
 def _set_path(doc: dict, path: str, value: Any, what: str) -> None:
