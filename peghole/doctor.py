@@ -7,7 +7,7 @@ Checks, each with a status (ok / warn / fail), what was found and the fix:
   without libusb); required ones fail, optional ones (robot, camera, CAD, learning) warn;
 * libusb-1.0 and Intel's udev rules (RealSense access without root);
 * connected RealSense cameras (name, serial, firmware, USB link);
-* the robot, when ``--robot`` is given: the FCI port answers (a TCP probe, no control is
+* the robot, when ``--robot`` is given: the FCI port answers and libfranka's handshake succeeds (no control is
   taken), the gripper port, and a real-time kernel on this PC;
 * calibration files (``--calibration``): readable, mount, age, residuals (intrinsics RMS px,
   hand-eye reprojection / point-to-point error mm); older than ``--max-age-days`` warns.
@@ -133,13 +133,49 @@ def realtime_kernel() -> bool:
     return (rt.is_file() and rt.read_text().strip() == "1") or "PREEMPT_RT" in platform.version()
 
 
-def check_robot(robot: str, timeout_s: float = 2.0) -> list[Check]:
+_HANDSHAKE = """
+import sys
+import franky
+# the real-time kernel is reported on its own line; the handshake is checked without it
+robot = franky.Robot(sys.argv[1], realtime_config=franky.RealtimeConfig.Ignore)
+print("libfranka handshake ok")
+"""
+
+
+def probe_fci_protocol(host: str, timeout_s: float = 10.0) -> tuple[str, str]:
+    """(status, detail) of a libfranka connect to ``host`` (the FCI handshake: the command
+    connection and its library-version exchange), run in a child process that is killed after
+    ``timeout_s`` (libfranka itself waits 60 s). WARN when franky is not installed."""
+    import subprocess
+    import sys
+
+    try:
+        import franky  # noqa: F401
+    except ImportError:
+        return WARN, "the TCP port answers; the FCI protocol is not checked (franky is not installed: " \
+                     "pip install -e '.[franka]')"
+    try:
+        r = subprocess.run([sys.executable, "-c", _HANDSHAKE, host], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return FAIL, (f"something accepts TCP on {host}:1337 but gave no libfranka handshake within {timeout_s:.0f} s: "
+                      "it is not a Franka Control (check the address)")
+    if r.returncode == 0:
+        return OK, "libfranka connects (FCI handshake)"
+    last = next((ln for ln in reversed((r.stderr or r.stdout).strip().splitlines()) if ln.strip()), "no message")
+    return FAIL, f"libfranka could not connect: {last[-300:]}"
+
+
+def check_robot(robot: str, timeout_s: float = 2.0, handshake_timeout_s: float = 10.0) -> list[Check]:
     from peghole.hardware.franka import probe_fci
 
     host = robot.split("://", 1)[1].strip("/") if "://" in robot else robot
     why = probe_fci(host, timeout_s)
-    out = [Check("robot", f"FCI {host}:1337", OK if why is None else FAIL, "answers" if why is None else why,
-                 "" if why is None else "see docs/hardware.md (network, Desk → Activate FCI)")]
+    if why is None:
+        status, detail = probe_fci_protocol(host, handshake_timeout_s)
+    else:
+        status, detail = FAIL, why
+    out = [Check("robot", f"FCI {host}:1337", status, detail,
+                 "" if status == OK else "see docs/hardware.md (network, Desk → Activate FCI)")]
     if why is None:
         gwhy = probe_fci(host, timeout_s, port=1338)
         out.append(Check("robot", f"gripper {host}:1338", OK if gwhy is None else WARN,

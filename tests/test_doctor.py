@@ -6,6 +6,7 @@ import socket
 import time
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from conftest import free_loopback
@@ -42,12 +43,12 @@ def test_robot_probe_and_calibration_files(tmp_path):
     host = free_loopback()
     down = doctor.check_robot(host, timeout_s=0.5)
     assert down[0].status == "fail" and "FCI is not enabled" in down[0].detail
-    with socket.socket() as srv:
+    with socket.socket() as srv:  # something that accepts TCP on the FCI port but is no robot
         srv.bind((host, 1337))
         srv.listen(4)
-        up = doctor.check_robot(f"franka://{host}", timeout_s=0.5)
-    assert up[0].status == "ok" and up[0].name == f"FCI {host}:1337"
-    assert up[1].status == "warn" and "1338" in up[1].detail  # no gripper server
+        up = doctor.check_robot(f"franka://{host}", timeout_s=0.5, handshake_timeout_s=3.0)
+    assert up[0].status == "fail" and up[0].name == f"FCI {host}:1337"
+    assert "not a Franka Control" in up[0].detail or "could not connect" in up[0].detail
     fresh = _calibration(tmp_path / "fresh.yaml", 2.0)
     old = _calibration(tmp_path / "old.yaml", 45.0)
     bad = tmp_path / "bad.yaml"
@@ -70,3 +71,10 @@ def test_cli_reports_and_fails_on_a_missing_calibration(tmp_path):
     res = CliRunner().invoke(app, ["doctor", "--calibration", str(_calibration(tmp_path / "c.yaml", 1.0))])
     assert res.exit_code == 0, res.output
     assert "peghole doctor" in res.output
+
+
+def test_robot_probe_speaks_the_fci_protocol(sim_host):
+    """Against franky-sim (which serves libfranka's protocol) the handshake succeeds."""
+    pytest.importorskip("franky")
+    checks = doctor.check_robot(f"franka://{sim_host}", timeout_s=2.0, handshake_timeout_s=30.0)
+    assert checks[0].status == "ok" and "handshake" in checks[0].detail

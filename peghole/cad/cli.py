@@ -39,6 +39,29 @@ def _z(x: float, eps: float) -> float:
     return 0.0 if abs(x) < eps else float(x)
 
 
+_STAMP = "# written by peghole cad inspect; sha256 of the rest: "
+
+
+def _digest(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _check_not_edited(path: Path, force: bool) -> None:
+    """Refuse to overwrite a workpiece YAML that a person edited (or that peghole did not write)."""
+    from peghole.errors import ConfigError
+
+    if force or not path.exists():
+        return
+    if path.is_dir():
+        raise ConfigError(f"--out {path} is a folder; give the workpiece YAML's file name")
+    first, _, rest = path.read_text().partition("\n")
+    if not (first.startswith(_STAMP) and first[len(_STAMP):].strip() == _digest(rest)):
+        raise ConfigError(f"{path} was edited since `peghole cad inspect` wrote it (or is not its file): "
+                          "pass --force to overwrite it, or --out another file")
+
+
 def default_yaml_path(part: Path) -> Path:
     """Where ``inspect`` writes the workpiece YAML by default: next to the part, ``<stem>.holes.yaml``."""
     return part.with_name(f"{part.stem}.holes.yaml")
@@ -58,8 +81,10 @@ def inspect_command(
                                     "its mesh is written beside it as <yaml stem>.stl"),
     write: bool = typer.Option(True, "--write/--no-write", help="write the workpiece YAML and STL"),
     json_path: Path | None = typer.Option(None, "--json", help="also write the holes as JSON (mm, deg)"),
+    force: bool = typer.Option(False, "--force", help="overwrite a workpiece YAML that was edited since peghole wrote it"),
 ) -> None:
-    """Print the holes found in PART's B-rep and write the workpiece YAML the rest of peghole reads."""
+    """Print the holes found in PART's B-rep and write the workpiece YAML the rest of peghole reads.
+    A YAML edited by hand since `inspect` wrote it is kept unless --force."""
     from rich.console import Console
     from rich.table import Table
 
@@ -69,6 +94,11 @@ def inspect_command(
 
     console = Console()
     try:
+        from peghole.cell.run_folder import check_output_file
+
+        check_output_file(json_path)
+        if write:
+            _check_not_edited(out or default_yaml_path(part), force)
         info = read_step(part, min_diameter_mm * 1e-3, max_diameter_mm * 1e-3, name or None,
                          tolerance_mm * 1e-3, math.radians(angular_tolerance_deg), _approach(approach))
     except PegholeError as e:
@@ -108,7 +138,8 @@ def inspect_command(
                  "# " + "; ".join(f"{r['name']}: {'through' if r['through'] else 'blind'}"
                                   + (f", chamfer {r['chamfer_mm']:.3f} mm x {r['chamfer_angle_deg']:.1f} deg"
                                      if r["chamfer_mm"] > 0 else "") for r in rows)]
-        yaml_path.write_text("\n".join(notes) + "\n" + yaml_path.read_text())
+        body = "\n".join(notes) + "\n" + yaml_path.read_text()
+        yaml_path.write_text(f"{_STAMP}{_digest(body)}\n" + body)
         console.print(f"wrote {yaml_path} (+ {yaml_path.with_suffix('.stl').name})")
     if json_path is not None:
         json_path.write_text(json.dumps({"file": str(part), "length_units": list(info.length_units),

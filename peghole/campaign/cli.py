@@ -37,10 +37,12 @@ def campaign_command(
     from peghole.campaign.runner import run_campaign
     from peghole.campaign.store import TrialStore
     from peghole.config import load_config
-    from peghole.errors import PegholeError
+    from peghole.errors import ConfigError, PegholeError
 
     console, err = Console(), Console(stderr=True)
     try:
+        if resume and TrialStore(out).stored_config() is None:
+            raise ConfigError(f"--resume: {out} holds no campaign (no campaign.yaml); start one without --resume")
         if config is not None:
             cfg = load_config(config, CampaignConfig)
         elif resume and (stored := TrialStore(out).stored_config()) is not None:
