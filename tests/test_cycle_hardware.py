@@ -44,7 +44,7 @@ def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_pa
     rec = write_recording(tmp_path / "scan.db3", [v.depth for v in scan.views], scan.views[0].K)
     camera = open_camera(f"bag:{rec}", RealSenseConfig(frames_per_capture=1, filters=FilterConfig(spatial=False, temporal=False,
                                                                                                   hole_filling=False)))
-    robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02))
+    robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor"))
     try:
         r = run_cycle(job, hardware=(robot, camera))
         q_end = robot.state().q
@@ -66,3 +66,21 @@ def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_pa
         assert not h.inserted and "no peg" in h.failure_reason
     assert [t["phase"] for t in r.timeline][:1] == ["scan"] and r.timeline[-1]["phase"] == "home"
     assert np.abs(q_end - Q_HOME).max() < 0.03
+
+
+def test_the_controller_model_follows_the_robots_torque_side(sim_host):
+    """A real Franka measures τ_J behind the gearbox: its controller model carries no rotor
+    inertia (with it, −I_a·q̈ reads as external torque); franky-sim reports the MJCF's motor
+    torque, so its model keeps the armature."""
+    from peghole.cell.cycle_arms import HardwareArm
+    from peghole.robots.fr3 import FR3_ARMATURE
+
+    for side in ("link", "motor"):
+        robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02,
+                                                                 torque_side=side))
+        try:
+            model = HardwareArm(CycleJob(), robot, camera=None).controller_model(np.eye(4))
+            expected = np.zeros(7) if side == "link" else FR3_ARMATURE
+            assert np.allclose(np.asarray(model.model.armature), expected)
+        finally:
+            robot.close()

@@ -44,7 +44,7 @@ from peghole.hardware.franka import FrankaConfig, FrankaRobot, probe_fci  # noqa
 from peghole.robots.fr3 import Q_HOME, FR3Model  # noqa: E402
 from conftest import free_loopback  # noqa: E402
 
-SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02)
+SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor")
 
 
 @pytest.fixture

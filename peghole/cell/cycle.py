@@ -349,7 +349,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     r, length = arm.peg_radius(hole_cad), job.workcell.peg_length_m
     peg_mass = 7850.0 * np.pi * r**2 * length
     com = T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * length]) + T_flange_tip_nominal[:3, 3]
-    model = FR3Model(T_flange_tool=T_flange_tip_nominal, payload=Payload(peg_mass, com))
+    model = arm.controller_model(T_flange_tip_nominal, Payload(peg_mass, com))
     skill_cfg = job.skill.model_copy(deep=True)
     rec = arm.recorder(job.record)
     say(f"{hole_cad.name}: insert")

@@ -79,6 +79,13 @@ class SimArm(_Timeline):
     def robot(self):
         return self.cell
 
+    def controller_model(self, T_flange_tool: np.ndarray, payload=None):
+        """The insertion skill's model of the simulated arm: the URDF with the MJCF's rotor
+        inertia (the workcell's τ_J is the actuator torque of a model with rotors)."""
+        from peghole.robots import FR3Model
+
+        return FR3Model(T_flange_tool=T_flange_tool, payload=payload)
+
     def move(self, q1: np.ndarray, what: str) -> None:
         """Joint-space minimum-jerk move to q1 at the configured share of the FR3 limits; refuses
         to start towards a configuration outside the joint limits, stops on a collision."""
@@ -187,6 +194,14 @@ class HardwareArm(_Timeline):
     @property
     def robot(self):
         return self._robot
+
+    def controller_model(self, T_flange_tool: np.ndarray, payload=None):
+        """The insertion skill's model of this arm: without rotor inertia where the robot measures
+        τ_J on the link side (a real Franka), with it where a simulator reports motor torque."""
+        from peghole.robots import FR3Model
+
+        return FR3Model(T_flange_tool=T_flange_tool, payload=payload,
+                        armature=getattr(self._robot, "controller_armature", None))
 
     def move(self, q1: np.ndarray, what: str) -> None:
         self._check_target(q1, what)

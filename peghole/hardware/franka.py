@@ -8,7 +8,8 @@ The insertion law runs unchanged on it::
 
     with FrankaRobot("172.16.0.2") as robot:
         robot.move_joints(q_above_hole, speed_factor=0.1)
-        result = InsertionSkill(robot=robot, model=FR3Model(T_flange_tip), ...).run()
+        result = InsertionSkill(robot=robot, model=FR3Model(T_flange_tip, armature=robot.controller_armature),
+                                ...).run()
 
 **Why franky, and which real-time mode.** franky-control ships libfranka in a wheel and offers, as
 motions, an online *joint impedance* controller whose reference is published from a user thread
@@ -109,6 +110,11 @@ class FrankaConfig(_Cfg):
 
     realtime: str = Field("enforce", pattern="^(enforce|ignore)$",
                           description="enforce: fail without a real-time kernel; ignore: simulators only")
+    torque_side: str = Field("link", pattern="^(link|motor)$",
+                             description="where tau_J is measured. link: behind the gearbox, as on a real Franka "
+                                         "— the controller's model then carries no rotor inertia (with it, "
+                                         "-I_a q'' reads as external torque); motor: the actuator torque of a "
+                                         "simulator that models the rotors (franky-sim simulates the MJCF)")
     connect_timeout_s: float = Field(3.0, gt=0.0, le=60.0, description="TCP probe of the FCI port before libfranka")
     relative_dynamics_factor: float = Field(0.1, gt=0.0, le=1.0,
                                             description="default speed/acceleration/jerk fraction of PTP moves")
@@ -205,6 +211,14 @@ def probe_fci(host: str, timeout_s: float = 3.0, port: int = FCI_PORT) -> str | 
 # --- the driver ------------------------------------------------------------------------------------------------
 class FrankaRobot:
     """One FR3 (and its Franka Hand) over FCI, as a ``RobotInterface``. See the module docstring."""
+
+    @property
+    def controller_armature(self):
+        """The rotor inertia the controller's model of this robot must carry (``FR3Model(armature=)``):
+        none for a link-side τ_J (a real Franka), the MJCF's for a simulator's motor-side torque."""
+        from peghole.robots.fr3 import FR3_ARMATURE
+
+        return None if self.config.torque_side == "link" else FR3_ARMATURE
 
     def __init__(self, host: str, config: FrankaConfig | None = None) -> None:
         from peghole.robots.fr3 import FR3_LIMITS, FR3Model
