@@ -80,7 +80,11 @@ def campaign_command(
                   "continue with --resume")
         raise typer.Exit(code=130)
     except ValueError as e:  # pydantic's ValidationError for a bad override
-        err.print(f"[bold red]error:[/] bad option: {e}")
+        from pydantic import ValidationError
+
+        from peghole.config import validation_message
+
+        err.print(f"[bold red]error:[/] {validation_message(e) if isinstance(e, ValidationError) else e}")
         raise typer.Exit(code=2)
     s = summarize(records)
     rate = "–" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"

@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 
 from peghole.errors import ConfigError
@@ -53,6 +52,7 @@ class RunFolder:
         if p.is_dir() and any(p.iterdir()) and not self.force:
             what = "a complete run" if (p / MARKER).exists() else "files"
             raise ConfigError(f"--out {p} already holds {what}; pass --force to replace it, or another --out")
+        check_writable_place(p, "--out")
         try:
             p.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
@@ -125,13 +125,18 @@ def check_output_file(path: Path | None, what: str = "--json") -> None:
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{what} {path} is a folder; give a file name, e.g. {path / 'result.json'}")
-    parent = path.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{path.name}.", delete=True):
-            pass
-    except OSError as e:
-        raise ConfigError(f"{what} {path}: cannot write there ({e.strerror})") from None
+    check_writable_place(path, what)
+
+
+def check_writable_place(path: Path, what: str) -> None:
+    """The nearest existing ancestor of ``path`` is a writable folder (nothing is created)."""
+    anc = Path(path).absolute().parent
+    while not anc.exists():
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ConfigError(f"{what} {path}: {anc} is a file, not a folder")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise ConfigError(f"{what} {path}: {anc} is not writable")
 
 
 def write_text_atomic(path: Path, text: str) -> Path:
