@@ -2,10 +2,13 @@
 
 Every pose is a (4, 4) float64 homogeneous matrix named ``T_<to>_<from>``: it maps points from
 frame <from> to frame <to>, ``p_to = T_to_from @ p_from``; compose as ``T_a_c = T_a_b @ T_b_c``.
-Rotations use scipy's Rotation; angles are radians, lengths metres.
+Rotations use scipy's Rotation, except the SO(3) section at the end, written out for the 1 kHz
+control loop; angles are radians, lengths metres.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -116,3 +119,82 @@ def perturb(T: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_r: fl
     of the given per-axis standard deviations, applied in T's own frame."""
     dT = transform_from_rotvec(rng.normal(scale=sigma_r, size=3), rng.normal(scale=sigma_t, size=3))
     return T @ dT
+
+
+# ----------------------------------------------------------------------------- SO(3) for the control loop
+#
+# Rotation vectors φ (3,) in rad, R = exp([φ]×). These run at 1 kHz in the admittance filter and
+# the CLIK task, so they are written out in floats rather than through scipy's Rotation (~20 µs a
+# call). Pinocchio's exp3 / Jexp3 / skew are faster still and agree to 1e-15 (exp) and 5e-11 (the
+# Jacobian near |φ| = 1e-5, where these series switch) - but the contact simulation amplifies
+# any last-bit change: with them, benchmarks/insertion.py --trials 6 moved its peak force by
+# 0.12 N on the same seeds. tests/test_spatial.py checks them against Pinocchio, scipy and finite differences.
+
+_I3 = np.eye(3)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """S(v), (3, 3): S(v) w = v × w."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """T(φ), (3, 3): the angular velocity ``Ṙ Rᵀ = [T(φ) φ̇]×`` of ``R = exp([φ]×)`` (the left
+    Jacobian of SO(3); Pinocchio's Jexp3(−φ))."""
+    theta = math.sqrt(float(phi @ phi))
+    S = skew(phi)
+    if theta < 1e-6:  # series: I + S/2 + S²/6
+        return _I3 + 0.5 * S + S @ S / 6.0
+    return (_I3 + (1.0 - math.cos(theta)) / theta**2 * S
+            + (theta - math.sin(theta)) / theta**3 * S @ S)
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """exp([φ]×), (3, 3), by Rodrigues' formula (the rotation of rotation vector φ, rad)."""
+    theta = math.sqrt(float(phi @ phi))
+    S = skew(phi)
+    if theta < 1e-6:  # series: I + S + S²/2
+        return _I3 + S + 0.5 * S @ S
+    return _I3 + math.sin(theta) / theta * S + (1.0 - math.cos(theta)) / theta**2 * S @ S
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """The rotation vector φ (3,) rad, |φ| ≤ π, with exp([φ]×) = R — via the quaternion
+    (Shepperd's largest-component method), accurate at every angle including π."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = np.asarray(R, dtype=np.float64).ravel().tolist()
+    tr = r00 + r11 + r22
+    if tr >= max(r00, r11, r22):
+        w = 0.5 * math.sqrt(max(1.0 + tr, 0.0))
+        x, y, z = (r21 - r12) / (4 * w), (r02 - r20) / (4 * w), (r10 - r01) / (4 * w)
+    elif r00 >= r11 and r00 >= r22:
+        x = 0.5 * math.sqrt(max(1.0 + r00 - r11 - r22, 0.0))
+        w, y, z = (r21 - r12) / (4 * x), (r01 + r10) / (4 * x), (r02 + r20) / (4 * x)
+    elif r11 >= r22:
+        y = 0.5 * math.sqrt(max(1.0 - r00 + r11 - r22, 0.0))
+        w, x, z = (r02 - r20) / (4 * y), (r01 + r10) / (4 * y), (r12 + r21) / (4 * y)
+    else:
+        z = 0.5 * math.sqrt(max(1.0 - r00 - r11 + r22, 0.0))
+        w, x, y = (r10 - r01) / (4 * z), (r02 + r20) / (4 * z), (r12 + r21) / (4 * z)
+    if w < 0.0:  # the shorter way round
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return np.array([2.0 * x, 2.0 * y, 2.0 * z])  # small angle: φ ≈ 2 v
+    angle = 2.0 * math.atan2(s, w)
+    return np.array([x, y, z]) * (angle / s)
+
+
+def checked_pose(T: np.ndarray, name: str, tol: float = 1e-6) -> np.ndarray:
+    """``check_transform`` for the 1 kHz loop: the same tests (finite (4, 4), orthonormal
+    rotation with det +1, last row [0, 0, 0, 1]) in a few µs instead of ~25 µs."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        return check_transform(T, name, tol)
+    a, b, c, _, d, e, f, _, g, h, i, _, l0, l1, l2, l3 = T.ravel().tolist()
+    # R Rᵀ − I, entry by entry, and det R
+    rr = ((a * a + b * b + c * c - 1.0), (d * d + e * e + f * f - 1.0), (g * g + h * h + i * i - 1.0),
+          (a * d + b * e + c * f), (a * g + b * h + c * i), (d * g + e * h + f * i))
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    ok = (math.isfinite(sum(T.ravel().tolist())) and max(abs(x) for x in rr) <= tol and abs(det - 1.0) <= tol
+          and abs(l0) <= tol and abs(l1) <= tol and abs(l2) <= tol and abs(l3 - 1.0) <= tol)
+    return T if ok else check_transform(T, name, tol)  # the slow path raises with its message

@@ -67,7 +67,7 @@ def test_statistical_outlier_removal_eq5():
 
 
 def test_sac_ia_recovers_a_known_transform():
-    from peghole.perception.plug_pose import _fpfh, _model
+    from peghole.perception.plug_pose import _model, _normals_and_fpfh
 
     cfg = PoseConfig()
     _, coarse_m, feat_m, _ = _model("plug_b", cfg.model_points, cfg.voxel_m, cfg.fpfh_radius_m, cfg.normal_radius_m)
@@ -77,7 +77,7 @@ def test_sac_ia_recovers_a_known_transform():
     from peghole.perception.plug_pose import _pcd
 
     q = _pcd(Q, spatial.rotate(T_true, np.asarray(coarse_m.normals)))
-    feat_q, _ = _fpfh(q, cfg)
+    feat_q, _ = _normals_and_fpfh(q, cfg)
     T, _ = sac_ia(Q, feat_q, P, feat_m, cfg, np.random.default_rng(0), top=1)
     t, r = spatial.pose_error(spatial.invert(T_true), T[0])
     assert t < 0.003 and np.degrees(r) < 5.0

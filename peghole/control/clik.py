@@ -28,9 +28,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.optimize import lsq_linear
 
-from peghole.control.admittance import checked_pose, skew, so3_log
 from peghole.errors import ControlError
 from peghole.robots.model import JointLimits, RobotModel, check_joint_vector
+from peghole.spatial import checked_pose, skew, so3_log
 
 
 class ClikGains(BaseModel):

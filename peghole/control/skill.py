@@ -39,7 +39,7 @@ from typing import Callable, NamedTuple, Protocol
 
 import numpy as np
 
-from peghole.control.admittance import AdmittanceFilter, so3_exp, so3_log
+from peghole.control.admittance import AdmittanceFilter
 from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, PostureTask, joint_velocity_bounds,
                                   solve_clik)
 from peghole.control.observer import MomentumObserver, normal_force, wrench_from_torque
@@ -49,6 +49,7 @@ from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertC
 from peghole.control.surface import SurfacePlane, min_jerk, norm, rotation_between
 from peghole.errors import ControlError
 from peghole.robots.model import RobotModel
+from peghole.spatial import so3_exp, so3_log
 
 
 # --- the robot, as the skill sees it ----------------------------------------------------------------

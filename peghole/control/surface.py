@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from peghole.control.admittance import so3_exp
+from peghole.spatial import so3_exp
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -16,8 +16,7 @@ from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.config import LocalizeConfig
 from peghole.errors import RegistrationError
-from peghole.perception.preprocess import estimate_normals
-from peghole.perception.reconstruct import icp_point_to_plane
+from peghole.perception.registration import icp_point_to_plane_o3d, ransac_on_features, surface_noise, voxel_fpfh
 
 
 @dataclass
@@ -70,21 +69,6 @@ def model_cloud(workpiece: Workpiece, spacing: float, max_angle_deg: float = 45.
     return pcd
 
 
-def _fpfh(pcd, voxel: float, radius_factor: float, viewpoint: np.ndarray | None = None):
-    """Downsample to ``voxel`` and compute FPFH (Algorithm 1 lines 1-3). Normals are estimated
-    at this resolution and oriented to ``viewpoint`` when given, else the cloud's own are kept."""
-    import open3d as o3d
-
-    down = pcd.voxel_down_sample(voxel)
-    if viewpoint is not None:
-        estimate_normals(down, 2.5 * voxel, 30, viewpoint)
-    else:
-        down.normalize_normals()
-    feat = o3d.pipelines.registration.compute_fpfh_feature(
-        down, o3d.geometry.KDTreeSearchParamHybrid(radius=radius_factor * voxel, max_nn=100))
-    return down, feat
-
-
 _MODEL_CACHE: dict[tuple, object] = {}
 
 
@@ -108,19 +92,6 @@ def plausible(T_base_part: np.ndarray, T_base_nominal: np.ndarray, cfg: Localize
     return ok, f"offset {dxy * 1e3:.0f} mm, rotation {ang:.1f} deg from nominal"
 
 
-def _ransac(src, dst, src_f, dst_f, voxel: float, cfg: LocalizeConfig, seed: int) -> np.ndarray:
-    """Algorithm 1 lines 4-11: RANSAC on FPFH matches; returns T_part_base."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    o3d.utility.random.seed(seed)  # RANSAC is repeatable only with this set
-    g = reg.registration_ransac_based_on_feature_matching(
-        src, dst, src_f, dst_f, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-        reg.RANSACConvergenceCriteria(cfg.ransac_iterations, cfg.ransac_confidence))
-    return np.asarray(g.transformation)
-
-
 def _prior_hypotheses(src, dst, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> list[np.ndarray]:
     """T_part_base guesses from what the cell knows: the part lies near its nominal pose, turned
     about the table normal by at most max_tilt. Centroids aligned, yaw on a grid."""
@@ -132,21 +103,6 @@ def _prior_hypotheses(src, dst, T_base_nominal: np.ndarray, cfg: LocalizeConfig)
         R = spatial.rotvec_to_matrix([0.0, 0.0, yaw]) @ T_base_nominal[:3, :3]
         out.append(spatial.invert(spatial.transform_from(R, c_src - R @ c_dst)))
     return out
-
-
-def surface_noise(pcd, samples: int = 2000, k: int = 16, seed: int = 0) -> float:
-    """Median local surface noise of a cloud (m): the RMS distance of each sampled point's k
-    nearest neighbours from their best-fit plane (smallest PCA eigenvalue)."""
-    from scipy.spatial import cKDTree
-
-    P = np.asarray(pcd.points)
-    if len(P) <= k:
-        return 0.0
-    idx = np.random.default_rng(seed).choice(len(P), min(samples, len(P)), replace=False)
-    _, nn = cKDTree(P).query(P[idx], k)
-    Q = P[nn] - P[nn].mean(axis=1, keepdims=True)
-    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", Q, Q) / k)[:, 0]
-    return float(np.sqrt(np.median(np.maximum(lam, 0.0))))
 
 
 def _close(T_a: np.ndarray, T_b: np.ndarray, dist: float = 0.004, angle_deg: float = 1.0) -> bool:
@@ -175,8 +131,9 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
     v = cfg.global_voxel_m
     if viewpoint_base is None:
         viewpoint_base = np.asarray(scene_base.points).mean(0) + [0.0, 0.0, 1.0]
-    src, src_f = _fpfh(scene_base, v, cfg.fpfh_radius_factor, viewpoint_base)
-    dst, dst_f = _fpfh(model_part, v, cfg.fpfh_radius_factor)
+    # Algorithm 1 lines 1-3: FPFH at the coarse voxel, the scene's normals towards the sensor
+    src, src_f = voxel_fpfh(scene_base, v, cfg.fpfh_radius_factor * v, viewpoint_base)
+    dst, dst_f = voxel_fpfh(model_part, v, cfg.fpfh_radius_factor * v)
     coarse: list[tuple[float, str, np.ndarray, float]] = []  # (score, name, T_part_base, fitness)
     reasons, tried = [], 0
 
@@ -187,7 +144,7 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
         if not ok:
             reasons.append(f"{name}: implausible ({why})")
             return
-        r = icp_point_to_plane(src, dst, T, (3 * v, 1.5 * v), 30)
+        r = icp_point_to_plane_o3d(src, dst, T, (3 * v, 1.5 * v), 30)
         ok, why = plausible(spatial.invert(r.transformation), T_base_nominal, cfg)
         if ok:
             coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness)))
@@ -199,7 +156,10 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
         cfg.global_method == "auto" and (not coarse or max(c[3] for c in coarse) < cfg.skip_ransac_fitness))
     if need_ransac:
         for k in range(cfg.retries):
-            consider(f"ransac{k}", _ransac(src, dst, src_f, dst_f, v, cfg, seed * 7919 + k))
+            # Algorithm 1 lines 4-11: RANSAC on FPFH matches (T_part_base)
+            g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,
+                                   mutual_filter=True, seed=seed * 7919 + k)
+            consider(f"ransac{k}", np.asarray(g.transformation))
     if not coarse:
         raise RegistrationError("no plausible registration to the CAD: " + "; ".join(reasons[:6])
                                 + ". Check the nominal pose, the workpiece and that the scan covers the part")
@@ -212,7 +172,7 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
     scene_mid = scene_base.voxel_down_sample(cfg.finalist_voxel_m) if cfg.finalist_voxel_m > 0 else scene_base
 
     def refine(name: str, T: np.ndarray, fit: float) -> None:
-        r = icp_point_to_plane(scene_mid, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
+        r = icp_point_to_plane_o3d(scene_mid, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
         finalists.append((r.fitness - r.inlier_rmse / d, name, r, fit))
 
     starts: list[tuple[str, np.ndarray, float]] = []
@@ -231,7 +191,7 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
         refine(f"{name0}+hop{k}", slide @ np.asarray(r0.transformation), fit0)
     _, name, res, coarse_fit = max(finalists, key=lambda f: f[0])
     if scene_mid is not scene_base:  # the winner, refined on the full-resolution scene
-        res = icp_point_to_plane(scene_base, model_part, res.transformation, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
+        res = icp_point_to_plane_o3d(scene_base, model_part, res.transformation, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
     T_base_part = spatial.invert(res.transformation)
     ok, why = plausible(T_base_part, T_base_nominal, cfg)
     # Verify: the share of the scene within verify_distance of the model, and its RMS; both

@@ -32,6 +32,7 @@ from scipy.spatial import cKDTree
 
 from peghole import spatial
 from peghole.errors import PerceptionError
+from peghole.perception.registration import estimate_normals, fpfh_features, icp_o3d, kabsch_batch, ransac_on_features
 
 
 class PoseConfig(BaseModel):
@@ -109,14 +110,12 @@ def _pcd(points: np.ndarray, normals: np.ndarray | None = None):
     return p
 
 
-def _fpfh(pcd, cfg: PoseConfig):
-    import open3d as o3d
-
+def _normals_and_fpfh(pcd, cfg: PoseConfig):
+    """FPFH of ``pcd`` as an (N, 33) array and an open3d Feature; normals (towards the camera at
+    the origin) are estimated first where the cloud has none."""
     if not pcd.has_normals():
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius_m, max_nn=30))
-        pcd.orient_normals_towards_camera_location(np.zeros(3))
-    f = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius_m, max_nn=100))
+        estimate_normals(pcd, cfg.normal_radius_m, 30, np.zeros(3))
+    f = fpfh_features(pcd, cfg.fpfh_radius_m)
     return np.asarray(f.data).T.copy(), f
 
 
@@ -134,7 +133,7 @@ def _model(workpiece_name: str, n: int, voxel: float, fpfh_radius: float, normal
     dense = _pcd(pts, nrm)
     coarse = dense.voxel_down_sample(voxel)
     cfg = PoseConfig(fpfh_radius_m=fpfh_radius, normal_radius_m=normal_radius)
-    feat, _ = _fpfh(coarse, cfg)
+    feat, _ = _normals_and_fpfh(coarse, cfg)
     return dense, coarse, feat, np.asarray(wp.approach, float)
 
 
@@ -150,21 +149,6 @@ def _sample(mesh, n):
     import trimesh
 
     return trimesh.sample.sample_surface(mesh, n)
-
-
-def _kabsch_batch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(M, 4, 4) rigid transforms mapping point sets A (M, s, 3) onto B (M, s, 3)."""
-    ca, cb = A.mean(axis=1, keepdims=True), B.mean(axis=1, keepdims=True)
-    H = np.einsum("msi,msj->mij", A - ca, B - cb)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("mij,mjk->mik", U, Vt)))
-    D = np.tile(np.eye(3), (len(A), 1, 1))
-    D[:, 2, 2] = d
-    R = np.einsum("mji,mjk,mlk->mil", Vt, D, U)  # V D U^T
-    T = np.tile(np.eye(4), (len(A), 1, 1))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = cb[:, 0] - np.einsum("mij,mj->mi", R, ca[:, 0])
-    return T
 
 
 def sac_ia(src: np.ndarray, src_feat: np.ndarray, tgt: np.ndarray, tgt_feat: np.ndarray, cfg: PoseConfig,
@@ -189,7 +173,7 @@ def sac_ia(src: np.ndarray, src_feat: np.ndarray, tgt: np.ndarray, tgt_feat: np.
         raise PerceptionError("SAC-IA found no sample points far enough apart; lower min_sample_dist_m")
     choice = rng.integers(0, similar.shape[1], size=picks.shape)
     Q = tgt[similar[picks, choice]]
-    T = _kabsch_batch(src[picks], Q)
+    T = kabsch_batch(src[picks], Q)
     L = np.empty(len(T))
     t = cfg.huber_m
     for c in range(0, len(T), 256):
@@ -200,18 +184,6 @@ def sac_ia(src: np.ndarray, src_feat: np.ndarray, tgt: np.ndarray, tgt_feat: np.
         L[c:c + 256] = np.where(e <= t, 0.5 * e**2, 0.5 * t * (2 * e - t)).mean(axis=1)
     order = np.argsort(L)[:top]
     return T[order], L[order]
-
-
-def _ransac(src_pcd, src_f, tgt_pcd, tgt_f, cfg: PoseConfig) -> np.ndarray:
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    d = 1.5 * cfg.voxel_m
-    res = reg.registration_ransac_based_on_feature_matching(
-        src_pcd, tgt_pcd, src_f, tgt_f, False, d, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-        reg.RANSACConvergenceCriteria(cfg.ransac_iterations, cfg.ransac_confidence))
-    return np.asarray(res.transformation)
 
 
 def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpiece: str = "plug_b",
@@ -240,16 +212,12 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
     t1 = time.perf_counter()
     dense_m, coarse_m, feat_m, approach = _model(workpiece, cfg.model_points, cfg.voxel_m, cfg.fpfh_radius_m,
                                                  cfg.normal_radius_m)
-    feat_s, f_s = _fpfh(coarse, cfg)
+    feat_s, f_s = _normals_and_fpfh(coarse, cfg)
     t["features"] = time.perf_counter() - t1
-    reg = o3d.pipelines.registration
-    p2p, p2l = reg.TransformationEstimationPointToPoint(), reg.TransformationEstimationPointToPlane()
-    est = p2l if cfg.coarse_icp == "point_to_plane" else p2p
-    fine_est = p2l if cfg.fine_icp == "point_to_plane" else p2p
+    coarse_p2l, fine_p2l = cfg.coarse_icp == "point_to_plane", cfg.fine_icp == "point_to_plane"
 
-    def icp(src, tgt, d, T0, iters, estimation=est):
-        crit = reg.ICPConvergenceCriteria(cfg.icp_relative, cfg.icp_relative, iters)
-        r = reg.registration_icp(src, tgt, d, T0, estimation, crit)
+    def icp(src, tgt, d, T0, iters, point_to_plane=coarse_p2l):
+        r = icp_o3d(src, tgt, T0, d, iters, cfg.icp_relative, point_to_plane)
         return r, (round(r.fitness, 3), -r.inlier_rmse)
 
     t["coarse"] = t["icp"] = 0.0
@@ -262,10 +230,12 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
             cands, _ = sac_ia(np.asarray(coarse.points), feat_s, np.asarray(coarse_m.points), feat_m, cfg,
                               np.random.default_rng(seed), top=cfg.hypotheses)
         else:
-            o3d.utility.random.seed(seed)
             f_m = o3d.pipelines.registration.Feature()
             f_m.data = feat_m.T.copy()
-            cands = _ransac(coarse, f_s, coarse_m, f_m, cfg)[None]
+            d = 1.5 * cfg.voxel_m
+            cands = np.asarray(ransac_on_features(coarse, coarse_m, f_s, f_m, d, cfg.ransac_iterations,
+                                                  cfg.ransac_confidence, mutual_filter=False,
+                                                  seed=seed).transformation)[None]
         t["coarse"] += time.perf_counter() - t1
         t1 = time.perf_counter()
         # each coarse hypothesis gets a coarse ICP; the best fitness (then RMSE) goes on to the fine stages
@@ -284,7 +254,7 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
         T_part_cam, T_coarse = best[1], best[2]
         res = None
         for d in cfg.icp_distances_m[1:] or cfg.icp_distances_m[:1]:
-            res, _ = icp(fine, dense_m, d, T_part_cam, cfg.icp_iterations, fine_est)
+            res, _ = icp(fine, dense_m, d, T_part_cam, cfg.icp_iterations, fine_p2l)
             T_part_cam = np.asarray(res.transformation)
         t["icp"] += time.perf_counter() - t1
         if out is None or res.fitness > out.fitness:

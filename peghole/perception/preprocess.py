@@ -11,6 +11,7 @@ import numpy as np
 from peghole import spatial
 from peghole.config import PreprocessConfig
 from peghole.errors import SensorError
+from peghole.perception.registration import fit_height_plane_tukey, fit_plane_o3d
 from peghole.sensors.camera import Intrinsics, points_from_depth
 
 
@@ -111,13 +112,7 @@ def level_on_table(view: View, table_z: float, cfg: PreprocessConfig, index: int
     P = p_base[near][:: max(1, int(near.sum()) // 20000)]
     # Robust plane z = a x + b y + c in the believed base frame (Tukey-weighted least squares
     # started from the known table, deterministic): the part's feet in the band get no weight.
-    A = np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
-    coef = np.array([0.0, 0.0, table_z])
-    for _ in range(8):
-        r = P[:, 2] - A @ coef
-        u = r / cfg.level_tukey_m
-        w = np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
-        coef = np.linalg.lstsq(A * w[:, None], P[:, 2] * w, rcond=None)[0]
+    coef, w = fit_height_plane_tukey(P, np.array([0.0, 0.0, table_z]), cfg.level_tukey_m, 8)
     n_base = np.array([-coef[0], -coef[1], 1.0]) / np.linalg.norm([coef[0], coef[1], 1.0])
     if n_base[2] < np.cos(np.radians(10.0)):
         return view.T_base_cam, None  # not the table: a > 10 deg tilt is no pose error
@@ -130,21 +125,9 @@ def level_on_table(view: View, table_z: float, cfg: PreprocessConfig, index: int
     return T, Leveling(float(np.degrees(angle)), float(table_z + height - t[2]), int((w > 0).sum()))
 
 
-def estimate_normals(pcd, radius: float, max_nn: int, viewpoint: np.ndarray) -> None:
-    """Normals in place, oriented towards the viewpoint (the camera that saw the points)."""
-    import open3d as o3d
-
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    pcd.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
-
-
 def fit_table_plane(points_base: np.ndarray, threshold: float, rng_seed: int) -> float:
     """Height of the dominant near-horizontal plane (RANSAC), for cells whose table is not known."""
-    import open3d as o3d
-
-    o3d.utility.random.seed(rng_seed)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_base))
-    (a, b, c, d), inl = pcd.segment_plane(threshold, 3, 500)
+    (a, b, c, d), inl = fit_plane_o3d(points_base, threshold, 500, rng_seed)
     if abs(c) < 0.95 or len(inl) < 0.1 * len(points_base):
         raise SensorError("no horizontal table plane found; give table_z_m in the config")
     return float(-d / c)

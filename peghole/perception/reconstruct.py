@@ -1,6 +1,6 @@
 """Multiway reconstruction (seed 000 sec. 3.1, eq. 2-7).
 
-Pairwise point-to-plane ICP started from the robot's camera poses (odometry edges i -> i+1 and
+Pairwise point-to-plane ICP (``registration.icp_point_to_plane_o3d``, eq. 3-5) started from the robot's camera poses (odometry edges i -> i+1 and
 loop closures i -> i+k), a pose graph optimised with a line process (Open3D's implementation of
 Choi et al., the seed's ref. [27]), then the optimised graph re-anchored to *all* n robot poses
 (not only view 0), and the views merged (eq. 7) and voxel-downsampled.
@@ -15,7 +15,7 @@ import numpy as np
 from peghole import spatial
 from peghole.config import ReconstructConfig
 from peghole.errors import RegistrationError
-from peghole.perception.preprocess import estimate_normals
+from peghole.perception.registration import estimate_normals, icp_point_to_plane_o3d, kabsch
 
 
 @dataclass
@@ -25,23 +25,6 @@ class Reconstruction:
     edges: list[tuple[int, int, float, float]]  # (source, target, fitness, inlier rmse)
 
 
-def icp_point_to_plane(source, target, T_init: np.ndarray, max_corr: tuple[float, ...], iterations: int):
-    """Coarse-to-fine point-to-plane ICP (eq. 3-5) with a Tukey robust kernel; returns the
-    open3d RegistrationResult of the last pass (transformation maps source -> target)."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    T = np.asarray(T_init, dtype=np.float64)
-    result = None
-    for d in max_corr:
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
-        result = reg.registration_icp(source, target, d, T, est,
-                                      reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                                                 max_iteration=iterations))
-        T = result.transformation
-    return result
-
-
 def fit_poses_rigidly(T_src: list[np.ndarray], T_dst: list[np.ndarray], depth: float = 0.5) -> np.ndarray:
     """The rigid T (dst <- src frame) that best maps the cameras T_src onto T_dst: a Kabsch fit
     of points on a square at working distance in front of every camera, so the fit weights the
@@ -49,11 +32,7 @@ def fit_poses_rigidly(T_src: list[np.ndarray], T_dst: list[np.ndarray], depth: f
     probe = np.array([[0, 0, 0], [0, 0, depth], [0.15, 0, depth], [0, 0.15, depth], [-0.15, 0, depth], [0, -0.15, depth]])
     A = np.vstack([spatial.apply(T, probe) for T in T_src])
     B = np.vstack([spatial.apply(T, probe) for T in T_dst])
-    ca, cb = A.mean(0), B.mean(0)
-    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return spatial.transform_from(R, cb - R @ ca)
+    return kabsch(A, B)
 
 
 def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> Reconstruction:
@@ -83,7 +62,7 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
                 break
             # ICP of view j (source) onto view i (target), from the robot's relative pose.
             T_init = spatial.invert(T_base_cam_robot[i]) @ T_base_cam_robot[j]
-            res = icp_point_to_plane(clouds_cam[j], clouds_cam[i], T_init, cfg.icp_max_corr_m, cfg.icp_iterations)
+            res = icp_point_to_plane_o3d(clouds_cam[j], clouds_cam[i], T_init, cfg.icp_max_corr_m, cfg.icp_iterations)
             odometry = k == 1
             if not odometry and res.fitness < cfg.min_overlap:
                 continue

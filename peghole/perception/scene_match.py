@@ -47,6 +47,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from peghole import spatial
 from peghole.errors import SensorError
+from peghole.perception.registration import (fit_plane_ransac, icp_point_to_plane_repeatable, point_spacing,
+                                              ransac_on_features, surface_noise, voxel_fpfh)
 
 Vec3 = tuple[float, float, float]
 
@@ -157,44 +159,6 @@ class MatchResult:
 # ----------------------------------------------------------------------------- scene
 
 
-def point_spacing(points: np.ndarray, samples: int = 2000, seed: int = 0) -> float:
-    """Median nearest-neighbour distance of a cloud (m)."""
-    from scipy.spatial import cKDTree
-
-    idx = np.random.default_rng(seed).choice(len(points), min(samples, len(points)), replace=False)
-    d, _ = cKDTree(points).query(points[idx], 2)
-    return float(np.median(d[:, 1]))
-
-
-def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Dominant plane (n, d) with n.p + d = 0 and its inlier mask; a vectorised numpy RANSAC
-    driven by ``rng`` (Open3D's multithreaded segment_plane is not repeatable), refined by least
-    squares on the inliers."""
-    n_pts = len(points)
-    if n_pts < 3:
-        raise SensorError("no plane found in the scan: fewer than 3 points")
-    tri = points[rng.integers(0, n_pts, (iterations, 3))]
-    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    ln = np.linalg.norm(nrm, axis=1)
-    ok = ln > 1e-12
-    if not ok.any():
-        raise SensorError("no plane found in the scan: the points are degenerate")
-    nrm, tri = nrm[ok] / ln[ok, None], tri[ok]
-    best, best_count = None, -1
-    for i in range(0, len(nrm), 64):  # chunks keep memory small
-        dist = np.abs(points @ nrm[i:i + 64].T - np.sum(nrm[i:i + 64] * tri[i:i + 64, 0], axis=1))
-        counts = (dist < threshold).sum(0)
-        k = int(np.argmax(counts))
-        if counts[k] > best_count:
-            best_count, best = int(counts[k]), dist[:, k] < threshold
-    for _ in range(2):  # least squares on the inliers, then the inliers of that plane
-        P = points[best]
-        centroid = P.mean(0)
-        n = np.linalg.svd(P - centroid, full_matrices=False)[2][2]
-        best = np.abs((points - centroid) @ n) < threshold
-    return np.append(n, -n @ centroid), best
-
-
 def euclidean_clusters(points: np.ndarray, distance: float, min_points: int) -> list[np.ndarray]:
     """Index arrays of the connected components of the ``distance`` graph (Open3D DBSCAN with
     one neighbour = single linkage), at least ``min_points`` each, largest first."""
@@ -222,8 +186,6 @@ def crop_roi(points: np.ndarray, roi: tuple[float, ...] | None) -> np.ndarray:
 def prepare_scene(points: np.ndarray, cfg: SceneMatchConfig, origin: np.ndarray | None = None,
                   model_extent: float | None = None) -> PreparedScene:
     """ROI, support plane, off-plane points and clusters; deterministic (``cfg.plane_seed``)."""
-    from peghole.perception.localize import surface_noise
-
     import open3d as o3d
 
     n_all = int(np.sum(np.all(np.isfinite(np.asarray(points, float)), axis=1))) if len(points) else 0
@@ -440,35 +402,6 @@ def _visible(model: PreparedModel, T_scene_model: np.ndarray, scene: PreparedSce
     return vis
 
 
-def icp_point_to_plane(src: np.ndarray, model: PreparedModel, T_model_scene: np.ndarray, max_corr: float,
-                       kernel: str, k: float, iterations: int) -> np.ndarray:
-    """Robust point-to-plane ICP of scan points onto the model samples (exact normals), Gauss-Newton
-    in numpy with a scipy KD-tree: bit-for-bit repeatable. Open3D's ICP sums in parallel, so its
-    result changes in the last bits from run to run, and on the flat basins of a coarse real scan
-    the next stage amplified that into answers centimetres apart (2 of 18 runs on the SICK scan).
-    ``kernel``: 'tukey' or 'cauchy' with width ``k``. Returns T_model_scene."""
-    from scipy.spatial.transform import Rotation
-
-    X = np.asarray(T_model_scene, float)
-    for _ in range(iterations):
-        Y = src @ X[:3, :3].T + X[:3, 3]
-        d, idx = model.tree.query(Y, distance_upper_bound=max_corr)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
-            break
-        Y, n = Y[ok], model.normals[idx[ok]]
-        r = np.sum((Y - model.samples[idx[ok]]) * n, axis=1)
-        u = r / k
-        w = np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0) if kernel == "tukey" else 1.0 / (1.0 + u**2)
-        J = np.hstack([np.cross(Y, n), n])  # d r / d (rotation vector, translation), left-multiplied
-        H = (J * w[:, None]).T @ J + 1e-12 * np.eye(6)
-        delta = -np.linalg.solve(H, (J * w[:, None]).T @ r)
-        X = spatial.transform_from(Rotation.from_rotvec(delta[:3]).as_matrix(), delta[3:]) @ X
-        if np.linalg.norm(delta) < 1e-9:
-            break
-    return X
-
-
 def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndarray, model: PreparedModel,
            cfg: SceneMatchConfig, stages: tuple[float, ...]) -> np.ndarray:
     """Coarse-to-fine point-to-plane ICP (Tukey kernel) of the scan onto the model surface (exact
@@ -481,7 +414,8 @@ def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
         near = np.linalg.norm(P - centre, axis=1) < 0.5 * model.extent + corr
         if near.sum() < 10:
             return T
-        X = icp_point_to_plane(P[near], model, spatial.invert(T), corr, "tukey", corr, cfg.icp_iterations)
+        X = icp_point_to_plane_repeatable(P[near], model.samples, model.normals, model.tree, spatial.invert(T), corr,
+                                          "tukey", corr, cfg.icp_iterations)
         T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
     return T
 
@@ -499,8 +433,8 @@ def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
     own = d < 2.0 * verify_m
     if own.sum() < 10:
         return T
-    X = icp_point_to_plane(P[own], model, spatial.invert(T), cfg.settle_distance * scene.spacing, "cauchy",
-                           cfg.settle_kernel * scene.spacing, 500)
+    X = icp_point_to_plane_repeatable(P[own], model.samples, model.normals, model.tree, spatial.invert(T),
+                                      cfg.settle_distance * scene.spacing, "cauchy", cfg.settle_kernel * scene.spacing, 500)
     T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
     return refine(T, scene, P, model, cfg, stages)
 
@@ -564,30 +498,20 @@ def _ransac_candidates(scene: PreparedScene, model: PreparedModel, cfg: SceneMat
     """T_scene_model from FPFH + RANSAC (model samples -> off-plane scan), one per seed."""
     import open3d as o3d
 
-    from peghole.perception.preprocess import estimate_normals
-
     if cfg.ransac_runs == 0 or len(scene.objects) < 30:
         return []
-    reg = o3d.pipelines.registration
     v = 1.3 * scene.spacing
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.objects)).voxel_down_sample(v)
-    estimate_normals(tgt, 2.5 * v, 30, scene.origin)
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.objects))
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.samples))
     src.normals = o3d.utility.Vector3dVector(model.normals)
-    src = src.voxel_down_sample(v)
-    src.normalize_normals()
-    param = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
-    fs, ft = reg.compute_fpfh_feature(src, param), reg.compute_fpfh_feature(tgt, param)
+    src, fs = voxel_fpfh(src, v, 5 * v)
+    tgt, ft = voxel_fpfh(tgt, v, 5 * v, scene.origin)
     out = []
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        for _ in range(cfg.ransac_runs):
-            o3d.utility.random.seed(int(rng.integers(2**31)))
-            r = reg.registration_ransac_based_on_feature_matching(
-                src, tgt, fs, ft, True, 1.5 * v, reg.TransformationEstimationPointToPoint(False), 3,
-                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
-                reg.RANSACConvergenceCriteria(cfg.ransac_iterations, 0.999))
-            if r.fitness > 0:
-                out.append(np.asarray(r.transformation))
+    for _ in range(cfg.ransac_runs):
+        r = ransac_on_features(src, tgt, fs, ft, 1.5 * v, cfg.ransac_iterations, 0.999, mutual_filter=True,
+                               seed=int(rng.integers(2**31)))
+        if r.fitness > 0:
+            out.append(np.asarray(r.transformation))
     return out
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from peghole.perception.registration import fit_plane_o3d
 from peghole.sensors.camera import Intrinsics, points_from_depth
 
 
@@ -44,10 +45,8 @@ class GeometricSegmenter:
         pts, idx = points_from_depth(depth, self.K)
         if len(pts) < 10:
             return mask
-        o3d.utility.random.seed(0)
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-        plane, inl = pcd.segment_plane(cfg.plane_threshold_m, 3, cfg.plane_iterations)
-        n, d = np.asarray(plane[:3]), float(plane[3])
+        plane, _ = fit_plane_o3d(pts, cfg.plane_threshold_m, cfg.plane_iterations, 0)
+        n, d = plane[:3], float(plane[3])
         if d < 0:  # the normal towards the camera (at the origin): height above the table > 0
             n, d = -n, -d
         h = pts @ n + d
