@@ -39,7 +39,7 @@ from typing import Callable
 
 import numpy as np
 
-from peghole.control.admittance import AdmittanceFilter, so3_exp, so3_log
+from peghole.control.admittance import AdmittanceFilter
 from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, PostureTask, joint_velocity_bounds,
                                   solve_clik)
 from peghole.control.observer import MomentumObserver, normal_force, wrench_from_torque
@@ -50,6 +50,7 @@ from peghole.control.surface import SurfacePlane, min_jerk, norm, rotation_betwe
 from peghole.errors import ControlError
 from peghole.robots.interface import RobotInterface
 from peghole.robots.model import RobotModel
+from peghole.spatial import so3_exp, so3_log
 
 
 # --- results ------------------------------------------------------------------------------------------
