@@ -11,8 +11,17 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Vision-guided peg-in-hole assembly: scan, localize holes against CAD, insert compliantly.")
 
 
+def _version(value: bool) -> None:
+    if value:
+        from peghole import __version__
+
+        typer.echo(f"peghole {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def main() -> None:
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                      help="print the version and exit")) -> None:
     """peghole: vision-guided peg-in-hole assembly."""
 
 
@@ -162,7 +171,7 @@ def _register_subcommands() -> None:
     app.command("campaign")(campaign_command)
     app.add_typer(calibrate_app, name="calibrate", help="Camera intrinsics and hand-eye calibration.")
     app.add_typer(cad_app, name="cad", help="Workpieces: inspect a STEP/IGES part and write its holes YAML.")
-    from peghole.segment_cli import dataset_app, segment_app  # seed 002: depth segmentation
+    from peghole.segment_cli import dataset_app, segment_app  # depth segmentation of the plug cell
 
     app.add_typer(segment_app, name="segment", help="Depth segmentation of workpiece B: train, eval, predict.")
     app.add_typer(dataset_app, name="dataset", help="Rendered data sets (segmentation).")

@@ -66,12 +66,15 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
         raise
     c.show(result, console)
     try:
+        from peghole.cell.report import build_report
+
         files = c.write(result, cfg, run_folder.staging)
         if c.name == "arm" and runtime.get("--rerun"):
             from peghole.cell.cycle_cli import _write_rerun
 
             files.append(_write_rerun(result, run_folder.staging / "cycle.rrd"))
-        doc = json.dumps(c.summary(result), indent=2, default=_plain)
+        doc = json.dumps(build_report(c, result, seed).to_json(), indent=2)
+        files.append(write_text_atomic(run_folder.staging / "report.json", doc))
         run_folder.commit({"cell": c.name, "seed": seed, "success": bool(c.success(result)), "files": len(files)})
     except BaseException:
         run_folder.abort()
@@ -121,13 +124,3 @@ def _run_with_progress(c, cfg, seed: int, console, hardware):
                 console.log(stage)
 
         return c.run(cfg, seed, live, **kwargs)
-
-
-def _plain(x):
-    import numpy as np
-
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return str(x)

@@ -93,7 +93,7 @@ def eval_cmd(data: Path = typer.Option(...), model: Path | None = typer.Option(N
              segmenter: SegmenterKind = typer.Option(SegmenterKind.attention_unet),
              split: str = typer.Option("test"),
              json_path: Path | None = typer.Option(None, "--json", help="write accuracy, dice, ms_per_image")) -> None:
-    """Acc and Dice (eq. 9-10) and CPU ms per image on a split."""
+    """Pixel accuracy and Dice of the part mask, and CPU ms per image, on a split."""
     import time
 
     import numpy as np

@@ -12,12 +12,15 @@ def test_localize_cli_writes_json_and_save_folder(tmp_path):
                                  "--hand-eye-error-deg", "0", "--json", str(out), "--save", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     rep = json.loads(out.read_text())
+    assert rep["schema"] == "peghole.report/1" and rep["cell"] == "localize" and rep["success"] is True
     assert [h["name"] for h in rep["holes"]] == ["p1", "p2", "p3"]
     for h in rep["holes"]:
         assert h["localized"] and h["error_mm"] < 3.0 and h["axis_error_deg"] < 0.5
+        assert len(h["center_m"]) == 3 and abs(sum(a * a for a in h["axis"]) - 1.0) < 1e-5  # 6 digits
     assert set(rep["timings_s"]) >= {"preprocess", "reconstruct", "register", "holes", "total"}
     saved = {p.name for p in (tmp_path / "run").iterdir()}
-    assert {"config.yaml", "reconstruction.ply", "result.json", "cad_at_estimated_pose.ply"} <= saved
+    assert {"config.yaml", "reconstruction.ply", "result.json", "report.json", "COMPLETE",
+            "cad_at_estimated_pose.ply"} <= saved
     # the effective config written next to the result loads back as the same job
     job = load_config(tmp_path / "run" / "config.yaml", LocalizeJob)
     assert job.seed == 1 and job.scene.workpiece == "plate" and job.camera_pose.hand_eye.translation_m == 0.0

@@ -193,7 +193,10 @@ def test_cli_insert_writes_the_json_fields(tmp_path):
                                    "--axis-error-deg", "0.5", "--pattern", "spiral", "--seed", "4", "--json", str(out)])
     assert res.exit_code == 0, res.output
     assert "inserted" in res.output and "search" in res.output
-    r = json.loads(out.read_text())
+    rep = json.loads(out.read_text())
+    assert rep["schema"] == "peghole.report/1" and rep["cell"] == "insert" and rep["success"] is True
+    (h,) = rep["holes"]
+    assert h["name"] == "p3" and h["inserted"] is True and h["failure_reason"] is None
+    assert 7.0 <= h["extra"]["depth_mm"] <= 10.5 and 0.0 < h["search_s"] < 10.0 and h["extra"]["peak_force_n"] > 1.0
+    r = rep["detail"]  # the insert cell's own report
     assert {"success", "search_s", "depth_mm", "peak_force_n", "failure_reason"} <= set(r)
-    assert r["success"] is True and r["failure_reason"] is None
-    assert 7.0 <= r["depth_mm"] <= 10.5 and 0.0 < r["search_s"] < 10.0 and r["peak_force_n"] > 1.0

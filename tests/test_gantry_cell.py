@@ -50,8 +50,11 @@ def test_command_writes_json_and_the_run_folder(tmp_path):
     path = tmp_path / "g.json"
     r = CliRunner().invoke(app, ["run", "--cell", "gantry", "--seed", "2", "--json", str(path), "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
-    data = json.loads(path.read_text())
-    row = data["objects"][0]
+    rep = json.loads(path.read_text())
+    assert rep["schema"] == "peghole.report/1" and rep["cell"] == "gantry"
+    assert [h["name"] for h in rep["holes"]] == ["peg_round", "peg_square", "peg_hex", "peg_keyed"]
+    assert all(h["inserted"] and h["error_mm"] < 0.2 for h in rep["holes"])
+    row = rep["detail"]["objects"][0]
     assert {"name", "position_error_mm", "angle_error_deg", "inserted"} <= set(row)
     assert "pulses sent" in r.output
     assert {"config.yaml", "report.json"} <= {f.name for f in (tmp_path / "run").iterdir()}

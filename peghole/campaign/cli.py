@@ -26,9 +26,9 @@ def campaign_command(
     seed: int | None = typer.Option(None, help="trial i runs with seed + i (default: the config's, else 0)"),
     kind: str | None = typer.Option(None, help="trial kind: a cell (arm, insert, gantry, plug, localize) or probe (default: the config's, else arm)"),
 ) -> None:
-    """Run many randomized trials (placement, light, fabrication ...) and report them like seed
-    000 sec. 5.2: Table 2, success rate, Fig. 9, Fig. 11, report.html. Each trial is stored as
-    soon as it finishes; a killed campaign continues with --resume."""
+    """Run many randomized trials of a cell (placement, light, fabrication ...) and report them:
+    success rate, per-hole position errors and search times, their distributions, report.html.
+    Each trial is stored as soon as it finishes; a killed campaign continues with --resume."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 

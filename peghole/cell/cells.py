@@ -34,7 +34,8 @@ def arm_record(result) -> dict:
                          error_mm=h["error_mm"], plane_error_mm=h["plane_error_mm"],
                          axis_error_deg=h["axis_error_deg"], search_s=h["search_s"],
                          failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
-                         peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"])
+                         peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"],
+                         center_m=h["center_m"], axis=h["axis"])
              for h in m["holes"]]
     t = m["timings_s"]
     return {"holes": holes, "draws": m["draws"],
@@ -162,9 +163,7 @@ def gantry_show(rep: dict, console) -> None:
 
 
 def gantry_write(rep: dict, cfg, folder: Path) -> list[Path]:
-    out = _write_config(cfg, folder)
-    (folder / "report.json").write_text(json.dumps(gantry_summary(rep), indent=2))
-    return out + [folder / "report.json"]
+    return _write_config(cfg, folder)  # the report itself is report.json (cell.report), written for every cell
 
 
 # --------------------------------------------------------------------------- plug: the eye-to-hand cell
@@ -194,9 +193,7 @@ def plug_show(rep: dict, console) -> None:
 
 
 def plug_write(rep: dict, job, folder: Path) -> list[Path]:
-    out = _write_config(job, folder)
-    (folder / "report.json").write_text(json.dumps(rep, indent=2, default=float))
-    return out + [folder / "report.json"]
+    return _write_config(job, folder)  # the report itself is report.json (cell.report)
 
 
 # --------------------------------------------------------------------------- localize: perception alone
@@ -237,7 +234,7 @@ def localize_record(run) -> dict:
             h["name"], h["localized"], localized=h["localized"], error_mm=h["error_mm"] if h["localized"] else None,
             plane_error_mm=float(np.linalg.norm(plane)) * 1e3 if h["localized"] else None,
             axis_error_deg=h["axis_error_deg"], failure_reason=None if h["localized"] else (h["note"] or "not localized"),
-            source=h["source"], cad_error_mm=_num(h["cad_error_mm"]), confidence=_num(h["confidence"]),
+            center_m=h["estimate_m"], axis=h["axis_estimate"], source=h["source"], cad_error_mm=_num(h["cad_error_mm"]), confidence=_num(h["confidence"]),
             fabrication_mm=_num(float(np.linalg.norm(truth - cad_true.center)) * 1e3), note=h["note"]))
     dxy = (T_true[:2, 3] - T_nom[:2, 3]) * 1e3
     dyaw = np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0]) - np.arctan2(T_nom[1, 0], T_nom[0, 0]))

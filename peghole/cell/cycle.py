@@ -53,6 +53,8 @@ class HoleOutcome:
     grasp_offset_mm: float = float("nan")
     grasp_tilt_deg: float = float("nan")
     failure_reason: str | None = None
+    center_m: list[float] | None = None  # the estimated entry centre, base frame
+    axis: list[float] | None = None  # the estimated axis
     timeline: list[dict] = field(default_factory=list)  # the skill's phases, robot time (s)
     traces: dict = field(default_factory=dict, repr=False)
 
@@ -96,7 +98,8 @@ class CycleResult:
                        "search_s": num(h.search_s), "depth_mm": num(h.depth_mm),
                        "peak_force_n": num(h.peak_force_n), "peak_true_force_n": num(h.peak_true_force_n),
                        "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
-                       "failure_reason": h.failure_reason} for h in self.holes],
+                       "failure_reason": h.failure_reason, "center_m": h.center_m, "axis": h.axis}
+                      for h in self.holes],
             "timings_s": {"robot": {k: round(v, 3) for k, v in self.robot_s.items()},
                           "robot_total": round(self.robot_total_s, 3),
                           "robot_to_first_peg": None if t_first is None else round(t_first, 3),
@@ -263,6 +266,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         if hole.name in truth:
             _score(out, est, truth[hole.name])
         out.source = est.source
+        out.center_m, out.axis = est.hole.center.tolist(), est.hole.axis.tolist()
         if not est.localized:
             out.failure_reason = f"not localized ({est.note})"
             continue

@@ -23,6 +23,8 @@ class HoleScore:
     confidence: float
     estimate_m: list[float]
     truth_m: list[float]
+    axis_estimate: list[float]  # the estimated axis (unit, base frame)
+    axis_truth: list[float]
 
 
 def score(result: LocalizationResult, scan: SimulatedScan, workpiece: Workpiece) -> list[HoleScore]:
@@ -36,5 +38,5 @@ def score(result: LocalizationResult, scan: SimulatedScan, workpiece: Workpiece)
             float(np.linalg.norm(est.hole.center - t.center) * 1e3) if est.localized else float("nan"),
             float(np.linalg.norm(cad.center - t.center) * 1e3),
             float(np.degrees(spatial.angle_between(est.hole.axis, t.axis))),
-            est.confidence, est.hole.center.tolist(), t.center.tolist()))
+            est.confidence, est.hole.center.tolist(), t.center.tolist(), est.hole.axis.tolist(), t.axis.tolist()))
     return out
