@@ -123,5 +123,3 @@ def test_cli_refuses_mixed_or_missing_inputs(tmp_path):
     assert r.exit_code == 2 and "--sim" in r.output
     r = runner.invoke(calibrate_app, ["hand-eye", "--sim", "--poses", "2"])
     assert r.exit_code == 2 and "at least 3 poses" in r.output
-    r = runner.invoke(calibrate_app, ["intrinsics", "--sim", "--target", "chessboard", "--cols", "8", "--rows", "6"])
-    assert r.exit_code == 2 and "symmetric" in r.output

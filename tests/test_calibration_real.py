@@ -85,8 +85,17 @@ def test_every_method_agrees_with_pnp_within_upstream_acceptance(reports):
         if m != "andreff":  # the linear simultaneous solution is the loose one here (E ≈ 21 mm)
             assert d[:, 0].mean() < 0.010 and np.degrees(d[:, 1].mean()) < 1.5, m
             assert r.E_filtered_m < 0.009, m
+    # the default (every closed form refined on the image, the lowest chain RMS) minimizes the
+    # pixels, not the agreement with PnP's poorly measured depth: upstream's acceptance, and a
+    # chain RMS below every closed form's
     t, r, _ = pnp_agreement(rep)
-    assert t < 0.010 and np.degrees(r) < 1.5
+    assert rep.method.endswith("+refined")
+    assert t < 0.02 and np.degrees(r) < 1.5  # measured 15.2 mm, upstream accepts < 20 mm / 3°
+    for m, s in rep.methods.items():
+        px = he.chain_reprojection(s.solution.X, s.solution.Y, rep.T_base_flange,
+                                   [rep.detections[n].image_points for n in rep.names],
+                                   [rep.detections[n].object_points for n in rep.names], rep.K, rep.dist, "in-hand")
+        assert np.sqrt((px ** 2).mean()) > rep.refined[m].rms, m
 
 
 def test_pitch_is_25_4_mm_not_20_mm(reports):

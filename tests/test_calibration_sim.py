@@ -89,9 +89,12 @@ def test_corrupted_session_meets_the_accuracy_targets_after_filtering(mount, fr3
     assert truth["nominal_translation_error_mm"] == pytest.approx(3.0)
     assert rep.E_m < 0.1e-3
     # without filtering the corrupted samples pull every method off by far more
-    raw = truth["methods"][rep.method]
+    assert rep.method.endswith("+refined")  # the default: every closed form refined on the image
+    start = rep.method.split("+")[0]
+    raw = truth["methods"][start]
     assert raw["translation_error_mm"] > 3 * truth["translation_error_mm"]
-    assert rep.methods[rep.method].E_m > 10 * rep.E_m
+    assert rep.methods[start].E_m > 10 * rep.E_m
+    assert all(n in rep.removal_reasons for n in data.corrupted)  # each removal with its reason
     assert truth["point_to_point_error_mm"]["mean"] < 0.3
     fig = report_figures(rep)
     assert fig["reprojection_error_mm"] == pytest.approx(rep.E_m * 1e3)

@@ -68,9 +68,26 @@ def test_lighting_noise_and_blur_change_the_image_not_the_detection():
     assert err.max() < 0.4
 
 
+@pytest.mark.parametrize("roll", [0.0, np.pi])
+def test_symmetric_chessboard_is_found_with_its_180_degree_ambiguity(roll):
+    """An 8x6 board looks the same turned by 180°: the detection is one of the two labelings, and
+    its symmetry F maps it onto the other (the hand-eye pipeline picks per view from the robot)."""
+    target = ChessboardTarget(cols=8, rows=6)
+    assert target.symmetric and not ChessboardTarget().symmetric
+    T = _view(target, roll, tilt_axis=1.0)
+    img = render_target(target.texture(6000.0), T, K, DIST, RenderConfig(), np.random.default_rng(2))
+    det = target.detect(img)
+    assert det is not None and det.symmetry is not None
+    F = det.symmetry
+    assert np.allclose(F @ F, np.eye(4))
+    P = det.object_points
+    assert np.allclose(spatial.apply(F, P), P[::-1])  # corner (c, r) -> (cols-1-c, rows-1-r)
+    truth = project_target(P, T, K, DIST)
+    err = [np.linalg.norm(d.image_points - truth, axis=1).max() for d in (det, det.flipped())]
+    assert min(err) < 0.2 and max(err) > 50  # one labeling is the true one, the other is turned
+
+
 def test_target_specs_refuse_ambiguous_boards():
-    with pytest.raises(ValueError, match="symmetric"):
-        ChessboardTarget(cols=8, rows=6)
     with pytest.raises(ValueError, match="smaller than square_m"):
         CharucoTarget(square_m=0.02, marker_m=0.03)
     with pytest.raises(CalibrationError, match="unknown target kind"):

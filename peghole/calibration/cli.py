@@ -184,8 +184,30 @@ def hand_eye_command(
     robot_poses: Path | None = typer.Option(None, help="T_base_flange per image: YAML, CSV or an rct cal_data.yaml"),
     intrinsics: Path | None = typer.Option(None, help="calibration YAML with intrinsics (default: calibrate "
                                            "them from the same images)"),
-    method: str = typer.Option("auto", help="auto (lowest E after filtering) or tsai, park, horaud, andreff, "
+    method: str = typer.Option("auto", help="auto: every closed form refined (on the image, or on the pose loop "
+                               "for pose pairs), the lowest refined residual wins, then leave-one-out; refined: only "
+                               "the lowest-E closed form refined; or one closed form: tsai, park, horaud, andreff, "
                                "daniilidis, shah, li"),
+    target_poses: Path | None = typer.Option(None, help="pose pairs without images: the target's pose seen from "
+                                             "the camera per station (CSV or YAML; see --pose-format)"),
+    pose_format: str = typer.Option("auto", help="pose files' numbers: auto, matrix (4x4 row by row), xyz-qxyzw, "
+                                    "xyz-qwxyz (quaternion w last / first), xyz-rotvec (radians)"),
+    units: str = typer.Option("m", help="translations in the pose files: m or mm"),
+    robot_units: str | None = typer.Option(None, help="the robot file's unit if not --units"),
+    target_units: str | None = typer.Option(None, help="the target file's unit if not --units"),
+    robot_convention: str = typer.Option("base-flange", help="the robot file holds T_base_flange (base-flange: the "
+                                         "flange's pose in the base) or T_flange_base (flange-base)"),
+    target_convention: str = typer.Option("cam-target", help="the target file holds T_cam_target (cam-target: the "
+                                          "target's pose in the camera, as solvePnP) or T_target_cam (target-cam)"),
+    robot_world: bool = typer.Option(False, "--robot-world", help="pose pairs: the robot-world-hand-eye closed forms "
+                                     "AX = ZB (Shah, Li) giving X and Z together, instead of AX = XB"),
+    length_scale_mm: float = typer.Option(100.0, help="pose-loop refinement: an angle error θ counts as θ times "
+                                          "this length"),
+    refine_intrinsics: bool = typer.Option(False, "--refine-intrinsics", help="images: refine fx, fy, cx, cy, k1, "
+                                           "k2, k3 with X and Z"),
+    robot_sigma_mm: float | None = typer.Option(None, help="images: also correct each robot pose within this noise "
+                                                "(bundle adjustment; with --robot-sigma-deg)"),
+    robot_sigma_deg: float | None = typer.Option(None, help="... the robot poses' rotation noise"),
     filter_samples: bool = typer.Option(True, "--filter/--no-filter", help="seed 002's leave-one-out filtering"),
     max_removed: int = typer.Option(5, help="filtering: at most k samples removed"),
     corrupt: float = typer.Option(0.0, help="simulation: share of corrupted samples (pose off / image while moving)"),
@@ -216,12 +238,20 @@ def hand_eye_command(
 
     console = Console()
     truth = None
+    if target_poses is not None:
+        _pose_pair_hand_eye(console, robot_poses, target_poses, mount.value, method, pose_format, units,
+                            robot_units, target_units, robot_convention, target_convention, robot_world,
+                            length_scale_mm, max_removed if filter_samples else 0, sim, images, out, json_path)
+        return
     try:
         if sim == (images is not None or robot_poses is not None):
-            raise PegholeError("give either --sim or real data (--images DIR --robot-poses FILE)")
+            raise PegholeError("give either --sim or real data (--images DIR --robot-poses FILE, or pose pairs: "
+                               "--robot-poses FILE --target-poses FILE)")
         if sim and poses < 3:
             raise PegholeError(f"--poses {poses}: hand-eye calibration needs at least 3 poses (15-25 recommended)")
-        he_cfg = HandEyeConfig(method=method, filter_max_removed=max_removed if filter_samples else 0)
+        he_cfg = HandEyeConfig(method=method, filter_max_removed=max_removed if filter_samples else 0,
+                               refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
+                               robot_sigma_deg=robot_sigma_deg)
         K = dist = None
         if intrinsics is not None:
             cal = io.load_calibration(intrinsics)
@@ -287,6 +317,18 @@ def hand_eye_command(
                     f"{t['filtered_translation_error_mm']:.3f}", f"{t['filtered_rotation_error_deg']:.4f}"]
         table.add_row(*row)
     console.print(table)
+    if rep.refined:
+        console.print("refined chain RMS per closed-form start (the lowest wins): "
+                      + ", ".join(f"{m} {f.rms:.3f} px" for m, f in rep.refined.items()))
+        st = Table(title=f"stations: the result's chain reprojection ({rep.method})")
+        for c in ("station", "px", "status"):
+            st.add_column(c, justify="left" if c == "status" else "right")
+        for n in rep.names:
+            st.add_row(n, f"{rep.station_px[n]:.3f}",
+                       f"removed: {rep.removal_reasons[n]}" if n in rep.removal_reasons else "kept")
+        console.print(st)
+        if rep.flipped:
+            console.print(f"symmetric board: labeling turned by 180° in {', '.join(rep.flipped)} (from the robot's motions)")
     console.print(f"removed by filtering ({rep.method}): {', '.join(rep.removed) or 'none'}")
     x_name = "T_flange_cam" if mount == MountOpt.in_hand else "T_base_cam"
     from scipy.spatial.transform import Rotation
@@ -337,6 +379,95 @@ def hand_eye_command(
                             Y=rep.result.Y, figures=fig, samples=rep.names, intrinsics_info=intr_info)
         png = io.plot_report(rep, out.with_suffix(".png"))
         console.print(f"wrote {out} and {png}")
+    _write_json(json_path, doc)
+
+
+def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_format, units, robot_units,
+                        target_units, robot_convention, target_convention, robot_world, length_scale_mm, max_removed,
+                        sim, images, out, json_path) -> None:
+    """``hand-eye --robot-poses FILE --target-poses FILE``: recorded pose pairs, no images."""
+    import warnings
+
+    import numpy as np
+    from rich.table import Table
+    from scipy.spatial.transform import Rotation
+
+    from peghole.calibration import io
+    from peghole.calibration.pipeline import (ROBOT_CONVENTIONS, TARGET_CONVENTIONS, apply_convention,
+                                              calibrate_pose_pairs)
+    from peghole.errors import PegholeError
+
+    try:
+        if sim or images is not None:
+            raise PegholeError("--target-poses takes pose pairs without images: drop --sim / --images")
+        if robot_poses is None:
+            raise PegholeError("--target-poses needs --robot-poses FILE (the robot's pose at each station)")
+        if length_scale_mm <= 0:
+            raise PegholeError(f"--length-scale-mm {length_scale_mm}: must be positive")
+        ru, tu = robot_units or units, target_units or units
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            rob = io.load_pose_file(robot_poses, pose_format, ru)
+            tgt = io.load_pose_file(target_poses, pose_format, tu)
+            io.check_pose_units(rob, "robot", ru, "--robot-units" if robot_units else "--units")
+            io.check_pose_units(tgt, "target", tu, "--target-units" if target_units else "--units")
+            names, R, T = io.pair_pose_tables(rob, tgt)
+            A = apply_convention(R, robot_convention, ROBOT_CONVENTIONS, "--robot-convention")
+            B = apply_convention(T, target_convention, TARGET_CONVENTIONS, "--target-convention")
+            rep = calibrate_pose_pairs(A, B, names, mount, robot_world=robot_world, method=method,
+                                       length_scale_m=length_scale_mm * 1e-3, max_removed=max_removed,
+                                       robot_file=str(robot_poses), target_file=str(target_poses))
+        _show_warnings(caught, console)
+    except PegholeError as e:
+        _fail(e)
+    L = rep.length_scale_m
+    console.print(f"pose pairs: {len(names)} stations, {mount}, "
+                  f"{'AX = ZB (robot-world-hand-eye)' if robot_world else 'AX = XB'}; refinement on the pose loop "
+                  f"(no image points): per station the chain's target pose against the measured one, translation "
+                  f"in m + angle × {L * 1e3:.0f} mm, soft-L1 loss")
+    table = Table(title="closed forms and their refinement (loop residual RMS over all stations)")
+    for c in ("method", "closed mm", "closed °", "refined mm", "refined °"):
+        table.add_column(c, justify="right")
+    for m, p in rep.methods.items():
+        row = [m + (" *" if rep.method.split("+")[0] == m else ""), f"{p.t_rms_m * 1e3:.3f}",
+               f"{np.degrees(p.r_rms_rad):.4f}"]
+        if m in rep.refined:
+            f = rep.refined[m]
+            row += [f"{np.sqrt((f.station_t_m ** 2).mean()) * 1e3:.3f}", f"{np.degrees(np.sqrt((f.station_r_rad ** 2).mean())):.4f}"]
+        else:
+            row += ["", ""]
+        table.add_row(*row)
+    console.print(table)
+    st = Table(title=f"stations: the result's loop residual ({rep.method})")
+    for c in ("station", "mm", "°", "status"):
+        st.add_column(c, justify="left" if c == "status" else "right")
+    for n in rep.names:
+        st.add_row(n, f"{rep.station_t_m[n] * 1e3:.3f}", f"{np.degrees(rep.station_r_rad[n]):.4f}",
+                   f"removed: {rep.removal_reasons[n]}" if n in rep.removal_reasons else "kept")
+    console.print(st)
+    x_name, z_name = ("T_flange_cam", "T_base_target") if mount == "in-hand" else ("T_base_cam", "T_flange_target")
+    for nm, T in ((x_name, rep.result.X), (z_name, rep.result.Y)):
+        console.print(f"{nm}: t = {np.round(T[:3, 3] * 1e3, 3).tolist()} mm, rotvec = "
+                      f"{np.round(np.degrees(Rotation.from_matrix(T[:3, :3]).as_rotvec()), 4).tolist()} deg")
+    doc = {"mount": mount, "method": rep.method, "stations": len(names), "robot_world": robot_world,
+           "length_scale_mm": L * 1e3, x_name: io.pose_to_dict(rep.result.X), z_name: io.pose_to_dict(rep.result.Y),
+           "methods": {m: {"loop_translation_rms_mm": p.t_rms_m * 1e3, "loop_rotation_rms_deg": np.degrees(p.r_rms_rad),
+                           **({"refined_translation_rms_mm": float(np.sqrt((rep.refined[m].station_t_m ** 2).mean()) * 1e3),
+                               "refined_rotation_rms_deg": float(np.degrees(np.sqrt((rep.refined[m].station_r_rad ** 2).mean())))}
+                              if m in rep.refined else {})} for m, p in rep.methods.items()},
+           "station_translation_mm": {n: v * 1e3 for n, v in rep.station_t_m.items()},
+           "station_rotation_deg": {n: float(np.degrees(v)) for n, v in rep.station_r_rad.items()},
+           "removed": rep.removal_reasons,
+           "readings": [{"invert_robot": h.invert_robot, "invert_target": h.invert_target,
+                         "robot_scale": h.robot_scale, "target_scale": h.target_scale,
+                         "translation_rms_mm": h.t_rms_m * 1e3, "rotation_rms_deg": float(np.degrees(h.r_rms_rad))}
+                        for h in rep.readings]}
+    if out is not None:
+        io.save_calibration(out, intrinsics=None, dist=None, mount=mount, method=rep.method, X=rep.result.X,
+                            Y=rep.result.Y, figures={k: doc[k] for k in ("methods", "station_translation_mm",
+                                                                          "station_rotation_deg", "removed")},
+                            samples=rep.names)
+        console.print(f"wrote {out}")
     _write_json(json_path, doc)
 
 

@@ -400,3 +400,265 @@ def plot_report(rep, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# --- recorded pose pairs (hand-eye without images) -----------------------------------------------
+#: how the numbers of one pose are laid out: a 4x4 matrix row by row (16, or 12 for its top 3x4),
+#: translation + unit quaternion in either order, or translation + rotation vector (radians)
+POSE_FORMATS = ("auto", "matrix", "xyz-qxyzw", "xyz-qwxyz", "xyz-rotvec")
+#: |R Rᵀ − I| up to this is rounding (a 6-decimal text file: ~1e-6) and is orthonormalized with a
+#: warning; beyond it the matrix is refused
+ORTHONORMAL_TOL = 1e-3
+UNITS = {"m": 1.0, "mm": 1e-3}
+_NAME_KEYS = ("name", "image", "station", "id", "stamp", "frame")
+
+
+@dataclass
+class PoseTable:
+    """Poses read from a file: ``names`` (from the file, or ``#0``, ``#1``, ... when it has none),
+    ``T`` (M, 4, 4) metres, and the largest orthonormality deviation that was corrected."""
+
+    names: list[str]
+    T: np.ndarray
+    source: str
+    named: bool = True
+    max_orthonormal_deviation: float = 0.0
+
+
+def orthonormalize_rotation(R: np.ndarray, where: str, tol: float = ORTHONORMAL_TOL) -> tuple[np.ndarray, float]:
+    """The nearest rotation (SVD) to a near-orthonormal R and the deviation max(|R Rᵀ − I|,
+    |det R − 1|); beyond ``tol`` (or a reflection) a ``CalibrationError`` with the figure."""
+    R = np.asarray(R, np.float64)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise CalibrationError(f"{where}: the rotation must be a finite 3x3 matrix")
+    det = float(np.linalg.det(R))
+    dev = max(float(np.abs(R @ R.T - np.eye(3)).max()), abs(det - 1.0))
+    if det <= 0:
+        raise CalibrationError(f"{where}: the rotation has determinant {det:.4f} (a reflection, not a rotation); "
+                               "check the matrix's sign and axis order")
+    if dev > tol:
+        raise CalibrationError(f"{where}: the rotation is {dev:.2g} from orthonormal (max |R Rᵀ − I|), beyond the "
+                               f"{tol:g} that rounding explains; check the matrix (row/column order, a typo)")
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt, dev
+
+
+def pose_from_numbers(v, fmt: str, where: str, scale: float = 1.0) -> tuple[np.ndarray, float]:
+    """One pose from its numbers in ``fmt`` (not ``auto``), translations times ``scale`` (to m).
+    Returns (T (4, 4), the orthonormality deviation corrected)."""
+    v = np.asarray(v, np.float64).ravel()
+    if not np.all(np.isfinite(v)):
+        raise CalibrationError(f"{where}: the pose has non-finite values")
+    need = {"matrix": (16, 12), "xyz-qxyzw": (7,), "xyz-qwxyz": (7,), "xyz-rotvec": (6,)}[fmt]
+    if len(v) not in need:
+        raise CalibrationError(f"{where}: {fmt} needs {' or '.join(map(str, need))} numbers, got {len(v)}")
+    if fmt == "matrix":
+        M = v.reshape(-1, 4)
+        if len(M) == 4 and np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-6:
+            raise CalibrationError(f"{where}: the 4x4 matrix's last row is {M[3].tolist()}, not [0, 0, 0, 1]; "
+                                   "the matrix may be transposed (column-major) — give it row by row")
+        R, dev = orthonormalize_rotation(M[:3, :3], where)
+        return spatial.transform_from(R, M[:3, 3] * scale), dev
+    t = v[:3] * scale
+    if fmt == "xyz-rotvec":
+        return spatial.transform_from(Rotation.from_rotvec(v[3:6]).as_matrix(), t), 0.0
+    q = v[3:7] if fmt == "xyz-qxyzw" else np.roll(v[3:7], -1)  # -> x y z w
+    n = float(np.linalg.norm(q))
+    if abs(n - 1.0) > ORTHONORMAL_TOL:
+        raise CalibrationError(f"{where}: the quaternion has norm {n:.4f}, beyond the {ORTHONORMAL_TOL:g} of "
+                               f"rounding from 1; with {fmt} the numbers are x y z "
+                               f"{'qx qy qz qw' if fmt == 'xyz-qxyzw' else 'qw qx qy qz'}")
+    return spatial.transform_from(Rotation.from_quat(q / n).as_matrix(), t), abs(n - 1.0)
+
+
+def _format_from_header(cols: list[str]) -> str | None:
+    """The pose format a CSV header spells (quaternion order from its column names)."""
+    c = [x.strip().lower() for x in cols]
+    q = [k for k in c if k in ("qw", "qx", "qy", "qz", "w")]
+    if len(q) == 4:
+        return "xyz-qwxyz" if q[0] in ("qw", "w") else "xyz-qxyzw"
+    if any(k.startswith(("rotvec", "rvec", "rv")) for k in c):
+        return "xyz-rotvec"
+    if sum(k.startswith(("m", "r", "t")) and k[-2:].isdigit() for k in c) >= 12:
+        return "matrix"
+    return None
+
+
+def _resolve_format(fmt: str, n: int, header_fmt: str | None, where: str) -> str:
+    if fmt not in POSE_FORMATS:
+        raise CalibrationError(f"pose format {fmt!r}; use one of {', '.join(POSE_FORMATS)}")
+    if fmt != "auto":
+        return fmt
+    if header_fmt is not None:
+        return header_fmt
+    if n in (16, 12):
+        return "matrix"
+    if n == 7:
+        raise CalibrationError(f"{where}: 7 numbers per pose are x y z and a quaternion, but the file does not say "
+                               "its order; pass --pose-format xyz-qwxyz (w first) or xyz-qxyzw (w last)")
+    if n == 6:
+        raise CalibrationError(f"{where}: 6 numbers per pose could be x y z + a rotation vector or + Euler angles; "
+                               "pass --pose-format xyz-rotvec for a rotation vector in radians (Euler angles: "
+                               "convert them to a matrix or quaternion first)")
+    raise CalibrationError(f"{where}: {n} numbers per pose; a pose is 16 (4x4 row by row), 12 (3x4), 7 (x y z + "
+                           "quaternion) or 6 (x y z + rotation vector)")
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def parse_pose_csv(text: str, fmt: str = "auto", units: str = "m", where: str = "poses") -> PoseTable:
+    """Poses from CSV text: one pose a line, comma-, semicolon- or space-separated, an optional
+    header (its column names may state the quaternion order: ``qw`` before ``qx`` = w first) and
+    an optional non-numeric name column; ``#`` starts a comment."""
+    scale = _unit_scale(units)
+    rows = []
+    for ln, line in enumerate(text.splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if line:
+            sep = "," if "," in line else (";" if ";" in line else None)
+            rows.append((ln, [c.strip() for c in line.split(sep)]))
+    if not rows:
+        raise CalibrationError(f"{where}: no poses")
+    header = None
+    if not any(_is_number(c) for c in rows[0][1]) or sum(_is_number(c) for c in rows[0][1]) < len(rows[0][1]) - 1:
+        header = rows.pop(0)[1]
+    entries = []
+    for ln, cells in rows:
+        nums = [c for c in cells if _is_number(c)]
+        names = [c for c in cells if not _is_number(c)]
+        if len(names) > 1:
+            raise CalibrationError(f"{where}:{ln}: more than one non-numeric field {names}")
+        entries.append((f"{where}:{ln}", names[0] if names else None, [float(c) for c in nums]))
+    hdr_fmt = None
+    if header is not None:
+        hdr_fmt = _format_from_header([h for h in header if h.lower() not in _NAME_KEYS])
+    return _table(entries, fmt, hdr_fmt, scale, where)
+
+
+def _unit_scale(units: str) -> float:
+    if units not in UNITS:
+        raise CalibrationError(f"units {units!r}; use m or mm")
+    return UNITS[units]
+
+
+def _table(entries, fmt: str, hdr_fmt: str | None, scale: float, where: str) -> PoseTable:
+    counts = {len(v) for _, _, v in entries}
+    if len(counts) > 1:
+        raise CalibrationError(f"{where}: the poses have different counts of numbers {sorted(counts)}")
+    f = _resolve_format(fmt, counts.pop(), hdr_fmt, where)
+    Ts, devs = [], []
+    for w, _, v in entries:
+        T, d = pose_from_numbers(v, f, w, scale)
+        Ts.append(T)
+        devs.append(d)
+    named = all(n is not None for _, n, _ in entries)
+    names = [str(n) for _, n, _ in entries] if named else [f"#{i}" for i in range(len(entries))]
+    if named and len(set(names)) < len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise CalibrationError(f"{where}: names given twice: {dup}")
+    return PoseTable(names, np.array(Ts), where, named, max(devs))
+
+
+def parse_pose_yaml(doc: Any, fmt: str = "auto", units: str = "m", where: str = "poses") -> PoseTable:
+    """Poses from a YAML document: a list (or ``poses:`` list) whose items are a 4x4 matrix, a flat
+    list of numbers (as a CSV line), or a mapping with an optional name (``name``/``image``/
+    ``station``) and ``matrix``, or ``translation`` (``translation_m``, ``xyz``) with
+    ``quaternion_xyzw``, ``quaternion_wxyz`` or ``rotvec`` (radians), or rct's x y z qx qy qz qw."""
+    scale = _unit_scale(units)
+    items = doc.get("poses") if isinstance(doc, dict) else doc
+    if not isinstance(items, list) or not items:
+        raise CalibrationError(f"{where}: expected a list of poses (or 'poses: [...]')")
+    entries, key_fmt = [], set()
+    for i, it in enumerate(items):
+        w = f"{where}: poses[{i}]"
+        name = None
+        if isinstance(it, dict):
+            name = next((it[k] for k in _NAME_KEYS if k in it), None)
+            nums, kf = _yaml_pose_numbers(it, w)
+            key_fmt.add(kf)
+        elif isinstance(it, list):
+            nums, kf = it, None
+        else:
+            raise CalibrationError(f"{w}: a pose is a matrix, a list of numbers or a mapping, got {type(it).__name__}")
+        try:
+            nums = [float(x) for x in np.asarray(nums, np.float64).ravel()]
+        except (TypeError, ValueError) as e:
+            raise CalibrationError(f"{w}: not numbers ({e})") from None
+        entries.append((w, name, nums))
+    kf = key_fmt.pop() if len(key_fmt) == 1 else None
+    return _table(entries, fmt if kf is None or fmt != "auto" else kf, None, scale, where)
+
+
+def _yaml_pose_numbers(it: Mapping[str, Any], where: str):
+    if "matrix" in it:
+        return it["matrix"], "matrix"
+    if all(k in it for k in ("x", "y", "z", "qx", "qy", "qz", "qw")):
+        return [it[k] for k in ("x", "y", "z", "qx", "qy", "qz", "qw")], "xyz-qxyzw"
+    t = next((it[k] for k in ("translation", "translation_m", "xyz", "position") if k in it), None)
+    if t is None:
+        raise CalibrationError(f"{where}: a pose mapping needs 'matrix', or 'translation' with a rotation")
+    for k, f in (("quaternion_xyzw", "xyz-qxyzw"), ("quaternion_wxyz", "xyz-qwxyz"), ("rotvec", "xyz-rotvec"),
+                 ("rotation_vector", "xyz-rotvec")):
+        if k in it:
+            return list(t) + list(it[k]), f
+    if "quaternion" in it:
+        return list(t) + list(it["quaternion"]), None
+    raise CalibrationError(f"{where}: a translation needs quaternion_xyzw, quaternion_wxyz or rotvec beside it")
+
+
+def load_pose_file(path: str | Path, fmt: str = "auto", units: str = "m") -> PoseTable:
+    """A pose file (``.csv``/``.txt``: ``parse_pose_csv``; ``.yaml``/``.yml``/``.json``:
+    ``parse_pose_yaml``), translations in ``units``. Orthonormalized rotations are warned about."""
+    from peghole.calibration.diagnostics import warn
+
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(f"pose file {path} not found")
+    if path.suffix.lower() in (".yaml", ".yml", ".json"):
+        try:
+            doc = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise CalibrationError(f"{path}: not valid YAML ({e})") from None
+        tab = parse_pose_yaml(doc, fmt, units, str(path))
+    else:
+        tab = parse_pose_csv(path.read_text(), fmt, units, str(path))
+    if tab.max_orthonormal_deviation > 1e-9:
+        warn(f"{path}: rotations orthonormalized (largest deviation {tab.max_orthonormal_deviation:.1e}, within "
+             f"the {ORTHONORMAL_TOL:g} tolerance of rounded text)")
+    return tab
+
+
+def check_pose_units(tab: PoseTable, what: str, units: str, option: str = "--units") -> None:
+    """Refuse translations whose size says the unit is wrong: a median beyond 10 m (millimetres
+    read as metres) or below 5 mm (metres read as millimetres) for ``what`` (robot flange
+    positions or camera-target distances, both a few dm to m)."""
+    med = float(np.median(np.linalg.norm(tab.T[:, :3, 3], axis=1)))
+    if med > 10.0:
+        raise CalibrationError(f"{tab.source}: the {what} translations have a median length of {med:.1f} m read as "
+                               f"{units}; they look like millimetres: pass {option} mm")
+    if med < 0.005:
+        raise CalibrationError(f"{tab.source}: the {what} translations have a median length of {med * 1e3:.3f} mm "
+                               f"read as {units}; they look like metres: pass {option} m")
+
+
+def pair_pose_tables(robot: PoseTable, target: PoseTable) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Robot and target poses matched by name (when both files name them) or else by order;
+    a mismatch names what is missing."""
+    if robot.named and target.named:
+        rn, tn = set(robot.names), set(target.names)
+        if rn != tn:
+            raise CalibrationError(f"{robot.source} and {target.source} name different stations: only robot "
+                                   f"{sorted(rn - tn)[:10] or 'none'}, only target {sorted(tn - rn)[:10] or 'none'}")
+        ti = {n: i for i, n in enumerate(target.names)}
+        return list(robot.names), robot.T, target.T[[ti[n] for n in robot.names]]
+    if len(robot.T) != len(target.T):
+        raise CalibrationError(f"{len(robot.T)} robot poses in {robot.source} but {len(target.T)} target poses in "
+                               f"{target.source}; without names in both files they are paired by order")
+    names = robot.names if robot.named else target.names
+    return list(names), robot.T, target.T

@@ -6,9 +6,22 @@
 4. check the rotation diversity of the robot poses (degenerate sets: an error saying why);
 5. every method of ``handeye.METHODS`` on all samples, then the seed's filtering (Fig. 4) of each;
    E (eq. 3) before and after;
-6. the result: the method whose filtered X gives the lowest E on the samples that every method
-   kept, optionally refined on the image;
-   samples whose residual stands out are named in a warning.
+6. the result (``method``):
+
+   - ``auto`` (default): every closed form refined on the image (``handeye.refine_chain``: the
+     pixel error of every target point through the chain, robust loss), the start whose refined
+     chain has the lowest RMS wins — E cannot tell the closed forms apart, the refined
+     reprojection does; then the leave-one-out filter on the refined chain (seed 002 Fig. 4 with
+     the chain's RMS for E); optionally a bundle adjustment that also corrects each robot pose
+     within its stated noise (``robot_sigma_mm``/``robot_sigma_deg``);
+   - ``refined``: the same from the one closed form of lowest E (faster);
+   - a closed form's name: that method with the seed's filtering on E (``refine`` refines it);
+
+   each station's residual (px) and why a station was removed are in the report; samples whose
+   residual stands out are named in a warning.
+
+Pose pairs without images (``calibrate_pose_pairs``) go the same way with the pose-loop residual
+(translation in metres and angle × a stated length scale) in place of the pixels.
 """
 
 from __future__ import annotations
@@ -32,7 +45,11 @@ class HandEyeConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     methods: tuple[str, ...] = he.METHODS
-    method: str = Field("auto", description="the result's method, or 'auto': lowest E after filtering")
+    method: str = Field("auto", description="auto: every closed form refined, lowest refined reprojection; "
+                        "refined: the lowest-E closed form refined; or one closed form (seed's E filtering)")
+    refine_intrinsics: bool = Field(False, description="refine fx, fy, cx, cy, k1, k2, k3 with X and Y")
+    robot_sigma_mm: float | None = Field(None, gt=0.0, description="bundle adjustment: the robot poses' noise")
+    robot_sigma_deg: float | None = Field(None, gt=0.0)
     filter_max_removed: int = Field(5, ge=0, description="k: at most this many samples removed (seed: 5)")
     filter_min_samples: int = Field(8, ge=3)
     filter_min_relative_improvement: float = Field(0.1, ge=0.0, lt=1.0, description="0 = the seed's E_min <= E")
@@ -80,6 +97,11 @@ class HandEyeReport:
     dropped: dict[str, str] = field(default_factory=dict)
     refine: he.RefineResult | None = None
     detections: dict[str, Detection] = field(default_factory=dict)
+    refined: dict[str, he.ChainFit] = field(default_factory=dict)  # per closed-form start
+    fit: he.ChainFit | None = None  # the chosen refined chain, on the kept stations
+    station_px: dict[str, float] = field(default_factory=dict)  # the result's chain RMS per station
+    removal_reasons: dict[str, str] = field(default_factory=dict)
+    flipped: tuple[str, ...] = ()  # symmetric target: views whose labeling was turned by 180°
 
 
 def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange: Mapping[str, np.ndarray],
@@ -115,6 +137,16 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
     poses, rms = {}, {}
     for n in names:
         poses[n], rms[n] = target_pose(dets[n], K, dist)
+    flipped: tuple[str, ...] = ()
+    amb = [dets[n].symmetry is not None for n in names]
+    if any(amb):  # a 180°-symmetric target: each view's labeling from the robot's motions
+        F = dets[names[amb.index(True)]].symmetry
+        flip = he.resolve_flips(np.array([T_base_flange[n] for n in names]), np.array([poses[n] for n in names]),
+                                F, mount, amb)
+        flipped = tuple(n for n, f in zip(names, flip) if f)
+        for n in flipped:
+            dets[n] = dets[n].flipped()
+            poses[n], rms[n] = target_pose(dets[n], K, dist)
     bad = [n for n in names if rms[n] > cfg.max_pnp_rms_px]
     if bad:
         warn("bad detections (PnP RMS above %.1f px): " % cfg.max_pnp_rms_px
@@ -136,26 +168,61 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
     # method that removed more samples would otherwise look better on less data)
     common = [i for i, n in enumerate(names) if not any(n in r.removed for r in results.values())]
     score = {m: he.reprojection_error(r.filtered.X, A[common], B[common], mount, P)[0] for m, r in results.items()}
-    if cfg.method == "auto":
-        best = results[min(score, key=score.get)]
+    uvs = [dets[n].image_points for n in names]
+    objs = [dets[n].object_points for n in names]
+    refined: dict[str, he.ChainFit] = {}
+    fit = None
+    reasons: dict[str, str] = {}
+    if cfg.method in ("auto", "refined"):
+        starts = list(results) if cfg.method == "auto" else [min(score, key=score.get)]
+        for m in starts:
+            refined[m] = he.refine_chain(results[m].solution, A, uvs, objs, K, dist, intrinsics=cfg.refine_intrinsics)
+        m_best = min(refined, key=lambda m: refined[m].rms)
+        best = results[m_best]
+
+        def refit(keep, start):
+            return he.refine_chain(start.solution, A[keep], [uvs[i] for i in keep], [objs[i] for i in keep],
+                                   start.K, start.dist, intrinsics=cfg.refine_intrinsics, f_scale=start.f_scale)
+
+        fit, kept_t, removals = he.filter_refined(refit, len(names), refined[m_best],
+                                                  max_removed=cfg.filter_max_removed,
+                                                  min_samples=cfg.filter_min_samples,
+                                                  min_relative_improvement=cfg.filter_min_relative_improvement)
+        kept = list(kept_t)
+        if cfg.robot_sigma_mm is not None or cfg.robot_sigma_deg is not None:
+            sig = ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01))
+            fit = he.refine_chain(fit.solution, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], fit.K,
+                                  fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig)
+        chosen = fit.solution
+        K, dist = fit.K, fit.dist
+        removed_names = tuple(names[r.index] for r in removals)
+        reasons = {names[r.index]: r.reason("px") for r in removals}
+        E_best, _ = he.reprojection_error(chosen.X, A[kept], B[kept], mount, P)
     elif cfg.method in results:
         best = results[cfg.method]
+        chosen, E_best = best.filtered, best.E_filtered_m
+        kept = [i for i, n in enumerate(names) if n not in best.removed]
+        removed_names = best.removed
+        if cfg.refine:
+            fit = he.refine_chain(chosen, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], K, dist,
+                                  intrinsics=cfg.refine_intrinsics)
+            chosen, K, dist = fit.solution, fit.K, fit.dist
+            E_best, _ = he.reprojection_error(chosen.X, A[kept], B[kept], mount, P)
     else:
-        raise CalibrationError(f"method {cfg.method!r} is not among the methods run {list(results)}; use 'auto' "
-                               f"or one of {list(he.METHODS)}")
-    chosen, E_best = best.filtered, best.E_filtered_m
-    kept = [i for i, n in enumerate(names) if n not in best.removed]
+        raise CalibrationError(f"method {cfg.method!r} is not among the methods run {list(results)}; use 'auto', "
+                               f"'refined' or one of {list(he.METHODS)}")
+    if cfg.method not in ("auto", "refined"):
+        for n in removed_names:
+            reasons[n] = f"the seed's filtering on E ({best.method}): without it E fell by more than " \
+                         f"{100 * cfg.filter_min_relative_improvement:.0f} %"
     ref = None
-    if cfg.refine:
-        ref = he.refine_reprojection(chosen, A[kept], [dets[names[i]].image_points for i in kept],
-                                     [dets[names[i]].object_points for i in kept], K, dist)
-        chosen = ref.solution
-        E_best, _ = he.reprojection_error(chosen.X, A[kept], B[kept], mount, P)
+    station_px = he.chain_reprojection(chosen.X, chosen.Y, A, uvs, objs, K, dist, mount)
     dev = he.sample_deviations(chosen.X, A, B, mount, P, reference=kept)
     deviation = {n: float(d) for n, d in zip(names, dev)}
-    if best.removed:
-        warn(f"data filtering removed {len(best.removed)} sample(s) ({best.method}): "
-             + ", ".join(f"{n} (deviation {deviation[n] * 1e3:.2f} mm)" for n in best.removed)
+    if removed_names:
+        warn(f"data filtering removed {len(removed_names)} sample(s) ({chosen.method}): "
+             + ", ".join(f"{n} (chain {station_px[names.index(n)]:.2f} px, deviation {deviation[n] * 1e3:.2f} mm)"
+                         for n in removed_names)
              + " — check these images and robot poses")
     flagged = he.flag_bad_samples(dev[kept], [names[i] for i in kept], abs_threshold_m=cfg.outlier_abs_mm * 1e-3,
                                   factor=cfg.outlier_factor)
@@ -167,7 +234,8 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
         warn(f"hand-eye reprojection error E = {E_best * 1e3:.2f} mm is above {cfg.warn_E_mm} mm; largest "
              "deviations: " + ", ".join(f"{names[i]} ({dev[i] * 1e3:.2f} mm)" for i in worst))
     return HandEyeReport(mount, names, A, B, intr, K, dist, rms, results, chosen.method, chosen, E_best,
-                         best.removed, deviation, div, dropped, ref, dets)
+                         removed_names, deviation, div, dropped, ref, dets, refined, fit,
+                         {n: float(v) for n, v in zip(names, station_px)}, reasons, flipped)
 
 
 def report_figures(rep: HandEyeReport) -> dict:
@@ -188,7 +256,11 @@ def report_figures(rep: HandEyeReport) -> dict:
         "rotation_axis_spread": rep.diversity.axis_spread,
         "methods": {m: {"reprojection_error_mm": r.E_m * 1e3, "filtered_reprojection_error_mm": r.E_filtered_m * 1e3,
                         "removed_samples": list(r.removed)} for m, r in rep.methods.items()},
-        **({"chain_reprojection_rms_px": rep.refine.rms_px} if rep.refine is not None else {}),
+        **({"chain_reprojection_rms_px": rep.fit.rms} if rep.fit is not None else {}),
+        "station_chain_px": dict(rep.station_px),
+        "removal_reasons": dict(rep.removal_reasons),
+        "refined_chain_rms_px": {m: f.rms for m, f in rep.refined.items()},
+        "flipped_views": list(rep.flipped),
     }
 
 
@@ -232,3 +304,121 @@ def hand_eye_at_pitches(images: Mapping[str, np.ndarray], T_base_flange: Mapping
             warnings.simplefilter("ignore")
             out[pitch] = calibrate_hand_eye(dets, T_base_flange, "in-hand", image_size=image_size, cfg=cfg or HandEyeConfig())
     return out
+
+
+# --- pose pairs without images ----------------------------------------------------------------------
+ROBOT_CONVENTIONS = ("base-flange", "flange-base")  # the file holds T_base_flange / T_flange_base
+TARGET_CONVENTIONS = ("cam-target", "target-cam")  # the file holds T_cam_target (solvePnP) / T_target_cam
+
+
+def apply_convention(T: np.ndarray, convention: str, allowed: tuple[str, ...], what: str) -> np.ndarray:
+    """The poses in the first convention of ``allowed``: as given, or each inverted."""
+    from peghole import spatial
+
+    if convention not in allowed:
+        raise CalibrationError(f"{what} convention {convention!r}; use {' or '.join(allowed)}")
+    T = np.asarray(T, np.float64)
+    return T if convention == allowed[0] else np.array([spatial.invert(t) for t in T])
+
+
+@dataclass
+class PosePairMethod:
+    """One closed form on pose pairs: its X and Y and the loop residual it leaves (RMS, m and rad)."""
+
+    method: str
+    solution: he.HandEyeSolution
+    t_rms_m: float
+    r_rms_rad: float
+
+
+@dataclass
+class PosePairReport:
+    """A hand-eye calibration from recorded pose pairs. ``result`` is the chosen solution, ``fit``
+    its pose-loop refinement on the ``kept`` stations (None for a closed form alone); per station
+    the loop residual of the result (``station_t_m``, ``station_r_rad``) and why a station was
+    removed (``removal_reasons``)."""
+
+    mount: str
+    names: list[str]
+    T_base_flange: np.ndarray
+    T_cam_target: np.ndarray
+    methods: dict[str, PosePairMethod]
+    refined: dict[str, he.ChainFit]
+    method: str
+    result: he.HandEyeSolution
+    fit: he.ChainFit | None
+    kept: list[str]
+    removal_reasons: dict[str, str]
+    station_t_m: dict[str, float]
+    station_r_rad: dict[str, float]
+    readings: list[he.LoopHypothesis]
+    length_scale_m: float
+    diversity: he.DiversityReport
+
+
+def _loop_rms(sol: he.HandEyeSolution, A: np.ndarray, B: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    dt, dr = he.chain_residuals(sol.X, sol.Y, A, B, sol.mount)
+    t, r = np.linalg.norm(dt, axis=1), np.linalg.norm(dr, axis=1)
+    return float(np.sqrt((t ** 2).mean())), float(np.sqrt((r ** 2).mean())), t, r
+
+
+def calibrate_pose_pairs(T_base_flange: np.ndarray, T_cam_target: np.ndarray, names: list[str], mount: he.Mount, *,
+                         robot_world: bool = False, method: str = "auto",
+                         length_scale_m: float = he.LOOP_LENGTH_SCALE_M, max_removed: int = 5, min_samples: int = 8,
+                         min_relative_improvement: float = 0.1, check_readings: bool = True,
+                         robot_file: str = "the robot poses", target_file: str = "the target poses") -> PosePairReport:
+    """Hand-eye from pose pairs (the robot's T_base_flange and the camera's T_cam_target per
+    station, metres). Closed forms: AX = XB (Tsai, Park, Horaud, Andreff, Daniilidis; Y as the mean
+    loop) or with ``robot_world`` AX = ZB (Shah, Li: X and Z together). ``method`` ``auto``: each
+    closed form refined on the pose loop (``handeye.refine_pose_loop``: translation in metres and
+    angle × ``length_scale_m``, robust loss), the lowest refined residual wins, then the
+    leave-one-out filter on the refined loop; ``refined``: only the lowest closed form refined; a
+    method's name: that closed form alone. First (``check_readings``) the loop residual must not
+    say that the files' convention or unit is another (``handeye.check_loop_readings``)."""
+    he.check_mount(mount)
+    A = np.asarray(T_base_flange, np.float64)
+    B = np.asarray(T_cam_target, np.float64)
+    if len(A) != len(B):
+        raise CalibrationError(f"{len(A)} robot poses but {len(B)} target poses")
+    div = he.check_rotation_diversity(A, names=names)
+    readings = he.check_loop_readings(A, B, mount, robot_file=robot_file, target_file=target_file) \
+        if check_readings else []
+    closed = he.AX_ZB_METHODS if robot_world else he.AX_XB_METHODS
+    methods: dict[str, PosePairMethod] = {}
+    for m in closed:
+        sol = he.solve_hand_eye(A, B, mount, m)
+        t, r, _, _ = _loop_rms(sol, A, B)
+        methods[m] = PosePairMethod(m, sol, t, r)
+    score = {m: float(np.hypot(p.t_rms_m, length_scale_m * p.r_rms_rad)) for m, p in methods.items()}
+    refined: dict[str, he.ChainFit] = {}
+    reasons: dict[str, str] = {}
+    kept = list(range(len(names)))
+    fit = None
+    if method in ("auto", "refined"):
+        starts = list(methods) if method == "auto" else [min(score, key=score.get)]
+        for m in starts:
+            refined[m] = he.refine_pose_loop(methods[m].solution, A, B, length_scale_m=length_scale_m)
+        m_best = min(refined, key=lambda m: refined[m].rms)
+
+        def refit(keep, start):
+            return he.refine_pose_loop(start.solution, A[keep], B[keep], length_scale_m=length_scale_m,
+                                       f_scale=start.f_scale)
+
+        fit, kept_t, removals = he.filter_refined(refit, len(names), refined[m_best], max_removed=max_removed,
+                                                  min_samples=min_samples,
+                                                  min_relative_improvement=min_relative_improvement)
+        kept = list(kept_t)
+        reasons = {names[r.index]: r.reason("mm", 1e3) for r in removals}
+        result = fit.solution
+    elif method in methods:
+        result = methods[method].solution
+    else:
+        raise CalibrationError(f"method {method!r}; use auto, refined or one of {list(methods)}"
+                               + ("" if robot_world else " (shah and li with --robot-world)"))
+    swap = he.swapped_roles(result)
+    if swap:
+        warn(swap)
+    _, _, t, r = _loop_rms(result, A, B)
+    return PosePairReport(mount, list(names), A, B, methods, refined, result.method, result, fit,
+                          [names[i] for i in kept], reasons, dict(zip(names, t.tolist())),
+                          dict(zip(names, r.tolist())), readings, length_scale_m, div)

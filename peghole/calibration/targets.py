@@ -11,8 +11,11 @@ Target frames (z = x × y points *into* the board, away from a camera that sees 
 OpenCV's chessboard convention):
 
 * chessboard — origin at the board's outer top-left corner (square (0, 0), black); inner corner
-  (c, r) at ((c + 1) s, (r + 1) s). ``cols + rows`` must be odd so that the board has no
-  180° symmetry: the colour of square (0, 0) fixes the order OpenCV returns;
+  (c, r) at ((c + 1) s, (r + 1) s). With ``cols + rows`` odd the colour of square (0, 0) fixes
+  the order OpenCV returns; with ``cols + rows`` even (8x6, 7x5) the board looks the same turned
+  by 180°, so one image cannot tell the two orders apart: its detection carries the symmetry
+  (``Detection.symmetry``) and the hand-eye pipeline resolves the turn per view from the robot's
+  motions (``handeye.resolve_flips``); intrinsics do not need it;
 * ChArUco — OpenCV's own board frame (``CharucoBoard.getChessboardCorners``), ids from the markers;
 * circle grid — origin at the larger *origin dot*, dot (i, j) at (i p, j p); the grid's eight
   symmetries are resolved by the origin dot (which corner) and by the handedness of the image
@@ -43,9 +46,18 @@ class Detection:
     ids: np.ndarray
     image_points: np.ndarray
     object_points: np.ndarray
+    #: for a target with a symmetry the image cannot resolve: F (4, 4) with the other labeling's
+    #: pose T_cam_target · F, and its points in the reverse order; None = the labeling is certain
+    symmetry: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
+
+    def flipped(self) -> "Detection":
+        """The other labeling of a symmetric detection: image points in the reverse order."""
+        if self.symmetry is None:
+            raise CalibrationError("this detection's labeling is certain; only a symmetric target's can flip")
+        return Detection(self.ids, self.image_points[::-1].copy(), self.object_points, self.symmetry)
 
 
 @dataclass(frozen=True)
@@ -77,12 +89,16 @@ class ChessboardTarget(_Spec):
     rows: int = Field(6, ge=3, description="inner corners per column")
     square_m: float = Field(0.025, gt=0.001, lt=1.0)
 
-    @model_validator(mode="after")
-    def _asymmetric(self) -> "ChessboardTarget":
-        if (self.cols + self.rows) % 2 == 0:
-            raise ValueError(f"a {self.cols}x{self.rows} chessboard is symmetric under a 180° turn, so its "
-                             "detected corner order is ambiguous; use one even and one odd count (e.g. 9x6)")
-        return self
+    @property
+    def symmetric(self) -> bool:
+        """True for boards that look the same turned by 180° (``cols + rows`` even)."""
+        return (self.cols + self.rows) % 2 == 0
+
+    def flip_transform(self) -> np.ndarray:
+        """F: the 180° turn about the board's centre, corner (c, r) -> (cols−1−c, rows−1−r)."""
+        F = np.diag([-1.0, -1.0, 1.0, 1.0])
+        F[:2, 3] = [(self.cols + 1) * self.square_m, (self.rows + 1) * self.square_m]
+        return F
 
     @property
     def size_m(self) -> tuple[float, float]:
@@ -112,6 +128,8 @@ class ChessboardTarget(_Spec):
                                    (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4))
         uv = corners.reshape(-1, 2).astype(np.float64)
         obj = self.object_points()
+        if self.symmetric:  # the turn is resolved later, from the robot's motions
+            return Detection(np.arange(len(obj)), uv, obj, self.flip_transform())
         # the order is fixed up to a 180° turn: square (0, 0) is black, its opposite white
         H, _ = cv2.findHomography(obj[:, :2], uv)
         s = self.square_m
