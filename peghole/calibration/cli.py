@@ -202,7 +202,10 @@ def hand_eye_command(
     robot_world: bool = typer.Option(False, "--robot-world", help="pose pairs: the robot-world-hand-eye closed forms "
                                      "AX = ZB (Shah, Li) giving X and Z together, instead of AX = XB"),
     length_scale_mm: float = typer.Option(100.0, help="pose-loop refinement: an angle error θ counts as θ times "
-                                          "this length"),
+                                          "this length (points: the virtual target's half size)"),
+    loop_residual: str = typer.Option("pose", help="pose pairs: refine on the pose (translation m + angle × "
+                                      "length) or on points (a virtual target seen through the chain and the "
+                                      "measured pose, compared in the image: PnP's weak depth counts little)"),
     refine_intrinsics: bool = typer.Option(False, "--refine-intrinsics", help="images: refine fx, fy, cx, cy, k1, "
                                            "k2, k3 with X and Z"),
     robot_sigma_mm: float | None = typer.Option(None, help="images: also correct each robot pose within this noise "
@@ -241,7 +244,8 @@ def hand_eye_command(
     if target_poses is not None:
         _pose_pair_hand_eye(console, robot_poses, target_poses, mount.value, method, pose_format, units,
                             robot_units, target_units, robot_convention, target_convention, robot_world,
-                            length_scale_mm, max_removed if filter_samples else 0, sim, images, out, json_path)
+                            length_scale_mm, max_removed if filter_samples else 0, sim, images, out, json_path,
+                            loop_residual)
         return
     try:
         if sim == (images is not None or robot_poses is not None):
@@ -384,7 +388,7 @@ def hand_eye_command(
 
 def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_format, units, robot_units,
                         target_units, robot_convention, target_convention, robot_world, length_scale_mm, max_removed,
-                        sim, images, out, json_path) -> None:
+                        sim, images, out, json_path, loop_residual="pose") -> None:
     """``hand-eye --robot-poses FILE --target-poses FILE``: recorded pose pairs, no images."""
     import warnings
 
@@ -416,15 +420,18 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
             B = apply_convention(T, target_convention, TARGET_CONVENTIONS, "--target-convention")
             rep = calibrate_pose_pairs(A, B, names, mount, robot_world=robot_world, method=method,
                                        length_scale_m=length_scale_mm * 1e-3, max_removed=max_removed,
-                                       robot_file=str(robot_poses), target_file=str(target_poses))
+                                       robot_file=str(robot_poses), target_file=str(target_poses),
+                                       residual=loop_residual)
         _show_warnings(caught, console)
     except PegholeError as e:
         _fail(e)
     L = rep.length_scale_m
     console.print(f"pose pairs: {len(names)} stations, {mount}, "
                   f"{'AX = ZB (robot-world-hand-eye)' if robot_world else 'AX = XB'}; refinement on the pose loop "
-                  f"(no image points): per station the chain's target pose against the measured one, translation "
-                  f"in m + angle × {L * 1e3:.0f} mm, soft-L1 loss")
+                  "(no image points): per station the chain's target pose against the measured one, "
+                  + (f"translation in m + angle × {L * 1e3:.0f} mm" if loop_residual == "pose" else
+                     f"a virtual target of ±{L * 1e3:.0f} mm compared in the image")
+                  + ", soft-L1 loss")
     table = Table(title="closed forms and their refinement (loop residual RMS over all stations)")
     for c in ("method", "closed mm", "closed °", "refined mm", "refined °"):
         table.add_column(c, justify="right")
@@ -450,6 +457,7 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
         console.print(f"{nm}: t = {np.round(T[:3, 3] * 1e3, 3).tolist()} mm, rotvec = "
                       f"{np.round(np.degrees(Rotation.from_matrix(T[:3, :3]).as_rotvec()), 4).tolist()} deg")
     doc = {"mount": mount, "method": rep.method, "stations": len(names), "robot_world": robot_world,
+           "loop_residual": loop_residual,
            "length_scale_mm": L * 1e3, x_name: io.pose_to_dict(rep.result.X), z_name: io.pose_to_dict(rep.result.Y),
            "methods": {m: {"loop_translation_rms_mm": p.t_rms_m * 1e3, "loop_rotation_rms_deg": np.degrees(p.r_rms_rad),
                            **({"refined_translation_rms_mm": float(np.sqrt((rep.refined[m].station_t_m ** 2).mean()) * 1e3),

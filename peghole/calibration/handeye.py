@@ -486,13 +486,26 @@ def chain_residuals(X: np.ndarray, Y: np.ndarray, T_base_flange: np.ndarray, T_c
 
 def refine_pose_loop(sol: HandEyeSolution, T_base_flange: np.ndarray, T_cam_target: np.ndarray, *,
                      length_scale_m: float = LOOP_LENGTH_SCALE_M, loss: str = ROBUST_LOSS,
-                     f_scale: float | None = None) -> ChainFit:
-    """Pose pairs without image points: refine X and Y on the pose loop, per station the
-    residual (t_C − t_B, L · rotvec(R_C R_Bᵀ)) in metres (``chain_residuals``) with a robust loss."""
+                     f_scale: float | None = None, residual: str = "pose",
+                     centre_target: np.ndarray | None = None) -> ChainFit:
+    """Pose pairs without image points: refine X and Y on the pose loop with a robust loss.
+
+    ``residual="pose"``: per station (t_C − t_B, L · rotvec(R_C R_Bᵀ)) in metres
+    (``chain_residuals``), every direction alike. ``"points"``: a virtual target instead — the
+    centre (``centre_target``, default ``viewed_centre``: where the cameras look) and four corners ±L of a square, seen
+    through the chain and through the measured pose, compared in the image (normalized
+    coordinates × the measured depth, metres): the weighting of a reprojection error, with PnP's
+    poorly measured depth and tilt counting little."""
+    if residual not in ("pose", "points"):
+        raise CalibrationError(f"residual {residual!r}; use pose or points")
     T_base_flange = np.asarray(T_base_flange, np.float64)
     B = np.asarray(T_cam_target, np.float64)
     Ginv = _inverse_stack(_loop_inputs(T_base_flange, sol.mount))
     RBt = np.transpose(B[:, :3, :3], (0, 2, 1))
+    c0 = viewed_centre(B) if centre_target is None else np.asarray(centre_target, np.float64).reshape(3)
+    L = length_scale_m
+    Pv = c0 + np.array([[0, 0, 0], [L, L, 0], [L, -L, 0], [-L, L, 0], [-L, -L, 0]])
+    pb = np.einsum("mij,kj->mki", B[:, :3, :3], Pv) + B[:, None, :3, 3]
 
     def unpack(x):
         return _corrected(sol.X, x[0:6]), _corrected(sol.Y, x[6:12])
@@ -500,17 +513,35 @@ def refine_pose_loop(sol: HandEyeSolution, T_base_flange: np.ndarray, T_cam_targ
     def fun(x):
         X, Y = unpack(x)
         C = spatial.invert(X) @ Ginv @ Y
+        if residual == "points":
+            pc = np.einsum("mij,kj->mki", C[:, :3, :3], Pv) + C[:, None, :3, 3]
+            return ((pc[..., :2] / pc[..., 2:] - pb[..., :2] / pb[..., 2:]) * pb[..., 2:]).ravel()
         dr = Rotation.from_matrix(C[:, :3, :3] @ RBt).as_rotvec()
         return np.hstack([C[:, :3, 3] - B[:, :3, 3], length_scale_m * dr]).ravel()
 
     res, f = _robust_fit(fun, np.zeros(12), 1e-5, loss, f_scale=f_scale)
     X, Y = unpack(res.x)
     dt, dr = chain_residuals(X, Y, T_base_flange, B, sol.mount)
-    st = np.sqrt((dt ** 2).sum(axis=1) + (length_scale_m ** 2) * (dr ** 2).sum(axis=1))
+    if residual == "points":
+        st = np.sqrt((res.fun.reshape(len(B), -1) ** 2).sum(axis=1) / len(Pv))  # RMS over the virtual points
+    else:
+        st = np.sqrt((dt ** 2).sum(axis=1) + (length_scale_m ** 2) * (dr ** 2).sum(axis=1))
     refined = HandEyeSolution(sol.mount, _refined_name(sol.method), _orthonormalize(X), _orthonormalize(Y))
     return ChainFit(refined, "pose-loop", float(np.sqrt((st ** 2).mean())), st, f,
                     station_t_m=np.linalg.norm(dt, axis=1), station_r_rad=np.linalg.norm(dr, axis=1),
                     length_scale_m=length_scale_m)
+
+
+def viewed_centre(T_cam_target: np.ndarray) -> np.ndarray:
+    """The point of the target plane (z = 0) the cameras look at: the median over the stations of
+    where the optical axis meets it, in the target frame (3,) — the board's centre as a rule."""
+    B = np.asarray(T_cam_target, np.float64)
+    Rt = np.transpose(B[:, :3, :3], (0, 2, 1))
+    c = -np.einsum("mij,mj->mi", Rt, B[:, :3, 3])  # camera centres in the target frame
+    d = Rt[:, :, 2]  # optical axes
+    s = -c[:, 2] / np.where(np.abs(d[:, 2]) > 1e-9, d[:, 2], 1e-9)
+    p = c + s[:, None] * d
+    return np.array([np.median(p[:, 0]), np.median(p[:, 1]), 0.0])
 
 
 def _refined_name(method: str) -> str:

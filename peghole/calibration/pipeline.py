@@ -366,12 +366,14 @@ def calibrate_pose_pairs(T_base_flange: np.ndarray, T_cam_target: np.ndarray, na
                          robot_world: bool = False, method: str = "auto",
                          length_scale_m: float = he.LOOP_LENGTH_SCALE_M, max_removed: int = 5, min_samples: int = 8,
                          min_relative_improvement: float = 0.1, check_readings: bool = True,
+                         residual: str = "pose",
                          robot_file: str = "the robot poses", target_file: str = "the target poses") -> PosePairReport:
     """Hand-eye from pose pairs (the robot's T_base_flange and the camera's T_cam_target per
     station, metres). Closed forms: AX = XB (Tsai, Park, Horaud, Andreff, Daniilidis; Y as the mean
     loop) or with ``robot_world`` AX = ZB (Shah, Li: X and Z together). ``method`` ``auto``: each
     closed form refined on the pose loop (``handeye.refine_pose_loop``: translation in metres and
-    angle × ``length_scale_m``, robust loss), the lowest refined residual wins, then the
+    angle × ``length_scale_m``, robust loss; ``residual="points"``: a virtual target's points
+    compared in the image instead), the lowest refined residual wins, then the
     leave-one-out filter on the refined loop; ``refined``: only the lowest closed form refined; a
     method's name: that closed form alone. First (``check_readings``) the loop residual must not
     say that the files' convention or unit is another (``handeye.check_loop_readings``)."""
@@ -397,12 +399,13 @@ def calibrate_pose_pairs(T_base_flange: np.ndarray, T_cam_target: np.ndarray, na
     if method in ("auto", "refined"):
         starts = list(methods) if method == "auto" else [min(score, key=score.get)]
         for m in starts:
-            refined[m] = he.refine_pose_loop(methods[m].solution, A, B, length_scale_m=length_scale_m)
+            refined[m] = he.refine_pose_loop(methods[m].solution, A, B, length_scale_m=length_scale_m,
+                                             residual=residual)
         m_best = min(refined, key=lambda m: refined[m].rms)
 
         def refit(keep, start):
             return he.refine_pose_loop(start.solution, A[keep], B[keep], length_scale_m=length_scale_m,
-                                       f_scale=start.f_scale)
+                                       f_scale=start.f_scale, residual=residual)
 
         fit, kept_t, removals = he.filter_refined(refit, len(names), refined[m_best], max_removed=max_removed,
                                                   min_samples=min_samples,
