@@ -1,17 +1,27 @@
-"""Hand–eye benchmark: simulated sessions with corrupted samples, and the real rct data set.
+"""Hand–eye benchmark: the closed forms against the refinement, on synthetic stations and on the
+real rct data set; simulated sessions and the rct pitch check on request.
 
-Part 1 (simulation) — for each seed and mount: M = 20 poses planned on the FR3, images rendered
-from the *true* mount (nominal + 3 mm / 0.3°), intrinsics calibrated from the same images, 10–20 %
-of the samples corrupted (a robot pose off by 2–6 mm / 0.5–2°, or an image taken while the arm
-still moves: displaced and motion-blurred). Every method with and without seed 002's filtering:
-error of X against the true mount, E (eq. 3), the point-to-point error (Fig. 15–16) of the
-chosen result on 5 check views, and which samples the filter removed.
+Part ``synthetic`` — per seed and mount, 20 stations with a known X and Z
+(``handeye.synthetic_stations``: a 9x6 grid 25 mm apart seen from 0.35–0.6 m, tilted 5–35°):
+pixels with 0.15 px noise, the robot's report off by 0.1 mm / 0.01° per axis (Gaussian), no
+outliers. Every closed form (AX = XB: Tsai, Park, Horaud, Andreff, Daniilidis; AX = ZB: Shah,
+Li), and beside them: the default (``auto``: every closed form refined on the image, the lowest
+chain RMS, leave-one-out on top), the bundle adjustment that also corrects each robot pose within
+the simulated noise (``--robot-sigma-mm 0.1 --robot-sigma-deg 0.01``), and the two pose-pair
+refinements without image points (``pose``: translation + angle × 100 mm; ``points``: a virtual
+target compared in the image). Medians over seeds of the errors of X and Z against the truth.
 
-Part 2 (real data) — ROS-Industrial's eye-in-hand "test_set_10x10": intrinsics RMS, every
-method's E and PnP agreement, the chain reprojection RMS, and the dot pitch (25.4 vs 20 mm).
+Part ``real`` — ROS-Industrial's eye-in-hand "test_set_10x10" (15 photos). The data set has no
+reference solution (README.txt: "Ground truth: none for X"; cal_data.yaml holds only an initial
+guess); so each method's X and Z is given as its distance to the default's refined chain, with
+upstream's acceptance (chain RMS < 1.5 px, chain vs PnP < 2 cm / 3°) and the default's own
+leave-one-out spread (how far X moves when one station is dropped) as the scale to read it by.
 
-    python benchmarks/handeye.py                        # 20 seeds, both mounts, + real data
-    python benchmarks/handeye.py --seeds 5 --mounts in-hand --workers 2
+    python benchmarks/handeye.py                              # synthetic (6 seeds) + real
+    python benchmarks/handeye.py --parts synthetic --seeds 10 --json /tmp/he.json
+    python benchmarks/handeye.py --parts sessions pitch       # the older MuJoCo-rendered sessions
+
+Writes JSON (``--json``) with the commit, CPU, wall time and load average; prints the peak RSS.
 """
 
 from __future__ import annotations
@@ -25,9 +35,11 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from peghole import spatial  # noqa: E402
 from peghole.calibration import handeye as he  # noqa: E402
 
 TARGET_T_MM, TARGET_R_DEG, TARGET_E_MM = 0.3, 0.05, 0.08
@@ -153,19 +165,193 @@ def real_data() -> None:
           "the same ~24.8 mm from either start (-2.3 % of 25.4: a print scaled to fit, or focal length/scale coupling)")
 
 
+def _err(T, T_true) -> tuple[float, float]:
+    t, r = he.mount_error(T, T_true)
+    return t * 1e3, float(np.degrees(r))
+
+
+PX_SIGMA, ROBOT_T_M, ROBOT_R_DEG = 0.15, 1e-4, 0.01
+
+
+def synthetic_trial(args: tuple[str, int]) -> dict:
+    """One synthetic calibration: X and Z errors (mm, deg) of every closed form and refinement."""
+    mount, seed = args
+    from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, calibrate_pose_pairs
+    from peghole.calibration.targets import Detection
+
+    s = he.synthetic_stations(np.random.default_rng(seed), mount=mount, n=20, px_sigma=PX_SIGMA,
+                              robot_t_sigma_m=ROBOT_T_M, robot_r_sigma_rad=np.radians(ROBOT_R_DEG))
+    names = [f"s{i:02d}" for i in range(20)]
+    dets = {n: Detection(np.arange(len(s.object_points)), uv, s.object_points) for n, uv in zip(names, s.image_points)}
+    poses = dict(zip(names, s.T_base_flange))
+    out: dict[str, tuple[float, float, float, float]] = {}
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rep = calibrate_hand_eye(dets, poses, mount, K=s.K, dist=np.zeros(5))
+        for m, r in rep.methods.items():
+            out[m] = (*_err(r.solution.X, s.X), *_err(r.solution.Y, s.Y))
+        out["auto (image chain)"] = (*_err(rep.result.X, s.X), *_err(rep.result.Y, s.Y))
+        ba = calibrate_hand_eye(dets, poses, mount, K=s.K, dist=np.zeros(5),
+                                cfg=HandEyeConfig(robot_sigma_mm=ROBOT_T_M * 1e3, robot_sigma_deg=ROBOT_R_DEG))
+        out["auto + robot BA"] = (*_err(ba.result.X, s.X), *_err(ba.result.Y, s.Y))
+        for resid in ("pose", "points"):
+            pp = calibrate_pose_pairs(s.T_base_flange, s.T_cam_target, names, mount, residual=resid)
+            out[f"pose pairs: {resid}"] = (*_err(pp.result.X, s.X), *_err(pp.result.Y, s.Y))
+    return {"mount": mount, "seed": seed, "errors": out, "time_s": time.perf_counter() - t0}
+
+
+def synthetic(mounts: list[str], seeds: int, seed0: int, workers: int) -> dict:
+    jobs = [(m, seed0 + k) for m in mounts for k in range(seeds)]
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as ex:
+            res = list(ex.map(synthetic_trial, jobs))
+    else:
+        res = [synthetic_trial(j) for j in jobs]
+    summary = {}
+    for mount in mounts:
+        rs = [r for r in res if r["mount"] == mount]
+        rows = list(rs[0]["errors"])
+        med = {k: np.median([r["errors"][k] for r in rs], axis=0) for k in rows}
+        closed = np.median([med[m] for m in he.METHODS], axis=0)  # the median closed form
+        print(f"\n## synthetic, {mount}: {len(rs)} seeds x 20 stations, {PX_SIGMA} px, robot "
+              f"{ROBOT_T_M * 1e3:.1f} mm / {ROBOT_R_DEG}° per axis; medians over seeds; 'vs cf' = error / the "
+              "median closed form's (X translation, X rotation)")
+        print(f"{'method':<22} {'X mm':>8} {'X deg':>8} {'Z mm':>8} {'Z deg':>8} {'vs cf t':>8} {'vs cf r':>8}")
+        for k in rows:
+            e = med[k]
+            print(f"{k:<22} {e[0]:8.3f} {e[1]:8.4f} {e[2]:8.3f} {e[3]:8.4f} {e[0] / closed[0]:8.2f} "
+                  f"{e[1] / closed[1]:8.2f}")
+        summary[mount] = {k: dict(zip(("X_mm", "X_deg", "Z_mm", "Z_deg"), map(float, med[k]))) for k in rows}
+        summary[mount]["median_closed_form"] = dict(zip(("X_mm", "X_deg", "Z_mm", "Z_deg"), map(float, closed)))
+    print(f"({len(jobs)} trials, {np.mean([r['time_s'] for r in res]):.1f} s each)")
+    return summary
+
+
+def real_reference() -> dict:
+    """The rct set: every closed form and refinement against the default's refined chain."""
+    from peghole.calibration import io
+    from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, calibrate_pose_pairs, pnp_agreement
+
+    env = os.environ.get("PEGHOLE_REAL_DATA")
+    root = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+    path = root / "rct_handeye_10x10"
+    print(f"\n## real data: {path}")
+    if not (path / "cal_data.yaml").is_file():
+        print("   not found (set PEGHOLE_REAL_DATA)")
+        return {}
+    imgs, poses, target = io.load_rct(path)
+    dets = {n: target.detect(im) for n, im in imgs.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rep = calibrate_hand_eye(dets, poses, "in-hand", image_size=(640, 480))
+    X0, Z0 = rep.result.X, rep.result.Y
+    uvs = [rep.detections[n].image_points for n in rep.names]
+    objs = [rep.detections[n].object_points for n in rep.names]
+    t_pnp, r_pnp, _ = pnp_agreement(rep)
+    print(f"default ({rep.method}): chain RMS {rep.fit.rms:.2f} px (2-D; {rep.fit.rms / np.sqrt(2):.2f} px per "
+          f"coordinate, upstream accepts < 1.5), chain vs PnP {t_pnp * 1e3:.1f} mm / {np.degrees(r_pnp):.2f}° mean "
+          f"(upstream < 20 mm / 3°), removed: {list(rep.removed) or 'none'}")
+    # the default's own leave-one-out spread
+    loo = []
+    for i in range(len(rep.names)):
+        keep = [k for k in range(len(rep.names)) if k != i]
+        f = he.refine_chain(rep.fit.solution, rep.T_base_flange[keep], [uvs[k] for k in keep], [objs[k] for k in keep],
+                            rep.K, rep.dist)
+        loo.append(_err(f.solution.X, X0))
+    loo = np.array(loo)
+    print(f"leave-one-out spread of the default's X: max {loo[:, 0].max():.2f} mm / {loo[:, 1].max():.3f}°, "
+          f"median {np.median(loo[:, 0]):.2f} mm / {np.median(loo[:, 1]):.3f}°")
+    rows = {}
+    print(f"{'method (distance to the default)':<34} {'X mm':>8} {'X deg':>8} {'Z mm':>8} {'Z deg':>8} {'chain px':>9}")
+    for m, r in rep.methods.items():
+        px = he.chain_reprojection(r.solution.X, r.solution.Y, rep.T_base_flange, uvs, objs, rep.K, rep.dist, "in-hand")
+        rows[m] = (*_err(r.solution.X, X0), *_err(r.solution.Y, Z0), float(np.sqrt((px ** 2).mean())))
+        f = rep.refined[m]
+        rows[f"{m} + refined"] = (*_err(f.solution.X, X0), *_err(f.solution.Y, Z0), f.rms)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for label, cfg in (("auto + intrinsics", HandEyeConfig(refine_intrinsics=True)),
+                           ("auto + robot BA 0.1 mm/0.01°", HandEyeConfig(robot_sigma_mm=0.1, robot_sigma_deg=0.01)),
+                           ("auto + robot BA 1 mm/0.1°", HandEyeConfig(robot_sigma_mm=1.0, robot_sigma_deg=0.1))):
+            r2 = calibrate_hand_eye(dets, poses, "in-hand", image_size=(640, 480), cfg=cfg)
+            rows[label] = (*_err(r2.result.X, X0), *_err(r2.result.Y, Z0), r2.fit.rms)
+        for resid in ("pose", "points"):
+            pp = calibrate_pose_pairs(rep.T_base_flange, rep.T_cam_target, rep.names, "in-hand", residual=resid)
+            px = he.chain_reprojection(pp.result.X, pp.result.Y, rep.T_base_flange, uvs, objs, rep.K, rep.dist,
+                                       "in-hand")
+            rows[f"pose pairs: {resid}"] = (*_err(pp.result.X, X0), *_err(pp.result.Y, Z0),
+                                            float(np.sqrt((px ** 2).mean())))
+    for k, v in rows.items():
+        print(f"{k:<34} {v[0]:8.2f} {v[1]:8.3f} {v[2]:8.2f} {v[3]:8.3f} {v[4]:9.3f}")
+    # the guess of cal_data.yaml: camera_mount_to_camera (0, 0, 0), qz = -0.707107
+    guess = spatial.transform_from(Rotation.from_quat([0, 0, -0.707107, 0.707107]).as_matrix(), [0, 0, 0])
+    gt, gr = _err(guess, X0)
+    print(f"(the data set's initial guess for X, not a reference, is {gt:.1f} mm / {gr:.2f}° from the default)")
+    return {"default_method": rep.method, "chain_rms_px": rep.fit.rms, "pnp_agreement_mm": t_pnp * 1e3,
+            "pnp_agreement_deg": float(np.degrees(r_pnp)), "loo_max_mm": float(loo[:, 0].max()),
+            "loo_max_deg": float(loo[:, 1].max()),
+            "methods": {k: dict(zip(("X_mm", "X_deg", "Z_mm", "Z_deg", "chain_px"), map(float, v)))
+                        for k, v in rows.items()}}
+
+
+def _machine() -> dict:
+    import platform
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).resolve().parent).stdout.strip()
+    except OSError:
+        commit = ""
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"commit": commit, "cpu": cpu, "cpu_count": os.cpu_count(), "python": platform.python_version()}
+
+
 def main() -> None:
+    import json
+    import resource
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--parts", nargs="+", default=["synthetic", "real"],
+                    choices=["synthetic", "real", "sessions", "pitch"])
+    ap.add_argument("--seeds", type=int, default=6, help="synthetic trials (and sessions) per mount")
     ap.add_argument("--seed0", type=int, default=1000)
     ap.add_argument("--mounts", nargs="+", default=["in-hand", "to-hand"], choices=["in-hand", "to-hand"])
-    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--json", type=Path, default=None, help="write the figures and the machine as JSON")
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    ok = simulation(a.mounts, a.seeds, a.seed0, a.workers) if a.seeds > 0 else True
-    if not a.no_real:
+    load0, t0 = os.getloadavg(), time.perf_counter()
+    doc: dict = {"machine": _machine(), "noise": {"px_sigma": PX_SIGMA, "robot_t_mm": ROBOT_T_M * 1e3,
+                                                  "robot_r_deg": ROBOT_R_DEG}}
+    if "synthetic" in a.parts:
+        doc["synthetic"] = synthetic(a.mounts, a.seeds, a.seed0, a.workers)
+    if "real" in a.parts:
+        doc["real"] = real_reference()
+    if "sessions" in a.parts:
+        ok = simulation(a.mounts, a.seeds, a.seed0, a.workers)
+        print("\nall simulation targets met" if ok else "\nsome simulation targets missed (see above)")
+    if "pitch" in a.parts:
         real_data()
-    print("\nall simulation targets met" if ok else "\nsome simulation targets missed (see above)")
+    wall = time.perf_counter() - t0
+    rss_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                 resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024.0
+    doc.update({"wall_s": wall, "load_average_start": list(load0), "load_average_end": list(os.getloadavg()),
+                "peak_rss_mb": rss_mb})
+    print(f"\nwall {wall:.0f} s, load average {load0[0]:.2f} at start / {os.getloadavg()[0]:.2f} at end, "
+          f"peak RSS {rss_mb:.0f} MB, commit {doc['machine']['commit'][:10]}, CPU {doc['machine']['cpu']}")
+    if a.json is not None:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(doc, indent=2, default=float))
+        print(f"wrote {a.json}")
 
 
 if __name__ == "__main__":
