@@ -40,6 +40,17 @@
   - ROS-Industrial calibration (rct) ``cal_data.yaml``: ``data: [{pose: poses/0.yaml, image:
     images/0.png}, ...]``, each pose file holding ``x, y, z, qx, qy, qz, qw``; paths relative to the
     ``cal_data.yaml``; its ``target_finder`` gives the circle-grid target.
+
+**Pose pairs** for ``peghole calibrate hand-eye --robot-poses FILE --target-poses FILE`` (no
+images; ``load_pose_file``, ``pair_pose_tables``): one pose a line (CSV, also ``;`` or spaces,
+``#`` comments) or a YAML list, each a 4x4 matrix row by row (16 numbers, or 12 for its top 3x4),
+x y z + a unit quaternion (``--pose-format xyz-qwxyz`` or ``xyz-qxyzw``; a CSV header with
+``qw`` before ``qx`` says w first), or x y z + a rotation vector in radians (``xyz-rotvec``);
+translations in ``--units`` m or mm. Stations are paired by a name column (``name``, ``image``,
+``station``) when both files have one, else by order. Which way a file's poses go is an option
+(``--robot-convention base-flange|flange-base``, ``--target-convention cam-target|target-cam``),
+checked by the loop residual. Rotations off orthonormal by up to 1e-3 (rounded text: a 6-decimal
+file is ~1e-6 off) are orthonormalized with a warning, worse ones refused with the figure.
 """
 
 from __future__ import annotations
