@@ -440,7 +440,7 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
                f"{np.degrees(p.r_rms_rad):.4f}"]
         if m in rep.refined:
             f = rep.refined[m]
-            row += [f"{np.sqrt((f.station_t_m ** 2).mean()) * 1e3:.3f}", f"{np.degrees(np.sqrt((f.station_r_rad ** 2).mean())):.4f}"]
+            row += [f"{_rms(f.station_t_m) * 1e3:.3f}", f"{np.degrees(_rms(f.station_r_rad)):.4f}"]
         else:
             row += ["", ""]
         table.add_row(*row)
@@ -460,8 +460,8 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
            "loop_residual": loop_residual,
            "length_scale_mm": L * 1e3, x_name: io.pose_to_dict(rep.result.X), z_name: io.pose_to_dict(rep.result.Y),
            "methods": {m: {"loop_translation_rms_mm": p.t_rms_m * 1e3, "loop_rotation_rms_deg": np.degrees(p.r_rms_rad),
-                           **({"refined_translation_rms_mm": float(np.sqrt((rep.refined[m].station_t_m ** 2).mean()) * 1e3),
-                               "refined_rotation_rms_deg": float(np.degrees(np.sqrt((rep.refined[m].station_r_rad ** 2).mean())))}
+                           **({"refined_translation_rms_mm": _rms(rep.refined[m].station_t_m) * 1e3,
+                               "refined_rotation_rms_deg": float(np.degrees(_rms(rep.refined[m].station_r_rad)))}
                               if m in rep.refined else {})} for m, p in rep.methods.items()},
            "station_translation_mm": {n: v * 1e3 for n, v in rep.station_t_m.items()},
            "station_rotation_deg": {n: float(np.degrees(v)) for n, v in rep.station_r_rad.items()},
@@ -477,6 +477,12 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
                             samples=rep.names)
         console.print(f"wrote {out}")
     _write_json(json_path, doc)
+
+
+def _rms(x) -> float:
+    import numpy as np
+
+    return float(np.sqrt((np.asarray(x, float) ** 2).mean()))
 
 
 def _sim_arm_drive(arm: str, seed: int):

@@ -643,13 +643,11 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
         n_r = 2 * len(idx)
         sparsity = lil_matrix((n_r + 6 * M, n_par), dtype=int)
         sparsity[:n_r, :n_glob] = 1
-        rows = np.repeat(np.arange(n_r).reshape(-1, 2), 1, axis=0)
         for i in range(M):
             pts = np.flatnonzero(idx == i)
             rr = np.concatenate([2 * pts, 2 * pts + 1])
             sparsity[rr[:, None], n_glob + 6 * i + np.arange(6)] = 1
         sparsity[n_r:, n_glob:] = np.eye(6 * M, dtype=int)
-        del rows
     res, f = _robust_fit(fun, np.zeros(n_par), 0.05 * w_px, loss, sparsity, f_scale)
     X, Y, Km, dm = unpack(res.x)
     r = res.fun[:2 * len(idx)].reshape(-1, 2) / w_px
@@ -809,7 +807,8 @@ def _plausible_scales(T: np.ndarray) -> list[float]:
 
 def check_loop_readings(T_robot: np.ndarray, T_target: np.ndarray, mount: Mount, *, ratio: float = 3.0,
                         min_residual_m: float = 0.002,
-                        robot_file: str = "the robot poses", target_file: str = "the target poses") -> list[LoopHypothesis]:
+                        robot_file: str = "the robot poses",
+                        target_file: str = "the target poses") -> list[LoopHypothesis]:
     """Refuse a reading of the pose files that another reading explains far better: the loop
     residual as given against the robot or target poses inverted (A→B vs B→A) and the translations
     of one file rescaled by 1000 (mm vs m). Raises ``CalibrationError`` saying which reading fits
@@ -843,8 +842,8 @@ def swapped_roles(sol: HandEyeSolution, max_mount_m: float = 0.5) -> str | None:
     ns, nb = float(np.linalg.norm(small[:3, 3])), float(np.linalg.norm(big[:3, 3]))
     if ns > max_mount_m and nb < ns:
         what = "T_flange_cam" if sol.mount == "in-hand" else "T_flange_target"
-        return (f"{what} comes out {ns:.2f} m from the flange and the other constant {nb:.2f} m: both pose files may be "
-                "inverted (that reading closes the loop as well, with the two swapped); check --robot-convention "
+        return (f"{what} comes out {ns:.2f} m from the flange and the other constant {nb:.2f} m: both pose files "
+                "may be inverted (that reading closes the loop as well, with the two swapped); check --robot-convention "
                 "and --target-convention")
     return None
 
@@ -896,7 +895,8 @@ def _default_truth(mount: str) -> tuple[np.ndarray, np.ndarray]:
                 spatial.transform_from(Rotation.from_euler("xyz", [180, 0, 8], degrees=True).as_matrix(),
                                        [0.52, 0.08, 0.012]))
     return (spatial.look_at([1.1, 0.2, 0.7], [0.5, 0.0, 0.35]),  # T_base_cam, T_flange_target
-            spatial.transform_from(Rotation.from_euler("xyz", [0, 0, 30], degrees=True).as_matrix(), [0.01, -0.02, 0.04]))
+            spatial.transform_from(Rotation.from_euler("xyz", [0, 0, 30], degrees=True).as_matrix(),
+                                   [0.01, -0.02, 0.04]))
 
 
 def synthetic_stations(rng: np.random.Generator, *, mount: Mount = "in-hand", n: int = 20,
