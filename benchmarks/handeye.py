@@ -7,7 +7,8 @@ pixels with 0.15 px noise, the robot's report off by 0.1 mm / 0.01° per axis (G
 outliers. Every closed form (AX = XB: Tsai, Park, Horaud, Andreff, Daniilidis; AX = ZB: Shah,
 Li), and beside them: the default (``auto``: every closed form refined on the image, the lowest
 chain RMS, leave-one-out on top), the bundle adjustment that also corrects each robot pose within
-the simulated noise (``--robot-sigma-mm 0.1 --robot-sigma-deg 0.01``), and the two pose-pair
+the simulated noise (``--robot-sigma-mm 0.1 --robot-sigma-deg 0.01``) or with the noise
+estimated from the data (``--robot-sigma-auto``, from the lowest-E start), and the two pose-pair
 refinements without image points (``pose``: translation + angle × 100 mm; ``points``: a virtual
 target compared in the image). Medians over seeds of the errors of X and Z against the truth.
 
@@ -195,6 +196,9 @@ def synthetic_trial(args: tuple[str, int]) -> dict:
         ba = calibrate_hand_eye(dets, poses, mount, K=s.K, dist=np.zeros(5),
                                 cfg=HandEyeConfig(robot_sigma_mm=ROBOT_T_M * 1e3, robot_sigma_deg=ROBOT_R_DEG))
         out["auto + robot BA"] = (*_err(ba.result.X, s.X), *_err(ba.result.Y, s.Y))
+        bv = calibrate_hand_eye(dets, poses, mount, K=s.K, dist=np.zeros(5),
+                                cfg=HandEyeConfig(method="refined", robot_sigma_auto=True))
+        out["refined + BA σ estimated"] = (*_err(bv.result.X, s.X), *_err(bv.result.Y, s.Y))
         for resid in ("pose", "points"):
             pp = calibrate_pose_pairs(s.T_base_flange, s.T_cam_target, names, mount, residual=resid)
             out[f"pose pairs: {resid}"] = (*_err(pp.result.X, s.X), *_err(pp.result.Y, s.Y))
@@ -273,9 +277,15 @@ def real_reference() -> dict:
         warnings.simplefilter("ignore")
         for label, cfg in (("auto + intrinsics", HandEyeConfig(refine_intrinsics=True)),
                            ("auto + robot BA 0.1 mm/0.01°", HandEyeConfig(robot_sigma_mm=0.1, robot_sigma_deg=0.01)),
-                           ("auto + robot BA 1 mm/0.1°", HandEyeConfig(robot_sigma_mm=1.0, robot_sigma_deg=0.1))):
+                           ("auto + robot BA 1 mm/0.1°", HandEyeConfig(robot_sigma_mm=1.0, robot_sigma_deg=0.1)),
+                           ("refined + BA σ estimated", HandEyeConfig(method="refined", robot_sigma_auto=True))):
             r2 = calibrate_hand_eye(dets, poses, "in-hand", image_size=(640, 480), cfg=cfg)
             rows[label] = (*_err(r2.result.X, X0), *_err(r2.result.Y, Z0), r2.fit.rms)
+            if cfg.robot_sigma_auto:
+                print(f"variance components on rct: pixels {r2.fit.px_sigma:.3f} px, robot "
+                      f"{r2.fit.robot_sigma[0] * 1e3:.2f} mm / {np.degrees(r2.fit.robot_sigma[1]):.3f}° — far beyond "
+                      "a robot's noise: a systematic error (target scale, intrinsics, kinematics) the chain cannot "
+                      "take up, so the bundle adjustment lets the stations float")
         for resid in ("pose", "points"):
             pp = calibrate_pose_pairs(rep.T_base_flange, rep.T_cam_target, rep.names, "in-hand", residual=resid)
             px = he.chain_reprojection(pp.result.X, pp.result.Y, rep.T_base_flange, uvs, objs, rep.K, rep.dist,

@@ -125,6 +125,13 @@ def test_pose_pairs_recover_x_and_z_and_remove_the_outliers(stations, mount, rob
     assert tx < 0.6 and rx < 0.15 and ty < 0.6 and ry < 0.15, (tx, rx, ty, ry)
     closed = [_err(p.solution.X, s.X)[0] for p in rep.methods.values()]
     assert min(closed) > 2 * tx
+    if not robot_world and mount == "in-hand":  # one start refined; a closed form alone
+        one = calibrate_pose_pairs(s.T_base_flange, s.T_cam_target, NAMES, mount, method="refined")
+        assert len(one.refined) == 1 and _err(one.result.X, rep.result.X)[0] < 0.05
+        park = calibrate_pose_pairs(s.T_base_flange, s.T_cam_target, NAMES, mount, method="park")
+        assert park.method == "park" and park.fit is None and np.allclose(park.result.X, rep.methods["park"].solution.X)
+        with pytest.raises(CalibrationError, match="with --robot-world"):
+            calibrate_pose_pairs(s.T_base_flange, s.T_cam_target, NAMES, mount, method="shah")
     # per station: the removed ones stand out in the result's loop residual
     kept_t = max(rep.station_t_m[n] for n in rep.kept)
     assert all(rep.station_t_m[NAMES[i]] > 2 * kept_t for i in s.outliers)
@@ -337,3 +344,19 @@ def test_rct_pose_pairs_through_the_cli(tmp_path, rct_report):
         res[resid] = _err(io.pose_from_dict(json.loads(out.read_text())["T_flange_cam"], "X"), rep.result.X)
     assert res["points"][0] < 5.0 and res["points"][1] < 0.2, res
     assert res["pose"][0] < 30.0 and res["pose"][1] < 2.0, res
+
+
+def test_bundle_adjustment_estimates_the_robot_noise():
+    """The bundle adjustment with the noise levels from the data (variance components): pixels
+    0.15 px and the robot 0.1 mm / 0.01° per axis come back within a factor 1.6 (measured
+    0.146 px, 0.087 mm, 0.0095°), and X is closer to the truth than the plain chain's."""
+    s = he.synthetic_stations(np.random.default_rng(1000), n=20, px_sigma=0.15, robot_t_sigma_m=1e-4,
+                              robot_r_sigma_rad=np.radians(0.01))
+    sol = he.solve_hand_eye(s.T_base_flange, s.T_cam_target, "in-hand", "park")
+    args = (sol, s.T_base_flange, s.image_points, [s.object_points] * 20, s.K, np.zeros(5))
+    ba = he.refine_chain(*args, robot_sigma="auto")
+    assert 0.15 / 1.6 < ba.px_sigma < 0.15 * 1.6
+    assert 1e-4 / 1.6 < ba.robot_sigma[0] < 1e-4 * 1.6
+    assert 0.01 / 1.6 < np.degrees(ba.robot_sigma[1]) < 0.01 * 1.6
+    plain = he.refine_chain(*args)
+    assert _err(ba.solution.X, s.X)[0] < _err(plain.solution.X, s.X)[0]

@@ -211,6 +211,8 @@ def hand_eye_command(
     robot_sigma_mm: float | None = typer.Option(None, help="images: also correct each robot pose within this noise "
                                                 "(bundle adjustment; with --robot-sigma-deg)"),
     robot_sigma_deg: float | None = typer.Option(None, help="... the robot poses' rotation noise"),
+    robot_sigma_auto: bool = typer.Option(False, "--robot-sigma-auto", help="images: the bundle adjustment with the "
+                                          "pixel and robot noise estimated from the data (variance components)"),
     filter_samples: bool = typer.Option(True, "--filter/--no-filter", help="seed 002's leave-one-out filtering"),
     max_removed: int = typer.Option(5, help="filtering: at most k samples removed"),
     corrupt: float = typer.Option(0.0, help="simulation: share of corrupted samples (pose off / image while moving)"),
@@ -255,7 +257,7 @@ def hand_eye_command(
             raise PegholeError(f"--poses {poses}: hand-eye calibration needs at least 3 poses (15-25 recommended)")
         he_cfg = HandEyeConfig(method=method, filter_max_removed=max_removed if filter_samples else 0,
                                refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
-                               robot_sigma_deg=robot_sigma_deg)
+                               robot_sigma_deg=robot_sigma_deg, robot_sigma_auto=robot_sigma_auto)
         K = dist = None
         if intrinsics is not None:
             cal = io.load_calibration(intrinsics)
@@ -333,6 +335,10 @@ def hand_eye_command(
         console.print(st)
         if rep.flipped:
             console.print(f"symmetric board: labeling turned by 180° in {', '.join(rep.flipped)} (from the robot's motions)")
+    if rep.fit is not None and rep.fit.robot_sigma is not None:
+        console.print(f"bundle adjustment: pixel noise {rep.fit.px_sigma:.3f} px, robot noise "
+                      f"{rep.fit.robot_sigma[0] * 1e3:.3f} mm / {np.degrees(rep.fit.robot_sigma[1]):.4f}°"
+                      + (" (estimated)" if robot_sigma_auto else " (given)"))
     console.print(f"removed by filtering ({rep.method}): {', '.join(rep.removed) or 'none'}")
     x_name = "T_flange_cam" if mount == MountOpt.in_hand else "T_base_cam"
     from scipy.spatial.transform import Rotation

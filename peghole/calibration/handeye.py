@@ -425,6 +425,8 @@ class ChainFit:
     station_t_m: np.ndarray | None = None
     station_r_rad: np.ndarray | None = None
     length_scale_m: float = LOOP_LENGTH_SCALE_M
+    robot_sigma: tuple[float, float] | None = None  # bundle adjustment: the robot's noise (m, rad)
+    px_sigma: float | None = None
 
 
 def _corrected(T0: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -585,8 +587,8 @@ def chain_reprojection(X: np.ndarray, Y: np.ndarray, T_base_flange: np.ndarray, 
 def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: Sequence[np.ndarray],
                  object_points: Sequence[np.ndarray], K: np.ndarray, dist: np.ndarray, *,
                  intrinsics: bool = False, dist_free: tuple[int, ...] = (0, 1, 4),
-                 loss: str = ROBUST_LOSS, robot_sigma: tuple[float, float] | None = None,
-                 px_sigma: float | None = None, f_scale: float | None = None) -> ChainFit:
+                 loss: str = ROBUST_LOSS, robot_sigma: tuple[float, float] | str | None = None,
+                 px_sigma: float | None = None, f_scale: float | None = None, vce_iterations: int = 5) -> ChainFit:
     """The refinement after the closed forms: X and Y (and with ``intrinsics`` fx, fy, cx, cy and
     the distortion terms ``dist_free`` of k1 k2 p1 p2 k3) by least squares with a robust loss on
     the pixel error of every target point projected through the chain X⁻¹ G_i⁻¹ Y — no per-image
@@ -596,7 +598,16 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
     station gets a correction δ_i (rotation vector, translation) of its flange pose, G_i exp(δ_i),
     held to the report by the residual δ_i / σ beside the pixel errors / ``px_sigma`` (default:
     the per-view PnP residual, which estimates the detector's noise) — a bundle adjustment in which
-    neither the camera nor the robot is taken as exact."""
+    neither the camera nor the robot is taken as exact. ``robot_sigma="auto"``: the three noise
+    levels (pixels, robot translation, robot rotation) estimated from the data by variance
+    component estimation (Förstner): each group's σ² rescaled by its residual sum of squares over
+    its redundancy, ``vce_iterations`` times, from 0.2 mm / 0.02°; the estimates come back in
+    ``ChainFit.robot_sigma`` / ``px_sigma``."""
+    auto = isinstance(robot_sigma, str)
+    if auto and robot_sigma != "auto":
+        raise CalibrationError(f"robot_sigma={robot_sigma!r}: give (σ_t m, σ_r rad), 'auto' or None")
+    if auto:
+        robot_sigma = (2e-4, np.radians(0.02))
     T_base_flange = np.asarray(T_base_flange, np.float64)
     G = _loop_inputs(T_base_flange, sol.mount)
     Ginv = _inverse_stack(G)
@@ -609,8 +620,13 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
     n_par = n_glob + (6 * M if robot_sigma is not None else 0)
     if robot_sigma is not None and px_sigma is None:
         px_sigma = _pnp_px_sigma(uv, P, idx, M, K0, d0)
-    w_px = 1.0 / px_sigma if robot_sigma is not None else 1.0
-    w_rob = None if robot_sigma is None else np.tile(np.r_[np.full(3, 1 / robot_sigma[1]), np.full(3, 1 / robot_sigma[0])], M)
+    W = {"px": 1.0 / px_sigma if robot_sigma is not None else 1.0, "rob": None}
+
+    def set_robot(sig):
+        W["rob"] = np.tile(np.r_[np.full(3, 1 / sig[1]), np.full(3, 1 / sig[0])], M)
+
+    if robot_sigma is not None:
+        set_robot(robot_sigma)
 
     def unpack(x):
         X, Y = _corrected(sol.X, x[0:6]), _corrected(sol.Y, x[6:12])
@@ -634,7 +650,7 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
         X, Y, Km, dm = unpack(x)
         T = spatial.invert(X) @ chain_inv(x) @ Y
         r = (_project(T, P, idx, Km, dm) - uv).ravel()
-        return r if robot_sigma is None else np.concatenate([w_px * r, w_rob * x[n_glob:]])
+        return r if robot_sigma is None else np.concatenate([W["px"] * r, W["rob"] * x[n_glob:]])
 
     sparsity = None
     if robot_sigma is not None:  # station i's pixels depend on the globals and on δ_i only
@@ -648,12 +664,37 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
             rr = np.concatenate([2 * pts, 2 * pts + 1])
             sparsity[rr[:, None], n_glob + 6 * i + np.arange(6)] = 1
         sparsity[n_r:, n_glob:] = np.eye(6 * M, dtype=int)
-    res, f = _robust_fit(fun, np.zeros(n_par), 0.05 * w_px, loss, sparsity, f_scale)
+    x0 = np.zeros(n_par)
+    sig = None
+    if auto:  # variance components: pixels, robot rotation, robot translation
+        from scipy.optimize import least_squares
+
+        n_r = 2 * len(idx)
+        rot = n_r + (6 * np.arange(M)[:, None] + np.arange(3)).ravel()
+        groups = {"px": np.arange(n_r), "r": rot, "t": rot + 3}
+        sig = {"px": px_sigma, "t": robot_sigma[0], "r": robot_sigma[1]}
+        for _ in range(vce_iterations):
+            res = least_squares(fun, x0, method="trf", x_scale="jac", jac_sparsity=sparsity, tr_solver="lsmr")
+            x0 = res.x
+            J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+            Ninv = np.linalg.pinv(J.T @ J)
+            h = np.einsum("ij,jk,ik->i", J, Ninv, J)  # the hat matrix's diagonal
+            for g, rows in groups.items():
+                red = len(rows) - float(h[rows].sum())
+                if red > 1.0:
+                    sig[g] *= float(np.sqrt((res.fun[rows] ** 2).sum() / red))
+            sig["t"] = float(np.clip(sig["t"], 1e-6, 0.05))
+            sig["r"] = float(np.clip(sig["r"], 1e-6, np.radians(5.0)))
+            W["px"] = 1.0 / sig["px"]
+            set_robot((sig["t"], sig["r"]))
+    res, f = _robust_fit(fun, x0, 0.05 * W["px"], loss, sparsity, f_scale)
     X, Y, Km, dm = unpack(res.x)
-    r = res.fun[:2 * len(idx)].reshape(-1, 2) / w_px
+    r = res.fun[:2 * len(idx)].reshape(-1, 2) / W["px"]
     st = station_rms(r, idx, len(G))
     refined = HandEyeSolution(sol.mount, _refined_name(sol.method), _orthonormalize(X), _orthonormalize(Y))
-    return ChainFit(refined, "reprojection", float(np.sqrt((r ** 2).sum(axis=1).mean())), st, f, Km, dm)
+    return ChainFit(refined, "reprojection", float(np.sqrt((r ** 2).sum(axis=1).mean())), st, f, Km, dm,
+                    robot_sigma=None if robot_sigma is None else ((sig["t"], sig["r"]) if sig else tuple(robot_sigma)),
+                    px_sigma=(sig["px"] if sig else px_sigma))
 
 
 # --- leave-one-out on top of the refinement --------------------------------------------------------

@@ -13,7 +13,8 @@
      chain has the lowest RMS wins — E cannot tell the closed forms apart, the refined
      reprojection does; then the leave-one-out filter on the refined chain (seed 002 Fig. 4 with
      the chain's RMS for E); optionally a bundle adjustment that also corrects each robot pose
-     within its stated noise (``robot_sigma_mm``/``robot_sigma_deg``);
+     within its stated noise (``robot_sigma_mm``/``robot_sigma_deg``, or ``robot_sigma_auto``:
+     estimated from the data by variance components);
    - ``refined``: the same from the one closed form of lowest E (faster);
    - a closed form's name: that method with the seed's filtering on E (``refine`` refines it);
 
@@ -50,6 +51,8 @@ class HandEyeConfig(BaseModel):
     refine_intrinsics: bool = Field(False, description="refine fx, fy, cx, cy, k1, k2, k3 with X and Y")
     robot_sigma_mm: float | None = Field(None, gt=0.0, description="bundle adjustment: the robot poses' noise")
     robot_sigma_deg: float | None = Field(None, gt=0.0)
+    robot_sigma_auto: bool = Field(False, description="bundle adjustment with the noise levels estimated from "
+                                   "the data (variance components)")
     filter_max_removed: int = Field(5, ge=0, description="k: at most this many samples removed (seed: 5)")
     filter_min_samples: int = Field(8, ge=3)
     filter_min_relative_improvement: float = Field(0.1, ge=0.0, lt=1.0, description="0 = the seed's E_min <= E")
@@ -189,8 +192,9 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
                                                   min_samples=cfg.filter_min_samples,
                                                   min_relative_improvement=cfg.filter_min_relative_improvement)
         kept = list(kept_t)
-        if cfg.robot_sigma_mm is not None or cfg.robot_sigma_deg is not None:
-            sig = ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01))
+        if cfg.robot_sigma_auto or cfg.robot_sigma_mm is not None or cfg.robot_sigma_deg is not None:
+            sig = "auto" if cfg.robot_sigma_auto else \
+                ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01))
             fit = he.refine_chain(fit.solution, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], fit.K,
                                   fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig)
         chosen = fit.solution
