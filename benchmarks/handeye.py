@@ -221,10 +221,10 @@ def synthetic(mounts: list[str], seeds: int, seed0: int, workers: int) -> dict:
         print(f"\n## synthetic, {mount}: {len(rs)} seeds x 20 stations, {PX_SIGMA} px, robot "
               f"{ROBOT_T_M * 1e3:.1f} mm / {ROBOT_R_DEG}° per axis; medians over seeds; 'vs cf' = error / the "
               "median closed form's (X translation, X rotation)")
-        print(f"{'method':<22} {'X mm':>8} {'X deg':>8} {'Z mm':>8} {'Z deg':>8} {'vs cf t':>8} {'vs cf r':>8}")
+        print(f"{'method':<26} {'X mm':>8} {'X deg':>8} {'Z mm':>8} {'Z deg':>8} {'vs cf t':>8} {'vs cf r':>8}")
         for k in rows:
             e = med[k]
-            print(f"{k:<22} {e[0]:8.3f} {e[1]:8.4f} {e[2]:8.3f} {e[3]:8.4f} {e[0] / closed[0]:8.2f} "
+            print(f"{k:<26} {e[0]:8.3f} {e[1]:8.4f} {e[2]:8.3f} {e[3]:8.4f} {e[0] / closed[0]:8.2f} "
                   f"{e[1] / closed[1]:8.2f}")
         summary[mount] = {k: dict(zip(("X_mm", "X_deg", "Z_mm", "Z_deg"), map(float, med[k]))) for k in rows}
         summary[mount]["median_closed_form"] = dict(zip(("X_mm", "X_deg", "Z_mm", "Z_deg"), map(float, closed)))

@@ -57,7 +57,7 @@ class HandEyeConfig(BaseModel):
     filter_min_samples: int = Field(8, ge=3)
     filter_min_relative_improvement: float = Field(0.1, ge=0.0, lt=1.0, description="0 = the seed's E_min <= E")
     e_points: str = Field("centre", pattern="^(centre|all)$", description="p of eq. 2: the target centre or all points")
-    refine: bool = Field(False, description="refine the chosen X on the pixel reprojection through the chain")
+    refine: bool = Field(False, description="a named method: refine it on the image too (auto and refined always do)")
     min_rotation_deg: float = Field(10.0, ge=0.0)
     max_pnp_rms_px: float = Field(1.5, gt=0.0, description="PnP RMS above this: a bad detection (warning)")
     warn_E_mm: float = Field(1.0, gt=0.0, description="warn when the final E is above this")
