@@ -59,9 +59,14 @@ def _imports(path: Path, root: Path = PACKAGE.parent) -> list[tuple[int, str]]:
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            # `from peghole import spatial` imports the submodule spatial
-            out += [(node.lineno, f"{mod}.{a.name}" if mod == "peghole" else mod) for a in node.names]
+            # `from peghole import spatial` imports the submodule spatial (`__version__` is no module)
+            out += [(node.lineno, f"{mod}.{a.name}" if mod == "peghole" else mod) for a in node.names
+                    if mod != "peghole" or _is_module(root / "peghole", a.name)]
     return [(line, m) for line, m in out if m.startswith("peghole.")]
+
+
+def _is_module(package: Path, name: str) -> bool:
+    return (package / f"{name}.py").exists() or (package / name / "__init__.py").exists()
 
 
 def test_every_package_has_a_layer():
