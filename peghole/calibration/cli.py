@@ -16,7 +16,7 @@ import typer
 from peghole.cli_common import fail as _fail
 
 calibrate_app = typer.Typer(add_completion=False, no_args_is_help=True,
-                            help="Camera intrinsics and hand-eye calibration (AX = XB with seed 002's data filtering).")
+                            help="Camera intrinsics and hand-eye calibration (AX = XB, AX = ZB) with outlier filtering.")
 
 
 class MountOpt(str, Enum):
@@ -95,7 +95,7 @@ def intrinsics_command(
     square_mm: float | None = typer.Option(None, help="chessboard / ChArUco square side (mm)"),
     marker_mm: float | None = typer.Option(None, help="ChArUco marker side (mm)"),
     pitch_mm: float | None = typer.Option(None, help="circle grid: dot pitch (mm)"),
-    distortion: DistortionOpt = typer.Option(DistortionOpt.k1k2k3, help="lens model (seed 001: k1 k2 k3)"),
+    distortion: DistortionOpt = typer.Option(DistortionOpt.k1k2k3, help="lens model: k1 k2 k3 radial (default), or more terms"),
     seed: int = typer.Option(0, help="simulation seed"),
     out: Path | None = typer.Option(None, help="write the intrinsics as a calibration YAML"),
     save_images: Path | None = typer.Option(None, help="simulation: also write the images to this folder"),
@@ -173,8 +173,8 @@ def intrinsics_command(
 
 @calibrate_app.command("hand-eye")
 def hand_eye_command(
-    mount: MountOpt = typer.Option(MountOpt.in_hand, help="in-hand: camera on the flange (seed 000); "
-                                   "to-hand: fixed camera, target on the flange (seed 002)"),
+    mount: MountOpt = typer.Option(MountOpt.in_hand, help="in-hand: camera on the flange; "
+                                   "to-hand: fixed camera, target on the flange"),
     poses: int = typer.Option(20, help="simulation: number of robot poses M"),
     sim: bool = typer.Option(False, "--sim", help="simulate: plan poses, drive the FR3, render, solve"),
     arm: str = typer.Option("mujoco", help="simulation: mujoco (the FR3 of the workcell moves, 1 kHz joint "
@@ -213,7 +213,7 @@ def hand_eye_command(
     robot_sigma_deg: float | None = typer.Option(None, help="... the robot poses' rotation noise"),
     robot_sigma_auto: bool = typer.Option(False, "--robot-sigma-auto", help="images: the bundle adjustment with the "
                                           "pixel and robot noise estimated from the data (variance components)"),
-    filter_samples: bool = typer.Option(True, "--filter/--no-filter", help="seed 002's leave-one-out filtering"),
+    filter_samples: bool = typer.Option(True, "--filter/--no-filter", help="leave-one-out filtering of bad stations (each station's effect on the error)"),
     max_removed: int = typer.Option(5, help="filtering: at most k samples removed"),
     corrupt: float = typer.Option(0.0, help="simulation: share of corrupted samples (pose off / image while moving)"),
     target: TargetOpt | None = typer.Option(None, help=TARGET_HELP + " (default chessboard, or the data set's)"),
@@ -227,7 +227,7 @@ def hand_eye_command(
     save_images: Path | None = typer.Option(None, help="simulation: write images + robot_poses.yaml to this folder"),
     json_path: Path | None = typer.Option(None, "--json", help="write method, errors, E and removed samples as JSON"),
 ) -> None:
-    """Hand-eye calibration: every OpenCV method, the seed's data filtering, E and the result."""
+    """Hand-eye calibration: every OpenCV method refined, leave-one-out filtering of bad stations, the error E and the result."""
     import warnings
 
     import numpy as np
