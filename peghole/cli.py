@@ -242,6 +242,7 @@ def _register_subcommands() -> None:
     from peghole.doctor import doctor_command  # issue #8: environment and hardware checks
 
     app.command("doctor")(doctor_command)
+    from peghole.reconstruct_cli import reconstruct_command; app.command("reconstruct")(reconstruct_command)  # noqa: E702, issue #24
 
 
 _register_subcommands()

@@ -94,6 +94,9 @@ class ReconstructConfig(_Cfg):
     normal_max_nn: int = Field(16, ge=3)
     icp_max_corr_m: tuple[float, ...] = Field((0.010, 0.004), description="coarse-to-fine ICP passes")
     icp_iterations: int = Field(20, ge=1)
+    icp_method: Literal["point_to_plane", "generalized"] = Field(
+        "point_to_plane", description="pairwise ICP: point-to-plane (seed eq. 3-5) or generalized ICP (plane-to-plane, "
+                                      "for noisy depth)")
     loop_closure_gap: int = Field(2, ge=1, description="also register views i and i+k for k up to this")
     min_overlap: float = Field(0.3, ge=0, le=1, description="fitness below this drops a loop-closure edge")
     edge_prune_threshold: float = 0.25
@@ -101,8 +104,23 @@ class ReconstructConfig(_Cfg):
         "robot_prior", description="how the pose graph is tied to the robot's camera poses")
     robot_sigma_m: float = Field(0.0005, gt=0, description="camera-pose accuracy of the robot, per view")
     robot_sigma_deg: float = Field(0.15, gt=0)
-    icp_noise_m: float = Field(0.1, gt=0, description="effective noise per ICP correspondence: 0.1 m over ~10k correspondences gives an edge ~1 mm, the relative error ICP shows on the smooth panel")
+    edge_weight: Literal["measured", "constant"] = Field(
+        "constant", description="pose-graph edge information: each pair's ICP information over its measured "
+                                "residual (measured), or over one icp_noise_m for every pair (constant)")
+    icp_noise_m: float = Field(0.1, gt=0, description="constant: effective noise per ICP correspondence: 0.1 m over ~10k correspondences gives an edge ~1 mm, the relative error ICP shows on the smooth panel")
+    icp_rmse_floor_m: float = Field(0.0005, gt=0, description="measured: a pair's residual is taken as at least this")
+    icp_correlation: float = Field(1.0, gt=0, description="measured: correspondences per independent error "
+                                                          "(neighbouring correspondences share their error)")
+    workers: int = Field(0, ge=0, description="threads for the pairwise ICP (0 = one per core)")
+    icp_max_points: int = Field(50_000, ge=100, description="voxel budget: a view is registered on a voxel grid "
+                                                            "coarse enough to hold at most this many points")
+    corr_per_voxel: float = Field(3.0, gt=0, description="a pass with correspondence distance d runs on a voxel "
+                                                         "of at least d / this (a coarse pass on a coarse cloud)")
+    max_depth_m: float | None = Field(None, gt=0, description="register only points nearer than this (camera z): "
+                                                              "far stereo points are noisy")
     merge_voxel_m: float = Field(0.004, gt=0)
+    max_merged_points: int = Field(2_000_000, ge=1000, description="the merge voxel is coarsened until the merged "
+                                                                   "cloud holds at most this many (a warning)")
 
 
 class HoleMeasureConfig(_Cfg):

@@ -14,13 +14,17 @@ from peghole.errors import PegholeError
 
 
 def check_transform(T: np.ndarray, name: str = "T", tol: float = 1e-6) -> np.ndarray:
-    """Validate a homogeneous transform; return it as float64 (4, 4)."""
+    """Validate a homogeneous transform; return it as float64 (4, 4).
+
+    A rotation part off orthonormal by more than ``tol`` but at most ``ORTHONORMAL_TOL`` (1e-3:
+    text files with 6 decimals are off by ~1e-6, recorded trajectories by ~1e-4) is replaced by
+    the nearest rotation with a ``TransformWarning``; beyond that it is refused with the figure."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise PegholeError(f"{name} must be a finite (4, 4) transform, got shape {T.shape}")
     R = T[:3, :3]
     if np.abs(R @ R.T - np.eye(3)).max() > tol or abs(np.linalg.det(R) - 1.0) > tol:
-        raise PegholeError(f"{name} has a rotation part that is not orthonormal; re-orthonormalize it")
+        return orthonormalize_transform(T, name, tol)
     if np.abs(T[3] - [0, 0, 0, 1]).max() > tol:
         raise PegholeError(f"{name} must have last row [0, 0, 0, 1]")
     return T
@@ -116,3 +120,45 @@ def perturb(T: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_r: fl
     of the given per-axis standard deviations, applied in T's own frame."""
     dT = transform_from_rotvec(rng.normal(scale=sigma_r, size=3), rng.normal(scale=sigma_t, size=3))
     return T @ dT
+
+
+# ----------------------------------------------------------------- tolerant transforms (issue #24)
+
+ORTHONORMAL_TOL = 1e-3  # largest |R Rᵀ - I| (or |det R - 1|) that check_transform repairs
+
+
+class TransformWarning(UserWarning):
+    """A transform was accepted after a repair (its rotation orthonormalized); the message says by how much."""
+
+
+def orthonormality_error(R: np.ndarray) -> float:
+    """max(|R Rᵀ - I|, |det R - 1|) of a (3, 3) matrix."""
+    R = np.asarray(R, dtype=np.float64)
+    return float(max(np.abs(R @ R.T - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
+
+
+def orthonormalize_transform(T: np.ndarray, name: str = "T", tol: float = 1e-6,
+                             max_error: float = ORTHONORMAL_TOL) -> np.ndarray:
+    """T with its rotation part replaced by the nearest rotation (SVD, Frobenius norm) and its last
+    row set to [0, 0, 0, 1], when the rotation is off by at most ``max_error``; silent up to
+    ``tol``, a ``TransformWarning`` above it; a PegholeError with the figure beyond ``max_error``."""
+    import warnings
+
+    T = np.asarray(T, dtype=np.float64)
+    err = orthonormality_error(T[:3, :3])
+    row = float(np.abs(T[3] - [0, 0, 0, 1]).max())
+    if err > max_error:
+        raise PegholeError(f"{name} has a rotation part that is not orthonormal: max(|R Rᵀ - I|, |det R - 1|) = "
+                           f"{err:.3g}, more than the tolerance {max_error:g}; give a rotation matrix "
+                           "(re-orthonormalize it, or check the file's row/column order)")
+    if row > max_error:
+        raise PegholeError(f"{name} must have last row [0, 0, 0, 1], it is off by {row:.3g}")
+    if max(err, row) <= tol:
+        return T
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.eye(4)
+    out[:3, :3] = U @ Vt
+    out[:3, 3] = T[:3, 3]
+    warnings.warn(f"{name}: rotation part off orthonormal by {err:.2g} (tolerance {max_error:g}): replaced by the "
+                  "nearest rotation", TransformWarning, stacklevel=3)
+    return out

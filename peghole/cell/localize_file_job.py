@@ -20,7 +20,8 @@ from peghole import spatial
 from peghole.config import HoleMeasureConfig, ReconstructConfig
 from peghole.errors import SensorError
 from peghole.perception.cloud_io import MESH_SUFFIXES, Scan, load_mesh_file, read_scan, read_views
-from peghole.perception.scene_match import SceneMatchConfig, find_model
+from peghole.perception.scan_guard import ScanBudget, guard_scan
+from peghole.perception.scene_match import SceneMatchConfig, crop_roi, find_model
 
 Roi = tuple[float, float, float, float, float, float]
 
@@ -39,6 +40,7 @@ class FileLocalizeJob(BaseModel):
     reconstruct: ReconstructConfig = ReconstructConfig(voxel_m=0.008, normal_radius_m=0.025,
                                                        icp_max_corr_m=(0.03, 0.012), merge_voxel_m=0.003)
     holes: HoleMeasureConfig = HoleMeasureConfig()
+    budget: ScanBudget = Field(ScanBudget(), description="point cap, stray points, grid budget: bounded memory")
 
 
 def load_target(spec: str) -> tuple[str, np.ndarray, np.ndarray, object | None, str]:
@@ -104,17 +106,18 @@ def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | No
     depth_views, T_cams = [], []
     if job.cloud is not None:
         units = job.units or "m"
-        scan = read_scan(job.cloud, units, job.intrinsics)
+        scan = read_scan(job.cloud, units, job.intrinsics, budget=job.budget)
         points, origin, source = scan.points, scan.origin, str(job.cloud)
         if scan.depth is not None:
             depth_views, T_cams = [View(scan.depth, scan.K, scan.T_base_cam)], [scan.T_base_cam]
         t["load"] = time.perf_counter() - t0
     else:
-        scans, units = read_views(job.views, job.units)
+        scans, units = read_views(job.views, job.units, job.budget)
         t["load"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         say("reconstruct")
         points, T_cams, origin = _merge_views(scans, job.reconstruct)
+        T_cams_all = list(T_cams)
         depth_views = [View(s.depth, s.K, T) for s, T in zip(scans, T_cams) if s.depth is not None]
         T_cams = [T for s, T in zip(scans, T_cams) if s.depth is not None]
         source = f"{job.views} ({len(scans)} views)"
@@ -124,6 +127,9 @@ def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | No
         from peghole.perception.cloud_io import UNIT_SCALE
 
         cfg = cfg.model_copy(update={"roi_m": tuple(float(x) * UNIT_SCALE[units] for x in job.roi)})
+    # Bounded memory and a sanity check against the part's size before matching (issues #19, #24).
+    extent = float(np.linalg.norm(V.max(0) - V.min(0)))
+    points = guard_scan(crop_roi(points, cfg.roi_m), source, job.budget, extent, units)
     say("match")
     t1 = time.perf_counter()
     r = find_model(points, V, F, cfg, np.random.default_rng(job.seed), origin)
@@ -162,13 +168,28 @@ def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | No
                    "diameter_mm": h.hole.diameter * 1e3, "source": h.source, "confidence": h.confidence,
                    "views": h.n_views, "note": h.note} for h in holes],
         "timings_s": t | {f"match_{k}": v for k, v in r.timings_s.items()},
-    }
+    } | ({} if job.views is None else {"T_base_cam_refined": [np.asarray(T).tolist() for T in T_cams_all]})
+
+
+def show_warnings(caught) -> list[str]:
+    """Print the scan and transform warnings of a run as one yellow line each (stderr); return them."""
+    from rich.console import Console
+
+    from peghole.perception.scan_guard import ScanWarning
+    from peghole.spatial import TransformWarning
+
+    lines = [str(w.message) for w in caught if issubclass(w.category, (ScanWarning, TransformWarning))]
+    err = Console(stderr=True)
+    for line in lines:
+        err.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
+    return lines
 
 
 def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None, units: str | None, roi: str | None,
                           intrinsics: Path | None, seed: int, config: Path | None, json_path: Path | None) -> None:
     """The CLI side of `peghole localize --cloud/--views`: build the job, run it, print, --json."""
     import json
+    import warnings
 
     import typer
     from rich.console import Console
@@ -197,10 +218,15 @@ def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None
                 raise SensorError(f"--roi needs six numbers xmin,xmax,ymin,ymax,zmin,zmax; got {roi!r}")
             update["roi"] = vals
         job = job.model_copy(update=update)
-        with console.status("finding the part in the scan"):
-            report = run_localize_file(job)
+        with console.status("finding the part in the scan"), warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                report = run_localize_file(job)
+            finally:
+                shown = show_warnings(caught)
     except PegholeError as e:
         fail(e)
+    report["warnings"] = shown
     mm = lambda v: " ".join(f"{x * 1e3:8.1f}" for x in v)  # noqa: E731
     table = Table(title=f"{report['workpiece']} in {report['scan']} (seed {seed})")
     table.add_column("quantity")

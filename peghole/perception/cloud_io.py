@@ -27,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from peghole import spatial
 from peghole.errors import SensorError, WorkpieceError
+from peghole.perception.scan_guard import ScanBudget, ScanCheckError, cap_points, sanitize_points
 from peghole.sensors.camera import Intrinsics, points_from_depth
 
 UNIT_SCALE = {"mm": 1e-3, "m": 1.0}
@@ -34,6 +35,8 @@ CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts")
 DEPTH_SUFFIXES = (".png", ".tif", ".tiff")
 MESH_SUFFIXES = (".ply", ".stl", ".obj", ".off", ".glb", ".gltf")
 PART_EXTENT_M = (0.005, 5.0)  # plausible largest side of a part
+MAX_LOAD_POINTS = 5_000_000  # a scan file is voxel-downsampled to this on load (120 MB as float64)
+MAX_FILE_POINTS = 100_000_000  # a file that says it holds more is refused before it is read
 
 
 @dataclass
@@ -103,18 +106,83 @@ def depth_scan(depth_units: np.ndarray, K: Intrinsics, units: str, source: str,
     return Scan(spatial.apply(T, pts), source, T[:3, 3].copy(), depth, K, T)
 
 
+def _ply_header(path: Path) -> tuple[str, int, list[str], int]:
+    """(format, vertex count, vertex property names, header bytes) of a PLY file."""
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        raise SensorError(f"{path}: not a PLY file (no 'ply' ... 'end_header' header)")
+    fmt, count, props, in_vertex = "", 0, [], False
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        w = line.split()
+        if not w:
+            continue
+        if w[0] == "format":
+            fmt = w[1]
+        elif w[0] == "element":
+            in_vertex = w[1] == "vertex"
+            if in_vertex:
+                count = int(w[2])
+        elif w[0] == "property" and in_vertex:
+            props.append(w[-1])
+    nl = head.find(b"\n", end)
+    return fmt, count, props, nl + 1
+
+
+def _read_ascii_ply(path: Path, count: int, props: list[str], header_bytes: int) -> np.ndarray:
+    """x, y, z of an ASCII PLY's vertices with numpy, which reads nan/inf tokens (Open3D's reader
+    stops at them and returns uninitialised memory for the rest)."""
+    try:
+        cols = [props.index(c) for c in ("x", "y", "z")]
+    except ValueError:
+        raise SensorError(f"{path}: the PLY vertices have no x, y, z properties ({props})") from None
+    with open(path, "rb") as f:
+        f.seek(header_bytes)
+        try:
+            a = np.loadtxt(f, dtype=np.float64, usecols=cols, max_rows=count, ndmin=2)
+        except ValueError as e:
+            raise SensorError(f"{path}: an ASCII PLY vertex line is not numbers ({e})") from None
+    if len(a) != count:
+        raise SensorError(f"{path}: the header says {count} vertices, the file holds {len(a)}")
+    return a
+
+
+def _file_point_count(path: Path, suffix: str) -> int | None:
+    """How many points the file says it holds (PLY/PCD headers, NPY shapes); None if unknown."""
+    if suffix == ".ply":
+        return _ply_header(path)[1]
+    if suffix == ".pcd":
+        with open(path, "rb") as f:
+            for line in f.read(4096).decode("ascii", "replace").splitlines():
+                if line.startswith("POINTS"):
+                    return int(line.split()[1])
+    return None
+
+
 def read_scan(path: str | Path, units: str = "m", intrinsics: Intrinsics | str | Path | None = None,
-              T_base_cam: np.ndarray | None = None) -> Scan:
+              T_base_cam: np.ndarray | None = None, budget: ScanBudget | None = None,
+              max_points: int = MAX_LOAD_POINTS) -> Scan:
     """One scan file -> Scan (metres). Point clouds: PLY/PCD/XYZ, or NPY of shape (N, 3).
-    Depth images: PNG/TIFF, or NPY of shape (H, W), with ``intrinsics``."""
+    Depth images: PNG/TIFF, or NPY of shape (H, W), with ``intrinsics``. Memory stays bounded:
+    NaN rows and absurd coordinates are dropped (scan_guard.sanitize_points, a warning when many),
+    more than ``max_points`` are voxel-downsampled (a warning), and a file that says it holds more
+    than MAX_FILE_POINTS is refused before it is read."""
     path = Path(path)
     if not path.is_file():
         raise SensorError(f"scan file {path} not found")
     s = _scale(units)
+    budget = budget or ScanBudget()
     suffix = path.suffix.lower()
     K = read_intrinsics(intrinsics) if isinstance(intrinsics, (str, Path)) else intrinsics
+    n_file = _file_point_count(path, suffix)
+    if n_file is not None and n_file > MAX_FILE_POINTS:
+        raise ScanCheckError(f"{path}: the file says it holds {n_file} points, more than {MAX_FILE_POINTS} that fit "
+                             "the memory budget; downsample it first (e.g. a voxel grid)")
     if suffix == ".npy":
-        a = np.load(path, allow_pickle=False)
+        a = np.load(path, allow_pickle=False, mmap_mode="r")
+        if a.ndim == 2 and a.shape[0] * a.shape[1] > 3 * MAX_FILE_POINTS:
+            raise ScanCheckError(f"{path}: {a.shape} is more than the memory budget of {MAX_FILE_POINTS} points")
         if a.ndim == 2 and a.shape[1] == 3 and K is None:
             pts = a.astype(np.float64) * s
         elif a.ndim == 2 and K is not None:
@@ -129,21 +197,23 @@ def read_scan(path: str | Path, units: str = "m", intrinsics: Intrinsics | str |
     elif suffix in CLOUD_SUFFIXES:
         import open3d as o3d
 
-        pcd = o3d.io.read_point_cloud(str(path))
-        pts = np.asarray(pcd.points, dtype=np.float64) * s
+        header = _ply_header(path) if suffix == ".ply" else None
+        if header is not None and header[0] == "ascii":
+            pts = _read_ascii_ply(path, *header[1:]) * s
+        else:
+            pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+            pts = np.asarray(pcd.points, dtype=np.float64) * s
         if len(pts) == 0:
             raise SensorError(f"{path}: no points read (empty, a mesh without vertices, or an unsupported PLY layout)")
     else:
         raise SensorError(f"{path}: unknown scan format {suffix!r}; use PLY, PCD, XYZ, NPY, or a depth PNG with "
                           "--intrinsics")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if len(pts) == 0:
-        raise SensorError(f"{path}: every point is NaN or infinite")
-    origin = None
+    pts = cap_points(sanitize_points(pts, str(path), budget), str(path), max_points)
+    origin = T = None
     if T_base_cam is not None:  # a cloud in the camera frame with its pose
         T = spatial.check_transform(np.asarray(T_base_cam, float), f"{path} T_base_cam")
         pts, origin = spatial.apply(T, pts), T[:3, 3].copy()
-    return Scan(pts, str(path), origin, None, None, None if T_base_cam is None else np.asarray(T_base_cam, float))
+    return Scan(pts, str(path), origin, None, None, T)
 
 
 class ViewSpec(BaseModel):
@@ -159,9 +229,12 @@ class ViewsSpec(BaseModel):
     views: list[ViewSpec]
 
 
-def read_views(folder: str | Path, units: str | None = None) -> tuple[list[Scan], str]:
+def read_views(folder: str | Path, units: str | None = None,
+               budget: ScanBudget | None = None) -> tuple[list[Scan], str]:
     """The views of a ``--views`` folder (module docstring): each Scan in the *camera* frame with
-    its T_base_cam; returns (scans, units used). ``units`` overrides the file's."""
+    its T_base_cam; returns (scans, units used). ``units`` overrides the file's. Each view is
+    sanitized and capped at ``budget.max_points`` (scan_guard); the poses are orthonormalized
+    within spatial.ORTHONORMAL_TOL (a warning)."""
     import yaml
 
     folder = Path(folder)
@@ -182,8 +255,9 @@ def read_views(folder: str | Path, units: str | None = None) -> tuple[list[Scan]
         T = np.asarray(v.T_base_cam, float)
         if T.shape != (4, 4):
             raise SensorError(f"{f}: view {i} T_base_cam must be 4x4, got {T.shape}")
-        spatial.check_transform(T, f"{f}: view {i} T_base_cam")
-        s = read_scan(folder / v.cloud, u, K)  # camera frame
+        T = spatial.check_transform(T, f"{f}: view {i} T_base_cam")  # orthonormalized within 1e-3
+        s = read_scan(folder / v.cloud, u, K, budget=budget,
+                      max_points=(budget or ScanBudget()).max_points)  # camera frame
         s.T_base_cam = T
         s.origin = T[:3, 3].copy()
         scans.append(s)

@@ -1,14 +1,22 @@
 """Multiway reconstruction (seed 000 sec. 3.1, eq. 2-7).
 
-Pairwise point-to-plane ICP started from the robot's camera poses (odometry edges i -> i+1 and
-loop closures i -> i+k), a pose graph optimised with a line process (Open3D's implementation of
-Choi et al., the seed's ref. [27]), then the optimised graph re-anchored to *all* n robot poses
-(not only view 0), and the views merged (eq. 7) and voxel-downsampled.
+Each view is voxel-downsampled first (``voxel_m``) and its normals estimated once; pairwise
+point-to-plane ICP runs on those downsampled views, started from the robot's camera poses
+(odometry edges i -> i+1 and loop closures i -> i+k), the pairs in parallel threads (Open3D's
+ICP releases the GIL). A pose graph is optimised with a line process (Open3D's implementation
+of Choi et al., the seed's ref. [27]); each edge is weighted by its pair's own ICP information
+matrix and measured residual (``edge_weight="measured"``: Σ JᵀJ over the correspondences over
+the inlier RMS², so a pair that slides along a plane is weak only along the plane), or by one
+constant noise for every pair (``"constant"``, ``icp_noise_m``). The optimised graph is tied to
+*all* n robot poses (not only view 0), and the views merged (eq. 7) on a voxel grid with a point
+cap, so the merged cloud's memory is bounded whatever the views hold.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -19,27 +27,75 @@ from peghole.perception.preprocess import estimate_normals
 
 
 @dataclass
+class PairResult:
+    """Pairwise ICP of view ``source`` onto view ``target``: T maps source camera -> target camera."""
+
+    source: int
+    target: int
+    T: np.ndarray
+    fitness: float
+    rmse: float  # RMS of the point-to-plane residuals at the correspondences (m)
+    correspondences: int
+    information: np.ndarray  # (6, 6) Σ JᵀJ over the correspondences (Open3D's convention: unit noise)
+
+
+@dataclass
 class Reconstruction:
     cloud: object  # open3d.geometry.PointCloud, base frame (no normals)
     T_base_cam: list[np.ndarray]  # refined camera poses
     edges: list[tuple[int, int, float, float]]  # (source, target, fitness, inlier rmse)
+    pairs: list[PairResult] = field(default_factory=list)
+    merge_voxel_m: float = 0.0  # the voxel the merged cloud was taken at (coarser than the config's when capped)
+    timings_s: dict = field(default_factory=dict)
 
 
-def icp_point_to_plane(source, target, T_init: np.ndarray, max_corr: tuple[float, ...], iterations: int):
+def icp_point_to_plane(source, target, T_init: np.ndarray, max_corr: tuple[float, ...], iterations: int,
+                       method: str = "point_to_plane"):
     """Coarse-to-fine point-to-plane ICP (eq. 3-5) with a Tukey robust kernel; returns the
-    open3d RegistrationResult of the last pass (transformation maps source -> target)."""
+    open3d RegistrationResult of the last pass (transformation maps source -> target).
+    ``source``/``target``: one cloud, or one per pass (a pyramid, coarse first)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     T = np.asarray(T_init, dtype=np.float64)
     result = None
-    for d in max_corr:
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
-        result = reg.registration_icp(source, target, d, T, est,
-                                      reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                                                 max_iteration=iterations))
+    for k, d in enumerate(max_corr):
+        src = source[k] if isinstance(source, (list, tuple)) else source
+        tgt = target[k] if isinstance(target, (list, tuple)) else target
+        crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
+        if method == "generalized":
+            est = reg.TransformationEstimationForGeneralizedICP(kernel=reg.TukeyLoss(k=d))
+            result = reg.registration_generalized_icp(src, tgt, d, T, est, crit)
+        else:
+            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
+            result = reg.registration_icp(src, tgt, d, T, est, crit)
         T = result.transformation
     return result
+
+
+def information_from_correspondences(target_points: np.ndarray, correspondences: np.ndarray) -> np.ndarray:
+    """(6, 6) Σ JᵀJ of the point-to-point residuals at the corresponding target points, in
+    Open3D's order (rotation, translation) - what get_information_matrix_from_point_clouds
+    returns, from the correspondences ICP already found (no second KD-tree search)."""
+    q = np.asarray(target_points)[np.asarray(correspondences)[:, 1]]
+    n = len(q)
+    J = np.zeros((n, 3, 6))
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    J[:, 0, 1], J[:, 0, 2], J[:, 0, 3] = z, -y, 1.0
+    J[:, 1, 0], J[:, 1, 2], J[:, 1, 4] = -z, x, 1.0
+    J[:, 2, 0], J[:, 2, 1], J[:, 2, 5] = y, -x, 1.0
+    return np.einsum("nki,nkj->ij", J, J)
+
+
+def edge_information(pair: PairResult, cfg: ReconstructConfig) -> np.ndarray:
+    """The pose-graph information of a pair (module docstring): its Σ JᵀJ over the measured
+    residual variance (``measured``, the RMS floored at ``icp_rmse_floor_m`` and inflated by
+    ``icp_correlation``: neighbouring correspondences share their error), or over one constant
+    noise (``constant``)."""
+    if cfg.edge_weight == "constant":
+        return pair.information / cfg.icp_noise_m**2
+    sigma = max(pair.rmse, cfg.icp_rmse_floor_m)
+    return pair.information / (sigma**2 * cfg.icp_correlation)
 
 
 def fit_poses_rigidly(T_src: list[np.ndarray], T_dst: list[np.ndarray], depth: float = 0.5) -> np.ndarray:
@@ -56,43 +112,134 @@ def fit_poses_rigidly(T_src: list[np.ndarray], T_dst: list[np.ndarray], depth: f
     return spatial.transform_from(R, cb - R @ ca)
 
 
+def stage_voxels(view, cfg: ReconstructConfig) -> list[float]:
+    """The voxel of each ICP pass for one view: ``voxel_m``, coarsened until the view holds at most
+    ``icp_max_points`` (the voxel budget), and for a wide pass at least its correspondence distance
+    / ``corr_per_voxel`` (a coarse pass needs no fine points)."""
+    from peghole.perception.scan_guard import voxel_for_budget
+
+    v = cfg.voxel_m
+    if len(view.points) > cfg.icp_max_points:
+        v = max(v, voxel_for_budget(np.asarray(view.points), cfg.icp_max_points))
+    return [max(v, d / cfg.corr_per_voxel) for d in cfg.icp_max_corr_m]
+
+
+def prepare_view(pcd, cfg: ReconstructConfig) -> list:
+    """One view's ICP pyramid (one cloud per pass of ``icp_max_corr_m``, each voxel-downsampled
+    and with its normals towards the camera), built once: points beyond ``max_depth_m`` left out."""
+    import open3d as o3d
+
+    if cfg.max_depth_m is not None:
+        P = np.asarray(pcd.points)
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[P[:, 2] <= cfg.max_depth_m]))
+    levels: dict[float, object] = {}
+    out = []
+    for v in stage_voxels(pcd, cfg):
+        key = round(v, 9)
+        if key not in levels:
+            down = pcd.voxel_down_sample(v)
+            estimate_normals(down, max(cfg.normal_radius_m, 2.5 * v), cfg.normal_max_nn, np.zeros(3))
+            levels[key] = down
+        out.append(levels[key])
+    return out
+
+
+def prepare_views(clouds_cam: list, cfg: ReconstructConfig) -> list[list]:
+    """Every view's ICP pyramid (``prepare_view``), views in parallel threads."""
+    workers = min(cfg.workers or os.cpu_count() or 1, len(clouds_cam))
+    if workers <= 1:
+        return [prepare_view(p, cfg) for p in clouds_cam]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda p: prepare_view(p, cfg), clouds_cam))
+
+
+def view_pairs(n: int, gap: int) -> list[tuple[int, int]]:
+    """(target i, source j) for j = i + 1 .. i + gap: odometry and loop-closure pairs."""
+    return [(i, i + k) for i in range(n) for k in range(1, gap + 1) if i + k < n]
+
+
+def register_pair(i: int, j: int, views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> PairResult:
+    """ICP of view j (source) onto view i (target), from the robot's relative pose."""
+    T_init = spatial.invert(T_base_cam_robot[i]) @ T_base_cam_robot[j]
+    res = icp_point_to_plane(views[j], views[i], T_init, cfg.icp_max_corr_m, cfg.icp_iterations, cfg.icp_method)
+    corr = np.asarray(res.correspondence_set)
+    T = np.asarray(res.transformation).copy()
+    if len(corr) < 6:
+        return PairResult(j, i, T, float(res.fitness), float("inf"), len(corr), np.zeros((6, 6)))
+    tgt = views[i][-1]
+    info = information_from_correspondences(np.asarray(tgt.points), corr)
+    # The measured residual: point-to-plane distances at the correspondences (the point-to-point
+    # inlier RMS is dominated by the voxel spacing, not by the fit).
+    p_src = spatial.apply(T, np.asarray(views[j][-1].points)[corr[:, 0]])
+    r = np.sum((p_src - np.asarray(tgt.points)[corr[:, 1]]) * np.asarray(tgt.normals)[corr[:, 1]], axis=1)
+    return PairResult(j, i, T, float(res.fitness), float(np.sqrt(np.mean(r**2))), len(corr), info)
+
+
+def register_pairs(views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> list[PairResult]:
+    """Every pair of ``view_pairs``, in ``cfg.workers`` threads (0 = one per core)."""
+    pairs = view_pairs(len(views), cfg.loop_closure_gap)
+    workers = min(cfg.workers or os.cpu_count() or 1, len(pairs))
+    if workers <= 1:
+        return [register_pair(i, j, views, T_base_cam_robot, cfg) for i, j in pairs]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda p: register_pair(p[0], p[1], views, T_base_cam_robot, cfg), pairs))
+
+
+def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, max_points: int):
+    """The views in the base frame on one voxel grid: each view downsampled first (so the union
+    never holds every raw point), the grid coarsened by 1.25 x until at most ``max_points`` remain.
+    Returns (open3d PointCloud, voxel used)."""
+    import open3d as o3d
+
+    from peghole.perception.scan_guard import warn
+
+    v = voxel_m
+    while True:
+        merged = o3d.geometry.PointCloud()
+        for pcd, T in zip(clouds_cam, T_base_cam):
+            merged += pcd.voxel_down_sample(v).transform(T)
+        merged = merged.voxel_down_sample(v)
+        if len(merged.points) <= max_points:
+            break
+        v *= max(1.1, np.sqrt(len(merged.points) / max_points))  # a surface's points grow as 1 / voxel²
+    if v != voxel_m:
+        warn(f"the merged cloud would hold more than {max_points} points at {voxel_m * 1e3:.1f} mm: merged at "
+             f"{v * 1e3:.1f} mm instead ({len(merged.points)} points; raise reconstruct.max_merged_points)")
+    return merged, v
+
+
 def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> Reconstruction:
     """Align the per-view clouds (camera frames) and merge them in the base frame."""
+    import time
+
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     n = len(clouds_cam)
     if n == 0:
         raise RegistrationError("no views to reconstruct")
-    full = clouds_cam
-    clouds_cam = []
-    for pcd in full:  # register at a coarser resolution than the merge; normals towards the camera
-        down = pcd.voxel_down_sample(cfg.voxel_m)
-        estimate_normals(down, cfg.normal_radius_m, cfg.normal_max_nn, np.zeros(3))
-        clouds_cam.append(down)
+    t = {}
+    t0 = time.perf_counter()
+    views = prepare_views(clouds_cam, cfg)
+    t["prepare"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    results = register_pairs(views, T_base_cam_robot, cfg)
+    t["pairs"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     graph = reg.PoseGraph()
     for T in T_base_cam_robot:  # nodes map camera -> base, initialised at the robot's poses
         graph.nodes.append(reg.PoseGraphNode(np.asarray(T)))
-    edges = []
-    fine = cfg.icp_max_corr_m[-1]
-    icp_scale = 1.0 / cfg.icp_noise_m**2  # Open3D's information assumes unit noise per correspondence
-    for i in range(n):
-        for k in range(1, cfg.loop_closure_gap + 1):
-            j = i + k
-            if j >= n:
-                break
-            # ICP of view j (source) onto view i (target), from the robot's relative pose.
-            T_init = spatial.invert(T_base_cam_robot[i]) @ T_base_cam_robot[j]
-            res = icp_point_to_plane(clouds_cam[j], clouds_cam[i], T_init, cfg.icp_max_corr_m, cfg.icp_iterations)
-            odometry = k == 1
-            if not odometry and res.fitness < cfg.min_overlap:
-                continue
-            if odometry and res.fitness < 0.1:
-                raise RegistrationError(f"views {i} and {j} do not overlap (ICP fitness {res.fitness:.2f}); "
-                                        "plan the scan with more overlap between consecutive views")
-            info = reg.get_information_matrix_from_point_clouds(clouds_cam[j], clouds_cam[i], fine, res.transformation)
-            graph.edges.append(reg.PoseGraphEdge(j, i, res.transformation, info * icp_scale, uncertain=not odometry))
-            edges.append((j, i, float(res.fitness), float(res.inlier_rmse)))
+    edges, kept = [], []
+    for p in results:
+        odometry = p.source - p.target == 1
+        if not odometry and p.fitness < cfg.min_overlap:
+            continue
+        if odometry and p.fitness < 0.1:
+            raise RegistrationError(f"views {p.target} and {p.source} do not overlap (ICP fitness {p.fitness:.2f}); "
+                                    "plan the scan with more overlap between consecutive views")
+        graph.edges.append(reg.PoseGraphEdge(p.source, p.target, p.T, edge_information(p, cfg), uncertain=not odometry))
+        edges.append((p.source, p.target, p.fitness, p.rmse))
+        kept.append(p)
     reference = 0
     if cfg.anchor == "robot_prior":
         # A world node tied to every view by the robot's pose and its accuracy: the optimiser
@@ -104,19 +251,32 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
         for i, T in enumerate(T_base_cam_robot):
             graph.edges.append(reg.PoseGraphEdge(i, n, np.asarray(T), info_robot, uncertain=False))
     # Global optimisation with line process (eq. 6 + [27]).
-    option = reg.GlobalOptimizationOption(max_correspondence_distance=fine,
+    option = reg.GlobalOptimizationOption(max_correspondence_distance=cfg.icp_max_corr_m[-1],
                                           edge_prune_threshold=cfg.edge_prune_threshold,
                                           preference_loop_closure=1.0, reference_node=reference)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
                                 reg.GlobalOptimizationConvergenceCriteria(), option)
-    T_opt = [np.asarray(graph.nodes[i].pose) for i in range(n)]
+    T_opt = [np.asarray(graph.nodes[i].pose).copy() for i in range(n)]
     if cfg.anchor == "fit":
         # Re-anchor the graph (fixed on view 0) rigidly to all n robot poses.
         T_fix = fit_poses_rigidly(T_opt, T_base_cam_robot)
         T_opt = [T_fix @ T for T in T_opt]
-    merged = o3d.geometry.PointCloud()
-    for pcd, T in zip(full, T_opt):
-        merged += o3d.geometry.PointCloud(pcd).transform(T)
-    merged = merged.voxel_down_sample(cfg.merge_voxel_m)
-    return Reconstruction(merged, T_opt, edges)
+    t["graph"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    merged, v = merge_views(clouds_cam, T_opt, cfg.merge_voxel_m, cfg.max_merged_points)
+    t["merge"] = time.perf_counter() - t0
+    return Reconstruction(merged, T_opt, edges, kept, v, t)
+
+
+def edge_residuals(rec: Reconstruction) -> list[dict]:
+    """Per kept pair: how far the refined poses disagree with its ICP result (mm, deg), with its
+    fitness and inlier RMS (mm)."""
+    out = []
+    for p in rec.pairs:
+        T_rel = spatial.invert(rec.T_base_cam[p.target]) @ rec.T_base_cam[p.source]
+        dt, dr = spatial.pose_error(T_rel, p.T)
+        out.append({"source": p.source, "target": p.target, "fitness": p.fitness, "rmse_mm": p.rmse * 1e3,
+                    "correspondences": p.correspondences, "disagreement_mm": dt * 1e3,
+                    "disagreement_deg": float(np.degrees(dr))})
+    return out

@@ -624,6 +624,9 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
         return none(f"only {len(scene.objects)} scan points off the support plane")
     # 1. Hypotheses, scored against the scan's distance field.
     tau = max(verify_m, scene.spacing)
+    from peghole.perception.scan_guard import check_grid_budget  # bounded memory (issue #24)
+
+    check_grid_budget(scene.objects, 0.5 * tau, 2 * tau, "finding the part")
     covered_at = DistanceField(scene.objects, 0.5 * tau, 2 * tau).within(tau)  # farther is uncovered anyway
     starts: list[tuple[float, np.ndarray, str]] = []  # (coarse score, T_scene_model, origin)
 

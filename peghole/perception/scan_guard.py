@@ -1,0 +1,185 @@
+"""Bounded memory and sanity checks for recorded scans (issues #19, #24).
+
+A user's scan can hold anything: NaN rows, a few stray points metres away, coordinates of 1e12,
+millimetres read as metres, millions of points. Every step after loading allocates in
+proportion to the point count (KD-trees, the plane RANSAC's 64-plane chunks) or to the scan's
+bounding box over a cell size (the distance field of scene_match). So, on load and before
+matching:
+
+1. ``sanitize_points``  - drop non-finite rows (a warning above ``nan_warn_share``) and points
+   farther than ``max_abs_coordinate_m`` from the origin (no workcell is a kilometre wide);
+2. ``drop_stray_points`` - points far outside the bulk of the scan (beyond the box of its
+   ``stray_quantile`` .. 1 - ``stray_quantile`` quantiles by a margin) are dropped with a warning;
+3. ``cap_points``       - a voxel grid just coarse enough to keep at most ``max_points`` (a
+   warning names the numbers);
+4. ``check_against_part`` - the scan's size against the part's (units hints);
+5. ``check_grid_budget`` - called right before a voxel grid is allocated: refuses, with the
+   figures, a grid over ``max_grid_cells``.
+
+Warnings are ``ScanWarning`` (Python ``warnings``), which the CLI prints as one line each;
+refusals are ``ScanCheckError`` (a ``SensorError``: exit 2 on the command line).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from peghole.errors import SensorError
+
+BYTES_PER_GRID_CELL = 50  # scipy's distance_transform_edt peak (feature transform + distances), measured
+MAX_GRID_CELLS = 40_000_000  # ~2 GB at the peak: keeps any command under 4 GB
+
+
+class ScanWarning(UserWarning):
+    """A scan was usable after a repair (named in the message): NaN rows, stray points, a cap."""
+
+
+class ScanCheckError(SensorError):
+    """A scan cannot be used as given (units, size, budget); the message says what to change."""
+
+
+class ScanBudget(BaseModel):
+    """Memory budgets and sanity bounds applied to a recorded scan (metres)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_points: int = Field(600_000, ge=1000, description="more points are voxel-downsampled to this (a warning)")
+    max_abs_coordinate_m: float = Field(1.0e4, gt=0, description="points farther from the origin are not data")
+    nan_warn_share: float = Field(0.05, ge=0, le=1, description="warn when more than this share is NaN/inf")
+    stray_quantile: float = Field(0.001, ge=0, lt=0.5, description="the scan's bulk: inside these quantiles per axis")
+    stray_margin: float = Field(0.5, ge=0, description="points beyond the bulk's box by more than this x its "
+                                                       "diagonal (and 2 part sizes) are stray")
+    max_grid_cells: int = Field(MAX_GRID_CELLS, ge=1000, description="largest voxel grid (distance field) allowed")
+    max_part_ratio: float = Field(200.0, gt=1, description="a scan more than this x the part's size is refused")
+    min_part_ratio: float = Field(0.25, gt=0, lt=1, description="a scan less than this x the part's size is refused")
+
+
+def warn(message: str) -> None:
+    warnings.warn(message, ScanWarning, stacklevel=3)
+
+
+def _extent(P: np.ndarray) -> np.ndarray:
+    return P.max(0) - P.min(0) if len(P) else np.zeros(3)
+
+
+def sanitize_points(points: np.ndarray, source: str, budget: ScanBudget = ScanBudget()) -> np.ndarray:
+    """(N, 3) metres -> the finite points within ``max_abs_coordinate_m`` of the origin (float64).
+    Warns about a large NaN share; refuses when nothing is left, saying what the values were."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = len(P)
+    if n == 0:
+        raise ScanCheckError(f"{source}: the scan has no points")
+    finite = np.all(np.isfinite(P), axis=1)
+    n_bad = n - int(finite.sum())
+    if n_bad == n:
+        raise ScanCheckError(f"{source}: every one of its {n} points is NaN or infinite")
+    if n_bad > budget.nan_warn_share * n:
+        warn(f"{source}: {n_bad} of {n} points ({n_bad / n:.0%}) are NaN or infinite and were dropped")
+    P = P[finite]
+    far = np.max(np.abs(P), axis=1) > budget.max_abs_coordinate_m
+    if far.all():
+        raise ScanCheckError(f"{source}: every point lies more than {budget.max_abs_coordinate_m:g} m from the origin "
+                             f"(up to {np.max(np.abs(P)):.3g} m): not a scan in metres or millimetres; "
+                             "check the file and --units")
+    if far.any():
+        warn(f"{source}: {int(far.sum())} points more than {budget.max_abs_coordinate_m:g} m from the origin "
+             f"(up to {np.max(np.abs(P[far])):.3g} m) were dropped as invalid")
+        P = P[~far]
+    return P
+
+
+def drop_stray_points(points: np.ndarray, source: str, part_extent_m: float = 0.0,
+                      budget: ScanBudget = ScanBudget()) -> np.ndarray:
+    """The points without the strays: those farther outside the box of the per-axis
+    ``stray_quantile`` quantiles than ``stray_margin`` x the box's diagonal (and 2 part sizes).
+    A few stray points would otherwise blow up the scan's bounding box (and every grid over it)."""
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) < 100:
+        return P
+    q = budget.stray_quantile
+    lo, hi = np.quantile(P, q, axis=0), np.quantile(P, 1.0 - q, axis=0)
+    margin = max(budget.stray_margin * float(np.linalg.norm(hi - lo)), 2.0 * part_extent_m, 1e-3)
+    keep = np.all((P >= lo - margin) & (P <= hi + margin), axis=1)
+    n_out = len(P) - int(keep.sum())
+    if n_out:
+        far = float(np.max(np.maximum(lo - P[~keep], P[~keep] - hi)))
+        warn(f"{source}: {n_out} stray points (up to {far:.3g} m outside the bulk of the scan, "
+             f"{np.array2string(hi - lo, precision=3)} m) were dropped")
+        P = P[keep]
+    return P
+
+
+def voxel_for_budget(points: np.ndarray, max_points: int) -> float:
+    """The smallest voxel (m, within a factor 1.25) whose grid keeps at most ``max_points``."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    ext = _extent(points)
+    # Start from the surface estimate: N points over an area ~ (sum of the two largest sides)^2.
+    area = max(float(np.sort(ext)[1:].prod()), 1e-12)
+    v = max(np.sqrt(area / max_points), float(ext.max()) / 2e6, 1e-6)
+    while len(pcd.voxel_down_sample(v).points) > max_points:
+        v *= 1.25
+    return v
+
+
+def cap_points(points: np.ndarray, source: str, max_points: int) -> np.ndarray:
+    """At most ``max_points``: voxel-downsampled when there are more, with a warning naming the numbers."""
+    import open3d as o3d
+
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) <= max_points:
+        return P
+    v = voxel_for_budget(P, max_points)
+    out = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P)).voxel_down_sample(v).points)
+    warn(f"{source}: {len(P)} points are more than the cap of {max_points}: voxel-downsampled at {v * 1e3:.2f} mm "
+         f"to {len(out)} points (raise the cap with budget.max_points)")
+    return out
+
+
+def check_against_part(points: np.ndarray, part_extent_m: float, units: str, source: str,
+                       budget: ScanBudget = ScanBudget()) -> None:
+    """Refuse a scan whose size cannot hold the part (or would hold it a thousand times), with a
+    hint about the units: a millimetre scan read as metres is 1000 x too large, a metre scan read as
+    millimetres 1000 x too small. ``part_extent_m``: the part's bounding-box diagonal."""
+    d_scan = float(np.linalg.norm(_extent(points)))
+    ratio = d_scan / part_extent_m
+    what = f"{source}: the scan is {d_scan:.4g} m across ({len(points)} points, read as {units})"
+    part = f"the part is {part_extent_m * 1e3:.0f} mm across"
+    lo, hi = budget.min_part_ratio, budget.max_part_ratio
+    if ratio < lo:
+        hint = ("its values look like metres: give --units m" if units == "mm" and lo <= ratio * 1e3 <= hi
+                else "check --units, --roi and the workpiece")
+        raise ScanCheckError(f"{what}, but {part}: it is too small to hold the part; {hint}")
+    if ratio > hi:
+        hint = ("its values look like millimetres: give --units mm" if units == "m" and lo <= ratio * 1e-3 <= hi
+                else "crop it with --roi xmin,xmax,ymin,ymax,zmin,zmax (the scan's units) or check --units")
+        raise ScanCheckError(f"{what}, {ratio:.0f} x the part ({part}); {hint}")
+
+
+def check_grid_budget(points: np.ndarray, cell_m: float, margin_m: float, what: str,
+                      max_cells: int = MAX_GRID_CELLS) -> None:
+    """Refuse, before allocating it, a voxel grid of ``cell_m`` over the points' bounding box plus
+    ``margin_m`` that has more than ``max_cells`` cells."""
+    ext = _extent(np.asarray(points)) + 2 * margin_m + 3 * cell_m
+    cells = float(np.prod(np.ceil(ext / cell_m)))
+    if cells > max_cells:
+        raise ScanCheckError(
+            f"{what}: the scan spans {ext[0]:.2f} x {ext[1]:.2f} x {ext[2]:.2f} m; its {cell_m * 1e3:.1f} mm grid would "
+            f"have {cells:.3g} cells (~{cells * BYTES_PER_GRID_CELL / 2**30:.1f} GB), over the budget of {max_cells:.3g}; "
+            "crop it to the part's surroundings with --roi xmin,xmax,ymin,ymax,zmin,zmax (the scan's units)")
+
+
+def guard_scan(points: np.ndarray, source: str, budget: ScanBudget = ScanBudget(),
+               part_extent_m: float | None = None, units: str = "m") -> np.ndarray:
+    """The whole guard for one scan before matching: sanitize, drop strays, cap, check the size
+    against the part (when given). Returns the points to use (metres)."""
+    P = sanitize_points(points, source, budget)
+    P = drop_stray_points(P, source, part_extent_m or 0.0, budget)
+    P = cap_points(P, source, budget.max_points)
+    if part_extent_m is not None:
+        check_against_part(P, part_extent_m, units, source, budget)
+    return P
