@@ -50,7 +50,7 @@ class ReconstructResult:
     T_base_cam_input: list[np.ndarray]
     T_base_cam: list[np.ndarray]  # refined
     points: np.ndarray  # (N, 3) merged cloud, base frame, metres
-    labels: np.ndarray  # (N,) the view each merged point's voxel came from (the nearest view's point)
+    labels: np.ndarray  # (N,) the view each merged point came from
     merge_voxel_m: float
     view_points: list[int]
     pairs: list[dict]  # per pair: fitness, residual, disagreement after the optimisation
@@ -75,7 +75,6 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
     """Read, align, merge (no files written)."""
     import open3d as o3d
     import yaml
-    from scipy.spatial import cKDTree
 
     from peghole.perception.cloud_io import read_views
     from peghole.perception.reconstruct import edge_residuals, reconstruct
@@ -93,13 +92,7 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
     rec = reconstruct(clouds, T_in, job.reconstruct)
     t["reconstruct"] = time.perf_counter() - t0
     t |= {f"reconstruct_{k}": v for k, v in rec.timings_s.items()}
-    P = np.asarray(rec.cloud.points)
-    # Which view each merged point came from: the view with a point nearest to it (a sample per view).
-    t0 = time.perf_counter()
-    samples = [spatial.apply(T, np.asarray(c.voxel_down_sample(rec.merge_voxel_m).points)) for c, T in zip(clouds, rec.T_base_cam)]
-    owner = np.concatenate([np.full(len(s), i) for i, s in enumerate(samples)])
-    labels = owner[cKDTree(np.vstack(samples)).query(P)[1]] if len(P) else np.zeros(0, int)
-    t["labels"] = time.perf_counter() - t0
+    P, labels = np.asarray(rec.cloud.points), rec.labels
     pairs = edge_residuals(rec)
     counts = [len(s.points) for s in scans]
     return ReconstructResult(Path(job.views), units, [v["cloud"] for v in spec["views"]], spec.get("intrinsics"),

@@ -47,6 +47,7 @@ class Reconstruction:
     pairs: list[PairResult] = field(default_factory=list)
     merge_voxel_m: float = 0.0  # the voxel the merged cloud was taken at (coarser than the config's when capped)
     timings_s: dict = field(default_factory=dict)
+    labels: np.ndarray | None = None  # (N,) the view each merged point came from
 
 
 def icp_point_to_plane(source, target, T_init: np.ndarray, max_corr: tuple[float, ...], iterations: int,
@@ -112,33 +113,32 @@ def fit_poses_rigidly(T_src: list[np.ndarray], T_dst: list[np.ndarray], depth: f
     return spatial.transform_from(R, cb - R @ ca)
 
 
-def stage_voxels(view, cfg: ReconstructConfig) -> list[float]:
-    """The voxel of each ICP pass for one view: ``voxel_m``, coarsened until the view holds at most
-    ``icp_max_points`` (the voxel budget), and for a wide pass at least its correspondence distance
-    / ``corr_per_voxel`` (a coarse pass needs no fine points)."""
-    from peghole.perception.scan_guard import voxel_for_budget
-
-    v = cfg.voxel_m
-    if len(view.points) > cfg.icp_max_points:
-        v = max(v, voxel_for_budget(np.asarray(view.points), cfg.icp_max_points))
-    return [max(v, d / cfg.corr_per_voxel) for d in cfg.icp_max_corr_m]
-
-
 def prepare_view(pcd, cfg: ReconstructConfig) -> list:
-    """One view's ICP pyramid (one cloud per pass of ``icp_max_corr_m``, each voxel-downsampled
-    and with its normals towards the camera), built once: points beyond ``max_depth_m`` left out."""
+    """One view's ICP pyramid, built once: one cloud per pass of ``icp_max_corr_m``, each on a
+    voxel grid with its normals towards the camera. The finest grid is ``voxel_m``, coarsened
+    until the view holds at most ``icp_max_points`` (the voxel budget); a wide pass runs on a
+    grid of at least its correspondence distance / ``corr_per_voxel`` (it needs no fine points).
+    Points beyond ``max_depth_m`` (camera z) are left out."""
     import open3d as o3d
 
+    from peghole.perception.scan_guard import voxel_downsample
+
+    P = np.asarray(pcd.points)
     if cfg.max_depth_m is not None:
-        P = np.asarray(pcd.points)
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[P[:, 2] <= cfg.max_depth_m]))
+        P = P[P[:, 2] <= cfg.max_depth_m]
+    v = cfg.voxel_m
+    fine = voxel_downsample(P, v)
+    while len(fine) > cfg.icp_max_points:
+        v *= max(1.1, np.sqrt(len(fine) / cfg.icp_max_points))  # a surface's cells grow as 1 / voxel²
+        fine = voxel_downsample(P, v)
     levels: dict[float, object] = {}
     out = []
-    for v in stage_voxels(pcd, cfg):
-        key = round(v, 9)
+    for d in cfg.icp_max_corr_m:
+        vk = max(v, d / cfg.corr_per_voxel)
+        key = round(vk, 9)
         if key not in levels:
-            down = pcd.voxel_down_sample(v)
-            estimate_normals(down, max(cfg.normal_radius_m, 2.5 * v), cfg.normal_max_nn, np.zeros(3))
+            down = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(fine if vk == v else voxel_downsample(fine, vk)))
+            estimate_normals(down, max(cfg.normal_radius_m, 2.5 * vk), cfg.normal_max_nn, np.zeros(3))
             levels[key] = down
         out.append(levels[key])
     return out
@@ -187,25 +187,24 @@ def register_pairs(views: list, T_base_cam_robot: list[np.ndarray], cfg: Reconst
 
 def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, max_points: int):
     """The views in the base frame on one voxel grid: each view downsampled first (so the union
-    never holds every raw point), the grid coarsened by 1.25 x until at most ``max_points`` remain.
-    Returns (open3d PointCloud, voxel used)."""
-    import open3d as o3d
-
-    from peghole.perception.scan_guard import warn
+    never holds every raw point), the grid coarsened until at most ``max_points`` remain (a
+    warning). Returns ((N, 3) points, (N,) the view each point came from, the voxel used)."""
+    from peghole.perception.scan_guard import voxel_downsample, warn
 
     v = voxel_m
+    per_view = sum(len(c.points) for c in clouds_cam) > 4 * max_points  # else the union, as the seed does
     while True:
-        merged = o3d.geometry.PointCloud()
-        for pcd, T in zip(clouds_cam, T_base_cam):
-            merged += pcd.voxel_down_sample(v).transform(T)
-        merged = merged.voxel_down_sample(v)
-        if len(merged.points) <= max_points:
+        parts = [spatial.apply(T, voxel_downsample(np.asarray(c.points), v) if per_view else np.asarray(c.points))
+                 for c, T in zip(clouds_cam, T_base_cam)]
+        labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+        P, labels = voxel_downsample(np.vstack(parts), v, labels)
+        if len(P) <= max_points:
             break
-        v *= max(1.1, np.sqrt(len(merged.points) / max_points))  # a surface's points grow as 1 / voxel²
+        v *= max(1.1, np.sqrt(len(P) / max_points))  # a surface's points grow as 1 / voxel²
     if v != voxel_m:
         warn(f"the merged cloud would hold more than {max_points} points at {voxel_m * 1e3:.1f} mm: merged at "
-             f"{v * 1e3:.1f} mm instead ({len(merged.points)} points; raise reconstruct.max_merged_points)")
-    return merged, v
+             f"{v * 1e3:.1f} mm instead ({len(P)} points; raise reconstruct.max_merged_points)")
+    return P, labels, v
 
 
 def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> Reconstruction:
@@ -264,9 +263,10 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
         T_opt = [T_fix @ T for T in T_opt]
     t["graph"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    merged, v = merge_views(clouds_cam, T_opt, cfg.merge_voxel_m, cfg.max_merged_points)
+    P, labels, v = merge_views(clouds_cam, T_opt, cfg.merge_voxel_m, cfg.max_merged_points)
+    merged = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     t["merge"] = time.perf_counter() - t0
-    return Reconstruction(merged, T_opt, edges, kept, v, t)
+    return Reconstruction(merged, T_opt, edges, kept, v, t, labels)
 
 
 def edge_residuals(rec: Reconstruction) -> list[dict]:

@@ -84,6 +84,10 @@ def sanitize_points(points: np.ndarray, source: str, budget: ScanBudget = ScanBu
         raise ScanCheckError(f"{source}: every point lies more than {budget.max_abs_coordinate_m:g} m from the origin "
                              f"(up to {np.max(np.abs(P)):.3g} m): not a scan in metres or millimetres; "
                              "check the file and --units")
+    if far.sum() > 0.5 * len(P):
+        raise ScanCheckError(f"{source}: {int(far.sum())} of {len(P)} points lie more than {budget.max_abs_coordinate_m:g} m "
+                             f"from the origin (up to {np.max(np.abs(P)):.3g} m): not a scan in metres or millimetres; "
+                             "check the file and --units")
     if far.any():
         warn(f"{source}: {int(far.sum())} points more than {budget.max_abs_coordinate_m:g} m from the origin "
              f"(up to {np.max(np.abs(P[far])):.3g} m) were dropped as invalid")
@@ -112,29 +116,59 @@ def drop_stray_points(points: np.ndarray, source: str, part_extent_m: float = 0.
     return P
 
 
-def voxel_for_budget(points: np.ndarray, max_points: int) -> float:
-    """The smallest voxel (m, within a factor 1.25) whose grid keeps at most ``max_points``."""
-    import open3d as o3d
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) int64 voxel index of each point (a single key per cell; the scan's extent has been
+    bounded by sanitize_points, so the cells fit; else (N, 3) rows)."""
+    q = np.floor((points - (points.min(0) - 0.5 * voxel)) / voxel).astype(np.int64)  # Open3D's grid
+    n = q.max(0) + 1
+    if float(n[0]) * float(n[1]) * float(n[2]) < 2**62:
+        return (q[:, 0] * n[1] + q[:, 1]) * n[2] + q[:, 2]
+    return q
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    ext = _extent(points)
-    # Start from the surface estimate: N points over an area ~ (sum of the two largest sides)^2.
-    area = max(float(np.sort(ext)[1:].prod()), 1e-12)
-    v = max(np.sqrt(area / max_points), float(ext.max()) / 2e6, 1e-6)
-    while len(pcd.voxel_down_sample(v).points) > max_points:
-        v *= 1.25
+
+def voxel_downsample(points: np.ndarray, voxel: float, labels: np.ndarray | None = None):
+    """The centroid of the points in each ``voxel`` cell (numpy: one sort; faster than Open3D's
+    hash map on a 640x480 view). With ``labels`` (N,) also returns each cell's label (that of its
+    first point in sorted order)."""
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) == 0:
+        return (P, np.zeros(0, int)) if labels is not None else P
+    keys = voxel_keys(P, voxel)
+    if keys.ndim == 2:  # a huge extent: rows (rare; the slow path)
+        _, first, inv, cnt = np.unique(keys, axis=0, return_index=True, return_inverse=True, return_counts=True)
+        inv = inv.ravel()
+        out = np.column_stack([np.bincount(inv, P[:, k], len(cnt)) for k in range(3)]) / cnt[:, None]
+        return (out, np.asarray(labels)[first]) if labels is not None else out
+    order = np.argsort(keys, kind="stable")
+    k = keys[order]
+    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    cnt = np.diff(np.r_[start, len(k)])
+    out = np.add.reduceat(P[order], start, axis=0) / cnt[:, None]
+    return (out, np.asarray(labels)[order[start]]) if labels is not None else out
+
+
+def voxel_for_budget(points: np.ndarray, max_points: int) -> float:
+    """A voxel (m) whose grid keeps at most ``max_points`` (the smallest within ~10 %)."""
+    P = np.asarray(points, dtype=np.float64)
+    ext = _extent(P)
+    # Start from the surface estimate: N points over an area ~ (the two largest sides)^2, then
+    # correct by the measured count (a surface's cells grow as 1 / voxel^2).
+    v = max(np.sqrt(max(float(np.sort(ext)[1:].prod()), 1e-12) / max_points), float(ext.max()) / 2e6, 1e-6)
+    for _ in range(20):
+        n = len(voxel_downsample(P, v))
+        if n <= max_points:
+            return v
+        v *= max(1.1, np.sqrt(n / max_points))
     return v
 
 
 def cap_points(points: np.ndarray, source: str, max_points: int) -> np.ndarray:
     """At most ``max_points``: voxel-downsampled when there are more, with a warning naming the numbers."""
-    import open3d as o3d
-
     P = np.asarray(points, dtype=np.float64)
     if len(P) <= max_points:
         return P
     v = voxel_for_budget(P, max_points)
-    out = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P)).voxel_down_sample(v).points)
+    out = voxel_downsample(P, v)
     warn(f"{source}: {len(P)} points are more than the cap of {max_points}: voxel-downsampled at {v * 1e3:.2f} mm "
          f"to {len(out)} points (raise the cap with budget.max_points)")
     return out

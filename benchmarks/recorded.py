@@ -1,0 +1,181 @@
+"""Recorded data at real size (issue #24): long simulated sequences with known truth through
+`peghole reconstruct`, and the real SICK scan through the memory / tolerance path of `localize`.
+
+    python benchmarks/recorded.py --scene room --views 20          # Kinect-like room, 640x480
+    python benchmarks/recorded.py --scene workcell --views 20      # the panel workcell, D435-like
+    python benchmarks/recorded.py --real                           # SICK scan: no ROI, strays, NaN, units
+    python benchmarks/recorded.py ... --edge-weight measured --json out.json
+
+Each alignment runs as its own `peghole reconstruct` process (so wall time and peak RSS are the
+command's, read from wait4); the input poses are the truth off by --error-mm / --error-deg per
+view (random directions). Errors are reported absolute and after the best rigid map of the
+refined trajectory onto the truth (the gauge no scan can tell when every input pose is off).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from peghole.perception.cloud_io import write_views  # noqa: E402
+from peghole.sim.room import off_by, pose_errors, simulate_recording  # noqa: E402
+
+SICK = ROOT.parent / "shared" / "data" / "real" / "sick_pointcloud_matching"
+ROOM_CONFIG = {"reconstruct": {"voxel_m": 0.02, "normal_radius_m": 0.06, "icp_max_corr_m": [0.1, 0.04, 0.015],
+                               "icp_max_points": 20000, "max_depth_m": 2.5, "merge_voxel_m": 0.01}}
+WORKCELL_CONFIG = {"reconstruct": {"voxel_m": 0.006, "normal_radius_m": 0.015, "icp_max_corr_m": [0.03, 0.01, 0.004],
+                                   "icp_max_points": 20000, "merge_voxel_m": 0.003}}
+
+
+def machine() -> dict:
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True).stdout.strip())
+    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
+            "loadavg_start": os.getloadavg()}
+
+
+def run_measured(cmd: list[str], timeout_s: float = 900) -> dict:
+    """Run a command; its exit code, wall time, peak RSS (wait4) and the last lines it printed."""
+    env = os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "200"}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile() as log:
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        deadline = time.time() + timeout_s
+        while True:
+            pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.time() > deadline:
+                p.kill()
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+        log.seek(0)
+        out = log.read().decode(errors="replace")
+    return {"rc": os.waitstatus_to_exitcode(status), "wall_s": wall, "peak_rss_mb": ru.ru_maxrss / 1024,
+            "output": [line for line in out.splitlines() if line.strip()][-6:]}
+
+
+def simulate(scene: str, n: int, seed: int, error_mm: float, error_deg: float):
+    """(camera-frame clouds, true poses, input poses) of a simulated sequence."""
+    rng = np.random.default_rng(seed)
+    if scene == "room":
+        rv = simulate_recording(n, rng, error_mm * 1e-3, error_deg)
+        return rv.clouds_cam, rv.T_world_cam_true, rv.T_world_cam_input
+    from peghole.cad import load_workpiece
+    from peghole.config import LocalizeJob
+    from peghole.sensors.camera import points_from_depth
+    from peghole.sim.scan import simulate_scan
+
+    job = LocalizeJob()
+    job.scan.n_views = n
+    job.scan.arc_deg = 90.0
+    scan = simulate_scan(load_workpiece("panel"), job.scene, job.camera, job.scan, rng)
+    clouds = [points_from_depth(v.depth, v.K)[0] for v in scan.views]
+    return clouds, scan.T_base_cam_true, [off_by(T, rng, error_mm * 1e-3, error_deg) for T in scan.T_base_cam_true]
+
+
+def bench_sequence(args) -> dict:
+    t0 = time.perf_counter()
+    clouds, T_true, T_in = simulate(args.scene, args.views, args.seed, args.error_mm, args.error_deg)
+    t_sim = time.perf_counter() - t0
+    cfg = json.loads(json.dumps(ROOM_CONFIG if args.scene == "room" else WORKCELL_CONFIG))
+    cfg["reconstruct"] |= {"edge_weight": args.edge_weight, "robot_sigma_m": args.error_mm * 1e-3,
+                           "robot_sigma_deg": args.error_deg}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        write_views(tmp / "views", clouds, T_in, "m")
+        (tmp / "config.yaml").write_text(yaml.safe_dump(cfg | {"views": str(tmp / "views")}))
+        run = run_measured([sys.executable, "-m", "peghole.cli", "reconstruct", "--views", str(tmp / "views"),
+                            "--out", str(tmp / "out"), "--config", str(tmp / "config.yaml"), "--json", str(tmp / "r.json")])
+        if run["rc"] != 0:
+            return {"scene": args.scene, "run": run}
+        rep = json.loads((tmp / "r.json").read_text())
+        T_out = [np.asarray(T) for T in rep["T_base_cam_refined"]]
+    e_in, e_out, e_al = pose_errors(T_in, T_true), pose_errors(T_out, T_true), pose_errors(T_out, T_true, align=True)
+
+    def stats(e):
+        return {"max_mm": float(e[0].max() * 1e3), "mean_mm": float(e[0].mean() * 1e3), "max_deg": float(e[1].max()),
+                "mean_deg": float(e[1].mean())}
+
+    return {"scene": args.scene, "views": args.views, "points_per_view": int(np.mean([len(c) for c in clouds])),
+            "seed": args.seed, "edge_weight": args.edge_weight, "simulate_s": t_sim,
+            "command_wall_s": run["wall_s"], "alignment_s": rep["timings_s"]["reconstruct"],
+            "timings_s": rep["timings_s"], "peak_rss_mb": run["peak_rss_mb"], "merged_points": rep["merged_points"],
+            "input_error": stats(e_in), "refined_error": stats(e_out), "refined_error_gauge_aligned": stats(e_al),
+            "config": cfg["reconstruct"]}
+
+
+def bench_real(args) -> list[dict]:
+    """The SICK scan through `peghole localize --cloud` without a ROI and with bad variants of it."""
+    import open3d as o3d
+
+    P = np.asarray(o3d.io.read_point_cloud(str(SICK / "data.ply")).points)
+    rng = np.random.default_rng(0)
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        nan = P.copy()
+        nan[rng.random(len(P)) < 0.43] = np.nan
+        cases = {"as recorded, no ROI": (P, "mm"), "two stray points 5 m away": (np.vstack([P, [[5000, 0, 0], [0, 5000, 300]]]), "mm"),
+                 "x 1e12": (P * 1e12, "mm"), "43 % NaN": (nan, "mm"), "metre data given as mm": (P * 1e-3, "mm"),
+                 "millimetre data without --units": (P, "m"), "40 points at +-1e30": (rng.choice([-1e30, 1e30], (40, 3)), "mm")}
+        for i, (name, (Q, units)) in enumerate(cases.items()):
+            f = tmp / f"case{i}.npy"
+            np.save(f, Q)
+            r = run_measured([sys.executable, "-m", "peghole.cli", "localize", "--cloud", str(f), "--units", units,
+                              "--workpiece", str(SICK / "V2D63xModel.ply")])
+            out.append({"case": name, **r})
+            print(f"{name:34s} rc {r['rc']}  {r['wall_s']:6.1f} s  {r['peak_rss_mb']:7.0f} MB  {r['output'][-1][:110]}", flush=True)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", choices=["room", "workcell"], default="room")
+    ap.add_argument("--views", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--error-mm", type=float, default=5.0)
+    ap.add_argument("--error-deg", type=float, default=1.0)
+    ap.add_argument("--edge-weight", choices=["constant", "measured"], default="constant")
+    ap.add_argument("--real", action="store_true", help="the SICK scan's memory / tolerance path instead")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    result = machine()
+    if args.real:
+        result["real"] = bench_real(args)
+    else:
+        r = bench_sequence(args)
+        result["sequence"] = r
+        if "refined_error" in r:
+            print(f"{r['scene']}: {r['views']} views x {r['points_per_view']} points, {r['edge_weight']} weights: "
+                  f"alignment {r['alignment_s']:.1f} s (command {r['command_wall_s']:.1f} s, peak {r['peak_rss_mb']:.0f} MB)")
+            for k in ("input_error", "refined_error", "refined_error_gauge_aligned"):
+                e = r[k]
+                print(f"  {k:28s} max {e['max_mm']:6.2f} mm {e['max_deg']:6.3f} deg   mean {e['mean_mm']:6.2f} mm "
+                      f"{e['mean_deg']:6.3f} deg")
+        else:
+            print("reconstruct failed:", r["run"])
+    result["loadavg_end"] = os.getloadavg()
+    print("load average", result["loadavg_start"], "->", result["loadavg_end"])
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

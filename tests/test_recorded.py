@@ -1,0 +1,274 @@
+"""Recorded data at real size (issue #24, and #19's first bullet): bounded memory on bad scans,
+tolerant pose matrices, and `peghole reconstruct --views` on a simulated recording.
+
+The command-line cases run `python -m peghole.cli` in a subprocess and read its peak RSS from
+wait4, so "bounded memory" is measured on the command a user runs.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from peghole import spatial
+from peghole.errors import PegholeError
+from peghole.perception import scan_guard
+from peghole.perception.scan_guard import ScanBudget, ScanCheckError, ScanWarning
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args: str, timeout_s: float = 600) -> tuple[int, str, float]:
+    """(exit code, stdout + stderr, peak RSS in MB) of `python -m peghole.cli ARGS`."""
+    env = os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "400"}
+    with open(os.devnull, "wb") as _:
+        p = subprocess.Popen([sys.executable, "-m", "peghole.cli", *args], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+    out = b""
+    deadline = time.time() + timeout_s
+    while True:
+        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            break
+        if time.time() > deadline:
+            p.kill()
+        time.sleep(0.05)
+    out = p.stdout.read().decode(errors="replace")
+    return os.waitstatus_to_exitcode(status), out, ru.ru_maxrss / 1024
+
+
+@pytest.fixture(scope="module")
+def table_scan():
+    """A 0.8 x 0.8 m table at 4 mm spacing with the built-in panel lying on it (metres)."""
+    from peghole.cad import load_workpiece
+
+    panel = load_workpiece("panel")
+    g = np.arange(0.0, 0.8, 0.004)
+    X, Y = np.meshgrid(g, g)
+    table = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    S = np.asarray(panel.mesh.sample(30000, return_index=False))
+    S = S[S[:, 2] > S[:, 2].min() + 1e-4] - [*S[:, :2].mean(0), S[:, 2].min()] + [0.4, 0.4, 0.0]
+    return np.vstack([table, S])
+
+
+# ----------------------------------------------------------------------------- transforms
+
+
+def _rotation_off_by(err: float, seed: int = 0) -> np.ndarray:
+    R = spatial.rotvec_to_matrix(np.random.default_rng(seed).normal(size=3))
+    return R + err * np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+
+@pytest.mark.parametrize("err", [1.2e-6, 1.6e-4, 4e-4])
+def test_check_transform_orthonormalizes_within_tolerance(err):
+    """A 6-decimal pose file (~1e-6) and the Kinect recording's poses (1.6e-4) are accepted: the
+    rotation is replaced by the nearest one with a warning that gives the figure."""
+    T = spatial.transform_from(_rotation_off_by(err), [0.1, 0.2, 0.3])
+    with pytest.warns(spatial.TransformWarning, match=r"off orthonormal by"):
+        out = spatial.check_transform(T, "T_base_cam")
+    assert spatial.orthonormality_error(out[:3, :3]) < 1e-12
+    assert np.allclose(out[:3, 3], [0.1, 0.2, 0.3]) and np.array_equal(out[3], [0, 0, 0, 1])
+    R0 = _rotation_off_by(0.0)  # the rotation the file meant: the repair lands within the error of it
+    assert spatial.rotation_angle(R0.T @ out[:3, :3]) < err
+
+
+def test_check_transform_silent_when_exact_and_refuses_beyond_with_the_figure():
+    T = spatial.transform_from(_rotation_off_by(0.0), [0.0, 0.0, 0.5])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(spatial.check_transform(T), T)
+    bad = _rotation_off_by(5e-3)
+    figure = f"{spatial.orthonormality_error(bad):.3g}"
+    assert 4e-3 < float(figure) < 8e-3
+    with pytest.raises(PegholeError, match=rf"T_bad .*not orthonormal: .* = {figure}, more than the tolerance 0\.001"):
+        spatial.check_transform(spatial.transform_from(bad), "T_bad")
+    with pytest.raises(PegholeError, match="orthonormal"):  # a reflection is not repaired
+        spatial.check_transform(np.diag([1.0, 1.0, -1.0, 1.0]))
+
+
+def test_views_folder_with_recorded_pose_precision(tmp_path):
+    """poses.yaml whose rotations are off by 1.6e-4 (as the public Kinect recording's) is read, each
+    pose orthonormalized, one warning per view."""
+    from peghole.perception.cloud_io import read_views, write_views
+
+    rng = np.random.default_rng(1)
+    T = [spatial.transform_from(_rotation_off_by(1.6e-4, i), [0.1 * i, 0, 1]) for i in range(3)]
+    write_views(tmp_path, [rng.normal(size=(500, 3)) for _ in T], T)
+    with pytest.warns(spatial.TransformWarning) as caught:
+        scans, units = read_views(tmp_path)
+    assert len([w for w in caught if issubclass(w.category, spatial.TransformWarning)]) == 3
+    for s in scans:
+        assert spatial.orthonormality_error(s.T_base_cam[:3, :3]) < 1e-12
+
+
+# ----------------------------------------------------------------------------- scan guard (in-process)
+
+
+def test_guard_warns_about_nan_share_and_drops_strays(table_scan):
+    P = table_scan.copy()
+    P[np.random.default_rng(0).random(len(P)) < 0.43] = np.nan
+    P = np.vstack([P, [[5.4, 0.0, 0.0], [0.0, 5.4, 0.3]]])  # two stray points 5 m away
+    with pytest.warns(ScanWarning) as caught:
+        Q = scan_guard.guard_scan(P, "scan", ScanBudget(), part_extent_m=0.52)
+    msgs = [str(w.message) for w in caught]
+    assert any("are NaN or infinite" in m and "(43%)" in m for m in msgs), msgs
+    assert any(m.startswith("scan: 2 stray points") for m in msgs), msgs
+    assert np.all(np.isfinite(Q)) and np.ptp(Q, axis=0).max() < 0.81  # the box is the table's again
+
+
+def test_guard_caps_points_with_the_numbers():
+    P = np.random.default_rng(0).uniform(0, 1, (300_000, 3)) * [1, 1, 0.001]
+    with pytest.warns(ScanWarning, match=r"scan: 300000 points are more than the cap of 100000: voxel-downsampled at"):
+        Q = scan_guard.cap_points(P, "scan", 100_000)
+    assert 60_000 < len(Q) <= 100_000
+
+
+@pytest.mark.parametrize("scale,units,match", [
+    (1e-3, "mm", r"too small to hold the part; its values look like metres: give --units m"),
+    (1e3, "m", r"its values look like millimetres: give --units mm"),
+])
+def test_guard_units_hints(table_scan, scale, units, match):
+    with pytest.raises(ScanCheckError, match=match):
+        scan_guard.check_against_part(table_scan * scale, 0.52, units, "scan")
+
+
+def test_grid_budget_refuses_before_allocating():
+    P = np.array([[0.0, 0.0, 0.0], [6.0, 6.0, 2.6]])
+    with pytest.raises(ScanCheckError, match=r"the scan spans 6\.\d+ x 6\.\d+ x 2\.\d+ m; its 2\.0 mm grid would have "
+                                             r".* cells .* crop it .* --roi"):
+        scan_guard.check_grid_budget(P, 0.002, 0.008, "finding the part")
+    scan_guard.check_grid_budget(P * 0.1, 0.002, 0.008, "finding the part")  # 0.6 m: fits
+
+
+# ----------------------------------------------------------------------------- bad scans on the command line
+
+
+def _save(tmp_path: Path, name: str, P: np.ndarray) -> str:
+    f = tmp_path / name
+    np.save(f, P)
+    return str(f)
+
+
+@pytest.mark.parametrize("case,units,message", [
+    ("x1e12", "mm", "points lie more than 10000 m from the origin (up to 7.96e+08 m): not a scan in metres"),
+    ("pm1e30", "mm", "every point lies more than 10000 m from the origin (up to 1e+27 m)"),
+    ("metres_as_mm", "mm", "its values look like metres: give --units m"),
+    ("mm_as_metres", "m", "its values look like millimetres: give --units mm"),
+    ("all_nan", "m", "every one of its"),
+])
+def test_bad_scan_exits_2_with_one_line(tmp_path, table_scan, case, units, message):
+    P = {"x1e12": table_scan * 1e12, "pm1e30": np.random.default_rng(0).choice([-1e30, 1e30], (40, 3)),
+         "metres_as_mm": table_scan, "mm_as_metres": table_scan * 1e3,
+         "all_nan": np.full((100, 3), np.nan)}[case]
+    rc, out, rss = run_cli("localize", "--cloud", _save(tmp_path, f"{case}.npy", P), "--units", units,
+                           "--workpiece", "panel")
+    assert rc == 2, out
+    assert message in out and "Traceback" not in out, out
+    assert rss < 1000, rss
+
+
+def test_stray_points_and_nan_do_not_blow_up_memory(tmp_path, table_scan):
+    """Two stray points 5 m away (unguarded: a ~9 GB distance grid and a MemoryError) and 43 % NaN:
+    the run warns, finds the plate and stays far below 4 GB."""
+    P = table_scan.copy()
+    rng = np.random.default_rng(0)
+    P = P[rng.permutation(len(P))]
+    P[rng.random(len(P)) < 0.43] = np.nan
+    P = np.vstack([P, [[5.4, 0.4, 0.0], [0.4, 5.4, 0.3]]])
+    rc, out, rss = run_cli("localize", "--cloud", _save(tmp_path, "stray.npy", P), "--workpiece", "panel")
+    assert "Traceback" not in out, out
+    assert "2 stray points" in out and "are NaN or infinite and were dropped" in out, out
+    assert rc == 0 and "found" in out, out
+    assert rss < 1500, rss
+
+
+def test_a_merged_room_cloud_is_capped_and_refused_with_a_roi_hint(tmp_path):
+    """3.6 M points of a 6 x 6 x 2.6 m room (the merged Kinect cloud that took 24 GB): capped with a
+    warning, then refused with the grid figure and the --roi hint, in bounded memory."""
+    rng = np.random.default_rng(0)
+    n = 3_600_000
+    P = rng.uniform(0, 1, (n, 3)) * [6.0, 6.0, 2.6]
+    face = rng.integers(0, 3, n)  # floor, and two walls
+    P[face == 0, 2] = 0.0
+    P[face == 1, 0] = 0.0
+    P[face == 2, 1] = 0.0
+    P[: n // 20] = rng.uniform(0, 1, (n // 20, 3)) * [6.0, 6.0, 1.0]  # clutter in the room
+    rc, out, rss = run_cli("localize", "--cloud", _save(tmp_path, "room.npy", P), "--workpiece", "panel")
+    assert rc == 2, out
+    assert "3600000 points are more than the cap of 600000" in out, out
+    assert "grid would have" in out and "--roi" in out and "Traceback" not in out, out
+    assert rss < 2000, rss
+
+
+# ----------------------------------------------------------------------------- peghole reconstruct
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """8 views (320 x 240) of the simulated room, input poses off by 5 mm / 1 deg, as a views folder."""
+    from peghole.perception.cloud_io import write_views
+    from peghole.sim.room import simulate_recording
+
+    rv = simulate_recording(8, np.random.default_rng(3), 0.005, 1.0, width=320, height=240)
+    folder = tmp_path_factory.mktemp("recording")
+    write_views(folder / "views", rv.clouds_cam, rv.T_world_cam_input, "mm")
+    cfg = {"views": str(folder / "views"),
+           "reconstruct": {"voxel_m": 0.02, "normal_radius_m": 0.06, "icp_max_corr_m": [0.1, 0.04, 0.015],
+                           "max_depth_m": 2.5, "merge_voxel_m": 0.01, "robot_sigma_m": 0.005, "robot_sigma_deg": 1.0}}
+    (folder / "config.yaml").write_text(yaml.safe_dump(cfg))
+    return folder, rv
+
+
+def test_reconstruct_command_refines_the_poses(recording):
+    from peghole.perception.cloud_io import read_views
+    from peghole.sim.room import pose_errors
+
+    folder, rv = recording
+    out = folder / "out"
+    rc, text, rss = run_cli("reconstruct", "--views", str(folder / "views"), "--out", str(out),
+                            "--config", str(folder / "config.yaml"), "--json", str(folder / "r.json"))
+    assert rc == 0, text
+    for name in ("merged.ply", "poses.yaml", "residuals.json", "top_view.png", "config.yaml"):
+        assert (out / name).is_file(), name
+    scans, units = read_views(out)  # the refined poses.yaml is itself a views folder
+    assert units == "mm" and len(scans) == 8
+    T_out = [s.T_base_cam for s in scans]
+    t_in, r_in = pose_errors(rv.T_world_cam_input, rv.T_world_cam_true, align=True)
+    t_out, r_out = pose_errors(T_out, rv.T_world_cam_true, align=True)
+    assert np.mean(t_out) < 0.5 * np.mean(t_in) and np.mean(r_out) < 0.3 * np.mean(r_in), (t_out, r_out)
+    assert np.max(r_out) < 0.25 and np.max(t_out) < 0.006, (t_out, r_out)  # measured: 0.15 deg, 4.3 mm
+    import json
+
+    rep = json.loads((folder / "r.json").read_text())
+    assert len(rep["per_view"]) == 8 and all(v["pairs"] >= 1 for v in rep["per_view"])
+    assert all(0 < p["rmse_mm"] < 10 for p in rep["pairs"])
+    assert rss < 1500, rss
+
+
+def test_reconstruct_bad_input_exits_2(tmp_path, recording):
+    folder, _ = recording
+    rc, out, _ = run_cli("reconstruct", "--views", str(tmp_path / "missing"))
+    assert rc == 2 and "not a folder" in out, out
+    # a rotation off by 0.01: refused with the figure
+    doc = yaml.safe_load((folder / "views" / "poses.yaml").read_text())
+    doc["views"][0]["T_base_cam"][0][1] += 0.01
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in (folder / "views").iterdir():
+        if f.suffix == ".ply":
+            (bad / f.name).symlink_to(f)
+    (bad / "poses.yaml").write_text(yaml.safe_dump(doc))
+    rc, out, _ = run_cli("reconstruct", "--views", str(bad), "--out", str(tmp_path / "o"))
+    assert rc == 2 and "not orthonormal" in out and "tolerance 0.001" in out and "Traceback" not in out, out
+    # an output folder that is a file: refused before the work
+    (tmp_path / "file").write_text("x")
+    rc, out, _ = run_cli("reconstruct", "--views", str(folder / "views"), "--out", str(tmp_path / "file"))
+    assert rc == 2 and "is a file" in out, out
