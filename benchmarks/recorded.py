@@ -35,9 +35,11 @@ from peghole.sim.room import off_by, pose_errors, simulate_recording  # noqa: E4
 
 SICK = ROOT.parent / "shared" / "data" / "real" / "sick_pointcloud_matching"
 ROOM_CONFIG = {"reconstruct": {"voxel_m": 0.02, "normal_radius_m": 0.06, "icp_max_corr_m": [0.1, 0.04, 0.015],
-                               "icp_max_points": 20000, "max_depth_m": 2.5, "merge_voxel_m": 0.01}}
+                               "icp_max_points": 20000, "max_depth_m": 2.5, "merge_voxel_m": 0.01,
+                               "loop_closure_gap": 6, "loop_closure_init": "odometry"}}
 WORKCELL_CONFIG = {"reconstruct": {"voxel_m": 0.006, "normal_radius_m": 0.015, "icp_max_corr_m": [0.03, 0.01, 0.004],
-                                   "icp_max_points": 20000, "merge_voxel_m": 0.003}}
+                                   "icp_max_points": 20000, "merge_voxel_m": 0.003, "loop_closure_gap": 6,
+                                   "loop_closure_init": "odometry"}}
 
 
 def machine() -> dict:
@@ -67,7 +69,8 @@ def run_measured(cmd: list[str], timeout_s: float = 900) -> dict:
         wall = time.perf_counter() - t0
         log.seek(0)
         out = log.read().decode(errors="replace")
-    return {"rc": os.waitstatus_to_exitcode(status), "wall_s": wall, "peak_rss_mb": ru.ru_maxrss / 1024,
+    return {"rc": os.waitstatus_to_exitcode(status), "wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime,
+            "peak_rss_mb": ru.ru_maxrss / 1024,
             "output": [line for line in out.splitlines() if line.strip()][-6:]}
 
 
@@ -115,7 +118,7 @@ def bench_sequence(args) -> dict:
 
     return {"scene": args.scene, "views": args.views, "points_per_view": int(np.mean([len(c) for c in clouds])),
             "seed": args.seed, "edge_weight": args.edge_weight, "simulate_s": t_sim,
-            "command_wall_s": run["wall_s"], "alignment_s": rep["timings_s"]["reconstruct"],
+            "command_wall_s": run["wall_s"], "command_cpu_s": run["cpu_s"], "alignment_s": rep["timings_s"]["reconstruct"],
             "timings_s": rep["timings_s"], "peak_rss_mb": run["peak_rss_mb"], "merged_points": rep["merged_points"],
             "input_error": stats(e_in), "refined_error": stats(e_out), "refined_error_gauge_aligned": stats(e_al),
             "config": cfg["reconstruct"]}
@@ -152,7 +155,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--error-mm", type=float, default=5.0)
     ap.add_argument("--error-deg", type=float, default=1.0)
-    ap.add_argument("--edge-weight", choices=["constant", "measured"], default="constant")
+    ap.add_argument("--edge-weight", choices=["constant", "measured"], default="measured")
     ap.add_argument("--real", action="store_true", help="the SICK scan's memory / tolerance path instead")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -164,7 +167,8 @@ def main() -> None:
         result["sequence"] = r
         if "refined_error" in r:
             print(f"{r['scene']}: {r['views']} views x {r['points_per_view']} points, {r['edge_weight']} weights: "
-                  f"alignment {r['alignment_s']:.1f} s (command {r['command_wall_s']:.1f} s, peak {r['peak_rss_mb']:.0f} MB)")
+                  f"alignment {r['alignment_s']:.1f} s (command {r['command_wall_s']:.1f} s wall, {r['command_cpu_s']:.1f} s CPU, "
+                  f"peak {r['peak_rss_mb']:.0f} MB)")
             for k in ("input_error", "refined_error", "refined_error_gauge_aligned"):
                 e = r[k]
                 print(f"  {k:28s} max {e['max_mm']:6.2f} mm {e['max_deg']:6.3f} deg   mean {e['mean_mm']:6.2f} mm "

@@ -99,6 +99,9 @@ class ReconstructConfig(_Cfg):
                                       "for noisy depth)")
     loop_closure_gap: int = Field(2, ge=1, description="also register views i and i+k for k up to this")
     min_overlap: float = Field(0.3, ge=0, le=1, description="fitness below this drops a loop-closure edge")
+    loop_closure_init: Literal["robot", "odometry"] = Field(
+        "robot", description="loop closures start from the robot's poses (every ICP pass), or from the chained "
+                             "odometry ICP (without the coarsest pass: faster on long sequences)")
     edge_prune_threshold: float = 0.25
     anchor: Literal["robot_prior", "fit", "view0"] = Field(
         "robot_prior", description="how the pose graph is tied to the robot's camera poses")

@@ -222,7 +222,8 @@ def recording(tmp_path_factory):
     write_views(folder / "views", rv.clouds_cam, rv.T_world_cam_input, "mm")
     cfg = {"views": str(folder / "views"),
            "reconstruct": {"voxel_m": 0.02, "normal_radius_m": 0.06, "icp_max_corr_m": [0.1, 0.04, 0.015],
-                           "max_depth_m": 2.5, "merge_voxel_m": 0.01, "robot_sigma_m": 0.005, "robot_sigma_deg": 1.0}}
+                           "max_depth_m": 2.5, "merge_voxel_m": 0.01, "robot_sigma_m": 0.005, "robot_sigma_deg": 1.0,
+                           "loop_closure_gap": 4, "loop_closure_init": "odometry", "edge_weight": "measured"}}
     (folder / "config.yaml").write_text(yaml.safe_dump(cfg))
     return folder, rv
 

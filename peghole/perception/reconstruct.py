@@ -158,10 +158,15 @@ def view_pairs(n: int, gap: int) -> list[tuple[int, int]]:
     return [(i, i + k) for i in range(n) for k in range(1, gap + 1) if i + k < n]
 
 
-def register_pair(i: int, j: int, views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> PairResult:
-    """ICP of view j (source) onto view i (target), from the robot's relative pose."""
-    T_init = spatial.invert(T_base_cam_robot[i]) @ T_base_cam_robot[j]
-    res = icp_point_to_plane(views[j], views[i], T_init, cfg.icp_max_corr_m, cfg.icp_iterations, cfg.icp_method)
+def register_pair(i: int, j: int, views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig,
+                  T_init: np.ndarray | None = None, first_pass: int = 0) -> PairResult:
+    """ICP of view j (source) onto view i (target), from the robot's relative pose (or ``T_init``,
+    then from pass ``first_pass`` of ``icp_max_corr_m`` on)."""
+    if T_init is None:
+        T_init = spatial.invert(T_base_cam_robot[i]) @ T_base_cam_robot[j]
+    k = first_pass
+    res = icp_point_to_plane(views[j][k:], views[i][k:], T_init, cfg.icp_max_corr_m[k:], cfg.icp_iterations,
+                             cfg.icp_method)
     corr = np.asarray(res.correspondence_set)
     T = np.asarray(res.transformation).copy()
     if len(corr) < 6:
@@ -176,13 +181,31 @@ def register_pair(i: int, j: int, views: list, T_base_cam_robot: list[np.ndarray
 
 
 def register_pairs(views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> list[PairResult]:
-    """Every pair of ``view_pairs``, in ``cfg.workers`` threads (0 = one per core)."""
+    """Every pair of ``view_pairs``, in ``cfg.workers`` threads (0 = one per core). With
+    ``loop_closure_init="odometry"`` the loop closures start from the chained odometry results and
+    skip the coarsest pass (they start close already)."""
     pairs = view_pairs(len(views), cfg.loop_closure_gap)
     workers = min(cfg.workers or os.cpu_count() or 1, len(pairs))
-    if workers <= 1:
-        return [register_pair(i, j, views, T_base_cam_robot, cfg) for i, j in pairs]
-    with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(lambda p: register_pair(p[0], p[1], views, T_base_cam_robot, cfg), pairs))
+
+    def run(jobs):
+        if workers <= 1:
+            return [register_pair(*a) for a in jobs]
+        with ThreadPoolExecutor(workers) as pool:
+            return list(pool.map(lambda a: register_pair(*a), jobs))
+
+    if cfg.loop_closure_init == "robot" or len(cfg.icp_max_corr_m) < 2:
+        return run([(i, j, views, T_base_cam_robot, cfg) for i, j in pairs])
+    odometry = run([(i, j, views, T_base_cam_robot, cfg) for i, j in pairs if j == i + 1])
+    step = {p.target: p.T for p in odometry}  # T_i_(i+1)
+
+    def chained(i: int, j: int) -> np.ndarray:
+        T = np.eye(4)
+        for k in range(i, j):
+            T = T @ step[k]
+        return T
+
+    loops = run([(i, j, views, T_base_cam_robot, cfg, chained(i, j), 1) for i, j in pairs if j > i + 1])
+    return odometry + loops
 
 
 def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, max_points: int):
