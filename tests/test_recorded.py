@@ -29,10 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def run_cli(*args: str, timeout_s: float = 600) -> tuple[int, str, float]:
     """(exit code, stdout + stderr, peak RSS in MB) of `python -m peghole.cli ARGS`."""
     env = os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "400"}
-    with open(os.devnull, "wb") as _:
-        p = subprocess.Popen([sys.executable, "-m", "peghole.cli", *args], stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, env=env, cwd=ROOT)
-    out = b""
+    p = subprocess.Popen([sys.executable, "-m", "peghole.cli", *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, env=env, cwd=ROOT)
     deadline = time.time() + timeout_s
     while True:
         pid, status, ru = os.wait4(p.pid, os.WNOHANG)

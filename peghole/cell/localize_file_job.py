@@ -38,7 +38,8 @@ class FileLocalizeJob(BaseModel):
     seed: int = 0
     match: SceneMatchConfig = SceneMatchConfig()
     reconstruct: ReconstructConfig = ReconstructConfig(voxel_m=0.008, normal_radius_m=0.025,
-                                                       icp_max_corr_m=(0.03, 0.012), merge_voxel_m=0.003)
+                                                       icp_max_corr_m=(0.03, 0.012), merge_voxel_m=0.003,
+                                                       icp_max_points=20_000)
     holes: HoleMeasureConfig = HoleMeasureConfig()
     budget: ScanBudget = Field(ScanBudget(), description="point cap, stray points, grid budget: bounded memory")
 
