@@ -178,6 +178,9 @@ def _register_subcommands() -> None:
     from peghole.doctor import doctor_command  # issue #8: environment and hardware checks
 
     app.command("doctor")(doctor_command)
+    from peghole.reconstruct_cli import reconstruct_command  # recorded views: the multiway result itself
+
+    app.command("reconstruct")(reconstruct_command)
 
 
 _register_subcommands()

@@ -84,21 +84,29 @@ def ransac_on_features(source, target, source_feat, target_feat, max_corr_m: flo
 # ----------------------------------------------------------------------------- ICP
 
 
-def icp_point_to_plane_o3d(source, target, T_init: np.ndarray, max_corr_m: tuple[float, ...], iterations: int):
+def icp_point_to_plane_o3d(source, target, T_init: np.ndarray, max_corr_m: tuple[float, ...], iterations: int,
+                           method: str = "point_to_plane"):
     """Coarse-to-fine point-to-plane ICP (Open3D; target needs normals): one stage per
     correspondence distance in ``max_corr_m``, each with a Tukey kernel of that width, stopping
-    at a relative fitness / RMSE change of 1e-6 or ``iterations``. Returns the open3d
+    at a relative fitness / RMSE change of 1e-6 or ``iterations``. ``source``/``target``: one
+    cloud, or one per stage (a pyramid, coarse first). ``method="generalized"``: Open3D's
+    generalized ICP (plane-to-plane) in every stage instead. Returns the open3d
     RegistrationResult of the last stage (``transformation`` = T_target_source)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     T = np.asarray(T_init, dtype=np.float64)
     result = None
-    for d in max_corr_m:
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
-        result = reg.registration_icp(source, target, d, T, est,
-                                      reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                                                 max_iteration=iterations))
+    for k, d in enumerate(max_corr_m):
+        src = source[k] if isinstance(source, (list, tuple)) else source
+        tgt = target[k] if isinstance(target, (list, tuple)) else target
+        crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
+        if method == "generalized":
+            est = reg.TransformationEstimationForGeneralizedICP(kernel=reg.TukeyLoss(k=d))
+            result = reg.registration_generalized_icp(src, tgt, d, T, est, crit)
+        else:
+            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
+            result = reg.registration_icp(src, tgt, d, T, est, crit)
         T = result.transformation
     return result
 
