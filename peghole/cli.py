@@ -137,7 +137,10 @@ def run(
                               "through franky; needs --calibration and --camera)"),
     camera: str | None = typer.Option(None, "--camera", help="arm on a real robot: realsense, realsense:SERIAL "
                                       "or bag:PATH (a recorded scan)"),
-    rerun: bool = typer.Option(False, "--rerun", help="arm: also write a Rerun recording (needs rerun-sdk)"),
+    rerun: bool = typer.Option(False, "--rerun", help="every cell: also write a Rerun recording <cell>.rrd into the "
+                               "run folder (needs rerun-sdk: pip install 'peghole[viz]'); `peghole view RUN_DIR` opens it"),
+    video: Path | None = typer.Option(None, "--video", help="arm, insert: film the simulated workcell into this .mp4 "
+                                      "(MuJoCo offscreen through EGL, 30 frames per simulated second)"),
     hole: str | None = typer.Option(None, help="insert: hole name (default: the part's first hole)"),
     position_error_mm: float | None = typer.Option(None, help="insert: the hole estimate is off by this, mm"),
     axis_error_deg: float | None = typer.Option(None, help="insert: the estimated axis is tilted by this, deg"),
@@ -158,7 +161,8 @@ def run(
                "--calibration": None if calibration is None else str(calibration)}
     if calibration is not None and hand_eye is None:
         options["--hand-eye"] = "file"
-    run_command(cell, seed, config, out, json_path, sets, options, {"--robot": robot, "--camera": camera, "--rerun": rerun},
+    run_command(cell, seed, config, out, json_path, sets, options, {"--robot": robot, "--camera": camera, "--rerun": rerun,
+                                                           "--video": video},
                 force)
 
 
@@ -178,6 +182,7 @@ def _register_subcommands() -> None:
     from peghole.doctor import doctor_command  # issue #8: environment and hardware checks
 
     app.command("doctor")(doctor_command)
+    from peghole.view_cli import view_command; app.command("view")(view_command)  # noqa: E702  opens a run's .rrd
 
 
 _register_subcommands()

@@ -12,14 +12,14 @@ from typing import Any
 
 import typer
 
-# options that are not config fields: what the arm cell runs on and what else it writes
-_ARM_RUNTIME = ("--robot", "--camera", "--rerun")
+# options that are not config fields, per cell: what the arm cell runs on and what else a run writes
+_RUNTIME = {"arm": ("--robot", "--camera", "--rerun", "--video"), "insert": ("--rerun", "--video")}
 
 
 def run_command(cell: str, seed: int, config: Path | None, out: Path | None, json_path: Path | None,
                 sets: list[str], options: dict[str, Any], runtime: dict[str, Any], force: bool = False) -> None:
     """``options``: the given cell options (name -> value, None = not given); ``runtime``: the
-    given --robot/--camera/--rerun (only the arm cell has them). Every input and output path is
+    given --robot/--camera/--rerun/--video (``_RUNTIME``: --rerun every cell). Every input and output path is
     checked before the work; the run folder is claimed, written whole and marked complete
     (``cell.run_folder``)."""
     from rich.console import Console
@@ -35,24 +35,39 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
     try:
         c = load(cell)
         given = {k: v for k, v in options.items() if v is not None}
-        extra = [k for k, v in runtime.items() if v not in (None, False, "sim")]
-        if extra and c.name != "arm":
+        extra = [k for k, v in runtime.items() if v not in (None, False, "sim")
+                 and k not in _RUNTIME.get(c.name, ("--rerun",))]
+        if extra:
             raise _refuse(extra[0], c)
         base = load_config(config, c.config) if config else None
         cfg = c.configure(base, given, dict(_parse_set(s) for s in sets))
         folder = out or Path(c.default_folder.format(cell=c.name, seed=seed))
         check_output_file(json_path)
+        video = runtime.get("--video")
+        if runtime.get("--rerun"):
+            from peghole.cell.recording import require_rerun
+
+            require_rerun()
+        if video:
+            from peghole.cell.video import check_video_path, filming
+
+            check_output_file(video)
+            check_video_path(video)
         run_folder = RunFolder(folder, force).claim()
         hardware = None
         if c.name == "arm":
-            from peghole.cell.cycle_cli import _open_hardware, _require_rerun
+            from peghole.cell.cycle_cli import _open_hardware
 
-            if runtime.get("--rerun"):
-                _require_rerun()
             hardware = _open_hardware(runtime.get("--robot") or "sim", runtime.get("--camera"), cfg)
         t0 = time.perf_counter()
         try:
-            result = _run_with_progress(c, cfg, seed, console, hardware)
+            if video:
+                if hardware is not None:
+                    raise _refuse_video()
+                with filming(video):
+                    result = _run_with_progress(c, cfg, seed, console, hardware)
+            else:
+                result = _run_with_progress(c, cfg, seed, console, hardware)
         finally:
             for device in hardware or ():
                 device.close()
@@ -69,17 +84,19 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
         from peghole.cell.report import build_report
 
         files = c.write(result, cfg, run_folder.staging)
-        if c.name == "arm" and runtime.get("--rerun"):
-            from peghole.cell.cycle_cli import _write_rerun
+        if runtime.get("--rerun"):
+            from peghole.cell.recording import write_recording
 
-            files.append(_write_rerun(result, run_folder.staging / "cycle.rrd"))
+            files.append(write_recording(c.name, result, cfg.model_copy(update={"seed": seed}),
+                                         run_folder.staging / f"{c.name}.rrd"))
         doc = json.dumps(build_report(c, result, seed).to_json(), indent=2)
         files.append(write_text_atomic(run_folder.staging / "report.json", doc))
         run_folder.commit({"cell": c.name, "seed": seed, "success": bool(c.success(result)), "files": len(files)})
     except BaseException:
         run_folder.abort()
         raise
-    console.print(f"run folder: {folder} ({len(files)} files); wall time {time.perf_counter() - t0:.0f} s")
+    console.print(f"run folder: {folder} ({len(files)} files); wall time {time.perf_counter() - t0:.0f} s"
+                  + (f"; video {video}" if video else "") + ("; `peghole view` opens the recording" if runtime.get("--rerun") else ""))
     if json_path:
         if str(json_path) == "-":
             sys.stdout.write(doc + "\n")
@@ -94,6 +111,12 @@ def _refuse(option: str, cell):
 
     have = ", ".join(sorted(cell.options)) or "none"
     return ConfigError(f"{option} is not an option of the {cell.name} cell (its options: {have})")
+
+
+def _refuse_video():
+    from peghole.errors import ConfigError
+
+    return ConfigError("--video films the simulated workcell; a real cell (--robot franka://...) has none to film")
 
 
 def _parse_set(item: str) -> tuple[str, Any]:

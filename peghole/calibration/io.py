@@ -376,16 +376,27 @@ def plot_report(rep, path: str | Path) -> Path:
     dev_f = np.array([rep.deviation_m[n] for n in rep.names])
     x = np.arange(len(rep.names))
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.2))
-    ax[0].bar(x - 0.2, dev_raw * 1e3, 0.4, label=f"all samples (E = {best.E_m * 1e3:.3f} mm)")
+    bars = ax[0].bar(x - 0.2, dev_raw * 1e3, 0.4, label=f"all samples (E = {best.E_m * 1e3:.3f} mm)")
     ax[0].bar(x + 0.2, dev_f * 1e3, 0.4, label=f"filtered (E = {rep.E_m * 1e3:.3f} mm)")
     for i, n in enumerate(rep.names):
-        if n in rep.removed:
-            ax[0].annotate("removed", (i, dev_raw[i] * 1e3), ha="center", va="bottom", fontsize=7, color="red")
+        if n in rep.removed:  # the mark sits on the sample's own (all-samples) bar
+            bars[i].set(edgecolor="red", linewidth=1.2, hatch="///")
+            ax[0].annotate("removed", (x[i] - 0.2, dev_raw[i] * 1e3), xytext=(0, 2), textcoords="offset points",
+                           ha="center", va="bottom", rotation=90, fontsize=7, color="red")
     ax[0].set_xticks(x, rep.names, rotation=90, fontsize=6)
     ax[0].set_ylabel("‖p_i − p̄‖ (mm)")
     ax[0].set_yscale("log")
-    ax[0].set_title(f"(a) sample deviation, {best.method}")
-    ax[0].legend(fontsize=8)
+    lo, hi = ax[0].get_ylim()
+    ax[0].set_ylim(lo, hi * 3.0)  # room above the tallest bar for its mark
+    ax[0].set_title(f"(a) sample deviation, {best.method}", pad=22)
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color="C0", label=f"all samples (E = {best.E_m * 1e3:.3f} mm)"),
+               Patch(color="C1", label=f"filtered (E = {rep.E_m * 1e3:.3f} mm)")]
+    if rep.removed:
+        handles.append(Patch(facecolor="C0", edgecolor="red", hatch="///", label="removed by the filtering"))
+    ax[0].legend(handles=handles, fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3,
+                 frameon=False)  # above the bars, never on one
     ms = list(rep.methods)
     xm = np.arange(len(ms))
     ax[1].bar(xm - 0.2, [rep.methods[m].E_m * 1e3 for m in ms], 0.4, label="all samples")
@@ -393,8 +404,8 @@ def plot_report(rep, path: str | Path) -> Path:
     ax[1].set_xticks(xm, ms)
     ax[1].set_yscale("log")
     ax[1].set_ylabel("E (mm)")
-    ax[1].set_title("(b) reprojection error E (seed 002 eq. 3)")
-    ax[1].legend(fontsize=8)
+    ax[1].set_title("(b) reprojection error E (seed 002 eq. 3)", pad=22)
+    ax[1].legend(fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

@@ -1,8 +1,10 @@
-"""What seed 000's section 5.2 shows, for a campaign: a Table-2-like table (search duration and
-position error per hole per trial, failures marked "–"), the success rate, Fig. 9 (search
-duration per hole per trial), Fig. 11 (min / mean / max hole position error per trial), and a
-self-contained ``report.html`` (images embedded) with all of it. Pure functions of the records
-except ``write_report``, which writes the files.
+"""A campaign's results, readable without the papers: a table of the search duration and
+position error per hole per trial (failures marked "–"; its layout follows seed 000's Table 2,
+hence ``table2.csv``), the success rate, the search duration per hole and trial (seed 000 Fig. 9:
+one marker per trial and hole, never a line — the trials are independent), the min / mean / max
+hole position error per trial (seed 000 Fig. 11), and a self-contained ``report.html`` (images
+embedded) with all of it. Pure functions of the records except ``write_report``, which writes the
+files. The file names keep the paper's numbers; the titles say what each shows.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ def table2(records: list[dict]) -> tuple[list[str], list[list[str]]]:
     names = hole_names(records)
     draw_keys = []
     for r in records:
-        for k in r.get("draws", {}):
+        for k in flat_draws(r.get("draws", {})):
             if k not in draw_keys:
                 draw_keys.append(k)
     search = any(h.get("search_s") is not None for r in records for h in r.get("holes", []))
@@ -92,12 +94,38 @@ def table2(records: list[dict]) -> tuple[list[str], list[list[str]]]:
             h = hs.get(n)
             e = position_error(h) if h is not None and h["success"] else None
             row.append(DASH if e is None else f"{e:.3f}")
+        draws = flat_draws(r.get("draws", {}))
         for k in draw_keys:
-            v = r.get("draws", {}).get(k)
-            row.append(" ".join(f"{x:g}" for x in v) if isinstance(v, list) else "" if v is None else str(v))
+            row.append(draw_text(draws.get(k)))
         row.append(r["status"] if r["status"] != "ok" else "ok" if all(h["success"] for h in r["holes"]) else "holes failed")
         rows.append(row)
     return header, rows
+
+
+def flat_draws(draws: dict, prefix: str = "") -> dict:
+    """A trial's draws with nested ones flattened into their own columns:
+    ``{"hand_eye": {"source": "assumed", "error_mm": 1.0}}`` -> ``{"hand_eye source": "assumed",
+    "hand_eye error_mm": 1.0}`` (a table cell never shows a dict)."""
+    out = {}
+    for k, v in draws.items():
+        if isinstance(v, dict):
+            out.update(flat_draws(v, f"{prefix}{k} "))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def draw_text(v) -> str:
+    """One draw as a table cell: numbers with %g, lists space-separated, nothing for None."""
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, (list, tuple)):
+        return " ".join(draw_text(x) for x in v)
+    return str(v)
 
 
 def failures(records: list[dict]) -> list[tuple[int, str, str]]:
@@ -159,7 +187,9 @@ def _trial_axis(ax) -> None:
 
 
 def fig_search_duration(records: list[dict]) -> bytes | None:
-    """Fig. 9: search duration per hole per trial; None when no trial has a search phase."""
+    """Search duration per hole per trial (seed 000 Fig. 9): one marker per trial and hole, the
+    holes side by side at each trial (independent trials: no line joins them); None when no trial
+    has a search phase."""
     names = hole_names(records)
     series = {n: [(r["trial"], h["search_s"]) for r in records if (h := _holes(r).get(n)) and h["success"]
                   and h.get("search_s") is not None] for n in names}
@@ -169,19 +199,24 @@ def fig_search_duration(records: list[dict]) -> bytes | None:
     ax = fig.add_subplot()
     trials = [r["trial"] for r in records]
     ax.set_xlim(min(trials) - 0.6, max(trials) + 0.6)
-    for n, pts in series.items():
+    width = 0.6 / max(len(names), 1)
+    markers = "osD^v<>ph*"
+    for i, (n, pts) in enumerate(series.items()):
         if pts:
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", ms=4, lw=1, label=n)
+            dx = (i - 0.5 * (len(names) - 1)) * width
+            ax.plot([p[0] + dx for p in pts], [p[1] for p in pts], markers[i % len(markers)], ms=5, ls="none",
+                    label=n)
     _trial_axis(ax)
     ax.set_ylabel("search duration [s]")
-    ax.set_title("Search phase duration per hole")
+    ax.set_ylim(bottom=0.0)
+    ax.set_title("Search phase duration per hole and trial")
     ax.grid(alpha=0.3)
     ax.legend()
     return _png(fig)
 
 
 def fig_position_error(records: list[dict]) -> bytes | None:
-    """Fig. 11: per trial, a grey box from the minimum to the mean hole error and an orange box
+    """Hole position error per trial (seed 000 Fig. 11): per trial, a grey box from the minimum to the mean hole error and an orange box
     from the mean to the maximum (over the trial's holes with an error); None when there is none."""
     xs, lo, mid, hi = [], [], [], []
     for r in records:
@@ -235,8 +270,9 @@ def write_report(out: str | Path, cfg: CampaignConfig, records: list[dict]) -> P
         w.writerows([["" if c == DASH else c for c in row] for row in rows])
     s = summarize(records)
     figs = {}
-    for name, title, png in (("fig9_search_duration", "Fig. 9 — search phase duration per hole", fig_search_duration(records)),
-                             ("fig11_position_error", "Fig. 11 — hole position error per trial: grey min→mean, orange mean→max",
+    for name, title, png in (("fig9_search_duration", "Search duration per hole and trial", fig_search_duration(records)),
+                             ("fig11_position_error", "Hole position error per trial: grey from the smallest to the mean "
+                                                      "hole error, orange from the mean to the largest",
                               fig_position_error(records))):
         path = out / f"{name}.png"
         if png is None:
@@ -292,20 +328,23 @@ td:first-child, th:first-child, #failures td, #summary td {{ text-align: left; }
 tr.failed td {{ background: #fde8e8; }}
 img {{ max-width: 100%; }}
 .note {{ color: #666; }}
+.ref {{ color: #888; font-size: 0.75em; margin-top: 2em; }}
 </style></head><body>
 <h1>peghole campaign: {html.escape(cfg.kind)}, {s['trials']} trials</h1>
 <h2>Summary</h2>
 {_html_table(["quantity", "value"], summary_rows, "summary")}
 {_html_table(["condition", "trials", "success rate", "mean error [mm]"], cond_rows, "conditions") if cond_rows else ""}
-<h2>Table 2 — search duration and position error per hole per trial</h2>
-<p class="note">Position error {err_kind}. "{DASH}": the hole failed (see the failures below){"" if fig_search else "; no hole has a search duration, so Table 2 has no search columns"}.</p>
+<h2>Search duration and position error per hole per trial</h2>
+<p class="note">Position error {err_kind}. "{DASH}": the hole failed (see the failures below){"" if fig_search else "; no hole has a search duration, so the table has no search columns"}.</p>
 {_html_table(header, rows, "table2", classes)}
 {"".join(fig_html)}
 <h2>Failures</h2>
 {_html_table(["trial", "hole", "reason"], fail_rows, "failures") if fail_rows else '<p id="failures-none">None.</p>'}
 <h2>Resources</h2>
 {_html_table(["trial", "wall time", "compute", "peak RSS [MiB]", "backend"], res_rows, "resources")}
-<p class="note">Data: trials.jsonl (one record per trial), campaign.yaml (the config), table2.csv.</p>
+<p class="note">Data: trials.jsonl (one record per trial), campaign.yaml (the config), table2.csv (the table above).</p>
+<p class="ref" id="reference">The table and the two figures follow the evaluation of the seed paper on
+vision-guided peg-in-hole assembly with a momentum observer and admittance control (its Table 2, Fig. 9 and Fig. 11).</p>
 </body></html>
 """
     path = out / "report.html"

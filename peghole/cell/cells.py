@@ -163,7 +163,13 @@ def gantry_show(rep: dict, console) -> None:
 
 
 def gantry_write(rep: dict, cfg, folder: Path) -> list[Path]:
-    return _write_config(cfg, folder)  # the report itself is report.json (cell.report), written for every cell
+    """config.yaml and gantry_matches.png (the matches over the undistorted top image); the report
+    itself is report.json (cell.report), written for every cell."""
+    from peghole.cell.overlays import draw_gantry_matches
+
+    out = _write_config(cfg, folder)
+    out.append(draw_gantry_matches(cfg, rep, folder / "gantry_matches.png"))
+    return out
 
 
 # --------------------------------------------------------------------------- plug: the eye-to-hand cell
@@ -193,7 +199,13 @@ def plug_show(rep: dict, console) -> None:
 
 
 def plug_write(rep: dict, job, folder: Path) -> list[Path]:
-    return _write_config(job, folder)  # the report itself is report.json (cell.report)
+    """config.yaml and plug_segmentation.png (the mask against the truth, B at the estimated and
+    the true pose); the report itself is report.json (cell.report)."""
+    from peghole.cell.overlays import draw_plug
+
+    out = _write_config(job, folder)
+    out.append(draw_plug(job, rep, folder / "plug_segmentation.png"))
+    return out
 
 
 # --------------------------------------------------------------------------- localize: perception alone

@@ -358,7 +358,10 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     rec = arm.recorder(job.record)
     say(f"{hole_cad.name}: insert")
     w0 = time.perf_counter()
-    res = InsertionSkill(arm.robot, model, estimate.center, estimate.axis, skill_cfg, monitor=rec).run()
+    skill = InsertionSkill(arm.robot, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
+    if rec is not None:
+        rec.skill = skill  # the recorder reads the estimated wrench (force_time.png)
+    res = skill.run()
     arm.sim_wall += time.perf_counter() - w0
     if rec is not None:
         rec.close()

@@ -1,5 +1,5 @@
 """What `peghole run --cell arm` needs besides the cell itself: the real robot and camera opened
-(checked before anything connects) and the Rerun recording."""
+(checked before anything connects). Its Rerun recording is ``cell.recording``, its video ``cell.video``."""
 
 from __future__ import annotations
 
@@ -30,34 +30,3 @@ def _open_hardware(robot: str, camera: str | None, job):
     except Exception:
         cam.close()
         raise
-
-
-def _require_rerun() -> None:
-    from peghole.errors import ConfigError
-
-    try:
-        import rerun  # noqa: F401
-    except ImportError as e:
-        raise ConfigError("--rerun needs rerun-sdk: pip install rerun-sdk (then open the .rrd with `rerun`)") from e
-
-
-def _write_rerun(result, path: Path) -> Path:
-    """Clouds, camera poses, estimated holes and contact forces as a Rerun recording."""
-    import numpy as np
-    import rerun as rr
-
-    rr.init("peghole-cycle", spawn=False)
-    rr.save(str(path))
-    loc = result.localization
-    if loc is not None:
-        rr.log("world/reconstruction", rr.Points3D(np.asarray(loc.reconstruction.cloud.points), radii=0.001))
-        for k, T in enumerate(loc.reconstruction.T_base_cam):
-            rr.log(f"world/cameras/{k}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        for h in loc.holes:
-            rr.log(f"world/holes/{h.name}", rr.Arrows3D(origins=[h.hole.center], vectors=[0.03 * h.hole.axis]))
-    for h in result.holes:
-        tr = h.traces
-        for t, f in zip(tr.get("t", [])[::10], tr.get("f_est_abs", [])[::10]):
-            rr.set_time("robot_time", duration=float(t))
-            rr.log(f"force/{h.name}", rr.Scalars(float(f)))
-    return path

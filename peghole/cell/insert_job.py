@@ -104,7 +104,7 @@ def run_insert(job: InsertJob) -> InsertResult:
     cell.reset(q0)
 
     rec = _Recorder(cell, job.record)
-    skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
+    skill = rec.skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     res = skill.run()
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -159,16 +159,23 @@ def _ik_above(model, estimate, height: float) -> np.ndarray:
 
 class _Recorder:
     """The skill's per-period monitor: the truth beside the controller's view, and the time
-    spent per phase (wall and CPU)."""
+    spent per phase (wall and CPU). With ``record``, per period: the true contact force (its
+    magnitude from ``Workcell.contact_force`` and its base-frame vector summed over the robot's
+    contacts), the true depth and tip, the joint angles, and — once ``skill`` is set — the
+    observer's estimated force vector ĥ[:3] (base frame)."""
 
     def __init__(self, cell, record: bool) -> None:
         self.cell, self.record = cell, record
+        self.skill = None  # the InsertionSkill this monitors (set by the caller after building it)
         self.peak_true_force = 0.0
         self._time: dict[str, list[float]] = {}
         self._last: tuple[str, float, float, float] | None = None
         self.f_true: list[float] = []
+        self.f_true_xyz: list[np.ndarray] = []
+        self.f_est_xyz: list[np.ndarray] = []
         self.depth_true: list[float] = []
         self.tip_true: list[np.ndarray] = []
+        self.q: list[np.ndarray] = []
 
     def __call__(self, phase: str) -> None:
         # the clocks are read only when the phase changes: process_time is a system call that
@@ -179,8 +186,29 @@ class _Recorder:
         self.peak_true_force = max(self.peak_true_force, f)
         if self.record:
             self.f_true.append(f)
+            self.f_true_xyz.append(self._true_force_vector())
+            self.f_est_xyz.append(np.array(self.skill.h[:3]) if self.skill is not None else np.full(3, np.nan))
             self.depth_true.append(self.cell.hole_depth() if not self.cell.released else self.cell.released_depth)
             self.tip_true.append(self.cell.true_tip_pose()[:3, 3])
+            self.q.append(self.cell.data.qpos[:7].copy())
+
+    def _true_force_vector(self) -> np.ndarray:
+        """(3,) N, base frame: the contact force on the robot, summed over its contacts
+        (``mujoco.mj_contactForce`` gives geom1's push on geom2 in the contact frame)."""
+        import mujoco
+
+        d, m = self.cell.data, self.cell.model
+        total, f6 = np.zeros(3), np.zeros(6)
+        robot = self.cell._robot_geoms
+        for i in range(d.ncon):
+            c = d.contact[i]
+            on1, on2 = c.geom1 in robot, c.geom2 in robot
+            if on1 == on2:
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
+            f_world = c.frame.reshape(3, 3).T @ f6[:3]  # on geom2
+            total += -f_world if on1 else f_world
+        return total
 
     def _close_phase(self, next_phase: str) -> None:
         now_w, now_c, now_s = time.perf_counter(), time.process_time(), self.cell.time
@@ -213,7 +241,11 @@ class _Recorder:
         return {"t": lg["t"][:n], "phase": lg["phase"][:n], "f_est_n": lg["f_n"][:n], "f_est_abs": lg["f_abs"][:n],
                 "f_true": np.asarray(self.f_true[:n]), "depth_true": np.asarray(self.depth_true[:n]),
                 "depth_est": lg["depth"][:n], "tip_hole": tip_hole, "estimate_hole": est_hole,
-                "hole_radius": 0.5 * self.cell.hole.diameter, "peg_radius": self.cell.scene.peg.radius}
+                "hole_radius": 0.5 * self.cell.hole.diameter, "peg_radius": self.cell.scene.peg.radius,
+                "f_est_xyz": np.asarray(self.f_est_xyz[:n]).reshape(-1, 3),
+                "f_true_xyz": np.asarray(self.f_true_xyz[:n]).reshape(-1, 3),
+                "q": np.asarray(self.q[:n]).reshape(-1, 7), "T_base_hole": T_base_hole.copy(),
+                "estimate_center": np.asarray(estimate.center, float), "estimate_axis": np.asarray(estimate.axis, float)}
 
 
 def write_json(result: InsertResult, path: str | Path) -> None:
@@ -236,8 +268,46 @@ def write_json(result: InsertResult, path: str | Path) -> None:
     path.write_text(json.dumps(clean(result.summary()), indent=2))
 
 
+def _phase_strip(ax, timeline: list[dict], t_lo: float, t_hi: float) -> None:
+    """The phases as coloured spans on their own thin axis, named in a legend (names never
+    overlap however short a phase is)."""
+    from matplotlib.patches import Patch
+
+    seen = {}
+    for rec in timeline:
+        a, b = rec["t_start_s"], rec["t_end_s"]
+        if not (np.isfinite(a) and np.isfinite(b)) or b < t_lo or a > t_hi:
+            continue
+        color = f"C{PHASES.index(rec['phase']) % 10}"
+        ax.axvspan(max(a, t_lo), min(b, t_hi), color=color, alpha=0.8, lw=0)
+        seen.setdefault(rec["phase"], color)
+    ax.set(yticks=[], xlim=(t_lo, t_hi))
+    ax.set_ylabel("phase", rotation=0, ha="right", va="center", fontsize=8)
+    ax.legend(handles=[Patch(color=c, label=p) for p, c in seen.items()], loc="lower left", bbox_to_anchor=(0.0, 1.0),
+              ncol=len(seen) or 1, fontsize=7, frameon=False, handlelength=1.2, columnspacing=1.0)
+
+
+def _shade(ax, timeline: list[dict]) -> None:
+    for rec in timeline:
+        if rec["phase"] != "approach" and np.isfinite(rec["t_end_s"]):
+            ax.axvspan(rec["t_start_s"], rec["t_end_s"], alpha=0.07, color=f"C{PHASES.index(rec['phase']) % 10}", lw=0)
+
+
+def _limits(*series: np.ndarray, pad: float = 0.06) -> tuple[float, float]:
+    """Axis limits that hold every finite sample of every series (no percentile clipping)."""
+    v = np.concatenate([np.ravel(s) for s in series])
+    v = v[np.isfinite(v)]
+    lo, hi = (float(v.min()), float(v.max())) if v.size else (0.0, 1.0)
+    span = max(hi - lo, 1.0)
+    return lo - pad * span, hi + pad * span
+
+
 def write_plots(result: InsertResult, folder: str | Path) -> list[Path]:
-    """force_time.png, search_path.png, depth_time.png in ``folder``; returns their paths."""
+    """force_time.png, search_path.png, depth_time.png in ``folder``; returns their paths.
+
+    force_time.png: the phases (a strip), |f| estimated and true with f̂ along n̂ (top), and the
+    components Fx, Fy, Fz of the estimated force with the true ones (bottom, base frame); the
+    axes hold every sample, so the printed peaks are inside them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -254,25 +324,38 @@ def write_plots(result: InsertResult, folder: str | Path) -> list[Path]:
     shown = tr["phase"] >= PHASES.index("contact")
     t0 = t[shown][0] - 0.2 if shown.any() else t[0]
     keep = t >= t0
+    t_lo, t_hi = float(t[keep][0]), float(t[keep][-1])
     out = []
 
-    def shade(ax):
-        for rec in result.timeline:
-            if rec["phase"] in ("approach",):
-                continue
-            ax.axvspan(rec["t_start_s"], rec["t_end_s"], alpha=0.08,
-                       color=f"C{PHASES.index(rec['phase']) % 10}")
-            ax.text(rec["t_start_s"], 1.0, rec["phase"], transform=ax.get_xaxis_transform(), fontsize=7,
-                    va="bottom", rotation=30)
-
-    fig, ax = plt.subplots(figsize=(9, 4))
-    ax.plot(t[keep], tr["f_true"][keep], lw=0.6, color="0.6", label="true |f| (MuJoCo)")
-    ax.plot(t[keep], tr["f_est_abs"][keep], lw=0.9, label="estimated |f̂| (observer)")
-    ax.plot(t[keep], tr["f_est_n"][keep], lw=0.9, label="estimated f̂ along n̂")
-    shade(ax)
-    ax.set(xlabel="time (s)", ylabel="force (N)", ylim=(min(-1.0, float(np.min(tr["f_est_n"][keep]))),
-                                                        max(5.0, 1.1 * float(np.percentile(tr["f_true"][keep], 99.5)))))
-    ax.legend(loc="upper right", fontsize=8)
+    fig, (ax_p, ax_m, ax_c) = plt.subplots(3, 1, figsize=(10, 6.6), sharex=True,
+                                           gridspec_kw={"height_ratios": [0.35, 3, 3]})
+    _phase_strip(ax_p, result.timeline, t_lo, t_hi)
+    f_true, f_abs, f_n = tr["f_true"][keep], tr["f_est_abs"][keep], tr["f_est_n"][keep]
+    ax_m.plot(t[keep], f_true, lw=0.6, color="0.55", label="true |f| (MuJoCo contacts)")
+    ax_m.plot(t[keep], f_abs, lw=0.9, color="C0", label="estimated |f̂| (momentum observer)")
+    ax_m.plot(t[keep], f_n, lw=0.9, color="C1", label="estimated f̂ along the insertion direction n̂")
+    i_true, i_est = int(np.argmax(f_true)), int(np.argmax(f_abs))
+    ax_m.plot(t[keep][i_true], f_true[i_true], "v", color="0.3", ms=6,
+              label=f"true peak {result.peak_true_force_n:.1f} N")
+    ax_m.plot(t[keep][i_est], f_abs[i_est], "v", color="C0", ms=6, label=f"estimated peak {result.peak_force_n:.1f} N")
+    _shade(ax_m, result.timeline)
+    ax_m.set(ylabel="force (N)", ylim=_limits(f_true, f_abs, f_n, [0.0]))
+    ax_m.legend(loc="upper left", fontsize=7, ncol=2)
+    ax_m.grid(alpha=0.3)
+    comps = [tr["f_true"][keep]]  # for the limits
+    est = tr.get("f_est_xyz")
+    tru = tr.get("f_true_xyz")
+    for k, axis in enumerate("xyz"):
+        if tru is not None and len(tru):
+            ax_c.plot(t[keep], tru[keep, k], lw=0.6, color=f"C{k + 2}", alpha=0.45, label=f"true F{axis}")
+            comps.append(tru[keep, k])
+        if est is not None and len(est) and np.isfinite(est).any():
+            ax_c.plot(t[keep], est[keep, k], lw=0.9, color=f"C{k + 2}", label=f"estimated F̂{axis}")
+            comps.append(est[keep, k])
+    _shade(ax_c, result.timeline)
+    ax_c.set(xlabel="time (s)", ylabel="force, base frame (N)", ylim=_limits(*comps[1:]) if len(comps) > 1 else None)
+    ax_c.legend(loc="upper left", fontsize=7, ncol=3)
+    ax_c.grid(alpha=0.3)
     fig.tight_layout()
     out.append(folder / "force_time.png")
     fig.savefig(out[-1], dpi=120)
@@ -296,12 +379,14 @@ def write_plots(result: InsertResult, folder: str | Path) -> list[Path]:
     fig.savefig(out[-1], dpi=120)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, (ax_p, ax) = plt.subplots(2, 1, figsize=(10, 4.6), sharex=True, gridspec_kw={"height_ratios": [0.35, 4]})
+    _phase_strip(ax_p, result.timeline, t_lo, t_hi)
     ax.plot(t[keep], tr["depth_true"][keep] * 1e3, label="true depth below the entry face (after release: the peg left)")
     ax.plot(t[keep], tr["depth_est"][keep] * 1e3, "--", label="measured depth below the contact plane")
-    shade(ax)
+    _shade(ax, result.timeline)
     ax.set(xlabel="time (s)", ylabel="depth (mm)")
     ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     out.append(folder / "depth_time.png")
     fig.savefig(out[-1], dpi=120)

@@ -110,6 +110,7 @@ def perceive(job: PlugJob, segmenter, T_base_cam_believed: np.ndarray, rng: np.r
             "key_angle_deg": float(np.degrees(np.arctan2(k_est[1], k_est[0]))),
             "key_error_deg": float(np.degrees(spatial.angle_between(k_est, k_true))),
             "hole_estimate_m": c_est.tolist(), "axis_estimate": a_est.tolist(), "points": pose.n_points,
+            "T_cam_part_estimated": np.asarray(pose.T_cam_part).tolist(),  # the overlays and the recording
             "timings_s": {**t, **{f"pose_{k}": v for k, v in pose.timings_s.items()}}}
 
 

@@ -109,6 +109,10 @@ class WorkcellConfig(_Cfg):
 class Workcell:
     """MuJoCo model + data of one trial, stepped by the controller (``RobotInterface``)."""
 
+    #: callables ``hook(workcell)`` run after every physics step of every workcell (a video
+    #: recorder: ``cell.video.filming``); empty by default
+    step_hooks: list = []
+
     def __init__(self, workpiece: Workpiece, hole_name: str, config: WorkcellConfig | None = None,
                  rng: np.random.Generator | None = None, T_base_part: np.ndarray | None = None,
                  T_flange_tip_true: np.ndarray | None = None) -> None:
@@ -208,10 +212,12 @@ class Workcell:
 
     def step(self) -> None:
         """One physics period; τ_J is the torque that acted over it (the observer pairs it with
-        the state after the step)."""
+        the state after the step). Then each of ``Workcell.step_hooks`` sees the cell."""
         dq_before = self.data.qvel.copy()
         self._mj.mj_step(self.model, self.data)
         self._tau_J = self._link_torque(dq_before)
+        for hook in Workcell.step_hooks:
+            hook(self)
 
     def release(self) -> None:
         """Open the gripper: the peg stays where it is (it becomes part of the scene's truth) and
