@@ -29,9 +29,14 @@ def campaign_command(
     """Run many randomized trials of a cell (placement, light, fabrication ...) and report them:
     success rate, per-hole position errors and search times, their distributions, report.html.
     Each trial is stored as soon as it finishes; a killed campaign continues with --resume."""
+    import os
+    import shutil
+    import tempfile
+
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from peghole.campaign import stages
     from peghole.campaign.config import CampaignConfig
     from peghole.campaign.report import summarize
     from peghole.campaign.runner import run_campaign
@@ -40,6 +45,7 @@ def campaign_command(
     from peghole.errors import ConfigError, PegholeError
 
     console, err = Console(), Console(stderr=True)
+    stage_dir = None
     try:
         if resume and TrialStore(out).stored_config() is None:
             raise ConfigError(f"--resume: {out} holds no campaign (no campaign.yaml); start one without --resume")
@@ -56,11 +62,16 @@ def campaign_command(
                 data["trial"] = {}  # the default trial config belongs to the default kind
             cfg = CampaignConfig.model_validate(data)
         done = len(TrialStore(out).done()) if resume else 0
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=console, transient=True) as bar:
+        stage_dir = Path(tempfile.mkdtemp(prefix="peghole-stages-"))  # each running trial's stage (campaign.stages)
+        os.environ[stages.ENV] = str(stage_dir)
+        plain = not console.is_terminal
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                   _StageColumn(stage_dir))
+        with _PlainStages(stage_dir, plain), Progress(*columns, console=console, transient=True, disable=plain) as bar:
             task = bar.add_task(f"{cfg.kind} trials", total=cfg.trials, completed=min(done, cfg.trials))
 
             def on_record(r: dict) -> None:
+                stages.finished(stage_dir, r["seed"])
                 ok = sum(h["success"] for h in r["holes"])
                 res = r.get("resources", {})
                 line = (f"trial {r['trial']:3d} (seed {r['seed']}): {r['status']}, {ok}/{len(r['holes'])} holes, "
@@ -86,6 +97,10 @@ def campaign_command(
 
         err.print(f"[bold red]error:[/] {validation_message(e) if isinstance(e, ValidationError) else e}")
         raise typer.Exit(code=2)
+    finally:
+        if stage_dir is not None:
+            os.environ.pop(stages.ENV, None)
+            shutil.rmtree(stage_dir, ignore_errors=True)
     s = summarize(records)
     rate = "–" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
     e = s["position_error_mm"]
@@ -95,6 +110,55 @@ def campaign_command(
         err.print(f"[yellow]warning:[/] the trials ran with {len(s['code_versions'])} different versions of the "
                   "peghole code (edited between run and resume?); their results may not be comparable")
     console.print(f"report: {out / 'report.html'}")
+
+
+def _StageColumn(folder: Path):
+    """A progress column: the stage of each running trial ("seed 3: scan · seed 4: p1: insert")."""
+    from rich.progress import ProgressColumn
+    from rich.text import Text
+
+    from peghole.campaign.stages import running
+
+    class StageColumn(ProgressColumn):
+        def render(self, task) -> Text:
+            now = running(folder)
+            return Text(" · ".join(f"seed {k}: {v}" for k, v in sorted(now.items()))[:100], style="dim")
+
+    return StageColumn()
+
+
+class _PlainStages:
+    """Without a terminal: one plain line (stderr) whenever a running trial reaches a new stage."""
+
+    def __init__(self, folder: Path, active: bool) -> None:
+        import threading
+
+        self.folder, self.active, self.stop = folder, active, threading.Event()
+        self.thread = threading.Thread(target=self._watch, daemon=True)
+
+    def _watch(self) -> None:
+        import sys
+        import time
+
+        from peghole.campaign.stages import running
+
+        seen: dict[int, str] = {}
+        t0 = time.perf_counter()
+        while not self.stop.wait(1.0):
+            for seed, stage in sorted(running(self.folder).items()):
+                if seen.get(seed) != stage:
+                    seen[seed] = stage
+                    print(f"[{time.perf_counter() - t0:6.1f} s] trial seed {seed}: {stage}", file=sys.stderr, flush=True)
+
+    def __enter__(self):
+        if self.active:
+            self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        if self.active:
+            self.thread.join(2.0)
 
 
 if __name__ == "__main__":  # python -m peghole.campaign.cli ... (peghole campaign once registered)

@@ -108,7 +108,9 @@ def _cell_kind(name: str) -> TrialKind:
             cfg.camera.light = draw_light(seed)
         if name == "arm":
             cfg.record = False
-        return run_trial(cell, cfg, seed)
+        from peghole.campaign.stages import reporter
+
+        return run_trial(cell, cfg, seed, reporter(seed))  # the campaign's progress line shows the stage
 
     return TrialKind(cell.config_model, run, cell.hole_names, cell.doc, cell.draws)
 

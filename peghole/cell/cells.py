@@ -79,8 +79,8 @@ def insert_run(job, seed: int, progress=None):
     from peghole.cell.insert_job import run_insert
 
     if progress:
-        progress("simulating the insertion")
-    return run_insert(job.model_copy(update={"seed": seed}, deep=True))
+        progress("building the workcell")
+    return run_insert(job.model_copy(update={"seed": seed}, deep=True), progress)
 
 
 def insert_summary(result) -> dict:
@@ -129,11 +129,19 @@ def insert_write(result, job, folder: Path) -> list[Path]:
 
 
 def gantry_run(cfg, seed: int, progress=None):
+    from peghole.cell.gantry_calibrate import calibrated_cell
     from peghole.cell.gantry_job import run_gantry
+    from peghole.cell.gantry_vision import learned_templates
 
-    if progress:
-        progress("calibrating, learning templates, matching, inserting")
-    return run_gantry(cfg.model_copy(update={"seed": seed}))
+    say = progress or (lambda s: None)
+    cfg = cfg.model_copy(update={"seed": seed})
+    cell_json = cfg.model_copy(update={"seed": 0, "missing": ()}).model_dump_json()  # run_gantry's cache key
+    say("calibrating the top and side cameras")
+    calibrated_cell(cell_json)  # cached per process: run_gantry finds them done
+    say("learning the templates")
+    learned_templates(cell_json)
+    say("rendering, matching, picking and inserting")
+    return run_gantry(cfg)
 
 
 def gantry_summary(rep: dict) -> dict:

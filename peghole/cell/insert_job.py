@@ -79,8 +79,9 @@ def _rng_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return np.random.default_rng(a), np.random.default_rng(b)
 
 
-def run_insert(job: InsertJob) -> InsertResult:
-    """Build the cell, perturb the estimate, run the skill, collect the truth (see module doc)."""
+def run_insert(job: InsertJob, progress=None) -> InsertResult:
+    """Build the cell, perturb the estimate, run the skill, collect the truth (see module doc).
+    ``progress(stage)`` hears each phase of the skill as it starts."""
     from peghole.cad import load_workpiece
     from peghole.control.skill import InsertionSkill
     from peghole.robots import Q_HOME, FR3Model, Payload
@@ -103,7 +104,7 @@ def run_insert(job: InsertJob) -> InsertResult:
     q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m)
     cell.reset(q0)
 
-    rec = _Recorder(cell, job.record)
+    rec = _Recorder(cell, job.record, progress)
     skill = rec.skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     res = skill.run()
@@ -164,8 +165,8 @@ class _Recorder:
     contacts), the true depth and tip, the joint angles, and — once ``skill`` is set — the
     observer's estimated force vector ĥ[:3] (base frame)."""
 
-    def __init__(self, cell, record: bool) -> None:
-        self.cell, self.record = cell, record
+    def __init__(self, cell, record: bool, progress=None) -> None:
+        self.cell, self.record, self.progress = cell, record, progress
         self.skill = None  # the InsertionSkill this monitors (set by the caller after building it)
         self.peak_true_force = 0.0
         self._time: dict[str, list[float]] = {}
@@ -182,6 +183,8 @@ class _Recorder:
         # costs ~0.8 ms in this sandbox, more than a physics step
         if self._last is None or phase != self._last[0]:
             self._close_phase(phase)
+            if self.progress is not None:
+                self.progress(f"insert: {phase} (robot time {self.cell.time:.2f} s)")
         f = self.cell.contact_force() if self.cell.data.ncon else 0.0
         self.peak_true_force = max(self.peak_true_force, f)
         if self.record:

@@ -149,13 +149,14 @@ def _insertion(rec, root: str, traces: dict, links: _Links | None, timeline: lis
     if links is not None:
         links.log_meshes(rec, "world/robot")
     idx = np.unique(np.searchsorted(t, np.arange(t[0], t[-1], 1.0 / FPS)))
-    series = {"true |f|": traces["f_true"], "estimated |f|": traces["f_est_abs"],
-              "estimated f along n": traces["f_est_n"]}
+    series = {"true_abs": ("true |f|", traces["f_true"]), "estimated_abs": ("estimated |f|", traces["f_est_abs"]),
+              "estimated_along_n": ("estimated f along n", traces["f_est_n"])}
     for k, axis in enumerate("xyz"):
-        series[f"estimated F{axis}"] = traces["f_est_xyz"][:, k]
-        series[f"true F{axis}"] = traces["f_true_xyz"][:, k]
-    for name in series:
-        rec.log(f"forces/{root}/{name}", rr.SeriesLines(names=name), static=True)
+        series[f"estimated_F{axis}"] = (f"estimated F{axis} (base)", traces["f_est_xyz"][:, k])
+        series[f"true_F{axis}"] = (f"true F{axis} (base)", traces["f_true_xyz"][:, k])
+    for name, (label, _) in series.items():
+        rec.log(f"forces/{root}/{name}", rr.SeriesLines(names=label), static=True)
+    series = {name: v for name, (_, v) in series.items()}
     for i in idx:
         rec.set_time("sim_time", duration=float(t[i]))
         for name, v in series.items():
