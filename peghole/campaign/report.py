@@ -211,7 +211,7 @@ def fig_search_duration(records: list[dict]) -> bytes | None:
     ax.set_ylim(bottom=0.0)
     ax.set_title("Search phase duration per hole and trial")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(title="hole", loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)  # beside, never on a marker
     return _png(fig)
 
 
@@ -234,6 +234,7 @@ def fig_position_error(records: list[dict]) -> bytes | None:
     ax.set_xlim(min(trials) - 0.6, max(trials) + 0.6)  # failed trials stay visible as gaps
     ax.bar(xs, [m - a for a, m in zip(lo, mid)], bottom=lo, width=0.6, color="0.6", label="min to mean")
     ax.bar(xs, [b - m for m, b in zip(mid, hi)], bottom=mid, width=0.6, color="tab:orange", label="mean to max")
+    ax.plot(xs, mid, "_", color="k", ms=18, mew=1.5, ls="none", label="mean")  # seen where min = mean = max
     _trial_axis(ax)
     ax.set_ylim(bottom=0.0)
     ax.set_ylabel("hole position error [mm]")

@@ -82,11 +82,14 @@ class Filmer:
             m = cell.model
             m.vis.global_.offwidth, m.vis.global_.offheight = max(m.vis.global_.offwidth, self.w), \
                 max(m.vis.global_.offheight, self.h)
+            m.vis.headlight.active = 1  # the workcell has no lights of its own: a brighter head light
+            m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = 0.35, 0.65
             self._model = m
             self._scene = mujoco.MjvScene(m, maxgeom=20000)
             self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_100)
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
             self._opt = mujoco.MjvOption()
+            self._opt.geomgroup[:] = 1  # the arm's meshes are in group 3, hidden by default
         hole = cell.T_base_hole[:3, 3]
         views = []
         for lookat, distance, azimuth, elevation in ((0.5 * (hole + np.array([0.0, 0.0, 0.45])), 1.6, 135.0, -22.0),
