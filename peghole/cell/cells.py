@@ -186,7 +186,10 @@ def gantry_write(rep: dict, cfg, folder: Path) -> list[Path]:
 def plug_run(job, seed: int, progress=None):
     from peghole.cell.plug_job import run_plug
 
-    return run_plug(job.model_copy(update={"seed": seed}, deep=True), progress)
+    stages = {"calibrate": "calibrating the camera to the robot (eye-to-hand)",
+              "segment": "rendering the depth image, segmenting it, estimating B's pose", "insert": "inserting A into B"}
+    step = (lambda s: progress(stages.get(s, s))) if progress else None
+    return run_plug(job.model_copy(update={"seed": seed}, deep=True), step)
 
 
 def plug_record(rep: dict) -> dict:
