@@ -4,6 +4,7 @@ that says whether it did what was asked (0 done, 1 not done, 2 bad input)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -45,7 +46,7 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
         check_output_file(json_path)
         video = runtime.get("--video")
         if runtime.get("--rerun"):
-            from peghole.cell.recording import require_rerun
+            from peghole.cell.recording import require_rerun, tracking
 
             require_rerun()
         if video:
@@ -61,12 +62,12 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
             hardware = _open_hardware(runtime.get("--robot") or "sim", runtime.get("--camera"), cfg)
         t0 = time.perf_counter()
         try:
-            if video:
-                if hardware is not None:
-                    raise _refuse_video()
-                with filming(video):
-                    result = _run_with_progress(c, cfg, seed, console, hardware)
-            else:
+            with contextlib.ExitStack() as watch:  # the video and the recording's joint track watch the workcell
+                if video:
+                    if hardware is not None:
+                        raise _refuse_video()
+                    watch.enter_context(filming(video))
+                track = watch.enter_context(tracking()) if runtime.get("--rerun") and hardware is None else None
                 result = _run_with_progress(c, cfg, seed, console, hardware)
         finally:
             for device in hardware or ():
@@ -88,7 +89,7 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
             from peghole.cell.recording import write_recording
 
             files.append(write_recording(c.name, result, cfg.model_copy(update={"seed": seed}),
-                                         run_folder.staging / f"{c.name}.rrd"))
+                                         run_folder.staging / f"{c.name}.rrd", track=track))
         doc = json.dumps(build_report(c, result, seed).to_json(), indent=2)
         files.append(write_text_atomic(run_folder.staging / "report.json", doc))
         run_folder.commit({"cell": c.name, "seed": seed, "success": bool(c.success(result)), "files": len(files)})

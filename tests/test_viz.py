@@ -215,7 +215,10 @@ def test_arm_cycle_recording(tmp_path):
     for hole in ("p1", "p2", "p3"):
         assert "LineStrips3D" in archetypes(rec, f"/world/insertions/{hole}/tip_path")
         assert rec[f"/forces/insertions/{hole}/true_abs"]["rows"] > 30
-    assert len([k for k in rec if k.startswith("/world/robot/geom_") and not k.endswith("/mesh")]) >= 8
+    links = [k for k in rec if k.startswith("/world/robot/geom_") and not k.endswith("/mesh")]
+    assert len(links) >= 8
+    robot_s = json.loads((out / "metrics.json").read_text())["timings_s"]["robot_total"]
+    assert robot_s > 20 and all(rec[k]["rows"] >= 30 * robot_s - 5 for k in links)  # the whole run, not only insertions
 
 
 # --------------------------------------------------------------------------- the campaign report in Chromium

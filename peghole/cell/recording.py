@@ -6,8 +6,9 @@ What each cell records (entity paths under ``world/`` are 3D, base frame, metres
 
 - arm: the part's CAD mesh at the estimated and at the true pose, the reconstruction, each scan
   view as a camera (believed pose, ``rr.Pinhole``) with its depth image, the estimated and true
-  holes, and per insertion the robot's links (MuJoCo forward kinematics of the recorded joint
-  angles), the true tip path (the search) and the forces over time;
+  holes, the robot's links over the whole run (MuJoCo forward kinematics of the joint angles that
+  ``tracking`` took from every workcell step; without it, of those the insertions recorded), and
+  per insertion the true tip path (the search) and the forces over time;
 - insert: the same for its one insertion (the part at its true pose, the estimated hole);
 - gantry: the top camera's raw and undistorted images, each found template's outline, centre
   and angle and the truth (``cell.overlays``);
@@ -21,6 +22,7 @@ bad log call raise instead of warning (the tests).
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +43,44 @@ def require_rerun() -> None:
                           "`peghole view RUN_DIR` opens the recording") from e
 
 
-def write_recording(cell: str, result, config, path: str | Path, strict: bool = False) -> Path:
-    """Write ``cell``'s recording of ``result`` (run with ``config``) to ``path``; returns it."""
+class JointTrack:
+    """A ``Workcell`` step hook: the arm's joint angles at ``fps`` of robot time, over the whole run
+    (scan moves, picks and insertions alike); ``t`` (s) and ``q`` (7,) rad per sample."""
+
+    def __init__(self, fps: float = FPS) -> None:
+        self.dt, self.t, self.q = 1.0 / fps, [], []
+        self._t0 = None
+
+    def __call__(self, cell) -> None:
+        t = float(cell.data.time)
+        if self._t0 is None or (self.t and t < self.t[-1]):  # the first step, or a clock that started again
+            self._t0 = t - len(self.t) * self.dt
+        if t + 1e-9 >= self._t0 + len(self.t) * self.dt:  # on the fps grid of robot time
+            self.t.append(t)
+            self.q.append(cell.data.qpos[:7].copy())
+
+
+@contextlib.contextmanager
+def tracking(active: bool = True):
+    """Record the joint angles of every workcell step inside the block (``JointTrack``); None when
+    not ``active``."""
+    if not active:
+        yield None
+        return
+    from peghole.sim.workcell import Workcell
+
+    track = JointTrack()
+    Workcell.step_hooks.append(track)
+    try:
+        yield track
+    finally:
+        Workcell.step_hooks.remove(track)
+
+
+def write_recording(cell: str, result, config, path: str | Path, strict: bool = False,
+                    track: JointTrack | None = None) -> Path:
+    """Write ``cell``'s recording of ``result`` (run with ``config``) to ``path``; returns it.
+    ``track``: the run's joint angles (``tracking``), drawn as the robot's links over time."""
     require_rerun()
     import rerun as rr
 
@@ -55,7 +93,12 @@ def write_recording(cell: str, result, config, path: str | Path, strict: bool = 
     rec.save(str(path))
     try:
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        writers[cell](rec, result, config)
+        links = writers[cell](rec, result, config)  # the robot's link meshes where the cell has a robot
+        if links is not None:
+            t, q = (track.t, track.q) if track is not None and track.t else _recorded_joints(result)
+            for ti, qi in zip(t, q):
+                rec.set_time("sim_time", duration=float(ti))
+                links.log_pose(rec, "world/robot", qi)
     finally:
         rec.flush()
         rec.disconnect()
@@ -133,8 +176,20 @@ class _Links:
                                                       mat3x3=self.data.geom_xmat[g].reshape(3, 3)))
 
 
-def _insertion(rec, root: str, traces: dict, links: _Links | None, timeline: list[dict]) -> None:
-    """One insertion over time: the robot's links, the true tip path (search), the forces."""
+def _recorded_joints(result) -> tuple[list, list]:
+    """Without a joint track: the joint angles the insertions recorded (traces ``q``), at FPS."""
+    traces = [h.traces for h in result.holes] if hasattr(result, "holes") else [getattr(result, "traces", {})]
+    t, q = [], []
+    for tr in traces:
+        if tr and len(tr.get("t", ())) and len(tr.get("q", ())):
+            idx = np.unique(np.searchsorted(tr["t"], np.arange(tr["t"][0], tr["t"][-1], 1.0 / FPS)))
+            t += list(tr["t"][idx])
+            q += list(tr["q"][idx])
+    return t, q
+
+
+def _insertion(rec, root: str, traces: dict, timeline: list[dict]) -> None:
+    """One insertion over time: the true tip path (search), the holes, the forces."""
     import rerun as rr
 
     t = np.asarray(traces["t"])
@@ -146,8 +201,6 @@ def _insertion(rec, root: str, traces: dict, links: _Links | None, timeline: lis
             static=True)
     _hole(rec, f"world/{root}/hole_true", T_bh[:3, 3], T_bh[:3, 2], (60, 200, 255))
     _hole(rec, f"world/{root}/hole_estimated", traces["estimate_center"], traces["estimate_axis"], (255, 160, 40))
-    if links is not None:
-        links.log_meshes(rec, "world/robot")
     idx = np.unique(np.searchsorted(t, np.arange(t[0], t[-1], 1.0 / FPS)))
     series = {"true_abs": ("true |f|", traces["f_true"]), "estimated_abs": ("estimated |f|", traces["f_est_abs"]),
               "estimated_along_n": ("estimated f along n", traces["f_est_n"])}
@@ -163,8 +216,6 @@ def _insertion(rec, root: str, traces: dict, links: _Links | None, timeline: lis
             if np.isfinite(v[i]):
                 rec.log(f"forces/{root}/{name}", rr.Scalars(float(v[i])))
         rec.log(f"world/{root}/tip", rr.Points3D([tip[i]], radii=0.0015, colors=[(255, 60, 60)]))
-        if links is not None and len(traces.get("q", ())):
-            links.log_pose(rec, "world/robot", traces["q"][i])
     for p in timeline:
         if np.isfinite(p["t_start_s"]):
             rec.set_time("sim_time", duration=float(p["t_start_s"]))
@@ -174,10 +225,11 @@ def _insertion(rec, root: str, traces: dict, links: _Links | None, timeline: lis
 # --------------------------------------------------------------------------- the cells
 
 
-def _arm(rec, result, job) -> None:
+def _arm(rec, result, job) -> _Links | None:
     import rerun as rr
 
-    _mesh(rec, "world/part_true", result.part_true.mesh, result.T_base_part_true, PART_TRUE)
+    if result.T_base_part_true is not None:  # the simulated cell's truth (a real one has none)
+        _mesh(rec, "world/part_true", result.part_true.mesh, result.T_base_part_true, PART_TRUE)
     if result.T_base_part_estimated is not None:
         _mesh(rec, "world/part_estimated", result.workpiece.mesh, result.T_base_part_estimated, PART_EST)
     loc = result.localization
@@ -186,22 +238,21 @@ def _arm(rec, result, job) -> None:
                                                     radii=0.0007), static=True)
     for k, v in enumerate(result.views):
         _camera(rec, f"world/scan_views/{k}", v.T_base_cam, v.K, v.depth)
-    links = None
-    if any(h.traces for h in result.holes):
-        from peghole.sim.workcell import Workcell
+    from peghole.sim.workcell import Workcell
 
-        first = next(h for h in result.holes if h.traces)
-        cell = Workcell(result.part_true, first.name, job.workcell, np.random.default_rng(0),
-                        T_base_part=result.T_base_part_true)
-        links = _Links(cell.model)
+    cell = Workcell(result.part_true, result.holes[0].name, job.workcell, np.random.default_rng(0),
+                    T_base_part=result.T_base_part_true)  # the arm's meshes (the grasp does not matter here)
+    links = _Links(cell.model)
+    links.log_meshes(rec, "world/robot")
     for h in result.holes:
         if h.center_m is not None:
             _hole(rec, f"world/holes/{h.name}/estimated", h.center_m, h.axis, PART_EST[:3])
         if h.traces:
-            _insertion(rec, f"insertions/{h.name}", h.traces, links, h.timeline)
+            _insertion(rec, f"insertions/{h.name}", h.traces, h.timeline)
+    return links
 
 
-def _insert(rec, result, job) -> None:
+def _insert(rec, result, job) -> _Links:
     from peghole.cad import load_workpiece
     from peghole.cell.insert_job import _rng_streams
     from peghole.sim.workcell import Workcell
@@ -213,7 +264,10 @@ def _insert(rec, result, job) -> None:
     rng_cell, _ = _rng_streams(job.seed)
     cell = Workcell(workpiece, result.hole, job.workcell, rng_cell)  # the run's cell again (same seed)
     _mesh(rec, "world/part_true", workpiece.mesh, cell.T_base_part, PART_TRUE)
-    _insertion(rec, "insertion", tr, _Links(cell.model), result.timeline)
+    _insertion(rec, "insertion", tr, result.timeline)
+    links = _Links(cell.model)
+    links.log_meshes(rec, "world/robot")
+    return links
 
 
 def _gantry(rec, rep: dict, cfg) -> None:
