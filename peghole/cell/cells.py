@@ -79,8 +79,8 @@ def insert_run(job, seed: int, progress=None):
     from peghole.cell.insert_job import run_insert
 
     if progress:
-        progress("simulating the insertion")
-    return run_insert(job.model_copy(update={"seed": seed}, deep=True))
+        progress("building the workcell")
+    return run_insert(job.model_copy(update={"seed": seed}, deep=True), progress)
 
 
 def insert_summary(result) -> dict:
@@ -129,11 +129,19 @@ def insert_write(result, job, folder: Path) -> list[Path]:
 
 
 def gantry_run(cfg, seed: int, progress=None):
+    from peghole.cell.gantry_calibrate import calibrated_cell
     from peghole.cell.gantry_job import run_gantry
+    from peghole.cell.gantry_vision import learned_templates
 
-    if progress:
-        progress("calibrating, learning templates, matching, inserting")
-    return run_gantry(cfg.model_copy(update={"seed": seed}))
+    say = progress or (lambda s: None)
+    cfg = cfg.model_copy(update={"seed": seed})
+    cell_json = cfg.model_copy(update={"seed": 0, "missing": ()}).model_dump_json()  # run_gantry's cache key
+    say("calibrating the top and side cameras")
+    calibrated_cell(cell_json)  # cached per process: run_gantry finds them done
+    say("learning the templates")
+    learned_templates(cell_json)
+    say("rendering, matching, picking and inserting")
+    return run_gantry(cfg)
 
 
 def gantry_summary(rep: dict) -> dict:
@@ -163,7 +171,13 @@ def gantry_show(rep: dict, console) -> None:
 
 
 def gantry_write(rep: dict, cfg, folder: Path) -> list[Path]:
-    return _write_config(cfg, folder)  # the report itself is report.json (cell.report), written for every cell
+    """config.yaml and gantry_matches.png (the matches over the undistorted top image); the report
+    itself is report.json (cell.report), written for every cell."""
+    from peghole.cell.overlays import draw_gantry_matches
+
+    out = _write_config(cfg, folder)
+    out.append(draw_gantry_matches(cfg, rep, folder / "gantry_matches.png"))
+    return out
 
 
 # --------------------------------------------------------------------------- plug: the eye-to-hand cell
@@ -172,7 +186,10 @@ def gantry_write(rep: dict, cfg, folder: Path) -> list[Path]:
 def plug_run(job, seed: int, progress=None):
     from peghole.cell.plug_job import run_plug
 
-    return run_plug(job.model_copy(update={"seed": seed}, deep=True), progress)
+    stages = {"calibrate": "calibrating the camera to the robot (eye-to-hand)",
+              "segment": "rendering the depth image, segmenting it, estimating B's pose", "insert": "inserting A into B"}
+    step = (lambda s: progress(stages.get(s, s))) if progress else None
+    return run_plug(job.model_copy(update={"seed": seed}, deep=True), step)
 
 
 def plug_record(rep: dict) -> dict:
@@ -193,7 +210,13 @@ def plug_show(rep: dict, console) -> None:
 
 
 def plug_write(rep: dict, job, folder: Path) -> list[Path]:
-    return _write_config(job, folder)  # the report itself is report.json (cell.report)
+    """config.yaml and plug_segmentation.png (the mask against the truth, B at the estimated and
+    the true pose); the report itself is report.json (cell.report)."""
+    from peghole.cell.overlays import draw_plug
+
+    out = _write_config(job, folder)
+    out.append(draw_plug(job, rep, folder / "plug_segmentation.png"))
+    return out
 
 
 # --------------------------------------------------------------------------- localize: perception alone
