@@ -161,7 +161,7 @@ CELLS: dict[str, Cell] = {
         _model("peghole.cell.cycle_config:CycleJob"), _lazy(f"{_C}:arm_run"), _lazy(f"{_C}:arm_record"),
         _lazy(f"{_C}:arm_summary"), _lazy(f"{_C}:arm_show"), _lazy(f"{_C}:arm_write"), _lazy(f"{_C}:arm_success"),
         _lazy(f"{_C}:arm_hole_names"),
-        options={"--workpiece": Option("workpiece"), "--clearance-mm": Option("workcell.clearance_m", mm),
+        options={"--workpiece": Option("scene.workpiece"), "--clearance-mm": Option("workcell.clearance_m", mm),
                  "--light": Option("camera.light"), "--views": Option("scan.n_views"),
                  "--hand-eye": Option("hand_eye.mode"), "--calibration": Option("hand_eye.calibration_file", str)},
         draws=lambda cfg, seed: {"light": draw_light(seed)}, default_folder="runs/cycle-{seed}"),
