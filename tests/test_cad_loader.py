@@ -222,3 +222,45 @@ def test_builtin_panel_geometry():
     # every annotated centre sits in its opening: its rim is about one radius away
     d = wp.distance_to_surface(np.array([h.center for h in wp.holes]))
     assert np.all(np.abs(d - [0.5 * h.diameter for h in wp.holes]) < 0.5e-3)
+
+
+def _seam_split_obj(mesh: trimesh.Trimesh, path) -> None:
+    """Write ``mesh`` as an OBJ the way exporters with UV/normal seams do: every face has its own
+    three vertices, texture coordinates and a per-face normal (no vertex is shared)."""
+    lines = []
+    for k, (tri, n) in enumerate(zip(mesh.triangles, mesh.face_normals)):
+        lines += [f"v {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}" for p in tri]
+        lines += [f"vt {0.1 * j:.3f} {0.01 * (k % 97):.3f}" for j in range(3)]
+        lines.append(f"vn {n[0]:.6f} {n[1]:.6f} {n[2]:.6f}")
+        a = 3 * k + 1
+        lines.append(f"f {a}/{a}/{k + 1} {a + 1}/{a + 1}/{k + 1} {a + 2}/{a + 2}/{k + 1}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply", "stl", "glb"])
+def test_seam_split_mesh_is_welded_and_its_holes_detected(tmp_path, fmt):
+    """A seam-split mesh (no shared vertex) loads as one watertight solid, and detection finds
+    the same holes, to 1e-6 m, as on the original STL."""
+    wp = builtin.plate()
+    mesh_mm = wp.mesh.copy()
+    mesh_mm.apply_scale(1e3)
+    soup = trimesh.Trimesh(mesh_mm.triangles.reshape(-1, 3), np.arange(3 * len(mesh_mm.faces)).reshape(-1, 3),
+                           process=False)
+    path = tmp_path / f"part.{fmt}"
+    if fmt == "obj":
+        _seam_split_obj(mesh_mm, path)
+        raw = trimesh.load(str(path), process=True, force="mesh")
+        assert raw.body_count > 100  # loaded as trimesh would by default: a thousand pieces, no holes
+    elif fmt == "glb":
+        trimesh.Scene(soup).export(str(path))
+    else:
+        soup.export(str(path))
+    loaded = load_yaml(_write(tmp_path, _doc(mesh=path.name, holes=None)))
+    assert loaded.mesh.is_watertight and loaded.mesh.body_count == 1
+    assert loaded.mesh.volume == pytest.approx(wp.mesh.volume, rel=1e-5)
+    reference = load_yaml(_write(tmp_path, _doc(mesh="ref.stl", holes=None), mesh=mesh_mm, mesh_name="ref.stl",
+                                 yaml_name="ref.yaml"))
+    assert len(loaded.holes) == len(reference.holes) == 3
+    for a, b in zip(loaded.holes, reference.holes):
+        assert np.allclose(a.center, b.center, atol=1e-6) and abs(a.diameter - b.diameter) < 1e-6
+        assert abs(a.depth - b.depth) < 1e-6

@@ -117,7 +117,29 @@ def _load_mesh(yaml_path: Path, mesh_path: Path) -> trimesh.Trimesh:
                              "export the part's solid body as a triangle mesh")
     if not np.isfinite(loaded.vertices).all():
         raise WorkpieceError(f"{where} has NaN or infinite vertices; repair or re-export the mesh")
-    return loaded
+    return weld(loaded, where)
+
+
+def weld(mesh: trimesh.Trimesh, where: str = "mesh") -> trimesh.Trimesh:
+    """The mesh with coincident vertices merged whatever their normals or texture coordinates
+    (an OBJ or GLB split at its UV/normal seams, an STL's triangle soup, a PLY with per-face
+    vertices all become one connected surface), degenerate and duplicate faces dropped and the
+    winding made consistent (normals out of the solid). Hole detection needs this: it follows
+    faces across shared edges, and a seam-split wall is a thousand separate pieces.
+
+    A mesh that is still not watertight afterwards (a real gap) is kept, with a warning naming
+    the number of open edges: detection may miss the holes whose walls the gaps cut."""
+    mesh = trimesh.Trimesh(mesh.vertices.copy(), mesh.faces.copy(), process=False)
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
+    mesh.update_faces(mesh.nondegenerate_faces())
+    mesh.update_faces(mesh.unique_faces())
+    mesh.remove_unreferenced_vertices()
+    trimesh.repair.fix_normals(mesh)
+    if not mesh.is_watertight:
+        open_edges = int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
+        log.warning("%s is not watertight after welding (%d open edges): hole detection may miss holes "
+                    "whose walls these gaps cut; repair the mesh or annotate the holes", where, open_edges)
+    return mesh
 
 
 def _check_extent(yaml_path: Path, mesh: trimesh.Trimesh, units: str) -> None:
