@@ -35,3 +35,8 @@ class ControlError(PegholeError):
 
 class RobotError(PegholeError):
     """A robot (simulated or real) refused a command or is unreachable."""
+
+
+class InsertionRefused(PegholeError):
+    """A hole that the peg and gripper at hand cannot insert (too deep for the grasp, a peg outside
+    the gripper's range, a peg too short): refused before any motion, with the reason."""

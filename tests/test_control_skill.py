@@ -160,7 +160,7 @@ def test_deterministic_insertion_into_the_plate_succeeds():
     assert r1.success and r1.failure_reason is None
     assert [p["phase"] for p in r1.timeline] == ["approach", "contact", "search", "engage", "insert", "release",
                                                  "retract"]
-    assert 7.0 <= r1.depth_mm <= 10.5  # +1 mm on detection, then 7 mm, from where the peg dropped
+    assert 9.6 <= r1.depth_mm <= 12.1  # through the 12 mm plate (insert_plan: success at 12 less 2 mm)
     assert abs(r1.depth_estimated_mm - r1.depth_mm) < 0.6  # the controller's own depth agrees
     assert 0.0 < r1.search_s < 10.0
     # peaks are the millisecond knocks of the chamfer on the rim at search speed (the arm's ~10 kg)
@@ -196,4 +196,4 @@ def test_cli_insert_writes_the_json_fields(tmp_path):
     r = json.loads(out.read_text())
     assert {"success", "search_s", "depth_mm", "peak_force_n", "failure_reason"} <= set(r)
     assert r["success"] is True and r["failure_reason"] is None
-    assert 7.0 <= r["depth_mm"] <= 10.5 and 0.0 < r["search_s"] < 10.0 and r["peak_force_n"] > 1.0
+    assert 9.6 <= r["depth_mm"] <= 12.1 and 0.0 < r["search_s"] < 10.0 and r["peak_force_n"] > 1.0

@@ -20,7 +20,8 @@ Method (pure functions over the mesh arrays, part frame, metres):
    evaluated on the axis, so a rim on a sloped or curved face still gives the on-axis point);
    diameter = fitted circle through the wall vertices (the vertices of a tessellated cylinder lie
    on the true circle, so this is the circumscribed diameter, not the polygon's inscribed one);
-   depth = wall length along the axis at the axis (entry rim to the other rim).
+   depth = wall length along the axis at the axis (entry rim to the other rim); through when
+   the other end is open too, blind when it is a floor.
 
 Accuracy on the built-in parts (64-section cylinders): centre < 0.5 mm, axis < 0.5 deg and
 diameter < 0.2 mm from the annotations (measured far better; see tests/test_cad_detect.py).
@@ -127,12 +128,14 @@ def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: 
         if holes is not None and min_diameter <= holes[2] <= max_diameter:
             found.append(holes)
     found.sort(key=lambda h: (round(float(h[0][0]), 6), round(float(h[0][1]), 6)))
-    return [Hole(f"hole{i + 1}", c, a, d, depth) for i, (c, a, d, depth) in enumerate(found)]
+    return [Hole(f"hole{i + 1}", c, a, d, depth, through=through)
+            for i, (c, a, d, depth, through) in enumerate(found)]
 
 
 def _hole_from_patch(mesh: trimesh.Trimesh, faces: np.ndarray, approach: np.ndarray,
-                     max_fit_rms: float) -> tuple[np.ndarray, np.ndarray, float, float] | None:
-    """Steps 2-5 for one patch: (centre (3,), axis (3,), diameter, depth) or None if no hole."""
+                     max_fit_rms: float) -> tuple[np.ndarray, np.ndarray, float, float, bool] | None:
+    """Steps 2-5 for one patch: (centre (3,), axis (3,), diameter, depth, through) or None if no
+    hole; through: both ends of the wall are open."""
     normals, areas = mesh.face_normals[faces], mesh.area_faces[faces]
     if areas.sum() <= 0:
         return None
@@ -169,4 +172,4 @@ def _hole_from_patch(mesh: trimesh.Trimesh, faces: np.ndarray, approach: np.ndar
     depth = abs(heights[0] - heights[1])
     if depth <= 0:
         return None
-    return centre, entry["dir"].copy(), 2.0 * r, depth
+    return centre, entry["dir"].copy(), 2.0 * r, depth, bool(other["open"])

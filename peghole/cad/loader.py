@@ -8,6 +8,14 @@ Format (lengths in ``units``; the axis is unitless)::
     approach: [0, 0, 1]      # optional: the side the part is worked from (default +z)
     holes:                   # optional: when absent or empty, holes are detected from the mesh
       - {name: h1, center: [10, 20, 0], axis: [0, 0, 1], diameter: 8, depth: 12}
+      - {name: h2, center: [30, 20, 0], axis: [0, 0, 1], diameter: 6, depth: 20,
+         through: false, insert_fraction: 0.7}   # a blind hole, the peg 14 mm in
+      - {name: h3, center: [50, 20, 0], axis: [0, 0, 1], diameter: 6, depth: 12, insert_depth: 8}
+
+``through`` (optional): the hole goes through the part; absent, it is read from the mesh (is
+there material just beyond the hole's depth on its axis?). ``insert_depth`` (optional, in
+``units``): how deep the peg goes; absent, a through hole its whole depth, a blind hole
+``insert_fraction`` (default 0.8) of its depth (peghole.control.insert_plan).
 
 ``center`` is the centre of the hole's entry circle; ``axis`` the unit vector out of the material.
 Everything is converted to metres on load; every refusal is a WorkpieceError naming the file and
@@ -24,7 +32,7 @@ from typing import Literal
 import numpy as np
 import trimesh
 import yaml
-from pydantic import BaseModel, ConfigDict, PositiveFloat, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, ValidationError
 
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.errors import WorkpieceError
@@ -47,6 +55,9 @@ class HoleSpec(BaseModel):
     axis: Vec3
     diameter: PositiveFloat
     depth: PositiveFloat
+    through: bool | None = None
+    insert_depth: PositiveFloat | None = None
+    insert_fraction: float = Field(0.8, gt=0.0, le=1.0)
 
 
 class WorkpieceSpec(BaseModel):
@@ -69,7 +80,7 @@ def _validation_message(path: Path, err: ValidationError) -> str:
             fix = "add `units: mm` or `units: m` (the unit of the mesh and of every hole length)"
         elif e["type"] == "extra_forbidden":
             fix = ("unknown key (a typo?); allowed keys: name, mesh, units, approach, holes; "
-                   "per hole: name, center, axis, diameter, depth")
+                   "per hole: name, center, axis, diameter, depth, through, insert_depth, insert_fraction")
         elif e["type"] == "missing":
             fix = "this key is required"
         else:
@@ -156,7 +167,18 @@ def _check_extent(yaml_path: Path, mesh: trimesh.Trimesh, units: str) -> None:
                          f"outside the plausible {lo * 1e3:.0f} mm .. {hi:.0f} m; {fix}")
 
 
-def _make_hole(yaml_path: Path, spec: HoleSpec, scale: float, units: str) -> Hole:
+def is_through(mesh: trimesh.Trimesh, center: np.ndarray, axis: np.ndarray, depth: float) -> bool:
+    """A hole is through when the point on its axis 1 mm beyond its depth is outside the solid
+    (a blind hole's floor has material there). Needs a watertight mesh (see ``weld``); an open
+    mesh is taken as through."""
+    if not mesh.is_watertight:
+        return True
+    beyond = np.asarray(center, float) - (depth + 1e-3) * np.asarray(axis, float)
+    return not bool(mesh.contains(beyond[None])[0])
+
+
+def _make_hole(yaml_path: Path, spec: HoleSpec, scale: float, units: str,
+               mesh: trimesh.Trimesh | None = None) -> Hole:
     axis = np.asarray(spec.axis, float)
     n = float(np.linalg.norm(axis))
     if n < 1e-9:
@@ -166,9 +188,14 @@ def _make_hole(yaml_path: Path, spec: HoleSpec, scale: float, units: str) -> Hol
         unit = np.round(axis / n, 6).tolist()
         raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: axis {axis.tolist()} has length {n:.4f}, "
                              f"not 1 (the axis is unitless, not in {units}); use {unit}")
+    center, axis = np.asarray(spec.center, float) * scale, axis / n
+    through = spec.through
+    if through is None:
+        through = True if mesh is None else is_through(mesh, center, axis, spec.depth * scale)
     try:
-        return Hole(spec.name, np.asarray(spec.center, float) * scale, axis,
-                    spec.diameter * scale, spec.depth * scale)
+        return Hole(spec.name, center, axis, spec.diameter * scale, spec.depth * scale, through=through,
+                    insert_depth=None if spec.insert_depth is None else spec.insert_depth * scale,
+                    insert_fraction=spec.insert_fraction)
     except WorkpieceError as e:
         raise WorkpieceError(f"{yaml_path}: {e}") from e
 
@@ -205,7 +232,7 @@ def load_yaml(path: str | os.PathLike) -> Workpiece:
                              "from, e.g. [0, 0, 1]")
     approach /= np.linalg.norm(approach)
     if spec.holes:
-        holes = [_make_hole(path, h, scale, spec.units) for h in spec.holes]
+        holes = [_make_hole(path, h, scale, spec.units, mesh) for h in spec.holes]
         _check_centers(path, mesh, holes, spec.units)
     else:
         from peghole.cad.detect import detect_holes
@@ -249,7 +276,10 @@ def save_yaml(workpiece: Workpiece, path: str | os.PathLike, mesh_filename: str 
         "units": units,
         "approach": vec(workpiece.approach),
         "holes": [{"name": h.name, "center": vec(h.center, k), "axis": vec(h.axis),
-                   "diameter": h.diameter * k, "depth": h.depth * k} for h in workpiece.holes],
+                   "diameter": h.diameter * k, "depth": h.depth * k, "through": h.through,
+                   **({} if h.insert_depth is None else {"insert_depth": h.insert_depth * k}),
+                   **({} if h.insert_fraction == 0.8 else {"insert_fraction": h.insert_fraction})}
+                  for h in workpiece.holes],
     }
     path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
     return path

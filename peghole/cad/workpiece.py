@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
@@ -17,7 +17,13 @@ class Hole:
 
     center: (3,) centre of the hole's entry circle, on the entry face.
     axis: (3,) unit vector pointing out of the material; the peg goes in along -axis.
-    diameter, depth: metres.
+    diameter, depth: metres (depth: entry face to the floor of a blind hole, or to the far face of
+    a through hole, i.e. the plate's thickness there).
+    through: the hole goes through the part (the peg may go in its whole depth) or is blind.
+    insert_depth: the stated insertion depth (m, tip below the entry face); None: derived from the
+    hole (peghole.control.insert_plan: a through hole its depth, a blind one ``insert_fraction``
+    of it).
+    insert_fraction: for a blind hole, the share of its depth the peg goes in, (0, 1].
     """
 
     name: str
@@ -25,6 +31,9 @@ class Hole:
     axis: np.ndarray
     diameter: float
     depth: float
+    through: bool = True
+    insert_depth: float | None = None
+    insert_fraction: float = 0.8
 
     def __post_init__(self) -> None:
         c = np.asarray(self.center, dtype=np.float64).reshape(-1)
@@ -42,6 +51,13 @@ class Hole:
             )
         if not (self.diameter > 0 and self.depth > 0):
             raise WorkpieceError(f"hole {self.name!r}: diameter and depth must be positive")
+        if self.insert_depth is not None and not 0.0 < self.insert_depth <= self.depth + 1e-9:
+            raise WorkpieceError(f"hole {self.name!r}: insert_depth {self.insert_depth} m must be positive and at "
+                                 f"most the hole's depth {self.depth} m")
+        if not 0.0 < self.insert_fraction <= 1.0:
+            raise WorkpieceError(f"hole {self.name!r}: insert_fraction {self.insert_fraction} must be in (0, 1] "
+                                 "(the share of a blind hole's depth the peg goes in)")
+        object.__setattr__(self, "through", bool(self.through))
         object.__setattr__(self, "center", c)
         object.__setattr__(self, "axis", a / n)
         object.__setattr__(self, "diameter", float(self.diameter))
@@ -49,8 +65,11 @@ class Hole:
 
     def transformed(self, T_to_part: np.ndarray) -> "Hole":
         """The same hole expressed in another frame."""
-        return Hole(self.name, spatial.apply(T_to_part, self.center[None])[0],
-                    spatial.rotate(T_to_part, self.axis), self.diameter, self.depth)
+        return self.moved(spatial.apply(T_to_part, self.center[None])[0], spatial.rotate(T_to_part, self.axis))
+
+    def moved(self, center: np.ndarray, axis: np.ndarray | None = None) -> "Hole":
+        """The same hole (size, kind, insertion) at another centre (and axis)."""
+        return replace(self, center=np.asarray(center, float), axis=self.axis if axis is None else axis)
 
     def frame(self) -> np.ndarray:
         """T_part_hole: origin at the entry centre, z along the axis (out of the material)."""

@@ -313,12 +313,20 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     from peghole.control.skill import InsertionSkill
     from peghole.robots import FR3Model, Payload
 
+    from peghole.cell.insert_job import plan_for
+    from peghole.errors import InsertionRefused
+
     rc, mc = job.rack, job.motion
+    try:  # what the peg and gripper cannot insert is refused before any motion
+        plan = plan_for(hole_cad, job.workcell, job.skill)
+    except InsertionRefused as e:
+        out.failure_reason = f"refused: {e}"
+        return False
     T_flange_tip_nominal = job.workcell.grasp.nominal_T_flange_tip()
     tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal)
     # the hole must be reachable before a peg is picked for it
     T_above = _tool_pose_along(estimate.center, estimate.axis, mc.start_above_m, R_down)
-    T_at = _tool_pose_along(estimate.center, estimate.axis, -job.skill.insert.depth_m, R_down)
+    T_at = _tool_pose_along(estimate.center, estimate.axis, -plan.target_m, R_down)
     from peghole.robots import Q_HOME
 
     sol_above = ik_any(tip_model, T_above, [arm.q, Q_HOME])
@@ -350,7 +358,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     peg_mass = 7850.0 * np.pi * r**2 * length
     com = T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * length]) + T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=T_flange_tip_nominal, payload=Payload(peg_mass, com))
-    skill_cfg = job.skill.model_copy(deep=True)
+    skill_cfg = plan.skill_config(job.skill)
     rec = arm.recorder(job.record)
     say(f"{hole_cad.name}: insert")
     w0 = time.perf_counter()
@@ -364,4 +372,4 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     out.search_s, out.peak_force_n = float(res.search_s), float(res.peak_force_N)
     out.timeline = [{"phase": p.phase, "t_start_s": p.t_start, "t_end_s": p.t_end, "note": p.note}
                     for p in res.timeline]
-    return arm.judge(res, rec, estimate, out)
+    return arm.judge(res, rec, estimate, out, plan.success_m if job.min_depth_m is None else job.min_depth_m)

@@ -154,11 +154,11 @@ class SimArm(_Timeline):
 
         return _Recorder(self.cell, record)
 
-    def judge(self, res, rec, estimate: Hole, out) -> bool:
-        """The truth on the insertion: depth, released, out of contact."""
+    def judge(self, res, rec, estimate: Hole, out, min_depth_m: float) -> bool:
+        """The truth on the insertion: depth (at least ``min_depth_m``), released, out of contact."""
         from peghole.cell.insert_job import judge_insertion
 
-        inserted, _, failure, depth = judge_insertion(self.cell, res, self.job.min_depth_m)
+        inserted, _, failure, depth = judge_insertion(self.cell, res, min_depth_m)
         out.failure_reason, out.depth_mm = failure, depth * 1e3
         out.peak_true_force_n = float(rec.peak_true_force)
         if self.job.record:
@@ -219,7 +219,7 @@ class HardwareArm(_Timeline):
     def recorder(self, record: bool):
         return None
 
-    def judge(self, res, rec, estimate: Hole, out) -> bool:
+    def judge(self, res, rec, estimate: Hole, out, min_depth_m: float) -> bool:
         out.failure_reason = res.failure_reason
         out.depth_mm = float(res.depth_m * 1e3)
         return bool(res.success)

@@ -63,7 +63,8 @@ class CycleJob(_Cfg):
     friction: float | None = Field(None, gt=0.0, le=1.5, description="peg-part friction; None: drawn in "
                                                                      "friction_range from the seed")
     friction_range: tuple[float, float] = (0.1, 0.4)
-    min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
+    min_depth_m: float | None = Field(None, gt=0.0, description="true depth that counts as inserted, m; None: "
+                                      "each hole's own (peghole.control.insert_plan)")
     scene: SceneConfig = SceneConfig()
     camera: CameraConfig = CameraConfig()
     # the arc sweeps sideways (base y): swept along x, as `peghole localize` does, its last two of 8

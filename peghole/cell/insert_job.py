@@ -36,7 +36,8 @@ class InsertJob(BaseModel):
     position_error_m: float = Field(0.003, ge=0.0, le=0.03, description="estimate off in the entry plane, m")
     axis_error_deg: float = Field(1.0, ge=0.0, le=15.0, description="estimated axis tilted by, deg")
     seed: int = Field(0, ge=0)
-    min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
+    min_depth_m: float | None = Field(None, gt=0.0, description="true depth that counts as inserted, m; None: "
+                                      "the hole's own (peghole.control.insert_plan)")
     workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
     skill: SkillConfig = Field(default_factory=SkillConfig)
     start: Literal["home", "above"] = Field("home", description="the arm starts at the FR3 home pose, or "
@@ -88,9 +89,12 @@ def run_insert(job: InsertJob) -> InsertResult:
 
     workpiece = load_workpiece(job.workpiece)
     hole_name = job.hole or workpiece.holes[0].name
-    workpiece.hole(hole_name)  # refuses unknown names with the list of holes
+    hole = workpiece.hole(hole_name)  # refuses unknown names with the list of holes
     wcfg = job.workcell
-    skill_cfg = job.skill
+    # refused here, before any motion, when the peg and gripper cannot insert this hole
+    plan = plan_for(hole, wcfg, job.skill)
+    skill_cfg = plan.skill_config(job.skill)
+    min_depth_m = plan.success_m if job.min_depth_m is None else job.min_depth_m
     rng_cell, rng_est = _rng_streams(job.seed)
 
     cell = Workcell(workpiece, hole_name, wcfg, rng_cell)
@@ -110,7 +114,7 @@ def run_insert(job: InsertJob) -> InsertResult:
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     rec.close()
 
-    inserted, out_of_contact, failure, depth_true = judge_insertion(cell, res, job.min_depth_m)
+    inserted, out_of_contact, failure, depth_true = judge_insertion(cell, res, min_depth_m)
     lg = res.log.arrays()
     in_contact = np.isin(lg["phase"], [PHASES.index(p) for p in CONTACT_PHASES]) if len(lg["t"]) else np.zeros(0, bool)
     peak_est = float(lg["f_abs"][in_contact].max()) if in_contact.any() else 0.0
@@ -126,6 +130,13 @@ def run_insert(job: InsertJob) -> InsertResult:
         contact_real_time_factor=sim_contact / max(rec.wall_s(CONTACT_PHASES), 1e-9),
         contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
         traces=rec.traces(lg, estimate) if job.record else {})
+
+
+def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig):
+    """The hole's insertion plan with this cell's peg and grasp (``InsertionRefused`` if none)."""
+    from peghole.control.insert_plan import plan_insertion
+
+    return plan_insertion(hole, hole.diameter - wcfg.clearance_m, wcfg.peg_length_m, wcfg.grasp.stickout_m, skill)
 
 
 def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | None, float]:

@@ -2,6 +2,9 @@
 
     approach → contact → search → engage (hole detected: +1 mm) → insert (7 mm) → release → retract
 
+(the seed's 1 mm and 7 mm; a cell gives each hole its own from ``peghole.control.insert_plan``:
+a through hole to its depth, a blind hole to a share of it)
+
 It is pure of MuJoCo: it talks to a ``RobotInterface`` (``state()`` → q, q̇, τ_J; ``command``
 a joint position and velocity; ``step``; ``release``) that the simulated workcell implements and
 a Franka driver will, and it computes everything from q, q̇, τ_J and a ``RobotModel``:
@@ -490,9 +493,10 @@ class InsertionSkill:
             self._compliant_step(T_des, np.concatenate([v, np.zeros(3)]), ceiling=sc.ceiling_m)
 
     def _engage_and_insert(self) -> float:
-        """Hole detected: +engage_m at once, then depth_m along the estimated axis (seed 4.4) —
+        """Hole detected: +engage_m at once, then depth_m along the estimated axis (seed 4.4; the
+        hole's plan sets both, the seed's 7 mm when none did) —
         or, once the search has measured the surface, along its normal (``align_to_surface``)."""
-        ic = self.cfg.insert
+        ic = self.cfg.insert.seed_resolved()
         k_z = self.cfg.admittance.K_p[2]
         push = ic.push_force_N / k_z
         self._enter("engage")

@@ -106,14 +106,26 @@ class SearchConfig(_Cfg):
 
 class InsertConfig(_Cfg):
     engage_m: float = Field(0.001, ge=0.0, description="on detection the peg goes this much deeper at once (seed 4.4)")
-    depth_m: float = Field(0.007, gt=0.0, description="then this much along the estimated axis (seed 4.4)")
+    depth_m: float | None = Field(None, gt=0.0, description="then this much along the estimated axis; None: from "
+                                  "the hole (peghole.control.insert_plan: a through hole its depth, a blind one a "
+                                  "share of it), or the seed's 7 mm (section 4.4) for a skill given no plan")
     speed_m_s: float = Field(0.025, gt=0.0, description="peak insertion speed, m/s")
     push_force_N: float = Field(3.0, ge=0.0, description="the desired leads the peg by F/K_z along the axis")
     tolerance_m: float = Field(5e-4, gt=0.0, description="reached when within this of the target depth")
     jam_s: float = Field(0.6, gt=0.0, description="no progress for this long after the ramp = jammed")
-    seated_m: float = Field(0.0075, gt=0.0, description="…unless the peg is at least this deep below the surface: "
-                            "then it is seated (the target is drop + engage + depth_m = 9 mm, the task 7 mm)")
+    seated_m: float | None = Field(None, gt=0.0, description="…unless the peg is at least this deep below the "
+                                   "surface: then it is seated; None: from the hole's plan, or 7.5 mm (the seed's "
+                                   "target is drop + engage + depth_m = 9 mm, the task 7 mm)")
     timeout_s: float = Field(4.0, gt=0.0)
+
+    def seed_resolved(self) -> "InsertConfig":
+        """The settings with the seed's values where the hole's plan would go (a skill run with
+        no plan: depth 7 mm, seated 7.5 mm)."""
+        return self.model_copy(update={"depth_m": SEED_DEPTH_M if self.depth_m is None else self.depth_m,
+                                       "seated_m": SEED_SEATED_M if self.seated_m is None else self.seated_m})
+
+
+SEED_DEPTH_M, SEED_SEATED_M = 0.007, 0.0075
 
 
 class ReleaseConfig(_Cfg):

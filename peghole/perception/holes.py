@@ -189,6 +189,6 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
     var_cad = cfg.cad_prior_sigma_m**2
     w = var_cad / (var_cad + var_rim)
     center = w * rim + (1.0 - w) * hole_cad.center
-    hole = Hole(hole_cad.name, center, hole_cad.axis, hole_cad.diameter, hole_cad.depth)
+    hole = hole_cad.moved(center)
     return HoleEstimate(hole_cad.name, hole, "rim", float(w), int(len(C)), spread,
                         f"rim fitted in {len(C)} view(s), weight {w:.2f} against the CAD transfer")

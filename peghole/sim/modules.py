@@ -10,7 +10,9 @@ on a sloped or curved surface is the same module placed at a tilted pose. It is 
   the bore is the regular polygon circumscribed about the circle (corners R/cos(π/n): 0.02 mm
   wider than the circle for R = 5 mm, n = 32) and the top face has no gaps;
 * a square plate patch of four boxes around the ring (the entry surface the peg slides on
-  while it searches), flush with the ring's top.
+  while it searches), flush with the ring's top;
+* for a blind hole, a floor box closing the bore at its depth (a through hole stays open: its
+  far side is the table or air).
 
 A *peg* is a cylinder (a MuJoCo primitive) with its tip chamfer as a convex frustum mesh: a
 0.5 mm × 45° chamfer lets the peg catch the rim and self-centre as a real chamfered pin does.
@@ -65,6 +67,8 @@ class HoleModuleGeometry:
     ring_width: float = 0.006
     patch_half: float = 0.030
     patch_thickness: float = 0.004
+    floor: bool = False  # a blind hole: a floor box closes the bore at ``depth``
+    floor_thickness: float = 0.003
 
     def __post_init__(self) -> None:
         if self.n_segments < 24:
@@ -115,6 +119,19 @@ class HoleModuleGeometry:
             boxes.append((half, centre, np.eye(3)))
         return boxes
 
+    def floor_boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """A blind hole's floor: one box under the ring, its top face at z = −depth (none for a
+        through hole)."""
+        if not self.floor:
+            return []
+        half = self.outer_radius / np.cos(np.pi / self.n_segments)
+        return [(np.array([half, half, 0.5 * self.floor_thickness]),
+                 np.array([0.0, 0.0, -self.depth - 0.5 * self.floor_thickness]), np.eye(3))]
+
+    def boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Every box of the module (ring, patch, floor)."""
+        return self.ring_boxes() + self.patch_boxes() + self.floor_boxes()
+
     def bore_radius_max(self) -> float:
         """Largest distance from the axis to the bore wall (the polygon's corners), m."""
         return self.radius / np.cos(np.pi / self.n_segments)
@@ -125,7 +142,7 @@ def add_hole_module(body, geometry: HoleModuleGeometry, material: ContactMateria
     """Add the module's boxes to an MjSpec body whose frame is the hole frame."""
     import mujoco
 
-    for k, (half, centre, R) in enumerate(geometry.ring_boxes() + geometry.patch_boxes()):
+    for k, (half, centre, R) in enumerate(geometry.boxes()):
         g = body.add_geom()
         g.name = f"{name}_box{k}"
         g.type = mujoco.mjtGeom.mjGEOM_BOX

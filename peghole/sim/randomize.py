@@ -48,6 +48,6 @@ def fabricate(workpiece: Workpiece, rng: np.random.Generator, max_deviation: flo
         s = np.clip((r_out - radial) / (r_out - r_in), 0.0, 1.0)
         w = s * s * (3 - 2 * s)  # smoothstep falloff
         V += w[:, None] * delta
-        holes.append(Hole(h.name, h.center + delta, h.axis, h.diameter, h.depth))
+        holes.append(h.moved(h.center + delta))
     mesh = trimesh.Trimesh(V, np.array(workpiece.mesh.faces), process=False)
     return Workpiece(workpiece.name, mesh, holes, workpiece.approach)

@@ -47,7 +47,6 @@ class SceneSpec:
     joint_stiffness: np.ndarray  # (7,) N·m/rad
     joint_damping: np.ndarray  # (7,) N·m·s/rad
     material: ContactMaterial = field(default_factory=ContactMaterial)
-    module_depth_max: float = 0.020
     n_segments: int = 32
     finger_opening: float = 0.005  # each finger's opening, m
     T_flange_camera: np.ndarray = field(default_factory=lambda: spatial.transform_from(
@@ -60,8 +59,10 @@ class SceneSpec:
 
 
 def module_geometry(hole: Hole, spec: SceneSpec) -> HoleModuleGeometry:
-    return HoleModuleGeometry(radius=0.5 * hole.diameter, depth=min(hole.depth, spec.module_depth_max),
-                              n_segments=spec.n_segments)
+    """The hole's module: its whole depth (a through hole's far face is open, a blind hole has
+    its floor), so the peg goes exactly as deep as the part lets it."""
+    return HoleModuleGeometry(radius=0.5 * hole.diameter, depth=hole.depth, n_segments=spec.n_segments,
+                              floor=not hole.through)
 
 
 _HEIGHT_CACHE: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -97,7 +98,7 @@ def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
         geo = module_geometry(hole, spec)
         T = hole.frame()
         corners = []
-        for half, centre, R in geo.ring_boxes() + geo.patch_boxes():
+        for half, centre, R in geo.boxes():
             signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
             corners.append(spatial.apply(T, (signs * half) @ R.T + centre))
         corners = np.vstack(corners)

@@ -320,4 +320,4 @@ class Workcell:
         psi = rng.uniform(0.0, 2 * np.pi)
         R = spatial.rotvec_to_matrix(spatial.rotate(T, np.array([np.cos(psi), np.sin(psi), 0.0]))
                                      * np.radians(axis_error_deg))
-        return Hole(self.hole.name, c, R @ T[:3, 2], self.hole.diameter, self.hole.depth)
+        return self.hole.moved(c, R @ T[:3, 2])

@@ -1,0 +1,143 @@
+"""Insertion depth from the hole (peghole.control.insert_plan): thin plates, deep blind holes and
+small inserts each inserted in the simulated cell; what the peg and gripper cannot insert is
+refused before any motion, with the reason."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from peghole import spatial
+from peghole.cad.loader import save_yaml
+from peghole.cad.workpiece import Hole, Workpiece
+from peghole.cell.registry import load
+from peghole.control.insert_plan import plan_insertion
+from peghole.control.skill_config import SkillConfig
+from peghole.errors import InsertionRefused
+
+
+def _block(size, holes, name="block"):
+    """A box (top face at z = 0) with round holes: (x, y, diameter, depth or None, through)."""
+    sx, sy, sz = size
+    solid = trimesh.creation.box((sx, sy, sz), spatial.transform_from(p=[0, 0, -sz / 2]))
+    drills, hs = [], []
+    for i, (x, y, d, depth, through) in enumerate(holes):
+        z0 = -sz - 0.002 if through else -depth
+        drills.append(trimesh.creation.cylinder(radius=d / 2, height=0.005 - z0, sections=64,
+                                                transform=spatial.transform_from(p=[x, y, 0.5 * (z0 + 0.005)])))
+        hs.append(Hole(f"h{i + 1}", np.array([x, y, 0.0]), np.array([0, 0, 1.0]), d, sz if through else depth,
+                       through=through))
+    return Workpiece(name, trimesh.boolean.difference([solid, *drills], engine="manifold"), hs)
+
+
+def _insert(tmp_path, wp, workcell=None, **job):
+    cell = load("insert")
+    path = save_yaml(wp, tmp_path / f"{wp.name}.yaml")
+    wc = {"grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}
+    for k, v in (workcell or {}).items():
+        wc[k] = wc.get(k, {}) | v if isinstance(v, dict) else v
+    cfg = cell.config.model_validate(dict(workpiece=str(path), position_error_m=0.002, axis_error_deg=0.5,
+                                          start="above", record=False, workcell=wc) | job)
+    return cell, cell.run(cfg, 0)
+
+
+# --- the plan: pure numbers ----------------------------------------------------------------------------
+H = dict(center=np.zeros(3), axis=np.array([0.0, 0.0, 1.0]), diameter=0.010)
+
+
+def test_plan_through_blind_and_stated_depths():
+    through = plan_insertion(Hole("t", depth=0.005, **H), 0.0095, 0.05, 0.03)
+    assert through.target_m == pytest.approx(0.005) and through.success_m == pytest.approx(0.004)
+    assert through.engage_m == pytest.approx(0.001)
+    blind = plan_insertion(Hole("b", depth=0.015, through=False, **H), 0.0095, 0.05, 0.03)
+    assert blind.target_m == pytest.approx(0.012) and blind.success_m == pytest.approx(0.010)  # 0.8 x 15, less 2
+    stated = plan_insertion(Hole("s", depth=0.015, insert_depth=0.006, **H), 0.0095, 0.05, 0.03)
+    assert stated.target_m == pytest.approx(0.006)
+    thin = plan_insertion(Hole("p", depth=0.003, **H), 0.0095, 0.05, 0.03)  # a 3 mm plate
+    assert thin.target_m == pytest.approx(0.003) and thin.success_m == pytest.approx(0.0024)
+    assert thin.engage_m == pytest.approx(0.001)
+    # the skill's stroke: drop (1 mm) + engage + depth_m = the target; the timeout covers a long stroke
+    deep = plan_insertion(Hole("d", depth=0.060, through=False, **H), 0.0095, 0.09, 0.07)
+    sk = deep.skill_config(SkillConfig())
+    assert sk.search.drop_m + sk.insert.engage_m + sk.insert.depth_m == pytest.approx(deep.target_m)
+    assert sk.insert.timeout_s > 0.05 + 1.875 * 0.048 / sk.insert.speed_m_s
+    # the user's own depth wins
+    user = SkillConfig.model_validate({"insert": {"depth_m": 0.004}})
+    assert plan_insertion(Hole("t", depth=0.012, **H), 0.0095, 0.05, 0.03, user).skill_config(user).insert.depth_m == 0.004
+
+
+@pytest.mark.parametrize("hole, peg, match", [
+    (Hole("deep", depth=0.024, **H), dict(peg_diameter_m=0.0095, peg_length_m=0.05, stickout_m=0.03),
+     r"needs the peg 24.0 mm in.* only 18.0 mm .*stickout_m >= 36 mm"),
+    (Hole("t", depth=0.010, **H), dict(peg_diameter_m=0.0095, peg_length_m=0.035, stickout_m=0.03),
+     r"too short.*peg_length_m >= 39 mm"),
+    (Hole("big", depth=0.010, **(H | {"diameter": 0.090})), dict(peg_diameter_m=0.0895, peg_length_m=0.05,
+                                                                 stickout_m=0.03), r"outside the gripper's range"),
+])
+def test_plan_refuses_what_the_peg_and_gripper_cannot_do(hole, peg, match):
+    with pytest.raises(InsertionRefused, match=match):
+        plan_insertion(hole, **peg)
+
+
+# --- in the simulated cell, through the registry ---------------------------------------------------------
+def test_thin_plate_is_inserted_to_its_thickness(tmp_path):
+    """A 4 mm plate: the seed's fixed 7 mm stroke timed out here; the plan inserts 4 mm."""
+    cell, r = _insert(tmp_path, _block((0.12, 0.08, 0.004), [(0.0, 0.0, 0.010, None, True)], "thin"))
+    assert cell.success(r) and r.failure_reason is None
+    assert 3.2 <= r.depth_mm <= 4.3  # success at 3.2 mm (4 less 20 %); the table under the plate stops it
+    assert r.out_of_contact
+
+
+def test_deep_blind_hole_is_inserted_to_its_share(tmp_path):
+    """A 30 mm blind bore: in to 0.8 x 30 = 24 mm (the seed counted 7 mm as done), the peg held
+    40 mm out (the default 30 mm would be refused: see the next test)."""
+    wp = _block((0.06, 0.06, 0.040), [(0.0, 0.0, 0.008, 0.030, False)], "deep")
+    cell, r = _insert(tmp_path, wp, {"grasp": {"stickout_m": 0.04}, "peg_length_m": 0.06})
+    assert cell.success(r), r.failure_reason
+    assert 22.0 <= r.depth_mm <= 24.6
+    assert abs(r.depth_estimated_mm - r.depth_mm) < 0.6
+
+
+def test_small_insert_blind_hole(tmp_path):
+    """A 40 x 30 mm insert with a 6 mm blind hole 10 mm deep: 8 mm in."""
+    cell, r = _insert(tmp_path, _block((0.04, 0.03, 0.015), [(0.0, 0.0, 0.006, 0.010, False)], "small"))
+    assert cell.success(r), r.failure_reason
+    assert 6.0 <= r.depth_mm <= 8.6
+
+
+def test_too_deep_for_the_grasp_is_refused_before_motion(tmp_path):
+    wp = _block((0.06, 0.06, 0.040), [(0.0, 0.0, 0.008, 0.030, False)], "deep")
+    with pytest.raises(InsertionRefused, match=r"hole 'h1' \(blind, 30.0 mm deep\) needs the peg 24.0 mm in"):
+        _insert(tmp_path, wp)
+
+
+def test_cli_refusal_is_one_line_and_exit_2(tmp_path):
+    from typer.testing import CliRunner
+
+    from peghole.cli import app
+
+    wp = _block((0.06, 0.06, 0.040), [(0.0, 0.0, 0.008, 0.030, False)], "deep")
+    path = save_yaml(wp, tmp_path / "deep.yaml")
+    res = CliRunner().invoke(app, ["insert", "--workpiece", str(path), "--json", str(tmp_path / "r.json")])
+    assert res.exit_code == 2, res.output
+    assert "needs the peg 24.0 mm in" in res.output and "stickout_m" in res.output
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_through_or_blind_read_from_the_mesh(tmp_path):
+    """A YAML hole without ``through``: the mesh says which (material beyond the depth or not)."""
+    from peghole.cad.loader import load_yaml
+
+    wp = _block((0.06, 0.04, 0.012), [(-0.015, 0.0, 0.008, None, True), (0.015, 0.0, 0.008, 0.006, False)])
+    path = save_yaml(wp, tmp_path / "b.yaml")
+    doc = path.read_text().replace("through: true", "").replace("through: false", "")
+    assert "through" not in doc
+    path.write_text(doc)
+    back = load_yaml(path)
+    assert [h.through for h in back.holes] == [True, False]
+    # and detection says so too
+    from peghole.cad.detect import detect_holes
+
+    assert [h.through for h in detect_holes(back.mesh)] == [True, False]
+    assert json.dumps([h.depth for h in back.holes])  # plain floats
