@@ -23,10 +23,15 @@ CAD_SUFFIXES = (".step", ".stp", ".iges", ".igs")  # read through OpenCascade (t
 
 
 def load_workpiece(spec: str) -> Workpiece:
-    """A built-in part by name (``panel``, ``plate``), a STEP/IGES file (holes read from the
-    B-rep, see peghole.cad.step), or a user's part from a YAML file."""
+    """A built-in part by name (``panel``, ``plate``), a zoo part (``zoo:FAMILY:SEED``, see
+    peghole.cad.zoo), a STEP/IGES file (holes read from the B-rep, see peghole.cad.step), or a
+    user's part from a YAML file."""
     from peghole.cad import builtin
 
+    if str(spec).startswith("zoo:"):
+        from peghole.cad import zoo
+
+        return zoo.part(*zoo.parse(str(spec)))
     if spec in builtin.BUILTIN:
         return builtin.BUILTIN[spec]()
     if str(spec).lower().endswith(CAD_SUFFIXES):

@@ -295,3 +295,33 @@ def builtin_step(name: str, folder: str | os.PathLike | None = None) -> Path:
     if not path.is_file():
         export_step(name, path)
     return path
+
+
+def recipe_shape(recipe):
+    """(TopoDS_Solid in mm, {hole name: (centre mm, axis, diameter mm)}) of a zoo part's CSG
+    recipe (peghole.cad.zoo.Recipe): the same boxes and cylinders as its mesh, exact."""
+    require_ocp()
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.gp import gp_Pnt
+
+    def box(size, centre):
+        s, c = np.asarray(size) * MM, np.asarray(centre) * MM
+        lo = c - 0.5 * s
+        return BRepPrimAPI_MakeBox(gp_Pnt(*map(float, lo)), *map(float, s)).Shape()
+
+    solid = box(*recipe.add[0])
+    if len(recipe.add) > 1:
+        solid = _boolean("fuse", solid, [box(*a) for a in recipe.add[1:]])
+    tools = [box(*c) for c in recipe.cut]
+    tools += [_cylinder(np.asarray(c) * MM, np.asarray(a, float), r * MM, -0.5 * length * MM, 0.5 * length * MM)
+              for c, a, r, length in recipe.drills]
+    if tools:
+        solid = _boolean("cut", solid, tools)
+    holes = {h.name: (h.center * MM, h.axis, h.diameter * MM) for h in recipe.holes}
+    return _unify(solid), holes
+
+
+def recipe_step(recipe, path: str | os.PathLike) -> Path:
+    """A zoo part's recipe written as STEP (mm), its hole walls named after the holes."""
+    solid, holes = recipe_shape(recipe)
+    return write_step(solid, Path(path), recipe.name.replace(":", "_"), _name_hole_faces(solid, holes))

@@ -766,7 +766,7 @@ def read_step(path: str | os.PathLike, min_diameter: float = DEFAULT_MIN_DIAMETE
         else:
             used[name] = 1
         hole = Hole(name, h["centre"] * m_per_unit, h["axis"], h["diameter"] * m_per_unit,
-                    h["depth"] * m_per_unit)
+                    h["depth"] * m_per_unit, through=bool(h["through"]))
         features.append(HoleFeature(
             hole=hole, through=bool(h["through"]), chamfer_m=h["chamfer"] * m_per_unit,
             chamfer_angle_rad=h["chamfer_angle"], entry_diameter_m=(h["diameter"] + 2 * h["chamfer"]) * m_per_unit,
