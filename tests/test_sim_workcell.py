@@ -44,7 +44,7 @@ def test_hole_module_bore_and_entry_face_at_the_true_pose(plate_cell):
     T = cell.T_base_hole
     R = 0.5 * cell.hole.diameter
     # the entry face (the patch and the ring tops) is the hole frame's z = 0 plane
-    for x, y in [(0.008, 0.0), (0.0, -0.015), (0.02, 0.02), (-0.006, 0.003)]:
+    for x, y in [(0.008, 0.0), (0.0, -0.015), (0.012, 0.012), (-0.006, 0.003)]:  # within the footprint
         p = spatial.apply(T, np.array([[x, y, 0.05]]))[0]
         dist, name = _ray(cell, p, -T[:3, 2])
         assert dist == pytest.approx(0.05, abs=1e-7), (x, y, name)

@@ -15,7 +15,7 @@ panel     300-600 x 200-400, 6-10 thick, a rib along one end                  3-
 ========  =================================================================  =====================
 
 Holes are round (``Hole.through`` and depth as built), placed by rejection sampling with at least
-6 mm of wall between holes, edges, notches and walls. Blind holes are 35-70 % of the part's height
+6 mm of wall to edges, notches and walls and 15 mm between holes. Blind holes are 35-70 % of the part's height
 deep. Every part is a CSG recipe (boxes united, boxes and cylinders cut) built with manifold3d's
 exact booleans (as cad/builtin.py); ``export`` writes it as mesh + holes YAML (and STEP through
 OpenCascade when cadquery-ocp is installed). ``peghole run --workpiece zoo:plate:3``.
@@ -37,7 +37,8 @@ from peghole.errors import WorkpieceError
 
 FAMILIES = ("plate", "block", "bracket", "insert", "panel")
 MM = 1e-3
-WALL_M = 0.006  # material kept between a hole and any edge, notch, wall or other hole
+WALL_M = 0.006  # material kept between a hole and any edge, notch or wall
+HOLE_GAP_M = 0.015  # between two holes (the simulated hole module covers 14 mm around its bore)
 SECTIONS = 64  # cylinder tessellation (vertices on the circle, as builtin.py)
 
 
@@ -80,7 +81,7 @@ def _u(rng: np.random.Generator, lo_mm: float, hi_mm: float) -> float:
 def _place(rng: np.random.Generator, n: int, diameters: tuple[float, float], region: tuple[float, float, float, float],
            keep_out: list[tuple[float, float, float, float]], tries: int = 400) -> list[tuple[float, float, float]]:
     """Up to ``n`` holes (x, y, diameter) in the xy ``region`` (x0, x1, y0, y1), each WALL_M clear
-    of the region's edges, of the ``keep_out`` rectangles and of each other."""
+    of the region's edges and of the ``keep_out`` rectangles, HOLE_GAP_M of each other."""
     out: list[tuple[float, float, float]] = []
     x0, x1, y0, y1 = region
     for _ in range(tries):
@@ -93,7 +94,7 @@ def _place(rng: np.random.Generator, n: int, diameters: tuple[float, float], reg
         x, y = rng.uniform(x0 + r, x1 - r), rng.uniform(y0 + r, y1 - r)
         if any(a - r < x < b + r and c - r < y < e + r for a, b, c, e in keep_out):
             continue
-        if any(np.hypot(x - px, y - py) < r + 0.5 * pd + WALL_M for px, py, pd in out):
+        if any(np.hypot(x - px, y - py) < 0.5 * (d + pd) + HOLE_GAP_M for px, py, pd in out):
             continue
         out.append((round(float(x), 4), round(float(y), 4), d))
     if not out:

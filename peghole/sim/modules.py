@@ -9,8 +9,8 @@ on a sloped or curved surface is the same module placed at a tilted pose. It is 
   module depth down. Each box is wide enough that neighbours overlap outside the circle, so
   the bore is the regular polygon circumscribed about the circle (corners R/cos(π/n): 0.02 mm
   wider than the circle for R = 5 mm, n = 32) and the top face has no gaps;
-* a square plate patch of four boxes around the ring (the entry surface the peg slides on
-  while it searches), flush with the ring's top;
+* an annulus of boxes around the ring, out to ``footprint_radius`` (the entry surface the peg
+  slides on while it searches), flush with the ring's top;
 * for a blind hole, a floor box closing the bore at its depth (a through hole stays open: its
   far side is the table or air).
 
@@ -65,7 +65,7 @@ class HoleModuleGeometry:
     depth: float
     n_segments: int = 32
     ring_width: float = 0.006
-    patch_half: float = 0.030
+    patch_width: float = 0.008
     patch_thickness: float = 0.004
     floor: bool = False  # a blind hole: a floor box closes the bore at ``depth``
     floor_thickness: float = 0.003
@@ -78,8 +78,8 @@ class HoleModuleGeometry:
             raise ConfigError(f"hole radius {self.radius} m is outside (0.5 mm, 50 mm); lengths are metres")
         if not self.depth > 0.0:
             raise ConfigError(f"hole module depth {self.depth} m must be positive")
-        if self.patch_half * np.sqrt(2.0) <= self.outer_radius:
-            raise ConfigError(f"patch_half={self.patch_half} m is too small for a ring out to {self.outer_radius} m")
+        if not self.patch_width > 0.0:
+            raise ConfigError(f"patch_width={self.patch_width} m must be positive")
 
     @property
     def outer_radius(self) -> float:
@@ -102,29 +102,33 @@ class HoleModuleGeometry:
         return boxes
 
     def patch_boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """The four plate boxes around the ring: a square frame from the square inscribed in the
-        ring's outer polygon out to ``patch_half``."""
-        a = 0.99 * self.outer_radius / np.sqrt(2.0)  # inner half-size, inside the ring's cover
-        P, t = self.patch_half, self.patch_thickness
-        z = -0.5 * t
-        half_short = 0.5 * (P - a)
+        """The entry surface around the ring: a second ring of ``n_segments`` boxes, ``patch_width``
+        wide and ``patch_thickness`` thick, from the ring's outer polygon out to
+        ``footprint_radius``, flush with the ring's top. An annulus rather than a square, so the
+        module stays within ``footprint_radius`` of its axis and never covers a neighbouring
+        hole 15 mm away (a 60 mm square patch plugged the holes of a small insert)."""
+        n, r0, w, t = self.n_segments, self.outer_radius, self.patch_width, self.patch_thickness
+        half_t = (r0 + w) * np.tan(np.pi / n)
         boxes = []
-        for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            if sx:  # frames along ±x cover the full height in y
-                half = np.array([half_short, P, 0.5 * t])
-                centre = np.array([sx * 0.5 * (P + a), 0.0, z])
-            else:  # frames along ±y fill between them
-                half = np.array([a, half_short, 0.5 * t])
-                centre = np.array([0.0, sy * 0.5 * (P + a), z])
-            boxes.append((half, centre, np.eye(3)))
+        for i in range(n):
+            th = 2 * np.pi * i / n
+            radial = np.array([np.cos(th), np.sin(th), 0.0])
+            R = np.column_stack([radial, [-np.sin(th), np.cos(th), 0.0], [0.0, 0.0, 1.0]])
+            boxes.append((np.array([0.5 * w, half_t, 0.5 * t]), (r0 + 0.5 * w) * radial + np.array([0.0, 0.0, -0.5 * t]),
+                          R))
         return boxes
+
+    @property
+    def footprint_radius(self) -> float:
+        """Inscribed radius of the module's outer polygon (its surface covers this disc), m."""
+        return self.outer_radius + self.patch_width
 
     def floor_boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """A blind hole's floor: one box under the ring, its top face at z = −depth (none for a
         through hole)."""
         if not self.floor:
             return []
-        half = self.outer_radius / np.cos(np.pi / self.n_segments)
+        half = self.outer_radius
         return [(np.array([half, half, 0.5 * self.floor_thickness]),
                  np.array([0.0, 0.0, -self.depth - 0.5 * self.floor_thickness]), np.eye(3))]
 

@@ -92,7 +92,10 @@ def top_surface(workpiece: Workpiece, cell: float) -> tuple[np.ndarray, np.ndarr
 
 def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
     """Lower the height map under each hole module to below the module's deepest point, so the
-    module is the only surface near the hole (part frame)."""
+    module is the only surface near the hole (part frame): within ``footprint_radius`` less two
+    cell diagonals of the axis (seen from above), so the map's slope down into the pocket lies
+    under the module's surface and leaves no trench around it, and is still 6 mm wider than the
+    bore (the map's blurred rim is gone)."""
     X, Y = np.meshgrid(xs, ys)
     for hole in workpiece.holes:
         geo = module_geometry(hole, spec)
@@ -103,7 +106,7 @@ def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
             corners.append(spatial.apply(T, (signs * half) @ R.T + centre))
         corners = np.vstack(corners)
         c = hole.center
-        reach = np.hypot(corners[:, 0] - c[0], corners[:, 1] - c[1]).max() + 2 * spec.hfield_cell
+        reach = (geo.footprint_radius - 2 * np.sqrt(2.0) * spec.hfield_cell) * abs(float(hole.axis[2]))
         inside = np.hypot(X - c[0], Y - c[1]) <= reach
         H[inside] = np.minimum(H[inside], corners[:, 2].min() - 0.002)
     return H
