@@ -171,6 +171,11 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     compute: dict[str, float] = {}
     rng = _draw_streams(job.seed)
     workpiece = load_workpiece(job.scene.workpiece)
+    from peghole.perception.part_settings import derive
+
+    # the scan and perception settings still at their defaults, derived from the part
+    scan_cfg, perception_cfg, _ = derive(workpiece, job.camera, job.scene, job.scan, job.perception)
+    job = job.model_copy(update={"scan": scan_cfg, "perception": perception_cfg})
     sc = job.scene
     T_nom = nominal_pose(workpiece, sc)
     t = time.perf_counter()

@@ -35,10 +35,19 @@ def run_localize(job: LocalizeJob, progress: Callable[[str], None] | None = None
     return run.report
 
 
-def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = None) -> LocalizeRun:
-    """Scan the part placed by ``job.seed``, localize its holes, score them against the truth."""
+def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = None,
+                   derive_from_part: bool = True) -> LocalizeRun:
+    """Scan the part placed by ``job.seed``, localize its holes, score them against the truth.
+    ``derive_from_part``: the scan and perception settings still at their defaults are derived
+    from the part (peghole.perception.part_settings; the report's config is the effective one);
+    False runs the defaults as they are (the benchmarks' baseline)."""
     say = progress or (lambda s: None)
     workpiece = load_workpiece(job.scene.workpiece)
+    if derive_from_part:
+        from peghole.perception.part_settings import derive
+
+        job = job.model_copy()
+        job.scan, job.perception, _ = derive(workpiece, job.camera, job.scene, job.scan, job.perception)
     # Keep the pipeline's plausibility bounds in step with the scene's placement range.
     job.perception.localize.max_offset_m = max(job.perception.localize.max_offset_m, job.scene.max_offset_m)
     job.perception.localize.max_tilt_deg = max(job.perception.localize.max_tilt_deg, job.scene.max_yaw_deg)

@@ -1,0 +1,107 @@
+"""Scan, preprocessing, registration and rim settings derived from the part, so the defaults
+work from 30 mm inserts to 600 mm panels.
+
+The defaults were tuned on the 400 x 300 mm panel: a scan at 0.50 m over a 60 deg arc, a 4 mm
+voxel, 200 points per view at least, ICP at 10/4 mm, FPFH at a 10 mm voxel, an 8 mm rim
+annulus. A 40 mm insert seen that way is ~27 pixels across and leaves ~100 voxels per view:
+"only 0 of 8 views show the part (need 200)". ``derive`` scales them with the part:
+
+* scan distance: 0.30 m for parts up to 60 mm, rising linearly to 0.50 m at 150 mm and above,
+  but never so close that the placement range (``scene.max_offset_m``) plus a quarter of the
+  part leaves the camera's vertical field of view; the arc shrinks with it (40 deg at 0.30 m,
+  60 at 0.50);
+* voxel: the size that leaves ~600 voxels on the part's top face (its xy extent), between 1.5
+  and 4 mm, and at least 1.2 camera pixels at the scan distance; every other length of
+  preprocessing, reconstruction and registration is scaled by ``s = voxel / 4 mm`` (ICP
+  correspondence distances not below 4 / 2 mm, the fine registration's 2 mm kept);
+* minimum points per view: a tenth of the top face's voxels, between 30 and 200;
+* FPFH voxel: a twelfth of the part's largest side, 3-10 mm; basin-hopping step a quarter of it
+  (at most 20 mm);
+* rim annulus: a tenth of the part's largest side, 4-8 mm (a small part's face has no 8 mm
+  ring of surface around its holes).
+
+Only the fields still at their default are derived: a value the user changed wins. (The cell
+registry writes every field out when it applies options, so "set" is read as "changed from the
+default".)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel
+
+from peghole.cad.workpiece import Workpiece
+from peghole.config import CameraConfig, PerceptionConfig, ScanPlanConfig, SceneConfig
+
+REF_VOXEL_M = 0.004  # the default voxel: the scale the other lengths were tuned at
+TARGET_VOXELS = 600  # voxels on the top face the voxel is chosen for
+
+
+@dataclass(frozen=True)
+class PartScale:
+    """What the settings are derived from (metres)."""
+
+    extent_m: float  # largest bounding-box side
+    top_area_m2: float  # xy extent product (the face the scan sees)
+    smallest_hole_m: float
+    distance_m: float  # the scan distance chosen
+    voxel_m: float
+
+    @property
+    def s(self) -> float:
+        """Scale of the derived lengths against the defaults' (voxel / 4 mm)."""
+        return self.voxel_m / REF_VOXEL_M
+
+
+def scan_distance(extent_m: float, max_offset_m: float, camera: CameraConfig) -> float:
+    """The scan distance (m) for a part of ``extent_m`` (see the module docstring)."""
+    d_size = float(np.interp(extent_m, [0.06, 0.15], [0.30, 0.50]))
+    vfov_half = np.arctan(np.tan(np.radians(0.5 * camera.hfov_deg)) * camera.height / camera.width)
+    d_cover = (0.25 * extent_m + max_offset_m + 0.02) / np.tan(vfov_half)
+    return float(np.clip(max(d_size, d_cover), 0.25, 0.60))
+
+
+def part_scale(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig) -> PartScale:
+    """The part's size, its smallest hole, the scan distance and the voxel for it."""
+    ext = np.asarray(workpiece.mesh.extents, float)
+    extent = float(ext.max())
+    area = float(ext[0] * ext[1])
+    distance = scan_distance(extent, scene.max_offset_m, camera)
+    focal_px = 0.5 * camera.width / np.tan(np.radians(0.5 * camera.hfov_deg))
+    voxel = float(np.clip(np.sqrt(area / TARGET_VOXELS), 0.0015, REF_VOXEL_M))
+    voxel = max(voxel, 1.2 * distance / focal_px)
+    return PartScale(extent, area, min(h.diameter for h in workpiece.holes), distance, voxel)
+
+
+def _derive(model: BaseModel, values: dict) -> BaseModel:
+    """``model`` with ``values`` for the fields still at their class default (the user's win)."""
+    fields = type(model).model_fields
+    keep = {k: v for k, v in values.items() if getattr(model, k) == fields[k].get_default(call_default_factory=True)}
+    return model.model_copy(update=keep)
+
+
+def derive(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig, scan: ScanPlanConfig,
+           perception: PerceptionConfig) -> tuple[ScanPlanConfig, PerceptionConfig, PartScale]:
+    """(scan plan, perception config, the scale used) for ``workpiece``: the given configs with
+    their default-valued fields derived from the part (module docstring); pure."""
+    ps = part_scale(workpiece, camera, scene)
+    s = ps.s
+    arc = float(np.interp(ps.distance_m, [0.30, 0.50], [40.0, 60.0]))
+    scan = _derive(scan, {"distance_m": round(ps.distance_m, 4), "arc_deg": round(arc, 2)})
+    n_top = ps.top_area_m2 / ps.voxel_m**2
+    pp = _derive(perception.preprocess, {
+        "voxel_m": ps.voxel_m, "min_points": int(np.clip(0.1 * n_top, 30, 200)),
+        "crop_margin_m": 0.03 * max(s, 0.5)})
+    rc = perception.reconstruct
+    rc = _derive(rc, {"voxel_m": 0.006 * s, "normal_radius_m": 0.015 * s, "merge_voxel_m": ps.voxel_m,
+                      "icp_max_corr_m": (max(0.010 * s, 0.004), max(0.004 * s, 0.002))})
+    lc = perception.localize
+    g = float(np.clip(ps.extent_m / 12.0, 0.003, 0.010))
+    holes = _derive(lc.holes, {"annulus_m": float(np.clip(0.1 * ps.extent_m, 0.004, 0.008))})
+    lc = _derive(lc, {"global_voxel_m": g, "slide_m": min(0.02, 0.25 * ps.extent_m),
+                      "finalist_voxel_m": 0.006 * s, "model_spacing_m": float(np.clip(0.5 * ps.voxel_m, 0.001, 0.002)),
+                      "icp_max_corr_m": (max(0.010 * s, 0.004), max(0.004 * s, 0.002), 0.002)})
+    lc = lc.model_copy(update={"holes": holes})
+    return scan, perception.model_copy(update={"preprocess": pp, "reconstruct": rc, "localize": lc}), ps
