@@ -141,6 +141,11 @@ class HoleMeasureConfig(_Cfg):
     min_cos_view: float = Field(0.55, ge=0, le=1, description="views that see the hole face more obliquely are skipped")
     min_views: int = Field(2, ge=1)
     min_coverage: float = Field(0.6, ge=0, le=1, description="share of the rim's angle bins that must be seen")
+    min_radius_px: float = Field(2.0, gt=0, description="a view resolving the hole's radius in fewer pixels is not used")
+    max_residual_px: float = Field(100.0, gt=0, description="nor one whose rim misfit exceeds this many pixel "
+                                   "footprints (perception.part_settings sets 0.3 for close scans of small parts)")
+    rim_floor_px: float = Field(0.0, ge=0, description="the rim's shared error floor is at least this many pixel "
+                                "footprints (a coarse view's rim weighs less against the CAD transfer)")
     max_shift_m: float = Field(0.004, gt=0, description="a rim further from the transferred hole is rejected")
     max_residual_m: float = Field(0.0008, gt=0, description="RMS of evidence on the wrong side of the fitted rim")
     bins: int = Field(36, ge=8)

@@ -6,6 +6,11 @@ back-projected, expressed in the hole frame, the local surface plane is fitted o
 the innermost surface point of each angle bin is taken as a rim point and a circle is fitted to
 them. The per-view centres are combined robustly; a hole whose rim is not seen well keeps the
 CAD transfer, with a lower confidence.
+
+Per hole, rim or CAD by a measured criterion: a view counts only when it resolves the rim — the
+hole's radius spans at least ``min_radius_px`` pixels there and the fit's misfit is under
+``max_residual_px`` pixel footprints — and the rim's error floor in the fusion is at least
+``rim_floor_px`` footprints; fewer than ``min_views`` such views keep the CAD transfer.
 """
 
 from __future__ import annotations
@@ -28,6 +33,14 @@ class RimFit:
     radius: float
     residual: float  # RMS of rim points about the circle (m)
     coverage: float  # share of angle bins with a rim point
+    footprint: float = float("nan")  # pixel size on the surface at the hole (m): the view's resolution there
+
+    def resolves(self, radius: float, cfg: HoleMeasureConfig) -> bool:
+        """The view resolves the rim: the hole's radius spans ``min_radius_px`` pixels and the
+        fit's misfit stays under ``max_residual_px`` pixel footprints (measured on the zoo: the
+        views failing either came out 1.8 mm off on average, those passing 1.1 mm)."""
+        return (radius / self.footprint >= cfg.min_radius_px
+                and self.residual <= cfg.max_residual_px * self.footprint)
 
 
 def _pixels_near(view: View, T_cam_base: np.ndarray, center_base: np.ndarray, radius: float) -> np.ndarray:
@@ -142,7 +155,7 @@ def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMea
     radius = float(np.median(r[near])) if near.any() else float("nan")
     z = np.array([c[0], c[1], 1.0, c[0] ** 2, c[0] * c[1], c[1] ** 2]) @ quad
     center_base = spatial.apply(T_base_hole, np.array([[c[0], c[1], z]]))[0]
-    return RimFit(index, center_base, radius, resid, coverage)
+    return RimFit(index, center_base, radius, resid, coverage, footprint)
 
 
 @dataclass
@@ -167,12 +180,14 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
         f = fit_rim_in_view(v, T, hole_cad, cfg, i)
         if f is None or f.coverage < cfg.min_coverage or f.residual > cfg.max_residual_m:
             continue
+        if not f.resolves(0.5 * hole_cad.diameter, cfg):
+            continue
         if np.linalg.norm(f.center_base - hole_cad.center) > cfg.max_shift_m:
             continue
         fits.append(f)
     if len(fits) < cfg.min_views:
         return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(fits), float("nan"),
-                            f"rim seen well in {len(fits)} view(s) (need {cfg.min_views}); CAD transfer kept")
+                            f"rim resolved in {len(fits)} view(s) (need {cfg.min_views}); CAD transfer kept")
     C = np.array([f.center_base for f in fits])
     med = np.median(C, axis=0)
     inl = np.linalg.norm(C - med, axis=1) < 0.0015
@@ -185,7 +200,9 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
     # Fuse the measurement with the CAD transfer, each weighted by its variance: the rim's from
     # the scatter of its views (plus a floor for the error they share), the transfer's from the
     # part's fabrication tolerance. A rim seen in few, scattered views moves the estimate less.
-    var_rim = spread**2 / len(C) + cfg.rim_floor_sigma_m**2
+    footprint = float(np.median([f.footprint for f in fits]))
+    floor = max(cfg.rim_floor_sigma_m, cfg.rim_floor_px * footprint)
+    var_rim = spread**2 / len(C) + floor**2
     var_cad = cfg.cad_prior_sigma_m**2
     w = var_cad / (var_cad + var_rim)
     center = w * rim + (1.0 - w) * hole_cad.center

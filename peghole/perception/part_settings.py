@@ -18,7 +18,9 @@ annulus. A 40 mm insert seen that way is ~27 pixels across and leaves ~100 voxel
 * FPFH voxel: a twelfth of the part's largest side, 3-10 mm; basin-hopping step a quarter of it
   (at most 20 mm);
 * rim annulus: a tenth of the part's largest side, 4-8 mm (a small part's face has no 8 mm
-  ring of surface around its holes).
+  ring of surface around its holes); for a scan closer than 0.45 m the rim's views must also
+  resolve it (``CLOSE_SCAN_RIM``: 90 % of the rim seen, misfit under 0.3 pixel footprints, error
+  floor 0.4 footprints; perception/holes.py).
 
 Only the fields still at their default are derived: a value the user changed wins. (The cell
 registry writes every field out when it applies options, so "set" is read as "changed from the
@@ -35,6 +37,13 @@ from pydantic import BaseModel
 from peghole.cad.workpiece import Workpiece
 from peghole.config import CameraConfig, PerceptionConfig, ScanPlanConfig, SceneConfig
 
+#: A scan closer than this (a small part) gets the stricter rim criteria, which were measured to
+#: help there and not at 0.43-0.50 m: over 15 zoo parts (inserts, blocks, plates; seeds 0-4),
+#: fused vs CAD-only hole error, mm, 0.6 coverage / no residual limit -> these:
+#: inserts 1.04 -> 0.88 (CAD 1.04), blocks 1.35 -> 1.11 (CAD 1.07), plates 1.16 -> 1.35 (CAD 1.72);
+#: holes worse than their CAD transfer by > 0.05 mm 7 -> 2 of 30, the worst by 1.58 -> 0.29 mm.
+CLOSE_SCAN_M = 0.45
+CLOSE_SCAN_RIM = {"min_coverage": 0.9, "max_residual_px": 0.3, "rim_floor_px": 0.4}
 REF_VOXEL_M = 0.004  # the default voxel: the scale the other lengths were tuned at
 TARGET_VOXELS = 600  # voxels on the top face the voxel is chosen for
 
@@ -99,7 +108,10 @@ def derive(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig, scan:
                       "icp_max_corr_m": (max(0.010 * s, 0.004), max(0.004 * s, 0.002))})
     lc = perception.localize
     g = float(np.clip(ps.extent_m / 12.0, 0.003, 0.010))
-    holes = _derive(lc.holes, {"annulus_m": float(np.clip(0.1 * ps.extent_m, 0.004, 0.008))})
+    rim = {"annulus_m": float(np.clip(0.1 * ps.extent_m, 0.004, 0.008))}
+    if ps.distance_m < CLOSE_SCAN_M:
+        rim |= CLOSE_SCAN_RIM
+    holes = _derive(lc.holes, rim)
     lc = _derive(lc, {"global_voxel_m": g, "slide_m": min(0.02, 0.25 * ps.extent_m),
                       "finalist_voxel_m": 0.006 * s, "model_spacing_m": float(np.clip(0.5 * ps.voxel_m, 0.001, 0.002)),
                       "icp_max_corr_m": (max(0.010 * s, 0.004), max(0.004 * s, 0.002), 0.002)})

@@ -1,0 +1,203 @@
+"""Any part: localization and insertion over the procedural zoo, per family, beside today's
+defaults in the same run.
+
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/parts.py --seeds 3 [--families plate,insert]
+        [--max-holes 2] [--json PATH] [--no-baseline]
+
+Per family and seed (part ``zoo:FAMILY:SEED``, placed by the seed ±15 cm / ±20 deg, fabrication
+deviation 1.5 mm, the localize cell's camera-pose errors):
+
+* localize — the localize cell with the settings derived from the part
+  (peghole.perception.part_settings) and, as the baseline, with the defaults as they were
+  (``derive_from_part=False``). A gross failure: the cell raised, a hole was not localized or
+  came out more than 5 mm off. Hole error: every localized hole's 3D error, mm; "CAD only": the
+  same holes by the CAD transfer alone.
+* insert — the first ``--max-holes`` holes of the part, each through the insert cell (start
+  above the hole, estimate off by 1 mm / 0.5 deg, clearance drawn in 0.1-0.5 mm, grasp off by
+  0.5 mm / 0.5 deg). With the hole's own depth (peghole.control.insert_plan): refused holes
+  counted (at the default 30 mm stick-out), then inserted with a grasp sized to the hole
+  (stick-out target + 13 mm); judged at the hole's success depth. Baseline: the seed's fixed
+  stroke (1 + 7 mm) judged at 7 mm ("counted"), and whether it reached the hole's success
+  depth ("really").
+
+Prints one table per stage; ``--json`` writes every trial plus commit, CPU, wall, load and peak
+RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from peghole.cad import zoo
+from peghole.cell.registry import load
+from peghole.config import LocalizeJob
+from peghole.errors import InsertionRefused, PegholeError
+
+GROSS_MM = 5.0
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def localize_trial(family: str, seed: int, derive: bool) -> dict:
+    from peghole.cell.localize_job import localize_trial as trial
+
+    job = LocalizeJob.model_validate({"seed": seed, "scene": {"workpiece": f"zoo:{family}:{seed}"}})
+    t0 = time.perf_counter()
+    try:
+        r = trial(job, derive_from_part=derive).report
+    except PegholeError as e:
+        return {"family": family, "seed": seed, "derived": derive, "gross": True, "error": str(e)[:300],
+                "wall_s": time.perf_counter() - t0, "holes": []}
+    holes = [{"name": h["name"], "localized": h["localized"], "error_mm": h["error_mm"],
+              "cad_error_mm": h["cad_error_mm"], "source": h["source"]} for h in r["holes"]]
+    gross = any((not h["localized"]) or h["error_mm"] > GROSS_MM for h in holes)
+    return {"family": family, "seed": seed, "derived": derive, "gross": gross, "holes": holes,
+            "fitness": r["registration"]["fitness"], "views": len(r["views_used"]),
+            "distance_m": r["config"]["scan"]["distance_m"], "wall_s": time.perf_counter() - t0}
+
+
+def insert_trials(family: str, seed: int, max_holes: int, baseline: bool) -> list[dict]:
+    from peghole.cell.insert_job import plan_for
+    from peghole.control.skill_config import SkillConfig
+    from peghole.sim.workcell import WorkcellConfig
+
+    cell = load("insert")
+    wp = zoo.part(family, seed)
+    rng = np.random.default_rng(np.random.SeedSequence([7, seed, zoo.FAMILIES.index(family)]))
+    out = []
+    for hole in wp.holes[:max_holes]:
+        clearance = round(float(rng.uniform(0.0001, 0.0005)), 5)
+        base = dict(workpiece=f"zoo:{family}:{seed}", hole=hole.name, position_error_m=0.001, axis_error_deg=0.5,
+                    seed=seed, start="above", record=False)
+        wc = {"clearance_m": clearance, "grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}
+        rec = {"family": family, "seed": seed, "hole": hole.name, "diameter_mm": hole.diameter * 1e3,
+               "depth_mm": hole.depth * 1e3, "through": hole.through, "clearance_mm": clearance * 1e3}
+        try:
+            plan_for(hole, WorkcellConfig(**wc), SkillConfig())
+            rec["refused_default_grasp"] = None
+        except InsertionRefused as e:
+            rec["refused_default_grasp"] = str(e)
+        plan = plan_for(hole, WorkcellConfig(clearance_m=clearance, grasp={"stickout_m": 0.06}, peg_length_m=0.1),
+                        SkillConfig())
+        stickout = round(max(0.03, plan.target_m + 0.013), 4)
+        wc_sized = wc | {"grasp": wc["grasp"] | {"stickout_m": stickout}, "peg_length_m": round(stickout + 0.02, 4)}
+        t0 = time.perf_counter()
+        try:
+            r = cell.run(cell.config.model_validate(base | {"workcell": wc_sized}), seed)
+            rec.update(inserted=bool(r.success), depth_mm=r.depth_mm, target_mm=plan.target_m * 1e3,
+                       success_depth_mm=plan.success_m * 1e3, failure=r.failure_reason, search_s=r.search_s,
+                       peak_true_force_n=r.peak_true_force_n, stickout_mm=stickout * 1e3)
+        except InsertionRefused as e:
+            rec.update(inserted=False, failure=f"refused: {e}")
+        rec["wall_s"] = time.perf_counter() - t0
+        if baseline:
+            seed_skill = {"insert": {"depth_m": 0.007, "seated_m": 0.0075}}
+            try:
+                rb = cell.run(cell.config.model_validate(base | {"workcell": wc, "skill": seed_skill,
+                                                                 "min_depth_m": 0.007}), seed)
+                rec.update(baseline_counted=bool(rb.success), baseline_depth_mm=rb.depth_mm,
+                           baseline_really=bool(rb.success and rb.depth_mm >= plan.success_m * 1e3),
+                           baseline_failure=rb.failure_reason)
+            except InsertionRefused as e:  # the seed's stroke deeper than the grasp allows
+                rec.update(baseline_counted=False, baseline_really=False, baseline_failure=f"refused: {e}")
+        out.append(rec)
+    return out
+
+
+def _fmt(xs, f="{:.2f}") -> str:
+    return f.format(float(np.mean(xs))) if len(xs) else "-"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--families", default=",".join(zoo.FAMILIES))
+    ap.add_argument("--max-holes", type=int, default=2)
+    ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--skip", default="", help="stages to skip: localize, insert")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    fams = [f for f in a.families.split(",") if f]
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    wall0, cpu0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
+    loc, ins = [], []
+    for fam in fams:
+        for s in seeds:
+            if "localize" not in a.skip:
+                for derive in ([True] if a.no_baseline else [True, False]):
+                    loc.append(localize_trial(fam, s, derive))
+                    t = loc[-1]
+                    print(f"localize {fam}:{s} {'derived' if derive else 'defaults'}: "
+                          f"{'GROSS ' + t.get('error', '') if t['gross'] else 'ok'} "
+                          f"{[round(h['error_mm'], 2) for h in t['holes']]} {t['wall_s']:.1f} s", flush=True)
+            if "insert" not in a.skip:
+                for r in insert_trials(fam, s, a.max_holes, not a.no_baseline):
+                    ins.append(r)
+                    print(f"insert {fam}:{s} {r['hole']} d{r['diameter_mm']:.1f} {'through' if r['through'] else 'blind'} "
+                          f"{r['depth_mm']:.1f} mm: {'inserted' if r['inserted'] else r['failure']} "
+                          f"({r.get('depth_mm', float('nan')):.1f} mm) baseline "
+                          f"{r.get('baseline_counted')}/{r.get('baseline_really')} {r['wall_s']:.1f} s", flush=True)
+    wall, cpu, load1 = time.perf_counter() - wall0, time.process_time() - cpu0, os.getloadavg()
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    if loc:
+        print("\nlocalization (zoo:FAMILY:SEED, default scene and camera errors)")
+        print(f"{'family':8} {'settings':9} {'runs':>4} {'gross':>5} {'holes':>5} {'err mean':>8} {'err max':>7} "
+              f"{'CAD only':>8} {'rim used':>8}")
+        for fam in fams:
+            for derive in (True, False):
+                ts = [t for t in loc if t["family"] == fam and t["derived"] == derive]
+                if not ts:
+                    continue
+                hs = [h for t in ts for h in t["holes"] if h["localized"]]
+                e = [h["error_mm"] for h in hs]
+                print(f"{fam:8} {'derived' if derive else 'defaults':9} {len(ts):4d} {sum(t['gross'] for t in ts):5d} "
+                      f"{len(hs):5d} {_fmt(e):>8} {(f'{max(e):.2f}' if e else '-'):>7} "
+                      f"{_fmt([h['cad_error_mm'] for h in hs]):>8} {sum(h['source'] == 'rim' for h in hs):8d}")
+    if ins:
+        print("\ninsertion (the hole's own depth; baseline: the seed's 1 + 7 mm, judged at 7 mm)")
+        print(f"{'family':8} {'holes':>5} {'refused@30mm':>12} {'inserted':>8} {'depth mm':>8} "
+              f"{'baseline counted':>16} {'baseline really':>15}")
+        for fam in fams:
+            rs = [r for r in ins if r["family"] == fam]
+            if not rs:
+                continue
+            base_c = sum(bool(r.get("baseline_counted")) for r in rs)
+            base_r = sum(bool(r.get("baseline_really")) for r in rs)
+            print(f"{fam:8} {len(rs):5d} {sum(r['refused_default_grasp'] is not None for r in rs):12d} "
+                  f"{sum(r['inserted'] for r in rs):8d} {_fmt([r['depth_mm'] for r in rs if r['inserted']], '{:.1f}'):>8} "
+                  f"{(f'{base_c}' if not a.no_baseline else '-'):>16} {(f'{base_r}' if not a.no_baseline else '-'):>15}")
+        n = len(ins)
+        print(f"all: {sum(r['inserted'] for r in ins)}/{n} inserted to the hole's depth"
+              + ("" if a.no_baseline else f"; baseline {sum(bool(r.get('baseline_really')) for r in ins)}/{n} really, "
+                                          f"{sum(bool(r.get('baseline_counted')) for r in ins)}/{n} counted"))
+    print(f"\nwall {wall:.0f} s, CPU {cpu:.0f} s, load average {load0[0]:.2f} -> {load1[0]:.2f}, peak RSS {rss:.0f} MiB, "
+          f"commit {_commit()}")
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps({
+            "command": "benchmarks/parts.py " + " ".join(f"--{k.replace('_', '-')}={v}" for k, v in vars(a).items()),
+            "commit": _commit(), "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+            "wall_s": wall, "cpu_s": cpu, "load_average": [load0, load1], "peak_rss_mib": rss,
+            "localize": loc, "insert": ins}, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
