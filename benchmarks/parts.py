@@ -16,7 +16,8 @@ deviation 1.5 mm, the localize cell's camera-pose errors):
   above the hole, estimate off by 1 mm / 0.5 deg, clearance drawn in 0.1-0.5 mm, grasp off by
   0.5 mm / 0.5 deg). With the hole's own depth (peghole.control.insert_plan): refused holes
   counted (at the default 30 mm stick-out), then inserted with a grasp sized to the hole
-  (stick-out target + 13 mm); judged at the hole's success depth. Baseline: the seed's fixed
+  (stick-out target + 13 mm); judged at the hole's success depth. A hole the hand (body and
+  fingers, swept down the axis) would touch at every turn is refused ("hand refused"). Baseline: the seed's fixed
   stroke (1 + 7 mm) judged at 7 mm ("counted"), and whether it reached the hole's success
   depth ("really").
 
@@ -86,9 +87,9 @@ def insert_trials(family: str, seed: int, max_holes: int, baseline: bool) -> lis
                     seed=seed, start="above", record=False)
         wc = {"clearance_m": clearance, "grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}
         rec = {"family": family, "seed": seed, "hole": hole.name, "diameter_mm": hole.diameter * 1e3,
-               "depth_mm": hole.depth * 1e3, "through": hole.through, "clearance_mm": clearance * 1e3}
+               "hole_depth_mm": hole.depth * 1e3, "through": hole.through, "clearance_mm": clearance * 1e3}
         try:
-            plan_for(hole, WorkcellConfig(**wc), SkillConfig())
+            plan_for(hole, WorkcellConfig(**wc), SkillConfig(), wp.mesh)
             rec["refused_default_grasp"] = None
         except InsertionRefused as e:
             rec["refused_default_grasp"] = str(e)
@@ -102,8 +103,8 @@ def insert_trials(family: str, seed: int, max_holes: int, baseline: bool) -> lis
             rec.update(inserted=bool(r.success), depth_mm=r.depth_mm, target_mm=plan.target_m * 1e3,
                        success_depth_mm=plan.success_m * 1e3, failure=r.failure_reason, search_s=r.search_s,
                        peak_true_force_n=r.peak_true_force_n, stickout_mm=stickout * 1e3)
-        except InsertionRefused as e:
-            rec.update(inserted=False, failure=f"refused: {e}")
+        except InsertionRefused as e:  # the sized grasp: only the hand's clearance can refuse it
+            rec.update(inserted=False, failure=f"refused: {e}", hand_refused="the hand would touch" in str(e))
         rec["wall_s"] = time.perf_counter() - t0
         if baseline:
             seed_skill = {"insert": {"depth_m": 0.007, "seated_m": 0.0075}}
@@ -150,7 +151,7 @@ def main() -> int:
                 for r in insert_trials(fam, s, a.max_holes, not a.no_baseline):
                     ins.append(r)
                     print(f"insert {fam}:{s} {r['hole']} d{r['diameter_mm']:.1f} {'through' if r['through'] else 'blind'} "
-                          f"{r['depth_mm']:.1f} mm: {'inserted' if r['inserted'] else r['failure']} "
+                          f"{r['hole_depth_mm']:.1f} mm: {'inserted' if r['inserted'] else r['failure']} "
                           f"({r.get('depth_mm', float('nan')):.1f} mm) baseline "
                           f"{r.get('baseline_counted')}/{r.get('baseline_really')} {r['wall_s']:.1f} s", flush=True)
     wall, cpu, load1 = time.perf_counter() - wall0, time.process_time() - cpu0, os.getloadavg()
@@ -172,7 +173,7 @@ def main() -> int:
                       f"{_fmt([h['cad_error_mm'] for h in hs]):>8} {sum(h['source'] == 'rim' for h in hs):8d}")
     if ins:
         print("\ninsertion (the hole's own depth; baseline: the seed's 1 + 7 mm, judged at 7 mm)")
-        print(f"{'family':8} {'holes':>5} {'refused@30mm':>12} {'inserted':>8} {'depth mm':>8} "
+        print(f"{'family':8} {'holes':>5} {'refused@30mm':>12} {'hand refused':>12} {'inserted':>8} {'depth mm':>8} "
               f"{'baseline counted':>16} {'baseline really':>15}")
         for fam in fams:
             rs = [r for r in ins if r["family"] == fam]
@@ -181,10 +182,13 @@ def main() -> int:
             base_c = sum(bool(r.get("baseline_counted")) for r in rs)
             base_r = sum(bool(r.get("baseline_really")) for r in rs)
             print(f"{fam:8} {len(rs):5d} {sum(r['refused_default_grasp'] is not None for r in rs):12d} "
+                  f"{sum(bool(r.get('hand_refused')) for r in rs):12d} "
                   f"{sum(r['inserted'] for r in rs):8d} {_fmt([r['depth_mm'] for r in rs if r['inserted']], '{:.1f}'):>8} "
                   f"{(f'{base_c}' if not a.no_baseline else '-'):>16} {(f'{base_r}' if not a.no_baseline else '-'):>15}")
         n = len(ins)
-        print(f"all: {sum(r['inserted'] for r in ins)}/{n} inserted to the hole's depth"
+        tried = [r for r in ins if not r.get("hand_refused")]
+        print(f"all: {sum(r['inserted'] for r in tried)}/{len(tried)} inserted to the hole's depth where the hand "
+              f"clears the part ({n - len(tried)} refused: the hand would touch it)"
               + ("" if a.no_baseline else f"; baseline {sum(bool(r.get('baseline_really')) for r in ins)}/{n} really, "
                                           f"{sum(bool(r.get('baseline_counted')) for r in ins)}/{n} counted"))
     print(f"\nwall {wall:.0f} s, CPU {cpu:.0f} s, load average {load0[0]:.2f} -> {load1[0]:.2f}, peak RSS {rss:.0f} MiB, "

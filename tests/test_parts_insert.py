@@ -141,3 +141,33 @@ def test_through_or_blind_read_from_the_mesh(tmp_path):
 
     assert [h.through for h in detect_holes(back.mesh)] == [True, False]
     assert json.dumps([h.depth for h in back.holes])  # plain floats
+
+
+def test_hand_clearance_beside_a_tall_wall():
+    """A hole 10 mm from a 60 mm wall: the hand (body 64 x 212 mm, fingers) touches the wall at
+    every turn about the axis -> refused before motion; 60 mm away, some turns clear it; a plain
+    plate clears at every turn."""
+    from peghole.control.insert_plan import hand_collisions
+
+    def bracket(gap):
+        base = trimesh.creation.box((0.12, 0.08, 0.008), spatial.transform_from(p=[0, 0, -0.004]))
+        wall = trimesh.creation.box((0.12, 0.008, 0.068), spatial.transform_from(p=[0, 0.004 + gap, 0.026]))
+        drill = trimesh.creation.cylinder(radius=0.004, height=0.02, sections=64)
+        mesh = trimesh.boolean.difference([trimesh.boolean.union([base, wall], engine="manifold"), drill],
+                                          engine="manifold")
+        return mesh, Hole("h", np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.008, 0.008)
+
+    mesh, hole = bracket(0.010)
+    with pytest.raises(InsertionRefused, match="unreachable: the hand would touch the part at every turn"):
+        plan_insertion(hole, 0.0075, 0.05, 0.03, mesh=mesh)
+    mesh, hole = bracket(0.045)
+    hits = hand_collisions(mesh, hole, 0.008, 0.03, 0.00375)
+    assert hits[0.0] > 1e-7 and hits[90.0] == 0.0  # fingers across the wall touch it, along it they clear
+    plan = plan_insertion(hole, 0.0075, 0.05, 0.03, mesh=mesh)
+    assert 90.0 in plan.free_yaws_deg and 0.0 not in plan.free_yaws_deg
+    # a longer stick-out lifts the hand over the wall
+    assert len(plan_insertion(hole, 0.0075, 0.1, 0.075, mesh=mesh).free_yaws_deg) == 12
+    flat, h = _block((0.12, 0.08, 0.006), [(0.0, 0.0, 0.008, None, True)]).mesh, Hole("p", np.zeros(3),
+                                                                                        np.array([0.0, 0.0, 1.0]),
+                                                                                        0.008, 0.006)
+    assert len(plan_insertion(h, 0.0075, 0.05, 0.03, mesh=flat).free_yaws_deg) == 12

@@ -273,7 +273,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
             continue
         say(f"{hole.name}: pick")
         try:
-            inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, say)
+            inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, say, workpiece.mesh)
         except RobotError as e:
             out.failure_reason = f"robot: {e}"
             inserted = False
@@ -314,7 +314,7 @@ def _lift(arm, height: float) -> np.ndarray:
 
 
 def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
-                     rng_grasp, R_down, say) -> bool:
+                     rng_grasp, R_down, say, mesh=None) -> bool:
     from peghole.control.skill import InsertionSkill
     from peghole.robots import FR3Model, Payload
 
@@ -323,7 +323,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
 
     rc, mc = job.rack, job.motion
     try:  # what the peg and gripper cannot insert is refused before any motion
-        plan = plan_for(hole_cad, job.workcell, job.skill)
+        plan = plan_for(hole_cad, job.workcell, job.skill, mesh)
     except InsertionRefused as e:
         out.failure_reason = f"refused: {e}"
         return False

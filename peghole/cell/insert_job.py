@@ -92,7 +92,7 @@ def run_insert(job: InsertJob) -> InsertResult:
     hole = workpiece.hole(hole_name)  # refuses unknown names with the list of holes
     wcfg = job.workcell
     # refused here, before any motion, when the peg and gripper cannot insert this hole
-    plan = plan_for(hole, wcfg, job.skill)
+    plan = plan_for(hole, wcfg, job.skill, workpiece.mesh)
     skill_cfg = plan.skill_config(job.skill)
     min_depth_m = plan.success_m if job.min_depth_m is None else job.min_depth_m
     rng_cell, rng_est = _rng_streams(job.seed)
@@ -132,11 +132,13 @@ def run_insert(job: InsertJob) -> InsertResult:
         traces=rec.traces(lg, estimate) if job.record else {})
 
 
-def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig):
-    """The hole's insertion plan with this cell's peg and grasp (``InsertionRefused`` if none)."""
+def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None):
+    """The hole's insertion plan with this cell's peg and grasp (``InsertionRefused`` if none);
+    with the part's ``mesh``, the hand's clearance checked too."""
     from peghole.control.insert_plan import plan_insertion
 
-    return plan_insertion(hole, hole.diameter - wcfg.clearance_m, wcfg.peg_length_m, wcfg.grasp.stickout_m, skill)
+    return plan_insertion(hole, hole.diameter - wcfg.clearance_m, wcfg.peg_length_m, wcfg.grasp.stickout_m, skill,
+                          mesh=mesh)
 
 
 def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | None, float]:

@@ -19,12 +19,17 @@ Refused before any motion (``InsertionRefused``, with the fix), on the peg and g
   (10 mm, measured on franky-sim's finger meshes) past the TCP, so they would touch the entry face
   unless ``stickout − 10 mm − 2 mm`` covers the target;
 * the peg too short for the grasp: the pads reach 9 mm behind the TCP, so ``peg_length`` must
-  exceed ``stickout + 9 mm``.
+  exceed ``stickout + 9 mm``;
+* given the part's mesh: the hand (body and fingers as boxes, swept down the hole axis) would
+  touch the part at every turn about the axis (``check_hand_clearance``: "unreachable: the
+  hand would touch the part"); the turns that clear it are kept in the plan.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from peghole.cad.workpiece import Hole
 from peghole.control.skill_config import SkillConfig
@@ -58,6 +63,7 @@ class InsertionPlan:
     seated_m: float
     engage_m: float
     max_depth_m: float  # the deepest the grasp allows
+    free_yaws_deg: tuple[float, ...] | None = None  # turns of the hand about the axis that clear the part (None: not checked)
 
     def skill_config(self, skill: SkillConfig) -> SkillConfig:
         """The skill's settings for this hole: ``insert.depth_m`` (the stroke after the search's
@@ -82,9 +88,11 @@ def insertion_target(hole: Hole) -> float:
 
 
 def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stickout_m: float,
-                   skill: SkillConfig | None = None, gripper: GripperSpec = FRANKA_HAND) -> InsertionPlan:
+                   skill: SkillConfig | None = None, gripper: GripperSpec = FRANKA_HAND,
+                   mesh=None) -> InsertionPlan:
     """The insertion of a peg (``peg_diameter_m``, ``peg_length_m``) held ``stickout_m`` beyond the
-    TCP into ``hole`` (see the module docstring), or ``InsertionRefused`` with the reason and fix."""
+    TCP into ``hole`` (see the module docstring), or ``InsertionRefused`` with the reason and fix.
+    ``mesh``: the part (its frame, as ``hole``): the hand's clearance is checked too."""
     skill = skill or SkillConfig()
     cfg = skill.insert
     g = gripper
@@ -113,5 +121,74 @@ def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stick
             "insert_depth for the hole")
     margin = min(SUCCESS_MARGIN_M, SUCCESS_MARGIN_SHARE * target)
     success = target - margin
-    return InsertionPlan(hole=hole.name, target_m=target, success_m=success, seated_m=success + 0.25 * margin,
+    plan = InsertionPlan(hole=hole.name, target_m=target, success_m=success, seated_m=success + 0.25 * margin,
                          engage_m=min(cfg.engage_m, target / 3.0), max_depth_m=max_depth)
+    if mesh is not None:
+        plan = replace(plan, free_yaws_deg=tuple(check_hand_clearance(mesh, hole, plan, stickout_m, peg_diameter_m,
+                                                                      gripper)))
+    return plan
+
+
+# --- the hand against the part ----------------------------------------------------------------------------
+#: The Franka hand in its TCP frame (z along the peg, towards the tip; y across the fingers),
+#: boxes (half sizes (3,), centre (3,)), metres, from franky-sim's collision meshes (their bounding
+#: boxes at the grasp): the hand body, and each finger for an opening ``o`` (pad face at y = ±o).
+HAND_BODY = (np.array([0.032, 0.106, 0.0493]), np.array([0.0, 0.0, -0.0817]))
+FINGER_HALF = np.array([0.0105, 0.0142, 0.0283])
+FINGER_Z = -0.0185  # centre along z: the fingers span z -0.0467 .. +0.0098
+APPROACH_SWEEP_M = 0.10  # the hand comes down the hole axis from this much higher
+
+
+def hand_boxes(opening_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The hand body and the two fingers (half sizes, centre) in the TCP frame for a finger
+    opening ``opening_m`` (each pad's face this far from the peg axis)."""
+    y = opening_m - 0.0015 + FINGER_HALF[1]
+    return [HAND_BODY, (FINGER_HALF, np.array([0.0, y, FINGER_Z])), (FINGER_HALF, np.array([0.0, -y, FINGER_Z]))]
+
+
+def hand_collisions(mesh, hole: Hole, target_m: float, stickout_m: float, opening_m: float,
+                    yaws_deg=tuple(range(0, 180, 15))) -> dict[float, float]:
+    """{yaw about the hole axis (deg): volume (m³) of the part inside the hand's swept boxes} for
+    the hand fully inserted (the tip ``target_m`` in) and every position on the way down the
+    axis (``APPROACH_SWEEP_M``): each box is extended back along the axis by the sweep. The hand
+    is symmetric under a half turn, so yaws in [0, 180) cover every grasp. 0 = no contact."""
+    import manifold3d
+
+    from peghole import spatial
+
+    solid = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
+    T_part_hole = hole.frame()
+    # TCP frame: z along -axis (into the hole), at the tip less the stick-out
+    flip = spatial.transform_from(spatial.rotvec_to_matrix([np.pi, 0.0, 0.0]))
+    out = {}
+    for yaw in yaws_deg:
+        T_hole_tcp = (spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.radians(yaw)]),
+                                             [0.0, 0.0, stickout_m - target_m]) @ flip)
+        T_part_tcp = T_part_hole @ T_hole_tcp
+        vol = 0.0
+        for half, centre in hand_boxes(opening_m):
+            h = half.copy()
+            h[2] += 0.5 * APPROACH_SWEEP_M
+            c = centre - np.array([0.0, 0.0, 0.5 * APPROACH_SWEEP_M])
+            T = T_part_tcp @ spatial.transform_from(p=c)
+            box = manifold3d.Manifold.cube(tuple(2 * h), True).transform(T[:3, :4])
+            vol += float((solid ^ box).volume())
+        out[float(yaw)] = vol
+    return out
+
+
+def check_hand_clearance(mesh, hole: Hole, plan: InsertionPlan, stickout_m: float, peg_diameter_m: float,
+                         gripper: GripperSpec = FRANKA_HAND) -> list[float]:
+    """The yaws (deg, about the hole axis) at which the hand clears the part all the way in;
+    ``InsertionRefused`` ("unreachable: the hand would touch the part") when there is none."""
+    opening = min(0.5 * gripper.max_diameter_m, 0.5 * peg_diameter_m)
+    hits = hand_collisions(mesh, hole, plan.target_m, stickout_m, opening)
+    free = [y for y, v in hits.items() if v < 1e-9]
+    if not free:
+        raise InsertionRefused(
+            f"hole {hole.name!r}: unreachable: the hand would touch the part at every turn about the hole axis "
+            f"(the least overlap {min(hits.values()) * 1e9:.0f} mm³), going {plan.target_m * 1e3:.1f} mm in with the "
+            f"peg {stickout_m * 1e3:.0f} mm out of the fingers; a longer stick-out (workcell.grasp.stickout_m) "
+            "lifts the hand above what stands beside the hole")
+    return free

@@ -562,6 +562,10 @@ class InsertionSkill:
         t1 = self.t
         while self.t - t1 < rc.open_s:
             self._compliant_step(T_hold)
+        if rc.open_s >= self.cfg.rezero_window * self.dt:
+            # and once the hand has let go: the model still carries the peg, so its weight now reads
+            # as a force (2.9 N for a 31 mm steel peg, above retract.clear_N: "still in contact")
+            self.observer.rezero()
 
     def _retract(self) -> bool:
         """Back out along the estimated axis, compliant, to the safe pose; True when out of
