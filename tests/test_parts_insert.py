@@ -171,3 +171,33 @@ def test_hand_clearance_beside_a_tall_wall():
                                                                                         np.array([0.0, 0.0, 1.0]),
                                                                                         0.008, 0.006)
     assert len(plan_insertion(h, 0.0075, 0.05, 0.03, mesh=flat).free_yaws_deg) == 12
+
+
+def test_cycle_refuses_a_hole_before_motion_and_goes_on(tmp_path):
+    """The arm cell on the plate held only 20 mm out of the fingers (8 mm of insertion at most):
+    p1 (a stated 6 mm insertion) is inserted; p2 and p3 (12 mm through) are refused with the
+    reason, and no peg is picked for them."""
+    from dataclasses import replace
+
+    from peghole.cad import builtin
+    from peghole.cell.cycle import run_cycle
+    from peghole.cell.cycle_config import CycleJob
+
+    wp = builtin.plate()
+    wp.holes[0] = replace(wp.holes[0], insert_depth=0.006)
+    path = save_yaml(wp, tmp_path / "plate6.yaml")
+    job = CycleJob(scene={"workpiece": str(path)}, seed=1, record=False,
+                   workcell={"grasp": {"stickout_m": 0.02}})
+    job.scan.n_views = 4
+    job.camera.width, job.camera.height = 320, 240
+    job.perception.localize.ransac_iterations = 20000
+    r = run_cycle(job)
+    out = {h.name: h for h in r.holes}
+    assert out["p1"].inserted and 4.8 <= out["p1"].depth_mm <= 6.3
+    for name in ("p2", "p3"):
+        assert not out[name].inserted
+        assert out[name].failure_reason.startswith("refused: hole") and "needs the peg 12.0 mm in" in \
+            out[name].failure_reason
+    picked = {p["hole"] for p in r.timeline if p["phase"] == "pick"}
+    assert picked == {"p1"}
+    assert r.timeline[-1]["phase"] == "home"
