@@ -158,7 +158,7 @@ def _register_subcommands() -> None:
 
     app.command("campaign")(campaign_command)
     app.add_typer(calibrate_app, name="calibrate", help="Camera intrinsics and hand-eye calibration.")
-    app.add_typer(cad_app, name="cad", help="Workpieces: inspect a STEP/IGES part and write its holes YAML.")
+    app.add_typer(cad_app, name="cad", help="Workpieces: inspect a STEP/IGES part and write its holes YAML; write a zoo part.")
     from peghole.segment_cli import dataset_app, segment_app  # seed 002: depth segmentation
 
     app.add_typer(segment_app, name="segment", help="Depth segmentation of workpiece B: train, eval, predict.")

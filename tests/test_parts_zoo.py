@@ -101,3 +101,17 @@ def test_cli_insert_into_a_zoo_part(tmp_path):
     assert res.exit_code == 0, res.output
     r = json.loads(out.read_text())
     assert r["success"] and 4.4 <= r["depth_mm"] <= 5.6
+
+
+def test_cli_cad_zoo_writes_the_part_and_refuses_a_bad_family(tmp_path):
+    from typer.testing import CliRunner
+
+    from peghole.cli import app
+
+    r = CliRunner().invoke(app, ["cad", "zoo", "insert", "2", "--out", str(tmp_path), "--no-step"])
+    assert r.exit_code == 0, r.output
+    assert "zoo:insert:2" in r.output and (tmp_path / "insert_2.yaml").is_file() and (tmp_path / "insert_2.stl").is_file()
+    back = load_workpiece(str(tmp_path / "insert_2.yaml"))
+    assert [h.through for h in back.holes] == [h.through for h in zoo.part("insert", 2).holes]
+    r = CliRunner().invoke(app, ["cad", "zoo", "gear", "1", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "no family 'gear'" in r.output

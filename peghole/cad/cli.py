@@ -16,7 +16,7 @@ import typer
 from peghole.cli_common import fail as _fail
 
 cad_app = typer.Typer(add_completion=False, no_args_is_help=True,
-                      help="CAD parts: STEP/IGES import with holes read from the B-rep.")
+                      help="CAD parts: STEP/IGES import with holes read from the B-rep; the seeded part zoo.")
 
 
 @cad_app.callback()
@@ -114,3 +114,32 @@ def inspect_command(
         json_path.write_text(json.dumps({"file": str(part), "length_units": list(info.length_units),
                                          "tolerance_mm": info.tolerance_m * 1e3, "holes": rows,
                                          "skipped": info.skipped}, indent=2))
+
+
+@cad_app.command("zoo")
+def zoo_command(
+    family: str = typer.Argument(..., help="plate, block, bracket, insert or panel"),
+    seed: int = typer.Argument(..., min=0, help="the part's number: the part is a pure function of (family, seed)"),
+    out: Path = typer.Option(Path("."), help="folder for <family>_<seed>.yaml, .stl (and .step with the cad extra)"),
+    step: bool = typer.Option(True, "--step/--no-step", help="also write STEP (needs cadquery-ocp)"),
+) -> None:
+    """Write zoo part FAMILY SEED (peghole.cad.zoo) as a workpiece YAML + STL (+ STEP) and print
+    its holes; `--workpiece zoo:FAMILY:SEED` uses the same part without files."""
+    from rich.console import Console
+
+    from peghole.cad import zoo
+    from peghole.errors import PegholeError
+
+    try:
+        wp = zoo.part(family, seed)
+        paths = zoo.export(family, seed, out, step=step)
+    except (OSError, PegholeError) as e:
+        _fail(e)
+        return
+    console = Console()
+    ext = wp.mesh.extents * 1e3
+    console.print(f"{wp.name}: {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} mm, {len(wp.holes)} hole(s)")
+    for h in wp.holes:
+        console.print(f"  {h.name}: d {h.diameter * 1e3:.1f} mm, {'through' if h.through else 'blind'} "
+                      f"{h.depth * 1e3:.1f} mm, at ({h.center[0] * 1e3:.1f}, {h.center[1] * 1e3:.1f}) mm")
+    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
