@@ -47,7 +47,6 @@ class SceneSpec:
     joint_stiffness: np.ndarray  # (7,) N·m/rad
     joint_damping: np.ndarray  # (7,) N·m·s/rad
     material: ContactMaterial = field(default_factory=ContactMaterial)
-    module_depth_max: float = 0.020
     n_segments: int = 32
     finger_opening: float = 0.005  # each finger's opening, m
     T_flange_camera: np.ndarray = field(default_factory=lambda: spatial.transform_from(
@@ -60,8 +59,10 @@ class SceneSpec:
 
 
 def module_geometry(hole: Hole, spec: SceneSpec) -> HoleModuleGeometry:
-    return HoleModuleGeometry(radius=0.5 * hole.diameter, depth=min(hole.depth, spec.module_depth_max),
-                              n_segments=spec.n_segments)
+    """The hole's module: its whole depth (a through hole's far face is open, a blind hole has
+    its floor), so the peg goes exactly as deep as the part lets it."""
+    return HoleModuleGeometry(radius=0.5 * hole.diameter, depth=hole.depth, n_segments=spec.n_segments,
+                              floor=not hole.through)
 
 
 _HEIGHT_CACHE: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -91,18 +92,21 @@ def top_surface(workpiece: Workpiece, cell: float) -> tuple[np.ndarray, np.ndarr
 
 def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
     """Lower the height map under each hole module to below the module's deepest point, so the
-    module is the only surface near the hole (part frame)."""
+    module is the only surface near the hole (part frame): within ``footprint_radius`` less two
+    cell diagonals of the axis (seen from above), so the map's slope down into the pocket lies
+    under the module's surface and leaves no trench around it, and is still 6 mm wider than the
+    bore (the map's blurred rim is gone)."""
     X, Y = np.meshgrid(xs, ys)
     for hole in workpiece.holes:
         geo = module_geometry(hole, spec)
         T = hole.frame()
         corners = []
-        for half, centre, R in geo.ring_boxes() + geo.patch_boxes():
+        for half, centre, R in geo.boxes():
             signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
             corners.append(spatial.apply(T, (signs * half) @ R.T + centre))
         corners = np.vstack(corners)
         c = hole.center
-        reach = np.hypot(corners[:, 0] - c[0], corners[:, 1] - c[1]).max() + 2 * spec.hfield_cell
+        reach = (geo.footprint_radius - 2 * np.sqrt(2.0) * spec.hfield_cell) * abs(float(hole.axis[2]))
         inside = np.hypot(X - c[0], Y - c[1]) <= reach
         H[inside] = np.minimum(H[inside], corners[:, 2].min() - 0.002)
     return H

@@ -1,0 +1,194 @@
+"""How deep a peg goes into one hole, and whether the peg and gripper at hand can do it at all.
+
+The seed (section 4.4) engages 1 mm on detection and inserts 7 mm, whatever the hole; that times
+out on a 5 mm plate and calls a 62 mm bore done at 7 mm. Here the insertion is the hole's own
+(all depths are the peg tip's, below the entry face, along the hole axis, metres):
+
+* target: a stated ``Hole.insert_depth``; else a through hole's whole depth (the plate's
+  thickness: the tip reaches the far face) and a blind hole's ``insert_fraction`` of its depth;
+* success (what the judge counts as inserted): the target less ``min(2 mm, 20 %)`` of it — the
+  seed's 9 mm target and 7 mm task, scaled (a 3 mm plate: 2.4 mm; a 50 mm bore: 48 mm);
+* seated (a stall this deep is not a jam): a quarter of the way from success to the target;
+* engage: the seed's 1 mm, at most a third of the target.
+
+Refused before any motion (``InsertionRefused``, with the fix), on the peg and gripper:
+
+* the peg's diameter outside the gripper's stroke (Franka hand: 0-80 mm; below 2 mm the pads do
+  not hold it);
+* the insertion deeper than the stick-out allows: the fingers reach ``finger_beyond_tcp_m``
+  (10 mm, measured on franky-sim's finger meshes) past the TCP, so they would touch the entry face
+  unless ``stickout − 10 mm − 2 mm`` covers the target;
+* the peg too short for the grasp: the pads reach 9 mm behind the TCP, so ``peg_length`` must
+  exceed ``stickout + 9 mm``;
+* given the part's mesh: the hand (body and fingers as boxes, swept down the hole axis) would
+  touch the part at every turn about the axis (``check_hand_clearance``: "unreachable: the
+  hand would touch the part"); the turns that clear it are kept in the plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from peghole.cad.workpiece import Hole
+from peghole.control.skill_config import SkillConfig
+from peghole.errors import InsertionRefused
+
+SEED_TARGET_M = 0.009  # the seed's 1 mm drop + 1 mm engage + 7 mm insertion
+SUCCESS_MARGIN_M, SUCCESS_MARGIN_SHARE = 0.002, 0.2
+
+
+@dataclass(frozen=True)
+class GripperSpec:
+    """The parallel gripper holding the peg (metres): the Franka hand by default."""
+
+    min_diameter_m: float = 0.002
+    max_diameter_m: float = 0.080  # the hand's stroke: 2 x 40 mm
+    finger_beyond_tcp_m: float = 0.010  # fingertips past the TCP along its z (franky-sim meshes: 9.8 mm)
+    pad_behind_tcp_m: float = 0.009  # pads reach this far behind the TCP
+    face_clearance_m: float = 0.002  # fingertips at least this far from the entry face, fully inserted
+
+
+FRANKA_HAND = GripperSpec()
+
+
+@dataclass(frozen=True)
+class InsertionPlan:
+    """One hole's insertion (metres, tip below the entry face)."""
+
+    hole: str
+    target_m: float
+    success_m: float
+    seated_m: float
+    engage_m: float
+    max_depth_m: float  # the deepest the grasp allows
+    free_yaws_deg: tuple[float, ...] | None = None  # turns of the hand about the axis that clear the part (None: not checked)
+
+    def skill_config(self, skill: SkillConfig) -> SkillConfig:
+        """The skill's settings for this hole: ``insert.depth_m`` (the stroke after the search's
+        drop and the engage), ``insert.seated_m`` and an insert timeout long enough for the
+        stroke; a depth or seated value the user set (not None) wins."""
+        cfg = skill.insert
+        depth = cfg.depth_m if cfg.depth_m is not None else max(self.target_m - skill.search.drop_m - self.engage_m,
+                                                                 1e-4)
+        t_move = 0.05 + 1.875 * (self.engage_m + depth) / cfg.speed_m_s
+        insert = cfg.model_copy(update={
+            "engage_m": self.engage_m, "depth_m": depth,
+            "seated_m": cfg.seated_m if cfg.seated_m is not None else self.seated_m,
+            "timeout_s": max(cfg.timeout_s, t_move + 2.0)})
+        return skill.model_copy(update={"insert": insert})
+
+
+def insertion_target(hole: Hole) -> float:
+    """The stated insertion depth, or a through hole's depth, or a blind hole's fraction (m)."""
+    if hole.insert_depth is not None:
+        return float(hole.insert_depth)
+    return float(hole.depth if hole.through else hole.insert_fraction * hole.depth)
+
+
+def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stickout_m: float,
+                   skill: SkillConfig | None = None, gripper: GripperSpec = FRANKA_HAND,
+                   mesh=None) -> InsertionPlan:
+    """The insertion of a peg (``peg_diameter_m``, ``peg_length_m``) held ``stickout_m`` beyond the
+    TCP into ``hole`` (see the module docstring), or ``InsertionRefused`` with the reason and fix.
+    ``mesh``: the part (its frame, as ``hole``): the hand's clearance is checked too."""
+    skill = skill or SkillConfig()
+    cfg = skill.insert
+    g = gripper
+    if not g.min_diameter_m <= peg_diameter_m <= g.max_diameter_m:
+        raise InsertionRefused(
+            f"hole {hole.name!r}: its peg (diameter {peg_diameter_m * 1e3:.1f} mm) is outside the gripper's range "
+            f"{g.min_diameter_m * 1e3:.0f}-{g.max_diameter_m * 1e3:.0f} mm; use another gripper or skip this hole")
+    if peg_length_m < stickout_m + g.pad_behind_tcp_m:
+        raise InsertionRefused(
+            f"hole {hole.name!r}: the peg ({peg_length_m * 1e3:.0f} mm) is too short to be held {stickout_m * 1e3:.0f} mm "
+            f"out of the fingers (the pads reach {g.pad_behind_tcp_m * 1e3:.0f} mm behind the TCP); set "
+            f"workcell.peg_length_m >= {(stickout_m + g.pad_behind_tcp_m) * 1e3:.0f} mm or a smaller "
+            "workcell.grasp.stickout_m")
+    max_depth = stickout_m - g.finger_beyond_tcp_m - g.face_clearance_m
+    target = insertion_target(hole)
+    if cfg.depth_m is not None:  # the user's fixed stroke (seed style: drop + engage + depth)
+        target = skill.search.drop_m + cfg.engage_m + cfg.depth_m
+    if target > max_depth + 1e-9:
+        need = target + g.finger_beyond_tcp_m + g.face_clearance_m
+        kind = "through" if hole.through else "blind"
+        raise InsertionRefused(
+            f"hole {hole.name!r} ({kind}, {hole.depth * 1e3:.1f} mm deep) needs the peg {target * 1e3:.1f} mm in, but "
+            f"held {stickout_m * 1e3:.0f} mm out of the fingers it can go only {max(max_depth, 0.0) * 1e3:.1f} mm "
+            f"before the fingertips touch the part; set workcell.grasp.stickout_m >= {need * 1e3:.0f} mm (and "
+            f"workcell.peg_length_m >= {(need + g.pad_behind_tcp_m) * 1e3:.0f} mm) or state a shallower "
+            "insert_depth for the hole")
+    margin = min(SUCCESS_MARGIN_M, SUCCESS_MARGIN_SHARE * target)
+    success = target - margin
+    plan = InsertionPlan(hole=hole.name, target_m=target, success_m=success, seated_m=success + 0.25 * margin,
+                         engage_m=min(cfg.engage_m, target / 3.0), max_depth_m=max_depth)
+    if mesh is not None:
+        plan = replace(plan, free_yaws_deg=tuple(check_hand_clearance(mesh, hole, plan, stickout_m, peg_diameter_m,
+                                                                      gripper)))
+    return plan
+
+
+# --- the hand against the part ----------------------------------------------------------------------------
+#: The Franka hand in its TCP frame (z along the peg, towards the tip; y across the fingers),
+#: boxes (half sizes (3,), centre (3,)), metres, from franky-sim's collision meshes (their bounding
+#: boxes at the grasp): the hand body, and each finger for an opening ``o`` (pad face at y = ±o).
+HAND_BODY = (np.array([0.032, 0.106, 0.0493]), np.array([0.0, 0.0, -0.0817]))
+FINGER_HALF = np.array([0.0105, 0.0142, 0.0283])
+FINGER_Z = -0.0185  # centre along z: the fingers span z -0.0467 .. +0.0098
+APPROACH_SWEEP_M = 0.10  # the hand comes down the hole axis from this much higher
+
+
+def hand_boxes(opening_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The hand body and the two fingers (half sizes, centre) in the TCP frame for a finger
+    opening ``opening_m`` (each pad's face this far from the peg axis)."""
+    y = opening_m - 0.0015 + FINGER_HALF[1]
+    return [HAND_BODY, (FINGER_HALF, np.array([0.0, y, FINGER_Z])), (FINGER_HALF, np.array([0.0, -y, FINGER_Z]))]
+
+
+def hand_collisions(mesh, hole: Hole, target_m: float, stickout_m: float, opening_m: float,
+                    yaws_deg=tuple(range(0, 180, 15))) -> dict[float, float]:
+    """{yaw about the hole axis (deg): volume (m³) of the part inside the hand's swept boxes} for
+    the hand fully inserted (the tip ``target_m`` in) and every position on the way down the
+    axis (``APPROACH_SWEEP_M``): each box is extended back along the axis by the sweep. The hand
+    is symmetric under a half turn, so yaws in [0, 180) cover every grasp. 0 = no contact."""
+    import manifold3d
+
+    from peghole import spatial
+
+    solid = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
+    T_part_hole = hole.frame()
+    # TCP frame: z along -axis (into the hole), at the tip less the stick-out
+    flip = spatial.transform_from(spatial.rotvec_to_matrix([np.pi, 0.0, 0.0]))
+    out = {}
+    for yaw in yaws_deg:
+        T_hole_tcp = (spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.radians(yaw)]),
+                                             [0.0, 0.0, stickout_m - target_m]) @ flip)
+        T_part_tcp = T_part_hole @ T_hole_tcp
+        vol = 0.0
+        for half, centre in hand_boxes(opening_m):
+            h = half.copy()
+            h[2] += 0.5 * APPROACH_SWEEP_M
+            c = centre - np.array([0.0, 0.0, 0.5 * APPROACH_SWEEP_M])
+            T = T_part_tcp @ spatial.transform_from(p=c)
+            box = manifold3d.Manifold.cube(tuple(2 * h), True).transform(T[:3, :4])
+            vol += float((solid ^ box).volume())
+        out[float(yaw)] = vol
+    return out
+
+
+def check_hand_clearance(mesh, hole: Hole, plan: InsertionPlan, stickout_m: float, peg_diameter_m: float,
+                         gripper: GripperSpec = FRANKA_HAND) -> list[float]:
+    """The yaws (deg, about the hole axis) at which the hand clears the part all the way in;
+    ``InsertionRefused`` ("unreachable: the hand would touch the part") when there is none."""
+    opening = min(0.5 * gripper.max_diameter_m, 0.5 * peg_diameter_m)
+    hits = hand_collisions(mesh, hole, plan.target_m, stickout_m, opening)
+    free = [y for y, v in hits.items() if v < 1e-9]
+    if not free:
+        raise InsertionRefused(
+            f"hole {hole.name!r}: unreachable: the hand would touch the part at every turn about the hole axis "
+            f"(the least overlap {min(hits.values()) * 1e9:.0f} mm³), going {plan.target_m * 1e3:.1f} mm in with the "
+            f"peg {stickout_m * 1e3:.0f} mm out of the fingers; a longer stick-out (workcell.grasp.stickout_m) "
+            "lifts the hand above what stands beside the hole")
+    return free
