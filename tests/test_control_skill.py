@@ -190,7 +190,8 @@ def test_cli_insert_writes_the_json_fields(tmp_path):
 
     out = tmp_path / "r.json"
     res = CliRunner().invoke(app, ["insert", "--workpiece", "plate", "--hole", "p3", "--position-error-mm", "2",
-                                   "--axis-error-deg", "0.5", "--pattern", "spiral", "--seed", "4", "--json", str(out)])
+                                   "--axis-error-deg", "0.5", "--pattern", "spiral", "--seed", "4", "--json", str(out),
+                                   "--out", str(tmp_path / "run")])
     assert res.exit_code == 0, res.output
     assert "inserted" in res.output and "search" in res.output
     rep = json.loads(out.read_text())

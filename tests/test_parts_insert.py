@@ -119,7 +119,8 @@ def test_cli_refusal_is_one_line_and_exit_2(tmp_path):
 
     wp = _block((0.06, 0.06, 0.040), [(0.0, 0.0, 0.008, 0.030, False)], "deep")
     path = save_yaml(wp, tmp_path / "deep.yaml")
-    res = CliRunner().invoke(app, ["insert", "--workpiece", str(path), "--json", str(tmp_path / "r.json")])
+    res = CliRunner().invoke(app, ["insert", "--workpiece", str(path), "--json", str(tmp_path / "r.json"),
+                                   "--out", str(tmp_path / "run")])
     assert res.exit_code == 2, res.output
     assert "needs the peg 24.0 mm in" in res.output and "stickout_m" in res.output
     assert not (tmp_path / "r.json").exists()
