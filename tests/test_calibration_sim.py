@@ -125,3 +125,17 @@ def test_large_residuals_name_the_sample(fr3):
     assert any(m.startswith("large hand-eye residuals at view_04") for m in msgs)
     assert any("E = " in m and "largest deviations: view_04" in m for m in msgs)
     assert rep.removed == () and rep.deviation_m["view_04"] > 2e-3
+
+
+@pytest.mark.slow
+def test_eye_to_hand_session_through_the_mujoco_arm_clears_the_table():
+    """Seed 0's 20-pose eye-to-hand plan once swung the Franka Hand's fingertips into the table
+    (the plan checked only link origins): now the fingertips keep the clearance too, and the
+    session through the MuJoCo arm recovers the camera."""
+    from peghole.calibration.poses import PosePlanConfig
+    from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
+    from peghole.cell.calibrate_arm import sim_arm_drive
+
+    cfg = SimCalibrationConfig(mount="to-hand", poses=PosePlanConfig(n_poses=20))
+    rep, data, truth = calibrate_in_sim(cfg, np.random.default_rng(0), drive=sim_arm_drive("mujoco", 0))
+    assert truth["translation_error_mm"] < 0.5 and truth["rotation_error_deg"] < 0.05

@@ -248,6 +248,8 @@ def _collision(model: FR3Model, q: np.ndarray, T_base_cam: np.ndarray, T_base_ta
     pts = {f: model.fk(q, f)[:3, 3] for f in LINK_FRAMES}
     if mount == "in-hand":
         pts["camera"] = T_base_cam[:3, 3]
+    else:  # the hand's fingertips swing low when the carried target faces the camera
+        pts["hand_tcp"] = model.fk(q, "hand_tcp")[:3, 3]
     outline_b = spatial.apply(T_base_target, outline_t)
     if mount == "to-hand":  # the carried target too
         pts.update({f"target corner {i}": c for i, c in enumerate(outline_b)})
