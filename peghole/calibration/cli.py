@@ -274,8 +274,11 @@ def hand_eye_command(
                 tgt = _target(target, cols, rows, square_mm, marker_mm, pitch_mm)
                 cfg = SimCalibrationConfig(mount=mount.value, target=tgt, poses=PosePlanConfig(n_poses=poses),
                                            corrupt_fraction=corrupt)
-                rep, data, truth = calibrate_in_sim(cfg, np.random.default_rng(seed), he_cfg=he_cfg, K=K, dist=dist,
-                                                    drive=sim_arm_drive(arm, seed))
+                stage = (f"simulated session: the {arm} arm through {poses} poses, capturing, detecting the "
+                         "target, solving every method and refining")
+                with _stage(console, stage):
+                    rep, data, truth = calibrate_in_sim(cfg, np.random.default_rng(seed), he_cfg=he_cfg, K=K,
+                                                        dist=dist, drive=sim_arm_drive(arm, seed))
                 if save_images is not None:
                     import cv2
 
@@ -302,9 +305,11 @@ def hand_eye_command(
                     imgs, pose_map, src = io.load_images(images), io.load_robot_poses(robot_poses), str(images)
                 io.match_images_and_poses(imgs, pose_map, src, str(robot_poses))
                 tgt = _target(target, cols, rows, square_mm, marker_mm, pitch_mm, default=default_target)
-                dets = {n: tgt.detect(im) for n, im in imgs.items()}
-                rep = calibrate_hand_eye(dets, pose_map, mount.value, image_size=image_size_of(imgs), K=K, dist=dist,
-                                         cfg=he_cfg)
+                with _stage(console, f"detecting the target in {len(imgs)} images"):
+                    dets = {n: tgt.detect(im) for n, im in imgs.items()}
+                with _stage(console, "solving every AX = XB method, refining each, filtering stations"):
+                    rep = calibrate_hand_eye(dets, pose_map, mount.value, image_size=image_size_of(imgs), K=K,
+                                             dist=dist, cfg=he_cfg)
         _show_warnings(caught, console)
     except (PegholeError, ValidationError) as e:
         _fail(e)
@@ -484,6 +489,17 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
                             samples=rep.names)
         console.print(f"wrote {out}")
     _write_json(json_path, doc)
+
+
+def _stage(console, text: str):
+    """The current stage: a live status on a terminal, one plain line otherwise."""
+    import contextlib
+    import sys
+
+    if console.is_terminal:
+        return console.status(text)
+    print(text, file=sys.stderr, flush=True)
+    return contextlib.nullcontext()
 
 
 def _rms(x) -> float:
