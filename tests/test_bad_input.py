@@ -43,7 +43,32 @@ def place(tmp_path, monkeypatch):
     (tmp_path / "empty.ply").write_text("")
     (tmp_path / "notes.txt").write_text("hello\n")
     (tmp_path / "views").mkdir()
+    _part_yamls(tmp_path / "parts")
     return tmp_path
+
+
+def _part_yamls(folder: Path) -> None:
+    """The plate as a user's part YAML, and copies with one careless annotation each."""
+    import yaml
+
+    from peghole.cad import load_workpiece
+    from peghole.cad.loader import save_yaml
+
+    folder.mkdir()
+    good = yaml.safe_load(save_yaml(load_workpiece("plate"), folder / "plate.yaml", units="mm").read_text())
+
+    def variant(name: str, **p2) -> None:
+        doc = yaml.safe_load(yaml.safe_dump(good))
+        doc["holes"][1].update(p2)
+        (folder / f"{name}.yaml").write_text(yaml.safe_dump(doc))
+
+    variant("axis_into_material", axis=[0.0, 0.0, -1.0])
+    variant("diameter_500", diameter=500.0)
+    variant("diameter_wrong", diameter=14.0)
+    variant("diameter_inf", diameter=float("inf"))
+    variant("depth_negative", depth=-1.0)
+    variant("axis_not_unit", axis=[0.0, 0.0, 2.0])
+    variant("centre_off", center=[10.0, 30.0, 40.0])
 
 
 def _cfg(place: Path, name: str, text: str) -> str:
@@ -128,6 +153,20 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     ("video-no-folder", ["run", "--cell", "insert", "--video", "{d}/nowhere/run.mp4"], 2, ["--video", "does not exist"]),
     ("view-no-recording", ["view", "{d}"], 2, ["no Rerun recording", "--rerun"]),
     ("view-missing-folder", ["view", "{d}/nope"], 2, ["nope", "no such run folder"]),
+    # --- a user's part YAML with one careless annotation
+    ("part-axis-into-material", ["localize", "--workpiece", "{d}/parts/axis_into_material.yaml"], 2,
+     ["hole 'p2'", "points into the material", "[-0.0, -0.0, 1.0]"]),
+    ("part-diameter-500", ["localize", "--workpiece", "{d}/parts/diameter_500.yaml"], 2,
+     ["hole 'p2'", "larger than the whole part"]),
+    ("part-diameter-wrong", ["localize", "--workpiece", "{d}/parts/diameter_wrong.yaml"], 2,
+     ["hole 'p2'", "bore there measures 10"]),
+    ("part-diameter-inf", ["localize", "--workpiece", "{d}/parts/diameter_inf.yaml"], 2, ["diameter"]),
+    ("part-depth-negative", ["localize", "--workpiece", "{d}/parts/depth_negative.yaml"], 2, ["depth"]),
+    ("part-axis-not-unit", ["localize", "--workpiece", "{d}/parts/axis_not_unit.yaml"], 2, ["has length 2"]),
+    ("part-centre-off", ["localize", "--workpiece", "{d}/parts/centre_off.yaml"], 2, ["from the mesh surface"]),
+    ("part-insert-axis-into-material", ["insert", "--workpiece", "{d}/parts/axis_into_material.yaml"], 2,
+     ["points into the material"]),
+    ("part-arm-diameter-500", ["run", "--workpiece", "{d}/parts/diameter_500.yaml"], 2, ["larger than the whole part"]),
     # --- peghole insert
     ("insert-neg-error", ["insert", "--position-error-mm", "-1"], 2, ["position_error_m"]),
     ("insert-zero-clearance", ["insert", "--clearance-mm", "0"], 2, ["clearance_m"]),

@@ -100,7 +100,7 @@ def test_cli_insert_into_a_zoo_part(tmp_path):
                                    "--json", str(out), "--out", str(tmp_path / "run")])
     assert res.exit_code == 0, res.output
     r = json.loads(out.read_text())
-    assert r["success"] and 4.4 <= r["depth_mm"] <= 5.6
+    assert r["success"] and 4.4 <= r["holes"][0]["extra"]["depth_mm"] <= 5.6  # the one result schema
 
 
 def test_cli_cad_zoo_writes_the_part_and_refuses_a_bad_family(tmp_path):

@@ -53,8 +53,8 @@ class HoleSpec(BaseModel):
     name: str
     center: Vec3
     axis: Vec3
-    diameter: PositiveFloat
-    depth: PositiveFloat
+    diameter: float = Field(gt=0, allow_inf_nan=False)
+    depth: float = Field(gt=0, allow_inf_nan=False)
     through: bool | None = None
     insert_depth: PositiveFloat | None = None
     insert_fraction: float = Field(0.8, gt=0.0, le=1.0)
@@ -215,6 +215,50 @@ def _check_centers(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole], un
                 f"give the centre of the hole's entry circle in the mesh's frame and units ({units})")
 
 
+def _ring(hole: Hole, radius: float, n: int = 16) -> np.ndarray:
+    """(n, 3) points on a circle of ``radius`` about the hole's axis, in its entry plane."""
+    from peghole import spatial
+
+    F = spatial.frame_from_axis(hole.axis, hole.center)
+    a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    return hole.center + radius * (np.outer(np.cos(a), F[:3, 0]) + np.outer(np.sin(a), F[:3, 1]))
+
+
+def _check_against_mesh(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole], units: str) -> None:
+    """What a careless annotation gets wrong, checked on the mesh where it has the bore:
+    the diameter (rays from the axis, half a depth in, outward to the wall) and the axis's sign
+    (out of the material: just below the entry ring is material, just above is not)."""
+    scale = UNIT_SCALE[units]
+    extent = float(np.max(mesh.extents))
+    for h in holes:
+        r = 0.5 * h.diameter
+        if h.diameter > extent:
+            raise WorkpieceError(f"{yaml_path}: hole {h.name!r}: diameter {h.diameter / scale:.4g} {units} is larger "
+                                 f"than the whole part ({extent / scale:.4g} {units}); check the value and the units")
+        # the bore's radius where the hole is: rays in the plane half a depth in, from the axis out
+        inside = h.center - h.axis * min(0.5 * h.depth, 0.01)
+        dirs = _ring(h, 1.0) - h.center
+        locs, ray_idx, _ = mesh.ray.intersects_location(np.repeat(inside[None], len(dirs), 0), dirs, multiple_hits=False)
+        if len(ray_idx) >= 0.75 * len(dirs):
+            dist = np.linalg.norm(locs - inside, axis=1)
+            measured = float(np.median(dist))
+            if abs(measured - r) > max(0.0005, 0.25 * r):
+                raise WorkpieceError(
+                    f"{yaml_path}: hole {h.name!r}: diameter {h.diameter / scale:.4g} {units}, but the mesh's bore "
+                    f"there measures {2 * measured / scale:.4g} {units}; give the diameter of the hole at its centre")
+        if not mesh.is_watertight:
+            continue
+        eps = min(0.001, 0.25 * h.depth)
+        ring = _ring(h, r + max(0.001, 0.25 * r))
+        below, above = mesh.contains(ring - eps * h.axis), mesh.contains(ring + eps * h.axis)
+        right, flipped = int(np.sum(below & ~above)), int(np.sum(above & ~below))
+        if flipped >= 4 and flipped > right:
+            raise WorkpieceError(
+                f"{yaml_path}: hole {h.name!r}: axis {np.round(h.axis, 4).tolist()} points into the material "
+                f"(the material lies on its + side around the rim); the axis points out of the hole: use "
+                f"{np.round(-h.axis, 4).tolist()}, and give the centre of the entry on that side")
+
+
 def load_yaml(path: str | os.PathLike) -> Workpiece:
     """A Workpiece (metres, part frame) from a YAML file (format in the module docstring).
 
@@ -234,6 +278,7 @@ def load_yaml(path: str | os.PathLike) -> Workpiece:
     if spec.holes:
         holes = [_make_hole(path, h, scale, spec.units, mesh) for h in spec.holes]
         _check_centers(path, mesh, holes, spec.units)
+        _check_against_mesh(path, mesh, holes, spec.units)
     else:
         from peghole.cad.detect import detect_holes
 
