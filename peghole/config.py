@@ -145,6 +145,23 @@ class LocalizeConfig(_Cfg):
     pose_margin_m: float = 0.05
     pose_margin_deg: float = 10.0
     holes: HoleMeasureConfig = HoleMeasureConfig()
+    # Without a pose prior (issue #16): the part anywhere in the work area, at any yaw, on its
+    # nominal face; the table height fitted from the scan.
+    placement_prior: Literal["nominal", "none"] = Field(
+        "nominal", description="nominal: the part lies near the nominal pose (the hypotheses and bounds above); "
+                               "none: anywhere within anywhere_half_size_m of it, at any yaw")
+    anywhere_half_size_m: float = Field(0.25, gt=0, description="none: half-size of the work area searched (m)")
+    anywhere_yaw_step_deg: float = Field(15.0, gt=0, description="none: yaw grid of the resting hypotheses over 360 deg")
+    anywhere_finalists: int = Field(6, ge=2, description="none: distinct coarse results refined and verified")
+    max_rest_tilt_deg: float = Field(10.0, ge=0, description="none: most tilt off the nominal resting face")
+    max_free_space: float = Field(0.05, ge=0, le=1, description="none: most scan points the model may hide "
+                                  "(seen through where it has material)")
+    min_coverage: float = Field(0.5, ge=0, le=1, description="none: least share of the model's visible side "
+                                "with scan points on it (a smaller part's scan lies on a larger model's surface)")
+    min_margin: float = Field(0.05, ge=0, description="none: score margin to the best distinct pose below which "
+                              "the result is ambiguous (score = fitness + coverage - free space)")
+    distinct_hole_m: float = Field(0.005, gt=0, description="none: poses that move a hole (or, without holes, a "
+                                   "bounding-box corner) farther than this are distinct")
 
 
 class PerceptionConfig(_Cfg):

@@ -8,7 +8,7 @@ when it fails, ICP refinement (line 12), and the holes mapped into the base fram
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -16,7 +16,8 @@ from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.config import LocalizeConfig
 from peghole.errors import RegistrationError
-from peghole.perception.registration import icp_point_to_plane_o3d, ransac_on_features, surface_noise, voxel_fpfh
+from peghole.perception.registration import (free_space_share, icp_point_to_plane_o3d, ransac_on_features,
+                                              surface_noise, voxel_fpfh)
 
 
 @dataclass
@@ -28,6 +29,13 @@ class Registration:
     global_fitness: float
     method: str = ""  # which candidate won
     scene_noise: float = 0.0  # local surface noise of the scan (m)
+    # prior-free search (placement_prior 'none'); with the nominal prior these keep their defaults
+    pose_found: bool = True
+    ambiguous: bool = False  # a distinct pose scores within min_margin of the winner
+    margin: float = float("inf")  # score of the winner minus that of the best distinct pose
+    coverage: float = float("nan")  # share of the model's visible side with scan points on it
+    free_space: float = float("nan")  # share of the scan the model would hide
+    competitors: list[dict] = field(default_factory=list)  # distinct poses within min_margin, best first
 
 
 def model_cloud(workpiece: Workpiece, spacing: float, max_angle_deg: float = 45.0):
@@ -92,17 +100,23 @@ def plausible(T_base_part: np.ndarray, T_base_nominal: np.ndarray, cfg: Localize
     return ok, f"offset {dxy * 1e3:.0f} mm, rotation {ang:.1f} deg from nominal"
 
 
+def _yaw_hypotheses(src, dst, R_base_rest: np.ndarray, yaws_rad: np.ndarray) -> list[np.ndarray]:
+    """T_part_base guesses: the part at rest orientation ``R_base_rest`` turned about the table
+    normal by each yaw, its model centroid on the scene's."""
+    c_src = np.asarray(src.points).mean(0)
+    c_dst = np.asarray(dst.points).mean(0)
+    out = []
+    for yaw in yaws_rad:
+        R = spatial.rotvec_to_matrix([0.0, 0.0, yaw]) @ R_base_rest
+        out.append(spatial.invert(spatial.transform_from(R, c_src - R @ c_dst)))
+    return out
+
+
 def _prior_hypotheses(src, dst, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> list[np.ndarray]:
     """T_part_base guesses from what the cell knows: the part lies near its nominal pose, turned
     about the table normal by at most max_tilt. Centroids aligned, yaw on a grid."""
-    c_src = np.asarray(src.points).mean(0)
-    c_dst = np.asarray(dst.points).mean(0)
     lim = cfg.max_tilt_deg + cfg.pose_margin_deg
-    out = []
-    for yaw in np.radians(np.arange(-lim, lim + 1e-9, cfg.yaw_step_deg)):
-        R = spatial.rotvec_to_matrix([0.0, 0.0, yaw]) @ T_base_nominal[:3, :3]
-        out.append(spatial.invert(spatial.transform_from(R, c_src - R @ c_dst)))
-    return out
+    return _yaw_hypotheses(src, dst, T_base_nominal[:3, :3], np.radians(np.arange(-lim, lim + 1e-9, cfg.yaw_step_deg)))
 
 
 def _close(T_a: np.ndarray, T_b: np.ndarray, dist: float = 0.004, angle_deg: float = 1.0) -> bool:
@@ -206,6 +220,146 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
                                 f"rmse {res.inlier_rmse * 1e3:.2f} mm (max {max_rmse * 1e3:.1f}; scan noise "
                                 f"{sigma * 1e3:.2f} mm), {why}. Check that the workpiece matches the scanned part")
     return Registration(T_base_part, float(res.fitness), float(res.inlier_rmse), tried, coarse_fit, name, float(sigma))
+
+
+def upright(T_base_part: np.ndarray, R_base_rest: np.ndarray, max_tilt_deg: float) -> tuple[bool, str]:
+    """Does the part rest on its nominal face? The table normal seen from the part at rest
+    (``R_base_rest``), mapped by the pose, within ``max_tilt_deg`` of the table normal (+z)."""
+    up = R_base_rest.T @ np.array([0.0, 0.0, 1.0])
+    tilt = np.degrees(spatial.angle_between(T_base_part[:3, :3] @ up, [0.0, 0.0, 1.0]))
+    return tilt <= max_tilt_deg, f"tilted {tilt:.1f} deg off its resting face"
+
+
+def _landmarks(workpiece: Workpiece) -> np.ndarray:
+    """Points whose displacement tells two poses apart for the task: the hole centres, or the
+    bounding-box corners of a part without holes (part frame)."""
+    if workpiece.holes:
+        return np.array([h.center for h in workpiece.holes])
+    lo, hi = workpiece.mesh.bounds
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def _raycast(workpiece: Workpiece):
+    import open3d as o3d
+
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.core.Tensor(np.asarray(workpiece.mesh.vertices, np.float32)),
+                     o3d.core.Tensor(np.asarray(workpiece.mesh.faces, np.uint32)))
+    return rs
+
+
+def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest: np.ndarray, cfg: LocalizeConfig,
+                      seed: int, viewpoint_base: np.ndarray) -> Registration:
+    """T_base_part without a pose prior (issue #16): the part anywhere in the scene, at any yaw,
+    resting on its nominal face (``R_base_rest``: the orientation of that face on the table).
+
+    Candidates: the resting pose at every ``anywhere_yaw_step_deg`` about the table normal on the
+    scene's centroid, FPFH + RANSAC (``retries`` seeds, the seed's method) and Open3D's FGR on
+    the same features; each gets the coarse ICP and must stay upright. The best
+    ``anywhere_finalists`` distinct results and four slides around the best get the fine ICP;
+    each is then verified on the full scan: *fitness* (scan on the model), *coverage* (model's
+    visible side on the scan; a smaller part's scan lies wholly on a larger model), *free space* (scan points seen through where the model has
+    material); score = fitness + coverage - free space. The winner must pass every bound, else
+    RegistrationError (not found). The *margin* is its score minus that of the best pose that
+    moves a hole by more than ``distinct_hole_m``; below ``min_margin`` the result is ambiguous and
+    the competing poses are returned.
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if len(scene_base.points) < 100:
+        raise RegistrationError(f"not found: the scan has only {len(scene_base.points)} points off the table "
+                                "in the work area - is the part there?")
+    v = cfg.global_voxel_m
+    src, src_f = voxel_fpfh(scene_base, v, cfg.fpfh_radius_factor * v, viewpoint_base)
+    dst, dst_f = voxel_fpfh(model_part, v, cfg.fpfh_radius_factor * v)
+    coarse: list[tuple[float, str, np.ndarray, float]] = []  # (score, name, T_part_base, fitness)
+    tried = 0
+
+    def consider(name: str, T: np.ndarray) -> None:
+        nonlocal tried
+        tried += 1
+        r = icp_point_to_plane_o3d(src, dst, T, (3 * v, 1.5 * v), 30)
+        if upright(spatial.invert(r.transformation), R_base_rest, cfg.max_rest_tilt_deg)[0]:
+            coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness)))
+
+    yaws = np.radians(np.arange(0.0, 360.0 - 1e-9, cfg.anywhere_yaw_step_deg))
+    for k, T in enumerate(_yaw_hypotheses(src, dst, R_base_rest, yaws)):
+        consider(f"yaw{np.degrees(yaws[k]):.0f}", T)
+    for k in range(cfg.retries):
+        g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,
+                               mutual_filter=True, seed=seed * 7919 + k)
+        consider(f"ransac{k}", np.asarray(g.transformation))
+    g = reg.registration_fgr_based_on_feature_matching(
+        src, dst, src_f, dst_f, reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
+    consider("fgr", np.asarray(g.transformation))
+    if not coarse:
+        raise RegistrationError("not found: no candidate rests upright on the table after the coarse ICP - "
+                                "check the workpiece (its nominal face) and that the scan covers the part")
+    L = _landmarks(workpiece)
+
+    def moved(T_a: np.ndarray, T_b: np.ndarray) -> float:  # T_part_base each: largest landmark shift (m)
+        return float(np.max(np.linalg.norm(spatial.apply(spatial.invert(T_a), L) - spatial.apply(spatial.invert(T_b), L), axis=1)))
+
+    starts: list[tuple[str, np.ndarray]] = []
+    for _, name, T, _ in sorted(coarse, key=lambda c: -c[0]):
+        if len(starts) == cfg.anywhere_finalists:
+            break
+        if all(moved(T, s[1]) > 0.5 * cfg.distinct_hole_m for s in starts):
+            starts.append((name, T))
+    scene_mid = scene_base.voxel_down_sample(cfg.finalist_voxel_m) if cfg.finalist_voxel_m > 0 else scene_base
+    d = cfg.icp_max_corr_m[-1]
+    finalists = []
+    for name, T in starts:
+        r = icp_point_to_plane_o3d(scene_mid, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
+        finalists.append((r.fitness - r.inlier_rmse / d, name, np.asarray(r.transformation)))
+    _, name0, T0 = max(finalists, key=lambda f: f[0])
+    for k, (dx, dy) in enumerate(((1, 0), (-1, 0), (0, 1), (0, -1))):
+        slide = spatial.transform_from(p=[dx * cfg.slide_m, dy * cfg.slide_m, 0.0])
+        r = icp_point_to_plane_o3d(scene_mid, model_part, slide @ T0, cfg.icp_max_corr_m, cfg.icp_iterations)
+        finalists.append((r.fitness - r.inlier_rmse / d, f"{name0}+hop{k}", np.asarray(r.transformation)))
+    # Verify every finalist on the full scan.
+    sigma = surface_noise(scene_base)
+    d_verify = max(cfg.verify_distance_m, cfg.verify_noise_factor * sigma)
+    max_rmse = max(cfg.max_rmse_m, cfg.rmse_noise_factor * sigma)
+    rays = _raycast(workpiece)
+    P = np.asarray(scene_base.points)
+
+    def verify(T: np.ndarray) -> dict:
+        fit = reg.evaluate_registration(scene_base, model_part, d_verify, T)
+        cov = reg.evaluate_registration(model_part, scene_base, d_verify, spatial.invert(T)).fitness
+        fs, _ = free_space_share(rays, spatial.apply(T, P), spatial.apply(T, viewpoint_base[None])[0], d_verify)
+        ok_up, why = upright(spatial.invert(T), R_base_rest, cfg.max_rest_tilt_deg)
+        return {"fitness": float(fit.fitness), "rmse": float(fit.inlier_rmse), "coverage": float(cov), "free_space": fs,
+                "upright": ok_up, "tilt": why, "score": float(fit.fitness + cov - fs) if ok_up else -1.0}
+
+    checked = sorted(((verify(T), name, T) for _, name, T in finalists), key=lambda c: -c[0]["score"])
+    best, name, T = checked[0]
+    r = icp_point_to_plane_o3d(scene_base, model_part, T, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
+    T_fine = np.asarray(r.transformation)
+    fine = verify(T_fine)
+    if fine["score"] >= best["score"]:
+        best, T = fine, T_fine
+    rivals = [(c, n, Tc) for c, n, Tc in checked[1:] if moved(Tc, T) > cfg.distinct_hole_m]
+    margin = best["score"] - rivals[0][0]["score"] if rivals else float("inf")
+    competitors = [{"T_base_part": spatial.invert(Tc).tolist(), "score": c["score"], "fitness": c["fitness"],
+                    "coverage": c["coverage"], "free_space": c["free_space"], "start": n,
+                    "hole_shift_mm": moved(Tc, T) * 1e3}
+                   for c, n, Tc in rivals if best["score"] - c["score"] < cfg.min_margin]
+    checks = [(best["upright"], best["tilt"]),
+              (best["fitness"] >= cfg.min_fitness, f"fitness {best['fitness']:.2f} within {d_verify * 1e3:.1f} mm "
+                                                   f"(need {cfg.min_fitness})"),
+              (best["coverage"] >= cfg.min_coverage, f"coverage {best['coverage']:.2f} (need {cfg.min_coverage})"),
+              (best["rmse"] <= max_rmse, f"rmse {best['rmse'] * 1e3:.2f} mm (max {max_rmse * 1e3:.1f})"),
+              (best["free_space"] <= cfg.max_free_space, f"free space {best['free_space']:.2f} "
+                                                         f"(max {cfg.max_free_space})")]
+    if not all(c[0] for c in checks):
+        raise RegistrationError(f"not found: the best candidate ({name}) fails " + ", ".join(c[1] for c in checks if not c[0])
+                                + ". Check that the workpiece matches the scanned part and lies in the work area")
+    coarse_fit = next((c[3] for c in coarse if c[1] == name.split("+")[0]), float("nan"))
+    return Registration(spatial.invert(T), best["fitness"], best["rmse"], tried, coarse_fit, name,
+                        float(sigma), True, margin < cfg.min_margin, float(margin), best["coverage"], best["free_space"],
+                        competitors)
 
 
 def transfer_holes(holes: list[Hole], T_base_part: np.ndarray) -> list[Hole]:

@@ -12,9 +12,10 @@ import numpy as np
 from peghole import spatial
 from peghole.cad.workpiece import Workpiece
 from peghole.config import PerceptionConfig
-from peghole.errors import PerceptionError, SensorError
+from peghole.errors import PerceptionError, RegistrationError, SensorError
 from peghole.perception import holes as holes_mod
-from peghole.perception.localize import Registration, cached_model_cloud, register_to_cad, transfer_holes
+from peghole.perception.localize import (Registration, cached_model_cloud, register_anywhere, register_to_cad,
+                                         transfer_holes)
 from peghole.perception.preprocess import Region, View, check_view, fit_table_plane, level_on_table, preprocess_view
 from peghole.perception.reconstruct import Reconstruction, reconstruct
 
@@ -53,25 +54,26 @@ def part_region(workpiece: Workpiece, T_base_nominal: np.ndarray, max_offset: fl
     return Region(center, float(radius), table_z - 0.01, table_z + float(np.linalg.norm(hi - lo)) + 0.05)
 
 
-def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray, table_z: float,
-             cfg: PerceptionConfig, seed: int = 0, progress: Callable[[str], None] | None = None) -> LocalizationResult:
-    """Holes of ``workpiece`` in the base frame from n views with believed camera poses."""
-    import open3d as o3d
-
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    if not views:
-        raise SensorError("no views given; the scan captured nothing")
-    say = progress or (lambda s: None)
-    t = {}
-    # 1. Preprocess every view.
+def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: PerceptionConfig, seed: int = 0,
+                say: Callable[[str], None] = lambda s: None, t: dict | None = None):
+    """Stages 1-2: every view preprocessed inside ``region`` and the views reconstructed. With
+    ``table_z`` None (or ``fit_table_plane``) the table height is fitted from view 0 and the
+    region's height band (built for ``table_z``, or 0 when None) moved onto it. Returns (Reconstruction, used view indices, the views
+    (leveled), the mean camera position: the viewpoint normals are oriented to)."""
+    t = {} if t is None else t
     t0 = time.perf_counter()
     say("preprocess")
     pp = cfg.preprocess
-    if pp.fit_table_plane:  # a cell that does not know its table: the dominant plane of view 0
-        p0 = check_view(views[0], 0)
-        table_z = fit_table_plane(spatial.apply(views[0].T_base_cam, p0), pp.table_threshold_m, seed)
-    region = part_region(workpiece, T_base_nominal, cfg.localize.max_offset_m, pp.crop_margin_m, table_z)
+    fit = pp.fit_table_plane or table_z is None
+    # Leveling on a fitted table: only when the table was not known at all (the fitted height is
+    # then the reference every view is levelled to); fit_table_plane keeps its old meaning.
     level = pp.level_on_table and not pp.fit_table_plane
+    if fit:  # a cell that does not know its table: the dominant plane of view 0
+        p0 = check_view(views[0], 0)
+        z = fit_table_plane(spatial.apply(views[0].T_base_cam, p0), pp.table_threshold_m, seed)
+        dz = z - (table_z or 0.0)  # the region's height band follows the fitted table
+        region = Region(region.center, region.radius, region.z_min + dz, region.z_max + dz)
+        table_z = z
     clouds, used, errors, views = [], [], [], list(views)
     for i, v in enumerate(views):
         try:  # a view that fails is skipped (with a warning), the others go on
@@ -95,12 +97,42 @@ def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray
     say("reconstruct")
     rec = reconstruct(clouds, [views[i].T_base_cam for i in used], cfg.reconstruct)
     t["reconstruct"] = time.perf_counter() - t0
+    viewpoint = np.mean([T[:3, 3] for T in rec.T_base_cam], axis=0)
+    return rec, used, views, viewpoint
+
+
+def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray, table_z: float,
+             cfg: PerceptionConfig, seed: int = 0, progress: Callable[[str], None] | None = None) -> LocalizationResult:
+    """Holes of ``workpiece`` in the base frame from n views with believed camera poses."""
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    if not views:
+        raise SensorError("no views given; the scan captured nothing")
+    say = progress or (lambda s: None)
+    t = {}
+    # 1-2. Preprocess every view, reconstruct. Without a prior the whole work area is searched and
+    #      the table height is fitted from the scan.
+    anywhere = cfg.localize.placement_prior == "none"
+    if anywhere:
+        region = part_region(workpiece, T_base_nominal, cfg.localize.anywhere_half_size_m, cfg.preprocess.crop_margin_m, 0.0)
+        table_z = None
+    else:
+        region = part_region(workpiece, T_base_nominal, cfg.localize.max_offset_m, cfg.preprocess.crop_margin_m, table_z)
+    try:
+        rec, used, views, viewpoint = scene_cloud(views, region, table_z, cfg, seed, say, t)
+    except SensorError as e:
+        if anywhere and "views show the part" in str(e):
+            raise RegistrationError(f"not found: nothing stands on the table in the work area ({e})") from e
+        raise
     # 3. Register to the CAD and transfer the holes (Algorithm 1).
     t0 = time.perf_counter()
     say("register")
     model = cached_model_cloud(workpiece, cfg.localize.model_spacing_m)
-    viewpoint = np.mean([T[:3, 3] for T in rec.T_base_cam], axis=0)
-    registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed, viewpoint)
+    if anywhere:  # the nominal pose gives only the resting face
+        registration = register_anywhere(rec.cloud, model, workpiece, T_base_nominal[:3, :3], cfg.localize, seed, viewpoint)
+    else:
+        registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed, viewpoint)
     transferred = transfer_holes(workpiece.holes, registration.T_base_part)
     t["register"] = time.perf_counter() - t0
     # 4. Measure each hole directly; fall back to the transfer; flag holes the scan missed.

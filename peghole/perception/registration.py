@@ -263,3 +263,28 @@ def surface_noise(pcd, samples: int = 2000, k: int = 16, seed: int = 0) -> float
     Q = P[nn] - P[nn].mean(axis=1, keepdims=True)
     lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", Q, Q) / k)[:, 0]
     return float(np.sqrt(np.median(np.maximum(lam, 0.0))))
+
+
+# ----------------------------------------------------------------------------- verification
+
+
+def free_space_share(raycast, points: np.ndarray, origin: np.ndarray, inlier_m: float) -> tuple[float, int]:
+    """How much of the scan the model would have hidden: of the (N, 3) ``points`` in the model's
+    region (their ray from ``origin`` (3,) meets the model, or they lie within ``inlier_m`` of its
+    surface), the share that lie more than ``inlier_m`` *behind* the surface along that ray - the
+    sensor saw through where the model says material is. ``raycast``: an open3d.t
+    RaycastingScene of the mesh; points and origin in the mesh's frame. Returns (share, region
+    size)."""
+    import open3d as o3d
+
+    if len(points) == 0:
+        return 0.0, 0
+    d = points - origin
+    rng_ = np.linalg.norm(d, axis=1)
+    rays = np.hstack([np.broadcast_to(origin, points.shape), d / rng_[:, None]]).astype(np.float32)
+    t_hit = raycast.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    dist = raycast.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+    hit, inl = np.isfinite(t_hit), dist < inlier_m
+    region = int((hit | inl).sum())
+    behind = hit & ~inl & (rng_ > t_hit + inlier_m)
+    return (float(behind.sum() / region) if region else 0.0), region

@@ -25,6 +25,15 @@ def random_placement(workpiece: Workpiece, T_base_nominal: np.ndarray, rng: np.r
     return resting_pose(workpiece, xy, yaw0 + rng.uniform(-max_yaw, max_yaw), table_z)
 
 
+def anywhere_placement(workpiece: Workpiece, T_base_nominal: np.ndarray, rng: np.random.Generator,
+                       max_offset: float = 0.25, table_z: float = 0.0) -> np.ndarray:
+    """A person drops the part anywhere near the work area, at any yaw (issue #16's
+    ``--placement anywhere``): offset uniform in a square of half-size ``max_offset`` (m) around the
+    nominal position, yaw uniform in [0, 2 pi), resting on its nominal face."""
+    xy = T_base_nominal[:2, 3] + rng.uniform(-max_offset, max_offset, size=2)
+    return resting_pose(workpiece, xy, rng.uniform(0.0, 2.0 * np.pi), table_z)
+
+
 def fabricate(workpiece: Workpiece, rng: np.random.Generator, max_deviation: float) -> Workpiece:
     """The part as made: each hole moved within its entry plane by up to ``max_deviation`` (m).
 

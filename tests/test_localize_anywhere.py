@@ -1,0 +1,70 @@
+"""Localization without a pose prior (issue #16, ``placement_prior: none``): the part anywhere in
+the work area (yaw uniform in [0, 360), offset uniform in +-25 cm, on its nominal face), surveyed
+by 8 views on an arc 0.6 m from the work area's centre; the table height fitted from the scan.
+
+Tolerance: every hole within 2.5 mm of the truth after the pipeline's hole measurement, its CAD
+transfer (the pose alone) within 4 mm (the 0.6 m survey's noise; ICP from the true pose leaves up
+to 2.9 mm, benchmarks/global_registration.py), and the result not ambiguous."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from peghole import spatial
+from peghole.config import LocalizeJob
+from peghole.errors import RegistrationError
+from peghole.perception.pipeline import localize
+from peghole.perception.scan_plan import plan_scan
+from peghole.sim.randomize import anywhere_placement
+from peghole.sim.scan import nominal_pose, simulate_scan
+
+
+def _job(workpiece: str) -> LocalizeJob:
+    job = LocalizeJob()
+    job.scene.workpiece = workpiece
+    job.scene.shared_error_m, job.scene.shared_error_deg = 0.0, 0.0  # perception alone
+    job.perception.localize.placement_prior = "none"
+    return job
+
+
+def _survey(wp, job, seed: int, T_true: np.ndarray | None = None):
+    rng = np.random.default_rng(seed)
+    T_nom = nominal_pose(wp, job.scene)
+    if T_true is None:
+        T_true = anywhere_placement(wp, T_nom, rng, 0.25, job.scene.table_z_m)
+    plan = plan_scan(T_nom, wp.mesh.bounds.mean(0), job.scan.model_copy(update={"distance_m": 0.6}))
+    return simulate_scan(wp, job.scene, job.camera, job.scan, rng, T_base_part_true=T_true, T_base_cam_planned=plan)
+
+
+@pytest.mark.parametrize("workpiece,seed", [("panel", 11), ("panel", 12), ("plate", 11), ("plate", 13)])
+def test_part_found_anywhere_without_the_nominal_pose(request, workpiece, seed):
+    wp = request.getfixturevalue(workpiece)
+    job = _job(workpiece)
+    scan = _survey(wp, job, seed)
+    T_nom = scan.T_base_part_nominal
+    yaw = np.degrees(spatial.rotation_angle(T_nom[:3, :3].T @ scan.T_base_part_true[:3, :3]))
+    res = localize(scan.views, wp, T_nom, 0.7, job.perception, seed)  # a wrong table height: fitted, not used
+    reg = res.registration
+    assert reg.pose_found and not reg.ambiguous and reg.margin > job.perception.localize.min_margin, (reg.margin, yaw)
+    truth = {h.name: h for h in scan.holes_true}
+    cad = [np.linalg.norm(wp.hole(h.name).transformed(res.T_base_part).center - truth[h.name].center) for h in res.holes]
+    measured = [np.linalg.norm(h.hole.center - truth[h.name].center) for h in res.holes if h.localized]
+    assert max(cad) < 4e-3, (cad, yaw)
+    assert len(measured) >= 2 and max(measured) < 2.5e-3, (measured, yaw)
+    assert reg.free_space < 0.05 and reg.coverage > 0.5
+
+
+def test_no_part_in_the_work_area_is_not_found(panel):
+    job = _job("panel")
+    scan = _survey(panel, job, 0, T_true=spatial.transform_from(p=[5.0, 5.0, 0.0]))  # off the table
+    with pytest.raises(RegistrationError, match="not found"):
+        localize(scan.views, panel, scan.T_base_part_nominal, 0.0, job.perception, 0)
+
+
+def test_another_part_is_not_accepted(panel, plate):
+    """The plate's scan searched for the panel: every candidate fails verification."""
+    job = _job("plate")
+    scan = _survey(plate, job, 11)
+    with pytest.raises(RegistrationError, match="not found"):
+        localize(scan.views, panel, nominal_pose(panel, job.scene), 0.0, job.perception, 11)
