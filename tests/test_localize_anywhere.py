@@ -68,3 +68,27 @@ def test_another_part_is_not_accepted(panel, plate):
     scan = _survey(plate, job, 11)
     with pytest.raises(RegistrationError, match="not found"):
         localize(scan.views, panel, nominal_pose(panel, job.scene), 0.0, job.perception, 11)
+
+
+def test_a_symmetric_part_is_reported_ambiguous_with_the_competing_pose():
+    """A plain 200 x 120 x 30 mm block with a (drawn, not machined) hole off its centre: the half
+    turn fits the scan as well and moves the hole by 2 x its offset, so the result is ambiguous,
+    and the winner or a competitor puts the hole within 4 mm of the truth."""
+    import trimesh
+
+    from peghole.cad.workpiece import Hole, Workpiece
+
+    mesh = trimesh.creation.box((0.2, 0.12, 0.03))
+    mesh.apply_translation([0.0, 0.0, 0.015])
+    wp = Workpiece("block", mesh, [Hole("b1", np.array([0.06, 0.03, 0.03]), np.array([0.0, 0.0, 1.0]), 0.01, 0.01)],
+                   np.array([0.0, 0.0, 1.0]))
+    job = _job("panel")
+    job.scene.fabrication_m = 0.0
+    scan = _survey(wp, job, 5)
+    reg = localize(scan.views, wp, scan.T_base_part_nominal, 0.0, job.perception, 5).registration
+    assert reg.ambiguous and reg.margin < job.perception.localize.min_margin
+    assert reg.competitors and all(c["hole_shift_mm"] > 100 for c in reg.competitors)
+    h_true = scan.holes_true[0].center
+    poses = [reg.T_base_part] + [np.asarray(c["T_base_part"]) for c in reg.competitors]
+    err = [np.linalg.norm(spatial.apply(T, wp.holes[0].center[None])[0] - h_true) for T in poses]
+    assert min(err) < 4e-3, err

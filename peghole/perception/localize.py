@@ -290,8 +290,9 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,
                                mutual_filter=True, seed=seed * 7919 + k)
         consider(f"ransac{k}", np.asarray(g.transformation))
-    g = reg.registration_fgr_based_on_feature_matching(
-        src, dst, src_f, dst_f, reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        g = reg.registration_fgr_based_on_feature_matching(
+            src, dst, src_f, dst_f, reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
     consider("fgr", np.asarray(g.transformation))
     if not coarse:
         raise RegistrationError("not found: no candidate rests upright on the table after the coarse ICP - "
