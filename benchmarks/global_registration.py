@@ -142,6 +142,8 @@ def main() -> None:
                     R = run()
                     e = hole_errors(wp, R.T_base_part, scan.T_base_part_true)
                     flag = "ambiguous" if R.ambiguous else "accepted"
+                    print(f"  {pname}: winner {R.method}, margin {R.margin:.3f}, fitness {R.fitness:.2f}, "
+                          f"coverage {R.coverage:.2f}, free space {R.free_space:.3f}")
                     if R.ambiguous:
                         print(f"  ambiguous: margin {R.margin:.3f}, {len(R.competitors)} competitors, "
                               f"winner error {e.max() * 1e3:.1f} mm")
