@@ -11,7 +11,7 @@ the successes, the global stage's time. ``--dump DIR`` writes each scene and mod
 normals) and the truth as .npz, for benchmarks/global_registration_ppf.py (OpenCV's PPF lives in
 a separate interpreter path: its wheel conflicts with opencv-python-headless).
 
-    python benchmarks/global_registration.py --trials 10 --workpiece panel plate [--dump /tmp/scans] [--pipelines-only]
+    python benchmarks/global_registration.py --trials 10 --workpiece panel plate [--dump /tmp/scans] [--pipelines-only] [--distractors 4]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from peghole.errors import RegistrationError  # noqa: E402
 from peghole.perception.localize import cached_model_cloud, register_anywhere, register_to_cad  # noqa: E402
 from peghole.perception.pipeline import part_region, scene_cloud  # noqa: E402
 from peghole.perception.scan_plan import plan_scan  # noqa: E402
-from peghole.sim.randomize import anywhere_placement  # noqa: E402
+from peghole.sim.randomize import anywhere_placement, random_distractors  # noqa: E402
 from peghole.sim.scan import nominal_pose, simulate_scan  # noqa: E402
 
 GROSS_M = 0.005
@@ -73,6 +73,8 @@ def main() -> None:
     ap.add_argument("--workpiece", nargs="+", default=["panel", "plate"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dump", type=Path)
+    ap.add_argument("--distractors", type=int, default=0, help="up to this many boxes / cylinders beside the part "
+                    "(uniform 0..N per placement)")
     ap.add_argument("--pipelines-only", action="store_true", help="skip the single global methods (measured once)")
     a = ap.parse_args()
     import open3d as o3d
@@ -95,9 +97,14 @@ def main() -> None:
         for i in range(a.trials):
             rng = np.random.default_rng(a.seed * 100003 + i)
             T_true = anywhere_placement(wp, T_nom, rng, 0.25, job.scene.table_z_m)
+            others = []
+            if a.distractors:  # drawn only then: the scans without distractors stay those of earlier runs
+                radius = 0.5 * float(np.linalg.norm(np.ptp(wp.mesh.vertices, axis=0)[:2]))
+                others = random_distractors(rng, int(rng.integers(0, a.distractors + 1)), T_nom, 0.25, T_true, radius,
+                                            job.scene.table_z_m)
             plan = plan_scan(T_nom, wp.mesh.bounds.mean(0), job.scan.model_copy(update={"distance_m": 0.6}))
             scan = simulate_scan(wp, job.scene, job.camera, job.scan, rng, T_base_part_true=T_true,
-                                 T_base_cam_planned=plan)
+                                 T_base_cam_planned=plan, distractors=others)
             area = part_region(wp, T_nom, 0.25, cfg.preprocess.crop_margin_m, 0.0)
             rec, _, _, viewpoint = scene_cloud(scan.views, area, None, cfg, i)
             src, fs = reg.voxel_fpfh(rec.cloud, v, lc.fpfh_radius_factor * v, viewpoint)
@@ -151,7 +158,7 @@ def main() -> None:
                     e, flag = np.full(1, np.inf), "not found"
                     print(f"  {pname}: {ex}"[:200])
                 rows.setdefault(f"{name}: {pname}", []).append((e.max(), e.mean(), time.perf_counter() - t0, flag))
-            print(f"{name} {i}: " + "  ".join(f"{k.split(': ')[1][:12]} {r[-1][0] * 1e3:.1f}" for k, r in rows.items()
+            print(f"{name} {i} ({len(others)} distractors): " + "  ".join(f"{k.split(': ')[1][:12]} {r[-1][0] * 1e3:.1f}" for k, r in rows.items()
                                                if k.startswith(name)), flush=True)
     print(f"\nload average {os.getloadavg()[0]:.1f}; success = every hole within {GROSS_M * 1e3:.0f} mm after the fine ICP")
     print(f"{'workpiece: method':48s} {'success':>9s} {'wrong accepted':>15s} {'ambiguous':>10s} {'not found':>10s} "

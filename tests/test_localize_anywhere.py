@@ -16,7 +16,7 @@ from peghole.config import LocalizeJob
 from peghole.errors import RegistrationError
 from peghole.perception.pipeline import localize
 from peghole.perception.scan_plan import plan_scan
-from peghole.sim.randomize import anywhere_placement
+from peghole.sim.randomize import anywhere_placement, random_distractors
 from peghole.sim.scan import nominal_pose, simulate_scan
 
 
@@ -28,20 +28,27 @@ def _job(workpiece: str) -> LocalizeJob:
     return job
 
 
-def _survey(wp, job, seed: int, T_true: np.ndarray | None = None):
+def _survey(wp, job, seed: int, T_true: np.ndarray | None = None, distractors: int = 0):
     rng = np.random.default_rng(seed)
     T_nom = nominal_pose(wp, job.scene)
     if T_true is None:
         T_true = anywhere_placement(wp, T_nom, rng, 0.25, job.scene.table_z_m)
+    others = []
+    if distractors:
+        radius = 0.5 * float(np.linalg.norm(np.ptp(wp.mesh.vertices, axis=0)[:2]))
+        others = random_distractors(rng, distractors, T_nom, 0.25, T_true, radius, job.scene.table_z_m)
     plan = plan_scan(T_nom, wp.mesh.bounds.mean(0), job.scan.model_copy(update={"distance_m": 0.6}))
-    return simulate_scan(wp, job.scene, job.camera, job.scan, rng, T_base_part_true=T_true, T_base_cam_planned=plan)
+    return simulate_scan(wp, job.scene, job.camera, job.scan, rng, T_base_part_true=T_true, T_base_cam_planned=plan,
+                         distractors=others)
 
 
-@pytest.mark.parametrize("workpiece,seed", [("panel", 11), ("panel", 12), ("plate", 11), ("plate", 13)])
-def test_part_found_anywhere_without_the_nominal_pose(request, workpiece, seed):
+@pytest.mark.parametrize("workpiece,seed,distractors", [("panel", 11, 0), ("panel", 12, 0), ("plate", 11, 0),
+                                                        ("plate", 13, 0), ("panel", 21, 3), ("plate", 22, 4)])
+def test_part_found_anywhere_without_the_nominal_pose(request, workpiece, seed, distractors):
+    """At random yaw and offset, alone or beside 3-4 boxes and cylinders."""
     wp = request.getfixturevalue(workpiece)
     job = _job(workpiece)
-    scan = _survey(wp, job, seed)
+    scan = _survey(wp, job, seed, distractors=distractors)
     T_nom = scan.T_base_part_nominal
     yaw = np.degrees(spatial.rotation_angle(T_nom[:3, :3].T @ scan.T_base_part_true[:3, :3]))
     res = localize(scan.views, wp, T_nom, 0.7, job.perception, seed)  # a wrong table height: fitted, not used

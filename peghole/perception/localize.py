@@ -16,8 +16,8 @@ from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.config import LocalizeConfig
 from peghole.errors import RegistrationError
-from peghole.perception.registration import (free_space_share, icp_point_to_plane_o3d, ransac_on_features,
-                                              surface_noise, voxel_fpfh)
+from peghole.perception.registration import (icp_point_to_plane_o3d, ransac_on_features, surface_noise,
+                                              verify_along_rays, voxel_fpfh)
 
 
 @dataclass
@@ -248,16 +248,30 @@ def _raycast(workpiece: Workpiece):
     return rs
 
 
+def _part_sized_clusters(src, dst, v: float) -> list[np.ndarray]:
+    """Index arrays of the scene's Euclidean clusters (2.5 voxels) whose horizontal extent could
+    hold the model's visible side (0.3 to 1.5 times its diagonal); the whole scene when none does
+    (the part may touch another object)."""
+    from peghole.perception.scene_match import euclidean_clusters
+
+    P, M = np.asarray(src.points), np.asarray(dst.points)
+    size = float(np.linalg.norm(np.ptp(M, axis=0)[:2]))
+    out = [idx for idx in euclidean_clusters(P, 2.5 * v, 10)
+           if 0.3 * size <= float(np.linalg.norm(np.ptp(P[idx], axis=0)[:2])) <= 1.5 * size]
+    return out or [np.arange(len(P))]
+
+
 def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest: np.ndarray, cfg: LocalizeConfig,
                       seed: int, viewpoint_base: np.ndarray) -> Registration:
     """T_base_part without a pose prior (issue #16): the part anywhere in the scene, at any yaw,
     resting on its nominal face (``R_base_rest``: the orientation of that face on the table).
 
     Candidates: the resting pose at every ``anywhere_yaw_step_deg`` about the table normal on the
-    scene's centroid, FPFH + RANSAC (``retries`` seeds, the seed's method) and Open3D's FGR on
+    centroid of every part-sized cluster of the scene, FPFH + RANSAC (``retries`` seeds, the seed's method) and Open3D's FGR on
     the same features; each gets the coarse ICP and must stay upright. The best
     ``anywhere_finalists`` distinct results and four slides around the best get the fine ICP;
-    each is then verified on the full scan: *fitness* (scan on the model), *coverage* (model's
+    each is then verified on the full scan: *support* (``fitness``: the share of the scan points
+    in the model's region - their ray meets it or they lie on it - within the verify distance), *coverage* (model's
     visible side on the scan; a smaller part's scan lies wholly on a larger model), *free space* (scan points seen through where the model has
     material); score = fitness + coverage - free space. The winner must pass every bound, else
     RegistrationError (not found). The *margin* is its score minus that of the best pose that
@@ -284,8 +298,9 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
             coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness)))
 
     yaws = np.radians(np.arange(0.0, 360.0 - 1e-9, cfg.anywhere_yaw_step_deg))
-    for k, T in enumerate(_yaw_hypotheses(src, dst, R_base_rest, yaws)):
-        consider(f"yaw{np.degrees(yaws[k]):.0f}", T)
+    for c, idx in enumerate(_part_sized_clusters(src, dst, v)):  # other objects may stand beside the part
+        for k, T in enumerate(_yaw_hypotheses(src.select_by_index(idx), dst, R_base_rest, yaws)):
+            consider(f"c{c}yaw{np.degrees(yaws[k]):.0f}", T)
     for k in range(cfg.retries):
         g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,
                                mutual_filter=True, seed=seed * 7919 + k)
@@ -327,12 +342,11 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     P = np.asarray(scene_base.points)
 
     def verify(T: np.ndarray) -> dict:
-        fit = reg.evaluate_registration(scene_base, model_part, d_verify, T)
+        out = verify_along_rays(rays, spatial.apply(T, P), spatial.apply(T, viewpoint_base[None])[0], d_verify)
         cov = reg.evaluate_registration(model_part, scene_base, d_verify, spatial.invert(T)).fitness
-        fs, _ = free_space_share(rays, spatial.apply(T, P), spatial.apply(T, viewpoint_base[None])[0], d_verify)
         ok_up, why = upright(spatial.invert(T), R_base_rest, cfg.max_rest_tilt_deg)
-        return {"fitness": float(fit.fitness), "rmse": float(fit.inlier_rmse), "coverage": float(cov), "free_space": fs,
-                "upright": ok_up, "tilt": why, "score": float(fit.fitness + cov - fs) if ok_up else -1.0}
+        return out | {"fitness": out["support"], "coverage": float(cov), "upright": ok_up, "tilt": why,
+                      "score": float(out["support"] + cov - out["free_space"]) if ok_up else -1.0}
 
     checked = sorted(((verify(T), name, T) for _, name, T in finalists), key=lambda c: -c[0]["score"])
     best, name, T = checked[0]

@@ -268,17 +268,18 @@ def surface_noise(pcd, samples: int = 2000, k: int = 16, seed: int = 0) -> float
 # ----------------------------------------------------------------------------- verification
 
 
-def free_space_share(raycast, points: np.ndarray, origin: np.ndarray, inlier_m: float) -> tuple[float, int]:
-    """How much of the scan the model would have hidden: of the (N, 3) ``points`` in the model's
-    region (their ray from ``origin`` (3,) meets the model, or they lie within ``inlier_m`` of its
-    surface), the share that lie more than ``inlier_m`` *behind* the surface along that ray - the
-    sensor saw through where the model says material is. ``raycast``: an open3d.t
-    RaycastingScene of the mesh; points and origin in the mesh's frame. Returns (share, region
-    size)."""
+def verify_along_rays(raycast, points: np.ndarray, origin: np.ndarray, inlier_m: float) -> dict:
+    """Check a posed model against the scan along the sensor's rays. The model's *region*: the
+    (N, 3) ``points`` whose ray from ``origin`` (3,) meets the model, or that lie within
+    ``inlier_m`` of its surface (other objects in the scan fall outside it). Returns ``support``
+    (share of the region within ``inlier_m`` of the surface), ``rmse`` (m, of those inliers),
+    ``free_space`` (share of the region more than ``inlier_m`` *behind* the surface along its ray:
+    the sensor saw through where the model says material is) and ``region`` (its size).
+    ``raycast``: an open3d.t RaycastingScene of the mesh; points and origin in the mesh's frame."""
     import open3d as o3d
 
     if len(points) == 0:
-        return 0.0, 0
+        return {"support": 0.0, "rmse": float("inf"), "free_space": 0.0, "region": 0}
     d = points - origin
     rng_ = np.linalg.norm(d, axis=1)
     rays = np.hstack([np.broadcast_to(origin, points.shape), d / rng_[:, None]]).astype(np.float32)
@@ -286,5 +287,8 @@ def free_space_share(raycast, points: np.ndarray, origin: np.ndarray, inlier_m: 
     dist = raycast.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
     hit, inl = np.isfinite(t_hit), dist < inlier_m
     region = int((hit | inl).sum())
+    if region == 0:
+        return {"support": 0.0, "rmse": float("inf"), "free_space": 0.0, "region": 0}
     behind = hit & ~inl & (rng_ > t_hit + inlier_m)
-    return (float(behind.sum() / region) if region else 0.0), region
+    return {"support": float(inl.sum() / region), "rmse": float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("inf"),
+            "free_space": float(behind.sum() / region), "region": region}

@@ -34,6 +34,35 @@ def anywhere_placement(workpiece: Workpiece, T_base_nominal: np.ndarray, rng: np
     return resting_pose(workpiece, xy, rng.uniform(0.0, 2.0 * np.pi), table_z)
 
 
+def random_distractors(rng: np.random.Generator, n: int, T_base_nominal: np.ndarray, half_size: float,
+                       T_base_part: np.ndarray, part_radius: float, table_z: float = 0.0,
+                       clearance: float = 0.03) -> list[tuple[trimesh.Trimesh, np.ndarray]]:
+    """``n`` other objects on the table (issue #16): boxes (30-120 mm sides, 20-80 mm tall) or
+    upright cylinders (diameter 30-100 mm), at random yaw and positions in the work area (+-
+    ``half_size`` around the nominal position, plus the part's radius), each at least
+    ``clearance`` clear of the part's footprint circle (``part_radius`` about its position) and of
+    the others. Returns (mesh in its own frame, T_base_object) pairs."""
+    out: list[tuple[trimesh.Trimesh, np.ndarray, float]] = []
+    c = T_base_nominal[:2, 3]
+    for _ in range(200 * max(n, 1)):
+        if len(out) == n:
+            break
+        if rng.uniform() < 0.5:
+            size = np.array([rng.uniform(0.03, 0.12), rng.uniform(0.03, 0.12), rng.uniform(0.02, 0.08)])
+            mesh, r = trimesh.creation.box(size), 0.5 * float(np.linalg.norm(size[:2]))
+        else:
+            d, h = rng.uniform(0.03, 0.10), rng.uniform(0.02, 0.08)
+            mesh, r = trimesh.creation.cylinder(0.5 * d, h, sections=32), 0.5 * d
+        xy = c + rng.uniform(-half_size - part_radius, half_size + part_radius, size=2)
+        if np.linalg.norm(xy - T_base_part[:2, 3]) < part_radius + r + clearance:
+            continue
+        if any(np.linalg.norm(xy - T[:2, 3]) < r + ro + clearance for _, T, ro in out):
+            continue
+        zmin = float(mesh.vertices[:, 2].min())
+        out.append((mesh, spatial.transform_from_rotvec([0.0, 0.0, rng.uniform(0, 2 * np.pi)], [xy[0], xy[1], table_z - zmin]), r))
+    return [(m, T) for m, T, _ in out]
+
+
 def fabricate(workpiece: Workpiece, rng: np.random.Generator, max_deviation: float) -> Workpiece:
     """The part as made: each hole moved within its entry plane by up to ``max_deviation`` (m).
 

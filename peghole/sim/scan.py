@@ -35,8 +35,10 @@ def nominal_pose(workpiece: Workpiece, scene: SceneConfig) -> np.ndarray:
 
 def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig, plan: ScanPlanConfig,
                   rng: np.random.Generator, T_base_part_true: np.ndarray | None = None,
-                  T_base_cam_planned: list[np.ndarray] | None = None) -> SimulatedScan:
-    """Place, fabricate, scan. Every random draw comes from ``rng`` in a fixed order."""
+                  T_base_cam_planned: list[np.ndarray] | None = None,
+                  distractors: list[tuple[trimesh.Trimesh, np.ndarray]] = ()) -> SimulatedScan:
+    """Place, fabricate, scan. Every random draw comes from ``rng`` in a fixed order.
+    ``distractors``: other objects on the table, (mesh, T_base_object) each."""
     T_nom = nominal_pose(workpiece, scene)
     if T_base_part_true is None:
         T_base_part_true = random_placement(workpiece, T_nom, rng, scene.max_offset_m,
@@ -46,6 +48,8 @@ def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig
     table = trimesh.creation.box((2.0, 2.0, 0.05))
     rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, scene.table_z_m - 0.025]), "table")
     rs.add(part.mesh.vertices, part.mesh.faces, T_base_part_true, "part")
+    for k, (mesh, T) in enumerate(distractors):
+        rs.add(mesh.vertices, mesh.faces, T, f"distractor{k}")
     K = Intrinsics.from_fov(camera.width, camera.height, camera.hfov_deg)
     if T_base_cam_planned is None:
         T_base_cam_planned = plan_scan(T_nom, workpiece.mesh.bounds.mean(0), plan)
