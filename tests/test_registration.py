@@ -139,3 +139,25 @@ def test_spacing_and_noise_of_a_noisy_grid():
     assert reg.point_spacing(P) == pytest.approx(0.002, rel=0.05)
     sigma = reg.surface_noise(_cloud(P))
     assert 0.00015 < sigma < 0.0003
+
+
+def test_verify_along_rays_counts_support_and_seen_through_points():
+    """A 100 mm cube seen from 1 m above: points on its top are support; points 2 cm under the
+    top inside its footprint are seen through material (free space); points beside it are out of
+    its region and count for neither."""
+    import open3d as o3d
+    import trimesh
+
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.core.Tensor(np.asarray(box.vertices, np.float32)), o3d.core.Tensor(np.asarray(box.faces, np.uint32)))
+    rng = np.random.default_rng(0)
+    top = np.column_stack([rng.uniform(-0.04, 0.04, (300, 2)), np.full(300, 0.05)])
+    under = np.column_stack([rng.uniform(-0.04, 0.04, (100, 2)), np.full(100, 0.03)])
+    beside = np.column_stack([rng.uniform(0.2, 0.3, (500, 2)), np.zeros(500)])
+    origin = np.array([0.0, 0.0, 1.0])
+    v = reg.verify_along_rays(rs, np.vstack([top, beside]), origin, 0.004)
+    assert v["support"] == pytest.approx(1.0) and v["free_space"] == 0.0 and v["region"] == 300
+    assert v["rmse"] < 1e-6
+    v = reg.verify_along_rays(rs, np.vstack([top, under, beside]), origin, 0.004)
+    assert v["region"] == 400 and v["support"] == pytest.approx(0.75) and v["free_space"] == pytest.approx(0.25)
