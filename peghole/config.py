@@ -159,7 +159,7 @@ class LocalizeConfig(_Cfg):
     min_coverage: float = Field(0.5, ge=0, le=1, description="none: least share of the model's visible side "
                                 "with scan points on it (a smaller part's scan lies on a larger model's surface)")
     min_margin: float = Field(0.05, ge=0, description="none: score margin to the best distinct pose below which "
-                              "the result is ambiguous (score = fitness + coverage - free space)")
+                              "the result is ambiguous (score = share of the scan explained + coverage - free space)")
     distinct_hole_m: float = Field(0.005, gt=0, description="none: poses that move a hole (or, without holes, a "
                                    "bounding-box corner) farther than this are distinct")
 

@@ -273,7 +273,8 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     each is then verified on the full scan: *support* (``fitness``: the share of the scan points
     in the model's region - their ray meets it or they lie on it - within the verify distance), *coverage* (model's
     visible side on the scan; a smaller part's scan lies wholly on a larger model), *free space* (scan points seen through where the model has
-    material); score = fitness + coverage - free space. The winner must pass every bound, else
+    material); score = share of the whole scan explained + coverage - free space (the same scan
+    for every candidate, so other objects shift every score alike). The winner must pass every bound, else
     RegistrationError (not found). The *margin* is its score minus that of the best pose that
     moves a hole by more than ``distinct_hole_m``; below ``min_margin`` the result is ambiguous and
     the competing poses are returned.
@@ -344,9 +345,13 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     def verify(T: np.ndarray) -> dict:
         out = verify_along_rays(rays, spatial.apply(T, P), spatial.apply(T, viewpoint_base[None])[0], d_verify)
         cov = reg.evaluate_registration(model_part, scene_base, d_verify, spatial.invert(T)).fitness
+        explained = reg.evaluate_registration(scene_base, model_part, d_verify, T).fitness
         ok_up, why = upright(spatial.invert(T), R_base_rest, cfg.max_rest_tilt_deg)
+        # The bounds use the support (other objects do not count against it); the ranking uses
+        # the share of the whole scan explained, which is fair between poses on the same scan
+        # and separates a pose from its slid or turned neighbours more than the support does.
         return out | {"fitness": out["support"], "coverage": float(cov), "upright": ok_up, "tilt": why,
-                      "score": float(out["support"] + cov - out["free_space"]) if ok_up else -1.0}
+                      "score": float(explained + cov - out["free_space"]) if ok_up else -1.0}
 
     checked = sorted(((verify(T), name, T) for _, name, T in finalists), key=lambda c: -c[0]["score"])
     best, name, T = checked[0]
