@@ -53,6 +53,9 @@ def localize(
     fabrication_mm: float | None = typer.Option(None, help="max hole deviation of the real part from its CAD "
                                                            "(mm; default 1.5)"),
     light: Light | None = typer.Option(None, help="lighting: depth noise and dropouts"),
+    placement: str | None = typer.Option(None, help="nominal: near the nominal pose (+-offset, +-yaw); anywhere: "
+                                                    "any yaw within +-offset, no pose prior for the localizer"),
+    distractors: int | None = typer.Option(None, help="other objects on the table (boxes, cylinders)"),
     hand_eye_error_mm: float | None = typer.Option(None, help="RMS translation error of the believed hand-eye (mm)"),
     hand_eye_error_deg: float | None = typer.Option(None, help="RMS rotation error of the believed hand-eye (deg)"),
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
@@ -79,7 +82,8 @@ def localize(
         fail(ConfigError(f"--seed {seed}: a seed is a non-negative integer"))
     options = {"--workpiece": workpiece, "--views": int(views), "--light": None if light is None else light.value,
                "--max-offset-mm": max_offset_mm, "--max-yaw-deg": max_yaw_deg, "--fabrication-mm": fabrication_mm,
-               "--hand-eye-error-mm": hand_eye_error_mm, "--hand-eye-error-deg": hand_eye_error_deg}
+               "--hand-eye-error-mm": hand_eye_error_mm, "--hand-eye-error-deg": hand_eye_error_deg,
+               "--placement": placement, "--distractors": distractors}
     run_command("localize", seed, config, out, json_path, [], options, {}, force)
 
 
@@ -148,6 +152,9 @@ def run(
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
     segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
+    placement: str | None = typer.Option(None, help="localize: nominal (near the nominal pose) or anywhere (any yaw, "
+                                                    "no pose prior)"),
+    distractors: int | None = typer.Option(None, help="localize: other objects on the table"),
     force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),
 ) -> None:
     """Run one trial of a cell (in simulation unless --robot says otherwise). Exit status 0: it did
@@ -157,7 +164,7 @@ def run(
     options = {"--workpiece": workpiece, "--clearance-mm": clearance_mm, "--light": None if light is None else light.value,
                "--views": views, "--hand-eye": hand_eye, "--hole": hole, "--position-error-mm": position_error_mm,
                "--axis-error-deg": axis_error_deg, "--pattern": None if pattern is None else pattern.value,
-               "--renderer": renderer, "--segmenter": segmenter,
+               "--renderer": renderer, "--segmenter": segmenter, "--placement": placement, "--distractors": distractors,
                "--calibration": None if calibration is None else str(calibration)}
     if calibration is not None and hand_eye is None:
         options["--hand-eye"] = "file"

@@ -31,7 +31,7 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
     from peghole.config import load_config
     from peghole.errors import PegholeError
 
-    console = Console()
+    console = Console(stderr=json_path is not None and str(json_path) == "-")  # stdout is the JSON then
     run_folder = None
     try:
         c = load(cell)

@@ -192,6 +192,9 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     ("localize-config-old-key", ["localize", "--config", "CFG:localize_old.yaml"], 2, ["shared_error_m"]),
     ("localize-config-tilt-is-gone", ["localize", "--config", "CFG:localize_tilt.yaml"], 2, ["max_tilt_deg"]),
     ("localize-light-enum", ["localize", "--light", "dark"], 2, ["--light"]),
+    ("localize-placement-value", ["localize", "--placement", "everywhere"], 2, ["scene.placement"]),
+    ("localize-distractors-many", ["localize", "--distractors", "20"], 2, ["scene.distractors"]),
+    ("gantry-placement", ["run", "--cell", "gantry", "--placement", "anywhere"], 2, ["--placement is not an option"]),
     # --- peghole localize on recorded data
     ("cloud-missing", ["localize", "--cloud", "{d}/missing.ply", "--workpiece", "plate"], 2, ["missing.ply"]),
     ("cloud-empty", ["localize", "--cloud", "{d}/empty.ply", "--workpiece", "plate"], 2, ["empty.ply"]),

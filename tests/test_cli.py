@@ -94,3 +94,15 @@ def test_run_on_a_real_robot_checks_its_inputs_before_connecting(tmp_path):
     assert r.exit_code == 2 and "none.yaml not found" in out
     r = CliRunner().invoke(app, ["run", "--camera", "realsense"])
     assert r.exit_code == 2 and "real cell" in " ".join(r.output.split())
+
+
+def test_localize_anywhere_beside_other_objects(tmp_path):
+    """`--placement anywhere --distractors 3`: any yaw, no pose prior, three boxes/cylinders on the
+    table; the JSON says the pose was found, not ambiguous, with its margin."""
+    out = tmp_path / "any.json"
+    r = CliRunner().invoke(app, ["localize", "--workpiece", "plate", "--placement", "anywhere", "--max-offset-mm", "250",
+                                 "--distractors", "3", "--seed", "1", "--json", str(out), "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert rep["pose"]["pose_found"] and not rep["pose"]["ambiguous"] and rep["pose"]["margin"] > 0.05
+    assert all(h["localized"] and h["error_mm"] < 3.0 for h in rep["holes"])

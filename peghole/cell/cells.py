@@ -233,7 +233,9 @@ def localize_summary(run) -> dict:
 
 
 def localize_success(run) -> bool:
-    return all(h["localized"] for h in run.report["holes"])
+    """Every hole localized on a pose that is found and not ambiguous."""
+    reg = run.report["registration"]
+    return reg["pose_found"] and not reg["ambiguous"] and all(h["localized"] for h in run.report["holes"])
 
 
 def localize_record(run) -> dict:
@@ -265,6 +267,7 @@ def localize_record(run) -> dict:
         "holes": holes,
         "draws": {"light": report["config"]["camera"]["light"], "offset_mm": [_num(v, 2) for v in dxy],
                   "yaw_deg": _num((dyaw + 180.0) % 360.0 - 180.0, 2)},
+        "pose": {k: report["registration"][k] for k in ("pose_found", "ambiguous", "margin")},
         "detail": {"workpiece": report["workpiece"], "registration": report["registration"],
                    "views_used": report["views_used"], "T_base_part_true": report["T_base_part_true"],
                    "T_base_part_estimated": report["T_base_part_estimated"]},

@@ -43,6 +43,8 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
     False runs the defaults as they are (the benchmarks' baseline)."""
     say = progress or (lambda s: None)
     workpiece = load_workpiece(job.scene.workpiece)
+    if job.scene.placement == "anywhere":  # a part dropped anywhere leaves no pose prior to use
+        job.perception.localize.placement_prior = "none"
     if derive_from_part:
         from peghole.perception.part_settings import derive
 
@@ -67,7 +69,10 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
         "seed": job.seed,
         "holes": [asdict(s) | {"note": notes[s.name]} for s in scores],
         "registration": {"fitness": result.registration.fitness, "rmse_mm": result.registration.rmse * 1e3,
-                         "candidates": result.registration.attempts, "winner": result.registration.method},
+                         "candidates": result.registration.attempts, "winner": result.registration.method,
+                         "pose_found": result.registration.pose_found, "ambiguous": result.registration.ambiguous,
+                         "margin": result.registration.margin,
+                         "competitors": result.registration.competitors},
         "views_used": result.used_views,
         "timings_s": result.timings_s | {"simulated_scan": t_scan},
         "T_base_part_estimated": result.T_base_part.tolist(),

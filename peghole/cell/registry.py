@@ -193,6 +193,7 @@ CELLS: dict[str, Cell] = {
         options={"--workpiece": Option("scene.workpiece"), "--views": Option("scan.n_views"),
                  "--light": Option("camera.light"), "--max-offset-mm": Option("scene.max_offset_m", mm),
                  "--max-yaw-deg": Option("scene.max_yaw_deg"), "--fabrication-mm": Option("scene.fabrication_m", mm),
+                 "--placement": Option("scene.placement"), "--distractors": Option("scene.distractors"),
                  "--hand-eye-error-mm": Option("camera_pose.hand_eye.translation_m", mm),
                  "--hand-eye-error-deg": Option("camera_pose.hand_eye.rotation_deg")},
         draws=lambda cfg, seed: {"light": draw_light(seed)}),

@@ -50,6 +50,8 @@ class Report(BaseModel):
     holes: list[HoleReport]
     timings_s: dict[str, float | None] = Field(default_factory=dict)
     draws: dict[str, Any] = Field(default_factory=dict)
+    pose: dict[str, Any] | None = Field(None, description="the part's pose where the cell finds one: pose_found, "
+                                                           "ambiguous, margin (to the best distinct pose)")
     detail: dict[str, Any] = Field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -89,5 +91,5 @@ def build_report(cell, result, seed: int) -> Report:
     timings = {k: (_clean(v) if isinstance(v, (int, float)) else None) for k, v in rec.get("timings_s", {}).items()
                if not isinstance(v, dict)}
     return Report(peghole_version=__version__, cell=cell.name, seed=int(seed), success=bool(cell.success(result)),
-                  holes=holes, timings_s=timings, draws=_clean(rec.get("draws", {})),
+                  holes=holes, timings_s=timings, draws=_clean(rec.get("draws", {})), pose=_clean(rec.get("pose")),
                   detail=_clean(cell.summary(result)))

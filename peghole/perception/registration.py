@@ -271,3 +271,32 @@ def surface_noise(pcd, samples: int = 2000, k: int = 16, seed: int = 0) -> float
     Q = P[nn] - P[nn].mean(axis=1, keepdims=True)
     lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", Q, Q) / k)[:, 0]
     return float(np.sqrt(np.median(np.maximum(lam, 0.0))))
+
+
+# ----------------------------------------------------------------------------- verification
+
+
+def verify_along_rays(raycast, points: np.ndarray, origin: np.ndarray, inlier_m: float) -> dict:
+    """Check a posed model against the scan along the sensor's rays. The model's *region*: the
+    (N, 3) ``points`` whose ray from ``origin`` (3,) meets the model, or that lie within
+    ``inlier_m`` of its surface (other objects in the scan fall outside it). Returns ``support``
+    (share of the region within ``inlier_m`` of the surface), ``rmse`` (m, of those inliers),
+    ``free_space`` (share of the region more than ``inlier_m`` *behind* the surface along its ray:
+    the sensor saw through where the model says material is) and ``region`` (its size).
+    ``raycast``: an open3d.t RaycastingScene of the mesh; points and origin in the mesh's frame."""
+    import open3d as o3d
+
+    if len(points) == 0:
+        return {"support": 0.0, "rmse": float("inf"), "free_space": 0.0, "region": 0}
+    d = points - origin
+    rng_ = np.linalg.norm(d, axis=1)
+    rays = np.hstack([np.broadcast_to(origin, points.shape), d / rng_[:, None]]).astype(np.float32)
+    t_hit = raycast.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    dist = raycast.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+    hit, inl = np.isfinite(t_hit), dist < inlier_m
+    region = int((hit | inl).sum())
+    if region == 0:
+        return {"support": 0.0, "rmse": float("inf"), "free_space": 0.0, "region": 0}
+    behind = hit & ~inl & (rng_ > t_hit + inlier_m)
+    return {"support": float(inl.sum() / region), "rmse": float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("inf"),
+            "free_space": float(behind.sum() / region), "region": region}

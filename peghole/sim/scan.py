@@ -15,7 +15,7 @@ from peghole.sensors.camera import View
 from peghole.perception.scan_plan import plan_scan
 from peghole.sensors.camera import Intrinsics
 from peghole.sensors.render import RaycastScene
-from peghole.sim.randomize import fabricate, random_placement, resting_pose
+from peghole.sim.randomize import anywhere_placement, fabricate, random_distractors, random_placement, resting_pose
 
 
 @dataclass
@@ -36,20 +36,30 @@ def nominal_pose(workpiece: Workpiece, scene: SceneConfig) -> np.ndarray:
 def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig, plan: ScanPlanConfig,
                   rng: np.random.Generator, T_base_part_true: np.ndarray | None = None,
                   T_base_cam_planned: list[np.ndarray] | None = None,
-                  pose_errors: CameraPoseErrors | None = None) -> SimulatedScan:
+                  pose_errors: CameraPoseErrors | None = None,
+                  distractors: list[tuple[trimesh.Trimesh, np.ndarray]] = ()) -> SimulatedScan:
     """Place, fabricate, scan. Every random draw comes from ``rng`` in a fixed order. The camera
     poses the robot believes are the planned ones; the true ones differ by ``pose_errors`` (by
-    default ``CameraPoseErrors()``: 1 mm / 0.3° hand-eye, 0.5 mm / 0.15° per view, RMS)."""
+    default ``CameraPoseErrors()``: 1 mm / 0.3° hand-eye, 0.5 mm / 0.15° per view, RMS).
+    ``distractors``: other objects on the table, (mesh, T_base_object) each."""
     pose_errors = CameraPoseErrors() if pose_errors is None else pose_errors
     T_nom = nominal_pose(workpiece, scene)
-    if T_base_part_true is None:
+    if T_base_part_true is None and scene.placement == "anywhere":
+        T_base_part_true = anywhere_placement(workpiece, T_nom, rng, scene.max_offset_m, scene.table_z_m)
+    elif T_base_part_true is None:
         T_base_part_true = random_placement(workpiece, T_nom, rng, scene.max_offset_m,
                                             np.radians(scene.max_yaw_deg), scene.table_z_m)
+    if scene.distractors and not distractors:  # drawn only then: scans without them keep their draws
+        radius = 0.5 * float(np.linalg.norm(np.ptp(workpiece.mesh.vertices, axis=0)[:2]))
+        distractors = random_distractors(rng, scene.distractors, T_nom, scene.max_offset_m, T_base_part_true, radius,
+                                         scene.table_z_m)
     part = fabricate(workpiece, rng, scene.fabrication_m)
     rs = RaycastScene()
     table = trimesh.creation.box((2.0, 2.0, 0.05))
     rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, scene.table_z_m - 0.025]), "table")
     rs.add(part.mesh.vertices, part.mesh.faces, T_base_part_true, "part")
+    for k, (mesh, T) in enumerate(distractors):
+        rs.add(mesh.vertices, mesh.faces, T, f"distractor{k}")
     K = Intrinsics.from_fov(camera.width, camera.height, camera.hfov_deg)
     if T_base_cam_planned is None:
         T_base_cam_planned = plan_scan(T_nom, workpiece.mesh.bounds.mean(0), plan)
