@@ -19,6 +19,7 @@ import time
 import traceback
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+STARTED = "started"  # a local worker's message when it begins a trial (the trial timeout runs from it)
 
 
 def slot_cpus(slot: int, threads: int) -> set[int]:
@@ -161,6 +162,10 @@ def local_worker_main(conn, parent_pid: int) -> None:
             return
         if spec is None:
             return
+        import peghole.campaign.trials  # noqa: F401  (the worker's start-up, before the trial's clock)
+
+        code_fingerprint()
+        conn.send(STARTED)
         rec = execute_trial(spec)
         sys.stdout.flush()
         conn.send(rec)

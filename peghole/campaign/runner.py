@@ -8,7 +8,10 @@ only the trials the store does not hold.
 Local backend: ``workers`` long-lived ``spawn`` processes, one trial at a time each, over a pipe.
 The parent watches each worker's pipe and process sentinel, so a worker that dies (segfault,
 OOM kill, ``os._exit``) is reported for the trial it was running, is replaced, and the campaign
-goes on; a trial running past ``trial_timeout_s`` is killed and reported the same way.
+goes on; a trial running past ``trial_timeout_s`` is killed and reported the same way. The
+timeout runs from the worker's "started" message, sent once the worker has imported the trial
+code: starting a fresh interpreter and importing peghole is the worker's cost, not the trial's,
+and on a loaded machine it alone can take longer than a short timeout.
 
 Ray backend: one actor per worker slot (``num_cpus = threads_per_trial``) on the cluster at
 ``ray_address``, or on a local cluster started for the campaign; a dead actor is reported for
@@ -27,11 +30,13 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from peghole.campaign.config import CampaignConfig
-from peghole.campaign.execute import THREAD_VARS, slot_cpus
+from peghole.campaign.execute import STARTED, THREAD_VARS, slot_cpus
 from peghole.campaign.store import TrialStore
 from peghole.errors import ConfigError
 
 OnRecord = Callable[[dict], None]
+#: With a trial timeout, a worker that has not begun its trial this long after it was handed over is killed.
+START_LIMIT_S = 300.0
 
 
 def trial_specs(cfg: CampaignConfig, skip: set[int] = frozenset()) -> list[dict]:
@@ -66,7 +71,8 @@ class _Slot:
         self.proc = None
         self.conn = None
         self.spec: dict | None = None
-        self.t0 = 0.0
+        self.t0 = 0.0  # when the trial was handed over
+        self.t_started: float | None = None  # when the worker began it (its "started" message)
         self.n_run = 0
         self.rss_seen_mb = 0.0
 
@@ -145,27 +151,38 @@ def run_local(specs: list[dict], workers: int, threads: int, timeout_s: float | 
                 else:
                     finish(_lost(spec, "crashed", "could not hand the trial to a fresh worker process", 0.0, None, None))
                     continue
-                s.spec, s.t0, s.rss_seen_mb = spec, time.monotonic(), 0.0
+                s.spec, s.t0, s.t_started, s.rss_seen_mb = spec, time.monotonic(), None, 0.0
                 s.n_run += 1
             busy = [s for s in slots if s.spec is not None]
             wait([s.conn for s in busy] + [s.proc.sentinel for s in busy], timeout=1.0)
             for s in busy:
-                rec, elapsed = None, time.monotonic() - s.t0
+                rec = None
                 s.sample_rss()
-                if s.conn.poll():
-                    try:
-                        rec = s.conn.recv()
-                    except (EOFError, OSError):
-                        s.proc.join(5.0)
+                try:
+                    while rec is None and s.conn.poll():
+                        msg = s.conn.recv()
+                        if msg == STARTED:
+                            s.t_started = time.monotonic()
+                        else:
+                            rec = msg
+                except (EOFError, OSError):
+                    s.proc.join(5.0)
+                now = time.monotonic()
+                elapsed = now - s.t0
                 if rec is None and not s.alive():
                     s.proc.join(5.0)
                     rec = _lost(s.spec, "crashed", _death_reason(s.proc.exitcode), elapsed, s.proc.pid, s.rss_seen_mb or None)
                     s.stop(kill=True)
-                elif rec is None and timeout_s is not None and elapsed > timeout_s:
+                elif rec is None and timeout_s is not None and s.t_started is not None and now - s.t_started > timeout_s:
                     pid = s.proc.pid
                     s.stop(kill=True)
                     rec = _lost(s.spec, "timeout", f"trial ran over the {timeout_s:g} s timeout and was killed",
                                 elapsed, pid, s.rss_seen_mb or None)
+                elif rec is None and timeout_s is not None and s.t_started is None and elapsed > START_LIMIT_S:
+                    pid = s.proc.pid
+                    s.stop(kill=True)
+                    rec = _lost(s.spec, "timeout", f"the worker did not start the trial within {START_LIMIT_S:g} s "
+                                "(stuck importing the trial code?) and was killed", elapsed, pid, s.rss_seen_mb or None)
                 if rec is not None:
                     s.spec = None
                     finish(rec)
