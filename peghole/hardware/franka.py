@@ -77,6 +77,7 @@ NQ = 7
 FCI_PORT = 1337  # libfranka's command port on the robot (the gripper's is 1338)
 #: libfranka's joint-impedance example gains, N·m/rad (damping: critical, 2 sqrt(K)).
 DEFAULT_JOINT_STIFFNESS = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
+STANDSTILL_WINDOW_S = 0.05  # robot time over which "at rest" (standstill_rad_s) is judged
 
 
 class _Cfg(BaseModel):
@@ -113,7 +114,10 @@ class FrankaConfig(_Cfg):
     relative_dynamics_factor: float = Field(0.1, gt=0.0, le=1.0,
                                             description="default speed/acceleration/jerk fraction of PTP moves")
     ptp_tolerance_rad: float = Field(0.01, gt=0.0, le=0.1, description="a PTP move must end this close (per joint)")
-    ptp_settle_s: float = Field(1.0, ge=0.0, le=10.0, description="wait at most this long for the arm to settle")
+    ptp_settle_s: float = Field(1.0, ge=0.0, le=10.0,
+                                description="wait at most this long (robot time) for the arm to come to rest")
+    standstill_rad_s: float = Field(0.005, gt=0.0, le=0.1,
+                                    description="a PTP move has ended when every joint is slower than this")
     collision: CollisionConfig = CollisionConfig()
     joint_stiffness: tuple[float, ...] = DEFAULT_JOINT_STIFFNESS
     joint_damping: tuple[float, ...] | None = Field(None, description="None: critical damping 2 sqrt(K)")
@@ -200,6 +204,22 @@ def probe_fci(host: str, timeout_s: float = 3.0, port: int = FCI_PORT) -> str | 
     except OSError as e:
         return (f"robot {host} is unreachable ({e.strerror or e}): check the cable, this PC's network settings and "
                 f"`ping {host}`")
+
+
+def _join_stop(robot: Any, timeout_s: float) -> bool:
+    """``join_motion`` for a stop motion queued here or by the Ctrl-C handler: the motion it
+    preempted reports "Move command preempted" when joined — that is the stop working, not a
+    fault — so wait on for the stop motion itself. (Joined before the stop motion has ended,
+    which on a busy machine is often, that report used to surface as a reflex.)"""
+    import franky
+
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            return bool(robot.join_motion(max(0.0, end - time.monotonic())))
+        except franky.ControlException as e:
+            if "preempted" not in str(e).lower() or time.monotonic() > end:
+                raise
 
 
 # --- the driver ------------------------------------------------------------------------------------------------
@@ -430,16 +450,36 @@ class FrankaRobot:
             except Exception as e:
                 raise self._after_reflex(e) from e
         self._q_cmd = None
-        # the motion generator is done; the arm's own controller still closes the last millimetres
-        t_end = time.monotonic() + self.config.ptp_settle_s
+        self._settle(robot, q, timeout_s)
+
+    def _settle(self, robot: Any, q: np.ndarray, timeout_s: float) -> None:
+        """After the motion generator is done the arm's own controller still closes the last
+        millimetres: wait (robot time) until the arm is at rest within ``ptp_tolerance_rad`` of
+        ``q``. What follows a move (a camera frame posed by the joints, the 1 kHz stream holding
+        the measured pose) needs the arm at rest, not merely near its target. At rest means the
+        joints' mean speed over the last ``STANDSTILL_WINDOW_S`` is below ``standstill_rad_s`` (a
+        mean, not q̇: a chattering joint at rest reads ±0.08 rad/s tick to tick in franky-sim)."""
+        cfg = self.config
+        s = robot.state
+        t_end, wall_end = s.time.to_sec() + cfg.ptp_settle_s, time.monotonic() + timeout_s
+        window: list[tuple[float, np.ndarray]] = []
         while True:
-            err = float(np.max(np.abs(np.asarray(robot.state.q) - q)))
-            if err <= self.config.ptp_tolerance_rad or time.monotonic() > t_end:
+            t, qm = s.time.to_sec(), np.asarray(s.q, dtype=np.float64)
+            window = [w for w in window if w[0] >= t - 2 * STANDSTILL_WINDOW_S] + [(t, qm)]
+            t_old, q_old = window[0]
+            err = float(np.max(np.abs(qm - q)))
+            speed = float(np.max(np.abs(qm - q_old))) / (t - t_old) if t - t_old >= STANDSTILL_WINDOW_S else math.inf
+            if (err <= cfg.ptp_tolerance_rad and speed <= cfg.standstill_rad_s) or t > t_end or time.monotonic() > wall_end:
                 break
-            time.sleep(0.01)
-        if err > self.config.ptp_tolerance_rad:
+            time.sleep(0.005)
+            s = robot.state
+        if err > cfg.ptp_tolerance_rad:
             raise RobotError(f"move_joints ended {err:.4f} rad from the target (> ptp_tolerance_rad "
-                             f"{self.config.ptp_tolerance_rad}); is the arm blocked or overloaded?")
+                             f"{cfg.ptp_tolerance_rad}); is the arm blocked or overloaded?")
+        if speed > cfg.standstill_rad_s:
+            raise RobotError(f"move_joints: the arm did not come to rest within ptp_settle_s {cfg.ptp_settle_s} s "
+                             f"(a joint still moves at {speed:.4f} rad/s > standstill_rad_s {cfg.standstill_rad_s}); "
+                             "is the arm oscillating or pushed?")
 
     # --- streaming internals ----------------------------------------------------------------------------
     def _start_stream(self, ref: Any) -> None:
@@ -505,7 +545,7 @@ class FrankaRobot:
         try:
             if streaming and robot.is_in_control:
                 robot.move(franky.TorqueStopMotion(), asynchronous=True)
-            if robot.is_in_control and not robot.join_motion(timeout_s):
+            if robot.is_in_control and not _join_stop(robot, timeout_s):
                 robot.stop()
         except Exception as e:
             raise self._after_reflex(e) from e
