@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PEGHOLE := $(VENV)/bin/peghole
 
-.PHONY: setup setup-dev run test bench clean
+.PHONY: setup setup-dev run test test-fast bench clean
 
 setup: $(VENV)/.installed
 setup-dev: $(VENV)/.installed-dev
@@ -21,6 +21,10 @@ run: setup
 
 test: setup-dev
 	$(PY) -m pytest
+
+# every module's fast tests, without the ones marked slow (under 2 minutes on 2 cores)
+test-fast: setup-dev
+	$(PY) -m pytest -m "not slow"
 
 bench: setup
 	$(PY) benchmarks/perception.py

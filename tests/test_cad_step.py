@@ -52,6 +52,7 @@ def read_parts(builtin_steps):
 # ------------------------------------------------------------------ built-in parts round trip
 
 
+@pytest.mark.slow
 @needs_ocp
 @pytest.mark.parametrize("name", ["panel", "plate"])
 def test_builtin_step_holes_match_annotations(name, read_parts):
@@ -71,6 +72,7 @@ def test_builtin_step_holes_match_annotations(name, read_parts):
     assert part.workpiece.name == name and part.skipped == []
 
 
+@pytest.mark.slow
 @needs_ocp
 @pytest.mark.parametrize("name", ["panel", "plate"])
 def test_mesh_detection_on_tessellated_step(name, read_parts):
@@ -94,6 +96,7 @@ def test_mesh_detection_on_tessellated_step(name, read_parts):
     assert max(errs) < (1e-6 if name == "plate" else 0.1e-3)
 
 
+@pytest.mark.slow
 @needs_ocp
 def test_occ_panel_matches_trimesh_panel(read_parts):
     """The OCP build has the trimesh build's geometry: same volume, surfaces within the
@@ -111,6 +114,7 @@ def test_occ_panel_matches_trimesh_panel(read_parts):
     assert d1.max() < bound and d2.max() < bound, (d1.max(), d2.max())
 
 
+@pytest.mark.slow
 @needs_ocp
 def test_tessellation_follows_stated_tolerance(builtin_steps):
     """Mesh points on the panel's top lie within tolerance_m of the exact surface z = f(x, y),
@@ -487,6 +491,7 @@ def test_load_workpiece_reads_step(builtin_steps, tmp_path):
     assert [h.name for h in load_workpiece(str(stp)).holes] == ["p1", "p2", "p3"]
 
 
+@pytest.mark.slow
 def test_load_workpiece_stays_lazy():
     """Built-in and YAML parts never import OpenCascade."""
     code = ("import sys; from peghole.cad import load_workpiece; load_workpiece('plate'); "

@@ -24,6 +24,7 @@ def _radial_px(dist, r, f):
     return f * r * (dist[0] * r**2 + dist[1] * r**4 + dist[4] * r**6)
 
 
+@pytest.mark.slow
 def test_rendered_images_recover_K_and_distortion(session):
     samples, K, dist, dets = session
     assert all(d is not None for d in dets.values())
@@ -45,6 +46,7 @@ def test_rendered_images_recover_K_and_distortion(session):
     assert res.dist[2] == 0 and res.dist[3] == 0
 
 
+@pytest.mark.slow
 def test_pnp_pose_of_each_view_matches_the_truth(session):
     samples, K, dist, dets = session
     from peghole import spatial
@@ -55,6 +57,7 @@ def test_pnp_pose_of_each_view_matches_the_truth(session):
     assert rms < 0.1 and t < 0.5e-3 and np.degrees(r) < 0.05
 
 
+@pytest.mark.slow
 def test_bad_view_is_rejected_by_name(session):
     samples, K, dist, dets = session
     rng = np.random.default_rng(7)
@@ -67,6 +70,7 @@ def test_bad_view_is_rejected_by_name(session):
     assert abs(res.intrinsics.fx - K.fx) / K.fx < 0.005
 
 
+@pytest.mark.slow
 def test_missing_target_warns_and_too_few_views_raise(session):
     samples, K, dist, dets = session
     some = {n: dets[n] for n in list(dets)[:6]}

@@ -71,6 +71,7 @@ def test_count_mismatch_names_the_images_and_poses():
         io.match_images_and_poses(imgs, poses)
 
 
+@pytest.mark.slow
 def test_cli_sim_hand_eye_then_the_same_data_from_files(tmp_path):
     data = tmp_path / "session"
     r = runner.invoke(calibrate_app, ["hand-eye", "--sim", "--poses", "12", "--corrupt", "0.1", "--seed", "2",
@@ -102,6 +103,7 @@ def test_cli_sim_hand_eye_then_the_same_data_from_files(tmp_path):
     assert r3.exit_code == 2 and "view_03.png" in r3.output
 
 
+@pytest.mark.slow
 def test_cli_intrinsics_from_an_image_folder(tmp_path):
     imgs = tmp_path / "imgs"
     r = runner.invoke(calibrate_app, ["intrinsics", "--sim", "--views", "10", "--save-images", str(imgs),

@@ -54,6 +54,7 @@ def test_rct_set_loads_with_its_target(rct):
     assert (target.cols, target.rows, target.pitch_m) == (10, 10, 0.0254)
 
 
+@pytest.mark.slow
 def test_circle_grid_found_with_its_origin_dot_in_every_photo(rct, reports):
     imgs, _, target = rct
     rep = reports[0.0254]
@@ -68,6 +69,7 @@ def test_circle_grid_found_with_its_origin_dot_in_every_photo(rct, reports):
     assert spread < 0.04
 
 
+@pytest.mark.slow
 def test_intrinsics_fit_below_half_a_pixel(reports):
     intr = reports[0.0254].intrinsics
     assert intr.rms_px < 0.5  # measured 0.23 px (upstream accepts < 1.5 px)
@@ -76,6 +78,7 @@ def test_intrinsics_fit_below_half_a_pixel(reports):
     assert 530 < intr.intrinsics.fx < 560 and 530 < intr.intrinsics.fy < 560  # the Kinect's ~550 px
 
 
+@pytest.mark.slow
 def test_every_method_agrees_with_pnp_within_upstream_acceptance(reports):
     rep = reports[0.0254]
     for m, r in rep.methods.items():
@@ -89,6 +92,7 @@ def test_every_method_agrees_with_pnp_within_upstream_acceptance(reports):
     assert t < 0.010 and np.degrees(r) < 1.5
 
 
+@pytest.mark.slow
 def test_pitch_is_25_4_mm_not_20_mm(reports):
     E_254 = {m: r.E_m for m, r in reports[0.0254].methods.items()}
     E_20 = {m: r.E_m for m, r in reports[0.020].methods.items()}

@@ -44,6 +44,7 @@ def test_pose_plan_is_reachable_diverse_and_clear_of_the_table(fr3):
         assert 0.3 < np.linalg.norm(T_ct[:3, 3]) < 0.65
 
 
+@pytest.mark.slow
 def test_unreachable_target_is_explained(fr3):
     target = ChessboardTarget()
     far = table_target_pose(target, (1.6, 0.0), 0.0, 0.0)
@@ -72,6 +73,7 @@ def test_capture_session_calls_capture_from_the_true_camera_pose(fr3):
         assert cfg.target.detect(s.image) is not None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mount", ["in-hand", "to-hand"])
 def test_corrupted_session_meets_the_accuracy_targets_after_filtering(mount, fr3):
     """M = 20 poses, 15 % corrupted (robot pose off by mm/deg, or an image taken while moving),
@@ -105,6 +107,7 @@ def test_pose_and_image_counts_must_match():
                            K=np.eye(3))
 
 
+@pytest.mark.slow
 def test_large_residuals_name_the_sample(fr3):
     """No filtering, one robot pose 5 mm off: the warning names that view."""
     cfg = SimCalibrationConfig(poses=PosePlanConfig(n_poses=12), n_check_views=0)

@@ -45,6 +45,7 @@ def reference(tmp_path_factory):
     return out, records
 
 
+@pytest.mark.slow
 def test_uninterrupted_campaign(reference):
     out, records = reference
     assert [r["trial"] for r in records] == [0, 1, 2] and [r["seed"] for r in records] == [0, 1, 2]
@@ -65,6 +66,7 @@ def test_uninterrupted_campaign(reference):
         assert (out / name).is_file(), name
 
 
+@pytest.mark.slow
 def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_path):
     import psutil
 
@@ -101,6 +103,7 @@ def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_p
     assert [strip_timing(x) for x in resumed] == [strip_timing(x) for x in reference[1]]
 
 
+@pytest.mark.slow
 def test_ray_local_cluster_equals_local_backend(reference, tmp_path):
     try:
         import ray  # noqa: F401
@@ -113,6 +116,7 @@ def test_ray_local_cluster_equals_local_backend(reference, tmp_path):
     assert [strip_timing(r) for r in records] == [strip_timing(r) for r in reference[1][:2]]
 
 
+@pytest.mark.slow
 def test_ray_refuses_workers_that_run_other_code(tmp_path, monkeypatch):
     pytest.importorskip("ray", reason="covered by the failing Ray test above")
     import peghole.campaign.execute as execute
@@ -130,6 +134,7 @@ def _probe_campaign(out: Path, **kw) -> list[dict]:
     return run_campaign(cfg, out, workers=2, **kw)
 
 
+@pytest.mark.slow
 def test_dying_worker_is_reported_and_the_campaign_goes_on(tmp_path):
     records = _probe_campaign(tmp_path / "probe")
     assert [r["status"] for r in records] == ["ok", "crashed", "crashed", "error", "timeout", "ok"]
@@ -179,6 +184,7 @@ def test_bad_config_is_rejected_naming_the_field(tmp_path):
     assert not (tmp_path / "o" / "trials.jsonl").exists()
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_different_config_and_a_new_campaign_refuses_a_used_folder(tmp_path):
     out = tmp_path / "c"
     run_campaign(CampaignConfig(kind="probe", trials=2, seed=5), out, workers=1, report=False)
@@ -268,6 +274,7 @@ def _render(report: Path, tmp_path: Path) -> _Dom:
     return dom
 
 
+@pytest.mark.slow
 def test_report_renders_in_chromium(reference, tmp_path):
     # a campaign with search durations, failed holes and lost trials: every part of the report
     _probe_campaign(tmp_path / "probe")

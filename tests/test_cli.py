@@ -1,11 +1,13 @@
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from peghole.cli import app
 from peghole.config import LocalizeJob, load_config, write_config
 
 
+@pytest.mark.slow
 def test_localize_cli_writes_json_and_save_folder(tmp_path):
     out = tmp_path / "loc.json"
     r = CliRunner().invoke(app, ["localize", "--workpiece", "plate", "--seed", "1", "--hand-eye-error-mm", "0",
@@ -43,6 +45,7 @@ def test_config_roundtrip_and_unknown_key(tmp_path):
         load_config(tmp_path / "bad.yaml", LocalizeJob)
 
 
+@pytest.mark.slow
 def test_run_arm_cycle_writes_the_run_folder(tmp_path):
     """`peghole run` on a reduced plate cycle: the table, the timeline and the run folder."""
     cfg = tmp_path / "cycle.yaml"

@@ -60,6 +60,7 @@ def test_translational_step_matches_analytic(gains):
     np.testing.assert_allclose(poses[-1][:3, 3], T_BASE_DES[:3, 3] + T_BASE_DES[:3, :3] @ disp[-1, :3], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_rotational_step_about_a_tilted_axis_matches_analytic():
     gains = AdmittanceGains()  # equal rotational gains on the three axes
     axis = np.array([1.0, 2.0, -1.0]) / np.sqrt(6.0)

@@ -62,6 +62,7 @@ CENTER = np.array([0.5, 0.05, 0.05])
 AXIS = np.array([0.0, 0.0, 1.0])
 
 
+@pytest.mark.slow
 def test_no_surface_fails_no_contact_and_retracts(fr3):
     robot = KinematicRobot(fr3, _start_above(fr3, CENTER, AXIS))
     res = InsertionSkill(robot, fr3, CENTER, AXIS).run()
@@ -95,6 +96,7 @@ def test_excessive_force_fails_and_retracts_out_of_contact(fr3):
     assert 6.0 < res.peak_force_N < 12.0
 
 
+@pytest.mark.slow
 def test_search_on_a_surface_without_a_hole_times_out(fr3):
     """A preloaded spring floor (2.5 N + 20 kN/m: it gives way 0.2 mm under the press; the ideal
     robot has no compliance of its own, so the floor supplies it) at the expected surface:
@@ -152,6 +154,7 @@ PLATE_JOB = dict(workpiece="plate", hole="p2", position_error_mm=3.0, axis_error
                  grasp_offset_mm=0.5, grasp_tilt_deg=0.5, start="above", record=False)
 
 
+@pytest.mark.slow
 def test_deterministic_insertion_into_the_plate_succeeds():
     r1 = run_insert(InsertJob(**PLATE_JOB))
     print(f"\nplate p2: {r1.success} search {r1.search_s:.2f} s, depth {r1.depth_mm:.2f} mm, peak f̂ "
@@ -169,6 +172,7 @@ def test_deterministic_insertion_into_the_plate_succeeds():
     assert (r2.search_s, r2.depth_mm, r2.peak_force_n) == (r1.search_s, r1.depth_mm, r1.peak_force_n)
 
 
+@pytest.mark.slow
 def test_hole_20_mm_away_times_out_and_ends_retracted():
     job = InsertJob(**(PLATE_JOB | {"position_error_mm": 20.0, "pattern": "spiral"}))
     job.skill.search.timeout_s = 3.0
@@ -180,6 +184,7 @@ def test_hole_20_mm_away_times_out_and_ends_retracted():
     assert r.peak_true_force_n < 40.0
 
 
+@pytest.mark.slow
 def test_cli_insert_writes_the_json_fields(tmp_path):
     import json
 

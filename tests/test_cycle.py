@@ -28,6 +28,7 @@ def plate_cycle():
     return run_cycle(small_job())
 
 
+@pytest.mark.slow
 def test_reduced_cycle_on_plate_inserts_every_peg(plate_cycle, tmp_path):
     r = plate_cycle
     m = r.metrics()
@@ -87,6 +88,7 @@ def test_cycle_config_rejects_unknown_keys_and_bad_values(tmp_path):
         load_config(p, CycleJob)
 
 
+@pytest.mark.slow
 def test_cycle_calibrates_its_hand_eye_against_a_mount_off_the_drawing():
     """hand_eye.mode = calibrate: the true mount is 3 mm / 0.3° off the nominal one and the
     simulated eye-in-hand calibration (chessboard, leave-one-out filter) recovers it."""

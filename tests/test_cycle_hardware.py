@@ -26,6 +26,7 @@ from peghole.robots.fr3 import Q_HOME  # noqa: E402
 from peghole.sim.scan import nominal_pose, simulate_scan  # noqa: E402
 
 
+@pytest.mark.slow
 def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_path):
     job = CycleJob(workpiece="plate", seed=0)
     job.scan.n_views, job.scan.arc_deg = 3, 30.0  # the default 60° arc's far end is beyond the FR3's reach

@@ -13,6 +13,7 @@ def report():
     return run_gantry(GantryCellConfig(seed=2))
 
 
+@pytest.mark.slow
 def test_calibration_of_both_cameras(report):
     cal = report["calibration"]
     for cam in ("top", "side"):
@@ -21,6 +22,7 @@ def test_calibration_of_both_cameras(report):
     assert abs(cal["top"]["dist"][0] - (-0.12)) < 0.02  # k1 of the true lens
 
 
+@pytest.mark.slow
 def test_cell_finds_everything_and_inserts_every_peg(report):
     objs = report["objects"]
     assert len(objs) == 8 and all(o["found"] for o in objs)
@@ -32,6 +34,7 @@ def test_cell_finds_everything_and_inserts_every_peg(report):
     assert sum(report["pulse_totals"].values()) > 0
 
 
+@pytest.mark.slow
 def test_missing_object_reports_not_found_not_a_wrong_match():
     rep = run_gantry(GantryCellConfig(seed=2, missing=("peg_hex",)))
     row = next(o for o in rep["objects"] if o["name"] == "peg_hex")
@@ -41,6 +44,7 @@ def test_missing_object_reports_not_found_not_a_wrong_match():
     assert next(p for p in rep["pegs"] if p["shape"] == "square")["inserted"]
 
 
+@pytest.mark.slow
 def test_command_writes_json(tmp_path, capsys):
     path = tmp_path / "g.json"
     gantry_command(seed=2, json_path=path)
@@ -50,6 +54,7 @@ def test_command_writes_json(tmp_path, capsys):
     assert "pulses sent" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed, name", [(4, "peg_keyed"), (1, "hole_hex")])
 def test_render_refinement_corrects_the_keyed_and_hex_parts(seed, name):
     """NCC alone (the template learned on the optical axis, no walls) errs by 0.46° on these
@@ -63,6 +68,7 @@ def test_render_refinement_corrects_the_keyed_and_hex_parts(seed, name):
     assert max(err["render"].values()) < 0.3
 
 
+@pytest.mark.slow
 def test_the_cell_on_mujocos_renderer():
     """Where EGL is present, the whole cell on MuJoCo's OpenGL images (templates learned from
     them too): every peg inserted, the issue's targets met."""
@@ -78,6 +84,7 @@ def test_the_cell_on_mujocos_renderer():
     assert max(o["angle_error_deg"] for o in objs if o["angle_defined"]) < 0.3
 
 
+@pytest.mark.slow
 def test_a_peg_hidden_in_the_side_view_keeps_its_model_height():
     """Seed 29: the round peg stands behind another peg as the side camera sees it; the silhouette's
     top edge would read 36.6 mm and move the peg 0.37 mm through the top camera's ray."""

@@ -74,6 +74,7 @@ def test_urls_and_unreachable_robots_fail_fast_with_a_clear_message():
     assert "refused" in probe_fci(host, 0.5)
 
 
+@pytest.mark.slow
 def test_connect_state_limits_move_gripper_reconnect(robot):
     s = robot.state()
     assert s.q.shape == s.dq.shape == s.tau_J.shape == (7,)
@@ -118,6 +119,7 @@ def test_connect_state_limits_move_gripper_reconnect(robot):
     assert np.max(np.abs(robot.state().q - q_before)) < 2e-3
 
 
+@pytest.mark.slow
 def test_control_loop_hold_then_the_insertion_skill_unchanged(robot):
     """0.3 s of robot time holding a pose on the 1 kHz stream, then InsertionSkill — the object
     the simulation runs — on the driver: it streams every phase and ends retracted, streaming
@@ -151,6 +153,7 @@ def test_control_loop_hold_then_the_insertion_skill_unchanged(robot):
     assert not robot.streaming and not robot._robot.is_in_control
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_stream_and_a_ptp_move(robot):
     before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN when run in the background
     robot.move_joints(Q_HOME, speed_factor=0.5)

@@ -62,6 +62,7 @@ def test_config_refuses_what_librealsense_cannot_do(tmp_path):
         open_camera(f"bag:{tmp_path / 'missing.db3'}")
 
 
+@pytest.mark.slow
 def test_recording_replays_into_perception(scan, recording, tmp_path, panel):
     """The replayed depth equals the simulated one to the 1 mm depth unit; intrinsics and depth
     scale come back from the file; View + check_view + preprocess_view see the same part."""
@@ -97,6 +98,7 @@ def test_recording_replays_into_perception(scan, recording, tmp_path, panel):
             cam.capture()
 
 
+@pytest.mark.slow
 def test_filters_run_on_replay(recording, scan):
     """Hole filling fills most empty pixels; spatial + temporal keep the image's size and scale."""
     _, s = scan

@@ -47,6 +47,7 @@ def test_registration_recovers_known_transform(panel):
     assert reg.fitness > 0.9
 
 
+@pytest.mark.slow
 def test_reconstruction_aligns_views(panel, panel_scan):
     """The refined camera poses are closer to the truth than the robot's, and the merged cloud
     lies on the true part surface."""
@@ -66,6 +67,7 @@ def test_reconstruction_aligns_views(panel, panel_scan):
     assert err(rec.T_base_cam) < err(rec0.T_base_cam)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workpiece,seed", [("panel", 1), ("panel", 2), ("plate", 1)])
 def test_localization_finds_every_hole(request, workpiece, seed):
     wp = request.getfixturevalue(workpiece)
@@ -80,6 +82,7 @@ def test_localization_finds_every_hole(request, workpiece, seed):
     assert sum(h.source == "rim" for h in res.holes) >= 2  # holes are measured, not only transferred
 
 
+@pytest.mark.slow
 def test_same_seed_same_holes(panel, panel_scan):
     job, scan = panel_scan
     a = localize(scan.views, panel, scan.T_base_part_nominal, 0.0, job.perception, seed=5)
@@ -92,6 +95,7 @@ def test_same_seed_same_holes(panel, panel_scan):
     assert np.allclose(a.T_base_part, b.T_base_part, rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_empty_and_invalid_views_are_refused(panel, panel_scan):
     job, scan = panel_scan
     T_nom = scan.T_base_part_nominal
@@ -106,6 +110,7 @@ def test_empty_and_invalid_views_are_refused(panel, panel_scan):
         localize(zero_views, panel, T_nom, 0.0, job.perception)
 
 
+@pytest.mark.slow
 def test_part_outside_every_view_is_refused(panel, panel_scan):
     job, scan = panel_scan
     far = scan.T_base_part_nominal.copy()
@@ -114,12 +119,14 @@ def test_part_outside_every_view_is_refused(panel, panel_scan):
         localize(scan.views, panel, far, 0.0, job.perception)
 
 
+@pytest.mark.slow
 def test_wrong_workpiece_does_not_converge(plate, panel_scan):
     job, scan = panel_scan
     with pytest.raises(RegistrationError):
         localize(scan.views, plate, scan.T_base_part_nominal, 0.0, job.perception)
 
 
+@pytest.mark.slow
 def test_hole_outside_scan_is_reported_not_localized(panel):
     """Views that miss one end of the part: that hole is reported, the others still returned."""
     job = _job()
@@ -147,6 +154,7 @@ def test_perception_config_rejects_unknown_keys():
         PerceptionConfig.model_validate({"preprocess": {"voxel": 0.004}})
 
 
+@pytest.mark.slow
 def test_one_bad_view_is_skipped_not_fatal(panel, panel_scan):
     """Leveling and preprocessing both skip a view without data; the others still localize."""
     job, scan = panel_scan

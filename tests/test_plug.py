@@ -90,6 +90,7 @@ def fixed_scene():
     return cfg, depth, label, T_cam_part
 
 
+@pytest.mark.slow
 def test_segmentation_and_pose_recover_the_known_pose(fixed_scene):
     pytest.importorskip("torch")
     from peghole.perception.segment.metrics import confusion, dice
@@ -105,6 +106,7 @@ def test_segmentation_and_pose_recover_the_known_pose(fixed_scene):
         assert t < 0.5e-3 and np.degrees(a) < 0.5, (method, t, np.degrees(a))
 
 
+@pytest.mark.slow
 def test_plug_cycle_inserts_and_writes_its_run_folder(tmp_path):
     import json
 

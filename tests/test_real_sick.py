@@ -52,6 +52,7 @@ def _match(points, V, F, seed):
     return find_model(points, V, F, cfg, np.random.default_rng(seed))
 
 
+@pytest.mark.slow
 @needs_sick
 def test_housing_found_with_support_and_overlap(cli_report):
     r = cli_report
@@ -69,6 +70,7 @@ def test_housing_found_with_support_and_overlap(cli_report):
     assert r["holes"] == []  # a bare mesh: pose only
 
 
+@pytest.mark.slow
 @needs_sick
 def test_same_pose_for_three_seeds(sick, cli_report):
     """Seeds 1 and 2 (in-process) give the CLI's seed-0 pose. With a support plane the hypothesis
@@ -87,6 +89,7 @@ def test_same_pose_for_three_seeds(sick, cli_report):
         assert dt < 1e-3 and dr < 1.0, (seed, dt, dr)
 
 
+@pytest.mark.slow
 @needs_sick
 @pytest.mark.parametrize("wrong", ["scaled_1.5", "plate"])
 def test_wrong_model_is_not_found(sick, wrong):
@@ -163,6 +166,7 @@ def test_depth_png_round_trip_and_errors(tmp_path):
         read_views(tmp_path)
 
 
+@pytest.mark.slow
 def test_localize_depth_png_with_holes(tmp_path):
     """One depth PNG + intrinsics, the plate YAML-free built-in: found at its true pose (camera
     frame), its three holes transferred (one view: the rim fit needs two, so source 'cad')."""
@@ -184,6 +188,7 @@ def test_localize_depth_png_with_holes(tmp_path):
         assert h["source"] == "cad"
 
 
+@pytest.mark.slow
 def test_localize_views_folder_reconstructs_and_measures_rims(tmp_path):
     """`--views DIR`: three depth views with poses.yaml (one pose off by 1.5 mm / 0.3 deg, as a
     robot's would be) go through the multiway reconstruction; the plate is found in the base

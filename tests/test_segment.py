@@ -62,6 +62,7 @@ def test_attention_modules_keep_shapes_and_attend():
         assert net(torch.rand(1, 2, 128, 160)).shape == (1, 1, 128, 160)
 
 
+@pytest.mark.slow
 def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path):
     from peghole.perception.segment.predict import NetSegmenter
     from peghole.perception.segment.train import TrainConfig, train
@@ -116,6 +117,7 @@ def test_missing_model_is_a_clear_error(tmp_path):
         load_segmenter("attention_unet", tmp_path / "junk.pt")
 
 
+@pytest.mark.slow
 def test_without_torch_a_clear_message_and_geometric_still_works():
     code = """
 import importlib.abc, sys
@@ -143,6 +145,7 @@ print('DICE', dice(*confusion(m, lab > 0)))
     assert float(out.split("DICE")[1]) > 0.7
 
 
+@pytest.mark.slow
 def test_dataset_format_and_cli_eval(tiny_data, tmp_path):
     from peghole.cli import app
     from peghole.perception.segment.dataset import load_meta, load_split

@@ -66,6 +66,7 @@ def test_hole_module_bore_and_entry_face_at_the_true_pose(plate_cell):
     assert dist > 0.01 + geo.depth and not name.startswith("hole_p2")
 
 
+@pytest.mark.slow
 def test_sloped_hole_module_on_the_panel_and_heightfield_around_it():
     wp = panel()
     cell = Workcell(wp, "h3", WorkcellConfig(), np.random.default_rng(1))
