@@ -27,6 +27,13 @@ def rng():
     return np.random.default_rng(12345)
 
 
+def time_budget(seconds: float) -> float:
+    """A wall-clock bound for waiting on another process — a guard against a hang, never a
+    measurement: ``seconds`` on a quiet machine, stretched by how much busier than its CPUs the
+    machine is now (1-minute load average / CPUs, at least 1), so that it holds at load 8 on 2 cores."""
+    return seconds * max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
+
+
 # --- franky-sim: the libfranka protocol in its own process (tests of the Franka driver and the cycle on it) ---
 
 def free_loopback() -> str:
@@ -60,13 +67,13 @@ def sim_host():
 
     threading.Thread(target=pump, daemon=True).start()
     try:
-        if not ready.wait(60.0):
+        if not ready.wait(time_budget(60.0)):
             pytest.fail("franky-sim did not start:\n" + "".join(lines[-20:]))
         yield host
     finally:
         proc.terminate()
         try:
-            proc.wait(10.0)
+            proc.wait(time_budget(10.0))
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

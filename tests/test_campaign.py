@@ -20,6 +20,7 @@ from peghole.campaign.runner import run_campaign
 from peghole.campaign.store import TrialStore, strip_timing
 from peghole.config import load_config
 from peghole.errors import ConfigError
+from conftest import time_budget
 
 # Small localize trials: the plate, 320x240 depth images, 4 views (~1-4 s each).
 SMALL = {"scene": {"workpiece": "plate"}, "camera": {"width": 320, "height": 240}, "scan": {"n_views": 4}}
@@ -74,10 +75,11 @@ def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_p
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "peghole.campaign.cli", "--config", str(cfg_path), "--workers", "2",
                              "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    store, deadline, workers = TrialStore(out), time.monotonic() + 120, set()
+    wait_s = time_budget(120.0)
+    store, deadline, workers = TrialStore(out), time.monotonic() + wait_s, set()
     while not store.read():
         assert proc.poll() is None, proc.stderr.read().decode()
-        assert time.monotonic() < deadline, "no trial finished within 120 s"
+        assert time.monotonic() < deadline, f"no trial finished within {wait_s:.0f} s"
         workers |= {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
         time.sleep(0.05)
     proc.kill()  # SIGKILL: no chance to clean up
@@ -87,7 +89,7 @@ def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_p
     assert 1 <= n_before < 3  # the campaign really was interrupted
     # the workers die with the campaign (they would otherwise run on and append nothing)
     assert len(workers) >= 2
-    gone_by = time.monotonic() + 10
+    gone_by = time.monotonic() + time_budget(10.0)
     while any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in workers):
         assert time.monotonic() < gone_by, "campaign workers outlived the killed campaign"
         time.sleep(0.1)
@@ -266,7 +268,7 @@ def _render(report: Path, tmp_path: Path) -> _Dom:
     page.write_text(report.read_text(encoding="utf-8").replace("</body>", MEASURE + "</body>"), encoding="utf-8")
     r = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium-profile'}",
                         "--virtual-time-budget=10000", "--dump-dom", page.as_uri()],
-                       capture_output=True, text=True, timeout=90)
+                       capture_output=True, text=True, timeout=time_budget(90.0))
     assert r.returncode == 0, r.stderr[-2000:]
     dom = _Dom()
     dom.feed(r.stdout)

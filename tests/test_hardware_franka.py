@@ -42,7 +42,7 @@ from peghole.errors import ConfigError, RobotError  # noqa: E402
 from peghole.hardware import open_robot  # noqa: E402
 from peghole.hardware.franka import FrankaConfig, FrankaRobot, probe_fci  # noqa: E402
 from peghole.robots.fr3 import Q_HOME, FR3Model  # noqa: E402
-from conftest import free_loopback  # noqa: E402
+from conftest import free_loopback, time_budget  # noqa: E402
 
 SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02)
 
@@ -70,7 +70,7 @@ def test_urls_and_unreachable_robots_fail_fast_with_a_clear_message():
         first.connect((host, 1337))
         with pytest.raises(RobotError, match="did not answer.*unreachable"):
             FrankaRobot(host, FrankaConfig(realtime="ignore", connect_timeout_s=0.5))
-    assert time.monotonic() - t0 < 5.0
+    assert time.monotonic() - t0 < time_budget(5.0)  # fast: bounded by connect_timeout_s, not a TCP retry
     assert "refused" in probe_fci(host, 0.5)
 
 
@@ -166,14 +166,30 @@ def test_ctrl_c_stops_the_stream_and_a_ptp_move(robot):
                 signal.raise_signal(signal.SIGINT)
     assert not robot.streaming
     assert signal.getsignal(signal.SIGINT) is before  # the driver put the caller's handler back
-    # a slow PTP move interrupted after 0.5 s stops short of its target
+    # a slow PTP move interrupted once under way stops short of its target (the interrupt waits
+    # for the arm to move, not for a wall-clock delay: on a busy machine the move may not have
+    # begun after 0.5 s, and a SIGINT before the driver's handler is installed is lost when
+    # pytest runs in the background, where SIGINT is ignored)
     q_far = Q_HOME + np.r_[0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        robot.move_joints(q_far, speed_factor=0.05)
-    timer.cancel()
-    deadline = time.monotonic() + 5.0
+    done = threading.Event()
+
+    def interrupt_once_moving():
+        give_up = time.monotonic() + time_budget(30.0)
+        while not done.is_set() and time.monotonic() < give_up:
+            if abs(robot.state().q[0] - Q_HOME[0]) > 0.02:
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.005)
+
+    interrupter = threading.Thread(target=interrupt_once_moving, daemon=True)
+    interrupter.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            robot.move_joints(q_far, speed_factor=0.05)
+    finally:
+        done.set()
+        interrupter.join()
+    deadline = time.monotonic() + time_budget(5.0)
     while robot._robot.is_in_control and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not robot._robot.is_in_control

@@ -1,7 +1,6 @@
 """Perception: registration, reconstruction, localization, determinism and bad input."""
 
 import numpy as np
-import open3d as o3d
 import pytest
 
 from peghole import spatial
@@ -30,6 +29,8 @@ def panel_scan(panel):
 
 def test_registration_recovers_known_transform(panel):
     """A noisy, partial copy of the model moved by a known T comes back within 1 mm / 0.1 deg."""
+    import open3d as o3d  # here, not at the top: collecting the suite need not load Open3D
+
     rng = np.random.default_rng(3)
     model = model_cloud(panel, 0.002)
     T_nom = nominal_pose(panel, _job().scene)

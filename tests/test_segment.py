@@ -1,6 +1,7 @@
 """Segmentation: focal loss, attention modules, a tiny training run, metrics, missing model /
 torch, the geometric baseline, the CLI."""
 
+import importlib.util
 import json
 import math
 import subprocess
@@ -10,10 +11,19 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-torch = pytest.importorskip("torch")
+if importlib.util.find_spec("torch") is None:
+    pytest.skip("torch is not installed", allow_module_level=True)
 
 from peghole.errors import PerceptionError  # noqa: E402
 from peghole.perception.segment import metrics  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def torch():
+    """torch, imported by the tests that use it (not at collection: it takes seconds)."""
+    import torch
+
+    return torch
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +33,7 @@ def tiny_data(tmp_path_factory):
     return write_dataset(tmp_path_factory.mktemp("seg"), n=12, seed=3)
 
 
-def test_focal_loss_matches_hand_computed_value():
+def test_focal_loss_matches_hand_computed_value(torch):
     from peghole.perception.segment.loss import focal_loss
 
     logits = torch.tensor([0.0, 2.0, -1.0])
@@ -39,7 +49,7 @@ def test_focal_loss_matches_hand_computed_value():
     assert float(focal_loss(logits, y, a, 0.0)) == pytest.approx(float(bce), rel=1e-6)
 
 
-def test_attention_modules_keep_shapes_and_attend():
+def test_attention_modules_keep_shapes_and_attend(torch):
     from peghole.perception.segment.models import (AttentionFusion, AttentionUNet, ChannelAttention, PlainUNet,
                                                    SpatialAttention)
 
@@ -63,7 +73,7 @@ def test_attention_modules_keep_shapes_and_attend():
 
 
 @pytest.mark.slow
-def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path):
+def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path, torch):
     from peghole.perception.segment.predict import NetSegmenter
     from peghole.perception.segment.train import TrainConfig, train
 
