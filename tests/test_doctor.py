@@ -6,6 +6,7 @@ import socket
 import time
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from conftest import free_loopback
@@ -26,6 +27,7 @@ def _calibration(path, age_days: float):
     return path
 
 
+@pytest.mark.slow  # imports every library the doctor checks (Ray, torch, ...): ~10 s at load 5
 def test_libraries_are_checked_against_the_pins(monkeypatch):
     checks = {c.name: c for c in doctor.check_libraries()}
     assert checks["numpy"].status == "ok" and "2.4.6 = pinned" in checks["numpy"].detail
