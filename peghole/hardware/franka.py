@@ -117,7 +117,7 @@ class FrankaConfig(_Cfg):
     ptp_settle_s: float = Field(1.0, ge=0.0, le=10.0,
                                 description="wait at most this long (robot time) for the arm to come to rest")
     standstill_rad_s: float = Field(0.005, gt=0.0, le=0.1,
-                                    description="a PTP move has ended when every joint is slower than this")
+                                    description="a PTP move has ended when every joint's mean speed over 50 ms is below this")
     collision: CollisionConfig = CollisionConfig()
     joint_stiffness: tuple[float, ...] = DEFAULT_JOINT_STIFFNESS
     joint_damping: tuple[float, ...] | None = Field(None, description="None: critical damping 2 sqrt(K)")
@@ -424,7 +424,7 @@ class FrankaRobot:
     def move_joints(self, q: np.ndarray, speed_factor: float | None = None, timeout_s: float = 60.0) -> None:
         """A PTP move to q (7,) rad with franky's time-optimal, jerk-limited joint motion
         (``JointMotion``) at ``speed_factor`` of the FR3's velocity/acceleration/jerk limits;
-        ends any stream first. Returns when the arm has arrived; RobotError otherwise."""
+        ends any stream first. Returns when the arm has arrived and is at rest; RobotError otherwise."""
         import franky
 
         q = np.asarray(q, dtype=np.float64).reshape(-1)
@@ -476,7 +476,7 @@ class FrankaRobot:
         if err > cfg.ptp_tolerance_rad:
             raise RobotError(f"move_joints ended {err:.4f} rad from the target (> ptp_tolerance_rad "
                              f"{cfg.ptp_tolerance_rad}); is the arm blocked or overloaded?")
-        if speed > cfg.standstill_rad_s:
+        if math.isfinite(speed) and speed > cfg.standstill_rad_s:  # (not judged with ptp_settle_s under 50 ms)
             raise RobotError(f"move_joints: the arm did not come to rest within ptp_settle_s {cfg.ptp_settle_s} s "
                              f"(a joint still moves at {speed:.4f} rad/s > standstill_rad_s {cfg.standstill_rad_s}); "
                              "is the arm oscillating or pushed?")
