@@ -20,6 +20,7 @@ from peghole.campaign.runner import run_campaign
 from peghole.campaign.store import TrialStore, strip_timing
 from peghole.config import load_config
 from peghole.errors import ConfigError
+from conftest import time_budget
 
 # Small localize trials: the plate, 320x240 depth images, 4 views (~1-4 s each).
 SMALL = {"scene": {"workpiece": "plate"}, "camera": {"width": 320, "height": 240}, "scan": {"n_views": 4}}
@@ -45,6 +46,7 @@ def reference(tmp_path_factory):
     return out, records
 
 
+@pytest.mark.slow
 def test_uninterrupted_campaign(reference):
     out, records = reference
     assert [r["trial"] for r in records] == [0, 1, 2] and [r["seed"] for r in records] == [0, 1, 2]
@@ -65,6 +67,7 @@ def test_uninterrupted_campaign(reference):
         assert (out / name).is_file(), name
 
 
+@pytest.mark.slow
 def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_path):
     import psutil
 
@@ -72,10 +75,11 @@ def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_p
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "peghole.campaign.cli", "--config", str(cfg_path), "--workers", "2",
                              "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    store, deadline, workers = TrialStore(out), time.monotonic() + 120, set()
+    wait_s = time_budget(120.0)
+    store, deadline, workers = TrialStore(out), time.monotonic() + wait_s, set()
     while not store.read():
         assert proc.poll() is None, proc.stderr.read().decode()
-        assert time.monotonic() < deadline, "no trial finished within 120 s"
+        assert time.monotonic() < deadline, f"no trial finished within {wait_s:.0f} s"
         workers |= {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
         time.sleep(0.05)
     proc.kill()  # SIGKILL: no chance to clean up
@@ -85,7 +89,7 @@ def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_p
     assert 1 <= n_before < 3  # the campaign really was interrupted
     # the workers die with the campaign (they would otherwise run on and append nothing)
     assert len(workers) >= 2
-    gone_by = time.monotonic() + 10
+    gone_by = time.monotonic() + time_budget(10.0)
     while any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in workers):
         assert time.monotonic() < gone_by, "campaign workers outlived the killed campaign"
         time.sleep(0.1)
@@ -101,6 +105,7 @@ def test_kill_after_first_trial_and_resume_equals_uninterrupted(reference, tmp_p
     assert [strip_timing(x) for x in resumed] == [strip_timing(x) for x in reference[1]]
 
 
+@pytest.mark.slow
 def test_ray_local_cluster_equals_local_backend(reference, tmp_path):
     try:
         import ray  # noqa: F401
@@ -113,6 +118,7 @@ def test_ray_local_cluster_equals_local_backend(reference, tmp_path):
     assert [strip_timing(r) for r in records] == [strip_timing(r) for r in reference[1][:2]]
 
 
+@pytest.mark.slow
 def test_ray_refuses_workers_that_run_other_code(tmp_path, monkeypatch):
     pytest.importorskip("ray", reason="covered by the failing Ray test above")
     import peghole.campaign.execute as execute
@@ -130,6 +136,7 @@ def _probe_campaign(out: Path, **kw) -> list[dict]:
     return run_campaign(cfg, out, workers=2, **kw)
 
 
+@pytest.mark.slow
 def test_dying_worker_is_reported_and_the_campaign_goes_on(tmp_path):
     records = _probe_campaign(tmp_path / "probe")
     assert [r["status"] for r in records] == ["ok", "crashed", "crashed", "error", "timeout", "ok"]
@@ -179,6 +186,7 @@ def test_bad_config_is_rejected_naming_the_field(tmp_path):
     assert not (tmp_path / "o" / "trials.jsonl").exists()
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_different_config_and_a_new_campaign_refuses_a_used_folder(tmp_path):
     out = tmp_path / "c"
     run_campaign(CampaignConfig(kind="probe", trials=2, seed=5), out, workers=1, report=False)
@@ -260,7 +268,7 @@ def _render(report: Path, tmp_path: Path) -> _Dom:
     page.write_text(report.read_text(encoding="utf-8").replace("</body>", MEASURE + "</body>"), encoding="utf-8")
     r = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium-profile'}",
                         "--virtual-time-budget=10000", "--dump-dom", page.as_uri()],
-                       capture_output=True, text=True, timeout=90)
+                       capture_output=True, text=True, timeout=time_budget(90.0))
     assert r.returncode == 0, r.stderr[-2000:]
     dom = _Dom()
     dom.feed(r.stdout)
@@ -268,6 +276,7 @@ def _render(report: Path, tmp_path: Path) -> _Dom:
     return dom
 
 
+@pytest.mark.slow
 def test_report_renders_in_chromium(reference, tmp_path):
     # a campaign with search durations, failed holes and lost trials: every part of the report
     _probe_campaign(tmp_path / "probe")
