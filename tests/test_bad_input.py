@@ -244,7 +244,12 @@ def test_there_are_at_least_a_hundred_cases():
     assert len({c[0] for c in CASES}) == len(CASES)
 
 
-@pytest.mark.parametrize("name,args,code,words", CASES, ids=[c[0] for c in CASES])
+SLOW_CASES = {"doctor-calibration-missing"}  # doctor imports every checked library (Ray, torch): ~5 s
+
+
+@pytest.mark.parametrize("name,args,code,words",
+                         [pytest.param(*c, marks=pytest.mark.slow) if c[0] in SLOW_CASES else c for c in CASES],
+                         ids=[c[0] for c in CASES])
 def test_bad_input_is_one_clear_line_and_changes_nothing(place, name, args, code, words):
     args = _args(args, place)
     before = _files(place)

@@ -517,7 +517,8 @@ def test_cli_inspect_writes_editable_yaml(builtin_steps, tmp_path):
         assert name in res.output
     yaml_path = tmp_path / "plate.holes.yaml"
     assert yaml_path.is_file() and (tmp_path / "plate.holes.stl").is_file()
-    assert yaml_path.read_text().startswith("# Holes read from plate.step")
+    first, second = yaml_path.read_text().splitlines()[:2]
+    assert first.startswith("# written by peghole cad inspect") and second.startswith("# Holes read from plate.step")
     wp = load_yaml(yaml_path)
     ref = read_step(src).workpiece
     for a, b in zip(wp.holes, ref.holes):
@@ -527,6 +528,14 @@ def test_cli_inspect_writes_editable_yaml(builtin_steps, tmp_path):
     assert len(wp.mesh.faces) == len(ref.mesh.faces)
     doc = json.loads((tmp_path / "holes.json").read_text())
     assert [h["diameter_mm"] for h in doc["holes"]] == pytest.approx([8.0, 10.0, 12.0], abs=1e-9)
+    # run again: its own unedited file is rewritten; a hand-edited one is kept unless --force
+    assert runner.invoke(cad_app, ["inspect", str(src)]).exit_code == 0
+    edited = yaml_path.read_text().replace("diameter: 8.0", "diameter: 8.2")
+    yaml_path.write_text(edited)
+    res = runner.invoke(cad_app, ["inspect", str(src)])
+    assert res.exit_code == 2 and "was edited" in " ".join(res.output.split()) and yaml_path.read_text() == edited
+    assert runner.invoke(cad_app, ["inspect", str(src), "--force"]).exit_code == 0
+    assert "diameter: 8.0" in yaml_path.read_text()
     assert all(h["through"] for h in doc["holes"])
 
     res = runner.invoke(cad_app, ["inspect", str(src), "--name", "p2", "--no-write", "--out", str(tmp_path / "x.yaml")])

@@ -235,6 +235,7 @@ def _detections(s, symmetry=None):
             for n, uv in zip(NAMES, s.image_points)}
 
 
+@pytest.mark.slow
 def test_image_chain_refinement_is_the_default_and_beats_the_closed_forms():
     """Pixels with 0.2 px noise, a nearly exact robot (0.02 mm / 0.002°): the default refines
     every closed form on the image and keeps the lowest chain RMS; X within 0.15 mm / 0.01° and at
@@ -261,6 +262,7 @@ def test_image_chain_refinement_is_the_default_and_beats_the_closed_forms():
     assert rep2.method == "park" and rep2.fit is None
 
 
+@pytest.mark.slow
 def test_symmetric_board_flips_are_resolved_from_the_robot():
     """An 8x6 board: every other view detected turned by 180° (image points reversed). The
     pipeline turns them back from the robot's motions and X comes out as with the true labeling."""
@@ -346,6 +348,7 @@ def test_rct_pose_pairs_through_the_cli(tmp_path, rct_report):
     assert res["pose"][0] < 30.0 and res["pose"][1] < 2.0, res
 
 
+@pytest.mark.slow
 def test_bundle_adjustment_estimates_the_robot_noise():
     """The bundle adjustment with the noise levels from the data (variance components): pixels
     0.15 px and the robot 0.1 mm / 0.01° per axis come back within a factor 1.6 (measured

@@ -99,6 +99,7 @@ def test_run_on_a_real_robot_checks_its_inputs_before_connecting(tmp_path):
     assert r.exit_code == 2 and "real cell" in " ".join(r.output.split())
 
 
+@pytest.mark.slow
 def test_localize_anywhere_beside_other_objects(tmp_path):
     """`--placement anywhere --distractors 3`: any yaw, no pose prior, three boxes/cylinders on the
     table; the JSON says the pose was found, not ambiguous, with its margin."""

@@ -45,6 +45,7 @@ def _survey(wp, job, seed: int, T_true: np.ndarray | None = None, distractors: i
 
 @pytest.mark.parametrize("workpiece,seed,distractors", [("panel", 11, 0), ("panel", 12, 0), ("plate", 11, 0),
                                                         ("plate", 13, 0), ("panel", 21, 3), ("plate", 22, 4)])
+@pytest.mark.slow
 def test_part_found_anywhere_without_the_nominal_pose(request, workpiece, seed, distractors):
     """At random yaw and offset, alone or beside 3-4 boxes and cylinders."""
     wp = request.getfixturevalue(workpiece)

@@ -174,6 +174,7 @@ def test_hand_clearance_beside_a_tall_wall():
     assert len(plan_insertion(h, 0.0075, 0.05, 0.03, mesh=flat).free_yaws_deg) == 12
 
 
+@pytest.mark.slow
 def test_cycle_refuses_a_hole_before_motion_and_goes_on(tmp_path):
     """The arm cell on the plate held only 20 mm out of the fingers (8 mm of insertion at most):
     p1 (a stated 6 mm insertion) is inserted; p2 and p3 (12 mm through) are refused with the

@@ -87,6 +87,7 @@ def test_export_yaml_mesh_and_step_round_trip(tmp_path):
         assert back.mesh.volume == pytest.approx(wp.mesh.volume, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_cli_insert_into_a_zoo_part(tmp_path):
     """`peghole insert --workpiece zoo:plate:2` (a 5.5 mm plate): inserted through its thickness."""
     import json

@@ -26,21 +26,35 @@ from peghole.perception.scan_guard import ScanBudget, ScanCheckError, ScanWarnin
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _hwm_mb(pid: int) -> float:
+    """The process's own peak resident memory (VmHWM of its address space, reset at exec: unlike
+    ru_maxrss, it does not carry the forking test process's size), 0 when it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
 def run_cli(*args: str, timeout_s: float = 600) -> tuple[int, str, float]:
     """(exit code, stdout + stderr, peak RSS in MB) of `python -m peghole.cli ARGS`."""
     env = os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "400"}
     p = subprocess.Popen([sys.executable, "-m", "peghole.cli", *args], stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, env=env, cwd=ROOT)
     deadline = time.time() + timeout_s
+    peak = 0.0
     while True:
+        peak = max(peak, _hwm_mb(p.pid))
         pid, status, ru = os.wait4(p.pid, os.WNOHANG)
         if pid:
             break
         if time.time() > deadline:
             p.kill()
-        time.sleep(0.05)
+        time.sleep(0.02)
     out = p.stdout.read().decode(errors="replace")
-    return os.waitstatus_to_exitcode(status), out, ru.ru_maxrss / 1024
+    return os.waitstatus_to_exitcode(status), out, peak
 
 
 @pytest.fixture(scope="module")
@@ -173,6 +187,7 @@ def test_bad_scan_exits_2_with_one_line(tmp_path, table_scan, case, units, messa
     assert rss < 1000, rss
 
 
+@pytest.mark.slow
 def test_stray_points_and_nan_do_not_blow_up_memory(tmp_path, table_scan):
     """Two stray points 5 m away (unguarded: a ~9 GB distance grid and a MemoryError) and 43 % NaN:
     the run warns, finds the plate and stays far below 4 GB."""
@@ -188,6 +203,7 @@ def test_stray_points_and_nan_do_not_blow_up_memory(tmp_path, table_scan):
     assert rss < 1500, rss
 
 
+@pytest.mark.slow
 def test_a_merged_room_cloud_is_capped_and_refused_with_a_roi_hint(tmp_path):
     """3.6 M points of a 6 x 6 x 2.6 m room (the merged Kinect cloud that took 24 GB): capped with a
     warning, then refused with the grid figure and the --roi hint, in bounded memory."""
@@ -226,6 +242,7 @@ def recording(tmp_path_factory):
     return folder, rv
 
 
+@pytest.mark.slow
 def test_reconstruct_command_refines_the_poses(recording):
     from peghole.perception.cloud_io import read_views
     from peghole.sim.room import pose_errors

@@ -60,6 +60,7 @@ def insertion(tmp_path_factory):
     return job, result, out, video, (filmer.frames if filmer else None)
 
 
+@pytest.mark.slow
 def test_force_traces_hold_the_components_and_the_plot_the_peaks(insertion):
     from peghole.cell.insert_job import _limits, write_plots
 
@@ -129,6 +130,7 @@ def test_insert_recording_has_the_robot_the_part_and_the_forces(insertion, tmp_p
 # --------------------------------------------------------------------------- gantry, plug
 
 
+@pytest.mark.slow
 def test_gantry_overlay_and_recording(tmp_path):
     from peghole.cell.gantry_config import GantryCellConfig
     from peghole.cell.gantry_job import run_gantry
@@ -153,6 +155,7 @@ def test_gantry_overlay_and_recording(tmp_path):
     assert len([k for k in rec if k.startswith("/top/undistorted/found/") and k.endswith("/centre")]) == len(found)
 
 
+@pytest.mark.slow
 def test_plug_overlay_is_the_trials_mask_and_recording(tmp_path):
     from peghole.cell.overlays import draw_plug, plug_views
     from peghole.cell.plug_job import PlugJob, run_plug
@@ -265,6 +268,7 @@ def test_campaign_report_reads_without_the_papers_in_chromium(tmp_path):
 # --------------------------------------------------------------------------- progress
 
 
+@pytest.mark.slow
 def test_campaign_prints_the_stage_of_running_trials(tmp_path):
     """Piped (no terminal): a plain line per stage of each running trial, beside the finished ones."""
     cfg = tmp_path / "c.yaml"
