@@ -25,9 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from peghole.cad import load_workpiece  # noqa: E402
 from peghole.config import LocalizeJob, PoseError  # noqa: E402
 from peghole.errors import PegholeError  # noqa: E402
-from peghole.perception.pipeline import STAGES, localize  # noqa: E402
-from peghole.sim.evaluate import score  # noqa: E402
-from peghole.sim.scan import simulate_scan  # noqa: E402
+from peghole.perception.pipeline import STAGES  # noqa: E402
+from peghole.cell.registry import load  # noqa: E402
 
 GROSS_MM = 5.0
 args_verbose = False
@@ -42,30 +41,33 @@ def seed_config(job: LocalizeJob) -> LocalizeJob:
 
 
 def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
-    wp = load_workpiece(workpiece)
+    """``trials`` runs of the localize cell (`peghole run --cell localize`), seeds seed0, seed0+1, ...:
+    the same scans for every config given the same seeds."""
+    cell = load("localize")
+    job = job.model_copy(deep=True)
+    job.scene.workpiece = workpiece
+    n_holes = len(load_workpiece(workpiece).holes)
     err, cad_err, axis, gross, times = [], [], [], 0, {s: [] for s in (*STAGES, "total")}
     for k in range(trials):
         seed = seed0 + k
-        rng = np.random.default_rng(seed)
-        scan = simulate_scan(wp, job.scene, job.camera, job.scan, rng, pose_errors=job.camera_pose)
         try:
-            res = localize(scan.views, wp, scan.T_base_part_nominal, job.scene.table_z_m, job.perception, seed)
+            rep = cell.run(job, seed).report
         except PegholeError as e:
-            gross += len(wp.holes)
+            gross += n_holes
             print(f"  trial {k}: failed: {str(e)[:120]}", file=sys.stderr)
             continue
         for s in times:
-            times[s].append(res.timings_s[s])
-        for h in score(res, scan, wp):
-            if not h.localized or h.error_mm > GROSS_MM:
+            times[s].append(rep["timings_s"][s])
+        for h in rep["holes"]:
+            if not h["localized"] or h["error_mm"] > GROSS_MM:
                 gross += 1
-            if args_verbose and (not h.localized or h.error_mm > 2.0):
-                print(f"  trial {k} {h.name}: {h.source} error {h.error_mm:.2f} mm, CAD {h.cad_error_mm:.2f} mm, "
-                      f"confidence {h.confidence:.2f}", file=sys.stderr)
-            if h.localized:
-                err.append(h.error_mm)
-                axis.append(h.axis_error_deg)
-            cad_err.append(h.cad_error_mm)
+            if args_verbose and (not h["localized"] or h["error_mm"] > 2.0):
+                print(f"  trial {k} {h['name']}: {h['source']} error {h['error_mm']:.2f} mm, CAD "
+                      f"{h['cad_error_mm']:.2f} mm, confidence {h['confidence']:.2f}", file=sys.stderr)
+            if h["localized"]:
+                err.append(h["error_mm"])
+                axis.append(h["axis_error_deg"])
+            cad_err.append(h["cad_error_mm"])
     return dict(err=np.array(err), cad=np.array(cad_err), axis=np.array(axis), gross=gross,
                 times={s: np.array(v) for s, v in times.items()})
 
