@@ -28,6 +28,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.optimize import lsq_linear
 
+from peghole.control.linalg import solve
 from peghole.errors import ControlError
 from peghole.robots.model import JointLimits, RobotModel, check_joint_vector
 from peghole.spatial import checked_pose, skew, so3_log
@@ -228,7 +229,7 @@ def solve_clik(model: RobotModel, q: np.ndarray, tasks: list[Task], dt: float, *
     J = rows[0][0] if len(rows) == 1 else np.vstack([r[0] for r in rows])
     rhs = rows[0][1] if len(rows) == 1 else np.concatenate([r[1] for r in rows])
     if method == "stack":  # damped_pinv(J) @ rhs, as one solve
-        dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * _eye(J.shape[0]), rhs)
+        dq = J.T @ solve(J @ J.T + damping**2 * _eye(J.shape[0]), rhs)
     elif method == "sum":  # eq. 17: q̇_r = J_a^†(−k σ_a) + J_p^†(ṗ_r + K (p_r − p_e))
         dq = sum(damped_pinv(Ji, damping) @ ri for Ji, ri in rows)
     else:

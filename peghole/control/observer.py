@@ -21,6 +21,7 @@ from collections import deque
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from peghole.control.linalg import solve
 from peghole.errors import ControlError
 from peghole.robots.model import RobotModel, check_joint_vector
 
@@ -71,7 +72,11 @@ class MomentumObserver:
             raise ControlError("MomentumObserver.update before reset; call reset(q, dq) at the first sample")
         n = self.model.nq
         q, dq = check_joint_vector(q, n), check_joint_vector(dq, n, "dq")
-        tau = check_joint_vector(tau_measured, n, "tau_measured")
+        return self._update(q, dq, check_joint_vector(tau_measured, n, "tau_measured"))
+
+    def _update(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """``update`` for float64 (nq,) inputs already checked at the robot interface (the
+        skill's 1 kHz loop: a NaN there reaches the joint command, which refuses it)."""
         if self._dynamics is not None:  # M, C, g in one call where the model offers it
             M, C, g = self._dynamics(q, dq)
         else:
@@ -113,7 +118,7 @@ def wrench_from_torque(J: np.ndarray, tau: np.ndarray, damping: float = 1e-3) ->
     if J.ndim != 2 or J.shape[0] != 6 or tau.shape != (J.shape[1],):
         raise ControlError(f"wrench_from_torque needs J (6, nq) and tau (nq,), got {J.shape} and {tau.shape}")
     # eq. 11 inverted in the least-squares sense: τ = Jᵀ h
-    return np.linalg.solve(J @ J.T + damping**2 * _EYE6, J @ tau)
+    return solve(J @ J.T + damping**2 * _EYE6, J @ tau)
 
 
 def normal_force(h_ext: np.ndarray, n_hat: np.ndarray) -> float:

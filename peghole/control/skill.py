@@ -45,6 +45,7 @@ import numpy as np
 from peghole.control.admittance import AdmittanceFilter
 from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, PostureTask, joint_velocity_bounds,
                                   solve_clik)
+from peghole.control.linalg import solve
 from peghole.control.observer import MomentumObserver, normal_force, wrench_from_torque
 from peghole.control.search import lissajous, spiral
 from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertConfig, LimitsConfig,  # noqa: F401
@@ -52,7 +53,7 @@ from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertC
 from peghole.control.surface import SurfacePlane, min_jerk, norm, rotation_between
 from peghole.errors import ControlError
 from peghole.robots.interface import RobotInterface
-from peghole.robots.model import RobotModel
+from peghole.robots.model import RobotModel, check_joint_vector
 from peghole.spatial import so3_exp, so3_log
 
 
@@ -156,7 +157,7 @@ class InsertionSkill:
         """Read the robot; eq. 9 and eq. 12: τ̂ and ĥ at the tip; the measured tip pose."""
         s = self.robot.state()
         self.t, self.q, self.dq = s.t, s.q, s.dq
-        tau_hat = self.observer.update(s.q, s.dq, s.tau_J)
+        tau_hat = self.observer._update(s.q, s.dq, s.tau_J)  # checked at the edges: run(), command()
         self.T_tip, J = self._kinematics(s.q)
         self.h = wrench_from_torque(J, tau_hat)
         self.v_tip = J[:3] @ s.dq
@@ -209,13 +210,13 @@ class InsertionSkill:
         # eq. 20: q̇_r = J^† (ẋ_r + Λ (x_r − x_e)), orientation error as the rotation vector of R_r R_eᵀ
         e = np.concatenate([T_ref[:3, 3] - T_e[:3, 3], so3_log(T_ref[:3, :3] @ T_e[:3, :3].T)])
         JJt = J @ J.T + self._damping2
-        dq_r = J.T @ np.linalg.solve(JJt, twist_ref + self.pose_gain * e)
+        dq_r = J.T @ solve(JJt, twist_ref + self.pose_gain * e)
         lb, ub = joint_velocity_bounds(self.model.limits, self.q_r, self.dt)
         if not ((dq_r >= lb).all() and (dq_r <= ub).all()):
             dq_r = solve_clik(self.model, self.q_r, [PoseTask(T_ref, twist_ref, self.pose_gain)], self.dt)
         # the joint impedance gets the velocity of the planned motion only (J^† of the desired
         # twist): the filter's own reaction velocity fed forward kicks the contact into bouncing
-        dq_ff = None if (twist_des is None or not self.cfg.planned_feedforward) else J.T @ np.linalg.solve(JJt, twist_des)
+        dq_ff = None if (twist_des is None or not self.cfg.planned_feedforward) else J.T @ solve(JJt, twist_des)
         self._act(dq_r, dq_ff)
 
     def _kinematics_generic(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -590,7 +591,8 @@ class InsertionSkill:
     # --- the state machine ---------------------------------------------------------------------------
     def run(self) -> SkillResult:
         s = self.robot.state()
-        self.observer.reset(s.q, s.dq)
+        self.observer.reset(s.q, s.dq)  # the interface's state checked once here (shapes, finite);
+        check_joint_vector(s.tau_J, self.model.nq, "tau_J")  # per step, robot.command refuses a NaN
         self.q_r = s.q.copy()
         self.q_posture = s.q.copy()
         self.robot.command(self.q_r, np.zeros_like(self.q_r))
