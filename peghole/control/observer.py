@@ -117,8 +117,14 @@ def wrench_from_torque(J: np.ndarray, tau: np.ndarray, damping: float = 1e-3) ->
     tau = np.asarray(tau, dtype=np.float64)
     if J.ndim != 2 or J.shape[0] != 6 or tau.shape != (J.shape[1],):
         raise ControlError(f"wrench_from_torque needs J (6, nq) and tau (nq,), got {J.shape} and {tau.shape}")
+    return _wrench(J, tau, damping**2 * _EYE6)
+
+
+def _wrench(J: np.ndarray, tau: np.ndarray, damping2: np.ndarray) -> np.ndarray:
+    """``wrench_from_torque`` for a float64 J (6, nq) and τ (nq,) already checked (the 1 kHz
+    loop's own Jacobian and observer output), ``damping2`` = λ² I (6, 6)."""
     # eq. 11 inverted in the least-squares sense: τ = Jᵀ h
-    return solve(J @ J.T + damping**2 * _EYE6, J @ tau)
+    return solve(J @ J.T + damping2, J @ tau)
 
 
 def normal_force(h_ext: np.ndarray, n_hat: np.ndarray) -> float:

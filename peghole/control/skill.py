@@ -46,7 +46,7 @@ from peghole.control.admittance import AdmittanceFilter
 from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, PostureTask, joint_velocity_bounds,
                                   solve_clik)
 from peghole.control.linalg import solve
-from peghole.control.observer import MomentumObserver, normal_force, wrench_from_torque
+from peghole.control.observer import MomentumObserver, _wrench, normal_force, wrench_from_torque  # noqa: F401
 from peghole.control.search import lissajous, spiral
 from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertConfig, LimitsConfig,  # noqa: F401
                                           ReleaseConfig, RetractConfig, SearchConfig, SkillConfig)
@@ -147,6 +147,7 @@ class InsertionSkill:
         self.R_search: np.ndarray | None = None  # the desired orientation at the end of the search
         kin = getattr(model, "kinematics", None)  # one pass for fk and J where the model offers it
         self._kinematics = (lambda q: kin(q, "tool")) if kin is not None else self._kinematics_generic
+        self._wrench_damping2 = 1e-3**2 * np.eye(6)  # wrench_from_torque's default λ², the same bits
         self._damping2 = 1e-6 * np.eye(6)  # λ² I of solve_clik's damped least squares (λ = 1e-3)
         self._pattern_table: np.ndarray | None = None
         self._alpha = min(1.0, self.dt / self.cfg.limits.filter_s)
@@ -159,7 +160,7 @@ class InsertionSkill:
         self.t, self.q, self.dq = s.t, s.q, s.dq
         tau_hat = self.observer._update(s.q, s.dq, s.tau_J)  # checked at the edges: run(), command()
         self.T_tip, J = self._kinematics(s.q)
-        self.h = wrench_from_torque(J, tau_hat)
+        self.h = _wrench(J, tau_hat, self._wrench_damping2)  # eq. 12 (wrench_from_torque, λ = 1e-3)
         self.v_tip = J[:3] @ s.dq
         self.f_abs = norm(self.h[:3])
         self.f_n = normal_force(self.h, self.n_hat)
