@@ -41,3 +41,31 @@ def test_observer_fast_path_equals_the_checked_update():
         assert np.array_equal(a.update(q, dq, tau), b._update(q, dq, tau))
     with pytest.raises(Exception, match="tau_measured"):
         a.update(Q_HOME, np.zeros(7), np.zeros(6))
+
+
+def test_height_map_by_open3d_matches_trimesh_ray_casting():
+    """The Open3D height map gives trimesh's heights (float64, on the hit triangle's plane) on
+    every cell off the part's outline; a cell exactly on the outline counts as covered."""
+    from peghole.cad import load_workpiece
+    from peghole.sim.scene import top_surface
+
+    wp = load_workpiece("plate")
+    cell = 0.002
+    xs, ys, H = top_surface(wp, cell)
+    mesh = wp.mesh
+    lo, hi = mesh.bounds
+    X, Y = np.meshgrid(xs, ys)
+    origins = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, hi[2] + 0.01)])
+    loc, idx, _ = mesh.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (len(origins), 1)),
+                                               multiple_hits=False)
+    ref = np.full(X.size, lo[2])
+    ref[idx] = loc[:, 2]
+    ref = ref.reshape(X.shape)
+    outline = np.isclose(X, lo[0]) | np.isclose(X, hi[0]) | np.isclose(Y, lo[1]) | np.isclose(Y, hi[1])
+    inside = (X >= lo[0]) & (X <= hi[0]) & (Y >= lo[1]) & (Y <= hi[1])
+    assert np.abs(H - ref)[~outline].max() < 1e-9
+    assert (H[outline & inside] > lo[2] + 1e-3).all()  # covered: the part's top, not the floor
+    assert (H[~inside & ~outline] == lo[2]).all()  # off the part: its lowest z
+    assert (H > lo[2] + 1e-3).sum() > 1000  # the part is there
+    H[0, 0] = 1.0  # the caller's copy: the cache is not changed
+    assert top_surface(wp, cell)[2][0, 0] == lo[2]

@@ -71,23 +71,55 @@ _HEIGHT_CACHE: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 def top_surface(workpiece: Workpiece, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Height map of the part's top surface in its own frame: (xs (ncol,), ys (nrow,),
     heights (nrow, ncol)), metres; cells the part does not cover get the part's lowest z.
-    Cached per mesh and cell size (ray casting the panel takes ~1 s)."""
+    Cached per mesh and cell size within the process (``_height_map``)."""
     mesh = workpiece.mesh
     key = hashlib.sha1(np.asarray(mesh.vertices).tobytes() + np.asarray(mesh.faces).tobytes()
                        + np.float64(cell).tobytes()).hexdigest()
     if key not in _HEIGHT_CACHE:
-        lo, hi = mesh.bounds
-        xs = np.arange(lo[0] - cell, hi[0] + 1.5 * cell, cell)
-        ys = np.arange(lo[1] - cell, hi[1] + 1.5 * cell, cell)
-        X, Y = np.meshgrid(xs, ys)
-        origins = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, hi[2] + 0.01)])
-        loc, ray_idx, _ = mesh.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (len(origins), 1)),
-                                                       multiple_hits=False)
-        H = np.full(X.size, lo[2])
-        H[ray_idx] = loc[:, 2]
-        _HEIGHT_CACHE[key] = (xs, ys, H.reshape(X.shape))
+        _HEIGHT_CACHE[key] = _height_map(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces),
+                                           np.asarray(mesh.bounds, np.float64), cell)
     xs, ys, H = _HEIGHT_CACHE[key]
     return xs, ys, H.copy()
+
+
+def _height_map(V: np.ndarray, F: np.ndarray, bounds: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertical rays down onto the mesh (V, F) on a grid of ``cell``: Open3D's RaycastingScene
+    finds the first triangle under each cell (float32, ~0.02 s for the panel where trimesh/rtree
+    took ~1.7 s); the height is then taken in float64 on that triangle's plane, so it is
+    trimesh's to ~1e-16 m. A ray exactly on the part's outline (x or y at a bound) is a miss in
+    float32 and a hit for trimesh: those are cast again a micrometre inwards. ``bounds`` (2, 3):
+    the mesh's (trimesh's ``bounds``, over the vertices the faces use)."""
+    import open3d as o3d
+
+    lo, hi = bounds
+    xs = np.arange(lo[0] - cell, hi[0] + 1.5 * cell, cell)
+    ys = np.arange(lo[1] - cell, hi[1] + 1.5 * cell, cell)
+    X, Y = np.meshgrid(xs, ys)
+    c = 0.5 * (lo + hi)  # float32 rays about the centre: the least rounding
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((V - c).astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    xy = np.column_stack([X.ravel(), Y.ravel()])
+    z0 = hi[2] + 0.01
+
+    def first_triangle(pts: np.ndarray) -> np.ndarray:
+        rays = np.column_stack([pts - c[:2], np.full(len(pts), z0 - c[2]), np.zeros((len(pts), 2)),
+                                -np.ones(len(pts))]).astype(np.float32)
+        ids = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
+        return np.where(ids == scene.INVALID_ID, -1, ids)
+
+    tri = first_triangle(xy)
+    miss = np.flatnonzero(tri < 0)
+    if len(miss):
+        eps = 1e-6 * np.sign(c[:2] - xy[miss])
+        tri[miss] = first_triangle(xy[miss] + eps)
+    H = np.full(X.size, lo[2])
+    hit = np.flatnonzero(tri >= 0)
+    P0, P1, P2 = (V[F[tri[hit], k]] for k in range(3))
+    n = np.cross(P1 - P0, P2 - P0)
+    flat = np.abs(n[:, 2]) > 1e-12 * np.linalg.norm(n, axis=1)  # a wall seen edge-on has no height
+    hit, P0, n = hit[flat], P0[flat], n[flat]
+    H[hit] = P0[:, 2] - (n[:, 0] * (xy[hit, 0] - P0[:, 0]) + n[:, 1] * (xy[hit, 1] - P0[:, 1])) / n[:, 2]
+    return xs, ys, H.reshape(X.shape)
 
 
 def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
