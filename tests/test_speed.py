@@ -69,3 +69,23 @@ def test_height_map_by_open3d_matches_trimesh_ray_casting():
     assert (H > lo[2] + 1e-3).sum() > 1000  # the part is there
     H[0, 0] = 1.0  # the caller's copy: the cache is not changed
     assert top_surface(wp, cell)[2][0, 0] == lo[2]
+
+
+def test_model_grid_is_built_once_per_model_cloud_and_fpfh_only_for_ransac():
+    import open3d as o3d
+
+    from peghole.perception import localize as L
+
+    rng = np.random.default_rng(0)
+    P = rng.uniform(-0.05, 0.05, (4000, 3)) * [1, 1, 0.01]
+    model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    model.normals = o3d.utility.Vector3dVector(np.tile([0.0, 0.0, 1.0], (len(P), 1)))
+    a, feats = L._model_down(model, 0.01)
+    b, feats_b = L._model_down(model, 0.01)
+    assert a is b and feats is feats_b and feats == {}  # cached, and no FPFH until RANSAC asks
+    ref = model.voxel_down_sample(0.01)
+    ref.normalize_normals()
+    assert np.array_equal(np.asarray(a.points), np.asarray(ref.points))
+    assert np.array_equal(np.asarray(a.normals), np.asarray(ref.normals))
+    other = o3d.geometry.PointCloud(model)
+    assert L._model_down(other, 0.01)[0] is not a  # another cloud, another entry

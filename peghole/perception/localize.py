@@ -16,7 +16,8 @@ from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.config import LocalizeConfig
 from peghole.errors import RegistrationError
-from peghole.perception.registration import icp_point_to_plane_o3d, ransac_on_features, surface_noise, voxel_fpfh
+from peghole.perception.registration import (estimate_normals, fpfh_features, icp_point_to_plane_o3d, ransac_on_features,
+                                             surface_noise)
 
 
 @dataclass
@@ -84,6 +85,34 @@ def cached_model_cloud(workpiece: Workpiece, spacing: float):
     return _MODEL_CACHE[key]
 
 
+def _voxel_normals(pcd, voxel_m: float, viewpoint: np.ndarray | None = None):
+    """``registration.voxel_fpfh`` without the features: the cloud on the voxel grid, normals
+    estimated (radius 2.5 voxels, 30 neighbours) towards ``viewpoint`` or, without one, the
+    cloud's own averaged and renormalised. FPFH is computed only where RANSAC runs."""
+    down = pcd.voxel_down_sample(voxel_m)
+    if viewpoint is not None:
+        estimate_normals(down, 2.5 * voxel_m, 30, viewpoint)
+    else:
+        down.normalize_normals()
+    return down
+
+
+_MODEL_DOWN: dict[tuple[int, float], tuple[object, object, dict]] = {}
+
+
+def _model_down(model_part, voxel_m: float):
+    """The model cloud on the coarse voxel grid, once per model cloud (``cached_model_cloud``
+    returns the same object per part): (down, {radius: FPFH}) filled as needed. The entry keeps
+    the model cloud alive, so its id is not reused while cached."""
+    key = (id(model_part), voxel_m)
+    hit = _MODEL_DOWN.get(key)
+    if hit is None or hit[0] is not model_part:
+        if len(_MODEL_DOWN) > 8:
+            _MODEL_DOWN.clear()
+        hit = _MODEL_DOWN[key] = (model_part, _voxel_normals(model_part, voxel_m), {})
+    return hit[1], hit[2]
+
+
 def plausible(T_base_part: np.ndarray, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> tuple[bool, str]:
     """Is the pose one a person could have dropped the part in? (offset and tilt bounds)."""
     dxy = np.abs(T_base_part[:2, 3] - T_base_nominal[:2, 3]).max()
@@ -131,9 +160,10 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
     v = cfg.global_voxel_m
     if viewpoint_base is None:
         viewpoint_base = np.asarray(scene_base.points).mean(0) + [0.0, 0.0, 1.0]
-    # Algorithm 1 lines 1-3: FPFH at the coarse voxel, the scene's normals towards the sensor
-    src, src_f = voxel_fpfh(scene_base, v, cfg.fpfh_radius_factor * v, viewpoint_base)
-    dst, dst_f = voxel_fpfh(model_part, v, cfg.fpfh_radius_factor * v)
+    # Algorithm 1 lines 1-3: the coarse voxel, the scene's normals towards the sensor (FPFH
+    # below, only if RANSAC runs; the model's grid and features once per part)
+    src = _voxel_normals(scene_base, v, viewpoint_base)
+    dst, dst_features = _model_down(model_part, v)
     coarse: list[tuple[float, str, np.ndarray, float]] = []  # (score, name, T_part_base, fitness)
     reasons, tried = [], 0
 
@@ -155,6 +185,11 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
     need_ransac = cfg.global_method == "ransac" or (
         cfg.global_method == "auto" and (not coarse or max(c[3] for c in coarse) < cfg.skip_ransac_fitness))
     if need_ransac:
+        r_f = cfg.fpfh_radius_factor * v
+        src_f = fpfh_features(src, r_f)
+        if r_f not in dst_features:
+            dst_features[r_f] = fpfh_features(dst, r_f)
+        dst_f = dst_features[r_f]
         for k in range(cfg.retries):
             # Algorithm 1 lines 4-11: RANSAC on FPFH matches (T_part_base)
             g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,

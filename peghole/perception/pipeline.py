@@ -56,7 +56,17 @@ def part_region(workpiece: Workpiece, T_base_nominal: np.ndarray, max_offset: fl
 
 def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray, table_z: float,
              cfg: PerceptionConfig, seed: int = 0, progress: Callable[[str], None] | None = None) -> LocalizationResult:
-    """Holes of ``workpiece`` in the base frame from n views with believed camera poses."""
+    """Holes of ``workpiece`` in the base frame from n views with believed camera poses. BLAS
+    runs on one thread meanwhile: its products here are small, and OpenBLAS's extra threads
+    doubled the preprocess time on a loaded machine (issue #20), with no numerical change."""
+    from peghole.perception.template import _one_blas_thread
+
+    with _one_blas_thread():
+        return _localize(views, workpiece, T_base_nominal, table_z, cfg, seed, progress)
+
+
+def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray, table_z: float,
+              cfg: PerceptionConfig, seed: int, progress: Callable[[str], None] | None) -> LocalizationResult:
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
