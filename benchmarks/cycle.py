@@ -100,4 +100,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    import cpu_clock  # CPU time beside wall time, printed at exit
+
+    cpu_clock.report_at_exit()
     raise SystemExit(main())

@@ -68,6 +68,9 @@ def main(trials: int, first_seed: int, renderer: str = "raycast") -> None:
 
 
 if __name__ == "__main__":
+    import cpu_clock  # CPU time beside wall time, printed at exit
+
+    cpu_clock.report_at_exit()
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--first-seed", type=int, default=0)

@@ -111,4 +111,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    import cpu_clock  # CPU time beside wall time, printed at exit
+
+    cpu_clock.report_at_exit()
     main()
