@@ -118,6 +118,12 @@ def primitive_chain(views, workpiece, T_base_nominal, table_z, cfg, T_base_part0
     return spatial.invert(np.asarray(r.transformation))
 
 
+def one_blas_thread():
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def perception_vs_primitives(seed: int, repeats: int) -> dict:
     from peghole.cad import load_workpiece
     from peghole.cell.localize_job import localize_trial
@@ -132,7 +138,7 @@ def perception_vs_primitives(seed: int, repeats: int) -> dict:
         with Clock() as c:
             res = localize(*args, job.seed)
         pipe.append(c)
-        with Clock() as c:
+        with one_blas_thread(), Clock() as c:  # the floor at its best: BLAS on one thread
             T = primitive_chain(*args, res.T_base_part)
         chain.append(c)
     from peghole import spatial
