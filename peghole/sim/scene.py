@@ -77,18 +77,20 @@ def top_surface(workpiece: Workpiece, cell: float) -> tuple[np.ndarray, np.ndarr
                        + np.float64(cell).tobytes()).hexdigest()
     if key not in _HEIGHT_CACHE:
         _HEIGHT_CACHE[key] = _height_map(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces),
-                                           np.asarray(mesh.bounds, np.float64), cell)
+                                           np.asarray(mesh.face_normals), np.asarray(mesh.bounds, np.float64), cell)
     xs, ys, H = _HEIGHT_CACHE[key]
     return xs, ys, H.copy()
 
 
-def _height_map(V: np.ndarray, F: np.ndarray, bounds: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _height_map(V: np.ndarray, F: np.ndarray, N: np.ndarray, bounds: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertical rays down onto the mesh (V, F) on a grid of ``cell``: Open3D's RaycastingScene
     finds the first triangle under each cell (float32, ~0.02 s for the panel where trimesh/rtree
-    took ~1.7 s); the height is then taken in float64 on that triangle's plane, so it is
-    trimesh's to ~1e-16 m. A ray exactly on the part's outline (x or y at a bound) is a miss in
-    float32 and a hit for trimesh: those are cast again a micrometre inwards. ``bounds`` (2, 3):
-    the mesh's (trimesh's ``bounds``, over the vertices the faces use)."""
+    took ~1.7-3.5 s); the height is then taken on that triangle's plane by trimesh's own formula:
+    the same bits as trimesh's ray cast where both pick the same triangle (22,131 of the panel's
+    31,059 cells), within 2.1e-10 m where the ray runs along an edge and Open3D takes the coplanar
+    neighbour (that moves a contact trajectory by ~1e-4 mm in 2 of 6 benchmark trials). A ray exactly on the part's outline (x or y at a bound) is a miss in
+    float32 and a hit for trimesh: those are cast again a micrometre inwards. ``N`` (nF, 3) and
+    ``bounds`` (2, 3): the mesh's face normals and bounds (trimesh's, as its ray cast uses)."""
     import open3d as o3d
 
     lo, hi = bounds
@@ -114,11 +116,13 @@ def _height_map(V: np.ndarray, F: np.ndarray, bounds: np.ndarray, cell: float) -
         tri[miss] = first_triangle(xy[miss] + eps)
     H = np.full(X.size, lo[2])
     hit = np.flatnonzero(tri >= 0)
-    P0, P1, P2 = (V[F[tri[hit], k]] for k in range(3))
-    n = np.cross(P1 - P0, P2 - P0)
-    flat = np.abs(n[:, 2]) > 1e-12 * np.linalg.norm(n, axis=1)  # a wall seen edge-on has no height
-    hit, P0, n = hit[flat], P0[flat], n[flat]
-    H[hit] = P0[:, 2] - (n[:, 0] * (xy[hit, 0] - P0[:, 0]) + n[:, 1] * (xy[hit, 1] - P0[:, 1])) / n[:, 2]
+    # the height on the hit triangle's plane, by trimesh's own formulas (the same bits as its ray cast)
+    from trimesh import intersections
+
+    origins = np.column_stack([xy[hit], np.full(len(hit), z0)])
+    loc, valid = intersections.planes_lines(plane_origins=V[F[tri[hit], 0]], plane_normals=N[tri[hit]],
+                                            line_origins=origins, line_directions=np.tile([0.0, 0.0, -1.0], (len(hit), 1)))
+    H[hit[valid]] = loc[:, 2]  # a wall seen edge-on gives no height
     return xs, ys, H.reshape(X.shape)
 
 
