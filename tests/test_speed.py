@@ -43,9 +43,9 @@ def test_observer_fast_path_equals_the_checked_update():
         a.update(Q_HOME, np.zeros(7), np.zeros(6))
 
 
-def test_height_map_by_open3d_matches_trimesh_ray_casting():
-    """The Open3D height map gives trimesh's heights (float64, on the hit triangle's plane) on
-    every cell off the part's outline; a cell exactly on the outline counts as covered."""
+def test_height_map_by_open3d_is_trimesh_ray_casting_bit_for_bit():
+    """Open3D picks the triangle, trimesh's own formula and test give the height: the plate's
+    height map equals trimesh's ray cast exactly, outline and holes included."""
     from peghole.cad import load_workpiece
     from peghole.sim.scene import top_surface
 
@@ -60,13 +60,8 @@ def test_height_map_by_open3d_matches_trimesh_ray_casting():
                                                multiple_hits=False)
     ref = np.full(X.size, lo[2])
     ref[idx] = loc[:, 2]
-    ref = ref.reshape(X.shape)
-    outline = np.isclose(X, lo[0]) | np.isclose(X, hi[0]) | np.isclose(Y, lo[1]) | np.isclose(Y, hi[1])
-    inside = (X >= lo[0]) & (X <= hi[0]) & (Y >= lo[1]) & (Y <= hi[1])
-    assert np.abs(H - ref)[~outline].max() < 1e-9
-    assert (H[outline & inside] > lo[2] + 1e-3).all()  # covered: the part's top, not the floor
-    assert (H[~inside & ~outline] == lo[2]).all()  # off the part: its lowest z
-    assert (H > lo[2] + 1e-3).sum() > 1000  # the part is there
+    assert np.array_equal(H, ref.reshape(X.shape))
+    assert (H > lo[2] + 1e-3).sum() > 1000 and (H == lo[2]).sum() > 100  # the part, and around it
     H[0, 0] = 1.0  # the caller's copy: the cache is not changed
     assert top_surface(wp, cell)[2][0, 0] == lo[2]
 

@@ -76,24 +76,27 @@ def top_surface(workpiece: Workpiece, cell: float) -> tuple[np.ndarray, np.ndarr
     key = hashlib.sha1(np.asarray(mesh.vertices).tobytes() + np.asarray(mesh.faces).tobytes()
                        + np.float64(cell).tobytes()).hexdigest()
     if key not in _HEIGHT_CACHE:
-        _HEIGHT_CACHE[key] = _height_map(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces),
-                                           np.asarray(mesh.face_normals), np.asarray(mesh.bounds, np.float64), cell)
+        _HEIGHT_CACHE[key] = _height_map(mesh, cell)
     xs, ys, H = _HEIGHT_CACHE[key]
     return xs, ys, H.copy()
 
 
-def _height_map(V: np.ndarray, F: np.ndarray, N: np.ndarray, bounds: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vertical rays down onto the mesh (V, F) on a grid of ``cell``: Open3D's RaycastingScene
-    finds the first triangle under each cell (float32, ~0.02 s for the panel where trimesh/rtree
-    took ~1.7-3.5 s); the height is then taken on that triangle's plane by trimesh's own formula:
-    the same bits as trimesh's ray cast where both pick the same triangle (22,131 of the panel's
-    31,059 cells), within 2.1e-10 m where the ray runs along an edge and Open3D takes the coplanar
-    neighbour (that moves a contact trajectory by ~1e-4 mm in 2 of 6 benchmark trials). A ray exactly on the part's outline (x or y at a bound) is a miss in
-    float32 and a hit for trimesh: those are cast again a micrometre inwards. ``N`` (nF, 3) and
-    ``bounds`` (2, 3): the mesh's face normals and bounds (trimesh's, as its ray cast uses)."""
+def _height_map(mesh, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertical rays down onto the (trimesh) mesh on a grid of ``cell``, trimesh's answer bit for
+    bit in ~0.1 s instead of its ~1.7-3.5 s rtree search: Open3D's RaycastingScene (float32)
+    finds the first triangle under each cell; the height is taken on that triangle by trimesh's
+    own plane-line formula and kept where trimesh's barycentric test accepts the triangle. A ray
+    along an edge or through a vertex, where Open3D took a neighbour that trimesh rejects, takes
+    the nearest accepted triangle among those sharing a vertex with it; a ray exactly on the
+    part's outline (a float32 miss, a trimesh hit) is cast again a micrometre inwards; any ray
+    still unresolved goes to trimesh's own ray cast."""
     import open3d as o3d
+    from trimesh import intersections
+    from trimesh import triangles as triangles_mod
+    from trimesh.constants import tol
 
-    lo, hi = bounds
+    V, F, N = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), np.asarray(mesh.face_normals)
+    lo, hi = np.asarray(mesh.bounds, np.float64)
     xs = np.arange(lo[0] - cell, hi[0] + 1.5 * cell, cell)
     ys = np.arange(lo[1] - cell, hi[1] + 1.5 * cell, cell)
     X, Y = np.meshgrid(xs, ys)
@@ -102,6 +105,7 @@ def _height_map(V: np.ndarray, F: np.ndarray, N: np.ndarray, bounds: np.ndarray,
     scene.add_triangles(o3d.core.Tensor((V - c).astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
     xy = np.column_stack([X.ravel(), Y.ravel()])
     z0 = hi[2] + 0.01
+    down = np.array([0.0, 0.0, -1.0])
 
     def first_triangle(pts: np.ndarray) -> np.ndarray:
         rays = np.column_stack([pts - c[:2], np.full(len(pts), z0 - c[2]), np.zeros((len(pts), 2)),
@@ -109,20 +113,41 @@ def _height_map(V: np.ndarray, F: np.ndarray, N: np.ndarray, bounds: np.ndarray,
         ids = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
         return np.where(ids == scene.INVALID_ID, -1, ids)
 
+    def heights(rays: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """trimesh's location z of each ray on each face, NaN where its test rejects the face."""
+        z = np.full(len(rays), np.nan)
+        loc, valid = intersections.planes_lines(plane_origins=V[F[faces, 0]], plane_normals=N[faces],
+                                                line_origins=np.column_stack([xy[rays], np.full(len(rays), z0)]),
+                                                line_directions=np.tile(down, (len(rays), 1)))
+        if valid.any():
+            bary = triangles_mod.points_to_barycentric(V[F[faces[valid]]], loc)
+            ok = (bary > -tol.zero).all(axis=1) & (bary < 1 + tol.zero).all(axis=1)
+            z[np.flatnonzero(valid)[ok]] = loc[ok, 2]
+        return z
+
     tri = first_triangle(xy)
     miss = np.flatnonzero(tri < 0)
     if len(miss):
-        eps = 1e-6 * np.sign(c[:2] - xy[miss])
-        tri[miss] = first_triangle(xy[miss] + eps)
+        tri[miss] = first_triangle(xy[miss] + 1e-6 * np.sign(c[:2] - xy[miss]))
     H = np.full(X.size, lo[2])
     hit = np.flatnonzero(tri >= 0)
-    # the height on the hit triangle's plane, by trimesh's own formulas (the same bits as its ray cast)
-    from trimesh import intersections
-
-    origins = np.column_stack([xy[hit], np.full(len(hit), z0)])
-    loc, valid = intersections.planes_lines(plane_origins=V[F[tri[hit], 0]], plane_normals=N[tri[hit]],
-                                            line_origins=origins, line_directions=np.tile([0.0, 0.0, -1.0], (len(hit), 1)))
-    H[hit[valid]] = loc[:, 2]  # a wall seen edge-on gives no height
+    z = heights(hit, tri[hit])
+    bad = hit[np.isnan(z)]
+    H[hit[~np.isnan(z)]] = z[~np.isnan(z)]
+    if len(bad):  # the faces around Open3D's pick; trimesh keeps the nearest hit (the highest z)
+        vf = mesh.vertex_faces[F[tri[bad]]].reshape(len(bad), -1)  # (n, 3 * max degree), -1 padded
+        rays, faces = np.repeat(bad, vf.shape[1]), vf.ravel()
+        keep = faces >= 0
+        zc = np.full(len(faces), np.nan)
+        zc[keep] = heights(rays[keep], faces[keep])
+        zc = zc.reshape(len(bad), -1)
+        found = ~np.isnan(zc).all(axis=1)
+        H[bad[found]] = np.nanmax(zc[found], axis=1)
+        bad = bad[~found]
+    if len(bad):  # anything else: trimesh itself
+        loc, idx, _ = mesh.ray.intersects_location(np.column_stack([xy[bad], np.full(len(bad), z0)]),
+                                                   np.tile(down, (len(bad), 1)), multiple_hits=False)
+        H[bad[idx]] = loc[:, 2]
     return xs, ys, H.reshape(X.shape)
 
 
