@@ -103,6 +103,8 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     ("arm-segmenter", ["run", "--segmenter", "unet"], 2, ["--segmenter is not an option of the arm"]),
     ("arm-renderer", ["run", "--renderer", "raycast"], 2, ["--renderer is not an option of the arm"]),
     ("arm-hole", ["run", "--hole", "h1"], 2, ["--hole is not an option of the arm"]),
+    ("arm-placement-anywhere", ["run", "--placement", "anywhere"], 2, ["--placement is not an option of the arm"]),
+    ("arm-config-placement", ["run", "--config", "CFG:arm_anywhere.yaml"], 2, ["scene.placement"]),
     ("arm-position-error", ["run", "--position-error-mm", "2"], 2, ["--position-error-mm is not an option"]),
     ("arm-pattern", ["run", "--pattern", "spiral"], 2, ["--pattern is not an option of the arm"]),
     ("run-seed-negative", ["run", "--seed", "-1"], 2, ["--seed"]),
@@ -221,6 +223,7 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
 
 CONFIGS = {
     "insert_unknown.yaml": "colour: red\n",
+    "arm_anywhere.yaml": "scene: {placement: anywhere}\n",
     "insert_old.yaml": "clearance_mm: 0.5\n",
     "localize_old.yaml": "scene: {shared_error_m: 0.001}\n",
     "localize_tilt.yaml": "scene: {max_tilt_deg: 10}\n",

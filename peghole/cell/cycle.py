@@ -29,7 +29,7 @@ import numpy as np
 from peghole import spatial
 from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
-from peghole.cell.cycle_config import CycleJob
+from peghole.cell.cycle_config import CycleJob, HandEyeBelief
 from peghole.control.motion import ik, ik_any
 from peghole.errors import PegholeError, RobotError
 
@@ -113,22 +113,21 @@ def _draw_streams(seed: int) -> dict[str, np.random.Generator]:
     return {name: np.random.default_rng(s) for name, s in zip(_STREAMS, seqs)}
 
 
-def true_hand_eye(T_flange_cam_nominal: np.ndarray, job: CycleJob, rng: np.random.Generator) -> np.ndarray:
+def true_hand_eye(T_flange_cam_nominal: np.ndarray, he_cfg: HandEyeBelief, rng: np.random.Generator) -> np.ndarray:
     """T_flange_cam of the simulated camera: the nominal CAD mount, off by ``mount_error`` when the
     cell calibrates (a real mount never sits where the drawing says)."""
-    if job.hand_eye.mode != "calibrate":
+    if he_cfg.mode != "calibrate":
         return T_flange_cam_nominal.copy()
     from peghole.calibration.sim import offset_pose
 
-    return offset_pose(T_flange_cam_nominal, rng, job.hand_eye.mount_error_m, np.radians(job.hand_eye.mount_error_deg))
+    return offset_pose(T_flange_cam_nominal, rng, he_cfg.mount_error_m, np.radians(he_cfg.mount_error_deg))
 
 
-def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.random.Generator,
+def believed_hand_eye(T_flange_cam_true: np.ndarray, he_cfg: HandEyeBelief, rng: np.random.Generator,
                       drive=None) -> tuple[np.ndarray, dict]:
     """T_flange_cam the cell believes, and what the calibration reported: from the calibration
     file, from a simulated calibration run, or the truth off by the configured error (exact
     magnitudes, random directions)."""
-    he_cfg = job.hand_eye
     if he_cfg.mode == "file":
         from peghole.calibration.io import load_calibration
         from peghole.errors import ConfigError
@@ -146,7 +145,7 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, job: CycleJob, rng: np.rand
             "removed": list(rep.removed),
             "translation_error_mm": round(truth["translation_error_mm"], 4),
             "rotation_error_deg": round(truth["rotation_error_deg"], 4)}
-    return T_flange_cam_true @ job.hand_eye.error.draw(rng), {"source": "assumed"}
+    return T_flange_cam_true @ he_cfg.error.draw(rng), {"source": "assumed"}
 
 
 def _tool_pose_along(center: np.ndarray, axis: np.ndarray, height: float, R_hint: np.ndarray) -> np.ndarray:
@@ -197,7 +196,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
             arm = SimArm(job, part, spatial.transform_from(p=[3.0, 0.0, sc.table_z_m - 1.0]), rng["cell"], rng["camera"])
         else:
             arm = SimArm(job, part, T_true, rng["cell"], rng["camera"])
-        arm.T_flange_cam_true = true_hand_eye(arm.T_flange_cam_true, job, rng["hand_eye"])
+        arm.T_flange_cam_true = true_hand_eye(arm.T_flange_cam_true, job.hand_eye, rng["hand_eye"])
         truth = {h.name: h.transformed(T_true) for h in part.holes}
     else:  # a real cell: where the part lies is for perception to say
         if job.hand_eye.mode != "file":
@@ -209,7 +208,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         arm = HardwareArm(job, *hardware)
     compute["build_cell"] = time.perf_counter() - t
     t, t_cal0 = time.perf_counter(), arm.t
-    T_flange_cam, he_info = believed_hand_eye(getattr(arm, "T_flange_cam_true", None), job, rng["hand_eye"],
+    T_flange_cam, he_info = believed_hand_eye(getattr(arm, "T_flange_cam_true", None), job.hand_eye, rng["hand_eye"],
                                               drive=arm.drive_and_report)
     if job.hand_eye.mode == "calibrate":
         compute["hand_eye_calibration"] = time.perf_counter() - t

@@ -19,7 +19,8 @@ import numpy as np
 
 from peghole import spatial
 from peghole.cad.workpiece import Hole, Workpiece
-from peghole.cell.cycle_config import CycleJob
+from peghole.cell.cycle_config import CycleJob, RackConfig
+from peghole.config import CameraConfig
 from peghole.control.motion import joint_move, move_duration
 from peghole.errors import RobotError
 
@@ -135,7 +136,7 @@ class SimArm(_Timeline):
         from peghole.sensors.camera import View
 
         if self._camera is None:
-            self._camera = camera_scene(self.part, self.T_base_part, self.job)
+            self._camera = camera_scene(self.part, self.T_base_part, self.job.scene.table_z_m, self.job.camera)
         scene, K = self._camera
         T_cam_true = self.cell.true_flange_pose() @ self.T_flange_cam_true
         T_cam_believed = self.model_free.fk(self.q, "flange") @ T_flange_cam
@@ -149,7 +150,7 @@ class SimArm(_Timeline):
 
         self.hold(self.job.rack.close_s)
         T_flange_tip_true, off, tilt = grasp_from_rack(T_FLANGE_HAND_TCP, self.job.workcell.grasp.stickout_m,
-                                                       self.job, rng_grasp)
+                                                       self.job.rack, rng_grasp)
         out.grasp_offset_mm, out.grasp_tilt_deg = off * 1e3, tilt
         self.cell = self.build(hole.name, T_flange_tip_true, self.q, self.t)
 
@@ -240,12 +241,11 @@ class HardwareArm(_Timeline):
         return bool(res.success)
 
 
-def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, job: CycleJob,
+def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, rc: RackConfig,
                     rng: np.random.Generator) -> tuple[np.ndarray, float, float]:
     """T_flange_tip of a peg picked from its slot (``RackConfig``): play along the pads (TCP x),
     a centred remainder across them (TCP y, the closing direction), a tilt about the closing axis
     (the pads leave that rotation free). Returns (T_flange_tip, offset m, tilt deg)."""
-    rc = job.rack
     r, phi = rc.play_m * np.sqrt(rng.uniform()), rng.uniform(0.0, 2 * np.pi)
     off = np.array([r * np.cos(phi), rc.centring * r * np.sin(phi), 0.0])
     tilt = rng.uniform(-1.0, 1.0) * np.radians(rc.max_tilt_deg)
@@ -255,7 +255,7 @@ def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, job: CycleJob,
     return T, float(np.linalg.norm(T[:3, 3] - nominal_tip[:3, 3])), float(np.degrees(abs(tilt)))
 
 
-def camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
+def camera_scene(part: Workpiece, T_base_part: np.ndarray, table_z_m: float, camera: CameraConfig):
     """The ray-cast world of the simulated camera (table + the fabricated part) and its intrinsics."""
     import trimesh
 
@@ -264,7 +264,6 @@ def camera_scene(part: Workpiece, T_base_part: np.ndarray, job: CycleJob):
 
     rs = RaycastScene()
     table = trimesh.creation.box((2.0, 2.0, 0.05))
-    rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, job.scene.table_z_m - 0.025]), "table")
+    rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, table_z_m - 0.025]), "table")
     rs.add(part.mesh.vertices, part.mesh.faces, T_base_part, "part")
-    cam = job.camera
-    return rs, Intrinsics.from_fov(cam.width, cam.height, cam.hfov_deg)
+    return rs, Intrinsics.from_fov(camera.width, camera.height, camera.hfov_deg)

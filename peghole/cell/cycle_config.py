@@ -83,4 +83,8 @@ class CycleJob(_Cfg):
     def _one_knob_each(self) -> "CycleJob":
         if self.workcell.friction != WorkcellConfig.model_fields["friction"].default:
             raise ValueError("workcell.friction: a cycle's friction is `friction` (or drawn from friction_range)")
+        if self.scene.placement != "nominal" or self.scene.distractors:
+            raise ValueError("scene.placement / scene.distractors: the arm cell places its part near the nominal pose "
+                             "and alone (the prior-free search runs in the localize cell: peghole localize "
+                             "--placement anywhere)")
         return self
