@@ -15,7 +15,16 @@ if [ ${#apt_packages[@]} -gt 0 ]; then
   $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${apt_packages[@]}" >/dev/null
 fi
 if [ ! -x "$VENV/bin/python" ]; then
-  python3.11 -m venv "$VENV" 2>/dev/null || python3 -m venv "$VENV"
+  PY=""
+  for c in python3.11 python3; do
+    if command -v "$c" >/dev/null 2>&1 && "$c" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then PY="$c"; break; fi
+  done
+  if [ -z "$PY" ]; then
+    echo "[setup] peghole needs Python 3.11 (its pinned wheels: open3d, mujoco, torch); found: $(python3 --version 2>&1)." >&2
+    echo "[setup] install python3.11 (Debian: apt-get install python3.11 python3.11-venv) and run again" >&2
+    exit 2
+  fi
+  "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 if [ "$DEV" = "--dev" ]; then

@@ -1,7 +1,7 @@
 """STEP (and IGES) workpieces through OpenCascade: holes read from the B-rep, mesh tessellated
 from the same shape.
 
-Needs the optional ``cad`` extra (``pip install 'peghole[cad]'``, i.e. cadquery-ocp-novtk);
+Needs the optional ``cad`` extra (``pip install -e '.[cad]'`` in a checkout, i.e. cadquery-ocp-novtk);
 nothing here imports OCP at module import time, and :func:`require_ocp` says how to install it.
 
 Method (:func:`read_step`; the kernel works in the file's lengths converted to millimetres,
@@ -82,7 +82,7 @@ def require_ocp() -> None:
     except ImportError as e:
         raise WorkpieceError(
             "reading STEP/IGES files needs OpenCascade, which is not installed: "
-            f"pip install 'peghole[cad]' (or pip install {OCP_REQUIREMENT}); "
+            f"pip install {OCP_REQUIREMENT} (or, in a peghole checkout, pip install -e '.[cad]'); "
             "or give a mesh YAML workpiece instead") from e
 
 
