@@ -85,3 +85,20 @@ def test_the_controller_model_follows_the_robots_torque_side(sim_host):
             assert np.allclose(np.asarray(model.model.armature), expected)
         finally:
             robot.close()
+
+
+@pytest.mark.slow
+def test_the_hardware_doc_snippet_runs_against_franky_sim(sim_host):
+    """docs/hardware.md's FR3 example, as written, against franky-sim (its address and the
+    simulator's settings swapped in): it connects, moves, grasps, runs the skill to a verdict
+    (no part in franky-sim: no contact, a clean failure and retract) and closes."""
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "hardware.md").read_text()
+    code = re.search(r"```python\n(import numpy as np\n.*?)```", doc, re.S).group(1)
+    code = code.replace('"franka://172.16.0.2", FrankaConfig()',
+                        f'"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, '
+                        'torque_side="motor")')
+    assert sim_host in code
+    exec(compile(code, "hardware.md", "exec"), {})
