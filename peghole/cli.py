@@ -142,7 +142,7 @@ def run(
     camera: str | None = typer.Option(None, "--camera", help="arm on a real robot: realsense, realsense:SERIAL "
                                       "or bag:PATH (a recorded scan)"),
     rerun: bool = typer.Option(False, "--rerun", help="every cell: also write a Rerun recording <cell>.rrd into the "
-                               "run folder (needs rerun-sdk: pip install 'peghole[viz]'); `peghole view RUN_DIR` opens it"),
+                               "run folder (needs rerun-sdk: pip install -e '.[viz]'); `peghole view RUN_DIR` opens it"),
     video: Path | None = typer.Option(None, "--video", help="arm, insert: film the simulated workcell into this .mp4 "
                                       "(MuJoCo offscreen through EGL, 30 frames per simulated second)"),
     hole: str | None = typer.Option(None, help="insert: hole name (default: the part's first hole)"),

@@ -8,6 +8,7 @@ import typer
 def fail(e: Exception) -> None:
     """Print a PegholeError as one red line on stderr and exit with status 2."""
     from rich.console import Console
+    from rich.markup import escape
 
-    Console(stderr=True).print(f"[bold red]error:[/] {e}")
+    Console(stderr=True).print(f"[bold red]error:[/] {escape(str(e))}")
     raise typer.Exit(code=2)

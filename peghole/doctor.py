@@ -35,15 +35,15 @@ LIBRARIES = (
     ("numpy", "numpy", True, "arrays", "pip install -e ."),
     ("scipy", "scipy", True, "optimisation, rotations", "pip install -e ."),
     ("open3d", "open3d", True, "point clouds, registration", "pip install -e ."),
-    ("mujoco", "mujoco", True, "the simulated cell", "pip install -e ."),
-    ("pin", "pinocchio", True, "FR3 kinematics and dynamics", "pip install -e ."),
+    ("mujoco", "mujoco", False, "the simulated cells", "pip install -e '.[sim]'"),
+    ("pin", "pinocchio", False, "FR3 kinematics and dynamics (simulated and real arm)", "pip install -e '.[sim]' or '.[hw]'"),
     ("opencv-python-headless", "cv2", True, "calibration, images", "pip install -e ."),
     ("pydantic", "pydantic", True, "configs", "pip install -e ."),
-    ("franky-control", "franky", False, "the real Franka arm (FCI)", "pip install -e '.[franka]'"),
+    ("franky-control", "franky", False, "the real Franka arm (FCI)", "pip install -e '.[hw]'"),
     ("pyrealsense2", "pyrealsense2", False, "RealSense cameras and recordings",
-     "pip install -e '.[realsense]' (and sudo apt install libusb-1.0-0)"),
-    ("franky-sim", "franky_sim", False, "libfranka-protocol simulator (tests)", "pip install -e ."),
-    ("torch", "torch", False, "the plug cell's segmentation U-net", "pip install -e '.[learn]'"),
+     "pip install -e '.[hw]' (and sudo apt install libusb-1.0-0)"),
+    ("franky-sim", "franky_sim", False, "libfranka-protocol simulator (tests)", "pip install -e '.[sim]'"),
+    ("torch", "torch", False, "the plug cell's segmentation U-net", "pip install -e '.[seg]'"),
     ("cadquery-ocp-novtk", "OCP", False, "STEP/IGES parts", "pip install -e '.[cad]'"),
 )
 UDEV_RULES = ("/etc/udev/rules.d/99-realsense-libusb.rules", "/lib/udev/rules.d/99-realsense-libusb.rules",
@@ -116,7 +116,7 @@ def check_cameras() -> list[Check]:
 
         devices = list_devices()
     except Exception as e:
-        return [Check("camera", "RealSense", WARN, f"cannot list cameras: {e}", "pip install -e '.[realsense]'")]
+        return [Check("camera", "RealSense", WARN, f"cannot list cameras: {e}", "pip install -e '.[hw]'")]
     if not devices:
         return [Check("camera", "RealSense", WARN, "no camera connected", HOW_TO_CONNECT)]
     out = []
@@ -153,7 +153,7 @@ def probe_fci_protocol(host: str, timeout_s: float = 10.0) -> tuple[str, str]:
         import franky  # noqa: F401
     except ImportError:
         return WARN, "the TCP port answers; the FCI protocol is not checked (franky is not installed: " \
-                     "pip install -e '.[franka]')"
+                     "pip install -e '.[hw]')"
     try:
         r = subprocess.run([sys.executable, "-c", _HANDSHAKE, host], capture_output=True, text=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:

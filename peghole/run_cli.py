@@ -76,6 +76,10 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
         if run_folder is not None:
             run_folder.abort()
         fail(e)
+    except ModuleNotFoundError as e:  # an optional part of peghole that is not installed
+        if run_folder is not None:
+            run_folder.abort()
+        fail(_missing_extra(e, cell))
     except BaseException:  # Ctrl-C, a crash: nothing half-written stays behind
         if run_folder is not None:
             run_folder.abort()
@@ -148,3 +152,19 @@ def _run_with_progress(c, cfg, seed: int, console, hardware):
                 console.log(stage)
 
         return c.run(cfg, seed, live, **kwargs)
+
+
+_EXTRAS = {"mujoco": "sim", "pinocchio": "sim", "franky_sim": "sim", "torch": "seg", "rerun": "viz",
+           "franky": "hw", "pyrealsense2": "hw", "OCP": "cad", "ray": "ray"}
+
+
+def _missing_extra(e: ModuleNotFoundError, cell: str):
+    """A ConfigError naming the extra that brings the missing library (or the error itself)."""
+    from peghole.errors import ConfigError
+
+    top = (e.name or "").split(".")[0]
+    if top not in _EXTRAS:
+        raise e
+    extra = _EXTRAS[top]
+    return ConfigError(f"the {cell} cell needs {top}, which is not installed: pip install -e '.[{extra}]' "
+                       f"(the core install is perception alone)")

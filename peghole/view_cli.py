@@ -57,7 +57,7 @@ def view_command(
     if viewer is None or not display:
         why = "rerun-sdk is not installed here" if viewer is None else "there is no display here"
         console.print(f"{path} ({path.stat().st_size / 1e6:.1f} MB): {why}. Open it on a machine with a display: "
-                      f"`rerun {path}` (pip install 'peghole[viz]', i.e. rerun-sdk==0.41.0), or in a browser: "
+                      f"`rerun {path}` (pip install -e '.[viz]', i.e. rerun-sdk==0.41.0), or in a browser: "
                       f"`rerun --web-viewer {path}`", highlight=False, soft_wrap=True)
         return
     subprocess.Popen([*viewer, str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,

@@ -30,6 +30,6 @@ fi
 if [ "$DEV" = "--dev" ]; then
   "$VENV/bin/python" -m pip install -q -e ".[dev]"
 else
-  "$VENV/bin/python" -m pip install -q -e .
+  "$VENV/bin/python" -m pip install -q -e ".[sim]"   # the core (perception) and the simulated cells
 fi
 echo "[setup] done: $VENV $DEV"

@@ -39,7 +39,7 @@ def require_rerun() -> None:
     try:
         import rerun  # noqa: F401
     except ImportError as e:
-        raise ConfigError("--rerun needs rerun-sdk: pip install 'peghole[viz]' (rerun-sdk==0.41.0); then "
+        raise ConfigError("--rerun needs rerun-sdk: pip install -e '.[viz]' (rerun-sdk==0.41.0); then "
                           "`peghole view RUN_DIR` opens the recording") from e
 
 

@@ -112,7 +112,7 @@ def _rs():
     try:
         import pyrealsense2 as rs
     except ImportError as e:  # the wheel is there but libusb is not, or no wheel at all
-        raise SensorError(f"pyrealsense2 cannot be imported ({e}); `pip install 'peghole[realsense]'` and, on "
+        raise SensorError(f"pyrealsense2 cannot be imported ({e}); `pip install -e '.[hw]'` and, on "
                           "Linux, `sudo apt install libusb-1.0-0`; `peghole doctor` checks both") from None
     return rs
 

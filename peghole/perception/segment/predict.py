@@ -27,7 +27,7 @@ def require_torch():
     try:
         import torch
     except ImportError as e:
-        raise PerceptionError("the U-net segmenters need torch: pip install 'peghole[learn]' (torch==2.13.0); "
+        raise PerceptionError("the U-net segmenters need torch: pip install -e '.[seg]' (torch==2.13.0); "
                               "the geometric segmenter (--segmenter geometric) works without it") from e
     return torch
 
