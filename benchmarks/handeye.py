@@ -119,17 +119,25 @@ def simulation(mounts: list[str], seeds: int, seed0: int, workers: int) -> bool:
     return ok_all
 
 
-def real_data() -> None:
-    from peghole import spatial
-    from peghole.calibration import io
-    from peghole.calibration.pipeline import check_target_scale, hand_eye_at_pitches, pnp_agreement
-
+def _rct_folder() -> Path | None:
+    """The rct hand-eye data set ($PEGHOLE_REAL_DATA or ../shared/data/real), None when absent."""
     env = os.environ.get("PEGHOLE_REAL_DATA")
     root = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
     path = root / "rct_handeye_10x10"
     print(f"\n## real data: {path}")
     if not (path / "cal_data.yaml").is_file():
         print("   not found (set PEGHOLE_REAL_DATA)")
+        return None
+    return path
+
+
+def real_data() -> None:
+    from peghole import spatial
+    from peghole.calibration import io
+    from peghole.calibration.pipeline import check_target_scale, hand_eye_at_pitches, pnp_agreement
+
+    path = _rct_folder()
+    if path is None:
         return
     imgs, poses, target = io.load_rct(path)
     reps = hand_eye_at_pitches(imgs, poses, target, (0.0254, 0.020), (640, 480))
@@ -237,12 +245,8 @@ def real_reference() -> dict:
     from peghole.calibration import io
     from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, calibrate_pose_pairs, pnp_agreement
 
-    env = os.environ.get("PEGHOLE_REAL_DATA")
-    root = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
-    path = root / "rct_handeye_10x10"
-    print(f"\n## real data: {path}")
-    if not (path / "cal_data.yaml").is_file():
-        print("   not found (set PEGHOLE_REAL_DATA)")
+    path = _rct_folder()
+    if path is None:
         return {}
     imgs, poses, target = io.load_rct(path)
     dets = {n: target.detect(im) for n, im in imgs.items()}

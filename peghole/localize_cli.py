@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from peghole.cell.localize_file_job import FileLocalizeJob, run_localize_file, show_warnings
+from peghole.cell.localize_file_job import FileLocalizeJob, run_localize_file, run_showing_warnings
 from peghole.errors import SensorError
 
 
@@ -15,7 +15,6 @@ def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None
                           intrinsics: Path | None, seed: int, config: Path | None, json_path: Path | None) -> None:
     """The CLI side of `peghole localize --cloud/--views`: build the job, run it, print, --json."""
     import json
-    import warnings
 
     import typer
     from rich.console import Console
@@ -44,12 +43,8 @@ def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None
                 raise SensorError(f"--roi needs six numbers xmin,xmax,ymin,ymax,zmin,zmax; got {roi!r}")
             update["roi"] = vals
         job = job.model_copy(update=update)
-        with console.status("finding the part in the scan"), warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            try:
-                report = run_localize_file(job)
-            finally:
-                shown = show_warnings(caught)
+        with console.status("finding the part in the scan"):
+            report, shown = run_showing_warnings(run_localize_file, job)
     except PegholeError as e:
         fail(e)
     report["warnings"] = shown

@@ -21,12 +21,11 @@ def reconstruct_command(
     """Align recorded views (multiway ICP + pose graph) and write the merged cloud, the refined
     camera poses, per-view residuals and a picture."""
     import json
-    import warnings
 
     from rich.console import Console
     from rich.table import Table
 
-    from peghole.cell.localize_file_job import show_warnings
+    from peghole.cell.localize_file_job import run_showing_warnings
     from peghole.cell.reconstruct_job import (ReconstructJob, check_out_folder, report, run_reconstruct,
                                               write_reconstruction)
     from peghole.cli_common import fail
@@ -45,12 +44,8 @@ def reconstruct_command(
         if json_path is not None and json_path.is_dir():
             raise ConfigError(f"--json {json_path} is a folder; give a file name")
         check_out_folder(out)  # before the work
-        with console.status("aligning the views"), warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            try:
-                result = run_reconstruct(job)
-            finally:
-                shown = show_warnings(caught)
+        with console.status("aligning the views"):
+            result, shown = run_showing_warnings(run_reconstruct, job)
         files = write_reconstruction(result, job, out)
     except PegholeError as e:
         fail(e)

@@ -184,3 +184,17 @@ def show_warnings(caught) -> list[str]:
     for line in lines:
         err.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
     return lines
+
+
+def run_showing_warnings(fn, *args):
+    """(fn(*args), the warning lines shown): the scan and transform warnings it raises printed one
+    line each as they are collected, also when it fails."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            result = fn(*args)
+        finally:
+            lines = show_warnings(caught)
+    return result, lines
