@@ -469,7 +469,7 @@ def test_missing_kernel_says_how_to_install(monkeypatch, tmp_path):
     from peghole.cad.step import OCP_REQUIREMENT, load_step
 
     monkeypatch.setitem(sys.modules, "OCP.STEPControl", None)  # makes `import OCP.STEPControl` fail
-    with pytest.raises(WorkpieceError, match=r"needs OpenCascade.*pip install 'peghole\[cad\]'") as e:
+    with pytest.raises(WorkpieceError, match=r"needs OpenCascade.*pip install cadquery-ocp-novtk==.*'\.\[cad\]'") as e:
         load_step(tmp_path / "part.step")
     assert OCP_REQUIREMENT in str(e.value)
 
