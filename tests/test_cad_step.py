@@ -23,7 +23,7 @@ from peghole.errors import WorkpieceError
 HAVE_OCP = importlib.util.find_spec("OCP") is not None
 if not HAVE_OCP and os.environ.get("CI"):  # CI installs the cad extra: never skip there
     raise RuntimeError("OpenCascade (cadquery-ocp-novtk, the `cad` extra) is not installed in CI")
-needs_ocp = pytest.mark.skipif(not HAVE_OCP, reason="OpenCascade not installed (pip install 'peghole[cad]')")
+needs_ocp = pytest.mark.skipif(not HAVE_OCP, reason="OpenCascade not installed (pip install -e '.[cad]')")
 
 READBACK_TOL_M = 1e-6  # the issue: B-rep holes match the built-in annotations to 1e-6 m
 # peghole/cad/detect.py's stated accuracy on the built-in parts

@@ -9,9 +9,9 @@ with its reason, and the arm back home."""
 import numpy as np
 import pytest
 
-pytest.importorskip("franky", reason="franky-control (peghole[franka]) is not installed")
+pytest.importorskip("franky", reason="franky-control (the hw extra) is not installed")
 pytest.importorskip("franky_sim", reason="franky-sim is not installed")
-pytest.importorskip("pyrealsense2", reason="pyrealsense2 (peghole[realsense]) is not installed")
+pytest.importorskip("pyrealsense2", reason="pyrealsense2 (the hw extra) is not installed")
 
 from peghole import spatial  # noqa: E402
 from peghole.calibration.io import save_calibration  # noqa: E402

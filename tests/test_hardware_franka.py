@@ -34,7 +34,7 @@ import time
 import numpy as np
 import pytest
 
-franky = pytest.importorskip("franky", reason="franky-control (peghole[franka]) is not installed")
+franky = pytest.importorskip("franky", reason="franky-control (the hw extra) is not installed")
 pytest.importorskip("franky_sim", reason="franky-sim is not installed")
 
 from peghole.control.skill import InsertionSkill, SkillConfig  # noqa: E402

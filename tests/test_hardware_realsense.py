@@ -9,7 +9,7 @@ writes ``.db3``. No camera is attached where the tests run; what needs one is sk
 import numpy as np
 import pytest
 
-rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 (peghole[realsense]) is not installed")
+rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 (the hw extra) is not installed")
 
 from peghole import spatial  # noqa: E402
 from peghole.calibration.io import save_calibration  # noqa: E402

@@ -151,7 +151,7 @@ m = load_segmenter('geometric').segment(d)
 print('DICE', dice(*confusion(m, lab > 0)))
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert "peghole[learn]" in out and "geometric" in out
+    assert "'.[seg]'" in out and "geometric" in out
     assert float(out.split("DICE")[1]) > 0.7
 
 

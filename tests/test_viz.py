@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from peghole.cli import app
 
-rr = pytest.importorskip("rerun", reason="the recording tests need rerun-sdk (pip install 'peghole[viz]')")
+rr = pytest.importorskip("rerun", reason="the recording tests need rerun-sdk (pip install -e '.[viz]')")
 RERUN = Path(sys.executable).with_name("rerun")
 
 
