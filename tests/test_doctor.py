@@ -48,8 +48,14 @@ def test_robot_probe_and_calibration_files(tmp_path):
         srv.bind((host, 1337))
         srv.listen(4)
         up = doctor.check_robot(f"franka://{host}", timeout_s=0.5, handshake_timeout_s=3.0)
-    assert up[0].status == "fail" and up[0].name == f"FCI {host}:1337"
-    assert "not a Franka Control" in up[0].detail or "could not connect" in up[0].detail
+    assert up[0].name == f"FCI {host}:1337"
+    try:
+        import franky  # noqa: F401  (the handshake needs libfranka)
+    except ImportError:  # without the hw extra the port answers and the protocol goes unchecked: said so
+        assert up[0].status == "warn" and "not checked" in up[0].detail
+    else:
+        assert up[0].status == "fail"
+        assert "not a Franka Control" in up[0].detail or "could not connect" in up[0].detail
     fresh = _calibration(tmp_path / "fresh.yaml", 2.0)
     old = _calibration(tmp_path / "old.yaml", 45.0)
     bad = tmp_path / "bad.yaml"
