@@ -44,7 +44,11 @@ from peghole.hardware.franka import FrankaConfig, FrankaRobot, probe_fci  # noqa
 from peghole.robots.fr3 import Q_HOME, FR3Model  # noqa: E402
 from conftest import free_loopback, time_budget  # noqa: E402
 
-SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor")
+# franky-sim runs at 50-90 % of real time and slower under load, so its arm lags the 1 kHz stream
+# more than a real FR3 does: the driver's tracking guard (0.1 rad on the robot) scales with the
+# load here (a guard against a runaway reference, not a measurement; at most 0.3 rad)
+SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor",
+                       max_tracking_error_rad=min(0.3, time_budget(0.1)))
 
 
 @pytest.fixture

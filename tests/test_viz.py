@@ -280,5 +280,7 @@ def test_campaign_prints_the_stage_of_running_trials(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     staged = re.findall(r"trial seed (\d+): (\S.*)", r.stderr)
     assert {s for s, _ in staged} == {"0", "1"}, r.stderr[-3000:]
-    assert any("localize" in stage or "scan" in stage for _, stage in staged), staged
+    # the stages are polled: on a loaded machine the first ones may pass between two polls
+    stages = {"localize", "scan", "preprocess", "reconstruct", "register", "holes"}
+    assert any(any(w in stage for w in stages) for _, stage in staged), staged
     assert "trial   0 (seed 0)" in r.stdout and "trial   1 (seed 1)" in r.stdout
