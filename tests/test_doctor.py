@@ -40,6 +40,7 @@ def test_libraries_are_checked_against_the_pins(monkeypatch):
     assert doctor.pinned_versions()["franky-control"] == "2.0.0"
 
 
+@pytest.mark.slow
 def test_robot_probe_and_calibration_files(tmp_path):
     host = free_loopback()
     down = doctor.check_robot(host, timeout_s=0.5)

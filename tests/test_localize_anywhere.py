@@ -71,6 +71,7 @@ def test_no_part_in_the_work_area_is_not_found(panel):
         localize(scan.views, panel, scan.T_base_part_nominal, 0.0, job.perception, 0)
 
 
+@pytest.mark.slow
 def test_another_part_is_not_accepted(panel, plate):
     """The plate's scan searched for the panel: every candidate fails verification."""
     job = _job("plate")
@@ -79,6 +80,7 @@ def test_another_part_is_not_accepted(panel, plate):
         localize(scan.views, panel, nominal_pose(panel, job.scene), 0.0, job.perception, 11)
 
 
+@pytest.mark.slow
 def test_a_symmetric_part_is_reported_ambiguous_with_the_competing_pose():
     """A plain 200 x 120 x 30 mm block with a (drawn, not machined) hole off its centre: the half
     turn fits the scan as well and moves the hole by 2 x its offset, so the result is ambiguous,

@@ -81,6 +81,7 @@ def test_plan_refuses_what_the_peg_and_gripper_cannot_do(hole, peg, match):
 
 
 # --- in the simulated cell, through the registry ---------------------------------------------------------
+@pytest.mark.slow
 def test_thin_plate_is_inserted_to_its_thickness(tmp_path):
     """A 4 mm plate: the seed's fixed 7 mm stroke timed out here; the plan inserts 4 mm."""
     cell, r = _insert(tmp_path, _block((0.12, 0.08, 0.004), [(0.0, 0.0, 0.010, None, True)], "thin"))
@@ -89,6 +90,7 @@ def test_thin_plate_is_inserted_to_its_thickness(tmp_path):
     assert r.out_of_contact
 
 
+@pytest.mark.slow
 def test_deep_blind_hole_is_inserted_to_its_share(tmp_path):
     """A 30 mm blind bore: in to 0.8 x 30 = 24 mm (the seed counted 7 mm as done), the peg held
     40 mm out (the default 30 mm would be refused: see the next test)."""
@@ -99,6 +101,7 @@ def test_deep_blind_hole_is_inserted_to_its_share(tmp_path):
     assert abs(r.depth_estimated_mm - r.depth_mm) < 0.6
 
 
+@pytest.mark.slow
 def test_small_insert_blind_hole(tmp_path):
     """A 40 x 30 mm insert with a 6 mm blind hole 10 mm deep: 8 mm in."""
     cell, r = _insert(tmp_path, _block((0.04, 0.03, 0.015), [(0.0, 0.0, 0.006, 0.010, False)], "small"))

@@ -176,6 +176,7 @@ def _save(tmp_path: Path, name: str, P: np.ndarray) -> str:
     ("mm_as_metres", "m", "its values look like millimetres: give --units mm"),
     ("all_nan", "m", "every one of its"),
 ])
+@pytest.mark.slow
 def test_bad_scan_exits_2_with_one_line(tmp_path, table_scan, case, units, message):
     P = {"x1e12": table_scan * 1e12, "pm1e30": np.random.default_rng(0).choice([-1e30, 1e30], (40, 3)),
          "metres_as_mm": table_scan, "mm_as_metres": table_scan * 1e3,
