@@ -239,16 +239,8 @@ def localize_success(run) -> bool:
 
 
 def localize_record(run) -> dict:
-    report = run.report
-    from peghole.cad import load_workpiece
-    from peghole.sim.scan import nominal_pose
-
-    workpiece = load_workpiece(report["config"]["scene"]["workpiece"])
-    scene = report["config"]["scene"]
-    T_true = np.array(report["T_base_part_true"])
-    from peghole.config import SceneConfig
-
-    T_nom = nominal_pose(workpiece, SceneConfig.model_validate(scene))
+    report, workpiece = run.report, run.workpiece  # the CAD the trial loaded
+    T_true, T_nom = np.array(report["T_base_part_true"]), run.scan.T_base_part_nominal
     holes = []
     for h in report["holes"]:
         cad_true = workpiece.hole(h["name"]).transformed(T_true)  # the CAD hole where the part lies
