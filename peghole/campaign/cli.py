@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from peghole.cli_common import fail
+
 
 class Backend(str, Enum):
     local = "local"
@@ -84,8 +86,7 @@ def campaign_command(
             records = run_campaign(cfg, out, workers=workers, resume=resume, backend=backend.value,
                                    ray_address=ray_address, on_record=on_record)
     except PegholeError as e:
-        err.print(f"[bold red]error:[/] {e}")
-        raise typer.Exit(code=2)
+        fail(e)
     except KeyboardInterrupt:
         err.print(f"interrupted: {len(TrialStore(out).done())} trial(s) are stored in {out}; "
                   "continue with --resume")
@@ -95,8 +96,7 @@ def campaign_command(
 
         from peghole.config import validation_message
 
-        err.print(f"[bold red]error:[/] {validation_message(e) if isinstance(e, ValidationError) else e}")
-        raise typer.Exit(code=2)
+        fail(ValueError(validation_message(e)) if isinstance(e, ValidationError) else e)
     finally:
         if stage_dir is not None:
             os.environ.pop(stages.ENV, None)
