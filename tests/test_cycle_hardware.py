@@ -54,13 +54,17 @@ def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_pa
         camera.close()
     assert len(r.views) == 3
     # the views are posed by the robot's kinematics and the file's hand-eye: the plate is found
-    # where it lies, and every hole is localized near its CAD position there
+    # where it lies, and every hole is localized near its CAD position there. Three 320×240 views
+    # of a flat plate pin it in-plane only by its edges and holes: on the simulated scan alone
+    # (poses exact) the holes come out 0.3-3.3 mm off over noise seeds 0-2 and 4 resolutions, and
+    # franky-sim's settled poses (0.3 mm, 0.1° off the plan) move that; a wrong frame anywhere on
+    # the path (hand-eye, flange, units) gives centimetres
     d = spatial.invert(T_nom) @ r.T_base_part_estimated
-    assert np.linalg.norm(d[:3, 3]) < 0.003
+    assert np.linalg.norm(d[:3, 3]) < 0.005
     est = {h.name: h for h in r.localization.holes}
     for h in plate.holes:
         assert est[h.name].localized
-        assert np.linalg.norm(est[h.name].hole.center - h.transformed(T_nom).center) < 0.003
+        assert np.linalg.norm(est[h.name].hole.center - h.transformed(T_nom).center) < 0.005
     # one outcome per hole, each with its reason (franky-sim's gripper holds nothing)
     assert [h.name for h in r.holes] == [h.name for h in plate.holes]
     for h in r.holes:
