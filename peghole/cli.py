@@ -61,7 +61,8 @@ def localize(
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
     json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON (- for stdout)"),
     out: Path | None = typer.Option(None, "--out", "--save", help="the run folder: clouds (PLY), effective config "
-                                                                  "and result (default runs/localize-<seed>)"),
+                                                                  "and result (default runs/localize-<seed>; with "
+                                                                  "--cloud/--views only when given)"),
     force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),
 ) -> None:
     """Scan a randomly placed part in simulation and localize every hole in the base frame; or, with
@@ -71,7 +72,7 @@ def localize(
         from peghole.localize_cli import localize_file_command
 
         localize_file_command(workpiece, cloud, None if views.isdigit() else Path(views), units, roi, intrinsics,
-                              seed, config, json_path)
+                              seed, config, json_path, out, force)
         return
     from peghole.run_cli import run_command
 

@@ -12,19 +12,24 @@ from peghole.errors import SensorError
 
 
 def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None, units: str | None, roi: str | None,
-                          intrinsics: Path | None, seed: int, config: Path | None, json_path: Path | None) -> None:
-    """The CLI side of `peghole localize --cloud/--views`: build the job, run it, print, --json."""
+                          intrinsics: Path | None, seed: int, config: Path | None, json_path: Path | None,
+                          out: Path | None = None, force: bool = False) -> None:
+    """The CLI side of `peghole localize --cloud/--views`: build the job, run it, print, --json;
+    ``out`` (--save/--out): a run folder claimed before the work and written whole
+    (cell.localize_file_job.write_localize_file)."""
     import json
 
     import typer
     from rich.console import Console
     from rich.table import Table
 
+    from peghole.cell.run_folder import RunFolder, check_output_file
     from peghole.cli_common import fail
     from peghole.config import load_config
     from peghole.errors import PegholeError
 
     console = Console()
+    folder = None
     try:
         job = load_config(config, FileLocalizeJob) if config else FileLocalizeJob(workpiece=workpiece)
         update = {"workpiece": workpiece, "cloud": cloud, "views": views, "seed": seed}
@@ -43,9 +48,16 @@ def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None
                 raise SensorError(f"--roi needs six numbers xmin,xmax,ymin,ymax,zmin,zmax; got {roi!r}")
             update["roi"] = vals
         job = job.model_copy(update=update)
+        check_output_file(json_path)
+        folder = RunFolder(out, force).claim() if out is not None else None
         with console.status("finding the part in the scan"):
-            report, shown = run_showing_warnings(run_localize_file, job)
+            report, shown = run_showing_warnings(run_localize_file, job, None,
+                                                 None if folder is None else folder.staging)
+        if folder is not None:
+            folder.commit({"found": report["found"], "verdict": report["verdict"]})
     except PegholeError as e:
+        if folder is not None:
+            folder.abort()
         fail(e)
     report["warnings"] = shown
     mm = lambda v: " ".join(f"{x * 1e3:8.1f}" for x in v)  # noqa: E731
@@ -85,5 +97,9 @@ def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(report, indent=2))
         console.print(f"wrote {json_path}")
+    if folder is not None:
+        console.print(f"wrote {out}/ (config.yaml, scan.ply, result.json"
+                      + (", cad_at_estimated_pose.ply" if report["found"] else "")
+                      + (", poses.yaml" if views is not None else "") + ")")
     if not report["found"]:
         raise typer.Exit(code=1)

@@ -39,10 +39,39 @@ def cli_report(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("sick") / "result.json"
     r = CliRunner().invoke(app, ["localize", "--cloud", str(DATA / "data.ply"), "--units", "mm",
-                                 "--workpiece", str(DATA / "V2D63xModel.ply"),
+                                 "--workpiece", str(DATA / "V2D63xModel.ply"), "--save", str(out.parent / "run"),
                                  "--roi", ",".join(str(v) for v in VENDOR_ROI_MM), "--seed", "0", "--json", str(out)])
     assert r.exit_code == 0, r.output
-    return json.loads(out.read_text())
+    return json.loads(out.read_text()) | {"_run": str(out.parent / "run")}
+
+
+@pytest.mark.slow
+@needs_sick
+def test_save_writes_the_run_folder_and_refuses_to_overwrite_it(cli_report):
+    """`--save` in file mode: the scan as matched (its own units, mm), the CAD at the found pose in
+    the same frame, the effective config and the report, marked complete; a second run into the
+    folder is refused before any work unless --force."""
+    import open3d as o3d
+    import yaml
+    from typer.testing import CliRunner
+
+    from peghole.cli import app
+    from peghole.perception.cloud_io import load_mesh_file
+
+    run = Path(cli_report["_run"])
+    assert sorted(p.name for p in run.iterdir()) == ["COMPLETE", "cad_at_estimated_pose.ply", "config.yaml",
+                                                     "result.json", "scan.ply"]
+    scan = np.asarray(o3d.io.read_point_cloud(str(run / "scan.ply")).points)
+    assert len(scan) > 1000 and 100 < np.abs(scan).max() < 5000  # millimetres, as the recording
+    V, _, _ = load_mesh_file(DATA / "V2D63xModel.ply")
+    cad = np.asarray(o3d.io.read_triangle_mesh(str(run / "cad_at_estimated_pose.ply")).vertices)
+    assert np.allclose(cad * 1e-3, spatial.apply(np.asarray(cli_report["T_scan_part"]), V), atol=1e-6)
+    assert json.loads((run / "result.json").read_text())["T_scan_part"] == cli_report["T_scan_part"]
+    assert yaml.safe_load((run / "config.yaml").read_text())["units"] == "mm"
+    r = CliRunner().invoke(app, ["localize", "--cloud", str(DATA / "data.ply"), "--units", "mm",
+                                 "--workpiece", str(DATA / "V2D63xModel.ply"), "--save", str(run)])
+    said = " ".join(r.output.split())
+    assert r.exit_code == 2 and "already holds a complete run" in said and "--force" in said
 
 
 def _match(points, V, F, seed):
@@ -205,9 +234,23 @@ def test_localize_views_folder_reconstructs_and_measures_rims(tmp_path):
         {"units": "mm", "intrinsics": cam.name,
          "views": [{"cloud": p.name, "T_base_cam": T.tolist()} for p, T in zip(pngs, believed)]}))
     job = FileLocalizeJob(workpiece="plate", views=tmp_path, match=SceneMatchConfig(plane_threshold_m=0.004))
-    rep = run_localize_file(job)
+    rep = run_localize_file(job, save=tmp_path / "run")
     assert rep["found"], rep["verdict"]
     assert rep["units"] == "mm" and "3 views" in rep["scan"]
+    # --save: the refined poses come out as a poses.yaml that --views reads back, the CAD at the
+    # found pose over the scan as matched, the effective config and the report
+    from peghole.perception.cloud_io import read_views
+
+    scans, units = read_views(tmp_path / "run")
+    assert units == "mm" and len(scans) == 3
+    for s, T in zip(scans, rep["T_base_cam_refined"]):
+        assert np.allclose(s.T_base_cam, T, atol=1e-9)
+    import open3d as o3d
+
+    cad = np.asarray(o3d.io.read_triangle_mesh(str(tmp_path / "run" / "cad_at_estimated_pose.ply")).vertices)
+    assert np.allclose(cad * 1e-3, spatial.apply(np.asarray(rep["T_scan_part"]), plate.mesh.vertices), atol=1e-6)
+    assert len(o3d.io.read_point_cloud(str(tmp_path / "run" / "scan.ply")).points) > 1000
+    assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["workpiece"] == "plate"
     dt, dr = pose_difference(T_world_part, np.asarray(rep["T_scan_part"]), plate.mesh.bounds.mean(0))
     assert dt < 0.002 and dr < 1.0, (dt, dr)
     for h, truth in zip(rep["holes"], plate.holes):

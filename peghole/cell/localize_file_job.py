@@ -91,8 +91,10 @@ def localize_holes(workpiece, T_scan_part: np.ndarray, points: np.ndarray, depth
     return out
 
 
-def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | None = None) -> dict:
-    """Run the job; returns the report (JSON-ready)."""
+def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | None = None,
+                      save: Path | None = None) -> dict:
+    """Run the job; returns the report (JSON-ready). ``save``: a folder to write the run's files
+    into (``write_localize_file``)."""
     from scipy.spatial.transform import Rotation
 
     from peghole.sensors.camera import View
@@ -144,7 +146,7 @@ def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | No
     t["total"] = time.perf_counter() - t0
     R = r.T_scene_model[:3, :3]
     centre = spatial.apply(r.T_scene_model, (0.5 * (V.min(0) + V.max(0)))[None])[0]
-    return {
+    report = {
         "workpiece": name,
         "workpiece_note": note,
         "scan": source,
@@ -170,6 +172,49 @@ def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | No
                    "views": h.n_views, "note": h.note} for h in holes],
         "timings_s": t | {f"match_{k}": v for k, v in r.timings_s.items()},
     } | ({} if job.views is None else {"T_base_cam_refined": [np.asarray(T).tolist() for T in T_cams_all]})
+    if save is not None:
+        write_localize_file(save, job, report, points, (V, F), scans if job.views is not None else None)
+    return report
+
+
+def write_localize_file(out: Path, job: FileLocalizeJob, report: dict, points: np.ndarray, mesh: tuple,
+                        scans: list[Scan] | None) -> list[Path]:
+    """A file-mode run's folder: the effective config, the scan as matched (``scan.ply``, the scan's
+    frame and units), the CAD mesh at the found pose (``cad_at_estimated_pose.ply``, same frame;
+    only when found), ``result.json`` (the report) and, for --views, the refined camera poses as a
+    ``poses.yaml`` that `--views` reads back (its clouds named relative to this folder)."""
+    import json
+    import os
+
+    import open3d as o3d
+    import yaml
+
+    from peghole.config import write_config
+    from peghole.perception.cloud_io import UNIT_SCALE
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    k = 1.0 / UNIT_SCALE[report["units"]]  # metres back to the scan's own units
+    files = [write_config(job, out / "config.yaml"), out / "scan.ply", out / "result.json"]
+    o3d.io.write_point_cloud(str(files[1]), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points * k)))
+    if report["found"]:
+        V, F = mesh
+        T = np.asarray(report["T_scan_part"])
+        cad = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(spatial.apply(T, V) * k),
+                                        o3d.utility.Vector3iVector(np.asarray(F, np.int32)))
+        o3d.io.write_triangle_mesh(str(out / "cad_at_estimated_pose.ply"), cad)
+        files.append(out / "cad_at_estimated_pose.ply")
+    if scans is not None:
+        spec = yaml.safe_load((Path(job.views) / "poses.yaml").read_text())
+        rel = lambda f: os.path.relpath(Path(f).resolve(), out.resolve())  # noqa: E731
+        doc = {"units": report["units"]} | ({"intrinsics": rel(Path(job.views) / spec["intrinsics"])}
+                                            if spec.get("intrinsics") else {})
+        doc |= {"views": [{"cloud": rel(s.source), "T_base_cam": T}
+                          for s, T in zip(scans, report["T_base_cam_refined"])]}
+        (out / "poses.yaml").write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+        files.append(out / "poses.yaml")
+    files[2].write_text(json.dumps(report, indent=2))
+    return files
 
 
 def show_warnings(caught) -> list[str]:
