@@ -93,9 +93,11 @@ def main() -> None:
         r0 = res[0]
         spread = [pose_difference(r0.T_scene_model, r.T_scene_model, centre) for r in res[1:]]
         found = sum(r.found for r in res)
+        amb = sum(r.ambiguous for r in res)
         cen = spatial.apply(r0.T_scene_model, centre[None])[0] * 1e3
         ru = r0.runner_up or {}
-        print(f"\n{name}: found in {found}/{a.seeds} seeds; seed 0: {r0.verdict}")
+        print(f"\n{name}: found in {found}/{a.seeds} seeds, every check passed but ambiguous (a rival within "
+              f"min_margin {c.min_margin}) in {amb}/{a.seeds}; seed 0: {r0.verdict}")
         print(f"  housing centre ({cen[0]:.1f}, {cen[1]:.1f}, {cen[2]:.1f}) mm, support {r0.support:.3f} of "
               f"{r0.region_points} region points within {r0.scene['verify_mm']:.1f} mm, RMS {r0.rmse * 1e3:.2f} mm, "
               f"overlap {r0.overlap:.3f}, free space {r0.free_space:.3f}, consensus {r0.consensus}/{r0.finalists}")
@@ -108,6 +110,20 @@ def main() -> None:
                   f"(median {np.median(dt) * 1e3:.3f} mm / {np.median(dr):.3f} deg)")
         print(f"  time per match: median {np.median(times):.2f} s (first, with the model's preparation, {times[0]:.2f} s)")
         rows.append((name, found, r0, times))
+
+    # The whole scan, no crop (issue #16): the support surfaces searched (perception.scene_regions).
+    from peghole.perception.scene_regions import find_model_anywhere
+
+    t0 = time.perf_counter()
+    r = find_model_anywhere(P, V, F, SceneMatchConfig(), 0)
+    dt, dr = pose_difference(rows[0][2].T_scene_model, r.T_scene_model, centre)
+    cen = spatial.apply(r.T_scene_model, centre[None])[0] * 1e3
+    inside = bool(np.all((cen > np.array(VENDOR_ROI_M[0::2]) * 1e3) & (cen < np.array(VENDOR_ROI_M[1::2]) * 1e3)))
+    print(f"\nno ROI (whole scan, {len(P)} points; {r.scene['regions_tried']} regions, {r.scene['candidates_examined']} "
+          f"close looks, {r.scene['candidates_found']} passing): {r.verdict}")
+    print(f"  centre ({cen[0]:.1f}, {cen[1]:.1f}, {cen[2]:.1f}) mm ({'inside' if inside else 'OUTSIDE'} the vendor's "
+          f"crop), {dt * 1e3:.0f} mm / {dr:.0f} deg from the cropped seed-0 pose; support {r.support:.3f}, overlap "
+          f"{r.overlap:.3f}, free space {r.free_space:.3f}; {time.perf_counter() - t0:.1f} s")
 
     print("\nwrong models (seed 0, the same crop):")
     from peghole.cad import load_workpiece

@@ -99,7 +99,7 @@ def localize_file_command(workpiece: str, cloud: Path | None, views: Path | None
         console.print(f"wrote {json_path}")
     if folder is not None:
         console.print(f"wrote {out}/ (config.yaml, scan.ply, result.json"
-                      + (", cad_at_estimated_pose.ply" if report["found"] else "")
+                      + (", cad_at_estimated_pose.ply" if report["found"] or report["ambiguous"] else "")
                       + (", poses.yaml" if views is not None else "") + ")")
     if not report["found"]:
         raise typer.Exit(code=1)

@@ -32,7 +32,8 @@ def sick():
 
 @pytest.fixture(scope="module")
 def cli_report(tmp_path_factory):
-    """`peghole localize --cloud ... --json` on the SICK scan, seed 0 (exit status 0 = found)."""
+    """`peghole localize --cloud ... --json` on the SICK scan in the vendor's crop, seed 0: every
+    check passes but a rival pose explains the scan as well, so the verdict is ambiguous (exit 1)."""
     from typer.testing import CliRunner
 
     from peghole.cli import app
@@ -41,7 +42,7 @@ def cli_report(tmp_path_factory):
     r = CliRunner().invoke(app, ["localize", "--cloud", str(DATA / "data.ply"), "--units", "mm",
                                  "--workpiece", str(DATA / "V2D63xModel.ply"), "--save", str(out.parent / "run"),
                                  "--roi", ",".join(str(v) for v in VENDOR_ROI_MM), "--seed", "0", "--json", str(out)])
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == 1 and "ambiguous" in r.output, r.output
     return json.loads(out.read_text()) | {"_run": str(out.parent / "run")}
 
 
@@ -83,9 +84,15 @@ def _match(points, V, F, seed):
 
 @pytest.mark.slow
 @needs_sick
-def test_housing_found_with_support_and_overlap(cli_report):
+def test_housing_pose_passes_every_check_but_a_rival_is_as_good(cli_report):
+    """The best pose passes support, RMS, overlap and free space, but a pose tens of mm and tens of
+    degrees away scores within min_margin (0.05): the scan does not pin the housing, so it is
+    reported ambiguous, with the margin, and not accepted."""
     r = cli_report
-    assert r["found"], r["verdict"]
+    assert not r["found"] and r["ambiguous"] and r["verdict"].startswith("ambiguous"), r["verdict"]
+    ru = r["runner_up"]
+    assert r["margin"] == ru["score_margin"] and ru["score_margin"] < 0.05
+    assert ru["distance_mm"] > 15 or ru["angle_deg"] > 15
     assert r["support"] >= 0.75  # most scan points in the housing's region lie on the model
     assert r["rmse_mm"] < 3.0  # scan noise is ~2 mm
     assert r["overlap"] >= 0.45  # the visible side is covered (the table hides its lower band)
@@ -113,9 +120,33 @@ def test_same_pose_for_three_seeds(sick, cli_report):
 
     for seed in (1, 2):
         r = _match(points, V, F, seed)
-        assert r.found, r.verdict
+        assert r.ambiguous and not r.found, r.verdict
         dt, dr = pose_difference(T0, r.T_scene_model, centre)
         assert dt < 1e-3 and dr < 1.0, (seed, dt, dr)
+
+
+@pytest.mark.slow
+@needs_sick
+def test_housing_found_without_a_roi_on_its_own_support_surface(sick, cli_report):
+    """No --roi (issue #16): the housing rests on a box 30 cm above the floor, not on the scan's
+    dominant plane. The support surfaces are searched (perception.scene_regions): the best pose
+    lies on the box, in the vendor's crop, within the scan's ambiguity of the cropped result, and
+    is reported ambiguous like it. With min_margin 0 (accept the better of rival poses) it is
+    found, every check passing."""
+    from peghole.perception.scene_match import SceneMatchConfig, pose_difference
+    from peghole.perception.scene_regions import find_model_anywhere
+
+    points, V, F = sick
+    centre = 0.5 * (V.min(0) + V.max(0))
+    r = find_model_anywhere(points, V, F, SceneMatchConfig(min_margin=0.0), 0)
+    assert r.found and not r.ambiguous, r.verdict
+    assert r.support >= 0.75 and r.overlap >= 0.45 and r.free_space <= 0.15
+    c = spatial.apply(r.T_scene_model, centre[None])[0] * 1e3
+    lo, hi = np.array(VENDOR_ROI_MM[0::2]), np.array(VENDOR_ROI_MM[1::2])
+    assert np.all(c > lo) and np.all(c < hi), c
+    dt, _ = pose_difference(np.asarray(cli_report["T_scan_part"]), r.T_scene_model, centre)
+    assert dt < 0.06, dt  # the cropped result's rival lies 43 mm away: one basin of this scan
+    assert r.scene["search"] == "around a support-surface candidate" and r.scene["candidates_found"] == 1
 
 
 @pytest.mark.slow

@@ -21,7 +21,8 @@ from peghole.config import HoleMeasureConfig, ReconstructConfig
 from peghole.errors import SensorError
 from peghole.perception.cloud_io import MESH_SUFFIXES, Scan, load_mesh_file, read_scan, read_views
 from peghole.perception.scan_guard import ScanBudget, guard_scan
-from peghole.perception.scene_match import SceneMatchConfig, crop_roi, find_model
+from peghole.perception.scene_match import SceneMatchConfig, crop_roi
+from peghole.perception.scene_regions import find_model_anywhere
 
 Roi = tuple[float, float, float, float, float, float]
 
@@ -135,7 +136,7 @@ def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | No
     points = guard_scan(crop_roi(points, cfg.roi_m), source, job.budget, extent, units)
     say("match")
     t1 = time.perf_counter()
-    r = find_model(points, V, F, cfg, np.random.default_rng(job.seed), origin)
+    r = find_model_anywhere(points, V, F, cfg, job.seed, origin)
     t["match"] = time.perf_counter() - t1
     holes = []
     if r.found and workpiece is not None:
@@ -153,6 +154,8 @@ def run_localize_file(job: FileLocalizeJob, progress: Callable[[str], None] | No
         "units": units,
         "seed": job.seed,
         "found": bool(r.found),
+        "ambiguous": bool(r.ambiguous),
+        "margin": None if r.runner_up is None else r.runner_up["score_margin"],
         "verdict": r.verdict,
         "T_scan_part": r.T_scene_model.tolist(),
         "part_centre_m": centre.tolist(),
@@ -181,7 +184,7 @@ def write_localize_file(out: Path, job: FileLocalizeJob, report: dict, points: n
                         scans: list[Scan] | None) -> list[Path]:
     """A file-mode run's folder: the effective config, the scan as matched (``scan.ply``, the scan's
     frame and units), the CAD mesh at the found pose (``cad_at_estimated_pose.ply``, same frame;
-    only when found), ``result.json`` (the report) and, for --views, the refined camera poses as a
+    when found or ambiguous: the best of the rival poses), ``result.json`` (the report) and, for --views, the refined camera poses as a
     ``poses.yaml`` that `--views` reads back (its clouds named relative to this folder)."""
     import json
     import os
@@ -197,7 +200,7 @@ def write_localize_file(out: Path, job: FileLocalizeJob, report: dict, points: n
     k = 1.0 / UNIT_SCALE[report["units"]]  # metres back to the scan's own units
     files = [write_config(job, out / "config.yaml"), out / "scan.ply", out / "result.json"]
     o3d.io.write_point_cloud(str(files[1]), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points * k)))
-    if report["found"]:
+    if report["found"] or report["ambiguous"]:  # the best pose, to look at
         V, F = mesh
         T = np.asarray(report["T_scan_part"])
         cad = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(spatial.apply(T, V) * k),

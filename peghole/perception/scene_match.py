@@ -94,6 +94,21 @@ class SceneMatchConfig(BaseModel):
     consensus_deg: float = Field(5.0, gt=0)
     distinct_m: float = Field(0.015, gt=0, description="a finalist this far from the winner (or distinct_deg) is a rival pose")
     distinct_deg: float = Field(15.0, gt=0)
+    min_margin: float = Field(0.05, ge=0, description="the winner's score (support + overlap - free space) must beat "
+                              "the best rival pose by this much, or the result is ambiguous (not accepted); 0: "
+                              "the settled winner is accepted whatever the rivals score")
+    # without roi_m: the part searched on every support surface too (perception.scene_regions)
+    search_regions: bool = Field(True, description="without a ROI, also search the neighbourhood of every support "
+                                                   "surface (the part may rest on a box, not on the floor)")
+    max_regions: int = Field(8, ge=1, description="support surfaces searched, largest first")
+    max_support_planes: int = Field(8, ge=1, description="planes peeled off the scan to find support surfaces")
+    patches_per_plane: int = Field(2, ge=1, description="connected patches of each plane kept as surfaces")
+    region_plane_threshold_m: float = Field(0.004, gt=0, description="plane band when peeling support surfaces")
+    min_region_points: int = Field(50, ge=3, description="a support surface holds at least this many points")
+    min_patch_width: float = Field(0.3, gt=0, description="a surface's second-largest side, over the part's extent")
+    region_margin: float = Field(0.5, ge=0, description="a surface's ROI: its box grown by this x the part's extent")
+    zoom: float = Field(0.75, gt=0, description="close look: a box of +- this x the part's extent around a candidate")
+    zoom_min_support: float = Field(0.6, ge=0, le=1, description="candidates with less support get no close look")
 
 
 @dataclass
@@ -154,6 +169,7 @@ class MatchResult:
     candidates: list[dict] = field(default_factory=list)
     timings_s: dict = field(default_factory=dict)
     runner_up: dict | None = None  # best finalist at a clearly different pose, and the score margin
+    ambiguous: bool = False  # every check passed, but the runner-up is within min_margin (not accepted)
 
 
 # ----------------------------------------------------------------------------- scene
@@ -615,13 +631,29 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
                                                    f"(need {cfg.min_inside_roi:.0%})")]
     ok = all(c[0] for c in checks)
     verdict = "found" if ok else "not found: best candidate fails " + ", ".join(c[1] for c in checks if not c[0])
+    ambiguous = ok and is_ambiguous(runner, cfg)
+    if ambiguous:
+        ok, verdict = False, ambiguity_verdict(runner, cfg)
     cands = [{"start": f[3], "coarse_score": None if np.isnan(f[4]) else round(f[4], 3),
               "support": round(f[2].support, 3), "overlap": round(f[2].overlap, 3), "rmse_mm": round(f[2].rmse * 1e3, 2),
               "free_space": round(f[2].free_space, 3), "centre_m": np.round(spatial.apply(f[1], model.centre[None])[0], 4).tolist(),
               "T_scene_model": np.round(f[1], 6).tolist()} for f in finals]
     t["total"] = time.perf_counter() - t0
     return MatchResult(ok, T, v.support, v.rmse, v.overlap, v.free_space, consensus, len(finals), v.region_points,
-                       verdict, info | {"inside_roi": v.inside_roi, "visible_points": v.visible_points}, cands, t, runner)
+                       verdict, info | {"inside_roi": v.inside_roi, "visible_points": v.visible_points}, cands, t, runner,
+                       ambiguous)
+
+
+def is_ambiguous(runner: dict | None, cfg: SceneMatchConfig) -> bool:
+    """A rival pose (clearly different) that explains the scan within ``min_margin`` of the winner."""
+    return cfg.min_margin > 0 and runner is not None and runner["score_margin"] < cfg.min_margin
+
+
+def ambiguity_verdict(runner: dict, cfg: SceneMatchConfig) -> str:
+    return (f"ambiguous: a pose {runner['distance_mm']:.0f} mm / {runner['angle_deg']:.0f} deg away explains the "
+            f"scan as well (score margin {runner['score_margin']:.3f} < min_margin {cfg.min_margin}; support "
+            f"{runner['support']:.2f}, overlap {runner['overlap']:.2f}) - the scan does not pin the pose; add views "
+            "or a denser scan (min_margin 0 accepts the settled winner)")
 
 
 def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg: SceneMatchConfig,
