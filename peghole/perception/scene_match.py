@@ -109,6 +109,7 @@ class SceneMatchConfig(BaseModel):
     region_margin: float = Field(0.5, ge=0, description="a surface's ROI: its box grown by this x the part's extent")
     zoom: float = Field(0.75, gt=0, description="close look: a box of +- this x the part's extent around a candidate")
     zoom_min_support: float = Field(0.6, ge=0, le=1, description="candidates with less support get no close look")
+    max_close_looks: int = Field(12, ge=1, description="most candidate places looked at closely")
 
 
 @dataclass

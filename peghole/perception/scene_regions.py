@@ -12,7 +12,9 @@ it, and the best pose is a wrong one elsewhere. So, without ``roi_m``:
 2. Each surface's neighbourhood (its bounding box grown by the part's extent) becomes a region of
    interest, and ``find_model`` runs there as it would inside a user's ROI (its own plane, its own
    clusters, the same verification). The whole scan is tried too, as before. Each plausible
-   candidate (support >= ``zoom_min_support``) is then looked at closely: ``find_model`` again in
+   place (a region's winner or verified finalist with support >= ``zoom_min_support``, places
+   closer than half the part's extent counted once, at most ``max_close_looks``, best first) is
+   then looked at closely: ``find_model`` again in
    a box of +-``zoom`` x the part's extent around it, where the surface under it is the plane and
    its neighbours are cut away (on the SICK scan the housing's own neighbourhood ROI, 46 cm deep,
    still held a wall and gave a pose 9 cm off at overlap 0.41; the close look finds it).
@@ -82,12 +84,18 @@ def find_model_anywhere(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
     coarse = [r for r in map(run, [None, *support_regions(P, extent, cfg)]) if r is not None]
     # ... then a close look at each plausible candidate: a ROI of the part's own size around it,
     # where its support surface is the plane and its neighbours are cut away.
+    places = []  # (score, centre) of every region's winner and verified finalists
+    for r in coarse:
+        places.append((_score(r), r.support, spatial.apply(r.T_scene_model, centre[None])[0]))
+        places += [(f["support"] + f["overlap"] - f["free_space"], f["support"],
+                    spatial.apply(np.asarray(f["T_scene_model"]), centre[None])[0]) for f in r.candidates]
     centres: list[np.ndarray] = []
     results: list[tuple[tuple[float, ...] | None, MatchResult]] = []
-    for r in sorted(coarse, key=lambda r: -_score(r)):
-        c = spatial.apply(r.T_scene_model, centre[None])[0]
-        if r.support < cfg.zoom_min_support or any(np.linalg.norm(c - q) < cfg.distinct_m for q in centres):
-            continue
+    for _, support, c in sorted(places, key=lambda x: -x[0]):
+        if support < cfg.zoom_min_support or any(np.linalg.norm(c - q) < 0.5 * extent for q in centres):
+            continue  # implausible, or a place already looked at (a close look spans +-zoom x extent)
+        if len(centres) == cfg.max_close_looks:
+            break
         centres.append(c)
         roi = tuple(np.column_stack([c - cfg.zoom * extent, c + cfg.zoom * extent]).ravel().tolist())
         z = run(roi)
