@@ -11,7 +11,7 @@ from typing import Literal, TypeVar
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from peghole.errors import ConfigError
 from peghole.sensors.noise import DepthNoise, TofNoise
@@ -93,6 +93,18 @@ class SceneConfig(_Cfg):
     fabrication_m: float = Field(0.0015, ge=0, le=0.01, description="max hole displacement of the real part vs CAD")
     placement: Literal["nominal", "anywhere"] = "nominal"
     distractors: int = Field(0, ge=0, le=8, description="other objects on the table: boxes and cylinders")
+    resting_face: str | int | None = Field(None, description="the face the part rests on: top, bottom, +x, -x, ..., or "
+                                     "a stable pose index (peghole.cad.resting); None: the part's own "
+                                     "(its YAML's resting_face / rest_normal, else the face opposite approach)")
+    faces: Literal["own", "any_stable"] = Field(
+        "own", description="anywhere: the part rests on its own face, or on any stable face drawn by its "
+                           "quasi-static probability (the localizer then tries every stable face)")
+
+    @model_validator(mode="after")
+    def _faces_need_anywhere(self):
+        if self.faces == "any_stable" and self.placement != "anywhere":
+            raise ValueError("faces: any_stable leaves no nominal pose: set placement: anywhere as well")
+        return self
 
 
 class ScanPlanConfig(_Cfg):
@@ -205,14 +217,17 @@ class LocalizeConfig(_Cfg):
     pose_margin_deg: float = 10.0
     holes: HoleMeasureConfig = HoleMeasureConfig()
     # Without a pose prior (issue #16): the part anywhere in the work area, at any yaw, on its
-    # nominal face; the table height fitted from the scan.
+    # nominal face or any stable one (rest_faces); the table height fitted from the scan.
     placement_prior: Literal["nominal", "none"] = Field(
         "nominal", description="nominal: the part lies near the nominal pose (the hypotheses and bounds above); "
                                "none: anywhere within anywhere_half_size_m of it, at any yaw")
     anywhere_half_size_m: float = Field(0.25, gt=0, description="none: half-size of the work area searched (m)")
     anywhere_yaw_step_deg: float = Field(15.0, gt=0, description="none: yaw grid of the resting hypotheses over 360 deg")
     anywhere_finalists: int = Field(6, ge=2, description="none: distinct coarse results refined and verified")
-    max_rest_tilt_deg: float = Field(10.0, ge=0, description="none: most tilt off the nominal resting face")
+    max_rest_tilt_deg: float = Field(10.0, ge=0, description="none: most tilt off a resting face")
+    rest_faces: Literal["nominal", "any_stable"] = Field(
+        "nominal", description="none: the part rests on its nominal face (the nominal pose's), or on any of its "
+                               "stable faces (peghole.cad.resting), each tried")
     max_free_space: float = Field(0.05, ge=0, le=1, description="none: most scan points the model may hide "
                                   "(seen through where it has material)")
     min_coverage: float = Field(0.5, ge=0, le=1, description="none: least share of the model's visible side "

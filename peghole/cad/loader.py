@@ -6,6 +6,9 @@ Format (lengths in ``units``; the axis is unitless)::
     mesh: bracket.stl        # STL / OBJ / PLY, relative to the YAML file
     units: mm                # required: mm or m
     approach: [0, 0, 1]      # optional: the side the part is worked from (default +z)
+    resting_face: top        # optional: the face it lies on (top, bottom, +x, ... or a stable pose
+                             # index, peghole.cad.resting), or rest_normal: [0, 0, 1], the part-frame
+                             # direction onto the table; default: the face opposite approach
     holes:                   # optional: when absent or empty, holes are detected from the mesh
       - {name: h1, center: [10, 20, 0], axis: [0, 0, 1], diameter: 8, depth: 12}
       - {name: h2, center: [30, 20, 0], axis: [0, 0, 1], diameter: 6, depth: 20,
@@ -68,6 +71,8 @@ class WorkpieceSpec(BaseModel):
     mesh: str
     units: Literal["mm", "m"]
     approach: Vec3 | None = None
+    resting_face: str | int | None = None
+    rest_normal: Vec3 | None = None
     holes: list[HoleSpec] | None = None
 
 
@@ -79,7 +84,7 @@ def _validation_message(path: Path, err: ValidationError) -> str:
         if e["loc"] == ("units",):
             fix = "add `units: mm` or `units: m` (the unit of the mesh and of every hole length)"
         elif e["type"] == "extra_forbidden":
-            fix = ("unknown key (a typo?); allowed keys: name, mesh, units, approach, holes; "
+            fix = ("unknown key (a typo?); allowed keys: name, mesh, units, approach, resting_face, rest_normal, holes; "
                    "per hole: name, center, axis, diameter, depth, through, insert_depth, insert_fraction")
         elif e["type"] == "missing":
             fix = "this key is required"
@@ -289,10 +294,37 @@ def load_yaml(path: str | os.PathLike) -> Workpiece:
         log.warning("%s: no holes annotated; detected %d from the mesh: %s — check them and add a "
                     "`holes:` list to make them explicit", path, len(holes),
                     ", ".join(f"{h.name} (d={h.diameter * 1e3:.1f} mm)" for h in holes))
+    rest = _rest_normal(path, spec, mesh, holes, approach)
     try:
-        return Workpiece(spec.name or path.stem, mesh, holes, approach)
+        return Workpiece(spec.name or path.stem, mesh, holes, approach, rest)
     except WorkpieceError as e:
         raise WorkpieceError(f"{path}: {e}") from e
+
+
+def _rest_normal(path: Path, spec: WorkpieceSpec, mesh: trimesh.Trimesh, holes: list[Hole],
+                 approach: np.ndarray) -> np.ndarray | None:
+    """The YAML's resting face as the part-frame direction onto the table (None: the default,
+    opposite approach): ``resting_face`` resolved on the mesh's stable poses, or ``rest_normal``."""
+    from peghole.cad.resting import resolve_face
+
+    if spec.resting_face is not None and spec.rest_normal is not None:
+        raise WorkpieceError(f"{path}: give resting_face or rest_normal, not both")
+    if spec.resting_face is not None:
+        try:
+            return resolve_face(mesh, spec.resting_face)
+        except WorkpieceError as e:
+            raise WorkpieceError(f"{path}: {e}") from e
+    if spec.rest_normal is None:
+        if holes_away := [h.name for h in holes if float(h.axis @ approach) < -0.5]:
+            log.warning("%s: holes %s open away from approach %s: on the face opposite approach the part lies on "
+                        "them; set `approach` to the side they open to, or `resting_face`", path, holes_away,
+                        np.round(approach, 3).tolist())
+        return None
+    n = np.asarray(spec.rest_normal, float)
+    if not np.linalg.norm(n) > 1e-9:
+        raise WorkpieceError(f"{path}: rest_normal is zero; give the part-frame direction that points down onto the "
+                             "table, e.g. [0, 0, 1] for a part lying on its top face")
+    return n / np.linalg.norm(n)
 
 
 def save_yaml(workpiece: Workpiece, path: str | os.PathLike, mesh_filename: str | None = None,
@@ -320,6 +352,7 @@ def save_yaml(workpiece: Workpiece, path: str | os.PathLike, mesh_filename: str 
         "mesh": Path(mesh_filename).as_posix(),
         "units": units,
         "approach": vec(workpiece.approach),
+        **({} if workpiece.rest_normal is None else {"rest_normal": vec(workpiece.rest_normal)}),
         "holes": [{"name": h.name, "center": vec(h.center, k), "axis": vec(h.axis),
                    "diameter": h.diameter * k, "depth": h.depth * k, "through": h.through,
                    **({} if h.insert_depth is None else {"insert_depth": h.insert_depth * k}),

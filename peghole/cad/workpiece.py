@@ -79,12 +79,15 @@ class Hole:
 @dataclass
 class Workpiece:
     """A part: mesh (metres, part frame) and its holes. ``approach`` is the side the part is seen
-    and worked from (unit vector, part frame)."""
+    and worked from (unit vector, part frame). ``rest_normal``: the part-frame direction that
+    points down onto the table when the part lies on its own resting face (None: -approach, the
+    face opposite the side it is worked from; peghole.cad.resting)."""
 
     name: str
     mesh: trimesh.Trimesh
     holes: list[Hole]
     approach: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    rest_normal: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if len(self.mesh.faces) == 0:
@@ -95,6 +98,12 @@ class Workpiece:
         names = [h.name for h in self.holes]
         if len(set(names)) != len(names):
             raise WorkpieceError(f"workpiece {self.name!r}: duplicate hole names {names}")
+        if self.rest_normal is not None:
+            n = np.asarray(self.rest_normal, dtype=np.float64).reshape(-1)
+            if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
+                raise WorkpieceError(f"workpiece {self.name!r}: rest_normal {self.rest_normal!r} must be a non-zero "
+                                     "3-vector (the part-frame direction onto the table)")
+            self.rest_normal = n / np.linalg.norm(n)
 
     def hole(self, name: str) -> Hole:
         for h in self.holes:

@@ -165,21 +165,24 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     from peghole.perception.pipeline import localize
     from peghole.perception.scan_plan import plan_scan
     from peghole.robots import Q_HOME
-    from peghole.sim.randomize import fabricate, random_placement
+    from peghole.cad.resting import own_rest
+    from peghole.sim.randomize import fabricate, random_placement, yaw_on_table
     from peghole.sim.scan import nominal_pose
 
     say = progress or (lambda s: None)
     wall0 = time.perf_counter()
     compute: dict[str, float] = {}
     rng = _draw_streams(job.seed)
-    workpiece = load_workpiece(job.scene.workpiece)
+    from peghole.cad.resting import on_face, opens_towards_table
+
+    workpiece = on_face(load_workpiece(job.scene.workpiece), job.scene.resting_face)  # on its own face or the scene's
     from peghole.perception.part_settings import derive
 
     # the scan and perception settings still at their defaults, derived from the part
     scan_cfg, perception_cfg, _ = derive(workpiece, job.camera, job.scene, job.scan, job.perception)
     job = job.model_copy(update={"scan": scan_cfg, "perception": perception_cfg})
     sc = job.scene
-    T_nom = nominal_pose(workpiece, sc)
+    T_nom, T_rest = nominal_pose(workpiece, sc), own_rest(workpiece)
     t = time.perf_counter()
     if hardware is None:  # the simulated cell: the part lands and is made at random
         T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_yaw_deg),
@@ -189,8 +192,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
             job = job.model_copy(deep=True)
             job.friction = float(rng["friction"].uniform(*job.friction_range))
         draws = {"offset_mm": [round(float(v), 2) for v in (T_true[:2, 3] - T_nom[:2, 3]) * 1e3],
-                 "yaw_deg": round(float(np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0])
-                                                   - np.arctan2(T_nom[1, 0], T_nom[0, 0]))), 2),
+                 "yaw_deg": round(float(np.degrees(yaw_on_table(T_true, T_rest) - yaw_on_table(T_nom, T_rest))), 2),
                  "friction": round(job.friction, 3), "light": job.camera.light}
         if job.hand_eye.mode == "calibrate":  # on the empty table, before the part arrives (it lies 3 m away)
             arm = SimArm(job, part, spatial.transform_from(p=[3.0, 0.0, sc.table_z_m - 1.0]), rng["cell"], rng["camera"])
@@ -273,6 +275,10 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         out.center_m, out.axis = est.hole.center.tolist(), est.hole.axis.tolist()
         if not est.localized:
             out.failure_reason = f"not localized ({est.note})"
+            continue
+        if opens_towards_table(est.hole.axis):  # the part lies on this hole: no peg is picked for it
+            out.failure_reason = (f"unreachable: opens towards the table (axis {np.round(est.hole.axis, 3).tolist()} in "
+                                  "the base frame as the part lies); rest the part on another face (resting_face)")
             continue
         say(f"{hole.name}: pick")
         try:

@@ -42,9 +42,13 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
     from the part (peghole.perception.part_settings; the report's config is the effective one);
     False runs the defaults as they are (the benchmarks' baseline)."""
     say = progress or (lambda s: None)
-    workpiece = load_workpiece(job.scene.workpiece)
+    from peghole.cad.resting import on_face
+
+    workpiece = on_face(load_workpiece(job.scene.workpiece), job.scene.resting_face)
     if job.scene.placement == "anywhere":  # a part dropped anywhere leaves no pose prior to use
         job.perception.localize.placement_prior = "none"
+    if job.scene.faces == "any_stable":  # nor a face: every stable one is tried
+        job.perception.localize.rest_faces = "any_stable"
     if derive_from_part:
         from peghole.perception.part_settings import derive
 
@@ -71,7 +75,7 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
         "registration": {"fitness": result.registration.fitness, "rmse_mm": result.registration.rmse * 1e3,
                          "candidates": result.registration.attempts, "winner": result.registration.method,
                          "pose_found": result.registration.pose_found, "ambiguous": result.registration.ambiguous,
-                         "margin": result.registration.margin,
+                         "margin": result.registration.margin, "face": result.registration.face,
                          "competitors": result.registration.competitors},
         "views_used": result.used_views,
         "timings_s": result.timings_s | {"simulated_scan": t_scan},

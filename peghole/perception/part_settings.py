@@ -74,7 +74,11 @@ def scan_distance(extent_m: float, max_offset_m: float, camera: CameraConfig) ->
 
 def part_scale(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig) -> PartScale:
     """The part's size, its smallest hole, the scan distance and the voxel for it."""
-    ext = np.asarray(workpiece.mesh.extents, float)
+    from peghole.cad.resting import own_rest
+
+    R = own_rest(workpiece)[:3, :3]  # the part as it lies: its top face is the rest frame's x-y
+    V = np.asarray(workpiece.mesh.vertices)
+    ext = np.asarray(workpiece.mesh.extents, float) if np.array_equal(R, np.eye(3)) else np.ptp(V @ R.T, axis=0)
     extent = float(ext.max())
     area = float(ext[0] * ext[1])
     distance = scan_distance(extent, scene.max_offset_m, camera)

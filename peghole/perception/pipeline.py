@@ -14,14 +14,17 @@ from peghole.cad.workpiece import Workpiece
 from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, RegistrationError, SensorError
 from peghole.perception import holes as holes_mod
-from peghole.perception.localize import (Registration, cached_model_cloud, register_anywhere, register_to_cad,
-                                         transfer_holes)
+from peghole.cad.resting import opens_towards_table
+from peghole.perception.localize import (Registration, cached_model_cloud, candidate_rests, register_anywhere,
+                                         register_to_cad, transfer_holes)
 from peghole.perception.preprocess import Region, check_view, fit_table_plane, level_on_table, preprocess_view
 from peghole.sensors.camera import View
 from peghole.perception.reconstruct import Reconstruction, reconstruct
 
 log = logging.getLogger(__name__)
 STAGES = ("preprocess", "reconstruct", "register", "holes")
+#: the note of a hole whose axis points down into the table as the part lies
+FACES_TABLE = "opens towards the table as the part lies: not measured, not reachable from above"
 
 
 @dataclass
@@ -47,11 +50,20 @@ class LocalizationResult:
         return self
 
 
-def part_region(workpiece: Workpiece, T_base_nominal: np.ndarray, max_offset: float, margin: float, table_z: float) -> Region:
-    """Vertical cylinder (base frame) that holds the part wherever a person may have dropped it."""
+def part_region(workpiece: Workpiece, T_base_nominal: np.ndarray, max_offset: float, margin: float, table_z: float,
+                any_face: bool = False) -> Region:
+    """Vertical cylinder (base frame) that holds the part wherever a person may have dropped it:
+    its footprint as it rests at the nominal pose (``any_face``: on whichever face, half its
+    bounding-box diagonal) plus the offset range and margin."""
     lo, hi = workpiece.mesh.bounds
     center = spatial.apply(T_base_nominal, ((lo + hi) / 2)[None])[0]
-    radius = 0.5 * np.linalg.norm((hi - lo)[:2]) + np.sqrt(2) * max_offset + margin
+    if any_face:
+        foot = 0.5 * float(np.linalg.norm(hi - lo))
+    else:  # the footprint in the nominal rest frame (the part frame itself for a part upright in its CAD)
+        from peghole.cad.resting import footprint_radius
+
+        foot = footprint_radius(workpiece, T_base_nominal)
+    radius = foot + np.sqrt(2) * max_offset + margin
     return Region(center, float(radius), table_z - 0.01, table_z + float(np.linalg.norm(hi - lo)) + 0.05)
 
 
@@ -126,8 +138,10 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     # 1-2. Preprocess every view, reconstruct. Without a prior the whole work area is searched and
     #      the table height is fitted from the scan.
     anywhere = cfg.localize.placement_prior == "none"
+    any_face = anywhere and cfg.localize.rest_faces == "any_stable"
     if anywhere:
-        region = part_region(workpiece, T_base_nominal, cfg.localize.anywhere_half_size_m, cfg.preprocess.crop_margin_m, 0.0)
+        region = part_region(workpiece, T_base_nominal, cfg.localize.anywhere_half_size_m, cfg.preprocess.crop_margin_m, 0.0,
+                             any_face)
         table_z = None
     else:
         region = part_region(workpiece, T_base_nominal, cfg.localize.max_offset_m, cfg.preprocess.crop_margin_m, table_z)
@@ -141,8 +155,10 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     t0 = time.perf_counter()
     say("register")
     model = cached_model_cloud(workpiece, cfg.localize.model_spacing_m)
-    if anywhere:  # the nominal pose gives only the resting face
-        registration = register_anywhere(rec.cloud, model, workpiece, T_base_nominal[:3, :3], cfg.localize, seed, viewpoint)
+    if anywhere:  # the nominal pose gives only the resting face (or, with any_stable, not even that)
+        rests = candidate_rests(workpiece, T_base_nominal[:3, :3], cfg.localize.model_spacing_m, cfg.localize.rest_faces)
+        registration = register_anywhere(rec.cloud, rests[0].model, workpiece, T_base_nominal[:3, :3], cfg.localize,
+                                         seed, viewpoint, rests)
     else:
         registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed, viewpoint)
     transferred = transfer_holes(workpiece.holes, registration.T_base_part)
@@ -155,7 +171,9 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     estimates = []
     for h in transferred:
         near = np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012
-        if near.sum() < 20:
+        if opens_towards_table(h.axis):  # the part lies on it: nothing to measure, nothing to reach
+            estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE))
+        elif near.sum() < 20:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "not_covered", 0.0, 0, float("nan"),
                                                     "the scan has no points around this hole; add a view that sees it"))
         elif cfg.localize.holes.enabled:

@@ -6,32 +6,57 @@ import numpy as np
 import trimesh
 
 from peghole import spatial
+from peghole.cad.resting import RestingPose, footprint_radius, own_rest, stable_poses  # noqa: F401 (footprint_radius: re-exported)
 from peghole.cad.workpiece import Workpiece
 
 
-def resting_pose(workpiece: Workpiece, xy: np.ndarray, yaw: float, table_z: float = 0.0) -> np.ndarray:
-    """T_base_part of the part lying on the table (lowest point on z = table_z) at (x, y), yaw."""
+def resting_pose(workpiece: Workpiece, xy: np.ndarray, yaw: float, table_z: float = 0.0,
+                 T_rest_part: np.ndarray | None = None) -> np.ndarray:
+    """T_base_part of the part lying on the table (lowest point on z = table_z) at (x, y), yaw,
+    on the face ``T_rest_part`` puts down (peghole.cad.resting; default: its own resting face,
+    which for a part worked from +z is the CAD frame upright)."""
     R = spatial.rotvec_to_matrix([0.0, 0.0, yaw])
+    R_rest = (own_rest(workpiece) if T_rest_part is None else T_rest_part)[:3, :3]
+    if not np.array_equal(R_rest, np.eye(3)):  # on another face: the rest rotation first
+        R = R @ R_rest
     zmin = float((workpiece.mesh.vertices @ R.T)[:, 2].min())
     return spatial.transform_from(R, [xy[0], xy[1], table_z - zmin])
+
+
+def yaw_on_table(T_base_part: np.ndarray, T_rest_part: np.ndarray) -> float:
+    """The yaw (rad) about the table normal of a part resting on the face of ``T_rest_part``."""
+    R = T_base_part[:3, :3] @ T_rest_part[:3, :3].T
+    return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
 def random_placement(workpiece: Workpiece, T_base_nominal: np.ndarray, rng: np.random.Generator,
                      max_offset: float, max_yaw: float, table_z: float = 0.0) -> np.ndarray:
     """A person drops the part roughly where planned: uniform offset in a square of half-size
-    ``max_offset`` (m) and yaw uniform in +-``max_yaw`` (rad) about the table normal."""
-    yaw0 = np.arctan2(T_base_nominal[1, 0], T_base_nominal[0, 0])
+    ``max_offset`` (m) and yaw uniform in +-``max_yaw`` (rad) about the table normal, on its own
+    resting face (the nominal pose's)."""
+    T_rest = own_rest(workpiece)
+    yaw0 = yaw_on_table(T_base_nominal, T_rest)
     xy = T_base_nominal[:2, 3] + rng.uniform(-max_offset, max_offset, size=2)
-    return resting_pose(workpiece, xy, yaw0 + rng.uniform(-max_yaw, max_yaw), table_z)
+    return resting_pose(workpiece, xy, yaw0 + rng.uniform(-max_yaw, max_yaw), table_z, T_rest)
+
+
+def draw_face(workpiece: Workpiece, rng: np.random.Generator) -> RestingPose:
+    """One of the part's stable resting poses, drawn with its quasi-static probability."""
+    poses = stable_poses(workpiece.mesh)
+    return poses[int(rng.choice(len(poses), p=np.array([p.probability for p in poses])))]
 
 
 def anywhere_placement(workpiece: Workpiece, T_base_nominal: np.ndarray, rng: np.random.Generator,
-                       max_offset: float = 0.25, table_z: float = 0.0) -> np.ndarray:
+                       max_offset: float = 0.25, table_z: float = 0.0, faces: str = "own") -> np.ndarray:
     """A person drops the part anywhere near the work area, at any yaw (issue #16's
     ``--placement anywhere``): offset uniform in a square of half-size ``max_offset`` (m) around the
-    nominal position, yaw uniform in [0, 2 pi), resting on its nominal face."""
+    nominal position, yaw uniform in [0, 2 pi), resting on its own face (``faces='own'``) or on
+    any stable face drawn by its probability (``'any_stable'``; the face is drawn after the
+    offset and yaw, so ``own`` keeps its stream of draws)."""
     xy = T_base_nominal[:2, 3] + rng.uniform(-max_offset, max_offset, size=2)
-    return resting_pose(workpiece, xy, rng.uniform(0.0, 2.0 * np.pi), table_z)
+    yaw = rng.uniform(0.0, 2.0 * np.pi)
+    T_rest = draw_face(workpiece, rng).T_rest_part if faces == "any_stable" else None
+    return resting_pose(workpiece, xy, yaw, table_z, T_rest)
 
 
 def random_distractors(rng: np.random.Generator, n: int, T_base_nominal: np.ndarray, half_size: float,
@@ -71,7 +96,8 @@ def fabricate(workpiece: Workpiece, rng: np.random.Generator, max_deviation: flo
     while the CAD stays as drawn - the deviation that only a direct hole measurement removes.
     """
     if max_deviation <= 0:
-        return Workpiece(workpiece.name, workpiece.mesh.copy(), list(workpiece.holes), workpiece.approach)
+        return Workpiece(workpiece.name, workpiece.mesh.copy(), list(workpiece.holes), workpiece.approach,
+                         workpiece.rest_normal)
     V = np.array(workpiece.mesh.vertices, dtype=np.float64)
     holes = []
     for h in workpiece.holes:
@@ -88,4 +114,4 @@ def fabricate(workpiece: Workpiece, rng: np.random.Generator, max_deviation: flo
         V += w[:, None] * delta
         holes.append(h.moved(h.center + delta))
     mesh = trimesh.Trimesh(V, np.array(workpiece.mesh.faces), process=False)
-    return Workpiece(workpiece.name, mesh, holes, workpiece.approach)
+    return Workpiece(workpiece.name, mesh, holes, workpiece.approach, workpiece.rest_normal)

@@ -15,7 +15,8 @@ from peghole.sensors.camera import View
 from peghole.perception.scan_plan import plan_scan
 from peghole.sensors.camera import Intrinsics
 from peghole.sensors.render import RaycastScene
-from peghole.sim.randomize import anywhere_placement, fabricate, random_distractors, random_placement, resting_pose
+from peghole.sim.randomize import (anywhere_placement, fabricate, footprint_radius, random_distractors, random_placement,
+                                   resting_pose)
 
 
 @dataclass
@@ -30,6 +31,8 @@ class SimulatedScan:
 
 
 def nominal_pose(workpiece: Workpiece, scene: SceneConfig) -> np.ndarray:
+    """T_base_part of the nominal placement: at the nominal place and yaw, on the part's own
+    resting face (``peghole.cad.resting.on_face`` applies ``scene.resting_face`` to the part)."""
     return resting_pose(workpiece, np.array(scene.nominal_xy_m), np.radians(scene.nominal_yaw_deg), scene.table_z_m)
 
 
@@ -45,12 +48,13 @@ def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig
     pose_errors = CameraPoseErrors() if pose_errors is None else pose_errors
     T_nom = nominal_pose(workpiece, scene)
     if T_base_part_true is None and scene.placement == "anywhere":
-        T_base_part_true = anywhere_placement(workpiece, T_nom, rng, scene.max_offset_m, scene.table_z_m)
+        T_base_part_true = anywhere_placement(workpiece, T_nom, rng, scene.max_offset_m, scene.table_z_m,
+                                              scene.faces)
     elif T_base_part_true is None:
         T_base_part_true = random_placement(workpiece, T_nom, rng, scene.max_offset_m,
                                             np.radians(scene.max_yaw_deg), scene.table_z_m)
     if scene.distractors and not distractors:  # drawn only then: scans without them keep their draws
-        radius = 0.5 * float(np.linalg.norm(np.ptp(workpiece.mesh.vertices, axis=0)[:2]))
+        radius = footprint_radius(workpiece, T_base_part_true)
         distractors = random_distractors(rng, scene.distractors, T_nom, scene.max_offset_m, T_base_part_true, radius,
                                          scene.table_z_m)
     part = fabricate(workpiece, rng, scene.fabrication_m)

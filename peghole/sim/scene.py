@@ -10,7 +10,7 @@ Built once per trial from a ``SceneSpec`` (pure data, SI units) and compiled by 
   actuators (the robot compensates gravity, and its torque limits clip the sum).
 * Sites: ``flange`` (Franka's F frame), ``peg_tip`` (the peg's true tip frame, z out of the
   tip), ``camera`` (the eye-in-hand mount).
-* The part: a heightfield of its top surface (the part frame's z up), with a pocket under each
+* The part: a heightfield of its top surface as it lies (its rest frame: z up, ``rest_frame``), with a pocket under each
   hole module, and one hole module per hole at the hole's *true* pose (``modules.py``).
 * Contact options of DESIGN.md: 1 ms step, Newton, ``ccd_tolerance`` 1e-10, stiff
   solref/solimp, margin = gap = 0.
@@ -159,6 +159,8 @@ def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
     bore (the map's blurred rim is gone)."""
     X, Y = np.meshgrid(xs, ys)
     for hole in workpiece.holes:
+        if hole.axis[2] < 0.0:  # it opens towards the table: the top stays whole above it
+            continue
         geo = module_geometry(hole, spec)
         T = hole.frame()
         corners = []
@@ -171,6 +173,24 @@ def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
         inside = np.hypot(X - c[0], Y - c[1]) <= reach
         H[inside] = np.minimum(H[inside], corners[:, 2].min() - 0.002)
     return H
+
+
+def rest_frame(T_base_part: np.ndarray) -> np.ndarray:
+    """T_rest_part: the rotation taking the part frame to the frame it lies in on the table (z up,
+    the smallest turn from the part's own z; identity for a part upright in its CAD frame), so that
+    T_base_part = T_base_rest · T_rest_part with T_base_rest a yaw about the table normal."""
+    from peghole.cad.resting import rest_rotation
+
+    return spatial.transform_from(rest_rotation(T_base_part[:3, :3].T @ np.array([0.0, 0.0, -1.0])))
+
+
+def _rested(workpiece: Workpiece, T_rest_part: np.ndarray) -> Workpiece:
+    """The part's mesh and holes in its rest frame (the heightfield is of its top as it lies)."""
+    from dataclasses import replace
+
+    mesh = workpiece.mesh.copy()
+    mesh.apply_transform(T_rest_part)
+    return replace(workpiece, mesh=mesh, holes=[h.transformed(T_rest_part) for h in workpiece.holes])
 
 
 def _set_arm(spec_mj, scene: SceneSpec) -> None:
@@ -264,8 +284,11 @@ def build_spec(scene: SceneSpec):
     table.contype, table.conaffinity = WORK_BIT, ROBOT_BIT
     table.rgba = (0.45, 0.35, 0.25, 1.0)
 
-    # the rest of the part: its top surface as a heightfield, pocketed under the modules
-    wp = scene.workpiece
+    # the rest of the part: its top surface as a heightfield, pocketed under the modules. The
+    # map is of the part as it lies (its rest frame: z up), the body at T_base_rest.
+    T_rest_part = rest_frame(scene.T_base_part)
+    wp = scene.workpiece if np.array_equal(T_rest_part, np.eye(4)) else _rested(scene.workpiece, T_rest_part)
+    T_base_body = scene.T_base_part @ spatial.invert(T_rest_part)
     xs, ys, H = top_surface(wp, scene.hfield_cell)
     H = _pocket(xs, ys, H, wp, scene)
     z0, z1 = float(H.min()), float(H.max())
@@ -277,16 +300,16 @@ def build_spec(scene: SceneSpec):
     hf.userdata = ((H - z0) / max(z1 - z0, 1e-4)).ravel().tolist()
     part = world.add_body()
     part.name = "part"
-    part.pos = scene.T_base_part[:3, 3]
-    part.quat = quat_wxyz(scene.T_base_part[:3, :3])
+    part.pos = T_base_body[:3, 3]
+    part.quat = quat_wxyz(T_base_body[:3, :3])
     g = part.add_geom()
     g.name, g.type, g.hfieldname = "part_surface", mujoco.mjtGeom.mjGEOM_HFIELD, hf.name
     g.pos = [0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1]), z0]
     g.contype, g.conaffinity = SURFACE_BIT, PEG_BIT
     g.rgba = (0.25, 0.25, 0.3, 1.0)
     scene.material.apply(g)
-    for hole in wp.holes:
-        T_part_hole = hole.frame()
+    for hole_cad, hole in zip(scene.workpiece.holes, wp.holes):
+        T_part_hole = T_rest_part @ hole_cad.frame()  # the CAD's hole frame, as the part lies
         b = part.add_body()
         b.name = f"hole_{hole.name}"
         b.pos, b.quat = T_part_hole[:3, 3], quat_wxyz(T_part_hole[:3, :3])
