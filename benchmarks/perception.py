@@ -7,6 +7,14 @@ the seed's configuration (camera-0 anchoring, CAD transfer only, RANSAC only) as
     python benchmarks/perception.py --trials 20             # perception alone (no hand-eye error)
     python benchmarks/perception.py --trials 20 --hand-eye  # plus 1 mm / 0.3 deg shared error
     python benchmarks/perception.py --trials 20 --seed-size # 8 x 480x240 = 921,600 points
+    python benchmarks/perception.py --trials 8 --faces any_stable --workpiece panel plate zoo:plate:0 zoo:bracket:0 \
+        --json out.json                                      # any face up (issue #17), prior-free
+
+``--faces any_stable``: the part dropped anywhere (+-25 cm, any yaw) on any of its stable faces,
+drawn by their quasi-static probability (peghole.cad.resting); localized without a prior over
+every stable face, beside today's prior-free search on the nominal face only, on the same scans.
+A gross failure: the cell raised (not found), a hole not localized, or one more than 5 mm off;
+"accepted wrong": a gross hole on a pose reported found and not ambiguous.
 """
 
 from __future__ import annotations
@@ -48,16 +56,24 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
     job.scene.workpiece = workpiece
     n_holes = len(load_workpiece(workpiece).holes)
     err, cad_err, axis, gross, times = [], [], [], 0, {s: [] for s in (*STAGES, "total")}
+    per_trial = []
     for k in range(trials):
         seed = seed0 + k
         try:
             rep = cell.run(job, seed).report
         except PegholeError as e:
             gross += n_holes
+            per_trial.append({"seed": seed, "failed": str(e)[:200], "gross_holes": n_holes})
             print(f"  trial {k}: failed: {str(e)[:120]}", file=sys.stderr)
             continue
         for s in times:
             times[s].append(rep["timings_s"][s])
+        bad = sum(1 for h in rep["holes"] if not h["localized"] or h["error_mm"] > GROSS_MM)
+        reg = rep.get("registration", {})
+        per_trial.append({"seed": seed, "face_true": rep.get("face_true"), "face_found": reg.get("face"),
+                          "ambiguous": reg.get("ambiguous"), "gross_holes": bad,
+                          "errors_mm": [h["error_mm"] for h in rep["holes"]],
+                          "accepted_wrong": bool(bad and reg.get("pose_found") and not reg.get("ambiguous"))})
         for h in rep["holes"]:
             if not h["localized"] or h["error_mm"] > GROSS_MM:
                 gross += 1
@@ -68,8 +84,8 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
                 err.append(h["error_mm"])
                 axis.append(h["axis_error_deg"])
             cad_err.append(h["cad_error_mm"])
-    return dict(err=np.array(err), cad=np.array(cad_err), axis=np.array(axis), gross=gross,
-                times={s: np.array(v) for s, v in times.items()})
+    return dict(err=np.array(err), cad=np.array(cad_err), axis=np.array(axis), gross=gross, n_holes=n_holes,
+                times={s: np.array(v) for s, v in times.items()}, trials=per_trial)
 
 
 def row(name: str, a: np.ndarray) -> str:
@@ -78,14 +94,55 @@ def row(name: str, a: np.ndarray) -> str:
     return f"{name:<34} {a.mean():8.2f} {np.median(a):8.2f} {a.max():8.2f}"
 
 
+def faces_config(job: LocalizeJob) -> LocalizeJob:
+    """Today's prior-free search on the same scans: the nominal face only."""
+    j = job.model_copy(deep=True)
+    j.perception.localize.rest_faces = "nominal"
+    return j
+
+
+def report(results: dict, trials: int) -> None:
+    for name, r in results.items():
+        print(f"\n== {name}")
+        print(f"{'metric':<34} {'mean':>8} {'median':>8} {'max':>8}")
+        print(row("hole position error (mm)", r["err"]))
+        print(row("  CAD transfer only (mm)", r["cad"]))
+        print(row("axis error (deg)", r["axis"]))
+        for s, v in r["times"].items():
+            print(row(f"time {s} (s)", v))
+        print(f"gross failures (> {GROSS_MM:.0f} mm or not localized): {r['gross']} of {trials * r['n_holes']} holes")
+        faced = [t for t in r["trials"] if t.get("face_true") not in (None, "nominal")]
+        if any(t.get("face_true") for t in r["trials"]):
+            bad_other = sum(1 for t in faced if t["gross_holes"])
+            print(f"  on another face than the nominal: {len(faced)} trials, {bad_other} with a gross hole; "
+                  f"accepted wrong (found, not ambiguous): {sum(t.get('accepted_wrong', False) for t in r['trials'])}; "
+                  f"ambiguous: {sum(bool(t.get('ambiguous')) for t in r['trials'])}")
+    if len(results) == 2:
+        (na, a), (nb, b) = results.items()
+        print(f"\n== ratios {na} / {nb} (same run)")
+        for key, label in (("err", "mean hole error"), ("axis", "mean axis error")):
+            if len(a[key]) and len(b[key]):
+                print(f"{label:<34} {a[key].mean() / b[key].mean():8.2f}")
+        if len(a["times"]["total"]) and len(b["times"]["total"]):
+            print(f"{'median total time':<34} {np.median(a['times']['total']) / np.median(b['times']['total']):8.2f}")
+
+
 def main() -> None:
+    import json
+    import os
+    import platform
+    import subprocess
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed0", type=int, default=1000)
-    ap.add_argument("--workpiece", default="panel")
+    ap.add_argument("--workpiece", nargs="+", default=["panel"])
     ap.add_argument("--hand-eye", action="store_true", help="add the shared 1 mm / 0.3 deg camera error")
     ap.add_argument("--seed-size", action="store_true", help="8 views of 480x240 (921,600 points, the seed's size)")
+    ap.add_argument("--faces", choices=("own", "any_stable"), default="own",
+                    help="any_stable: dropped anywhere on any stable face, localized without a prior (issue #17)")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                     help="override a config field, e.g. perception.reconstruct.anchor=fit")
     ap.add_argument("-v", "--verbose", action="store_true", help="print every hole worse than 2 mm")
@@ -97,6 +154,9 @@ def main() -> None:
         job.camera_pose.hand_eye = PoseError()
     if args.seed_size:
         job.camera.width, job.camera.height = 480, 240
+    if args.faces == "any_stable":
+        job.scene.placement = "anywhere"
+        job.scene.faces = "any_stable"
     for item in args.set:
         path, value = item.split("=", 1)
         *parents, leaf = path.split(".")
@@ -104,35 +164,42 @@ def main() -> None:
         for name in parents:
             obj = getattr(obj, name)
         setattr(obj, leaf, yaml.safe_load(value))
-    print(f"perception benchmark: {args.trials} placements of {args.workpiece} (+-{job.scene.max_offset_m * 1e3:.0f} mm, "
-          f"+-{job.scene.max_yaw_deg:.0f} deg), fabrication {job.scene.fabrication_m * 1e3:.1f} mm, "
-          f"{job.scan.n_views} x {job.camera.width}x{job.camera.height} views, light {job.camera.light}, camera error "
-          f"shared {job.camera_pose.hand_eye.translation_m * 1e3:.1f} mm/{job.camera_pose.hand_eye.rotation_deg:.2f} deg"
-          f" + per view {job.camera_pose.per_view.translation_m * 1e3:.1f} mm/{job.camera_pose.per_view.rotation_deg:.2f}"
-          " deg (RMS)")
-    modes = [("peghole", job)] + ([] if args.no_baseline else [("seed-like baseline", seed_config(job))])
-    results = {}
-    for name, j in modes:
-        t0 = time.perf_counter()
-        results[name] = run(j, args.trials, args.seed0, args.workpiece)
-        print(f"  [{name}: {time.perf_counter() - t0:.0f} s wall]", file=sys.stderr)
-    for name, r in results.items():
-        print(f"\n== {name}")
-        print(f"{'metric':<34} {'mean':>8} {'median':>8} {'max':>8}")
-        print(row("hole position error (mm)", r["err"]))
-        print(row("  CAD transfer only (mm)", r["cad"]))
-        print(row("axis error (deg)", r["axis"]))
-        for s, v in r["times"].items():
-            print(row(f"time {s} (s)", v))
-        print(f"gross failures (> {GROSS_MM:.0f} mm or not localized): {r['gross']} of {args.trials * 3}")
-    if len(results) == 2:
-        a, b = results["peghole"], results["seed-like baseline"]
-        print("\n== ratios peghole / baseline (same run)")
-        for key, label in (("err", "mean hole error"), ("axis", "mean axis error")):
-            if len(a[key]) and len(b[key]):
-                print(f"{label:<34} {a[key].mean() / b[key].mean():8.2f}")
-        print(f"{'median total time':<34} {np.median(a['times']['total']) / np.median(b['times']['total']):8.2f}")
-    print(f"\npeak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    wall0, cpu0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
+    out = {}
+    for workpiece in args.workpiece:
+        place = ("anywhere (+-25 cm, any yaw), any stable face" if args.faces == "any_stable" else
+                 f"+-{job.scene.max_offset_m * 1e3:.0f} mm, +-{job.scene.max_yaw_deg:.0f} deg")
+        print(f"\n######## perception benchmark: {args.trials} placements of {workpiece} ({place}), fabrication "
+              f"{job.scene.fabrication_m * 1e3:.1f} mm, "
+              f"{job.scan.n_views} x {job.camera.width}x{job.camera.height} views, light {job.camera.light}, camera error "
+              f"shared {job.camera_pose.hand_eye.translation_m * 1e3:.1f} mm/{job.camera_pose.hand_eye.rotation_deg:.2f} deg"
+              f" + per view {job.camera_pose.per_view.translation_m * 1e3:.1f} mm/{job.camera_pose.per_view.rotation_deg:.2f}"
+              " deg (RMS)")
+        if args.faces == "any_stable":
+            modes = [("prior-free, every stable face", job)] + (
+                [] if args.no_baseline else [("prior-free, nominal face only (before)", faces_config(job))])
+        else:
+            modes = [("peghole", job)] + ([] if args.no_baseline else [("seed-like baseline", seed_config(job))])
+        results = {}
+        for name, j in modes:
+            t0 = time.perf_counter()
+            results[name] = run(j, args.trials, args.seed0, workpiece)
+            print(f"  [{name}: {time.perf_counter() - t0:.0f} s wall]", file=sys.stderr)
+        report(results, args.trials)
+        out[workpiece] = {name: {"gross": r["gross"], "holes": args.trials * r["n_holes"], "err_mm": r["err"].tolist(),
+                                 "cad_err_mm": r["cad"].tolist(), "trials": r["trials"]} for name, r in results.items()}
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    wall, cpu, load1 = time.perf_counter() - wall0, time.process_time() - cpu0, os.getloadavg()
+    print(f"\nwall {wall:.0f} s, CPU {cpu:.0f} s, load average {load0[0]:.2f} -> {load1[0]:.2f}, peak resident memory "
+          f"{rss:.0f} MB")
+    if args.json:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent).stdout.strip()
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"argv": sys.argv[1:], "commit": commit, "cpu": platform.processor()
+                                         or platform.machine(), "cpu_count": os.cpu_count(), "wall_s": wall,
+                                         "cpu_s": cpu, "load_average": [load0, load1], "peak_rss_mib": rss,
+                                         "results": out}, indent=1, default=float))
 
 
 if __name__ == "__main__":

@@ -225,9 +225,10 @@ class LocalizeConfig(_Cfg):
     anywhere_yaw_step_deg: float = Field(15.0, gt=0, description="none: yaw grid of the resting hypotheses over 360 deg")
     anywhere_finalists: int = Field(6, ge=2, description="none: distinct coarse results refined and verified")
     max_rest_tilt_deg: float = Field(10.0, ge=0, description="none: most tilt off a resting face")
-    rest_faces: Literal["nominal", "any_stable"] = Field(
-        "nominal", description="none: the part rests on its nominal face (the nominal pose's), or on any of its "
-                               "stable faces (peghole.cad.resting), each tried")
+    rest_faces: Literal["auto", "nominal", "any_stable"] = Field(
+        "auto", description="none: the part rests on its nominal face (the nominal pose's), or on any of its "
+                            "stable faces (peghole.cad.resting), each tried; auto: any_stable where the scene "
+                            "says scene.faces: any_stable (the localize cell), else nominal")
     max_free_space: float = Field(0.05, ge=0, le=1, description="none: most scan points the model may hide "
                                   "(seen through where it has material)")
     min_coverage: float = Field(0.5, ge=0, le=1, description="none: least share of the model's visible side "

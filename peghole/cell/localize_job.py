@@ -42,13 +42,13 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
     from the part (peghole.perception.part_settings; the report's config is the effective one);
     False runs the defaults as they are (the benchmarks' baseline)."""
     say = progress or (lambda s: None)
-    from peghole.cad.resting import on_face
+    from peghole.cad.resting import face_of, on_face
 
     workpiece = on_face(load_workpiece(job.scene.workpiece), job.scene.resting_face)
     if job.scene.placement == "anywhere":  # a part dropped anywhere leaves no pose prior to use
         job.perception.localize.placement_prior = "none"
-    if job.scene.faces == "any_stable":  # nor a face: every stable one is tried
-        job.perception.localize.rest_faces = "any_stable"
+    if job.perception.localize.rest_faces == "auto":  # nor a face, when it may lie on any: every stable one is tried
+        job.perception.localize.rest_faces = "any_stable" if job.scene.faces == "any_stable" else "nominal"
     if derive_from_part:
         from peghole.perception.part_settings import derive
 
@@ -77,6 +77,7 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
                          "pose_found": result.registration.pose_found, "ambiguous": result.registration.ambiguous,
                          "margin": result.registration.margin, "face": result.registration.face,
                          "competitors": result.registration.competitors},
+        "face_true": face_of(workpiece, scan.T_base_part_true),
         "views_used": result.used_views,
         "timings_s": result.timings_s | {"simulated_scan": t_scan},
         "T_base_part_estimated": result.T_base_part.tolist(),
