@@ -69,6 +69,8 @@ def _part_yamls(folder: Path) -> None:
     variant("depth_negative", depth=-1.0)
     variant("axis_not_unit", axis=[0.0, 0.0, 2.0])
     variant("centre_off", center=[10.0, 30.0, 40.0])
+    (folder / "resting_lid.yaml").write_text(yaml.safe_dump(good | {"resting_face": "lid"}))
+    (folder / "resting_both.yaml").write_text(yaml.safe_dump(good | {"resting_face": "top", "rest_normal": [0, 0, 1]}))
 
 
 def _cfg(place: Path, name: str, text: str) -> str:
@@ -166,6 +168,14 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     ("part-depth-negative", ["localize", "--workpiece", "{d}/parts/depth_negative.yaml"], 2, ["depth"]),
     ("part-axis-not-unit", ["localize", "--workpiece", "{d}/parts/axis_not_unit.yaml"], 2, ["has length 2"]),
     ("part-centre-off", ["localize", "--workpiece", "{d}/parts/centre_off.yaml"], 2, ["from the mesh surface"]),
+    ("part-resting-face-unknown", ["localize", "--workpiece", "{d}/parts/resting_lid.yaml"], 2,
+     ["'lid' is not a face", "stable pose index"]),
+    ("part-resting-face-and-normal", ["localize", "--workpiece", "{d}/parts/resting_both.yaml"], 2,
+     ["resting_face or rest_normal, not both"]),
+    ("localize-faces-without-anywhere", ["localize", "--config", "CFG:faces_nominal.yaml"], 2,
+     ["faces: any_stable", "placement: anywhere"]),
+    ("localize-scene-face-impossible", ["run", "--cell", "localize", "--set", "scene.resting_face=+q"], 2,
+     ["'+q' is not a face"]),
     ("part-insert-axis-into-material", ["insert", "--workpiece", "{d}/parts/axis_into_material.yaml"], 2,
      ["points into the material"]),
     ("part-arm-diameter-500", ["run", "--workpiece", "{d}/parts/diameter_500.yaml"], 2, ["larger than the whole part"]),
@@ -224,6 +234,7 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
 CONFIGS = {
     "insert_unknown.yaml": "colour: red\n",
     "arm_anywhere.yaml": "scene: {placement: anywhere}\n",
+    "faces_nominal.yaml": "scene: {faces: any_stable}\n",
     "insert_old.yaml": "clearance_mm: 0.5\n",
     "localize_old.yaml": "scene: {shared_error_m: 0.001}\n",
     "localize_tilt.yaml": "scene: {max_tilt_deg: 10}\n",

@@ -103,3 +103,27 @@ def test_a_symmetric_part_is_reported_ambiguous_with_the_competing_pose():
     poses = [reg.T_base_part] + [np.asarray(c["T_base_part"]) for c in reg.competitors]
     err = [np.linalg.norm(spatial.apply(T, wp.holes[0].center[None])[0] - h_true) for T in poses]
     assert min(err) < 4e-3, err
+
+
+@pytest.mark.parametrize("workpiece,face,seed", [("zoo:plate:1", "+z", 7), ("zoo:bracket:0", "+y", 7)])
+@pytest.mark.slow
+def test_part_found_on_another_stable_face(workpiece, face, seed):
+    """Issue #17: the part dropped on a face other than its nominal one (the zoo plate upside down,
+    the bracket lying on the back of its wall), at a known pose: with ``rest_faces: any_stable`` every
+    stable face is tried and the drawn pose comes back, unambiguous. (Searched on the nominal face
+    only, the upside-down zoo plate was taken for its mirror image, holes 38 mm off, margin 0.13.)"""
+    from peghole.cad import load_workpiece
+    from peghole.cad.resting import stable_poses
+    from peghole.sim.randomize import resting_pose
+
+    wp = load_workpiece(workpiece)
+    job = _job("plate")
+    job.perception.localize.rest_faces = "any_stable"
+    rest = next(p for p in stable_poses(wp.mesh) if p.name == face)
+    T_true = resting_pose(wp, np.array([0.62, 0.08]), 1.1, 0.0, rest.T_rest_part)
+    scan = _survey(wp, job, seed, T_true=T_true)
+    res = localize(scan.views, wp, scan.T_base_part_nominal, 0.0, job.perception, seed)
+    reg = res.registration
+    assert reg.face == face and reg.pose_found and not reg.ambiguous, (reg.face, reg.margin)
+    dt, dr = spatial.pose_error(res.T_base_part, T_true)
+    assert dt < 4e-3 and np.degrees(dr) < 2.0, (dt, np.degrees(dr))
