@@ -56,6 +56,10 @@ def localize(
     placement: str | None = typer.Option(None, help="nominal: near the nominal pose (+-offset, +-yaw); anywhere: "
                                                     "any yaw within +-offset, no pose prior for the localizer"),
     distractors: int | None = typer.Option(None, help="other objects on the table (boxes, cylinders)"),
+    faces: str | None = typer.Option(None, help="with --placement anywhere: own (the part on its own resting face) or "
+                                                "any_stable (any stable face, drawn by its probability; all tried)"),
+    resting_face: str | None = typer.Option(None, "--resting-face", help="the face the part lies on: top, bottom, +x, "
+                                            "..., or a stable pose index (default: the part's own)"),
     hand_eye_error_mm: float | None = typer.Option(None, help="RMS translation error of the believed hand-eye (mm)"),
     hand_eye_error_deg: float | None = typer.Option(None, help="RMS rotation error of the believed hand-eye (deg)"),
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
@@ -83,7 +87,7 @@ def localize(
     options = {"--workpiece": workpiece, "--views": int(views), "--light": None if light is None else light.value,
                "--max-offset-mm": max_offset_mm, "--max-yaw-deg": max_yaw_deg, "--fabrication-mm": fabrication_mm,
                "--hand-eye-error-mm": hand_eye_error_mm, "--hand-eye-error-deg": hand_eye_error_deg,
-               "--placement": placement, "--distractors": distractors}
+               "--placement": placement, "--distractors": distractors, "--faces": faces, "--resting-face": resting_face}
     run_command("localize", seed, config, out, json_path, [], options, {}, force)
 
 
@@ -155,6 +159,9 @@ def run(
     placement: str | None = typer.Option(None, help="localize: nominal (near the nominal pose) or anywhere (any yaw, "
                                                     "no pose prior)"),
     distractors: int | None = typer.Option(None, help="localize: other objects on the table"),
+    faces: str | None = typer.Option(None, help="localize, with --placement anywhere: own or any_stable (any stable face)"),
+    resting_face: str | None = typer.Option(None, "--resting-face", help="arm, localize: the face the part lies on: top, "
+                                            "bottom, +x, ..., or a stable pose index (default: the part's own)"),
     force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),
 ) -> None:
     """Run one trial of a cell (in simulation unless --robot says otherwise). Exit status 0: it did
@@ -165,7 +172,8 @@ def run(
                "--views": views, "--hand-eye": hand_eye, "--hole": hole, "--position-error-mm": position_error_mm,
                "--axis-error-deg": axis_error_deg, "--pattern": None if pattern is None else pattern.value,
                "--renderer": renderer, "--segmenter": segmenter, "--placement": placement, "--distractors": distractors,
-               "--calibration": None if calibration is None else str(calibration)}
+               "--calibration": None if calibration is None else str(calibration), "--faces": faces,
+               "--resting-face": resting_face}
     if calibration is not None and hand_eye is None:
         options["--hand-eye"] = "file"
     run_command(cell, seed, config, out, json_path, sets, options, {"--robot": robot, "--camera": camera, "--rerun": rerun,
