@@ -211,9 +211,10 @@ def footprint_radius(workpiece, T_base_part: np.ndarray) -> float:
 
 def face_of(workpiece, T_base_part: np.ndarray, tol_deg: float = 5.0) -> str:
     """The name of the face the part lies on at ``T_base_part``: ``nominal`` for its own resting
-    face (within 1 deg), else the nearest stable pose's name within ``tol_deg``, else ``tilted``."""
+    face (within ``tol_deg``: the panel's stable bottom is 1.8 deg off its CAD's), else the nearest
+    stable pose's name within ``tol_deg``, else ``tilted``."""
     down = np.asarray(T_base_part)[:3, :3].T @ np.array([0.0, 0.0, -1.0])
-    if spatial.angle_between(down, rest_normal(workpiece)) < np.radians(1.0):
+    if spatial.angle_between(down, rest_normal(workpiece)) < np.radians(tol_deg):
         return "nominal"
     best = min(stable_poses(workpiece.mesh), key=lambda p: spatial.angle_between(p.normal, down))
     return best.name if spatial.angle_between(best.normal, down) < np.radians(tol_deg) else "tilted"

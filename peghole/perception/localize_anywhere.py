@@ -29,10 +29,12 @@ class Rest:
     model: object  # open3d PointCloud, part frame
 
 
-def candidate_rests(workpiece: Workpiece, R_base_nominal: np.ndarray, spacing: float, faces: str) -> list[Rest]:
+def candidate_rests(workpiece: Workpiece, R_base_nominal: np.ndarray, spacing: float, faces: str,
+                    apart_deg: float = 10.0) -> list[Rest]:
     """The rests ``register_anywhere`` tries: the nominal one (``R_base_nominal``), and with
-    ``faces='any_stable'`` every other stable pose of the mesh (peghole.cad.resting), each turned
-    by the nominal yaw, with the model cloud of the side that faces up."""
+    ``faces='any_stable'`` every other stable pose of the mesh (peghole.cad.resting) more than
+    ``apart_deg`` (the search's tilt tolerance) from those already taken, each turned by the
+    nominal yaw, with the model cloud of the side that faces up."""
     up0 = R_base_nominal.T @ np.array([0.0, 0.0, 1.0])
     rests = [Rest("nominal", R_base_nominal, cached_model_cloud(workpiece, spacing, up0))]
     if faces != "any_stable":
@@ -40,9 +42,11 @@ def candidate_rests(workpiece: Workpiece, R_base_nominal: np.ndarray, spacing: f
     from peghole.cad.resting import stable_poses
 
     R_yaw = R_base_nominal @ own_rest(workpiece)[:3, :3].T  # the nominal yaw about the table normal
+    ups = [up0]
     for p in stable_poses(workpiece.mesh):
-        if spatial.angle_between(p.up, up0) < np.radians(1.0):
-            continue  # the nominal face itself
+        if min(spatial.angle_between(p.up, u) for u in ups) <= np.radians(apart_deg):
+            continue  # the nominal face itself, or one the tilt tolerance already covers
+        ups.append(p.up)
         R = R_yaw @ p.T_rest_part[:3, :3]
         rests.append(Rest(p.name, R, cached_model_cloud(workpiece, spacing, p.up)))
     return rests
@@ -101,7 +105,8 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
 
     Candidates, per rest: the resting pose at every ``anywhere_yaw_step_deg`` about the table
     normal on the centroid of every part-sized cluster of the scene, FPFH + RANSAC (``retries``
-    seeds, the seed's method) and Open3D's FGR on the same features against that rest's model;
+    seeds on the nominal face, one on the others; the seed's method) and Open3D's FGR on the same
+    features against that rest's model;
     each gets the coarse ICP and must stay on its face (within ``max_rest_tilt_deg``). The best
     ``anywhere_finalists`` distinct results (plus the best of every other face) and four slides
     around the best get the fine ICP; each is then verified on the full scan against its face's
@@ -141,7 +146,7 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         for c, idx in enumerate(_part_sized_clusters(src, dst, v, rest.R_base_rest)):  # objects may stand beside it
             for j, T in enumerate(_yaw_hypotheses(src.select_by_index(idx), dst, rest.R_base_rest, yaws)):
                 consider(f"{pre}c{c}yaw{np.degrees(yaws[j]):.0f}", T, k)
-        for j in range(cfg.retries):
+        for j in range(cfg.retries if k == 0 else 1):  # another face: one RANSAC run (the yaw grid wins mostly)
             g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,
                                    mutual_filter=True, seed=seed * 7919 + j + 1000 * k)
             consider(f"{pre}ransac{j}", np.asarray(g.transformation), k)

@@ -156,7 +156,8 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     say("register")
     model = cached_model_cloud(workpiece, cfg.localize.model_spacing_m)
     if anywhere:  # the nominal pose gives only the resting face (or, with any_stable, not even that)
-        rests = candidate_rests(workpiece, T_base_nominal[:3, :3], cfg.localize.model_spacing_m, cfg.localize.rest_faces)
+        rests = candidate_rests(workpiece, T_base_nominal[:3, :3], cfg.localize.model_spacing_m, cfg.localize.rest_faces,
+                                cfg.localize.max_rest_tilt_deg)
         registration = register_anywhere(rec.cloud, rests[0].model, workpiece, T_base_nominal[:3, :3], cfg.localize,
                                          seed, viewpoint, rests)
     else:
