@@ -49,3 +49,19 @@ def test_a_part_resting_upside_down_is_localized_and_inserted(tmp_path):
     for h in inserted:
         assert h["depth_mm"] >= 0.8 * 12.0 and h["error_mm"] < 4.0, h  # the 12 mm plate's through holes
         assert np.asarray(h["axis"])[2] > 0.99  # inserted along the hole's own axis, up in the base frame
+
+
+@pytest.mark.slow
+def test_holes_under_the_part_are_reported_and_never_tried(tmp_path):
+    """The same plate laid on its CAD -z face (``scene.resting_face: bottom``; its corner block
+    tilts it): every hole opens towards the table, each is reported unreachable with the reason
+    and no peg is picked."""
+    job = CycleJob(scene={"workpiece": str(flipped_plate(tmp_path)), "resting_face": "bottom"}, seed=2, record=False)
+    job.scan.n_views = 4
+    job.camera.width, job.camera.height = 320, 240
+    job.perception.localize.ransac_iterations = 20000
+    r = run_cycle(job)
+    assert all(spatial.rotate(r.T_base_part_true, h.axis)[2] < -0.9 for h in r.workpiece.holes)
+    for h in r.holes:
+        assert not h.inserted and h.failure_reason.startswith("unreachable: opens towards the table"), h.failure_reason
+    assert not [p for p in r.timeline if p["phase"] == "pick"]
