@@ -15,8 +15,13 @@ from peghole.cad.workpiece import Workpiece
 from peghole.config import LocalizeConfig
 from peghole.errors import RegistrationError
 from peghole.perception.localize import Registration, _yaw_hypotheses, cached_model_cloud
-from peghole.perception.registration import (icp_point_to_plane_o3d, ransac_on_features, surface_noise,
-                                             verify_along_rays, voxel_fpfh)
+from peghole.perception.registration import (
+    icp_point_to_plane_o3d,
+    ransac_on_features,
+    surface_noise,
+    verify_along_rays,
+    voxel_fpfh,
+)
 
 
 @dataclass

@@ -6,7 +6,7 @@ import numpy as np
 import trimesh
 
 from peghole import spatial
-from peghole.cad.resting import RestingPose, footprint_radius, own_rest, stable_poses  # noqa: F401 (footprint_radius: re-exported)
+from peghole.cad.resting import RestingPose, own_rest, stable_poses
 from peghole.cad.workpiece import Workpiece
 
 

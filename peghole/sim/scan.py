@@ -15,8 +15,8 @@ from peghole.sensors.camera import View
 from peghole.perception.scan_plan import plan_scan
 from peghole.sensors.camera import Intrinsics
 from peghole.sensors.render import RaycastScene
-from peghole.sim.randomize import (anywhere_placement, fabricate, footprint_radius, random_distractors, random_placement,
-                                   resting_pose)
+from peghole.cad.resting import footprint_radius
+from peghole.sim.randomize import anywhere_placement, fabricate, random_distractors, random_placement, resting_pose
 
 
 @dataclass
