@@ -174,3 +174,13 @@ def test_the_simulated_cell_lays_the_part_on_its_face(tmp_path):
 def test_a_hole_opening_towards_the_table_is_refused_in_the_cycle_terms():
     assert opens_towards_table([0, 0, -1]) and opens_towards_table([0.5, 0, -0.5])
     assert not opens_towards_table([0, 0, 1]) and not opens_towards_table([1, 0, 0])
+
+
+def test_the_insert_cell_refuses_a_hole_under_the_part(tmp_path):
+    from peghole.cell.registry import load
+    from peghole.errors import InsertionRefused
+
+    cell = load("insert")
+    cfg = cell.config.model_validate({"workpiece": str(_flipped_block(tmp_path, resting_face="bottom")), "hole": "t1"})
+    with pytest.raises(InsertionRefused, match="'t1' opens towards the table as the part lies"):
+        cell.run(cfg, 0)

@@ -93,6 +93,14 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     hole = workpiece.hole(hole_name)  # refuses unknown names with the list of holes
     wcfg = job.workcell
     # refused here, before any motion, when the peg and gripper cannot insert this hole
+    from peghole.cad.resting import opens_towards_table, own_rest
+    from peghole.errors import InsertionRefused
+
+    axis_rest = own_rest(workpiece)[:3, :3] @ hole.axis  # the axis as the part lies (the cell turns it only in yaw)
+    if opens_towards_table(axis_rest):
+        raise InsertionRefused(f"hole {hole_name!r} opens towards the table as the part lies (axis "
+                               f"{np.round(axis_rest, 3).tolist()} on the table); rest the part on another face "
+                               "(resting_face in its YAML)")
     plan = plan_for(hole, wcfg, job.skill, workpiece.mesh)
     skill_cfg = plan.skill_config(job.skill)
     min_depth_m = plan.success_m if job.min_depth_m is None else job.min_depth_m
