@@ -14,7 +14,6 @@ stays in --out.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -23,20 +22,22 @@ import numpy as np
 
 from peghole.campaign.config import CampaignConfig
 from peghole.campaign.runner import run_campaign
+from peghole.config import parse_set
 
 SEED = {"success": "94.2 % (99/105)", "search_mean": "~5 s", "error_mean": "~4 mm", "error_max": "16.5 mm",
         "vision": "~14 s", "first_peg": "137 s (2 min 17 s)", "cycle": "—"}
 
 
 def _overrides(items: list[str]) -> dict:
+    """``--set PATH=VALUE`` items (parsed as `peghole run --set` parses them) as a nested dict."""
     out: dict = {}
     for item in items:
-        key, _, value = item.partition("=")
+        key, value = parse_set(item)
         node = out
         *parents, leaf = key.split(".")
         for part in parents:
             node = node.setdefault(part, {})
-        node[leaf] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
+        node[leaf] = value
     return out
 
 

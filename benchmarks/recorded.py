@@ -53,25 +53,12 @@ def machine() -> dict:
 
 
 def run_measured(cmd: list[str], timeout_s: float = 900) -> dict:
-    """Run a command; its exit code, wall time, peak RSS (wait4) and the last lines it printed."""
-    env = os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "200"}
-    t0 = time.perf_counter()
-    with tempfile.TemporaryFile() as log:
-        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
-        deadline = time.time() + timeout_s
-        while True:
-            pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.time() > deadline:
-                p.kill()
-            time.sleep(0.05)
-        wall = time.perf_counter() - t0
-        log.seek(0)
-        out = log.read().decode(errors="replace")
-    return {"rc": os.waitstatus_to_exitcode(status), "wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime,
-            "peak_rss_mb": ru.ru_maxrss / 1024,
-            "output": [line for line in out.splitlines() if line.strip()][-6:]}
+    """Run a command; its exit code, wall time, CPU time, peak RSS (its own VmHWM) and the last
+    lines it printed (peghole.campaign.execute.run_measured, as tests/test_recorded.py)."""
+    from peghole.campaign.execute import run_measured as measured
+
+    r = measured(cmd, os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "200"}, str(ROOT), timeout_s)
+    return r | {"output": [line for line in r["output"].splitlines() if line.strip()][-6:]}
 
 
 def simulate(scene: str, n: int, seed: int, error_mm: float, error_deg: float):

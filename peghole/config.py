@@ -271,6 +271,20 @@ def read_yaml(path: str | Path, error: type[Exception], what: str, hint: str = "
         raise error(f"{what} {path} is not valid YAML: {e}") from None
 
 
+def parse_set(item: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` of a ``--set`` option -> (dotted field path, value parsed as YAML: numbers,
+    booleans, lists and null as such, anything else a string)."""
+    import yaml
+
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: give FIELD=VALUE, e.g. --set skill.search.pattern=lissajous")
+    path, value = item.split("=", 1)
+    try:
+        return path.strip(), yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {item!r}: {value!r} is not a value (a number, true/false, [a, b] or text)") from None
+
+
 def validation_message(e: ValidationError) -> str:
     """A pydantic error as one line per wrong field: ``field.path: what (got value)``."""
     out = []

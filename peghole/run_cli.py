@@ -28,7 +28,7 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
     from peghole.cell.registry import load
     from peghole.cell.run_folder import RunFolder, check_output_file, write_text_atomic
     from peghole.cli_common import fail
-    from peghole.config import load_config
+    from peghole.config import load_config, parse_set
     from peghole.errors import PegholeError
 
     console = Console(stderr=json_path is not None and str(json_path) == "-")  # stdout is the JSON then
@@ -41,7 +41,7 @@ def run_command(cell: str, seed: int, config: Path | None, out: Path | None, jso
         if extra:
             raise _refuse(extra[0], c)
         base = load_config(config, c.config) if config else None
-        cfg = c.configure(base, given, dict(_parse_set(s) for s in sets))
+        cfg = c.configure(base, given, dict(parse_set(s) for s in sets))
         folder = out or Path(c.default_folder.format(cell=c.name, seed=seed))
         check_output_file(json_path)
         video = runtime.get("--video")
@@ -122,17 +122,6 @@ def _refuse_video():
     from peghole.errors import ConfigError
 
     return ConfigError("--video films the simulated workcell; a real cell (--robot franka://...) has none to film")
-
-
-def _parse_set(item: str) -> tuple[str, Any]:
-    import yaml
-
-    from peghole.errors import ConfigError
-
-    if "=" not in item:
-        raise ConfigError(f"--set {item!r}: give FIELD=VALUE, e.g. --set skill.search.pattern=lissajous")
-    path, value = item.split("=", 1)
-    return path.strip(), yaml.safe_load(value)
 
 
 def _run_with_progress(c, cfg, seed: int, console, hardware):

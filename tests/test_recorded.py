@@ -8,9 +8,7 @@ wait4, so "bounded memory" is measured on the command a user runs.
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -26,35 +24,13 @@ from peghole.perception.scan_guard import ScanBudget, ScanCheckError, ScanWarnin
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _hwm_mb(pid: int) -> float:
-    """The process's own peak resident memory (VmHWM of its address space, reset at exec: unlike
-    ru_maxrss, it does not carry the forking test process's size), 0 when it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
-
-
 def run_cli(*args: str, timeout_s: float = 600) -> tuple[int, str, float]:
     """(exit code, stdout + stderr, peak RSS in MB) of `python -m peghole.cli ARGS`."""
-    env = os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "400"}
-    p = subprocess.Popen([sys.executable, "-m", "peghole.cli", *args], stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, env=env, cwd=ROOT)
-    deadline = time.time() + timeout_s
-    peak = 0.0
-    while True:
-        peak = max(peak, _hwm_mb(p.pid))
-        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-        if pid:
-            break
-        if time.time() > deadline:
-            p.kill()
-        time.sleep(0.02)
-    out = p.stdout.read().decode(errors="replace")
-    return os.waitstatus_to_exitcode(status), out, peak
+    from peghole.campaign.execute import run_measured
+
+    r = run_measured([sys.executable, "-m", "peghole.cli", *args], os.environ | {"PYTHONPATH": str(ROOT), "COLUMNS": "400"},
+                     str(ROOT), timeout_s)
+    return r["rc"], r["output"], r["peak_rss_mb"]
 
 
 @pytest.fixture(scope="module")

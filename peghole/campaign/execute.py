@@ -52,18 +52,53 @@ def reset_peak_rss() -> bool:
         return False
 
 
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process since the last reset (or since it started), MiB."""
+def vm_hwm_mb(pid: int | str = "self") -> float:
+    """Peak resident memory of a process (its VmHWM, MiB: since the last reset or exec - unlike
+    ru_maxrss it does not carry the size of the process that forked it); 0 when it is gone."""
     try:
-        with open("/proc/self/status") as f:
+        with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith("VmHWM:"):
                     return int(line.split()[1]) / 1024.0
     except OSError:
         pass
+    return 0.0
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process since the last reset (or since it started), MiB."""
+    hwm = vm_hwm_mb()
+    if hwm:
+        return hwm
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_measured(cmd: list[str], env: dict | None = None, cwd: str | None = None,
+                 timeout_s: float = 900) -> dict:
+    """Run a command: its exit code, wall time, CPU time (wait4), peak RSS (its own VmHWM, polled
+    every 20 ms) and everything it printed (stdout + stderr). Killed past ``timeout_s``."""
+    import subprocess
+    import tempfile
+
+    t0 = time.perf_counter()
+    peak = 0.0
+    with tempfile.TemporaryFile() as log:
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=cwd)
+        deadline = time.time() + timeout_s
+        while True:
+            peak = max(peak, vm_hwm_mb(p.pid))
+            pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.time() > deadline:
+                p.kill()
+            time.sleep(0.02)
+        log.seek(0)
+        out = log.read().decode(errors="replace")
+    return {"rc": os.waitstatus_to_exitcode(status), "wall_s": time.perf_counter() - t0,
+            "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mb": peak, "output": out}
 
 
 _CODE: tuple[str, str] | None = None
