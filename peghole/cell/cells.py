@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from peghole.cell.registry import _num, hole_result
+from peghole.cell.registry import hole_result
+from peghole.cell.report import json_number
 
 # --------------------------------------------------------------------------- arm: the FR3 cycle
 
@@ -90,11 +91,11 @@ def insert_summary(result) -> dict:
 def insert_record(result) -> dict:
     r = result
     hole = hole_result(r.hole, r.success, inserted=r.success, search_s=r.search_s, failure_reason=r.failure_reason,
-                       depth_mm=_num(r.depth_mm), peak_force_n=_num(r.peak_force_n),
-                       peak_true_force_n=_num(r.peak_true_force_n), position_error_mm=_num(r.position_error_mm),
-                       axis_error_deg_given=_num(r.axis_error_deg))
-    return {"holes": [hole], "draws": {}, "detail": {"real_time_factor": _num(r.real_time_factor),
-                                                     "contact_cpu_real_time_factor": _num(r.contact_cpu_real_time_factor)},
+                       depth_mm=json_number(r.depth_mm), peak_force_n=json_number(r.peak_force_n),
+                       peak_true_force_n=json_number(r.peak_true_force_n), position_error_mm=json_number(r.position_error_mm),
+                       axis_error_deg_given=json_number(r.axis_error_deg))
+    return {"holes": [hole], "draws": {}, "detail": {"real_time_factor": json_number(r.real_time_factor),
+                                                     "contact_cpu_real_time_factor": json_number(r.contact_cpu_real_time_factor)},
             "timings_s": {"sim": r.sim_s, "wall": r.wall_s, "cpu": r.cpu_s}}
 
 
@@ -158,8 +159,8 @@ def gantry_record(rep: dict) -> dict:
         holes.append(hole_result(f"peg_{p['shape']}", p["inserted"], localized=peg["found"] and hole["found"],
                                  inserted=p["inserted"], error_mm=peg["position_error_mm"],
                                  plane_error_mm=peg["position_error_mm"], failure_reason=p["error"],
-                                 angle_error_deg=_num(peg.get("angle_error_deg")),
-                                 hole_error_mm=_num(hole.get("position_error_mm"))))
+                                 angle_error_deg=json_number(peg.get("angle_error_deg")),
+                                 hole_error_mm=json_number(hole.get("position_error_mm"))))
     return {"holes": holes, "draws": {}, "detail": {"n_commands": rep["n_commands"]},
             "timings_s": {"match": rep["match_time_s"], "wall": rep["wall_s"]}}
 
@@ -197,8 +198,8 @@ def plug_record(rep: dict) -> dict:
     hole = hole_result("bore", bool(rep.get("success", False)), localized=True, inserted=rep.get("success"),
                        error_mm=rep["hole_error_mm"], axis_error_deg=rep["axis_error_deg"],
                        search_s=ins.get("search_s"), failure_reason=ins.get("failure_reason"),
-                       pose_error_mm=_num(rep["pose_translation_error_mm"]),
-                       pose_error_deg=_num(rep["pose_rotation_error_deg"]), mask_dice=_num(rep["mask_dice"]))
+                       pose_error_mm=json_number(rep["pose_translation_error_mm"]),
+                       pose_error_deg=json_number(rep["pose_rotation_error_deg"]), mask_dice=json_number(rep["mask_dice"]))
     return {"holes": [hole], "draws": {}, "detail": {"segmenter": rep["segmenter"]},
             "timings_s": dict(rep["timings_s"])}
 
@@ -251,14 +252,14 @@ def localize_record(run) -> dict:
             h["name"], h["localized"], localized=h["localized"], error_mm=h["error_mm"] if h["localized"] else None,
             plane_error_mm=float(np.linalg.norm(plane)) * 1e3 if h["localized"] else None,
             axis_error_deg=h["axis_error_deg"], failure_reason=None if h["localized"] else (h["note"] or "not localized"),
-            center_m=h["estimate_m"], axis=h["axis_estimate"], source=h["source"], cad_error_mm=_num(h["cad_error_mm"]), confidence=_num(h["confidence"]),
-            fabrication_mm=_num(float(np.linalg.norm(truth - cad_true.center)) * 1e3), note=h["note"]))
+            center_m=h["estimate_m"], axis=h["axis_estimate"], source=h["source"], cad_error_mm=json_number(h["cad_error_mm"]), confidence=json_number(h["confidence"]),
+            fabrication_mm=json_number(float(np.linalg.norm(truth - cad_true.center)) * 1e3), note=h["note"]))
     dxy = (T_true[:2, 3] - T_nom[:2, 3]) * 1e3
     dyaw = np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0]) - np.arctan2(T_nom[1, 0], T_nom[0, 0]))
     return {
         "holes": holes,
-        "draws": {"light": report["config"]["camera"]["light"], "offset_mm": [_num(v, 2) for v in dxy],
-                  "yaw_deg": _num((dyaw + 180.0) % 360.0 - 180.0, 2)},
+        "draws": {"light": report["config"]["camera"]["light"], "offset_mm": [json_number(v, 2) for v in dxy],
+                  "yaw_deg": json_number((dyaw + 180.0) % 360.0 - 180.0, 2)},
         "pose": {k: report["registration"][k] for k in ("pose_found", "ambiguous", "margin")},
         "detail": {"workpiece": report["workpiece"], "registration": report["registration"],
                    "views_used": report["views_used"], "T_base_part_true": report["T_base_part_true"],

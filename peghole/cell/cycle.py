@@ -30,6 +30,7 @@ from peghole import spatial
 from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.cell.cycle_config import CycleJob, HandEyeBelief
+from peghole.cell.report import json_number
 from peghole.control.motion import ik, ik_any
 from peghole.errors import PegholeError, RobotError
 
@@ -82,7 +83,7 @@ class CycleResult:
     def metrics(self) -> dict:
         """metrics.json: ``holes`` and ``timings_s`` (robot and compute, per phase)."""
         def num(x):
-            return None if x is None or not np.isfinite(x) else round(float(x), 4)
+            return json_number(x, 4)
 
         first = next((h for h in self.holes if h.inserted), None)
         t_first = None

@@ -20,7 +20,6 @@ so that the command line stays fast.
 from __future__ import annotations
 
 import importlib
-import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
+from peghole.cell.report import json_number
 from peghole.errors import ConfigError
 
 Progress = Callable[[str], None]
@@ -103,13 +103,6 @@ def _set_path(doc: dict, path: str, value: Any, what: str) -> None:
     d[keys[-1]] = value
 
 
-def _num(x: float | None, digits: int = 6) -> float | None:
-    """A JSON-safe float (NaN and inf become None)."""
-    if x is None or not math.isfinite(x):
-        return None
-    return round(float(x), digits)
-
-
 def hole_result(name: str, success: bool, *, localized: bool | None = None, inserted: bool | None = None,
                 error_mm: float | None = None, plane_error_mm: float | None = None,
                 axis_error_deg: float | None = None, search_s: float | None = None,
@@ -120,8 +113,8 @@ def hole_result(name: str, success: bool, *, localized: bool | None = None, inse
     neighbourhood (the seed's position error); ``search_s`` the duration of the search phase (None
     where there is none)."""
     return {"name": name, "success": bool(success), "localized": localized, "inserted": inserted,
-            "error_mm": _num(error_mm), "plane_error_mm": _num(plane_error_mm),
-            "axis_error_deg": _num(axis_error_deg), "search_s": _num(search_s),
+            "error_mm": json_number(error_mm), "plane_error_mm": json_number(plane_error_mm),
+            "axis_error_deg": json_number(axis_error_deg), "search_s": json_number(search_s),
             "failure_reason": failure_reason, **extra}
 
 

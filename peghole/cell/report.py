@@ -58,6 +58,14 @@ class Report(BaseModel):
         return self.model_dump(mode="json", by_alias=True)
 
 
+def json_number(x: Any, digits: int = 6) -> float | None:
+    """A JSON-safe float rounded to ``digits`` (None, NaN and inf become None) - the one rounding
+    rule of every result peghole writes."""
+    if x is None or not math.isfinite(x):
+        return None
+    return round(float(x), digits)
+
+
 def _clean(x: Any) -> Any:
     """JSON-safe: numpy to Python, floats rounded to 6 digits, NaN/inf to None."""
     try:
@@ -70,7 +78,7 @@ def _clean(x: Any) -> Any:
     except ImportError:  # pragma: no cover
         pass
     if isinstance(x, float):
-        return round(x, 6) if math.isfinite(x) else None
+        return json_number(x)
     if isinstance(x, dict):
         return {str(k): _clean(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):

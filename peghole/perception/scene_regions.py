@@ -18,8 +18,9 @@ it, and the best pose is a wrong one elsewhere. So, without ``roi_m``:
    a box of +-``zoom`` x the part's extent around it, where the surface under it is the plane and
    its neighbours are cut away (on the SICK scan the housing's own neighbourhood ROI, 46 cm deep,
    still held a wall and gave a pose 9 cm off at overlap 0.41; the close look finds it).
-3. The close looks' verified results are pooled: poses closer than ``distinct_m`` / ``distinct_deg`` are one
-   result (the best kept). One verified pose: found, with the runner-up taken over every region.
+3. The close looks' verified results (and the coarse ones that passed) are pooled: poses whose
+   centres lie within half the part's extent are one place (the best kept; its rivals there are
+   the runner-up). One verified pose: found, with the runner-up taken over every region.
    Two or more verified poses apart: the scan holds the part twice (or a wrong pose passes the
    checks as well as the right one) - reported as ``found twice`` with where, never one of them
    picked.
@@ -81,11 +82,11 @@ def find_model_anywhere(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
         return find_model(P, V, faces, cfg.model_copy(update={"roi_m": roi}), np.random.default_rng(rng_seed), origin)
 
     # 2. Every surface's neighbourhood (and the whole scan): a candidate pose each ...
-    coarse = [r for r in map(run, [None, *support_regions(P, extent, cfg)]) if r is not None]
+    coarse = [(roi, r) for roi in [None, *support_regions(P, extent, cfg)] if (r := run(roi)) is not None]
     # ... then a close look at each plausible candidate: a ROI of the part's own size around it,
     # where its support surface is the plane and its neighbours are cut away.
     places = []  # (score, centre) of every region's winner and verified finalists
-    for r in coarse:
+    for _, r in coarse:
         places.append((_score(r), r.support, spatial.apply(r.T_scene_model, centre[None])[0]))
         places += [(f["support"] + f["overlap"] - f["free_space"], f["support"],
                     spatial.apply(np.asarray(f["T_scene_model"]), centre[None])[0]) for f in r.candidates]
@@ -101,15 +102,18 @@ def find_model_anywhere(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
         z = run(roi)
         if z is not None:
             results.append((roi, z))
+    # The coarse results that passed count too (a close look can cut a large part's edge away).
+    results += [(roi, r) for roi, r in coarse if r.found or r.ambiguous]
     if not results:
-        results = [(None, coarse[0])] if coarse else []
+        results = sorted(coarse, key=lambda x: -_score(x[1]))[:1]
     if not results:
         return find_model(P, V, faces, cfg, np.random.default_rng(rng_seed), origin)
+    # 3. One passing pose per place (centres half the part's extent apart are one place; rival
+    #    poses at one place are the runner-up's business).
     found: list[tuple[tuple[float, ...] | None, MatchResult]] = []
+    where = lambda r: spatial.apply(r.T_scene_model, centre[None])[0]  # noqa: E731
     for roi, r in sorted((x for x in results if x[1].found or x[1].ambiguous), key=lambda x: -_score(x[1])):
-        if all(max(pose_difference(r.T_scene_model, f.T_scene_model, centre)[0] / cfg.distinct_m,
-                   pose_difference(r.T_scene_model, f.T_scene_model, centre)[1] / cfg.distinct_deg) > 1.0
-               for _, f in found):
+        if all(np.linalg.norm(where(r) - where(f)) > 0.5 * extent for _, f in found):
             found.append((roi, r))
     ranked = sorted(results, key=lambda x: (-x[1].found, -_score(x[1])))
     roi, best = (found or ranked)[0]
@@ -130,9 +134,8 @@ def find_model_anywhere(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
         best.found = not best.ambiguous
         best.verdict = ambiguity_verdict(best.runner_up, cfg) if best.ambiguous else "found"
     if len(found) > 1:
-        where = "; ".join(f"({', '.join(f'{v * 1e3:.0f}' for v in spatial.apply(f.T_scene_model, centre[None])[0])}) mm"
-                          for _, f in found)
+        places_mm = "; ".join(f"({', '.join(f'{v * 1e3:.0f}' for v in where(f))}) mm" for _, f in found)
         best.found = False
-        best.verdict = (f"found twice: {len(found)} poses pass every check, centred at {where}; the scan holds "
+        best.verdict = (f"found twice: {len(found)} poses pass every check, centred at {places_mm}; the scan holds "
                         "the part more than once (or a look-alike) - give --roi to choose one")
     return best
