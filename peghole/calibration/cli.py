@@ -41,7 +41,7 @@ class DistortionOpt(str, Enum):
 def _target(kind: TargetOpt | None, cols: int | None, rows: int | None, square_mm: float | None,
             marker_mm: float | None, pitch_mm: float | None, default=None):
     """A target spec from the CLI options (a data set's own target when none is given)."""
-    from peghole.calibration.targets import ChessboardTarget, CharucoTarget, CircleGridTarget
+    from peghole.calibration.targets import CharucoTarget, ChessboardTarget, CircleGridTarget
 
     if kind is None and default is not None:
         if pitch_mm is not None and default.kind == "circle_grid":
@@ -105,12 +105,11 @@ def intrinsics_command(
     import warnings
 
     import numpy as np
+    from pydantic import ValidationError
     from rich.console import Console
     from rich.table import Table
 
     from peghole.calibration.intrinsics import IntrinsicsConfig, calibrate_intrinsics, image_size_of
-    from pydantic import ValidationError
-
     from peghole.calibration.io import load_images, save_calibration
     from peghole.errors import PegholeError
 
@@ -231,13 +230,12 @@ def hand_eye_command(
     import warnings
 
     import numpy as np
+    from pydantic import ValidationError
     from rich.console import Console
     from rich.table import Table
 
     from peghole.calibration import io
     from peghole.calibration.intrinsics import image_size_of
-    from pydantic import ValidationError
-
     from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, report_figures
     from peghole.errors import PegholeError
 
@@ -409,8 +407,12 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
     from scipy.spatial.transform import Rotation
 
     from peghole.calibration import io
-    from peghole.calibration.pipeline import (ROBOT_CONVENTIONS, TARGET_CONVENTIONS, apply_convention,
-                                              calibrate_pose_pairs)
+    from peghole.calibration.pipeline import (
+        ROBOT_CONVENTIONS,
+        TARGET_CONVENTIONS,
+        apply_convention,
+        calibrate_pose_pairs,
+    )
     from peghole.errors import PegholeError
 
     try:

@@ -27,10 +27,10 @@ from peghole import spatial
 from peghole.calibration.handeye import Mount, check_mount
 from peghole.calibration.poses import PosePlan, PosePlanConfig, plan_poses
 from peghole.calibration.render import render_target
-from peghole.sensors.optics import RenderConfig
 from peghole.calibration.targets import ChessboardTarget, Target
 from peghole.robots.fr3 import Q_HOME, FR3Model
 from peghole.sensors.camera import Intrinsics
+from peghole.sensors.optics import RenderConfig
 
 #: The seed-000 cell's nominal (CAD) eye-in-hand mount: the camera beside the hand, its optical
 #: axis along the flange z, turned −45° about it (as the workcell's scene places it).

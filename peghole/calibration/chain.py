@@ -1,0 +1,365 @@
+"""The refinements after the closed forms (seed 002's chain, what OpenCV lacks): X and Y refined
+through the chain X⁻¹ G_i⁻¹ Y on every station with a robust loss —
+
+* ``refine_chain``: on the pixels of every target point (with the robot's poses as measurements
+  too: the bundle adjustment, noise levels from variance components);
+* ``refine_pose_loop``: pose pairs without image points, on the pose loop (translation + angle ×
+  a length, isotropic), or whitened by the loop residual's covariance in the camera frame
+  (``weighting="covariance"``: PnP's depth along the optical axis is its worst direction);
+* ``filter_refined``: seed 002's leave-one-out filter (Fig. 4) on the refined chain's RMS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from peghole import spatial
+from peghole.calibration.handeye import (
+    LOOP_LENGTH_SCALE_M,
+    HandEyeSolution,
+    Mount,
+    _loop_inputs,
+    _orthonormalize,
+    chain_residuals,
+    chain_target_poses,
+)
+from peghole.errors import CalibrationError
+
+# --- the chain refinement after the closed forms ---------------------------------------------------
+#: the loss of the refinements (scipy.optimize.least_squares): soft_l1 = sqrt(1 + r²) − 1, quadratic
+#: below f_scale and linear above, so that a bad station pulls with a constant force
+ROBUST_LOSS = "soft_l1"
+#: pose-loop refinement: an angle error θ counts as θ · L metres, the displacement of a point L from
+
+
+@dataclass(frozen=True)
+class ChainFit:
+    """X and Y refined through the chain X⁻¹ G_i⁻¹ Y on every station.
+
+    ``kind`` ``"reprojection"``: the pixel error of every target point (``rms`` and ``station`` in
+    px, RMS over the station's points; ``K``/``dist`` the intrinsics used, refined when asked);
+    ``"pose-loop"``: the chain's target pose against the measured one per station (``rms`` and
+    ``station`` in metres: translation and L·angle together, ``station_t_m``/``station_r_rad`` apart).
+    ``f_scale`` is where the robust loss turns linear (px or m)."""
+
+    solution: HandEyeSolution
+    kind: str
+    rms: float
+    station: np.ndarray
+    f_scale: float
+    K: np.ndarray | None = None
+    dist: np.ndarray | None = None
+    station_t_m: np.ndarray | None = None
+    station_r_rad: np.ndarray | None = None
+    length_scale_m: float = LOOP_LENGTH_SCALE_M
+    robot_sigma: tuple[float, float] | None = None  # bundle adjustment: the robot's noise (m, rad)
+    px_sigma: float | None = None
+
+
+def _corrected(T0: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """exp(x) T0 with x = (rotation vector rad, translation m)."""
+    return spatial.transform_from_rotvec(x[0:3], x[3:6]) @ T0
+
+
+def _inverse_stack(T: np.ndarray) -> np.ndarray:
+    """Inverses of a stack of rigid transforms (M, 4, 4)."""
+    Rt = np.transpose(T[:, :3, :3], (0, 2, 1))
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("mij,mj->mi", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def _robust_fit(fun, x0: np.ndarray, floor: float, loss: str, sparsity=None, f_scale: float | None = None):
+    """Least squares in two passes: plain, then with the robust ``loss`` from there, its f_scale
+    2.5 σ of the first pass's residuals (σ = 1.4826 × median |r|, at least ``floor``). With
+    ``f_scale`` given (a warm start, e.g. the leave-one-out trials) only the robust pass."""
+    from scipy.optimize import least_squares
+
+    # lsmr: no SVD of the Jacobian (on a loaded machine the threaded SVD dominated the run time)
+    kw = {"method": "trf", "x_scale": "jac", "jac_sparsity": sparsity, "tr_solver": "lsmr"}
+    if f_scale is not None and np.isfinite(f_scale) and loss != "linear":
+        return least_squares(fun, x0, loss=loss, f_scale=f_scale, **kw), f_scale
+    r1 = least_squares(fun, x0, **kw)
+    if loss == "linear":
+        return r1, float("inf")
+    f = max(2.5 * 1.4826 * float(np.median(np.abs(r1.fun))), floor)
+    return least_squares(fun, r1.x, loss=loss, f_scale=f, **kw), f
+
+
+def _pnp_px_sigma(uv: np.ndarray, P: np.ndarray, idx: np.ndarray, M: int, K: np.ndarray, dist5: np.ndarray) -> float:
+    """The detector's pixel noise per coordinate, from every view's own PnP residual (6 DOF fitted
+    to 2N numbers: RMS² × 2N / (2N − 6))."""
+    s2, dof = 0.0, 0
+    for i in range(M):
+        m = idx == i
+        ok, rv, tv = cv2.solvePnP(P[m], uv[m], K, dist5, flags=cv2.SOLVEPNP_IPPE)
+        rv, tv = cv2.solvePnPRefineLM(P[m], uv[m], K, dist5, rv, tv)
+        r = cv2.projectPoints(P[m], rv, tv, K, dist5)[0].reshape(-1, 2) - uv[m]
+        s2 += float((r ** 2).sum())
+        dof += 2 * int(m.sum()) - 6
+    return max(float(np.sqrt(s2 / max(dof, 1))), 0.02)
+
+
+def refine_pose_loop(sol: HandEyeSolution, T_base_flange: np.ndarray, T_cam_target: np.ndarray, *,
+                     length_scale_m: float = LOOP_LENGTH_SCALE_M, loss: str = ROBUST_LOSS,
+                     f_scale: float | None = None, residual: str = "pose",
+                     centre_target: np.ndarray | None = None) -> ChainFit:
+    """Pose pairs without image points: refine X and Y on the pose loop with a robust loss.
+
+    ``residual="pose"``: per station (t_C − t_B, L · rotvec(R_C R_Bᵀ)) in metres
+    (``chain_residuals``), every direction alike. ``"points"``: a virtual target instead — the
+    centre (``centre_target``, default ``viewed_centre``: where the cameras look) and four corners ±L of a square, seen
+    through the chain and through the measured pose, compared in the image (normalized
+    coordinates × the measured depth, metres): the weighting of a reprojection error, with PnP's
+    poorly measured depth and tilt counting little."""
+    if residual not in ("pose", "points"):
+        raise CalibrationError(f"residual {residual!r}; use pose or points")
+    T_base_flange = np.asarray(T_base_flange, np.float64)
+    B = np.asarray(T_cam_target, np.float64)
+    Ginv = _inverse_stack(_loop_inputs(T_base_flange, sol.mount))
+    RBt = np.transpose(B[:, :3, :3], (0, 2, 1))
+    c0 = viewed_centre(B) if centre_target is None else np.asarray(centre_target, np.float64).reshape(3)
+    L = length_scale_m
+    Pv = c0 + np.array([[0, 0, 0], [L, L, 0], [L, -L, 0], [-L, L, 0], [-L, -L, 0]])
+    pb = np.einsum("mij,kj->mki", B[:, :3, :3], Pv) + B[:, None, :3, 3]
+
+    def unpack(x):
+        return _corrected(sol.X, x[0:6]), _corrected(sol.Y, x[6:12])
+
+    def fun(x):
+        X, Y = unpack(x)
+        C = spatial.invert(X) @ Ginv @ Y
+        if residual == "points":
+            pc = np.einsum("mij,kj->mki", C[:, :3, :3], Pv) + C[:, None, :3, 3]
+            return ((pc[..., :2] / pc[..., 2:] - pb[..., :2] / pb[..., 2:]) * pb[..., 2:]).ravel()
+        dr = Rotation.from_matrix(C[:, :3, :3] @ RBt).as_rotvec()
+        return np.hstack([C[:, :3, 3] - B[:, :3, 3], length_scale_m * dr]).ravel()
+
+    res, f = _robust_fit(fun, np.zeros(12), 1e-5, loss, f_scale=f_scale)
+    X, Y = unpack(res.x)
+    dt, dr = chain_residuals(X, Y, T_base_flange, B, sol.mount)
+    if residual == "points":
+        st = np.sqrt((res.fun.reshape(len(B), -1) ** 2).sum(axis=1) / len(Pv))  # RMS over the virtual points
+    else:
+        st = np.sqrt((dt ** 2).sum(axis=1) + (length_scale_m ** 2) * (dr ** 2).sum(axis=1))
+    refined = HandEyeSolution(sol.mount, _refined_name(sol.method), _orthonormalize(X), _orthonormalize(Y))
+    return ChainFit(refined, "pose-loop", float(np.sqrt((st ** 2).mean())), st, f,
+                    station_t_m=np.linalg.norm(dt, axis=1), station_r_rad=np.linalg.norm(dr, axis=1),
+                    length_scale_m=length_scale_m)
+
+
+def viewed_centre(T_cam_target: np.ndarray) -> np.ndarray:
+    """The point of the target plane (z = 0) the cameras look at: the median over the stations of
+    where the optical axis meets it, in the target frame (3,) — the board's centre as a rule."""
+    B = np.asarray(T_cam_target, np.float64)
+    Rt = np.transpose(B[:, :3, :3], (0, 2, 1))
+    c = -np.einsum("mij,mj->mi", Rt, B[:, :3, 3])  # camera centres in the target frame
+    d = Rt[:, :, 2]  # optical axes
+    s = -c[:, 2] / np.where(np.abs(d[:, 2]) > 1e-9, d[:, 2], 1e-9)
+    p = c + s[:, None] * d
+    return np.array([np.median(p[:, 0]), np.median(p[:, 1]), 0.0])
+
+
+def _refined_name(method: str) -> str:
+    return method if method.endswith("+refined") else f"{method}+refined"
+
+
+def _stack_points(image_points, object_points):
+    uv = [np.asarray(u, np.float64).reshape(-1, 2) for u in image_points]
+    P = [np.asarray(o, np.float64).reshape(-1, 3) for o in object_points]
+    if len(uv) != len(P) or any(len(a) != len(b) for a, b in zip(uv, P)):
+        raise CalibrationError("each station needs as many image points as target points")
+    idx = np.concatenate([np.full(len(u), i) for i, u in enumerate(uv)])
+    return np.concatenate(uv), np.concatenate(P), idx
+
+
+def _project(T: np.ndarray, P: np.ndarray, idx: np.ndarray, K: np.ndarray, dist5: np.ndarray) -> np.ndarray:
+    """Pixels of the target points P (N, 3), point n seen through T[idx[n]] (camera ← target)."""
+    from peghole.sensors.optics import distort_normalized
+
+    pc = np.einsum("nij,nj->ni", T[idx, :3, :3], P) + T[idx, :3, 3]
+    xn = distort_normalized(pc[:, :2] / pc[:, 2:3], dist5)
+    return xn * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+
+def station_rms(r: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
+    """RMS pixel error per station from (N, 2) residuals and each point's station."""
+    s = np.bincount(idx, weights=(r ** 2).sum(axis=1), minlength=n)
+    c = np.bincount(idx, minlength=n)
+    return np.sqrt(s / np.maximum(c, 1))
+
+
+def chain_reprojection(X: np.ndarray, Y: np.ndarray, T_base_flange: np.ndarray, image_points, object_points,
+                       K: np.ndarray, dist: np.ndarray, mount: Mount) -> np.ndarray:
+    """The chain's pixel error per station (RMS over its points) for a given X, Y, K, dist."""
+    uv, P, idx = _stack_points(image_points, object_points)
+    T = chain_target_poses(X, Y, T_base_flange, mount)
+    d5 = np.concatenate([np.asarray(dist, np.float64).ravel(), np.zeros(5)])[:5]
+    return station_rms(_project(T, P, idx, np.asarray(K, np.float64), d5) - uv, idx, len(T))
+
+
+def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: Sequence[np.ndarray],
+                 object_points: Sequence[np.ndarray], K: np.ndarray, dist: np.ndarray, *,
+                 intrinsics: bool = False, dist_free: tuple[int, ...] = (0, 1, 4),
+                 loss: str = ROBUST_LOSS, robot_sigma: tuple[float, float] | str | None = None,
+                 px_sigma: float | None = None, f_scale: float | None = None, vce_iterations: int = 5) -> ChainFit:
+    """The refinement after the closed forms: X and Y (and with ``intrinsics`` fx, fy, cx, cy and
+    the distortion terms ``dist_free`` of k1 k2 p1 p2 k3) by least squares with a robust loss on
+    the pixel error of every target point projected through the chain X⁻¹ G_i⁻¹ Y — no per-image
+    PnP pose, so PnP's poorly measured depth gets its proper small weight.
+
+    With ``robot_sigma`` = (σ_t m, σ_r rad) the robot's reported poses are measurements too: each
+    station gets a correction δ_i (rotation vector, translation) of its flange pose, G_i exp(δ_i),
+    held to the report by the residual δ_i / σ beside the pixel errors / ``px_sigma`` (default:
+    the per-view PnP residual, which estimates the detector's noise) — a bundle adjustment in which
+    neither the camera nor the robot is taken as exact. ``robot_sigma="auto"``: the three noise
+    levels (pixels, robot translation, robot rotation) estimated from the data by variance
+    component estimation (Förstner): each group's σ² rescaled by its residual sum of squares over
+    its redundancy, ``vce_iterations`` times, from 0.2 mm / 0.02°; the estimates come back in
+    ``ChainFit.robot_sigma`` / ``px_sigma``."""
+    auto = isinstance(robot_sigma, str)
+    if auto and robot_sigma != "auto":
+        raise CalibrationError(f"robot_sigma={robot_sigma!r}: give (σ_t m, σ_r rad), 'auto' or None")
+    if auto:
+        robot_sigma = (2e-4, np.radians(0.02))
+    T_base_flange = np.asarray(T_base_flange, np.float64)
+    G = _loop_inputs(T_base_flange, sol.mount)
+    Ginv = _inverse_stack(G)
+    uv, P, idx = _stack_points(image_points, object_points)
+    K0 = np.asarray(K, np.float64)
+    d0 = np.concatenate([np.asarray(dist, np.float64).ravel(), np.zeros(5)])[:5]
+    free = list(dist_free) if intrinsics else []
+    n_glob = 12 + (4 + len(free) if intrinsics else 0)
+    M = len(G)
+    n_par = n_glob + (6 * M if robot_sigma is not None else 0)
+    if robot_sigma is not None and px_sigma is None:
+        px_sigma = _pnp_px_sigma(uv, P, idx, M, K0, d0)
+    W = {"px": 1.0 / px_sigma if robot_sigma is not None else 1.0, "rob": None}
+
+    def set_robot(sig):
+        W["rob"] = np.tile(np.r_[np.full(3, 1 / sig[1]), np.full(3, 1 / sig[0])], M)
+
+    if robot_sigma is not None:
+        set_robot(robot_sigma)
+
+    def unpack(x):
+        X, Y = _corrected(sol.X, x[0:6]), _corrected(sol.Y, x[6:12])
+        Km, dm = K0, d0
+        if intrinsics:
+            f = K0[0, 0]
+            Km = np.array([[K0[0, 0] * (1 + x[12]), 0, K0[0, 2] + f * x[14]],
+                           [0, K0[1, 1] * (1 + x[13]), K0[1, 2] + f * x[15]], [0, 0, 1]])
+            dm = d0.copy()
+            dm[free] += x[16:16 + len(free)]
+        return X, Y, Km, dm
+
+    def chain_inv(x):
+        if robot_sigma is None:
+            return Ginv
+        d = x[n_glob:].reshape(M, 6)
+        D = np.array([spatial.transform_from_rotvec(di[:3], di[3:]) for di in d])
+        return np.array([spatial.invert(Di) for Di in D]) @ Ginv  # (G_i exp(δ_i))⁻¹
+
+    def fun(x):
+        X, Y, Km, dm = unpack(x)
+        T = spatial.invert(X) @ chain_inv(x) @ Y
+        r = (_project(T, P, idx, Km, dm) - uv).ravel()
+        return r if robot_sigma is None else np.concatenate([W["px"] * r, W["rob"] * x[n_glob:]])
+
+    sparsity = None
+    if robot_sigma is not None:  # station i's pixels depend on the globals and on δ_i only
+        from scipy.sparse import lil_matrix
+
+        n_r = 2 * len(idx)
+        sparsity = lil_matrix((n_r + 6 * M, n_par), dtype=int)
+        sparsity[:n_r, :n_glob] = 1
+        for i in range(M):
+            pts = np.flatnonzero(idx == i)
+            rr = np.concatenate([2 * pts, 2 * pts + 1])
+            sparsity[rr[:, None], n_glob + 6 * i + np.arange(6)] = 1
+        sparsity[n_r:, n_glob:] = np.eye(6 * M, dtype=int)
+    x0 = np.zeros(n_par)
+    sig = None
+    if auto:  # variance components: pixels, robot rotation, robot translation
+        from scipy.optimize import least_squares
+
+        n_r = 2 * len(idx)
+        rot = n_r + (6 * np.arange(M)[:, None] + np.arange(3)).ravel()
+        groups = {"px": np.arange(n_r), "r": rot, "t": rot + 3}
+        sig = {"px": px_sigma, "t": robot_sigma[0], "r": robot_sigma[1]}
+        for _ in range(vce_iterations):
+            res = least_squares(fun, x0, method="trf", x_scale="jac", jac_sparsity=sparsity, tr_solver="lsmr")
+            x0 = res.x
+            J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+            Ninv = np.linalg.pinv(J.T @ J)
+            h = np.einsum("ij,jk,ik->i", J, Ninv, J)  # the hat matrix's diagonal
+            for g, rows in groups.items():
+                red = len(rows) - float(h[rows].sum())
+                if red > 1.0:
+                    sig[g] *= float(np.sqrt((res.fun[rows] ** 2).sum() / red))
+            sig["t"] = float(np.clip(sig["t"], 1e-6, 0.05))
+            sig["r"] = float(np.clip(sig["r"], 1e-6, np.radians(5.0)))
+            W["px"] = 1.0 / sig["px"]
+            set_robot((sig["t"], sig["r"]))
+    res, f = _robust_fit(fun, x0, 0.05 * W["px"], loss, sparsity, f_scale)
+    X, Y, Km, dm = unpack(res.x)
+    r = res.fun[:2 * len(idx)].reshape(-1, 2) / W["px"]
+    st = station_rms(r, idx, len(G))
+    refined = HandEyeSolution(sol.mount, _refined_name(sol.method), _orthonormalize(X), _orthonormalize(Y))
+    return ChainFit(refined, "reprojection", float(np.sqrt((r ** 2).sum(axis=1).mean())), st, f, Km, dm,
+                    robot_sigma=None if robot_sigma is None else ((sig["t"], sig["r"]) if sig else tuple(robot_sigma)),
+                    px_sigma=(sig["px"] if sig else px_sigma))
+
+
+# --- leave-one-out on top of the refinement --------------------------------------------------------
+@dataclass(frozen=True)
+class Removal:
+    """One station dropped by the leave-one-out filter: the fit's RMS over the stations kept
+    before and after (px or m, as the fit)."""
+
+    index: int
+    rms_before: float
+    rms_after: float
+
+    def reason(self, unit: str, scale: float = 1.0) -> str:
+        return (f"without it the refined chain's RMS over the kept stations fell from {self.rms_before * scale:.3g} "
+                f"to {self.rms_after * scale:.3g} {unit} ({100 * (self.rms_after / self.rms_before - 1):+.0f} %)")
+
+
+def filter_refined(fit, n: int, first: ChainFit, *, max_removed: int = 5, min_samples: int = 8,
+                   min_relative_improvement: float = 0.1,
+                   candidates: int | None = 6) -> tuple[ChainFit, tuple[int, ...], tuple[Removal, ...]]:
+    """Seed 002's leave-one-out filter (Fig. 4) on the refined chain instead of E: drop in turn
+    each kept station, refine on the rest (``fit(keep, start) -> ChainFit``, started from the
+    current fit), and remove the station whose absence lowers the RMS most if it lowers it by more
+    than ``min_relative_improvement``; repeat at most ``max_removed`` times, never below
+    ``min_samples``. Only the ``candidates`` stations of the largest residual under the current fit
+    are tried (None: all; a station whose absence helps most is one the fit leaves far off).
+    Returns the final fit (on the kept stations), the kept indices, the removals."""
+    keep, cur, removals = list(range(n)), first, []
+    while len(removals) < max_removed and len(keep) > min_samples:
+        trials = []
+        order = np.argsort(-np.asarray(cur.station))
+        tried = [keep[j] for j in (order if candidates is None else order[:candidates])]
+        for i in tried:
+            rest = [k for k in keep if k != i]
+            try:
+                trials.append((fit(rest, cur), i))
+            except CalibrationError:
+                continue
+        if not trials:
+            break
+        best, i_min = min(trials, key=lambda t: t[0].rms)
+        if not best.rms < (1.0 - min_relative_improvement) * cur.rms:
+            break
+        removals.append(Removal(i_min, cur.rms, best.rms))
+        keep.remove(i_min)
+        cur = best
+    return cur, tuple(keep), tuple(removals)
