@@ -34,7 +34,6 @@ from peghole.errors import CalibrationError
 #: the loss of the refinements (scipy.optimize.least_squares): soft_l1 = sqrt(1 + r²) − 1, quadratic
 #: below f_scale and linear above, so that a bad station pulls with a constant force
 ROBUST_LOSS = "soft_l1"
-#: pose-loop refinement: an angle error θ counts as θ · L metres, the displacement of a point L from
 
 
 @dataclass(frozen=True)
@@ -45,7 +44,8 @@ class ChainFit:
     px, RMS over the station's points; ``K``/``dist`` the intrinsics used, refined when asked);
     ``"pose-loop"``: the chain's target pose against the measured one per station (``rms`` and
     ``station`` in metres: translation and L·angle together, ``station_t_m``/``station_r_rad`` apart).
-    ``f_scale`` is where the robust loss turns linear (px or m)."""
+    ``f_scale`` is where the robust loss turns linear (px or m). With ``covariance`` (the pose loop
+    whitened by it) ``rms`` and ``station`` are in σ."""
 
     solution: HandEyeSolution
     kind: str
@@ -59,6 +59,16 @@ class ChainFit:
     length_scale_m: float = LOOP_LENGTH_SCALE_M
     robot_sigma: tuple[float, float] | None = None  # bundle adjustment: the robot's noise (m, rad)
     px_sigma: float | None = None
+    covariance: np.ndarray | None = None  # pose loop whitened: the residual's 6x6 covariance (m, rad)
+    station_correction: np.ndarray | None = None  # bundle adjustment: |δ_i| per station, (M, 2) m and rad
+    noise: dict | None = None  # pose loop, modelled covariance: the noise levels estimated
+
+    @property
+    def unit(self) -> tuple[str, float]:
+        """The unit of ``rms``/``station`` and the factor to it: px, mm (pose loop) or σ (whitened)."""
+        if self.kind == "reprojection":
+            return "px", 1.0
+        return ("σ", 1.0) if self.covariance is not None else ("mm", 1e3)
 
 
 def _corrected(T0: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -107,10 +117,38 @@ def _pnp_px_sigma(uv: np.ndarray, P: np.ndarray, idx: np.ndarray, M: int, K: np.
     return max(float(np.sqrt(s2 / max(dof, 1))), 0.02)
 
 
+#: χ²₆ at 99 %: a station whose whitened loop residual is beyond it is left out of the covariance
+CHI2_6_99 = 16.81
+
+
+def estimate_loop_covariance(X: np.ndarray, Y: np.ndarray, T_base_flange: np.ndarray, T_cam_target: np.ndarray,
+                             mount: Mount, *, gate: float = CHI2_6_99, iterations: int = 4) -> np.ndarray:
+    """The pooled 6x6 covariance of the loop residual r_i = (t_C − t_B m, rotvec(R_C R_Bᵀ) rad) in the
+    camera frame (``chain_residuals``), Σ = Σ_i r_i r_iᵀ / (M − 2) (12 parameters over 6 M residuals),
+    robust: stations whose Mahalanobis² r_iᵀ Σ⁻¹ r_i exceeds ``gate`` are left out and Σ re-estimated.
+    PnP's error is largest in depth along the optical axis and in the tilt about the image axes, the
+    robot's adds a constant part (its noise through the constant X): in the camera frame both are
+    about the same at every station, so one pooled covariance weighs them."""
+    dt, dr = chain_residuals(X, Y, T_base_flange, T_cam_target, mount)
+    r = np.hstack([dt, dr])
+    use = np.ones(len(r), bool)
+    floor = np.diag(np.r_[np.full(3, 1e-6), np.full(3, 1e-6)] ** 2)  # 1 µm, 1 µrad: never singular
+    S = floor
+    for _ in range(iterations):
+        S = r[use].T @ r[use] / max(int(use.sum()) - 2, 1) + floor
+        d2 = np.einsum("mi,ij,mj->m", r, np.linalg.inv(S), r)
+        new = d2 < gate
+        if new.sum() < 8 or np.array_equal(new, use):
+            break
+        use = new
+    return S
+
+
 def refine_pose_loop(sol: HandEyeSolution, T_base_flange: np.ndarray, T_cam_target: np.ndarray, *,
                      length_scale_m: float = LOOP_LENGTH_SCALE_M, loss: str = ROBUST_LOSS,
                      f_scale: float | None = None, residual: str = "pose",
-                     centre_target: np.ndarray | None = None) -> ChainFit:
+                     centre_target: np.ndarray | None = None, weighting: str = "isotropic",
+                     covariance: np.ndarray | None = None, iterations: int = 3) -> ChainFit:
     """Pose pairs without image points: refine X and Y on the pose loop with a robust loss.
 
     ``residual="pose"``: per station (t_C − t_B, L · rotvec(R_C R_Bᵀ)) in metres
@@ -118,17 +156,58 @@ def refine_pose_loop(sol: HandEyeSolution, T_base_flange: np.ndarray, T_cam_targ
     centre (``centre_target``, default ``viewed_centre``: where the cameras look) and four corners ±L of a square, seen
     through the chain and through the measured pose, compared in the image (normalized
     coordinates × the measured depth, metres): the weighting of a reprojection error, with PnP's
-    poorly measured depth and tilt counting little."""
+    poorly measured depth and tilt counting little.
+
+    ``weighting="covariance"`` (pose residual): the residual whitened by its 6x6 covariance in the
+    camera frame, r_i ↦ L_i⁻¹ r_i with Σ_i = L_i L_iᵀ — the maximum-likelihood estimate under
+    Gaussian noise of that covariance. ``covariance`` given ((6, 6) or per station (M, 6, 6)): that,
+    fixed; else estimated from the data from the isotropic fit, ``iterations`` times refitted: one
+    pooled Σ (``estimate_loop_covariance``), or with ``weighting="model"`` per station PnP's
+    covariance of a virtual target ±``length_scale_m`` plus the robot's noise through the chain,
+    their levels by maximum likelihood (``loopnoise``; they come back in ``noise``). ``rms`` and
+    ``station`` are then in σ (√(r_iᵀ Σ_i⁻¹ r_i / 6), ≈ 1 at the right noise)."""
     if residual not in ("pose", "points"):
         raise CalibrationError(f"residual {residual!r}; use pose or points")
+    if weighting not in ("isotropic", "covariance", "model"):
+        raise CalibrationError(f"weighting {weighting!r}; use isotropic, covariance or model")
+    if weighting != "isotropic" and residual != "pose":
+        raise CalibrationError(f"the {weighting} weighting whitens the pose residual; use residual='pose'")
     T_base_flange = np.asarray(T_base_flange, np.float64)
     B = np.asarray(T_cam_target, np.float64)
+    if weighting != "isotropic" and covariance is None:
+        # estimated: the isotropic fit, then the covariance from its residuals and the whitened fit, repeated
+        fit = refine_pose_loop(sol, T_base_flange, B, length_scale_m=length_scale_m, loss=loss)
+        levels = None
+        for _ in range(iterations):
+            if weighting == "model":
+                from peghole.calibration.loopnoise import loop_noise_covariances
+
+                S, levels = loop_noise_covariances(fit.solution.X, fit.solution.Y, T_base_flange, B, sol.mount,
+                                                   length_scale_m, viewed_centre(B), levels)
+            else:
+                S = estimate_loop_covariance(fit.solution.X, fit.solution.Y, T_base_flange, B, sol.mount)
+            fit = refine_pose_loop(fit.solution, T_base_flange, B, loss=loss, weighting="covariance", covariance=S,
+                                   length_scale_m=length_scale_m)
+        noise = None if levels is None else {"pnp_normalized": float(levels[0]), "robot_t_m": float(levels[1]),
+                                             "robot_r_rad": float(levels[2])}
+        return ChainFit(HandEyeSolution(sol.mount, _refined_name(sol.method), fit.solution.X, fit.solution.Y),
+                        fit.kind, fit.rms, fit.station, fit.f_scale, station_t_m=fit.station_t_m,
+                        station_r_rad=fit.station_r_rad, length_scale_m=length_scale_m, covariance=fit.covariance,
+                        noise=noise)
     Ginv = _inverse_stack(_loop_inputs(T_base_flange, sol.mount))
     RBt = np.transpose(B[:, :3, :3], (0, 2, 1))
     c0 = viewed_centre(B) if centre_target is None else np.asarray(centre_target, np.float64).reshape(3)
     L = length_scale_m
     Pv = c0 + np.array([[0, 0, 0], [L, L, 0], [L, -L, 0], [-L, L, 0], [-L, -L, 0]])
     pb = np.einsum("mij,kj->mki", B[:, :3, :3], Pv) + B[:, None, :3, 3]
+    # whitening: W_i = L_i⁻¹ with Σ_i = L_i L_iᵀ (one Σ for all stations, or one per station)
+    W = None
+    if weighting != "isotropic":
+        S = np.asarray(covariance, np.float64)
+        S = np.broadcast_to(S, (len(B), 6, 6)) if S.ndim == 2 else S
+        if S.shape != (len(B), 6, 6):
+            raise CalibrationError(f"covariance of shape {S.shape}; give (6, 6) or ({len(B)}, 6, 6)")
+        W = np.linalg.inv(np.linalg.cholesky(S))
 
     def unpack(x):
         return _corrected(sol.X, x[0:6]), _corrected(sol.Y, x[6:12])
@@ -140,19 +219,24 @@ def refine_pose_loop(sol: HandEyeSolution, T_base_flange: np.ndarray, T_cam_targ
             pc = np.einsum("mij,kj->mki", C[:, :3, :3], Pv) + C[:, None, :3, 3]
             return ((pc[..., :2] / pc[..., 2:] - pb[..., :2] / pb[..., 2:]) * pb[..., 2:]).ravel()
         dr = Rotation.from_matrix(C[:, :3, :3] @ RBt).as_rotvec()
+        if W is not None:
+            return np.einsum("mij,mj->mi", W, np.hstack([C[:, :3, 3] - B[:, :3, 3], dr])).ravel()
         return np.hstack([C[:, :3, 3] - B[:, :3, 3], length_scale_m * dr]).ravel()
 
-    res, f = _robust_fit(fun, np.zeros(12), 1e-5, loss, f_scale=f_scale)
+    res, f = _robust_fit(fun, np.zeros(12), 0.5 if W is not None else 1e-5, loss, f_scale=f_scale)
     X, Y = unpack(res.x)
     dt, dr = chain_residuals(X, Y, T_base_flange, B, sol.mount)
     if residual == "points":
         st = np.sqrt((res.fun.reshape(len(B), -1) ** 2).sum(axis=1) / len(Pv))  # RMS over the virtual points
+    elif W is not None:
+        st = np.sqrt((np.einsum("mij,mj->mi", W, np.hstack([dt, dr])) ** 2).sum(axis=1) / 6.0)  # √(d² / 6), σ
     else:
         st = np.sqrt((dt ** 2).sum(axis=1) + (length_scale_m ** 2) * (dr ** 2).sum(axis=1))
     refined = HandEyeSolution(sol.mount, _refined_name(sol.method), _orthonormalize(X), _orthonormalize(Y))
     return ChainFit(refined, "pose-loop", float(np.sqrt((st ** 2).mean())), st, f,
                     station_t_m=np.linalg.norm(dt, axis=1), station_r_rad=np.linalg.norm(dr, axis=1),
-                    length_scale_m=length_scale_m)
+                    length_scale_m=length_scale_m,
+                    covariance=None if W is None else np.asarray(covariance, np.float64))
 
 
 def viewed_centre(T_cam_target: np.ndarray) -> np.ndarray:
@@ -265,7 +349,9 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
             return Ginv
         d = x[n_glob:].reshape(M, 6)
         D = np.array([spatial.transform_from_rotvec(di[:3], di[3:]) for di in d])
-        return np.array([spatial.invert(Di) for Di in D]) @ Ginv  # (G_i exp(δ_i))⁻¹
+        # δ_i corrects the reported T_base_flange in the flange frame, T_base_flange exp(δ_i): in-hand
+        # G_i⁻¹ becomes exp(−δ_i) G_i⁻¹; to-hand (G_i = T_flange_base) G_i⁻¹ = T_base_flange exp(δ_i)
+        return _inverse_stack(D) @ Ginv if sol.mount == "in-hand" else Ginv @ D
 
     def fun(x):
         X, Y, Km, dm = unpack(x)
@@ -313,9 +399,13 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
     r = res.fun[:2 * len(idx)].reshape(-1, 2) / W["px"]
     st = station_rms(r, idx, len(G))
     refined = HandEyeSolution(sol.mount, _refined_name(sol.method), _orthonormalize(X), _orthonormalize(Y))
+    corr = None
+    if robot_sigma is not None:  # how far the bundle adjustment moved each robot pose
+        d = res.x[n_glob:].reshape(M, 6)
+        corr = np.column_stack([np.linalg.norm(d[:, 3:], axis=1), np.linalg.norm(d[:, :3], axis=1)])
     return ChainFit(refined, "reprojection", float(np.sqrt((r ** 2).sum(axis=1).mean())), st, f, Km, dm,
                     robot_sigma=None if robot_sigma is None else ((sig["t"], sig["r"]) if sig else tuple(robot_sigma)),
-                    px_sigma=(sig["px"] if sig else px_sigma))
+                    px_sigma=(sig["px"] if sig else px_sigma), station_correction=corr)
 
 
 # --- leave-one-out on top of the refinement --------------------------------------------------------

@@ -205,13 +205,21 @@ def hand_eye_command(
     loop_residual: str = typer.Option("pose", help="pose pairs: refine on the pose (translation m + angle × "
                                       "length) or on points (a virtual target seen through the chain and the "
                                       "measured pose, compared in the image: PnP's weak depth counts little)"),
+    loop_weighting: str = typer.Option("model", help="pose pairs, pose residual: model (each station's residual "
+                                       "whitened by its modelled covariance: PnP's, depth worst, plus the robot's; "
+                                       "levels by maximum likelihood), covariance (one pooled covariance) or "
+                                       "isotropic (translation + angle × length)"),
     refine_intrinsics: bool = typer.Option(False, "--refine-intrinsics", help="images: refine fx, fy, cx, cy, k1, "
                                            "k2, k3 with X and Z"),
     robot_sigma_mm: float | None = typer.Option(None, help="images: also correct each robot pose within this noise "
                                                 "(bundle adjustment; with --robot-sigma-deg)"),
     robot_sigma_deg: float | None = typer.Option(None, help="... the robot poses' rotation noise"),
     robot_sigma_auto: bool = typer.Option(False, "--robot-sigma-auto", help="images: the bundle adjustment with the "
-                                          "pixel and robot noise estimated from the data (variance components)"),
+                                          "pixel and robot noise estimated from the data (variance components), "
+                                          "kept whatever they come out"),
+    bundle: bool = typer.Option(True, "--bundle/--no-bundle", help="images, auto/refined: after the filter the "
+                                "bundle adjustment (robot poses corrected within their noise, levels estimated), "
+                                "kept unless the robot noise comes out beyond 2 mm / 0.2° (then the plain chain)"),
     filter_samples: bool = typer.Option(True, "--filter/--no-filter", help="leave-one-out filtering of bad stations (each station's effect on the error)"),
     max_removed: int = typer.Option(5, help="filtering: at most k samples removed"),
     corrupt: float = typer.Option(0.0, help="simulation: share of corrupted samples (pose off / image while moving)"),
@@ -245,7 +253,7 @@ def hand_eye_command(
         _pose_pair_hand_eye(console, robot_poses, target_poses, mount.value, method, pose_format, units,
                             robot_units, target_units, robot_convention, target_convention, robot_world,
                             length_scale_mm, max_removed if filter_samples else 0, sim, images, out, json_path,
-                            loop_residual)
+                            loop_residual, loop_weighting)
         return
     try:
         if sim == (images is not None or robot_poses is not None):
@@ -255,7 +263,8 @@ def hand_eye_command(
             raise PegholeError(f"--poses {poses}: hand-eye calibration needs at least 3 poses (15-25 recommended)")
         he_cfg = HandEyeConfig(method=method, filter_max_removed=max_removed if filter_samples else 0,
                                refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
-                               robot_sigma_deg=robot_sigma_deg, robot_sigma_auto=robot_sigma_auto)
+                               robot_sigma_deg=robot_sigma_deg, robot_sigma_auto=robot_sigma_auto,
+                               bundle="auto" if bundle else "off")
         K = dist = None
         if intrinsics is not None:
             cal = io.load_calibration(intrinsics)
@@ -330,19 +339,26 @@ def hand_eye_command(
     if rep.refined:
         console.print("refined chain RMS per closed-form start (the lowest wins): "
                       + ", ".join(f"{m} {f.rms:.3f} px" for m, f in rep.refined.items()))
-        st = Table(title=f"stations: the result's chain reprojection ({rep.method})")
-        for c in ("station", "px", "status"):
+        st = Table(title=f"stations: the result's chain reprojection with the reported robot poses ({rep.method})")
+        corr = rep.station_correction_m_rad
+        cols = ("station", "px") + (("robot fix mm", "robot fix °") if corr else ()) + ("status",)
+        for c in cols:
             st.add_column(c, justify="left" if c == "status" else "right")
         for n in rep.names:
-            st.add_row(n, f"{rep.station_px[n]:.3f}",
+            fix = [f"{corr[n][0] * 1e3:.3f}", f"{np.degrees(corr[n][1]):.4f}"] if corr and n in corr else \
+                (["", ""] if corr else [])
+            st.add_row(n, f"{rep.station_px[n]:.3f}", *fix,
                        f"removed: {rep.removal_reasons[n]}" if n in rep.removal_reasons else "kept")
         console.print(st)
         if rep.flipped:
             console.print(f"symmetric board: labeling turned by 180° in {', '.join(rep.flipped)} (from the robot's motions)")
-    if rep.fit is not None and rep.fit.robot_sigma is not None:
-        console.print(f"bundle adjustment: pixel noise {rep.fit.px_sigma:.3f} px, robot noise "
-                      f"{rep.fit.robot_sigma[0] * 1e3:.3f} mm / {np.degrees(rep.fit.robot_sigma[1]):.4f}°"
-                      + (" (estimated)" if robot_sigma_auto else " (given)"))
+    if rep.bundle is not None:
+        b = rep.bundle
+        est = robot_sigma_mm is None and robot_sigma_deg is None
+        console.print(f"bundle adjustment: pixel noise {b.px_sigma:.3f} px, robot noise "
+                      f"{b.robot_sigma[0] * 1e3:.3f} mm / {np.degrees(b.robot_sigma[1]):.4f}° per axis"
+                      + (" (estimated)" if est else " (given)")
+                      + ("; kept" if not rep.bundle_note else "; not kept (the plain chain is the result)"))
     console.print(f"removed by filtering ({rep.method}): {', '.join(rep.removed) or 'none'}")
     x_name = "T_flange_cam" if mount == MountOpt.in_hand else "T_base_cam"
     from scipy.spatial.transform import Rotation
@@ -353,7 +369,9 @@ def hand_eye_command(
                   f"E = {rep.E_m * 1e3:.3f} mm ({rep.method})")
     doc = {"method": rep.method, "reprojection_error_mm": rep.E_m * 1e3, "removed_samples": list(rep.removed),
            "reprojection_error_unfiltered_mm": fig["reprojection_error_unfiltered_mm"], "mount": mount.value,
-           "samples": len(rep.names), "methods": fig["methods"]}
+           "samples": len(rep.names), "methods": fig["methods"],
+           "station_chain_px": fig["station_chain_px"], "removal_reasons": fig["removal_reasons"],
+           "refined_chain_rms_px": fig["refined_chain_rms_px"], "bundle": fig["bundle"]}
     if truth:
         doc.update({k: truth[k] for k in ("translation_error_mm", "rotation_error_deg")})
         doc["point_to_point_error_mm"] = truth.get("point_to_point_error_mm")
@@ -398,7 +416,7 @@ def hand_eye_command(
 
 def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_format, units, robot_units,
                         target_units, robot_convention, target_convention, robot_world, length_scale_mm, max_removed,
-                        sim, images, out, json_path, loop_residual="pose") -> None:
+                        sim, images, out, json_path, loop_residual="pose", loop_weighting="model") -> None:
     """``hand-eye --robot-poses FILE --target-poses FILE``: recorded pose pairs, no images."""
     import warnings
 
@@ -435,7 +453,7 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
             rep = calibrate_pose_pairs(A, B, names, mount, robot_world=robot_world, method=method,
                                        length_scale_m=length_scale_mm * 1e-3, max_removed=max_removed,
                                        robot_file=str(robot_poses), target_file=str(target_poses),
-                                       residual=loop_residual)
+                                       residual=loop_residual, weighting=loop_weighting)
         _show_warnings(caught, console)
     except PegholeError as e:
         _fail(e)
@@ -443,8 +461,11 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
     console.print(f"pose pairs: {len(names)} stations, {mount}, "
                   f"{'AX = ZB (robot-world-hand-eye)' if robot_world else 'AX = XB'}; refinement on the pose loop "
                   "(no image points): per station the chain's target pose against the measured one, "
-                  + (f"translation in m + angle × {L * 1e3:.0f} mm" if loop_residual == "pose" else
-                     f"a virtual target of ±{L * 1e3:.0f} mm compared in the image")
+                  + ({"model": f"whitened by each station's modelled covariance (PnP of a ±{L * 1e3:.0f} mm "
+                               "target, depth worst, plus the robot's noise; levels by maximum likelihood)",
+                      "covariance": "whitened by one pooled covariance in the camera frame",
+                      "isotropic": f"translation in m + angle × {L * 1e3:.0f} mm"}[loop_weighting]
+                     if loop_residual == "pose" else f"a virtual target of ±{L * 1e3:.0f} mm compared in the image")
                   + ", soft-L1 loss")
     table = Table(title="closed forms and their refinement (loop residual RMS over all stations)")
     for c in ("method", "closed mm", "closed °", "refined mm", "refined °"):
@@ -466,12 +487,19 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
         st.add_row(n, f"{rep.station_t_m[n] * 1e3:.3f}", f"{np.degrees(rep.station_r_rad[n]):.4f}",
                    f"removed: {rep.removal_reasons[n]}" if n in rep.removal_reasons else "kept")
     console.print(st)
+    if rep.fit is not None and rep.fit.noise:
+        nz = rep.fit.noise
+        console.print(f"noise levels (maximum likelihood): PnP {nz['pnp_normalized'] * 1e3:.3f} mrad per image point "
+                      f"(normalized), robot {nz['robot_t_m'] * 1e3:.3f} mm / {np.degrees(nz['robot_r_rad']):.4f}° "
+                      "per axis")
     x_name, z_name = ("T_flange_cam", "T_base_target") if mount == "in-hand" else ("T_base_cam", "T_flange_target")
     for nm, T in ((x_name, rep.result.X), (z_name, rep.result.Y)):
         console.print(f"{nm}: t = {np.round(T[:3, 3] * 1e3, 3).tolist()} mm, rotvec = "
                       f"{np.round(np.degrees(Rotation.from_matrix(T[:3, :3]).as_rotvec()), 4).tolist()} deg")
     doc = {"mount": mount, "method": rep.method, "stations": len(names), "robot_world": robot_world,
-           "loop_residual": loop_residual,
+           "loop_residual": loop_residual, "loop_weighting": loop_weighting if loop_residual == "pose" else "isotropic",
+           "noise_levels": rep.fit.noise if rep.fit is not None else None,
+           "kept": rep.kept,
            "length_scale_mm": L * 1e3, x_name: io.pose_to_dict(rep.result.X), z_name: io.pose_to_dict(rep.result.Y),
            "methods": {m: {"loop_translation_rms_mm": p.t_rms_m * 1e3, "loop_rotation_rms_deg": np.degrees(p.r_rms_rad),
                            **({"refined_translation_rms_mm": _rms(rep.refined[m].station_t_m) * 1e3,

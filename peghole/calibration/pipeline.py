@@ -27,7 +27,7 @@ Pose pairs without images (``calibrate_pose_pairs``) go the same way with the po
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 import numpy as np
@@ -52,7 +52,13 @@ class HandEyeConfig(BaseModel):
     robot_sigma_mm: float | None = Field(None, gt=0.0, description="bundle adjustment: the robot poses' noise")
     robot_sigma_deg: float | None = Field(None, gt=0.0)
     robot_sigma_auto: bool = Field(False, description="bundle adjustment with the noise levels estimated from "
-                                   "the data (variance components)")
+                                   "the data (variance components), kept whatever they come out")
+    bundle: str = Field("auto", pattern="^(auto|off)$", description="auto and refined: after the filter, the "
+                        "bundle adjustment with the noise levels estimated from the data (the robot's poses are "
+                        "measurements too), kept unless the robot's noise comes out implausible (a systematic "
+                        "error, not noise; then the plain chain); off: the plain chain")
+    bundle_max_robot_mm: float = Field(2.0, gt=0.0, description="bundle auto: robot noise above this is systematic")
+    bundle_max_robot_deg: float = Field(0.2, gt=0.0)
     filter_max_removed: int = Field(5, ge=0, description="k: at most this many samples removed (seed: 5)")
     filter_min_samples: int = Field(8, ge=3)
     filter_min_relative_improvement: float = Field(0.1, ge=0.0, lt=1.0, description="0 = the seed's E_min <= E")
@@ -105,6 +111,17 @@ class HandEyeReport:
     station_px: dict[str, float] = field(default_factory=dict)  # the result's chain RMS per station
     removal_reasons: dict[str, str] = field(default_factory=dict)
     flipped: tuple[str, ...] = ()  # symmetric target: views whose labeling was turned by 180°
+    bundle: he.ChainFit | None = None  # the bundle adjustment tried (its noise estimates), kept or not
+    bundle_note: str = ""  # why it was not kept
+    kept_names: tuple[str, ...] = ()
+
+    @property
+    def station_correction_m_rad(self) -> dict[str, tuple[float, float]]:
+        """The kept bundle adjustment's correction of each kept station's robot pose (m, rad)."""
+        b = self.bundle
+        if b is None or self.bundle_note or b.station_correction is None:
+            return {}
+        return {n: (float(c[0]), float(c[1])) for n, c in zip(self.kept_names, b.station_correction)}
 
 
 def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange: Mapping[str, np.ndarray],
@@ -174,7 +191,8 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
     uvs = [dets[n].image_points for n in names]
     objs = [dets[n].object_points for n in names]
     refined: dict[str, he.ChainFit] = {}
-    fit = None
+    fit = bundle_fit = None
+    bundle_note = ""
     reasons: dict[str, str] = {}
     if cfg.method in ("auto", "refined"):
         starts = list(results) if cfg.method == "auto" else [min(score, key=score.get)]
@@ -192,11 +210,24 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
                                                   min_samples=cfg.filter_min_samples,
                                                   min_relative_improvement=cfg.filter_min_relative_improvement)
         kept = list(kept_t)
-        if cfg.robot_sigma_auto or cfg.robot_sigma_mm is not None or cfg.robot_sigma_deg is not None:
-            sig = "auto" if cfg.robot_sigma_auto else \
-                ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01))
-            fit = he.refine_chain(fit.solution, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], fit.K,
-                                  fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig)
+        given = cfg.robot_sigma_auto or cfg.robot_sigma_mm is not None or cfg.robot_sigma_deg is not None
+        if given or cfg.bundle == "auto":
+            sig = ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01)) \
+                if given and not cfg.robot_sigma_auto else "auto"
+            ba = he.refine_chain(fit.solution, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], fit.K,
+                                 fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig)
+            st_m, sr_rad = ba.robot_sigma
+            if given or (st_m <= cfg.bundle_max_robot_mm * 1e-3 and sr_rad <= np.radians(cfg.bundle_max_robot_deg)):
+                fit = replace(ba, solution=he.HandEyeSolution(mount, f"{fit.solution.method}+BA", ba.solution.X,
+                                                              ba.solution.Y))
+            else:  # the stations would float: a systematic error the noise model does not hold
+                bundle_note = (f"the bundle adjustment estimated the robot's noise at {st_m * 1e3:.2f} mm / "
+                               f"{np.degrees(sr_rad):.3f}° per axis (pixels {ba.px_sigma:.3f} px), beyond "
+                               f"{cfg.bundle_max_robot_mm} mm / {cfg.bundle_max_robot_deg}°: a systematic "
+                               "disagreement between the robot's poses and the images (target size, intrinsics, "
+                               "kinematics), not noise; the plain chain is kept")
+                warn(bundle_note)
+            bundle_fit = ba
         chosen = fit.solution
         K, dist = fit.K, fit.dist
         removed_names = tuple(names[r.index] for r in removals)
@@ -239,7 +270,8 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
              "deviations: " + ", ".join(f"{names[i]} ({dev[i] * 1e3:.2f} mm)" for i in worst))
     return HandEyeReport(mount, names, A, B, intr, K, dist, rms, results, chosen.method, chosen, E_best,
                          removed_names, deviation, div, dropped, ref, dets, refined, fit,
-                         {n: float(v) for n, v in zip(names, station_px)}, reasons, flipped)
+                         {n: float(v) for n, v in zip(names, station_px)}, reasons, flipped, bundle_fit,
+                         bundle_note, tuple(names[i] for i in kept))
 
 
 def report_figures(rep: HandEyeReport) -> dict:
@@ -265,6 +297,12 @@ def report_figures(rep: HandEyeReport) -> dict:
         "removal_reasons": dict(rep.removal_reasons),
         "refined_chain_rms_px": {m: f.rms for m, f in rep.refined.items()},
         "flipped_views": list(rep.flipped),
+        "station_robot_correction": {n: {"mm": c[0] * 1e3, "deg": float(np.degrees(c[1]))}
+                                     for n, c in rep.station_correction_m_rad.items()},
+        "bundle": None if rep.bundle is None else {
+            "kept": not rep.bundle_note, "note": rep.bundle_note, "px_sigma": rep.bundle.px_sigma,
+            "robot_sigma_mm": rep.bundle.robot_sigma[0] * 1e3,
+            "robot_sigma_deg": float(np.degrees(rep.bundle.robot_sigma[1]))},
     }
 
 
@@ -370,15 +408,18 @@ def calibrate_pose_pairs(T_base_flange: np.ndarray, T_cam_target: np.ndarray, na
                          robot_world: bool = False, method: str = "auto",
                          length_scale_m: float = he.LOOP_LENGTH_SCALE_M, max_removed: int = 5, min_samples: int = 8,
                          min_relative_improvement: float = 0.1, check_readings: bool = True,
-                         residual: str = "pose",
+                         residual: str = "pose", weighting: str = "model",
                          robot_file: str = "the robot poses", target_file: str = "the target poses") -> PosePairReport:
     """Hand-eye from pose pairs (the robot's T_base_flange and the camera's T_cam_target per
     station, metres). Closed forms: AX = XB (Tsai, Park, Horaud, Andreff, Daniilidis; Y as the mean
     loop) or with ``robot_world`` AX = ZB (Shah, Li: X and Z together). ``method`` ``auto``: each
-    closed form refined on the pose loop (``handeye.refine_pose_loop``: translation in metres and
-    angle × ``length_scale_m``, robust loss; ``residual="points"``: a virtual target's points
-    compared in the image instead), the lowest refined residual wins, then the
-    leave-one-out filter on the refined loop; ``refined``: only the lowest closed form refined; a
+    closed form refined on the pose loop (``chain.refine_pose_loop``, robust loss): ``weighting``
+    ``model`` (default) whitens each station's residual by its modelled covariance — PnP's of a
+    virtual target ±``length_scale_m`` plus the robot's noise, levels by maximum likelihood
+    (``loopnoise``): the ML estimate; ``covariance``: one pooled covariance; ``isotropic``:
+    translation in metres and angle × ``length_scale_m`` (``residual="points"``: a virtual
+    target's points compared in the image instead); the lowest refined residual wins, then the
+    leave-one-out filter on the refined loop (the first fit's noise model kept in its trials); ``refined``: only the lowest closed form refined; a
     method's name: that closed form alone. First (``check_readings``) the loop residual must not
     say that the files' convention or unit is another (``handeye.check_loop_readings``)."""
     he.check_mount(mount)
@@ -402,20 +443,27 @@ def calibrate_pose_pairs(T_base_flange: np.ndarray, T_cam_target: np.ndarray, na
     fit = None
     if method in ("auto", "refined"):
         starts = list(methods) if method == "auto" else [min(score, key=score.get)]
+        w = weighting if residual == "pose" else "isotropic"
         for m in starts:
             refined[m] = he.refine_pose_loop(methods[m].solution, A, B, length_scale_m=length_scale_m,
-                                             residual=residual)
+                                             residual=residual, weighting=w)
         m_best = min(refined, key=lambda m: refined[m].rms)
+        cov = refined[m_best].covariance  # the leave-one-out trials keep the first fit's noise model
 
         def refit(keep, start):
+            c = None if cov is None else (cov[keep] if cov.ndim == 3 else cov)
             return he.refine_pose_loop(start.solution, A[keep], B[keep], length_scale_m=length_scale_m,
-                                       f_scale=start.f_scale, residual=residual)
+                                       f_scale=start.f_scale, residual=residual,
+                                       weighting="isotropic" if c is None else "covariance", covariance=c)
 
         fit, kept_t, removals = he.filter_refined(refit, len(names), refined[m_best], max_removed=max_removed,
                                                   min_samples=min_samples,
                                                   min_relative_improvement=min_relative_improvement)
         kept = list(kept_t)
-        reasons = {names[r.index]: r.reason("mm", 1e3) for r in removals}
+        unit, scale = fit.unit
+        reasons = {names[r.index]: r.reason(unit, scale) for r in removals}
+        if removals and w != "isotropic":  # the noise model again, on the kept stations alone
+            fit = he.refine_pose_loop(fit.solution, A[kept], B[kept], length_scale_m=length_scale_m, weighting=w)
         result = fit.solution
     elif method in methods:
         result = methods[method].solution

@@ -30,6 +30,7 @@ class SyntheticStations:
     object_points: np.ndarray
     K: np.ndarray
     outliers: tuple[int, ...]
+    T_cam_target_true: np.ndarray | None = None  # the target's true pose in the camera (M, 4, 4)
 
 
 def _default_truth(mount: str) -> tuple[np.ndarray, np.ndarray]:
@@ -49,20 +50,25 @@ def synthetic_stations(rng: np.random.Generator, *, mount: Mount = "in-hand", n:
                        tilt_deg: tuple[float, float] = (5.0, 35.0), px_sigma: float = 0.2,
                        robot_t_sigma_m: float = 2e-4, robot_r_sigma_rad: float = np.radians(0.02),
                        outliers: int = 0, outlier_t_m: float = 0.005,
-                       outlier_r_rad: float = np.radians(1.0)) -> SyntheticStations:
+                       outlier_r_rad: float = np.radians(1.0), target_noise: str = "pnp",
+                       target_t_sigma_m: float = 2e-4, target_r_sigma_rad: float = np.radians(0.02)) -> SyntheticStations:
     """``n`` stations seeing a ``grid`` of points ``pitch_m`` apart from ``distance_m`` at a tilt
     of ``tilt_deg`` off the board's normal (random azimuth, ±40° roll), a 640x480 camera of 600 px
     focal length: pixels with ``px_sigma`` noise, the robot's reported pose with Gaussian
     ``robot_*_sigma`` noise, and ``outliers`` stations whose robot pose is off by exactly
-    ``outlier_t_m`` and ``outlier_r_rad`` in random directions."""
+    ``outlier_t_m`` and ``outlier_r_rad`` in random directions. ``target_noise="pnp"``: T_cam_target
+    from PnP on the noisy pixels (its error has PnP's shape: depth and tilt worst); ``"isotropic"``:
+    the true pose with Gaussian ``target_*_sigma`` per axis instead (the image points stay as they are)."""
     check_mount(mount)
+    if target_noise not in ("pnp", "isotropic"):
+        raise ValueError(f"target_noise={target_noise!r}; use pnp or isotropic")
     X, Y = truth if truth is not None else _default_truth(mount)
     K = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]])
     c, r = np.meshgrid(np.arange(grid[0]), np.arange(grid[1]))
     P = np.column_stack([c.ravel() * pitch_m, r.ravel() * pitch_m, np.zeros(c.size)])
     centre = P.mean(axis=0)
     bad = tuple(sorted(rng.choice(n, size=outliers, replace=False).tolist())) if outliers else ()
-    G_rep, B_meas, uvs = [], [], []
+    G_rep, B_meas, uvs, B_true = [], [], [], []
     while len(B_meas) < n:
         th, ph = np.radians(rng.uniform(*tilt_deg)), rng.uniform(0, 2 * np.pi)
         d = rng.uniform(*distance_m)
@@ -78,8 +84,12 @@ def synthetic_stations(rng: np.random.Generator, *, mount: Mount = "in-hand", n:
         uv = uv + rng.normal(scale=px_sigma, size=uv.shape)
         ok, rv, tv = cv2.solvePnP(P, uv, K, None, flags=cv2.SOLVEPNP_IPPE)
         rv, tv = cv2.solvePnPRefineLM(P, uv, K, None, rv, tv)
-        B_meas.append(spatial.transform_from(cv2.Rodrigues(rv)[0], tv.ravel()))
+        if target_noise == "pnp":
+            B_meas.append(spatial.transform_from(cv2.Rodrigues(rv)[0], tv.ravel()))
+        else:
+            B_meas.append(spatial.perturb(B, rng, target_t_sigma_m, target_r_sigma_rad))
         uvs.append(uv)
+        B_true.append(B)
         loop = Y @ T_target_cam @ spatial.invert(X)  # in-hand T_base_flange; to-hand T_flange_base
         T_bf = loop if mount == "in-hand" else spatial.invert(loop)
         i = len(B_meas) - 1
@@ -90,4 +100,4 @@ def synthetic_stations(rng: np.random.Generator, *, mount: Mount = "in-hand", n:
         else:
             T_bf = spatial.perturb(T_bf, rng, robot_t_sigma_m, robot_r_sigma_rad)
         G_rep.append(T_bf)
-    return SyntheticStations(mount, X, Y, np.array(G_rep), np.array(B_meas), uvs, P, K, bad)
+    return SyntheticStations(mount, X, Y, np.array(G_rep), np.array(B_meas), uvs, P, K, bad, np.array(B_true))
