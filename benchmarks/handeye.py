@@ -179,63 +179,91 @@ def _err(T, T_true) -> tuple[float, float]:
     return t * 1e3, float(np.degrees(r))
 
 
-PX_SIGMA, ROBOT_T_M, ROBOT_R_DEG = 0.15, 1e-4, 0.01
+ROBOT_T_M, ROBOT_R_DEG = 1e-4, 0.01
+#: the synthetic worlds: the station geometry and the noise (the robot's report off by 0.1 mm /
+#: 0.01° per axis in the flange frame in all)
+WORLDS = {
+    # T_cam_target from PnP on pixels with 0.15 px noise: 9x6 grid 25 mm apart from 0.35–0.6 m;
+    # PnP's error is 0.18 mm in depth vs 0.03 mm laterally, 0.07° in tilt vs 0.02° in roll
+    "pnp": dict(px_sigma=0.15),
+    # rct-like: a 10x10 grid 25.4 mm apart from 0.6–1.0 m, 0.3 px: depth 0.48 mm vs lateral 0.09 mm
+    "pnp-far": dict(px_sigma=0.3, grid=(10, 10), pitch_m=0.0254, distance_m=(0.6, 1.0)),
+    # T_cam_target with isotropic Gaussian noise 0.2 mm / 0.02° per axis: pose pairs only
+    "isotropic": dict(px_sigma=0.15, target_noise="isotropic", target_t_sigma_m=2e-4,
+                      target_r_sigma_rad=np.radians(0.02)),
+}
+N_STATIONS = 20
 
 
-def synthetic_trial(args: tuple[str, int]) -> dict:
+def synthetic_trial(args: tuple[str, str, int]) -> dict:
     """One synthetic calibration: X and Z errors (mm, deg) of every closed form and refinement."""
-    mount, seed = args
-    from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, calibrate_pose_pairs
+    world, mount, seed = args
+    from peghole.calibration.pipeline import calibrate_hand_eye, calibrate_pose_pairs
     from peghole.calibration.targets import Detection
 
-    s = he.synthetic_stations(np.random.default_rng(seed), mount=mount, n=20, px_sigma=PX_SIGMA,
-                              robot_t_sigma_m=ROBOT_T_M, robot_r_sigma_rad=np.radians(ROBOT_R_DEG))
-    names = [f"s{i:02d}" for i in range(20)]
-    dets = {n: Detection(np.arange(len(s.object_points)), uv, s.object_points) for n, uv in zip(names, s.image_points)}
-    poses = dict(zip(names, s.T_base_flange))
+    s = he.synthetic_stations(np.random.default_rng(seed), mount=mount, n=N_STATIONS, robot_t_sigma_m=ROBOT_T_M,
+                              robot_r_sigma_rad=np.radians(ROBOT_R_DEG), **WORLDS[world])
+    names = [f"s{i:02d}" for i in range(N_STATIONS)]
     out: dict[str, tuple[float, float, float, float]] = {}
     t0 = time.perf_counter()
+    for m in he.METHODS:  # the closed forms on the pose pairs
+        sol = he.solve_hand_eye(s.T_base_flange, s.T_cam_target, mount, m)
+        out[m] = (*_err(sol.X, s.X), *_err(sol.Y, s.Y))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rep = calibrate_hand_eye(dets, poses, mount, K=s.K, dist=np.zeros(5))
-        for m, r in rep.methods.items():
-            out[m] = (*_err(r.solution.X, s.X), *_err(r.solution.Y, s.Y))
-        out["auto (image chain)"] = (*_err(rep.result.X, s.X), *_err(rep.result.Y, s.Y))
-        ba = calibrate_hand_eye(dets, poses, mount, K=s.K, dist=np.zeros(5),
-                                cfg=HandEyeConfig(robot_sigma_mm=ROBOT_T_M * 1e3, robot_sigma_deg=ROBOT_R_DEG))
-        out["auto + robot BA"] = (*_err(ba.result.X, s.X), *_err(ba.result.Y, s.Y))
-        bv = calibrate_hand_eye(dets, poses, mount, K=s.K, dist=np.zeros(5),
-                                cfg=HandEyeConfig(method="refined", robot_sigma_auto=True))
-        out["refined + BA σ estimated"] = (*_err(bv.result.X, s.X), *_err(bv.result.Y, s.Y))
-        for resid in ("pose", "points"):
-            pp = calibrate_pose_pairs(s.T_base_flange, s.T_cam_target, names, mount, residual=resid)
-            out[f"pose pairs: {resid}"] = (*_err(pp.result.X, s.X), *_err(pp.result.Y, s.Y))
-    return {"mount": mount, "seed": seed, "errors": out, "time_s": time.perf_counter() - t0}
+        if world != "isotropic":  # image points: the default of `peghole calibrate hand-eye --images`
+            dets = {n: Detection(np.arange(len(s.object_points)), uv, s.object_points)
+                    for n, uv in zip(names, s.image_points)}
+            rep = calibrate_hand_eye(dets, dict(zip(names, s.T_base_flange)), mount, K=s.K, dist=np.zeros(5))
+            out["images: default (chain + BA)"] = (*_err(rep.result.X, s.X), *_err(rep.result.Y, s.Y))
+            plain = rep.refined[min(rep.refined, key=lambda m: rep.refined[m].rms)]
+            out["images: chain, robot exact"] = (*_err(plain.solution.X, s.X), *_err(plain.solution.Y, s.Y))
+        for w, label in (("model", "pose pairs: default (model)"), ("isotropic", "pose pairs: isotropic loop")):
+            pp = calibrate_pose_pairs(s.T_base_flange, s.T_cam_target, names, mount, weighting=w)
+            out[label] = (*_err(pp.result.X, s.X), *_err(pp.result.Y, s.Y))
+    return {"world": world, "mount": mount, "seed": seed, "errors": out, "time_s": time.perf_counter() - t0}
 
 
-def synthetic(mounts: list[str], seeds: int, seed0: int, workers: int) -> dict:
-    jobs = [(m, seed0 + k) for m in mounts for k in range(seeds)]
+COLS = ("X_mm", "X_deg", "Z_mm", "Z_deg")
+
+
+def synthetic(worlds: list[str], mounts: list[str], seeds: int, seed0: int, workers: int) -> dict:
+    jobs = [(w, m, seed0 + k) for w in worlds for m in mounts for k in range(seeds)]
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
             res = list(ex.map(synthetic_trial, jobs))
     else:
         res = [synthetic_trial(j) for j in jobs]
-    summary = {}
-    for mount in mounts:
-        rs = [r for r in res if r["mount"] == mount]
-        rows = list(rs[0]["errors"])
-        med = {k: np.median([r["errors"][k] for r in rs], axis=0) for k in rows}
-        closed = np.median([med[m] for m in he.METHODS], axis=0)  # the median closed form
-        print(f"\n## synthetic, {mount}: {len(rs)} seeds x 20 stations, {PX_SIGMA} px, robot "
-              f"{ROBOT_T_M * 1e3:.1f} mm / {ROBOT_R_DEG}° per axis; medians over seeds; 'vs cf' = error / the "
-              "median closed form's (X translation, X rotation)")
-        print(f"{'method':<26} {'X mm':>8} {'X deg':>8} {'Z mm':>8} {'Z deg':>8} {'vs cf t':>8} {'vs cf r':>8}")
-        for k in rows:
-            e = med[k]
-            print(f"{k:<26} {e[0]:8.3f} {e[1]:8.4f} {e[2]:8.3f} {e[3]:8.4f} {e[0] / closed[0]:8.2f} "
-                  f"{e[1] / closed[1]:8.2f}")
-        summary[mount] = {k: dict(zip(("X_mm", "X_deg", "Z_mm", "Z_deg"), map(float, med[k]))) for k in rows}
-        summary[mount]["median_closed_form"] = dict(zip(("X_mm", "X_deg", "Z_mm", "Z_deg"), map(float, closed)))
+    summary: dict = {}
+    for world in worlds:
+        for mount in mounts:
+            rs = [r for r in res if r["world"] == world and r["mount"] == mount]
+            rows = list(rs[0]["errors"])
+            mean = {k: np.mean([r["errors"][k] for r in rs], axis=0) for k in rows}
+            closed = np.array([mean[m] for m in he.METHODS])
+            best, med = closed.min(axis=0), np.median(closed, axis=0)  # per column over the 7 closed forms
+            print(f"\n## synthetic world '{world}', {mount}: mean over {len(rs)} seeds x {N_STATIONS} stations; "
+                  f"robot {ROBOT_T_M * 1e3:.1f} mm / {ROBOT_R_DEG}° per axis; {WORLDS[world]}")
+            print("errors against the true X and Z; '/best' = refined / the best closed form in that column, "
+                  "'/med' = refined / the median closed form")
+            print(f"{'method':<32} {'X mm':>7} {'X deg':>7} {'Z mm':>7} {'Z deg':>7}   "
+                  f"{'/best X mm, X°, Z mm, Z°':>27}   {'/med X mm, X°, Z mm, Z°':>26}")
+            summary.setdefault(world, {})[mount] = {}
+            for k in rows:
+                e = mean[k]
+                ratios = "" if k in he.METHODS else \
+                    ("   " + " ".join(f"{x:6.2f}" for x in e / best) + "   " + " ".join(f"{x:6.2f}" for x in e / med))
+                print(f"{k:<32} {e[0]:7.3f} {e[1]:7.4f} {e[2]:7.3f} {e[3]:7.4f}{ratios}")
+                summary[world][mount][k] = dict(zip(COLS, map(float, e)))
+                if k not in he.METHODS:
+                    summary[world][mount][k].update({"ratio_best": (e / best).tolist(), "ratio_median": (e / med).tolist()})
+            summary[world][mount]["best_closed_form"] = dict(zip(COLS, map(float, best)))
+            summary[world][mount]["median_closed_form"] = dict(zip(COLS, map(float, med)))
+            for k in rows:
+                if "default" in k:
+                    r = mean[k] / med
+                    print(f"   {k}: halves the median closed form in {int((r <= 0.5).sum())}/4 columns, "
+                          f"the best closed form in {int((mean[k] / best <= 0.5).sum())}/4")
     print(f"({len(jobs)} trials, {np.mean([r['time_s'] for r in res]):.1f} s each)")
     return summary
 
@@ -336,7 +364,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--parts", nargs="+", default=["synthetic", "real"],
                     choices=["synthetic", "real", "sessions", "pitch"])
-    ap.add_argument("--seeds", type=int, default=6, help="synthetic trials (and sessions) per mount")
+    ap.add_argument("--seeds", type=int, default=20, help="synthetic trials (and sessions) per mount and world")
+    ap.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
     ap.add_argument("--seed0", type=int, default=1000)
     ap.add_argument("--mounts", nargs="+", default=["in-hand", "to-hand"], choices=["in-hand", "to-hand"])
     ap.add_argument("--workers", type=int, default=1)
@@ -344,10 +373,11 @@ def main() -> None:
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     load0, t0 = os.getloadavg(), time.perf_counter()
-    doc: dict = {"machine": _machine(), "noise": {"px_sigma": PX_SIGMA, "robot_t_mm": ROBOT_T_M * 1e3,
-                                                  "robot_r_deg": ROBOT_R_DEG}}
+    doc: dict = {"machine": _machine(), "noise": {"robot_t_mm": ROBOT_T_M * 1e3, "robot_r_deg": ROBOT_R_DEG,
+                                                  "worlds": {k: {a: (list(v) if isinstance(v, tuple) else v)
+                                                                 for a, v in w.items()} for k, w in WORLDS.items()}}}
     if "synthetic" in a.parts:
-        doc["synthetic"] = synthetic(a.mounts, a.seeds, a.seed0, a.workers)
+        doc["synthetic"] = synthetic(a.worlds, a.mounts, a.seeds, a.seed0, a.workers)
     if "real" in a.parts:
         doc["real"] = real_reference()
     if "sessions" in a.parts:

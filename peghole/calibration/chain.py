@@ -348,7 +348,8 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
         if robot_sigma is None:
             return Ginv
         d = x[n_glob:].reshape(M, 6)
-        D = np.array([spatial.transform_from_rotvec(di[:3], di[3:]) for di in d])
+        D = np.zeros((M, 4, 4))
+        D[:, :3, :3], D[:, :3, 3], D[:, 3, 3] = Rotation.from_rotvec(d[:, :3]).as_matrix(), d[:, 3:], 1.0
         # δ_i corrects the reported T_base_flange in the flange frame, T_base_flange exp(δ_i): in-hand
         # G_i⁻¹ becomes exp(−δ_i) G_i⁻¹; to-hand (G_i = T_flange_base) G_i⁻¹ = T_base_flange exp(δ_i)
         return _inverse_stack(D) @ Ginv if sol.mount == "in-hand" else Ginv @ D
@@ -361,16 +362,16 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
 
     sparsity = None
     if robot_sigma is not None:  # station i's pixels depend on the globals and on δ_i only
-        from scipy.sparse import lil_matrix
+        from scipy.sparse import coo_matrix
 
         n_r = 2 * len(idx)
-        sparsity = lil_matrix((n_r + 6 * M, n_par), dtype=int)
-        sparsity[:n_r, :n_glob] = 1
-        for i in range(M):
-            pts = np.flatnonzero(idx == i)
-            rr = np.concatenate([2 * pts, 2 * pts + 1])
-            sparsity[rr[:, None], n_glob + 6 * i + np.arange(6)] = 1
-        sparsity[n_r:, n_glob:] = np.eye(6 * M, dtype=int)
+        pix = np.repeat(np.arange(n_r), n_glob), np.tile(np.arange(n_glob), n_r)  # every pixel: the globals
+        st_r = np.repeat(np.arange(n_r), 6)  # pixel 2n(+1) of station idx[n]: its δ
+        st_c = (n_glob + 6 * np.repeat(idx, 2)[:, None] + np.arange(6)).ravel()
+        rob = n_r + np.arange(6 * M), n_glob + np.arange(6 * M)  # δ's own residuals
+        rows = np.concatenate([pix[0], st_r, rob[0]])
+        cols = np.concatenate([pix[1], st_c, rob[1]])
+        sparsity = coo_matrix((np.ones(len(rows), int), (rows, cols)), shape=(n_r + 6 * M, n_par)).tocsr()
     x0 = np.zeros(n_par)
     sig = None
     if auto:  # variance components: pixels, robot rotation, robot translation
@@ -384,8 +385,10 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
             res = least_squares(fun, x0, method="trf", x_scale="jac", jac_sparsity=sparsity, tr_solver="lsmr")
             x0 = res.x
             J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
-            Ninv = np.linalg.pinv(J.T @ J)
-            h = np.einsum("ij,jk,ik->i", J, Ninv, J)  # the hat matrix's diagonal
+            # the hat matrix's diagonal h = diag(J (JᵀJ)⁻¹ Jᵀ), by Cholesky (no SVD: pinv took 0.5 s under load)
+            N = J.T @ J
+            Lc = np.linalg.cholesky(N + np.eye(len(N)) * 1e-12 * np.trace(N) / len(N))
+            h = (np.linalg.solve(Lc, J.T) ** 2).sum(axis=0)
             for g, rows in groups.items():
                 red = len(rows) - float(h[rows].sum())
                 if red > 1.0:
