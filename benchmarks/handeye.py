@@ -216,6 +216,8 @@ def synthetic_trial(args: tuple[str, str, int]) -> dict:
                     for n, uv in zip(names, s.image_points)}
             rep = calibrate_hand_eye(dets, dict(zip(names, s.T_base_flange)), mount, K=s.K, dist=np.zeros(5))
             out["images: default (chain + BA)"] = (*_err(rep.result.X, s.X), *_err(rep.result.Y, s.Y))
+            b = rep.bundle.error_bound()  # the Cramér-Rao bound at the estimated noise levels
+            out["images: Cramér-Rao bound"] = (b[0] * 1e3, float(np.degrees(b[1])), b[2] * 1e3, float(np.degrees(b[3])))
             plain = rep.refined[min(rep.refined, key=lambda m: rep.refined[m].rms)]
             out["images: chain, robot exact"] = (*_err(plain.solution.X, s.X), *_err(plain.solution.Y, s.Y))
         for w, label in (("model", "pose pairs: default (model)"), ("isotropic", "pose pairs: isotropic loop")):
@@ -266,6 +268,43 @@ def synthetic(worlds: list[str], mounts: list[str], seeds: int, seed0: int, work
                           f"the best closed form in {int((mean[k] / best <= 0.5).sum())}/4")
     print(f"({len(jobs)} trials, {np.mean([r['time_s'] for r in res]):.1f} s each)")
     return summary
+
+
+def real_acceptance() -> dict:
+    """The rct set against upstream's own acceptance test, and the pitch check (25.4 vs 20 mm)."""
+    from peghole.calibration import io
+    from peghole.calibration.pipeline import check_target_scale, hand_eye_at_pitches, upstream_acceptance
+
+    path = _rct_folder()
+    if path is None:
+        return {}
+    imgs, poses, target = io.load_rct(path)
+    reps = hand_eye_at_pitches(imgs, poses, target, (0.0254, 0.020), (640, 480))
+    out: dict = {}
+    print("upstream acceptance (industrial_calibration test/extrinsic_hand_eye.cpp, with nominal intrinsics there; "
+          "here calibrated from the same photos): sqrt(ceres cost / residuals) < 1.5 px, camera-to-target pose vs "
+          "per-image PnP < 20 mm and < 3° mean")
+    print(f"{'pitch':>7} {'method':<18} {'2-D px':>7} {'px/coord':>8} {'upstream':>8} {'PnP mm':>7} {'PnP °':>6} "
+          f"{'E mm':>6} {'scale':>14} {'BA robot σ':>16} {'passes':>6}")
+    for pitch, rep in reps.items():
+        acc = upstream_acceptance(rep)
+        sc = check_target_scale(rep)
+        b = rep.bundle
+        ba = "" if b is None else f"{b.robot_sigma[0] * 1e3:.1f} mm/{np.degrees(b.robot_sigma[1]):.2f}°" + \
+            (" kept" if not rep.bundle_note else " no")
+        print(f"{pitch * 1e3:5.1f}mm {rep.method:<18} {acc['chain_rms_px_2d']:7.3f} {acc['chain_rms_px_per_coordinate']:8.3f} "
+              f"{acc['upstream_rms_px']:8.3f} {acc['pnp_position_mm']:7.1f} {acc['pnp_orientation_deg']:6.2f} "
+              f"{rep.E_m * 1e3:6.2f} {sc.scale:7.4f}±{sc.scale_std:.4f} {ba:>16} {str(acc['passes']):>6}")
+        out[f"{pitch * 1e3:.1f}mm"] = {**acc, "method": rep.method, "E_mm": rep.E_m * 1e3, "scale": sc.scale,
+                                      "scale_std": sc.scale_std, "fitted_pitch_mm": pitch * sc.scale * 1e3,
+                                      "bundle_kept": b is not None and not rep.bundle_note,
+                                      "removed": list(rep.removed)}
+    p25, p20 = out["25.4mm"], out["20.0mm"]
+    print(f"pitch: the robot's translations fit {p25['fitted_pitch_mm']:.2f} mm from the 25.4 mm start and "
+          f"{p20['fitted_pitch_mm']:.2f} mm from the 20 mm start; at 20 mm the chain misses per-image PnP by "
+          f"{p20['pnp_position_mm']:.0f} mm (vs {p25['pnp_position_mm']:.0f} mm) and E is "
+          f"{p20['E_mm'] / p25['E_mm']:.1f}x larger: the pitch is 25.4 mm (cal_data.yaml), not the 20 mm on the label")
+    return out
 
 
 def real_reference() -> dict:
@@ -379,6 +418,7 @@ def main() -> None:
     if "synthetic" in a.parts:
         doc["synthetic"] = synthetic(a.worlds, a.mounts, a.seeds, a.seed0, a.workers)
     if "real" in a.parts:
+        doc["real_acceptance"] = real_acceptance()
         doc["real"] = real_reference()
     if "sessions" in a.parts:
         ok = simulation(a.mounts, a.seeds, a.seed0, a.workers)

@@ -84,6 +84,10 @@ def test_cli_sim_hand_eye_then_the_same_data_from_files(tmp_path):
     assert doc["translation_error_mm"] < 0.5 and doc["rotation_error_deg"] < 0.05
     assert doc["reprojection_error_mm"] < 0.1
     assert set(doc["corrupted_samples"]) <= set(doc["removed_samples"])
+    # per station: the chain's residual of every sample, why each removed one went
+    assert len(doc["station_chain_px"]) == doc["samples"] and set(doc["removal_reasons"]) == set(doc["removed_samples"])
+    assert all("fell from" in why for why in doc["removal_reasons"].values())
+    assert doc["bundle"] is not None and "robot_sigma_mm" in doc["bundle"]
     cal = load_calibration(tmp_path / "calib.yaml")
     assert cal.mount == "in-hand" and cal.intrinsics.width == 640
     assert (tmp_path / "calib.png").stat().st_size > 10_000
@@ -92,7 +96,8 @@ def test_cli_sim_hand_eye_then_the_same_data_from_files(tmp_path):
                                        "--json", str(tmp_path / "r2.json")])
     assert r2.exit_code == 0, r2.output
     doc2 = json.loads((tmp_path / "r2.json").read_text())
-    assert doc2["reprojection_error_mm"] == pytest.approx(doc["reprojection_error_mm"], rel=1e-6)
+    # (the bundle adjustment's noise estimation carries the YAML round trip's last digits: 4e-6 relative)
+    assert doc2["reprojection_error_mm"] == pytest.approx(doc["reprojection_error_mm"], rel=1e-4)
     assert "translation_error_mm" not in doc2  # no truth for real data
     assert abs(doc2["target_scale"] - 1.0) < 0.005
     # one pose missing from the file: the error names the image

@@ -238,17 +238,21 @@ def _detections(s, symmetry=None):
 @pytest.mark.slow
 def test_image_chain_refinement_is_the_default_and_beats_the_closed_forms():
     """Pixels with 0.2 px noise, a nearly exact robot (0.02 mm / 0.002°): the default refines
-    every closed form on the image and keeps the lowest chain RMS; X within 0.15 mm / 0.01° and at
-    least 2x closer than the median closed form; every start reaches the same chain."""
+    every closed form on the image and keeps the lowest chain RMS, then the bundle adjustment (its
+    noise estimates right: 0.20 px, 0.014 mm, 0.0022°); X within 0.15 mm / 0.02° (measured
+    0.11 mm / 0.014°; the plain chain 0.11 mm / 0.009° on this seed — with the robot this exact
+    both are near ML) and at least 2x closer than the median closed form (0.25 mm / 0.10°);
+    every start reaches the same chain."""
     s = he.synthetic_stations(np.random.default_rng(3), n=20, robot_t_sigma_m=2e-5,
                               robot_r_sigma_rad=np.radians(0.002))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rep = calibrate_hand_eye(_detections(s), dict(zip(NAMES, s.T_base_flange)), "in-hand", K=s.K,
                                  dist=np.zeros(5))
-    assert rep.method.endswith("+refined") and set(rep.refined) == set(he.METHODS)
+    assert "+refined" in rep.method and set(rep.refined) == set(he.METHODS)
     t, r = _err(rep.result.X, s.X)
-    assert t < 0.15 and r < 0.01, (t, r)  # measured 0.11 mm, 0.009°
+    assert t < 0.15 and r < 0.02, (t, r)
+    assert rep.bundle is not None and not rep.bundle_note and 0.15 < rep.bundle.px_sigma < 0.25
     closed = [_err(m.solution.X, s.X) for m in rep.methods.values()]
     assert t < 0.5 * np.median([c[0] for c in closed]) and r < 0.5 * np.median([c[1] for c in closed])
     assert np.ptp([f.rms for f in rep.refined.values()]) < 1e-4

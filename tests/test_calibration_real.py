@@ -114,3 +114,23 @@ def test_pitch_is_25_4_mm_not_20_mm(reports):
     assert pitch_254 == pytest.approx(pitch_20, abs=0.05)
     assert abs(pitch_254 - 25.4) < 1.0 and abs(pitch_254 - 20.0) > 4.0
     assert s_254.rms_px < 1.5  # chain reprojection RMS with the fitted scale
+
+
+@pytest.mark.slow
+def test_upstream_acceptance_and_the_bundle_adjustment_declined(reports):
+    """industrial_calibration's own acceptance of this set (test/extrinsic_hand_eye.cpp):
+    √(ceres cost / residuals) < 1.5 px (cost ½ Σ r²), camera-to-target vs per-image PnP < 2 cm
+    and < 3° mean. The default passes it (measured 0.94 px upstream's way, 1.32 px per coordinate;
+    15.2 mm, 1.36°). The bundle adjustment finds the robot's poses 13 mm / 0.7° per axis off the
+    images — a systematic error, not noise — and is not kept; at a 20 mm pitch the chain misses
+    PnP by far more and fails upstream's position bound."""
+    from peghole.calibration.pipeline import upstream_acceptance
+
+    rep = reports[0.0254]
+    acc = upstream_acceptance(rep)
+    assert acc["passes"] and acc["passes_per_coordinate"], acc
+    assert acc["upstream_rms_px"] < 1.2 and acc["pnp_position_mm"] < 18.0 and acc["pnp_orientation_deg"] < 2.0, acc
+    assert rep.bundle is not None and rep.bundle_note and rep.bundle.robot_sigma[0] > 2e-3
+    assert "+BA" not in rep.method and "systematic" in rep.bundle_note
+    at20 = upstream_acceptance(reports[0.020])
+    assert at20["pnp_position_mm"] > 2 * acc["pnp_position_mm"] and not at20["passes"], at20

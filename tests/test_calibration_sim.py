@@ -11,8 +11,14 @@ from peghole.calibration import handeye as he
 from peghole.calibration.diagnostics import CalibrationWarning
 from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, report_figures
 from peghole.calibration.poses import LINK_FRAMES, PosePlanConfig, plan_poses
-from peghole.calibration.sim import (NOMINAL_T_FLANGE_CAM, KinematicCell, SimCalibrationConfig, calibrate_in_sim,
-                                     capture_session, table_target_pose)
+from peghole.calibration.sim import (
+    NOMINAL_T_FLANGE_CAM,
+    KinematicCell,
+    SimCalibrationConfig,
+    calibrate_in_sim,
+    capture_session,
+    table_target_pose,
+)
 from peghole.calibration.targets import ChessboardTarget
 from peghole.errors import CalibrationError
 from peghole.robots.fr3 import FR3Model
@@ -91,7 +97,7 @@ def test_corrupted_session_meets_the_accuracy_targets_after_filtering(mount, fr3
     assert truth["nominal_translation_error_mm"] == pytest.approx(3.0)
     assert rep.E_m < 0.1e-3
     # without filtering the corrupted samples pull every method off by far more
-    assert rep.method.endswith("+refined")  # the default: every closed form refined on the image
+    assert "+refined" in rep.method  # the default: every closed form refined on the image
     start = rep.method.split("+")[0]
     raw = truth["methods"][start]
     assert raw["translation_error_mm"] > 3 * truth["translation_error_mm"]

@@ -62,6 +62,28 @@ class ChainFit:
     covariance: np.ndarray | None = None  # pose loop whitened: the residual's 6x6 covariance (m, rad)
     station_correction: np.ndarray | None = None  # bundle adjustment: |δ_i| per station, (M, 2) m and rad
     noise: dict | None = None  # pose loop, modelled covariance: the noise levels estimated
+    #: bundle adjustment: the Gauss-Newton covariance (JᵀJ)⁻¹ of the corrections (ω, ρ) of X and Y
+    #: (12, 12; residuals whitened by the noise levels), the Cramér-Rao bound at those levels
+    cov_xy: np.ndarray | None = None
+
+    def error_bound(self) -> tuple[float, float, float, float] | None:
+        """From ``cov_xy``: the expected error norm of X and Y, translation (m) and rotation (rad),
+        E‖e‖ for e ~ N(0, C) (by 4000 fixed samples along C's eigenvectors); the translation of a
+        left correction exp(ω, ρ) T is ρ + ω × t."""
+        if self.cov_xy is None:
+            return None
+        z = np.random.default_rng(0).standard_normal((4000, 3))
+
+        def mean_norm(C):
+            return float(np.linalg.norm(z * np.sqrt(np.clip(np.linalg.eigvalsh(C), 0.0, None)), axis=1).mean())
+
+        out = []
+        for k, T in ((0, self.solution.X), (6, self.solution.Y)):
+            t = T[:3, 3]
+            Jt = np.hstack([-np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]), np.eye(3)])
+            C = self.cov_xy[k:k + 6, k:k + 6]
+            out += [mean_norm(Jt @ C @ Jt.T), mean_norm(C[:3, :3])]
+        return tuple(out)
 
     @property
     def unit(self) -> tuple[str, float]:
@@ -293,7 +315,8 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
                  object_points: Sequence[np.ndarray], K: np.ndarray, dist: np.ndarray, *,
                  intrinsics: bool = False, dist_free: tuple[int, ...] = (0, 1, 4),
                  loss: str = ROBUST_LOSS, robot_sigma: tuple[float, float] | str | None = None,
-                 px_sigma: float | None = None, f_scale: float | None = None, vce_iterations: int = 5) -> ChainFit:
+                 px_sigma: float | None = None, f_scale: float | None = None, vce_iterations: int = 5,
+                 vce_stop: tuple[float, float] | None = None) -> ChainFit:
     """The refinement after the closed forms: X and Y (and with ``intrinsics`` fx, fy, cx, cy and
     the distortion terms ``dist_free`` of k1 k2 p1 p2 k3) by least squares with a robust loss on
     the pixel error of every target point projected through the chain X⁻¹ G_i⁻¹ Y — no per-image
@@ -307,7 +330,8 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
     levels (pixels, robot translation, robot rotation) estimated from the data by variance
     component estimation (Förstner): each group's σ² rescaled by its residual sum of squares over
     its redundancy, ``vce_iterations`` times, from 0.2 mm / 0.02°; the estimates come back in
-    ``ChainFit.robot_sigma`` / ``px_sigma``."""
+    ``ChainFit.robot_sigma`` / ``px_sigma``; ``vce_stop`` = (σ_t m, σ_r rad): stop estimating once the
+    robot's noise exceeds it (the caller will not keep such a fit: the robot's error is systematic)."""
     auto = isinstance(robot_sigma, str)
     if auto and robot_sigma != "auto":
         raise CalibrationError(f"robot_sigma={robot_sigma!r}: give (σ_t m, σ_r rad), 'auto' or None")
@@ -373,7 +397,7 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
         cols = np.concatenate([pix[1], st_c, rob[1]])
         sparsity = coo_matrix((np.ones(len(rows), int), (rows, cols)), shape=(n_r + 6 * M, n_par)).tocsr()
     x0 = np.zeros(n_par)
-    sig = None
+    sig, stopped = None, False
     if auto:  # variance components: pixels, robot rotation, robot translation
         from scipy.optimize import least_squares
 
@@ -382,7 +406,8 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
         groups = {"px": np.arange(n_r), "r": rot, "t": rot + 3}
         sig = {"px": px_sigma, "t": robot_sigma[0], "r": robot_sigma[1]}
         for _ in range(vce_iterations):
-            res = least_squares(fun, x0, method="trf", x_scale="jac", jac_sparsity=sparsity, tr_solver="lsmr")
+            res = least_squares(fun, x0, method="trf", x_scale="jac", jac_sparsity=sparsity, tr_solver="lsmr",
+                                max_nfev=30)  # the noise levels need no converged fit each round
             x0 = res.x
             J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
             # the hat matrix's diagonal h = diag(J (JᵀJ)⁻¹ Jᵀ), by Cholesky (no SVD: pinv took 0.5 s under load)
@@ -397,18 +422,27 @@ def refine_chain(sol: HandEyeSolution, T_base_flange: np.ndarray, image_points: 
             sig["r"] = float(np.clip(sig["r"], 1e-6, np.radians(5.0)))
             W["px"] = 1.0 / sig["px"]
             set_robot((sig["t"], sig["r"]))
-    res, f = _robust_fit(fun, x0, 0.05 * W["px"], loss, sparsity, f_scale)
+            if vce_stop is not None and (sig["t"] > vce_stop[0] or sig["r"] > vce_stop[1]):
+                stopped = True
+                break
+    if stopped:  # not to be kept: the last round's fit is the answer, no robust pass
+        f = float("inf")
+    else:
+        res, f = _robust_fit(fun, x0, 0.05 * W["px"], loss, sparsity, f_scale)
     X, Y, Km, dm = unpack(res.x)
     r = res.fun[:2 * len(idx)].reshape(-1, 2) / W["px"]
     st = station_rms(r, idx, len(G))
     refined = HandEyeSolution(sol.mount, _refined_name(sol.method), _orthonormalize(X), _orthonormalize(Y))
-    corr = None
+    corr = cov = None
     if robot_sigma is not None:  # how far the bundle adjustment moved each robot pose
         d = res.x[n_glob:].reshape(M, 6)
         corr = np.column_stack([np.linalg.norm(d[:, 3:], axis=1), np.linalg.norm(d[:, :3], axis=1)])
+        J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+        N = J.T @ J  # whitened residuals: (JᵀJ)⁻¹ is the covariance; X, Y its first 12 rows
+        cov = np.linalg.inv(N + np.eye(len(N)) * 1e-12 * np.trace(N) / len(N))[:12, :12]
     return ChainFit(refined, "reprojection", float(np.sqrt((r ** 2).sum(axis=1).mean())), st, f, Km, dm,
                     robot_sigma=None if robot_sigma is None else ((sig["t"], sig["r"]) if sig else tuple(robot_sigma)),
-                    px_sigma=(sig["px"] if sig else px_sigma), station_correction=corr)
+                    px_sigma=(sig["px"] if sig else px_sigma), station_correction=corr, cov_xy=cov)
 
 
 # --- leave-one-out on top of the refinement --------------------------------------------------------

@@ -371,7 +371,8 @@ def hand_eye_command(
            "reprojection_error_unfiltered_mm": fig["reprojection_error_unfiltered_mm"], "mount": mount.value,
            "samples": len(rep.names), "methods": fig["methods"],
            "station_chain_px": fig["station_chain_px"], "removal_reasons": fig["removal_reasons"],
-           "refined_chain_rms_px": fig["refined_chain_rms_px"], "bundle": fig["bundle"]}
+           "refined_chain_rms_px": fig["refined_chain_rms_px"], "bundle": fig["bundle"],
+           "station_robot_correction": fig["station_robot_correction"]}
     if truth:
         doc.update({k: truth[k] for k in ("translation_error_mm", "rotation_error_deg")})
         doc["point_to_point_error_mm"] = truth.get("point_to_point_error_mm")
@@ -490,7 +491,7 @@ def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_
     if rep.fit is not None and rep.fit.noise:
         nz = rep.fit.noise
         console.print(f"noise levels (maximum likelihood): PnP {nz['pnp_normalized'] * 1e3:.3f} mrad per image point "
-                      f"(normalized), robot {nz['robot_t_m'] * 1e3:.3f} mm / {np.degrees(nz['robot_r_rad']):.4f}° "
+                      f"(normalized), robot {nz['robot_t_m'] * 1e3:.3g} mm / {np.degrees(nz['robot_r_rad']):.4f}° "
                       "per axis")
     x_name, z_name = ("T_flange_cam", "T_base_target") if mount == "in-hand" else ("T_base_cam", "T_flange_target")
     for nm, T in ((x_name, rep.result.X), (z_name, rep.result.Y)):

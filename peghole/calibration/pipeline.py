@@ -215,7 +215,9 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
             sig = ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01)) \
                 if given and not cfg.robot_sigma_auto else "auto"
             ba = he.refine_chain(fit.solution, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], fit.K,
-                                 fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig)
+                                 fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig,
+                                 vce_stop=None if given else (cfg.bundle_max_robot_mm * 1e-3,
+                                                              np.radians(cfg.bundle_max_robot_deg)))
             st_m, sr_rad = ba.robot_sigma
             if given or (st_m <= cfg.bundle_max_robot_mm * 1e-3 and sr_rad <= np.radians(cfg.bundle_max_robot_deg)):
                 fit = replace(ba, solution=he.HandEyeSolution(mount, f"{fit.solution.method}+BA", ba.solution.X,
@@ -313,6 +315,30 @@ def pnp_agreement(rep: HandEyeReport) -> tuple[float, float, np.ndarray]:
     chain = he.chain_target_poses(rep.result.X, rep.result.Y, rep.T_base_flange, rep.mount)
     d = np.array([spatial_pose_error(a, b) for a, b in zip(chain, rep.T_cam_target)])
     return float(d[:, 0].mean()), float(d[:, 1].mean()), d
+
+
+#: ROS-Industrial industrial_calibration's acceptance of its eye-in-hand "test_set_10x10"
+#: (test/extrinsic_hand_eye.cpp): √(final cost / residuals) < 1.5 px with ceres' cost ½ Σ r² over
+#: the pixel coordinates, and the calibrated camera-to-target pose vs per-image PnP < 2 cm and < 3°
+#: (means over the observations)
+UPSTREAM_RMS_PX, UPSTREAM_POS_M, UPSTREAM_ORI_DEG = 1.5, 0.02, 3.0
+
+
+def upstream_acceptance(rep: HandEyeReport) -> dict:
+    """rct's acceptance test on a calibration: the chain's reprojection with the reported robot
+    poses (2-D RMS per point, RMS per coordinate, and upstream's √(½ Σ r² / N) = per-coordinate RMS
+    / √2) and the chain vs per-image PnP pose, each against upstream's bound."""
+    uvs = [rep.detections[n].image_points for n in rep.names]
+    objs = [rep.detections[n].object_points for n in rep.names]
+    st = he.chain_reprojection(rep.result.X, rep.result.Y, rep.T_base_flange, uvs, objs, rep.K, rep.dist, rep.mount)
+    w = np.array([len(u) for u in uvs], float)
+    rms2d = float(np.sqrt((w * st ** 2).sum() / w.sum()))
+    t, r, _ = pnp_agreement(rep)
+    up = rms2d / 2.0  # per coordinate rms2d / √2, and ceres' ½ another 1 / √2
+    return {"chain_rms_px_2d": rms2d, "chain_rms_px_per_coordinate": rms2d / np.sqrt(2.0), "upstream_rms_px": up,
+            "pnp_position_mm": t * 1e3, "pnp_orientation_deg": float(np.degrees(r)),
+            "passes": bool(up < UPSTREAM_RMS_PX and t < UPSTREAM_POS_M and np.degrees(r) < UPSTREAM_ORI_DEG),
+            "passes_per_coordinate": bool(rms2d / np.sqrt(2.0) < UPSTREAM_RMS_PX)}
 
 
 def spatial_pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
