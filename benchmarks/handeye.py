@@ -1,26 +1,27 @@
-"""Hand–eye benchmark: the closed forms against the refinement, on synthetic stations and on the
-real rct data set; simulated sessions and the rct pitch check on request.
+"""Hand–eye benchmark: every closed form against the refinements, on synthetic stations with a
+known X and Z and on the real rct data set; simulated sessions and the old rct pitch check on request.
 
-Part ``synthetic`` — per seed and mount, 20 stations with a known X and Z
-(``handeye.synthetic_stations``: a 9x6 grid 25 mm apart seen from 0.35–0.6 m, tilted 5–35°):
-pixels with 0.15 px noise, the robot's report off by 0.1 mm / 0.01° per axis (Gaussian), no
-outliers. Every closed form (AX = XB: Tsai, Park, Horaud, Andreff, Daniilidis; AX = ZB: Shah,
-Li), and beside them: the default (``auto``: every closed form refined on the image, the lowest
-chain RMS, leave-one-out on top), the bundle adjustment that also corrects each robot pose within
-the simulated noise (``--robot-sigma-mm 0.1 --robot-sigma-deg 0.01``) or with the noise
-estimated from the data (``--robot-sigma-auto``, from the lowest-E start), and the two pose-pair
-refinements without image points (``pose``: translation + angle × 100 mm; ``points``: a virtual
-target compared in the image). Medians over seeds of the errors of X and Z against the truth.
+Part ``synthetic`` — per world, mount and seed, 20 stations (``synthetic.synthetic_stations``),
+the robot's report off by 0.1 mm / 0.01° per axis in the flange frame, three worlds (``WORLDS``):
+``pnp`` (T_cam_target from PnP on a 9x6 grid 25 mm apart seen from 0.35–0.6 m, 0.15 px),
+``pnp-far`` (rct-like: 10x10 grid 25.4 mm apart from 0.6–1.0 m, 0.3 px; PnP's depth error 5x its
+lateral one) and ``isotropic`` (T_cam_target with isotropic noise 0.2 mm / 0.02°, pose pairs
+only). Rows: the seven closed forms (Tsai, Park, Horaud, Andreff, Daniilidis; Shah, Li), the image
+default (chain refinement, leave-one-out, bundle adjustment with the noise estimated), the
+Cramér–Rao bound at the estimated noise (the BA's Gauss–Newton covariance), the plain chain (robot
+taken as exact), the pose-pair default (loop whitened by the modelled covariance) and the isotropic
+pose loop. Means over seeds of the errors of X and Z against the truth, with refined / the best
+closed form and refined / the median closed form per column.
 
-Part ``real`` — ROS-Industrial's eye-in-hand "test_set_10x10" (15 photos). The data set has no
-reference solution (README.txt: "Ground truth: none for X"; cal_data.yaml holds only an initial
-guess); so each method's X and Z is given as its distance to the default's refined chain, with
-upstream's acceptance (chain RMS < 1.5 px, chain vs PnP < 2 cm / 3°) and the default's own
-leave-one-out spread (how far X moves when one station is dropped) as the scale to read it by.
+Part ``real`` — ROS-Industrial's eye-in-hand "test_set_10x10" (15 photos, no reference X: its
+README.txt). Upstream's own acceptance (test/extrinsic_hand_eye.cpp: √(ceres cost / residuals) <
+1.5 px, camera-to-target vs per-image PnP < 2 cm / 3° mean) at the configured 25.4 mm pitch and at
+the 20 mm printed on the label, with the pitch the robot's translations fit; then each method's
+distance to the default and the default's leave-one-out spread.
 
-    python benchmarks/handeye.py                              # synthetic (6 seeds) + real
-    python benchmarks/handeye.py --parts synthetic --seeds 10 --json /tmp/he.json
-    python benchmarks/handeye.py --parts sessions pitch       # the older MuJoCo-rendered sessions
+    python benchmarks/handeye.py                                   # synthetic (20 seeds) + real
+    python benchmarks/handeye.py --parts synthetic --seeds 20 --workers 2 --json /tmp/he.json
+    python benchmarks/handeye.py --parts sessions pitch            # the MuJoCo-rendered sessions
 
 Writes JSON (``--json``) with the commit, CPU, wall time and load average; prints the peak RSS.
 """

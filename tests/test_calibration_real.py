@@ -121,9 +121,10 @@ def test_upstream_acceptance_and_the_bundle_adjustment_declined(reports):
     """industrial_calibration's own acceptance of this set (test/extrinsic_hand_eye.cpp):
     √(ceres cost / residuals) < 1.5 px (cost ½ Σ r²), camera-to-target vs per-image PnP < 2 cm
     and < 3° mean. The default passes it (measured 0.94 px upstream's way, 1.32 px per coordinate;
-    15.2 mm, 1.36°). The bundle adjustment finds the robot's poses 13 mm / 0.7° per axis off the
-    images — a systematic error, not noise — and is not kept; at a 20 mm pitch the chain misses
-    PnP by far more and fails upstream's position bound."""
+    15.2 mm, 1.36°). The bundle adjustment's estimate of the robot's noise passes 2 mm per axis
+    (3.8 mm / 0.21° where it stops; 12.8 mm / 0.66° converged) — a systematic error, not noise —
+    and it is not kept; at a 20 mm pitch the chain misses PnP by 145 mm and fails upstream's
+    bounds (6.2 px)."""
     from peghole.calibration.pipeline import upstream_acceptance
 
     rep = reports[0.0254]

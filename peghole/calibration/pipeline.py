@@ -12,9 +12,11 @@
      pixel error of every target point through the chain, robust loss), the start whose refined
      chain has the lowest RMS wins — E cannot tell the closed forms apart, the refined
      reprojection does; then the leave-one-out filter on the refined chain (seed 002 Fig. 4 with
-     the chain's RMS for E); optionally a bundle adjustment that also corrects each robot pose
-     within its stated noise (``robot_sigma_mm``/``robot_sigma_deg``, or ``robot_sigma_auto``:
-     estimated from the data by variance components);
+     the chain's RMS for E); then (``bundle="auto"``) the bundle adjustment that also corrects
+     each robot pose within its noise, the noise levels estimated from the data by variance
+     components — kept unless the robot's noise comes out beyond ``bundle_max_robot_mm/deg`` (a
+     systematic error: the plain chain stays, with a warning); or with the noise stated
+     (``robot_sigma_mm``/``robot_sigma_deg``);
    - ``refined``: the same from the one closed form of lowest E (faster);
    - a closed form's name: that method with the seed's filtering on E (``refine`` refines it);
 
@@ -22,7 +24,9 @@
    residual stands out are named in a warning.
 
 Pose pairs without images (``calibrate_pose_pairs``) go the same way with the pose-loop residual
-(translation in metres and angle × a stated length scale) in place of the pixels.
+in place of the pixels, whitened by each station's modelled covariance (``loopnoise``: PnP's of a
+virtual target plus the robot's, levels by maximum likelihood). ``upstream_acceptance`` is the rct
+data set's own acceptance test. Figures: docs/calibration.md.
 """
 
 from __future__ import annotations
@@ -223,9 +227,9 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
                 fit = replace(ba, solution=he.HandEyeSolution(mount, f"{fit.solution.method}+BA", ba.solution.X,
                                                               ba.solution.Y))
             else:  # the stations would float: a systematic error the noise model does not hold
-                bundle_note = (f"the bundle adjustment estimated the robot's noise at {st_m * 1e3:.2f} mm / "
-                               f"{np.degrees(sr_rad):.3f}° per axis (pixels {ba.px_sigma:.3f} px), beyond "
-                               f"{cfg.bundle_max_robot_mm} mm / {cfg.bundle_max_robot_deg}°: a systematic "
+                bundle_note = (f"the bundle adjustment's estimate of the robot's noise passed {cfg.bundle_max_robot_mm} "
+                               f"mm / {cfg.bundle_max_robot_deg}° per axis (at {st_m * 1e3:.2f} mm / "
+                               f"{np.degrees(sr_rad):.3f}° it stopped; pixels {ba.px_sigma:.3f} px): a systematic "
                                "disagreement between the robot's poses and the images (target size, intrinsics, "
                                "kinematics), not noise; the plain chain is kept")
                 warn(bundle_note)
