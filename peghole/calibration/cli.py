@@ -41,7 +41,7 @@ class DistortionOpt(str, Enum):
 def _target(kind: TargetOpt | None, cols: int | None, rows: int | None, square_mm: float | None,
             marker_mm: float | None, pitch_mm: float | None, default=None):
     """A target spec from the CLI options (a data set's own target when none is given)."""
-    from peghole.calibration.targets import ChessboardTarget, CharucoTarget, CircleGridTarget
+    from peghole.calibration.targets import CharucoTarget, ChessboardTarget, CircleGridTarget
 
     if kind is None and default is not None:
         if pitch_mm is not None and default.kind == "circle_grid":
@@ -105,12 +105,11 @@ def intrinsics_command(
     import warnings
 
     import numpy as np
+    from pydantic import ValidationError
     from rich.console import Console
     from rich.table import Table
 
     from peghole.calibration.intrinsics import IntrinsicsConfig, calibrate_intrinsics, image_size_of
-    from pydantic import ValidationError
-
     from peghole.calibration.io import load_images, save_calibration
     from peghole.errors import PegholeError
 
@@ -206,13 +205,21 @@ def hand_eye_command(
     loop_residual: str = typer.Option("pose", help="pose pairs: refine on the pose (translation m + angle × "
                                       "length) or on points (a virtual target seen through the chain and the "
                                       "measured pose, compared in the image: PnP's weak depth counts little)"),
+    loop_weighting: str = typer.Option("model", help="pose pairs, pose residual: model (each station's residual "
+                                       "whitened by its modelled covariance: PnP's, depth worst, plus the robot's; "
+                                       "levels by maximum likelihood), covariance (one pooled covariance) or "
+                                       "isotropic (translation + angle × length)"),
     refine_intrinsics: bool = typer.Option(False, "--refine-intrinsics", help="images: refine fx, fy, cx, cy, k1, "
                                            "k2, k3 with X and Z"),
     robot_sigma_mm: float | None = typer.Option(None, help="images: also correct each robot pose within this noise "
                                                 "(bundle adjustment; with --robot-sigma-deg)"),
     robot_sigma_deg: float | None = typer.Option(None, help="... the robot poses' rotation noise"),
     robot_sigma_auto: bool = typer.Option(False, "--robot-sigma-auto", help="images: the bundle adjustment with the "
-                                          "pixel and robot noise estimated from the data (variance components)"),
+                                          "pixel and robot noise estimated from the data (variance components), "
+                                          "kept whatever they come out"),
+    bundle: bool = typer.Option(True, "--bundle/--no-bundle", help="images, auto/refined: after the filter the "
+                                "bundle adjustment (robot poses corrected within their noise, levels estimated), "
+                                "kept unless the robot noise comes out beyond 2 mm / 0.2° (then the plain chain)"),
     filter_samples: bool = typer.Option(True, "--filter/--no-filter", help="leave-one-out filtering of bad stations (each station's effect on the error)"),
     max_removed: int = typer.Option(5, help="filtering: at most k samples removed"),
     corrupt: float = typer.Option(0.0, help="simulation: share of corrupted samples (pose off / image while moving)"),
@@ -231,23 +238,24 @@ def hand_eye_command(
     import warnings
 
     import numpy as np
+    from pydantic import ValidationError
     from rich.console import Console
     from rich.table import Table
 
     from peghole.calibration import io
     from peghole.calibration.intrinsics import image_size_of
-    from pydantic import ValidationError
-
     from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, report_figures
     from peghole.errors import PegholeError
 
     console = Console()
     truth = None
     if target_poses is not None:
-        _pose_pair_hand_eye(console, robot_poses, target_poses, mount.value, method, pose_format, units,
+        from peghole.calibration.pairs_cli import pose_pair_hand_eye
+
+        pose_pair_hand_eye(console, robot_poses, target_poses, mount.value, method, pose_format, units,
                             robot_units, target_units, robot_convention, target_convention, robot_world,
                             length_scale_mm, max_removed if filter_samples else 0, sim, images, out, json_path,
-                            loop_residual)
+                            loop_residual, loop_weighting)
         return
     try:
         if sim == (images is not None or robot_poses is not None):
@@ -257,7 +265,8 @@ def hand_eye_command(
             raise PegholeError(f"--poses {poses}: hand-eye calibration needs at least 3 poses (15-25 recommended)")
         he_cfg = HandEyeConfig(method=method, filter_max_removed=max_removed if filter_samples else 0,
                                refine_intrinsics=refine_intrinsics, robot_sigma_mm=robot_sigma_mm,
-                               robot_sigma_deg=robot_sigma_deg, robot_sigma_auto=robot_sigma_auto)
+                               robot_sigma_deg=robot_sigma_deg, robot_sigma_auto=robot_sigma_auto,
+                               bundle="auto" if bundle else "off")
         K = dist = None
         if intrinsics is not None:
             cal = io.load_calibration(intrinsics)
@@ -332,19 +341,26 @@ def hand_eye_command(
     if rep.refined:
         console.print("refined chain RMS per closed-form start (the lowest wins): "
                       + ", ".join(f"{m} {f.rms:.3f} px" for m, f in rep.refined.items()))
-        st = Table(title=f"stations: the result's chain reprojection ({rep.method})")
-        for c in ("station", "px", "status"):
+        st = Table(title=f"stations: the result's chain reprojection with the reported robot poses ({rep.method})")
+        corr = rep.station_correction_m_rad
+        cols = ("station", "px") + (("robot fix mm", "robot fix °") if corr else ()) + ("status",)
+        for c in cols:
             st.add_column(c, justify="left" if c == "status" else "right")
         for n in rep.names:
-            st.add_row(n, f"{rep.station_px[n]:.3f}",
+            fix = [f"{corr[n][0] * 1e3:.3f}", f"{np.degrees(corr[n][1]):.4f}"] if corr and n in corr else \
+                (["", ""] if corr else [])
+            st.add_row(n, f"{rep.station_px[n]:.3f}", *fix,
                        f"removed: {rep.removal_reasons[n]}" if n in rep.removal_reasons else "kept")
         console.print(st)
         if rep.flipped:
             console.print(f"symmetric board: labeling turned by 180° in {', '.join(rep.flipped)} (from the robot's motions)")
-    if rep.fit is not None and rep.fit.robot_sigma is not None:
-        console.print(f"bundle adjustment: pixel noise {rep.fit.px_sigma:.3f} px, robot noise "
-                      f"{rep.fit.robot_sigma[0] * 1e3:.3f} mm / {np.degrees(rep.fit.robot_sigma[1]):.4f}°"
-                      + (" (estimated)" if robot_sigma_auto else " (given)"))
+    if rep.bundle is not None:
+        b = rep.bundle
+        est = robot_sigma_mm is None and robot_sigma_deg is None
+        console.print(f"bundle adjustment: pixel noise {b.px_sigma:.3f} px, robot noise "
+                      f"{b.robot_sigma[0] * 1e3:.3f} mm / {np.degrees(b.robot_sigma[1]):.4f}° per axis"
+                      + (" (estimated)" if est else " (given)")
+                      + ("; kept" if not rep.bundle_note else "; not kept (the plain chain is the result)"))
     console.print(f"removed by filtering ({rep.method}): {', '.join(rep.removed) or 'none'}")
     x_name = "T_flange_cam" if mount == MountOpt.in_hand else "T_base_cam"
     from scipy.spatial.transform import Rotation
@@ -355,7 +371,10 @@ def hand_eye_command(
                   f"E = {rep.E_m * 1e3:.3f} mm ({rep.method})")
     doc = {"method": rep.method, "reprojection_error_mm": rep.E_m * 1e3, "removed_samples": list(rep.removed),
            "reprojection_error_unfiltered_mm": fig["reprojection_error_unfiltered_mm"], "mount": mount.value,
-           "samples": len(rep.names), "methods": fig["methods"]}
+           "samples": len(rep.names), "methods": fig["methods"],
+           "station_chain_px": fig["station_chain_px"], "removal_reasons": fig["removal_reasons"],
+           "refined_chain_rms_px": fig["refined_chain_rms_px"], "bundle": fig["bundle"],
+           "station_robot_correction": fig["station_robot_correction"]}
     if truth:
         doc.update({k: truth[k] for k in ("translation_error_mm", "rotation_error_deg")})
         doc["point_to_point_error_mm"] = truth.get("point_to_point_error_mm")
@@ -398,99 +417,6 @@ def hand_eye_command(
     _write_json(json_path, doc)
 
 
-def _pose_pair_hand_eye(console, robot_poses, target_poses, mount, method, pose_format, units, robot_units,
-                        target_units, robot_convention, target_convention, robot_world, length_scale_mm, max_removed,
-                        sim, images, out, json_path, loop_residual="pose") -> None:
-    """``hand-eye --robot-poses FILE --target-poses FILE``: recorded pose pairs, no images."""
-    import warnings
-
-    import numpy as np
-    from rich.table import Table
-    from scipy.spatial.transform import Rotation
-
-    from peghole.calibration import io
-    from peghole.calibration.pipeline import (ROBOT_CONVENTIONS, TARGET_CONVENTIONS, apply_convention,
-                                              calibrate_pose_pairs)
-    from peghole.errors import PegholeError
-
-    try:
-        if sim or images is not None:
-            raise PegholeError("--target-poses takes pose pairs without images: drop --sim / --images")
-        if robot_poses is None:
-            raise PegholeError("--target-poses needs --robot-poses FILE (the robot's pose at each station)")
-        if length_scale_mm <= 0:
-            raise PegholeError(f"--length-scale-mm {length_scale_mm}: must be positive")
-        ru, tu = robot_units or units, target_units or units
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            rob = io.load_pose_file(robot_poses, pose_format, ru)
-            tgt = io.load_pose_file(target_poses, pose_format, tu)
-            io.check_pose_units(rob, "robot", ru, "--robot-units" if robot_units else "--units")
-            io.check_pose_units(tgt, "target", tu, "--target-units" if target_units else "--units")
-            names, R, T = io.pair_pose_tables(rob, tgt)
-            A = apply_convention(R, robot_convention, ROBOT_CONVENTIONS, "--robot-convention")
-            B = apply_convention(T, target_convention, TARGET_CONVENTIONS, "--target-convention")
-            rep = calibrate_pose_pairs(A, B, names, mount, robot_world=robot_world, method=method,
-                                       length_scale_m=length_scale_mm * 1e-3, max_removed=max_removed,
-                                       robot_file=str(robot_poses), target_file=str(target_poses),
-                                       residual=loop_residual)
-        _show_warnings(caught, console)
-    except PegholeError as e:
-        _fail(e)
-    L = rep.length_scale_m
-    console.print(f"pose pairs: {len(names)} stations, {mount}, "
-                  f"{'AX = ZB (robot-world-hand-eye)' if robot_world else 'AX = XB'}; refinement on the pose loop "
-                  "(no image points): per station the chain's target pose against the measured one, "
-                  + (f"translation in m + angle × {L * 1e3:.0f} mm" if loop_residual == "pose" else
-                     f"a virtual target of ±{L * 1e3:.0f} mm compared in the image")
-                  + ", soft-L1 loss")
-    table = Table(title="closed forms and their refinement (loop residual RMS over all stations)")
-    for c in ("method", "closed mm", "closed °", "refined mm", "refined °"):
-        table.add_column(c, justify="right")
-    for m, p in rep.methods.items():
-        row = [m + (" *" if rep.method.split("+")[0] == m else ""), f"{p.t_rms_m * 1e3:.3f}",
-               f"{np.degrees(p.r_rms_rad):.4f}"]
-        if m in rep.refined:
-            f = rep.refined[m]
-            row += [f"{_rms(f.station_t_m) * 1e3:.3f}", f"{np.degrees(_rms(f.station_r_rad)):.4f}"]
-        else:
-            row += ["", ""]
-        table.add_row(*row)
-    console.print(table)
-    st = Table(title=f"stations: the result's loop residual ({rep.method})")
-    for c in ("station", "mm", "°", "status"):
-        st.add_column(c, justify="left" if c == "status" else "right")
-    for n in rep.names:
-        st.add_row(n, f"{rep.station_t_m[n] * 1e3:.3f}", f"{np.degrees(rep.station_r_rad[n]):.4f}",
-                   f"removed: {rep.removal_reasons[n]}" if n in rep.removal_reasons else "kept")
-    console.print(st)
-    x_name, z_name = ("T_flange_cam", "T_base_target") if mount == "in-hand" else ("T_base_cam", "T_flange_target")
-    for nm, T in ((x_name, rep.result.X), (z_name, rep.result.Y)):
-        console.print(f"{nm}: t = {np.round(T[:3, 3] * 1e3, 3).tolist()} mm, rotvec = "
-                      f"{np.round(np.degrees(Rotation.from_matrix(T[:3, :3]).as_rotvec()), 4).tolist()} deg")
-    doc = {"mount": mount, "method": rep.method, "stations": len(names), "robot_world": robot_world,
-           "loop_residual": loop_residual,
-           "length_scale_mm": L * 1e3, x_name: io.pose_to_dict(rep.result.X), z_name: io.pose_to_dict(rep.result.Y),
-           "methods": {m: {"loop_translation_rms_mm": p.t_rms_m * 1e3, "loop_rotation_rms_deg": np.degrees(p.r_rms_rad),
-                           **({"refined_translation_rms_mm": _rms(rep.refined[m].station_t_m) * 1e3,
-                               "refined_rotation_rms_deg": float(np.degrees(_rms(rep.refined[m].station_r_rad)))}
-                              if m in rep.refined else {})} for m, p in rep.methods.items()},
-           "station_translation_mm": {n: v * 1e3 for n, v in rep.station_t_m.items()},
-           "station_rotation_deg": {n: float(np.degrees(v)) for n, v in rep.station_r_rad.items()},
-           "removed": rep.removal_reasons,
-           "readings": [{"invert_robot": h.invert_robot, "invert_target": h.invert_target,
-                         "robot_scale": h.robot_scale, "target_scale": h.target_scale,
-                         "translation_rms_mm": h.t_rms_m * 1e3, "rotation_rms_deg": float(np.degrees(h.r_rms_rad))}
-                        for h in rep.readings]}
-    if out is not None:
-        io.save_calibration(out, intrinsics=None, dist=None, mount=mount, method=rep.method, X=rep.result.X,
-                            Y=rep.result.Y, figures={k: doc[k] for k in ("methods", "station_translation_mm",
-                                                                          "station_rotation_deg", "removed")},
-                            samples=rep.names)
-        console.print(f"wrote {out}")
-    _write_json(json_path, doc)
-
-
 def _stage(console, text: str):
     """The current stage: a live status on a terminal, one plain line otherwise."""
     import contextlib
@@ -500,10 +426,3 @@ def _stage(console, text: str):
         return console.status(text)
     print(text, file=sys.stderr, flush=True)
     return contextlib.nullcontext()
-
-
-def _rms(x) -> float:
-    import numpy as np
-
-    return float(np.sqrt((np.asarray(x, float) ** 2).mean()))
-

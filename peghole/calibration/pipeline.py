@@ -12,9 +12,11 @@
      pixel error of every target point through the chain, robust loss), the start whose refined
      chain has the lowest RMS wins — E cannot tell the closed forms apart, the refined
      reprojection does; then the leave-one-out filter on the refined chain (seed 002 Fig. 4 with
-     the chain's RMS for E); optionally a bundle adjustment that also corrects each robot pose
-     within its stated noise (``robot_sigma_mm``/``robot_sigma_deg``, or ``robot_sigma_auto``:
-     estimated from the data by variance components);
+     the chain's RMS for E); then (``bundle="auto"``) the bundle adjustment that also corrects
+     each robot pose within its noise, the noise levels estimated from the data by variance
+     components — kept unless the robot's noise comes out beyond ``bundle_max_robot_mm/deg`` (a
+     systematic error: the plain chain stays, with a warning); or with the noise stated
+     (``robot_sigma_mm``/``robot_sigma_deg``);
    - ``refined``: the same from the one closed form of lowest E (faster);
    - a closed form's name: that method with the seed's filtering on E (``refine`` refines it);
 
@@ -22,12 +24,14 @@
    residual stands out are named in a warning.
 
 Pose pairs without images (``calibrate_pose_pairs``) go the same way with the pose-loop residual
-(translation in metres and angle × a stated length scale) in place of the pixels.
+in place of the pixels, whitened by each station's modelled covariance (``loopnoise``: PnP's of a
+virtual target plus the robot's, levels by maximum likelihood). ``upstream_acceptance`` is the rct
+data set's own acceptance test. Figures: docs/calibration.md.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 import numpy as np
@@ -52,7 +56,13 @@ class HandEyeConfig(BaseModel):
     robot_sigma_mm: float | None = Field(None, gt=0.0, description="bundle adjustment: the robot poses' noise")
     robot_sigma_deg: float | None = Field(None, gt=0.0)
     robot_sigma_auto: bool = Field(False, description="bundle adjustment with the noise levels estimated from "
-                                   "the data (variance components)")
+                                   "the data (variance components), kept whatever they come out")
+    bundle: str = Field("auto", pattern="^(auto|off)$", description="auto and refined: after the filter, the "
+                        "bundle adjustment with the noise levels estimated from the data (the robot's poses are "
+                        "measurements too), kept unless the robot's noise comes out implausible (a systematic "
+                        "error, not noise; then the plain chain); off: the plain chain")
+    bundle_max_robot_mm: float = Field(2.0, gt=0.0, description="bundle auto: robot noise above this is systematic")
+    bundle_max_robot_deg: float = Field(0.2, gt=0.0)
     filter_max_removed: int = Field(5, ge=0, description="k: at most this many samples removed (seed: 5)")
     filter_min_samples: int = Field(8, ge=3)
     filter_min_relative_improvement: float = Field(0.1, ge=0.0, lt=1.0, description="0 = the seed's E_min <= E")
@@ -105,6 +115,17 @@ class HandEyeReport:
     station_px: dict[str, float] = field(default_factory=dict)  # the result's chain RMS per station
     removal_reasons: dict[str, str] = field(default_factory=dict)
     flipped: tuple[str, ...] = ()  # symmetric target: views whose labeling was turned by 180°
+    bundle: he.ChainFit | None = None  # the bundle adjustment tried (its noise estimates), kept or not
+    bundle_note: str = ""  # why it was not kept
+    kept_names: tuple[str, ...] = ()
+
+    @property
+    def station_correction_m_rad(self) -> dict[str, tuple[float, float]]:
+        """The kept bundle adjustment's correction of each kept station's robot pose (m, rad)."""
+        b = self.bundle
+        if b is None or self.bundle_note or b.station_correction is None:
+            return {}
+        return {n: (float(c[0]), float(c[1])) for n, c in zip(self.kept_names, b.station_correction)}
 
 
 def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange: Mapping[str, np.ndarray],
@@ -174,7 +195,8 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
     uvs = [dets[n].image_points for n in names]
     objs = [dets[n].object_points for n in names]
     refined: dict[str, he.ChainFit] = {}
-    fit = None
+    fit = bundle_fit = None
+    bundle_note = ""
     reasons: dict[str, str] = {}
     if cfg.method in ("auto", "refined"):
         starts = list(results) if cfg.method == "auto" else [min(score, key=score.get)]
@@ -192,11 +214,26 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
                                                   min_samples=cfg.filter_min_samples,
                                                   min_relative_improvement=cfg.filter_min_relative_improvement)
         kept = list(kept_t)
-        if cfg.robot_sigma_auto or cfg.robot_sigma_mm is not None or cfg.robot_sigma_deg is not None:
-            sig = "auto" if cfg.robot_sigma_auto else \
-                ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01))
-            fit = he.refine_chain(fit.solution, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], fit.K,
-                                  fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig)
+        given = cfg.robot_sigma_auto or cfg.robot_sigma_mm is not None or cfg.robot_sigma_deg is not None
+        if given or cfg.bundle == "auto":
+            sig = ((cfg.robot_sigma_mm or 0.1) * 1e-3, np.radians(cfg.robot_sigma_deg or 0.01)) \
+                if given and not cfg.robot_sigma_auto else "auto"
+            ba = he.refine_chain(fit.solution, A[kept], [uvs[i] for i in kept], [objs[i] for i in kept], fit.K,
+                                 fit.dist, intrinsics=cfg.refine_intrinsics, robot_sigma=sig,
+                                 vce_stop=None if given else (cfg.bundle_max_robot_mm * 1e-3,
+                                                              np.radians(cfg.bundle_max_robot_deg)))
+            st_m, sr_rad = ba.robot_sigma
+            if given or (st_m <= cfg.bundle_max_robot_mm * 1e-3 and sr_rad <= np.radians(cfg.bundle_max_robot_deg)):
+                fit = replace(ba, solution=he.HandEyeSolution(mount, f"{fit.solution.method}+BA", ba.solution.X,
+                                                              ba.solution.Y))
+            else:  # the stations would float: a systematic error the noise model does not hold
+                bundle_note = (f"the bundle adjustment's estimate of the robot's noise passed {cfg.bundle_max_robot_mm} "
+                               f"mm / {cfg.bundle_max_robot_deg}° per axis (at {st_m * 1e3:.2f} mm / "
+                               f"{np.degrees(sr_rad):.3f}° it stopped; pixels {ba.px_sigma:.3f} px): a systematic "
+                               "disagreement between the robot's poses and the images (target size, intrinsics, "
+                               "kinematics), not noise; the plain chain is kept")
+                warn(bundle_note)
+            bundle_fit = ba
         chosen = fit.solution
         K, dist = fit.K, fit.dist
         removed_names = tuple(names[r.index] for r in removals)
@@ -239,7 +276,8 @@ def calibrate_hand_eye(detections: Mapping[str, Detection | None], T_base_flange
              "deviations: " + ", ".join(f"{names[i]} ({dev[i] * 1e3:.2f} mm)" for i in worst))
     return HandEyeReport(mount, names, A, B, intr, K, dist, rms, results, chosen.method, chosen, E_best,
                          removed_names, deviation, div, dropped, ref, dets, refined, fit,
-                         {n: float(v) for n, v in zip(names, station_px)}, reasons, flipped)
+                         {n: float(v) for n, v in zip(names, station_px)}, reasons, flipped, bundle_fit,
+                         bundle_note, tuple(names[i] for i in kept))
 
 
 def report_figures(rep: HandEyeReport) -> dict:
@@ -265,6 +303,12 @@ def report_figures(rep: HandEyeReport) -> dict:
         "removal_reasons": dict(rep.removal_reasons),
         "refined_chain_rms_px": {m: f.rms for m, f in rep.refined.items()},
         "flipped_views": list(rep.flipped),
+        "station_robot_correction": {n: {"mm": c[0] * 1e3, "deg": float(np.degrees(c[1]))}
+                                     for n, c in rep.station_correction_m_rad.items()},
+        "bundle": None if rep.bundle is None else {
+            "kept": not rep.bundle_note, "note": rep.bundle_note, "px_sigma": rep.bundle.px_sigma,
+            "robot_sigma_mm": rep.bundle.robot_sigma[0] * 1e3,
+            "robot_sigma_deg": float(np.degrees(rep.bundle.robot_sigma[1]))},
     }
 
 
@@ -275,6 +319,30 @@ def pnp_agreement(rep: HandEyeReport) -> tuple[float, float, np.ndarray]:
     chain = he.chain_target_poses(rep.result.X, rep.result.Y, rep.T_base_flange, rep.mount)
     d = np.array([spatial_pose_error(a, b) for a, b in zip(chain, rep.T_cam_target)])
     return float(d[:, 0].mean()), float(d[:, 1].mean()), d
+
+
+#: ROS-Industrial industrial_calibration's acceptance of its eye-in-hand "test_set_10x10"
+#: (test/extrinsic_hand_eye.cpp): √(final cost / residuals) < 1.5 px with ceres' cost ½ Σ r² over
+#: the pixel coordinates, and the calibrated camera-to-target pose vs per-image PnP < 2 cm and < 3°
+#: (means over the observations)
+UPSTREAM_RMS_PX, UPSTREAM_POS_M, UPSTREAM_ORI_DEG = 1.5, 0.02, 3.0
+
+
+def upstream_acceptance(rep: HandEyeReport) -> dict:
+    """rct's acceptance test on a calibration: the chain's reprojection with the reported robot
+    poses (2-D RMS per point, RMS per coordinate, and upstream's √(½ Σ r² / N) = per-coordinate RMS
+    / √2) and the chain vs per-image PnP pose, each against upstream's bound."""
+    uvs = [rep.detections[n].image_points for n in rep.names]
+    objs = [rep.detections[n].object_points for n in rep.names]
+    st = he.chain_reprojection(rep.result.X, rep.result.Y, rep.T_base_flange, uvs, objs, rep.K, rep.dist, rep.mount)
+    w = np.array([len(u) for u in uvs], float)
+    rms2d = float(np.sqrt((w * st ** 2).sum() / w.sum()))
+    t, r, _ = pnp_agreement(rep)
+    up = rms2d / 2.0  # per coordinate rms2d / √2, and ceres' ½ another 1 / √2
+    return {"chain_rms_px_2d": rms2d, "chain_rms_px_per_coordinate": rms2d / np.sqrt(2.0), "upstream_rms_px": up,
+            "pnp_position_mm": t * 1e3, "pnp_orientation_deg": float(np.degrees(r)),
+            "passes": bool(up < UPSTREAM_RMS_PX and t < UPSTREAM_POS_M and np.degrees(r) < UPSTREAM_ORI_DEG),
+            "passes_per_coordinate": bool(rms2d / np.sqrt(2.0) < UPSTREAM_RMS_PX)}
 
 
 def spatial_pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -310,122 +378,12 @@ def hand_eye_at_pitches(images: Mapping[str, np.ndarray], T_base_flange: Mapping
     return out
 
 
-# --- pose pairs without images ----------------------------------------------------------------------
-ROBOT_CONVENTIONS = ("base-flange", "flange-base")  # the file holds T_base_flange / T_flange_base
-TARGET_CONVENTIONS = ("cam-target", "target-cam")  # the file holds T_cam_target (solvePnP) / T_target_cam
-
-
-def apply_convention(T: np.ndarray, convention: str, allowed: tuple[str, ...], what: str) -> np.ndarray:
-    """The poses in the first convention of ``allowed``: as given, or each inverted."""
-    from peghole import spatial
-
-    if convention not in allowed:
-        raise CalibrationError(f"{what} convention {convention!r}; use {' or '.join(allowed)}")
-    T = np.asarray(T, np.float64)
-    return T if convention == allowed[0] else np.array([spatial.invert(t) for t in T])
-
-
-@dataclass
-class PosePairMethod:
-    """One closed form on pose pairs: its X and Y and the loop residual it leaves (RMS, m and rad)."""
-
-    method: str
-    solution: he.HandEyeSolution
-    t_rms_m: float
-    r_rms_rad: float
-
-
-@dataclass
-class PosePairReport:
-    """A hand-eye calibration from recorded pose pairs. ``result`` is the chosen solution, ``fit``
-    its pose-loop refinement on the ``kept`` stations (None for a closed form alone); per station
-    the loop residual of the result (``station_t_m``, ``station_r_rad``) and why a station was
-    removed (``removal_reasons``)."""
-
-    mount: str
-    names: list[str]
-    T_base_flange: np.ndarray
-    T_cam_target: np.ndarray
-    methods: dict[str, PosePairMethod]
-    refined: dict[str, he.ChainFit]
-    method: str
-    result: he.HandEyeSolution
-    fit: he.ChainFit | None
-    kept: list[str]
-    removal_reasons: dict[str, str]
-    station_t_m: dict[str, float]
-    station_r_rad: dict[str, float]
-    readings: list[he.LoopHypothesis]
-    length_scale_m: float
-    diversity: he.DiversityReport
-
-
-def _loop_rms(sol: he.HandEyeSolution, A: np.ndarray, B: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
-    dt, dr = he.chain_residuals(sol.X, sol.Y, A, B, sol.mount)
-    t, r = np.linalg.norm(dt, axis=1), np.linalg.norm(dr, axis=1)
-    return float(np.sqrt((t ** 2).mean())), float(np.sqrt((r ** 2).mean())), t, r
-
-
-def calibrate_pose_pairs(T_base_flange: np.ndarray, T_cam_target: np.ndarray, names: list[str], mount: he.Mount, *,
-                         robot_world: bool = False, method: str = "auto",
-                         length_scale_m: float = he.LOOP_LENGTH_SCALE_M, max_removed: int = 5, min_samples: int = 8,
-                         min_relative_improvement: float = 0.1, check_readings: bool = True,
-                         residual: str = "pose",
-                         robot_file: str = "the robot poses", target_file: str = "the target poses") -> PosePairReport:
-    """Hand-eye from pose pairs (the robot's T_base_flange and the camera's T_cam_target per
-    station, metres). Closed forms: AX = XB (Tsai, Park, Horaud, Andreff, Daniilidis; Y as the mean
-    loop) or with ``robot_world`` AX = ZB (Shah, Li: X and Z together). ``method`` ``auto``: each
-    closed form refined on the pose loop (``handeye.refine_pose_loop``: translation in metres and
-    angle × ``length_scale_m``, robust loss; ``residual="points"``: a virtual target's points
-    compared in the image instead), the lowest refined residual wins, then the
-    leave-one-out filter on the refined loop; ``refined``: only the lowest closed form refined; a
-    method's name: that closed form alone. First (``check_readings``) the loop residual must not
-    say that the files' convention or unit is another (``handeye.check_loop_readings``)."""
-    he.check_mount(mount)
-    A = np.asarray(T_base_flange, np.float64)
-    B = np.asarray(T_cam_target, np.float64)
-    if len(A) != len(B):
-        raise CalibrationError(f"{len(A)} robot poses but {len(B)} target poses")
-    div = he.check_rotation_diversity(A, names=names)
-    readings = he.check_loop_readings(A, B, mount, robot_file=robot_file, target_file=target_file) \
-        if check_readings else []
-    closed = he.AX_ZB_METHODS if robot_world else he.AX_XB_METHODS
-    methods: dict[str, PosePairMethod] = {}
-    for m in closed:
-        sol = he.solve_hand_eye(A, B, mount, m)
-        t, r, _, _ = _loop_rms(sol, A, B)
-        methods[m] = PosePairMethod(m, sol, t, r)
-    score = {m: float(np.hypot(p.t_rms_m, length_scale_m * p.r_rms_rad)) for m, p in methods.items()}
-    refined: dict[str, he.ChainFit] = {}
-    reasons: dict[str, str] = {}
-    kept = list(range(len(names)))
-    fit = None
-    if method in ("auto", "refined"):
-        starts = list(methods) if method == "auto" else [min(score, key=score.get)]
-        for m in starts:
-            refined[m] = he.refine_pose_loop(methods[m].solution, A, B, length_scale_m=length_scale_m,
-                                             residual=residual)
-        m_best = min(refined, key=lambda m: refined[m].rms)
-
-        def refit(keep, start):
-            return he.refine_pose_loop(start.solution, A[keep], B[keep], length_scale_m=length_scale_m,
-                                       f_scale=start.f_scale, residual=residual)
-
-        fit, kept_t, removals = he.filter_refined(refit, len(names), refined[m_best], max_removed=max_removed,
-                                                  min_samples=min_samples,
-                                                  min_relative_improvement=min_relative_improvement)
-        kept = list(kept_t)
-        reasons = {names[r.index]: r.reason("mm", 1e3) for r in removals}
-        result = fit.solution
-    elif method in methods:
-        result = methods[method].solution
-    else:
-        raise CalibrationError(f"method {method!r}; use auto, refined or one of {list(methods)}"
-                               + ("" if robot_world else " (shah and li with --robot-world)"))
-    swap = he.swapped_roles(result)
-    if swap:
-        warn(swap)
-    _, _, t, r = _loop_rms(result, A, B)
-    return PosePairReport(mount, list(names), A, B, methods, refined, result.method, result, fit,
-                          [names[i] for i in kept], reasons, dict(zip(names, t.tolist())),
-                          dict(zip(names, r.tolist())), readings, length_scale_m, div)
+# pose pairs without images: in posepairs.py, re-exported here
+from peghole.calibration.posepairs import (  # noqa: E402, F401
+    ROBOT_CONVENTIONS,
+    TARGET_CONVENTIONS,
+    PosePairMethod,
+    PosePairReport,
+    apply_convention,
+    calibrate_pose_pairs,
+)
