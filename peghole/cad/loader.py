@@ -17,6 +17,20 @@ there material just beyond the hole's depth on its axis?). ``insert_depth`` (opt
 ``units``): how deep the peg goes; absent, a through hole its whole depth, a blind hole
 ``insert_fraction`` (default 0.8) of its depth (peghole.control.insert_plan).
 
+Square and rectangular holes (``shape``, default ``round``)::
+
+      - {name: s1, shape: square, size: [10, 10], center: [70, 20, 0], axis: [0, 0, 1], depth: 12,
+         yaw_deg: 15}             # the w side turned 15 deg about the axis from the reference x
+      - {name: r1, shape: rect, width: 12, height: 6, center: [90, 20, 0], axis: [0, 0, 1], depth: 12,
+         x_axis: [0, 1, 0]}       # the w (width) side along the part's +y
+
+``size: [w, h]`` or ``width`` + ``height`` (in ``units``); the w side's direction either as
+``x_axis`` (part frame, perpendicular to the axis; it is projected onto the entry plane) or as
+``yaw_deg`` about the axis (right hand) from the reference x: the part's +x projected onto the
+entry plane (+y when the axis lies within 26° of ±x; ``spatial.frame_from_axis``); neither: the
+reference x itself. A square/rect hole's ``diameter`` is its circumscribed circle's √(w² + h²);
+leave it out (it is computed) or give exactly that.
+
 ``center`` is the centre of the hole's entry circle; ``axis`` the unit vector out of the material.
 Everything is converted to metres on load; every refusal is a WorkpieceError naming the file and
 the fix.
@@ -53,11 +67,17 @@ class HoleSpec(BaseModel):
     name: str
     center: Vec3
     axis: Vec3
-    diameter: float = Field(gt=0, allow_inf_nan=False)
+    diameter: float | None = Field(None, gt=0, allow_inf_nan=False)
     depth: float = Field(gt=0, allow_inf_nan=False)
     through: bool | None = None
     insert_depth: PositiveFloat | None = None
     insert_fraction: float = Field(0.8, gt=0.0, le=1.0)
+    shape: Literal["round", "square", "rect"] = "round"
+    size: tuple[PositiveFloat, PositiveFloat] | None = None
+    width: PositiveFloat | None = None
+    height: PositiveFloat | None = None
+    x_axis: Vec3 | None = None
+    yaw_deg: float | None = Field(None, ge=-360.0, le=360.0, allow_inf_nan=False)
 
 
 class WorkpieceSpec(BaseModel):
@@ -80,7 +100,8 @@ def _validation_message(path: Path, err: ValidationError) -> str:
             fix = "add `units: mm` or `units: m` (the unit of the mesh and of every hole length)"
         elif e["type"] == "extra_forbidden":
             fix = ("unknown key (a typo?); allowed keys: name, mesh, units, approach, holes; "
-                   "per hole: name, center, axis, diameter, depth, through, insert_depth, insert_fraction")
+                   "per hole: name, center, axis, diameter, depth, through, insert_depth, insert_fraction, "
+                   "shape, size, width, height, x_axis, yaw_deg")
         elif e["type"] == "missing":
             fix = "this key is required"
         else:
@@ -192,12 +213,66 @@ def _make_hole(yaml_path: Path, spec: HoleSpec, scale: float, units: str,
     through = spec.through
     if through is None:
         through = True if mesh is None else is_through(mesh, center, axis, spec.depth * scale)
+    kw = dict(through=through, insert_depth=None if spec.insert_depth is None else spec.insert_depth * scale,
+              insert_fraction=spec.insert_fraction)
     try:
-        return Hole(spec.name, center, axis, spec.diameter * scale, spec.depth * scale, through=through,
-                    insert_depth=None if spec.insert_depth is None else spec.insert_depth * scale,
-                    insert_fraction=spec.insert_fraction)
+        if spec.shape == "round":
+            return Hole(spec.name, center, axis, _round_diameter(yaml_path, spec) * scale, spec.depth * scale, **kw)
+        w, h = _prismatic_size(yaml_path, spec)
+        hole = Hole.prismatic(spec.name, center, axis, (w * scale, h * scale), spec.depth * scale,
+                              x_axis=_x_axis(yaml_path, spec, axis), **kw)
     except WorkpieceError as e:
         raise WorkpieceError(f"{yaml_path}: {e}") from e
+    if spec.shape == "square" and hole.shape != "square":
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: shape square but size {w:g} x {h:g} {units}; "
+                             "give w = h or shape: rect")
+    if spec.diameter is not None and abs(spec.diameter * scale - hole.diameter) > 1e-3 * hole.diameter:
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: a {spec.shape} hole's diameter is its circumscribed "
+                             f"circle's √(w² + h²) = {hole.diameter / scale:.4g} {units}, not {spec.diameter:g}; "
+                             "leave `diameter` out")
+    return hole
+
+
+def _round_diameter(yaml_path: Path, spec: HoleSpec) -> float:
+    """A round hole's diameter (file units); size, width, height, x_axis and yaw_deg refused."""
+    extra = [k for k in ("size", "width", "height", "x_axis", "yaw_deg") if getattr(spec, k) is not None]
+    if extra:
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: {', '.join(extra)} given for a round hole; "
+                             "add `shape: square` or `shape: rect`, or leave them out")
+    if spec.diameter is None:
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: a round hole needs `diameter`")
+    return spec.diameter
+
+
+def _prismatic_size(yaml_path: Path, spec: HoleSpec) -> tuple[float, float]:
+    """(w, h) of a square/rect hole in file units, from ``size`` or ``width`` + ``height``."""
+    if spec.size is not None and (spec.width is not None or spec.height is not None):
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: give `size: [w, h]` or `width` + `height`, not both")
+    if spec.size is not None:
+        return float(spec.size[0]), float(spec.size[1])
+    if spec.width is not None and spec.height is not None:
+        return float(spec.width), float(spec.height)
+    if spec.shape == "square" and (spec.width or spec.height):
+        side = float(spec.width or spec.height)
+        return side, side
+    raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: a {spec.shape} hole needs `size: [w, h]` "
+                         "(or `width` and `height`) in the file's units")
+
+
+def _x_axis(yaml_path: Path, spec: HoleSpec, axis: np.ndarray) -> np.ndarray | None:
+    """The w side's direction (part frame) from ``x_axis`` or ``yaw_deg`` about the axis from the
+    reference x (``spatial.frame_from_axis``); None: the reference x."""
+    from peghole import spatial
+
+    if spec.x_axis is not None and spec.yaw_deg is not None:
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: give `x_axis` or `yaw_deg`, not both")
+    if spec.x_axis is not None:
+        return np.asarray(spec.x_axis, float)
+    if spec.yaw_deg is None:
+        return None
+    F = spatial.frame_from_axis(axis)
+    a = np.radians(spec.yaw_deg)
+    return np.cos(a) * F[:3, 0] + np.sin(a) * F[:3, 1]
 
 
 def _check_centers(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole], units: str) -> None:
@@ -216,12 +291,23 @@ def _check_centers(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole], un
 
 
 def _ring(hole: Hole, radius: float, n: int = 16) -> np.ndarray:
-    """(n, 3) points on a circle of ``radius`` about the hole's axis, in its entry plane."""
-    from peghole import spatial
-
-    F = spatial.frame_from_axis(hole.axis, hole.center)
+    """(n, 3) points on a circle of ``radius`` about the hole's axis, in its entry plane, from the
+    hole frame's x (a square/rect hole's w side) counter-clockwise."""
+    F = hole.frame()
     a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
     return hole.center + radius * (np.outer(np.cos(a), F[:3, 0]) + np.outer(np.sin(a), F[:3, 1]))
+
+
+def wall_distance(hole: Hole, angles: np.ndarray) -> np.ndarray:
+    """Distance (m) from the axis to the wall in the directions ``angles`` (rad from the hole
+    frame's x): the radius of a round hole; min(w/2 / |cos|, h/2 / |sin|) of a square/rect one."""
+    angles = np.asarray(angles, float)
+    if hole.size is None:
+        return np.full(angles.shape, 0.5 * hole.diameter)
+    c, s = np.abs(np.cos(angles)), np.abs(np.sin(angles))
+    with np.errstate(divide="ignore"):
+        return np.minimum(np.where(c > 1e-12, 0.5 * hole.size[0] / c, np.inf),
+                          np.where(s > 1e-12, 0.5 * hole.size[1] / s, np.inf))
 
 
 def _check_against_mesh(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole], units: str) -> None:
@@ -239,7 +325,17 @@ def _check_against_mesh(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole
         inside = h.center - h.axis * min(0.5 * h.depth, 0.01)
         dirs = _ring(h, 1.0) - h.center
         locs, ray_idx, _ = mesh.ray.intersects_location(np.repeat(inside[None], len(dirs), 0), dirs, multiple_hits=False)
-        if len(ray_idx) >= 0.75 * len(dirs):
+        if len(ray_idx) >= 0.75 * len(dirs) and h.size is not None:
+            # a square/rect bore: each ray against the opening's own wall distance (checks the yaw too)
+            expected = wall_distance(h, np.linspace(0.0, 2 * np.pi, len(dirs), endpoint=False)[ray_idx])
+            off = float(np.median(np.abs(np.linalg.norm(locs - inside, axis=1) - expected)))
+            if off > max(0.0005, 0.15 * h.min_width):
+                w, hh = (x / scale for x in h.size)
+                raise WorkpieceError(
+                    f"{yaml_path}: hole {h.name!r}: a {h.shape} opening {w:.4g} x {hh:.4g} {units} with x_axis "
+                    f"{np.round(h.x_axis, 3).tolist()} does not fit the mesh's bore (walls off by {off / scale:.3g} "
+                    f"{units} median); check size, x_axis / yaw_deg and the units")
+        elif len(ray_idx) >= 0.75 * len(dirs):
             dist = np.linalg.norm(locs - inside, axis=1)
             measured = float(np.median(dist))
             if abs(measured - r) > max(0.0005, 0.25 * r):
@@ -321,7 +417,9 @@ def save_yaml(workpiece: Workpiece, path: str | os.PathLike, mesh_filename: str 
         "units": units,
         "approach": vec(workpiece.approach),
         "holes": [{"name": h.name, "center": vec(h.center, k), "axis": vec(h.axis),
-                   "diameter": h.diameter * k, "depth": h.depth * k, "through": h.through,
+                   **({"diameter": h.diameter * k} if h.size is None else
+                      {"shape": h.shape, "size": [h.size[0] * k, h.size[1] * k], "x_axis": vec(h.x_axis)}),
+                   "depth": h.depth * k, "through": h.through,
                    **({} if h.insert_depth is None else {"insert_depth": h.insert_depth * k}),
                    **({} if h.insert_fraction == 0.8 else {"insert_fraction": h.insert_fraction})}
                   for h in workpiece.holes],

@@ -297,6 +297,18 @@ def builtin_step(name: str, folder: str | os.PathLike | None = None) -> Path:
     return path
 
 
+def _oriented_box(size, T):
+    """A box of ``size`` (m) centred at T's origin, its edges along T's axes, in mm (a square or
+    rectangular hole's cutter)."""
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.gp import gp_Ax2, gp_Dir, gp_Pnt
+
+    s, R, c = np.asarray(size) * MM, np.asarray(T)[:3, :3], np.asarray(T)[:3, 3] * MM
+    corner = c - 0.5 * (R @ s)
+    axes = gp_Ax2(gp_Pnt(*map(float, corner)), gp_Dir(*map(float, R[:, 2])), gp_Dir(*map(float, R[:, 0])))
+    return BRepPrimAPI_MakeBox(axes, *map(float, s)).Shape()
+
+
 def recipe_shape(recipe):
     """(TopoDS_Solid in mm, {hole name: (centre mm, axis, diameter mm)}) of a zoo part's CSG
     recipe (peghole.cad.zoo.Recipe): the same boxes and cylinders as its mesh, exact."""
@@ -315,6 +327,7 @@ def recipe_shape(recipe):
     tools = [box(*c) for c in recipe.cut]
     tools += [_cylinder(np.asarray(c) * MM, np.asarray(a, float), r * MM, -0.5 * length * MM, 0.5 * length * MM)
               for c, a, r, length in recipe.drills]
+    tools += [_oriented_box(size, T) for size, T in getattr(recipe, "prisms", [])]
     if tools:
         solid = _boolean("cut", solid, tools)
     holes = {h.name: (h.center * MM, h.axis, h.diameter * MM) for h in recipe.holes}

@@ -24,6 +24,14 @@ class Hole:
     hole (peghole.control.insert_plan: a through hole its depth, a blind one ``insert_fraction``
     of it).
     insert_fraction: for a blind hole, the share of its depth the peg goes in, (0, 1].
+    shape: ``round`` (a bore of ``diameter``), ``square`` or ``rect`` (a prismatic hole of
+    ``size`` = (w, h), w along ``x_axis``, h along axis × x_axis; square: w = h).
+    size: (w, h) metres for square/rect (None for round). For these ``diameter`` is the
+    circumscribed circle's, √(w² + h²): every use of it as an envelope (the module footprint, the
+    hand's clearance, the rim annulus) stays conservative; ``min_width`` is the narrow side.
+    x_axis: (3,) unit, perpendicular to ``axis``: the direction of the w side (the hole's yaw about
+    its axis); None for round holes (``frame()`` then picks x deterministically). For a
+    square/rect hole given none, the deterministic x of ``spatial.frame_from_axis``.
     """
 
     name: str
@@ -34,6 +42,9 @@ class Hole:
     through: bool = True
     insert_depth: float | None = None
     insert_fraction: float = 0.8
+    shape: str = "round"
+    size: tuple[float, float] | None = None
+    x_axis: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.center, dtype=np.float64).reshape(-1)
@@ -58,22 +69,102 @@ class Hole:
             raise WorkpieceError(f"hole {self.name!r}: insert_fraction {self.insert_fraction} must be in (0, 1] "
                                  "(the share of a blind hole's depth the peg goes in)")
         object.__setattr__(self, "through", bool(self.through))
+        self._check_shape(a / n)
         object.__setattr__(self, "center", c)
         object.__setattr__(self, "axis", a / n)
         object.__setattr__(self, "diameter", float(self.diameter))
         object.__setattr__(self, "depth", float(self.depth))
 
+    def _check_shape(self, axis: np.ndarray) -> None:
+        """shape, size and x_axis consistent; size and x_axis normalised (diameter: √(w² + h²))."""
+        if self.shape not in SHAPES:
+            raise WorkpieceError(f"hole {self.name!r}: shape {self.shape!r} is not one of {', '.join(SHAPES)}")
+        if self.shape == "round":
+            if self.size is not None:
+                raise WorkpieceError(f"hole {self.name!r}: a round hole has a diameter, not a size {self.size!r}; "
+                                     "give shape: square or rect for a prismatic hole")
+            if self.x_axis is not None:
+                object.__setattr__(self, "x_axis", _perpendicular_unit(self.name, self.x_axis, axis))
+            return
+        size = np.asarray(self.size if self.size is not None else (), dtype=np.float64).reshape(-1)
+        if size.shape != (2,) or not np.all(np.isfinite(size)) or not np.all(size > 0):
+            raise WorkpieceError(f"hole {self.name!r}: a {self.shape} hole needs size (w, h), two positive "
+                                 f"lengths in metres; got {self.size!r}")
+        w, h = float(size[0]), float(size[1])
+        if self.shape == "square" and abs(w - h) > 1e-6 * max(w, h):
+            raise WorkpieceError(f"hole {self.name!r}: a square hole has w = h, got {w} x {h} m; use shape: rect")
+        x = spatial.frame_from_axis(axis)[:3, 0] if self.x_axis is None else self.x_axis
+        object.__setattr__(self, "x_axis", _perpendicular_unit(self.name, x, axis))
+        object.__setattr__(self, "size", (w, h))
+        d = float(np.hypot(w, h))
+        if abs(self.diameter - d) > max(1e-9, 1e-3 * d):
+            raise WorkpieceError(f"hole {self.name!r}: a {self.shape} hole's diameter is its circumscribed "
+                                 f"circle's √(w² + h²) = {d:.6g} m, got {self.diameter}; build it with "
+                                 "Hole.prismatic or give diameter = √(w² + h²)")
+
+    @classmethod
+    def prismatic(cls, name: str, center, axis, size: tuple[float, float], depth: float,
+                  x_axis=None, **kw) -> "Hole":
+        """A square (w = h) or rectangular hole of ``size`` (w, h), w along ``x_axis``."""
+        w, h = float(size[0]), float(size[1])
+        shape = "square" if abs(w - h) <= 1e-6 * max(w, h) else "rect"
+        return cls(name, center, axis, float(np.hypot(w, h)), depth, shape=shape, size=(w, h), x_axis=x_axis, **kw)
+
+    @property
+    def min_width(self) -> float:
+        """The narrowest width of the opening, m (a round hole's diameter, a rect's short side)."""
+        return self.diameter if self.size is None else float(min(self.size))
+
+    @property
+    def symmetry(self) -> int:
+        """Turns about the axis that map the opening onto itself: 4 square, 2 rect, 0 round (any)."""
+        return {"round": 0, "square": 4, "rect": 2}[self.shape]
+
     def transformed(self, T_to_part: np.ndarray) -> "Hole":
         """The same hole expressed in another frame."""
-        return self.moved(spatial.apply(T_to_part, self.center[None])[0], spatial.rotate(T_to_part, self.axis))
+        moved = self.moved(spatial.apply(T_to_part, self.center[None])[0], spatial.rotate(T_to_part, self.axis))
+        if self.x_axis is None:
+            return moved
+        return replace(moved, x_axis=spatial.rotate(T_to_part, self.x_axis))
 
     def moved(self, center: np.ndarray, axis: np.ndarray | None = None) -> "Hole":
-        """The same hole (size, kind, insertion) at another centre (and axis)."""
-        return replace(self, center=np.asarray(center, float), axis=self.axis if axis is None else axis)
+        """The same hole (size, kind, insertion) at another centre (and axis); a new axis takes
+        the x_axis along with it (projected perpendicular to it)."""
+        if axis is None or self.x_axis is None:
+            return replace(self, center=np.asarray(center, float), axis=self.axis if axis is None else axis)
+        a = np.asarray(axis, float) / np.linalg.norm(axis)
+        return replace(self, center=np.asarray(center, float), axis=a, x_axis=self.x_axis - (self.x_axis @ a) * a)
+
+    def turned(self, yaw_rad: float) -> "Hole":
+        """The same hole with its x_axis turned by ``yaw_rad`` about its axis (right hand)."""
+        if self.x_axis is None:
+            return self
+        R = spatial.rotvec_to_matrix(self.axis * float(yaw_rad))
+        return replace(self, x_axis=R @ self.x_axis)
 
     def frame(self) -> np.ndarray:
-        """T_part_hole: origin at the entry centre, z along the axis (out of the material)."""
-        return spatial.frame_from_axis(self.axis, self.center)
+        """T_part_hole: origin at the entry centre, z along the axis (out of the material); x along
+        ``x_axis`` where the hole has one (the yaw of a square/rect opening)."""
+        if self.x_axis is None:
+            return spatial.frame_from_axis(self.axis, self.center)
+        return spatial.transform_from(np.column_stack([self.x_axis, np.cross(self.axis, self.x_axis), self.axis]),
+                                      self.center)
+
+
+SHAPES = ("round", "square", "rect")
+
+
+def _perpendicular_unit(name: str, x, axis: np.ndarray) -> np.ndarray:
+    """x made exactly perpendicular to ``axis`` and unit; refused when (nearly) along the axis."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    if x.shape != (3,) or not np.all(np.isfinite(x)):
+        raise WorkpieceError(f"hole {name!r}: x_axis must be 3 finite numbers, got {x!r}")
+    p = x - (x @ axis) * axis
+    if np.linalg.norm(p) < 0.1 * max(np.linalg.norm(x), 1e-12):
+        raise WorkpieceError(f"hole {name!r}: x_axis {np.round(x, 4).tolist()} lies (nearly) along the axis "
+                             f"{np.round(axis, 4).tolist()}; give the direction of the opening's w side, "
+                             "perpendicular to the axis")
+    return p / np.linalg.norm(p)
 
 
 @dataclass

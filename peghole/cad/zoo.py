@@ -14,7 +14,10 @@ insert    30-60 x 30-60, 10-25 tall (small inserts), a corner notch           1-
 panel     300-600 x 200-400, 6-10 thick, a rib along one end                  3-6 through, Ø10-40
 ========  =================================================================  =====================
 
-Holes are round (``Hole.through`` and depth as built), placed by rejection sampling with at least
+Holes are round (``Hole.through`` and depth as built); from seed ``SHAPED_FROM`` (100) on, block and
+insert parts make about a third of their holes square or rectangular (side 0.7 of the drawn
+diameter, a rectangle's other side 50-80 % of it, no side under 4 mm, yawed 0-90° / 0-180° about the axis, drawn from
+the part's own second stream) — seeds below 100 are the parts they always were. Placed by rejection sampling with at least
 6 mm of wall to edges, notches and walls and 15 mm between holes. Blind holes are 35-70 % of the part's height
 deep. Every part is a CSG recipe (boxes united, boxes and cylinders cut) built with manifold3d's
 exact booleans (as cad/builtin.py); ``export`` writes it as mesh + holes YAML (and STEP through
@@ -40,6 +43,10 @@ MM = 1e-3
 WALL_M = 0.006  # material kept between a hole and any edge, notch or wall
 HOLE_GAP_M = 0.015  # between two holes (the simulated hole module covers 14 mm around its bore)
 SECTIONS = 64  # cylinder tessellation (vertices on the circle, as builtin.py)
+SHAPED_FROM = 100  # block and insert seeds from here on draw square/rect holes (below: the round-hole zoo as it was)
+SHAPED_SHARE = 1 / 3  # the share of their holes that are square or rectangular
+SIDE_SHARE = 0.7  # a square/rect hole's w side, of the diameter drawn for it (circumscribed ≤ the draw)
+MIN_SIDE_MM = 4.0  # no side below this (a 0.5 mm chamfered peg needs a few mm)
 
 
 @dataclass
@@ -52,6 +59,7 @@ class Recipe:
     add: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
     cut: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
     drills: list[tuple[np.ndarray, np.ndarray, float, float]] = field(default_factory=list)
+    prisms: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (size (3,), T_part_box): cut
     holes: list[Hole] = field(default_factory=list)
 
     def mesh(self) -> trimesh.Trimesh:
@@ -62,6 +70,7 @@ class Recipe:
         tools = [trimesh.creation.box(s, spatial.transform_from(p=c)) for s, c in self.cut]
         tools += [trimesh.creation.cylinder(radius=r, height=length, sections=SECTIONS,
                                             transform=spatial.frame_from_axis(a, c)) for c, a, r, length in self.drills]
+        tools += [trimesh.creation.box(size, T) for size, T in self.prisms]
         if tools:
             solid = trimesh.boolean.difference([solid, *tools], engine="manifold")
         solid.remove_unreferenced_vertices()
@@ -114,6 +123,41 @@ def _drill(rec: Recipe, x: float, y: float, d: float, top_z: float, depth: float
                           top_z - bottom_z if through else depth, through=through))
 
 
+def _cut_prism(rec: Recipe, x: float, y: float, size: tuple[float, float], yaw: float, top_z: float,
+               depth: float | None, bottom_z: float) -> None:
+    """A square/rect hole (w, h) yawed by ``yaw`` (rad) about +z from the face at ``top_z`` down:
+    ``depth`` (blind) or through to ``bottom_z``."""
+    through = depth is None
+    z_end = bottom_z - 0.002 if through else top_z - depth
+    z_start = top_z + 0.005
+    R = spatial.rotvec_to_matrix([0.0, 0.0, yaw])
+    rec.prisms.append((np.array([size[0], size[1], z_start - z_end]),
+                       spatial.transform_from(R, [x, y, 0.5 * (z_start + z_end)])))
+    k = len(rec.holes) + 1
+    rec.holes.append(Hole.prismatic(f"h{k}", np.array([x, y, top_z]), np.array([0.0, 0.0, 1.0]), size,
+                                    top_z - bottom_z if through else depth, x_axis=R[:, 0], through=through))
+
+
+def _hole(rec: Recipe, shapes: np.random.Generator | None, x: float, y: float, d: float, top_z: float,
+          depth: float | None, bottom_z: float) -> None:
+    """A round hole, or (drawn from the part's second stream ``shapes``) a square/rect one."""
+    if shapes is None or shapes.uniform() >= SHAPED_SHARE:
+        _drill(rec, x, y, d, top_z, depth, bottom_z)
+        return
+    w = max(round(SIDE_SHARE * d / MM, 1), MIN_SIDE_MM) * MM
+    if shapes.uniform() < 0.5:  # square, yawed within its 90° period
+        size, yaw = (w, w), np.radians(round(float(shapes.uniform(0.0, 90.0))))
+    else:  # rectangle, the other side 50-80 % of w (at least MIN_SIDE_MM), yawed within 180°
+        size = (w, max(round(float(shapes.uniform(0.5, 0.8)) * w / MM, 1), MIN_SIDE_MM) * MM)
+        yaw = np.radians(round(float(shapes.uniform(0.0, 180.0))))
+    _cut_prism(rec, x, y, size, yaw, top_z, depth, bottom_z)
+
+
+def _shapes(family: str, seed: int) -> np.random.Generator | None:
+    """The part's second stream (hole shapes), from seed SHAPED_FROM on; None below it."""
+    return _rng(f"{family}:shapes", seed) if seed >= SHAPED_FROM else None
+
+
 def plate(seed: int) -> Recipe:
     rng = _rng("plate", seed)
     sx, sy, t = _u(rng, 80, 200), _u(rng, 60, 150), _u(rng, 3, 12)
@@ -133,8 +177,9 @@ def block(seed: int) -> Recipe:
     rec = Recipe(f"zoo:block:{seed}", add=[(np.array([sx, sy, h]), np.array([0.0, 0.0, -0.5 * h]))])
     rec.cut.append((np.array([2 * step_w, sy + 0.01, 2 * step_h]), np.array([-0.5 * sx, 0.0, 0.0])))  # a step
     keep = [(-0.5 * sx, -0.5 * sx + step_w, -0.5 * sy, 0.5 * sy)]
+    shapes = _shapes("block", seed)
     for x, y, d in _place(rng, int(rng.integers(1, 4)), (4, 20), (-0.5 * sx, 0.5 * sx, -0.5 * sy, 0.5 * sy), keep):
-        _drill(rec, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4), -h)
+        _hole(rec, shapes, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4), -h)
     return rec
 
 
@@ -160,9 +205,10 @@ def insert(seed: int) -> Recipe:
     rec = Recipe(f"zoo:insert:{seed}", add=[(np.array([sx, sy, h]), np.array([0.0, 0.0, -0.5 * h]))])
     rec.cut.append((np.array([2 * c, 2 * c, 3 * h]), np.array([-0.5 * sx, 0.5 * sy, -0.5 * h])))
     keep = [(-0.5 * sx, -0.5 * sx + c, 0.5 * sy - c, 0.5 * sy)]
+    shapes = _shapes("insert", seed)
     for x, y, d in _place(rng, int(rng.integers(1, 3)), (3, 12), (-0.5 * sx, 0.5 * sx, -0.5 * sy, 0.5 * sy), keep):
         blind = bool(rng.uniform() < 0.6)
-        _drill(rec, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4) if blind else None, -h)
+        _hole(rec, shapes, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4) if blind else None, -h)
     return rec
 
 

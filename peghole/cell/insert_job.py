@@ -35,6 +35,8 @@ class InsertJob(BaseModel):
     hole: str | None = Field(None, description="hole name; the part's first hole when None")
     position_error_m: float = Field(0.003, ge=0.0, le=0.03, description="estimate off in the entry plane, m")
     axis_error_deg: float = Field(1.0, ge=0.0, le=15.0, description="estimated axis tilted by, deg")
+    yaw_error_deg: float = Field(2.0, ge=0.0, le=45.0, description="a square/rect hole's estimated yaw about its "
+                                 "axis off by, deg (sign drawn); round holes ignore it")
     seed: int = Field(0, ge=0)
     min_depth_m: float | None = Field(None, gt=0.0, description="true depth that counts as inserted, m; None: "
                                       "the hole's own (peghole.control.insert_plan)")
@@ -68,6 +70,8 @@ class InsertResult:
     contact_real_time_factor: float  # the same over contact .. release
     contact_cpu_real_time_factor: float  # simulated / CPU seconds over contact .. release
     traces: dict = field(default_factory=dict, repr=False)
+    shape: str = "round"
+    yaw_error_deg: float = 0.0  # a square/rect hole's estimate off about the axis (0 for round)
 
     def summary(self) -> dict:
         """JSON-ready fields (no traces)."""
@@ -99,9 +103,11 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     rng_cell, rng_est = _rng_streams(job.seed)
 
     cell = Workcell(workpiece, hole_name, wcfg, rng_cell)
-    estimate = cell.estimated_hole(job.position_error_m, job.axis_error_deg, rng_est)
+    estimate = cell.estimated_hole(job.position_error_m, job.axis_error_deg, rng_est, job.yaw_error_deg)
     # the controller's model: the URDF arm (as on the real robot) with the nominal peg as payload
-    peg_mass = 7850.0 * np.pi * cell.scene.peg.radius**2 * cell.scene.peg.length
+    peg = cell.scene.peg
+    peg_mass = (7850.0 * np.pi * peg.radius**2 * peg.length if peg.half_size is None  # round: the same bits as ever
+                else 7850.0 * peg.cross_section_m2() * peg.length)
     com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) \
         + cell.T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(peg_mass, com))
@@ -109,7 +115,9 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     cell.reset(q0)
 
     rec = _Recorder(cell, job.record, progress)
-    skill = rec.skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
+    skill = rec.skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec,
+                                       hole_x_axis=estimate.x_axis if estimate.symmetry else None,
+                                       symmetry=estimate.symmetry)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     res = skill.run()
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -130,7 +138,8 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
         sim_s=cell.time, wall_s=wall, cpu_s=cpu, real_time_factor=cell.time / wall,
         contact_real_time_factor=sim_contact / max(rec.wall_s(CONTACT_PHASES), 1e-9),
         contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
-        traces=rec.traces(lg, estimate) if job.record else {})
+        traces=rec.traces(lg, estimate) if job.record else {},
+        shape=hole.shape, yaw_error_deg=job.yaw_error_deg if hole.symmetry else 0.0)
 
 
 def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None):

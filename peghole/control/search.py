@@ -109,3 +109,37 @@ def search_target(T_base_contact: np.ndarray, offset_xy_m: np.ndarray, press_dep
         raise ControlError(f"search offset {offset} m / press depth {press_depth} m exceed 0.1 m; "
                            "lengths are metres — convert millimetres first")
     return T @ transform_from(p=np.array([offset[0], offset[1], press_depth]))
+
+
+# --- the peg's yaw about the hole axis (square and rectangular holes) -------------------------------
+def yaw_match(x_tool: np.ndarray, x_hole: np.ndarray, n: np.ndarray, symmetry: int) -> float:
+    """The turn (rad, right hand about ``n``) that brings the peg's w side ``x_tool`` onto the
+    nearest direction equivalent to the hole's ``x_hole`` under the opening's ``symmetry``
+    (4: square, every 90°; 2: rectangle, every 180°): the result lies in (−π/s, π/s], so the
+    wrist turns at most 45° for a square and 90° for a rectangle. Both vectors are projected
+    onto the plane normal to ``n`` first; ``symmetry`` 0 (round) needs no turn: 0."""
+    if symmetry == 0:
+        return 0.0
+    if symmetry not in (2, 4):
+        raise ControlError(f"yaw_match: symmetry {symmetry} must be 0 (round), 2 (rect) or 4 (square)")
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    a, b = (np.asarray(v, float) - (np.asarray(v, float) @ n) * n for v in (x_tool, x_hole))
+    if np.linalg.norm(a) < 1e-9 or np.linalg.norm(b) < 1e-9:
+        raise ControlError("yaw_match: x_tool and x_hole must not lie along n (they give the yaw about it)")
+    yaw = float(np.arctan2(n @ np.cross(a, b), a @ b))  # signed angle from a to b about n
+    period = 2 * np.pi / symmetry
+    wrapped = float(np.mod(yaw + 0.5 * period, period) - 0.5 * period)
+    return 0.5 * period if np.isclose(wrapped, -0.5 * period) else wrapped
+
+
+def yaw_oscillation(t: float | np.ndarray, amplitude_rad: float, frequency_hz: float,
+                    ramp_s: float = 0.0) -> np.ndarray:
+    """The rotation search about the hole axis: ψ(t) = A min(t / ramp, 1) sin(2π f t) (rad),
+    t the search's yaw clock (s). Pressing while it turns, the peg drops once its yaw passes
+    within the capture window of the hole's (the xy analogue is eq. 19)."""
+    if not amplitude_rad >= 0.0 or not frequency_hz > 0.0 or not ramp_s >= 0.0:
+        raise ControlError(f"yaw_oscillation: amplitude {amplitude_rad} rad ≥ 0, frequency {frequency_hz} Hz > 0 "
+                           f"and ramp {ramp_s} s ≥ 0 needed")
+    t = np.asarray(t, dtype=np.float64)
+    ramp = np.minimum(t / ramp_s, 1.0) if ramp_s > 0.0 else 1.0
+    return amplitude_rad * ramp * np.sin(2 * np.pi * frequency_hz * t)

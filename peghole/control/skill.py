@@ -47,7 +47,7 @@ from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, Posture
                                   solve_clik)
 from peghole.control.linalg import solve
 from peghole.control.observer import MomentumObserver, _wrench, normal_force, wrench_from_torque  # noqa: F401
-from peghole.control.search import lissajous, spiral
+from peghole.control.search import lissajous, spiral, yaw_match, yaw_oscillation
 from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertConfig, LimitsConfig,  # noqa: F401
                                           ReleaseConfig, RetractConfig, SearchConfig, SkillConfig)
 from peghole.control.surface import SurfacePlane, min_jerk, norm, rotation_between
@@ -109,11 +109,15 @@ class InsertionSkill:
     """One insertion into one estimated hole. ``run`` returns a ``SkillResult``.
 
     ``hole_center`` (3,) and ``hole_axis`` (3,) are the *estimate*, base frame; the axis points out
-    of the material (as ``Hole.axis``), so the peg goes in along n̂ = −axis.
+    of the material (as ``Hole.axis``), so the peg goes in along n̂ = −axis. A square or
+    rectangular hole also gives ``hole_x_axis`` (its believed w side, base frame) and its
+    ``symmetry`` (4 or 2): the approach turns the peg (its w side along the tool x) onto the
+    nearest equivalent yaw, and the search adds a rotation about n̂ (``yaw_search_deg``).
     """
 
     def __init__(self, robot: RobotInterface, model: RobotModel, hole_center: np.ndarray, hole_axis: np.ndarray,
-                 config: SkillConfig | None = None, monitor: Callable[[str], None] | None = None) -> None:
+                 config: SkillConfig | None = None, monitor: Callable[[str], None] | None = None,
+                 hole_x_axis: np.ndarray | None = None, symmetry: int = 0) -> None:
         self.robot, self.model = robot, model
         self.cfg = config or SkillConfig()
         c = np.asarray(hole_center, dtype=np.float64).reshape(-1)
@@ -126,14 +130,26 @@ class InsertionSkill:
         if abs(np.linalg.norm(a) - 1.0) > 1e-3:
             raise ControlError(f"hole axis {a} must be a unit vector (out of the material)")
         self.center, self.n_hat = c, -a / np.linalg.norm(a)
+        if symmetry not in (0, 2, 4) or (symmetry and hole_x_axis is None):
+            raise ControlError(f"InsertionSkill: symmetry {symmetry} must be 0 (round), 2 (rect) or 4 (square), "
+                               "and a square/rect hole needs its hole_x_axis (base frame)")
+        self.symmetry = int(symmetry)
+        self.x_hole = None if not symmetry else np.asarray(hole_x_axis, dtype=np.float64).reshape(3)
+        self.R_goal: np.ndarray | None = None  # the peg's orientation over a square/rect hole (yaw matched)
+        self.yaw_turn = 0.0  # how far the approach turned the peg about n̂ (rad)
         self.dt = float(robot.dt)
         self.monitor = monitor
         self.observer = MomentumObserver(model, self.dt, self.cfg.observer_gain_per_s,
                                          rezero_window=self.cfg.rezero_window)
-        # eq. 13 with the search's gains until the hole is found, then with the insertion's
-        self._insert_admittance = AdmittanceFilter(self.cfg.admittance, self.dt)
-        self.admittance = (AdmittanceFilter(self.cfg.admittance_search, self.dt)
-                           if self.cfg.admittance_search is not None else self._insert_admittance)
+        # eq. 13 with the search's gains until the hole is found, then with the insertion's (a
+        # square/rect peg stiffer about its own axis: its yaw is what the rotation search sets)
+        gains, gains_search = self.cfg.admittance, self.cfg.admittance_search
+        if self.symmetry:
+            gains = _yaw_stiff(gains, self.cfg.yaw_stiffness_Nm_rad)
+            gains_search = None if gains_search is None else _yaw_stiff(gains_search, self.cfg.yaw_stiffness_Nm_rad)
+        self._insert_admittance = AdmittanceFilter(gains, self.dt)
+        self.admittance = (AdmittanceFilter(gains_search, self.dt)
+                           if gains_search is not None else self._insert_admittance)
         self.pose_gain = np.asarray(self.cfg.clik.Lambda, dtype=np.float64)
         self.log = SkillLog()
         self.timeline: list[PhaseRecord] = []
@@ -185,15 +201,24 @@ class InsertionSkill:
         if self.monitor is not None:
             self.monitor(self.phase)
 
-    def _free_step(self, p_target: np.ndarray, v_target: np.ndarray) -> None:
-        """Free motion (eq. 17): alignment + position tasks, posture in their null space."""
+    def _free_step(self, p_target: np.ndarray, v_target: np.ndarray, R_target: np.ndarray | None = None) -> None:
+        """Free motion (eq. 17): alignment + position tasks, posture in their null space; with
+        ``R_target`` (a square/rect hole: the yaw too) one pose task (eq. 20) instead."""
+        if R_target is not None:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R_target, p_target
+            dq_r = solve_clik(self.model, self.q_r, [PoseTask(T, np.concatenate([v_target, np.zeros(3)]),
+                                                              np.asarray(self.cfg.clik.Lambda))], self.dt,
+                              posture=PostureTask(self.q_posture, self.cfg.posture_gain))
+            self._act(dq_r, dq_r)
+            return
         tasks = [AlignmentTask(self.n_hat, self.cfg.clik.k), PositionTask(p_target, v_target, np.asarray(self.cfg.clik.K))]
         dq_r = solve_clik(self.model, self.q_r, tasks, self.dt,
                           posture=PostureTask(self.q_posture, self.cfg.posture_gain))
         self._act(dq_r, dq_r)  # free motion: the whole reference velocity
 
     def _compliant_step(self, T_des: np.ndarray, twist_des: np.ndarray | None = None,
-                        ceiling: float | None = None) -> None:
+                        ceiling: float | None = None, spin: np.ndarray | None = None) -> None:
         """In contact: eq. 13 around T_des, then eq. 20 on the reference. Eq. 20 is written out
         (``solve_clik`` with one ``PoseTask``, from one kinematics pass); when a joint limit
         would bind, ``solve_clik`` itself takes over. ``ceiling`` (m): the reference may rise at
@@ -218,6 +243,12 @@ class InsertionSkill:
         # the joint impedance gets the velocity of the planned motion only (J^† of the desired
         # twist): the filter's own reaction velocity fed forward kicks the contact into bouncing
         dq_ff = None if (twist_des is None or not self.cfg.planned_feedforward) else J.T @ solve(JJt, twist_des)
+        if spin is not None:
+            # the rotation search's own turn rate (rad/s, base) is fed forward: against the joint
+            # impedance's damping at zero velocity, the FR3's wrist (12 N·m, D = 200 N·m·s/rad)
+            # turns at most ~0.06 rad/s and a ±12° sweep at 2 Hz came out ±1°
+            spin_ff = J.T @ solve(JJt, np.concatenate([np.zeros(3), spin]))
+            dq_ff = spin_ff if dq_ff is None else dq_ff + spin_ff
         self._act(dq_r, dq_ff)
 
     def _kinematics_generic(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -265,9 +296,13 @@ class InsertionSkill:
         T = max(1.875 * L / speed, 0.1)  # min-jerk peak speed is 1.875 L / T
         t0 = self.t
         tol_rad = np.radians(self.cfg.approach.tolerance_deg)
+        # a square/rect hole: the orientation goes from the tip's own to the yaw-matched one on the same profile
+        phi = None if self.R_goal is None else so3_log(self.R_goal @ self.T_tip[:3, :3].T)
+        R0 = None if self.R_goal is None else self.T_tip[:3, :3].copy()
         while True:
             s, ds = min_jerk((self.t - t0) / T)
             p, v = p0 + s * (p1 - p0), (p1 - p0) * ds / T
+            R_t = None if R0 is None else so3_exp(phi * s) @ R0
             if self.t - t0 >= T and tol is not None:
                 err = np.linalg.norm(self.T_tip[:3, 3] - p1)
                 ang = np.arccos(np.clip(self.T_tip[:3, 2] @ self.n_hat, -1.0, 1.0))
@@ -279,18 +314,32 @@ class InsertionSkill:
                 raise _Failure(f"timeout (approach did not converge within {timeout} s)")
             if self.f_abs > self.cfg.approach.collision_N and self.t - t0 > 0.05:
                 raise _Failure(f"unexpected_contact ({self.f_abs:.1f} N during {self.phase})")
-            self._free_step(p, v)
+            self._free_step(p, v, R_t)
+
+    def _yaw_goal(self) -> np.ndarray:
+        """The peg's orientation over a square/rect hole: z_e along n̂, x_e (its w side) on the
+        believed hole x_axis's nearest equivalent (``yaw_match``: the least turn of the wrist)."""
+        n = self.n_hat
+        x = self.T_tip[:3, 0] - (self.T_tip[:3, 0] @ n) * n
+        if np.linalg.norm(x) < 1e-6:  # the peg's x along n̂ (it points sideways): take its y instead
+            x = self.T_tip[:3, 1] - (self.T_tip[:3, 1] @ n) * n
+        x /= np.linalg.norm(x)
+        self.yaw_turn = yaw_match(x, self.x_hole, n, self.symmetry)
+        x = so3_exp(n * self.yaw_turn) @ x
+        return np.column_stack([x, np.cross(n, x), n])
 
     def _approach(self) -> None:
         a = self.cfg.approach
         self._enter("approach")
+        if self.symmetry:
+            self.R_goal = self._yaw_goal()
         p_above = self.center - self.n_hat * a.above_m
         p_standoff = self.center - self.n_hat * a.standoff_m
         self._line(self.T_tip[:3, 3].copy(), p_above, a.speed_m_s, a.timeout_s, tol=None)
         self._line(p_above, p_standoff, a.final_speed_m_s, a.timeout_s, tol=a.tolerance_m)
         t0 = self.t  # settle, then re-zero the observer: the residual of the still arm becomes the bias
         while self.t - t0 < a.settle_s:
-            self._free_step(p_standoff, np.zeros(3))
+            self._free_step(p_standoff, np.zeros(3), self.R_goal)
         self.observer.rezero()
         self.admittance.reset()
 
@@ -388,6 +437,15 @@ class InsertionSkill:
         R_target = None  # the orientation flush with the fitted surface, once the fit is good
         tabu: list[np.ndarray] = []  # where pauses found nothing (plane coordinates, m)
         realigned = False
+        # a square/rect hole with an uncertain yaw (``yaw_search_deg``): the rotation search about n̂
+        # (search.yaw_oscillation) runs on its own clock, held while the peg dips (that yaw may be
+        # the hole's); the pattern waits its first two periods at the contact point (the likeliest
+        # place), and a pause lasts at least one period
+        yaw_amp = np.radians(self.cfg.yaw_search_deg) if self.symmetry else 0.0
+        f_yaw = self.cfg.yaw_search_hz
+        t_yaw, psi = 0.0, 0.0
+        pause_s = max(sc.pause_s, 1.0 / f_yaw) if yaw_amp > 0.0 else sc.pause_s
+        sweep_s = 2.0 / f_yaw if yaw_amp > 0.0 else 0.0
         while True:
             x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
             if not settled and s_press >= press and tau >= sc.ramp_s:
@@ -421,7 +479,7 @@ class InsertionSkill:
                     best, t_best = depth, self.t
                 pause += self.dt
                 progressing = depth > sc.pause_drop_m and self.t - t_best < 0.1
-                if pause > 1.0 or (pause > sc.pause_s and not progressing):
+                if pause > 1.0 or (pause > pause_s and not progressing):
                     pause, cooldown = 0.0, sc.cooldown_s
                     tabu.append(xy_pause.copy())
                     if best > sc.pause_drop_m and n_local < sc.local_max and local is None:
@@ -438,7 +496,7 @@ class InsertionSkill:
             else:
                 if local is not None:
                     local[1] += self.dt  # the local spiral's clock
-                else:
+                elif self.t - t0 >= sweep_s:  # (the pattern waits for the first yaw sweeps)
                     tau += self.dt
                 w = max(w - self.dt / 0.05, 0.0)
             pressing = self.f_n > 0.5 * sc.press_force_N
@@ -488,12 +546,20 @@ class InsertionSkill:
                     # holds it up) — measure the surface afresh from here
                     realigned = True
                     self.plane = SurfacePlane(self.T_tip[:3, 3], ex, ey, self.n_hat)
+            spin = None
+            if yaw_amp > 0.0:  # the rotation search: ψ(t) about n̂, its turn rate fed forward
+                if pause == 0.0 and depth < sc.pause_drop_m:
+                    t_yaw += self.dt
+                psi_prev, psi = psi, float(yaw_oscillation(t_yaw, yaw_amp, f_yaw, ramp_s=0.25 / f_yaw))
+                T_des[:3, :3] = so3_exp(self.n_hat * psi) @ T_des[:3, :3]
+                spin = self.n_hat * ((psi - psi_prev) / self.dt)
             # eq. 19 in the x_e–y_e plane, F / K_z under the surface (while pausing over a possible
             # hole, as deep under the tip: the press follows the peg down)
             T_des[:3, 3] += ex * xy[0] + ey * xy[1] + self.n_hat * (s_press + w * max(depth, 0.0))
             v = (1.0 - w) * (ex * v_xy[0] + ey * v_xy[1])
             self.R_search = T_des[:3, :3]
-            self._compliant_step(T_des, np.concatenate([v, np.zeros(3)]), ceiling=sc.ceiling_m)
+            omega = np.zeros(3) if spin is None else spin
+            self._compliant_step(T_des, np.concatenate([v, omega]), ceiling=sc.ceiling_m, spin=spin)
 
     def _engage_and_insert(self) -> float:
         """Hole detected: +engage_m at once, then depth_m along the estimated axis (seed 4.4; the
@@ -624,6 +690,13 @@ class InsertionSkill:
                            search_s=search_s, depth_m=depth,
                            peak_force_N=float(np.max(self.log.f_abs)) if self.log.f_abs else 0.0,
                            log=self.log, retracted=retracted)
+
+
+def _yaw_stiff(gains, k_yaw: float):
+    """The gains with the stiffness about the peg's own axis (the 6th entry) set to ``k_yaw``."""
+    K = list(gains.K_p)
+    K[5] = float(k_yaw)
+    return gains.model_copy(update={"K_p": tuple(K)})
 
 
 class _HoleFound(Exception):

@@ -14,8 +14,16 @@ on a sloped or curved surface is the same module placed at a tilted pose. It is 
 * for a blind hole, a floor box closing the bore at its depth (a through hole stays open: its
   far side is the table or air).
 
+A square or rectangular hole (``half_size`` = (w/2, h/2), w along the hole frame's x) is the
+same three layers as rectangles: four wall boxes whose inner faces are the bore's four sides
+(the x walls run the full outer length, so the corners are closed), four patch boxes around
+them out to ``patch_width``, and the floor.
+
 A *peg* is a cylinder (a MuJoCo primitive) with its tip chamfer as a convex frustum mesh: a
 0.5 mm × 45° chamfer lets the peg catch the rim and self-centre as a real chamfered pin does.
+A square/rectangular peg (``half_size``) is a box with the same chamfer as a truncated pyramid
+(the tip rectangle (w − 2c) × (h − 2c), the full one c behind it), its w side along the peg
+frame's x.
 The peg frame has its origin at the centre of the tip face and z along the peg axis, pointing
 out of the tip (the direction the peg moves to go in), as the controller's tool frame z_e.
 """
@@ -69,8 +77,11 @@ class HoleModuleGeometry:
     patch_thickness: float = 0.004
     floor: bool = False  # a blind hole: a floor box closes the bore at ``depth``
     floor_thickness: float = 0.003
+    half_size: tuple[float, float] | None = None  # a square/rect bore: (w/2, h/2) along the frame's x, y
 
     def __post_init__(self) -> None:
+        if self.half_size is not None and not (0.00025 < min(self.half_size) and max(self.half_size) < 0.05):
+            raise ConfigError(f"hole half sizes {self.half_size} m are outside (0.25 mm, 50 mm); lengths are metres")
         if self.n_segments < 24:
             raise ConfigError(f"hole module n_segments={self.n_segments}: use at least 24 boxes (fewer makes the "
                               "polygon's corners up to 0.1 mm wider than the circle)")
@@ -83,11 +94,23 @@ class HoleModuleGeometry:
 
     @property
     def outer_radius(self) -> float:
-        """Inscribed radius of the ring's outer polygon, m."""
+        """Inscribed radius of the ring's outer polygon (a rectangle's: its short half side), m."""
+        if self.half_size is not None:
+            return min(self.half_size) + self.ring_width
         return self.radius + self.ring_width
+
+    def _rect_layer(self, hx: float, hy: float, w: float, z_top: float, thickness: float):
+        """Four boxes framing the rectangle ±hx × ±hy, ``w`` wide, top at ``z_top``: the x walls
+        (normal ±x) run the whole outer length and close the corners."""
+        zc, t2 = z_top - 0.5 * thickness, 0.5 * thickness
+        eye = np.eye(3)
+        return [(np.array([0.5 * w, hy + w, t2]), np.array([sx * (hx + 0.5 * w), 0.0, zc]), eye) for sx in (1, -1)] + \
+               [(np.array([hx, 0.5 * w, t2]), np.array([0.0, sy * (hy + 0.5 * w), zc]), eye) for sy in (1, -1)]
 
     def ring_boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """(half_sizes (3,), centre (3,), R (3, 3)) of each ring box in the hole frame."""
+        if self.half_size is not None:
+            return self._rect_layer(*self.half_size, self.ring_width, 0.0, self.depth)
         n, R0, w = self.n_segments, self.radius, self.ring_width
         # tangential half-width: neighbours meet at the outer polygon, so they overlap inside
         half_t = (R0 + w) * np.tan(np.pi / n)
@@ -107,6 +130,9 @@ class HoleModuleGeometry:
         ``footprint_radius``, flush with the ring's top. An annulus rather than a square, so the
         module stays within ``footprint_radius`` of its axis and never covers a neighbouring
         hole 15 mm away (a 60 mm square patch plugged the holes of a small insert)."""
+        if self.half_size is not None:
+            hx, hy = (h + self.ring_width for h in self.half_size)
+            return self._rect_layer(hx, hy, self.patch_width, 0.0, self.patch_thickness)
         n, r0, w, t = self.n_segments, self.outer_radius, self.patch_width, self.patch_thickness
         half_t = (r0 + w) * np.tan(np.pi / n)
         boxes = []
@@ -128,8 +154,10 @@ class HoleModuleGeometry:
         through hole)."""
         if not self.floor:
             return []
-        half = self.outer_radius
-        return [(np.array([half, half, 0.5 * self.floor_thickness]),
+        hx = hy = self.outer_radius
+        if self.half_size is not None:
+            hx, hy = (h + self.ring_width for h in self.half_size)
+        return [(np.array([hx, hy, 0.5 * self.floor_thickness]),
                  np.array([0.0, 0.0, -self.depth - 0.5 * self.floor_thickness]), np.eye(3))]
 
     def boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -138,7 +166,15 @@ class HoleModuleGeometry:
 
     def bore_radius_max(self) -> float:
         """Largest distance from the axis to the bore wall (the polygon's corners), m."""
+        if self.half_size is not None:
+            return float(np.hypot(*self.half_size))
         return self.radius / np.cos(np.pi / self.n_segments)
+
+    def footprint_half_size(self) -> tuple[float, float] | None:
+        """A rectangular module's outer half sides (its surface covers this rectangle), m."""
+        if self.half_size is None:
+            return None
+        return tuple(h + self.ring_width + self.patch_width for h in self.half_size)
 
 
 def add_hole_module(body, geometry: HoleModuleGeometry, material: ContactMaterial, name: str,
@@ -160,24 +196,40 @@ def add_hole_module(body, geometry: HoleModuleGeometry, material: ContactMateria
 
 @dataclass(frozen=True)
 class PegGeometry:
-    """A cylindrical peg with a 45° tip chamfer (metres)."""
+    """A cylindrical peg with a 45° tip chamfer (metres); with ``half_size`` (w/2, h/2) a box peg
+    (square or rectangular, w along the peg frame's x; ``radius`` is then its circumscribed one)."""
 
     radius: float
     length: float = 0.05
     chamfer: float = 0.0005
     n_facets: int = 32
+    half_size: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if not 0.0005 < self.radius < 0.05:
             raise ConfigError(f"peg radius {self.radius} m is outside (0.5 mm, 50 mm); lengths are metres")
-        if not 0.0 < self.chamfer < self.radius:
-            raise ConfigError(f"peg chamfer {self.chamfer} m must be positive and below the radius {self.radius} m")
+        smallest = self.radius if self.half_size is None else min(self.half_size)
+        if not 0.0 < self.chamfer < smallest:
+            raise ConfigError(f"peg chamfer {self.chamfer} m must be positive and below the peg's half width "
+                              f"{smallest} m")
         if self.length <= 2 * self.chamfer:
             raise ConfigError(f"peg length {self.length} m is too short for its chamfer")
 
+    def cross_section_m2(self) -> float:
+        """The shaft's cross-section area, m² (π r² for a round peg, w h for a box one)."""
+        if self.half_size is None:
+            return np.pi * self.radius**2
+        return 4.0 * self.half_size[0] * self.half_size[1]
+
     def frustum_vertices(self) -> np.ndarray:
         """(2 n, 3) vertices of the chamfer in the peg frame: the tip circle (r − c) at z = 0 and
-        the full circle at z = −c (the peg body lies at z < 0: z points out of the tip)."""
+        the full circle at z = −c (the peg body lies at z < 0: z points out of the tip); a box
+        peg's: the tip rectangle and the full one (8 vertices)."""
+        if self.half_size is not None:
+            c, (hx, hy) = self.chamfer, self.half_size
+            corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], float)
+            return np.vstack([np.column_stack([corners * [hx - c, hy - c], np.zeros(4)]),
+                              np.column_stack([corners * [hx, hy], np.full(4, -c)])])
         th = 2 * np.pi * np.arange(self.n_facets) / self.n_facets
         ring = np.column_stack([np.cos(th), np.sin(th)])
         r_tip = self.radius - self.chamfer
@@ -204,8 +256,12 @@ def add_peg(spec, body, geometry: PegGeometry, material: ContactMaterial, T_body
     shaft_len = geometry.length - geometry.chamfer
     shaft = body.add_geom()
     shaft.name = f"{name}_shaft"
-    shaft.type = mujoco.mjtGeom.mjGEOM_CYLINDER
-    shaft.size = [geometry.radius, 0.5 * shaft_len, 0.0]
+    if geometry.half_size is None:
+        shaft.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+        shaft.size = [geometry.radius, 0.5 * shaft_len, 0.0]
+    else:
+        shaft.type = mujoco.mjtGeom.mjGEOM_BOX
+        shaft.size = [*geometry.half_size, 0.5 * shaft_len]
     shaft.pos = p + R @ np.array([0.0, 0.0, -geometry.chamfer - 0.5 * shaft_len])
     shaft.quat = q
     for g in (tip, shaft):

@@ -61,8 +61,9 @@ class SceneSpec:
 def module_geometry(hole: Hole, spec: SceneSpec) -> HoleModuleGeometry:
     """The hole's module: its whole depth (a through hole's far face is open, a blind hole has
     its floor), so the peg goes exactly as deep as the part lets it."""
+    half = None if hole.size is None else (0.5 * hole.size[0], 0.5 * hole.size[1])
     return HoleModuleGeometry(radius=0.5 * hole.diameter, depth=hole.depth, n_segments=spec.n_segments,
-                              floor=not hole.through)
+                              floor=not hole.through, half_size=half)
 
 
 _HEIGHT_CACHE: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -167,8 +168,16 @@ def _pocket(xs, ys, H, workpiece: Workpiece, spec: SceneSpec) -> np.ndarray:
             corners.append(spatial.apply(T, (signs * half) @ R.T + centre))
         corners = np.vstack(corners)
         c = hole.center
-        reach = (geo.footprint_radius - 2 * np.sqrt(2.0) * spec.hfield_cell) * abs(float(hole.axis[2]))
-        inside = np.hypot(X - c[0], Y - c[1]) <= reach
+        margin = 2 * np.sqrt(2.0) * spec.hfield_cell
+        rect = geo.footprint_half_size()
+        if rect is None:
+            reach = (geo.footprint_radius - margin) * abs(float(hole.axis[2]))
+            inside = np.hypot(X - c[0], Y - c[1]) <= reach
+        else:  # a rectangular module: the rectangle it covers (seen from above, in its own x, y)
+            d = np.stack([X - c[0], Y - c[1]], axis=-1)
+            u, v = d @ T[:2, 0], d @ T[:2, 1]
+            inside = ((np.abs(u) <= (rect[0] - margin) * np.linalg.norm(T[:2, 0]) ** 2)
+                      & (np.abs(v) <= (rect[1] - margin) * np.linalg.norm(T[:2, 1]) ** 2))
         H[inside] = np.minimum(H[inside], corners[:, 2].min() - 0.002)
     return H
 

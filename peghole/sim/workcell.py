@@ -128,7 +128,11 @@ class Workcell:
         self.T_base_part = (resting_pose(workpiece, cfg.part_xy_m, np.radians(cfg.part_yaw_deg), cfg.table_z_m)
                             if T_base_part is None else spatial.check_transform(T_base_part, "T_base_part"))
         peg_radius = 0.5 * (self.hole.diameter - cfg.clearance_m)
-        if peg_radius <= cfg.chamfer_m:
+        peg_half = None  # a square/rect hole gets a box peg, each side the hole's less the clearance
+        if self.hole.size is not None:
+            peg_half = tuple(0.5 * (s - cfg.clearance_m) for s in self.hole.size)
+            peg_radius = float(np.hypot(*peg_half))
+        if peg_radius <= cfg.chamfer_m or (peg_half is not None and min(peg_half) <= cfg.chamfer_m):
             raise ConfigError(f"clearance_m={cfg.clearance_m} leaves no peg for hole {hole_name!r} "
                               f"(diameter {self.hole.diameter} m)")
         self.T_flange_tip_nominal = cfg.grasp.nominal_T_flange_tip()
@@ -136,11 +140,12 @@ class Workcell:
                                   else spatial.check_transform(T_flange_tip_true, "T_flange_tip_true"))
         self.scene = SceneSpec(
             workpiece=workpiece, T_base_part=self.T_base_part,
-            peg=PegGeometry(peg_radius, cfg.peg_length_m, cfg.chamfer_m),
+            peg=PegGeometry(peg_radius, cfg.peg_length_m, cfg.chamfer_m, half_size=peg_half),
             T_flange_peg=self.T_flange_tip_true,
             joint_stiffness=np.asarray(cfg.joint_stiffness), joint_damping=np.asarray(cfg.joint_damping),
             material=ContactMaterial(cfg.friction, tuple(cfg.solref), tuple(cfg.solimp)),
-            n_segments=cfg.n_segments, finger_opening=min(0.04, peg_radius), table_z=cfg.table_z_m, dt=cfg.dt_s,
+            n_segments=cfg.n_segments, finger_opening=min(0.04, peg_radius if peg_half is None else peg_half[1]),
+            table_z=cfg.table_z_m, dt=cfg.dt_s,
             friction_residual=cfg.friction_residual, visual=cfg.visual)
         self.spec = build_spec(self.scene)
         self.model = self.spec.compile()
@@ -316,14 +321,19 @@ class Workcell:
         return bool(np.isin(g, self._robot_geoms).any())
 
     def estimated_hole(self, position_error_m: float, axis_error_deg: float,
-                       rng: np.random.Generator) -> Hole:
+                       rng: np.random.Generator, yaw_error_deg: float = 0.0) -> Hole:
         """The hole as a perception estimate would give it (base frame): the true centre moved
         in the entry plane by ``position_error_m`` in a random direction, the axis tilted by
-        ``axis_error_deg`` about a random in-plane axis."""
+        ``axis_error_deg`` about a random in-plane axis; a square/rect hole's x_axis turned by
+        ``yaw_error_deg`` about the axis, the sign drawn last (a round hole draws nothing more)."""
         T = self.T_base_hole
         phi = rng.uniform(0.0, 2 * np.pi)
         c = T[:3, 3] + spatial.rotate(T, np.array([np.cos(phi), np.sin(phi), 0.0])) * position_error_m
         psi = rng.uniform(0.0, 2 * np.pi)
         R = spatial.rotvec_to_matrix(spatial.rotate(T, np.array([np.cos(psi), np.sin(psi), 0.0]))
                                      * np.radians(axis_error_deg))
-        return self.hole.moved(c, R @ T[:3, 2])
+        if self.hole.x_axis is None:
+            return self.hole.moved(c, R @ T[:3, 2])
+        est = self.hole.transformed(self.T_base_part).moved(c, R @ T[:3, 2])
+        sign = 1.0 if rng.uniform() < 0.5 else -1.0
+        return est.turned(sign * np.radians(yaw_error_deg))
