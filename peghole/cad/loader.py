@@ -329,7 +329,7 @@ def _check_against_mesh(yaml_path: Path, mesh: trimesh.Trimesh, holes: list[Hole
             # a square/rect bore: each ray against the opening's own wall distance (checks the yaw too)
             expected = wall_distance(h, np.linspace(0.0, 2 * np.pi, len(dirs), endpoint=False)[ray_idx])
             off = float(np.median(np.abs(np.linalg.norm(locs - inside, axis=1) - expected)))
-            if off > max(0.0005, 0.15 * h.min_width):
+            if off > max(0.0002, 0.03 * h.min_width):  # an exact prism measures to rounding; fillets move 4 rays in 16
                 w, hh = (x / scale for x in h.size)
                 raise WorkpieceError(
                     f"{yaml_path}: hole {h.name!r}: a {h.shape} opening {w:.4g} x {hh:.4g} {units} with x_axis "

@@ -45,6 +45,9 @@ class InsertJob(BaseModel):
     start: Literal["home", "above"] = Field("home", description="the arm starts at the FR3 home pose, or "
                                             "(benchmarks) already above the estimated hole")
     start_above_m: float = Field(0.06, gt=0.005, description="for start='above': this far along the axis, m")
+    start_yaw_deg: float | None = Field(None, ge=-180.0, le=180.0, description="for start='above' and a square/rect "
+                                        "hole: the peg starts turned this far about the axis from the hole's "
+                                        "believed yaw (the skill turns it back); None: as the IK leaves it")
     record: bool = Field(True, description="keep the per-period traces (plots); off for benchmarks")
 
 
@@ -111,7 +114,7 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) \
         + cell.T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(peg_mass, com))
-    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m)
+    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m, job.start_yaw_deg)
     cell.reset(q0)
 
     rec = _Recorder(cell, job.record, progress)
@@ -166,10 +169,13 @@ def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | No
     return inserted, out_of_contact, failure, float(depth_true)
 
 
-def _ik_above(model, estimate, height: float) -> np.ndarray:
+def _ik_above(model, estimate, height: float, yaw_deg: float | None = None) -> np.ndarray:
     """A joint configuration with the (believed) tip ``height`` above the estimated hole along its
-    axis, peg aligned (eq. 17 iterated offline from the home pose)."""
+    axis, peg aligned (eq. 17 iterated offline from the home pose); with ``yaw_deg`` and a
+    square/rect estimate, the last joint turned so that the peg's w side lies ``yaw_deg`` from the
+    nearest equivalent of the hole's x_axis (joint 7's axis is the peg's: the flange z)."""
     from peghole.control.clik import AlignmentTask, PositionTask, PostureTask, solve_clik
+    from peghole.control.search import yaw_match
     from peghole.robots import Q_HOME
 
     q = Q_HOME.copy()
@@ -177,6 +183,11 @@ def _ik_above(model, estimate, height: float) -> np.ndarray:
                                                                       gain=np.full(3, 20.0))]
     for _ in range(600):
         q = q + 0.01 * solve_clik(model, q, tasks, 0.01, posture=PostureTask(Q_HOME, 1.0))
+    if yaw_deg is not None and estimate.symmetry:
+        T = model.fk(q, "tool")
+        # joint 7 turns the tool about its z = n̂ (right hand): turn it by the match, less the wanted offset
+        q = q.copy()
+        q[6] += yaw_match(T[:3, 0], estimate.x_axis, T[:3, 2], estimate.symmetry) - np.radians(yaw_deg)
     return q
 
 

@@ -437,15 +437,17 @@ class InsertionSkill:
         R_target = None  # the orientation flush with the fitted surface, once the fit is good
         tabu: list[np.ndarray] = []  # where pauses found nothing (plane coordinates, m)
         realigned = False
-        # a square/rect hole with an uncertain yaw (``yaw_search_deg``): the rotation search about n̂
-        # (search.yaw_oscillation) runs on its own clock, held while the peg dips (that yaw may be
-        # the hole's); the pattern waits its first two periods at the contact point (the likeliest
-        # place), and a pause lasts at least one period
+        # a square/rect hole (``yaw_search_deg`` > 0): the rotation search about n̂
+        # (search.yaw_oscillation) runs on its own clock for one period at the contact point (the
+        # likeliest place; the pattern waits) and then only while a pause holds the pattern over a
+        # dip (a peg caught on the rim by its yaw dips there, partly in), held once the peg goes in;
+        # a pause lasts at least one period. While the pattern slides the yaw stays put: turning
+        # during the slide cost the xy search (±3° at 0.2 mm: 8 of 12 inserted against 12 of 12)
         yaw_amp = np.radians(self.cfg.yaw_search_deg) if self.symmetry else 0.0
         f_yaw = self.cfg.yaw_search_hz
         t_yaw, psi = 0.0, 0.0
         pause_s = max(sc.pause_s, 1.0 / f_yaw) if yaw_amp > 0.0 else sc.pause_s
-        sweep_s = 2.0 / f_yaw if yaw_amp > 0.0 else 0.0
+        sweep_s = 1.0 / f_yaw if yaw_amp > 0.0 else 0.0
         while True:
             x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
             if not settled and s_press >= press and tau >= sc.ramp_s:
@@ -548,7 +550,7 @@ class InsertionSkill:
                     self.plane = SurfacePlane(self.T_tip[:3, 3], ex, ey, self.n_hat)
             spin = None
             if yaw_amp > 0.0:  # the rotation search: ψ(t) about n̂, its turn rate fed forward
-                if pause == 0.0 and depth < sc.pause_drop_m:
+                if (self.t - t0 < sweep_s or pause > 0.0) and depth < 0.5 * sc.drop_m:
                     t_yaw += self.dt
                 psi_prev, psi = psi, float(yaw_oscillation(t_yaw, yaw_amp, f_yaw, ramp_s=0.25 / f_yaw))
                 T_des[:3, :3] = so3_exp(self.n_hat * psi) @ T_des[:3, :3]

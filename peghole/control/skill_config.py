@@ -166,16 +166,18 @@ class SkillConfig(_Cfg):
     posture_gain: float = Field(2.0, ge=0.0)
     planned_feedforward: bool = Field(False, description="in contact, feed the planned motion's velocity to the "
                                       "joint impedance")
-    yaw_search_deg: float = Field(0.0, ge=0.0, le=45.0, description="square/rect holes: the rotation search's "
-                                  "amplitude about the axis while pressing, for a yaw estimate uncertain by up "
-                                  "to about this; 0 (default): none, the peg only turned to the believed yaw "
-                                  "(the oscillation costs the xy search: at 0.2 mm, 3 mm / 0° error it timed "
-                                  "out). Round holes ignore it")
-    yaw_search_hz: float = Field(1.0, gt=0.0, le=10.0, description="the rotation search's frequency, Hz")
-    yaw_stiffness_Nm_rad: float = Field(30.0, gt=0.0, description="square/rect holes: the admittance's stiffness "
+    # benchmarks/shapes.py --trials 8 --clearances 0.1 (square + rect, yaw error 0-2°, position 0-2 mm):
+    # no rotation search 6/16; ±3° at 1 Hz 14/16, at 2 Hz 14/16; ±4° at 2 Hz 11/16 (the sweep against a
+    # blocked wall exceeded the 3 N·m moment limit at 30 N·m/rad); ±3° at 2 Hz with 10 N·m/rad 15/16
+    yaw_search_deg: float = Field(3.0, ge=0.0, le=45.0, description="square/rect holes: the rotation search's "
+                                  "amplitude about the axis (the yaw estimate's uncertainty), deg; 0: none, the "
+                                  "peg only turned to the believed yaw. Round holes ignore it")
+    yaw_search_hz: float = Field(2.0, gt=0.0, le=10.0, description="the rotation search's frequency, Hz")
+    yaw_stiffness_Nm_rad: float = Field(10.0, gt=0.0, description="square/rect holes: the admittance's stiffness "
                                         "about the peg axis (3 N·m/rad, the round peg's, lets the observer's "
                                         "0.01-0.03 N·m moment residual turn the peg 0.5-1.5°: a 10 mm square peg "
-                                        "at 0.2 mm clearance jams beyond ~1.1°)")
+                                        "at 0.2 mm clearance jams beyond ~1.1°; 30 made a sweep blocked by a wall "
+                                        "exceed the moment limit)")
     approach: ApproachConfig = Field(default_factory=ApproachConfig)
     contact: ContactConfig = Field(default_factory=ContactConfig)
     search: SearchConfig = Field(default_factory=SearchConfig)
