@@ -172,6 +172,8 @@ class HoleMeasureConfig(_Cfg):
     rim_floor_px: float = Field(0.0, ge=0, description="the rim's shared error floor is at least this many pixel "
                                 "footprints (a coarse view's rim weighs less against the CAD transfer)")
     max_shift_m: float = Field(0.004, gt=0, description="a rim further from the transferred hole is rejected")
+    max_yaw_deg: float = Field(6.0, gt=0, le=45, description="a square/rect rim is searched within this turn of the "
+                               "transferred hole's yaw (the registration's yaw error), deg")
     max_residual_m: float = Field(0.0008, gt=0, description="RMS of evidence on the wrong side of the fitted rim")
     bins: int = Field(36, ge=8)
     rim_floor_sigma_m: float = Field(0.0003, gt=0, description="error the views' rim fits share (camera poses)")

@@ -217,3 +217,47 @@ def test_a_square_and_a_rect_hole_inserted_at_02mm_with_the_peg_10deg_off(part, 
     assert r.shape in ("square", "rect") and r.depth_mm > 10.0
     q = np.asarray(r.traces["q"])
     assert 8.0 < abs(np.degrees(q[-1, 6] - q[0, 6])) < 15.0  # the wrist turned back the 10° (± the search)
+
+
+@pytest.mark.slow
+def test_the_rim_fit_measures_a_rect_holes_yaw_and_centre():
+    """A scan at 0.3 m (0.9 mm pixels) of a 13.6 x 7.7 mm slot, the transferred hole 1 mm and 3° /
+    −4° off: the rim brings its centre within 0.4 mm and its yaw within 1°; the note says so."""
+    from peghole.config import CameraConfig, CameraPoseErrors, HoleMeasureConfig, PoseError, ScanPlanConfig, SceneConfig
+    from peghole.perception.holes import measure_hole
+    from peghole.sim.scan import simulate_scan
+
+    exact = CameraPoseErrors(hand_eye=PoseError(), per_view=PoseError())
+    wp = zoo.part("block", 105)
+    scene = SceneConfig(workpiece="zoo:block:105", max_offset_m=0.0, max_yaw_deg=0.0, fabrication_m=0.0)
+    scan = simulate_scan(wp, scene, CameraConfig(), ScanPlanConfig(distance_m=0.3), np.random.default_rng(3),
+                         pose_errors=exact)
+    T = [v.T_base_cam for v in scan.views]
+    truth = scan.holes_true[0]
+    assert truth.shape == "rect"
+    for yaw_err in (3.0, -4.0):
+        guess = truth.moved(truth.center + np.array([0.0008, -0.0005, 0.0])).turned(np.radians(yaw_err))
+        est = measure_hole(scan.views, T, guess, HoleMeasureConfig())
+        left = np.degrees(np.arctan2(np.cross(truth.x_axis, est.hole.x_axis) @ truth.axis,
+                                     truth.x_axis @ est.hole.x_axis))
+        assert est.source == "rim" and "yaw from the rim" in est.note and est.hole.shape == "rect"
+        assert abs(left) < 1.0, (yaw_err, left, est.note)
+        assert np.linalg.norm(est.hole.center - truth.center) < 0.0004
+
+
+@pytest.mark.parametrize("spec", ["zoo:block:104", "zoo:block:111", "zoo:insert:100", "zoo:insert:104"])
+def test_square_and_rect_holes_are_detected_from_the_mesh(spec):
+    from peghole.cad import load_workpiece
+    from peghole.cad.detect import detect_holes
+
+    wp = load_workpiece(spec)
+    found = detect_holes(wp.mesh, wp.approach)
+    assert sorted(h.shape for h in found) == sorted(h.shape for h in wp.holes)
+    for h in wp.holes:
+        g = min(found, key=lambda g: np.linalg.norm(g.center - h.center))
+        assert np.linalg.norm(g.center - h.center) < 1e-6 and g.axis @ h.axis > 1 - 1e-9 and g.shape == h.shape
+        assert abs(g.depth - h.depth) < 1e-6 and g.through == h.through
+        if h.size is not None:  # the same opening: sizes, and the w side along an equivalent direction
+            assert np.allclose(g.size, h.size, atol=1e-6)
+            c = abs(g.x_axis @ h.x_axis)
+            assert c > 1 - 1e-6 or (h.shape == "square" and c < 1e-6)

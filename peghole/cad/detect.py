@@ -109,7 +109,8 @@ def wall_ends(mesh: trimesh.Trimesh, faces: np.ndarray, axis: np.ndarray) -> lis
 def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: float = 0.002,
                  max_diameter: float = 0.05, crease_angle: float = np.radians(40.0),
                  max_fit_rms: float = 0.02) -> list[Hole]:
-    """Cylindrical holes of a mesh (metres, part frame), named ``hole1..N`` by centre x, then y.
+    """Cylindrical holes of a mesh (metres, part frame), and square/rectangular ones
+    (``detect_prism``), named ``hole1..N`` by centre x, then y.
 
     approach: (3,) side the part is worked from (picks the entry of a through hole).
     min_diameter, max_diameter: metres; walls outside this range are ignored.
@@ -127,9 +128,21 @@ def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: 
         holes = _hole_from_patch(mesh, faces, approach, max_fit_rms)
         if holes is not None and min_diameter <= holes[2] <= max_diameter:
             found.append(holes)
-    found.sort(key=lambda h: (round(float(h[0][0]), 6), round(float(h[0][1]), 6)))
-    return [Hole(f"hole{i + 1}", c, a, d, depth, through=through)
-            for i, (c, a, d, depth, through) in enumerate(found)]
+    from peghole.cad.detect_prism import detect_prismatic_holes
+
+    # square and rectangular holes: four planar walls facing each other (cad/detect_prism.py)
+    prisms = detect_prismatic_holes(mesh, approach, min_diameter, max_diameter)
+    both = [(h[0], ("round", h)) for h in found] + [(p[0], ("prism", p)) for p in prisms]
+    both.sort(key=lambda e: (round(float(e[0][0]), 6), round(float(e[0][1]), 6)))
+    out = []
+    for i, (_, (kind, h)) in enumerate(both):
+        if kind == "round":
+            c, a, d, depth, through = h
+            out.append(Hole(f"hole{i + 1}", c, a, d, depth, through=through))
+        else:
+            c, a, size, depth, through, x = h
+            out.append(Hole.prismatic(f"hole{i + 1}", c, a, size, depth, x_axis=x, through=through))
+    return out
 
 
 def _hole_from_patch(mesh: trimesh.Trimesh, faces: np.ndarray, approach: np.ndarray,

@@ -364,13 +364,16 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     # the insertion skill, on the controller's model of the arm with the nominal peg as payload
     r, length = arm.peg_radius(hole_cad), job.workcell.peg_length_m
     peg_mass = 7850.0 * np.pi * r**2 * length
+    if hole_cad.size is not None:  # a box peg: its sides the hole's less the clearance
+        peg_mass = 7850.0 * float(np.prod(np.asarray(hole_cad.size) - job.workcell.clearance_m)) * length
     com = T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * length]) + T_flange_tip_nominal[:3, 3]
     model = arm.controller_model(T_flange_tip_nominal, Payload(peg_mass, com))
     skill_cfg = plan.skill_config(job.skill)
     rec = arm.recorder(job.record)
     say(f"{hole_cad.name}: insert")
     w0 = time.perf_counter()
-    skill = InsertionSkill(arm.robot, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
+    skill = InsertionSkill(arm.robot, model, estimate.center, estimate.axis, skill_cfg, monitor=rec,
+                           hole_x_axis=estimate.x_axis if estimate.symmetry else None, symmetry=estimate.symmetry)
     if rec is not None:
         rec.skill = skill  # the recorder reads the estimated wrench (force_time.png)
     res = skill.run()

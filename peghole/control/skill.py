@@ -142,11 +142,11 @@ class InsertionSkill:
         self.observer = MomentumObserver(model, self.dt, self.cfg.observer_gain_per_s,
                                          rezero_window=self.cfg.rezero_window)
         # eq. 13 with the search's gains until the hole is found, then with the insertion's (a
-        # square/rect peg stiffer about its own axis: its yaw is what the rotation search sets)
+        # square/rect peg searches stiffer about its own axis: its yaw is what the approach and the
+        # rotation search set; in the bore it is soft again, so the walls turn it true)
         gains, gains_search = self.cfg.admittance, self.cfg.admittance_search
         if self.symmetry:
-            gains = _yaw_stiff(gains, self.cfg.yaw_stiffness_Nm_rad)
-            gains_search = None if gains_search is None else _yaw_stiff(gains_search, self.cfg.yaw_stiffness_Nm_rad)
+            gains_search = _yaw_stiff(gains if gains_search is None else gains_search, self.cfg.yaw_stiffness_Nm_rad)
         self._insert_admittance = AdmittanceFilter(gains, self.dt)
         self.admittance = (AdmittanceFilter(gains_search, self.dt)
                            if gains_search is not None else self._insert_admittance)

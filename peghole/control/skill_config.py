@@ -173,11 +173,13 @@ class SkillConfig(_Cfg):
                                   "amplitude about the axis (the yaw estimate's uncertainty), deg; 0: none, the "
                                   "peg only turned to the believed yaw. Round holes ignore it")
     yaw_search_hz: float = Field(2.0, gt=0.0, le=10.0, description="the rotation search's frequency, Hz")
-    yaw_stiffness_Nm_rad: float = Field(10.0, gt=0.0, description="square/rect holes: the admittance's stiffness "
-                                        "about the peg axis (3 N·m/rad, the round peg's, lets the observer's "
-                                        "0.01-0.03 N·m moment residual turn the peg 0.5-1.5°: a 10 mm square peg "
-                                        "at 0.2 mm clearance jams beyond ~1.1°; 30 made a sweep blocked by a wall "
-                                        "exceed the moment limit)")
+    yaw_stiffness_Nm_rad: float = Field(10.0, gt=0.0, description="square/rect holes: the search admittance's "
+                                        "stiffness about the peg axis until the hole is found (3 N·m/rad, the "
+                                        "round peg's, lets the observer's 0.01-0.03 N·m moment residual turn the "
+                                        "peg 0.5-1.5°: a 10 mm square peg at 0.2 mm clearance jams beyond ~1.1°; "
+                                        "30 made a sweep blocked by a wall exceed the moment limit). The insertion "
+                                        "keeps ``admittance``'s (soft: the bore's walls turn the peg true; stiff, "
+                                        "2 of 40 insertions at 0.2 mm crept past their timeout)")
     approach: ApproachConfig = Field(default_factory=ApproachConfig)
     contact: ContactConfig = Field(default_factory=ContactConfig)
     search: SearchConfig = Field(default_factory=SearchConfig)

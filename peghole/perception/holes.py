@@ -7,6 +7,11 @@ the innermost surface point of each angle bin is taken as a rim point and a circ
 them. The per-view centres are combined robustly; a hole whose rim is not seen well keeps the
 CAD transfer, with a lower confidence.
 
+A square or rectangular hole's rim is a rectangle of its size: the same evidence separated by the
+rectangle of the widest margin over its centre and its yaw about the axis (within
+``max_yaw_deg`` of the transferred one), so the rim measures the yaw too; the fused estimate
+turns the transferred x_axis by the rim's yaw with the centre's weight.
+
 Per hole, rim or CAD by a measured criterion: a view counts only when it resolves the rim — the
 hole's radius spans at least ``min_radius_px`` pixels there and the fit's misfit is under
 ``max_residual_px`` pixel footprints — and the rim's error floor in the fusion is at least
@@ -34,6 +39,7 @@ class RimFit:
     residual: float  # RMS of rim points about the circle (m)
     coverage: float  # share of angle bins with a rim point
     footprint: float = float("nan")  # pixel size on the surface at the hole (m): the view's resolution there
+    yaw: float = 0.0  # a square/rect rim's turn about the axis from the transferred hole's x_axis (rad)
 
     def resolves(self, radius: float, cfg: HoleMeasureConfig) -> bool:
         """The view resolves the rim: the hole's radius spans ``min_radius_px`` pixels and the
@@ -89,6 +95,38 @@ def _separating_circle(q: np.ndarray, is_hole: np.ndarray, radius: float, max_sh
     return c
 
 
+def rect_signed_distance(q: np.ndarray, c: np.ndarray, yaw: float, half: tuple[float, float]) -> np.ndarray:
+    """Signed distance (n,) of points ``q`` (n, 2) to the boundary of the rectangle of half sides
+    ``half`` centred at ``c`` and turned by ``yaw``: negative inside (the box SDF: Quilez)."""
+    cth, sth = np.cos(yaw), np.sin(yaw)
+    d = q - c
+    u = np.abs(d[:, 0] * cth + d[:, 1] * sth) - half[0]
+    v = np.abs(-d[:, 0] * sth + d[:, 1] * cth) - half[1]
+    return np.hypot(np.maximum(u, 0.0), np.maximum(v, 0.0)) + np.minimum(np.maximum(u, v), 0.0)
+
+
+def _separating_rect(q: np.ndarray, is_hole: np.ndarray, half: tuple[float, float], max_shift: float,
+                     max_yaw: float, margin: float) -> tuple[np.ndarray, float]:
+    """(centre (2,), yaw rad) of the rectangle of half sides ``half`` that separates hole evidence
+    (inside) from surface evidence (outside) with the widest margin — the squared hinge of
+    ``_separating_circle`` on the signed distance: a 1 mm x 1° grid over ±max_shift x ±max_yaw,
+    then scipy's least squares on the hinge terms."""
+    from scipy.optimize import least_squares
+
+    sign = np.where(is_hole, 1.0, -1.0)
+
+    def hinge(x: np.ndarray) -> np.ndarray:
+        return np.maximum(0.0, sign * rect_signed_distance(q, x[:2], x[2], half) + margin)
+
+    g = np.arange(-max_shift, max_shift + 1e-12, 0.001)
+    yaws = np.linspace(-max_yaw, max_yaw, 2 * int(np.ceil(np.degrees(max_yaw))) + 1)
+    grid = [np.array([x, y, a]) for a in yaws for x in g for y in g if np.hypot(x, y) <= max_shift]
+    x0 = min(grid, key=lambda x: float(np.sum(hinge(x) ** 2)))
+    sol = least_squares(hinge, x0, x_scale=np.array([1e-3, 1e-3, 1e-2]), method="trf", max_nfev=200,
+                        bounds=([-max_shift, -max_shift, -max_yaw], [max_shift, max_shift, max_yaw]))
+    return sol.x[:2], float(sol.x[2])
+
+
 def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMeasureConfig, index: int) -> RimFit | None:
     """The hole's entry circle as seen in one view, or None when the view does not show it well.
 
@@ -138,24 +176,34 @@ def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMea
     # point is (a return from the top of the wall is surface at the rim, not inside it).
     xy = np.where(is_hole[:, None], q[:, :2], p[:, :2])
     use = (is_hole | is_surf) & (np.linalg.norm(xy, axis=1) < outer)
+    if hole.size is not None:  # hole evidence beyond the opening's reach is another drop (a part edge, a step)
+        reach = rect_signed_distance(xy, np.zeros(2), 0.0, (0.5 * hole.size[0], 0.5 * hole.size[1]))
+        use &= ~is_hole | (reach < cfg.max_shift_m + 0.001)
     q2, hole_flag = xy[use], is_hole[use]
     if hole_flag.sum() < 8 or (~hole_flag).sum() < 30:
         return None
     footprint = float(np.median(p_cam[:, 2])) / view.K.fx  # pixel size on the surface (m)
-    c = _separating_circle(q2, hole_flag, r_nom, cfg.max_shift_m, 0.5 * footprint)
+    yaw = 0.0
+    if hole.size is None:
+        c = _separating_circle(q2, hole_flag, r_nom, cfg.max_shift_m, 0.5 * footprint)
+        sd = np.linalg.norm(q2 - c, axis=1) - r_nom  # signed distance to the rim, < 0 inside
+    else:  # a square/rect rim: its centre and its yaw (the hole frame's x is the transferred x_axis)
+        half = (0.5 * hole.size[0], 0.5 * hole.size[1])
+        c, yaw = _separating_rect(q2, hole_flag, half, cfg.max_shift_m, np.radians(cfg.max_yaw_deg), 0.5 * footprint)
+        sd = rect_signed_distance(q2, c, yaw, half)
     # Diagnostics: angular coverage of surface evidence near the rim, and misfit.
     d = q2 - c
     r = np.linalg.norm(d, axis=1)
-    near = (~hole_flag) & (r < r_nom + 0.003)
+    near = (~hole_flag) & ((r < r_nom + 0.003) if hole.size is None else (sd < 0.003))
     ang = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / (2 * np.pi) * cfg.bins).astype(int) % cfg.bins
     coverage = len(np.unique(ang)) / cfg.bins
-    wrong = np.where(hole_flag, r - r_nom, r_nom - r)
+    wrong = np.where(hole_flag, r - r_nom, r_nom - r) if hole.size is None else np.where(hole_flag, sd, -sd)
     resid = float(np.sqrt(np.mean(np.maximum(wrong, 0.0) ** 2)))
     # Radius estimate (a diagnostic): median distance of the surface evidence within 3 mm of the rim.
     radius = float(np.median(r[near])) if near.any() else float("nan")
     z = np.array([c[0], c[1], 1.0, c[0] ** 2, c[0] * c[1], c[1] ** 2]) @ quad
     center_base = spatial.apply(T_base_hole, np.array([[c[0], c[1], z]]))[0]
-    return RimFit(index, center_base, radius, resid, coverage, footprint)
+    return RimFit(index, center_base, radius, resid, coverage, footprint, yaw)
 
 
 @dataclass
@@ -180,7 +228,7 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
         f = fit_rim_in_view(v, T, hole_cad, cfg, i)
         if f is None or f.coverage < cfg.min_coverage or f.residual > cfg.max_residual_m:
             continue
-        if not f.resolves(0.5 * hole_cad.diameter, cfg):
+        if not f.resolves(0.5 * hole_cad.min_width, cfg):
             continue
         if np.linalg.norm(f.center_base - hole_cad.center) > cfg.max_shift_m:
             continue
@@ -196,6 +244,7 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
         return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(C), float("nan"),
                             f"rim fits of {len(fits)} views disagree; CAD transfer kept")
     rim = C.mean(0)
+    yaws = np.array([f.yaw for f in fits])[inl]
     spread = float(np.sqrt(np.mean(np.sum((C - rim) ** 2, axis=1))))
     # Fuse the measurement with the CAD transfer, each weighted by its variance: the rim's from
     # the scatter of its views (plus a floor for the error they share), the transfer's from the
@@ -207,5 +256,9 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
     w = var_cad / (var_cad + var_rim)
     center = w * rim + (1.0 - w) * hole_cad.center
     hole = hole_cad.moved(center)
-    return HoleEstimate(hole_cad.name, hole, "rim", float(w), int(len(C)), spread,
-                        f"rim fitted in {len(C)} view(s), weight {w:.2f} against the CAD transfer")
+    note = f"rim fitted in {len(C)} view(s), weight {w:.2f} against the CAD transfer"
+    if hole_cad.size is not None:  # the yaw fused with the same weight: the rim's turn, scaled
+        yaw = float(w * np.median(yaws))
+        hole = hole.turned(yaw)
+        note += f"; yaw from the rim {np.degrees(yaw):+.2f}° (views {np.degrees(yaws.min()):+.1f}..{np.degrees(yaws.max()):+.1f}°)"
+    return HoleEstimate(hole_cad.name, hole, "rim", float(w), int(len(C)), spread, note)
