@@ -68,6 +68,8 @@ def _part_yamls(folder: Path) -> None:
     variant("diameter_inf", diameter=float("inf"))
     variant("depth_negative", depth=-1.0)
     variant("axis_not_unit", axis=[0.0, 0.0, 2.0])
+    variant("square_not_square", shape="square", size=[10.0, 8.0])
+    variant("round_with_size", size=[10.0, 10.0])
     variant("centre_off", center=[10.0, 30.0, 40.0])
 
 
@@ -165,6 +167,10 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     ("part-diameter-inf", ["localize", "--workpiece", "{d}/parts/diameter_inf.yaml"], 2, ["diameter"]),
     ("part-depth-negative", ["localize", "--workpiece", "{d}/parts/depth_negative.yaml"], 2, ["depth"]),
     ("part-axis-not-unit", ["localize", "--workpiece", "{d}/parts/axis_not_unit.yaml"], 2, ["has length 2"]),
+    ("part-square-not-square", ["localize", "--workpiece", "{d}/parts/square_not_square.yaml"], 2,
+     ["hole 'p2'", "shape square but size 10 x 8 mm", "shape: rect"]),
+    ("part-round-with-size", ["localize", "--workpiece", "{d}/parts/round_with_size.yaml"], 2,
+     ["hole 'p2'", "size given for a round hole", "shape: square"]),
     ("part-centre-off", ["localize", "--workpiece", "{d}/parts/centre_off.yaml"], 2, ["from the mesh surface"]),
     ("part-insert-axis-into-material", ["insert", "--workpiece", "{d}/parts/axis_into_material.yaml"], 2,
      ["points into the material"]),

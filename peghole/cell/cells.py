@@ -101,7 +101,8 @@ def insert_record(result) -> dict:
 def insert_show(r, console) -> None:
     from rich.table import Table
 
-    table = Table(title=f"{r.hole}: estimate off by {r.position_error_mm:g} mm and {r.axis_error_deg:g}°")
+    yaw = f", yaw {r.yaw_error_deg:g}° ({r.shape})" if getattr(r, "shape", "round") != "round" else ""
+    table = Table(title=f"{r.hole}: estimate off by {r.position_error_mm:g} mm and {r.axis_error_deg:g}°{yaw}")
     for col in ("phase", "start (s)", "end (s)", "note"):
         table.add_column(col)
     for p in r.timeline:
