@@ -261,3 +261,18 @@ def test_square_and_rect_holes_are_detected_from_the_mesh(spec):
             assert np.allclose(g.size, h.size, atol=1e-6)
             c = abs(g.x_axis @ h.x_axis)
             assert c > 1 - 1e-6 or (h.shape == "square" and c < 1e-6)
+
+
+@pytest.mark.slow
+def test_the_cycle_localizes_and_inserts_a_square_hole():
+    """The whole assembly on zoo:block:111 (a 10.1 mm square hole beside a Ø5.1 mm one) at
+    0.2 mm: scanned, registered (the CAD transfer carries the yaw), rim-fitted, inserted."""
+    from peghole.cell.cycle import run_cycle
+    from peghole.cell.cycle_config import CycleJob
+
+    job = CycleJob(scene={"workpiece": "zoo:block:111"}, seed=1, workcell={"clearance_m": 0.0002})
+    m = run_cycle(job).metrics()
+    holes = {h["name"]: h for h in m["holes"]}
+    assert holes["h1"]["inserted"] and holes["h1"]["depth_mm"] > 10.0, holes["h1"]
+    assert holes["h2"]["inserted"], holes["h2"]
+    assert holes["h1"]["error_mm"] < 3.0
