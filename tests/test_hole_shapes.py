@@ -276,3 +276,19 @@ def test_the_cycle_localizes_and_inserts_a_square_hole():
     assert holes["h1"]["inserted"] and holes["h1"]["depth_mm"] > 10.0, holes["h1"]
     assert holes["h2"]["inserted"], holes["h2"]
     assert holes["h1"]["error_mm"] < 3.0
+
+
+@pytest.mark.slow
+def test_a_10deg_yaw_estimate_error_at_a_good_position_with_the_wide_sweep():
+    """The estimate's yaw 10° off (position exact, axis 0.5°): the wide rotation search (±12° at
+    0.5 Hz, pressing lightly on the spot) finds the yaw and the peg goes in; without the rotation
+    search it times out."""
+    from peghole.cell.insert_job import InsertJob, run_insert
+
+    base = {"workpiece": "zoo:block:111", "hole": "h1", "seed": 0, "start": "above", "position_error_m": 0.0,
+            "axis_error_deg": 0.5, "yaw_error_deg": 10.0, "record": False, "workcell": {"clearance_m": 0.0002}}
+    wide = run_insert(InsertJob.model_validate(base | {"skill": {"yaw_search_deg": 12.0, "yaw_search_hz": 0.5,
+                                                                  "yaw_sweep_press_ratio": 0.3}}))
+    assert wide.success and wide.depth_mm > 10.0, wide.failure_reason
+    none = run_insert(InsertJob.model_validate(base | {"skill": {"yaw_search_deg": 0.0}}))
+    assert not none.success and "timeout" in none.failure_reason

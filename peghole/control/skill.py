@@ -511,7 +511,9 @@ class InsertionSkill:
             if self.t - t0 > sc.timeout_s:
                 raise _Failure(f"timeout (search, {sc.timeout_s} s)")
             self._check_limits()
-            s_press = min(s_press + press * self.dt / sc.press_ramp_s, press)
+            # (the first yaw sweep may press lighter: a peg dragged round on its corners walks off the spot)
+            cap = press * self.cfg.yaw_sweep_press_ratio if yaw_amp > 0.0 and self.t - t0 < sweep_s else press
+            s_press = min(s_press + press * self.dt / sc.press_ramp_s, cap)
             ramp = min(tau / sc.ramp_s, 1.0)
             xy = xy_global = self._pattern(tau) * ramp
             if local is not None:  # around the dip, then back to the pattern within 0.15 s

@@ -173,6 +173,11 @@ class SkillConfig(_Cfg):
                                   "amplitude about the axis (the yaw estimate's uncertainty), deg; 0: none, the "
                                   "peg only turned to the believed yaw. Round holes ignore it")
     yaw_search_hz: float = Field(2.0, gt=0.0, le=10.0, description="the rotation search's frequency, Hz")
+    yaw_sweep_press_ratio: float = Field(1.0, gt=0.0, le=1.0, description="the press during the first yaw sweep "
+                                         "at the contact point, a share of search.press_force_N: for a large yaw "
+                                         "uncertainty at a good position (0.3 with yaw_search_deg 12 at 0.5 Hz "
+                                         "inserted a 10° yaw error at 0 mm; at 6 N the peg, turned on its "
+                                         "corners, walked 1 mm off the spot)")
     yaw_stiffness_Nm_rad: float = Field(10.0, gt=0.0, description="square/rect holes: the search admittance's "
                                         "stiffness about the peg axis until the hole is found (3 N·m/rad, the "
                                         "round peg's, lets the observer's 0.01-0.03 N·m moment residual turn the "
