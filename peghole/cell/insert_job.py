@@ -35,6 +35,8 @@ class InsertJob(BaseModel):
     hole: str | None = Field(None, description="hole name; the part's first hole when None")
     position_error_m: float = Field(0.003, ge=0.0, le=0.03, description="estimate off in the entry plane, m")
     axis_error_deg: float = Field(1.0, ge=0.0, le=15.0, description="estimated axis tilted by, deg")
+    yaw_error_deg: float = Field(2.0, ge=0.0, le=45.0, description="a square/rect hole's estimated yaw about its "
+                                 "axis off by, deg (sign drawn); round holes ignore it")
     seed: int = Field(0, ge=0)
     min_depth_m: float | None = Field(None, gt=0.0, description="true depth that counts as inserted, m; None: "
                                       "the hole's own (peghole.control.insert_plan)")
@@ -43,6 +45,9 @@ class InsertJob(BaseModel):
     start: Literal["home", "above"] = Field("home", description="the arm starts at the FR3 home pose, or "
                                             "(benchmarks) already above the estimated hole")
     start_above_m: float = Field(0.06, gt=0.005, description="for start='above': this far along the axis, m")
+    start_yaw_deg: float | None = Field(None, ge=-180.0, le=180.0, description="for start='above' and a square/rect "
+                                        "hole: the peg starts turned this far about the axis from the hole's "
+                                        "believed yaw (the skill turns it back); None: as the IK leaves it")
     record: bool = Field(True, description="keep the per-period traces (plots); off for benchmarks")
 
 
@@ -68,6 +73,8 @@ class InsertResult:
     contact_real_time_factor: float  # the same over contact .. release
     contact_cpu_real_time_factor: float  # simulated / CPU seconds over contact .. release
     traces: dict = field(default_factory=dict, repr=False)
+    shape: str = "round"
+    yaw_error_deg: float = 0.0  # a square/rect hole's estimate off about the axis (0 for round)
 
     def summary(self) -> dict:
         """JSON-ready fields (no traces)."""
@@ -107,17 +114,21 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     rng_cell, rng_est = _rng_streams(job.seed)
 
     cell = Workcell(workpiece, hole_name, wcfg, rng_cell)
-    estimate = cell.estimated_hole(job.position_error_m, job.axis_error_deg, rng_est)
+    estimate = cell.estimated_hole(job.position_error_m, job.axis_error_deg, rng_est, job.yaw_error_deg)
     # the controller's model: the URDF arm (as on the real robot) with the nominal peg as payload
-    peg_mass = 7850.0 * np.pi * cell.scene.peg.radius**2 * cell.scene.peg.length
+    peg = cell.scene.peg
+    peg_mass = (7850.0 * np.pi * peg.radius**2 * peg.length if peg.half_size is None  # round: the same bits as ever
+                else 7850.0 * peg.cross_section_m2() * peg.length)
     com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) \
         + cell.T_flange_tip_nominal[:3, 3]
     model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(peg_mass, com))
-    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m)
+    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m, job.start_yaw_deg)
     cell.reset(q0)
 
     rec = _Recorder(cell, job.record, progress)
-    skill = rec.skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec)
+    skill = rec.skill = InsertionSkill(cell, model, estimate.center, estimate.axis, skill_cfg, monitor=rec,
+                                       hole_x_axis=estimate.x_axis if estimate.symmetry else None,
+                                       symmetry=estimate.symmetry)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     res = skill.run()
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -138,7 +149,8 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
         sim_s=cell.time, wall_s=wall, cpu_s=cpu, real_time_factor=cell.time / wall,
         contact_real_time_factor=sim_contact / max(rec.wall_s(CONTACT_PHASES), 1e-9),
         contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
-        traces=rec.traces(lg, estimate) if job.record else {})
+        traces=rec.traces(lg, estimate) if job.record else {},
+        shape=hole.shape, yaw_error_deg=job.yaw_error_deg if hole.symmetry else 0.0)
 
 
 def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None):
@@ -165,10 +177,13 @@ def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | No
     return inserted, out_of_contact, failure, float(depth_true)
 
 
-def _ik_above(model, estimate, height: float) -> np.ndarray:
+def _ik_above(model, estimate, height: float, yaw_deg: float | None = None) -> np.ndarray:
     """A joint configuration with the (believed) tip ``height`` above the estimated hole along its
-    axis, peg aligned (eq. 17 iterated offline from the home pose)."""
+    axis, peg aligned (eq. 17 iterated offline from the home pose); with ``yaw_deg`` and a
+    square/rect estimate, the last joint turned so that the peg's w side lies ``yaw_deg`` from the
+    nearest equivalent of the hole's x_axis (joint 7's axis is the peg's: the flange z)."""
     from peghole.control.clik import AlignmentTask, PositionTask, PostureTask, solve_clik
+    from peghole.control.search import yaw_match
     from peghole.robots import Q_HOME
 
     q = Q_HOME.copy()
@@ -176,6 +191,11 @@ def _ik_above(model, estimate, height: float) -> np.ndarray:
                                                                       gain=np.full(3, 20.0))]
     for _ in range(600):
         q = q + 0.01 * solve_clik(model, q, tasks, 0.01, posture=PostureTask(Q_HOME, 1.0))
+    if yaw_deg is not None and estimate.symmetry:
+        T = model.fk(q, "tool")
+        # joint 7 turns the tool about its z = n̂ (right hand): turn it by the match, less the wanted offset
+        q = q.copy()
+        q[6] += yaw_match(T[:3, 0], estimate.x_axis, T[:3, 2], estimate.symmetry) - np.radians(yaw_deg)
     return q
 
 
