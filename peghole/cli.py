@@ -157,9 +157,10 @@ def run(
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
     segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
-    placement: str | None = typer.Option(None, help="localize: nominal (near the nominal pose) or anywhere (any yaw, "
-                                                    "no pose prior)"),
-    distractors: int | None = typer.Option(None, help="localize: other objects on the table"),
+    placement: str | None = typer.Option(None, help="arm, localize: nominal (near the nominal pose) or anywhere (any "
+                                                    "yaw, no pose prior; the arm: within +-15 cm)"),
+    distractors: int | None = typer.Option(None, help="arm, localize (with --placement anywhere): other objects on "
+                                                      "the table"),
     faces: str | None = typer.Option(None, help="localize, with --placement anywhere: own or any_stable (any stable face)"),
     resting_face: str | None = typer.Option(None, "--resting-face", help="arm, localize: the face the part lies on: top, "
                                             "bottom, +x, ..., or a stable pose index (default: the part's own)"),

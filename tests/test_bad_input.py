@@ -105,8 +105,11 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     ("arm-segmenter", ["run", "--segmenter", "unet"], 2, ["--segmenter is not an option of the arm"]),
     ("arm-renderer", ["run", "--renderer", "raycast"], 2, ["--renderer is not an option of the arm"]),
     ("arm-hole", ["run", "--hole", "h1"], 2, ["--hole is not an option of the arm"]),
-    ("arm-placement-anywhere", ["run", "--placement", "anywhere"], 2, ["--placement is not an option of the arm"]),
-    ("arm-config-placement", ["run", "--config", "CFG:arm_anywhere.yaml"], 2, ["scene.placement"]),
+    ("arm-anywhere-too-far", ["run", "--placement", "anywhere", "--set", "scene.max_offset_m=0.25"], 2,
+     ["scene.max_offset_m", "0.25", "at most 0.15"]),
+    ("arm-config-distractors", ["run", "--config", "CFG:arm_distractors.yaml"], 2,
+     ["scene.distractors", "placement: anywhere"]),
+    ("arm-config-faces", ["run", "--config", "CFG:arm_faces.yaml"], 2, ["scene.faces", "not run by the arm cell"]),
     ("arm-position-error", ["run", "--position-error-mm", "2"], 2, ["--position-error-mm is not an option"]),
     ("arm-pattern", ["run", "--pattern", "spiral"], 2, ["--pattern is not an option of the arm"]),
     ("run-seed-negative", ["run", "--seed", "-1"], 2, ["--seed"]),
@@ -233,7 +236,8 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
 
 CONFIGS = {
     "insert_unknown.yaml": "colour: red\n",
-    "arm_anywhere.yaml": "scene: {placement: anywhere}\n",
+    "arm_distractors.yaml": "scene: {distractors: 2}\n",
+    "arm_faces.yaml": "scene: {placement: anywhere, faces: any_stable}\n",
     "faces_nominal.yaml": "scene: {faces: any_stable}\n",
     "insert_old.yaml": "clearance_mm: 0.5\n",
     "localize_old.yaml": "scene: {shared_error_m: 0.001}\n",

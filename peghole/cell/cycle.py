@@ -30,6 +30,7 @@ from peghole import spatial
 from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.cell.cycle_config import CycleJob, HandEyeBelief
+from peghole.cell.cycle_nbv import AMBIGUOUS, needs_view, resolve
 from peghole.control.motion import ik, ik_any
 from peghole.errors import PegholeError, RobotError
 
@@ -73,6 +74,8 @@ class CycleResult:
     localization: object | None = None  # peghole.perception.pipeline.LocalizationResult
     views: list = field(default_factory=list)
     draws: dict = field(default_factory=dict)
+    next_best_view: dict | None = None  # the extra view: chosen pose, disagreement, outcome (cycle_nbv.resolve)
+    pose: dict | None = None  # pose_found, ambiguous, margin, method of the localization the cycle acted on
 
     @property
     def robot_total_s(self) -> float:
@@ -105,6 +108,8 @@ class CycleResult:
                           "robot_to_first_peg": None if t_first is None else round(t_first, 3),
                           "compute": {k: round(v, 3) for k, v in self.compute_s.items()}},
             "draws": self.draws,
+            "pose": self.pose,
+            "next_best_view": self.next_best_view,
         }
 
 
@@ -161,12 +166,12 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     """One cycle (module doc). ``hardware``: ``(robot, camera)`` of a real cell (``peghole.hardware``)
     instead of the simulated one. Raises ``PegholeError`` only when the cycle cannot start (bad
     part, scan impossible); per-hole failures are outcomes."""
+    from peghole.cad.resting import footprint_radius, own_rest
     from peghole.cell.cycle_arms import HardwareArm, SimArm
     from peghole.perception.pipeline import localize
     from peghole.perception.scan_plan import plan_scan
     from peghole.robots import Q_HOME
-    from peghole.cad.resting import own_rest
-    from peghole.sim.randomize import fabricate, random_placement, yaw_on_table
+    from peghole.sim.randomize import anywhere_placement, fabricate, random_distractors, random_placement, yaw_on_table
     from peghole.sim.scan import nominal_pose
 
     say = progress or (lambda s: None)
@@ -185,8 +190,15 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     T_nom, T_rest = nominal_pose(workpiece, sc), own_rest(workpiece)
     t = time.perf_counter()
     if hardware is None:  # the simulated cell: the part lands and is made at random
-        T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_yaw_deg),
-                                  sc.table_z_m)
+        if sc.placement == "anywhere":  # dropped anywhere in the work area at any yaw: no pose prior
+            T_true = anywhere_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, sc.table_z_m)
+        else:
+            T_true = random_placement(workpiece, T_nom, rng["placement"], sc.max_offset_m, np.radians(sc.max_yaw_deg),
+                                      sc.table_z_m)
+        others = []  # other objects on the table, drawn only when asked (the camera sees them)
+        if sc.distractors:
+            others = random_distractors(rng["placement"], sc.distractors, T_nom, sc.max_offset_m, T_true,
+                                        footprint_radius(workpiece, T_true), sc.table_z_m)
         part = fabricate(workpiece, rng["fabrication"], sc.fabrication_m)
         if job.friction is None:
             job = job.model_copy(deep=True)
@@ -197,7 +209,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         if job.hand_eye.mode == "calibrate":  # on the empty table, before the part arrives (it lies 3 m away)
             arm = SimArm(job, part, spatial.transform_from(p=[3.0, 0.0, sc.table_z_m - 1.0]), rng["cell"], rng["camera"])
         else:
-            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"])
+            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], others=others)
         arm.T_flange_cam_true = true_hand_eye(arm.T_flange_cam_true, job.hand_eye, rng["hand_eye"])
         truth = {h.name: h.transformed(T_true) for h in part.holes}
     else:  # a real cell: where the part lies is for perception to say
@@ -206,7 +218,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
 
             raise ConfigError("a real cell needs its hand-eye from a calibration file: --calibration FILE "
                               "(`peghole calibrate hand-eye --images DIR --robot-poses FILE --out FILE`)")
-        T_true, part, draws, truth = None, workpiece, {}, {}
+        T_true, part, draws, truth, others = None, workpiece, {}, {}, []
         arm = HardwareArm(job, *hardware)
     compute["build_cell"] = time.perf_counter() - t
     t, t_cal0 = time.perf_counter(), arm.t
@@ -217,7 +229,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         arm.phase("calibration", None, t_cal0)
         if hardware is None:  # now the part is put down; the arm and its clock go on
             cal = arm
-            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t)
+            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t, others=others)
             arm.T_flange_cam_true, arm.timeline, arm.sim_wall = cal.T_flange_cam_true, cal.timeline, cal.sim_wall
     if hardware is None:
         T_true_mount = arm.T_flange_cam_true
@@ -249,15 +261,30 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     pc = job.perception.model_copy(deep=True)
     pc.localize.max_offset_m = max(pc.localize.max_offset_m, sc.max_offset_m)
     pc.localize.max_tilt_deg = max(pc.localize.max_tilt_deg, sc.max_yaw_deg)
+    if sc.placement == "anywhere":  # no pose prior: the whole work area, any yaw, the part's own face
+        pc.localize.placement_prior, pc.localize.rest_faces = "none", "nominal"
+        pc.localize.anywhere_half_size_m = sc.max_offset_m
     t = time.perf_counter()
-    loc = None
+    loc, nbv, ambiguous = None, None, False
     try:
         loc = localize(views, workpiece, T_nom, sc.table_z_m, pc, job.seed, progress=lambda s: say(f"localize: {s}"))
-        estimates = {h.name: h for h in loc.holes}
         compute.update({f"perception_{k}": v for k, v in loc.timings_s.items()})
     except PegholeError as e:
-        estimates, loc_error = {}, str(e)
+        loc_error = str(e)
     compute["perception"] = time.perf_counter() - t
+    if loc is not None and needs_view(loc, job):  # rival poses: one more view decides, or nothing is inserted
+        t = time.perf_counter()
+        if job.next_best_view.enabled:
+            loc, nbv = resolve(arm, job, workpiece, loc, T_flange_cam, pc, say)
+            draws["views"] = len(views) + int("telling_px" in nbv)  # the extra view, when taken
+        ambiguous = loc.registration.ambiguous
+        compute["next_best_view"] = time.perf_counter() - t
+    estimates = {} if loc is None else {h.name: h for h in loc.holes}
+    if ambiguous:
+        estimates = {}
+        why = nbv["outcome"] if nbv else "next_best_view.enabled is off"
+        loc_error = (f"{AMBIGUOUS}: {len(loc.registration.competitors)} distinct poses score within "
+                     f"{loc.registration.margin:.3f} of the best ({why}); nothing is inserted into a guess")
 
     # --- 4. per hole: pick, insert ------------------------------------------------------------------------
     outcomes = []
@@ -267,7 +294,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         out = HoleOutcome(hole.name, localized=bool(est is not None and est.localized))
         outcomes.append(out)
         if est is None:
-            out.failure_reason = f"not localized ({loc_error})"
+            out.failure_reason = loc_error if ambiguous else f"not localized ({loc_error})"
             continue
         if hole.name in truth:
             _score(out, est, truth[hole.name])
@@ -303,8 +330,14 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         robot_s[r["phase"]] = robot_s.get(r["phase"], 0.0) + r["t_end_s"] - r["t_start_s"]
     compute["simulation"] = arm.sim_wall
     compute["total"] = time.perf_counter() - wall0
-    return CycleResult(job, workpiece, part, T_true, None if loc is None else loc.T_base_part, outcomes,
-                       arm.timeline, robot_s, compute, loc, views, draws)
+    pose = None if loc is None else {"pose_found": bool(loc.registration.pose_found), "ambiguous": ambiguous,
+                                     "margin": _finite(loc.registration.margin), "method": loc.registration.method}
+    return CycleResult(job, workpiece, part, T_true, None if loc is None or ambiguous else loc.T_base_part, outcomes,
+                       arm.timeline, robot_s, compute, loc, views, draws, nbv, pose)
+
+
+def _finite(x: float) -> float | None:
+    return round(float(x), 6) if np.isfinite(x) else None
 
 
 def _score(out: HoleOutcome, est, true_hole: Hole) -> None:
@@ -324,11 +357,10 @@ def _lift(arm, height: float) -> np.ndarray:
 
 def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
                      rng_grasp, R_down, say, mesh=None) -> bool:
-    from peghole.control.skill import InsertionSkill
-    from peghole.robots import FR3Model, Payload
-
     from peghole.cell.insert_job import plan_for
+    from peghole.control.skill import InsertionSkill
     from peghole.errors import InsertionRefused
+    from peghole.robots import FR3Model, Payload
 
     rc, mc = job.rack, job.motion
     try:  # what the peg and gripper cannot insert is refused before any motion

@@ -48,10 +48,11 @@ class SimArm(_Timeline):
     joint interface, the camera ray cast from the true pose."""
 
     def __init__(self, job: CycleJob, part_true: Workpiece, T_base_part: np.ndarray, rng_cell, rng_camera,
-                 q0: np.ndarray | None = None, t0: float = 0.0) -> None:
+                 q0: np.ndarray | None = None, t0: float = 0.0, others: list | None = None) -> None:
         from peghole.robots import Q_HOME
 
         super().__init__()
+        self.others = list(others or [])  # (mesh, T_base_object): objects the camera sees (not simulated in MuJoCo)
         self.job, self.part, self.T_base_part, self.rng, self.rng_camera = job, part_true, T_base_part, rng_cell, rng_camera
         self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME if q0 is None else q0, t0=t0)
         self.T_flange_cam_true = self.cell.scene.T_flange_camera
@@ -136,7 +137,8 @@ class SimArm(_Timeline):
         from peghole.sensors.camera import View
 
         if self._camera is None:
-            self._camera = camera_scene(self.part, self.T_base_part, self.job.scene.table_z_m, self.job.camera)
+            self._camera = camera_scene(self.part, self.T_base_part, self.job.scene.table_z_m, self.job.camera,
+                                        self.others)
         scene, K = self._camera
         T_cam_true = self.cell.true_flange_pose() @ self.T_flange_cam_true
         T_cam_believed = self.model_free.fk(self.q, "flange") @ T_flange_cam
@@ -255,8 +257,10 @@ def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, rc: RackConfig,
     return T, float(np.linalg.norm(T[:3, 3] - nominal_tip[:3, 3])), float(np.degrees(abs(tilt)))
 
 
-def camera_scene(part: Workpiece, T_base_part: np.ndarray, table_z_m: float, camera: CameraConfig):
-    """The ray-cast world of the simulated camera (table + the fabricated part) and its intrinsics."""
+def camera_scene(part: Workpiece, T_base_part: np.ndarray, table_z_m: float, camera: CameraConfig,
+                 others: list | None = None):
+    """The ray-cast world of the simulated camera (table + the fabricated part + ``others``, the
+    distractors as (mesh, T_base_object)) and its intrinsics."""
     import trimesh
 
     from peghole.sensors.camera import Intrinsics
@@ -266,4 +270,6 @@ def camera_scene(part: Workpiece, T_base_part: np.ndarray, table_z_m: float, cam
     table = trimesh.creation.box((2.0, 2.0, 0.05))
     rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, table_z_m - 0.025]), "table")
     rs.add(part.mesh.vertices, part.mesh.faces, T_base_part, "part")
+    for k, (mesh, T) in enumerate(others or []):
+        rs.add(mesh.vertices, mesh.faces, T, f"distractor{k}")
     return rs, Intrinsics.from_fov(camera.width, camera.height, camera.hfov_deg)

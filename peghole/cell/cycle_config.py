@@ -53,6 +53,30 @@ class MotionConfig(_Cfg):
                                                             "estimated hole, along its axis")
 
 
+#: the farthest a part dropped anywhere may lie from the nominal place (x and y): the scan plan,
+#: centred there at the derived distance, still frames the work area, and every scan pose, the
+#: next-best view's candidates and the holes stay within the FR3's reach
+MAX_ANYWHERE_OFFSET_M = 0.15
+
+
+class NextBestViewConfig(_Cfg):
+    """One more view where the prior-free localization leaves the pose ambiguous (issue #16;
+    peghole.perception.next_best_view): candidates on rings around the hypotheses' centre, the
+    reachable one where they disagree most taken with the arm, the hypotheses judged on it."""
+
+    enabled: bool = True
+    min_margin: float = Field(0.05, ge=0, description="taken when the localization is ambiguous or its score "
+                                                     "margin to the best distinct pose is below this")
+    distance_m: float | None = Field(None, gt=0.15, le=0.8, description="camera to the part centre; None: the scan's")
+    elevations_deg: tuple[float, ...] = Field((35.0, 55.0, 75.0), min_length=1)
+    n_azimuth: int = Field(12, ge=3, le=72, description="candidate directions per elevation")
+    max_hypotheses: int = Field(4, ge=2, description="the winner and its best competitors compared")
+    k_sigma: float = Field(3.0, gt=0, description="depths differ beyond this many depth-noise sigmas")
+    floor_m: float = Field(0.004, ge=0, description="and beyond this (camera pose and pose errors)")
+    min_pixels: int = Field(30, ge=1, description="least telling pixels to decide on")
+    min_lead: float = Field(0.25, gt=0, le=1, description="the winner's agreement over the runner-up's")
+
+
 class CycleJob(_Cfg):
     """One full cycle: scan, localize, pick each peg, insert it, return home. The peg-hole clearance
     is ``workcell.clearance_m`` and the search pattern ``skill.search.pattern``; the friction is
@@ -77,14 +101,22 @@ class CycleJob(_Cfg):
     skill: SkillConfig = Field(default_factory=SkillConfig)
     rack: RackConfig = RackConfig()
     motion: MotionConfig = MotionConfig()
+    next_best_view: NextBestViewConfig = NextBestViewConfig()
     record: bool = Field(True, description="keep per-period traces for the plots")
 
     @model_validator(mode="after")
     def _one_knob_each(self) -> "CycleJob":
         if self.workcell.friction != WorkcellConfig.model_fields["friction"].default:
             raise ValueError("workcell.friction: a cycle's friction is `friction` (or drawn from friction_range)")
-        if self.scene.placement != "nominal" or self.scene.distractors:
-            raise ValueError("scene.placement / scene.distractors: the arm cell places its part near the nominal pose "
-                             "and alone (the prior-free search runs in the localize cell: peghole localize "
-                             "--placement anywhere)")
+        sc = self.scene
+        if sc.distractors and sc.placement != "anywhere":
+            raise ValueError(f"scene.distractors: {sc.distractors} other objects need scene.placement: anywhere (the "
+                             "prior-free search tells the part from them; the nominal prior crops and does not)")
+        if sc.placement == "anywhere" and sc.max_offset_m > MAX_ANYWHERE_OFFSET_M:
+            raise ValueError(f"scene.max_offset_m: {sc.max_offset_m} m with placement anywhere is beyond what the FR3 "
+                             f"cell scans and reaches (at most {MAX_ANYWHERE_OFFSET_M} m around the nominal place); "
+                             "move scene.nominal_xy_m to where the part lies or lower the offset")
+        if sc.faces != "own":
+            raise ValueError("scene.faces: any_stable is not run by the arm cell yet (the part rests on its own face "
+                             "or scene.resting_face); the localize cell searches every face: peghole localize --faces")
         return self

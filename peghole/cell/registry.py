@@ -164,7 +164,8 @@ CELLS: dict[str, Cell] = {
         options={"--workpiece": Option("scene.workpiece"), "--resting-face": Option("scene.resting_face"),
                  "--clearance-mm": Option("workcell.clearance_m", mm),
                  "--light": Option("camera.light"), "--views": Option("scan.n_views"),
-                 "--hand-eye": Option("hand_eye.mode"), "--calibration": Option("hand_eye.calibration_file", str)},
+                 "--hand-eye": Option("hand_eye.mode"), "--calibration": Option("hand_eye.calibration_file", str),
+                 "--placement": Option("scene.placement"), "--distractors": Option("scene.distractors")},
         draws=lambda cfg, seed: {"light": draw_light(seed)}, default_folder="runs/cycle-{seed}"),
     "insert": Cell(
         "insert", "one compliant insertion into one hole whose estimate is off by a given error",

@@ -10,16 +10,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from peghole import spatial
+from peghole.cad.resting import opens_towards_table
 from peghole.cad.workpiece import Workpiece
 from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, RegistrationError, SensorError
 from peghole.perception import holes as holes_mod
-from peghole.cad.resting import opens_towards_table
-from peghole.perception.localize import (Registration, cached_model_cloud, candidate_rests, register_anywhere,
-                                         register_to_cad, transfer_holes)
+from peghole.perception.localize import (
+    Registration,
+    cached_model_cloud,
+    candidate_rests,
+    register_anywhere,
+    register_to_cad,
+    transfer_holes,
+)
 from peghole.perception.preprocess import Region, check_view, fit_table_plane, level_on_table, preprocess_view
-from peghole.sensors.camera import View
 from peghole.perception.reconstruct import Reconstruction, reconstruct
+from peghole.sensors.camera import View
 
 log = logging.getLogger(__name__)
 STAGES = ("preprocess", "reconstruct", "register", "holes")
@@ -34,6 +40,7 @@ class LocalizationResult:
     reconstruction: Reconstruction
     used_views: list[int]
     timings_s: dict[str, float] = field(default_factory=dict)
+    views: list[View] = field(default_factory=list, repr=False)  # the used views as measured (leveled)
 
     @property
     def T_base_part(self) -> np.ndarray:
@@ -167,8 +174,17 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     # 4. Measure each hole directly; fall back to the transfer; flag holes the scan missed.
     t0 = time.perf_counter()
     say("holes")
-    merged = np.asarray(rec.cloud.points)
     used_views = [views[i] for i in used]
+    estimates = measure_holes(transferred, rec, used_views, cfg)
+    t["holes"] = time.perf_counter() - t0
+    t["total"] = sum(t[s] for s in STAGES)
+    return LocalizationResult(estimates, registration, rec, used, t, used_views)
+
+
+def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig) -> list:
+    """Stage 4: each transferred hole measured on the views (its rim), else kept as the CAD
+    transfer, or flagged: not covered by the scan, or opening towards the table."""
+    merged = np.asarray(rec.cloud.points)
     estimates = []
     for h in transferred:
         near = np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012
@@ -181,6 +197,26 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
             estimates.append(holes_mod.measure_hole(used_views, rec.T_base_cam, h, cfg.localize.holes))
         else:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off"))
-    t["holes"] = time.perf_counter() - t0
-    t["total"] = sum(t[s] for s in STAGES)
-    return LocalizationResult(estimates, registration, rec, used, t)
+    return estimates
+
+
+def settle_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray, cfg: PerceptionConfig,
+                method: str) -> LocalizationResult:
+    """``loc`` decided for ``T_base_part`` (one of its competing poses, chosen by other evidence:
+    the next-best view): that pose refined by the fine ICP on the reconstruction against the side
+    of the model that faces up at it, its holes transferred and measured again, the registration
+    no longer ambiguous (its ``method`` says what decided)."""
+    import dataclasses
+
+    from peghole.perception.registration import icp_point_to_plane_o3d
+
+    lc = cfg.localize
+    up = np.asarray(T_base_part)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    model = cached_model_cloud(workpiece, lc.model_spacing_m, up)
+    r = icp_point_to_plane_o3d(loc.reconstruction.cloud, model, spatial.invert(T_base_part), lc.icp_max_corr_m[-2:],
+                               lc.icp_iterations)
+    T = spatial.invert(np.asarray(r.transformation))
+    reg = dataclasses.replace(loc.registration, T_base_part=T, ambiguous=False, method=method,
+                              fitness=float(r.fitness), rmse=float(r.inlier_rmse))
+    holes = measure_holes(transfer_holes(workpiece.holes, T), loc.reconstruction, loc.views, cfg)
+    return dataclasses.replace(loc, holes=holes, registration=reg)

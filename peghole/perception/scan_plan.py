@@ -31,3 +31,17 @@ def plan_scan(T_base_part_nominal: np.ndarray, part_center: np.ndarray, cfg: Sca
         # image width along the part's long (x) axis
         poses.append(spatial.look_at(eye, c, up=R_yaw @ np.array([0.0, 1.0, 0.0])))
     return poses
+
+
+def candidate_views(center: np.ndarray, distance: float, elevations_deg: tuple[float, ...] = (40.0, 60.0),
+                    n_azimuth: int = 12) -> list[np.ndarray]:
+    """T_base_cam on rings around ``center`` (base frame): ``n_azimuth`` directions at each
+    elevation, ``distance`` from it, looking at it, image rows horizontal (the next-best view's
+    candidates, peghole.perception.next_best_view; the cell keeps those its arm reaches)."""
+    c = np.asarray(center, float)
+    poses = []
+    for el in np.radians(elevations_deg):
+        for az in np.linspace(0.0, 2 * np.pi, n_azimuth, endpoint=False):
+            d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            poses.append(spatial.look_at(c + distance * d, c))  # image rows horizontal, the table down
+    return poses

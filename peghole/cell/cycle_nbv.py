@@ -1,0 +1,106 @@
+"""The cycle's answer to an ambiguous pose (issue #16): one more view, planned where the competing
+poses differ most, taken with the arm, and the poses judged on it
+(peghole.perception.next_best_view). Undecided, the cycle inserts nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from peghole import spatial
+from peghole.cad.workpiece import Workpiece
+from peghole.cell.cycle_config import CycleJob
+
+#: the failure reason of every hole when the pose stays ambiguous
+AMBIGUOUS = "ambiguous pose"
+
+
+def needs_view(loc, job: CycleJob) -> bool:
+    """The localization leaves the pose ambiguous, or its margin to a distinct pose is thin."""
+    reg = loc.registration
+    return bool(reg.ambiguous or (reg.competitors and reg.margin < job.next_best_view.min_margin))
+
+
+def hypotheses(loc, workpiece: Workpiece, limit: int, distinct_m: float) -> list[np.ndarray]:
+    """T_base_part of the winner and its best competitors, at most ``limit``, each moving a hole
+    (or, without holes, a bounding-box corner) more than ``distinct_m`` from every one kept
+    before it (two competitors that are the same half turn are one hypothesis)."""
+    L = (np.array([h.center for h in workpiece.holes]) if workpiece.holes
+         else np.array(trimesh_corners(workpiece.mesh.bounds)))
+    kept = [np.asarray(loc.T_base_part, float)]
+    for c in loc.registration.competitors:
+        T = np.asarray(c["T_base_part"], float)
+        if len(kept) < limit and all(np.max(np.linalg.norm(spatial.apply(T, L) - spatial.apply(K, L), axis=1))
+                                     > distinct_m for K in kept):
+            kept.append(T)
+    return kept
+
+
+def trimesh_corners(bounds: np.ndarray) -> list[list[float]]:
+    """The eight corners of an axis-aligned box (lo, hi)."""
+    lo, hi = bounds
+    return [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+
+
+def reachable_views(arm, T_flange_cam: np.ndarray, T_base_cams: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(T_base_cam, q) of the candidates the arm's IK reaches (the flange at T_base_cam ·
+    T_flange_cam⁻¹, from where it stands or from home, as the scan plans its poses)."""
+    from peghole.control.motion import ik_any
+    from peghole.robots import Q_HOME
+
+    out = []
+    for T in T_base_cams:
+        sol = ik_any(arm.model_free, T @ spatial.invert(T_flange_cam), [arm.q, Q_HOME], frame="flange",
+                     q_posture=Q_HOME)
+        if sol.converged and np.all(sol.q >= arm.limits.q_min) and np.all(sol.q <= arm.limits.q_max):
+            out.append((T, sol.q))
+    return out
+
+
+def resolve(arm, job: CycleJob, workpiece: Workpiece, loc, T_flange_cam: np.ndarray, pc, say) -> tuple[object, dict]:
+    """(localization, record): the record is ``next_best_view`` of the cycle's report (chosen
+    pose, disagreement, outcome); the localization is decided (``settle_pose``) when the new view
+    picks one hypothesis, else returned as it was (``outcome`` says why)."""
+    from peghole.perception.next_best_view import choose_view, judge
+    from peghole.perception.pipeline import settle_pose
+    from peghole.perception.scan_plan import candidate_views
+    from peghole.sensors.camera import Intrinsics
+
+    nb = job.next_best_view
+    K = Intrinsics.from_fov(job.camera.width, job.camera.height, job.camera.hfov_deg)
+    hyps = hypotheses(loc, workpiece, nb.max_hypotheses, pc.localize.distinct_hole_m)
+    c_part = workpiece.mesh.bounds.mean(0)  # the rings are centred between the hypotheses' part centres
+    centre = np.mean([spatial.apply(T, c_part[None])[0] for T in hyps], axis=0)
+    record = {"hypotheses": len(hyps), "competitors": len(loc.registration.competitors),
+              "margin": _num(loc.registration.margin)}
+    cands = candidate_views(centre, nb.distance_m or job.scan.distance_m, nb.elevations_deg, nb.n_azimuth)
+    reach = reachable_views(arm, T_flange_cam, cands)
+    record["candidates"], record["reachable"] = len(cands), len(reach)
+    if not reach:
+        return loc, record | {"outcome": "undecided: no candidate view is reachable"}
+    noise = job.camera.depth_noise() if job.camera.tof is None else None
+    choice = choose_view(hyps, workpiece.mesh, [T for T, _ in reach], K, job.scene.table_z_m, nb.k_sigma, nb.floor_m,
+                         noise)
+    T_cam, q = reach[choice.index]
+    record |= {"T_base_cam": np.round(T_cam, 6).tolist(), "disagreement_px": choice.score,
+               "disagreement_share": round(choice.share, 4)}
+    if choice.score < nb.min_pixels:
+        return loc, record | {"outcome": f"undecided: the best reachable view tells the poses apart on only "
+                                         f"{choice.score} pixels (need {nb.min_pixels})"}
+    say("next-best view")
+    t0 = arm.t
+    arm.move(q, "next-best view")
+    arm.hold(job.motion.settle_s)
+    view = arm.capture(T_flange_cam)
+    arm.phase("next_best_view", None, t0)
+    verdict = judge(view.depth, hyps, workpiece.mesh, view.T_base_cam, K, job.scene.table_z_m, nb.k_sigma, nb.floor_m,
+                    nb.min_pixels, nb.min_lead, noise)
+    record |= {"agreement": [round(a, 4) for a in verdict.agreement], "telling_px": verdict.pixels}
+    if verdict.winner is None:
+        return loc, record | {"outcome": f"undecided: {verdict.reason}"}
+    decided = settle_pose(loc, workpiece, hyps[verdict.winner], pc, f"{loc.registration.method}+next_best_view")
+    kept = "the first pose kept" if verdict.winner == 0 else f"competitor {verdict.winner} chosen"
+    return decided, record | {"winner": verdict.winner, "outcome": f"decided: {kept} ({verdict.reason})"}
+
+
+def _num(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(float(x), 4)
