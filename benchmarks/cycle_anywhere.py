@@ -1,0 +1,113 @@
+"""The arm cell with the part dropped anywhere (issue #16), beside the prior-based cycle at the
+nominal placement, on the same seeds.
+
+    .venv/bin/python benchmarks/cycle_anywhere.py --trials 10 --workers 2 [--full] [--json F]
+
+Rows, each ``--trials`` cycles (seeds 0..trials-1): ``plate`` and the near-symmetric
+``pocket_block`` (peghole.cad.pocket_block: the half turn looks the same from above), each at
+``placement: nominal`` (±15 cm, ±20°, the nominal pose as the localization's prior — the
+baseline) and ``placement: anywhere`` (any yaw, ±15 cm, no prior; an ambiguous pose gets the
+next-best view). Reduced cycles by default (4 views of 320 x 240, 20k RANSAC iterations: the
+tests' size); ``--full`` runs the cell's defaults (8 views of 640 x 480). Columns: poses found
+without ambiguity after the scan; ambiguous after the scan and decided by the extra view; refused
+(still ambiguous: nothing inserted); not found; holes inserted; hole error of the holes the cycle
+acted on (mean / max, mm); holes more than 5 mm off (a wrong pose acted on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from peghole.cad import pocket_block  # noqa: E402
+from peghole.campaign.config import CampaignConfig  # noqa: E402
+from peghole.campaign.runner import run_campaign  # noqa: E402
+
+
+def machine() -> dict:
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True).stdout.strip())
+    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
+            "loadavg_start": os.getloadavg()}
+
+
+def row(records: list[dict]) -> dict:
+    """Counts and hole errors of one campaign's records."""
+    out = {"trials": len(records), "found": 0, "resolved": 0, "refused": 0, "not_found": 0, "errors": 0}
+    err, inserted, n_holes = [], 0, 0
+    for r in records:
+        n_holes += len(r["holes"])
+        inserted += sum(bool(h["inserted"]) for h in r["holes"])
+        if r["status"] != "ok":
+            out["errors"] += 1
+            continue
+        pose, nbv = r["detail"].get("pose"), r["detail"].get("next_best_view")
+        if pose is None:
+            out["not_found"] += 1
+        elif pose["ambiguous"]:
+            out["refused"] += 1
+        elif nbv is not None:
+            out["resolved"] += 1
+        else:
+            out["found"] += 1
+        err += [h["error_mm"] for h in r["holes"] if h["error_mm"] is not None and not (pose or {}).get("ambiguous")]
+    e = np.array(err)
+    return out | {"inserted": inserted, "holes": n_holes,
+                  "error_mean_mm": round(float(e.mean()), 3) if e.size else None,
+                  "error_max_mm": round(float(e.max()), 3) if e.size else None,
+                  "gross": int((e > 5.0).sum())}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--full", action="store_true", help="the cell's default scan (8 views, 640 x 480)")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    out = a.out or Path(tempfile.mkdtemp(prefix="peghole-cycle-anywhere-"))
+    info = machine()
+    part = str(pocket_block.write(out / "part"))
+    reduced = {} if a.full else {"scan": {"n_views": 4}, "camera": {"width": 320, "height": 240},
+                                 "perception": {"localize": {"ransac_iterations": 20000}}}
+    rows, t0 = [], time.perf_counter()
+    for name, wp in (("plate", "plate"), ("pocket_block", part)):
+        for placement in ("nominal", "anywhere"):
+            trial = reduced | {"scene": {"workpiece": wp, "placement": placement}}
+            cfg = CampaignConfig(kind="arm", trials=a.trials, seed=0, trial=trial)
+            t = time.perf_counter()
+            records = run_campaign(cfg, out / f"{name}-{placement}", workers=a.workers)
+            rows.append({"part": name, "placement": placement, "wall_s": round(time.perf_counter() - t, 1)} | row(records))
+            print(f"{name} {placement}: {rows[-1]}", flush=True)
+    print(f"\n{'part':13} {'placement':10} {'found':>6} {'NBV-resolved':>13} {'refused':>8} {'not found':>10} "
+          f"{'inserted':>9} {'hole err mean/max (mm)':>23} {'> 5 mm':>7}")
+    for r in rows:
+        e = "—" if r["error_mean_mm"] is None else f"{r['error_mean_mm']:.2f} / {r['error_max_mm']:.2f}"
+        print(f"{r['part']:13} {r['placement']:10} {r['found']:>6} {r['resolved']:>13} {r['refused']:>8} "
+              f"{r['not_found']:>10} {r['inserted']:>4}/{r['holes']:<4} {e:>23} {r['gross']:>7}")
+    print("(nominal: the prior-based localization, the baseline; anywhere: no prior, next-best view when ambiguous)")
+    report = info | {"wall_s": round(time.perf_counter() - t0, 1), "loadavg_end": os.getloadavg(),
+                     "reduced": not a.full, "trials": a.trials, "rows": rows}
+    if a.json:
+        a.json.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
