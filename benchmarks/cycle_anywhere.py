@@ -80,6 +80,8 @@ def main() -> int:
     ap.add_argument("--full", action="store_true", help="the cell's default scan (8 views, 640 x 480)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--parts", nargs="+", default=["plate", "pocket_block"], choices=["plate", "pocket_block"])
+    ap.add_argument("--placements", nargs="+", default=["nominal", "anywhere"], choices=["nominal", "anywhere"])
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="peghole-cycle-anywhere-"))
     info = machine()
@@ -88,7 +90,9 @@ def main() -> int:
                                  "perception": {"localize": {"ransac_iterations": 20000}}}
     rows, t0 = [], time.perf_counter()
     for name, wp in (("plate", "plate"), ("pocket_block", part)):
-        for placement in ("nominal", "anywhere"):
+        if name not in a.parts:
+            continue
+        for placement in a.placements:
             trial = reduced | {"scene": {"workpiece": wp, "placement": placement}}
             cfg = CampaignConfig(kind="arm", trials=a.trials, seed=0, trial=trial)
             t = time.perf_counter()

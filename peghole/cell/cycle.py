@@ -264,6 +264,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     if sc.placement == "anywhere":  # no pose prior: the whole work area, any yaw, the part's own face
         pc.localize.placement_prior, pc.localize.rest_faces = "none", "nominal"
         pc.localize.anywhere_half_size_m = sc.max_offset_m
+        pc.localize.min_margin = max(pc.localize.min_margin, job.next_best_view.min_margin)  # rivals within it reported
     t = time.perf_counter()
     loc, nbv, ambiguous = None, None, False
     try:

@@ -65,9 +65,10 @@ class NextBestViewConfig(_Cfg):
     reachable one where they disagree most taken with the arm, the hypotheses judged on it."""
 
     enabled: bool = True
-    min_margin: float = Field(0.05, ge=0, description="taken when the localization is ambiguous or its score "
-                                                     "margin to the best distinct pose is below this")
-    distance_m: float | None = Field(None, gt=0.15, le=0.8, description="camera to the part centre; None: the scan's")
+    min_margin: float = Field(0.05, ge=0, description="taken when the localization's score margin to the best "
+                                                     "distinct pose is below this (or its own min_margin)")
+    distance_m: float | None = Field(None, gt=0.15, le=0.8, description="camera to the part centre; None: the "
+                                     "part's size across the field of view, 0.25 m to the scan's distance")
     elevations_deg: tuple[float, ...] = Field((35.0, 55.0, 75.0), min_length=1)
     n_azimuth: int = Field(12, ge=3, le=72, description="candidate directions per elevation")
     max_hypotheses: int = Field(4, ge=2, description="the winner and its best competitors compared")

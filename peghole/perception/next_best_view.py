@@ -7,7 +7,9 @@ table plane under it, so a pixel where one hypothesis has material and the other
 counts too) from a candidate camera pose. A pixel *disagrees* between two hypotheses when their
 depths differ by more than ``k_sigma`` times the sensor's depth noise there (D435 model,
 sigma_z = z^2 sigma_d / (f B), peghole.sensors.noise) and by more than ``floor_m`` (what the
-believed camera pose and the poses' own error leave). Pure functions over numpy arrays.
+believed camera pose and the poses' own error leave), and lies off the silhouette band of
+both (where a pose a few millimetres off moves the outline: the hypotheses must differ in what
+they show, not in how well they were fitted). Pure functions over numpy arrays.
 """
 
 from __future__ import annotations
@@ -70,6 +72,30 @@ def expected_depths(mesh: trimesh.Trimesh, T_base_parts: list[np.ndarray], T_bas
     return np.stack(depths), np.stack(parts)
 
 
+#: half-width (pixels) of the silhouette band left out of the evidence
+OUTLINE_PX = 2
+
+
+def _outline(on_part: np.ndarray) -> np.ndarray:
+    """The band of pixels along the part's silhouette (``OUTLINE_PX`` either side): where a pose
+    a few millimetres off moves the outline, so they say little about which pose is right."""
+    from scipy import ndimage
+
+    return (ndimage.binary_dilation(on_part, iterations=OUTLINE_PX)
+            & ~ndimage.binary_erosion(on_part, iterations=OUTLINE_PX))
+
+
+def _telling(depths: np.ndarray, on_part: np.ndarray, tol: np.ndarray) -> np.ndarray:
+    """(n, n, H, W): pixels where hypotheses i and j disagree, off either's silhouette band."""
+    n = len(depths)
+    edge = [_outline(m) for m in on_part]
+    out = np.zeros((n, n) + depths.shape[1:], bool)
+    for i in range(n):
+        for j in range(i + 1, n):
+            out[i, j] = out[j, i] = _differ(depths[i], depths[j], tol) & ~edge[i] & ~edge[j]
+    return out
+
+
 def _differ(a: np.ndarray, b: np.ndarray, tol: np.ndarray) -> np.ndarray:
     """Pixels whose two depths differ by more than ``tol`` (one finite and the other not counts)."""
     fa, fb = np.isfinite(a), np.isfinite(b)
@@ -85,15 +111,16 @@ def _tolerance(depths: np.ndarray, K: Intrinsics, k_sigma: float, floor_m: float
 def disagreement(depths: np.ndarray, on_part: np.ndarray, K: Intrinsics, k_sigma: float = 3.0, floor_m: float = 0.003,
                  noise: DepthNoise | None = None) -> tuple[int, float]:
     """(pixels, share) of the pair of hypotheses that differ least in this view: the pixels
-    where the part is seen under either of the pair and their depths disagree, and that count
-    over the part's visible pixels under either."""
+    where the part is seen under either of the pair and their depths disagree (away from depth
+    edges), and that count over the part's visible pixels under either."""
     tol = _tolerance(depths, K, k_sigma, floor_m, noise)
+    telling = _telling(depths, on_part, tol)
     worst = (np.iinfo(np.int64).max, 0.0)
     n = len(depths)
     for i in range(n):
         for j in range(i + 1, n):
             seen = on_part[i] | on_part[j]
-            d = int((_differ(depths[i], depths[j], tol) & seen).sum())
+            d = int((telling[i, j] & seen).sum())
             if d < worst[0]:
                 worst = (d, d / max(int(seen.sum()), 1))
     return worst if n > 1 else (0, 0.0)
@@ -125,14 +152,11 @@ def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Tr
     not nearer than every hypothesis by more than the tolerance (something else in front: a
     distractor). The winner needs at least ``min_pixels`` such pixels and an agreement
     ``min_lead`` above every other hypothesis's; else no winner (still ambiguous)."""
-    depths, _ = expected_depths(mesh, T_base_parts, T_base_cam, K, table_z)
+    depths, on_part = expected_depths(mesh, T_base_parts, T_base_cam, K, table_z)
     tol = _tolerance(depths, K, k_sigma, floor_m, noise)
     D = np.where(np.isfinite(measured) & (measured > 0), measured, np.nan)
     n = len(depths)
-    differ = np.zeros(D.shape, bool)
-    for i in range(n):
-        for j in range(i + 1, n):
-            differ |= _differ(depths[i], depths[j], tol)
+    differ = _telling(depths, on_part, tol).any(axis=(0, 1))
     nearest = np.min(np.where(np.isfinite(depths), depths, np.inf), axis=0)
     occluded = np.isfinite(nearest) & (D < nearest - tol)
     m = differ & np.isfinite(D) & ~occluded
@@ -148,3 +172,22 @@ def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Tr
     if lead < min_lead:
         return Verdict(None, agree, pixels, f"agreement {agree[order[0]]:.2f} leads by {lead:.2f} (need {min_lead})")
     return Verdict(int(order[0]), agree, pixels, f"agreement {agree[order[0]]:.2f}, lead {lead:.2f} on {pixels} pixels")
+
+
+def refit(T_base_parts: list[np.ndarray], points_base: np.ndarray, mesh: trimesh.Trimesh,
+          max_corr_m: tuple[float, ...] = (0.004, 0.002), iterations: int = 30, n_model: int = 30000) -> list[np.ndarray]:
+    """Each hypothesis refitted to ``points_base`` (the scan and the new view, base frame): Open3D
+    point-to-plane ICP (Tukey) against the whole surface of ``mesh`` (end faces included, which
+    the scan's visible-side model leaves out), so the hypotheses compared are each as well placed
+    as the data allow and differ in what they show."""
+    import open3d as o3d
+
+    from peghole import spatial
+    from peghole.perception.registration import icp_point_to_plane_o3d
+
+    P, idx = trimesh.sample.sample_surface_even(mesh, n_model, seed=0)
+    model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, float)))
+    model.normals = o3d.utility.Vector3dVector(np.asarray(mesh.face_normals[idx], float))
+    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_base, float)))
+    return [spatial.invert(np.asarray(icp_point_to_plane_o3d(scene, model, spatial.invert(T), max_corr_m,
+                                                             iterations).transformation)) for T in T_base_parts]

@@ -200,14 +200,11 @@ def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View]
     return estimates
 
 
-def settle_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray, cfg: PerceptionConfig,
-                method: str) -> LocalizationResult:
-    """``loc`` decided for ``T_base_part`` (one of its competing poses, chosen by other evidence:
-    the next-best view): that pose refined by the fine ICP on the reconstruction against the side
-    of the model that faces up at it, its holes transferred and measured again, the registration
-    no longer ambiguous (its ``method`` says what decided)."""
-    import dataclasses
-
+def refine_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray,
+                cfg: PerceptionConfig) -> tuple[np.ndarray, float, float]:
+    """(T_base_part, fitness, rmse): ``T_base_part`` refined by the fine ICP (the last two
+    correspondence distances) of the reconstruction against the side of the model that faces up
+    at that pose — what the search gave only its winner, at full resolution."""
     from peghole.perception.registration import icp_point_to_plane_o3d
 
     lc = cfg.localize
@@ -215,8 +212,23 @@ def settle_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.n
     model = cached_model_cloud(workpiece, lc.model_spacing_m, up)
     r = icp_point_to_plane_o3d(loc.reconstruction.cloud, model, spatial.invert(T_base_part), lc.icp_max_corr_m[-2:],
                                lc.icp_iterations)
-    T = spatial.invert(np.asarray(r.transformation))
-    reg = dataclasses.replace(loc.registration, T_base_part=T, ambiguous=False, method=method,
-                              fitness=float(r.fitness), rmse=float(r.inlier_rmse))
+    return spatial.invert(np.asarray(r.transformation)), float(r.fitness), float(r.inlier_rmse)
+
+
+def settle_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray, cfg: PerceptionConfig,
+                method: str, refine: bool = True) -> LocalizationResult:
+    """``loc`` decided for ``T_base_part`` (one of its competing poses, chosen by other evidence:
+    the next-best view): that pose, refined (``refine_pose``) unless ``refine`` is False (it was
+    already, on more data), its holes transferred and measured again, the registration no longer
+    ambiguous (its ``method`` says what decided)."""
+    import dataclasses
+
+    reg = loc.registration
+    if refine:
+        T, fitness, rmse = refine_pose(loc, workpiece, T_base_part, cfg)
+        reg = dataclasses.replace(reg, fitness=fitness, rmse=rmse)
+    else:
+        T = np.asarray(T_base_part, float)
+    reg = dataclasses.replace(reg, T_base_part=T, ambiguous=False, method=method)
     holes = measure_holes(transfer_holes(workpiece.holes, T), loc.reconstruction, loc.views, cfg)
     return dataclasses.replace(loc, holes=holes, registration=reg)
