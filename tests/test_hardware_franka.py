@@ -26,8 +26,6 @@ franky-sim's known gaps (DESIGN.md "Robot model", and what these tests saw):
 import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 

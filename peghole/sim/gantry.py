@@ -17,7 +17,7 @@ a roll or finger set-point.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from peghole.errors import ConfigError, RobotError
 from peghole.robots.gantry import AXES, Command, GantryKinematicsConfig, finger_opening_m, pulses_to_m, servo_to_angle
-from peghole.sim.modules import ContactMaterial, quat_wxyz
+from peghole.sim.modules import ContactMaterial
 
 Shape = Literal["round", "square", "hex", "keyed"]
 SHAPES: tuple[Shape, ...] = ("round", "square", "hex", "keyed")
@@ -310,7 +310,7 @@ class GantrySim:
 
     def execute(self, cmd: Command) -> None:
         """Run one driver command to completion (ramp, then settle)."""
-        d, dt = self.data, self.model.opt.timestep
+        d = self.data
         if cmd.kind == "pulses":
             i = AXES.index(cmd.channel)
             a = self._act[cmd.channel]
