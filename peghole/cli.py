@@ -31,6 +31,11 @@ class Light(str, Enum):
     bright = "bright"
 
 
+class World(str, Enum):
+    nominal = "nominal"
+    hard = "hard"
+
+
 
 
 @app.command()
@@ -62,6 +67,8 @@ def localize(
                                             "..., or a stable pose index (default: the part's own)"),
     hand_eye_error_mm: float | None = typer.Option(None, help="RMS translation error of the believed hand-eye (mm)"),
     hand_eye_error_deg: float | None = typer.Option(None, help="RMS rotation error of the believed hand-eye (deg)"),
+    world: World | None = typer.Option(None, help="simulated world: nominal, or hard (D435 flying pixels, IR "
+                                                  "shadows, bias, temporal noise, dropouts; tilted table and part)"),
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
     json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON (- for stdout)"),
     out: Path | None = typer.Option(None, "--out", "--save", help="the run folder: clouds (PLY), effective config "
@@ -88,7 +95,8 @@ def localize(
     options = {"--workpiece": workpiece, "--views": int(views), "--light": None if light is None else light.value,
                "--max-offset-mm": max_offset_mm, "--max-yaw-deg": max_yaw_deg, "--fabrication-mm": fabrication_mm,
                "--hand-eye-error-mm": hand_eye_error_mm, "--hand-eye-error-deg": hand_eye_error_deg,
-               "--placement": placement, "--distractors": distractors, "--faces": faces, "--resting-face": resting_face}
+               "--placement": placement, "--distractors": distractors, "--faces": faces, "--resting-face": resting_face,
+               "--world": None if world is None else world.value}
     run_command("localize", seed, config, out, json_path, [], options, {}, force)
 
 
@@ -161,6 +169,7 @@ def run(
                                                     "no pose prior)"),
     distractors: int | None = typer.Option(None, help="localize: other objects on the table"),
     faces: str | None = typer.Option(None, help="localize, with --placement anywhere: own or any_stable (any stable face)"),
+    world: World | None = typer.Option(None, help="localize: simulated world, nominal or hard (issue #18)"),
     resting_face: str | None = typer.Option(None, "--resting-face", help="arm, localize: the face the part lies on: top, "
                                             "bottom, +x, ..., or a stable pose index (default: the part's own)"),
     force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),
@@ -174,7 +183,7 @@ def run(
                "--axis-error-deg": axis_error_deg, "--pattern": None if pattern is None else pattern.value,
                "--renderer": renderer, "--segmenter": segmenter, "--placement": placement, "--distractors": distractors,
                "--calibration": None if calibration is None else str(calibration), "--faces": faces,
-               "--resting-face": resting_face}
+               "--resting-face": resting_face, "--world": None if world is None else world.value}
     if calibration is not None and hand_eye is None:
         options["--hand-eye"] = "file"
     run_command(cell, seed, config, out, json_path, sets, options, {"--robot": robot, "--camera": camera, "--rerun": rerun,

@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from peghole.errors import ConfigError
+from peghole.sensors.artifacts import D435Artifacts
 from peghole.sensors.noise import DepthNoise, TofNoise
 
 
@@ -105,6 +106,41 @@ class SceneConfig(_Cfg):
         if self.faces == "any_stable" and self.placement != "anywhere":
             raise ValueError("faces: any_stable leaves no nominal pose: set placement: anywhere as well")
         return self
+
+
+class WorldConfig(_Cfg):
+    """How hard the simulated world is (issue #18). ``profile``: ``nominal`` — today's world (the
+    D435-like noise of ``CameraConfig`` alone, a level table); ``hard`` — every effect below on.
+    Each switch left at None follows the profile; set it (true/false) to override, e.g.
+    ``--set world.camera.ir_shadow=false`` or ``world.table_tilt=true`` on a nominal world.
+    Magnitudes and their sources: ``sensors.artifacts.D435Artifacts`` (camera) and below (scene)."""
+
+    profile: Literal["nominal", "hard"] = "nominal"
+    camera: D435Artifacts = D435Artifacts()
+    table_tilt: bool | None = Field(None, description="None: the profile's default; the table plane tilted about a "
+                                    "random horizontal axis through the nominal place")
+    table_tilt_max_deg: float = Field(1.0, ge=0, le=10, description="tilt uniform in [0, this]: a workshop table "
+                                      "levelled by eye (estimate)")
+    part_tilt: bool | None = Field(None, description="None: the profile's default; the part on an uneven support "
+                                   "(a chip or burr under one edge), tilted about its footprint centre")
+    part_tilt_max_deg: float = Field(0.5, ge=0, le=10, description="tilt uniform in [0, this] (estimate)")
+
+    def hard(self) -> bool:
+        return self.profile == "hard"
+
+    def camera_artifacts(self) -> D435Artifacts:
+        """The camera artifacts in effect: switches left at None follow the profile."""
+        return self.camera.resolved(self.hard())
+
+    def table_tilt_deg(self) -> float:
+        """Largest table tilt in effect (0 when off)."""
+        on = self.hard() if self.table_tilt is None else self.table_tilt
+        return self.table_tilt_max_deg if on else 0.0
+
+    def part_tilt_deg(self) -> float:
+        """Largest part tilt in effect (0 when off)."""
+        on = self.hard() if self.part_tilt is None else self.part_tilt
+        return self.part_tilt_max_deg if on else 0.0
 
 
 class ScanPlanConfig(_Cfg):
@@ -252,6 +288,7 @@ class LocalizeJob(_Cfg):
     scene: SceneConfig = SceneConfig()
     camera: CameraConfig = CameraConfig()
     camera_pose: CameraPoseErrors = CameraPoseErrors()
+    world: WorldConfig = WorldConfig()
     scan: ScanPlanConfig = ScanPlanConfig()
     perception: PerceptionConfig = PerceptionConfig()
 

@@ -62,7 +62,7 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
     say("scan")
     t0 = time.perf_counter()
     scan = simulate_scan(workpiece, job.scene, job.camera, job.scan, np.random.default_rng(job.seed),
-                         pose_errors=job.camera_pose)
+                         pose_errors=job.camera_pose, world=job.world)
     t_scan = time.perf_counter() - t0
     result = localize(scan.views, workpiece, scan.T_base_part_nominal, job.scene.table_z_m, job.perception,
                       job.seed, progress=say)

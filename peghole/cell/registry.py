@@ -190,7 +190,9 @@ CELLS: dict[str, Cell] = {
                  "--placement": Option("scene.placement"), "--distractors": Option("scene.distractors"),
                  "--faces": Option("scene.faces"), "--resting-face": Option("scene.resting_face"),
                  "--hand-eye-error-mm": Option("camera_pose.hand_eye.translation_m", mm),
-                 "--hand-eye-error-deg": Option("camera_pose.hand_eye.rotation_deg")},
+                 "--hand-eye-error-deg": Option("camera_pose.hand_eye.rotation_deg"),
+                 "--world": Option("world.profile", help="nominal or hard (issue #18: D435 artifacts, tilted table "
+                                                          "and part)")},
         draws=lambda cfg, seed: {"light": draw_light(seed)}),
 }
 
