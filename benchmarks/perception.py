@@ -10,6 +10,13 @@ the seed's configuration (camera-0 anchoring, CAD transfer only, RANSAC only) as
     python benchmarks/perception.py --trials 8 --faces any_stable --workpiece panel plate zoo:plate:0 zoo:bracket:0 \
         --json out.json                                      # any face up (issue #17), prior-free
 
+    python benchmarks/perception.py --world hard --ablation --trials 8 --workpiece panel plate \
+        --json out.json                                      # hard world (issue #18): each effect alone on
+
+``--world hard``: the simulated hard world (peghole.config.WorldConfig: D435 flying pixels, IR
+shadows, z^2 bias, temporal noise, clustered dropouts; the table and the part tilted), beside the
+nominal world on the same seeds (the upper bound); ``--ablation`` adds one row per effect alone on.
+
 ``--faces any_stable``: the part dropped anywhere (+-25 cm, any yaw) on any of its stable faces,
 drawn by their quasi-static probability (peghole.cad.resting); localized without a prior over
 every stable face, beside today's prior-free search on the nominal face only, on the same scans.
@@ -31,10 +38,11 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from peghole.cad import load_workpiece  # noqa: E402
-from peghole.config import LocalizeJob, PoseError  # noqa: E402
+from peghole.cell.registry import load  # noqa: E402
+from peghole.config import LocalizeJob, PoseError, WorldConfig  # noqa: E402
 from peghole.errors import PegholeError  # noqa: E402
 from peghole.perception.pipeline import STAGES  # noqa: E402
-from peghole.cell.registry import load  # noqa: E402
+from peghole.sensors.artifacts import SWITCHES  # noqa: E402
 
 GROSS_MM = 5.0
 args_verbose = False
@@ -94,6 +102,47 @@ def row(name: str, a: np.ndarray) -> str:
     return f"{name:<34} {a.mean():8.2f} {np.median(a):8.2f} {a.max():8.2f}"
 
 
+def world_modes(job: LocalizeJob, ablation: bool) -> list[tuple[str, LocalizeJob]]:
+    """The hard world and the nominal one (the upper bound), each with the table plane known
+    (z = table_z, the views levelled onto it) and fitted from the scan; with ``ablation`` each
+    effect alone on in an otherwise nominal world (the table tilt with either table model);
+    every one on the same seeds."""
+    def with_world(world: WorldConfig, table_plane: str | None = None) -> LocalizeJob:
+        j = job.model_copy(deep=True)
+        j.world = world
+        if table_plane is not None:
+            j.perception.preprocess.table_plane = table_plane
+        return j
+
+    modes = [("hard, table fitted", with_world(WorldConfig(profile="hard"), "fitted")),
+             ("hard, table known", with_world(WorldConfig(profile="hard"), "known")),
+             ("nominal, table fitted", with_world(WorldConfig(), "fitted")),
+             ("nominal, table known", with_world(WorldConfig(), "known"))]
+    if ablation:
+        for name in SWITCHES:
+            cam = WorldConfig().camera.model_copy(update={name: True})
+            modes.append((f"  only {name}", with_world(WorldConfig(camera=cam))))
+        modes.append(("  only table_tilt", with_world(WorldConfig(table_tilt=True))))
+        modes.append(("  only table_tilt, fitted", with_world(WorldConfig(table_tilt=True), "fitted")))
+        modes.append(("  only part_tilt", with_world(WorldConfig(part_tilt=True))))
+    return modes
+
+
+def world_table(out: dict, trials: int) -> None:
+    """One table: a row per world, per workpiece hole error mean / max and gross failures."""
+    parts = list(out)
+    head = f"{'world (simulated)':<26}" + "".join(f" | {p + ' mean':>11} {'max':>6} {'gross':>7}" for p in parts)
+    print("\n== hole position error (mm) by world, " + f"{trials} seeds each\n" + head + "\n" + "-" * len(head))
+    for mode in out[parts[0]]:
+        cells = []
+        for p in parts:
+            r = out[p][mode]
+            e = np.array(r["err_mm"])
+            cells.append(f" | {e.mean() if len(e) else float('nan'):11.2f} {e.max() if len(e) else float('nan'):6.2f} "
+                         f"{str(r['gross']) + '/' + str(r['holes']):>7}")
+        print(f"{mode:<26}" + "".join(cells))
+
+
 def faces_config(job: LocalizeJob) -> LocalizeJob:
     """Today's prior-free search on the same scans: the nominal face only."""
     j = job.model_copy(deep=True)
@@ -141,6 +190,9 @@ def main() -> None:
     ap.add_argument("--seed-size", action="store_true", help="8 views of 480x240 (921,600 points, the seed's size)")
     ap.add_argument("--faces", choices=("own", "any_stable"), default="own",
                     help="any_stable: dropped anywhere on any stable face, localized without a prior (issue #17)")
+    ap.add_argument("--world", choices=("nominal", "hard"), default="nominal",
+                    help="hard: the hard simulated world (issue #18) beside the nominal one, on the same seeds")
+    ap.add_argument("--ablation", action="store_true", help="with --world hard: also each effect alone on")
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
@@ -175,7 +227,9 @@ def main() -> None:
               f"shared {job.camera_pose.hand_eye.translation_m * 1e3:.1f} mm/{job.camera_pose.hand_eye.rotation_deg:.2f} deg"
               f" + per view {job.camera_pose.per_view.translation_m * 1e3:.1f} mm/{job.camera_pose.per_view.rotation_deg:.2f}"
               " deg (RMS)")
-        if args.faces == "any_stable":
+        if args.world == "hard":
+            modes = world_modes(job, args.ablation)
+        elif args.faces == "any_stable":
             modes = [("prior-free, every stable face", job)] + (
                 [] if args.no_baseline else [("prior-free, nominal face only (before)", faces_config(job))])
         else:
@@ -185,9 +239,12 @@ def main() -> None:
             t0 = time.perf_counter()
             results[name] = run(j, args.trials, args.seed0, workpiece)
             print(f"  [{name}: {time.perf_counter() - t0:.0f} s wall]", file=sys.stderr)
-        report(results, args.trials)
+        if args.world != "hard":
+            report(results, args.trials)
         out[workpiece] = {name: {"gross": r["gross"], "holes": args.trials * r["n_holes"], "err_mm": r["err"].tolist(),
                                  "cad_err_mm": r["cad"].tolist(), "trials": r["trials"]} for name, r in results.items()}
+    if args.world == "hard":
+        world_table(out, args.trials)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     wall, cpu, load1 = time.perf_counter() - wall0, time.process_time() - cpu0, os.getloadavg()
     print(f"\nwall {wall:.0f} s, CPU {cpu:.0f} s, load average {load0[0]:.2f} -> {load1[0]:.2f}, peak resident memory "

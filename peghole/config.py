@@ -161,6 +161,12 @@ class PreprocessConfig(_Cfg):
     fit_table_plane: bool = Field(False, description="fit the table by RANSAC instead of using table_z_m (disables leveling)")
     level_on_table: bool = Field(True, description="correct each view's tilt and height so the table it sees lies on z = table_z")
     level_band_m: float = Field(0.02, gt=0, description="points this close to the believed table plane are table candidates")
+    table_plane: Literal["known", "fitted"] = Field(
+        "known", description="known: the table is the plane z = table_z (the views are levelled onto it); fitted: "
+                             "one plane (tilt and height) fitted to every view's table points, the views levelled "
+                             "onto it and the table removed by it (a table not level, issue #18)")
+    table_search_m: float = Field(0.025, gt=0, description="fitted: table points are sought this close to z = table_z")
+    max_table_tilt_deg: float = Field(5.0, gt=0, le=30, description="fitted: a steeper fitted table is an error")
     level_min_points: int = Field(3000, ge=100)
     level_tukey_m: float = Field(0.006, gt=0, description="robust scale of the table-plane fit")
     voxel_m: float = Field(0.004, gt=0)

@@ -133,3 +133,33 @@ def test_hard_world_scan_tilts_the_table_and_keeps_the_nominal_draws():
     tilt = np.degrees(np.arccos(h.T_base_table[2, 2]))
     part_tilt = np.degrees(np.arccos(np.clip(h.T_base_part_true[2, 2] * np.sign(a.T_base_part_true[2, 2]), -1, 1)))
     assert 0 < tilt <= 1.0 and part_tilt <= 1.5 + 1e-9 and not np.allclose(h.T_base_part_true, a.T_base_part_true)
+
+
+def test_the_table_plane_fitted_from_the_scan_recovers_its_tilt():
+    from peghole.cad import load_workpiece
+    from peghole.perception.preprocess import check_view, fit_scan_table, level_on_table
+    from peghole.sim.scan import simulate_scan
+
+    job = LocalizeJob()
+    job.camera.width, job.camera.height, job.scan.n_views = 320, 240, 4
+    world = WorldConfig(table_tilt=True, table_tilt_max_deg=2.0)
+    scan = simulate_scan(load_workpiece("plate"), job.scene, job.camera, job.scan, np.random.default_rng(7),
+                         world=world)
+    n_true = scan.T_base_table[:3, 2]
+    pp = job.perception.preprocess
+    p_cams = [check_view(v, i) for i, v in enumerate(scan.views)]
+    plane = fit_scan_table(scan.views, p_cams, 0.0, pp)
+    n_fit = np.array([-plane[0], -plane[1], 1.0]) / np.linalg.norm([plane[0], plane[1], 1.0])
+    tilt_true = np.degrees(np.arccos(n_true[2]))
+    # the true tilt is 0.3-2 deg; the fit is within 0.1 deg of it (per-view pose errors 0.15 deg RMS average out)
+    assert tilt_true > 0.3 and np.degrees(np.arccos(np.clip(n_fit @ n_true, -1, 1))) < 0.1
+    # the plane's height under the nominal place within 1 mm of the truth
+    x, y = scan.T_base_part_nominal[:2, 3]
+    z_true = scan.T_base_table[2, 3] - (n_true[0] * (x - scan.T_base_table[0, 3]) + n_true[1] * (y - scan.T_base_table[1, 3])) / n_true[2]
+    assert plane[0] * x + plane[1] * y + plane[2] == pytest.approx(z_true, abs=1e-3)
+    # levelled onto the fitted plane a view keeps the tilt; levelled onto z = 0 it takes the table's tilt on
+    T_fit, _ = level_on_table(scan.views[0], 0.0, pp, 0, p_cams[0], plane)
+    T_known, lev = level_on_table(scan.views[0], 0.0, pp, 0, p_cams[0])
+    T_true = scan.T_base_cam_true[0]
+    err = lambda T: np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))  # noqa: E731
+    assert err(T_fit) < 0.35 and err(T_known) > tilt_true - 0.35

@@ -10,16 +10,29 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from peghole import spatial
+from peghole.cad.resting import opens_towards_table
 from peghole.cad.workpiece import Workpiece
 from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, RegistrationError, SensorError
 from peghole.perception import holes as holes_mod
-from peghole.cad.resting import opens_towards_table
-from peghole.perception.localize import (Registration, cached_model_cloud, candidate_rests, register_anywhere,
-                                         register_to_cad, transfer_holes)
-from peghole.perception.preprocess import Region, check_view, fit_table_plane, level_on_table, preprocess_view
-from peghole.sensors.camera import View
+from peghole.perception.localize import (
+    Registration,
+    cached_model_cloud,
+    candidate_rests,
+    register_anywhere,
+    register_to_cad,
+    transfer_holes,
+)
+from peghole.perception.preprocess import (
+    Region,
+    check_view,
+    fit_scan_table,
+    fit_table_plane,
+    level_on_table,
+    preprocess_view,
+)
 from peghole.perception.reconstruct import Reconstruction, reconstruct
+from peghole.sensors.camera import View
 
 log = logging.getLogger(__name__)
 STAGES = ("preprocess", "reconstruct", "register", "holes")
@@ -88,15 +101,25 @@ def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: P
         region = Region(region.center, region.radius, region.z_min + dz, region.z_max + dz)
         table_z = z
     clouds, used, errors, views = [], [], [], list(views)
+    plane, p_cams = None, {}
+    if pp.table_plane == "fitted" and not fit:  # the table's tilt and height estimated from the whole scan
+        for i, v in enumerate(views):
+            try:
+                p_cams[i] = check_view(v, i)
+            except SensorError:
+                pass  # reported again below
+        plane = fit_scan_table([views[i] for i in p_cams], list(p_cams.values()), table_z, pp)
+        log.debug("table fitted: tilt %.3f deg, height %.2f mm", np.degrees(np.arctan(np.hypot(*plane[:2]))),
+                  plane[2] * 1e3)
     for i, v in enumerate(views):
         try:  # a view that fails is skipped (with a warning), the others go on
-            p_cam = check_view(v, i)  # back-projected once, for leveling and preprocessing
+            p_cam = p_cams[i] if i in p_cams else check_view(v, i)  # back-projected once, for leveling and preprocessing
             if level:
-                T, lev = level_on_table(v, table_z, pp, i, p_cam)
+                T, lev = level_on_table(v, table_z, pp, i, p_cam, plane)
                 views[i] = v = View(v.depth, v.K, T)
                 if lev is not None:
                     log.debug("view %d leveled: %.3f deg, %.2f mm", i, lev.tilt_deg, lev.height_m * 1e3)
-            clouds.append(preprocess_view(v, region, table_z, pp, i, p_cam))
+            clouds.append(preprocess_view(v, region, table_z, pp, i, p_cam, plane))
             used.append(i)
         except SensorError as e:
             errors.append(str(e))
