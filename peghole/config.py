@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from peghole.errors import ConfigError
+from peghole.sensors.artifacts import D435Artifacts
 from peghole.sensors.noise import DepthNoise, TofNoise
 
 
@@ -107,6 +108,41 @@ class SceneConfig(_Cfg):
         return self
 
 
+class WorldConfig(_Cfg):
+    """How hard the simulated world is (issue #18). ``profile``: ``nominal`` — today's world (the
+    D435-like noise of ``CameraConfig`` alone, a level table); ``hard`` — every effect below on.
+    Each switch left at None follows the profile; set it (true/false) to override, e.g.
+    ``--set world.camera.ir_shadow=false`` or ``world.table_tilt=true`` on a nominal world.
+    Magnitudes and their sources: ``sensors.artifacts.D435Artifacts`` (camera) and below (scene)."""
+
+    profile: Literal["nominal", "hard"] = "nominal"
+    camera: D435Artifacts = D435Artifacts()
+    table_tilt: bool | None = Field(None, description="None: the profile's default; the table plane tilted about a "
+                                    "random horizontal axis through the nominal place")
+    table_tilt_max_deg: float = Field(1.0, ge=0, le=10, description="tilt uniform in [0, this]: a workshop table "
+                                      "levelled by eye (estimate)")
+    part_tilt: bool | None = Field(None, description="None: the profile's default; the part on an uneven support "
+                                   "(a chip or burr under one edge), tilted about its footprint centre")
+    part_tilt_max_deg: float = Field(0.5, ge=0, le=10, description="tilt uniform in [0, this] (estimate)")
+
+    def hard(self) -> bool:
+        return self.profile == "hard"
+
+    def camera_artifacts(self) -> D435Artifacts:
+        """The camera artifacts in effect: switches left at None follow the profile."""
+        return self.camera.resolved(self.hard())
+
+    def table_tilt_deg(self) -> float:
+        """Largest table tilt in effect (0 when off)."""
+        on = self.hard() if self.table_tilt is None else self.table_tilt
+        return self.table_tilt_max_deg if on else 0.0
+
+    def part_tilt_deg(self) -> float:
+        """Largest part tilt in effect (0 when off)."""
+        on = self.hard() if self.part_tilt is None else self.part_tilt
+        return self.part_tilt_max_deg if on else 0.0
+
+
 class ScanPlanConfig(_Cfg):
     """n camera poses on an arc above the nominal part (seed 000 sec. 5.2: linear interpolation
     between a first and a last pose), all looking at the part's nominal centre."""
@@ -125,6 +161,12 @@ class PreprocessConfig(_Cfg):
     fit_table_plane: bool = Field(False, description="fit the table by RANSAC instead of using table_z_m (disables leveling)")
     level_on_table: bool = Field(True, description="correct each view's tilt and height so the table it sees lies on z = table_z")
     level_band_m: float = Field(0.02, gt=0, description="points this close to the believed table plane are table candidates")
+    table_plane: Literal["known", "fitted"] = Field(
+        "known", description="known: the table is the plane z = table_z (the views are levelled onto it); fitted: "
+                             "one plane (tilt and height) fitted to every view's table points, the views levelled "
+                             "onto it and the table removed by it (a table not level, issue #18)")
+    table_search_m: float = Field(0.025, gt=0, description="fitted: table points are sought this close to z = table_z")
+    max_table_tilt_deg: float = Field(5.0, gt=0, le=30, description="fitted: a steeper fitted table is an error")
     level_min_points: int = Field(3000, ge=100)
     level_tukey_m: float = Field(0.006, gt=0, description="robust scale of the table-plane fit")
     voxel_m: float = Field(0.004, gt=0)
@@ -254,6 +296,7 @@ class LocalizeJob(_Cfg):
     scene: SceneConfig = SceneConfig()
     camera: CameraConfig = CameraConfig()
     camera_pose: CameraPoseErrors = CameraPoseErrors()
+    world: WorldConfig = WorldConfig()
     scan: ScanPlanConfig = ScanPlanConfig()
     perception: PerceptionConfig = PerceptionConfig()
 
