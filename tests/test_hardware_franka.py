@@ -46,7 +46,7 @@ from conftest import free_loopback, time_budget  # noqa: E402
 # more than a real FR3 does: the driver's tracking guard (0.1 rad on the robot) scales with the
 # load here (a guard against a runaway reference, not a measurement; at most 0.3 rad)
 SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor",
-                       max_tracking_error_rad=min(0.3, time_budget(0.1)))
+                       max_tracking_error_rad=min(0.3, time_budget(0.1)), stop_timeout_s=min(60.0, time_budget(3.0)))
 
 
 @pytest.fixture
@@ -139,15 +139,17 @@ def test_control_loop_hold_then_the_insertion_skill_unchanged(robot):
     assert np.max(np.abs(robot.state().q - q_hold)) < 5e-3  # held (the PTP move ended within 0.02 rad)
     model = FR3Model()
     T = model.fk(robot.state().q, "tool")
-    cfg = SkillConfig.model_validate({"approach": {"above_m": 0.01, "timeout_s": 2.0, "tolerance_m": 1e-3,
-                                                   "tolerance_deg": 1.0},
+    # franky-sim lags the stream under load and its phantom torque reads as a collision: the
+    # approach's collision guard is raised, so the test sees every phase stream (not its outcome)
+    cfg = SkillConfig.model_validate({"approach": {"above_m": 0.01, "timeout_s": 4.0, "tolerance_m": 1e-3,
+                                                   "tolerance_deg": 1.0, "collision_N": 200.0},
                                       "contact": {"timeout_s": 1.0}, "search": {"timeout_s": 1.0},
                                       "insert": {"timeout_s": 1.0}, "release": {"relax_s": 0.05, "open_s": 0.05},
                                       "retract": {"distance_m": 0.01, "timeout_s": 1.0}})
     center = T[:3, 3] + 0.03 * T[:3, 2]  # an imagined hole 3 cm ahead of the tool
     result = InsertionSkill(robot=robot, model=model, hole_center=center, hole_axis=-T[:3, 2], config=cfg).run()
     phases = [p.phase for p in result.timeline]
-    assert phases[0] == "approach" and phases[-1] == "retract" and "contact" in phases
+    assert phases[0] == "approach" and phases[-1] == "retract" and "contact" in phases, (phases, result.failure_reason)
     assert robot.streaming
     tip = model.fk(robot.state().q, "tool")[:3, 3]
     assert np.linalg.norm(tip - result.log.arrays()["tip"][-1]) < 2e-3  # the log is the arm's state

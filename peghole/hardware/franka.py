@@ -135,6 +135,8 @@ class FrankaConfig(_Cfg):
     workspace_min_m: tuple[float, float, float] = (-0.95, -0.95, -0.05)
     workspace_max_m: tuple[float, float, float] = (0.95, 0.95, 1.3)
     state_timeout_s: float = Field(0.2, gt=0.0, le=5.0, description="step() fails without a tick for this long")
+    stop_timeout_s: float = Field(3.0, gt=0.0, le=60.0, description="the stream's damped ramp-down must end within "
+                                  "this (wall clock); else a hard stop, waited on as long again")
     recover_on_reflex: bool = True
     gripper: bool = True
     gripper_speed_m_s: float = Field(0.05, gt=0.0, le=0.2)
@@ -548,11 +550,13 @@ class FrankaRobot:
             self._motion = None
             raise RobotError(f"robot {self.host}: the control loop ended without an error report (stopped elsewhere?)")
 
-    def stop_streaming(self, timeout_s: float = 3.0) -> None:
+    def stop_streaming(self, timeout_s: float | None = None) -> None:
         """End the joint impedance stream with a damped ramp-down (``TorqueStopMotion``) and wait
-        until the robot is out of control (also after a Ctrl-C queued the stop)."""
+        until the robot is out of control (also after a Ctrl-C queued the stop); ``timeout_s``
+        None: ``config.stop_timeout_s``."""
         import franky
 
+        timeout_s = self.config.stop_timeout_s if timeout_s is None else timeout_s
         robot, streaming, self._motion = self._robot, self._motion is not None, None
         if robot is None:
             return
@@ -560,7 +564,8 @@ class FrankaRobot:
             if streaming and robot.is_in_control:
                 robot.move(franky.TorqueStopMotion(), asynchronous=True)
             if robot.is_in_control and not _join_stop(robot, timeout_s):
-                robot.stop()
+                robot.stop()  # the ramp-down did not end in time: stop hard, and wait until it has
+                _join_stop(robot, timeout_s)
         except Exception as e:
             raise self._after_reflex(e) from e
         finally:
