@@ -158,13 +158,14 @@ class PreprocessConfig(_Cfg):
     crop_margin_m: float = Field(0.03, ge=0, description="added to the part radius + max offset")
     table_threshold_m: float = Field(0.004, gt=0, description="points this close above the table are removed")
     table_noise_per_m2: float = Field(0.015, ge=0, description="plus this times range^2: stereo noise grows with z^2")
-    fit_table_plane: bool = Field(False, description="fit the table by RANSAC instead of using table_z_m (disables leveling)")
     level_on_table: bool = Field(True, description="correct each view's tilt and height so the table it sees lies on z = table_z")
     level_band_m: float = Field(0.02, gt=0, description="points this close to the believed table plane are table candidates")
-    table_plane: Literal["known", "fitted"] = Field(
+    table_plane: Literal["known", "fitted", "view0"] = Field(
         "known", description="known: the table is the plane z = table_z (the views are levelled onto it); fitted: "
                              "one plane (tilt and height) fitted to every view's table points, the views levelled "
-                             "onto it and the table removed by it (a table not level, issue #18)")
+                             "onto it and the table removed by it (a table not level, issue #18); view0: only the "
+                             "table height, the dominant plane of view 0 by RANSAC, no leveling (what a cell with "
+                             "no table height given gets)")
     table_search_m: float = Field(0.025, gt=0, description="fitted: table points are sought this close to z = table_z")
     max_table_tilt_deg: float = Field(5.0, gt=0, le=30, description="fitted: a steeper fitted table is an error")
     level_min_points: int = Field(3000, ge=100)

@@ -84,17 +84,17 @@ def part_region(workpiece: Workpiece, T_base_nominal: np.ndarray, max_offset: fl
 def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: PerceptionConfig, seed: int = 0,
                 say: Callable[[str], None] = lambda s: None, t: dict | None = None):
     """Stages 1-2: every view preprocessed inside ``region`` and the views reconstructed. With
-    ``table_z`` None (or ``fit_table_plane``) the table height is fitted from view 0 and the
+    ``table_z`` None (or ``table_plane: view0``) the table height is fitted from view 0 and the
     region's height band (built for ``table_z``, or 0 when None) moved onto it. Returns (Reconstruction, used view indices, the views
     (leveled), the mean camera position: the viewpoint normals are oriented to)."""
     t = {} if t is None else t
     t0 = time.perf_counter()
     say("preprocess")
     pp = cfg.preprocess
-    fit = pp.fit_table_plane or table_z is None
+    fit = pp.table_plane == "view0" or table_z is None
     # Leveling on a fitted table: only when the table was not known at all (the fitted height is
-    # then the reference every view is levelled to); fit_table_plane keeps its old meaning.
-    level = pp.level_on_table and not pp.fit_table_plane
+    # then the reference every view is levelled to); table_plane view0 asks for no leveling.
+    level = pp.level_on_table and pp.table_plane != "view0"
     if fit:  # a cell that does not know its table: the dominant plane of view 0
         p0 = check_view(views[0], 0)
         z = fit_table_plane(spatial.apply(views[0].T_base_cam, p0), pp.table_threshold_m, seed)
