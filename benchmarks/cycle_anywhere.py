@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,17 +31,10 @@ sys.path.insert(0, str(ROOT))
 
 from peghole.cad import pocket_block  # noqa: E402
 from peghole.campaign.config import CampaignConfig  # noqa: E402
+from peghole.campaign.execute import provenance  # noqa: E402
 from peghole.campaign.runner import run_campaign  # noqa: E402
 
 
-def machine() -> dict:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True).stdout.strip())
-    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
-            "loadavg_start": os.getloadavg()}
 
 
 def row(records: list[dict]) -> dict:
@@ -84,7 +75,7 @@ def main() -> int:
     ap.add_argument("--placements", nargs="+", default=["nominal", "anywhere"], choices=["nominal", "anywhere"])
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="peghole-cycle-anywhere-"))
-    info = machine()
+    info = provenance(ROOT)
     part = str(pocket_block.write(out / "part"))
     reduced = {} if a.full else {"scan": {"n_views": 4}, "camera": {"width": 320, "height": 240},
                                  "perception": {"localize": {"ransac_iterations": 20000}}}

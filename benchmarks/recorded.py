@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,6 +28,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from peghole.campaign.execute import provenance  # noqa: E402
 from peghole.perception.cloud_io import write_views  # noqa: E402
 from peghole.sim.room import off_by, pose_errors, simulate_recording  # noqa: E402
 
@@ -42,14 +41,6 @@ WORKCELL_CONFIG = {"reconstruct": {"voxel_m": 0.006, "normal_radius_m": 0.015, "
                                    "loop_closure_init": "odometry"}}
 
 
-def machine() -> dict:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True).stdout.strip())
-    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
-            "loadavg_start": os.getloadavg()}
 
 
 def run_measured(cmd: list[str], timeout_s: float = 900) -> dict:
@@ -146,7 +137,7 @@ def main() -> None:
     ap.add_argument("--real", action="store_true", help="the SICK scan's memory / tolerance path instead")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    result = machine()
+    result = provenance(ROOT)
     if args.real:
         result["real"] = bench_real(args)
     else:

@@ -20,8 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -32,6 +30,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from peghole.campaign.execute import provenance  # noqa: E402
 
 #: (workpiece, hole) per shape: zoo parts of seed >= 100 (square/rect holes), round holes of the same parts
 HOLES = {
@@ -103,15 +103,6 @@ def _skill_s(r: dict) -> float:
     return float(t["insert"]["t_end_s"] - t["contact"]["t_start_s"])
 
 
-def machine() -> dict:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True).stdout.strip())
-    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
-            "loadavg_start": os.getloadavg()}
 
 
 def main() -> None:
@@ -131,7 +122,7 @@ def main() -> None:
     for item in args.set:
         key, _, value = item.partition("=")
         sets[key] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
-    info = machine()
+    info = provenance(ROOT)
     jobs = [(trial_params(sh, i, c, args.seed, args.position_mm, args.yaw_deg), sets)
             for c in args.clearances for i in range(args.trials) for sh in args.shapes]
     t0 = time.perf_counter()

@@ -101,6 +101,24 @@ def run_measured(cmd: list[str], env: dict | None = None, cwd: str | None = None
             "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mb": peak, "output": out}
 
 
+def provenance(repo: str | os.PathLike) -> dict:
+    """Where a measured figure comes from: the git commit of ``repo`` (short, ``+dirty`` when
+    tracked files differ from it), the CPU model, the core count and the load average now — the
+    header every benchmark's JSON carries."""
+    import platform
+    import subprocess
+    from pathlib import Path
+
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    git = ["git", "-C", str(repo)]
+    commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = bool(subprocess.run(git + ["status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True).stdout.strip())
+    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
+            "loadavg_start": os.getloadavg()}
+
+
 _CODE: tuple[str, str] | None = None
 
 
