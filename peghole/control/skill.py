@@ -212,6 +212,12 @@ class InsertionSkill:
                               posture=PostureTask(self.q_posture, self.cfg.posture_gain))
             self._act(dq_r, dq_r)
             return
+        if self.cfg.approach.through_admittance:
+            # eq. 17 as published: p_e,r and ṗ_e,r from eq. 13 around the planned point (peg-tip axes)
+            T_d = np.eye(4)
+            T_d[:3, :3], T_d[:3, 3] = self.T_tip[:3, :3], p_target
+            p_target = self.admittance.step(self.h, T_d, np.concatenate([v_target, np.zeros(3)]))[:3, 3]
+            v_target = self.admittance.twist_ref[:3]
         tasks = [AlignmentTask(self.n_hat, self.cfg.clik.k), PositionTask(p_target, v_target, np.asarray(self.cfg.clik.K))]
         dq_r = solve_clik(self.model, self.q_r, tasks, self.dt,
                           posture=PostureTask(self.q_posture, self.cfg.posture_gain))
@@ -335,6 +341,12 @@ class InsertionSkill:
             self.R_goal = self._yaw_goal()
         p_above = self.center - self.n_hat * a.above_m
         p_standoff = self.center - self.n_hat * a.standoff_m
+        if a.through_admittance:  # eq. 13 drives the approach: its wrench must read zero at rest first
+            p0, t0 = self.T_tip[:3, 3].copy(), self.t
+            while self.t - t0 < a.settle_s:
+                self._free_step(p0, np.zeros(3), None)
+            self.observer.rezero()
+            self.admittance.reset()
         self._line(self.T_tip[:3, 3].copy(), p_above, a.speed_m_s, a.timeout_s, tol=None)
         self._line(p_above, p_standoff, a.final_speed_m_s, a.timeout_s, tol=a.tolerance_m)
         t0 = self.t  # settle, then re-zero the observer: the residual of the still arm becomes the bias

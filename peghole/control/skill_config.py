@@ -54,6 +54,10 @@ class ApproachConfig(_Cfg):
     tolerance_deg: float = Field(0.2, gt=0.0)
     collision_N: float = Field(15.0, gt=0.0, description="estimated force that means an unexpected collision")
     timeout_s: float = Field(8.0, gt=0.0)
+    through_admittance: bool = Field(False, description="eq. 17 as the seed publishes it (section 4.1: the "
+                                     "admittance's reference 'is fed to (17) during the approach'): the position "
+                                     "task tracks eq. 13's output around the planned path; off (ours): the path "
+                                     "itself, so an observer residual in free motion cannot bend it")
 
 
 class ContactConfig(_Cfg):
