@@ -18,6 +18,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
+import resource
+import subprocess
 import sys
 import time
 from collections import Counter
@@ -49,27 +52,60 @@ def trial_params(i: int, clearance_mm: float, seed: int) -> dict:
     }
 
 
-def run_one(args: tuple[dict, str]) -> dict:
-    params, pattern = args
+def pattern_sets(pattern: str) -> dict:
+    """The config sets of a pattern spec: ``spiral``, ``lissajous`` (as configured), ``lissajous:FX/FY``
+    (eq. 19 at FX / FY Hz, the configured amplitudes) or ``lissajous:seed`` (seed_profile's)."""
+    name, _, spec = pattern.partition(":")
+    sets: dict = {"skill.search.pattern": name}
+    if spec:
+        from peghole.control.search import LissajousParams
+        from peghole.control.seed_profile import SEED_LISSAJOUS
+
+        if name != "lissajous":
+            raise SystemExit(f"pattern {pattern!r}: only lissajous takes :FX/FY or :seed")
+        a = LissajousParams().a_x_m if spec == "seed" else 0.006
+        lp = SEED_LISSAJOUS if spec == "seed" else LissajousParams(
+            a_x_m=a, a_y_m=a, omega_x_rad_s=2 * np.pi * float(spec.split("/")[0]),
+            omega_y_rad_s=2 * np.pi * float(spec.split("/")[1]))
+        sets["skill.search.lissajous"] = lp.model_dump()
+    return sets
+
+
+def run_one(args: tuple[dict, str] | tuple[dict, str, str]) -> dict:
+    params, pattern, controller = (*args, "ours")[:3]
     from peghole.cell.registry import load
+    from peghole.control.seed_profile import controller_skill_dict
 
     cell = load("insert")  # the insert cell of `peghole run --cell insert`
     t0 = time.perf_counter()
     p = params
     try:
         cfg = cell.configure(sets={
+            "skill": controller_skill_dict(controller),  # first: the settings below go on top of it
             "workpiece": p["workpiece"], "hole": p["hole"],
             "position_error_m": p["position_error_mm"] * 1e-3, "axis_error_deg": p["axis_error_deg"],
             "workcell.grasp.offset_m": p["grasp_offset_mm"] * 1e-3, "workcell.grasp.tilt_deg": p["grasp_tilt_deg"],
             "workcell.friction": p["friction"], "workcell.clearance_m": p["clearance_mm"] * 1e-3,
-            "skill.search.pattern": pattern, "start": p["start"], "record": p["record"]})
+            **pattern_sets(pattern), "start": p["start"], "record": p["record"]})
         out = cell.summary(cell.run(cfg, p["seed"]))
     except Exception as e:  # a crash is a failed trial, reported as such
         out = {"success": False, "failure_reason": f"crash: {type(e).__name__}: {e}", "search_s": float("nan"),
                "peak_force_n": float("nan"), "peak_true_force_n": float("nan"), "contact_real_time_factor": float("nan"),
                "contact_cpu_real_time_factor": float("nan"), "depth_mm": float("nan")}
-    out.update(params=params, pattern=pattern, trial_wall_s=time.perf_counter() - t0)
+    out.update(params=params, pattern=pattern, controller=controller, trial_wall_s=time.perf_counter() - t0)
     return out
+
+
+def machine() -> dict:
+    root = Path(__file__).resolve().parents[1]
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    git = ["git", "-C", str(root)]
+    commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = bool(subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                text=True).stdout.strip())
+    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
+            "loadavg_end": os.getloadavg()}
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -92,7 +128,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=100, help="trials per clearance (each run with both patterns)")
     ap.add_argument("--clearances", type=float, nargs="+", default=[0.5, 0.2], help="nominal clearances, mm")
-    ap.add_argument("--patterns", nargs="+", default=["lissajous", "spiral"])
+    ap.add_argument("--patterns", nargs="+", default=["lissajous", "spiral"],
+                    help="spiral, lissajous (as configured), lissajous:FX/FY (eq. 19 at FX / FY Hz, 6 mm) or "
+                         "lissajous:seed (seed_profile's eq. 19)")
+    ap.add_argument("--controller", choices=["ours", "seed"], default="ours",
+                    help="ours (the default SkillConfig) or seed 000's as published (control.seed_profile)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, help="write every trial and the summary here")
@@ -108,7 +148,7 @@ def main() -> None:
             node = node.setdefault(part, {})
         node[leaf] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
 
-    jobs = [(trial_params(i, c, args.seed) | overrides, p) for c in args.clearances for i in range(args.trials)
+    jobs = [(trial_params(i, c, args.seed) | overrides, p, args.controller) for c in args.clearances for i in range(args.trials)
             for p in args.patterns]
     t0 = time.perf_counter()
     rows: list[dict] = []
@@ -125,24 +165,29 @@ def main() -> None:
     wall = time.perf_counter() - t0
 
     table = {}
-    hdr = (f"{'clearance':>9} {'pattern':>9} {'n':>4} {'success':>8} {'search mean':>11} {'median':>7} {'max':>6} "
+    hdr = (f"{'clearance':>9} {'pattern':>20} {'n':>4} {'success':>8} {'search mean':>11} {'median':>7} {'max':>6} "
            f"{'peak f̂ mean/max':>16} {'peak f true mean/max':>21} {'RTF wall':>8} {'RTF cpu':>7}")
-    print(f"\n{len(jobs)} insertions in {wall:.0f} s on {args.workers} worker(s)\n" + hdr)
+    print(f"\n{len(jobs)} insertions in {wall:.0f} s on {args.workers} worker(s), controller {args.controller}\n" + hdr)
     for c in args.clearances:
         for p in args.patterns:
             sel = [r for r in rows if r["pattern"] == p and r["params"]["clearance_nominal_mm"] == c]
             s = summarize(sel)
             table[f"{c}mm/{p}"] = s
-            print(f"{c:>7.2f}mm {p:>9} {s['n']:>4} {100 * s['success_rate']:>7.1f}% {s['search_mean_s']:>10.2f}s "
+            print(f"{c:>7.2f}mm {p:>20} {s['n']:>4} {100 * s['success_rate']:>7.1f}% {s['search_mean_s']:>10.2f}s "
                   f"{s['search_median_s']:>6.2f}s {s['search_max_s']:>5.2f}s "
                   f"{s['peak_force_mean_n']:>7.1f} / {s['peak_force_max_n']:>5.1f} N "
                   f"{s['peak_true_force_mean_n']:>9.1f} / {s['peak_true_force_max_n']:>5.1f} N "
                   f"{s['rtf_wall_median']:>8.2f} {s['rtf_cpu_median']:>7.2f}")
             if s["failures"]:
-                print(f"{'':>20} failures: {s['failures']}")
+                print(f"{'':>31} failures: {s['failures']}")
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_kids_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"peak memory {peak_mb:.0f} MB (this process), {peak_kids_mb:.0f} MB (largest worker)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"summary": table, "trials": rows, "wall_s": wall}, indent=1, default=float))
+        args.json.write_text(json.dumps({"summary": table, "trials": rows, "wall_s": wall, "machine": machine(),
+                                         "controller": args.controller, "peak_rss_mb": peak_mb,
+                                         "peak_worker_rss_mb": peak_kids_mb}, indent=1, default=float))
 
 
 if __name__ == "__main__":
