@@ -105,6 +105,11 @@ class Pattern(str, Enum):
     spiral = "spiral"
 
 
+class Controller(str, Enum):
+    ours = "ours"
+    seed = "seed"
+
+
 @app.command()
 def insert(
     workpiece: str = typer.Option("panel", help="built-in part (panel, plate), a part YAML file or a STEP/IGES file"),
@@ -112,8 +117,10 @@ def insert(
     position_error_mm: float = typer.Option(3.0, help="the hole estimate is off by this, in the entry plane (mm)"),
     axis_error_deg: float = typer.Option(1.0, help="the estimated axis is tilted by this (deg)"),
     clearance_mm: float = typer.Option(0.5, help="diametral peg-hole clearance (mm)"),
-    pattern: Pattern = typer.Option(Pattern.spiral, help="search pattern: spiral (default, the more reliable here) "
-                                                         "or Lissajous"),
+    pattern: Pattern | None = typer.Option(None, help="search pattern: spiral or Lissajous (default: the "
+                                                      "controller's; ours: spiral, the more reliable here)"),
+    controller: Controller | None = typer.Option(None, help="ours (default) or seed: seed 000's controller as "
+                                                          "published (Table 1 gains, eq. 19, approach through eq. 13)"),
     seed: int = typer.Option(0, min=0, help="random seed: error directions, grasp, sensor noise"),
     config: Path | None = typer.Option(None, "--config", help="an insert-cell config YAML"),
     json_path: Path | None = typer.Option(None, "--json", help="write success, search_s, depth_mm, peak_force_n, "
@@ -126,8 +133,10 @@ def insert(
     insert cell of `peghole run --cell insert`). Exit status 1 when the peg was not inserted."""
     from peghole.run_cli import run_command
 
-    options = {"--workpiece": workpiece, "--hole": hole, "--position-error-mm": position_error_mm,
-               "--axis-error-deg": axis_error_deg, "--clearance-mm": clearance_mm, "--pattern": pattern.value}
+    options = {"--controller": None if controller is None else controller.value,  # first: the rest on top
+               "--workpiece": workpiece, "--hole": hole, "--position-error-mm": position_error_mm,
+               "--axis-error-deg": axis_error_deg, "--clearance-mm": clearance_mm,
+               "--pattern": None if pattern is None else pattern.value}
     run_command("insert", seed, config, out, json_path, [], options, {}, force)
 
 
@@ -162,6 +171,8 @@ def run(
     position_error_mm: float | None = typer.Option(None, help="insert: the hole estimate is off by this, mm"),
     axis_error_deg: float | None = typer.Option(None, help="insert: the estimated axis is tilted by this, deg"),
     pattern: Pattern | None = typer.Option(None, help="insert: search pattern"),
+    controller: Controller | None = typer.Option(None, help="arm, insert: ours or seed (seed 000's controller as "
+                                                          "published; sets the whole skill section)"),
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
     segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
@@ -179,7 +190,8 @@ def run(
     what was asked (every peg inserted, every hole localized); 1: it did not; 2: bad input."""
     from peghole.run_cli import run_command
 
-    options = {"--workpiece": workpiece, "--clearance-mm": clearance_mm, "--light": None if light is None else light.value,
+    options = {"--controller": None if controller is None else controller.value,  # first: the rest on top
+               "--workpiece": workpiece, "--clearance-mm": clearance_mm, "--light": None if light is None else light.value,
                "--views": views, "--hand-eye": hand_eye, "--hole": hole, "--position-error-mm": position_error_mm,
                "--axis-error-deg": axis_error_deg, "--pattern": None if pattern is None else pattern.value,
                "--renderer": renderer, "--segmenter": segmenter, "--placement": placement, "--distractors": distractors,

@@ -48,6 +48,18 @@ def mm(v: float) -> float:
     return float(v) * 1e-3
 
 
+def controller_skill(name: str) -> dict:
+    """``--controller ours|seed``: the whole ``skill`` section of that controller
+    (``peghole.control.seed_profile``; imported only when the option is given)."""
+    from peghole.control.seed_profile import controller_skill_dict
+
+    return controller_skill_dict(name)
+
+
+_CONTROLLER_HELP = ("ours (the default skill settings) or seed (seed 000 as published: Table 1 gains, eq. 19, the "
+                    "approach through the admittance); it sets the whole skill section, other options go on top")
+
+
 @dataclass(frozen=True)
 class Cell:
     name: str
@@ -154,7 +166,8 @@ CELLS: dict[str, Cell] = {
         _model("peghole.cell.cycle_config:CycleJob"), _lazy(f"{_C}:arm_run"), _lazy(f"{_C}:arm_record"),
         _lazy(f"{_C}:arm_summary"), _lazy(f"{_C}:arm_show"), _lazy(f"{_C}:arm_write"), _lazy(f"{_C}:arm_success"),
         _lazy(f"{_C}:arm_hole_names"),
-        options={"--workpiece": Option("scene.workpiece"), "--resting-face": Option("scene.resting_face"),
+        options={"--controller": Option("skill", controller_skill, _CONTROLLER_HELP),
+                 "--workpiece": Option("scene.workpiece"), "--resting-face": Option("scene.resting_face"),
                  "--clearance-mm": Option("workcell.clearance_m", mm),
                  "--light": Option("camera.light"), "--views": Option("scan.n_views"),
                  "--hand-eye": Option("hand_eye.mode"), "--calibration": Option("hand_eye.calibration_file", str),
@@ -165,7 +178,8 @@ CELLS: dict[str, Cell] = {
         _model("peghole.cell.insert_job:InsertJob"), _lazy(f"{_C}:insert_run"), _lazy(f"{_C}:insert_record"),
         _lazy(f"{_C}:insert_summary"), _lazy(f"{_C}:insert_show"), _lazy(f"{_C}:insert_write"),
         lambda r: bool(r.success), lambda cfg: [cfg.hole or _lazy(f"{_C}:first_hole")(cfg.workpiece)],
-        options={"--workpiece": Option("workpiece"), "--hole": Option("hole"),
+        options={"--controller": Option("skill", controller_skill, _CONTROLLER_HELP),
+                 "--workpiece": Option("workpiece"), "--hole": Option("hole"),
                  "--position-error-mm": Option("position_error_m", mm), "--axis-error-deg": Option("axis_error_deg"),
                  "--clearance-mm": Option("workcell.clearance_m", mm), "--pattern": Option("skill.search.pattern")}),
     "gantry": Cell(
