@@ -71,8 +71,9 @@ def pattern_sets(pattern: str) -> dict:
     return sets
 
 
-def run_one(args: tuple[dict, str] | tuple[dict, str, str]) -> dict:
-    params, pattern, controller = (*args, "ours")[:3]
+def run_one(args: tuple) -> dict:
+    """One trial: (params, pattern[, controller[, config sets]])."""
+    params, pattern, controller, extra = [*args, *["ours", {}][len(args) - 2:]]
     from peghole.cell.registry import load
     from peghole.control.seed_profile import controller_skill_dict
 
@@ -86,7 +87,7 @@ def run_one(args: tuple[dict, str] | tuple[dict, str, str]) -> dict:
             "position_error_m": p["position_error_mm"] * 1e-3, "axis_error_deg": p["axis_error_deg"],
             "workcell.grasp.offset_m": p["grasp_offset_mm"] * 1e-3, "workcell.grasp.tilt_deg": p["grasp_tilt_deg"],
             "workcell.friction": p["friction"], "workcell.clearance_m": p["clearance_mm"] * 1e-3,
-            **pattern_sets(pattern), "start": p["start"], "record": p["record"]})
+            **pattern_sets(pattern), "start": p["start"], "record": p["record"], **extra})
         out = cell.summary(cell.run(cfg, p["seed"]))
     except Exception as e:  # a crash is a failed trial, reported as such
         out = {"success": False, "failure_reason": f"crash: {type(e).__name__}: {e}", "search_s": float("nan"),
@@ -139,16 +140,15 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                     help="override a job setting, e.g. skill.search.spiral.speed_m_s=0.02 (repeatable)")
     args = ap.parse_args()
-    overrides: dict = {}
+    overrides: dict = {}  # a trial's draw (friction=0.3, ...)
+    config_sets: dict = {}  # any job config field by its dotted path, on top of the trial's own sets
+    param_names = set(trial_params(0, 0.5, 0))
     for item in args.set:
         key, _, value = item.partition("=")
-        node = overrides
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
+        v = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
+        (overrides if key in param_names else config_sets)[key] = v
 
-    jobs = [(trial_params(i, c, args.seed) | overrides, p, args.controller) for c in args.clearances for i in range(args.trials)
+    jobs = [(trial_params(i, c, args.seed) | overrides, p, args.controller, config_sets) for c in args.clearances for i in range(args.trials)
             for p in args.patterns]
     t0 = time.perf_counter()
     rows: list[dict] = []

@@ -21,9 +21,12 @@ class _Cfg(BaseModel):
 
 
 def _default_admittance() -> AdmittanceGains:
-    # Table 1 (M 15, D 30, K 45/45/150 N/m; 0.5, 1, 1.5 rotational) bounces on the simulated FR3:
-    # its joint impedance is ~30-40 kN/m at the tip, and the loop through the observer needs
-    # D ≳ k_servo / bandwidth. Laterally, 45 N/m is stalled by friction (μF ≈ 0.6-1.2 N against
+    # Table 1 (M 15, D 30, K 45/45/150 N/m; 0.5, 1, 1.5 rotational) bounces on the simulated FR3
+    # (measured, benchmarks/table1_bounce.py, docs/architecture.md "The seed's controller as
+    # published"): the joint impedance is 7.9 kN/m at the tip along the axis (panel h1), and the
+    # contact loop through it, eq. 20 and the observer (control.contact_loop) has ζ = 0.031 at
+    # 3.7 Hz with Table 1 (ours: 0.48 at 13 Hz); ζ = 0.3 would need D_z ≈ 217 N·s/m at M_z 15 kg.
+    # The first touch launches the peg: 2 lift-offs in 1.1 s, 83 % of it out of contact. Laterally, 45 N/m is stalled by friction (μF ≈ 0.6-1.2 N against
     # 45 N/m × 6 mm); along z, 150 N/m turns "a few mm under" into < 1 N, too close to the
     # observer's residual. So: 1000 N/m (3 mm under the surface = 3 N), D = 100 N·s/m, a light
     # virtual mass for a quick drop into the hole; rotation soft (3 N·m/rad) so the peg aligns.
