@@ -16,6 +16,11 @@ What it does not give, and what this profile therefore takes from elsewhere (eac
 the Lissajous amplitudes and frequencies, the contact threshold and how many millimetres "some"
 is. Everything the paper does not describe (pauses over a possible hole, local spirals, limits,
 timeouts) stays as ours: the profile changes the controller, not the skill's safety net.
+
+Measured on the nominal simulated FR3 (docs/architecture.md, "The seed's controller as
+published"): 1 of 20 draws inserted at 0.5 mm (ours: 20 of 20 with the spiral); 12 approaches
+did not settle, 7 searches lost contact — Table 1's contact loop has ζ = 0.031 at the FR3's
+7.9 kN/m tip stiffness (``control.contact_loop``), and the first touch launches the peg.
 """
 
 from __future__ import annotations
