@@ -18,9 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -30,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from peghole.campaign.execute import provenance  # noqa: E402
 
 HOLES = ("h1", "h2", "h3")
 
@@ -97,16 +97,6 @@ def run_one(args: tuple) -> dict:
     return out
 
 
-def machine() -> dict:
-    root = Path(__file__).resolve().parents[1]
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    git = ["git", "-C", str(root)]
-    commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                text=True).stdout.strip())
-    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
-            "loadavg_end": os.getloadavg()}
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -150,6 +140,7 @@ def main() -> None:
 
     jobs = [(trial_params(i, c, args.seed) | overrides, p, args.controller, config_sets) for c in args.clearances for i in range(args.trials)
             for p in args.patterns]
+    info = provenance(Path(__file__).resolve().parents[1])
     t0 = time.perf_counter()
     rows: list[dict] = []
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
@@ -185,7 +176,7 @@ def main() -> None:
     print(f"peak memory {peak_mb:.0f} MB (this process), {peak_kids_mb:.0f} MB (largest worker)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"summary": table, "trials": rows, "wall_s": wall, "machine": machine(),
+        args.json.write_text(json.dumps({"summary": table, "trials": rows, "wall_s": wall, "machine": info | {"loadavg_end": os.getloadavg()},
                                          "controller": args.controller, "peak_rss_mb": peak_mb,
                                          "peak_worker_rss_mb": peak_kids_mb}, indent=1, default=float))
 

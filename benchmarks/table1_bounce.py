@@ -26,9 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from peghole.campaign.execute import provenance  # noqa: E402
 from peghole.control.contact_loop import bounce_metrics, damping_for, dominant_pole, tip_stiffness  # noqa: E402
 from peghole.control.seed_profile import SEED_PRESS_DEPTH_M, controller_config, table1_gains  # noqa: E402
 from peghole.control.skill import PHASES, SkillConfig  # noqa: E402
@@ -129,15 +128,6 @@ def plot(rows: list[dict], path: Path, window: float) -> None:
     plt.close(fig)
 
 
-def machine() -> dict:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True).stdout.strip())
-    return {"commit": commit + ("+dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
-            "loadavg_start": os.getloadavg()}
 
 
 def main() -> None:
@@ -153,7 +143,7 @@ def main() -> None:
                     "timeout ends it): what the bounce does over a whole search")
     ap.add_argument("--out", type=Path, default=Path("runs/table1_bounce"))
     args = ap.parse_args()
-    meta = machine()
+    meta = provenance(ROOT)
     t0 = time.perf_counter()
     rows = [run_controller(c, args) for c in args.controllers]
     wall = time.perf_counter() - t0
