@@ -49,10 +49,12 @@ args_verbose = False
 
 
 def seed_config(job: LocalizeJob) -> LocalizeJob:
+    """The same job with seed 000's Algorithm 1 (peghole.perception.seed_profile: camera-0
+    anchoring, FPFH + RANSAC + ICP, holes from the CAD)."""
+    from peghole.perception.seed_profile import seed_config as seed_perception
+
     j = job.model_copy(deep=True)
-    j.perception.reconstruct.anchor = "view0"
-    j.perception.localize.holes.enabled = False
-    j.perception.localize.global_method = "ransac"
+    j.perception = seed_perception(job.perception)
     return j
 
 
