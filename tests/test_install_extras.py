@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCKED = ("mujoco", "pinocchio", "franky_sim", "franky", "torch", "ray", "pyrealsense2", "rerun", "OCP")
@@ -31,6 +32,7 @@ def _run(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
                           cwd=tmp_path, timeout=600)
 
 
+@pytest.mark.slow
 def test_perception_alone_without_the_simulation(tmp_path):
     """A simulated 4-view scan of the plate (ray cast here, in the test process), saved as one
     cloud in millimetres, is found by a peghole that cannot import MuJoCo, Pinocchio, torch or Ray."""

@@ -86,6 +86,7 @@ def test_force_traces_hold_the_components_and_the_plot_the_peaks(insertion):
     assert all(f.stat().st_size > 20_000 for f in files)
 
 
+@pytest.mark.slow
 def test_video_frames_match_the_simulated_duration(insertion, tmp_path):
     import cv2
 
@@ -110,6 +111,7 @@ def test_video_frames_match_the_simulated_duration(insertion, tmp_path):
     assert not (video.parent / f".{video.name}.part.mp4").exists()
 
 
+@pytest.mark.slow
 def test_insert_recording_has_the_robot_the_part_and_the_forces(insertion, tmp_path):
     from peghole.cell.recording import write_recording
 
