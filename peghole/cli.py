@@ -36,6 +36,11 @@ class World(str, Enum):
     hard = "hard"
 
 
+class Registration(str, Enum):
+    ours = "ours"
+    seed = "seed"
+
+
 
 
 @app.command()
@@ -69,6 +74,8 @@ def localize(
     hand_eye_error_deg: float | None = typer.Option(None, help="RMS rotation error of the believed hand-eye (deg)"),
     world: World | None = typer.Option(None, help="simulated world: nominal, or hard (D435 flying pixels, IR "
                                                   "shadows, bias, temporal noise, dropouts; tilted table and part)"),
+    registration: Registration | None = typer.Option(None, help="simulated scan: ours (default) or seed (seed 000's "
+                                                     "Algorithm 1 as published; sets the whole perception section)"),
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
     json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON (- for stdout)"),
     out: Path | None = typer.Option(None, "--out", "--save", help="the run folder: clouds (PLY), effective config "
@@ -82,6 +89,13 @@ def localize(
     if cloud is not None or not views.lstrip("-").isdigit():
         from peghole.localize_cli import localize_file_command
 
+        if registration is not None:
+            from peghole.cli_common import fail
+            from peghole.errors import ConfigError
+
+            fail(ConfigError("--registration is an option of the simulated scan; for a recorded scan set the "
+                             "perception section in --config"))
+
         localize_file_command(workpiece, cloud, None if views.isdigit() else Path(views), units, roi, intrinsics,
                               seed, config, json_path, out, force)
         return
@@ -92,7 +106,8 @@ def localize(
         from peghole.errors import ConfigError
 
         fail(ConfigError(f"--seed {seed}: a seed is a non-negative integer"))
-    options = {"--workpiece": workpiece, "--views": int(views), "--light": None if light is None else light.value,
+    options = {"--registration": None if registration is None else registration.value,  # first: the rest on top
+               "--workpiece": workpiece, "--views": int(views), "--light": None if light is None else light.value,
                "--max-offset-mm": max_offset_mm, "--max-yaw-deg": max_yaw_deg, "--fabrication-mm": fabrication_mm,
                "--hand-eye-error-mm": hand_eye_error_mm, "--hand-eye-error-deg": hand_eye_error_deg,
                "--placement": placement, "--distractors": distractors, "--faces": faces, "--resting-face": resting_face,
@@ -173,6 +188,8 @@ def run(
     pattern: Pattern | None = typer.Option(None, help="insert: search pattern"),
     controller: Controller | None = typer.Option(None, help="arm, insert: ours or seed (seed 000's controller as "
                                                           "published; sets the whole skill section)"),
+    registration: Registration | None = typer.Option(None, help="arm, localize: ours or seed (seed 000's Algorithm 1 "
+                                                     "as published; sets the whole perception section)"),
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
     segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
@@ -191,6 +208,7 @@ def run(
     from peghole.run_cli import run_command
 
     options = {"--controller": None if controller is None else controller.value,  # first: the rest on top
+               "--registration": None if registration is None else registration.value,
                "--workpiece": workpiece, "--clearance-mm": clearance_mm, "--light": None if light is None else light.value,
                "--views": views, "--hand-eye": hand_eye, "--hole": hole, "--position-error-mm": position_error_mm,
                "--axis-error-deg": axis_error_deg, "--pattern": None if pattern is None else pattern.value,

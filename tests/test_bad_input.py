@@ -87,6 +87,11 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     # --- peghole run: cells and their options
     ("unknown-cell", ["run", "--cell", "nope"], 2, ["unknown cell 'nope'", "arm"]),
     ("gantry-views", ["run", "--cell", "gantry", "--views", "4"], 2, ["--views is not an option of the gantry cell"]),
+    ("gantry-registration", ["run", "--cell", "gantry", "--registration", "seed"], 2,
+     ["--registration is not an option of the gantry cell"]),
+    ("registration-theirs", ["localize", "--registration", "theirs"], 2, ["'theirs' is not one of"]),
+    ("registration-recorded", ["localize", "--cloud", "empty.ply", "--registration", "seed"], 2,
+     ["--registration is an option of the simulated scan"]),
     ("gantry-workpiece", ["run", "--cell", "gantry", "--workpiece", "plate"], 2, ["--workpiece is not an option"]),
     ("gantry-light", ["run", "--cell", "gantry", "--light", "dim"], 2, ["--light is not an option"]),
     ("gantry-clearance", ["run", "--cell", "gantry", "--clearance-mm", "0.2"], 2, ["--clearance-mm is not an option"]),

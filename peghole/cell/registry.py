@@ -56,6 +56,18 @@ def controller_skill(name: str) -> dict:
     return controller_skill_dict(name)
 
 
+def registration_perception(name: str) -> dict:
+    """``--registration ours|seed``: the whole ``perception`` section of that localization
+    (``peghole.perception.seed_profile``; imported only when the option is given)."""
+    from peghole.perception.seed_profile import registration_perception_dict
+
+    return registration_perception_dict(name)
+
+
+_REGISTRATION_HELP = ("ours (the default perception settings) or seed (seed 000's Algorithm 1 as published: the "
+                      "views in camera 1's frame, FPFH + RANSAC + ICP, holes from the CAD); it sets the whole "
+                      "perception section, other options go on top")
+
 _CONTROLLER_HELP = ("ours (the default skill settings) or seed (seed 000 as published: Table 1 gains, eq. 19, the "
                     "approach through the admittance); it sets the whole skill section, other options go on top")
 
@@ -167,6 +179,7 @@ CELLS: dict[str, Cell] = {
         _lazy(f"{_C}:arm_summary"), _lazy(f"{_C}:arm_show"), _lazy(f"{_C}:arm_write"), _lazy(f"{_C}:arm_success"),
         _lazy(f"{_C}:arm_hole_names"),
         options={"--controller": Option("skill", controller_skill, _CONTROLLER_HELP),
+                 "--registration": Option("perception", registration_perception, _REGISTRATION_HELP),
                  "--workpiece": Option("scene.workpiece"), "--resting-face": Option("scene.resting_face"),
                  "--clearance-mm": Option("workcell.clearance_m", mm),
                  "--light": Option("camera.light"), "--views": Option("scan.n_views"),
@@ -199,7 +212,8 @@ CELLS: dict[str, Cell] = {
         _model("peghole.config:LocalizeJob"), _lazy(f"{_C}:localize_run"), _lazy(f"{_C}:localize_record"),
         _lazy(f"{_C}:localize_summary"), _lazy(f"{_C}:localize_show"), _lazy(f"{_C}:localize_write"),
         _lazy(f"{_C}:localize_success"), _lazy(f"{_C}:localize_hole_names"),
-        options={"--workpiece": Option("scene.workpiece"), "--views": Option("scan.n_views"),
+        options={"--registration": Option("perception", registration_perception, _REGISTRATION_HELP),
+                 "--workpiece": Option("scene.workpiece"), "--views": Option("scan.n_views"),
                  "--light": Option("camera.light"), "--max-offset-mm": Option("scene.max_offset_m", mm),
                  "--max-yaw-deg": Option("scene.max_yaw_deg"), "--fabrication-mm": Option("scene.fabrication_m", mm),
                  "--placement": Option("scene.placement"), "--distractors": Option("scene.distractors"),
