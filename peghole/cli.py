@@ -170,7 +170,7 @@ def run(
     distractors: int | None = typer.Option(None, help="arm, localize (with --placement anywhere): other objects on "
                                                       "the table"),
     faces: str | None = typer.Option(None, help="localize, with --placement anywhere: own or any_stable (any stable face)"),
-    world: World | None = typer.Option(None, help="localize: simulated world, nominal or hard (issue #18)"),
+    world: World | None = typer.Option(None, help="arm, localize: simulated world, nominal or hard (issue #18)"),
     resting_face: str | None = typer.Option(None, "--resting-face", help="arm, localize: the face the part lies on: top, "
                                             "bottom, +x, ..., or a stable pose index (default: the part's own)"),
     force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),

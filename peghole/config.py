@@ -108,15 +108,75 @@ class SceneConfig(_Cfg):
         return self
 
 
+class KinematicErrors(_Cfg):
+    """The geometry errors of an uncalibrated arm (a switch of ``WorldConfig``; drawn and applied by
+    ``robots.kinematic_errors``).
+
+    Sizes: geometric parameter errors (joint zero offsets, link lengths) make up most of an
+    uncalibrated arm's absolute positioning error (Judd & Knasinski, IEEE Trans. Robot. Autom.
+    6(1), 1990; Mooring, Roth & Driels, "Fundamentals of Manipulator Calibration", 1991); issue #18
+    puts an uncalibrated FR3 at about 0.5-1 mm at the flange. The per-parameter sizes below are
+    our estimate, chosen so that the flange error over random configurations is in that band:
+    ``flange_errors`` over 20 drawn arms x 100 random configurations within the joint limits gives
+    an RMS of 0.75 mm (single arms 0.48-1.17 mm; joint offsets alone 0.49 mm, link errors alone
+    0.53 mm) and 0.08 deg RMS of flange rotation (tests/test_kinematic_errors.py asserts 0.5-1.0 mm)."""
+
+    enabled: bool | None = Field(None, description="None: the world's default; the simulated arm's joints and "
+                                 "links off the nominal model the controller uses")
+    joint_offset_deg: float = Field(0.03, ge=0, le=1.0, description="std of each joint's zero offset (deg): "
+                                    "0.52 mrad, a 0.26 mm error at 0.5 m (estimate, sized to the flange band)")
+    link_offset_m: float = Field(0.00012, ge=0, le=0.002, description="std of each axis of each link offset "
+                                 "error (m): lengths and lateral offsets of the 7 links (estimate, sized to the "
+                                 "flange band)")
+
+    def on(self, default: bool) -> bool:
+        return default if self.enabled is None else bool(self.enabled)
+
+
+class ContactWorld(_Cfg):
+    """The hard world's contact in the arm cycle (issue #18), each a switch (None: the world's
+    default). The hole modules have no chamfer in either world (``sim.modules``: the bore is a
+    sharp-edged ring of boxes), so a hole chamfer has no switch; burrs, rough walls and a peg
+    slipping in the grasp are not modelled (they need new contact geometry and a grasp joint)."""
+
+    sharp_peg: bool | None = Field(None, description="None: the world's default; the peg's tip edge only "
+                                   "broken (peg_chamfer_m) instead of the nominal 0.5 mm x 45 deg chamfer "
+                                   "(workcell.chamfer_m) that lets it self-centre on the rim")
+    peg_chamfer_m: float = Field(0.0001, gt=0, le=0.0005, description="the broken edge of a turned pin that was "
+                                 "not chamfered, 0.1 mm (estimate; the frustum mesh needs a positive size)")
+    friction: bool | None = Field(None, description="None: the world's default; the peg-part friction drawn in "
+                                  "friction_range instead of the cycle's own (0.1-0.4)")
+    friction_range: tuple[float, float] = Field((0.1, 0.6), description="steel on steel or aluminium, lubricated "
+                                                "(~0.1) to dry and clean (~0.6): the range of handbook friction "
+                                                "tables, issue #18's 0.1-0.6")
+    tight_clearance: bool | None = Field(None, description="None: the world's default; the diametral peg-hole "
+                                         "clearance clearance_m instead of workcell.clearance_m (0.5 mm)")
+    clearance_m: float = Field(0.0001, gt=0, lt=0.001, description="0.1 mm diametral (issue #18; a close sliding "
+                                "fit, still ~3x an ISO 286 H7/g6 fit's largest clearance on 10 mm, 29 um)")
+
+    @model_validator(mode="after")
+    def _range(self):
+        lo, hi = self.friction_range
+        if not 0.0 < lo <= hi <= 1.5:
+            raise ValueError(f"friction_range {self.friction_range}: give 0 < low <= high <= 1.5")
+        return self
+
+
 class WorldConfig(_Cfg):
     """How hard the simulated world is (issue #18). ``profile``: ``nominal`` — today's world (the
     D435-like noise of ``CameraConfig`` alone, a level table); ``hard`` — every effect below on.
     Each switch left at None follows the profile; set it (true/false) to override, e.g.
     ``--set world.camera.ir_shadow=false`` or ``world.table_tilt=true`` on a nominal world.
-    Magnitudes and their sources: ``sensors.artifacts.D435Artifacts`` (camera) and below (scene)."""
+    Magnitudes and their sources: ``sensors.artifacts.D435Artifacts`` (camera), below (scene),
+    ``KinematicErrors`` (the arm's geometry) and ``ContactWorld`` (the
+    contact). The arm and contact effects act in the arm cycle (``peghole run``); the localize
+    cell has no arm and no contact and uses the camera and scene ones."""
 
     profile: Literal["nominal", "hard"] = "nominal"
     camera: D435Artifacts = D435Artifacts()
+    robot: KinematicErrors = Field(default_factory=KinematicErrors, description="the simulated arm's uncalibrated "
+                                   "geometry (the controller's model stays nominal)")
+    contact: ContactWorld = Field(default_factory=ContactWorld)
     table_tilt: bool | None = Field(None, description="None: the profile's default; the table plane tilted about a "
                                     "random horizontal axis through the nominal place")
     table_tilt_max_deg: float = Field(1.0, ge=0, le=10, description="tilt uniform in [0, this]: a workshop table "
@@ -141,6 +201,43 @@ class WorldConfig(_Cfg):
         """Largest part tilt in effect (0 when off)."""
         on = self.hard() if self.part_tilt is None else self.part_tilt
         return self.part_tilt_max_deg if on else 0.0
+
+    def _on(self, switch: bool | None) -> bool:
+        return self.hard() if switch is None else bool(switch)
+
+    def kinematic_errors(self) -> KinematicErrors | None:
+        """The arm's geometry errors in effect (None when off)."""
+        return self.robot if self.robot.on(self.hard()) else None
+
+    def peg_chamfer_m(self, nominal: float) -> float:
+        """The peg's tip chamfer in effect (``nominal`` when sharp_peg is off)."""
+        return self.contact.peg_chamfer_m if self._on(self.contact.sharp_peg) else nominal
+
+    def friction_range(self, nominal: tuple[float, float]) -> tuple[float, float]:
+        """The range the peg-part friction is drawn in (``nominal`` when the switch is off)."""
+        return tuple(self.contact.friction_range) if self._on(self.contact.friction) else tuple(nominal)
+
+    def clearance_m(self, nominal: float) -> float:
+        """The diametral peg-hole clearance in effect (``nominal`` when tight_clearance is off)."""
+        return self.contact.clearance_m if self._on(self.contact.tight_clearance) else nominal
+
+    def effects(self) -> dict[str, bool]:
+        """Every switch of the world as it resolves (the report's list of what was on)."""
+        from peghole.sensors.artifacts import SWITCHES
+
+        art = self.camera_artifacts()
+        return ({f"camera.{k}": bool(getattr(art, k)) for k in SWITCHES}
+                | {"table_tilt": self.table_tilt_deg() > 0, "part_tilt": self.part_tilt_deg() > 0,
+                   "robot.enabled": self.kinematic_errors() is not None,
+                   "contact.sharp_peg": self._on(self.contact.sharp_peg),
+                   "contact.friction": self._on(self.contact.friction),
+                   "contact.tight_clearance": self._on(self.contact.tight_clearance)})
+
+
+#: every switch of WorldConfig by its --set path (the ablation's rows: each one alone on)
+WORLD_SWITCHES = ("camera.flying_pixels", "camera.ir_shadow", "camera.depth_bias", "camera.temporal_noise",
+                  "camera.dropouts", "table_tilt", "part_tilt", "robot.enabled", "contact.sharp_peg",
+                  "contact.friction", "contact.tight_clearance")
 
 
 class ScanPlanConfig(_Cfg):

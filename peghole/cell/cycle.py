@@ -36,7 +36,7 @@ from peghole.control.motion import ik, ik_any
 from peghole.errors import PegholeError, RobotError
 
 #: independent random streams of one cycle, by purpose
-_STREAMS = ("placement", "fabrication", "hand_eye", "camera", "cell", "grasp", "friction")
+_STREAMS = ("placement", "fabrication", "hand_eye", "camera", "cell", "grasp", "friction", "tilt", "kinematics")
 
 
 @dataclass
@@ -187,6 +187,10 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     # the scan and perception settings still at their defaults, derived from the part
     scan_cfg, perception_cfg, _ = derive(workpiece, job.camera, job.scene, job.scan, job.perception)
     job = job.model_copy(update={"scan": scan_cfg, "perception": perception_cfg})
+    if hardware is None:  # the hard world's contact (sharp peg, friction range, clearance), when switched on
+        from peghole.cell.cycle_world import contact_job
+
+        job = contact_job(job)
     sc = job.scene
     T_nom, T_rest = nominal_pose(workpiece, sc), own_rest(workpiece)
     t = time.perf_counter()
@@ -201,16 +205,25 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
             others = random_distractors(rng["placement"], sc.distractors, T_nom, sc.max_offset_m, T_true,
                                         footprint_radius(workpiece, T_true), sc.table_z_m)
         part = fabricate(workpiece, rng["fabrication"], sc.fabrication_m)
+        from peghole.cell.cycle_world import arm_kinematics, tilted_placement
+
+        # the hard world: the table and the part tilted, an uncalibrated arm (each drawn only when on)
+        T_true, T_table, others, world_draws = tilted_placement(job.world, T_true, T_nom, sc.table_z_m, rng["tilt"],
+                                                                others)
+        kin, kin_draws = arm_kinematics(job.world, rng["kinematics"])
         if job.friction is None:
             job = job.model_copy(deep=True)
             job.friction = float(rng["friction"].uniform(*job.friction_range))
         draws = {"offset_mm": [round(float(v), 2) for v in (T_true[:2, 3] - T_nom[:2, 3]) * 1e3],
                  "yaw_deg": round(float(np.degrees(yaw_on_table(T_true, T_rest) - yaw_on_table(T_nom, T_rest))), 2),
-                 "friction": round(job.friction, 3), "light": job.camera.light}
+                 "friction": round(job.friction, 3), "light": job.camera.light,
+                 "world": {"profile": job.world.profile, **world_draws, **kin_draws}}
+        hard = {"kinematics": kin, "T_base_table": T_table}
         if job.hand_eye.mode == "calibrate":  # on the empty table, before the part arrives (it lies 3 m away)
-            arm = SimArm(job, part, spatial.transform_from(p=[3.0, 0.0, sc.table_z_m - 1.0]), rng["cell"], rng["camera"])
+            arm = SimArm(job, part, spatial.transform_from(p=[3.0, 0.0, sc.table_z_m - 1.0]), rng["cell"], rng["camera"],
+                         **hard)
         else:
-            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], others=others)
+            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], others=others, **hard)
         arm.T_flange_cam_true = true_hand_eye(arm.T_flange_cam_true, job.hand_eye, rng["hand_eye"])
         truth = {h.name: h.transformed(T_true) for h in part.holes}
     else:  # a real cell: where the part lies is for perception to say
@@ -230,7 +243,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         arm.phase("calibration", None, t_cal0)
         if hardware is None:  # now the part is put down; the arm and its clock go on
             cal = arm
-            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t, others=others)
+            arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t, others=others, **hard)
             arm.T_flange_cam_true, arm.timeline, arm.sim_wall = cal.T_flange_cam_true, cal.timeline, cal.sim_wall
     if hardware is None:
         T_true_mount = arm.T_flange_cam_true

@@ -48,10 +48,15 @@ class SimArm(_Timeline):
     joint interface, the camera ray cast from the true pose."""
 
     def __init__(self, job: CycleJob, part_true: Workpiece, T_base_part: np.ndarray, rng_cell, rng_camera,
-                 q0: np.ndarray | None = None, t0: float = 0.0, others: list | None = None) -> None:
+                 q0: np.ndarray | None = None, t0: float = 0.0, others: list | None = None, kinematics=None,
+                 T_base_table: np.ndarray | None = None) -> None:
+        """``kinematics``: the simulated arm's own geometry (an uncalibrated arm,
+        ``robots.kinematic_errors.ArmKinematics``; None: nominal), the same for every workcell built;
+        ``T_base_table``: the table the camera sees (its top at z = 0; None: level at table_z_m)."""
         from peghole.robots import Q_HOME
 
         super().__init__()
+        self.kinematics, self.T_base_table = kinematics, T_base_table
         self.others = list(others or [])  # (mesh, T_base_object): objects the camera sees (not simulated in MuJoCo)
         self.job, self.part, self.T_base_part, self.rng, self.rng_camera = job, part_true, T_base_part, rng_cell, rng_camera
         self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME if q0 is None else q0, t0=t0)
@@ -65,7 +70,7 @@ class SimArm(_Timeline):
         if self.job.friction is not None:
             wcfg.friction = self.job.friction
         cell = Workcell(self.part, hole_name, wcfg, self.rng, T_base_part=self.T_base_part,
-                        T_flange_tip_true=T_flange_tip_true)
+                        T_flange_tip_true=T_flange_tip_true, kinematics=self.kinematics)
         cell.reset(q, t0)
         return cell
 
@@ -133,17 +138,23 @@ class SimArm(_Timeline):
     def capture(self, T_flange_cam: np.ndarray):
         """Ray cast from where the camera really is (the simulated flange and the true mount); the
         view carries where the cell believes it is (kinematics at the measured joints, believed
-        hand-eye)."""
+        hand-eye). In the hard world the D435's artifacts come around the camera's own noise."""
+        from peghole.sensors.artifacts import apply_artifacts
         from peghole.sensors.camera import View
 
         if self._camera is None:
             self._camera = camera_scene(self.part, self.T_base_part, self.job.scene.table_z_m, self.job.camera,
-                                        self.others)
+                                        self.others, self.T_base_table)
         scene, K = self._camera
         T_cam_true = self.cell.true_flange_pose() @ self.T_flange_cam_true
         T_cam_believed = self.model_free.fk(self.q, "flange") @ T_flange_cam
         depth, cos, _ = scene.render(T_cam_true, K)
-        return View(self.job.camera.noisy(depth, cos, K.fx, self.rng_camera), K, T_cam_believed)
+        cam, art = self.job.camera, self.job.world.camera_artifacts()
+        if art.any():
+            img = apply_artifacts(depth, cos, K.fx, art, self.rng_camera, lambda z: cam.noisy(z, cos, K.fx, self.rng_camera))
+        else:
+            img = cam.noisy(depth, cos, K.fx, self.rng_camera)
+        return View(img, K, T_cam_believed)
 
     def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
         """The fingers close (the arm holds still) and the peg is in the hand as the slot left it
@@ -258,9 +269,10 @@ def grasp_from_rack(T_flange_tcp: np.ndarray, stickout_m: float, rc: RackConfig,
 
 
 def camera_scene(part: Workpiece, T_base_part: np.ndarray, table_z_m: float, camera: CameraConfig,
-                 others: list | None = None):
+                 others: list | None = None, T_base_table: np.ndarray | None = None):
     """The ray-cast world of the simulated camera (table + the fabricated part + ``others``, the
-    distractors as (mesh, T_base_object)) and its intrinsics."""
+    distractors as (mesh, T_base_object)) and its intrinsics. ``T_base_table``: the table's pose,
+    its top at z = 0 (a tilted table); None: level at ``table_z_m``."""
     import trimesh
 
     from peghole.sensors.camera import Intrinsics
@@ -268,7 +280,8 @@ def camera_scene(part: Workpiece, T_base_part: np.ndarray, table_z_m: float, cam
 
     rs = RaycastScene()
     table = trimesh.creation.box((2.0, 2.0, 0.05))
-    rs.add(table.vertices, table.faces, spatial.transform_from(p=[0.5, 0.0, table_z_m - 0.025]), "table")
+    T_table = spatial.transform_from(p=[0.0, 0.0, table_z_m]) if T_base_table is None else T_base_table
+    rs.add(table.vertices, table.faces, T_table @ spatial.transform_from(p=[0.5, 0.0, -0.025]), "table")
     rs.add(part.mesh.vertices, part.mesh.faces, T_base_part, "part")
     for k, (mesh, T) in enumerate(others or []):
         rs.add(mesh.vertices, mesh.faces, T, f"distractor{k}")

@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from peghole.config import CameraConfig, PerceptionConfig, PoseError, ScanPlanConfig, SceneConfig, _Cfg
+from peghole.config import CameraConfig, PerceptionConfig, PoseError, ScanPlanConfig, SceneConfig, WorldConfig, _Cfg
 from peghole.control.skill_config import SkillConfig
 from peghole.sim.workcell import WorkcellConfig
 
@@ -103,6 +103,9 @@ class CycleJob(_Cfg):
     rack: RackConfig = RackConfig()
     motion: MotionConfig = MotionConfig()
     next_best_view: NextBestViewConfig = NextBestViewConfig()
+    world: WorldConfig = Field(default_factory=WorldConfig, description="nominal or hard (issue #18): the camera's "
+                               "D435 artifacts, the table and part tilted, the arm uncalibrated, the contact "
+                               "harder (peghole.cell.cycle_world); the simulated cell only")
     record: bool = Field(True, description="keep per-period traces for the plots")
 
     @model_validator(mode="after")

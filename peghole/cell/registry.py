@@ -158,7 +158,10 @@ CELLS: dict[str, Cell] = {
                  "--clearance-mm": Option("workcell.clearance_m", mm),
                  "--light": Option("camera.light"), "--views": Option("scan.n_views"),
                  "--hand-eye": Option("hand_eye.mode"), "--calibration": Option("hand_eye.calibration_file", str),
-                 "--placement": Option("scene.placement"), "--distractors": Option("scene.distractors")},
+                 "--placement": Option("scene.placement"), "--distractors": Option("scene.distractors"),
+                 "--world": Option("world.profile", help="nominal or hard (issue #18: D435 artifacts, tilted table and "
+                                                          "part, an uncalibrated arm, a sharp peg, friction 0.1-0.6, "
+                                                          "0.1 mm clearance)")},
         draws=lambda cfg, seed: {"light": draw_light(seed)}, default_folder="runs/cycle-{seed}"),
     "insert": Cell(
         "insert", "one compliant insertion into one hole whose estimate is off by a given error",

@@ -115,9 +115,11 @@ class Workcell:
 
     def __init__(self, workpiece: Workpiece, hole_name: str, config: WorkcellConfig | None = None,
                  rng: np.random.Generator | None = None, T_base_part: np.ndarray | None = None,
-                 T_flange_tip_true: np.ndarray | None = None) -> None:
+                 T_flange_tip_true: np.ndarray | None = None, kinematics=None) -> None:
         """``T_flange_tip_true``: the grasp as a pick left it (the cycle); None draws it from
-        ``config.grasp`` (offset and tilt in random directions)."""
+        ``config.grasp`` (offset and tilt in random directions). ``kinematics``: the simulated
+        arm's own geometry (``robots.kinematic_errors.ArmKinematics``, an uncalibrated arm); None:
+        the nominal FR3 of the MJCF."""
         import mujoco
 
         self._mj = mujoco
@@ -148,6 +150,10 @@ class Workcell:
             table_z=cfg.table_z_m, dt=cfg.dt_s,
             friction_residual=cfg.friction_residual, visual=cfg.visual)
         self.spec = build_spec(self.scene)
+        if kinematics is not None:  # the hard world's arm: its links and joint zeros off the nominal
+            from peghole.robots.kinematic_errors import apply_to_spec
+
+            apply_to_spec(self.spec, kinematics)
         self.model = self.spec.compile()
         if not cfg.multiccd:
             self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
