@@ -159,7 +159,7 @@ def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None):
     from peghole.control.insert_plan import plan_insertion
 
     return plan_insertion(hole, hole.diameter - wcfg.clearance_m, wcfg.peg_length_m, wcfg.grasp.stickout_m, skill,
-                          mesh=mesh)
+                          mesh=mesh, peg_chamfer_m=wcfg.chamfer_m)
 
 
 def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | None, float]:

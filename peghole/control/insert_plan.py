@@ -64,6 +64,7 @@ class InsertionPlan:
     engage_m: float
     max_depth_m: float  # the deepest the grasp allows
     free_yaws_deg: tuple[float, ...] | None = None  # turns of the hand about the axis that clear the part (None: not checked)
+    capture_m: float | None = None  # the peg-centre offset a drop still catches: clearance / 2 + the peg's chamfer
 
     def skill_config(self, skill: SkillConfig) -> SkillConfig:
         """The skill's settings for this hole: ``insert.depth_m`` (the stroke after the search's
@@ -77,7 +78,20 @@ class InsertionPlan:
             "engage_m": self.engage_m, "depth_m": depth,
             "seated_m": cfg.seated_m if cfg.seated_m is not None else self.seated_m,
             "timeout_s": max(cfg.timeout_s, t_move + 2.0)})
-        return skill.model_copy(update={"insert": insert})
+        return skill.model_copy(update={"insert": insert, "search": self.search_config(skill.search)})
+
+    def search_config(self, search):
+        """The spiral for this peg and hole: its turns at most ``capture_pitch_ratio`` capture
+        radii apart (a sharp peg in a tight hole is caught only close to the centre: a 1 mm pitch
+        steps over it), and the search timeout stretched by as much as the spiral's path grows
+        (its length to a radius R is ~ pi R^2 / pitch); unchanged without a capture or ratio."""
+        ratio = search.capture_pitch_ratio
+        if self.capture_m is None or ratio is None or ratio * self.capture_m >= search.spiral.pitch_m:
+            return search
+        pitch = ratio * self.capture_m
+        spiral = search.spiral.model_copy(update={"pitch_m": pitch})
+        return search.model_copy(update={"spiral": spiral,
+                                         "timeout_s": search.timeout_s * search.spiral.pitch_m / pitch})
 
 
 def insertion_target(hole: Hole) -> float:
@@ -89,10 +103,11 @@ def insertion_target(hole: Hole) -> float:
 
 def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stickout_m: float,
                    skill: SkillConfig | None = None, gripper: GripperSpec = FRANKA_HAND,
-                   mesh=None) -> InsertionPlan:
+                   mesh=None, peg_chamfer_m: float | None = None) -> InsertionPlan:
     """The insertion of a peg (``peg_diameter_m``, ``peg_length_m``) held ``stickout_m`` beyond the
     TCP into ``hole`` (see the module docstring), or ``InsertionRefused`` with the reason and fix.
-    ``mesh``: the part (its frame, as ``hole``): the hand's clearance is checked too."""
+    ``mesh``: the part (its frame, as ``hole``): the hand's clearance is checked too.
+    ``peg_chamfer_m``: the peg tip's chamfer; with it the plan states its capture radius."""
     skill = skill or SkillConfig()
     cfg = skill.insert
     g = gripper
@@ -122,7 +137,9 @@ def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stick
     margin = min(SUCCESS_MARGIN_M, SUCCESS_MARGIN_SHARE * target)
     success = target - margin
     plan = InsertionPlan(hole=hole.name, target_m=target, success_m=success, seated_m=success + 0.25 * margin,
-                         engage_m=min(cfg.engage_m, target / 3.0), max_depth_m=max_depth)
+                         engage_m=min(cfg.engage_m, target / 3.0), max_depth_m=max_depth,
+                         capture_m=None if peg_chamfer_m is None
+                         else 0.5 * max(hole.diameter - peg_diameter_m, 0.0) + peg_chamfer_m)
     if mesh is not None:
         plan = replace(plan, free_yaws_deg=tuple(check_hand_clearance(mesh, hole, plan, stickout_m, peg_diameter_m,
                                                                       gripper)))
