@@ -119,9 +119,9 @@ def summarize(records: list[dict]) -> dict:
 
 def run_world_rows(a, base_trial: dict, out: Path) -> int:
     """--world hard / --ablation: one campaign per row on the same trial seeds, one table."""
-    from cycle_anywhere import machine
+    from peghole.campaign.execute import provenance
 
-    info, rows, t0 = machine(), [], time.perf_counter()
+    info, rows, t0 = provenance(Path(__file__).resolve().parents[1]), [], time.perf_counter()
     for name, over in world_rows(a.ablation, a.table_plane):
         if a.only and name not in ("nominal", "hard (all on)") and not any(name.endswith(k) for k in a.only):
             continue
