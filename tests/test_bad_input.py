@@ -388,12 +388,32 @@ def test_two_runs_into_one_folder_at_once(tmp_path):
 def test_a_run_killed_while_working_leaves_nothing_that_looks_complete(tmp_path, how):
     import signal
 
+    import threading
+
     out = tmp_path / "run"
     proc = _cli(*QUICK_INSERT, "--out", str(out))
     _wait_for(".run.staging-*", tmp_path, proc)
+    # the signal goes in once the skill runs (its first phase printed): a SIGINT that lands while
+    # the workcell is still being built (MuJoCo's import and compile) was seen lost on a loaded machine
+    lines, working = [], threading.Event()
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+            if "insert: approach" in line:
+                working.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    for _ in range(6000):  # at most 10 min
+        if working.wait(0.1):
+            break
+        assert proc.poll() is None, "the run ended before its skill started:\n" + "".join(lines)
+    assert working.is_set(), "".join(lines)
     proc.send_signal(signal.SIGINT if how == "interrupt" else signal.SIGKILL)
-    proc.communicate(timeout=120)
-    assert not out.exists()
+    proc.wait(timeout=120)
+    reader.join(10)
+    assert not out.exists(), "".join(lines)
     if how == "interrupt":  # Ctrl-C cleans up after itself
         assert not list(tmp_path.glob(".run.*"))
     # the next run into the folder is not blocked by the dead run's lock or staging folder

@@ -139,10 +139,12 @@ def test_control_loop_hold_then_the_insertion_skill_unchanged(robot):
     assert np.max(np.abs(robot.state().q - q_hold)) < 5e-3  # held (the PTP move ended within 0.02 rad)
     model = FR3Model()
     T = model.fk(robot.state().q, "tool")
-    # franky-sim lags the stream under load and its phantom torque reads as a collision: the
-    # approach's collision guard is raised, so the test sees every phase stream (not its outcome)
+    # franky-sim lags the stream under load: its phantom torque reads as a collision and the CLIK's
+    # tracking term grows with the lag, so the approach is slow (5 cm/s: the 2 cm line takes 0.75 s,
+    # not 0.1 s) and its collision guard raised — the test sees every phase stream, not its outcome
     cfg = SkillConfig.model_validate({"approach": {"above_m": 0.01, "timeout_s": 4.0, "tolerance_m": 1e-3,
-                                                   "tolerance_deg": 1.0, "collision_N": 200.0},
+                                                   "tolerance_deg": 1.0, "collision_N": 200.0, "speed_m_s": 0.05,
+                                                   "final_speed_m_s": 0.05},
                                       "contact": {"timeout_s": 1.0}, "search": {"timeout_s": 1.0},
                                       "insert": {"timeout_s": 1.0}, "release": {"relax_s": 0.05, "open_s": 0.05},
                                       "retract": {"distance_m": 0.01, "timeout_s": 1.0}})
