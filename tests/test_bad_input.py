@@ -346,7 +346,10 @@ def _cli(*args: str, **kw):
     import subprocess
     import sys
 
-    code = "import sys; from peghole.cli import app; sys.argv = ['peghole', *sys.argv[1:]]; app()"
+    # Ctrl-C as a terminal delivers it: a shell without job control starts background jobs with
+    # SIGINT ignored, and Python then never raises KeyboardInterrupt (CI launched that way lost it)
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from peghole.cli import app; sys.argv = ['peghole', *sys.argv[1:]]; app()")
     return subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, **kw)
 
@@ -393,8 +396,7 @@ def test_a_run_killed_while_working_leaves_nothing_that_looks_complete(tmp_path,
     out = tmp_path / "run"
     proc = _cli(*QUICK_INSERT, "--out", str(out))
     _wait_for(".run.staging-*", tmp_path, proc)
-    # the signal goes in once the skill runs (its first phase printed): a SIGINT that lands while
-    # the workcell is still being built (MuJoCo's import and compile) was seen lost on a loaded machine
+    # the signal goes in once the skill runs (its first phase printed): the work is under way
     lines, working = [], threading.Event()
 
     def read() -> None:
