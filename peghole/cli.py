@@ -36,7 +36,9 @@ class World(str, Enum):
     hard = "hard"
 
 
-class Registration(str, Enum):
+class OursOrSeed(str, Enum):
+    """--controller, --registration: peghole's method or seed 000's as published."""
+
     ours = "ours"
     seed = "seed"
 
@@ -74,7 +76,7 @@ def localize(
     hand_eye_error_deg: float | None = typer.Option(None, help="RMS rotation error of the believed hand-eye (deg)"),
     world: World | None = typer.Option(None, help="simulated world: nominal, or hard (D435 flying pixels, IR "
                                                   "shadows, bias, temporal noise, dropouts; tilted table and part)"),
-    registration: Registration | None = typer.Option(None, help="simulated scan: ours (default) or seed (seed 000's "
+    registration: OursOrSeed | None = typer.Option(None, help="simulated scan: ours (default) or seed (seed 000's "
                                                      "Algorithm 1 as published; sets the whole perception section)"),
     config: Path | None = typer.Option(None, help="YAML config (LocalizeJob); CLI options override it"),
     json_path: Path | None = typer.Option(None, "--json", help="write the result as JSON (- for stdout)"),
@@ -120,11 +122,6 @@ class Pattern(str, Enum):
     spiral = "spiral"
 
 
-class Controller(str, Enum):
-    ours = "ours"
-    seed = "seed"
-
-
 @app.command()
 def insert(
     workpiece: str = typer.Option("panel", help="built-in part (panel, plate), a part YAML file or a STEP/IGES file"),
@@ -134,7 +131,7 @@ def insert(
     clearance_mm: float = typer.Option(0.5, help="diametral peg-hole clearance (mm)"),
     pattern: Pattern | None = typer.Option(None, help="search pattern: spiral or Lissajous (default: the "
                                                       "controller's; ours: spiral, the more reliable here)"),
-    controller: Controller | None = typer.Option(None, help="ours (default) or seed: seed 000's controller as "
+    controller: OursOrSeed | None = typer.Option(None, help="ours (default) or seed: seed 000's controller as "
                                                           "published (Table 1 gains, eq. 19, approach through eq. 13)"),
     seed: int = typer.Option(0, min=0, help="random seed: error directions, grasp, sensor noise"),
     config: Path | None = typer.Option(None, "--config", help="an insert-cell config YAML"),
@@ -186,9 +183,9 @@ def run(
     position_error_mm: float | None = typer.Option(None, help="insert: the hole estimate is off by this, mm"),
     axis_error_deg: float | None = typer.Option(None, help="insert: the estimated axis is tilted by this, deg"),
     pattern: Pattern | None = typer.Option(None, help="insert: search pattern"),
-    controller: Controller | None = typer.Option(None, help="arm, insert: ours or seed (seed 000's controller as "
+    controller: OursOrSeed | None = typer.Option(None, help="arm, insert: ours or seed (seed 000's controller as "
                                                           "published; sets the whole skill section)"),
-    registration: Registration | None = typer.Option(None, help="arm, localize: ours or seed (seed 000's Algorithm 1 "
+    registration: OursOrSeed | None = typer.Option(None, help="arm, localize: ours or seed (seed 000's Algorithm 1 "
                                                      "as published; sets the whole perception section)"),
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
