@@ -278,6 +278,33 @@ def test_located_instances_of_one_solid(tmp_path):
 
 
 @needs_ocp
+@pytest.mark.parametrize("family, seed", [("block", 111), ("block", 105), ("insert", 100)])
+def test_square_and_rect_holes_read_from_step(family, seed, tmp_path):
+    """Zoo parts with square (block 111), rectangular (block 105) and mixed (insert 100) holes,
+    written as STEP: every hole comes back from the B-rep's planar walls with its shape, name,
+    centre, axis, sides, depth and blind/through as the zoo annotates them (to 1e-6 m); the side
+    direction up to the opening's symmetry (90° square, 180° rect)."""
+    from peghole.cad import zoo
+    from peghole.cad.step import read_step
+
+    part = read_step(zoo.export(family, seed, tmp_path)["step"])
+    want = {h.name: h for h in zoo.part(family, seed).holes}
+    assert sorted(h.name for h in part.workpiece.holes) == sorted(want)
+    assert {h.shape for h in want.values()} - {"round"}  # the case has a square or rect hole
+    for h in part.workpiece.holes:
+        w = want[h.name]
+        assert h.shape == w.shape and h.through == w.through, h.name
+        assert np.linalg.norm(h.center - w.center) < READBACK_TOL_M, h.name
+        assert spatial.angle_between(h.axis, w.axis) < 1e-9 and abs(h.depth - w.depth) < READBACK_TOL_M
+        if w.size is not None:
+            np.testing.assert_allclose(h.size, w.size, atol=READBACK_TOL_M)
+            turn = math.degrees(math.atan2(np.cross(w.x_axis, h.x_axis) @ w.axis, w.x_axis @ h.x_axis))
+            period = 360.0 / w.symmetry
+            assert min(turn % period, -turn % period) < 1e-6, (h.name, turn)
+    assert part.workpiece.mesh.is_watertight
+
+
+@needs_ocp
 def test_approach_picks_the_entry_of_through_holes(builtin_steps):
     from peghole.cad.step import load_step
 

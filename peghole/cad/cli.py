@@ -106,18 +106,21 @@ def inspect_command(
         return
     wp = info.workpiece
     table = Table(title=f"{part}: {len(info.features)} hole(s) from the B-rep (unit: {', '.join(info.length_units)})")
-    for col in ("hole", "centre x, y, z (mm)", "axis", "d (mm)", "depth (mm)", "kind", "chamfer", "faces"):
-        table.add_column(col, justify="right" if col in ("d (mm)", "depth (mm)") else "left", overflow="fold")
+    for col in ("hole", "centre x, y, z (mm)", "axis", "d or w x h (mm)", "depth (mm)", "kind", "chamfer", "faces"):
+        table.add_column(col, justify="right" if col in ("d or w x h (mm)", "depth (mm)") else "left", overflow="fold")
     rows = []
     for f in info.features:
         h = f.hole
         chamfer = (f"{f.chamfer_m * 1e3:.3f} mm x {math.degrees(f.chamfer_angle_rad):.1f}°" if f.chamfer_m > 0 else "-")
         table.add_row(h.name, ", ".join(f"{_z(x * 1e3, 5e-5):.4f}" for x in h.center),
                       ", ".join(f"{_z(x, 5e-6):.5f}" for x in h.axis),
-                      f"{h.diameter * 1e3:.4f}", f"{h.depth * 1e3:.4f}", "through" if f.through else "blind",
+                      f"{h.diameter * 1e3:.4f}" if h.size is None else " x ".join(f"{x * 1e3:.4f}" for x in h.size),
+                      f"{h.depth * 1e3:.4f}", ("through" if f.through else "blind") + ("" if h.size is None else
+                                                                                   f", {h.shape}"),
                       chamfer, ", ".join(f.face_names) or str(f.n_faces))
         rows.append({"name": h.name, "center_mm": [x * 1e3 for x in h.center], "axis": h.axis.tolist(),
                      "diameter_mm": h.diameter * 1e3, "depth_mm": h.depth * 1e3, "through": f.through,
+                     "shape": h.shape, "size_mm": None if h.size is None else [x * 1e3 for x in h.size],
                      "chamfer_mm": f.chamfer_m * 1e3, "chamfer_angle_deg": math.degrees(f.chamfer_angle_rad),
                      "entry_diameter_mm": f.entry_diameter_m * 1e3, "face_names": list(f.face_names),
                      "solid": f.solid})

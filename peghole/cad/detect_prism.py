@@ -54,8 +54,17 @@ def detect_prismatic_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_
                            max_width: float = 0.05, tol: float = 1e-5) -> list[tuple]:
     """Square/rect holes of a mesh: a list of (centre (3,), axis (3,), (w, h), depth, through,
     x_axis (3,)) in the part frame, metres (``detect.detect_holes`` names them with the round ones)."""
+    return [h for h, _ in prismatic_holes_of(mesh, _facets(mesh), approach, min_width, max_width, tol)]
+
+
+def prismatic_holes_of(mesh: trimesh.Trimesh, facets: list[dict], approach=(0.0, 0.0, 1.0),
+                       min_width: float = 0.002, max_width: float = 0.05,
+                       tol: float = 1e-5) -> list[tuple[tuple, tuple[int, ...]]]:
+    """Steps 2-4 over given planar regions ``facets`` ({n: outward normal, v: (k, 3) points, area},
+    metres; a mesh's own facets, or a B-rep's planar faces as cad/step.py gives them): a list of
+    (hole tuple as :func:`detect_prismatic_holes`, the indices of its four walls in ``facets``).
+    ``mesh`` (watertight) decides which ends are open."""
     approach = np.asarray(approach, float) / np.linalg.norm(approach)
-    facets = _facets(mesh)
     pairs = _wall_pairs(facets, min_width, max_width)
     found = []
     for k in range(len(pairs)):
@@ -83,7 +92,7 @@ def detect_prismatic_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_
                 continue
             centre, a, depth, through = hole
             (w, x), (h, _) = sorted([(w1, n1), (w2, n2)], key=lambda p: -p[0])
-            found.append((centre, a, (w, h), depth, through, x - (x @ a) * a))
+            found.append(((centre, a, (w, h), depth, through, x - (x @ a) * a), (i1, j1, i2, j2)))
     return found
 
 

@@ -192,9 +192,12 @@ SHAPES = {"panel": panel_shape, "plate": plate_shape}
 
 
 def _name_hole_faces(solid, holes: dict) -> dict:
-    """{face: hole name} for the cylindrical faces of ``solid`` that are the walls of ``holes``."""
+    """{face: hole name} for the faces of ``solid`` that are the walls of ``holes`` ({name: (centre
+    mm, axis, diameter mm)}, and for a square/rect hole (..., (w, h) mm, x_axis) too): the
+    cylinders of round holes, the four planar walls of square/rect ones."""
     from OCP.BRepAdaptor import BRepAdaptor_Surface
-    from OCP.GeomAbs import GeomAbs_Cylinder
+    from OCP.BRepTools import BRepTools
+    from OCP.GeomAbs import GeomAbs_Cylinder, GeomAbs_Plane
     from OCP.TopAbs import TopAbs_FACE
     from OCP.TopExp import TopExp_Explorer
     from OCP.TopoDS import TopoDS
@@ -204,11 +207,24 @@ def _name_hole_faces(solid, holes: dict) -> dict:
     while ex.More():
         f = TopoDS.Face(ex.Current())
         s = BRepAdaptor_Surface(f)
-        if s.GetType() == GeomAbs_Cylinder:
+        if s.GetType() == GeomAbs_Plane:
+            nrm = np.array(s.Plane().Axis().Direction().Coord())
+            u0, u1, v0, v1 = BRepTools.UVBounds_s(f)
+            p = np.array(s.Value(0.5 * (u0 + u1), 0.5 * (v0 + v1)).Coord())  # the face's middle
+            for name, (c, n, d, *prism) in holes.items():
+                off = (p - c) - ((p - c) @ n) * n
+                if prism and abs(nrm @ n) < 1e-9 and np.linalg.norm(off) <= d / 2 + 1e-6:
+                    # a wall beside the axis: its plane at w/2 or h/2 from it
+                    (w, h), x = prism
+                    y = np.cross(n, x)
+                    if any(abs(abs(nrm @ e) - 1) < 1e-9 and abs(abs((p - c) @ e) - half) < 1e-6
+                           for e, half in ((x, w / 2), (y, h / 2))):
+                        named.append((f, name))
+        elif s.GetType() == GeomAbs_Cylinder:
             cyl = s.Cylinder()
             p = np.array(cyl.Location().Coord())
             a = np.array(cyl.Axis().Direction().Coord())
-            for name, (c, n, d) in holes.items():
+            for name, (c, n, d, *_) in holes.items():
                 off = (p - c) - ((p - c) @ n) * n
                 if abs(abs(a @ n) - 1) < 1e-9 and np.linalg.norm(off) < 1e-6 and abs(cyl.Radius() - d / 2) < 1e-6:
                     named.append((f, name))
@@ -330,7 +346,8 @@ def recipe_shape(recipe):
     tools += [_oriented_box(size, T) for size, T in getattr(recipe, "prisms", [])]
     if tools:
         solid = _boolean("cut", solid, tools)
-    holes = {h.name: (h.center * MM, h.axis, h.diameter * MM) for h in recipe.holes}
+    holes = {h.name: (h.center * MM, h.axis, h.diameter * MM) if h.size is None else
+             (h.center * MM, h.axis, h.diameter * MM, tuple(np.multiply(h.size, MM)), h.x_axis) for h in recipe.holes}
     return _unify(solid), holes
 
 

@@ -30,6 +30,9 @@ everything returned is in metres, part frame = the file's frame):
    from the STEP's ``ADVANCED_FACE('name', ...)`` / solid names; holes without a face name are
    ``hole1..N`` by centre x, then y, then z. A second instance of a named hole gets ``_2`` etc.
 
+Square and rectangular holes come from the planar faces (``step_prism.py``: two pairs of facing
+walls at right angles, their sides within the diameter range), their entry and depth as above.
+
 Not handled as one feature: a counterbore is reported as two coaxial holes (the bore, blind, its
 floor the step; and the hole below, its entry on the step); threads are only their cylinder.
 
@@ -690,6 +693,29 @@ def tessellate(shape, tolerance: float, angular_tolerance_rad: float) -> tuple[n
     return np.vstack(verts), np.vstack(tris)
 
 
+def _mesh_of(path: Path, solids: list, deflection: float, angular_tolerance_rad: float,
+             m_per_unit: float) -> trimesh.Trimesh:
+    """The solids (loose faces would leave it open) tessellated at ``deflection`` (kernel units),
+    merged and in metres; an error naming the file when nothing tessellates."""
+    from OCP.BRep import BRep_Builder
+    from OCP.TopoDS import TopoDS_Compound
+
+    comp, builder = TopoDS_Compound(), BRep_Builder()
+    builder.MakeCompound(comp)
+    for s in solids:
+        builder.Add(comp, s)
+    v, f = tessellate(comp, MESH_DEFLECTION_FRACTION * deflection, angular_tolerance_rad)
+    if len(f) == 0:
+        raise WorkpieceError(f"{path}: the solid could not be tessellated (no triangles); check the "
+                             "shape in the CAD system (degenerate faces?)")
+    mesh = trimesh.Trimesh(v * m_per_unit, f, process=False)
+    mesh.merge_vertices(digits_vertex=9)
+    f = mesh.faces  # drop the triangles that collapse at a cone apex or a pole once merged
+    mesh.update_faces((f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2]))
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
 # ------------------------------------------------------------------------------ public API
 
 
@@ -723,10 +749,16 @@ def read_step(path: str | os.PathLike, min_diameter: float = DEFAULT_MIN_DIAMETE
     solids = _solids(path, shape)
     unit_per_m = 1.0 / m_per_unit
 
+    mesh = _mesh_of(path, solids, tolerance_m * unit_per_m, angular_tolerance_rad, m_per_unit)
+    from peghole.cad.step_prism import step_prismatic_holes
+
     found = []  # raw hole dicts (kernel units) with the names the file gives
     for k, solid in enumerate(solids):
         solid_name = step_names.get(_TKey(solid), "")
-        for h in _holes_of_solid(solid, approach, AXIS_TOL_M * unit_per_m, FIT_TOL_M * unit_per_m):
+        # round holes from the cylinders and cones, square/rect ones from the planar walls (step_prism.py)
+        holes = _holes_of_solid(solid, approach, AXIS_TOL_M * unit_per_m, FIT_TOL_M * unit_per_m)
+        holes += step_prismatic_holes(solid, mesh, m_per_unit, approach, min_diameter, max_diameter)
+        for h in holes:
             fnames = tuple(dict.fromkeys(n for f in h["faces"] if (n := step_names.get(_TKey(f)))))
             found.append(dict(h, face_names=fnames, solid=solid_name, solid_index=k))
 
@@ -741,7 +773,7 @@ def read_step(path: str | os.PathLike, min_diameter: float = DEFAULT_MIN_DIAMETE
     for h in found:
         d_m = h["diameter"] * m_per_unit
         label = f"{h['name']} (d = {d_m * 1e3:.3f} mm)"
-        if not (min_diameter <= d_m <= max_diameter):
+        if "size" not in h and not (min_diameter <= d_m <= max_diameter):  # square/rect: sides checked
             skipped.append(f"{label}: diameter outside {min_diameter * 1e3:g} .. {max_diameter * 1e3:g} mm")
             continue
         if pats is not None:
@@ -765,30 +797,16 @@ def read_step(path: str | os.PathLike, min_diameter: float = DEFAULT_MIN_DIAMETE
             name = f"{name}_{used[name]}"
         else:
             used[name] = 1
-        hole = Hole(name, h["centre"] * m_per_unit, h["axis"], h["diameter"] * m_per_unit,
-                    h["depth"] * m_per_unit, through=bool(h["through"]))
+        if "size" in h:
+            hole = Hole.prismatic(name, h["centre"] * m_per_unit, h["axis"], tuple(np.multiply(h["size"], m_per_unit)),
+                                  h["depth"] * m_per_unit, x_axis=h["x_axis"], through=bool(h["through"]))
+        else:
+            hole = Hole(name, h["centre"] * m_per_unit, h["axis"], h["diameter"] * m_per_unit,
+                        h["depth"] * m_per_unit, through=bool(h["through"]))
         features.append(HoleFeature(
             hole=hole, through=bool(h["through"]), chamfer_m=h["chamfer"] * m_per_unit,
             chamfer_angle_rad=h["chamfer_angle"], entry_diameter_m=(h["diameter"] + 2 * h["chamfer"]) * m_per_unit,
             face_names=h["face_names"], solid=h["solid"], n_faces=len(h["faces"])))
-    # The mesh, once there are holes to keep: the solids only (loose faces would leave it open).
-    from OCP.BRep import BRep_Builder
-    from OCP.TopoDS import TopoDS_Compound
-
-    comp, builder = TopoDS_Compound(), BRep_Builder()
-    builder.MakeCompound(comp)
-    for s in solids:
-        builder.Add(comp, s)
-    v, f = tessellate(comp, MESH_DEFLECTION_FRACTION * tolerance_m * unit_per_m, angular_tolerance_rad)
-    if len(f) == 0:
-        raise WorkpieceError(f"{path}: the solid could not be tessellated (no triangles); check the "
-                             "shape in the CAD system (degenerate faces?)")
-    mesh = trimesh.Trimesh(v * m_per_unit, f, process=False)
-    mesh.merge_vertices(digits_vertex=9)
-    f = mesh.faces  # drop the triangles that collapse at a cone apex or a pole once merged
-    mesh.update_faces((f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2]))
-    mesh.remove_unreferenced_vertices()
-
     part_name = next((h["solid"] for h in found if h["solid"]), "") or path.stem
     try:
         wp = Workpiece(part_name, mesh, [ft.hole for ft in features], approach)
