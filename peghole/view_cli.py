@@ -49,12 +49,34 @@ def web_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
     return f"http://{host}:{web_port}/?url={quote(f'rerun+http://{host}:{grpc_port}/proxy', safe='')}"
 
 
-def serve_web(viewer: list[str], path: Path, web_port: int, grpc_port: int) -> subprocess.Popen:
+def serve_web(viewer: list[str], path: Path, web_port: int, grpc_port: int, log) -> subprocess.Popen:
     """Start rerun's web viewer on ``web_port`` and the recording's gRPC server on ``grpc_port``
-    (analytics off: a cell PC is often offline)."""
+    (analytics off: a cell PC is often offline), its log into the open file ``log``."""
     env = dict(os.environ, RERUN_ANALYTICS="false")
     return subprocess.Popen([*viewer, "--serve-web", "--web-viewer-port", str(web_port), "--port", str(grpc_port),
-                             str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+                             str(path)], stdout=subprocess.DEVNULL, stderr=log, env=env)
+
+
+def ports_in_use(*ports: int) -> list[int]:
+    """The ``ports`` another program holds here (rerun's web server may move off a taken port
+    without saying so: check before starting it)."""
+    import socket
+
+    taken = []
+    for p in ports:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closed connection's TIME_WAIT is no holder
+            try:
+                s.bind(("0.0.0.0", p))
+            except OSError:
+                taken.append(p)
+    return taken
+
+
+def _last_error(log) -> str:
+    log.seek(0)
+    lines = re.sub(r"\x1b\[[0-9;]*m", "", log.read().decode(errors="replace")).strip().splitlines()
+    return lines[-1] if lines else "no message"
 
 
 def view_command(
@@ -79,22 +101,27 @@ def view_command(
     if web:
         if viewer is None:
             fail(ConfigError("--web needs rerun-sdk: pip install -e '.[viz]' (rerun-sdk==0.41.0)"))
-        proc = serve_web(viewer, path, port, port + 1)
-        signal.signal(signal.SIGTERM, signal.default_int_handler)  # a kill stops the server too
-        try:
-            proc.wait(timeout=2.0)  # a port in use or a bad file ends it at once
-        except subprocess.TimeoutExpired:
-            console.print(f"serving {path}: open {web_url(port, port + 1)} in a browser (Ctrl-C stops it)",
-                          highlight=False, soft_wrap=True)
+        import tempfile
+
+        if taken := ports_in_use(port, port + 1):
+            fail(ConfigError(f"--web needs ports {port}/{port + 1} (the viewer, the recording); "
+                             f"{', '.join(map(str, taken))} is in use by another program: choose another --port"))
+        with tempfile.TemporaryFile() as log:
+            proc = serve_web(viewer, path, port, port + 1, log)
+            signal.signal(signal.SIGTERM, signal.default_int_handler)  # a kill stops the server too
             try:
-                proc.wait()
-            except KeyboardInterrupt:
-                proc.terminate()
-                proc.wait(timeout=10)
-            return
-        err = re.sub(r"\x1b\[[0-9;]*m", "", (proc.stderr.read() or b"").decode(errors="replace")).strip().splitlines()
-        fail(ConfigError(f"the Rerun web viewer did not start on ports {port}/{port + 1}: "
-                         f"{err[-1] if err else 'exit ' + str(proc.returncode)}; choose another --port"))
+                proc.wait(timeout=2.0)  # a port in use or a bad file ends it at once
+            except subprocess.TimeoutExpired:
+                console.print(f"serving {path}: open {web_url(port, port + 1)} in a browser (Ctrl-C stops it)",
+                              highlight=False, soft_wrap=True)
+                try:
+                    proc.wait()
+                except KeyboardInterrupt:
+                    proc.terminate()
+                    proc.wait(timeout=10)
+                    return
+            fail(ConfigError(f"the Rerun web viewer stopped (exit {proc.returncode}) on ports {port}/{port + 1}: "
+                             f"{_last_error(log)}; choose another --port"))
     display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     if viewer is None or not display:
         why = "rerun-sdk is not installed here" if viewer is None else "there is no display here"

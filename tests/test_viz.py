@@ -401,3 +401,22 @@ def test_web_viewer_shows_the_run_in_chromium(insertion, tmp_path):
     assert set(want) <= set(got), sorted(set(want) - set(got))[:10]
     for k in ("/world/part_true", "/world/insertion/tip_path", "/forces/insertion/true_Fz"):
         assert got[k]["columns"] == want[k]["columns"], k
+
+
+@pytest.mark.slow
+def test_web_viewer_on_a_port_in_use_is_refused(tmp_path):
+    """A port another program holds: exit 2 within the start-up wait, naming the ports and the fix."""
+    import socket
+
+    rr.init("peghole_port_test", spawn=False)
+    rr.save(str(tmp_path / "t.rrd"))
+    rr.log("points", rr.Points3D(np.zeros((3, 3))))
+    rr.disconnect()
+    with socket.socket() as holder:
+        holder.bind(("0.0.0.0", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "peghole.cli", "view", str(tmp_path / "t.rrd"), "--web",
+                            "--port", str(port)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert f"{port}/{port + 1}" in r.stderr and "another --port" in " ".join(r.stderr.split())
