@@ -20,7 +20,7 @@ run: setup
 	$(PEGHOLE) run
 
 test: setup-dev
-	$(PY) -m pytest
+	$(PY) -m pytest --durations=25
 
 # every module's fast tests, without the ones marked slow (under 2 minutes on 2 cores)
 test-fast: setup-dev
