@@ -37,6 +37,11 @@ class InsertJob(BaseModel):
     axis_error_deg: float = Field(1.0, ge=0.0, le=15.0, description="estimated axis tilted by, deg")
     yaw_error_deg: float = Field(2.0, ge=0.0, le=45.0, description="a square/rect hole's estimated yaw about its "
                                  "axis off by, deg (sign drawn); round holes ignore it")
+    position_sigma_m: float | None = Field(None, ge=0.0, le=0.03, description="the estimate's stated position "
+                                           "uncertainty (sigma per axis in the entry plane, m): the search region "
+                                           "and its budget scale with it (control.search_plan); None: not stated")
+    yaw_sigma_deg: float | None = Field(None, ge=0.0, le=45.0, description="a square/rect estimate's stated yaw "
+                                        "sigma (deg): the rotation search's amplitude scales with it")
     seed: int = Field(0, ge=0)
     min_depth_m: float | None = Field(None, gt=0.0, description="true depth that counts as inserted, m; None: "
                                       "the hole's own (peghole.control.insert_plan)")
@@ -108,7 +113,7 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
         raise InsertionRefused(f"hole {hole_name!r} opens towards the table as the part lies (axis "
                                f"{np.round(axis_rest, 3).tolist()} on the table); rest the part on another face "
                                "(resting_face in its YAML)")
-    plan = plan_for(hole, wcfg, job.skill, workpiece.mesh)
+    plan = plan_for(hole, wcfg, job.skill, workpiece.mesh, job.position_sigma_m, job.yaw_sigma_deg)
     skill_cfg = plan.skill_config(job.skill)
     min_depth_m = plan.success_m if job.min_depth_m is None else job.min_depth_m
     rng_cell, rng_est = _rng_streams(job.seed)
@@ -153,13 +158,15 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
         shape=hole.shape, yaw_error_deg=job.yaw_error_deg if hole.symmetry else 0.0)
 
 
-def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None):
+def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None, sigma_m: float | None = None,
+             yaw_sigma_deg: float | None = None):
     """The hole's insertion plan with this cell's peg and grasp (``InsertionRefused`` if none);
-    with the part's ``mesh``, the hand's clearance checked too."""
+    with the part's ``mesh``, the hand's clearance checked too; with the estimate's stated
+    ``sigma_m`` (m) / ``yaw_sigma_deg``, the search scaled to it (or refused: too long)."""
     from peghole.control.insert_plan import plan_insertion
 
     return plan_insertion(hole, hole.diameter - wcfg.clearance_m, wcfg.peg_length_m, wcfg.grasp.stickout_m, skill,
-                          mesh=mesh, peg_chamfer_m=wcfg.chamfer_m)
+                          mesh=mesh, peg_chamfer_m=wcfg.chamfer_m, sigma_m=sigma_m, yaw_sigma_deg=yaw_sigma_deg)
 
 
 def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | None, float]:

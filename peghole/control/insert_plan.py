@@ -32,11 +32,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from peghole.cad.workpiece import Hole
+from peghole.control.search_plan import SearchRegion, face_radius_m, search_region, yaw_sweep
 from peghole.control.skill_config import SkillConfig
 from peghole.errors import InsertionRefused
 
 SEED_TARGET_M = 0.009  # the seed's 1 mm drop + 1 mm engage + 7 mm insertion
 SUCCESS_MARGIN_M, SUCCESS_MARGIN_SHARE = 0.002, 0.2
+WORKSPACE_MARGIN_M = 0.005  # a scaled search's workspace limit: its radius plus this (grasp offset, sway)
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,9 @@ class InsertionPlan:
     max_depth_m: float  # the deepest the grasp allows
     free_yaws_deg: tuple[float, ...] | None = None  # turns of the hand about the axis that clear the part (None: not checked)
     capture_m: float | None = None  # the peg-centre offset a drop still catches: clearance / 2 + the peg's chamfer
+    region: SearchRegion | None = None  # the search scaled by the estimate's stated sigma (control.search_plan)
+    yaw_sigma_deg: float | None = None  # a square/rect estimate's stated yaw sigma
+    symmetry: int = 0  # the opening's (4 square, 2 rect, 0 round)
 
     def skill_config(self, skill: SkillConfig) -> SkillConfig:
         """The skill's settings for this hole: ``insert.depth_m`` (the stroke after the search's
@@ -78,7 +83,15 @@ class InsertionPlan:
             "engage_m": self.engage_m, "depth_m": depth,
             "seated_m": cfg.seated_m if cfg.seated_m is not None else self.seated_m,
             "timeout_s": max(cfg.timeout_s, t_move + 2.0)})
-        return skill.model_copy(update={"insert": insert, "search": self.search_config(skill.search)})
+        update = {"insert": insert, "search": self.search_config(skill.search)}
+        if self.region is not None:  # the tip may go as far from the estimated axis as the search does
+            update["limits"] = skill.limits.model_copy(update={
+                "workspace_m": max(skill.limits.workspace_m, self.region.radius_m + WORKSPACE_MARGIN_M)})
+        amp, hz = yaw_sweep(skill.yaw_search_deg, skill.yaw_search_hz, self.yaw_sigma_deg, skill.search.sigma_k,
+                            self.symmetry)
+        if amp != skill.yaw_search_deg:
+            update |= {"yaw_search_deg": amp, "yaw_search_hz": hz}
+        return skill.model_copy(update=update)
 
     def search_config(self, search):
         """The spiral for this peg and hole: its turns at most ``capture_pitch_ratio`` capture
@@ -86,12 +99,16 @@ class InsertionPlan:
         steps over it), and the search timeout stretched by as much as the spiral's path grows
         (its length to a radius R is ~ pi R^2 / pitch); unchanged without a capture or ratio."""
         ratio = search.capture_pitch_ratio
-        if self.capture_m is None or ratio is None or ratio * self.capture_m >= search.spiral.pitch_m:
+        if self.capture_m is not None and ratio is not None and ratio * self.capture_m < search.spiral.pitch_m:
+            pitch = ratio * self.capture_m
+            spiral = search.spiral.model_copy(update={"pitch_m": pitch})
+            search = search.model_copy(update={"spiral": spiral,
+                                               "timeout_s": search.timeout_s * search.spiral.pitch_m / pitch})
+        if self.region is None:  # no stated uncertainty beyond the configured spiral
             return search
-        pitch = ratio * self.capture_m
-        spiral = search.spiral.model_copy(update={"pitch_m": pitch})
-        return search.model_copy(update={"spiral": spiral,
-                                         "timeout_s": search.timeout_s * search.spiral.pitch_m / pitch})
+        # the stated uncertainty's region: the spiral out to its radius, the timeout its budget
+        spiral = search.spiral.model_copy(update={"max_radius_m": self.region.radius_m})
+        return search.model_copy(update={"spiral": spiral, "timeout_s": max(search.timeout_s, self.region.budget_s)})
 
 
 def insertion_target(hole: Hole) -> float:
@@ -103,11 +120,15 @@ def insertion_target(hole: Hole) -> float:
 
 def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stickout_m: float,
                    skill: SkillConfig | None = None, gripper: GripperSpec = FRANKA_HAND,
-                   mesh=None, peg_chamfer_m: float | None = None) -> InsertionPlan:
+                   mesh=None, peg_chamfer_m: float | None = None, sigma_m: float | None = None,
+                   yaw_sigma_deg: float | None = None) -> InsertionPlan:
     """The insertion of a peg (``peg_diameter_m``, ``peg_length_m``) held ``stickout_m`` beyond the
     TCP into ``hole`` (see the module docstring), or ``InsertionRefused`` with the reason and fix.
     ``mesh``: the part (its frame, as ``hole``): the hand's clearance is checked too.
-    ``peg_chamfer_m``: the peg tip's chamfer; with it the plan states its capture radius."""
+    ``peg_chamfer_m``: the peg tip's chamfer; with it the plan states its capture radius.
+    ``sigma_m`` / ``yaw_sigma_deg``: the estimate's stated uncertainty; the search region and its
+    budget scale with it (``control.search_plan``; with ``mesh``, clamped to the hole's own face),
+    and a budget over ``skill.search.max_search_s`` is refused."""
     skill = skill or SkillConfig()
     cfg = skill.insert
     g = gripper
@@ -140,6 +161,13 @@ def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stick
                          engage_m=min(cfg.engage_m, target / 3.0), max_depth_m=max_depth,
                          capture_m=None if peg_chamfer_m is None
                          else 0.5 * max(hole.diameter - peg_diameter_m, 0.0) + peg_chamfer_m)
+    plan = replace(plan, yaw_sigma_deg=yaw_sigma_deg, symmetry=hole.symmetry)
+    if sigma_m is not None:
+        search = plan.search_config(skill.search)  # the capture pitch first: the region's spiral runs at it
+        wanted = (skill.search.sigma_k or 0.0) * sigma_m
+        near = (face_radius_m(mesh, hole, 0.5 * peg_diameter_m)
+                if mesh is not None and wanted > search.spiral.max_radius_m else None)
+        plan = replace(plan, region=search_region(search, sigma_m, search.spiral.pitch_m, near, hole.name))
     if mesh is not None:
         plan = replace(plan, free_yaws_deg=tuple(check_hand_clearance(mesh, hole, plan, stickout_m, peg_diameter_m,
                                                                       gripper)))

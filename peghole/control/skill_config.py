@@ -117,6 +117,19 @@ class SearchConfig(_Cfg):
     lost_contact_N: float = Field(0.4, gt=0.0, description="below this force for lost_contact_s = contact lost")
     lost_contact_s: float = Field(0.4, gt=0.0)
     timeout_s: float = Field(10.0, gt=0.0)
+    # the search scaled by the estimate's stated uncertainty (peghole.control.search_plan, issue #18)
+    sigma_k: float | None = Field(3.0, gt=0.0, description="a hole whose estimate states a position sigma: the "
+                                  "spiral reaches k sigma (3: a 2D Gaussian error lies within it with probability "
+                                  "98.9 %), never less than spiral.max_radius_m, clamped to the hole's own face; "
+                                  "and a square/rect hole's yaw sweep k yaw-sigma; None: the configured search, "
+                                  "whatever the estimate states")
+    budget_factor: float = Field(1.2, ge=1.0, description="a scaled search's timeout: this times the spiral's path "
+                                 "to its radius at its speed, plus budget_extra_s (estimate: the default 7.5 mm "
+                                 "spiral takes 5.9 s against its 10 s timeout)")
+    budget_extra_s: float = Field(4.0, ge=0.0, description="…plus this: pauses over dips, up to local_max local "
+                                  "looks (1.1 s each), a shaped hole's first yaw sweep (estimate)")
+    max_search_s: float = Field(60.0, gt=0.0, description="a hole whose stated uncertainty needs a longer search "
+                                "is refused before any motion, with the numbers")
 
 
 class InsertConfig(_Cfg):

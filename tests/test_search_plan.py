@@ -1,0 +1,92 @@
+"""The search region and budget from the estimate's stated uncertainty (control.search_plan):
+the arithmetic, the clamp to the hole's own face, the refusal — fast, no simulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from peghole.cad import load_workpiece
+from peghole.cad.workpiece import Hole
+from peghole.control.insert_plan import plan_insertion
+from peghole.control.search_plan import face_radius_m, search_region, spiral_path_m, yaw_sweep
+from peghole.control.skill_config import SearchConfig, SkillConfig
+from peghole.errors import InsertionRefused
+
+
+def test_region_radius_path_and_budget_follow_the_stated_sigma():
+    """k = 3: sigma 3.2 mm -> a 9.6 mm spiral; its path is the Archimedean arc length (~ pi R^2 /
+    pitch: 289.5 mm against 289.5 for R = 9.6 mm at 1 mm, within 0.1 %), the budget 1.2 L / v + 4 s
+    = 15.6 s; sigma 1 mm (3 mm < the configured 7.5 mm) leaves the configured search."""
+    sc = SearchConfig()
+    assert search_region(sc, 0.001, 0.001) is None
+    r = search_region(sc, 0.0032, 0.001)
+    assert r.radius_m == pytest.approx(0.0096) and not r.clamped
+    assert r.path_m == pytest.approx(np.pi * 0.0096**2 / 0.001, rel=2e-3)
+    assert r.budget_s == pytest.approx(1.2 * r.path_m / 0.03 + 4.0)
+    assert 15.0 < r.budget_s < 16.0
+    # numerically: the path of the pattern itself (sampled) is the formula's
+    from peghole.control.search import SpiralParams, spiral
+
+    p = SpiralParams(pitch_m=0.001, speed_m_s=0.03, max_radius_m=0.0096)
+    xy = spiral(np.linspace(0.0, p.duration_s(), 20001), p)
+    assert np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)) == pytest.approx(r.path_m, rel=1e-3)
+    assert spiral_path_m(0.0096, 0.0005) == pytest.approx(2 * r.path_m, rel=2e-3)  # half the pitch, twice the path
+    assert search_region(sc.model_copy(update={"sigma_k": None}), 0.0032, 0.001) is None  # scaling off
+
+
+def test_region_is_clamped_to_the_neighbourhood_and_refused_beyond_the_budget():
+    sc = SearchConfig()
+    r = search_region(sc, 0.005, 0.001, neighbourhood_m=0.010)
+    assert r.radius_m == pytest.approx(0.010) and r.clamped and r.wanted_m == pytest.approx(0.015)
+    assert search_region(sc, 0.005, 0.001, neighbourhood_m=0.004).radius_m == pytest.approx(0.0075)  # never below
+    with pytest.raises(InsertionRefused, match=r"stated uncertainty 9\.0 mm needs a 96 s search .* max 60 s"):
+        search_region(sc, 0.009, 0.001, hole="h1")
+    # a longer maximum lets it through; a finer pitch (a sharp peg) needs more
+    assert search_region(sc.model_copy(update={"max_search_s": 120.0}), 0.009, 0.001).budget_s == pytest.approx(96, abs=1)
+    with pytest.raises(InsertionRefused, match="needs a"):
+        search_region(sc, 0.005, 0.0003)
+    with pytest.raises(InsertionRefused, match="negative"):
+        search_region(sc, -0.001, 0.001)
+
+
+def test_yaw_sweep_scales_the_amplitude_at_the_same_peak_rate():
+    """±3° at 2 Hz (the default) with a stated yaw sigma of 4° -> ±12° at 0.5 Hz (the settings that
+    inserted a 10° yaw error at 0 mm, docs 'Square and rectangular holes'); capped at 45° for a square."""
+    assert yaw_sweep(3.0, 2.0, 4.0, 3.0, 4) == pytest.approx((12.0, 0.5))
+    assert yaw_sweep(3.0, 2.0, 0.5, 3.0, 4) == (3.0, 2.0)
+    assert yaw_sweep(3.0, 2.0, 30.0, 3.0, 4)[0] == 45.0
+    assert yaw_sweep(3.0, 2.0, 4.0, 3.0, 0) == (3.0, 2.0)  # round: no rotation search
+
+
+def test_face_radius_stops_at_the_part_edge_and_at_a_neighbouring_hole():
+    """A 100 x 100 x 10 mm plate, a Ø10 mm hole at its centre: the face ends 50 mm out, so a 9.5 mm
+    peg's centre may go 50 - 4.75 = 45.25 mm (the rays' 0.5 mm step: within 1 mm). A Ø8 mm
+    neighbour 25 mm away (its rim at 21 mm) stops it at 21 - 4.75 = 16.25 mm."""
+    plate = trimesh.creation.box((0.1, 0.1, 0.01))
+    plate.apply_translation((0, 0, -0.005))
+    hole = Hole("h1", [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.010, 0.010)
+    assert face_radius_m(plate, hole, 0.00475) == pytest.approx(0.04525, abs=0.001)
+    other = trimesh.creation.cylinder(radius=0.004, height=0.03)
+    other.apply_translation((0.025, 0.0, 0.0))
+    drilled = plate.difference(other)
+    assert face_radius_m(drilled, hole, 0.00475) == pytest.approx(0.01625, abs=0.001)
+
+
+def test_the_plan_carries_the_region_into_the_skill():
+    """The panel's h1 with a stated 3.2 mm: the skill's spiral reaches 9.6 mm, its timeout the
+    15.6 s budget, the workspace limit 9.6 + 5 mm; no sigma: the settings as configured."""
+    wp = load_workpiece("panel")
+    h = wp.hole("h1")
+    skill = SkillConfig()
+    plain = plan_insertion(h, 0.0095, 0.07, 0.04, skill, peg_chamfer_m=0.0005).skill_config(skill)
+    assert plain.search == skill.search and plain.limits == skill.limits
+    plan = plan_insertion(h, 0.0095, 0.07, 0.04, skill, mesh=wp.mesh, peg_chamfer_m=0.0005, sigma_m=0.0032)
+    cfg = plan.skill_config(skill)
+    assert cfg.search.spiral.max_radius_m == pytest.approx(0.0096)
+    assert cfg.search.timeout_s == pytest.approx(plan.region.budget_s) and 15.0 < cfg.search.timeout_s < 16.0
+    assert cfg.limits.workspace_m == pytest.approx(0.015)  # 14.6 mm < the configured 15 mm
+    assert plan.region.clamp_m > 0.03  # h1 lies 60 mm from the panel's edge
+    with pytest.raises(InsertionRefused, match="stated uncertainty 9.0 mm"):
+        plan_insertion(h, 0.0095, 0.07, 0.04, skill, mesh=wp.mesh, peg_chamfer_m=0.0005, sigma_m=0.009)
