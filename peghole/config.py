@@ -330,6 +330,17 @@ class HoleMeasureConfig(_Cfg):
     bins: int = Field(36, ge=8)
     rim_floor_sigma_m: float = Field(0.0003, gt=0, description="error the views' rim fits share (camera poses)")
     cad_prior_sigma_m: float = Field(0.0012, gt=0, description="hole position scatter of the CAD transfer: fabrication + registration")
+    # the stated uncertainty of each hole (peghole.perception.uncertainty, issue #18): what the search scales with
+    cad_prior_yaw_sigma_deg: float = Field(2.0, gt=0, le=45, description="a square/rect hole's yaw scatter of the "
+                                           "CAD transfer, deg (estimate: zoo:block:105's transfer came out 3° and "
+                                           "-4° off, the rim left 0.5°)")
+    rim_yaw_floor_deg: float = Field(0.5, gt=0, description="the yaw error a rim's views share, deg (estimate: per-"
+                                     "view yaws scatter ±1.2°)")
+    pose_sigma_m: float = Field(0.001, ge=0, description="the camera poses' stated error shared by every view (the "
+                                "hand-eye calibration's): translation, m (the cells set it from their hand-eye; "
+                                "default: the simulated scans' 1 mm)")
+    pose_sigma_deg: float = Field(0.3, ge=0, description="…and rotation, deg: at the camera's distance d from the "
+                                  "hole it moves the hole by d · angle (default: the simulated scans' 0.3°)")
 
 
 class LocalizeConfig(_Cfg):

@@ -90,3 +90,20 @@ def test_the_plan_carries_the_region_into_the_skill():
     assert plan.region.clamp_m > 0.03  # h1 lies 60 mm from the panel's edge
     with pytest.raises(InsertionRefused, match="stated uncertainty 9.0 mm"):
         plan_insertion(h, 0.0095, 0.07, 0.04, skill, mesh=wp.mesh, peg_chamfer_m=0.0005, sigma_m=0.009)
+
+
+@pytest.mark.slow
+def test_an_8_mm_error_is_found_with_the_scaled_search_and_not_without():
+    """Panel h1, the estimate 8 mm and 1° off (no grasp error), a stated sigma of 3.2 mm: the 9.6 mm
+    spiral finds it (measured: search 8.18 s, 17.9 mm deep, commit 437424e); the configured 7.5 mm
+    spiral cannot reach it and times out at 10 s. ~20 s each on the shared 2-core machine."""
+    from peghole.cell.registry import load
+
+    cell = load("insert")
+    base = {"workpiece": "panel", "hole": "h1", "start": "above", "record": False, "position_error_m": 0.008,
+            "axis_error_deg": 1.0, "workcell.grasp.offset_m": 0.0, "workcell.grasp.tilt_deg": 0.0}
+    scaled = cell.summary(cell.run(cell.configure(sets=base | {"position_sigma_m": 0.0032}), 3))
+    assert scaled["success"], scaled["failure_reason"]
+    assert 5.0 < scaled["search_s"] < 15.6  # beyond the 7.5 mm spiral's 5.9 s, within the 15.6 s budget
+    fixed = cell.summary(cell.run(cell.configure(sets=base), 3))
+    assert not fixed["success"] and fixed["failure_reason"].startswith("timeout (search, 10.0 s)")

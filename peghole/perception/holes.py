@@ -215,6 +215,11 @@ class HoleEstimate:
     n_views: int
     spread: float  # std of per-view centres (m)
     note: str = ""
+    # the stated uncertainty (peghole.perception.uncertainty): sigma per axis in the entry plane (m) and a
+    # square/rect hole's yaw sigma (deg); measure_hole states the hole's own part, the pipeline adds the
+    # registration's and the camera poses'
+    sigma_m: float = float("nan")
+    yaw_sigma_deg: float | None = None
 
     @property
     def localized(self) -> bool:
@@ -235,14 +240,16 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
         fits.append(f)
     if len(fits) < cfg.min_views:
         return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(fits), float("nan"),
-                            f"rim resolved in {len(fits)} view(s) (need {cfg.min_views}); CAD transfer kept")
+                            f"rim resolved in {len(fits)} view(s) (need {cfg.min_views}); CAD transfer kept",
+                            cfg.cad_prior_sigma_m, cad_yaw_sigma(hole_cad, cfg))
     C = np.array([f.center_base for f in fits])
     med = np.median(C, axis=0)
     inl = np.linalg.norm(C - med, axis=1) < 0.0015
     C = C[inl]
     if len(C) < cfg.min_views:
         return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(C), float("nan"),
-                            f"rim fits of {len(fits)} views disagree; CAD transfer kept")
+                            f"rim fits of {len(fits)} views disagree; CAD transfer kept",
+                            cfg.cad_prior_sigma_m, cad_yaw_sigma(hole_cad, cfg))
     rim = C.mean(0)
     yaws = np.array([f.yaw for f in fits])[inl]
     spread = float(np.sqrt(np.mean(np.sum((C - rim) ** 2, axis=1))))
@@ -257,8 +264,19 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
     center = w * rim + (1.0 - w) * hole_cad.center
     hole = hole_cad.moved(center)
     note = f"rim fitted in {len(C)} view(s), weight {w:.2f} against the CAD transfer"
+    sigma = float(np.sqrt(var_rim * var_cad / (var_rim + var_cad)))  # the fused estimate's own (inverse-variance)
+    yaw_sigma = None
     if hole_cad.size is not None:  # the yaw fused with the same weight: the rim's turn, scaled
         yaw = float(w * np.median(yaws))
         hole = hole.turned(yaw)
         note += f"; yaw from the rim {np.degrees(yaw):+.2f}° (views {np.degrees(yaws.min()):+.1f}..{np.degrees(yaws.max()):+.1f}°)"
-    return HoleEstimate(hole_cad.name, hole, "rim", float(w), int(len(C)), spread, note)
+        # its sigma as the fused estimate's: the views' scatter / sqrt(n) and a floor, against the transfer's
+        v_rim = float(np.degrees(np.std(yaws)) ** 2 / len(yaws) + cfg.rim_yaw_floor_deg**2)
+        v_cad = cfg.cad_prior_yaw_sigma_deg**2
+        yaw_sigma = float(np.sqrt(w**2 * v_rim + (1.0 - w) ** 2 * v_cad))
+    return HoleEstimate(hole_cad.name, hole, "rim", float(w), int(len(C)), spread, note, sigma, yaw_sigma)
+
+
+def cad_yaw_sigma(hole: Hole, cfg: HoleMeasureConfig) -> float | None:
+    """A square/rect hole's yaw sigma from the CAD transfer alone (deg); None for a round hole."""
+    return None if hole.size is None else float(cfg.cad_prior_yaw_sigma_deg)

@@ -15,6 +15,7 @@ from peghole.cad.workpiece import Workpiece
 from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, RegistrationError, SensorError
 from peghole.perception import holes as holes_mod
+from peghole.perception.uncertainty import state_uncertainty
 from peghole.perception.localize import (
     Registration,
     cached_model_cloud,
@@ -192,29 +193,35 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     t0 = time.perf_counter()
     say("holes")
     used_views = [views[i] for i in used]
-    estimates = measure_holes(transferred, rec, used_views, cfg)
+    estimates = measure_holes(transferred, rec, used_views, cfg, registration.rmse)
     t["holes"] = time.perf_counter() - t0
     t["total"] = sum(t[s] for s in STAGES)
     return LocalizationResult(estimates, registration, rec, used, t, used_views)
 
 
-def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig) -> list:
+def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig,
+                  registration_rmse: float = 0.0) -> list:
     """Stage 4: each transferred hole measured on the views (its rim), else kept as the CAD
-    transfer, or flagged: not covered by the scan, or opening towards the table."""
+    transfer, or flagged: not covered by the scan, or opening towards the table; each with its
+    stated uncertainty (``perception.uncertainty``: the hole's own, the registration's
+    ``registration_rmse`` and the camera poses')."""
     merged = np.asarray(rec.cloud.points)
     estimates = []
+    hc = cfg.localize.holes
     for h in transferred:
         near = np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012
         if opens_towards_table(h.axis):  # the part lies on it: nothing to measure, nothing to reach
-            estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE))
+            estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE,
+                                                    hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc)))
         elif near.sum() < 20:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "not_covered", 0.0, 0, float("nan"),
                                                     "the scan has no points around this hole; add a view that sees it"))
         elif cfg.localize.holes.enabled:
             estimates.append(holes_mod.measure_hole(used_views, rec.T_base_cam, h, cfg.localize.holes))
         else:
-            estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off"))
-    return estimates
+            estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off",
+                                                    hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc)))
+    return state_uncertainty(estimates, registration_rmse, rec.T_base_cam, hc)
 
 
 def refine_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray,
@@ -247,5 +254,5 @@ def settle_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.n
     else:
         T = np.asarray(T_base_part, float)
     reg = dataclasses.replace(reg, T_base_part=T, ambiguous=False, method=method)
-    holes = measure_holes(transfer_holes(workpiece.holes, T), loc.reconstruction, loc.views, cfg)
+    holes = measure_holes(transfer_holes(workpiece.holes, T), loc.reconstruction, loc.views, cfg, reg.rmse)
     return dataclasses.replace(loc, holes=holes, registration=reg)

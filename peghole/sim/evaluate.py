@@ -25,6 +25,9 @@ class HoleScore:
     truth_m: list[float]
     axis_estimate: list[float]  # the estimated axis (unit, base frame)
     axis_truth: list[float]
+    plane_error_mm: float = float("nan")  # the error's part in the true hole's entry plane
+    sigma_mm: float = float("nan")  # the estimate's stated uncertainty (per axis in the entry plane)
+    yaw_sigma_deg: float | None = None  # a square/rect hole's stated yaw sigma
 
 
 def score(result: LocalizationResult, scan: SimulatedScan, workpiece: Workpiece) -> list[HoleScore]:
@@ -38,5 +41,12 @@ def score(result: LocalizationResult, scan: SimulatedScan, workpiece: Workpiece)
             float(np.linalg.norm(est.hole.center - t.center) * 1e3) if est.localized else float("nan"),
             float(np.linalg.norm(cad.center - t.center) * 1e3),
             float(np.degrees(spatial.angle_between(est.hole.axis, t.axis))),
-            est.confidence, est.hole.center.tolist(), t.center.tolist(), est.hole.axis.tolist(), t.axis.tolist()))
+            est.confidence, est.hole.center.tolist(), t.center.tolist(), est.hole.axis.tolist(), t.axis.tolist(),
+            _plane_mm(est.hole.center - t.center, t.axis) if est.localized else float("nan"),
+            float(est.sigma_m * 1e3), est.yaw_sigma_deg))
     return out
+
+
+def _plane_mm(d: np.ndarray, axis: np.ndarray) -> float:
+    """|d| in the plane normal to ``axis``, mm."""
+    return float(np.linalg.norm(d - (d @ axis) * axis) * 1e3)
