@@ -65,6 +65,10 @@ def run_one(args: tuple[dict, dict]) -> dict:
 
     cell = load("insert")
     t0 = time.perf_counter()
+    if p.get("sigma_ratio"):  # the estimate states its uncertainty: the errors it is off by / the ratio
+        pos = sets.get("position_error_m", p["position_error_mm"] * 1e-3)
+        yaw = sets.get("yaw_error_deg", p["yaw_error_deg"])
+        sets = {"position_sigma_m": pos / p["sigma_ratio"], "yaw_sigma_deg": yaw / p["sigma_ratio"], **sets}
     try:
         cfg = cell.configure(sets={
             "workpiece": p["workpiece"], "hole": p["hole"],
@@ -112,6 +116,8 @@ def main() -> None:
     ap.add_argument("--shapes", nargs="+", default=["round", "square", "rect"], choices=sorted(HOLES))
     ap.add_argument("--position-mm", type=float, default=2.0, help="position error disc radius, mm")
     ap.add_argument("--yaw-deg", type=float, default=2.0, help="square/rect yaw error drawn in [0, this], deg")
+    ap.add_argument("--sigma-ratio", type=float, help="the estimate states a position and yaw sigma of its errors "
+                    "/ this (issue #18: the search and the rotation search scale with them); default: none stated")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, help="write every trial, the summary and the machine here")
@@ -123,7 +129,7 @@ def main() -> None:
         key, _, value = item.partition("=")
         sets[key] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
     info = provenance(ROOT)
-    jobs = [(trial_params(sh, i, c, args.seed, args.position_mm, args.yaw_deg), sets)
+    jobs = [(trial_params(sh, i, c, args.seed, args.position_mm, args.yaw_deg) | {"sigma_ratio": args.sigma_ratio}, sets)
             for c in args.clearances for i in range(args.trials) for sh in args.shapes]
     t0 = time.perf_counter()
     rows: list[dict] = []
@@ -138,7 +144,8 @@ def main() -> None:
     wall = time.perf_counter() - t0
     table = {}
     print(f"\n{len(jobs)} insertions in {wall:.0f} s on {args.workers} worker(s), commit {info['commit']}, load "
-          f"{info['loadavg_start'][0]:.1f} -> {os.getloadavg()[0]:.1f}; settings {sets or 'defaults'}")
+          f"{info['loadavg_start'][0]:.1f} -> {os.getloadavg()[0]:.1f}; settings {sets or 'defaults'}; stated sigma "
+          + (f"= error / {args.sigma_ratio:g}" if args.sigma_ratio else "none"))
     print(f"{'clearance':>9} {'shape':>7} {'n':>4} {'success':>8} {'search mean':>11} {'median':>7} {'max':>6} "
           f"{'contact..insert':>15} {'peak f̂':>7}")
     for c in args.clearances:

@@ -36,7 +36,7 @@ def arm_record(result) -> dict:
                          axis_error_deg=h["axis_error_deg"], search_s=h["search_s"],
                          failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
                          peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"],
-                         center_m=h["center_m"], axis=h["axis"])
+                         center_m=h["center_m"], axis=h["axis"], sigma_mm=json_number(h.get("sigma_mm")))
              for h in m["holes"]]
     t = m["timings_s"]
     out = {"holes": holes, "draws": m["draws"],
@@ -258,6 +258,7 @@ def localize_record(run) -> dict:
             plane_error_mm=float(np.linalg.norm(plane)) * 1e3 if h["localized"] else None,
             axis_error_deg=h["axis_error_deg"], failure_reason=None if h["localized"] else (h["note"] or "not localized"),
             center_m=h["estimate_m"], axis=h["axis_estimate"], source=h["source"], cad_error_mm=json_number(h["cad_error_mm"]), confidence=json_number(h["confidence"]),
+            sigma_mm=json_number(h.get("sigma_mm")), yaw_sigma_deg=json_number(h.get("yaw_sigma_deg")),
             fabrication_mm=json_number(float(np.linalg.norm(truth - cad_true.center)) * 1e3), note=h["note"]))
     dxy = (T_true[:2, 3] - T_nom[:2, 3]) * 1e3
     dyaw = np.degrees(np.arctan2(T_true[1, 0], T_true[0, 0]) - np.arctan2(T_nom[1, 0], T_nom[0, 0]))

@@ -47,6 +47,7 @@ class HoleOutcome:
     error_mm: float = float("nan")  # 3D distance of the estimated entry centre from the true one
     plane_error_mm: float = float("nan")  # its part in the hole's entry plane
     axis_error_deg: float = float("nan")
+    sigma_mm: float = float("nan")  # the estimate's stated uncertainty, per axis in the entry plane
     source: str = ""  # rim (measured) / cad (transferred) / not_covered
     search_s: float = float("nan")
     depth_mm: float = float("nan")  # true depth at release
@@ -98,7 +99,7 @@ class CycleResult:
             "inserted": sum(h.inserted for h in self.holes), "holes_total": len(self.holes),
             "holes": [{"name": h.name, "inserted": h.inserted, "localized": h.localized,
                        "error_mm": num(h.error_mm), "plane_error_mm": num(h.plane_error_mm),
-                       "axis_error_deg": num(h.axis_error_deg), "source": h.source,
+                       "axis_error_deg": num(h.axis_error_deg), "sigma_mm": num(h.sigma_mm), "source": h.source,
                        "search_s": num(h.search_s), "depth_mm": num(h.depth_mm),
                        "peak_force_n": num(h.peak_force_n), "peak_true_force_n": num(h.peak_true_force_n),
                        "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
@@ -275,6 +276,12 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     pc = job.perception.model_copy(deep=True)
     pc.localize.max_offset_m = max(pc.localize.max_offset_m, sc.max_offset_m)
     pc.localize.max_tilt_deg = max(pc.localize.max_tilt_deg, sc.max_yaw_deg)
+    # the camera poses' stated error, from the hand-eye the cell believes (perception.uncertainty)
+    if job.hand_eye.mode == "assumed":
+        pc.localize.holes.pose_sigma_m = job.hand_eye.error.translation_m
+        pc.localize.holes.pose_sigma_deg = job.hand_eye.error.rotation_deg
+    elif job.hand_eye.mode == "calibrate" and "E_mm" in he_info:  # the calibration's own error
+        pc.localize.holes.pose_sigma_m = he_info["E_mm"] * 1e-3
     if sc.placement == "anywhere":  # no pose prior: the whole work area, any yaw, the part's own face
         pc.localize.placement_prior, pc.localize.rest_faces = "none", "nominal"
         pc.localize.anywhere_half_size_m = sc.max_offset_m
@@ -314,6 +321,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         if hole.name in truth:
             _score(out, est, truth[hole.name])
         out.source = est.source
+        out.sigma_mm = float(est.sigma_m * 1e3)
         out.center_m, out.axis = est.hole.center.tolist(), est.hole.axis.tolist()
         if not est.localized:
             out.failure_reason = f"not localized ({est.note})"
@@ -324,7 +332,8 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
             continue
         say(f"{hole.name}: pick")
         try:
-            inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, say, workpiece.mesh)
+            inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, say, workpiece.mesh,
+                                        est.sigma_m if np.isfinite(est.sigma_m) else None, est.yaw_sigma_deg)
         except RobotError as e:
             out.failure_reason = f"robot: {e}"
             inserted = False
@@ -371,7 +380,8 @@ def _lift(arm, height: float) -> np.ndarray:
 
 
 def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
-                     rng_grasp, R_down, say, mesh=None) -> bool:
+                     rng_grasp, R_down, say, mesh=None, sigma_m: float | None = None,
+                     yaw_sigma_deg: float | None = None) -> bool:
     from peghole.cell.insert_job import plan_for
     from peghole.control.skill import InsertionSkill
     from peghole.errors import InsertionRefused
@@ -379,7 +389,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
 
     rc, mc = job.rack, job.motion
     try:  # what the peg and gripper cannot insert is refused before any motion
-        plan = plan_for(hole_cad, job.workcell, job.skill, mesh)
+        plan = plan_for(hole_cad, job.workcell, job.skill, mesh, sigma_m, yaw_sigma_deg)  # the search from its sigma
     except InsertionRefused as e:
         out.failure_reason = f"refused: {e}"
         return False

@@ -32,7 +32,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from peghole.cad.workpiece import Hole
-from peghole.control.search_plan import SearchRegion, face_radius_m, search_region, yaw_sweep
+from peghole.control.search_plan import (WIDE_SWEEP_PRESS_RATIO, SearchRegion, face_radius_m, search_region,
+                                         spiral_path_m, yaw_sweep)
 from peghole.control.skill_config import SkillConfig
 from peghole.errors import InsertionRefused
 
@@ -69,6 +70,7 @@ class InsertionPlan:
     capture_m: float | None = None  # the peg-centre offset a drop still catches: clearance / 2 + the peg's chamfer
     region: SearchRegion | None = None  # the search scaled by the estimate's stated sigma (control.search_plan)
     yaw_sigma_deg: float | None = None  # a square/rect estimate's stated yaw sigma
+    sigma_m: float | None = None  # the estimate's stated position sigma
     symmetry: int = 0  # the opening's (4 square, 2 rect, 0 round)
 
     def skill_config(self, skill: SkillConfig) -> SkillConfig:
@@ -89,9 +91,25 @@ class InsertionPlan:
                 "workspace_m": max(skill.limits.workspace_m, self.region.radius_m + WORKSPACE_MARGIN_M)})
         amp, hz = yaw_sweep(skill.yaw_search_deg, skill.yaw_search_hz, self.yaw_sigma_deg, skill.search.sigma_k,
                             self.symmetry)
-        if amp != skill.yaw_search_deg:
+        if amp != skill.yaw_search_deg:  # a stated yaw sigma beyond the configured sweep (issue #17)
             update |= {"yaw_search_deg": amp, "yaw_search_hz": hz}
+            update |= self.yaw_stations(skill, update["search"], 1.0 / hz)
         return skill.model_copy(update=update)
+
+    def yaw_stations(self, skill: SkillConfig, search, sweep_s: float) -> dict:
+        """A widened yaw sweep's settings: it presses at ``WIDE_SWEEP_PRESS_RATIO`` of the press
+        (at 6 N a peg turned on its corners walks off the spot), and the spiral stops for one
+        sweep every two capture radii of its path (``yaw_station_m``; 1 mm without a capture)
+        out to k sigma + a capture radius (the stated position uncertainty; 1 mm without one);
+        the search's timeout grows by the stations' sweeps."""
+        cap = self.capture_m if self.capture_m is not None else 0.0005
+        step = 2.0 * cap
+        k = skill.search.sigma_k or 3.0
+        radius = k * (self.sigma_m if self.sigma_m is not None else 0.00033) + cap
+        n = int(spiral_path_m(min(radius, search.spiral.max_radius_m), search.spiral.pitch_m) // step)
+        return {"yaw_sweep_press_ratio": min(skill.yaw_sweep_press_ratio, WIDE_SWEEP_PRESS_RATIO),
+                "yaw_station_m": step, "yaw_station_radius_m": radius,
+                "search": search.model_copy(update={"timeout_s": search.timeout_s + (n + 1) * sweep_s})}
 
     def search_config(self, search):
         """The spiral for this peg and hole: its turns at most ``capture_pitch_ratio`` capture
@@ -161,7 +179,7 @@ def plan_insertion(hole: Hole, peg_diameter_m: float, peg_length_m: float, stick
                          engage_m=min(cfg.engage_m, target / 3.0), max_depth_m=max_depth,
                          capture_m=None if peg_chamfer_m is None
                          else 0.5 * max(hole.diameter - peg_diameter_m, 0.0) + peg_chamfer_m)
-    plan = replace(plan, yaw_sigma_deg=yaw_sigma_deg, symmetry=hole.symmetry)
+    plan = replace(plan, yaw_sigma_deg=yaw_sigma_deg, symmetry=hole.symmetry, sigma_m=sigma_m)
     if sigma_m is not None:
         search = plan.search_config(skill.search)  # the capture pitch first: the region's spiral runs at it
         wanted = (skill.search.sigma_k or 0.0) * sigma_m

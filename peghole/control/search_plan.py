@@ -31,6 +31,10 @@ import numpy as np
 from peghole.control.search import _spiral_arc_length
 from peghole.errors import InsertionRefused
 
+#: a widened yaw sweep presses at this share of the press (docs "Square and rectangular holes": 0.3 with
+#: ±12° at 0.5 Hz inserted a 10° yaw error at 0 mm; at the full 6 N the peg, turned on its corners, walked
+#: ~1 mm off the spot)
+WIDE_SWEEP_PRESS_RATIO = 0.3
 MAX_RADIUS_M = 0.09  # SpiralParams.max_radius_m < 0.1 m, and the skill's offsets stay under 0.1 m
 
 

@@ -460,6 +460,13 @@ class InsertionSkill:
         t_yaw, psi = 0.0, 0.0
         pause_s = max(sc.pause_s, 1.0 / f_yaw) if yaw_amp > 0.0 else sc.pause_s
         sweep_s = 1.0 / f_yaw if yaw_amp > 0.0 else 0.0
+        # yaw stations (a yaw uncertainty beyond a few degrees: the peg, turned off the hole's yaw, dips
+        # nowhere, so no pause would start a sweep): the spiral stops every ``yaw_station_m`` of its path,
+        # out to ``yaw_station_radius_m``, for one sweep
+        st_step = self.cfg.yaw_station_m if yaw_amp > 0.0 and sc.pattern == "spiral" else None
+        st_path = (_spiral_path(min(self.cfg.yaw_station_radius_m or 0.0, sc.spiral.max_radius_m), sc.spiral.pitch_m)
+                   if st_step else 0.0)
+        st_next, st_hold = (st_step or 0.0), 0.0
         while True:
             x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
             if not settled and s_press >= press and tau >= sc.ramp_s:
@@ -510,8 +517,12 @@ class InsertionSkill:
             else:
                 if local is not None:
                     local[1] += self.dt  # the local spiral's clock
+                elif st_hold > 0.0:  # a yaw station: the pattern waits for its sweep
+                    st_hold -= self.dt
                 elif self.t - t0 >= sweep_s:  # (the pattern waits for the first yaw sweeps)
                     tau += self.dt
+                    if st_step and st_next <= st_path and tau * sc.spiral.speed_m_s >= st_next:
+                        st_hold, st_next = sweep_s, st_next + st_step
                 w = max(w - self.dt / 0.05, 0.0)
             pressing = self.f_n > 0.5 * sc.press_force_N
             if pressing and not suspect and w == 0.0 and tau > sc.ramp_s:
@@ -524,7 +535,8 @@ class InsertionSkill:
                 raise _Failure(f"timeout (search, {sc.timeout_s} s)")
             self._check_limits()
             # (the first yaw sweep may press lighter: a peg dragged round on its corners walks off the spot)
-            cap = press * self.cfg.yaw_sweep_press_ratio if yaw_amp > 0.0 and self.t - t0 < sweep_s else press
+            sweeping = yaw_amp > 0.0 and (self.t - t0 < sweep_s or st_hold > 0.0)
+            cap = press * self.cfg.yaw_sweep_press_ratio if sweeping else press
             s_press = min(s_press + press * self.dt / sc.press_ramp_s, cap)
             ramp = min(tau / sc.ramp_s, 1.0)
             xy = xy_global = self._pattern(tau) * ramp
@@ -564,7 +576,7 @@ class InsertionSkill:
                     self.plane = SurfacePlane(self.T_tip[:3, 3], ex, ey, self.n_hat)
             spin = None
             if yaw_amp > 0.0:  # the rotation search: ψ(t) about n̂, its turn rate fed forward
-                if (self.t - t0 < sweep_s or pause > 0.0) and depth < 0.5 * sc.drop_m:
+                if (self.t - t0 < sweep_s or pause > 0.0 or st_hold > 0.0) and depth < 0.5 * sc.drop_m:
                     t_yaw += self.dt
                 psi_prev, psi = psi, float(yaw_oscillation(t_yaw, yaw_amp, f_yaw, ramp_s=0.25 / f_yaw))
                 T_des[:3, :3] = so3_exp(self.n_hat * psi) @ T_des[:3, :3]
@@ -706,6 +718,13 @@ class InsertionSkill:
                            search_s=search_s, depth_m=depth,
                            peak_force_N=float(np.max(self.log.f_abs)) if self.log.f_abs else 0.0,
                            log=self.log, retracted=retracted)
+
+
+def _spiral_path(radius_m: float, pitch_m: float) -> float:
+    """The spiral's path length (m) from its centre to ``radius_m`` (control.search_plan)."""
+    from peghole.control.search_plan import spiral_path_m
+
+    return spiral_path_m(radius_m, pitch_m) if radius_m > 0.0 else 0.0
 
 
 def _yaw_stiff(gains, k_yaw: float):

@@ -206,6 +206,11 @@ class SkillConfig(_Cfg):
                                          "uncertainty at a good position (0.3 with yaw_search_deg 12 at 0.5 Hz "
                                          "inserted a 10° yaw error at 0 mm; at 6 N the peg, turned on its "
                                          "corners, walked 1 mm off the spot)")
+    yaw_station_m: float | None = Field(None, gt=0.0, description="square/rect holes: the spiral stops every this "
+                                        "much of its path for one yaw sweep (a yaw error of ~10° dips nowhere, so "
+                                        "no pause would start one); None: sweeps only at the contact point and over "
+                                        "dips. A hole's plan sets it when a stated yaw sigma widens the sweep")
+    yaw_station_radius_m: float | None = Field(None, gt=0.0, description="…out to this radius of the spiral, m")
     yaw_stiffness_Nm_rad: float = Field(10.0, gt=0.0, description="square/rect holes: the search admittance's "
                                         "stiffness about the peg axis until the hole is found (3 N·m/rad, the "
                                         "round peg's, lets the observer's 0.01-0.03 N·m moment residual turn the "

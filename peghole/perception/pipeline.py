@@ -193,14 +193,14 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     t0 = time.perf_counter()
     say("holes")
     used_views = [views[i] for i in used]
-    estimates = measure_holes(transferred, rec, used_views, cfg, registration.rmse)
+    estimates = measure_holes(transferred, rec, used_views, cfg, registration.rmse, registration.fitness)
     t["holes"] = time.perf_counter() - t0
     t["total"] = sum(t[s] for s in STAGES)
     return LocalizationResult(estimates, registration, rec, used, t, used_views)
 
 
 def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig,
-                  registration_rmse: float = 0.0) -> list:
+                  registration_rmse: float = 0.0, registration_fitness: float = 1.0) -> list:
     """Stage 4: each transferred hole measured on the views (its rim), else kept as the CAD
     transfer, or flagged: not covered by the scan, or opening towards the table; each with its
     stated uncertainty (``perception.uncertainty``: the hole's own, the registration's
@@ -221,7 +221,7 @@ def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View]
         else:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off",
                                                     hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc)))
-    return state_uncertainty(estimates, registration_rmse, rec.T_base_cam, hc)
+    return state_uncertainty(estimates, registration_rmse, rec.T_base_cam, hc, registration_fitness)
 
 
 def refine_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray,
@@ -254,5 +254,6 @@ def settle_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.n
     else:
         T = np.asarray(T_base_part, float)
     reg = dataclasses.replace(reg, T_base_part=T, ambiguous=False, method=method)
-    holes = measure_holes(transfer_holes(workpiece.holes, T), loc.reconstruction, loc.views, cfg, reg.rmse)
+    holes = measure_holes(transfer_holes(workpiece.holes, T), loc.reconstruction, loc.views, cfg, reg.rmse,
+                          reg.fitness)
     return dataclasses.replace(loc, holes=holes, registration=reg)
