@@ -292,3 +292,22 @@ def test_a_10deg_yaw_estimate_error_at_a_good_position_with_the_wide_sweep():
     assert wide.success and wide.depth_mm > 10.0, wide.failure_reason
     none = run_insert(InsertJob.model_validate(base | {"skill": {"yaw_search_deg": 0.0}}))
     assert not none.success and "timeout" in none.failure_reason
+
+
+@pytest.mark.slow
+def test_a_10deg_yaw_and_05mm_error_found_by_the_stated_yaw_sigma():
+    """Issue #17's failure: the yaw 10° and the position 0.5 mm off (benchmarks/shapes.py trial 3 at
+    0.2 mm: zoo:block:111's 10.1 mm square, grasp 0.16 mm / 0.14°, μ 0.13). The sweep widened by
+    hand (±12° at 0.5 Hz, light press) timed out there: it sweeps only at the contact point and
+    over dips, and at 10° the peg dips nowhere. With the estimate's stated sigmas (0.2 mm, 4°) the
+    plan widens the sweep the same way and stops the spiral for a sweep every two capture radii
+    out to 3σ + a capture radius: inserted (measured: search 5.82 s, commit bfea7a3)."""
+    from peghole.cell.insert_job import InsertJob, run_insert
+
+    base = {"workpiece": "zoo:block:111", "hole": "h1", "seed": 100003, "start": "above", "position_error_m": 0.0005,
+            "axis_error_deg": 0.48146241703709425, "yaw_error_deg": 10.0, "record": False,
+            "workcell": {"clearance_m": 0.1813462051245862e-3, "friction": 0.1335436266082462,
+                         "grasp": {"offset_m": 0.1564006230655821e-3, "tilt_deg": 0.14383704216765592}}}
+    stated = run_insert(InsertJob.model_validate(base | {"position_sigma_m": 0.0002, "yaw_sigma_deg": 4.0}))
+    assert stated.success and stated.depth_mm > 10.0, stated.failure_reason
+    assert stated.search_s > 1.0  # not the first sweep: a station's
