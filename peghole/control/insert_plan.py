@@ -23,6 +23,10 @@ Refused before any motion (``InsertionRefused``, with the fix), on the peg and g
 * given the part's mesh: the hand (body and fingers as boxes, swept down the hole axis) would
   touch the part at every turn about the axis (``check_hand_clearance``: "unreachable: the
   hand would touch the part"); the turns that clear it are kept in the plan.
+
+The search (``search_config``): the spiral's pitch from the capture radius, and — given the
+estimate's stated ``sigma_m`` / ``yaw_sigma_deg`` — its radius, timeout and rotation search from
+them (``control.search_plan``); a search longer than ``skill.search.max_search_s`` is refused here.
 """
 
 from __future__ import annotations
