@@ -130,10 +130,7 @@ class InsertionPlan:
             return search
         # the stated uncertainty's region: the spiral out to its radius, the timeout its budget
         spiral = search.spiral.model_copy(update={"max_radius_m": self.region.radius_m})
-        update = {"spiral": spiral, "timeout_s": max(search.timeout_s, self.region.budget_s)}
-        if search.far_press_force_N is not None:  # lighter where the peg meets the rim from outside
-            update["press_force_N"] = min(search.press_force_N, search.far_press_force_N)
-        return search.model_copy(update=update)
+        return search.model_copy(update={"spiral": spiral, "timeout_s": max(search.timeout_s, self.region.budget_s)})
 
 
 def insertion_target(hole: Hole) -> float:

@@ -130,11 +130,6 @@ class SearchConfig(_Cfg):
                                   "looks (1.1 s each), a shaped hole's first yaw sweep (estimate)")
     max_search_s: float = Field(60.0, gt=0.0, description="a hole whose stated uncertainty needs a longer search "
                                 "is refused before any motion, with the numbers")
-    far_press_force_N: float | None = Field(4.0, gt=0.0, description="a search scaled beyond spiral.max_radius_m "
-                                            "presses with this instead of press_force_N: from outside, the peg's "
-                                            "edge meets the hole's rim edge-on, and at 6 N the impact there "
-                                            "exceeded the 30 N limit (benchmarks/insertion.py --error-mm 8 16.5: "
-                                            "3 and 5 of 10; one such draw at 4 N went in); None: press_force_N")
 
 
 class InsertConfig(_Cfg):
