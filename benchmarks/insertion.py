@@ -145,6 +145,8 @@ def main() -> None:
     ap.add_argument("--error-mm", type=float, nargs="+", help="estimate errors, mm (exact magnitudes): per error a "
                     "row with the search scaled to the stated sigma and one with the configured search")
     ap.add_argument("--sigma-ratio", type=float, default=2.5, help="with --error-mm: stated sigma = error / this")
+    ap.add_argument("--modes", nargs="+", default=["scaled", "fixed"], choices=["scaled", "fixed"],
+                    help="with --error-mm: which rows")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, help="write every trial and the summary here")
@@ -164,7 +166,7 @@ def main() -> None:
                                                                  "mode": "scaled" if sig is not None else "fixed"},
                  p, args.controller, config_sets)
                 for e in args.error_mm for c in args.clearances for i in range(args.trials) for p in args.patterns
-                for sig in (e / args.sigma_ratio, None)]
+                for sig in [e / args.sigma_ratio] * ("scaled" in args.modes) + [None] * ("fixed" in args.modes)]
         return error_rows(args, jobs)
     jobs = [(trial_params(i, c, args.seed) | overrides, p, args.controller, config_sets) for c in args.clearances for i in range(args.trials)
             for p in args.patterns]
@@ -231,7 +233,7 @@ def error_rows(args, jobs: list) -> None:
     for e in args.error_mm:
         for c in args.clearances:
             for pat in args.patterns:
-                for mode in ("scaled", "fixed"):
+                for mode in args.modes:
                     sel = [r for r in rows if r["params"]["error_row"] == e and r["pattern"] == pat and
                            r["params"]["clearance_nominal_mm"] == c and r["params"]["mode"] == mode]
                     s = summarize(sel)
