@@ -136,7 +136,7 @@ CASES: list[tuple[str, list[str], int, list[str]]] = [
     ("insert-unknown-hole", ["run", "--cell", "insert", "--hole", "zz"], 2, ["zz"]),
     # the stated uncertainty needs a search longer than the maximum: refused before any motion, with the numbers
     ("insert-sigma-too-big", ["run", "--cell", "insert", "--set", "position_sigma_m=0.009"], 2,
-     ["stated uncertainty 9.0 mm needs a", "s search", "max 60 s", "skill.search.max_search_s"]),
+     ["stated uncertainty 9.0 mm needs a", "s search", "max 90 s", "skill.search.max_search_s"]),
     ("insert-sigma-negative", ["run", "--cell", "insert", "--set", "position_sigma_m=-0.001"], 2, ["position_sigma_m"]),
     ("insert-unknown-workpiece", ["run", "--cell", "insert", "--workpiece", "{d}/missing.yaml"], 2, ["missing.yaml"]),
     # --- configs

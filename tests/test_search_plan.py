@@ -18,14 +18,15 @@ from peghole.errors import InsertionRefused
 def test_region_radius_path_and_budget_follow_the_stated_sigma():
     """k = 3: sigma 3.2 mm -> a 9.6 mm spiral; its path is the Archimedean arc length (~ pi R^2 /
     pitch: 289.5 mm against 289.5 for R = 9.6 mm at 1 mm, within 0.1 %), the budget 1.2 L / v + 4 s
-    = 15.6 s; sigma 1 mm (3 mm < the configured 7.5 mm) leaves the configured search."""
+    = 21.4 s at the scaled search's 20 mm/s; sigma 1 mm (3 mm < the configured 7.5 mm) leaves the
+    configured search."""
     sc = SearchConfig()
     assert search_region(sc, 0.001, 0.001) is None
     r = search_region(sc, 0.0032, 0.001)
     assert r.radius_m == pytest.approx(0.0096) and not r.clamped
     assert r.path_m == pytest.approx(np.pi * 0.0096**2 / 0.001, rel=2e-3)
-    assert r.budget_s == pytest.approx(1.2 * r.path_m / 0.03 + 4.0)
-    assert 15.0 < r.budget_s < 16.0
+    assert r.speed_m_s == 0.02 and r.budget_s == pytest.approx(1.2 * r.path_m / 0.02 + 4.0)
+    assert 21.0 < r.budget_s < 22.0
     # numerically: the path of the pattern itself (sampled) is the formula's
     from peghole.control.search import SpiralParams, spiral
 
@@ -41,10 +42,10 @@ def test_region_is_clamped_to_the_neighbourhood_and_refused_beyond_the_budget():
     r = search_region(sc, 0.005, 0.001, neighbourhood_m=0.010)
     assert r.radius_m == pytest.approx(0.010) and r.clamped and r.wanted_m == pytest.approx(0.015)
     assert search_region(sc, 0.005, 0.001, neighbourhood_m=0.004).radius_m == pytest.approx(0.0075)  # never below
-    with pytest.raises(InsertionRefused, match=r"stated uncertainty 9\.0 mm needs a 96 s search .* max 60 s"):
+    with pytest.raises(InsertionRefused, match=r"stated uncertainty 9\.0 mm needs a 141 s search .* max 90 s"):
         search_region(sc, 0.009, 0.001, hole="h1")
     # a longer maximum lets it through; a finer pitch (a sharp peg) needs more
-    assert search_region(sc.model_copy(update={"max_search_s": 120.0}), 0.009, 0.001).budget_s == pytest.approx(96, abs=1)
+    assert search_region(sc.model_copy(update={"max_search_s": 150.0}), 0.009, 0.001).budget_s == pytest.approx(141, abs=1)
     with pytest.raises(InsertionRefused, match="needs a"):
         search_region(sc, 0.005, 0.0003)
     with pytest.raises(InsertionRefused, match="negative"):
@@ -75,8 +76,8 @@ def test_face_radius_stops_at_the_part_edge_and_at_a_neighbouring_hole():
 
 
 def test_the_plan_carries_the_region_into_the_skill():
-    """The panel's h1 with a stated 3.2 mm: the skill's spiral reaches 9.6 mm, its timeout the
-    15.6 s budget, the workspace limit 9.6 + 5 mm; no sigma: the settings as configured."""
+    """The panel's h1 with a stated 3.2 mm: the skill's spiral reaches 9.6 mm at 20 mm/s, its
+    timeout the 21.4 s budget, the workspace limit 9.6 + 5 mm; no sigma: the settings as configured."""
     wp = load_workpiece("panel")
     h = wp.hole("h1")
     skill = SkillConfig()
@@ -85,7 +86,8 @@ def test_the_plan_carries_the_region_into_the_skill():
     plan = plan_insertion(h, 0.0095, 0.07, 0.04, skill, mesh=wp.mesh, peg_chamfer_m=0.0005, sigma_m=0.0032)
     cfg = plan.skill_config(skill)
     assert cfg.search.spiral.max_radius_m == pytest.approx(0.0096)
-    assert cfg.search.timeout_s == pytest.approx(plan.region.budget_s) and 15.0 < cfg.search.timeout_s < 16.0
+    assert cfg.search.timeout_s == pytest.approx(plan.region.budget_s) and 21.0 < cfg.search.timeout_s < 22.0
+    assert cfg.search.spiral.speed_m_s == 0.02
     assert cfg.limits.workspace_m == pytest.approx(0.015)  # 14.6 mm < the configured 15 mm
     assert plan.region.clamp_m > 0.03  # h1 lies 60 mm from the panel's edge
     with pytest.raises(InsertionRefused, match="stated uncertainty 9.0 mm"):
@@ -104,6 +106,6 @@ def test_an_8_mm_error_is_found_with_the_scaled_search_and_not_without():
             "axis_error_deg": 1.0, "workcell.grasp.offset_m": 0.0, "workcell.grasp.tilt_deg": 0.0}
     scaled = cell.summary(cell.run(cell.configure(sets=base | {"position_sigma_m": 0.0032}), 3))
     assert scaled["success"], scaled["failure_reason"]
-    assert 5.0 < scaled["search_s"] < 15.6  # beyond the 7.5 mm spiral's 5.9 s, within the 15.6 s budget
+    assert 5.0 < scaled["search_s"] < 21.4  # beyond the 7.5 mm spiral's 5.9 s, within the 21.4 s budget
     fixed = cell.summary(cell.run(cell.configure(sets=base), 3))
     assert not fixed["success"] and fixed["failure_reason"].startswith("timeout (search, 10.0 s)")

@@ -129,7 +129,8 @@ class InsertionPlan:
         if self.region is None:  # no stated uncertainty beyond the configured spiral
             return search
         # the stated uncertainty's region: the spiral out to its radius, the timeout its budget
-        spiral = search.spiral.model_copy(update={"max_radius_m": self.region.radius_m})
+        spiral = search.spiral.model_copy(update={"max_radius_m": self.region.radius_m,
+                                                  "speed_m_s": self.region.speed_m_s})
         return search.model_copy(update={"spiral": spiral, "timeout_s": max(search.timeout_s, self.region.budget_s)})
 
 

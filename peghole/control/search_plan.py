@@ -12,10 +12,12 @@ The search then covers what the estimate says it may be off by:
 * the spiral covers R at the hole's capture pitch (``InsertionPlan.search_config``); its path
   to R is L = (b/2)(θ√(1 + θ²) + asinh θ), b = pitch / 2π, θ = R / b (the exact arc length
   of r = bθ, ~ πR² / pitch), travelled at the spiral's speed;
+* the spiral at most ``far_speed_m_s`` (20 mm/s: from outside, the peg's edge meets the rim
+  edge-on, and at 30 mm/s the impact exceeded the force limit);
 * the budget = ``budget_factor`` · L / speed + ``budget_extra_s`` (pauses over dips, local looks,
   a shaped hole's first yaw sweep), never below the configured timeout;
 * a budget above ``max_search_s`` is refused before any motion, with the numbers
-  (``InsertionRefused``: "stated uncertainty 9.0 mm needs a 114 s search; max 60 s").
+  (``InsertionRefused``: "stated uncertainty 9.0 mm needs a 141 s search ...; max 90 s").
 
 The yaw: a square/rect hole's rotation search sweeps ±max(``yaw_search_deg``, k σ_yaw) at the
 same peak turn rate as the configured sweep (frequency scaled down by as much as the amplitude
@@ -49,6 +51,7 @@ class SearchRegion:
     pitch_m: float
     path_m: float  # the spiral's path length to radius_m
     budget_s: float  # the search timeout
+    speed_m_s: float = 0.03  # the spiral's path speed (far_speed_m_s where that is slower)
 
     @property
     def clamped(self) -> bool:
@@ -80,16 +83,18 @@ def search_region(search, sigma_m: float, pitch_m: float, neighbourhood_m: float
     radius = wanted if neighbourhood_m is None else max(min(wanted, neighbourhood_m), base)
     radius = min(radius, MAX_RADIUS_M)
     path = spiral_path_m(radius, pitch_m)
-    budget = search.budget_factor * path / search.spiral.speed_m_s + search.budget_extra_s
+    speed = search.spiral.speed_m_s if search.far_speed_m_s is None else min(search.spiral.speed_m_s,
+                                                                               search.far_speed_m_s)
+    budget = search.budget_factor * path / speed + search.budget_extra_s
     if budget > search.max_search_s:
         raise InsertionRefused(
             f"hole {hole!r}: stated uncertainty {sigma_m * 1e3:.1f} mm needs a {budget:.0f} s search "
             f"(a {pitch_m * 1e3:.2f} mm pitch spiral out to {k:g}σ = {radius * 1e3:.1f} mm at "
-            f"{search.spiral.speed_m_s * 1e3:.0f} mm/s); max {search.max_search_s:g} s "
+            f"{speed * 1e3:.0f} mm/s); max {search.max_search_s:g} s "
             "(skill.search.max_search_s): measure the hole better (a closer view) or raise the maximum")
     return SearchRegion(sigma_m=float(sigma_m), wanted_m=float(wanted), radius_m=float(radius),
                         clamp_m=neighbourhood_m, pitch_m=float(pitch_m), path_m=path,
-                        budget_s=float(max(budget, search.timeout_s)))
+                        budget_s=float(max(budget, search.timeout_s)), speed_m_s=float(speed))
 
 
 def yaw_sweep(amplitude_deg: float, frequency_hz: float, yaw_sigma_deg: float | None, k: float | None,

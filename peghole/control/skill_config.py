@@ -128,8 +128,14 @@ class SearchConfig(_Cfg):
                                  "spiral takes 5.9 s against its 10 s timeout)")
     budget_extra_s: float = Field(4.0, ge=0.0, description="…plus this: pauses over dips, up to local_max local "
                                   "looks (1.1 s each), a shaped hole's first yaw sweep (estimate)")
-    max_search_s: float = Field(60.0, gt=0.0, description="a hole whose stated uncertainty needs a longer search "
-                                "is refused before any motion, with the numbers")
+    max_search_s: float = Field(90.0, gt=0.0, description="a hole whose stated uncertainty needs a longer search "
+                                "is refused before any motion, with the numbers (90 s: a 6.6 mm sigma, the seed "
+                                "paper's worst hole 16.5 mm off as a 2.5 sigma event, needs 78 s)")
+    far_speed_m_s: float | None = Field(0.02, gt=0.0, description="a search scaled beyond spiral.max_radius_m runs "
+                                        "its spiral at most this fast: from outside, the peg's edge meets the "
+                                        "hole's unchamfered rim edge-on, and at 30 mm/s the impact exceeded the "
+                                        "30 N limit (benchmarks/insertion.py --error-mm 8 16.5, the same draws: "
+                                        "8 mm 7/10 -> 9/10, 16.5 mm 4/10 -> 7/10); None: spiral.speed_m_s")
 
 
 class InsertConfig(_Cfg):
