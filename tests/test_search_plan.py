@@ -97,8 +97,9 @@ def test_the_plan_carries_the_region_into_the_skill():
 @pytest.mark.slow
 def test_an_8_mm_error_is_found_with_the_scaled_search_and_not_without():
     """Panel h1, the estimate 8 mm and 1° off (no grasp error), a stated sigma of 3.2 mm: the 9.6 mm
-    spiral finds it (measured: search 8.18 s, 17.9 mm deep, commit 437424e); the configured 7.5 mm
-    spiral cannot reach it and times out at 10 s. ~20 s each on the shared 2-core machine."""
+    spiral at 20 mm/s finds it (measured: search 12.22 s, 17.9 mm deep, commit 78d251f; 8.18 s at
+    30 mm/s); the configured 7.5 mm spiral cannot reach it and times out at 10 s. ~35 s in all
+    (23 s CPU) on the shared 2-core machine."""
     from peghole.cell.registry import load
 
     cell = load("insert")
