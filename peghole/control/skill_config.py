@@ -117,6 +117,25 @@ class SearchConfig(_Cfg):
     lost_contact_N: float = Field(0.4, gt=0.0, description="below this force for lost_contact_s = contact lost")
     lost_contact_s: float = Field(0.4, gt=0.0)
     timeout_s: float = Field(10.0, gt=0.0)
+    # the search scaled by the estimate's stated uncertainty (peghole.control.search_plan, issue #18)
+    sigma_k: float | None = Field(3.0, gt=0.0, description="a hole whose estimate states a position sigma: the "
+                                  "spiral reaches k sigma (3: a 2D Gaussian error lies within it with probability "
+                                  "98.9 %), never less than spiral.max_radius_m, clamped to the hole's own face; "
+                                  "and a square/rect hole's yaw sweep k yaw-sigma; None: the configured search, "
+                                  "whatever the estimate states")
+    budget_factor: float = Field(1.2, ge=1.0, description="a scaled search's timeout: this times the spiral's path "
+                                 "to its radius at its speed, plus budget_extra_s (estimate: the default 7.5 mm "
+                                 "spiral takes 5.9 s against its 10 s timeout)")
+    budget_extra_s: float = Field(4.0, ge=0.0, description="…plus this: pauses over dips, up to local_max local "
+                                  "looks (1.1 s each), a shaped hole's first yaw sweep (estimate)")
+    max_search_s: float = Field(90.0, gt=0.0, description="a hole whose stated uncertainty needs a longer search "
+                                "is refused before any motion, with the numbers (90 s: a 6.6 mm sigma, the seed "
+                                "paper's worst hole 16.5 mm off as a 2.5 sigma event, needs 78 s)")
+    far_speed_m_s: float | None = Field(0.02, gt=0.0, description="a search scaled beyond spiral.max_radius_m runs "
+                                        "its spiral at most this fast: from outside, the peg's edge meets the "
+                                        "hole's unchamfered rim edge-on, and at 30 mm/s the impact exceeded the "
+                                        "30 N limit (benchmarks/insertion.py --error-mm 8 16.5, the same draws: "
+                                        "8 mm 7/10 -> 9/10, 16.5 mm 4/10 -> 7/10); None: spiral.speed_m_s")
 
 
 class InsertConfig(_Cfg):
@@ -193,6 +212,11 @@ class SkillConfig(_Cfg):
                                          "uncertainty at a good position (0.3 with yaw_search_deg 12 at 0.5 Hz "
                                          "inserted a 10° yaw error at 0 mm; at 6 N the peg, turned on its "
                                          "corners, walked 1 mm off the spot)")
+    yaw_station_m: float | None = Field(None, gt=0.0, description="square/rect holes: the spiral stops every this "
+                                        "much of its path for one yaw sweep (a yaw error of ~10° dips nowhere, so "
+                                        "no pause would start one); None: sweeps only at the contact point and over "
+                                        "dips. A hole's plan sets it when a stated yaw sigma widens the sweep")
+    yaw_station_radius_m: float | None = Field(None, gt=0.0, description="…out to this radius of the spiral, m")
     yaw_stiffness_Nm_rad: float = Field(10.0, gt=0.0, description="square/rect holes: the search admittance's "
                                         "stiffness about the peg axis until the hole is found (3 N·m/rad, the "
                                         "round peg's, lets the observer's 0.01-0.03 N·m moment residual turn the "
