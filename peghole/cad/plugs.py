@@ -11,8 +11,11 @@ its key rib (2.6 x 1.2 mm) along +y and a 24 mm cable boot. Its annotated "hole"
 mating axis of the peg: centre at the tip, axis pointing out of the tip (the peg goes in along
 -axis of B's bore, i.e. A's axis is anti-parallel to B's when mated).
 
-The simulated workcell builds hole modules as rings of boxes, so in MuJoCo B's bore is round
-(19.5 mm, the key slot is not modelled) and A is the workcell's chamfered cylindrical peg.
+The simulated workcell builds hole modules as rings of boxes; ``bore`` carries its key slot
+(``Hole.key`` = (3.0, 1.5) mm towards its ``x_axis`` = +y, issue #22), so in MuJoCo B's bore is
+the ring with the notch and A is the workcell's chamfered cylindrical peg with a key rib (the
+slot less ``workcell.key_clearance_m`` = 0.4 mm in width and reach: 2.6 mm wide to 10.85 mm
+from the axis, as A's 2.6 mm rib).
 """
 
 from __future__ import annotations
@@ -71,7 +74,8 @@ def _a_mesh() -> trimesh.Trimesh:
 
 def bore_hole() -> Hole:
     """B's mating axis (part frame)."""
-    return Hole("bore", np.array([0.0, 0.0, B_COLLAR_TOP]), np.array([0.0, 0.0, 1.0]), B_BORE_DIAMETER, B_BORE_DEPTH)
+    return Hole("bore", np.array([0.0, 0.0, B_COLLAR_TOP]), np.array([0.0, 0.0, 1.0]), B_BORE_DIAMETER, B_BORE_DEPTH,
+                x_axis=key_direction_b(), key=(B_KEY_WIDTH, B_KEY_DEPTH))
 
 
 def key_direction_b() -> np.ndarray:

@@ -32,6 +32,10 @@ class Hole:
     x_axis: (3,) unit, perpendicular to ``axis``: the direction of the w side (the hole's yaw about
     its axis); None for round holes (``frame()`` then picks x deterministically). For a
     square/rect hole given none, the deterministic x of ``spatial.frame_from_axis``.
+    key: a round bore's key slot (issue #22), (width, depth) metres: a rectangular notch in the
+    bore wall ``width`` wide (tangentially) reaching ``depth`` beyond the bore radius, towards
+    ``x_axis`` (required then), the whole depth of the bore; the opening then maps onto itself
+    only under a full turn (``symmetry`` 1).
     """
 
     name: str
@@ -45,6 +49,7 @@ class Hole:
     shape: str = "round"
     size: tuple[float, float] | None = None
     x_axis: np.ndarray | None = None
+    key: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.center, dtype=np.float64).reshape(-1)
@@ -85,7 +90,17 @@ class Hole:
                                      "give shape: square or rect for a prismatic hole")
             if self.x_axis is not None:
                 object.__setattr__(self, "x_axis", _perpendicular_unit(self.name, self.x_axis, axis))
+            if self.key is not None:
+                k = np.asarray(self.key, dtype=np.float64).reshape(-1)
+                if k.shape != (2,) or not np.all(np.isfinite(k)) or not np.all(k > 0) or k[0] >= self.diameter:
+                    raise WorkpieceError(f"hole {self.name!r}: key needs (width, depth), two positive lengths in "
+                                         f"metres, the width below the diameter; got {self.key!r}")
+                if self.x_axis is None:
+                    raise WorkpieceError(f"hole {self.name!r}: a keyed bore needs x_axis (the key's direction)")
+                object.__setattr__(self, "key", (float(k[0]), float(k[1])))
             return
+        if self.key is not None:
+            raise WorkpieceError(f"hole {self.name!r}: only a round bore takes a key slot, not a {self.shape} hole")
         size = np.asarray(self.size if self.size is not None else (), dtype=np.float64).reshape(-1)
         if size.shape != (2,) or not np.all(np.isfinite(size)) or not np.all(size > 0):
             raise WorkpieceError(f"hole {self.name!r}: a {self.shape} hole needs size (w, h), two positive "
@@ -117,7 +132,10 @@ class Hole:
 
     @property
     def symmetry(self) -> int:
-        """Turns about the axis that map the opening onto itself: 4 square, 2 rect, 0 round (any)."""
+        """Turns about the axis that map the opening onto itself: 4 square, 2 rect, 1 a keyed bore
+        (only the full turn), 0 round (any)."""
+        if self.key is not None:
+            return 1
         return {"round": 0, "square": 4, "rect": 2}[self.shape]
 
     def transformed(self, T_to_part: np.ndarray) -> "Hole":

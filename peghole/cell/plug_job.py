@@ -10,8 +10,15 @@ session (``peghole.calibration.sim.calibrate_in_sim``, mount "to-hand": the boar
 camera's frame, D = X_true^-1 X_est, over to the structured-light camera (believed T_base_cam =
 true T_base_cam D); ``error`` draws D with the given RMS translation / rotation (cheaper, for
 tests and benchmarks that calibrate once). The workcell holds only B (the distractors are not in
-MuJoCo) and B's bore is round there (19.5 mm; the key slot is not modelled: the skill does not
-turn the peg about its axis; the key angle the plug needs is reported).
+MuJoCo). B's bore is keyed there (issue #22: the 3.0 x 1.5 mm slot, A's rib 0.4 mm smaller in
+width and reach, ``workcell.key_clearance_m``): the perceived key direction is the skill's
+hole x_axis (symmetry 1), the approach turns the peg's rib onto it (the square pegs' rotation,
+``control/skill.py``), the rotation search adds its ±3 deg. The rib goes in with the peg within
+±1.1 deg of the slot centred in the bore, ±2.4 deg pushed across the bore's 0.25 mm radial play.
+The wrist starts ``start_yaw_deg`` from the key (the approach turns it); a key needing joint 7
+past ±120 deg is reached with A taken turned by 180 deg in the hand (rib on the hand's -x: a
+two-finger grasp holds either way), so every key angle is within the wrist's ±172.8 deg.
+``key_error_deg`` turns the key direction handed to the skill (a wrong estimate: the jam test).
 """
 
 from __future__ import annotations
@@ -32,6 +39,11 @@ from peghole.perception.segment.scene import PlugSceneConfig
 from peghole.sim.workcell import WorkcellConfig
 
 
+#: the rib's most turn within the slot (deg): 0.2 mm side play at 10.85 mm plus the peg's 0.25 mm
+#: radial play in the bore at 10.3 mm (module docstring); an inserted peg beyond it is not "aligned"
+KEY_ALIGNED_DEG = 2.5
+
+
 class PlugJob(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -48,6 +60,10 @@ class PlugJob(BaseModel):
     workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
     skill: SkillConfig = Field(default_factory=SkillConfig)
     start_above_m: float = Field(0.06, gt=0.005, description="the insertion starts this far above the bore, m")
+    start_yaw_deg: float = Field(30.0, ge=0.0, le=90.0, description="the wrist starts this far from the "
+                                 "perceived key (towards joint 7's middle); the approach turns the peg onto it")
+    key_error_deg: float = Field(0.0, ge=-180.0, le=180.0, description="added to the perceived key angle "
+                                 "(about the bore axis) before the skill gets it: a deliberately wrong key (tests)")
 
 
 def believed_camera(job: PlugJob, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
@@ -88,7 +104,10 @@ def perceive(job: PlugJob, segmenter, T_base_cam_believed: np.ndarray, rng: np.r
     mask = segment_full(segmenter, depth, 8)
     t["segment"] = time.perf_counter() - t0
     K = cfg.camera.intrinsics(1)
-    pts, idx = points_from_depth(depth, K)
+    from peghole.sensors.plug_sensor import on_stride
+
+    # the pose sees every n-th pixel: a D435's or a ToF's density (sensors/plug_sensor.py)
+    pts, idx = points_from_depth(np.where(on_stride(depth.shape, cfg.sensor.stride()), depth, 0.0), K)
     sel = mask.ravel()[idx]
     pose = estimate_pose(pts[sel], job.pose, "plug_b", table_plane_in_camera(T_base_cam_believed))
     t["pose"] = pose.timings_s["total"]
@@ -109,33 +128,63 @@ def perceive(job: PlugJob, segmenter, T_base_cam_believed: np.ndarray, rng: np.r
             "axis_error_deg": float(np.degrees(spatial.angle_between(a_est, a_true))),
             "key_angle_deg": float(np.degrees(np.arctan2(k_est[1], k_est[0]))),
             "key_error_deg": float(np.degrees(spatial.angle_between(k_est, k_true))),
-            "hole_estimate_m": c_est.tolist(), "axis_estimate": a_est.tolist(), "points": pose.n_points,
+            "hole_estimate_m": c_est.tolist(), "axis_estimate": a_est.tolist(), "key_estimate": k_est.tolist(),
+            "points": pose.n_points,
             "T_cam_part_estimated": np.asarray(pose.T_cam_part).tolist(),  # the overlays and the recording
             "timings_s": {**t, **{f"pose_{k}": v for k, v in pose.timings_s.items()}}}
 
 
+def keyed_start(model, est, job: PlugJob) -> np.ndarray:
+    """The start: the tip ``start_above_m`` over the perceived bore, joint 7 ``start_yaw_deg`` from
+    the perceived key towards its range's middle (module docstring)."""
+    from peghole.cell.insert_job import _ik_above
+    from peghole.control.search import yaw_match
+
+    q = _ik_above(model, est, job.start_above_m)
+    T = model.fk(q, "tool")
+    q7_key = float(np.mod(q[6] + yaw_match(T[:3, 0], est.x_axis, T[:3, 2], 1) + np.pi, 2 * np.pi) - np.pi)
+    q = q.copy()
+    q[6] = q7_key - np.sign(q7_key) * np.radians(job.start_yaw_deg)
+    return q
+
+
 def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, hole_axis: np.ndarray,
-         rng: np.random.Generator) -> dict:
-    """The insertion of A into B's bore in the workcell from the perceived bore."""
+         rng: np.random.Generator, key_direction: np.ndarray | None = None) -> dict:
+    """The insertion of A into B's bore in the workcell from the perceived bore and key direction
+    (base frame; None: the true one)."""
     from peghole.cad.plugs import plug_b
     from peghole.cad.workpiece import Hole
     from peghole.cell.insert_job import _ik_above, _Recorder
+    from peghole.control.search import yaw_match
     from peghole.control.skill import InsertionSkill
     from peghole.robots import FR3Model, Payload
     from peghole.sim.workcell import Workcell
 
     wcfg = job.workcell.model_copy(deep=True)
     b = plug_b()
-    cell = Workcell(b, "bore", wcfg, rng, T_base_part=T_base_part_true)
-    est = Hole("bore", np.asarray(hole_center), np.asarray(hole_axis) / np.linalg.norm(hole_axis),
-               b.holes[0].diameter, b.holes[0].depth)
+    bore = b.holes[0]
+    a = np.asarray(hole_axis) / np.linalg.norm(hole_axis)
+    k = spatial.rotate(T_base_part_true, bore.x_axis) if key_direction is None else np.asarray(key_direction, float)
+    k = spatial.rotvec_to_matrix(a * np.radians(job.key_error_deg)) @ (k - (k @ a) * a)
+    est = Hole("bore", np.asarray(hole_center), a, bore.diameter, bore.depth, x_axis=k, key=bore.key)
+    # A is taken turned by 180 deg in the hand when its key would need joint 7 past +-120 deg (docstring)
+    probe = FR3Model(T_flange_tool=wcfg.grasp.nominal_T_flange_tip())
+    q = _ik_above(probe, est, job.start_above_m)
+    T = probe.fk(q, "tool")
+    turned = abs(np.mod(q[6] + yaw_match(T[:3, 0], k, T[:3, 2], 1) + np.pi, 2 * np.pi) - np.pi) > np.radians(120.0)
+    T_turn = spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.pi])) if turned else np.eye(4)
+    T_nominal = wcfg.grasp.nominal_T_flange_tip() @ T_turn
+    cell = Workcell(b, "bore", wcfg, rng, T_base_part=T_base_part_true,
+                    T_flange_tip_true=wcfg.grasp.true_T_flange_tip(rng) @ T_turn)
     peg = cell.scene.peg
-    com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * peg.length]) + cell.T_flange_tip_nominal[:3, 3]
-    model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(7850.0 * np.pi * peg.radius**2 * peg.length, com))
-    cell.reset(_ik_above(model, est, job.start_above_m))
+    com = T_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * peg.length]) + T_nominal[:3, 3]
+    model = FR3Model(T_flange_tool=T_nominal, payload=Payload(7850.0 * np.pi * peg.radius**2 * peg.length, com))
+    cell.reset(keyed_start(model, est, job))
     rec = _Recorder(cell, False)
     w0 = time.perf_counter()
-    res = InsertionSkill(cell, model, est.center, est.axis, job.skill, monitor=rec).run()
+    skill = InsertionSkill(cell, model, est.center, est.axis, job.skill, monitor=rec, hole_x_axis=est.x_axis,
+                           symmetry=1)
+    res = skill.run()
     rec.close()
     depth = cell.released_depth if cell.released else cell.hole_depth()
     out_of_contact = not cell.robot_in_contact()
@@ -143,7 +192,10 @@ def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, ho
     reason = res.failure_reason
     if res.success and not ok:
         reason = f"not inserted (true depth {depth * 1e3:.2f} mm, out of contact {out_of_contact})"
+    key_off = cell.key_misalignment_deg()
     return {"success": ok, "failure_reason": reason, "search_s": float(res.search_s), "depth_mm": float(depth * 1e3),
+            "key_misalignment_deg": key_off, "key_aligned": bool(ok and abs(key_off) <= KEY_ALIGNED_DEG),
+            "wrist_turn_deg": float(np.degrees(skill.yaw_turn)), "grasp_turned": bool(turned),
             "sim_s": cell.time, "wall_s": time.perf_counter() - w0,
             "timeline": [{"phase": p.phase, "t_start_s": p.t_start, "t_end_s": p.t_end, "note": p.note}
                          for p in res.timeline]}
@@ -174,7 +226,7 @@ def run_plug(job: PlugJob, step: Callable[[str], None] | None = None, out: str |
     if job.insert:
         step("insert")
         rep["insertion"] = mate(job, p["scene"].T_base_part, np.array(p["hole_estimate_m"]), np.array(p["axis_estimate"]),
-                                r_cell)
+                                r_cell, np.array(p["key_estimate"]))
         rep["success"] = rep["insertion"]["success"]
     if out is not None:
         from peghole.config import write_config
@@ -203,5 +255,7 @@ def format_report(rep: dict) -> str:
         for p in ins["timeline"]:
             lines.append(f"{p['phase']:10s} {p['t_start_s']:10.3f} {p['t_end_s']:10.3f}  {p['note']}")
         lines.append(("inserted" if ins["success"] else f"FAILED: {ins['failure_reason']}")
-                     + f" (depth {ins['depth_mm']:.2f} mm, search {ins['search_s']:.2f} s, wall {ins['wall_s']:.1f} s)")
+                     + f" (depth {ins['depth_mm']:.2f} mm, search {ins['search_s']:.2f} s, wall {ins['wall_s']:.1f} s); "
+                     f"key: wrist turned {ins['wrist_turn_deg']:.1f} deg, rib {ins['key_misalignment_deg']:+.2f} deg "
+                     f"from the slot{' (A turned in the hand)' if ins['grasp_turned'] else ''}")
     return "\n".join(lines)

@@ -115,13 +115,14 @@ def search_target(T_base_contact: np.ndarray, offset_xy_m: np.ndarray, press_dep
 def yaw_match(x_tool: np.ndarray, x_hole: np.ndarray, n: np.ndarray, symmetry: int) -> float:
     """The turn (rad, right hand about ``n``) that brings the peg's w side ``x_tool`` onto the
     nearest direction equivalent to the hole's ``x_hole`` under the opening's ``symmetry``
-    (4: square, every 90°; 2: rectangle, every 180°): the result lies in (−π/s, π/s], so the
-    wrist turns at most 45° for a square and 90° for a rectangle. Both vectors are projected
+    (4: square, every 90°; 2: rectangle, every 180°; 1: a keyed bore, only the key itself):
+    the result lies in (−π/s, π/s], so the wrist turns at most 45° for a square, 90° for a
+    rectangle and 180° for a key. Both vectors are projected
     onto the plane normal to ``n`` first; ``symmetry`` 0 (round) needs no turn: 0."""
     if symmetry == 0:
         return 0.0
-    if symmetry not in (2, 4):
-        raise ControlError(f"yaw_match: symmetry {symmetry} must be 0 (round), 2 (rect) or 4 (square)")
+    if symmetry not in (1, 2, 4):
+        raise ControlError(f"yaw_match: symmetry {symmetry} must be 0 (round), 1 (keyed), 2 (rect) or 4 (square)")
     n = np.asarray(n, float) / np.linalg.norm(n)
     a, b = (np.asarray(v, float) - (np.asarray(v, float) @ n) * n for v in (x_tool, x_hole))
     if np.linalg.norm(a) < 1e-9 or np.linalg.norm(b) < 1e-9:

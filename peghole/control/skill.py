@@ -111,7 +111,8 @@ class InsertionSkill:
     ``hole_center`` (3,) and ``hole_axis`` (3,) are the *estimate*, base frame; the axis points out
     of the material (as ``Hole.axis``), so the peg goes in along n̂ = −axis. A square or
     rectangular hole also gives ``hole_x_axis`` (its believed w side, base frame) and its
-    ``symmetry`` (4 or 2): the approach turns the peg (its w side along the tool x) onto the
+    ``symmetry`` (4 or 2; a keyed bore 1, its x_axis the key's direction and the peg's key
+    rib on the tool x): the approach turns the peg (its w side along the tool x) onto the
     nearest equivalent yaw, and the search adds a rotation about n̂ (``yaw_search_deg``).
     """
 
@@ -130,9 +131,9 @@ class InsertionSkill:
         if abs(np.linalg.norm(a) - 1.0) > 1e-3:
             raise ControlError(f"hole axis {a} must be a unit vector (out of the material)")
         self.center, self.n_hat = c, -a / np.linalg.norm(a)
-        if symmetry not in (0, 2, 4) or (symmetry and hole_x_axis is None):
-            raise ControlError(f"InsertionSkill: symmetry {symmetry} must be 0 (round), 2 (rect) or 4 (square), "
-                               "and a square/rect hole needs its hole_x_axis (base frame)")
+        if symmetry not in (0, 1, 2, 4) or (symmetry and hole_x_axis is None):
+            raise ControlError(f"InsertionSkill: symmetry {symmetry} must be 0 (round), 1 (keyed), 2 (rect) or 4 "
+                               "(square), and a square/rect/keyed hole needs its hole_x_axis (base frame)")
         self.symmetry = int(symmetry)
         self.x_hole = None if not symmetry else np.asarray(hole_x_axis, dtype=np.float64).reshape(3)
         self.R_goal: np.ndarray | None = None  # the peg's orientation over a square/rect hole (yaw matched)

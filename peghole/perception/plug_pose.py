@@ -15,6 +15,13 @@ the SOR (the SOR sees voxel centroids, a third of the points) and each ICP stops
 change of ``icp_relative``. A final fitness below ``retry_below_fitness`` re-runs the coarse
 stage with the next seed.
 
+``pipeline='seed'`` (issue #22) runs seed 002's sec. 3.2 as published instead: the SOR of eq. 5
+literally (two-sided, 1 sigma) on the raw segmented points, *then* the voxel grid (eq. 6), FPFH,
+SAC-IA (its best sample, no hypotheses, hops or retries) and one point-to-point ICP (eq. 8) of
+the fine cloud on the dense model (k-d tree). The seed states no k, voxel sizes, SAC-IA counts
+or ICP distance: those are ours (k 20, 1.5 / 0.5 mm, 1000 samples), the ICP's reach 5 mm (the
+SAC-IA result's error where it succeeds) and 100 iterations (``seed_as_published``).
+
 Registration maps scene -> model (every scene point has its correspondence on the full model
 surface); the result is inverted to T_cam_part.
 """
@@ -38,6 +45,11 @@ from peghole.perception.registration import estimate_normals, fpfh_features, icp
 class PoseConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    pipeline: Literal["ours", "seed"] = Field("ours", description="seed: seed 002 sec. 3.2 as published "
+                                              "(module docstring; the other fields are then replaced by "
+                                              "seed_as_published's)")
+    sor_before_voxel: bool = Field(False, description="eq. 5 on the raw points before the voxel grid (the seed's "
+                                   "order); False: on the fine voxel centroids (a third of the k-NN work)")
     table_margin_m: float = Field(0.0015, ge=0.0, description="drop points this close to the table plane")
     sor_neighbors: int = Field(20, ge=2)
     sor_std_ratio: float = Field(2.0, gt=0)
@@ -66,8 +78,9 @@ class PoseConfig(BaseModel):
     hop_deg: tuple[float, ...] = Field((90.0, 180.0, 270.0), description="turns of the best coarse result about "
                                        "the part's approach axis, each re-fitted (symmetry hops)")
     hop_iterations: int = Field(15, ge=1, description="coarse ICP iterations of each hop")
-    coarse_icp: Literal["point_to_point", "point_to_plane"] = Field("point_to_plane", description="ICP of the "
-                                                                    "coarse hypotheses and hops")
+    coarse_icp: Literal["point_to_point", "point_to_plane", "none"] = Field("point_to_plane", description="ICP "
+                                                                            "of the coarse hypotheses and hops; none: "
+                                                                            "the coarse result goes to the fine ICP")
     fine_icp: Literal["point_to_point", "point_to_plane"] = Field("point_to_plane", description="eq. 8 is "
                                                                   "point-to-point; it stalls at 0.3-11 deg on B")
     retry_below_fitness: float = Field(0.95, ge=0, le=1, description="a final fitness below this (a flipped or "
@@ -75,6 +88,19 @@ class PoseConfig(BaseModel):
     retries: int = Field(1, ge=0)
     model_points: int = Field(40000, ge=1000)
     seed: int = 0
+
+    def effective(self) -> "PoseConfig":
+        """The configuration that runs: itself, or seed_as_published() for pipeline 'seed'."""
+        return self if self.pipeline == "ours" else seed_as_published(self.seed, self.table_margin_m)
+
+
+def seed_as_published(seed: int = 0, table_margin_m: float = 0.0015) -> PoseConfig:
+    """Seed 002 sec. 3.2 as published (module docstring): SOR eq. 5 two-sided at 1 sigma on the raw
+    points, voxel grid, FPFH, SAC-IA's best sample, one point-to-point ICP (eq. 8)."""
+    return PoseConfig(pipeline="ours", sor_before_voxel=True, sor_two_sided=True, sor_std_ratio=1.0,
+                      method="sac_ia", hypotheses=1, hop_deg=(), retries=0, coarse_icp="none",
+                      fine_icp="point_to_point", icp_distances_m=(0.005,), icp_iterations=100, seed=seed,
+                      table_margin_m=table_margin_m)
 
 
 @dataclass
@@ -192,21 +218,27 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
     ``table_plane_cam`` (4,) = (n, d) with n.p + d = height above the table, camera frame."""
     import open3d as o3d
 
-    cfg = cfg or PoseConfig()
+    cfg = (cfg or PoseConfig()).effective()
     t = {}
     t0 = time.perf_counter()
     pts = np.asarray(points_cam, np.float64)
     n0 = len(pts)
     if table_plane_cam is not None:
         pts = pts[pts @ table_plane_cam[:3] + table_plane_cam[3] > cfg.table_margin_m]
-    # voxel grid first (eq. 6 at the fine voxel: ~1/3 of the 1280x1024 returns), then the SOR (eq. 5) on the
-    # centroids: the same outliers go for a third of the k-NN work
-    fine = _pcd(pts).voxel_down_sample(cfg.fine_voxel_m)
-    keep = statistical_outlier_removal(np.asarray(fine.points), cfg.sor_neighbors, cfg.sor_std_ratio, cfg.sor_two_sided)
+    if cfg.sor_before_voxel:  # the seed's order: eq. 5 on the raw points, then the voxel grid (eq. 6)
+        keep = statistical_outlier_removal(pts, cfg.sor_neighbors, cfg.sor_std_ratio, cfg.sor_two_sided)
+        fine = _pcd(pts[keep]).voxel_down_sample(cfg.fine_voxel_m) if keep.sum() >= 50 else None
+    else:
+        # voxel grid first (eq. 6 at the fine voxel: ~1/3 of the 1280x1024 returns), then the SOR (eq. 5) on the
+        # centroids: the same outliers go for a third of the k-NN work
+        fine = _pcd(pts).voxel_down_sample(cfg.fine_voxel_m)
+        keep = statistical_outlier_removal(np.asarray(fine.points), cfg.sor_neighbors, cfg.sor_std_ratio,
+                                           cfg.sor_two_sided)
     if keep.sum() < 50:
         raise PerceptionError(f"only {keep.sum()} of {n0} segmented points are left after table and outlier removal; "
                               "is workpiece B in view and segmented?")
-    fine = fine.select_by_index(np.nonzero(keep)[0])
+    if not cfg.sor_before_voxel:
+        fine = fine.select_by_index(np.nonzero(keep)[0])
     coarse = fine.voxel_down_sample(cfg.voxel_m)
     t["preprocess"] = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -241,6 +273,9 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
         # each coarse hypothesis gets a coarse ICP; the best fitness (then RMSE) goes on to the fine stages
         best = None
         for T0 in cands:
+            if cfg.coarse_icp == "none":  # the coarse result goes straight to the fine ICP (the seed)
+                best = best or ((0.0, 0.0), np.asarray(T0), T0)
+                continue
             r, key = icp(coarse, coarse_m, cfg.icp_distances_m[0], T0, cfg.icp_iterations)
             if best is None or key > best[0]:
                 best = (key, np.asarray(r.transformation), T0)

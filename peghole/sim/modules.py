@@ -19,6 +19,12 @@ same three layers as rectangles: four wall boxes whose inner faces are the bore'
 (the x walls run the full outer length, so the corners are closed), four patch boxes around
 them out to ``patch_width``, and the floor.
 
+A keyed bore (``key`` = (width, depth), issue #22) is the ring with a rectangular notch
+towards the hole frame's +x: the ring boxes that would cross the notch are left out, two cheek
+boxes (their inner faces on the plane x = R, just outside the circle) frame its sides from
+|y| = width/2 outwards, and a back box closes it at x = R + depth; the whole module depth.
+A keyed peg (``PegGeometry.key``) carries a rib along its +x, from its tip face back.
+
 A *peg* is a cylinder (a MuJoCo primitive) with its tip chamfer as a convex frustum mesh: a
 0.5 mm × 45° chamfer lets the peg catch the rim and self-centre as a real chamfered pin does.
 A square/rectangular peg (``half_size``) is a box with the same chamfer as a truncated pyramid
@@ -78,8 +84,12 @@ class HoleModuleGeometry:
     floor: bool = False  # a blind hole: a floor box closes the bore at ``depth``
     floor_thickness: float = 0.003
     half_size: tuple[float, float] | None = None  # a square/rect bore: (w/2, h/2) along the frame's x, y
+    key: tuple[float, float] | None = None  # a keyed bore's slot (width, depth beyond the radius) towards +x
 
     def __post_init__(self) -> None:
+        if self.key is not None and not (0.0 < self.key[0] < self.radius and 0.0 < self.key[1] < self.ring_width):
+            raise ConfigError(f"key slot {self.key} m: width below the bore radius {self.radius} m and depth below "
+                              f"the ring width {self.ring_width} m")
         if self.half_size is not None and not (0.00025 < min(self.half_size) and max(self.half_size) < 0.05):
             raise ConfigError(f"hole half sizes {self.half_size} m are outside (0.25 mm, 50 mm); lengths are metres")
         if self.n_segments < 24:
@@ -122,7 +132,41 @@ class HoleModuleGeometry:
             R = np.column_stack([radial, tangent, [0.0, 0.0, 1.0]])
             centre = (R0 + 0.5 * w) * radial + np.array([0.0, 0.0, -0.5 * self.depth])
             boxes.append((np.array([0.5 * w, half_t, 0.5 * self.depth]), centre, R))
-        return boxes
+        return boxes if self.key is None else self._keyed(boxes)
+
+    def _keyed(self, boxes):
+        """The ring with the key notch towards +x: the boxes whose span reaches |y| < width/2 on
+        the +x side left out, the cheeks and the back box added (module docstring)."""
+        n, R0, w = self.n_segments, self.radius, self.ring_width
+        kw, kd = self.key
+        half_t = (R0 + w) * np.tan(np.pi / n)
+        out = []
+        for (half, centre, R) in boxes:
+            th = np.arctan2(centre[1], centre[0])
+            # the box's tangential span at its inner face reaches this far round from its centre line
+            y_lo = abs(R0 * np.sin(th)) - half_t * abs(np.cos(th))
+            if np.cos(th) > 0 and y_lo < 0.5 * kw:
+                continue
+            out.append((half, centre, R))
+        # the cheeks reach from the notch's side out past the first kept box's inner edge
+        y_far = (R0 + w) * np.sin(self._keyed_half_angle()) + half_t
+        x_in, x_out = R0, R0 + w
+        zc, hz = -0.5 * self.depth, 0.5 * self.depth
+        for sy in (1, -1):
+            out.append((np.array([0.5 * (x_out - x_in), 0.5 * (y_far - 0.5 * kw), hz]),
+                        np.array([0.5 * (x_in + x_out), sy * 0.5 * (y_far + 0.5 * kw), zc]), np.eye(3)))
+        out.append((np.array([0.5 * (x_out - R0 - kd), 0.5 * kw, hz]), np.array([0.5 * (x_out + R0 + kd), 0.0, zc]),
+                    np.eye(3)))
+        return out
+
+    def _keyed_half_angle(self) -> float:
+        """The angle from +x of the farthest ring box left out for the notch (rad)."""
+        n, R0, w = self.n_segments, self.radius, self.ring_width
+        half_t = (R0 + w) * np.tan(np.pi / n)
+        th = 2 * np.pi * np.arange(n) / n
+        th = np.where(th > np.pi, th - 2 * np.pi, th)
+        cut = (np.cos(th) > 0) & (np.abs(R0 * np.sin(th)) - half_t * np.abs(np.cos(th)) < 0.5 * self.key[0])
+        return float(np.abs(th[cut]).max()) if cut.any() else 0.0
 
     def patch_boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """The entry surface around the ring: a second ring of ``n_segments`` boxes, ``patch_width``
@@ -204,8 +248,14 @@ class PegGeometry:
     chamfer: float = 0.0005
     n_facets: int = 32
     half_size: tuple[float, float] | None = None
+    key: tuple[float, float] | None = None  # a keyed peg's rib (width, outer radius) along +x from the tip face
+    key_length: float = 0.03
 
     def __post_init__(self) -> None:
+        if self.key is not None and not (0.0 < self.key[0] < self.radius < self.key[1] < self.radius + 0.01
+                                         and self.key_length < self.length):
+            raise ConfigError(f"peg key rib {self.key} m: (width below the radius {self.radius} m, outer radius "
+                              "beyond it by under 10 mm), key_length below the peg's length")
         if not 0.0005 < self.radius < 0.05:
             raise ConfigError(f"peg radius {self.radius} m is outside (0.5 mm, 50 mm); lengths are metres")
         smallest = self.radius if self.half_size is None else min(self.half_size)
@@ -264,7 +314,18 @@ def add_peg(spec, body, geometry: PegGeometry, material: ContactMaterial, T_body
         shaft.size = [*geometry.half_size, 0.5 * shaft_len]
     shaft.pos = p + R @ np.array([0.0, 0.0, -geometry.chamfer - 0.5 * shaft_len])
     shaft.quat = q
-    for g in (tip, shaft):
+    geoms = [tip, shaft]
+    if geometry.key is not None:  # the key rib along +x, its bottom face flush with the tip face
+        kw, r_out = geometry.key
+        r_in = geometry.radius - geometry.chamfer  # inside the shaft: no step at the tip
+        rib = body.add_geom()
+        rib.name = f"{name}_key"
+        rib.type = mujoco.mjtGeom.mjGEOM_BOX
+        rib.size = [0.5 * (r_out - r_in), 0.5 * kw, 0.5 * geometry.key_length]
+        rib.pos = p + R @ np.array([0.5 * (r_in + r_out), 0.0, -0.5 * geometry.key_length])
+        rib.quat = q
+        geoms.append(rib)
+    for g in geoms:
         g.contype, g.conaffinity = PEG_TYPE, PEG_AFFINITY
         g.density = density
         g.rgba = (0.75, 0.75, 0.8, 1.0)

@@ -63,7 +63,7 @@ def module_geometry(hole: Hole, spec: SceneSpec) -> HoleModuleGeometry:
     its floor), so the peg goes exactly as deep as the part lets it."""
     half = None if hole.size is None else (0.5 * hole.size[0], 0.5 * hole.size[1])
     return HoleModuleGeometry(radius=0.5 * hole.diameter, depth=hole.depth, n_segments=spec.n_segments,
-                              floor=not hole.through, half_size=half)
+                              floor=not hole.through, half_size=half, key=hole.key)
 
 
 _HEIGHT_CACHE: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}

@@ -93,6 +93,10 @@ class WorkcellConfig(_Cfg):
     joint_damping: tuple[float, ...] = FRANKA_JOINT_DAMPING
     friction_residual: float = Field(0.2, ge=0.0, le=1.0, description="share of the MJCF joint friction the "
                                      "robot does not compensate (the FR3 compensates gravity and friction)")
+    key_clearance_m: float = Field(0.0004, gt=0.0, lt=0.002, description="a keyed bore's peg: its key rib is "
+                                   "the slot less this, in width and in reach (plug A's 2.6 mm rib in B's 3.0 mm "
+                                   "slot, cad/plugs.py)")
+    key_length_m: float = Field(0.03, gt=0.0, lt=0.2, description="a keyed peg's rib length from its tip, m")
     dt_s: float = Field(1e-3, gt=0.0, le=0.005)
     visual: bool = Field(False, description="keep the arm's visual meshes (rendering only; +1-2 s to compile)")
     multiccd: bool = Field(True, description="several contact points per convex pair (flat faces, line contacts)")
@@ -142,7 +146,8 @@ class Workcell:
                                   else spatial.check_transform(T_flange_tip_true, "T_flange_tip_true"))
         self.scene = SceneSpec(
             workpiece=workpiece, T_base_part=self.T_base_part,
-            peg=PegGeometry(peg_radius, cfg.peg_length_m, cfg.chamfer_m, half_size=peg_half),
+            peg=PegGeometry(peg_radius, cfg.peg_length_m, cfg.chamfer_m, half_size=peg_half, key=self._peg_key(),
+                            key_length=min(cfg.key_length_m, 0.8 * cfg.peg_length_m)),
             T_flange_peg=self.T_flange_tip_true,
             joint_stiffness=np.asarray(cfg.joint_stiffness), joint_damping=np.asarray(cfg.joint_damping),
             material=ContactMaterial(cfg.friction, tuple(cfg.solref), tuple(cfg.solimp)),
@@ -165,7 +170,8 @@ class Workcell:
         self._tip_site = m.site("peg_tip").id
         self._flange_site = m.site("flange").id
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_contype[g] & ROBOT_BIT])
-        self._peg_geoms = np.array([m.geom("peg_tip").id, m.geom("peg_shaft").id])
+        self._peg_geoms = np.array([m.geom("peg_tip").id, m.geom("peg_shaft").id]
+                                   + ([m.geom("peg_key").id] if self.scene.peg.key is not None else []))
         self._tau_bias = rng.uniform(-1.0, 1.0, NQ) * cfg.torque_sensor.bias_Nm
         self._rng = rng
         self._tau_J = np.zeros(NQ)
@@ -180,6 +186,25 @@ class Workcell:
         self._released = False
         self.T_base_hole = self.T_base_part @ self.hole.frame()  # the truth: centre and axis
         self.module = module_geometry(self.hole, self.scene)
+
+    def _peg_key(self) -> tuple[float, float] | None:
+        """A keyed bore's peg rib (width, outer radius): the slot less ``key_clearance_m`` in both."""
+        if self.hole.key is None:
+            return None
+        kw, kd = self.hole.key
+        c = self.config.key_clearance_m
+        return (kw - c, 0.5 * self.hole.diameter + kd - c)
+
+    def key_misalignment_deg(self) -> float | None:
+        """The truth: the angle about the bore axis from the true key slot to the peg's rib (deg,
+        signed, right hand about the hole axis); None without a key."""
+        if self.hole.key is None:
+            return None
+        a = self.T_base_hole[:3, 2]
+        x_rib = self.true_tip_pose()[:3, 0]
+        x_rib = x_rib - (x_rib @ a) * a
+        x_key = self.T_base_hole[:3, 0]
+        return float(np.degrees(np.arctan2(a @ np.cross(x_key, x_rib), x_key @ x_rib)))
 
     # --- RobotInterface -----------------------------------------------------------------------
     @property

@@ -15,6 +15,7 @@ import trimesh
 from pydantic import BaseModel, ConfigDict, Field
 
 from peghole import spatial
+from peghole.sensors.plug_sensor import PlugSensorConfig
 from peghole.sensors.structured_light import StructuredLightConfig
 
 TARGET = "plug_b"
@@ -34,6 +35,9 @@ class PlugSceneConfig(BaseModel):
     distractor_range_m: tuple[float, float] = (0.09, 0.07)
     gap_m: tuple[float, float] = Field((0.002, 0.02), description="footprint gap to its neighbours, uniform")
     table_size_m: tuple[float, float] = (0.8, 0.6)
+    sensor: PlugSensorConfig = Field(default_factory=PlugSensorConfig, description="the depth noise profile: "
+                                     "structured light (the cell's own), a D435 (nominal or hard world) or a ToF "
+                                     "(sensors/plug_sensor.py, issue #22)")
 
     def T_base_cam(self) -> np.ndarray:
         """The camera's true pose in the base (= world) frame."""
@@ -131,5 +135,14 @@ def render_scene(cfg: PlugSceneConfig, scene: PlugScene, rng: np.random.Generato
     from peghole.sensors.structured_light import render_depth
 
     rc, gid_b = raycast_scene(cfg, scene)
-    depth, gid = render_depth(rc, cfg.T_base_cam(), cfg.camera, rng, downsample)
+    if cfg.sensor.noise == "structured_light":
+        depth, gid = render_depth(rc, cfg.T_base_cam(), cfg.camera, rng, downsample)
+    else:  # a D435's or a ToF's noise on the same pixels (sensors/plug_sensor.py)
+        from peghole.sensors.plug_sensor import noisy_depth
+
+        K = cfg.camera.intrinsics(downsample)
+        ideal, cos, gid = rc.render(cfg.T_base_cam(), K)
+        z = np.where(np.isfinite(ideal), ideal, 0.0)
+        depth = noisy_depth(z, cos, K.fx, cfg.sensor, rng)
+        gid = np.where(np.isfinite(ideal), gid, -1)
     return depth.astype(np.float32), (gid == gid_b).astype(np.uint8)
