@@ -9,8 +9,9 @@ session (``peghole.calibration.sim.calibrate_in_sim``, mount "to-hand": the boar
 20 views, OpenCV AX = ZB, leave-one-out filtering) and carries its error in the calibrated
 camera's frame, D = X_true^-1 X_est, over to the structured-light camera (believed T_base_cam =
 true T_base_cam D); ``error`` draws D with the given RMS translation / rotation (cheaper, for
-tests and benchmarks that calibrate once). The workcell holds only B (the distractors are not in
-MuJoCo). B's bore is keyed there (issue #22: the 3.0 x 1.5 mm slot, A's rib 0.4 mm smaller in
+tests and benchmarks that calibrate once). The workcell holds B and, with ``distractors_in_workcell``
+(default), the scene's distractors as static convex hulls (issue #22: the hand and the peg
+collide with them; a tube's bore is filled). B's bore is keyed there (issue #22: the 3.0 x 1.5 mm slot, A's rib 0.4 mm smaller in
 width and reach, ``workcell.key_clearance_m``): the perceived key direction is the skill's
 hole x_axis (symmetry 1), the approach turns the peg's rib onto it (the square pegs' rotation,
 ``control/skill.py``), the rotation search adds its ±3 deg. The rib goes in with the peg within
@@ -62,6 +63,7 @@ class PlugJob(BaseModel):
     start_above_m: float = Field(0.06, gt=0.005, description="the insertion starts this far above the bore, m")
     start_yaw_deg: float = Field(30.0, ge=0.0, le=90.0, description="the wrist starts this far from the "
                                  "perceived key (towards joint 7's middle); the approach turns the peg onto it")
+    distractors_in_workcell: bool = Field(True, description="the scene's distractors in MuJoCo too (convex hulls)")
     key_error_deg: float = Field(0.0, ge=-180.0, le=180.0, description="added to the perceived key angle "
                                  "(about the bore axis) before the skill gets it: a deliberately wrong key (tests)")
 
@@ -149,9 +151,9 @@ def keyed_start(model, est, job: PlugJob) -> np.ndarray:
 
 
 def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, hole_axis: np.ndarray,
-         rng: np.random.Generator, key_direction: np.ndarray | None = None) -> dict:
+         rng: np.random.Generator, key_direction: np.ndarray | None = None, obstacles=()) -> dict:
     """The insertion of A into B's bore in the workcell from the perceived bore and key direction
-    (base frame; None: the true one)."""
+    (base frame; None: the true one); ``obstacles``: the distractors, (name, mesh, T_base) each."""
     from peghole.cad.plugs import plug_b
     from peghole.cad.workpiece import Hole
     from peghole.cell.insert_job import _ik_above, _Recorder
@@ -175,7 +177,7 @@ def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, ho
     T_turn = spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.pi])) if turned else np.eye(4)
     T_nominal = wcfg.grasp.nominal_T_flange_tip() @ T_turn
     cell = Workcell(b, "bore", wcfg, rng, T_base_part=T_base_part_true,
-                    T_flange_tip_true=wcfg.grasp.true_T_flange_tip(rng) @ T_turn)
+                    T_flange_tip_true=wcfg.grasp.true_T_flange_tip(rng) @ T_turn, obstacles=obstacles)
     peg = cell.scene.peg
     com = T_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * peg.length]) + T_nominal[:3, 3]
     model = FR3Model(T_flange_tool=T_nominal, payload=Payload(7850.0 * np.pi * peg.radius**2 * peg.length, com))
@@ -226,7 +228,8 @@ def run_plug(job: PlugJob, step: Callable[[str], None] | None = None, out: str |
     if job.insert:
         step("insert")
         rep["insertion"] = mate(job, p["scene"].T_base_part, np.array(p["hole_estimate_m"]), np.array(p["axis_estimate"]),
-                                r_cell, np.array(p["key_estimate"]))
+                                r_cell, np.array(p["key_estimate"]),
+                                [o for o in p["scene"].objects if o[0] != "plug_b"] if job.distractors_in_workcell else ())
         rep["success"] = rep["insertion"]["success"]
     if out is not None:
         from peghole.config import write_config

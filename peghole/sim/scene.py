@@ -56,6 +56,9 @@ class SceneSpec:
     dt: float = 1e-3
     friction_residual: float = 1.0  # joint frictionloss kept (the rest the robot compensates)
     visual: bool = False  # the arm's visual meshes (rendering only; compiling them takes ~1-2 s)
+    # other objects on the table (the plug cell's distractors, issue #22): (name, trimesh mesh,
+    # T_base_mesh) each, static; MuJoCo collides their convex hulls with the hand, fingers and peg
+    obstacles: tuple = ()
 
 
 def module_geometry(hole: Hole, spec: SceneSpec) -> HoleModuleGeometry:
@@ -323,4 +326,17 @@ def build_spec(scene: SceneSpec):
         b.name = f"hole_{hole.name}"
         b.pos, b.quat = T_part_hole[:3, 3], quat_wxyz(T_part_hole[:3, :3])
         add_hole_module(b, module_geometry(hole, scene), scene.material, b.name)
+    for k, (name, mesh, T) in enumerate(scene.obstacles):  # distractors: static convex hulls on the table
+        m = spec.add_mesh()
+        m.name = f"obstacle{k}_mesh"
+        m.uservert = np.asarray(mesh.vertices, np.float64).ravel()
+        m.userface = np.asarray(mesh.faces, np.int32).ravel()
+        b = world.add_body()
+        b.name = f"obstacle{k}_{name}"
+        b.pos, b.quat = np.asarray(T)[:3, 3], quat_wxyz(np.asarray(T)[:3, :3])
+        g = b.add_geom()
+        g.name, g.type, g.meshname = f"obstacle{k}", mujoco.mjtGeom.mjGEOM_MESH, m.name
+        g.contype, g.conaffinity = WORK_BIT, ROBOT_BIT
+        g.rgba = (0.6, 0.5, 0.3, 1.0)
+        scene.material.apply(g)
     return spec

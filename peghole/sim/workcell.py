@@ -119,11 +119,12 @@ class Workcell:
 
     def __init__(self, workpiece: Workpiece, hole_name: str, config: WorkcellConfig | None = None,
                  rng: np.random.Generator | None = None, T_base_part: np.ndarray | None = None,
-                 T_flange_tip_true: np.ndarray | None = None, kinematics=None) -> None:
+                 T_flange_tip_true: np.ndarray | None = None, kinematics=None, obstacles=()) -> None:
         """``T_flange_tip_true``: the grasp as a pick left it (the cycle); None draws it from
         ``config.grasp`` (offset and tilt in random directions). ``kinematics``: the simulated
         arm's own geometry (``robots.kinematic_errors.ArmKinematics``, an uncalibrated arm); None:
-        the nominal FR3 of the MJCF."""
+        the nominal FR3 of the MJCF. ``obstacles``: other objects on the table, (name, mesh,
+        T_base_mesh) each (``SceneSpec.obstacles``)."""
         import mujoco
 
         self._mj = mujoco
@@ -153,7 +154,7 @@ class Workcell:
             material=ContactMaterial(cfg.friction, tuple(cfg.solref), tuple(cfg.solimp)),
             n_segments=cfg.n_segments, finger_opening=min(0.04, peg_radius if peg_half is None else peg_half[1]),
             table_z=cfg.table_z_m, dt=cfg.dt_s,
-            friction_residual=cfg.friction_residual, visual=cfg.visual)
+            friction_residual=cfg.friction_residual, visual=cfg.visual, obstacles=tuple(obstacles))
         self.spec = build_spec(self.scene)
         if kinematics is not None:  # the hard world's arm: its links and joint zeros off the nominal
             from peghole.robots.kinematic_errors import apply_to_spec
