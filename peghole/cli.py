@@ -186,7 +186,8 @@ def run(
     controller: OursOrSeed | None = typer.Option(None, help="arm, insert: ours or seed (seed 000's controller as "
                                                           "published; sets the whole skill section)"),
     registration: OursOrSeed | None = typer.Option(None, help="arm, localize: ours or seed (seed 000's Algorithm 1 "
-                                                     "as published; sets the whole perception section)"),
+                                                     "as published; sets the whole perception section); plug: "
+                                                     "seed 002's pose pipeline as published"),
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
     segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
@@ -195,7 +196,8 @@ def run(
     distractors: int | None = typer.Option(None, help="arm, localize (with --placement anywhere): other objects on "
                                                       "the table"),
     faces: str | None = typer.Option(None, help="localize, with --placement anywhere: own or any_stable (any stable face)"),
-    world: World | None = typer.Option(None, help="arm, localize: simulated world, nominal or hard (issue #18)"),
+    world: World | None = typer.Option(None, help="arm, localize: simulated world, nominal or hard (issue #18); "
+                                       "plug: hard is a D435's noise and artifacts"),
     resting_face: str | None = typer.Option(None, "--resting-face", help="arm, localize: the face the part lies on: top, "
                                             "bottom, +x, ..., or a stable pose index (default: the part's own)"),
     force: bool = typer.Option(False, "--force", help="replace the run folder if it holds an earlier run"),

@@ -89,23 +89,40 @@ def _segmenter(kind: SegmenterKind, model: Path | None, data: Path | None):
 
 
 @segment_app.command("eval")
-def eval_cmd(data: Path = typer.Option(...), model: Path | None = typer.Option(None, help="checkpoint (default: shipped)"),
+def eval_cmd(data: Path | None = typer.Option(None, help="data-set folder; none: render a fresh held-out split"),
+             model: Path | None = typer.Option(None, help="checkpoint (default: shipped)"),
              segmenter: SegmenterKind = typer.Option(SegmenterKind.attention_unet),
              split: str = typer.Option("test"),
+             n: int = typer.Option(50, "--n", min=1, help="without --data: scenes to render"),
+             seed: int = typer.Option(1, "--seed", help="without --data: the scenes' seed (0 is the shipped models' "
+                                      "training set, refused)"),
+             noise: str = typer.Option("structured_light", help="without --data: structured_light, d435 or tof"),
              json_path: Path | None = typer.Option(None, "--json", help="write accuracy, dice, ms_per_image")) -> None:
-    """Pixel accuracy and Dice of the part mask, and CPU ms per image, on a split."""
+    """Pixel accuracy and Dice of the part mask, and CPU ms per image, on a split (or, without
+    ``--data``, on ``--n`` freshly rendered scenes of seed ``--seed``: held out from the training set)."""
     import time
 
     import numpy as np
     from rich.progress import track
 
     from peghole.errors import PegholeError
-    from peghole.perception.segment.dataset import load_split
+    from peghole.perception.segment.dataset import fresh_split, load_split
     from peghole.perception.segment.metrics import scores
 
     try:
-        seg = _segmenter(segmenter, model, data)
-        s = load_split(data, split)
+        if data is None:
+            from peghole.perception.segment.dataset import DOWNSAMPLE
+            from peghole.perception.segment.predict import load_segmenter
+            from peghole.perception.segment.scene import PlugSceneConfig
+            from peghole.sensors.plug_sensor import PlugSensorConfig
+
+            cfg = PlugSceneConfig(sensor=PlugSensorConfig(noise=noise))
+            seg = load_segmenter(segmenter.value, model, cfg.camera.intrinsics(DOWNSAMPLE))
+            s = fresh_split(n, seed, cfg)
+            split = f"fresh (seed {seed}, {n} scenes, noise {noise})"
+        else:
+            seg = _segmenter(segmenter, model, data)
+            s = load_split(data, split)
         preds, t = [], 0.0
         for d in track(s["depth"], description=f"segmenting {split}", transient=True):
             t0 = time.perf_counter()
@@ -114,7 +131,8 @@ def eval_cmd(data: Path = typer.Option(...), model: Path | None = typer.Option(N
         rep = scores(np.array(preds), s["label"] > 0)
         rep["ms_per_image"] = t / len(preds) * 1e3
         rep["segmenter"] = segmenter.value
-    except PegholeError as e:
+        rep["split"] = split
+    except (PegholeError, ValueError) as e:
         fail(e)
     typer.echo(json.dumps(rep, indent=2))
     if json_path:

@@ -85,3 +85,23 @@ def test_keyed_plug_inserts_with_the_key_aligned_and_jams_30_deg_off():
     bad = _mate(40.0, 30.0)
     assert not bad["success"] and not bad["key_aligned"]
     assert abs(bad["key_misalignment_deg"]) == pytest.approx(30.0, abs=2.0)  # the rib never reached the slot
+
+
+@pytest.mark.slow
+def test_distractors_become_static_obstacles_in_the_workcell():
+    """A 30 mm box beside B in MuJoCo: its hull collides with the robot (hand, fingers, peg) and
+    sits where the scene put it."""
+    import mujoco
+    import trimesh
+
+    from peghole.cad.plugs import plug_b
+    from peghole.sim.modules import ROBOT_BIT, WORK_BIT
+    from peghole.sim.workcell import Workcell
+
+    box = trimesh.creation.box((0.03, 0.02, 0.03))
+    T_box = spatial.transform_from(p=[0.56, 0.0, 0.015])
+    cell = Workcell(plug_b(), "bore", obstacles=[("box_0", box, T_box)])
+    g = cell.model.geom("obstacle0")
+    assert g.contype[0] == WORK_BIT and g.conaffinity[0] == ROBOT_BIT
+    mujoco.mj_forward(cell.model, cell.data)
+    assert np.allclose(cell.data.geom_xpos[g.id], [0.56, 0.0, 0.015], atol=1e-3)  # the hull's centre

@@ -115,6 +115,7 @@ def test_plug_cycle_inserts_and_writes_its_run_folder(tmp_path):
     rep = run_plug(PlugJob(seed=1, segmenter="geometric", calibration="error"), out=tmp_path)
     assert rep["pose_translation_error_mm"] < 0.5 and rep["hole_error_mm"] < 1.0
     assert rep["success"], rep["insertion"]["failure_reason"]
+    assert rep["insertion"]["key_aligned"] and abs(rep["insertion"]["key_misalignment_deg"]) < 2.5  # keyed (issue #22)
     assert [p["phase"] for p in rep["insertion"]["timeline"]][-1] == "retract"
     assert json.loads((tmp_path / "report.json").read_text())["cell"] == "plug"
     import yaml

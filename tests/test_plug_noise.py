@@ -102,3 +102,23 @@ def test_the_seed_pipeline_as_published_recovers_a_known_pose():
     r = estimate_pose(Q, PoseConfig(pipeline="seed"))
     t, a = spatial.pose_error(T_cam_part, r.T_cam_part)
     assert t < 0.1e-3 and np.degrees(a) < 0.5, (t, np.degrees(a))
+
+
+@pytest.mark.slow
+def test_segment_eval_without_data_renders_a_fresh_held_out_split(tmp_path):
+    """``peghole segment eval`` without --data: 2 scenes of seed 1 rendered now, the geometric
+    segmenter (no torch needed) scored on them; seed 0 (the training set) is refused.
+    Measured: accuracy 0.996 on seed 1's first 2 scenes."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from peghole.cli import app
+
+    out = tmp_path / "eval.json"
+    r = CliRunner().invoke(app, ["segment", "eval", "--n", "2", "--segmenter", "geometric", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert rep["images"] == 2 and rep["split"].startswith("fresh (seed 1") and rep["accuracy"] > 0.98
+    r = CliRunner().invoke(app, ["segment", "eval", "--n", "2", "--seed", "0"])
+    assert r.exit_code != 0 and "training" in " ".join(r.output.split())

@@ -205,7 +205,9 @@ def plug_record(rep: dict) -> dict:
                        search_s=ins.get("search_s"), failure_reason=ins.get("failure_reason"),
                        pose_error_mm=json_number(rep["pose_translation_error_mm"]),
                        pose_error_deg=json_number(rep["pose_rotation_error_deg"]), mask_dice=json_number(rep["mask_dice"]))
-    return {"holes": [hole], "draws": {}, "detail": {"segmenter": rep["segmenter"]},
+    key = {k: ins[k] for k in ("key_aligned", "key_misalignment_deg", "wrist_turn_deg") if k in ins}
+    return {"holes": [hole], "draws": {}, "detail": {"segmenter": rep["segmenter"], "key_error_deg": rep.get("key_error_deg"),
+                                                    **key},
             "timings_s": dict(rep["timings_s"])}
 
 

@@ -44,6 +44,12 @@ class Option:
     help: str = ""
 
 
+def plug_world(v: str) -> dict:
+    """``--world`` of the plug cell: the camera's noise (``sensors.plug_sensor``): nominal the
+    structured light, hard a D435 with its artifacts."""
+    return {"noise": "d435", "world": "hard"} if v == "hard" else {"noise": "structured_light", "world": "nominal"}
+
+
 def mm(v: float) -> float:
     return float(v) * 1e-3
 
@@ -209,7 +215,11 @@ CELLS: dict[str, Cell] = {
         _model("peghole.cell.plug_job:PlugJob"), _lazy(f"{_C}:plug_run"), _lazy(f"{_C}:plug_record"),
         lambda r: r, _lazy(f"{_C}:plug_show"), _lazy(f"{_C}:plug_write"),
         lambda r: bool(r.get("success", r.get("insertion") is None)), lambda cfg: ["bore"],
-        options={"--segmenter": Option("segmenter"), "--clearance-mm": Option("workcell.clearance_m", mm)}),
+        options={"--segmenter": Option("segmenter"), "--clearance-mm": Option("workcell.clearance_m", mm),
+                 "--registration": Option("pose.pipeline", help="ours or seed (seed 002 sec. 3.2 as published: SOR "
+                                                                 "eq. 5, voxel grid, SAC-IA, point-to-point ICP)"),
+                 "--world": Option("scene.sensor", plug_world, help="nominal: the cell's structured light; hard: a "
+                                                                    "D435's noise and artifacts (issue #22)")}),
     "localize": Cell(
         "localize", "a simulated eye-in-hand scan of a randomly placed part, every hole localized",
         _model("peghole.config:LocalizeJob"), _lazy(f"{_C}:localize_run"), _lazy(f"{_C}:localize_record"),

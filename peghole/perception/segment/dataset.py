@@ -74,6 +74,17 @@ def write_dataset(out: str | Path, n: int = 500, seed: int = 0, cfg: PlugSceneCo
     return out
 
 
+def fresh_split(n: int, seed: int, cfg: PlugSceneConfig | None = None, downsample: int = DOWNSAMPLE) -> dict[str, np.ndarray]:
+    """``n`` scenes rendered now (``render_sample(cfg, seed, i)``, i < n) as a split (depth,
+    label, T_cam_part, index); seed 0 is refused: it is the shipped models' training set."""
+    if seed == 0:
+        raise ConfigError("seed 0 renders the shipped models' training scenes; give another --seed for a held-out split")
+    cfg = cfg or PlugSceneConfig()
+    rows = [render_sample(cfg, seed, i, downsample)[:3] for i in range(n)]
+    return {"depth": np.array([r[0] for r in rows], np.float32), "label": np.array([r[1] for r in rows], np.uint8),
+            "T_cam_part": np.array([r[2] for r in rows]), "index": np.arange(n)}
+
+
 def load_meta(folder: str | Path) -> dict:
     p = Path(folder) / "meta.json"
     if not p.is_file():
