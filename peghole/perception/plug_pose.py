@@ -13,7 +13,7 @@ coarse clouds, and a fine point-to-plane ICP of the fine scene cloud on the dens
 is point-to-point, which stalls on B; ``fine_icp``). For speed the fine voxel grid runs before
 the SOR (the SOR sees voxel centroids, a third of the points) and each ICP stops at a relative
 change of ``icp_relative``. A final fitness below ``retry_below_fitness`` re-runs the coarse
-stage with the next seed.
+stage with the next seed and the other coarse method (``retry_other_method``).
 
 ``pipeline='seed'`` (issue #22) runs seed 002's sec. 3.2 as published instead: the SOR of eq. 5
 literally (two-sided, 1 sigma) on the raw segmented points, *then* the voxel grid (eq. 6), FPFH,
@@ -86,6 +86,9 @@ class PoseConfig(BaseModel):
     retry_below_fitness: float = Field(0.95, ge=0, le=1, description="a final fitness below this (a flipped or "
                                        "slid fit) re-runs the coarse stage with the next seed")
     retries: int = Field(1, ge=0)
+    retry_other_method: bool = Field(True, description="a retry runs the other coarse method (RANSAC <-> SAC-IA): "
+                                     "with a D435's noise at its density RANSAC failed twice on the same scene "
+                                     "(fitness 0.38-0.43, seeds 1017 and 1043) where SAC-IA landed (0.97-0.98)")
     model_points: int = Field(40000, ge=1000)
     seed: int = 0
 
@@ -258,7 +261,10 @@ def estimate_pose(points_cam: np.ndarray, cfg: PoseConfig | None = None, workpie
     for attempt in range(cfg.retries + 1):
         seed = cfg.seed + attempt
         t1 = time.perf_counter()
-        if cfg.method == "sac_ia":
+        method = cfg.method
+        if attempt % 2 and cfg.retry_other_method:  # a retry: the other coarse method (its own failure modes)
+            method = "ransac" if cfg.method == "sac_ia" else "sac_ia"
+        if method == "sac_ia":
             cands, _ = sac_ia(np.asarray(coarse.points), feat_s, np.asarray(coarse_m.points), feat_m, cfg,
                               np.random.default_rng(seed), top=cfg.hypotheses)
         else:
