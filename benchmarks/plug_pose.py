@@ -50,6 +50,8 @@ def main() -> None:
                     help="none: the cell's structured light; d435 / tof: a real sensor's noise")
     ap.add_argument("--world", choices=("nominal", "hard"), default="nominal", help="hard: the D435's artifacts too")
     ap.add_argument("--pipeline", choices=("ours", "seed"), default="ours", help="the pose pipeline of the assembly")
+    ap.add_argument("--mask", choices=("segmenter", "truth"), default="segmenter",
+                    help="truth: B's true mask (the pose alone, without the segmenter's errors)")
     ap.add_argument("--json", type=Path, help="write every scene, cycle and the summary here")
     a = ap.parse_args()
 
@@ -80,6 +82,8 @@ def main() -> None:
         mask = segment_full(seg, depth, 8)
         seg_ms.append((time.perf_counter() - t0) * 1e3)
         dices.append(dice(*confusion(mask, label > 0)))
+        if a.mask == "truth":
+            mask = (label > 0) & (depth > 0)
         # the pose sees every n-th pixel (the sensor's density, sensors/plug_sensor.py)
         pts, idx = points_from_depth(np.where(on_stride(depth.shape, sensor.stride()), depth, 0.0), K)
         P = pts[mask.ravel()[idx]]
@@ -96,7 +100,7 @@ def main() -> None:
             except Exception as e:  # noqa: BLE001 - count it as a failure
                 res[m].append((np.inf, np.inf, time.perf_counter() - t0, np.inf, np.inf, 0))
                 print(f"scene {i} {m}: {e}")
-    print(f"{a.scenes} test scenes (1280x1024, noise {a.noise}, world {a.world}, pose on every {sensor.stride()}. "
+    print(f"{a.scenes} test scenes (1280x1024, noise {a.noise}, world {a.world}, mask {a.mask}, pose on every {sensor.stride()}. "
           f"pixel: {np.mean(n_pts):.0f} segmented points on B mean), segmenter {a.segmenter} "
           f"({np.mean(seg_ms):.1f} ms/image incl. sampling and upsampling, full-resolution Dice {np.mean(dices):.3f} "
           f"mean / {np.min(dices):.3f} min)")

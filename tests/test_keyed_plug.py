@@ -59,13 +59,15 @@ def test_keyed_hole_has_symmetry_one_and_the_wrist_turns_the_whole_way():
         Hole.prismatic("k", np.zeros(3), np.array([0, 0, 1.0]), (0.01, 0.01), 0.01, key=(0.002, 0.001))
 
 
-def _mate(yaw_deg: float, key_error_deg: float):
+def _mate(yaw_deg: float, key_error_deg: float, search_timeout_s: float = 10.0):
     from peghole.cad.plugs import bore_hole
     from peghole.cell.plug_job import PlugJob, mate
 
     T = spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.radians(yaw_deg)]), [0.5, 0.05, 0.0])
     h = bore_hole()
-    return mate(PlugJob(key_error_deg=key_error_deg), T, spatial.apply(T, h.center[None])[0], spatial.rotate(T, h.axis),
+    job = PlugJob(key_error_deg=key_error_deg)
+    job.skill.search.timeout_s = search_timeout_s
+    return mate(job, T, spatial.apply(T, h.center[None])[0], spatial.rotate(T, h.axis),
                 np.random.default_rng(0))
 
 
@@ -74,15 +76,15 @@ def test_keyed_plug_inserts_with_the_key_aligned_and_jams_30_deg_off():
     """Measured (commit of this test): B at 40 deg, the key handed right: inserted 8.97 mm deep,
     rib 0.03 deg from the slot, the wrist turned -30 deg; at 170 deg A is taken turned in the hand
     and goes in (rib 0.08 deg); the key 30 deg off: the rib sits on the rim, 29.8 deg off, the
-    search times out. Sweep of the key error at 40 deg: 2 and 4 deg go in (rib 0.9 / 2.1 deg off,
-    within the slot's play), 5 deg and beyond jam."""
+    search times out. Sweep of the key error at 40 deg: -1, 2 and 4 deg go in (rib 1.0 / 0.9 /
+    2.1 deg off, within the slot's play), -2, -4, +-5, +-10, -30 deg jam (docs, issue #22)."""
     ok = _mate(40.0, 0.0)
     assert ok["success"] and ok["key_aligned"], ok["failure_reason"]
     assert abs(ok["key_misalignment_deg"]) < 1.0 and ok["depth_mm"] > 7.0
     assert abs(ok["wrist_turn_deg"]) == pytest.approx(30.0, abs=0.5)  # the approach turned the peg onto the key
     turned = _mate(170.0, 0.0)
     assert turned["grasp_turned"] and turned["success"] and abs(turned["key_misalignment_deg"]) < 1.0
-    bad = _mate(40.0, 30.0)
+    bad = _mate(40.0, 30.0, search_timeout_s=3.0)  # (the 10 s default jams the same, 30 deg off: 7 s more to wait)
     assert not bad["success"] and not bad["key_aligned"]
     assert abs(bad["key_misalignment_deg"]) == pytest.approx(30.0, abs=2.0)  # the rib never reached the slot
 
