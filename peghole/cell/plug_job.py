@@ -14,7 +14,7 @@ tests and benchmarks that calibrate once). The workcell holds B and, with ``dist
 collide with them; a tube's bore is filled). B's bore is keyed there (issue #22: the 3.0 x 1.5 mm slot, A's rib 0.4 mm smaller in
 width and reach, ``workcell.key_clearance_m``): the perceived key direction is the skill's
 hole x_axis (symmetry 1), the approach turns the peg's rib onto it (the square pegs' rotation,
-``control/skill.py``), the rotation search adds its ±6 deg (``skill.yaw_search_deg``). The rib goes in with the peg within
+``control/skill.py``), the rotation search adds its ±3 deg. The rib goes in with the peg within
 ±1.1 deg of the slot centred in the bore, ±2.4 deg pushed across the bore's 0.25 mm radial play.
 The wrist starts ``start_yaw_deg`` from the key (the approach turns it); a key needing joint 7
 past ±120 deg is reached with A taken turned by 180 deg in the hand (rib on the hand's -x: a
@@ -59,10 +59,7 @@ class PlugJob(BaseModel):
     min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
     insert: bool = Field(True, description="run the insertion (False: perception only)")
     workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
-    skill: SkillConfig = Field(default_factory=lambda: SkillConfig(yaw_search_deg=6.0),
-                               description="the skill; the rotation search ±6 deg here (the square pegs' 3 deg left "
-                               "a keyed peg whose yaw drifted 2.7-2.9 deg in the search on the rim: key errors of -2 "
-                               "deg at B = 40 deg and 1.2 deg on hard-world cycle 1018 jammed; 6 deg put both in)")
+    skill: SkillConfig = Field(default_factory=SkillConfig)
     start_above_m: float = Field(0.06, gt=0.005, description="the insertion starts this far above the bore, m")
     start_yaw_deg: float = Field(30.0, ge=0.0, le=90.0, description="the wrist starts this far from the "
                                  "perceived key (towards joint 7's middle); the approach turns the peg onto it")
