@@ -76,7 +76,8 @@ def test_keyed_plug_inserts_with_the_key_aligned_and_jams_30_deg_off():
     """Measured (commit of this test): B at 40 deg, the key handed right: inserted 8.97 mm deep,
     rib 0.03 deg from the slot, the wrist turned -30 deg; at 170 deg A is taken turned in the hand
     and goes in (rib 0.08 deg); the key 30 deg off: the rib sits on the rim, 29.8 deg off, the
-    search times out. Sweep of the key error at 40 deg: -1, 2 and 4 deg go in (rib 1.0 / 0.9 /
+    search times out. Sweep of the key error at 40 deg (the rotation search at its +-3 deg):
+    -1, 2 and 4 deg go in (rib 1.0 / 0.9 /
     2.1 deg off, within the slot's play), -2, -4, +-5, +-10, -30 deg jam (docs, issue #22)."""
     ok = _mate(40.0, 0.0)
     assert ok["success"] and ok["key_aligned"], ok["failure_reason"]
