@@ -375,6 +375,12 @@ class LocalizeConfig(_Cfg):
                                   "(seen through where it has material)")
     min_coverage: float = Field(0.5, ge=0, le=1, description="none: least share of the model's visible side "
                                 "with scan points on it (a smaller part's scan lies on a larger model's surface)")
+    coverage_max_incidence_deg: float = Field(
+        75.0, gt=0, le=90, description="none: a model point counts towards the coverage when some camera sees it "
+        "within this angle of its normal and unoccluded by the part (estimate: a D435 returns little past ~75 deg)")
+    hop_yaws_deg: tuple[float, ...] = Field(
+        (-6.0, 6.0), description="none: turns about the table normal tried around the best pose (the fine ICP "
+        "converged from within +-6 deg of the truth and not from 10 deg on zoo:bracket:0 seed 1004: measured)")
     min_margin: float = Field(0.05, ge=0, description="none: score margin to the best distinct pose below which "
                               "the result is ambiguous (score = share of the scan explained + coverage - free space)")
     distinct_hole_m: float = Field(0.005, gt=0, description="none: poses that move a hole (or, without holes, a "

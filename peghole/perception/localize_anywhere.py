@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from peghole import spatial
 from peghole.cad.resting import own_rest
@@ -20,6 +21,7 @@ from peghole.perception.registration import (
     ransac_on_features,
     surface_noise,
     verify_along_rays,
+    visible_coverage,
     voxel_fpfh,
 )
 
@@ -103,7 +105,8 @@ def _part_sized_clusters(src, dst, v: float, R_base_rest: np.ndarray | None = No
 
 
 def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest: np.ndarray, cfg: LocalizeConfig,
-                      seed: int, viewpoint_base: np.ndarray, rests: list[Rest] | None = None) -> Registration:
+                      seed: int, viewpoint_base: np.ndarray, rests: list[Rest] | None = None,
+                      cameras_base: np.ndarray | None = None) -> Registration:
     """T_base_part without a pose prior (issue #16): the part anywhere in the scene, at any yaw,
     resting on its nominal face (``R_base_rest``: the orientation of that face on the table, with
     ``model_part`` the side it shows) or, given ``rests`` (``candidate_rests``), on any of those.
@@ -117,9 +120,13 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     around the best get the fine ICP; each is then verified on the full scan against its face's
     model: *support* (``fitness``: the share of the scan points in the model's region - their ray
     meets it or they lie on it - within the verify distance), *coverage* (model's visible side on
-    the scan; a smaller part's scan lies wholly on a larger model), *free space* (scan points seen
+    the scan; a smaller part's scan lies wholly on a larger model; given ``cameras_base`` (C, 3), the
+    camera positions, only the model points some camera could see count: ``visible_coverage``),
+    *free space* (scan points seen
     through where the model has material); score = share of the whole scan explained + coverage -
     free space (the same scan for every candidate, so other objects shift every score alike). The
+    best verified pose is turned by ``hop_yaws_deg`` about the table normal, refined and verified
+    again (the fine ICP's yaw basin is narrower than the grid step). The
     winner must pass every bound, else RegistrationError (not found). The *margin* is its score
     minus that of the best pose that moves a hole by more than ``distinct_hole_m`` (on any face);
     below ``min_margin`` the result is ambiguous and the competing poses are returned.
@@ -196,11 +203,17 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     max_rmse = max(cfg.max_rmse_m, cfg.rmse_noise_factor * sigma)
     rays = _raycast(workpiece)
     P = np.asarray(scene_base.points)
+    tree = cKDTree(P) if cameras_base is not None else None
 
     def verify(T: np.ndarray, k: int) -> dict:
         model = rests[k].model
         out = verify_along_rays(rays, spatial.apply(T, P), spatial.apply(T, viewpoint_base[None])[0], d_verify)
-        cov = reg.evaluate_registration(model, scene_base, d_verify, spatial.invert(T)).fitness
+        if tree is None:  # no camera positions: the whole visible side of the model counts
+            cov = reg.evaluate_registration(model, scene_base, d_verify, spatial.invert(T)).fitness
+        else:  # what some camera could see of the model at this pose (its own occlusion taken out)
+            cov = visible_coverage(rays, np.asarray(model.points), np.asarray(model.normals),
+                                   spatial.apply(T, cameras_base), tree, spatial.invert(T), d_verify,
+                                   cfg.coverage_max_incidence_deg)[0]
         explained = reg.evaluate_registration(scene_base, model, d_verify, T).fitness
         ok_up, why = upright(spatial.invert(T), rests[k].R_base_rest, cfg.max_rest_tilt_deg)
         # The bounds use the support (other objects do not count against it); the ranking uses
@@ -210,6 +223,16 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
                       "score": float(explained + cov - out["free_space"]) if ok_up else -1.0}
 
     checked = sorted(((verify(T, k), name, T, k) for _, name, T, k in finalists), key=lambda c: -c[0]["score"])
+    _, name1, T1, k1 = checked[0]
+    c1 = spatial.apply(spatial.invert(T1), workpiece.mesh.bounds.mean(0)[None])[0]  # the verified best's centre (base)
+    for yaw in cfg.hop_yaws_deg:  # the fine ICP's yaw basin is narrower than the grid step (zoo:bracket:0 seed 1004)
+        turn = spatial.transform_from(p=c1) @ spatial.transform_from(
+            R=spatial.rotvec_to_matrix(np.array([0.0, 0.0, np.radians(yaw)]))) @ spatial.transform_from(p=-c1)
+        r = icp_point_to_plane_o3d(scene_mid, rests[k1].model, T1 @ spatial.invert(turn), cfg.icp_max_corr_m,
+                                   cfg.icp_iterations)
+        Tr = np.asarray(r.transformation)
+        checked.append((verify(Tr, k1), f"{name1}+turn{yaw:+g}", Tr, k1))
+    checked.sort(key=lambda c: -c[0]["score"])
     best, name, T, kb = checked[0]
     r = icp_point_to_plane_o3d(scene_base, rests[kb].model, T, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
     T_fine = np.asarray(r.transformation)

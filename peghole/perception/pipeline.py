@@ -183,7 +183,7 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
         rests = candidate_rests(workpiece, T_base_nominal[:3, :3], cfg.localize.model_spacing_m, cfg.localize.rest_faces,
                                 cfg.localize.max_rest_tilt_deg)
         registration = register_anywhere(rec.cloud, rests[0].model, workpiece, T_base_nominal[:3, :3], cfg.localize,
-                                         seed, viewpoint, rests)
+                                         seed, viewpoint, rests, np.array([T[:3, 3] for T in rec.T_base_cam]))
     else:
         registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed, viewpoint)
     transferred = transfer_holes(workpiece.holes, registration.T_base_part)

@@ -300,3 +300,34 @@ def verify_along_rays(raycast, points: np.ndarray, origin: np.ndarray, inlier_m:
     behind = hit & ~inl & (rng_ > t_hit + inlier_m)
     return {"support": float(inl.sum() / region), "rmse": float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("inf"),
             "free_space": float(behind.sum() / region), "region": region}
+
+
+def visible_coverage(raycast, model_points: np.ndarray, model_normals: np.ndarray, cameras: np.ndarray,
+                     scan_tree: cKDTree, T_scan_model: np.ndarray, inlier_m: float,
+                     max_incidence_deg: float = 75.0) -> tuple[float, int]:
+    """(coverage, n_visible): the share of the posed model's points that some camera could have
+    seen and that the scan has a point within ``inlier_m`` of. A model point is *visible* from a
+    camera when its normal faces it within ``max_incidence_deg`` and the ray from that camera
+    meets the mesh no earlier than the point (self-occlusion: a bracket's wall hides the base
+    behind it, the far side of the wall faces away). ``model_points``/``model_normals`` (N, 3) and
+    ``cameras`` (C, 3) in the model's frame; ``raycast`` its mesh (open3d.t RaycastingScene);
+    ``scan_tree`` a KD-tree of the scan in the scan's frame; ``T_scan_model`` the pose."""
+    import open3d as o3d
+
+    if len(model_points) == 0 or len(cameras) == 0:
+        return 0.0, 0
+    visible = np.zeros(len(model_points), bool)
+    cos_max = np.cos(np.radians(max_incidence_deg))
+    for c in cameras:  # one ray per model point from this camera
+        d = model_points - c
+        r = np.linalg.norm(d, axis=1)
+        u = d / r[:, None]
+        facing = -(model_normals * u).sum(axis=1) >= cos_max  # the normal points back at the camera
+        rays = np.hstack([np.broadcast_to(c, u.shape), u]).astype(np.float32)
+        t_hit = raycast.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        visible |= facing & (t_hit >= r - inlier_m)  # nothing of the part in front of the point
+    n = int(visible.sum())
+    if n == 0:
+        return 0.0, 0
+    dist, _ = scan_tree.query(spatial.apply(T_scan_model, model_points[visible]), distance_upper_bound=inlier_m)
+    return float(np.isfinite(dist).mean()), n
