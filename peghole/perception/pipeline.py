@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 STAGES = ("preprocess", "reconstruct", "register", "holes")
 #: the note of a hole whose axis points down into the table as the part lies
 FACES_TABLE = "opens towards the table as the part lies: not measured, not reachable from above"
+#: the same for a through hole whose far end, facing up, was measured instead
+FACES_TABLE_EXIT = "opens towards the table as the part lies: not reachable from above; measured at its far end"
 
 
 @dataclass
@@ -98,11 +100,15 @@ def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: P
     if fit:  # a cell that does not know its table: the dominant plane of view 0
         p0 = check_view(views[0], 0)
         z = fit_table_plane(spatial.apply(views[0].T_base_cam, p0), pp.table_threshold_m, seed)
+        plane, p_cams = None, {}
+        if level:  # view 0's RANSAC height is +-0.5 mm off (plate, seeds 1000-1004): refined on every view's table
+            z, plane, p_cams = _refine_table(views, z, pp, region)
         dz = z - (table_z or 0.0)  # the region's height band follows the fitted table
         region = Region(region.center, region.radius, region.z_min + dz, region.z_max + dz)
         table_z = z
+    else:
+        plane, p_cams = None, {}
     clouds, used, errors, views = [], [], [], list(views)
-    plane, p_cams = None, {}
     if pp.table_plane == "fitted" and not fit:  # the table's tilt and height estimated from the whole scan
         for i, v in enumerate(views):
             try:
@@ -136,6 +142,25 @@ def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: P
     t["reconstruct"] = time.perf_counter() - t0
     viewpoint = np.mean([T[:3, 3] for T in rec.T_base_cam], axis=0)
     return rec, used, views, viewpoint
+
+
+def _refine_table(views: list[View], z0: float, pp, region: Region) -> tuple[float, np.ndarray | None, dict]:
+    """(table height, plane or None, the views' points by index): the table fitted from view 0
+    at ``z0`` refined on every view's table points (``fit_scan_table``: Tukey least squares with
+    the believed poses); ``table_plane: fitted`` keeps its tilt (the plane), otherwise only its
+    height at the work area's centre (a flat table). Unchanged where the views see too little table."""
+    p_cams = {}
+    for i, v in enumerate(views):
+        try:
+            p_cams[i] = check_view(v, i)
+        except SensorError:
+            pass  # reported again when the view is preprocessed
+    try:
+        coef = fit_scan_table([views[i] for i in p_cams], list(p_cams.values()), z0, pp)
+    except SensorError:
+        return z0, None, p_cams
+    z = float(coef[0] * region.center[0] + coef[1] * region.center[1] + coef[2])
+    return z, (coef if pp.table_plane == "fitted" else None), p_cams
 
 
 def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray, table_z: float,
@@ -200,12 +225,16 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
 
 def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig) -> list:
     """Stage 4: each transferred hole measured on the views (its rim), else kept as the CAD
-    transfer, or flagged: not covered by the scan, or opening towards the table."""
+    transfer, or flagged: not covered by the scan, or opening towards the table (a through hole
+    then measured at its far end, which faces up: fabrication moves the whole bore, so the far
+    rim's shift is the entry's)."""
     merged = np.asarray(rec.cloud.points)
     estimates = []
     for h in transferred:
         near = np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012
-        if opens_towards_table(h.axis):  # the part lies on it: nothing to measure, nothing to reach
+        if opens_towards_table(h.axis) and h.through and cfg.localize.holes.enabled:
+            estimates.append(_measure_far_end(h, merged, used_views, rec, cfg))
+        elif opens_towards_table(h.axis):  # the part lies on it: nothing to measure, nothing to reach
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE))
         elif near.sum() < 20:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "not_covered", 0.0, 0, float("nan"),
@@ -215,6 +244,22 @@ def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View]
         else:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off"))
     return estimates
+
+
+def _measure_far_end(h, merged: np.ndarray, used_views: list[View], rec: Reconstruction,
+                     cfg: PerceptionConfig) -> holes_mod.HoleEstimate:
+    """A through hole that opens towards the table, measured at its far end (centre ``depth``
+    along -axis, opening along -axis): the entry moved by the far rim's shift (fabrication moves
+    the bore rigidly, peghole.sim.randomize.fabricate), else the CAD transfer."""
+    far = h.moved(h.center - h.axis * h.depth, -h.axis)
+    near = np.linalg.norm(merged - far.center, axis=1) < 0.5 * far.diameter + 0.012
+    if near.sum() < 20:
+        return holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE)
+    m = holes_mod.measure_hole(used_views, rec.T_base_cam, far, cfg.localize.holes)
+    if m.source != "rim":
+        return holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), f"{FACES_TABLE} ({m.note})")
+    return holes_mod.HoleEstimate(h.name, h.moved(h.center + (m.hole.center - far.center)), "rim", m.confidence,
+                                  m.n_views, m.spread, f"{FACES_TABLE_EXIT}: {m.note}")
 
 
 def refine_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray,
