@@ -13,11 +13,23 @@ the seed's configuration (camera-0 anchoring, CAD transfer only, RANSAC only) as
     python benchmarks/perception.py --world hard --ablation --trials 8 --workpiece panel plate \
         --json out.json                                      # hard world (issue #18): each effect alone on
 
+    python benchmarks/perception.py --trials 10 --placement anywhere --faces any_stable --distractors 4 \
+        --workpiece panel plate zoo:plate:0 zoo:bracket:0 zoo:insert:0 --json out.json
+                                                             # issue #16: no prior, 0-4 other objects, beside
+                                                             # the prior-based method and the seed's Algorithm 1
+
+``--placement anywhere``: the part dropped anywhere (+-25 cm, any yaw; on its own face unless
+``--faces any_stable``), localized without a prior (ours), beside, on the same scans, today's
+prior-based method (the nominal pose as prior, its bounds widened to the work area and any yaw)
+and the seed's Algorithm 1 (FPFH + RANSAC + ICP, camera-0 anchoring, holes from the CAD, the same
+widened bounds). ``--distractors N``: trial k has (seed0 + k) mod (N + 1) other objects (boxes,
+cylinders; peghole.sim.randomize.random_distractors), 0..N in turn.
+
 ``--world hard``: the simulated hard world (peghole.config.WorldConfig: D435 flying pixels, IR
 shadows, z^2 bias, temporal noise, clustered dropouts; the table and the part tilted), beside the
 nominal world on the same seeds (the upper bound); ``--ablation`` adds one row per effect alone on.
 
-``--faces any_stable``: the part dropped anywhere (+-25 cm, any yaw) on any of its stable faces,
+``--faces any_stable``: the part dropped anywhere (+-scene.max_offset_m: 15 cm, any yaw) on any of its stable faces,
 drawn by their quasi-static probability (peghole.cad.resting); localized without a prior over
 every stable face, beside today's prior-free search on the nominal face only, on the same scans.
 A gross failure: the cell raised (not found), a hole not localized, or one more than 5 mm off;
@@ -58,9 +70,10 @@ def seed_config(job: LocalizeJob) -> LocalizeJob:
     return j
 
 
-def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
+def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: int = 0) -> dict:
     """``trials`` runs of the localize cell (`peghole run --cell localize`), seeds seed0, seed0+1, ...:
-    the same scans for every config given the same seeds."""
+    the same scans for every config given the same seeds; ``distractors``: seed mod (N + 1) other
+    objects on the table."""
     cell = load("localize")
     job = job.model_copy(deep=True)
     job.scene.workpiece = workpiece
@@ -69,11 +82,15 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
     per_trial = []
     for k in range(trials):
         seed = seed0 + k
+        if distractors:
+            job.scene.distractors = seed % (distractors + 1)
+        t0 = time.perf_counter()
         try:
             rep = cell.run(job, seed).report
         except PegholeError as e:
             gross += n_holes
-            per_trial.append({"seed": seed, "failed": str(e)[:200], "gross_holes": n_holes})
+            per_trial.append({"seed": seed, "failed": str(e)[:200], "gross_holes": n_holes,
+                              "distractors": job.scene.distractors, "wall_s": time.perf_counter() - t0})
             print(f"  trial {k}: failed: {str(e)[:120]}", file=sys.stderr)
             continue
         for s in times:
@@ -82,7 +99,10 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str) -> dict:
         reg = rep.get("registration", {})
         per_trial.append({"seed": seed, "face_true": rep.get("face_true"), "face_found": reg.get("face"),
                           "ambiguous": reg.get("ambiguous"), "gross_holes": bad,
-                          "errors_mm": [h["error_mm"] for h in rep["holes"]],
+                          "errors_mm": [h["error_mm"] for h in rep["holes"]], "distractors": job.scene.distractors,
+                          "cad_errors_mm": [h["cad_error_mm"] for h in rep["holes"]],
+                          "sources": [h["source"] for h in rep["holes"]], "margin": reg.get("margin"),
+                          "wall_s": time.perf_counter() - t0,
                           "accepted_wrong": bool(bad and reg.get("pose_found") and not reg.get("ambiguous"))})
         for h in rep["holes"]:
             if not h["localized"] or h["error_mm"] > GROSS_MM:
@@ -152,6 +172,37 @@ def faces_config(job: LocalizeJob) -> LocalizeJob:
     return j
 
 
+def prior_config(job: LocalizeJob, seed_method: bool = False) -> LocalizeJob:
+    """Today's prior-based localization on a part dropped anywhere: the nominal pose taken as a
+    prior anyway, its bounds widened to the work area (+-max_offset_m) and any yaw (180 deg);
+    ``seed_method``: the same with seed 000's Algorithm 1 (``seed_config``)."""
+    j = seed_config(job) if seed_method else job.model_copy(deep=True)
+    lc = j.perception.localize
+    lc.placement_prior = "nominal"  # set explicitly: the localize cell then keeps it (peghole.cell.localize_job)
+    lc.max_offset_m = max(lc.max_offset_m, j.scene.max_offset_m)
+    lc.max_tilt_deg = 180.0
+    return j
+
+
+def summary_table(out: dict, trials: int) -> None:
+    """One row per (workpiece, method): gross holes, wrong poses accepted, ambiguous, not found,
+    hole error mean / max, median wall time per localization (the cell's whole trial)."""
+    print(f"\n== summary over {trials} placements each (gross: > {GROSS_MM:.0f} mm or not localized or not found;"
+          " wrong accepted: a gross hole on a pose found and not ambiguous)")
+    head = (f"{'workpiece':<15} {'method':<40} {'gross':>8} {'wrong acc':>9} {'ambig':>5} {'not found':>9} "
+            f"{'mean mm':>8} {'max mm':>7} {'s/loc':>6}")
+    print(head + "\n" + "-" * len(head))
+    for wp, modes in out.items():
+        for name, r in modes.items():
+            t = r["trials"]
+            e = np.array(r["err_mm"])
+            wall = np.median([x["wall_s"] for x in t]) if t and "wall_s" in t[0] else float("nan")
+            print(f"{wp:<15} {name:<40} {str(r['gross']) + '/' + str(r['holes']):>8} "
+                  f"{sum(bool(x.get('accepted_wrong')) for x in t):>9} {sum(bool(x.get('ambiguous')) for x in t):>5} "
+                  f"{sum('failed' in x for x in t):>9} {e.mean() if len(e) else float('nan'):8.2f} "
+                  f"{e.max() if len(e) else float('nan'):7.2f} {wall:6.1f}")
+
+
 def report(results: dict, trials: int) -> None:
     for name, r in results.items():
         print(f"\n== {name}")
@@ -162,14 +213,17 @@ def report(results: dict, trials: int) -> None:
         for s, v in r["times"].items():
             print(row(f"time {s} (s)", v))
         print(f"gross failures (> {GROSS_MM:.0f} mm or not localized): {r['gross']} of {trials * r['n_holes']} holes")
+        print(f"  accepted wrong (found, not ambiguous): {sum(t.get('accepted_wrong', False) for t in r['trials'])}; "
+              f"ambiguous: {sum(bool(t.get('ambiguous')) for t in r['trials'])}; "
+              f"not found: {sum('failed' in t for t in r['trials'])}")
         faced = [t for t in r["trials"] if t.get("face_true") not in (None, "nominal")]
         if any(t.get("face_true") for t in r["trials"]):
             bad_other = sum(1 for t in faced if t["gross_holes"])
             print(f"  on another face than the nominal: {len(faced)} trials, {bad_other} with a gross hole; "
                   f"accepted wrong (found, not ambiguous): {sum(t.get('accepted_wrong', False) for t in r['trials'])}; "
                   f"ambiguous: {sum(bool(t.get('ambiguous')) for t in r['trials'])}")
-    if len(results) == 2:
-        (na, a), (nb, b) = results.items()
+    if len(results) >= 2:
+        (na, a), (nb, b) = list(results.items())[:2]
         print(f"\n== ratios {na} / {nb} (same run)")
         for key, label in (("err", "mean hole error"), ("axis", "mean axis error")):
             if len(a[key]) and len(b[key]):
@@ -192,6 +246,10 @@ def main() -> None:
     ap.add_argument("--seed-size", action="store_true", help="8 views of 480x240 (921,600 points, the seed's size)")
     ap.add_argument("--faces", choices=("own", "any_stable"), default="own",
                     help="any_stable: dropped anywhere on any stable face, localized without a prior (issue #17)")
+    ap.add_argument("--placement", choices=("nominal", "anywhere"), default="nominal",
+                    help="anywhere: +-25 cm, any yaw, no prior (issue #16), beside the prior-based method and "
+                         "the seed's Algorithm 1 on the same scans")
+    ap.add_argument("--distractors", type=int, default=0, help="trial k: (seed0 + k) mod (N + 1) other objects")
     ap.add_argument("--world", choices=("nominal", "hard"), default="nominal",
                     help="hard: the hard simulated world (issue #18) beside the nominal one, on the same seeds")
     ap.add_argument("--ablation", action="store_true", help="with --world hard: also each effect alone on")
@@ -208,8 +266,11 @@ def main() -> None:
         job.camera_pose.hand_eye = PoseError()
     if args.seed_size:
         job.camera.width, job.camera.height = 480, 240
-    if args.faces == "any_stable":
+    if args.faces == "any_stable" or args.placement == "anywhere":
         job.scene.placement = "anywhere"
+    if args.placement == "anywhere":  # the issue's +-25 cm (--faces any_stable alone keeps the scene's +-15 cm)
+        job.scene.max_offset_m = max(job.scene.max_offset_m, 0.25)
+    if args.faces == "any_stable":
         job.scene.faces = "any_stable"
     for item in args.set:
         path, value = item.split("=", 1)
@@ -221,7 +282,10 @@ def main() -> None:
     wall0, cpu0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
     out = {}
     for workpiece in args.workpiece:
-        place = ("anywhere (+-25 cm, any yaw), any stable face" if args.faces == "any_stable" else
+        place = (f"anywhere (+-{job.scene.max_offset_m * 1e2:.0f} cm, any yaw), "
+                 f"{'any stable face' if args.faces == 'any_stable' else 'its own face'}"
+                 + (f", 0-{args.distractors} distractors" if args.distractors else "")
+                 if job.scene.placement == "anywhere" else
                  f"+-{job.scene.max_offset_m * 1e3:.0f} mm, +-{job.scene.max_yaw_deg:.0f} deg")
         print(f"\n######## perception benchmark: {args.trials} placements of {workpiece} ({place}), fabrication "
               f"{job.scene.fabrication_m * 1e3:.1f} mm, "
@@ -231,6 +295,10 @@ def main() -> None:
               " deg (RMS)")
         if args.world == "hard":
             modes = world_modes(job, args.ablation)
+        elif args.placement == "anywhere":
+            modes = [("prior-free (ours)", job)] + ([] if args.no_baseline else
+                                                    [("prior-based, bounds widened", prior_config(job)),
+                                                     ("seed Alg. 1, bounds widened", prior_config(job, True))])
         elif args.faces == "any_stable":
             modes = [("prior-free, every stable face", job)] + (
                 [] if args.no_baseline else [("prior-free, nominal face only (before)", faces_config(job))])
@@ -239,7 +307,7 @@ def main() -> None:
         results = {}
         for name, j in modes:
             t0 = time.perf_counter()
-            results[name] = run(j, args.trials, args.seed0, workpiece)
+            results[name] = run(j, args.trials, args.seed0, workpiece, args.distractors)
             print(f"  [{name}: {time.perf_counter() - t0:.0f} s wall]", file=sys.stderr)
         if args.world != "hard":
             report(results, args.trials)
@@ -247,6 +315,8 @@ def main() -> None:
                                  "cad_err_mm": r["cad"].tolist(), "trials": r["trials"]} for name, r in results.items()}
     if args.world == "hard":
         world_table(out, args.trials)
+    else:
+        summary_table(out, args.trials)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     wall, cpu, load1 = time.perf_counter() - wall0, time.process_time() - cpu0, os.getloadavg()
     print(f"\nwall {wall:.0f} s, CPU {cpu:.0f} s, load average {load0[0]:.2f} -> {load1[0]:.2f}, peak resident memory "

@@ -45,8 +45,9 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
     from peghole.cad.resting import face_of, on_face
 
     workpiece = on_face(load_workpiece(job.scene.workpiece), job.scene.resting_face)
-    if job.scene.placement == "anywhere":  # a part dropped anywhere leaves no pose prior to use
-        job.perception.localize.placement_prior = "none"
+    if job.scene.placement == "anywhere" and "placement_prior" not in job.perception.localize.model_fields_set:
+        job.perception.localize.placement_prior = "none"  # a part dropped anywhere leaves no pose prior to use
+        # (unless the job sets it: a baseline that takes the nominal pose as a prior anyway, benchmarks/perception.py)
     if job.perception.localize.rest_faces == "auto":  # nor a face, when it may lie on any: every stable one is tried
         job.perception.localize.rest_faces = "any_stable" if job.scene.faces == "any_stable" else "nominal"
     if derive_from_part:
