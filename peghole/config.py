@@ -381,6 +381,12 @@ class LocalizeConfig(_Cfg):
     hop_yaws_deg: tuple[float, ...] = Field(
         (-6.0, 6.0), description="none: turns about the table normal tried around the best pose (the fine ICP "
         "converged from within +-6 deg of the truth and not from 10 deg on zoo:bracket:0 seed 1004: measured)")
+    max_overflow: float = Field(0.25, ge=0, le=1, description="none: most share of the scan objects (clusters) "
+                                "the pose touches that may lie off the model (estimate; zoo:insert:0 laid on box "
+                                "distractors 233-246 mm off was accepted without it)")
+    overflow_cluster_m: float = Field(0.008, gt=0, description="none: the scan's objects are its connected "
+                                      "components at this distance (2 x the 4 mm preprocessing voxel; distractors "
+                                      "stand >= 3 cm clear in the simulation)")
     min_margin: float = Field(0.05, ge=0, description="none: score margin to the best distinct pose below which "
                               "the result is ambiguous (score = share of the scan explained + coverage - free space)")
     distinct_hole_m: float = Field(0.005, gt=0, description="none: poses that move a hole (or, without holes, a "

@@ -116,7 +116,8 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     seeds on the nominal face, one on the others; the seed's method) and Open3D's FGR on the same
     features against that rest's model;
     each gets the coarse ICP and must stay on its face (within ``max_rest_tilt_deg``). The best
-    ``anywhere_finalists`` distinct results (plus the best of every other face) and four slides
+    ``anywhere_finalists`` distinct results (plus the best of every other face, and of every
+    part-sized cluster on every face) and four slides
     around the best get the fine ICP; each is then verified on the full scan against its face's
     model: *support* (``fitness``: the share of the scan points in the model's region - their ray
     meets it or they lie on it - within the verify distance), *coverage* (model's visible side on
@@ -124,7 +125,8 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     camera positions, only the model points some camera could see count: ``visible_coverage``),
     *free space* (scan points seen
     through where the model has material); score = share of the whole scan explained + coverage -
-    free space (the same scan for every candidate, so other objects shift every score alike). The
+    free space - *overflow* (the share of the scan objects the model touches that lies off it: a
+    small part's model laid on a larger box). The
     best verified pose is turned by ``hop_yaws_deg`` about the table normal, refined and verified
     again (the fine ICP's yaw basin is narrower than the grid step). The
     winner must pass every bound, else RegistrationError (not found). The *margin* is its score
@@ -140,16 +142,17 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     rests = rests or [Rest("nominal", R_base_rest, model_part)]
     v = cfg.global_voxel_m
     src, src_f = voxel_fpfh(scene_base, v, cfg.fpfh_radius_factor * v, viewpoint_base)
-    coarse: list[tuple[float, str, np.ndarray, float, int]] = []  # (score, name, T_part_base, fitness, rest)
+    coarse: list[tuple[float, str, np.ndarray, float, int, int]] = []  # (score, name, T_part_base, fitness, rest, cluster)
     tried = 0
     models = [voxel_fpfh(r.model, v, cfg.fpfh_radius_factor * v) for r in rests]
 
-    def consider(name: str, T: np.ndarray, k: int) -> None:
+    def consider(name: str, T: np.ndarray, k: int, cluster: int = -1) -> None:
         nonlocal tried
         tried += 1
         r = icp_point_to_plane_o3d(src, models[k][0], T, (3 * v, 1.5 * v), 30)
         if upright(spatial.invert(r.transformation), rests[k].R_base_rest, cfg.max_rest_tilt_deg)[0]:
-            coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness), k))
+            coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness), k,
+                           cluster))
 
     yaws = np.radians(np.arange(0.0, 360.0 - 1e-9, cfg.anywhere_yaw_step_deg))
     for k, rest in enumerate(rests):
@@ -157,7 +160,7 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         dst, dst_f = models[k]
         for c, idx in enumerate(_part_sized_clusters(src, dst, v, rest.R_base_rest)):  # objects may stand beside it
             for j, T in enumerate(_yaw_hypotheses(src.select_by_index(idx), dst, rest.R_base_rest, yaws)):
-                consider(f"{pre}c{c}yaw{np.degrees(yaws[j]):.0f}", T, k)
+                consider(f"{pre}c{c}yaw{np.degrees(yaws[j]):.0f}", T, k, c)
         for j in range(cfg.retries if k == 0 else 1):  # another face: one RANSAC run (the yaw grid wins mostly)
             g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,
                                    mutual_filter=True, seed=seed * 7919 + j + 1000 * k)
@@ -177,7 +180,7 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
 
     starts: list[tuple[str, np.ndarray, int]] = []
     ranked = sorted(coarse, key=lambda c: -c[0])
-    for _, name, T, _, k in ranked:
+    for _, name, T, _, k, _ in ranked:
         if len(starts) == cfg.anywhere_finalists:
             break
         if all(moved(T, s[1]) > 0.5 * cfg.distinct_hole_m for s in starts):
@@ -186,6 +189,10 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         best_k = next((c for c in ranked if c[4] == k), None)
         if best_k is not None and all(s[2] != k for s in starts):
             starts.append((best_k[1], best_k[2], k))
+    for key in sorted({(c[4], c[5]) for c in coarse if c[5] >= 0}):  # and every object, on every face: a larger
+        best_kc = next(c for c in ranked if (c[4], c[5]) == key)  # distractor's poses took every slot (zoo:insert:0)
+        if all(moved(best_kc[2], s[1]) > 0.5 * cfg.distinct_hole_m for s in starts):
+            starts.append((best_kc[1], best_kc[2], best_kc[4]))
     scene_mid = scene_base.voxel_down_sample(cfg.finalist_voxel_m) if cfg.finalist_voxel_m > 0 else scene_base
     d = cfg.icp_max_corr_m[-1]
     finalists = []
@@ -204,6 +211,23 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     rays = _raycast(workpiece)
     P = np.asarray(scene_base.points)
     tree = cKDTree(P) if cameras_base is not None else None
+    from peghole.perception.scene_match import euclidean_clusters
+
+    labels = np.full(len(P), -1)  # the scan's objects: a pose must not lie on part of a larger one
+    for c, idx in enumerate(euclidean_clusters(P, cfg.overflow_cluster_m, 1)):
+        labels[idx] = c
+
+    def overflow(T: np.ndarray) -> float:
+        """Share of the points of the objects the posed model touches (clusters with >= 10 points
+        on it) that lie more than 3 verify distances off it: ~0 for the part itself; the model laid
+        on a larger box (a distractor) leaves the rest of the box over."""
+        import open3d as o3d
+
+        dist = rays.compute_distance(o3d.core.Tensor(spatial.apply(T, P).astype(np.float32))).numpy()
+        on = (dist < d_verify) & (labels >= 0)
+        touched = np.flatnonzero(np.bincount(labels[on], minlength=labels.max() + 1) >= 10) if on.any() else []
+        member = np.isin(labels, touched)
+        return float((member & (dist > 3 * d_verify)).sum() / max(1, member.sum()))
 
     def verify(T: np.ndarray, k: int) -> dict:
         model = rests[k].model
@@ -219,8 +243,9 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         # The bounds use the support (other objects do not count against it); the ranking uses
         # the share of the whole scan explained, which is fair between poses on the same scan
         # and separates a pose from its slid or turned neighbours more than the support does.
+        over = overflow(T)
         return out | {"fitness": out["support"], "coverage": float(cov), "upright": ok_up, "tilt": why,
-                      "score": float(explained + cov - out["free_space"]) if ok_up else -1.0}
+                      "overflow": over, "score": float(explained + cov - out["free_space"] - over) if ok_up else -1.0}
 
     checked = sorted(((verify(T, k), name, T, k) for _, name, T, k in finalists), key=lambda c: -c[0]["score"])
     _, name1, T1, k1 = checked[0]
@@ -251,7 +276,9 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
               (best["coverage"] >= cfg.min_coverage, f"coverage {best['coverage']:.2f} (need {cfg.min_coverage})"),
               (best["rmse"] <= max_rmse, f"rmse {best['rmse'] * 1e3:.2f} mm (max {max_rmse * 1e3:.1f})"),
               (best["free_space"] <= cfg.max_free_space, f"free space {best['free_space']:.2f} "
-                                                         f"(max {cfg.max_free_space})")]
+                                                         f"(max {cfg.max_free_space})"),
+              (best["overflow"] <= cfg.max_overflow, f"overflow {best['overflow']:.2f}: the pose lies on part of a "
+                                                     f"larger object (max {cfg.max_overflow})")]
     if not all(c[0] for c in checks):
         raise RegistrationError(f"not found: the best candidate ({name}) fails " + ", ".join(c[1] for c in checks if not c[0])
                                 + ". Check that the workpiece matches the scanned part and lies in the work area")
