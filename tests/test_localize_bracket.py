@@ -42,7 +42,6 @@ def test_bracket_seeds_that_failed_now_localize(seed, decided):
         assert max(err) < 2.0, err
 
 
-@pytest.mark.slow  # 5 s quiet, 11 s at load 10 (the boolean union and the surface sampling)
 def test_visible_coverage_leaves_out_what_the_part_hides():
     """An L bracket (a 100 x 60 x 8 mm base, a 60 mm wall on its +y edge) seen by cameras on the
     -y side: the scan is exactly the model points they see. The plain coverage counts the wall's
