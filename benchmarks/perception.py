@@ -50,6 +50,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from peghole.cad import load_workpiece  # noqa: E402
+from peghole.cell.localize_job import localize_trial  # noqa: E402
 from peghole.cell.registry import load  # noqa: E402
 from peghole.config import LocalizeJob, PoseError, WorldConfig  # noqa: E402
 from peghole.errors import PegholeError  # noqa: E402
@@ -70,7 +71,7 @@ def seed_config(job: LocalizeJob) -> LocalizeJob:
     return j
 
 
-def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: int = 0) -> dict:
+def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: int = 0, keep_prior: bool = False) -> dict:
     """``trials`` runs of the localize cell (`peghole run --cell localize`), seeds seed0, seed0+1, ...:
     the same scans for every config given the same seeds; ``distractors``: seed mod (N + 1) other
     objects on the table."""
@@ -86,7 +87,8 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: 
             job.scene.distractors = seed % (distractors + 1)
         t0 = time.perf_counter()
         try:
-            rep = cell.run(job, seed).report
+            rep = (localize_trial(job.model_copy(update={"seed": seed}, deep=True), keep_prior=True).report
+                   if keep_prior else cell.run(job, seed).report)  # keep_prior: the nominal pose as a prior anyway
         except PegholeError as e:
             gross += n_holes
             per_trial.append({"seed": seed, "failed": str(e)[:200], "gross_holes": n_holes,
@@ -178,7 +180,7 @@ def prior_config(job: LocalizeJob, seed_method: bool = False) -> LocalizeJob:
     ``seed_method``: the same with seed 000's Algorithm 1 (``seed_config``)."""
     j = seed_config(job) if seed_method else job.model_copy(deep=True)
     lc = j.perception.localize
-    lc.placement_prior = "nominal"  # set explicitly: the localize cell then keeps it (peghole.cell.localize_job)
+    lc.placement_prior = "nominal"  # kept by localize_trial(keep_prior=True) (see run)
     lc.max_offset_m = max(lc.max_offset_m, j.scene.max_offset_m)
     lc.max_tilt_deg = 180.0
     return j
@@ -307,7 +309,8 @@ def main() -> None:
         results = {}
         for name, j in modes:
             t0 = time.perf_counter()
-            results[name] = run(j, args.trials, args.seed0, workpiece, args.distractors)
+            results[name] = run(j, args.trials, args.seed0, workpiece, args.distractors,
+                                keep_prior=name.startswith(("prior-based", "seed Alg. 1")))
             print(f"  [{name}: {time.perf_counter() - t0:.0f} s wall]", file=sys.stderr)
         if args.world != "hard":
             report(results, args.trials)

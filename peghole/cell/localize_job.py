@@ -36,18 +36,19 @@ def run_localize(job: LocalizeJob, progress: Callable[[str], None] | None = None
 
 
 def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = None,
-                   derive_from_part: bool = True) -> LocalizeRun:
+                   derive_from_part: bool = True, keep_prior: bool = False) -> LocalizeRun:
     """Scan the part placed by ``job.seed``, localize its holes, score them against the truth.
     ``derive_from_part``: the scan and perception settings still at their defaults are derived
     from the part (peghole.perception.part_settings; the report's config is the effective one);
-    False runs the defaults as they are (the benchmarks' baseline)."""
+    False runs the defaults as they are (the benchmarks' baseline). ``keep_prior``: a part dropped
+    anywhere keeps the job's ``placement_prior`` (a baseline that takes the nominal pose as a prior
+    anyway: benchmarks/perception.py); otherwise it gets none."""
     say = progress or (lambda s: None)
     from peghole.cad.resting import face_of, on_face
 
     workpiece = on_face(load_workpiece(job.scene.workpiece), job.scene.resting_face)
-    if job.scene.placement == "anywhere" and "placement_prior" not in job.perception.localize.model_fields_set:
-        job.perception.localize.placement_prior = "none"  # a part dropped anywhere leaves no pose prior to use
-        # (unless the job sets it: a baseline that takes the nominal pose as a prior anyway, benchmarks/perception.py)
+    if job.scene.placement == "anywhere" and not keep_prior:  # a part dropped anywhere leaves no pose prior to use
+        job.perception.localize.placement_prior = "none"
     if job.perception.localize.rest_faces == "auto":  # nor a face, when it may lie on any: every stable one is tried
         job.perception.localize.rest_faces = "any_stable" if job.scene.faces == "any_stable" else "nominal"
     if derive_from_part:
