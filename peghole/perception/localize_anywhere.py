@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from peghole import spatial
 from peghole.cad.resting import own_rest
@@ -20,6 +21,7 @@ from peghole.perception.registration import (
     ransac_on_features,
     surface_noise,
     verify_along_rays,
+    visible_coverage,
     voxel_fpfh,
 )
 
@@ -103,7 +105,8 @@ def _part_sized_clusters(src, dst, v: float, R_base_rest: np.ndarray | None = No
 
 
 def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest: np.ndarray, cfg: LocalizeConfig,
-                      seed: int, viewpoint_base: np.ndarray, rests: list[Rest] | None = None) -> Registration:
+                      seed: int, viewpoint_base: np.ndarray, rests: list[Rest] | None = None,
+                      cameras_base: np.ndarray | None = None) -> Registration:
     """T_base_part without a pose prior (issue #16): the part anywhere in the scene, at any yaw,
     resting on its nominal face (``R_base_rest``: the orientation of that face on the table, with
     ``model_part`` the side it shows) or, given ``rests`` (``candidate_rests``), on any of those.
@@ -113,13 +116,19 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     seeds on the nominal face, one on the others; the seed's method) and Open3D's FGR on the same
     features against that rest's model;
     each gets the coarse ICP and must stay on its face (within ``max_rest_tilt_deg``). The best
-    ``anywhere_finalists`` distinct results (plus the best of every other face) and four slides
+    ``anywhere_finalists`` distinct results (plus the best of every other face, and of every
+    part-sized cluster on every face) and four slides
     around the best get the fine ICP; each is then verified on the full scan against its face's
     model: *support* (``fitness``: the share of the scan points in the model's region - their ray
     meets it or they lie on it - within the verify distance), *coverage* (model's visible side on
-    the scan; a smaller part's scan lies wholly on a larger model), *free space* (scan points seen
+    the scan; a smaller part's scan lies wholly on a larger model; given ``cameras_base`` (C, 3), the
+    camera positions, only the model points some camera could see count: ``visible_coverage``),
+    *free space* (scan points seen
     through where the model has material); score = share of the whole scan explained + coverage -
-    free space (the same scan for every candidate, so other objects shift every score alike). The
+    free space - *overflow* (the share of the scan objects the model touches that lies off it: a
+    small part's model laid on a larger box). The
+    best verified pose is turned by ``hop_yaws_deg`` about the table normal, refined and verified
+    again (the fine ICP's yaw basin is narrower than the grid step). The
     winner must pass every bound, else RegistrationError (not found). The *margin* is its score
     minus that of the best pose that moves a hole by more than ``distinct_hole_m`` (on any face);
     below ``min_margin`` the result is ambiguous and the competing poses are returned.
@@ -133,16 +142,17 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     rests = rests or [Rest("nominal", R_base_rest, model_part)]
     v = cfg.global_voxel_m
     src, src_f = voxel_fpfh(scene_base, v, cfg.fpfh_radius_factor * v, viewpoint_base)
-    coarse: list[tuple[float, str, np.ndarray, float, int]] = []  # (score, name, T_part_base, fitness, rest)
+    coarse: list[tuple[float, str, np.ndarray, float, int, int]] = []  # (score, name, T_part_base, fitness, rest, cluster)
     tried = 0
     models = [voxel_fpfh(r.model, v, cfg.fpfh_radius_factor * v) for r in rests]
 
-    def consider(name: str, T: np.ndarray, k: int) -> None:
+    def consider(name: str, T: np.ndarray, k: int, cluster: int = -1) -> None:
         nonlocal tried
         tried += 1
         r = icp_point_to_plane_o3d(src, models[k][0], T, (3 * v, 1.5 * v), 30)
         if upright(spatial.invert(r.transformation), rests[k].R_base_rest, cfg.max_rest_tilt_deg)[0]:
-            coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness), k))
+            coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness), k,
+                           cluster))
 
     yaws = np.radians(np.arange(0.0, 360.0 - 1e-9, cfg.anywhere_yaw_step_deg))
     for k, rest in enumerate(rests):
@@ -150,7 +160,7 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         dst, dst_f = models[k]
         for c, idx in enumerate(_part_sized_clusters(src, dst, v, rest.R_base_rest)):  # objects may stand beside it
             for j, T in enumerate(_yaw_hypotheses(src.select_by_index(idx), dst, rest.R_base_rest, yaws)):
-                consider(f"{pre}c{c}yaw{np.degrees(yaws[j]):.0f}", T, k)
+                consider(f"{pre}c{c}yaw{np.degrees(yaws[j]):.0f}", T, k, c)
         for j in range(cfg.retries if k == 0 else 1):  # another face: one RANSAC run (the yaw grid wins mostly)
             g = ransac_on_features(src, dst, src_f, dst_f, 1.5 * v, cfg.ransac_iterations, cfg.ransac_confidence,
                                    mutual_filter=True, seed=seed * 7919 + j + 1000 * k)
@@ -170,7 +180,7 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
 
     starts: list[tuple[str, np.ndarray, int]] = []
     ranked = sorted(coarse, key=lambda c: -c[0])
-    for _, name, T, _, k in ranked:
+    for _, name, T, _, k, _ in ranked:
         if len(starts) == cfg.anywhere_finalists:
             break
         if all(moved(T, s[1]) > 0.5 * cfg.distinct_hole_m for s in starts):
@@ -179,6 +189,10 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         best_k = next((c for c in ranked if c[4] == k), None)
         if best_k is not None and all(s[2] != k for s in starts):
             starts.append((best_k[1], best_k[2], k))
+    for key in sorted({(c[4], c[5]) for c in coarse if c[5] >= 0}):  # and every object, on every face: a larger
+        best_kc = next(c for c in ranked if (c[4], c[5]) == key)  # distractor's poses took every slot (zoo:insert:0)
+        if all(moved(best_kc[2], s[1]) > 0.5 * cfg.distinct_hole_m for s in starts):
+            starts.append((best_kc[1], best_kc[2], best_kc[4]))
     scene_mid = scene_base.voxel_down_sample(cfg.finalist_voxel_m) if cfg.finalist_voxel_m > 0 else scene_base
     d = cfg.icp_max_corr_m[-1]
     finalists = []
@@ -196,20 +210,54 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
     max_rmse = max(cfg.max_rmse_m, cfg.rmse_noise_factor * sigma)
     rays = _raycast(workpiece)
     P = np.asarray(scene_base.points)
+    tree = cKDTree(P) if cameras_base is not None else None
+    from peghole.perception.scene_match import euclidean_clusters
+
+    labels = np.full(len(P), -1)  # the scan's objects: a pose must not lie on part of a larger one
+    for c, idx in enumerate(euclidean_clusters(P, cfg.overflow_cluster_m, 1)):
+        labels[idx] = c
+
+    def overflow(T: np.ndarray) -> float:
+        """Share of the points of the objects the posed model touches (clusters with >= 10 points
+        on it) that lie more than 3 verify distances off it: ~0 for the part itself; the model laid
+        on a larger box (a distractor) leaves the rest of the box over."""
+        import open3d as o3d
+
+        dist = rays.compute_distance(o3d.core.Tensor(spatial.apply(T, P).astype(np.float32))).numpy()
+        on = (dist < d_verify) & (labels >= 0)
+        touched = np.flatnonzero(np.bincount(labels[on], minlength=labels.max() + 1) >= 10) if on.any() else []
+        member = np.isin(labels, touched)
+        return float((member & (dist > 3 * d_verify)).sum() / max(1, member.sum()))
 
     def verify(T: np.ndarray, k: int) -> dict:
         model = rests[k].model
         out = verify_along_rays(rays, spatial.apply(T, P), spatial.apply(T, viewpoint_base[None])[0], d_verify)
-        cov = reg.evaluate_registration(model, scene_base, d_verify, spatial.invert(T)).fitness
+        if tree is None:  # no camera positions: the whole visible side of the model counts
+            cov = reg.evaluate_registration(model, scene_base, d_verify, spatial.invert(T)).fitness
+        else:  # what some camera could see of the model at this pose (its own occlusion taken out)
+            cov = visible_coverage(rays, np.asarray(model.points), np.asarray(model.normals),
+                                   spatial.apply(T, cameras_base), tree, spatial.invert(T), d_verify,
+                                   cfg.coverage_max_incidence_deg)[0]
         explained = reg.evaluate_registration(scene_base, model, d_verify, T).fitness
         ok_up, why = upright(spatial.invert(T), rests[k].R_base_rest, cfg.max_rest_tilt_deg)
         # The bounds use the support (other objects do not count against it); the ranking uses
         # the share of the whole scan explained, which is fair between poses on the same scan
         # and separates a pose from its slid or turned neighbours more than the support does.
+        over = overflow(T)
         return out | {"fitness": out["support"], "coverage": float(cov), "upright": ok_up, "tilt": why,
-                      "score": float(explained + cov - out["free_space"]) if ok_up else -1.0}
+                      "overflow": over, "score": float(explained + cov - out["free_space"] - over) if ok_up else -1.0}
 
     checked = sorted(((verify(T, k), name, T, k) for _, name, T, k in finalists), key=lambda c: -c[0]["score"])
+    _, name1, T1, k1 = checked[0]
+    c1 = spatial.apply(spatial.invert(T1), workpiece.mesh.bounds.mean(0)[None])[0]  # the verified best's centre (base)
+    for yaw in cfg.hop_yaws_deg:  # the fine ICP's yaw basin is narrower than the grid step (zoo:bracket:0 seed 1004)
+        turn = spatial.transform_from(p=c1) @ spatial.transform_from(
+            R=spatial.rotvec_to_matrix(np.array([0.0, 0.0, np.radians(yaw)]))) @ spatial.transform_from(p=-c1)
+        r = icp_point_to_plane_o3d(scene_mid, rests[k1].model, T1 @ spatial.invert(turn), cfg.icp_max_corr_m,
+                                   cfg.icp_iterations)
+        Tr = np.asarray(r.transformation)
+        checked.append((verify(Tr, k1), f"{name1}+turn{yaw:+g}", Tr, k1))
+    checked.sort(key=lambda c: -c[0]["score"])
     best, name, T, kb = checked[0]
     r = icp_point_to_plane_o3d(scene_base, rests[kb].model, T, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
     T_fine = np.asarray(r.transformation)
@@ -228,7 +276,9 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
               (best["coverage"] >= cfg.min_coverage, f"coverage {best['coverage']:.2f} (need {cfg.min_coverage})"),
               (best["rmse"] <= max_rmse, f"rmse {best['rmse'] * 1e3:.2f} mm (max {max_rmse * 1e3:.1f})"),
               (best["free_space"] <= cfg.max_free_space, f"free space {best['free_space']:.2f} "
-                                                         f"(max {cfg.max_free_space})")]
+                                                         f"(max {cfg.max_free_space})"),
+              (best["overflow"] <= cfg.max_overflow, f"overflow {best['overflow']:.2f}: the pose lies on part of a "
+                                                     f"larger object (max {cfg.max_overflow})")]
     if not all(c[0] for c in checks):
         raise RegistrationError(f"not found: the best candidate ({name}) fails " + ", ".join(c[1] for c in checks if not c[0])
                                 + ". Check that the workpiece matches the scanned part and lies in the work area")

@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 STAGES = ("preprocess", "reconstruct", "register", "holes")
 #: the note of a hole whose axis points down into the table as the part lies
 FACES_TABLE = "opens towards the table as the part lies: not measured, not reachable from above"
+#: the same for a through hole whose far end, facing up, was measured instead
+FACES_TABLE_EXIT = "opens towards the table as the part lies: not reachable from above; measured at its far end"
 
 
 @dataclass
@@ -99,11 +101,15 @@ def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: P
     if fit:  # a cell that does not know its table: the dominant plane of view 0
         p0 = check_view(views[0], 0)
         z = fit_table_plane(spatial.apply(views[0].T_base_cam, p0), pp.table_threshold_m, seed)
+        plane, p_cams = None, {}
+        if level:  # view 0's RANSAC height is +-0.5 mm off (plate, seeds 1000-1004): refined on every view's table
+            z, plane, p_cams = _refine_table(views, z, pp, region)
         dz = z - (table_z or 0.0)  # the region's height band follows the fitted table
         region = Region(region.center, region.radius, region.z_min + dz, region.z_max + dz)
         table_z = z
+    else:
+        plane, p_cams = None, {}
     clouds, used, errors, views = [], [], [], list(views)
-    plane, p_cams = None, {}
     if pp.table_plane == "fitted" and not fit:  # the table's tilt and height estimated from the whole scan
         for i, v in enumerate(views):
             try:
@@ -137,6 +143,25 @@ def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: P
     t["reconstruct"] = time.perf_counter() - t0
     viewpoint = np.mean([T[:3, 3] for T in rec.T_base_cam], axis=0)
     return rec, used, views, viewpoint
+
+
+def _refine_table(views: list[View], z0: float, pp, region: Region) -> tuple[float, np.ndarray | None, dict]:
+    """(table height, plane or None, the views' points by index): the table fitted from view 0
+    at ``z0`` refined on every view's table points (``fit_scan_table``: Tukey least squares with
+    the believed poses); ``table_plane: fitted`` keeps its tilt (the plane), otherwise only its
+    height at the work area's centre (a flat table). Unchanged where the views see too little table."""
+    p_cams = {}
+    for i, v in enumerate(views):
+        try:
+            p_cams[i] = check_view(v, i)
+        except SensorError:
+            pass  # reported again when the view is preprocessed
+    try:
+        coef = fit_scan_table([views[i] for i in p_cams], list(p_cams.values()), z0, pp)
+    except SensorError:
+        return z0, None, p_cams
+    z = float(coef[0] * region.center[0] + coef[1] * region.center[1] + coef[2])
+    return z, (coef if pp.table_plane == "fitted" else None), p_cams
 
 
 def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray, table_z: float,
@@ -184,7 +209,7 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
         rests = candidate_rests(workpiece, T_base_nominal[:3, :3], cfg.localize.model_spacing_m, cfg.localize.rest_faces,
                                 cfg.localize.max_rest_tilt_deg)
         registration = register_anywhere(rec.cloud, rests[0].model, workpiece, T_base_nominal[:3, :3], cfg.localize,
-                                         seed, viewpoint, rests)
+                                         seed, viewpoint, rests, np.array([T[:3, 3] for T in rec.T_base_cam]))
     else:
         registration = register_to_cad(rec.cloud, model, T_base_nominal, cfg.localize, seed, viewpoint)
     transferred = transfer_holes(workpiece.holes, registration.T_base_part)
@@ -202,15 +227,18 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
 def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig,
                   registration_rmse: float = 0.0, registration_fitness: float = 1.0) -> list:
     """Stage 4: each transferred hole measured on the views (its rim), else kept as the CAD
-    transfer, or flagged: not covered by the scan, or opening towards the table; each with its
-    stated uncertainty (``perception.uncertainty``: the hole's own, the registration's
-    ``registration_rmse`` and the camera poses')."""
+    transfer, or flagged: not covered by the scan, or opening towards the table (a through hole
+    then measured at its far end, which faces up: fabrication moves the whole bore, so the far
+    rim's shift is the entry's); each with its stated uncertainty (``perception.uncertainty``:
+    the hole's own, the registration's ``registration_rmse`` and the camera poses')."""
     merged = np.asarray(rec.cloud.points)
     estimates = []
     hc = cfg.localize.holes
     for h in transferred:
         near = np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012
-        if opens_towards_table(h.axis):  # the part lies on it: nothing to measure, nothing to reach
+        if opens_towards_table(h.axis) and h.through and cfg.localize.holes.enabled:
+            estimates.append(_measure_far_end(h, merged, used_views, rec, cfg))
+        elif opens_towards_table(h.axis):  # the part lies on it: nothing to measure, nothing to reach
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE,
                                                     hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc)))
         elif near.sum() < 20:
@@ -222,6 +250,24 @@ def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View]
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off",
                                                     hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc)))
     return state_uncertainty(estimates, registration_rmse, rec.T_base_cam, hc, registration_fitness)
+
+
+def _measure_far_end(h, merged: np.ndarray, used_views: list[View], rec: Reconstruction,
+                     cfg: PerceptionConfig) -> holes_mod.HoleEstimate:
+    """A through hole that opens towards the table, measured at its far end (centre ``depth``
+    along -axis, opening along -axis): the entry moved by the far rim's shift (fabrication moves
+    the bore rigidly, peghole.sim.randomize.fabricate), else the CAD transfer."""
+    far = h.moved(h.center - h.axis * h.depth, -h.axis)
+    near = np.linalg.norm(merged - far.center, axis=1) < 0.5 * far.diameter + 0.012
+    hc = cfg.localize.holes
+    cad = (hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc))  # the transfer's own stated sigma
+    if near.sum() < 20:
+        return holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE, *cad)
+    m = holes_mod.measure_hole(used_views, rec.T_base_cam, far, hc)
+    if m.source != "rim":
+        return holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), f"{FACES_TABLE} ({m.note})", *cad)
+    return holes_mod.HoleEstimate(h.name, h.moved(h.center + (m.hole.center - far.center)), "rim", m.confidence,
+                                  m.n_views, m.spread, f"{FACES_TABLE_EXIT}: {m.note}", m.sigma_m, m.yaw_sigma_deg)
 
 
 def refine_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.ndarray,
