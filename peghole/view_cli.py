@@ -42,6 +42,18 @@ def _viewer() -> list[str] | None:
     return [exe] if exe else None
 
 
+def _server_binary(viewer: list[str]) -> list[str]:
+    """rerun's own executable (``rerun_cli/rerun``), not the Python launcher on the PATH, so that the
+    server is peghole's child and ends with it; the launcher where the wheel has none."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        return [str(exe)] if exe.is_file() and os.access(exe, os.X_OK) else viewer
+    except ImportError:
+        return viewer
+
+
 def web_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
     """The address a browser opens: the web viewer, told where the recording is served."""
     from urllib.parse import quote
@@ -54,7 +66,16 @@ def serve_web(viewer: list[str], path: Path, web_port: int, grpc_port: int, log)
     (analytics off: a cell PC is often offline), its log into the open file ``log``."""
     env = dict(os.environ, RERUN_ANALYTICS="false")
     return subprocess.Popen([*viewer, "--serve-web", "--web-viewer-port", str(web_port), "--port", str(grpc_port),
-                             str(path)], stdout=subprocess.DEVNULL, stderr=log, env=env)
+                             str(path)], stdout=subprocess.DEVNULL, stderr=log, env=env, preexec_fn=_die_with_parent)
+
+
+def _die_with_parent() -> None:
+    """In the server's process before it starts (Linux): SIGTERM it when peghole ends, even by
+    SIGKILL, so that no server is left running."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def ports_in_use(*ports: int) -> list[int]:
@@ -107,7 +128,7 @@ def view_command(
             fail(ConfigError(f"--web needs ports {port}/{port + 1} (the viewer, the recording); "
                              f"{', '.join(map(str, taken))} is in use by another program: choose another --port"))
         with tempfile.TemporaryFile() as log:
-            proc = serve_web(viewer, path, port, port + 1, log)
+            proc = serve_web(_server_binary(viewer), path, port, port + 1, log)
             signal.signal(signal.SIGTERM, signal.default_int_handler)  # a kill stops the server too
             try:
                 proc.wait(timeout=2.0)  # a port in use or a bad file ends it at once

@@ -396,6 +396,14 @@ def test_web_viewer_shows_the_run_in_chromium(insertion, tmp_path):
     finally:
         serve.terminate()
         serve.wait(timeout=30)
+    import psutil
+    import time
+
+    end = time.monotonic() + time_budget(10.0)
+    while (left := [p.pid for p in psutil.process_iter(["cmdline"]) if str(web_port) in " ".join(p.info["cmdline"] or [])]) \
+            and time.monotonic() < end:
+        time.sleep(0.2)
+    assert not left, f"the web viewer's server outlived `peghole view` (pids {left})"
     (tmp_path / "from_browser.rrd").write_bytes(data)  # the recording the browser holds, as it saves it
     got = read_recording(tmp_path / "from_browser.rrd")
     assert set(want) <= set(got), sorted(set(want) - set(got))[:10]
