@@ -38,6 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from peghole.campaign.execute import provenance  # noqa: E402
+from peghole.config import parse_set  # noqa: E402
 
 HOLES = ("h1", "h2", "h3")
 
@@ -156,9 +157,7 @@ def main() -> None:
     overrides: dict = {}  # a trial's draw (friction=0.3, ...)
     config_sets: dict = {}  # any job config field by its dotted path, on top of the trial's own sets
     param_names = set(trial_params(0, 0.5, 0))
-    for item in args.set:
-        key, _, value = item.partition("=")
-        v = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
+    for key, v in map(parse_set, args.set):  # FIELD=VALUE, the value as YAML (as peghole's own --set)
         (overrides if key in param_names else config_sets)[key] = v
 
     if args.error_mm:  # per error: the scaled search (sigma stated) and the fixed one, on the same draws

@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from peghole.campaign.execute import provenance  # noqa: E402
+from peghole.config import parse_set  # noqa: E402
 
 #: (workpiece, hole) per shape: zoo parts of seed >= 100 (square/rect holes), round holes of the same parts
 HOLES = {
@@ -124,10 +125,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="an insert-cell setting for every trial, e.g. skill.yaw_search_deg=3 (repeatable)")
     args = ap.parse_args()
-    sets = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        sets[key] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
+    sets = dict(map(parse_set, args.set))  # FIELD=VALUE, the value as YAML (as peghole's own --set)
     info = provenance(ROOT)
     jobs = [(trial_params(sh, i, c, args.seed, args.position_mm, args.yaw_deg) | {"sigma_ratio": args.sigma_ratio}, sets)
             for c in args.clearances for i in range(args.trials) for sh in args.shapes]

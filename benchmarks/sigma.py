@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from peghole.campaign.execute import provenance  # noqa: E402
+from peghole.config import parse_set  # noqa: E402
 
 GAUSS_2D = {k: 1.0 - np.exp(-0.5 * k * k) for k in (1, 2, 3)}  # P(|e| < k sigma), e ~ N(0, sigma² I_2)
 
@@ -66,10 +67,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a localize-cell setting")
     args = ap.parse_args()
-    sets = {}
-    for item in args.set:
-        k, _, v = item.partition("=")
-        sets[k] = json.loads(v) if v[:1] in "[{0123456789-tfn" else v
+    sets = dict(map(parse_set, args.set))  # FIELD=VALUE, the value as YAML (as peghole's own --set)
     info = provenance(ROOT)
     t0 = time.perf_counter()
     rows: list[dict] = []
