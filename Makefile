@@ -19,12 +19,13 @@ $(VENV)/.installed-dev: pyproject.toml scripts/setup.sh
 run: setup
 	$(PEGHOLE) run
 
+# two workers (pytest-xdist), each test module on one of them (its module fixtures built once)
 test: setup-dev
-	$(PY) -m pytest --durations=25
+	$(PY) -m pytest -n 2 --dist loadscope --durations=25
 
 # every module's fast tests, without the ones marked slow (under 2 minutes on 2 cores)
 test-fast: setup-dev
-	$(PY) -m pytest -m "not slow"
+	$(PY) -m pytest -n 2 --dist loadscope -m "not slow"
 
 bench: setup
 	$(PY) benchmarks/perception.py

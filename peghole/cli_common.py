@@ -10,5 +10,6 @@ def fail(e: Exception) -> None:
     from rich.console import Console
     from rich.markup import escape
 
-    Console(stderr=True).print(f"[bold red]error:[/] {escape(str(e))}")
+    # soft_wrap: the terminal wraps, rich does not break a path in two (a copied path must work)
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error:[/] {escape(str(e))}")
     raise typer.Exit(code=2)

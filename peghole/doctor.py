@@ -234,6 +234,7 @@ def doctor_command(
 ) -> None:
     """Check libraries, libusb, cameras, the robot and calibration files; say what is missing."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     checks = run_doctor(robot, calibration, max_age_days)
@@ -248,6 +249,9 @@ def doctor_command(
         json_path.write_text(json.dumps([asdict(c) for c in checks], indent=2))
     failed = [c for c in checks if c.status == FAIL]
     if failed:
-        Console(stderr=True).print(f"[bold red]{len(failed)} check(s) failed[/]: "
-                                   + ", ".join(f"{c.group} {c.name}" for c in failed))
+        err = Console(stderr=True, soft_wrap=True)  # whole lines: a path in them can be copied
+        err.print(f"[bold red]{len(failed)} check(s) failed[/]: " + ", ".join(f"{c.group} {c.name}" for c in failed))
+        for c in failed:
+            fix = f" ({escape(c.fix)})" if c.fix and c.fix not in c.detail else ""
+            err.print(f"  {c.group} {c.name}: {escape(c.detail)}{fix}")
         raise typer.Exit(code=1)

@@ -45,7 +45,9 @@ def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_pa
     rec = write_recording(tmp_path / "scan.db3", [v.depth for v in scan.views], scan.views[0].K)
     camera = open_camera(f"bag:{rec}", RealSenseConfig(frames_per_capture=1, filters=FilterConfig(spatial=False, temporal=False,
                                                                                                   hole_filling=False)))
-    robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor"))
+    # franky-sim lags the 1 kHz stream more than an FR3 (test_hardware_franka.SIM_CFG): 0.25 rad guard
+    robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor",
+                                                            max_tracking_error_rad=0.25))
     try:
         r = run_cycle(job, hardware=(robot, camera))
         q_end = robot.state().q
@@ -103,6 +105,6 @@ def test_the_hardware_doc_snippet_runs_against_franky_sim(sim_host):
     code = re.search(r"```python\n(import numpy as np\n.*?)```", doc, re.S).group(1)
     code = code.replace('"franka://172.16.0.2", FrankaConfig()',
                         f'"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, '
-                        'torque_side="motor")')
+                        'torque_side="motor", max_tracking_error_rad=0.25)')
     assert sim_host in code
     exec(compile(code, "hardware.md", "exec"), {})

@@ -43,10 +43,11 @@ from peghole.robots.fr3 import Q_HOME, FR3Model  # noqa: E402
 from conftest import free_loopback, time_budget  # noqa: E402
 
 # franky-sim runs at 50-90 % of real time and slower under load, so its arm lags the 1 kHz stream
-# more than a real FR3 does: the driver's tracking guard (0.1 rad on the robot) scales with the
-# load here (a guard against a runaway reference, not a measurement; at most 0.3 rad)
+# more than a real FR3 does (a clean CI run at load ~2 saw joint 4 lag 0.101 rad in a retract):
+# the driver's tracking guard (0.1 rad on the robot) is 0.25 rad here, a guard against a runaway
+# reference, not a measurement
 SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor",
-                       max_tracking_error_rad=min(0.3, time_budget(0.1)), stop_timeout_s=min(60.0, time_budget(3.0)))
+                       max_tracking_error_rad=0.25, stop_timeout_s=min(60.0, time_budget(3.0)))
 
 
 @pytest.fixture
@@ -88,7 +89,7 @@ def test_connect_state_limits_move_gripper_reconnect(robot):
     with pytest.raises(RobotError, match="joint 4"):
         robot.command(q_bad)
     with pytest.raises(RobotError, match="max_tracking_error_rad"):
-        robot.command(s.q + np.r_[0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0])
+        robot.command(s.q + np.r_[0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.0])
     with pytest.raises(RobotError, match="velocity"):
         robot.command(s.q, np.full(7, 3.0))
     q_low = Q_HOME + np.r_[0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0]  # leaning forward: the flange goes down
