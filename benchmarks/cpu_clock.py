@@ -1,13 +1,45 @@
-"""CPU time beside wall time for every benchmark: ``report_at_exit()`` prints, when the script
+"""What every benchmark reports about its run: ``report_at_exit()`` prints, when the script
 ends, the wall seconds, the CPU seconds of this process and of its finished worker processes
-(``os.times``: user + system), and the load average, on stderr (stdout may carry JSON)."""
+(``os.times``: user + system), and the load average, on stderr (stdout may carry JSON);
+``machine()`` is the commit (``+dirty`` with uncommitted changes), CPU model, cores and Python
+that go into every benchmark's JSON."""
 
 from __future__ import annotations
 
 import atexit
 import os
+import platform
+import subprocess
 import sys
 import time
+from pathlib import Path
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def commit() -> str:
+    """The short commit of the checkout the benchmark runs from, ``+dirty`` if tracked files changed."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def machine() -> dict:
+    return {"commit": commit(), "cpu": cpu_model(), "cpu_count": os.cpu_count(), "python": platform.python_version()}
 
 
 def report_at_exit(name: str | None = None) -> None:

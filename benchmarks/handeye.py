@@ -40,6 +40,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import cpu_clock  # noqa: E402
 
 from peghole import spatial  # noqa: E402
 from peghole.calibration import handeye as he  # noqa: E402
@@ -377,26 +379,6 @@ def real_reference() -> dict:
                         for k, v in rows.items()}}
 
 
-def _machine() -> dict:
-    import platform
-    import subprocess
-
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).resolve().parent).stdout.strip()
-    except OSError:
-        commit = ""
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"commit": commit, "cpu": cpu, "cpu_count": os.cpu_count(), "python": platform.python_version()}
-
-
 def main() -> None:
     import json
     import resource
@@ -413,7 +395,7 @@ def main() -> None:
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     load0, t0 = os.getloadavg(), time.perf_counter()
-    doc: dict = {"machine": _machine(), "noise": {"robot_t_mm": ROBOT_T_M * 1e3, "robot_r_deg": ROBOT_R_DEG,
+    doc: dict = {"machine": cpu_clock.machine(), "noise": {"robot_t_mm": ROBOT_T_M * 1e3, "robot_r_deg": ROBOT_R_DEG,
                                                   "worlds": {k: {a: (list(v) if isinstance(v, tuple) else v)
                                                                  for a, v in w.items()} for k, w in WORLDS.items()}}}
     if "synthetic" in a.parts:

@@ -30,13 +30,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
+
+import cpu_clock  # the machine's facts for the JSON (a sibling module: benchmarks/ is on sys.path)
 
 from peghole.cad import zoo
 from peghole.cell.registry import load
@@ -44,14 +44,6 @@ from peghole.config import LocalizeJob
 from peghole.errors import InsertionRefused, PegholeError
 
 GROSS_MM = 5.0
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def localize_trial(family: str, seed: int, derive: bool) -> dict:
@@ -192,13 +184,12 @@ def main() -> int:
               + ("" if a.no_baseline else f"; baseline {sum(bool(r.get('baseline_really')) for r in ins)}/{n} really, "
                                           f"{sum(bool(r.get('baseline_counted')) for r in ins)}/{n} counted"))
     print(f"\nwall {wall:.0f} s, CPU {cpu:.0f} s, load average {load0[0]:.2f} -> {load1[0]:.2f}, peak RSS {rss:.0f} MiB, "
-          f"commit {_commit()}")
+          f"commit {cpu_clock.commit()}")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps({
             "command": "benchmarks/parts.py " + " ".join(f"--{k.replace('_', '-')}={v}" for k, v in vars(a).items()),
-            "commit": _commit(), "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-            "wall_s": wall, "cpu_s": cpu, "load_average": [load0, load1], "peak_rss_mib": rss,
+            **cpu_clock.machine(), "wall_s": wall, "cpu_s": cpu, "load_average": [load0, load1], "peak_rss_mib": rss,
             "localize": loc, "insert": ins}, indent=2, default=float))
     return 0
 

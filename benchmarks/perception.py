@@ -237,8 +237,6 @@ def report(results: dict, trials: int) -> None:
 def main() -> None:
     import json
     import os
-    import platform
-    import subprocess
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=20)
@@ -325,11 +323,10 @@ def main() -> None:
     print(f"\nwall {wall:.0f} s, CPU {cpu:.0f} s, load average {load0[0]:.2f} -> {load1[0]:.2f}, peak resident memory "
           f"{rss:.0f} MB")
     if args.json:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).parent).stdout.strip()
+        import cpu_clock
+
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"argv": sys.argv[1:], "commit": commit, "cpu": platform.processor()
-                                         or platform.machine(), "cpu_count": os.cpu_count(), "wall_s": wall,
+        args.json.write_text(json.dumps({"argv": sys.argv[1:], **cpu_clock.machine(), "wall_s": wall,
                                          "cpu_s": cpu, "load_average": [load0, load1], "peak_rss_mib": rss,
                                          "results": out}, indent=1, default=float))
 

@@ -1,74 +1,105 @@
-"""Segmentation benchmark (seed 002 Table 1): Acc / Dice (eq. 9-10) on the same test split for
-the attention U-net and the plain U-net (both shipped, trained the same way: 25 epochs, focal
-loss, Adam 1e-3, batch 4, on ``peghole dataset segmentation --n 500`` seed 0) and the
-geometric baseline, with CPU ms per image (batch 1, input preparation included, torch threads
-as given).
+"""Segmentation benchmark (seed 002 Table 1): Acc / Dice (eq. 9-10) on one test split for every
+shipped net — ours (the improved U-net with AFFM), the plain U-net, and the seed's comparison
+networks Attention U-Net (Oktay), R2U-Net and DeepLabV3+ — all trained the same way (50 epochs,
+focal loss, Adam 1e-3, batch 4, on ``peghole dataset segmentation --n 500`` seed 0), and the
+geometric baseline; CPU ms per image (batch 1, input preparation included, torch threads as
+given), median and p95 over the split; the seed's own Table 1 beside them.
 
-    python benchmarks/segmentation.py --data DIR [--unet PATH] [--threads 1]
+    python benchmarks/segmentation.py --data DIR [--threads 1] [--json FILE] [--nets a,b]
 
-DIR comes from ``peghole dataset segmentation --n 500 --out DIR`` (seed 0 by default).
+DIR comes from ``peghole dataset segmentation --n 500 --out DIR`` (seed 0 by default). The seed's
+figures are from real, cluttered Neutrik plug images; ours are from the synthetic structured-
+light scenes of ``perception/segment/scene.py`` — the same data for every row here, not the
+seed's data.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import resource
 import time
 from pathlib import Path
 
 import numpy as np
 
+import cpu_clock
+
+# seed 002, Table 1 (Acc, Dice): real Neutrik plug depth images
+SEED_TABLE1 = {"unet": (0.921, 0.813), "oktay_attention_unet": (0.933, 0.825), "r2unet": (0.937, 0.831),
+               "deeplabv3plus": (0.944, 0.843), "attention_unet": (0.961, 0.876)}
+LABELS = {"attention_unet": "ours (improved U-net, AFFM)", "unet": "U-net", "oktay_attention_unet": "Attention U-Net",
+          "r2unet": "R2U-Net", "deeplabv3plus": "DeepLab V3+", "geometric": "geometric (plane + DBSCAN)"}
+
+
+def evaluate(kind: str, split: dict, K, threads: int) -> dict:
+    from peghole.perception.segment.metrics import scores
+    from peghole.perception.segment.predict import load_segmenter
+
+    seg = load_segmenter(kind, None, K, threads=threads)
+    seg.segment(split["depth"][0])  # warm-up
+    preds, ms, cpu = [], [], 0.0
+    for d in split["depth"]:
+        t0, c0 = time.perf_counter(), time.process_time()
+        preds.append(seg.segment(d))
+        ms.append((time.perf_counter() - t0) * 1e3)
+        cpu += time.process_time() - c0
+    r = scores(np.array(preds), split["label"] > 0)
+    r.update(ms_median=float(np.median(ms)), ms_p95=float(np.percentile(ms, 95)), cpu_ms_mean=cpu / len(ms) * 1e3)
+    ck = getattr(seg, "checkpoint", None)
+    if ck:
+        r.update(epochs=ck["config"]["epochs"], params=int(sum(v.numel() for v in ck["state_dict"].values())),
+                 train_s=ck.get("train_s"))
+    return r
+
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--model", type=Path, default=None, help="attention U-net checkpoint (default: shipped)")
-    ap.add_argument("--unet", type=Path, default=None, help="plain U-net checkpoint (default: shipped)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--split", default="test")
+    ap.add_argument("--nets", default="attention_unet,unet,oktay_attention_unet,r2unet,deeplabv3plus,geometric")
+    ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
 
     from peghole.errors import PerceptionError
     from peghole.perception.segment.dataset import load_meta, load_split
-    from peghole.perception.segment.metrics import scores
-    from peghole.perception.segment.predict import load_segmenter
     from peghole.sensors.camera import Intrinsics
 
+    load0, wall0 = os.getloadavg(), time.perf_counter()
     s = load_split(a.data, a.split)
     K = Intrinsics(**load_meta(a.data)["intrinsics"])
-    rows = []
-    for kind, path in (("attention_unet", a.model), ("unet", a.unet), ("geometric", None)):
+    rows = {}
+    for kind in a.nets.split(","):
         try:
-            seg = load_segmenter(kind, path, K, threads=a.threads)
+            rows[kind] = evaluate(kind, s, K, a.threads)
         except PerceptionError as e:
-            rows.append((kind, None, str(e)))
-            continue
-        seg.segment(s["depth"][0])
-        preds, t = [], 0.0
-        for d in s["depth"]:
-            t0 = time.perf_counter()
-            preds.append(seg.segment(d))
-            t += time.perf_counter() - t0
-        r = scores(np.array(preds), s["label"] > 0)
-        r["ms"] = t / len(preds) * 1e3
-        ck = getattr(seg, "checkpoint", None)
-        note = f"{ck['config']['epochs']} epochs, {sum(v.numel() for v in ck['state_dict'].values())} params" if ck else "no training"
-        rows.append((kind, r, note))
-    print(f"test split of {a.data}: {len(s['depth'])} images {s['depth'].shape[2]}x{s['depth'].shape[1]}, "
+            rows[kind] = {"error": str(e)}
+    print(f"{a.split} split of {a.data}: {len(s['depth'])} images {s['depth'].shape[2]}x{s['depth'].shape[1]}, "
           f"torch threads {a.threads}")
-    print(f"{'method':16s} {'Acc':>7s} {'Dice':>7s} {'Dice/img':>9s} {'min':>6s} {'ms/img':>7s}  note")
-    for kind, r, note in rows:
-        if r is None:
-            print(f"{kind:16s} {'-':>7s} {'-':>7s} {'-':>9s} {'-':>6s} {'-':>7s}  {note}")
-        else:
-            print(f"{kind:16s} {r['accuracy']:7.4f} {r['dice']:7.4f} {r['dice_mean_per_image']:9.4f} {r['dice_min']:6.3f} "
-                  f"{r['ms']:7.1f}  {note}")
-    print("seed 002 Table 1: U-net 0.921 / 0.813, Attention U-Net 0.933 / 0.825, improved U-net 0.961 / 0.876")
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    print(f"{'method':28s} {'Acc':>7s} {'Dice':>7s} {'Dice/img':>9s} {'min':>6s} {'ms med':>7s} {'ms p95':>7s} "
+          f"{'params':>8s} {'epochs':>6s} | seed Table 1 Acc / Dice")
+    for kind, r in rows.items():
+        seed = SEED_TABLE1.get(kind)
+        seed_txt = f"{seed[0]:.3f} / {seed[1]:.3f}" if seed else "-"
+        if "error" in r:
+            print(f"{LABELS.get(kind, kind):28s} {r['error']}")
+            continue
+        print(f"{LABELS.get(kind, kind):28s} {r['accuracy']:7.4f} {r['dice']:7.4f} {r['dice_mean_per_image']:9.4f} "
+              f"{r['dice_min']:6.3f} {r['ms_median']:7.1f} {r['ms_p95']:7.1f} {r.get('params', 0):8d} "
+              f"{r.get('epochs', '-')!s:>6s} | {seed_txt}")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print("the seed's figures are on its real plug images; every other row is on this synthetic split")
+    print(f"peak RSS {rss:.0f} MB, load average {load0[0]:.2f} -> {os.getloadavg()[0]:.2f}")
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps({"argv": vars(a) | {"data": str(a.data), "json": str(a.json)}, **cpu_clock.machine(),
+                                      "wall_s": time.perf_counter() - wall0, "load_average": [load0, os.getloadavg()],
+                                      "peak_rss_mib": rss, "seed_table1": SEED_TABLE1, "results": rows},
+                                     indent=1, default=float))
 
 
 if __name__ == "__main__":
-    import cpu_clock  # CPU time beside wall time, printed at exit
-
     cpu_clock.report_at_exit()
     main()

@@ -18,11 +18,17 @@ dataset_app = typer.Typer(no_args_is_help=True, add_completion=False)
 class Arch(str, Enum):
     attention_unet = "attention_unet"
     unet = "unet"
+    oktay_attention_unet = "oktay_attention_unet"
+    r2unet = "r2unet"
+    deeplabv3plus = "deeplabv3plus"
 
 
 class SegmenterKind(str, Enum):
     attention_unet = "attention_unet"
     unet = "unet"
+    oktay_attention_unet = "oktay_attention_unet"
+    r2unet = "r2unet"
+    deeplabv3plus = "deeplabv3plus"
     geometric = "geometric"
 
 
@@ -49,7 +55,7 @@ def dataset_segmentation(n: int = typer.Option(500, "--n", help="images (split 8
 def train_cmd(data: Path = typer.Option(..., help="data-set folder (peghole dataset segmentation)"),
               out: Path = typer.Option(..., help="checkpoint path (.pt)"),
               arch: Arch = typer.Option(Arch.attention_unet),
-              epochs: int = typer.Option(25), base_channels: int = typer.Option(8),
+              epochs: int = typer.Option(50, help="the seed trains 50"), base_channels: int = typer.Option(8),
               threads: int = typer.Option(1, help="torch CPU threads"), seed: int = typer.Option(0),
               fp16_weights: bool = typer.Option(False, "--fp16-weights", help="store the weights as float16 "
                                                 "(half the file; the net runs in float32)")) -> None:

@@ -72,6 +72,46 @@ def test_attention_modules_keep_shapes_and_attend(torch):
         assert net(torch.rand(1, 2, 128, 160)).shape == (1, 1, 128, 160)
 
 
+def test_the_seeds_comparison_nets_gate_recur_and_learn(torch):
+    """Oktay's gate scales the skip by a per-pixel weight in (0, 1); the recurrent layer unrolls t
+    steps (t = 0 is one conv); every net of the registry maps 160x128 to logits of that size and a
+    few Adam steps on one batch lower its loss (the graph is wired end to end)."""
+    from peghole.perception.segment.baselines import AttentionGate, RecurrentConv
+    from peghole.perception.segment.loss import focal_loss
+    from peghole.perception.segment.models import ARCHITECTURES, build_model
+
+    torch.manual_seed(0)
+    g, x = torch.rand(2, 16, 8, 10), torch.rand(2, 8, 16, 20) + 0.1
+    gate = AttentionGate(16, 8, 4).eval()
+    w = gate(g, x) / x
+    assert torch.all(w > 0) and torch.all(w < 1)
+    assert torch.allclose(w, w[:, :1].expand_as(w))  # one weight per pixel, shared by the channels
+    assert float(w.std()) > 1e-4  # and it varies over the image
+    rc = RecurrentConv(8, steps=0).eval()
+    assert torch.allclose(rc(x), rc.f(x))
+    rc.steps = 2
+    assert torch.allclose(rc(x), rc.f(x + rc.f(x + rc.f(x))))
+    assert {"oktay_attention_unet", "r2unet", "deeplabv3plus"} <= set(ARCHITECTURES)
+    yb = torch.zeros(2, 1, 128, 160)
+    yb[0, :, 30:80, 40:100] = 1
+    yb[1, :, 60:120, 90:150] = 1
+    ramp = torch.linspace(0, 1, 160).expand(2, 1, 128, 160)
+    xb = torch.cat([0.3 + 0.3 * yb, ramp], 1)  # a raised box: learnable
+    for arch in ARCHITECTURES:
+        torch.manual_seed(0)
+        net = build_model(arch, 2, 4)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+        losses = []
+        for _ in range(10):
+            opt.zero_grad()
+            loss = focal_loss(net(xb), yb, 0.75, 2.0)
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        assert net(xb).shape == (2, 1, 128, 160)
+        assert min(losses[-3:]) < 0.75 * losses[0], (arch, losses)  # 0.05-0.58 over torch seeds 0-2
+
+
 @pytest.mark.slow
 def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path, torch):
     from peghole.perception.segment.predict import NetSegmenter
@@ -173,3 +213,30 @@ def test_dataset_format_and_cli_eval(tiny_data, tmp_path):
     assert {"accuracy", "dice", "ms_per_image"} <= set(rep) and rep["accuracy"] > 0.95
     r = CliRunner().invoke(app, ["segment", "eval", "--data", str(tmp_path / "none")])
     assert r.exit_code == 2 and "peghole dataset segmentation" in " ".join(r.output.split())  # wrapped to the terminal
+
+
+def test_folding_batchnorm_into_the_convs_keeps_the_logits(torch):
+    """The segmenter folds BN into the preceding conv at load (fewer layers per image): on every
+    architecture, with trained-like BN statistics, the logits agree to float rounding."""
+    import copy
+
+    from peghole.perception.segment.models import ARCHITECTURES, build_model
+    from peghole.perception.segment.predict import fuse_conv_bn
+
+    torch.manual_seed(1)
+    x = torch.rand(1, 2, 128, 160)
+    for arch in ARCHITECTURES:
+        net = build_model(arch, 2, 4)
+        for m in net.modules():  # non-trivial running statistics and affine terms
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.data.uniform_(0.5, 1.5)
+                m.bias.data.uniform_(-0.1, 0.1)
+        net.eval()
+        fused = fuse_conv_bn(copy.deepcopy(net))
+        n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+        assert n_bn < sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) and n_bn == 0, arch
+        with torch.no_grad():
+            a, b = net(x), fused(x)
+        assert torch.allclose(a, b, atol=1e-4 * float(a.abs().max()) + 1e-5), (arch, float((a - b).abs().max()))

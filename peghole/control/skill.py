@@ -48,6 +48,7 @@ from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, Posture
 from peghole.control.linalg import solve
 from peghole.control.observer import MomentumObserver, _wrench, normal_force, wrench_from_torque  # noqa: F401
 from peghole.control.search import lissajous, spiral, yaw_match, yaw_oscillation
+from peghole.control.search_plan import spiral_path_m
 from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertConfig, LimitsConfig,  # noqa: F401
                                           ReleaseConfig, RetractConfig, SearchConfig, SkillConfig)
 from peghole.control.surface import SurfacePlane, min_jerk, norm, rotation_between
@@ -465,8 +466,8 @@ class InsertionSkill:
         # nowhere, so no pause would start a sweep): the spiral stops every ``yaw_station_m`` of its path,
         # out to ``yaw_station_radius_m``, for one sweep
         st_step = self.cfg.yaw_station_m if yaw_amp > 0.0 and sc.pattern == "spiral" else None
-        st_path = (_spiral_path(min(self.cfg.yaw_station_radius_m or 0.0, sc.spiral.max_radius_m), sc.spiral.pitch_m)
-                   if st_step else 0.0)
+        st_radius = min(self.cfg.yaw_station_radius_m or 0.0, sc.spiral.max_radius_m)
+        st_path = spiral_path_m(st_radius, sc.spiral.pitch_m) if st_step and st_radius > 0.0 else 0.0
         st_next, st_hold = (st_step or 0.0), 0.0
         while True:
             x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
@@ -719,13 +720,6 @@ class InsertionSkill:
                            search_s=search_s, depth_m=depth,
                            peak_force_N=float(np.max(self.log.f_abs)) if self.log.f_abs else 0.0,
                            log=self.log, retracted=retracted)
-
-
-def _spiral_path(radius_m: float, pitch_m: float) -> float:
-    """The spiral's path length (m) from its centre to ``radius_m`` (control.search_plan)."""
-    from peghole.control.search_plan import spiral_path_m
-
-    return spiral_path_m(radius_m, pitch_m) if radius_m > 0.0 else 0.0
 
 
 def _yaw_stiff(gains, k_yaw: float):

@@ -1,4 +1,4 @@
-"""The seed's improved U-net (Fig. 5-8) and a plain U-net baseline (torch).
+"""The seed's improved U-net (Fig. 5-8), a plain U-net baseline, and the registry of every net (torch).
 
 Improved U-net: layer 1 a standard block (two 3x3 conv, stride 1, padding 1, + BN + ReLU);
 layers 2-5 max-pool then the block, two blocks at layers 3 and 5; channels double per layer
@@ -22,11 +22,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-
-def block(c_in: int, c_out: int) -> nn.Sequential:
-    """Two 3x3 conv (padding 1) + BN + ReLU."""
-    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True),
-                         nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+from peghole.perception.segment.baselines import DeepLabV3Plus, OktayAttentionUNet, R2UNet
+from peghole.perception.segment.layers import UNetWiring, block, up as _up
 
 
 class ChannelAttention(nn.Module):
@@ -68,10 +65,6 @@ class AttentionFusion(nn.Module):
         return high * low + high + low
 
 
-def _up(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
-
-
 class AttentionUNet(nn.Module):
     """The improved U-net (module docstring); input (B, in_channels, H, W), H and W divisible by 16."""
 
@@ -100,31 +93,16 @@ class AttentionUNet(nn.Module):
         return self.head(h)
 
 
-class PlainUNet(nn.Module):
+class PlainUNet(UNetWiring):
     """The baseline U-net with concatenated skips (module docstring)."""
 
     def __init__(self, in_channels: int = 2, base: int = 8, dropout: float = 0.5) -> None:
-        super().__init__()
-        c = [base, 2 * base, 4 * base, 8 * base, 16 * base]
-        self.enc = nn.ModuleList([block(in_channels, c[0])] + [block(c[i], c[i + 1]) for i in range(4)])
-        self.drop = nn.Dropout2d(dropout)
-        self.dec = nn.ModuleList([block(c[i + 1] + c[i], c[i]) for i in (3, 2, 1, 0)])
-        self.head = nn.Conv2d(c[0], 1, 1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        skips = []
-        h = x
-        for i, enc in enumerate(self.enc):
-            h = enc(h if i == 0 else F.max_pool2d(h, 2))
-            skips.append(h)
-        h = self.drop(skips.pop())
-        for dec in self.dec:
-            s = skips.pop()
-            h = dec(torch.cat([_up(h, s), s], dim=1))
-        return self.head(h)
+        super().__init__(block, in_channels, base, dropout)
 
 
-ARCHITECTURES = {"attention_unet": AttentionUNet, "unet": PlainUNet}
+# ours, then the seed's comparison networks (Table 1 of seed 002; baselines.py)
+ARCHITECTURES = {"attention_unet": AttentionUNet, "unet": PlainUNet, "oktay_attention_unet": OktayAttentionUNet,
+                 "r2unet": R2UNet, "deeplabv3plus": DeepLabV3Plus}
 
 
 def build_model(arch: str, in_channels: int = 2, base: int = 8) -> nn.Module:

@@ -2,7 +2,7 @@
 net's image size (the sensor image sampled by ``downsample``), and the way up to the sensor's
 full resolution.
 
-``load_segmenter("attention_unet" | "unet" | "geometric", path=None)``: the nets load a
+``load_segmenter(NAME | "geometric", path=None)`` (NAME one of ``NETS``): the nets load a
 checkpoint (default: the model shipped in ``peghole/perception/segment/models/``); torch
 missing or the file missing raise ``PerceptionError`` saying what to do, and the geometric
 segmenter needs neither.
@@ -19,6 +19,8 @@ from peghole.sensors.camera import Intrinsics
 
 MODELS_DIR = Path(__file__).parent / "models"
 DEFAULT_MODEL = MODELS_DIR / "attention_unet.pt"
+# the nets by name, each shipped as models/NAME.pt: ours, the plain U-net, the seed's comparison nets
+NETS = ("attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus")
 TRAIN_HINT = ("train one with `peghole dataset segmentation --n 500 --out data/seg && peghole segment train "
               "--data data/seg --out PATH`, or use --segmenter geometric")
 
@@ -56,7 +58,7 @@ class NetSegmenter:
         self.downsample = int(ckpt["downsample"])
         self.model = build_model(ckpt["arch"], ckpt["in_channels"], ckpt["base_channels"])
         self.model.load_state_dict(ckpt["state_dict"])
-        self.model.eval()
+        self.model = fuse_conv_bn(self.model.eval())
 
     def segment(self, depth: np.ndarray) -> np.ndarray:
         from peghole.perception.segment.dataset import net_input
@@ -65,9 +67,23 @@ class NetSegmenter:
         if depth.shape != (h, w):
             raise PerceptionError(f"the net was trained on {w}x{h} images, got {depth.shape[1]}x{depth.shape[0]}; "
                                   f"sample the sensor image with downsample {self.downsample} first")
-        with self._torch.no_grad():
+        with self._torch.inference_mode():
             logit = self.model(self._torch.from_numpy(net_input(depth)[None]))
         return logit.numpy()[0, 0] >= 0.0
+
+
+def fuse_conv_bn(model):
+    """Fold every BatchNorm that follows a Conv2d in an ``nn.Sequential`` into the conv (eval mode:
+    the same affine map, one layer fewer per pair; torch's ``fuse_conv_bn_eval``). The logits move
+    by float rounding only (tests/test_segment.py)."""
+    from torch import nn
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
+                seq[i], seq[i + 1] = fuse_conv_bn_eval(seq[i], seq[i + 1]), nn.Identity()
+    return model
 
 
 def load_segmenter(kind: str = "attention_unet", path: str | Path | None = None, K: Intrinsics | None = None,
@@ -78,12 +94,9 @@ def load_segmenter(kind: str = "attention_unet", path: str | Path | None = None,
         from peghole.sensors.structured_light import StructuredLightConfig
 
         return GeometricSegmenter(K or StructuredLightConfig().intrinsics(8))
-    if kind not in ("attention_unet", "unet"):
-        raise PerceptionError(f"unknown segmenter {kind!r}; choose attention_unet, unet or geometric")
-    if path is None and kind == "unet":
-        path = MODELS_DIR / "unet.pt"
-    seg = NetSegmenter(path, threads)
-    return seg
+    if kind not in NETS:
+        raise PerceptionError(f"unknown segmenter {kind!r}; choose one of {', '.join(NETS)} or geometric")
+    return NetSegmenter(path if path is not None else MODELS_DIR / f"{kind}.pt", threads)
 
 
 def segment_full(segmenter, depth_full: np.ndarray, downsample: int) -> np.ndarray:

@@ -18,9 +18,9 @@ from peghole.perception.segment.metrics import scores
 class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    arch: Literal["attention_unet", "unet"] = "attention_unet"
+    arch: Literal["attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus"] = "attention_unet"
     base_channels: int = Field(8, ge=2, le=64)
-    epochs: int = Field(25, ge=1)
+    epochs: int = Field(50, ge=1, description="the seed trains 50 epochs")
     batch_size: int = Field(4, ge=1)
     lr: float = Field(1e-3, gt=0)
     alpha: float = Field(0.75, gt=0, lt=1, description="focal loss weight of the target class")
