@@ -31,7 +31,8 @@ from peghole.cad import load_workpiece  # noqa: E402
 from peghole.config import LocalizeJob  # noqa: E402
 from peghole.perception import registration as reg  # noqa: E402
 from peghole.errors import RegistrationError  # noqa: E402
-from peghole.perception.localize import cached_model_cloud, register_anywhere, register_to_cad  # noqa: E402
+from peghole.perception.localize import cached_model_cloud, register_to_cad  # noqa: E402
+from peghole.perception.localize_anywhere import register_anywhere  # noqa: E402
 from peghole.perception.pipeline import part_region, scene_cloud  # noqa: E402
 from peghole.perception.scan_plan import plan_scan  # noqa: E402
 from peghole.sim.randomize import anywhere_placement, random_distractors  # noqa: E402

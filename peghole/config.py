@@ -392,6 +392,9 @@ class LocalizeConfig(_Cfg):
     hop_yaws_deg: tuple[float, ...] = Field(
         (-6.0, 6.0), description="none: turns about the table normal tried around the best pose (the fine ICP "
         "converged from within +-6 deg of the truth and not from 10 deg on zoo:bracket:0 seed 1004: measured)")
+    symmetry_spacing_m: float = Field(0.002, gt=0, description="none: the surface sampling at which the part's "
+                                      "near-symmetries are found (their counterparts of the best pose are verified "
+                                      "too: zoo:bracket:0 seed 1003 was accepted with base and wall swapped)")
     max_overflow: float = Field(0.25, ge=0, le=1, description="none: most share of the scan objects (clusters) "
                                 "the pose touches that may lie off the model (estimate; zoo:insert:0 laid on box "
                                 "distractors 233-246 mm off was accepted without it)")

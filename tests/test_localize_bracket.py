@@ -42,6 +42,42 @@ def test_bracket_seeds_that_failed_now_localize(seed, decided):
         assert max(err) < 2.0, err
 
 
+@pytest.mark.slow
+def test_bracket_with_base_and_wall_swapped_is_never_accepted():
+    """Seed 1003 with 3 distractors (``benchmarks/perception.py --placement anywhere --faces
+    any_stable --distractors 4``): the search accepted the bracket lying on the back of its wall,
+    27.8 mm / 180 deg off, margin 0.51, its holes 38 and 80 mm off — the true pose was never a
+    finalist. The part's near-symmetric counterpart of the best pose is now verified too: the true
+    pose wins, reported ambiguous against the swap (measured 0.52 / 0.73 mm, margin 0.027)."""
+    from peghole.cell.localize_job import localize_trial
+
+    job = LocalizeJob()
+    job.camera_pose.hand_eye = PoseError()
+    job.scene.placement, job.scene.faces, job.scene.workpiece, job.seed = "anywhere", "any_stable", "zoo:bracket:0", 1003
+    job.scene.distractors = 3
+    rep = localize_trial(job).report
+    err = [h["error_mm"] for h in rep["holes"]]
+    assert rep["registration"]["pose_found"] and max(err) < 2.0, (err, rep["registration"])
+
+
+def test_near_symmetries_of_the_bracket_and_the_panel():
+    """The zoo bracket's one near-symmetry is the half turn that swaps its base and its wall (it
+    moves a hole by centimetres); the curved panel has none."""
+    from scipy.spatial.transform import Rotation
+
+    from peghole.cad import load_workpiece
+    from peghole.perception.localize_anywhere import near_symmetries
+
+    wp = load_workpiece("zoo:bracket:0")
+    S = near_symmetries(wp, 0.002)
+    assert len(S) == 1
+    assert abs(np.degrees(Rotation.from_matrix(S[0][:3, :3]).magnitude()) - 180.0) < 2.0
+    L = np.array([h.center for h in wp.holes])
+    L2 = L @ S[0][:3, :3].T + S[0][:3, 3]
+    assert np.linalg.norm(L2 - L, axis=1).max() > 0.02
+    assert near_symmetries(load_workpiece("panel"), 0.002) == []
+
+
 def test_visible_coverage_leaves_out_what_the_part_hides():
     """An L bracket (a 100 x 60 x 8 mm base, a 60 mm wall on its +y edge) seen by cameras on the
     -y side: the scan is exactly the model points they see. The plain coverage counts the wall's

@@ -267,6 +267,3 @@ def transfer_holes(holes: list[Hole], T_base_part: np.ndarray) -> list[Hole]:
     """Algorithm 1 lines 13-16: hole centres and axes in the base frame."""
     return [h.transformed(T_base_part) for h in holes]
 
-
-# the prior-free search lives in its own module; its names stay importable from here
-from peghole.perception.localize_anywhere import Rest, candidate_rests, register_anywhere, upright  # noqa: E402, F401

@@ -87,6 +87,49 @@ def _raycast(workpiece: Workpiece):
     return rs
 
 
+_SYMMETRY_CACHE: dict[tuple, list[np.ndarray]] = {}
+
+
+def near_symmetries(workpiece: Workpiece, spacing: float, min_overlap: float = 0.8) -> list[np.ndarray]:
+    """Rigid maps S_part_part that carry the part's surface nearly onto itself but move its
+    landmarks (holes) by more than 5 spacings: an L bracket's half turn that swaps its base and its
+    wall, a plate's flip. Candidates are the turns of 90, 180 and 270 deg about each principal axis
+    through the centroid, each refined by point-to-plane ICP of the surface onto itself; kept when
+    ``min_overlap`` of the surface lies within 2 spacings of itself. Memoised per mesh."""
+    import hashlib
+
+    import open3d as o3d
+
+    mesh = workpiece.mesh
+    key = (hashlib.sha1(np.ascontiguousarray(mesh.vertices).tobytes()).hexdigest(), spacing, min_overlap)
+    if key in _SYMMETRY_CACHE:
+        return _SYMMETRY_CACHE[key]
+    P, idx = mesh.sample(4000, return_index=True)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, float)))
+    pcd.normals = o3d.utility.Vector3dVector(np.asarray(mesh.face_normals[idx], float))
+    c = P.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((P - c).T))  # principal axes (columns)
+    L = _landmarks(workpiece)
+    out: list[np.ndarray] = []
+    reg = o3d.pipelines.registration
+    for a in axes.T:
+        for ang in (90.0, 180.0, 270.0):
+            turn = (spatial.transform_from(p=c) @ spatial.transform_from(R=spatial.rotvec_to_matrix(np.radians(ang) * a))
+                    @ spatial.transform_from(p=-c))
+            r = reg.registration_icp(pcd, pcd, 4 * spacing, turn, reg.TransformationEstimationPointToPlane(),
+                                     reg.ICPConvergenceCriteria(max_iteration=30))
+            S = np.asarray(r.transformation)
+            fit = reg.evaluate_registration(pcd, pcd, 2 * spacing, S).fitness
+            shift = float(np.max(np.linalg.norm(spatial.apply(S, L) - L, axis=1)))
+            if fit >= min_overlap and shift > 5 * spacing and all(
+                    np.max(np.linalg.norm(spatial.apply(S, L) - spatial.apply(S2, L), axis=1)) > 5 * spacing for S2 in out):
+                out.append(S)
+    if len(_SYMMETRY_CACHE) > 16:
+        _SYMMETRY_CACHE.clear()
+    _SYMMETRY_CACHE[key] = out
+    return out
+
+
 def _part_sized_clusters(src, dst, v: float, R_base_rest: np.ndarray | None = None) -> list[np.ndarray]:
     """Index arrays of the scene's Euclidean clusters (2.5 voxels) whose horizontal extent could
     hold the model's visible side (0.3 to 1.5 times its diagonal on the table, the part resting
@@ -257,6 +300,17 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
                                    cfg.icp_iterations)
         Tr = np.asarray(r.transformation)
         checked.append((verify(Tr, k1), f"{name1}+turn{yaw:+g}", Tr, k1))
+    for j, S in enumerate(near_symmetries(workpiece, cfg.symmetry_spacing_m)):
+        # the part's near-symmetric counterparts of the verified best, on whichever face they rest:
+        # the true pose may be one (zoo:bracket:0 seed 1003: base and wall swapped by a half turn)
+        Ts = S @ T1
+        ks = next((k for k, rest in enumerate(rests)
+                   if upright(spatial.invert(Ts), rest.R_base_rest, cfg.max_rest_tilt_deg)[0]), None)
+        if ks is None:
+            continue
+        r = icp_point_to_plane_o3d(scene_mid, rests[ks].model, Ts, cfg.icp_max_corr_m, cfg.icp_iterations)
+        Tr = np.asarray(r.transformation)
+        checked.append((verify(Tr, ks), f"{name1}+sym{j}", Tr, ks))
     checked.sort(key=lambda c: -c[0]["score"])
     best, name, T, kb = checked[0]
     r = icp_point_to_plane_o3d(scene_base, rests[kb].model, T, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)

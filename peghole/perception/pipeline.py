@@ -16,14 +16,8 @@ from peghole.config import PerceptionConfig
 from peghole.errors import PerceptionError, RegistrationError, SensorError
 from peghole.perception import holes as holes_mod
 from peghole.perception.uncertainty import state_uncertainty
-from peghole.perception.localize import (
-    Registration,
-    cached_model_cloud,
-    candidate_rests,
-    register_anywhere,
-    register_to_cad,
-    transfer_holes,
-)
+from peghole.perception.localize import Registration, cached_model_cloud, register_to_cad, transfer_holes
+from peghole.perception.localize_anywhere import candidate_rests, register_anywhere
 from peghole.perception.preprocess import (
     Region,
     check_view,
