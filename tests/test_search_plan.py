@@ -110,3 +110,45 @@ def test_an_8_mm_error_is_found_with_the_scaled_search_and_not_without():
     assert 5.0 < scaled["search_s"] < 21.4  # beyond the 7.5 mm spiral's 5.9 s, within the 21.4 s budget
     fixed = cell.summary(cell.run(cell.configure(sets=base), 3))
     assert not fixed["success"] and fixed["failure_reason"].startswith("timeout (search, 10.0 s)")
+
+
+def _largest_gap(params, radius_m: float) -> float:
+    """The largest distance (m) from a point of the disk of ``radius_m`` to the figure's path."""
+    from scipy.spatial import cKDTree
+
+    from peghole.control.search import lissajous
+
+    path = lissajous(np.linspace(0.0, params.period_s(), 200000), params)
+    g = np.linspace(-radius_m, radius_m, 121)
+    X, Y = np.meshgrid(g, g)
+    pts = np.c_[X.ravel(), Y.ravel()]
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= radius_m]
+    return float(cKDTree(path).query(pts)[0].max())
+
+
+def test_the_lissajous_figure_grows_to_the_region_with_its_own_strand_gap():
+    """pattern lissajous: sigma 3 mm -> the configured 10:11 figure of ±6 mm becomes a 15:16 one of
+    ±9 mm at 20 mm/s peak; its strands lie no farther apart than the configured figure's (largest
+    gap to the path over its disk, sampled), its budget is 1.2 periods + 4 s, and a 4 mm sigma
+    (±12 mm: 135 s) is refused naming the figure. sigma 1.5 mm (4.5 mm < 6 mm) keeps the figure."""
+    from peghole.control.search_plan import lissajous_path_m
+
+    sc = SearchConfig(pattern="lissajous")
+    assert search_region(sc, 0.0015, 0.001) is None
+    r = search_region(sc, 0.003, 0.001)
+    f = r.lissajous
+    assert f.a_x_m == f.a_y_m == pytest.approx(0.009) and r.reach_m == pytest.approx(0.009 * np.sqrt(2))
+    assert f.omega_x_rad_s / f.omega_y_rad_s == pytest.approx(15 / 16)
+    assert f.peak_speed_m_s() == pytest.approx(0.02)
+    assert r.budget_s == pytest.approx(1.2 * f.period_s() + 4.0)
+    assert r.path_m == pytest.approx(lissajous_path_m(f)) and 0.5 * 0.02 * f.period_s() < r.path_m < 0.02 * f.period_s()
+    assert _largest_gap(f, 0.009) <= 1.05 * _largest_gap(sc.lissajous, 0.006)
+    with pytest.raises(InsertionRefused, match=r"135 s search \(a 0.952 Lissajous figure of ±12.0 mm"):
+        search_region(sc, 0.004, 0.001)
+    # the plan hands the grown figure to the skill, and the workspace covers its square's corners
+    skill = SkillConfig().model_copy(update={"search": SkillConfig().search.model_copy(update={"pattern": "lissajous"})})
+    h = load_workpiece("panel").hole("h1")
+    cfg = plan_insertion(h, 0.0095, 0.07, 0.04, skill, peg_chamfer_m=0.0005, sigma_m=0.003).skill_config(skill)
+    assert cfg.search.lissajous.a_x_m == pytest.approx(0.009) and cfg.search.spiral == skill.search.spiral
+    assert cfg.search.timeout_s == pytest.approx(1.2 * cfg.search.lissajous.period_s() + 4.0)
+    assert cfg.limits.workspace_m == pytest.approx(0.009 * np.sqrt(2) + 0.005)

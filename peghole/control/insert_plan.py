@@ -92,7 +92,7 @@ class InsertionPlan:
         update = {"insert": insert, "search": self.search_config(skill.search)}
         if self.region is not None:  # the tip may go as far from the estimated axis as the search does
             update["limits"] = skill.limits.model_copy(update={
-                "workspace_m": max(skill.limits.workspace_m, self.region.radius_m + WORKSPACE_MARGIN_M)})
+                "workspace_m": max(skill.limits.workspace_m, self.region.reach_m + WORKSPACE_MARGIN_M)})
         amp, hz = yaw_sweep(skill.yaw_search_deg, skill.yaw_search_hz, self.yaw_sigma_deg, skill.search.sigma_k,
                             self.symmetry)
         if amp != skill.yaw_search_deg:  # a stated yaw sigma beyond the configured sweep (issue #17)
@@ -128,10 +128,14 @@ class InsertionPlan:
                                                "timeout_s": search.timeout_s * search.spiral.pitch_m / pitch})
         if self.region is None:  # no stated uncertainty beyond the configured spiral
             return search
-        # the stated uncertainty's region: the spiral out to its radius, the timeout its budget
+        # the stated uncertainty's region: the spiral out to its radius (or the Lissajous figure
+        # grown to it), the timeout its budget
+        timeout = max(search.timeout_s, self.region.budget_s)
+        if self.region.lissajous is not None:
+            return search.model_copy(update={"lissajous": self.region.lissajous, "timeout_s": timeout})
         spiral = search.spiral.model_copy(update={"max_radius_m": self.region.radius_m,
                                                   "speed_m_s": self.region.speed_m_s})
-        return search.model_copy(update={"spiral": spiral, "timeout_s": max(search.timeout_s, self.region.budget_s)})
+        return search.model_copy(update={"spiral": spiral, "timeout_s": timeout})
 
 
 def insertion_target(hole: Hole) -> float:

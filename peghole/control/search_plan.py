@@ -19,6 +19,12 @@ The search then covers what the estimate says it may be off by:
 * a budget above ``max_search_s`` is refused before any motion, with the numbers
   (``InsertionRefused``: "stated uncertainty 9.0 mm needs a 141 s search ...; max 90 s").
 
+With ``search.pattern: lissajous`` (the seed's eq. 19) the figure is grown instead: amplitude R on
+both axes, the strands as far apart as the configured figure's (its frequency ratio p : q becomes
+p' : p' + q − p, p' = ⌈p R / A⌉), the configured peak speed (at most ``far_speed_m_s``); its budget
+is ``budget_factor`` periods + ``budget_extra_s``. It covers the square around R's circle and
+its speed swings with the sine, so it needs several times the spiral's time for the same σ.
+
 The yaw: a square/rect hole's rotation search sweeps ±max(``yaw_search_deg``, k σ_yaw) at the
 same peak turn rate as the configured sweep (frequency scaled down by as much as the amplitude
 grows: ±3° at 2 Hz and ±12° at 0.5 Hz both turn at most 38°/s).
@@ -52,10 +58,16 @@ class SearchRegion:
     path_m: float  # the spiral's path length to radius_m
     budget_s: float  # the search timeout
     speed_m_s: float = 0.03  # the spiral's path speed (far_speed_m_s where that is slower)
+    lissajous: object | None = None  # LissajousParams: the configured figure grown to radius_m (pattern lissajous)
 
     @property
     def clamped(self) -> bool:
         return self.radius_m < self.wanted_m - 1e-9
+
+    @property
+    def reach_m(self) -> float:
+        """How far the tip goes from the estimated axis: the spiral's radius, a Lissajous square's corner."""
+        return self.radius_m * (np.sqrt(2.0) if self.lissajous is not None else 1.0)
 
 
 def spiral_path_m(radius_m: float, pitch_m: float) -> float:
@@ -77,24 +89,63 @@ def search_region(search, sigma_m: float, pitch_m: float, neighbourhood_m: float
         raise InsertionRefused(f"hole {hole!r}: stated position uncertainty {sigma_m * 1e3:.2f} mm is negative; "
                                "sigma_m is a standard deviation in metres")
     wanted = k * sigma_m
-    base = search.spiral.max_radius_m
+    lis = search.pattern == "lissajous"
+    base = max(search.lissajous.a_x_m, search.lissajous.a_y_m) if lis else search.spiral.max_radius_m
     if wanted <= base:
         return None
     radius = wanted if neighbourhood_m is None else max(min(wanted, neighbourhood_m), base)
     radius = min(radius, MAX_RADIUS_M)
-    path = spiral_path_m(radius, pitch_m)
-    speed = search.spiral.speed_m_s if search.far_speed_m_s is None else min(search.spiral.speed_m_s,
-                                                                               search.far_speed_m_s)
-    budget = search.budget_factor * path / speed + search.budget_extra_s
+    far = np.inf if search.far_speed_m_s is None else search.far_speed_m_s
+    figure = None
+    if lis:  # the seed's figure grown to the region at its own strand density and peak speed
+        speed = min(search.lissajous.peak_speed_m_s(), far)
+        figure = scaled_lissajous(search.lissajous, radius, speed)
+        path = lissajous_path_m(figure)
+        duration = figure.period_s()
+        what = f"a {figure.omega_x_rad_s / figure.omega_y_rad_s:.3f} Lissajous figure of ±{radius * 1e3:.1f} mm"
+    else:
+        speed = min(search.spiral.speed_m_s, far)
+        path = spiral_path_m(radius, pitch_m)
+        duration = path / speed
+        what = f"a {pitch_m * 1e3:.2f} mm pitch spiral out to {k:g}σ = {radius * 1e3:.1f} mm"
+    budget = search.budget_factor * duration + search.budget_extra_s
     if budget > search.max_search_s:
         raise InsertionRefused(
             f"hole {hole!r}: stated uncertainty {sigma_m * 1e3:.1f} mm needs a {budget:.0f} s search "
-            f"(a {pitch_m * 1e3:.2f} mm pitch spiral out to {k:g}σ = {radius * 1e3:.1f} mm at "
-            f"{speed * 1e3:.0f} mm/s); max {search.max_search_s:g} s "
+            f"({what} at {speed * 1e3:.0f} mm/s); max {search.max_search_s:g} s "
             "(skill.search.max_search_s): measure the hole better (a closer view) or raise the maximum")
     return SearchRegion(sigma_m=float(sigma_m), wanted_m=float(wanted), radius_m=float(radius),
                         clamp_m=neighbourhood_m, pitch_m=float(pitch_m), path_m=path,
-                        budget_s=float(max(budget, search.timeout_s)), speed_m_s=float(speed))
+                        budget_s=float(max(budget, search.timeout_s)), speed_m_s=float(speed), lissajous=figure)
+
+
+def scaled_lissajous(params, radius_m: float, peak_speed_m_s: float):
+    """The configured Lissajous figure (eq. 19) grown to amplitude ``radius_m`` on both axes with
+    the same gap between its strands: the frequency ratio p : q (the figure's own, in lowest terms)
+    becomes p' : p' + (q - p) with p' = ceil(p R / A), A the configured larger amplitude (the
+    strands of an n : n + 1 figure lie ~ pi A / n apart); the base frequency then gives the figure
+    the peak path speed ``peak_speed_m_s`` (|v| peaks at R w0 sqrt(p'^2 + q'^2))."""
+    from fractions import Fraction
+
+    ratio = Fraction(params.omega_x_rad_s / params.omega_y_rad_s).limit_denominator(100)
+    p, q = ratio.numerator, ratio.denominator
+    a = max(params.a_x_m, params.a_y_m)
+    p2 = max(int(np.ceil(p * radius_m / a - 1e-9)), 1)
+    q2 = p2 + (q - p)
+    if q2 < 1:
+        p2, q2 = p2 + 1 - q2, 1
+    w0 = peak_speed_m_s / (radius_m * np.hypot(p2, q2))
+    return params.model_copy(update={"a_x_m": float(radius_m), "a_y_m": float(radius_m),
+                                     "omega_x_rad_s": float(p2 * w0), "omega_y_rad_s": float(q2 * w0)})
+
+
+def lissajous_path_m(params, samples: int = 20000) -> float:
+    """The figure's path length over one period (m), by the trapezoid rule on its speed."""
+    T = params.period_s()
+    t = np.linspace(0.0, T, samples)
+    v = np.hypot(params.a_x_m * params.omega_x_rad_s * np.cos(params.omega_x_rad_s * t),
+                 params.a_y_m * params.omega_y_rad_s * np.cos(params.omega_y_rad_s * t))
+    return float(np.trapezoid(v, t))
 
 
 def yaw_sweep(amplitude_deg: float, frequency_hz: float, yaw_sigma_deg: float | None, k: float | None,
