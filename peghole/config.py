@@ -392,6 +392,9 @@ class LocalizeConfig(_Cfg):
     hop_yaws_deg: tuple[float, ...] = Field(
         (-6.0, 6.0), description="none: turns about the table normal tried around the best pose (the fine ICP "
         "converged from within +-6 deg of the truth and not from 10 deg on zoo:bracket:0 seed 1004: measured)")
+    decide_on_scan: bool = Field(True, description="none: an ambiguous pose is judged on the scan's own depth "
+                                 "images (the table seen through a hole one hypothesis closes) before the cycle asks "
+                                 "for a next-best view (perception.pipeline.decide_on_scan)")
     symmetry_spacing_m: float = Field(0.002, gt=0, description="none: the surface sampling at which the part's "
                                       "near-symmetries are found (their counterparts of the best pose are verified "
                                       "too: zoo:bracket:0 seed 1003 was accepted with base and wall swapped)")

@@ -48,7 +48,9 @@ def test_bracket_with_base_and_wall_swapped_is_never_accepted():
     any_stable --distractors 4``): the search accepted the bracket lying on the back of its wall,
     27.8 mm / 180 deg off, margin 0.51, its holes 38 and 80 mm off — the true pose was never a
     finalist. The part's near-symmetric counterpart of the best pose is now verified too: the true
-    pose wins, reported ambiguous against the swap (measured 0.52 / 0.73 mm, margin 0.027)."""
+    pose wins, ambiguous against the swap by the scores (margin 0.027), and the scan's own depth
+    images decide it (the table seen through the base's holes, which the swap closes: agreement
+    0.99 against 0.01 on the plate case, pipeline.decide_on_scan) — measured 0.46 / 1.30 mm."""
     from peghole.cell.localize_job import localize_trial
 
     job = LocalizeJob()
@@ -57,7 +59,9 @@ def test_bracket_with_base_and_wall_swapped_is_never_accepted():
     job.scene.distractors = 3
     rep = localize_trial(job).report
     err = [h["error_mm"] for h in rep["holes"]]
-    assert rep["registration"]["pose_found"] and max(err) < 2.0, (err, rep["registration"])
+    reg = rep["registration"]
+    assert reg["pose_found"] and max(err) < 2.0, (err, reg)
+    assert not reg["ambiguous"] and reg["winner"].endswith("+scan_views"), reg["winner"]
 
 
 def test_near_symmetries_of_the_bracket_and_the_panel():

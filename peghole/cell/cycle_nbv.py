@@ -23,17 +23,10 @@ def needs_view(loc, job: CycleJob) -> bool:
 
 
 def distinct(T_base_parts: list[np.ndarray], workpiece: Workpiece, limit: int, distinct_m: float) -> list[np.ndarray]:
-    """The poses in order, at most ``limit``, each moving a hole (or, without holes, a
-    bounding-box corner) more than ``distinct_m`` from every one kept before it (two
-    competitors that are the same half turn are one hypothesis)."""
-    L = (np.array([h.center for h in workpiece.holes]) if workpiece.holes
-         else np.array(trimesh_corners(workpiece.mesh.bounds)))
-    kept: list[np.ndarray] = []
-    for T in T_base_parts:
-        if len(kept) < limit and all(np.max(np.linalg.norm(spatial.apply(T, L) - spatial.apply(K, L), axis=1))
-                                     > distinct_m for K in kept):
-            kept.append(np.asarray(T, float))
-    return kept
+    """The poses ``next_best_view.distinct_poses`` keeps, in order."""
+    from peghole.perception.next_best_view import distinct_poses
+
+    return [np.asarray(T_base_parts[i], float) for i in distinct_poses(T_base_parts, workpiece, limit, distinct_m)]
 
 
 def view_distance(workpiece: Workpiece, job: CycleJob) -> float:
@@ -45,12 +38,6 @@ def view_distance(workpiece: Workpiece, job: CycleJob) -> float:
     extent = float(np.max(workpiece.mesh.extents))
     near = (cam.depth_noise().min_range_m if cam.tof is None else 0.2) + 0.5 * extent + 0.05
     return float(min(max(extent / np.tan(vfov_half), near), max(job.scan.distance_m, near)))
-
-
-def trimesh_corners(bounds: np.ndarray) -> list[list[float]]:
-    """The eight corners of an axis-aligned box (lo, hi)."""
-    lo, hi = bounds
-    return [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
 
 
 def reachable_views(arm, T_flange_cam: np.ndarray, T_base_cams: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -144,6 +144,23 @@ def choose_view(T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh, T_base_ca
     return ViewChoice(k, int(scores[k]), float(shares[k]), [int(s) for s in scores])
 
 
+def _evidence(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh, T_base_cam: np.ndarray,
+              K: Intrinsics, table_z: float | None, k_sigma: float, floor_m: float,
+              noise: DepthNoise | None) -> tuple[int, np.ndarray]:
+    """(telling pixels, (n,) how many of them agree with each hypothesis) of one measured view:
+    pixels where any two hypotheses disagree, with a return, not nearer than every hypothesis by
+    more than the tolerance (something else in front: a distractor)."""
+    depths, on_part = expected_depths(mesh, T_base_parts, T_base_cam, K, table_z)
+    tol = _tolerance(depths, K, k_sigma, floor_m, noise)
+    D = np.where(np.isfinite(measured) & (measured > 0), measured, np.nan)
+    differ = _telling(depths, on_part, tol).any(axis=(0, 1))
+    nearest = np.min(np.where(np.isfinite(depths), depths, np.inf), axis=0)
+    occluded = np.isfinite(nearest) & (D < nearest - tol)
+    m = differ & np.isfinite(D) & ~occluded
+    agree = np.array([int((np.abs(D[m] - np.where(np.isfinite(d[m]), d[m], np.inf)) <= tol[m]).sum()) for d in depths])
+    return int(m.sum()), agree
+
+
 def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh, T_base_cam: np.ndarray,
           K: Intrinsics, table_z: float | None = 0.0, k_sigma: float = 3.0, floor_m: float = 0.003,
           min_pixels: int = 30, min_lead: float = 0.25, noise: DepthNoise | None = None) -> Verdict:
@@ -152,19 +169,24 @@ def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Tr
     not nearer than every hypothesis by more than the tolerance (something else in front: a
     distractor). The winner needs at least ``min_pixels`` such pixels and an agreement
     ``min_lead`` above every other hypothesis's; else no winner (still ambiguous)."""
-    depths, on_part = expected_depths(mesh, T_base_parts, T_base_cam, K, table_z)
-    tol = _tolerance(depths, K, k_sigma, floor_m, noise)
-    D = np.where(np.isfinite(measured) & (measured > 0), measured, np.nan)
-    n = len(depths)
-    differ = _telling(depths, on_part, tol).any(axis=(0, 1))
-    nearest = np.min(np.where(np.isfinite(depths), depths, np.inf), axis=0)
-    occluded = np.isfinite(nearest) & (D < nearest - tol)
-    m = differ & np.isfinite(D) & ~occluded
-    pixels = int(m.sum())
+    return judge_views([measured], T_base_parts, mesh, [T_base_cam], K, table_z, k_sigma, floor_m, min_pixels,
+                       min_lead, noise, "the new view")
+
+
+def judge_views(measured: list[np.ndarray], T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh,
+                T_base_cams: list[np.ndarray], K: Intrinsics, table_z: float | None = 0.0, k_sigma: float = 3.0,
+                floor_m: float = 0.003, min_pixels: int = 30, min_lead: float = 0.25,
+                noise: DepthNoise | None = None, what: str = "the views") -> Verdict:
+    """``judge`` over several measured views (``measured[i]`` from ``T_base_cams[i]``), their
+    telling pixels pooled: the scan's own views, before an extra one is taken."""
+    n = len(T_base_parts)
+    pixels, counts = 0, np.zeros(n, int)
+    for D, T_cam in zip(measured, T_base_cams):
+        p, c = _evidence(D, T_base_parts, mesh, T_cam, K, table_z, k_sigma, floor_m, noise)
+        pixels, counts = pixels + p, counts + c
     if pixels == 0:
-        return Verdict(None, [0.0] * n, 0, "no pixel of the new view tells the hypotheses apart")
-    agree = [float((np.abs(D[m] - np.where(np.isfinite(depths[i][m]), depths[i][m], np.inf)) <= tol[m]).mean())
-             for i in range(n)]
+        return Verdict(None, [0.0] * n, 0, f"no pixel of {what} tells the hypotheses apart")
+    agree = [float(c / pixels) for c in counts]
     order = np.argsort(agree)[::-1]
     lead = agree[order[0]] - (agree[order[1]] if n > 1 else 0.0)
     if pixels < min_pixels:
@@ -172,6 +194,22 @@ def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Tr
     if lead < min_lead:
         return Verdict(None, agree, pixels, f"agreement {agree[order[0]]:.2f} leads by {lead:.2f} (need {min_lead})")
     return Verdict(int(order[0]), agree, pixels, f"agreement {agree[order[0]]:.2f}, lead {lead:.2f} on {pixels} pixels")
+
+
+def distinct_poses(T_base_parts: list[np.ndarray], workpiece, limit: int, distinct_m: float) -> list[int]:
+    """Indices of the poses in order, at most ``limit``, each moving a hole (or, without holes, a
+    bounding-box corner) more than ``distinct_m`` from every one kept before it (two competitors
+    that are the same half turn are one hypothesis)."""
+    from peghole import spatial
+    from peghole.perception.localize_anywhere import _landmarks
+
+    L = _landmarks(workpiece)
+    kept: list[int] = []
+    for i, T in enumerate(T_base_parts):
+        if len(kept) < limit and all(np.max(np.linalg.norm(spatial.apply(T, L) - spatial.apply(T_base_parts[k], L),
+                                                           axis=1)) > distinct_m for k in kept):
+            kept.append(i)
+    return kept
 
 
 def refit(T_base_parts: list[np.ndarray], points_base: np.ndarray, mesh: trimesh.Trimesh,

@@ -134,6 +134,7 @@ def scene_cloud(views: list[View], region: Region, table_z: float | None, cfg: P
     t0 = time.perf_counter()
     say("reconstruct")
     rec = reconstruct(clouds, [views[i].T_base_cam for i in used], cfg.reconstruct)
+    rec.table_z = table_z
     t["reconstruct"] = time.perf_counter() - t0
     viewpoint = np.mean([T[:3, 3] for T in rec.T_base_cam], axis=0)
     return rec, used, views, viewpoint
@@ -215,7 +216,46 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     estimates = measure_holes(transferred, rec, used_views, cfg, registration.rmse, registration.fitness)
     t["holes"] = time.perf_counter() - t0
     t["total"] = sum(t[s] for s in STAGES)
-    return LocalizationResult(estimates, registration, rec, used, t, used_views)
+    result = LocalizationResult(estimates, registration, rec, used, t, used_views)
+    if registration.ambiguous and registration.competitors and cfg.localize.decide_on_scan:
+        t0 = time.perf_counter()
+        say("decide on the scan's views")
+        result = decide_on_scan(result, workpiece, cfg)
+        result.timings_s["register"] += time.perf_counter() - t0
+        result.timings_s["total"] = sum(result.timings_s[s] for s in STAGES)
+    return result
+
+
+def decide_on_scan(loc: LocalizationResult, workpiece: Workpiece, cfg: PerceptionConfig,
+                   max_hypotheses: int = 4) -> LocalizationResult:
+    """An ambiguous pose judged on the scan's own depth images before any extra view is asked for:
+    the winner and its competitors refitted to the scan on the whole surface (so they differ in
+    what they show, not in how well they were fitted), then the expected depth of each, the table
+    plane beside it, compared with every view's measured depth (``next_best_view.judge_views``:
+    the pixels where the hypotheses disagree — the table seen through a hole one of them closes —
+    away from their outlines and not occluded). A clear verdict settles the pose (refined from the
+    competitor it came from); else the result stays ambiguous, with the verdict's reason."""
+    import dataclasses
+
+    from peghole.perception.next_best_view import distinct_poses, judge_views, refit
+
+    reg = loc.registration
+    scan = np.asarray(loc.reconstruction.cloud.points)
+    raw = [loc.T_base_part] + [np.asarray(c["T_base_part"], float) for c in reg.competitors]
+    raw = raw[: 2 * max_hypotheses]
+    fitted = refit(raw, scan, workpiece.mesh)
+    keep = distinct_poses(fitted, workpiece, max_hypotheses, cfg.localize.distinct_hole_m)
+    hyps = [fitted[i] for i in keep]
+    if len(hyps) == 1:  # refitted, the competitors converge onto the winner
+        return settle_pose(loc, workpiece, raw[0], cfg, f"{reg.method}+refit")
+    T_cams = loc.reconstruction.T_base_cam if len(loc.reconstruction.T_base_cam) == len(loc.views) else \
+        [v.T_base_cam for v in loc.views]
+    verdict = judge_views([v.depth for v in loc.views], hyps, workpiece.mesh, T_cams, loc.views[0].K,
+                          loc.reconstruction.table_z)
+    if verdict.winner is None:
+        return dataclasses.replace(loc, registration=dataclasses.replace(
+            reg, method=f"{reg.method} (scan views: {verdict.reason})"))
+    return settle_pose(loc, workpiece, raw[keep[verdict.winner]], cfg, f"{reg.method}+scan_views")
 
 
 def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig,
@@ -293,7 +333,10 @@ def settle_pose(loc: LocalizationResult, workpiece: Workpiece, T_base_part: np.n
         reg = dataclasses.replace(reg, fitness=fitness, rmse=rmse)
     else:
         T = np.asarray(T_base_part, float)
-    reg = dataclasses.replace(reg, T_base_part=T, ambiguous=False, method=method)
+    from peghole.cad.resting import face_of
+
+    face = face_of(workpiece, T, cfg.localize.max_rest_tilt_deg)  # the face the chosen pose rests on
+    reg = dataclasses.replace(reg, T_base_part=T, ambiguous=False, method=method, face=face)
     holes = measure_holes(transfer_holes(workpiece.holes, T), loc.reconstruction, loc.views, cfg, reg.rmse,
                           reg.fitness)
     return dataclasses.replace(loc, holes=holes, registration=reg)

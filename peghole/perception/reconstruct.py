@@ -48,6 +48,7 @@ class Reconstruction:
     merge_voxel_m: float = 0.0  # the voxel the merged cloud was taken at (coarser than the config's when capped)
     timings_s: dict = field(default_factory=dict)
     labels: np.ndarray | None = None  # (N,) the view each merged point came from
+    table_z: float | None = None  # the table height (base z, m) the scene was cut at: given or fitted
 
 
 def information_from_correspondences(target_points: np.ndarray, correspondences: np.ndarray) -> np.ndarray:
