@@ -190,7 +190,8 @@ def run(
                                                      "seed 002's pose pipeline as published"),
     renderer: str | None = typer.Option(None, "--renderer", help="gantry: the cameras' images ray cast (raycast, "
                                         "every machine) or by MuJoCo's OpenGL renderer (mujoco, needs EGL)"),
-    segmenter: str | None = typer.Option(None, help="plug: attention_unet, unet or geometric"),
+    segmenter: str | None = typer.Option(None, help="plug: attention_unet (ours), unet, oktay_attention_unet, "
+                                         "r2unet, deeplabv3plus or geometric"),
     placement: str | None = typer.Option(None, help="arm, localize: nominal (near the nominal pose) or anywhere (any "
                                                     "yaw, no pose prior; the arm: within +-15 cm)"),
     distractors: int | None = typer.Option(None, help="arm, localize (with --placement anywhere): other objects on "

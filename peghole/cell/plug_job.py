@@ -49,7 +49,8 @@ class PlugJob(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     seed: int = 0
-    segmenter: Literal["attention_unet", "unet", "geometric"] = "attention_unet"
+    segmenter: Literal["attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus",
+                       "geometric"] = "attention_unet"
     model_path: str | None = Field(None, description="checkpoint; the shipped default when None")
     scene: PlugSceneConfig = Field(default_factory=PlugSceneConfig)
     pose: PoseConfig = Field(default_factory=PoseConfig)
