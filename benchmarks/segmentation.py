@@ -49,7 +49,7 @@ def evaluate(kind: str, split: dict, K, threads: int) -> dict:
     r.update(ms_median=float(np.median(ms)), ms_p95=float(np.percentile(ms, 95)), cpu_ms_mean=cpu / len(ms) * 1e3)
     ck = getattr(seg, "checkpoint", None)
     if ck:
-        r.update(epochs=ck["config"]["epochs"], params=int(sum(v.numel() for v in ck["state_dict"].values())),
+        r.update(epochs=ck["config"]["epochs"], params=int(sum(p.numel() for p in seg.model.parameters())),
                  train_s=ck.get("train_s"))
     return r
 

@@ -395,6 +395,13 @@ class LocalizeConfig(_Cfg):
     decide_on_scan: bool = Field(True, description="none: an ambiguous pose is judged on the scan's own depth "
                                  "images (the table seen through a hole one hypothesis closes) before the cycle asks "
                                  "for a next-best view (perception.pipeline.decide_on_scan)")
+    verdict_min_pixels: int = Field(30, ge=1, description="none: decide_on_scan needs this many telling pixels "
+                                    "(the next-best view's own rule, cycle next_best_view.min_pixels)")
+    verdict_min_lead: float = Field(0.25, gt=0, le=1, description="none: ... and the winner's agreement this far "
+                                    "above every other's (next_best_view.min_lead)")
+    verdict_k_sigma: float = Field(3.0, gt=0, description="none: a pixel tells two poses apart when their depths "
+                                   "differ by this many depth sigmas (D435 model)...")
+    verdict_floor_m: float = Field(0.003, gt=0, description="none: ... and by at least this (pose and camera error)")
     symmetry_spacing_m: float = Field(0.002, gt=0, description="none: the surface sampling at which the part's "
                                       "near-symmetries are found (their counterparts of the best pose are verified "
                                       "too: zoo:bracket:0 seed 1003 was accepted with base and wall swapped)")

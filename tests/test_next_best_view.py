@@ -115,6 +115,7 @@ def test_a_pose_the_extra_view_cannot_decide_inserts_nothing(tmp_path):
     job.camera.width, job.camera.height = 320, 240
     job.perception.localize.ransac_iterations = 20000
     job.next_best_view.min_pixels = 10**6
+    job.perception.localize.verdict_min_pixels = 10**6  # nor the scan's own views (pipeline.decide_on_scan)
     r = run_cycle(job)
     m = r.metrics()
     assert m["pose"]["ambiguous"] and r.T_base_part_estimated is None

@@ -117,8 +117,9 @@ def _largest_gap(params, radius_m: float) -> float:
     from scipy.spatial import cKDTree
 
     from peghole.control.search import lissajous
+    from peghole.control.search_plan import lissajous_period_s
 
-    path = lissajous(np.linspace(0.0, params.period_s(), 200000), params)
+    path = lissajous(np.linspace(0.0, lissajous_period_s(params), 200000), params)
     g = np.linspace(-radius_m, radius_m, 121)
     X, Y = np.meshgrid(g, g)
     pts = np.c_[X.ravel(), Y.ravel()]
@@ -131,7 +132,9 @@ def test_the_lissajous_figure_grows_to_the_region_with_its_own_strand_gap():
     ±9 mm at 20 mm/s peak; its strands lie no farther apart than the configured figure's (largest
     gap to the path over its disk, sampled), its budget is 1.2 periods + 4 s, and a 4 mm sigma
     (±12 mm: 135 s) is refused naming the figure. sigma 1.5 mm (4.5 mm < 6 mm) keeps the figure."""
-    from peghole.control.search_plan import lissajous_path_m
+    from fractions import Fraction
+
+    from peghole.control.search_plan import lissajous_path_m, scaled_lissajous
 
     sc = SearchConfig(pattern="lissajous")
     assert search_region(sc, 0.0015, 0.001) is None
@@ -145,6 +148,12 @@ def test_the_lissajous_figure_grows_to_the_region_with_its_own_strand_gap():
     assert _largest_gap(f, 0.009) <= 1.05 * _largest_gap(sc.lissajous, 0.006)
     with pytest.raises(InsertionRefused, match=r"135 s search \(a 0.952 Lissajous figure of ±12.0 mm"):
         search_region(sc, 0.004, 0.001)
+    with pytest.raises(InsertionRefused, match="Lissajous"):  # a figure past 100 strands: refused, not a crash
+        search_region(sc, 0.023, 0.001)
+    # a 3:5 figure grown to 8 mm: 4:6 would be 2:3 (a coarser figure), so 5:7
+    f35 = scaled_lissajous(sc.lissajous.model_copy(update={"omega_x_rad_s": 3.0, "omega_y_rad_s": 5.0}), 0.008, 0.02)
+    r35 = Fraction(f35.omega_x_rad_s / f35.omega_y_rad_s).limit_denominator(1000)
+    assert r35.denominator - r35.numerator == 2 and r35.numerator >= 4  # the strand gap kept: q - p = 2, p' >= 3 * 8 / 6
     # the plan hands the grown figure to the skill, and the workspace covers its square's corners
     skill = SkillConfig().model_copy(update={"search": SkillConfig().search.model_copy(update={"pattern": "lissajous"})})
     h = load_workpiece("panel").hole("h1")

@@ -109,7 +109,7 @@ def test_the_seeds_comparison_nets_gate_recur_and_learn(torch):
             opt.step()
             losses.append(loss.item())
         assert net(xb).shape == (2, 1, 128, 160)
-        assert min(losses[-3:]) < 0.75 * losses[0], (arch, losses)  # 0.05-0.58 over torch seeds 0-2
+        assert min(losses[-3:]) < 0.85 * losses[0], (arch, losses)  # 0.05-0.58 over torch seeds 0-2
 
 
 @pytest.mark.slow

@@ -131,8 +131,8 @@ class InsertionPlan:
         # the stated uncertainty's region: the spiral out to its radius (or the Lissajous figure
         # grown to it), the timeout its budget
         timeout = max(search.timeout_s, self.region.budget_s)
-        if self.region.lissajous is not None:
-            return search.model_copy(update={"lissajous": self.region.lissajous, "timeout_s": timeout})
+        if self.region.lissajous is not None:  # its budget as planned (the pitch stretch above is the spiral's)
+            return search.model_copy(update={"lissajous": self.region.lissajous, "timeout_s": self.region.budget_s})
         spiral = search.spiral.model_copy(update={"max_radius_m": self.region.radius_m,
                                                   "speed_m_s": self.region.speed_m_s})
         return search.model_copy(update={"spiral": spiral, "timeout_s": timeout})

@@ -101,7 +101,7 @@ def search_region(search, sigma_m: float, pitch_m: float, neighbourhood_m: float
         speed = min(search.lissajous.peak_speed_m_s(), far)
         figure = scaled_lissajous(search.lissajous, radius, speed)
         path = lissajous_path_m(figure)
-        duration = figure.period_s()
+        duration = lissajous_period_s(figure)
         what = f"a {figure.omega_x_rad_s / figure.omega_y_rad_s:.3f} Lissajous figure of ±{radius * 1e3:.1f} mm"
     else:
         speed = min(search.spiral.speed_m_s, far)
@@ -126,22 +126,34 @@ def scaled_lissajous(params, radius_m: float, peak_speed_m_s: float):
     strands of an n : n + 1 figure lie ~ pi A / n apart); the base frequency then gives the figure
     the peak path speed ``peak_speed_m_s`` (|v| peaks at R w0 sqrt(p'^2 + q'^2))."""
     from fractions import Fraction
+    from math import gcd
 
     ratio = Fraction(params.omega_x_rad_s / params.omega_y_rad_s).limit_denominator(100)
     p, q = ratio.numerator, ratio.denominator
     a = max(params.a_x_m, params.a_y_m)
     p2 = max(int(np.ceil(p * radius_m / a - 1e-9)), 1)
-    q2 = p2 + (q - p)
-    if q2 < 1:
-        p2, q2 = p2 + 1 - q2, 1
+    while True:  # in lowest terms (a common factor would trace a coarser figure), not both odd where the
+        q2 = p2 + (q - p)  # configured one is not (sin/sin with both odd is an open, retraced curve)
+        if q2 >= 1 and gcd(p2, q2) == 1 and ((p2 + q2) % 2 == 1 or (p + q) % 2 == 0):
+            break
+        p2 += 1
     w0 = peak_speed_m_s / (radius_m * np.hypot(p2, q2))
     return params.model_copy(update={"a_x_m": float(radius_m), "a_y_m": float(radius_m),
                                      "omega_x_rad_s": float(p2 * w0), "omega_y_rad_s": float(q2 * w0)})
 
 
+def lissajous_period_s(params) -> float:
+    """One period (s) of a figure whose frequency ratio is rational: 2 pi p / w_x for w_x : w_y = p : q
+    in lowest terms (any denominator, unlike ``LissajousParams.period_s``'s search up to 100)."""
+    from fractions import Fraction
+
+    ratio = Fraction(params.omega_x_rad_s / params.omega_y_rad_s).limit_denominator(10**6)
+    return float(2 * np.pi * ratio.numerator / params.omega_x_rad_s)
+
+
 def lissajous_path_m(params, samples: int = 20000) -> float:
     """The figure's path length over one period (m), by the trapezoid rule on its speed."""
-    T = params.period_s()
+    T = lissajous_period_s(params)
     t = np.linspace(0.0, T, samples)
     v = np.hypot(params.a_x_m * params.omega_x_rad_s * np.cos(params.omega_x_rad_s * t),
                  params.a_y_m * params.omega_y_rad_s * np.cos(params.omega_y_rad_s * t))

@@ -99,17 +99,20 @@ def near_symmetries(workpiece: Workpiece, spacing: float, min_overlap: float = 0
     import hashlib
 
     import open3d as o3d
+    import trimesh
 
     mesh = workpiece.mesh
-    key = (hashlib.sha1(np.ascontiguousarray(mesh.vertices).tobytes()).hexdigest(), spacing, min_overlap)
+    L = _landmarks(workpiece)
+    key = (hashlib.sha1(np.ascontiguousarray(mesh.vertices).tobytes() + np.ascontiguousarray(mesh.faces).tobytes()
+                        + np.ascontiguousarray(L).tobytes()).hexdigest(), spacing, min_overlap)
     if key in _SYMMETRY_CACHE:
         return _SYMMETRY_CACHE[key]
-    P, idx = mesh.sample(4000, return_index=True)
+    n = int(np.clip(mesh.area / spacing**2, 2000, 20000))  # about one sample per spacing², seeded: repeatable
+    P, idx = trimesh.sample.sample_surface(mesh, n, seed=0)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, float)))
     pcd.normals = o3d.utility.Vector3dVector(np.asarray(mesh.face_normals[idx], float))
     c = P.mean(axis=0)
     _, axes = np.linalg.eigh(np.cov((P - c).T))  # principal axes (columns)
-    L = _landmarks(workpiece)
     out: list[np.ndarray] = []
     reg = o3d.pipelines.registration
     for a in axes.T:

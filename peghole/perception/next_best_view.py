@@ -174,15 +174,17 @@ def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Tr
 
 
 def judge_views(measured: list[np.ndarray], T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh,
-                T_base_cams: list[np.ndarray], K: Intrinsics, table_z: float | None = 0.0, k_sigma: float = 3.0,
-                floor_m: float = 0.003, min_pixels: int = 30, min_lead: float = 0.25,
+                T_base_cams: list[np.ndarray], K: Intrinsics | list[Intrinsics], table_z: float | None = 0.0,
+                k_sigma: float = 3.0, floor_m: float = 0.003, min_pixels: int = 30, min_lead: float = 0.25,
                 noise: DepthNoise | None = None, what: str = "the views") -> Verdict:
-    """``judge`` over several measured views (``measured[i]`` from ``T_base_cams[i]``), their
-    telling pixels pooled: the scan's own views, before an extra one is taken."""
+    """``judge`` over several measured views (``measured[i]`` from ``T_base_cams[i]`` with
+    intrinsics ``K[i]``, or one ``K`` for all), their telling pixels pooled: the scan's own views,
+    before an extra one is taken."""
     n = len(T_base_parts)
+    Ks = K if isinstance(K, (list, tuple)) else [K] * len(measured)
     pixels, counts = 0, np.zeros(n, int)
-    for D, T_cam in zip(measured, T_base_cams):
-        p, c = _evidence(D, T_base_parts, mesh, T_cam, K, table_z, k_sigma, floor_m, noise)
+    for D, T_cam, K_i in zip(measured, T_base_cams, Ks):
+        p, c = _evidence(D, T_base_parts, mesh, T_cam, K_i, table_z, k_sigma, floor_m, noise)
         pixels, counts = pixels + p, counts + c
     if pixels == 0:
         return Verdict(None, [0.0] * n, 0, f"no pixel of {what} tells the hypotheses apart")

@@ -250,8 +250,10 @@ def decide_on_scan(loc: LocalizationResult, workpiece: Workpiece, cfg: Perceptio
         return settle_pose(loc, workpiece, raw[0], cfg, f"{reg.method}+refit")
     T_cams = loc.reconstruction.T_base_cam if len(loc.reconstruction.T_base_cam) == len(loc.views) else \
         [v.T_base_cam for v in loc.views]
-    verdict = judge_views([v.depth for v in loc.views], hyps, workpiece.mesh, T_cams, loc.views[0].K,
-                          loc.reconstruction.table_z)
+    lc = cfg.localize
+    verdict = judge_views([v.depth for v in loc.views], hyps, workpiece.mesh, T_cams, [v.K for v in loc.views],
+                          loc.reconstruction.table_z, lc.verdict_k_sigma, lc.verdict_floor_m, lc.verdict_min_pixels,
+                          lc.verdict_min_lead)
     if verdict.winner is None:
         return dataclasses.replace(loc, registration=dataclasses.replace(
             reg, method=f"{reg.method} (scan views: {verdict.reason})"))

@@ -52,7 +52,9 @@ class OktayAttentionUNet(UNetWiring):
 
 
 class RecurrentConv(nn.Module):
-    """Alom's recurrent convolutional layer: h(0) = f(x), h(t) = f(x + h(t-1)), f = conv-BN-ReLU."""
+    """Alom's recurrent convolutional layer: h(0) = f(x), h(t) = f(x + h(t-1)), f = conv-BN-ReLU;
+    the feed-forward and recurrent weights tied in one conv (as the common open implementations do;
+    eq. 1-3 writes them apart)."""
 
     def __init__(self, channels: int, steps: int = 2) -> None:
         super().__init__()
@@ -112,6 +114,7 @@ class ASPP(nn.Module):
     def __init__(self, c_in: int, c_out: int, rates: tuple[int, ...] = (2, 4, 6)) -> None:
         super().__init__()
         self.branches = nn.ModuleList([_conv_bn(c_in, c_out, 1)] + [_conv_bn(c_in, c_out, 3, 1, r) for r in rates])
+        # image pooling without BN: a 1x1 map's batch statistics fail at batch 1
         self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(c_in, c_out, 1, bias=False), nn.ReLU(inplace=True))
         self.project = _conv_bn(c_out * (len(rates) + 2), c_out, 1)
 
