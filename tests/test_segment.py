@@ -87,10 +87,9 @@ def test_the_seeds_comparison_nets_gate_recur_and_learn(torch):
     assert torch.all(w > 0) and torch.all(w < 1)
     assert torch.allclose(w, w[:, :1].expand_as(w))  # one weight per pixel, shared by the channels
     assert float(w.std()) > 1e-4  # and it varies over the image
-    rc = RecurrentConv(8, steps=0).eval()
-    assert torch.allclose(rc(x), rc.f(x))
-    rc.steps = 2
-    assert torch.allclose(rc(x), rc.f(x + rc.f(x + rc.f(x))))
+    rc = RecurrentConv(8, steps=2).eval()
+    assert torch.allclose(rc(x), rc.f(x + rc.f(x + rc.f(x, 0), 1), 2))
+    assert len(rc.bns) == 3  # a BN per step: one shared BN's running statistics mix the steps' inputs
     assert {"oktay_attention_unet", "r2unet", "deeplabv3plus"} <= set(ARCHITECTURES)
     yb = torch.zeros(2, 1, 128, 160)
     yb[0, :, 30:80, 40:100] = 1
@@ -236,7 +235,8 @@ def test_folding_batchnorm_into_the_convs_keeps_the_logits(torch):
         net.eval()
         fused = fuse_conv_bn(copy.deepcopy(net))
         n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
-        assert n_bn < sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) and n_bn == 0, arch
+        # every conv-BN pair folded; R2U-Net's per-step BNs follow one shared conv and stay
+        assert n_bn == (9 * 2 * 3 if arch == "r2unet" else 0), (arch, n_bn)  # 9 blocks x 2 layers x 3 steps
         with torch.no_grad():
             a, b = net(x), fused(x)
         assert torch.allclose(a, b, atol=1e-4 * float(a.abs().max()) + 1e-5), (arch, float((a - b).abs().max()))

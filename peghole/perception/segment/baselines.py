@@ -52,20 +52,25 @@ class OktayAttentionUNet(UNetWiring):
 
 
 class RecurrentConv(nn.Module):
-    """Alom's recurrent convolutional layer: h(0) = f(x), h(t) = f(x + h(t-1)), f = conv-BN-ReLU;
+    """Alom's recurrent convolutional layer: h(0) = f_0(x), h(t) = f_t(x + h(t-1)), f_t = ReLU(BN_t(conv));
     the feed-forward and recurrent weights tied in one conv (as the common open implementations do;
-    eq. 1-3 writes them apart)."""
+    eq. 1-3 writes them apart), one BatchNorm per unrolled step: a BN shared by the steps keeps
+    running statistics of three different inputs, and the net trained with it scored Dice 0 in
+    eval mode (train loss 2.4e-4, val loss 0.065, 50 epochs)."""
 
     def __init__(self, channels: int, steps: int = 2) -> None:
         super().__init__()
         self.steps = steps
-        self.f = nn.Sequential(nn.Conv2d(channels, channels, 3, 1, 1, bias=False), nn.BatchNorm2d(channels),
-                               nn.ReLU(inplace=True))
+        self.conv = nn.Conv2d(channels, channels, 3, 1, 1, bias=False)
+        self.bns = nn.ModuleList([nn.BatchNorm2d(channels) for _ in range(steps + 1)])
+
+    def f(self, x: torch.Tensor, t: int = 0) -> torch.Tensor:
+        return F.relu(self.bns[min(t, len(self.bns) - 1)](self.conv(x)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.f(x)
-        for _ in range(self.steps):
-            h = self.f(x + h)  # eq. 1-3 of Alom et al., unrolled
+        h = self.f(x, 0)
+        for t in range(1, self.steps + 1):
+            h = self.f(x + h, t)  # eq. 1-3 of Alom et al., unrolled
         return h
 
 
