@@ -58,7 +58,8 @@ def test_attention_modules_keep_shapes_and_attend(torch):
     for m in (ChannelAttention(8), SpatialAttention(), AttentionFusion(8)):
         y = m(x, x) if isinstance(m, AttentionFusion) else m(x)
         assert y.shape == x.shape
-    cam, sam = ChannelAttention(8)(x), SpatialAttention()(x)
+    with torch.no_grad():
+        cam, sam = ChannelAttention(8)(x), SpatialAttention()(x)
     # weights in (0, 1): the attended maps are smaller than the input but not zero, and differ per channel / pixel
     assert torch.all(cam < x + 1e-7) and torch.all(sam < x + 1e-7) and float(cam.sum()) > 0
     ratio_c = (cam / x)[:, :, 0, 0]
@@ -133,16 +134,31 @@ def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path, torch):
     assert seg.segment(np.full((128, 160), 0.45, np.float32)).shape == (128, 160)
 
 
-@pytest.mark.parametrize("kind", ["attention_unet", "unet"])
+@pytest.mark.parametrize("kind", ["attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus"])
 def test_shipped_nets_segment_a_test_scene(kind):
+    """Every shipped net — ours and the seed's comparison nets — trained 50 epochs as the seed
+    trains, segments a held-out test scene (Dice > 0.9)."""
     from peghole.perception.segment.dataset import render_sample
     from peghole.perception.segment.predict import load_segmenter
     from peghole.perception.segment.scene import PlugSceneConfig
 
     depth, label, _, _ = render_sample(PlugSceneConfig(), 0, 451, 8)  # test split scene, net size
     seg = load_segmenter(kind)
-    assert seg.checkpoint["config"]["epochs"] == 25 and seg.checkpoint["arch"] == kind
-    assert metrics.dice(*metrics.confusion(seg.segment(depth), label > 0)) > 0.9
+    assert seg.checkpoint["config"]["epochs"] == 50 and seg.checkpoint["arch"] == kind
+    mask = seg.segment(depth)
+    assert metrics.dice(*metrics.confusion(mask, label > 0)) > 0.9
+    # the loaded net (BN folded, NHWC) marks the pixels the checkpoint's own net marks
+    import torch
+
+    from peghole.perception.segment.dataset import net_input
+    from peghole.perception.segment.models import build_model
+
+    ck = seg.checkpoint
+    plain = build_model(kind, ck["in_channels"], ck["base_channels"])
+    plain.load_state_dict(ck["state_dict"])
+    with torch.no_grad():
+        ref = plain.eval()(torch.from_numpy(net_input(depth)[None])).numpy()[0, 0] >= 0.0
+    assert (mask != ref).sum() <= 2  # a logit within float rounding of 0 may flip
 
 
 def test_metrics_by_hand():
