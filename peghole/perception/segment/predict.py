@@ -58,7 +58,9 @@ class NetSegmenter:
         self.downsample = int(ckpt["downsample"])
         self.model = build_model(ckpt["arch"], ckpt["in_channels"], ckpt["base_channels"])
         self.model.load_state_dict(ckpt["state_dict"])
-        self.model = fuse_conv_bn(self.model.eval())
+        # BN folded, NHWC memory: oneDNN runs every conv (NCHW sent the 7x7 and the 8-channel ones to
+        # the slow path; 0.59-0.89x the time, the same masks: tests/test_segment.py)
+        self.model = fuse_conv_bn(self.model.eval()).to(memory_format=torch.channels_last)
 
     def segment(self, depth: np.ndarray) -> np.ndarray:
         from peghole.perception.segment.dataset import net_input
@@ -68,7 +70,8 @@ class NetSegmenter:
             raise PerceptionError(f"the net was trained on {w}x{h} images, got {depth.shape[1]}x{depth.shape[0]}; "
                                   f"sample the sensor image with downsample {self.downsample} first")
         with self._torch.inference_mode():
-            logit = self.model(self._torch.from_numpy(net_input(depth)[None]))
+            x = self._torch.from_numpy(net_input(depth)[None])
+            logit = self.model(x.contiguous(memory_format=self._torch.channels_last))
         return logit.numpy()[0, 0] >= 0.0
 
 
