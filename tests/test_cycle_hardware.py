@@ -24,6 +24,7 @@ from peghole.hardware.franka import FrankaConfig  # noqa: E402
 from peghole.hardware.realsense import FilterConfig, RealSenseConfig, write_recording  # noqa: E402
 from peghole.perception.scan_plan import plan_scan  # noqa: E402
 from peghole.robots.fr3 import Q_HOME  # noqa: E402
+from conftest import franky_sim_settings  # noqa: E402
 from peghole.sim.scan import nominal_pose, simulate_scan  # noqa: E402
 
 
@@ -45,9 +46,7 @@ def test_cycle_runs_on_franky_sim_with_a_replayed_camera(sim_host, plate, tmp_pa
     rec = write_recording(tmp_path / "scan.db3", [v.depth for v in scan.views], scan.views[0].K)
     camera = open_camera(f"bag:{rec}", RealSenseConfig(frames_per_capture=1, filters=FilterConfig(spatial=False, temporal=False,
                                                                                                   hole_filling=False)))
-    # franky-sim lags the 1 kHz stream more than an FR3 (test_hardware_franka.SIM_CFG): 0.25 rad guard
-    robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor",
-                                                            max_tracking_error_rad=0.25))
+    robot = open_robot(f"franka://{sim_host}", FrankaConfig(**franky_sim_settings()))  # conftest: franky-sim's guards
     try:
         r = run_cycle(job, hardware=(robot, camera))
         q_end = robot.state().q
@@ -83,8 +82,7 @@ def test_the_controller_model_follows_the_robots_torque_side(sim_host):
     from peghole.robots.fr3 import FR3_ARMATURE
 
     for side in ("link", "motor"):
-        robot = open_robot(f"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02,
-                                                                 torque_side=side))
+        robot = open_robot(f"franka://{sim_host}", FrankaConfig(**franky_sim_settings(torque_side=side)))
         try:
             model = HardwareArm(CycleJob(), robot, camera=None).controller_model(np.eye(4))
             expected = np.zeros(7) if side == "link" else FR3_ARMATURE
@@ -104,7 +102,6 @@ def test_the_hardware_doc_snippet_runs_against_franky_sim(sim_host):
     doc = (Path(__file__).resolve().parents[1] / "docs" / "hardware.md").read_text()
     code = re.search(r"```python\n(import numpy as np\n.*?)```", doc, re.S).group(1)
     code = code.replace('"franka://172.16.0.2", FrankaConfig()',
-                        f'"franka://{sim_host}", FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, '
-                        'torque_side="motor", max_tracking_error_rad=0.25)')
+                        f'"franka://{sim_host}", FrankaConfig(**{franky_sim_settings()!r})')
     assert sim_host in code
     exec(compile(code, "hardware.md", "exec"), {})

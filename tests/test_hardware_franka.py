@@ -40,14 +40,9 @@ from peghole.errors import ConfigError, RobotError  # noqa: E402
 from peghole.hardware import open_robot  # noqa: E402
 from peghole.hardware.franka import FrankaConfig, FrankaRobot, probe_fci  # noqa: E402
 from peghole.robots.fr3 import Q_HOME, FR3Model  # noqa: E402
-from conftest import free_loopback, time_budget  # noqa: E402
+from conftest import franky_sim_settings, free_loopback, time_budget  # noqa: E402
 
-# franky-sim runs at 50-90 % of real time and slower under load, so its arm lags the 1 kHz stream
-# more than a real FR3 does (a clean CI run at load ~2 saw joint 4 lag 0.101 rad in a retract):
-# the driver's tracking guard (0.1 rad on the robot) is 0.25 rad here, a guard against a runaway
-# reference, not a measurement
-SIM_CFG = FrankaConfig(realtime="ignore", ptp_tolerance_rad=0.02, torque_side="motor",
-                       max_tracking_error_rad=0.25, stop_timeout_s=min(60.0, time_budget(3.0)))
+SIM_CFG = FrankaConfig(**franky_sim_settings())  # conftest: franky-sim's guards
 
 
 @pytest.fixture
