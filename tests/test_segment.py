@@ -84,7 +84,8 @@ def test_the_seeds_comparison_nets_gate_recur_and_learn(torch):
     torch.manual_seed(0)
     g, x = torch.rand(2, 16, 8, 10), torch.rand(2, 8, 16, 20) + 0.1
     gate = AttentionGate(16, 8, 4).eval()
-    w = gate(g, x) / x
+    with torch.no_grad():
+        w = gate(g, x) / x
     assert torch.all(w > 0) and torch.all(w < 1)
     assert torch.allclose(w, w[:, :1].expand_as(w))  # one weight per pixel, shared by the channels
     assert float(w.std()) > 1e-4  # and it varies over the image
