@@ -64,6 +64,7 @@ def test_bracket_with_base_and_wall_swapped_is_never_accepted():
     assert not reg["ambiguous"] and reg["winner"].endswith("+scan_views"), reg["winner"]
 
 
+@pytest.mark.slow  # 12 s: the turns ICP-refined on two meshes
 def test_near_symmetries_of_the_bracket_and_the_panel():
     """The zoo bracket's one near-symmetry is the half turn that swaps its base and its wall (it
     moves a hole by centimetres); the curved panel has none."""

@@ -73,6 +73,7 @@ def test_attention_modules_keep_shapes_and_attend(torch):
         assert net(torch.rand(1, 2, 128, 160)).shape == (1, 1, 128, 160)
 
 
+@pytest.mark.slow  # 21 s: trains each net a few steps
 def test_the_seeds_comparison_nets_gate_recur_and_learn(torch):
     """Oktay's gate scales the skip by a per-pixel weight in (0, 1); the recurrent layer unrolls t
     steps (t = 0 is one conv); every net of the registry maps 160x128 to logits of that size and a
