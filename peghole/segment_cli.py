@@ -10,26 +10,15 @@ from pathlib import Path
 import typer
 
 from peghole.cli_common import fail
+from peghole.perception.segment.predict import NETS
 
 segment_app = typer.Typer(no_args_is_help=True, add_completion=False)
 dataset_app = typer.Typer(no_args_is_help=True, add_completion=False)
 
 
-class Arch(str, Enum):
-    attention_unet = "attention_unet"
-    unet = "unet"
-    oktay_attention_unet = "oktay_attention_unet"
-    r2unet = "r2unet"
-    deeplabv3plus = "deeplabv3plus"
-
-
-class SegmenterKind(str, Enum):
-    attention_unet = "attention_unet"
-    unet = "unet"
-    oktay_attention_unet = "oktay_attention_unet"
-    r2unet = "r2unet"
-    deeplabv3plus = "deeplabv3plus"
-    geometric = "geometric"
+# the choices from the one list of nets (perception.segment.predict.NETS)
+Arch = Enum("Arch", {name: name for name in NETS}, type=str)
+SegmenterKind = Enum("SegmenterKind", {name: name for name in (*NETS, "geometric")}, type=str)
 
 
 @dataset_app.command("segmentation")

@@ -94,6 +94,9 @@ def test_the_seeds_comparison_nets_gate_recur_and_learn(torch):
     assert torch.allclose(rc(x), rc.f(x + rc.f(x + rc.f(x, 0), 1), 2))
     assert len(rc.bns) == 3  # a BN per step: one shared BN's running statistics mix the steps' inputs
     assert {"oktay_attention_unet", "r2unet", "deeplabv3plus"} <= set(ARCHITECTURES)
+    from peghole.perception.segment.predict import NETS
+
+    assert set(ARCHITECTURES) == set(NETS)  # every named net builds, every built net is named
     yb = torch.zeros(2, 1, 128, 160)
     yb[0, :, 30:80, 40:100] = 1
     yb[1, :, 60:120, 90:150] = 1

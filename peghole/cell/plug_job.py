@@ -36,6 +36,7 @@ from peghole import spatial
 from peghole.config import PoseError
 from peghole.control.skill import SkillConfig
 from peghole.perception.plug_pose import PoseConfig
+from peghole.perception.segment.predict import NetName
 from peghole.perception.segment.scene import PlugSceneConfig
 from peghole.sim.workcell import WorkcellConfig
 
@@ -49,8 +50,7 @@ class PlugJob(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     seed: int = 0
-    segmenter: Literal["attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus",
-                       "geometric"] = "attention_unet"
+    segmenter: NetName | Literal["geometric"] = "attention_unet"
     model_path: str | None = Field(None, description="checkpoint; the shipped default when None")
     scene: PlugSceneConfig = Field(default_factory=PlugSceneConfig)
     pose: PoseConfig = Field(default_factory=PoseConfig)

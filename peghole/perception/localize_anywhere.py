@@ -113,7 +113,7 @@ def near_symmetries(workpiece: Workpiece, spacing: float, min_overlap: float = 0
     pcd.normals = o3d.utility.Vector3dVector(np.asarray(mesh.face_normals[idx], float))
     c = P.mean(axis=0)
     _, axes = np.linalg.eigh(np.cov((P - c).T))  # principal axes (columns)
-    out: list[np.ndarray] = []
+    fits: list[np.ndarray] = []
     reg = o3d.pipelines.registration
     for a in axes.T:
         for ang in (90.0, 180.0, 270.0):
@@ -122,11 +122,13 @@ def near_symmetries(workpiece: Workpiece, spacing: float, min_overlap: float = 0
             r = reg.registration_icp(pcd, pcd, 4 * spacing, turn, reg.TransformationEstimationPointToPlane(),
                                      reg.ICPConvergenceCriteria(max_iteration=30))
             S = np.asarray(r.transformation)
-            fit = reg.evaluate_registration(pcd, pcd, 2 * spacing, S).fitness
-            shift = float(np.max(np.linalg.norm(spatial.apply(S, L) - L, axis=1)))
-            if fit >= min_overlap and shift > 5 * spacing and all(
-                    np.max(np.linalg.norm(spatial.apply(S, L) - spatial.apply(S2, L), axis=1)) > 5 * spacing for S2 in out):
-                out.append(S)
+            if reg.evaluate_registration(pcd, pcd, 2 * spacing, S).fitness >= min_overlap:
+                fits.append(S)
+    # kept: those that move a landmark more than 5 spacings from the identity and from each one kept before
+    from peghole.perception.next_best_view import distinct_poses
+
+    poses = [np.eye(4), *fits]
+    out = [poses[i] for i in distinct_poses(poses, workpiece, len(poses), 5 * spacing)[1:]]
     if len(_SYMMETRY_CACHE) > 16:
         _SYMMETRY_CACHE.clear()
     _SYMMETRY_CACHE[key] = out

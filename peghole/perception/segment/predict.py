@@ -11,6 +11,7 @@ segmenter needs neither.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -20,7 +21,9 @@ from peghole.sensors.camera import Intrinsics
 MODELS_DIR = Path(__file__).parent / "models"
 DEFAULT_MODEL = MODELS_DIR / "attention_unet.pt"
 # the nets by name, each shipped as models/NAME.pt: ours, the plain U-net, the seed's comparison nets
-NETS = ("attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus")
+# (the one list: configs and the CLI take their choices from it; models.ARCHITECTURES builds them)
+NetName = Literal["attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus"]
+NETS: tuple[str, ...] = get_args(NetName)
 TRAIN_HINT = ("train one with `peghole dataset segmentation --n 500 --out data/seg && peghole segment train "
               "--data data/seg --out PATH`, or use --segmenter geometric")
 

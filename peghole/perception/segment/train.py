@@ -6,19 +6,20 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from peghole.perception.segment.dataset import load_meta, load_split, net_input
 from peghole.perception.segment.metrics import scores
+from peghole.perception.segment.predict import NetName
 
 
 class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    arch: Literal["attention_unet", "unet", "oktay_attention_unet", "r2unet", "deeplabv3plus"] = "attention_unet"
+    arch: NetName = "attention_unet"
     base_channels: int = Field(8, ge=2, le=64)
     epochs: int = Field(50, ge=1, description="the seed trains 50 epochs")
     batch_size: int = Field(4, ge=1)
