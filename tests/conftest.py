@@ -39,11 +39,13 @@ def time_budget(seconds: float) -> float:
 def franky_sim_settings(**over) -> dict:
     """FrankaConfig fields for franky-sim (one place for every test that drives it): no real-time
     kernel; its motor-side torque; guards sized for a simulator in another process that runs at
-    50-90 % of real time and slower under load — a tracking guard of 0.25 rad (a clean CI run at
-    load ~2 saw joint 4 lag 0.101 rad behind the 1 kHz stream in a retract; a real FR3's guard
-    stays 0.1 rad), and the control-tick and stop timeouts stretched with the load (a CI run at
-    load 3.5 on 2 cores saw a 0.2 s gap between ticks). Guards against a hang, not measurements."""
-    return {"realtime": "ignore", "ptp_tolerance_rad": 0.02, "torque_side": "motor", "max_tracking_error_rad": 0.25,
+    50-90 % of real time and slower under load, each stretched with the load — a tracking guard of
+    0.25 rad on a quiet machine (a clean CI run at load ~2 saw joint 4 lag 0.101 rad behind the 1 kHz
+    stream in a retract, one at load ~3.5 joint 3 0.338 rad; a real FR3's guard stays 0.1 rad), and
+    the control-tick and stop timeouts (a CI run at load 3.5 on 2 cores saw a 0.2 s gap between
+    ticks). Guards against a runaway or a hang, not measurements."""
+    return {"realtime": "ignore", "ptp_tolerance_rad": 0.02, "torque_side": "motor",
+            "max_tracking_error_rad": min(0.5, time_budget(0.25)),  # 0.5: FrankaConfig's own maximum
             "state_timeout_s": min(5.0, time_budget(1.0)), "stop_timeout_s": min(60.0, time_budget(3.0))} | over
 
 

@@ -84,7 +84,7 @@ def test_connect_state_limits_move_gripper_reconnect(robot):
     with pytest.raises(RobotError, match="joint 4"):
         robot.command(q_bad)
     with pytest.raises(RobotError, match="max_tracking_error_rad"):
-        robot.command(s.q + np.r_[0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.0])
+        robot.command(s.q + np.r_[0.0, 0.0, SIM_CFG.max_tracking_error_rad + 0.15, 0.0, 0.0, 0.0, 0.0])
     with pytest.raises(RobotError, match="velocity"):
         robot.command(s.q, np.full(7, 3.0))
     q_low = Q_HOME + np.r_[0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0]  # leaning forward: the flange goes down
