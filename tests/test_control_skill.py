@@ -206,3 +206,43 @@ def test_cli_insert_writes_the_json_fields(tmp_path):
     assert 9.6 <= h["extra"]["depth_mm"] <= 12.1 and 0.0 < h["search_s"] < 10.0 and h["extra"]["peak_force_n"] > 1.0
     r = rep["detail"]  # the insert cell's own report
     assert {"success", "search_s", "depth_mm", "peak_force_n", "failure_reason"} <= set(r)
+
+
+class SlippingRobot(KinematicRobot):
+    """The ideal arm on a loaded real-time loop: every ``every``-th period the loop misses
+    ``missed`` robot ticks (the robot's clock jumps), as franky reports on a busy robot PC."""
+
+    def __init__(self, *a, every: int = 5, missed: int = 3, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.every, self.missed, self.n, self.dq_cmd_max = every, missed, 0, 0.0
+
+    def command(self, q_d, dq_d=None) -> None:
+        super().command(q_d, dq_d)
+        if dq_d is not None:
+            self.dq_cmd_max = max(self.dq_cmd_max, float(np.max(np.abs(dq_d))))
+
+    def step(self) -> None:
+        super().step()
+        self.n += 1
+        if self.n % self.every == 0:
+            self.t += self.missed * self.dt
+
+
+def test_missed_ticks_slow_the_motion_instead_of_speeding_the_reference(fr3):
+    """A loop that misses 3 of every 8 robot ticks: the skill's clock skips them (counted in
+    ``periods_slipped``), so the approach's reference speed stays what it is on a punctual loop
+    and the skill ends as it does there (no contact, retracted) instead of chasing a trajectory
+    that ran ahead of q_r (joint speeds far above the FR3's)."""
+    cfg = SkillConfig()
+    runs = {}
+    for missed in (0, 3):
+        robot = SlippingRobot(fr3, _start_above(fr3, CENTER, AXIS), every=5, missed=missed)
+        res = InsertionSkill(robot, fr3, CENTER, AXIS, cfg).run()
+        runs[missed] = (res, robot)
+    (r0, rob0), (r3, rob3) = runs[0], runs[3]
+    assert r0.periods_slipped == 0
+    assert r3.periods_slipped == pytest.approx(3 * rob3.n / 5, abs=4)
+    assert [p.phase for p in r3.timeline] == [p.phase for p in r0.timeline] == ["approach", "contact", "retract"]
+    assert r3.failure_reason.startswith("no_contact") and r3.retracted
+    assert rob3.dq_cmd_max < 1.05 * rob0.dq_cmd_max
+    assert abs(rob3.n - rob0.n) < 0.02 * rob0.n  # the same number of iterations: the same motion

@@ -97,6 +97,7 @@ class SkillResult:
     peak_force_N: float  # peak estimated contact force magnitude
     log: SkillLog
     retracted: bool = False  # ended at the safe pose, out of contact (estimated)
+    periods_slipped: int = 0  # robot periods the loop missed (slow iterations); the skill's clock skipped them
 
 
 class _Failure(Exception):
@@ -169,13 +170,23 @@ class InsertionSkill:
         self._damping2 = 1e-6 * np.eye(6)  # λ² I of solve_clik's damped least squares (λ = 1e-3)
         self._pattern_table: np.ndarray | None = None
         self._alpha = min(1.0, self.dt / self.cfg.limits.filter_s)
-        self.t = 0.0
+        self.t = 0.0  # the skill's clock (s): robot time less the periods the loop missed
+        self._t_robot: float | None = None
+        self._t_slipped = 0.0
+        self.periods_slipped = 0
 
     # --- one control period -------------------------------------------------------------------------
     def _sense(self) -> None:
         """Read the robot; eq. 9 and eq. 12: τ̂ and ĥ at the tip; the measured tip pose."""
         s = self.robot.state()
-        self.t, self.q, self.dq = s.t, s.q, s.dq
+        # the skill's clock advances one period per iteration: q_r (and the observer, eq. 13)
+        # integrate with dt, so a slow iteration on a real arm (ticks missed) slows the motion
+        # down instead of making the trajectory jump ahead of the reference
+        if self._t_robot is not None and s.t - self._t_robot > 1.5 * self.dt:
+            self._t_slipped += s.t - self._t_robot - self.dt
+            self.periods_slipped += int(round((s.t - self._t_robot) / self.dt)) - 1
+        self._t_robot = s.t
+        self.t, self.q, self.dq = s.t - self._t_slipped, s.q, s.dq
         tau_hat = self.observer._update(s.q, s.dq, s.tau_J)  # checked at the edges: run(), command()
         self.T_tip, J = self._kinematics(s.q)
         self.h = _wrench(J, tau_hat, self._wrench_damping2)  # eq. 12 (wrench_from_torque, λ = 1e-3)
@@ -719,7 +730,7 @@ class InsertionSkill:
         return SkillResult(success=failure is None, failure_reason=failure, timeline=self.timeline,
                            search_s=search_s, depth_m=depth,
                            peak_force_N=float(np.max(self.log.f_abs)) if self.log.f_abs else 0.0,
-                           log=self.log, retracted=retracted)
+                           log=self.log, retracted=retracted, periods_slipped=self.periods_slipped)
 
 
 def _yaw_stiff(gains, k_yaw: float):

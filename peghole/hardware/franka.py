@@ -38,8 +38,11 @@ robot's own clock, so the skill's timeouts run in robot time. Any non-streaming 
 **Real-time caveats.** (1) The robot PC needs a PREEMPT_RT kernel for the 1 kHz loop
 (``realtime: enforce``, the default; ``ignore`` only for simulators). (2) The skill's period is
 1 ms *nominal*: if one iteration of Python takes longer than a period, ``step()`` returns at the
-next tick franky relays, so the law sees a longer period than ``dt`` (its observer and admittance
-assume ``dt``) — keep the machine otherwise idle; ``ticks_missed`` counts the skipped ticks.
+next tick franky relays. The law runs in its own periods: the skill's clock advances one ``dt`` per
+iteration (the missed ticks are left out of it and counted in ``SkillResult.periods_slipped``), so
+a slow loop slows the motion down instead of letting the trajectory run ahead of the integrated
+reference (which then demanded joint speeds past the guard) — keep the machine otherwise idle;
+``ticks_missed`` counts the skipped ticks.
 (3) The joint impedance is a client-side torque law, so its gains must be discrete-time stable
 with the rotor inertia (D·dt/I < 2): the defaults are libfranka's joint-impedance example gains
 (600…50 N·m/rad, critical damping), lower than the simulated workcell's (the robot's internal
