@@ -49,6 +49,24 @@ def franky_sim_settings(**over) -> dict:
             "state_timeout_s": min(5.0, time_budget(1.0)), "stop_timeout_s": min(60.0, time_budget(3.0))} | over
 
 
+# franky-sim's run_server, stepping its 1 ms of robot time every FRANKY_SIM_PERIOD_MS of wall time:
+# it steps on whether or not a torque command came (a real FCI stops on a missed one), so a client
+# starved by the other test worker drives the arm with a stale torque; at half speed the client has
+# two periods to answer and a stall costs a quarter of the drift (a clean CI run at load ~3 saw a
+# 0.35 rad lag in the doc snippet's retract at 1 ms; alone, the same snippet lags 0.03 rad at most)
+FRANKY_SIM_PERIOD_MS = 2.0
+FRANKY_SIM_SERVER = """
+import sys
+import franky_sim
+from franky_sim.mujoco_simulator import MujocoSimulator
+with MujocoSimulator(enable_visualization=False) as sim:
+    robot = sim.add_robot()
+    with franky_sim.SimulationServer(sim, hostname_candidates=[sys.argv[1]]) as server:
+        print(f"Connect to the server using '{robot.hostname}' as the robot IP address", flush=True)
+        server.run_forever(realtime=float(sys.argv[2]))
+"""
+
+
 def free_loopback() -> str:
     """A 127.x.y.z address whose libfranka ports are free."""
     base = 50 + os.getpid() % 150
@@ -67,7 +85,7 @@ def free_loopback() -> str:
 @pytest.fixture(scope="module")
 def sim_host():
     host = free_loopback()
-    proc = subprocess.Popen([sys.executable, "-m", "franky_sim.run_server", "-s", "mujoco", "--hostname", host],
+    proc = subprocess.Popen([sys.executable, "-c", FRANKY_SIM_SERVER, host, str(FRANKY_SIM_PERIOD_MS)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ready = threading.Event()
     lines: list[str] = []

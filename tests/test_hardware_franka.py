@@ -1,7 +1,8 @@
 """FrankaRobot (franky-control 2.0) against franky-sim 1.0.4, which speaks the libfranka protocol.
 
-The server runs in its own process (``python -m franky_sim.run_server -s mujoco --hostname
-127.a.b.c``; libfranka's ports 1337/1338 are fixed, so each run takes a free loopback address).
+The server runs in its own process (conftest's ``FRANKY_SIM_SERVER``: franky-sim's run_server at
+half speed, bound to 127.a.b.c; libfranka's ports 1337/1338 are fixed, so each run takes a free
+loopback address).
 These are protocol smoke tests — connect, read state, limits, PTP move, gripper, reconnect, a
 short run of the 1 kHz joint-impedance stream with the very InsertionSkill the simulation runs,
 Ctrl-C — and they assert final states, never durations.
