@@ -5,6 +5,10 @@
     python benchmarks/recorded.py --scene workcell --views 20      # the panel workcell, D435-like
     python benchmarks/recorded.py --real                           # SICK scan: no ROI, strays, NaN, units
     python benchmarks/recorded.py ... --edge-weight measured --json out.json
+    python benchmarks/recorded.py ... --config tuned               # the per-scene hand-tuned config
+
+The default is the command's own configuration (`peghole reconstruct --views DIR` without
+--config), so the figures are what a user gets.
 
 Each alignment runs as its own `peghole reconstruct` process (so wall time and peak RSS are the
 command's, read from wait4); the input poses are the truth off by --error-mm / --error-deg per
@@ -75,7 +79,12 @@ def bench_sequence(args) -> dict:
     t0 = time.perf_counter()
     clouds, T_true, T_in = simulate(args.scene, args.views, args.seed, args.error_mm, args.error_deg)
     t_sim = time.perf_counter() - t0
-    cfg = json.loads(json.dumps(ROOM_CONFIG if args.scene == "room" else WORKCELL_CONFIG))
+    if args.config == "default":  # what `peghole reconstruct --views DIR` does without a config
+        from peghole.cell.reconstruct_job import ReconstructJob
+
+        cfg = {"reconstruct": ReconstructJob.model_fields["reconstruct"].default.model_dump(mode="json")}
+    else:  # tuned per scene by hand
+        cfg = json.loads(json.dumps(ROOM_CONFIG if args.scene == "room" else WORKCELL_CONFIG))
     cfg["reconstruct"] |= {"edge_weight": args.edge_weight, "robot_sigma_m": args.error_mm * 1e-3,
                            "robot_sigma_deg": args.error_deg}
     with tempfile.TemporaryDirectory() as tmp:
@@ -94,7 +103,7 @@ def bench_sequence(args) -> dict:
         return {"max_mm": float(e[0].max() * 1e3), "mean_mm": float(e[0].mean() * 1e3), "max_deg": float(e[1].max()),
                 "mean_deg": float(e[1].mean())}
 
-    return {"scene": args.scene, "views": args.views, "points_per_view": int(np.mean([len(c) for c in clouds])),
+    return {"scene": args.scene, "config_kind": args.config, "views": args.views, "points_per_view": int(np.mean([len(c) for c in clouds])),
             "seed": args.seed, "edge_weight": args.edge_weight, "simulate_s": t_sim,
             "command_wall_s": run["wall_s"], "command_cpu_s": run["cpu_s"], "alignment_s": rep["timings_s"]["reconstruct"],
             "timings_s": rep["timings_s"], "peak_rss_mb": run["peak_rss_mb"], "merged_points": rep["merged_points"],
@@ -134,6 +143,8 @@ def main() -> None:
     ap.add_argument("--error-mm", type=float, default=5.0)
     ap.add_argument("--error-deg", type=float, default=1.0)
     ap.add_argument("--edge-weight", choices=["constant", "measured"], default="measured")
+    ap.add_argument("--config", choices=["default", "tuned"], default="default",
+                    help="the command's own default (what a user gets) or the per-scene hand-tuned one")
     ap.add_argument("--real", action="store_true", help="the SICK scan's memory / tolerance path instead")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -144,7 +155,8 @@ def main() -> None:
         r = bench_sequence(args)
         result["sequence"] = r
         if "refined_error" in r:
-            print(f"{r['scene']}: {r['views']} views x {r['points_per_view']} points, {r['edge_weight']} weights: "
+            print(f"{r['scene']}: {r['views']} views x {r['points_per_view']} points, {args.config} config, "
+                  f"{r['edge_weight']} weights: "
                   f"alignment {r['alignment_s']:.1f} s (command {r['command_wall_s']:.1f} s wall, {r['command_cpu_s']:.1f} s CPU, "
                   f"peak {r['peak_rss_mb']:.0f} MB)")
             for k in ("input_error", "refined_error", "refined_error_gauge_aligned"):

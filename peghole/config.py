@@ -306,6 +306,9 @@ class ReconstructConfig(_Cfg):
                                                          "of at least d / this (a coarse pass on a coarse cloud)")
     max_depth_m: float | None = Field(None, gt=0, description="register only points nearer than this (camera z): "
                                                               "far stereo points are noisy")
+    max_depth_quantile: float | None = Field(
+        None, gt=0, le=1, description="register only each view's nearest fraction of points (camera z; depth noise "
+                                      "grows as z^2, so the far ones make ICP slide): 0.5 = the nearer half")
     merge_voxel_m: float = Field(0.004, gt=0)
     max_merged_points: int = Field(2_000_000, ge=1000, description="the merge voxel is coarsened until the merged "
                                                                    "cloud holds at most this many (a warning)")

@@ -35,14 +35,16 @@ class ReconstructJob(BaseModel):
 
     views: Path = Field(..., description="a folder with poses.yaml and the view files")
     units: Literal["mm", "m"] | None = Field(None, description="what the view files hold (default: poses.yaml)")
-    # Recorded data of unknown scale and pose accuracy: a fine voxel coarsened per view to the
-    # budget of 10k points, wide-to-fine ICP passes, loop closures up to 6 views apart started
-    # from the chained odometry, each pair weighted by its measured information, the input poses
-    # trusted to 5 mm / 1 deg (benchmarks/recorded.py measures these on a simulated Kinect room).
+    # Recorded data of unknown scale and pose accuracy: each view's nearer half registered (depth
+    # noise grows as z^2: on the simulated Kinect room all points gave 140 mm errors from 5 mm
+    # input, the nearer half 1.2 mm), a fine voxel coarsened per view to the budget of 10k points,
+    # wide-to-fine ICP passes, loop closures up to 6 views apart started from the chained
+    # odometry, each pair weighted by its measured information, the input poses trusted to 5 mm /
+    # 1 deg (benchmarks/recorded.py measures this default on a simulated Kinect room).
     reconstruct: ReconstructConfig = ReconstructConfig(
         voxel_m=0.005, normal_radius_m=0.015, icp_max_corr_m=(0.1, 0.04, 0.015), icp_max_points=10_000,
-        loop_closure_gap=6, loop_closure_init="odometry", edge_weight="measured", robot_sigma_m=0.005,
-        robot_sigma_deg=1.0, merge_voxel_m=0.003)
+        max_depth_quantile=0.5, loop_closure_gap=6, loop_closure_init="odometry", edge_weight="measured",
+        robot_sigma_m=0.005, robot_sigma_deg=1.0, merge_voxel_m=0.003)
     budget: ScanBudget = ScanBudget()
 
 

@@ -91,7 +91,8 @@ def prepare_view(pcd, cfg: ReconstructConfig) -> list:
     voxel grid with its normals towards the camera. The finest grid is ``voxel_m``, coarsened
     until the view holds at most ``icp_max_points`` (the voxel budget); a wide pass runs on a
     grid of at least its correspondence distance / ``corr_per_voxel`` (it needs no fine points).
-    Points beyond ``max_depth_m`` (camera z) are left out."""
+    Points beyond ``max_depth_m`` (camera z), or beyond the view's ``max_depth_quantile`` of
+    depth, are left out."""
     import open3d as o3d
 
     from peghole.perception.scan_guard import voxel_downsample
@@ -99,6 +100,8 @@ def prepare_view(pcd, cfg: ReconstructConfig) -> list:
     P = np.asarray(pcd.points)
     if cfg.max_depth_m is not None:
         P = P[P[:, 2] <= cfg.max_depth_m]
+    if cfg.max_depth_quantile is not None and len(P):
+        P = P[P[:, 2] <= np.quantile(P[:, 2], cfg.max_depth_quantile)]
     v = cfg.voxel_m
     fine = voxel_downsample(P, v)
     while len(fine) > cfg.icp_max_points:
@@ -189,6 +192,7 @@ def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, 
 
     v = voxel_m
     per_view = sum(len(c.points) for c in clouds_cam) > 4 * max_points  # else the union, as the seed does
+    tried: list[tuple[float, int]] = []
     while True:
         parts = [spatial.apply(T, voxel_downsample(np.asarray(c.points), v) if per_view else np.asarray(c.points))
                  for c, T in zip(clouds_cam, T_base_cam)]
@@ -196,7 +200,14 @@ def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, 
         P, labels = voxel_downsample(np.vstack(parts), v, labels)
         if len(P) <= max_points:
             break
-        v *= max(1.1, np.sqrt(len(P) / max_points))  # a surface's points grow as 1 / voxel²
+        tried.append((v, len(P)))
+        # points ~ voxel^-a: a = 2 for a surface sampled finer than the voxel; measured from the
+        # last two tries once there are two (near the sampling density a falls towards 0.5)
+        a = 2.0
+        if len(tried) > 1:
+            (v0, n0), (v1, n1) = tried[-2:]
+            a = float(np.clip(np.log(n0 / n1) / np.log(v1 / v0), 0.3, 3.0))
+        v *= max(1.05, 1.02 * (len(P) / max_points) ** (1.0 / a))
     if v != voxel_m:
         warn(f"the merged cloud would hold more than {max_points} points at {voxel_m * 1e3:.1f} mm: merged at "
              f"{v * 1e3:.1f} mm instead ({len(P)} points; raise reconstruct.max_merged_points)")
