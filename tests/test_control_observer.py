@@ -155,3 +155,32 @@ def test_observer_refuses_bad_setup():
     obs = MomentumObserver(model, DT)
     with pytest.raises(ControlError, match="reset"):
         obs.update(Q_HOME, np.zeros(7), np.zeros(7))
+
+
+def test_missed_samples_are_integrated_over_and_a_long_gap_is_bridged():
+    """The arm moves freely; the observer sees only every 4th sample (a loop missing ticks, the
+    torque of the tick it saw held): told the periods that passed, its residual stays small;
+    counted as one period, the momentum gained in the missed ticks reads as a force. A 0.3 s gap
+    (the stream ended for a gripper move) is bridged: the estimate is held, not spiked."""
+    model = FR3Model(inertia="mjcf")
+
+    def q_ref(t):
+        return Q_HOLD + 0.3 * np.sin(2 * np.pi * 0.5 * t) * np.array([1.0, 0.6, -0.8, 0.7, 1.0, -0.8, 1.0])
+
+    peaks = {}
+    for told in (True, False):
+        arm, obs = Arm(), MomentumObserver(model, DT, gain_per_s=50.0)
+        obs.reset(arm.q, arm.dq)
+        peak, k = 0.0, 0
+        while k < 1500:
+            gap = 300 if k == 800 else 4
+            for _ in range(gap):
+                q, dq = arm.q, arm.dq
+                tau_meas = arm.step(KP * (q_ref(k * DT) - q) - KD * dq + model.gravity(q))
+                k += 1
+            tau_hat = obs._update(arm.q, arm.dq, tau_meas, gap if told else 1)
+            if k > 100:
+                peak = max(peak, float(np.abs(tau_hat).max()))
+        peaks[told] = peak
+    print(f"\nfree motion seen every 4th tick: residual peak {peaks[True]:.3f} N·m told, {peaks[False]:.3f} N·m not")
+    assert peaks[True] < 1.0 and peaks[False] > 5 * peaks[True]

@@ -222,17 +222,22 @@ class SlippingRobot(KinematicRobot):
             self.dq_cmd_max = max(self.dq_cmd_max, float(np.max(np.abs(dq_d))))
 
     def step(self) -> None:
-        super().step()
+        """The commanded motion spread over the periods that really passed (the arm moves on
+        while the loop is late), its torque that of that motion: p changes by (τ − n(q, q̇)) h."""
         self.n += 1
-        if self.n % self.every == 0:
-            self.t += self.missed * self.dt
+        h = self.dt * (1 + (self.missed if self.n % self.every == 0 else 0))
+        dq_new = (self.q_cmd - self.q) / h
+        ddq = (dq_new - self.dq) / h
+        self.q, self.dq, self.t = self.q_cmd.copy(), dq_new, self.t + h
+        self.tau = self.model.mass_matrix(self.q) @ ddq + self.model.nonlinear_effects(self.q, self.dq)
 
 
 def test_missed_ticks_slow_the_motion_instead_of_speeding_the_reference(fr3):
     """A loop that misses 3 of every 8 robot ticks: the skill's clock skips them (counted in
     ``periods_slipped``), so the approach's reference speed stays what it is on a punctual loop
     and the skill ends as it does there (no contact, retracted) instead of chasing a trajectory
-    that ran ahead of q_r (joint speeds far above the FR3's)."""
+    that ran ahead of q_r (joint speeds far above the FR3's); the observer integrates over the
+    time that passed, so the arm's momentum in the missed ticks is no phantom force."""
     cfg = SkillConfig()
     runs = {}
     for missed in (0, 3):
@@ -246,3 +251,5 @@ def test_missed_ticks_slow_the_motion_instead_of_speeding_the_reference(fr3):
     assert r3.failure_reason.startswith("no_contact") and r3.retracted
     assert rob3.dq_cmd_max < 1.05 * rob0.dq_cmd_max
     assert abs(rob3.n - rob0.n) < 0.02 * rob0.n  # the same number of iterations: the same motion
+    print(f"\npeak |f| punctual {r0.peak_force_N:.3f} N, missing ticks {r3.peak_force_N:.3f} N")
+    assert r3.peak_force_N < r0.peak_force_N + 0.5

@@ -29,6 +29,9 @@ from peghole.robots.model import RobotModel, check_joint_vector
 _EYE6 = np.eye(6)
 
 
+MAX_BRIDGED_PERIODS = 10  # missed ticks up to this are integrated over (torque held); beyond, the estimate is held
+
+
 class MomentumObserver:
     """Generalized-momentum observer, eq. 9, discretized at a fixed ``dt`` (forward Euler).
 
@@ -74,9 +77,15 @@ class MomentumObserver:
         q, dq = check_joint_vector(q, n), check_joint_vector(dq, n, "dq")
         return self._update(q, dq, check_joint_vector(tau_measured, n, "tau_measured"))
 
-    def _update(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    def _update(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, periods: int = 1) -> np.ndarray:
         """``update`` for float64 (nq,) inputs already checked at the robot interface (the
-        skill's 1 kHz loop: a NaN there reaches the joint command, which refuses it)."""
+        skill's 1 kHz loop: a NaN there reaches the joint command, which refuses it).
+        ``periods``: how many control periods passed since the last sample (a loop that missed
+        robot ticks): eq. 9's integral spans the time that really passed, with the torque held,
+        else the momentum the arm gained in the missed ticks reads as an external force. A gap
+        longer than ``MAX_BRIDGED_PERIODS`` (the stream ended for a gripper move) holds no
+        torque that stood for it: the estimate is held across it (the integral restarts at the
+        momentum now)."""
         if self._dynamics is not None:  # M, C, g in one call where the model offers it
             M, C, g = self._dynamics(q, dq)
         else:
@@ -85,7 +94,10 @@ class MomentumObserver:
         p = M @ dq
         # eq. 9: integrate Cᵀ q̇ − F q̇ − g + τ + τ̂ (the model's momentum rate plus the estimate)
         beta = C.T @ dq - self.F * dq - g
-        self._integral += (beta + tau + self._r) * self.dt
+        if periods > MAX_BRIDGED_PERIODS:
+            self._integral = p - self._p0 - self._r / self.K  # r unchanged: the estimate held
+        else:
+            self._integral += (beta + tau + self._r) * (self.dt if periods == 1 else self.dt * periods)
         self._r = self.K * (p - self._p0 - self._integral)
         self._history.append(self._r.copy())
         return self._r - self._bias

@@ -179,15 +179,18 @@ class InsertionSkill:
     def _sense(self) -> None:
         """Read the robot; eq. 9 and eq. 12: τ̂ and ĥ at the tip; the measured tip pose."""
         s = self.robot.state()
-        # the skill's clock advances one period per iteration: q_r (and the observer, eq. 13)
-        # integrate with dt, so a slow iteration on a real arm (ticks missed) slows the motion
-        # down instead of making the trajectory jump ahead of the reference
+        # the skill's clock advances one period per iteration: q_r and eq. 13 integrate with dt,
+        # so a slow iteration on a real arm (ticks missed) slows the motion down instead of making
+        # the trajectory jump ahead of the reference; the observer (eq. 9: physical momentum)
+        # integrates over the time that really passed
+        periods = 1
         if self._t_robot is not None and s.t - self._t_robot > 1.5 * self.dt:
             self._t_slipped += s.t - self._t_robot - self.dt
-            self.periods_slipped += int(round((s.t - self._t_robot) / self.dt)) - 1
+            periods = int(round((s.t - self._t_robot) / self.dt))
+            self.periods_slipped += periods - 1
         self._t_robot = s.t
         self.t, self.q, self.dq = s.t - self._t_slipped, s.q, s.dq
-        tau_hat = self.observer._update(s.q, s.dq, s.tau_J)  # checked at the edges: run(), command()
+        tau_hat = self.observer._update(s.q, s.dq, s.tau_J, periods)  # checked at the edges: run(), command()
         self.T_tip, J = self._kinematics(s.q)
         self.h = _wrench(J, tau_hat, self._wrench_damping2)  # eq. 12 (wrench_from_torque, λ = 1e-3)
         self.v_tip = J[:3] @ s.dq
