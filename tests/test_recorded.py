@@ -221,11 +221,13 @@ def test_reconstruct_command_refines_the_poses(recording):
 
     folder, rv = recording
     out = folder / "out"
-    # the command's own defaults, as a user runs it (with every point registered instead of each
-    # view's nearer half, the far, noisy ones made it worse than its input: 36 mm mean from 8 mm)
+    # the command's own defaults, as a user runs it: registered with every point, the far, noisy
+    # ones move the views far beyond the stated 5 mm / 1 deg (36 mm mean from 8 mm), so it is rerun
+    # on each view's nearer half, with a warning naming both
     rc, text, rss = run_cli("reconstruct", "--views", str(folder / "views"), "--out", str(out),
                             "--json", str(folder / "r.json"))
     assert rc == 0, text
+    assert "x the stated input accuracy" in text and "that result is kept" in text, text
     for name in ("merged.ply", "poses.yaml", "residuals.json", "top_view.png", "config.yaml"):
         assert (out / name).is_file(), name
     scans, units = read_views(out)  # the refined poses.yaml is itself a views folder

@@ -43,8 +43,14 @@ class ReconstructJob(BaseModel):
     # 1 deg (benchmarks/recorded.py measures this default on a simulated Kinect room).
     reconstruct: ReconstructConfig = ReconstructConfig(
         voxel_m=0.005, normal_radius_m=0.015, icp_max_corr_m=(0.1, 0.04, 0.015), icp_max_points=10_000,
-        max_depth_quantile=0.5, loop_closure_gap=6, loop_closure_init="odometry", edge_weight="measured",
+        loop_closure_gap=6, loop_closure_init="odometry", edge_weight="measured",
         robot_sigma_m=0.005, robot_sigma_deg=1.0, merge_voxel_m=0.003)
+    # A refinement that moves a view by more than this many times the stated input accuracy
+    # (robot_sigma_m / _deg) contradicts the input: the far, noisy points made ICP slide (the
+    # simulated Kinect room: 82-171 mm from 5 mm input). It is rerun on each view's nearer half
+    # (near_fraction) and the more consistent of the two kept, with a warning. 0 = never.
+    consistency_sigmas: float = Field(3.0, ge=0.0)
+    near_fraction: float = Field(0.5, gt=0.0, lt=1.0)
     budget: ScanBudget = ScanBudget()
 
 
@@ -78,6 +84,16 @@ def _per_view(n: int, T_in: list[np.ndarray], T_out: list[np.ndarray], pairs: li
     return out
 
 
+def _inconsistency(T_in: list[np.ndarray], T_out: list[np.ndarray], cfg: ReconstructConfig) -> float:
+    """The largest move of a view (refined against input) in units of the stated input accuracy:
+    max over views of max(translation / robot_sigma_m, rotation / robot_sigma_deg)."""
+    worst = 0.0
+    for a, b in zip(T_in, T_out):
+        dt, dr = spatial.pose_error(a, b)
+        worst = max(worst, dt / cfg.robot_sigma_m, float(np.degrees(dr)) / cfg.robot_sigma_deg)
+    return worst
+
+
 def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None = None) -> ReconstructResult:
     """Read, align, merge (no files written)."""
     import open3d as o3d
@@ -97,6 +113,20 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
     clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(s.points)) for s in scans]
     T_in = [s.T_base_cam for s in scans]
     rec = reconstruct(clouds, T_in, job.reconstruct)
+    worst = _inconsistency(T_in, rec.T_base_cam, job.reconstruct)
+    if job.consistency_sigmas and worst > job.consistency_sigmas and job.reconstruct.max_depth_quantile is None:
+        say(f"reconstruct (the nearer {job.near_fraction:.0%} of each view)")
+        near = reconstruct(clouds, T_in, job.reconstruct.model_copy(update={"max_depth_quantile": job.near_fraction}))
+        worst_near = _inconsistency(T_in, near.T_base_cam, job.reconstruct)
+        from peghole.perception.scan_guard import warn
+
+        warn(f"the refinement with every point moved a view by {worst:.1f} x the stated input accuracy "
+             f"({job.reconstruct.robot_sigma_m * 1e3:.1f} mm / {job.reconstruct.robot_sigma_deg:.2f} deg): "
+             f"far, noisy points; with the nearer {job.near_fraction:.0%} of each view {worst_near:.1f} x"
+             + ("; that result is kept" if worst_near < worst else "; the first is kept")
+             + " (set reconstruct.max_depth_m or max_depth_quantile to choose)")
+        if worst_near < worst:
+            rec = near
     t["reconstruct"] = time.perf_counter() - t0
     t |= {f"reconstruct_{k}": v for k, v in rec.timings_s.items()}
     P, labels = np.asarray(rec.cloud.points), rec.labels
