@@ -100,7 +100,7 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
     import yaml
 
     from peghole.perception.cloud_io import read_views
-    from peghole.perception.reconstruct import edge_residuals, reconstruct
+    from peghole.perception.reconstruct import edge_residuals, merge_reconstruction, reconstruct
 
     say = progress or (lambda s: None)
     t, t0 = {}, time.perf_counter()
@@ -112,11 +112,12 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
     say("reconstruct")
     clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(s.points)) for s in scans]
     T_in = [s.T_base_cam for s in scans]
-    rec = reconstruct(clouds, T_in, job.reconstruct)
+    rec = reconstruct(clouds, T_in, job.reconstruct, merge=False)
     worst = _inconsistency(T_in, rec.T_base_cam, job.reconstruct)
     if job.consistency_sigmas and worst > job.consistency_sigmas and job.reconstruct.max_depth_quantile is None:
         say(f"reconstruct (the nearer {job.near_fraction:.0%} of each view)")
-        near = reconstruct(clouds, T_in, job.reconstruct.model_copy(update={"max_depth_quantile": job.near_fraction}))
+        near = reconstruct(clouds, T_in, job.reconstruct.model_copy(update={"max_depth_quantile": job.near_fraction}),
+                           merge=False)
         worst_near = _inconsistency(T_in, near.T_base_cam, job.reconstruct)
         from peghole.perception.scan_guard import warn
 
@@ -127,6 +128,7 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
              + " (set reconstruct.max_depth_m or max_depth_quantile to choose)")
         if worst_near < worst:
             rec = near
+    rec = merge_reconstruction(rec, clouds, job.reconstruct)
     t["reconstruct"] = time.perf_counter() - t0
     t |= {f"reconstruct_{k}": v for k, v in rec.timings_s.items()}
     P, labels = np.asarray(rec.cloud.points), rec.labels

@@ -214,8 +214,10 @@ def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, 
     return P, labels, v
 
 
-def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> Reconstruction:
-    """Align the per-view clouds (camera frames) and merge them in the base frame."""
+def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig,
+                merge: bool = True) -> Reconstruction:
+    """Align the per-view clouds (camera frames) and merge them in the base frame (``merge=False``:
+    the poses only; ``merge_reconstruction`` merges later)."""
     import time
 
     import open3d as o3d
@@ -269,11 +271,21 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
         T_fix = fit_poses_rigidly(T_opt, T_base_cam_robot)
         T_opt = [T_fix @ T for T in T_opt]
     t["graph"] = time.perf_counter() - t0
+    rec = Reconstruction(None, T_opt, edges, kept, 0.0, t)
+    return merge_reconstruction(rec, clouds_cam, cfg) if merge else rec
+
+
+def merge_reconstruction(rec: Reconstruction, clouds_cam: list, cfg: ReconstructConfig) -> Reconstruction:
+    """Eq. 7: the views merged at the refined poses (``merge_views``), into ``rec``."""
+    import time
+
+    import open3d as o3d
+
     t0 = time.perf_counter()
-    P, labels, v = merge_views(clouds_cam, T_opt, cfg.merge_voxel_m, cfg.max_merged_points)
-    merged = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-    t["merge"] = time.perf_counter() - t0
-    return Reconstruction(merged, T_opt, edges, kept, v, t, labels)
+    P, rec.labels, rec.merge_voxel_m = merge_views(clouds_cam, rec.T_base_cam, cfg.merge_voxel_m, cfg.max_merged_points)
+    rec.cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    rec.timings_s["merge"] = time.perf_counter() - t0
+    return rec
 
 
 def edge_residuals(rec: Reconstruction) -> list[dict]:
