@@ -87,6 +87,8 @@ def bench_sequence(args) -> dict:
         cfg = json.loads(json.dumps(ROOM_CONFIG if args.scene == "room" else WORKCELL_CONFIG))
     cfg["reconstruct"] |= {"edge_weight": args.edge_weight, "robot_sigma_m": args.error_mm * 1e-3,
                            "robot_sigma_deg": args.error_deg}
+    if args.no_fallback:  # never rerun on the views' nearer half (the command before the check)
+        cfg["consistency_sigmas"] = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         write_views(tmp / "views", clouds, T_in, "m")
@@ -103,7 +105,7 @@ def bench_sequence(args) -> dict:
         return {"max_mm": float(e[0].max() * 1e3), "mean_mm": float(e[0].mean() * 1e3), "max_deg": float(e[1].max()),
                 "mean_deg": float(e[1].mean())}
 
-    return {"scene": args.scene, "config_kind": args.config, "views": args.views, "points_per_view": int(np.mean([len(c) for c in clouds])),
+    return {"scene": args.scene, "config_kind": args.config, "fallback": not args.no_fallback, "views": args.views, "points_per_view": int(np.mean([len(c) for c in clouds])),
             "seed": args.seed, "edge_weight": args.edge_weight, "simulate_s": t_sim,
             "command_wall_s": run["wall_s"], "command_cpu_s": run["cpu_s"], "alignment_s": rep["timings_s"]["reconstruct"],
             "timings_s": rep["timings_s"], "peak_rss_mb": run["peak_rss_mb"], "merged_points": rep["merged_points"],
@@ -145,6 +147,8 @@ def main() -> None:
     ap.add_argument("--edge-weight", choices=["constant", "measured"], default="measured")
     ap.add_argument("--config", choices=["default", "tuned"], default="default",
                     help="the command's own default (what a user gets) or the per-scene hand-tuned one")
+    ap.add_argument("--no-fallback", action="store_true",
+                    help="consistency_sigmas 0: keep the all-point alignment however far it moved the views")
     ap.add_argument("--real", action="store_true", help="the SICK scan's memory / tolerance path instead")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
