@@ -52,8 +52,8 @@ def franky_sim_settings(**over) -> dict:
 # franky-sim's run_server, stepping its 1 ms of robot time every FRANKY_SIM_PERIOD_MS of wall time:
 # it steps on whether or not a torque command came (a real FCI stops on a missed one), so a client
 # starved by the other test worker drives the arm with a stale torque; at half speed the client has
-# two periods to answer and a stall costs a quarter of the drift (a clean CI run at load ~3 saw a
-# 0.35 rad lag in the doc snippet's retract at 1 ms; alone, the same snippet lags 0.03 rad at most)
+# two periods to answer (clean CI runs at load 2-4 saw the doc snippet's retract lag 0.35 rad at
+# 1 ms and 0.36-0.46 rad at 2 ms, cause not found: test_cycle_hardware; alone, 0.03 rad at most)
 FRANKY_SIM_PERIOD_MS = 2.0
 FRANKY_SIM_SERVER = """
 import sys

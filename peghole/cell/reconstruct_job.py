@@ -35,12 +35,11 @@ class ReconstructJob(BaseModel):
 
     views: Path = Field(..., description="a folder with poses.yaml and the view files")
     units: Literal["mm", "m"] | None = Field(None, description="what the view files hold (default: poses.yaml)")
-    # Recorded data of unknown scale and pose accuracy: each view's nearer half registered (depth
-    # noise grows as z^2: on the simulated Kinect room all points gave 140 mm errors from 5 mm
-    # input, the nearer half 1.2 mm), a fine voxel coarsened per view to the budget of 10k points,
+    # Recorded data of unknown scale and pose accuracy: every point (the consistency check below
+    # reruns on the nearer half), a fine voxel coarsened per view to the budget of 10k points,
     # wide-to-fine ICP passes, loop closures up to 6 views apart started from the chained
     # odometry, each pair weighted by its measured information, the input poses trusted to 5 mm /
-    # 1 deg (benchmarks/recorded.py measures this default on a simulated Kinect room).
+    # 1 deg (benchmarks/recorded.py measures this default on a simulated Kinect room and workcell).
     reconstruct: ReconstructConfig = ReconstructConfig(
         voxel_m=0.005, normal_radius_m=0.015, icp_max_corr_m=(0.1, 0.04, 0.015), icp_max_points=10_000,
         loop_closure_gap=6, loop_closure_init="odometry", edge_weight="measured",
@@ -101,6 +100,7 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
 
     from peghole.perception.cloud_io import read_views
     from peghole.perception.reconstruct import edge_residuals, merge_reconstruction, reconstruct
+    from peghole.perception.scan_guard import warn
 
     say = progress or (lambda s: None)
     t, t0 = {}, time.perf_counter()
@@ -119,8 +119,6 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
         near = reconstruct(clouds, T_in, job.reconstruct.model_copy(update={"max_depth_quantile": job.near_fraction}),
                            merge=False)
         worst_near = _inconsistency(T_in, near.T_base_cam, job.reconstruct)
-        from peghole.perception.scan_guard import warn
-
         warn(f"the refinement with every point moved a view by {worst:.1f} x the stated input accuracy "
              f"({job.reconstruct.robot_sigma_m * 1e3:.1f} mm / {job.reconstruct.robot_sigma_deg:.2f} deg): "
              f"far, noisy points; with the nearer {job.near_fraction:.0%} of each view {worst_near:.1f} x"

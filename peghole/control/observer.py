@@ -97,7 +97,7 @@ class MomentumObserver:
         if periods > MAX_BRIDGED_PERIODS:
             self._integral = p - self._p0 - self._r / self.K  # r unchanged: the estimate held
         else:
-            self._integral += (beta + tau + self._r) * (self.dt if periods == 1 else self.dt * periods)
+            self._integral += (beta + tau + self._r) * (self.dt * periods)  # dt * 1 is dt, bit for bit
         self._r = self.K * (p - self._p0 - self._integral)
         self._history.append(self._r.copy())
         return self._r - self._bias

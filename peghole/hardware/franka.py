@@ -32,7 +32,8 @@ asynchronously (its reference set first, so it starts where the arm is); every `
 validates and publishes the reference; ``step()`` blocks until franky reports the *next* control
 tick (a per-cycle callback, relayed by franky to a Python thread outside the RT loop) and raises
 if the motion died (reflex, network). ``state()`` is the state of the last tick; its ``t`` is the
-robot's own clock, so the skill's timeouts run in robot time. Any non-streaming call
+robot's own clock; the skill's timeouts run in the skill's clock, robot time less the ticks its loop
+missed (caveat 2). Any non-streaming call
 (``move_joints``, ``close``) first ends the stream with ``TorqueStopMotion`` (a damped ramp-down).
 
 **Real-time caveats.** (1) The robot PC needs a PREEMPT_RT kernel for the 1 kHz loop
