@@ -88,7 +88,7 @@ def bench_sequence(args) -> dict:
     cfg["reconstruct"] |= {"edge_weight": args.edge_weight, "robot_sigma_m": args.error_mm * 1e-3,
                            "robot_sigma_deg": args.error_deg}
     if args.no_fallback:  # never rerun on the views' nearer half (the command before the check)
-        cfg["consistency_sigmas"] = 0.0
+        cfg["reconstruct"]["consistency_sigmas"] = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         write_views(tmp / "views", clouds, T_in, "m")

@@ -312,6 +312,11 @@ class ReconstructConfig(_Cfg):
     merge_voxel_m: float = Field(0.004, gt=0)
     max_merged_points: int = Field(2_000_000, ge=1000, description="the merge voxel is coarsened until the merged "
                                                                    "cloud holds at most this many (a warning)")
+    consistency_sigmas: float = Field(
+        0.0, ge=0, description="an alignment that moves a pair of views, or a view, by more than this many times "
+                               "the stated pose accuracy (robot_sigma_m / _deg) is redone on each view's nearer "
+                               "near_fraction and the more consistent kept, with a warning (0 = never)")
+    near_fraction: float = Field(0.5, gt=0, lt=1, description="the share of each view's depth the redo keeps")
 
 
 class HoleMeasureConfig(_Cfg):

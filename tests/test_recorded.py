@@ -222,12 +222,13 @@ def test_reconstruct_command_refines_the_poses(recording):
     folder, rv = recording
     out = folder / "out"
     # the command's own defaults, as a user runs it: registered with every point, the far, noisy
-    # ones move the views far beyond the stated 5 mm / 1 deg (36 mm mean from 8 mm), so it is rerun
-    # on each view's nearer half, with a warning naming both
+    # ones move the views far beyond the stated 5 mm / 1 deg (36 mm mean from 8 mm), so it is redone
+    # on each view's nearer half, with a warning naming both; the odometry pairs already contradict
+    # the input, so the all-point alignment stops there
     rc, text, rss = run_cli("reconstruct", "--views", str(folder / "views"), "--out", str(out),
                             "--json", str(folder / "r.json"))
     assert rc == 0, text
-    assert "x the stated input accuracy" in text and "that result is kept" in text, text
+    assert "x the stated accuracy of their relative pose" in text and "that alignment is kept" in text, text
     for name in ("merged.ply", "poses.yaml", "residuals.json", "top_view.png", "config.yaml"):
         assert (out / name).is_file(), name
     scans, units = read_views(out)  # the refined poses.yaml is itself a views folder
@@ -265,3 +266,23 @@ def test_reconstruct_bad_input_exits_2(tmp_path, recording):
     (tmp_path / "file").write_text("x")
     rc, out, _ = run_cli("reconstruct", "--views", str(folder / "views"), "--out", str(tmp_path / "file"))
     assert rc == 2 and "is a file" in out, out
+
+
+# ----------------------------------------------------------------------------- reconstruction's parts
+
+
+def test_pair_inconsistency_is_in_units_of_the_relative_pose_accuracy():
+    """A pair whose ICP result moves its views by 3 mm (about x) or by 1 deg from the robot's
+    relative pose is 3 / (√2 · 5) or 1 / (√2 · 1) of the stated 5 mm / 1 deg per view."""
+    from peghole.config import ReconstructConfig
+    from peghole.perception.reconstruct import PairResult, pair_inconsistency
+
+    cfg = ReconstructConfig(robot_sigma_m=0.005, robot_sigma_deg=1.0)
+    T = [spatial.transform_from_rotvec(np.array([0.0, 0.1 * i, 0.0]), np.array([0.1 * i, 0.0, 0.5])) for i in range(3)]
+    rel = [spatial.invert(T[i]) @ T[i + 1] for i in range(2)]
+    moved = [rel[0] @ spatial.transform_from_rotvec(np.zeros(3), np.array([0.003, 0.0, 0.0])),
+             rel[1] @ spatial.transform_from_rotvec(np.radians([0.0, 0.0, 1.0]), np.zeros(3))]
+    pairs = [PairResult(i + 1, i, M, 1.0, 0.001, 100, np.eye(6)) for i, M in enumerate(moved)]
+    assert pair_inconsistency(pairs[:1], T, cfg) == pytest.approx(3 / (np.sqrt(2) * 5), rel=1e-6)
+    assert pair_inconsistency(pairs, T, cfg) == pytest.approx(1 / np.sqrt(2), rel=1e-6)
+    assert pair_inconsistency([], T, cfg) == 0.0

@@ -35,21 +35,17 @@ class ReconstructJob(BaseModel):
 
     views: Path = Field(..., description="a folder with poses.yaml and the view files")
     units: Literal["mm", "m"] | None = Field(None, description="what the view files hold (default: poses.yaml)")
-    # Recorded data of unknown scale and pose accuracy: every point (the consistency check below
-    # reruns on the nearer half), a fine voxel coarsened per view to the budget of 10k points,
-    # wide-to-fine ICP passes, loop closures up to 6 views apart started from the chained
+    # Recorded data of unknown scale and pose accuracy: every point, checked against the input
+    # poses (an alignment that moves a pair of views or a view by more than 3 x the stated
+    # accuracy is redone on each view's nearer half: far, noisy points made ICP slide, as on the
+    # simulated Kinect room, 82-171 mm from 5 mm input; peghole.perception.reconstruct), a fine
+    # voxel coarsened per view to the budget of 10k points, wide-to-fine ICP passes, loop closures up to 6 views apart started from the chained
     # odometry, each pair weighted by its measured information, the input poses trusted to 5 mm /
     # 1 deg (benchmarks/recorded.py measures this default on a simulated Kinect room and workcell).
     reconstruct: ReconstructConfig = ReconstructConfig(
         voxel_m=0.005, normal_radius_m=0.015, icp_max_corr_m=(0.1, 0.04, 0.015), icp_max_points=10_000,
         loop_closure_gap=6, loop_closure_init="odometry", edge_weight="measured",
-        robot_sigma_m=0.005, robot_sigma_deg=1.0, merge_voxel_m=0.003)
-    # A refinement that moves a view by more than this many times the stated input accuracy
-    # (robot_sigma_m / _deg) contradicts the input: the far, noisy points made ICP slide (the
-    # simulated Kinect room: 82-171 mm from 5 mm input). It is rerun on each view's nearer half
-    # (near_fraction) and the more consistent of the two kept, with a warning. 0 = never.
-    consistency_sigmas: float = Field(3.0, ge=0.0)
-    near_fraction: float = Field(0.5, gt=0.0, lt=1.0)
+        robot_sigma_m=0.005, robot_sigma_deg=1.0, merge_voxel_m=0.003, consistency_sigmas=3.0)
     budget: ScanBudget = ScanBudget()
 
 
@@ -83,24 +79,13 @@ def _per_view(n: int, T_in: list[np.ndarray], T_out: list[np.ndarray], pairs: li
     return out
 
 
-def _inconsistency(T_in: list[np.ndarray], T_out: list[np.ndarray], cfg: ReconstructConfig) -> float:
-    """The largest move of a view (refined against input) in units of the stated input accuracy:
-    max over views of max(translation / robot_sigma_m, rotation / robot_sigma_deg)."""
-    worst = 0.0
-    for a, b in zip(T_in, T_out):
-        dt, dr = spatial.pose_error(a, b)
-        worst = max(worst, dt / cfg.robot_sigma_m, float(np.degrees(dr)) / cfg.robot_sigma_deg)
-    return worst
-
-
 def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None = None) -> ReconstructResult:
     """Read, align, merge (no files written)."""
     import open3d as o3d
     import yaml
 
     from peghole.perception.cloud_io import read_views
-    from peghole.perception.reconstruct import edge_residuals, merge_reconstruction, reconstruct
-    from peghole.perception.scan_guard import warn
+    from peghole.perception.reconstruct import edge_residuals, reconstruct
 
     say = progress or (lambda s: None)
     t, t0 = {}, time.perf_counter()
@@ -112,21 +97,7 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
     say("reconstruct")
     clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(s.points)) for s in scans]
     T_in = [s.T_base_cam for s in scans]
-    rec = reconstruct(clouds, T_in, job.reconstruct, merge=False)
-    worst = _inconsistency(T_in, rec.T_base_cam, job.reconstruct)
-    if job.consistency_sigmas and worst > job.consistency_sigmas and job.reconstruct.max_depth_quantile is None:
-        say(f"reconstruct (the nearer {job.near_fraction:.0%} of each view)")
-        near = reconstruct(clouds, T_in, job.reconstruct.model_copy(update={"max_depth_quantile": job.near_fraction}),
-                           merge=False)
-        worst_near = _inconsistency(T_in, near.T_base_cam, job.reconstruct)
-        warn(f"the refinement with every point moved a view by {worst:.1f} x the stated input accuracy "
-             f"({job.reconstruct.robot_sigma_m * 1e3:.1f} mm / {job.reconstruct.robot_sigma_deg:.2f} deg): "
-             f"far, noisy points; with the nearer {job.near_fraction:.0%} of each view {worst_near:.1f} x"
-             + ("; that result is kept" if worst_near < worst else "; the first is kept")
-             + " (set reconstruct.max_depth_m or max_depth_quantile to choose)")
-        if worst_near < worst:
-            rec = near
-    rec = merge_reconstruction(rec, clouds, job.reconstruct)
+    rec = reconstruct(clouds, T_in, job.reconstruct)
     t["reconstruct"] = time.perf_counter() - t0
     t |= {f"reconstruct_{k}": v for k, v in rec.timings_s.items()}
     P, labels = np.asarray(rec.cloud.points), rec.labels

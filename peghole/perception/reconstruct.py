@@ -156,22 +156,19 @@ def register_pair(i: int, j: int, views: list, T_base_cam_robot: list[np.ndarray
     return PairResult(j, i, T, float(res.fitness), float(np.sqrt(np.mean(r**2))), len(corr), info)
 
 
-def register_pairs(views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> list[PairResult]:
-    """Every pair of ``view_pairs``, in ``cfg.workers`` threads (0 = one per core). With
-    ``loop_closure_init="odometry"`` the loop closures start from the chained odometry results and
-    skip the coarsest pass (they start close already)."""
-    pairs = view_pairs(len(views), cfg.loop_closure_gap)
-    workers = min(cfg.workers or os.cpu_count() or 1, len(pairs))
+def register_odometry(views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> list[PairResult]:
+    """The odometry pairs i -> i + 1, from the robot's relative poses, in ``cfg.workers`` threads."""
+    return _run_pairs([(i, i + 1, views, T_base_cam_robot, cfg) for i in range(len(views) - 1)], cfg)
 
-    def run(jobs):
-        if workers <= 1:
-            return [register_pair(*a) for a in jobs]
-        with ThreadPoolExecutor(workers) as pool:
-            return list(pool.map(lambda a: register_pair(*a), jobs))
 
+def register_loops(views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig,
+                   odometry: list[PairResult]) -> list[PairResult]:
+    """The loop closures i -> i + 2 .. i + gap. With ``loop_closure_init="odometry"`` they start
+    from the chained odometry results and skip the coarsest pass (they start close already);
+    with ``"robot"`` from the robot's relative poses."""
+    pairs = [(i, j) for i, j in view_pairs(len(views), cfg.loop_closure_gap) if j > i + 1]
     if cfg.loop_closure_init == "robot" or len(cfg.icp_max_corr_m) < 2:
-        return run([(i, j, views, T_base_cam_robot, cfg) for i, j in pairs])
-    odometry = run([(i, j, views, T_base_cam_robot, cfg) for i, j in pairs if j == i + 1])
+        return _run_pairs([(i, j, views, T_base_cam_robot, cfg) for i, j in pairs], cfg)
     step = {p.target: p.T for p in odometry}  # T_i_(i+1)
 
     def chained(i: int, j: int) -> np.ndarray:
@@ -180,8 +177,45 @@ def register_pairs(views: list, T_base_cam_robot: list[np.ndarray], cfg: Reconst
             T = T @ step[k]
         return T
 
-    loops = run([(i, j, views, T_base_cam_robot, cfg, chained(i, j), 1) for i, j in pairs if j > i + 1])
-    return odometry + loops
+    return _run_pairs([(i, j, views, T_base_cam_robot, cfg, chained(i, j), 1) for i, j in pairs], cfg)
+
+
+def _run_pairs(jobs: list[tuple], cfg: ReconstructConfig) -> list[PairResult]:
+    """``register_pair`` on every job, in ``cfg.workers`` threads (0 = one per core)."""
+    workers = min(cfg.workers or os.cpu_count() or 1, len(jobs))
+    if workers <= 1:
+        return [register_pair(*a) for a in jobs]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda a: register_pair(*a), jobs))
+
+
+def _in_pair_order(results: list[PairResult], cfg: ReconstructConfig) -> list[PairResult]:
+    """``robot`` initialisation: the pairs in ``view_pairs`` order (the order the pose graph has
+    always had its edges in: the same optimum to the last bit)."""
+    if cfg.loop_closure_init == "robot" or len(cfg.icp_max_corr_m) < 2:
+        return sorted(results, key=lambda p: (p.target, p.source))
+    return results
+
+
+def pair_inconsistency(pairs: list[PairResult], T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> float:
+    """The largest move of a pair's ICP result from the robot's relative pose, in units of that
+    relative pose's stated accuracy (√2 × robot_sigma_m / _deg: two independent pose errors)."""
+    worst = 0.0
+    for p in pairs:
+        T_rel = spatial.invert(T_base_cam_robot[p.target]) @ T_base_cam_robot[p.source]
+        dt, dr = spatial.pose_error(p.T, T_rel)
+        worst = max(worst, dt / (np.sqrt(2) * cfg.robot_sigma_m), float(np.degrees(dr)) / (np.sqrt(2) * cfg.robot_sigma_deg))
+    return worst
+
+
+def pose_inconsistency(T_in: list[np.ndarray], T_out: list[np.ndarray], cfg: ReconstructConfig) -> float:
+    """The largest move of a view (refined against input) in units of the stated input accuracy:
+    max over views of max(translation / robot_sigma_m, rotation / robot_sigma_deg)."""
+    worst = 0.0
+    for a, b in zip(T_in, T_out):
+        dt, dr = spatial.pose_error(a, b)
+        worst = max(worst, dt / cfg.robot_sigma_m, float(np.degrees(dr)) / cfg.robot_sigma_deg)
+    return worst
 
 
 def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, max_points: int):
@@ -214,26 +248,128 @@ def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, 
     return P, labels, v
 
 
+class _Pyramids:
+    """Every view's ICP pyramid (``prepare_view``), each built when a pair first needs it (so an
+    alignment given up after its first pairs has not prepared every view)."""
+
+    def __init__(self, clouds_cam: list, cfg: ReconstructConfig) -> None:
+        self.clouds, self.cfg = clouds_cam, cfg
+        self.views: list = [None] * len(clouds_cam)
+        self.seconds = 0.0
+
+    def ensure(self, indices) -> list:
+        import time
+
+        t0 = time.perf_counter()
+        missing = [i for i in sorted(set(indices)) if self.views[i] is None]
+        for i, v in zip(missing, prepare_views([self.clouds[i] for i in missing], self.cfg) if missing else []):
+            self.views[i] = v
+        self.seconds += time.perf_counter() - t0
+        return self.views
+
+
+def _checked_odometry(pyr: _Pyramids, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig,
+                      stop_above: float, done: list[PairResult] | None = None) -> tuple[list[PairResult], float, bool]:
+    """The odometry pairs a core's worth at a time (after ``done``), stopped once a pair's
+    ``pair_inconsistency`` exceeds ``stop_above``: (pairs, the worst inconsistency, all registered)."""
+    n = len(pyr.views)
+    pairs = list(done or [])
+    worst = pair_inconsistency(pairs, T_base_cam_robot, cfg)
+    batch = max(2, cfg.workers or os.cpu_count() or 1)
+    for s in range(len(pairs), n - 1, batch):
+        idx = list(range(s, min(s + batch, n - 1)))
+        views = pyr.ensure(idx + [idx[-1] + 1])
+        new = _run_pairs([(i, i + 1, views, T_base_cam_robot, cfg) for i in idx], cfg)
+        pairs += new
+        worst = max(worst, pair_inconsistency(new, T_base_cam_robot, cfg))
+        if worst > stop_above:
+            return pairs, worst, len(pairs) == n - 1
+    return pairs, worst, True
+
+
 def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig,
                 merge: bool = True) -> Reconstruction:
     """Align the per-view clouds (camera frames) and merge them in the base frame (``merge=False``:
-    the poses only; ``merge_reconstruction`` merges later)."""
+    the poses only; ``merge_reconstruction`` merges later).
+
+    ``cfg.consistency_sigmas`` > 0 checks the result against the input poses' stated accuracy
+    (``robot_sigma_m`` / ``_deg``), twice: while the odometry pairs are registered (a pair that
+    moves its views by more than this many times the accuracy of their relative pose:
+    ``pair_inconsistency``), and on the optimised poses (``pose_inconsistency``). A result that
+    contradicts its input is the far, noisy points making ICP slide (a Kinect room: 76 mm on a
+    pair, 82-171 mm in the end from 5 mm input); it is redone on each view's nearer
+    ``cfg.near_fraction`` of depth and the more consistent of the two kept, with a warning. The first
+    check stops at the first pair that contradicts, so a sliding alignment costs a few pairs."""
     import time
 
-    import open3d as o3d
+    from peghole.perception.scan_guard import warn
 
-    reg = o3d.pipelines.registration
     n = len(clouds_cam)
     if n == 0:
         raise RegistrationError("no views to reconstruct")
     t = {}
     t0 = time.perf_counter()
-    views = prepare_views(clouds_cam, cfg)
-    t["prepare"] = time.perf_counter() - t0
+    consistency_sigmas, near_fraction = cfg.consistency_sigmas, cfg.near_fraction
+    check = consistency_sigmas > 0 and cfg.max_depth_quantile is None
+    near_cfg = cfg.model_copy(update={"max_depth_quantile": near_fraction})
+    pyr = _Pyramids(clouds_cam, cfg)
+    if not check:  # every view at once, every pair at once
+        odometry = register_odometry(pyr.ensure(range(n)), T_base_cam_robot, cfg)
+    else:
+        odometry, worst, complete = _checked_odometry(pyr, T_base_cam_robot, cfg, consistency_sigmas)
+        if worst > consistency_sigmas:
+            check = False  # decided here: the optimised poses are not checked again
+            near = _Pyramids(clouds_cam, near_cfg)
+            odometry_near, worst_near, _ = _checked_odometry(near, T_base_cam_robot, near_cfg, float("inf"))
+            if worst_near >= worst and not complete:  # the pairs not yet registered may be worse still
+                odometry, worst, _ = _checked_odometry(pyr, T_base_cam_robot, cfg, float("inf"), odometry)
+            keep_near = worst_near < worst
+            warn(f"pairwise ICP with every point moved a pair of views by {'at least ' * (not complete)}"
+                 f"{worst:.1f} x the stated accuracy of their relative pose ({_accuracy(cfg)}): far, noisy points; "
+                 f"with the nearer {near_fraction:.0%} of each view {worst_near:.1f} x"
+                 + ("; that alignment is kept" if keep_near else "; the first is kept") + _choose_hint())
+            if keep_near:
+                t["prepare_every_point"] = pyr.seconds
+                pyr, odometry, cfg = near, odometry_near, near_cfg
+    views = pyr.ensure(range(n))
+    results = _in_pair_order(odometry + register_loops(views, T_base_cam_robot, cfg, odometry), cfg)
+    t["prepare"] = pyr.seconds
+    t["pairs"] = time.perf_counter() - t0 - pyr.seconds - t.get("prepare_every_point", 0.0)
     t0 = time.perf_counter()
-    results = register_pairs(views, T_base_cam_robot, cfg)
-    t["pairs"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    T_opt, edges, kept = optimise_graph(results, T_base_cam_robot, cfg)
+    t["graph"] = time.perf_counter() - t0
+    rec = Reconstruction(None, T_opt, edges, kept, 0.0, t)
+    if check:
+        worst = pose_inconsistency(T_base_cam_robot, T_opt, cfg)
+        if worst > consistency_sigmas:
+            near = reconstruct(clouds_cam, T_base_cam_robot, near_cfg, merge=False)
+            worst_near = pose_inconsistency(T_base_cam_robot, near.T_base_cam, cfg)
+            warn(f"the refinement with every point moved a view by {worst:.1f} x the stated input accuracy "
+                 f"({_accuracy(cfg)}): far, noisy points; with the nearer {near_fraction:.0%} of each view "
+                 f"{worst_near:.1f} x" + ("; that result is kept" if worst_near < worst else "; the first is kept")
+                 + _choose_hint())
+            if worst_near < worst:
+                near.timings_s |= {"every_point_s": sum(t.values())}
+                rec = near
+    return merge_reconstruction(rec, clouds_cam, cfg) if merge else rec
+
+
+def _accuracy(cfg: ReconstructConfig) -> str:
+    return f"{cfg.robot_sigma_m * 1e3:.1f} mm / {cfg.robot_sigma_deg:.2f} deg per view"
+
+
+def _choose_hint() -> str:
+    return " (set reconstruct.max_depth_m or max_depth_quantile to choose)"
+
+
+def optimise_graph(results: list[PairResult], T_base_cam_robot: list[np.ndarray],
+                   cfg: ReconstructConfig) -> tuple[list[np.ndarray], list[tuple], list[PairResult]]:
+    """The pose graph of the pairs (eq. 6, line process of [27]), anchored as ``cfg.anchor`` says:
+    (refined camera poses, the kept edges (source, target, fitness, rmse), the kept pairs)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    n = len(T_base_cam_robot)
     graph = reg.PoseGraph()
     for T in T_base_cam_robot:  # nodes map camera -> base, initialised at the robot's poses
         graph.nodes.append(reg.PoseGraphNode(np.asarray(T)))
@@ -270,9 +406,7 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
         # Re-anchor the graph (fixed on view 0) rigidly to all n robot poses.
         T_fix = fit_poses_rigidly(T_opt, T_base_cam_robot)
         T_opt = [T_fix @ T for T in T_opt]
-    t["graph"] = time.perf_counter() - t0
-    rec = Reconstruction(None, T_opt, edges, kept, 0.0, t)
-    return merge_reconstruction(rec, clouds_cam, cfg) if merge else rec
+    return T_opt, edges, kept
 
 
 def merge_reconstruction(rec: Reconstruction, clouds_cam: list, cfg: ReconstructConfig) -> Reconstruction:
