@@ -110,7 +110,15 @@ def bench_sequence(args) -> dict:
             "command_wall_s": run["wall_s"], "command_cpu_s": run["cpu_s"], "alignment_s": rep["timings_s"]["reconstruct"],
             "timings_s": rep["timings_s"], "peak_rss_mb": run["peak_rss_mb"], "merged_points": rep["merged_points"],
             "input_error": stats(e_in), "refined_error": stats(e_out), "refined_error_gauge_aligned": stats(e_al),
+            "registered_depth_quantile": rep["registered_depth_quantile"], "odometry_input_move": odometry_moves(rep),
             "config": cfg["reconstruct"]}
+
+
+def odometry_moves(rep: dict) -> dict:
+    """How far the kept alignment's odometry pairs' ICP moved them from the input's relative poses."""
+    odo = [p for p in rep["pairs"] if p["source"] == p["target"] + 1]
+    mm, deg = np.array([p["input_move_mm"] for p in odo]), np.array([p["input_move_deg"] for p in odo])
+    return {"mean_mm": float(mm.mean()), "max_mm": float(mm.max()), "mean_deg": float(deg.mean()), "max_deg": float(deg.max())}
 
 
 def bench_real(args) -> list[dict]:
@@ -167,6 +175,10 @@ def main() -> None:
                 e = r[k]
                 print(f"  {k:28s} max {e['max_mm']:6.2f} mm {e['max_deg']:6.3f} deg   mean {e['mean_mm']:6.2f} mm "
                       f"{e['mean_deg']:6.3f} deg")
+            m, q = r["odometry_input_move"], r["registered_depth_quantile"]
+            print(f"  registered on {'every point' if q is None else f'the nearer {q:.0%} of each view'}; its odometry "
+                  f"pairs moved from the input by {m['mean_mm']:.1f} mm mean / {m['max_mm']:.1f} mm max, "
+                  f"{m['max_deg']:.2f} deg max")
         else:
             print("reconstruct failed:", r["run"])
     result["loadavg_end"] = os.getloadavg()

@@ -244,6 +244,8 @@ def test_reconstruct_command_refines_the_poses(recording):
     rep = json.loads((folder / "r.json").read_text())
     assert len(rep["per_view"]) == 8 and all(v["pairs"] >= 1 for v in rep["per_view"])
     assert all(0 < p["rmse_mm"] < 10 for p in rep["pairs"])
+    assert rep["registered_depth_quantile"] == 0.5  # the nearer half was kept
+    assert all(p["input_move_mm"] >= 0 and p["input_move_deg"] >= 0 for p in rep["pairs"])
     assert rss < 1500, rss
 
 

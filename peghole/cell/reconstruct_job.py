@@ -64,6 +64,7 @@ class ReconstructResult:
     pairs: list[dict]  # per pair: fitness, residual, disagreement after the optimisation
     per_view: list[dict] = field(default_factory=list)
     timings_s: dict = field(default_factory=dict)
+    depth_quantile: float | None = None  # the share of each view's depth the kept alignment registered (None: all)
 
 
 def _per_view(n: int, T_in: list[np.ndarray], T_out: list[np.ndarray], pairs: list[dict], counts: list[int]) -> list[dict]:
@@ -101,18 +102,18 @@ def run_reconstruct(job: ReconstructJob, progress: Callable[[str], None] | None 
     t["reconstruct"] = time.perf_counter() - t0
     t |= {f"reconstruct_{k}": v for k, v in rec.timings_s.items()}
     P, labels = np.asarray(rec.cloud.points), rec.labels
-    pairs = edge_residuals(rec)
+    pairs = edge_residuals(rec, T_in)
     counts = [len(s.points) for s in scans]
     return ReconstructResult(Path(job.views), units, [v["cloud"] for v in spec["views"]], spec.get("intrinsics"),
                              T_in, rec.T_base_cam, P, labels, rec.merge_voxel_m, counts, pairs,
-                             _per_view(len(scans), T_in, rec.T_base_cam, pairs, counts), t)
+                             _per_view(len(scans), T_in, rec.T_base_cam, pairs, counts), t, rec.depth_quantile)
 
 
 def report(result: ReconstructResult, job: ReconstructJob) -> dict:
     """The JSON-ready summary (the residuals and poses; the cloud stays in the PLY)."""
     return {"views": str(result.views), "units": result.units, "n_views": len(result.T_base_cam),
             "merged_points": int(len(result.points)), "merge_voxel_mm": result.merge_voxel_m * 1e3,
-            "per_view": result.per_view, "pairs": result.pairs,
+            "per_view": result.per_view, "pairs": result.pairs, "registered_depth_quantile": result.depth_quantile,
             "T_base_cam_refined": [np.asarray(T).tolist() for T in result.T_base_cam],
             "timings_s": result.timings_s, "config": job.model_dump(mode="json")}
 

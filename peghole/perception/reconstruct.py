@@ -49,6 +49,7 @@ class Reconstruction:
     timings_s: dict = field(default_factory=dict)
     labels: np.ndarray | None = None  # (N,) the view each merged point came from
     table_z: float | None = None  # the table height (base z, m) the scene was cut at: given or fitted
+    depth_quantile: float | None = None  # the share of each view's depth the kept alignment registered (None: all)
 
 
 def information_from_correspondences(target_points: np.ndarray, correspondences: np.ndarray) -> np.ndarray:
@@ -338,7 +339,7 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
     t0 = time.perf_counter()
     T_opt, edges, kept = optimise_graph(results, T_base_cam_robot, cfg)
     t["graph"] = time.perf_counter() - t0
-    rec = Reconstruction(None, T_opt, edges, kept, 0.0, t)
+    rec = Reconstruction(None, T_opt, edges, kept, 0.0, t, depth_quantile=cfg.max_depth_quantile)
     if check:
         worst = pose_inconsistency(T_base_cam_robot, T_opt, cfg)
         if worst > consistency_sigmas:
@@ -422,14 +423,18 @@ def merge_reconstruction(rec: Reconstruction, clouds_cam: list, cfg: Reconstruct
     return rec
 
 
-def edge_residuals(rec: Reconstruction) -> list[dict]:
+def edge_residuals(rec: Reconstruction, T_base_cam_input: list[np.ndarray] | None = None) -> list[dict]:
     """Per kept pair: how far the refined poses disagree with its ICP result (mm, deg), with its
-    fitness and inlier RMS (mm)."""
+    fitness and inlier RMS (mm); given the input poses, also how far its ICP result moved the pair
+    from their relative pose (``input_move_mm`` / ``_deg``: what the consistency check tests)."""
     out = []
     for p in rec.pairs:
         T_rel = spatial.invert(rec.T_base_cam[p.target]) @ rec.T_base_cam[p.source]
         dt, dr = spatial.pose_error(T_rel, p.T)
-        out.append({"source": p.source, "target": p.target, "fitness": p.fitness, "rmse_mm": p.rmse * 1e3,
-                    "correspondences": p.correspondences, "disagreement_mm": dt * 1e3,
-                    "disagreement_deg": float(np.degrees(dr))})
+        row = {"source": p.source, "target": p.target, "fitness": p.fitness, "rmse_mm": p.rmse * 1e3,
+               "correspondences": p.correspondences, "disagreement_mm": dt * 1e3, "disagreement_deg": float(np.degrees(dr))}
+        if T_base_cam_input is not None:
+            mt, mr = spatial.pose_error(spatial.invert(T_base_cam_input[p.target]) @ T_base_cam_input[p.source], p.T)
+            row |= {"input_move_mm": mt * 1e3, "input_move_deg": float(np.degrees(mr))}
+        out.append(row)
     return out
