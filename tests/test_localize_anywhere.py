@@ -127,3 +127,24 @@ def test_part_found_on_another_stable_face(workpiece, face, seed):
     assert reg.face == face and reg.pose_found and not reg.ambiguous, (reg.face, reg.margin)
     dt, dr = spatial.pose_error(res.T_base_part, T_true)
     assert dt < 4e-3 and np.degrees(dr) < 2.0, (dt, np.degrees(dr))
+
+
+@pytest.mark.slow
+def test_a_plate_standing_on_its_edge_beside_distractors_is_found():
+    """benchmarks/perception.py --placement anywhere --faces any_stable --distractors 4, trial seed
+    1063: the built-in plate stands on its +y edge (8 % of drops) beside 3 distractors. The coarse
+    point-to-plane ICP of every start on it ran metres off along the plate's side, seen face-on
+    (the normal equations lose rank), so no start on the +y face was near it and the cell said
+    "not found" (coverage 0.42 on a distractor). A start that runs off is redone point-to-point."""
+    from peghole.cell.localize_job import localize_trial
+
+    job = LocalizeJob(seed=1063)
+    job.scene.workpiece, job.scene.placement, job.scene.faces = "plate", "anywhere", "any_stable"
+    job.scene.max_offset_m, job.scene.distractors = 0.25, 3
+    job.camera_pose.hand_eye = PoseError()
+    rep = localize_trial(job).report
+    reg = rep["registration"]
+    assert rep["face_true"] == "+y" and reg["face"] == "+y", (rep["face_true"], reg["face"])
+    assert reg["pose_found"] and not reg["ambiguous"] and reg["margin"] > job.perception.localize.min_margin, reg
+    errors = [h["error_mm"] for h in rep["holes"]]
+    assert all(h["localized"] for h in rep["holes"]) and max(errors) < 2.5, errors
