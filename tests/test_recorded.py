@@ -273,6 +273,37 @@ def test_reconstruct_bad_input_exits_2(tmp_path, recording):
 # ----------------------------------------------------------------------------- reconstruction's parts
 
 
+def test_merge_voxel_found_on_an_eighth_of_space_meets_the_cap():
+    """reconstruct.voxel_for_cap predicts the whole cloud's cell count from one in eight blocks of
+    space (cells add up over space): on three tilted planes sampled on a 1.5 mm grid (a depth
+    image's regular sampling) with 0.3 mm noise, the merge lands within 10 % under its cap, in one
+    pass at the predicted voxel (the loop before took three on the simulated Kinect room)."""
+    import open3d as o3d
+
+    from peghole.perception.reconstruct import merge_views, voxel_for_cap
+
+    rng = np.random.default_rng(0)
+    g = np.arange(0.0, 0.9, 0.0015)
+    X, Y = np.meshgrid(g, g)
+    planes = []
+    for k, rv in enumerate(([0.3, -0.2, 0.1], [-0.5, 0.1, 0.4], [0.1, 0.7, -0.2])):
+        P = np.column_stack([X.ravel(), Y.ravel(), rng.normal(0, 0.0003, X.size)]) + [0, 0, 0.4 * k]
+        planes.append(P @ spatial.rotvec_to_matrix(np.array(rv)).T)
+    P = np.vstack(planes)  # 1.08 M points
+    cap = 300_000  # under a quarter of the points: the merge grids the union (its per-view path is not this one)
+    v = voxel_for_cap(P, 0.002, cap)
+    n = len(scan_guard.voxel_downsample(P, v))
+    assert 0.9 * cap < n <= cap, (v, n)
+    assert voxel_for_cap(P, 0.002, 10 * len(P)) == 0.002  # under the cap: the voxel asked for
+    clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q)) for Q in planes]
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        M, labels, v_merge = merge_views(clouds, [np.eye(4)] * 3, 0.002, cap)
+    assert 0.9 * cap < len(M) <= cap and v_merge == pytest.approx(v), (len(M), v_merge, v)
+    assert sorted(set(labels.tolist())) == [0, 1, 2]
+    assert any("merged at" in str(x.message) for x in w)
+
+
 def test_pair_inconsistency_is_in_units_of_the_relative_pose_accuracy():
     """A pair whose ICP result moves its views by 3 mm (about x) or by 1 deg from the robot's
     relative pose is 3 / (√2 · 5) or 1 / (√2 · 1) of the stated 5 mm / 1 deg per view."""

@@ -219,20 +219,62 @@ def pose_inconsistency(T_in: list[np.ndarray], T_out: list[np.ndarray], cfg: Rec
     return worst
 
 
+def voxel_for_cap(points: np.ndarray, voxel: float, max_points: int, fill: float = 0.97) -> float:
+    """A voxel (≥ ``voxel``) whose grid holds about ``fill`` × ``max_points`` cells, found on an eighth
+    of space: the points of one in eight blocks of 64 voxels (a hash of the block index), whose
+    cell count at a voxel, scaled by the share of points they hold, predicts the whole cloud's
+    (cells add up over space; a random eighth of the *points* would thin the sampling and count
+    wrong). A secant on log count against log voxel, a few tries on ~1/8 of the points."""
+    from peghole.perception.scan_guard import voxel_downsample
+
+    P = np.asarray(points, dtype=np.float64)
+    block = np.floor((P - P.min(0)) / (64.0 * voxel)).astype(np.int64)
+    pick = ((block[:, 0] * 73856093) ^ (block[:, 1] * 19349663) ^ (block[:, 2] * 83492791)) % 8 == 0
+    if pick.sum() < 1000:
+        return voxel
+    sub, scale = P[pick], len(P) / float(pick.sum())
+    target = fill * max_points
+
+    def count(v: float) -> float:
+        return scale * len(voxel_downsample(sub, v))
+
+    v0, n0 = voxel, count(voxel)
+    if n0 <= target:
+        return voxel
+    v1 = v0 * (n0 / target) ** 0.5  # a surface's cells go as 1 / voxel²: the first step
+    for _ in range(6):
+        n1 = count(v1)
+        if abs(n1 - target) < 0.01 * target or n1 == n0:
+            break
+        a = np.clip(np.log(n0 / n1) / np.log(v1 / v0), 0.3, 3.0)  # the measured exponent
+        v0, n0, v1 = v1, n1, v1 * (n1 / target) ** (1.0 / a)
+    return float(max(voxel, v1))
+
+
 def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, max_points: int):
     """The views in the base frame on one voxel grid: each view downsampled first (so the union
     never holds every raw point), the grid coarsened until at most ``max_points`` remain (a
-    warning). Returns ((N, 3) points, (N,) the view each point came from, the voxel used)."""
+    warning; the voxel first chosen on an eighth of space, ``voxel_for_cap``, so a cloud over the
+    cap is usually merged in one pass). Returns ((N, 3) points, (N,) the view each point came
+    from, the voxel used)."""
     from peghole.perception.scan_guard import voxel_downsample, warn
 
     v = voxel_m
     per_view = sum(len(c.points) for c in clouds_cam) > 4 * max_points  # else the union, as the seed does
+    union = None if per_view else [spatial.apply(T, np.asarray(c.points)) for c, T in zip(clouds_cam, T_base_cam)]
+    labels_union = None if per_view else np.concatenate([np.full(len(p), i) for i, p in enumerate(union)])
+    if union is not None:
+        union = np.vstack(union)
+        if len(union) > max_points:
+            v = voxel_for_cap(union, voxel_m, max_points)
     tried: list[tuple[float, int]] = []
     while True:
-        parts = [spatial.apply(T, voxel_downsample(np.asarray(c.points), v) if per_view else np.asarray(c.points))
-                 for c, T in zip(clouds_cam, T_base_cam)]
-        labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
-        P, labels = voxel_downsample(np.vstack(parts), v, labels)
+        if union is not None:
+            P, labels = voxel_downsample(union, v, labels_union)
+        else:
+            parts = [spatial.apply(T, voxel_downsample(np.asarray(c.points), v)) for c, T in zip(clouds_cam, T_base_cam)]
+            labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+            P, labels = voxel_downsample(np.vstack(parts), v, labels)
         if len(P) <= max_points:
             break
         tried.append((v, len(P)))
