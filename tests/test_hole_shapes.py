@@ -276,6 +276,8 @@ def test_the_cycle_localizes_and_inserts_a_square_hole():
     assert holes["h1"]["inserted"] and holes["h1"]["depth_mm"] > 10.0, holes["h1"]
     assert holes["h2"]["inserted"], holes["h2"]
     assert holes["h1"]["error_mm"] < 3.0
+    assert 0.0 <= holes["h1"]["yaw_error_deg"] < 2.0, holes["h1"]  # the square's yaw, reported per hole
+    assert holes["h2"]["yaw_error_deg"] is None  # the round one has none
 
 
 @pytest.mark.slow
@@ -311,3 +313,17 @@ def test_a_10deg_yaw_and_05mm_error_found_by_the_stated_yaw_sigma():
     stated = run_insert(InsertJob.model_validate(base | {"position_sigma_m": 0.0002, "yaw_sigma_deg": 4.0}))
     assert stated.success and stated.depth_mm > 10.0, stated.failure_reason
     assert stated.search_s > 1.0  # not the first sweep: a station's
+
+
+@pytest.mark.parametrize("shape,size,turn_deg,expected", [("square", (0.01, 0.01), 3.0, 3.0), ("square", (0.01, 0.01), 93.0, 3.0),
+                                                          ("rect", (0.014, 0.008), -178.0, 2.0), ("rect", (0.014, 0.008), 91.0, 89.0)])
+def test_the_cycle_reports_a_shaped_holes_yaw_error_within_its_symmetry(shape, size, turn_deg, expected):
+    """The cycle's per-hole yaw error: the estimate's w side against the nearest equivalent true
+    one (a square repeats every 90°, a rectangle every 180°); a round hole has none (nan)."""
+    from peghole.cell.cycle import yaw_error_deg
+
+    true = Hole.prismatic("h", [0.5, 0.0, 0.1], Z, size, 0.01, x_axis=_yawed(0))
+    est = true.turned(np.radians(turn_deg))
+    assert yaw_error_deg(est, true) == pytest.approx(expected, abs=1e-9)
+    round_hole = Hole("r", center=np.zeros(3), axis=np.array([0.0, 0.0, 1.0]), diameter=0.01, depth=0.01)
+    assert np.isnan(yaw_error_deg(round_hole, round_hole))

@@ -34,6 +34,7 @@ def arm_record(result) -> dict:
     holes = [hole_result(h["name"], h["inserted"], localized=h["localized"], inserted=h["inserted"],
                          error_mm=h["error_mm"], plane_error_mm=h["plane_error_mm"],
                          axis_error_deg=h["axis_error_deg"], search_s=h["search_s"],
+                         yaw_error_deg=json_number(h["yaw_error_deg"]),
                          failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
                          peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"],
                          center_m=h["center_m"], axis=h["axis"], sigma_mm=json_number(h.get("sigma_mm")))

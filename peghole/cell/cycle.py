@@ -33,6 +33,7 @@ from peghole.cell.cycle_config import CycleJob, HandEyeBelief
 from peghole.cell.cycle_nbv import AMBIGUOUS, needs_view, resolve
 from peghole.cell.report import json_number
 from peghole.control.motion import ik, ik_any
+from peghole.control.search import yaw_match
 from peghole.errors import PegholeError, RobotError
 
 #: independent random streams of one cycle, by purpose
@@ -47,6 +48,7 @@ class HoleOutcome:
     error_mm: float = float("nan")  # 3D distance of the estimated entry centre from the true one
     plane_error_mm: float = float("nan")  # its part in the hole's entry plane
     axis_error_deg: float = float("nan")
+    yaw_error_deg: float = float("nan")  # a square/rect/keyed hole: its estimated yaw about the axis (within the symmetry)
     sigma_mm: float = float("nan")  # the estimate's stated uncertainty, per axis in the entry plane
     source: str = ""  # rim (measured) / cad (transferred) / not_covered
     search_s: float = float("nan")
@@ -99,7 +101,8 @@ class CycleResult:
             "inserted": sum(h.inserted for h in self.holes), "holes_total": len(self.holes),
             "holes": [{"name": h.name, "inserted": h.inserted, "localized": h.localized,
                        "error_mm": num(h.error_mm), "plane_error_mm": num(h.plane_error_mm),
-                       "axis_error_deg": num(h.axis_error_deg), "sigma_mm": num(h.sigma_mm), "source": h.source,
+                       "axis_error_deg": num(h.axis_error_deg), "yaw_error_deg": num(h.yaw_error_deg),
+                       "sigma_mm": num(h.sigma_mm), "source": h.source,
                        "search_s": num(h.search_s), "depth_mm": num(h.depth_mm),
                        "peak_force_n": num(h.peak_force_n), "peak_true_force_n": num(h.peak_true_force_n),
                        "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
@@ -369,6 +372,15 @@ def _score(out: HoleOutcome, est, true_hole: Hole) -> None:
     out.error_mm = float(np.linalg.norm(d) * 1e3)
     out.plane_error_mm = float(np.linalg.norm(d - (d @ true_hole.axis) * true_hole.axis) * 1e3)
     out.axis_error_deg = float(np.degrees(spatial.angle_between(est.hole.axis, true_hole.axis)))
+    out.yaw_error_deg = yaw_error_deg(est.hole, true_hole)
+
+
+def yaw_error_deg(est: Hole, true_hole: Hole) -> float:
+    """How far a shaped hole's estimated w side (``x_axis``) is turned about the true axis from
+    the nearest equivalent true one under the opening's symmetry (deg, ≥ 0; nan for a round hole)."""
+    if not true_hole.symmetry or est.x_axis is None or true_hole.x_axis is None:
+        return float("nan")
+    return abs(float(np.degrees(yaw_match(est.x_axis, true_hole.x_axis, true_hole.axis, true_hole.symmetry))))
 
 
 def _lift(arm, height: float) -> np.ndarray:

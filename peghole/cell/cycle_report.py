@@ -109,15 +109,17 @@ def print_summary(result: CycleResult, console) -> None:
 
     m = result.metrics()
     t = Table(title=f"{result.workpiece.name}, seed {result.job.seed}: {m['inserted']}/{m['holes_total']} inserted")
-    for col in ("hole", "position error (mm)", "axis error (°)", "search (s)", "inserted", "why not"):
+    shaped = any(h["yaw_error_deg"] is not None for h in m["holes"])  # a yaw column where a hole has a yaw
+    for col in ("hole", "position error (mm)", "axis error (°)", *(("yaw error (°)",) if shaped else ()),
+                "search (s)", "inserted", "why not"):
         t.add_column(col)
 
     def f(x, d=2):
         return "—" if x is None else f"{x:.{d}f}"
 
     for h in m["holes"]:
-        t.add_row(h["name"], f(h["error_mm"]), f(h["axis_error_deg"]), f(h["search_s"]),
-                  "yes" if h["inserted"] else "no", h["failure_reason"] or "")
+        t.add_row(h["name"], f(h["error_mm"]), f(h["axis_error_deg"]), *((f(h["yaw_error_deg"]),) if shaped else ()),
+                  f(h["search_s"]), "yes" if h["inserted"] else "no", h["failure_reason"] or "")
     console.print(t)
     tl = Table(title=f"timeline: robot {m['timings_s']['robot_total']:.1f} s, "
                      f"compute {m['timings_s']['compute'].get('total', 0.0):.1f} s wall")
