@@ -293,40 +293,67 @@ def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, 
 
 class _Pyramids:
     """Every view's ICP pyramid (``prepare_view``), each built when a pair first needs it (so an
-    alignment given up after its first pairs has not prepared every view)."""
+    alignment given up after its first pairs has not prepared every view); indexable like the
+    list of pyramids, safe to share between the pair threads."""
 
     def __init__(self, clouds_cam: list, cfg: ReconstructConfig) -> None:
+        import threading
+
         self.clouds, self.cfg = clouds_cam, cfg
         self.views: list = [None] * len(clouds_cam)
-        self.seconds = 0.0
+        self._locks = [threading.Lock() for _ in clouds_cam]
+        self._seconds = [0.0] * len(clouds_cam)
 
-    def ensure(self, indices) -> list:
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def __getitem__(self, i: int) -> list:
         import time
 
-        t0 = time.perf_counter()
+        with self._locks[i]:
+            if self.views[i] is None:
+                t0 = time.perf_counter()
+                self.views[i] = prepare_view(self.clouds[i], self.cfg)
+                self._seconds[i] = time.perf_counter() - t0
+        return self.views[i]
+
+    @property
+    def seconds(self) -> float:
+        return float(sum(self._seconds))
+
+    def ensure(self, indices) -> list:
+        """These views prepared (in ``cfg.workers`` threads); returns the list of pyramids."""
         missing = [i for i in sorted(set(indices)) if self.views[i] is None]
-        for i, v in zip(missing, prepare_views([self.clouds[i] for i in missing], self.cfg) if missing else []):
-            self.views[i] = v
-        self.seconds += time.perf_counter() - t0
+        workers = min(self.cfg.workers or os.cpu_count() or 1, len(missing))
+        if workers <= 1:
+            for i in missing:
+                self[i]
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                list(pool.map(self.__getitem__, missing))
         return self.views
 
 
 def _checked_odometry(pyr: _Pyramids, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig,
                       stop_above: float, done: list[PairResult] | None = None) -> tuple[list[PairResult], float, bool]:
-    """The odometry pairs a core's worth at a time (after ``done``), stopped once a pair's
-    ``pair_inconsistency`` exceeds ``stop_above``: (pairs, the worst inconsistency, all registered)."""
-    n = len(pyr.views)
+    """The odometry pairs after ``done``, in ``cfg.workers`` threads, each view prepared when its
+    first pair runs; read in order and stopped at the first whose ``pair_inconsistency`` exceeds
+    ``stop_above`` (the pairs not yet started are dropped): (pairs, the worst inconsistency, all
+    registered)."""
+    n = len(pyr)
     pairs = list(done or [])
     worst = pair_inconsistency(pairs, T_base_cam_robot, cfg)
-    batch = max(2, cfg.workers or os.cpu_count() or 1)
-    for s in range(len(pairs), n - 1, batch):
-        idx = list(range(s, min(s + batch, n - 1)))
-        views = pyr.ensure(idx + [idx[-1] + 1])
-        new = _run_pairs([(i, i + 1, views, T_base_cam_robot, cfg) for i in idx], cfg)
-        pairs += new
-        worst = max(worst, pair_inconsistency(new, T_base_cam_robot, cfg))
-        if worst > stop_above:
-            return pairs, worst, len(pairs) == n - 1
+    workers = max(1, min(cfg.workers or os.cpu_count() or 1, n - 1 - len(pairs)))
+    with ThreadPoolExecutor(workers) as pool:
+        futures = [pool.submit(register_pair, i, i + 1, pyr, T_base_cam_robot, cfg) for i in range(len(pairs), n - 1)]
+        for f in futures:
+            p = f.result()
+            pairs.append(p)
+            worst = max(worst, pair_inconsistency([p], T_base_cam_robot, cfg))
+            if worst > stop_above:
+                for g in futures:
+                    g.cancel()
+                return pairs, worst, len(pairs) == n - 1
     return pairs, worst, True
 
 
@@ -372,12 +399,14 @@ def reconstruct(clouds_cam: list, T_base_cam_robot: list[np.ndarray], cfg: Recon
                  f"with the nearer {near_fraction:.0%} of each view {worst_near:.1f} x"
                  + ("; that alignment is kept" if keep_near else "; the first is kept") + _choose_hint())
             if keep_near:
-                t["prepare_every_point"] = pyr.seconds
+                t["prepare_every_point_summed"] = pyr.seconds
                 pyr, odometry, cfg = near, odometry_near, near_cfg
     views = pyr.ensure(range(n))
     results = _in_pair_order(odometry + register_loops(views, T_base_cam_robot, cfg, odometry), cfg)
-    t["prepare"] = pyr.seconds
-    t["pairs"] = time.perf_counter() - t0 - pyr.seconds - t.get("prepare_every_point", 0.0)
+    # wall time of the views' pyramids and the pairs together (a checked alignment builds each
+    # pyramid when its first pair runs); the pyramids' own time summed over the threads beside it
+    t["views_and_pairs"] = time.perf_counter() - t0
+    t["prepare_summed"] = pyr.seconds
     t0 = time.perf_counter()
     T_opt, edges, kept = optimise_graph(results, T_base_cam_robot, cfg)
     t["graph"] = time.perf_counter() - t0
