@@ -70,6 +70,31 @@ def test_reconstruction_aligns_views(panel, panel_scan):
 
 
 @pytest.mark.slow
+def test_a_view_that_overlaps_no_neighbour_keeps_the_robots_pose(panel, panel_scan):
+    """A view whose cloud shares nothing with its neighbours (moved 1 m off in its own frame): with
+    every view tied to the robot's pose the pair is left out with a warning and that view keeps
+    its input pose to within the robot's stated accuracy; the seed's anchoring on view 0 alone has
+    nothing to hold it and refuses."""
+    import open3d as o3d
+
+    from peghole.perception.scan_guard import ScanWarning
+
+    job, scan = panel_scan
+    region = part_region(panel, scan.T_base_part_nominal, 0.15, 0.03, 0.0)
+    clouds = [preprocess_view(v, region, 0.0, job.perception.preprocess, i) for i, v in enumerate(scan.views)]
+    k = len(clouds) // 2
+    clouds[k] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(clouds[k].points) + [1.0, 0.0, 0.0]))
+    T_in = [v.T_base_cam for v in scan.views]
+    with pytest.warns(ScanWarning, match="do not overlap"):
+        rec = reconstruct(clouds, T_in, job.perception.reconstruct)
+    dt, dr = spatial.pose_error(rec.T_base_cam[k], T_in[k])
+    cfg = job.perception.reconstruct
+    assert dt < 3 * cfg.robot_sigma_m and np.degrees(dr) < 3 * cfg.robot_sigma_deg, (dt, np.degrees(dr))
+    with pytest.raises(RegistrationError, match="do not overlap"):
+        reconstruct(clouds, T_in, ReconstructConfig(anchor="view0"))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("workpiece,seed", [("panel", 1), ("panel", 2), ("plate", 1)])
 def test_localization_finds_every_hole(request, workpiece, seed):
     wp = request.getfixturevalue(workpiece)

@@ -445,14 +445,22 @@ def optimise_graph(results: list[PairResult], T_base_cam_robot: list[np.ndarray]
     graph = reg.PoseGraph()
     for T in T_base_cam_robot:  # nodes map camera -> base, initialised at the robot's poses
         graph.nodes.append(reg.PoseGraphNode(np.asarray(T)))
+    from peghole.perception.scan_guard import warn
+
     edges, kept = [], []
     for p in results:
         odometry = p.source - p.target == 1
         if not odometry and p.fitness < cfg.min_overlap:
             continue
         if odometry and p.fitness < 0.1:
-            raise RegistrationError(f"views {p.target} and {p.source} do not overlap (ICP fitness {p.fitness:.2f}); "
-                                    "plan the scan with more overlap between consecutive views")
+            if cfg.anchor != "robot_prior":  # the chain of views would break: nothing ties them together
+                raise RegistrationError(f"views {p.target} and {p.source} do not overlap (ICP fitness "
+                                        f"{p.fitness:.2f}); plan the scan with more overlap between consecutive views")
+            # every view is tied to the robot's pose: the pair is left out, the views keep what
+            # their other pairs and the robot say (a small part seen from a few views: zoo:insert:0)
+            warn(f"views {p.target} and {p.source} do not overlap (ICP fitness {p.fitness:.2f}): that pair is left "
+                 "out, the views rest on their other pairs and the robot's poses")
+            continue
         graph.edges.append(reg.PoseGraphEdge(p.source, p.target, p.T, edge_information(p, cfg), uncertain=not odometry))
         edges.append((p.source, p.target, p.fitness, p.rmse))
         kept.append(p)
