@@ -2,6 +2,8 @@
 nominal placement, on the same seeds.
 
     .venv/bin/python benchmarks/cycle_anywhere.py --trials 10 --workers 2 [--full] [--json F]
+    .venv/bin/python benchmarks/cycle_anywhere.py --parts zoo:insert:0 --placements anywhere --distractors 2 \
+        --full --trials 10                                        # the near-symmetric insert beside 2 objects (#16)
 
 Rows, each ``--trials`` cycles (seeds 0..trials-1): ``plate`` and the near-symmetric
 ``pocket_block`` (peghole.cad.pocket_block: the half turn looks the same from above), each at
@@ -71,7 +73,9 @@ def main() -> int:
     ap.add_argument("--full", action="store_true", help="the cell's default scan (8 views, 640 x 480)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--parts", nargs="+", default=["plate", "pocket_block"], choices=["plate", "pocket_block"])
+    ap.add_argument("--parts", nargs="+", default=["plate", "pocket_block"], choices=["plate", "pocket_block", "zoo:insert:0"])
+    ap.add_argument("--distractors", type=int, default=0,
+                    help="placement anywhere: this many other objects on the table in every trial")
     ap.add_argument("--placements", nargs="+", default=["nominal", "anywhere"], choices=["nominal", "anywhere"])
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="peghole-cycle-anywhere-"))
@@ -80,11 +84,12 @@ def main() -> int:
     reduced = {} if a.full else {"scan": {"n_views": 4}, "camera": {"width": 320, "height": 240},
                                  "perception": {"localize": {"ransac_iterations": 20000}}}
     rows, t0 = [], time.perf_counter()
-    for name, wp in (("plate", "plate"), ("pocket_block", part)):
+    for name, wp in (("plate", "plate"), ("pocket_block", part), ("zoo:insert:0", "zoo:insert:0")):
         if name not in a.parts:
             continue
         for placement in a.placements:
-            trial = reduced | {"scene": {"workpiece": wp, "placement": placement}}
+            trial = reduced | {"scene": {"workpiece": wp, "placement": placement,
+                                         "distractors": a.distractors if placement == "anywhere" else 0}}
             cfg = CampaignConfig(kind="arm", trials=a.trials, seed=0, trial=trial)
             t = time.perf_counter()
             records = run_campaign(cfg, out / f"{name}-{placement}", workers=a.workers)
@@ -98,7 +103,8 @@ def main() -> int:
               f"{r['not_found']:>10} {r['inserted']:>4}/{r['holes']:<4} {e:>23} {r['gross']:>7}")
     print("(nominal: the prior-based localization, the baseline; anywhere: no prior, next-best view when ambiguous)")
     report = info | {"wall_s": round(time.perf_counter() - t0, 1), "loadavg_end": os.getloadavg(),
-                     "reduced": not a.full, "trials": a.trials, "rows": rows}
+                     "reduced": not a.full, "trials": a.trials, "distractors": a.distractors,
+                     "rows": rows}
     if a.json:
         a.json.write_text(json.dumps(report, indent=2))
     return 0
