@@ -73,7 +73,8 @@ def main() -> int:
     ap.add_argument("--full", action="store_true", help="the cell's default scan (8 views, 640 x 480)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--parts", nargs="+", default=["plate", "pocket_block"], choices=["plate", "pocket_block", "zoo:insert:0"])
+    ap.add_argument("--parts", nargs="+", default=["plate", "pocket_block"],
+                    choices=["plate", "pocket_block", "zoo:insert:0"])
     ap.add_argument("--distractors", type=int, default=0,
                     help="placement anywhere: this many other objects on the table in every trial")
     ap.add_argument("--placements", nargs="+", default=["nominal", "anywhere"], choices=["nominal", "anywhere"])

@@ -118,7 +118,8 @@ def odometry_moves(rep: dict) -> dict:
     """How far the kept alignment's odometry pairs' ICP moved them from the input's relative poses."""
     odo = [p for p in rep["pairs"] if p["source"] == p["target"] + 1]
     mm, deg = np.array([p["input_move_mm"] for p in odo]), np.array([p["input_move_deg"] for p in odo])
-    return {"mean_mm": float(mm.mean()), "max_mm": float(mm.max()), "mean_deg": float(deg.mean()), "max_deg": float(deg.max())}
+    return {"mean_mm": float(mm.mean()), "max_mm": float(mm.max()), "mean_deg": float(deg.mean()),
+            "max_deg": float(deg.max())}
 
 
 def bench_real(args) -> list[dict]:

@@ -315,9 +315,9 @@ def test_a_10deg_yaw_and_05mm_error_found_by_the_stated_yaw_sigma():
     assert stated.search_s > 1.0  # not the first sweep: a station's
 
 
-@pytest.mark.parametrize("shape,size,turn_deg,expected", [("square", (0.01, 0.01), 3.0, 3.0), ("square", (0.01, 0.01), 93.0, 3.0),
-                                                          ("rect", (0.014, 0.008), -178.0, 2.0), ("rect", (0.014, 0.008), 91.0, 89.0)])
-def test_the_cycle_reports_a_shaped_holes_yaw_error_within_its_symmetry(shape, size, turn_deg, expected):
+@pytest.mark.parametrize("size,turn_deg,expected", [((0.01, 0.01), 3.0, 3.0), ((0.01, 0.01), 93.0, 3.0),
+                                                     ((0.014, 0.008), -178.0, 2.0), ((0.014, 0.008), 91.0, 89.0)])
+def test_the_cycle_reports_a_shaped_holes_yaw_error_within_its_symmetry(size, turn_deg, expected):
     """The cycle's per-hole yaw error: the estimate's w side against the nearest equivalent true
     one (a square repeats every 90°, a rectangle every 180°); a round hole has none (nan)."""
     from peghole.cell.cycle import yaw_error_deg

@@ -48,7 +48,7 @@ class HoleOutcome:
     error_mm: float = float("nan")  # 3D distance of the estimated entry centre from the true one
     plane_error_mm: float = float("nan")  # its part in the hole's entry plane
     axis_error_deg: float = float("nan")
-    yaw_error_deg: float = float("nan")  # a square/rect/keyed hole: its estimated yaw about the axis (within the symmetry)
+    yaw_error_deg: float = float("nan")  # a square/rect/keyed hole: its yaw about the axis, within the symmetry
     sigma_mm: float = float("nan")  # the estimate's stated uncertainty, per axis in the entry plane
     source: str = ""  # rim (measured) / cad (transferred) / not_covered
     search_s: float = float("nan")

@@ -39,9 +39,10 @@ class ReconstructJob(BaseModel):
     # poses (an alignment that moves a pair of views or a view by more than 3 x the stated
     # accuracy is redone on each view's nearer half: far, noisy points made ICP slide, as on the
     # simulated Kinect room, 82-171 mm from 5 mm input; peghole.perception.reconstruct), a fine
-    # voxel coarsened per view to the budget of 10k points, wide-to-fine ICP passes, loop closures up to 6 views apart started from the chained
-    # odometry, each pair weighted by its measured information, the input poses trusted to 5 mm /
-    # 1 deg (benchmarks/recorded.py measures this default on a simulated Kinect room and workcell).
+    # voxel coarsened per view to the budget of 10k points, wide-to-fine ICP passes, loop closures
+    # up to 6 views apart started from the chained odometry, each pair weighted by its measured
+    # information, the input poses trusted to 5 mm / 1 deg (benchmarks/recorded.py measures this
+    # default on a simulated Kinect room and workcell).
     reconstruct: ReconstructConfig = ReconstructConfig(
         voxel_m=0.005, normal_radius_m=0.015, icp_max_corr_m=(0.1, 0.04, 0.015), icp_max_points=10_000,
         loop_closure_gap=6, loop_closure_init="odometry", edge_weight="measured",

@@ -138,8 +138,9 @@ def near_symmetries(workpiece: Workpiece, spacing: float, min_overlap: float = 0
 def _ran_off(T_start: np.ndarray, T_end: np.ndarray, model, max_move_m: float) -> bool:
     """Did an ICP move the model's centroid (T_part_base each) by more than ``max_move_m``? A start
     on an object's centroid is within the part's size of the truth, so a longer step is divergence."""
-    c = np.asarray(model.points).mean(0)
-    return float(np.linalg.norm(spatial.apply(spatial.invert(T_end), c[None]) - spatial.apply(spatial.invert(T_start), c[None]))) > max_move_m
+    c = np.asarray(model.points).mean(0)[None]
+    moved = spatial.apply(spatial.invert(T_end), c) - spatial.apply(spatial.invert(T_start), c)
+    return float(np.linalg.norm(moved)) > max_move_m
 
 
 def _icp_point_to_point(source, target, T_init: np.ndarray, max_corr_m: tuple[float, ...], iterations: int):

@@ -121,15 +121,6 @@ def prepare_view(pcd, cfg: ReconstructConfig) -> list:
     return out
 
 
-def prepare_views(clouds_cam: list, cfg: ReconstructConfig) -> list[list]:
-    """Every view's ICP pyramid (``prepare_view``), views in parallel threads."""
-    workers = min(cfg.workers or os.cpu_count() or 1, len(clouds_cam))
-    if workers <= 1:
-        return [prepare_view(p, cfg) for p in clouds_cam]
-    with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(lambda p: prepare_view(p, cfg), clouds_cam))
-
-
 def view_pairs(n: int, gap: int) -> list[tuple[int, int]]:
     """(target i, source j) for j = i + 1 .. i + gap: odometry and loop-closure pairs."""
     return [(i, i + k) for i in range(n) for k in range(1, gap + 1) if i + k < n]
@@ -205,7 +196,8 @@ def pair_inconsistency(pairs: list[PairResult], T_base_cam_robot: list[np.ndarra
     for p in pairs:
         T_rel = spatial.invert(T_base_cam_robot[p.target]) @ T_base_cam_robot[p.source]
         dt, dr = spatial.pose_error(p.T, T_rel)
-        worst = max(worst, dt / (np.sqrt(2) * cfg.robot_sigma_m), float(np.degrees(dr)) / (np.sqrt(2) * cfg.robot_sigma_deg))
+        s = np.sqrt(2.0)
+        worst = max(worst, dt / (s * cfg.robot_sigma_m), float(np.degrees(dr)) / (s * cfg.robot_sigma_deg))
     return worst
 
 
@@ -272,7 +264,8 @@ def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, 
         if union is not None:
             P, labels = voxel_downsample(union, v, labels_union)
         else:
-            parts = [spatial.apply(T, voxel_downsample(np.asarray(c.points), v)) for c, T in zip(clouds_cam, T_base_cam)]
+            parts = [spatial.apply(T, voxel_downsample(np.asarray(c.points), v))
+                     for c, T in zip(clouds_cam, T_base_cam)]
             labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
             P, labels = voxel_downsample(np.vstack(parts), v, labels)
         if len(P) <= max_points:
@@ -440,13 +433,13 @@ def optimise_graph(results: list[PairResult], T_base_cam_robot: list[np.ndarray]
     (refined camera poses, the kept edges (source, target, fitness, rmse), the kept pairs)."""
     import open3d as o3d
 
+    from peghole.perception.scan_guard import warn
+
     reg = o3d.pipelines.registration
     n = len(T_base_cam_robot)
     graph = reg.PoseGraph()
     for T in T_base_cam_robot:  # nodes map camera -> base, initialised at the robot's poses
         graph.nodes.append(reg.PoseGraphNode(np.asarray(T)))
-    from peghole.perception.scan_guard import warn
-
     edges, kept = [], []
     for p in results:
         odometry = p.source - p.target == 1
@@ -511,7 +504,8 @@ def edge_residuals(rec: Reconstruction, T_base_cam_input: list[np.ndarray] | Non
         T_rel = spatial.invert(rec.T_base_cam[p.target]) @ rec.T_base_cam[p.source]
         dt, dr = spatial.pose_error(T_rel, p.T)
         row = {"source": p.source, "target": p.target, "fitness": p.fitness, "rmse_mm": p.rmse * 1e3,
-               "correspondences": p.correspondences, "disagreement_mm": dt * 1e3, "disagreement_deg": float(np.degrees(dr))}
+               "correspondences": p.correspondences, "disagreement_mm": dt * 1e3,
+               "disagreement_deg": float(np.degrees(dr))}
         if T_base_cam_input is not None:
             mt, mr = spatial.pose_error(spatial.invert(T_base_cam_input[p.target]) @ T_base_cam_input[p.source], p.T)
             row |= {"input_move_mm": mt * 1e3, "input_move_deg": float(np.degrees(mr))}
