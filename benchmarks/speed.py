@@ -187,6 +187,13 @@ def loop_vs_bare_mujoco(seed: int) -> dict:
     from peghole.sim.workcell import Workcell
 
     job = InsertJob(seed=seed, start="above", record=False)
+    try:  # the compiled kernels load (or compile, on a cold cache) at their first call: once per process, apart
+        from peghole.control.kernels import warm_up
+    except ImportError:  # a tree without them
+        warm_up = None
+    with Clock() as warm:
+        if warm_up is not None:
+            warm_up()
     tape = ControlTape()
     Workcell.step_hooks.append(tape)
     try:
@@ -204,6 +211,7 @@ def loop_vs_bare_mujoco(seed: int) -> dict:
         "bare_us_per_step_wall": bare.wall / (n - 1) * 1e6, "bare_us_per_step_cpu": bare.cpu / (n - 1) * 1e6,
         "replay_max_qpos_diff": float(np.abs(q_end - tape.final_qpos).max()),
         "real_time_factor_cpu": res.sim_s / res.cpu_s,
+        "kernels_first_call_wall_s": warm.wall, "kernels_first_call_cpu_s": warm.cpu,
     }
     out["ratio_wall"] = out["loop_us_per_step_wall"] / out["bare_us_per_step_wall"]
     out["ratio_cpu"] = out["loop_us_per_step_cpu"] / out["bare_us_per_step_cpu"]
@@ -236,7 +244,8 @@ def main(argv=None) -> int:
               f"{lp['loop_us_per_step_cpu']:.0f} us CPU / {lp['loop_us_per_step_wall']:.0f} us wall per step, "
               f"bare mj_step {lp['bare_us_per_step_cpu']:.0f} us CPU / {lp['bare_us_per_step_wall']:.0f} us wall: "
               f"{lp['ratio_cpu']:.2f}x CPU, {lp['ratio_wall']:.2f}x wall (target 2x); "
-              f"replay ends {lp['replay_max_qpos_diff']:.1e} rad from the run")
+              f"replay ends {lp['replay_max_qpos_diff']:.1e} rad from the run; kernels' first calls (numba's cache "
+              f"or a compile, once per process, not in the loop's time) {lp['kernels_first_call_cpu_s']:.2f} s CPU")
     report |= {"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0,
                "load_average_end": load_average(), "peak_rss_mb": peak_rss_mb()}
     print(f"total {report['cpu_s']:.1f} s CPU / {report['wall_s']:.1f} s wall, peak RSS {report['peak_rss_mb']:.0f} MB, "

@@ -84,6 +84,7 @@ class AdmittanceFilter:
         B = np.vstack([np.zeros((6, 6)), Minv])
         E = expm(np.block([[A, B], [np.zeros((6, 18))]]) * self.dt)
         self._Ad, self._Bd = E[:12, :12], E[:12, 12:]
+        self._Ad_c, self._Bd_c = np.ascontiguousarray(self._Ad), np.ascontiguousarray(self._Bd)  # the kernels'
         self.reset()
 
     def reset(self) -> None:

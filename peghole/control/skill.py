@@ -46,7 +46,8 @@ from peghole.control.admittance import AdmittanceFilter
 from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, PostureTask, joint_velocity_bounds,
                                   solve_clik)
 from peghole.control.linalg import solve
-from peghole.control.observer import MomentumObserver, _wrench, normal_force, wrench_from_torque  # noqa: F401
+from peghole.control.observer import (MAX_BRIDGED_PERIODS, MomentumObserver, _wrench, normal_force,  # noqa: F401
+                                      wrench_from_torque)
 from peghole.control.search import lissajous, spiral, yaw_match, yaw_oscillation
 from peghole.control.search_plan import spiral_path_m
 from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertConfig, LimitsConfig,  # noqa: F401
@@ -56,6 +57,11 @@ from peghole.errors import ControlError
 from peghole.robots.interface import RobotInterface
 from peghole.robots.model import RobotModel, check_joint_vector
 from peghole.spatial import so3_exp, so3_log
+
+try:  # the compiled loop (numba, a core dependency); without it the numpy code below runs, the same bits
+    from peghole.control import kernels
+except ImportError:  # pragma: no cover - an install without numba
+    kernels = None
 
 
 # --- results ------------------------------------------------------------------------------------------
@@ -166,6 +172,21 @@ class InsertionSkill:
         self.R_search: np.ndarray | None = None  # the desired orientation at the end of the search
         kin = getattr(model, "kinematics", None)  # one pass for fk and J where the model offers it
         self._kinematics = (lambda q: kin(q, "tool")) if kin is not None else self._kinematics_generic
+        # the 1 kHz loop's hot path (``use_kernels``, on by default): per period one model call,
+        # one compiled kernel (``control.kernels``, the same bits as the numpy code beside it),
+        # the robot's command and step; the inputs were checked at the edges (``run``, the
+        # robot's ``command``), so the model is asked without re-checking them
+        self.use_kernels = kernels is not None
+        raw_kin = getattr(model, "kinematics_unchecked", None)
+        self._kinematics_raw = (lambda q: raw_kin(q, "tool")) if raw_kin is not None else self._kinematics
+        self._dynamics_raw = getattr(model, "dynamics_unchecked", None) or self._dynamics_generic
+        self.v_tip = np.zeros(3)
+        self._zeros3, self._zeros6 = np.zeros(3), np.zeros(6)
+        self._T_ref, self._twist_ref = np.eye(4), np.zeros(6)
+        self._dq_r, self._dq_ff = np.zeros(model.nq), np.zeros(model.nq)
+        self._clik_K = np.asarray(self.cfg.clik.K, dtype=np.float64)
+        self._damping2_4 = 1e-3**2 * np.eye(4)  # solve_clik's λ² I for the 4 rows of eq. 17
+        self._no_plane = (np.eye(3), np.zeros(3), np.zeros(3))
         self._wrench_damping2 = 1e-3**2 * np.eye(6)  # wrench_from_torque's default λ², the same bits
         self._damping2 = 1e-6 * np.eye(6)  # λ² I of solve_clik's damped least squares (λ = 1e-3)
         self._pattern_table: np.ndarray | None = None
@@ -190,6 +211,16 @@ class InsertionSkill:
             self.periods_slipped += periods - 1
         self._t_robot = s.t
         self.t, self.q, self.dq = s.t - self._t_slipped, s.q, s.dq
+        if self.use_kernels:  # eq. 9 and eq. 12 in one kernel (kernels.observer_wrench)
+            obs = self.observer
+            M, C, g = self._dynamics_raw(s.q, s.dq)
+            self.T_tip, J = self._kinematics_raw(s.q)
+            self.f_abs, self.f_n = kernels.observer_wrench(
+                M, C, g, s.dq, s.tau_J, obs.F, obs.K, obs._p0, obs._integral, obs._r, obs._bias, obs.dt * periods,
+                periods > MAX_BRIDGED_PERIODS, J, self._wrench_damping2, self.n_hat, self.h, self.h_slow,
+                self._alpha, self.v_tip)
+            obs._history.append(obs._r.copy())
+            return
         tau_hat = self.observer._update(s.q, s.dq, s.tau_J, periods)  # checked at the edges: run(), command()
         self.T_tip, J = self._kinematics(s.q)
         self.h = _wrench(J, tau_hat, self._wrench_damping2)  # eq. 12 (wrench_from_torque, λ = 1e-3)
@@ -228,6 +259,20 @@ class InsertionSkill:
                               posture=PostureTask(self.q_posture, self.cfg.posture_gain))
             self._act(dq_r, dq_r)
             return
+        if self.use_kernels and not self.cfg.approach.through_admittance:  # kernels.free_step: solve_clik's bits
+            T_e, J = self._kinematics_raw(self.q_r)
+            lim = self.model.limits
+            res = kernels.free_step(T_e, J, self.n_hat, self.cfg.clik.k, p_target, v_target, self._clik_K, self.q_r,
+                                    self.q_posture, self.cfg.posture_gain, self._damping2_4, lim.q_min, lim.q_max,
+                                    lim.dq_max, self.dt, self._dq_r)
+            if res >= kernels.NEEDS_BOUNDED_SOLVE:  # a position limit binds (or the axis is reversed): the reference
+                tasks = [AlignmentTask(self.n_hat, self.cfg.clik.k), PositionTask(p_target, v_target, self._clik_K)]
+                dq_r = solve_clik(self.model, self.q_r, tasks, self.dt,
+                                  posture=PostureTask(self.q_posture, self.cfg.posture_gain))
+            else:
+                dq_r = self._dq_r
+            self._act(dq_r, dq_r)
+            return
         if self.cfg.approach.through_admittance:
             # eq. 17 as published: p_e,r and ṗ_e,r from eq. 13 around the planned point (peg-tip axes)
             T_d = np.eye(4)
@@ -245,6 +290,9 @@ class InsertionSkill:
         (``solve_clik`` with one ``PoseTask``, from one kinematics pass); when a joint limit
         would bind, ``solve_clik`` itself takes over. ``ceiling`` (m): the reference may rise at
         most this far above the surface plane (a knock on the rim must not launch the peg)."""
+        if self.use_kernels:
+            self._compliant_step_kernel(T_des, twist_des, ceiling, spin)
+            return
         T_ref = self.admittance.step(self.h, T_des, twist_des)
         twist_ref = self.admittance.twist_ref
         if ceiling is not None and self.plane is not None:
@@ -273,8 +321,37 @@ class InsertionSkill:
             dq_ff = spin_ff if dq_ff is None else dq_ff + spin_ff
         self._act(dq_r, dq_ff)
 
+    def _compliant_step_kernel(self, T_des: np.ndarray, twist_des: np.ndarray | None, ceiling: float | None,
+                               spin: np.ndarray | None) -> None:
+        """``_compliant_step``'s numpy code above as ``kernels.compliant_step`` (the same bits)."""
+        adm = self.admittance
+        tw = self._zeros6 if twist_des is None else twist_des
+        plane = self.plane
+        has_ceiling = ceiling is not None and plane is not None
+        E, origin, coef = (plane.E, plane.origin, plane.coef) if has_ceiling else self._no_plane
+        T_e, J = self._kinematics_raw(self.q_r)
+        lim = self.model.limits
+        res, ff = kernels.compliant_step(
+            self.h, T_des, tw, adm._s, adm._Ad_c, adm._Bd_c, has_ceiling, ceiling if has_ceiling else 0.0, E, origin,
+            coef, self.n_hat, T_e, J, self._damping2, self.pose_gain, self.q_r, lim.q_min, lim.q_max, lim.dq_max,
+            self.dt, twist_des is not None and self.cfg.planned_feedforward, self._zeros3 if spin is None else spin,
+            spin is not None, self._T_ref, self._twist_ref, self._dq_r, self._dq_ff)
+        adm._T_base_des, adm._twist_des, adm._T_phi_cache = T_des, tw, None  # its properties as after step()
+        if res == kernels.NEEDS_BOUNDED_SOLVE:  # a position limit binds: solve_clik's bounded least squares
+            dq_r = solve_clik(self.model, self.q_r, [PoseTask(self._T_ref.copy(), self._twist_ref.copy(),
+                                                              self.pose_gain)], self.dt)
+        else:
+            dq_r = self._dq_r
+        self._act(dq_r, self._dq_ff if ff else None)
+
     def _kinematics_generic(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.model.fk(q, "tool"), self.model.jacobian(q, "tool")
+
+    def _dynamics_generic(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        dyn = getattr(self.model, "dynamics", None)
+        if dyn is not None:
+            return dyn(q, dq)
+        return self.model.mass_matrix(q), self.model.coriolis(q, dq), self.model.gravity(q)
 
     def _check_limits(self) -> None:
         lim = self.cfg.limits

@@ -37,7 +37,7 @@ class SurfacePlane:
 
     def __init__(self, origin: np.ndarray, ex: np.ndarray, ey: np.ndarray, n_hat: np.ndarray,
                  prior_samples: float = 50.0, prior_spread_m: float = 1e-3) -> None:
-        self.origin, self.E = np.asarray(origin, float), np.vstack([ex, ey, n_hat])
+        self.origin, self.E = np.array(origin, float), np.vstack([ex, ey, n_hat])  # (a copy: contiguous)
         self.A = np.diag([prior_samples, prior_samples * prior_spread_m**2, prior_samples * prior_spread_m**2])
         self.b = np.zeros(3)
         self.coef = np.zeros(3)

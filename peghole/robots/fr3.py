@@ -139,6 +139,7 @@ class FR3Model:
         if payload is not None:
             self._add_payload(payload)
         self.data = self.model.createData()
+        self._oMf = self.data.oMf  # the frames' placements (a view into data)
         self.T_flange_tool = T_flange_tool
         if inertia == "mjcf":  # the MJCF's joint damping and frictionloss, same joint order
             m = load_fr3_mjcf().compile()
@@ -192,6 +193,19 @@ class FR3Model:
         q, dq = check_joint_vector(q, NQ), check_joint_vector(dq, NQ, "dq")
         M = pin.crba(self.model, self.data, q).copy()
         M[_LOWER] = M.T[_LOWER]
+        C = pin.computeCoriolisMatrix(self.model, self.data, q, dq).copy()
+        return M, C, pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+
+    def kinematics_unchecked(self, q: np.ndarray, frame: str = "tool") -> tuple[np.ndarray, np.ndarray]:
+        """``kinematics`` for a float64 (7,) q already checked (the 1 kHz loop's own q and q_r)."""
+        fid = self._frame_ids[frame]
+        J = pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL_WORLD_ALIGNED).copy()
+        return self._oMf[fid].homogeneous.copy(), J
+
+    def dynamics_unchecked(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``dynamics`` for float64 (7,) q, q̇ already checked, M with crba's upper triangle only (the
+        caller fills the lower one: ``control.kernels.observer_wrench``)."""
+        M = pin.crba(self.model, self.data, q).copy()
         C = pin.computeCoriolisMatrix(self.model, self.data, q, dq).copy()
         return M, C, pin.computeGeneralizedGravity(self.model, self.data, q).copy()
 
