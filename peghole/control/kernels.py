@@ -261,6 +261,26 @@ def link_torque(qfrc_actuator, qfrc_passive, friction, qDeriv, qvel, dq_before, 
     out[:] = qfrc_actuator[:nq] + qfrc_passive[:nq] + friction + corr[:nq]
 
 
+@njit(cache=True)
+def contact_force(J, qfrc_constraint, friction, nq):
+    """``Workcell.contact_force``'s |h[:3]| with τ_c = Jᵀ h at the tip in least squares
+    (J (6, nv) from ``mj_jacSite``, its arm columns)."""
+    tau_c = qfrc_constraint[:nq] - friction
+    Ja = np.ascontiguousarray(J[:, :nq])
+    h = np.linalg.solve(np.dot(Ja, Ja.T), np.dot(Ja, tau_c))
+    return math.sqrt(dot3(h[:3], h[:3]))
+
+
+# --- the skill's limits (InsertionSkill._check_limits) ---------------------------------------------------
+@njit(cache=True)
+def limit_values(h_slow, T_tip, center, n_hat, v_tip):
+    """(|f|, |m| of the low-passed wrench, the tip's distance from the estimated axis, |v_tip|)."""
+    d = T_tip[:3, 3] - center
+    lateral = d - dot3(d, n_hat) * n_hat
+    return (math.sqrt(dot3(h_slow[:3], h_slow[:3])), math.sqrt(dot3(h_slow[3:], h_slow[3:])),
+            math.sqrt(dot3(lateral, lateral)), math.sqrt(dot3(v_tip, v_tip)))
+
+
 def warm_up() -> None:
     """Call every kernel once with the argument types of the loop (numba compiles, or loads from
     its cache, at the first call of each: a process pays it here instead of in its first period)."""
@@ -278,3 +298,5 @@ def warm_up() -> None:
     free_step(I4, J, np.array([0.0, 0.0, 1.0]), 5.0, z3.copy(), z3.copy(), np.ones(3), z7.copy(), z7.copy(), 2.0,
               1e-6 * np.eye(4), lo, hi, dq_max, 1e-3, z7.copy())
     link_torque(np.zeros(9), np.zeros(9), z7.copy(), np.eye(9), np.zeros(9), np.zeros(9), 7, z7.copy())
+    contact_force(np.eye(6, 9), np.zeros(9), z7.copy(), 7)
+    limit_values(z6.copy(), I4, z3.copy(), np.array([0.0, 0.0, 1.0]), z3.copy())

@@ -355,15 +355,16 @@ class InsertionSkill:
 
     def _check_limits(self) -> None:
         lim = self.cfg.limits
-        f = norm(self.h_slow[:3])
+        if self.use_kernels:  # the four numbers below in one kernel
+            f, m, lateral, v = kernels.limit_values(self.h_slow, self.T_tip, self.center, self.n_hat, self.v_tip)
+        else:
+            f, m, lateral, v = norm(self.h_slow[:3]), norm(self.h_slow[3:]), self._lateral(), norm(self.v_tip)
         if f > lim.force_N:
             raise _Failure(f"excessive_force ({f:.1f} N > {lim.force_N} N in {self.phase})")
-        m = norm(self.h_slow[3:])
         if m > lim.moment_Nm:
             raise _Failure(f"excessive_moment ({m:.2f} N·m > {lim.moment_Nm} N·m in {self.phase})")
-        if self._lateral() > lim.workspace_m:
-            raise _Failure(f"workspace (tip {self._lateral() * 1e3:.1f} mm from the estimated axis in {self.phase})")
-        v = norm(self.v_tip)
+        if lateral > lim.workspace_m:
+            raise _Failure(f"workspace (tip {lateral * 1e3:.1f} mm from the estimated axis in {self.phase})")
         if v > lim.speed_m_s:
             raise _Failure(f"velocity ({v:.2f} m/s in {self.phase})")
 

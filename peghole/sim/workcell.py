@@ -34,6 +34,11 @@ from peghole.sim.randomize import resting_pose
 from peghole.sim.modules import ROBOT_BIT, ContactMaterial, PegGeometry
 from peghole.sim.scene import SceneSpec, build_spec, module_geometry
 
+try:  # the compiled torque sensor and contact force (the same bits as the numpy code they stand for)
+    from peghole.control import kernels as _kernels
+except ImportError:  # pragma: no cover - an install without numba
+    _kernels = None
+
 #: The FR3's default joint impedance (libfranka ``setJointImpedance``), N·m/rad, and a damping of
 #: a tenth of it (N·m·s/rad, as franky-sim's servos): ~30–40 kN/m at the tip.
 FRANKA_JOINT_STIFFNESS = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
@@ -108,6 +113,13 @@ class WorkcellConfig(_Cfg):
         if self.clearance_m > 0.003:
             raise ValueError(f"clearance_m={self.clearance_m} looks like millimetres; give metres (0.0005)")
         return self
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """Consecutive indices as a slice (a cheaper assignment at 1 kHz), others as they are."""
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
 
 
 class Workcell:
@@ -185,6 +197,13 @@ class Workcell:
         self._fric_in_order = False
         self._jac = np.zeros((6, m.nv))
         self._released = False
+        # the 1 kHz path: views into mjData (stable for the data's life) and the actuators' slices
+        d = self.data
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._qfrc_actuator, self._qfrc_passive, self._qfrc_constraint = d.qfrc_actuator, d.qfrc_passive, d.qfrc_constraint
+        self._dq_before = np.zeros(m.nv)
+        self._pos_sl, self._vel_sl = _as_slice(self._pos_act), _as_slice(self._vel_act)
+        self.use_kernels = _kernels is not None
         self.T_base_hole = self.T_base_part @ self.hole.frame()  # the truth: centre and axis
         self.module = module_geometry(self.hole, self.scene)
 
@@ -234,25 +253,32 @@ class Workcell:
 
     def state(self) -> RobotState:
         """q, q̇, τ_J (noisy, biased) and time, as the FR3 reports them."""
-        d = self.data
-        noise = self._rng.normal(0.0, self.config.torque_sensor.noise_Nm, NQ) if self.config.torque_sensor.noise_Nm \
-            else 0.0
-        return RobotState(d.qpos[:NQ].copy(), d.qvel[:NQ].copy(), self._tau_J + self._tau_bias + noise, float(d.time))
+        noise_Nm = self.config.torque_sensor.noise_Nm
+        noise = self._rng.normal(0.0, noise_Nm, NQ) if noise_Nm else 0.0
+        return RobotState(self._qpos[:NQ].copy(), self._qvel[:NQ].copy(), self._tau_J + self._tau_bias + noise,
+                          float(self.data.time))
 
     def command(self, q_d: np.ndarray, dq_d: np.ndarray | None = None) -> None:
         """Joint position (and velocity) command for the next period."""
         q_d = np.asarray(q_d, dtype=np.float64)
         if q_d.shape != (NQ,) or not math.isfinite(float(q_d @ q_d)):
             raise RobotError(f"command: q_d must be {NQ} finite joint positions (rad), got {q_d}")
-        self.data.ctrl[self._pos_act] = q_d
-        self.data.ctrl[self._vel_act] = 0.0 if dq_d is None else dq_d
+        self._ctrl[self._pos_sl] = q_d
+        self._ctrl[self._vel_sl] = 0.0 if dq_d is None else dq_d
 
     def step(self) -> None:
         """One physics period; τ_J is the torque that acted over it (the observer pairs it with
         the state after the step). Then each of ``Workcell.step_hooks`` sees the cell."""
-        dq_before = self.data.qvel.copy()
-        self._mj.mj_step(self.model, self.data)
-        self._tau_J = self._link_torque(dq_before)
+        if self.use_kernels:  # kernels.link_torque: _link_torque's bits
+            dq_before = self._dq_before
+            dq_before[:] = self._qvel
+            self._mj.mj_step(self.model, self.data)
+            _kernels.link_torque(self._qfrc_actuator, self._qfrc_passive, self._friction_rows(), self._qderiv_matrix(),
+                                 self._qvel, dq_before, NQ, self._tau_J)
+        else:
+            dq_before = self.data.qvel.copy()
+            self._mj.mj_step(self.model, self.data)
+            self._tau_J = self._link_torque(dq_before)
         for hook in Workcell.step_hooks:
             hook(self)
 
@@ -285,13 +311,17 @@ class Workcell:
         without it the observer sees D·dt·q̈ (0.2–0.3 N·m per rad/s², more than the wrist's
         inertia) as an external torque. The momentum balance is then exact to 1e-13 N·m."""
         d = self.data
-        if self._qderiv_dense:  # the arm's qDeriv is stored dense, row by row
-            D = d.qDeriv.reshape(self.model.nv, self.model.nv)
-        else:
-            D = self._qderiv
-            D[self._d_rows, self._d_cols] = d.qDeriv
+        D = self._qderiv_matrix()
         return (d.qfrc_actuator[:NQ] + d.qfrc_passive[:NQ] + self._friction_rows()
                 + (D @ (d.qvel - dq_before))[:NQ])
+
+    def _qderiv_matrix(self) -> np.ndarray:
+        """qDeriv of the last step as a dense (nv, nv) matrix."""
+        if self._qderiv_dense:  # the arm's qDeriv is stored dense, row by row
+            return self.data.qDeriv.reshape(self.model.nv, self.model.nv)
+        D = self._qderiv
+        D[self._d_rows, self._d_cols] = self.data.qDeriv
+        return D
 
     def true_tip_pose(self) -> np.ndarray:
         """T_base_tip of the true peg tip (z out of the tip)."""
@@ -322,8 +352,11 @@ class Workcell:
         d = self.data
         if not d.ncon:
             return 0.0
-        tau_c = d.qfrc_constraint[:NQ] - self._friction_rows()
         J = self._jac
+        if self.use_kernels:  # kernels.contact_force: the numpy lines below, the same bits
+            self._mj.mj_jacSite(self.model, d, J[:3], J[3:], self._tip_site)
+            return _kernels.contact_force(J, self._qfrc_constraint, self._friction_rows(), NQ)
+        tau_c = d.qfrc_constraint[:NQ] - self._friction_rows()
         self._mj.mj_jacSite(self.model, d, J[:3], J[3:], self._tip_site)
         Ja = J[:, :NQ]
         h = np.linalg.solve(Ja @ Ja.T, Ja @ tau_c)  # τ_c = Jᵀ h at the tip, least squares
