@@ -11,7 +11,7 @@ difference of each array between two such files, and whether the shapes match.
     python benchmarks/loop_traces.py compare /tmp/before.npz /tmp/after.npz
 
 Cases: the speed benchmark's trial (panel, start above) for seeds 0 and 1, ``peghole insert``'s
-job on the plate (start home, seed 0), and trials 0 and 1 of ``benchmarks/insertion.py``
+job on the plate (start home, seed 0), the skill tests' plate job (hole p2), and trials 0 and 1 of ``benchmarks/insertion.py``
 (0.5 mm, spiral and Lissajous).
 """
 
@@ -36,6 +36,10 @@ def cases():
     for seed in (0, 1):
         yield f"above_s{seed}", InsertJob(seed=seed, start="above", record=True)
     yield "plate_home_s0", InsertJob(workpiece="plate", seed=0, record=True)
+    # tests/test_control_skill.py's PLATE_JOB: (search_s, depth_mm, peak_force_n) = (1.312, 11.845, 13.643) at b72e6ec
+    yield "plate_p2_test", InsertJob(workpiece="plate", hole="p2", position_error_m=0.003, axis_error_deg=1.0, seed=0,
+                                     workcell={"grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}, start="above",
+                                     record=True)
     from insertion import pattern_sets, trial_params
 
     for i in (0, 1):

@@ -30,14 +30,55 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import overload
+from numba.np.linalg import F_INT_nptype, _LAPACK
+
+
+
+def _jit(f):
+    """``njit(cache=True)``; where numba finds no writable cache directory (``NUMBA_CACHE_DIR``, next
+    to this file, the user's cache) it refuses ``cache=True`` at import: then compiled in memory,
+    once per process."""
+    try:
+        return njit(cache=True)(f)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return njit(f)
+
+
+def gesv(a, b):
+    """x with a x = b for float64 a (n, n), b (n,): LAPACK's ``gesv``, the routine behind numpy's
+    ``np.linalg.solve`` (the same bits), without numba's checks around it (a tenth of its compile
+    time). A singular ``a`` raises ``LinAlgError``; a NaN propagates."""
+    return np.linalg.solve(a, b)
+
+
+@overload(gesv)
+def _gesv_impl(a, b):
+    xgesv = _LAPACK().numba_xgesv(types.float64)
+    kind = ord("d")
+
+    def impl(a, b):
+        n = a.shape[0]
+        acpy = np.empty((n, n))  # a copy (LAPACK overwrites it) in LAPACK's column order: a's transpose in C order
+        for i in range(n):
+            for j in range(n):
+                acpy[j, i] = a[i, j]
+        x = b.copy()
+        ipiv = np.empty(n, dtype=F_INT_nptype)
+        if xgesv(kind, n, 1, acpy.ctypes, n, ipiv.ctypes, x.ctypes, n) != 0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return x
+
+    return impl
+
 
 #: results of the CLIK kernels
 OK, SCALED, NEEDS_BOUNDED_SOLVE, AXIS_AGAINST = 0, 1, 2, 3
 
 
 # --- SO(3), as peghole.spatial writes it ---------------------------------------------------------------
-@njit(cache=True)
+@_jit
 def dot3(a, b):
     """a · b for 3-vectors, summed in order (OpenBLAS ddot's order below 16 entries)."""
     s = 0.0
@@ -46,7 +87,7 @@ def dot3(a, b):
     return s
 
 
-@njit(cache=True)
+@_jit
 def skew(v):
     S = np.zeros((3, 3))
     S[0, 1], S[0, 2] = -v[2], v[1]
@@ -55,7 +96,7 @@ def skew(v):
     return S
 
 
-@njit(cache=True)
+@_jit
 def so3_exp(phi):
     """``spatial.so3_exp``: I + sin θ/θ S + (1 − cos θ)/θ² S S, the products in its order."""
     theta = math.sqrt(dot3(phi, phi))
@@ -66,7 +107,7 @@ def so3_exp(phi):
     return I3 + (math.sin(theta) / theta) * S + np.dot(((1.0 - math.cos(theta)) / math.pow(theta, 2.0)) * S, S)
 
 
-@njit(cache=True)
+@_jit
 def so3_left_jacobian(phi):
     """``spatial.so3_left_jacobian``: T(φ)."""
     theta = math.sqrt(dot3(phi, phi))
@@ -78,7 +119,7 @@ def so3_left_jacobian(phi):
             + np.dot(((theta - math.sin(theta)) / math.pow(theta, 3.0)) * S, S))
 
 
-@njit(cache=True)
+@_jit
 def so3_log(R):
     """``spatial.so3_log``: the rotation vector of R (Shepperd's quaternion)."""
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
@@ -110,7 +151,7 @@ def so3_log(R):
 
 
 # --- eq. 8–9 and eq. 12: the observer and the wrench at the tip ------------------------------------------
-@njit(cache=True)
+@_jit
 def observer_wrench(M, C, g, dq, tau, F, K, p0, integral, r, bias, dt_periods, bridge,
                     J, damping2, n_hat, h, h_slow, alpha, v_tip):
     """One period of ``MomentumObserver._update`` (eq. 8–9) and ``observer._wrench`` (eq. 12),
@@ -130,7 +171,7 @@ def observer_wrench(M, C, g, dq, tau, F, K, p0, integral, r, bias, dt_periods, b
     r[:] = K * (p - p0 - integral)
     tau_hat = r - bias
     # eq. 12: ĥ = (J Jᵀ + λ² I)⁻¹ J τ̂
-    h[:] = np.linalg.solve(np.dot(J, J.T) + damping2, np.dot(J, tau_hat))
+    h[:] = gesv(np.dot(J, J.T) + damping2, np.dot(J, tau_hat))
     v_tip[:] = np.dot(J[:3], dq)
     f_abs = math.sqrt(dot3(h[:3], h[:3]))
     f_n = -dot3(h[:3], n_hat) / math.sqrt(dot3(n_hat, n_hat))
@@ -139,14 +180,14 @@ def observer_wrench(M, C, g, dq, tau, F, K, p0, integral, r, bias, dt_periods, b
 
 
 # --- joint limits as bounds on q̇ (clik.joint_velocity_bounds) and solve_clik's fallbacks -----------------
-@njit(cache=True)
+@_jit
 def _within(dq, q, q_min, q_max, dq_max, dt, position_gain):
     lb = np.maximum(-dq_max, position_gain * (q_min - q) / dt)
     ub = np.maximum(np.minimum(dq_max, position_gain * (q_max - q) / dt), lb)
     return bool(np.all(dq >= lb) and np.all(dq <= ub)), lb, ub
 
 
-@njit(cache=True)
+@_jit
 def _limit(dq, q, q_min, q_max, dq_max, dt, position_gain, out):
     """``solve_clik``'s limits: dq as it is, or slowed alike on every joint when only velocity
     limits bind; else NEEDS_BOUNDED_SOLVE (the caller's bounded least squares)."""
@@ -164,7 +205,7 @@ def _limit(dq, q, q_min, q_max, dq_max, dt, position_gain, out):
 
 
 # --- in contact: eq. 13–14, then eq. 20 ----------------------------------------------------------------
-@njit(cache=True)
+@_jit
 def compliant_step(h, T_des, twist_des, s, Ad, Bd, has_ceiling, ceiling, plane_E, plane_origin,
                    plane_coef, n_hat, T_e, J, damping2, pose_gain, q_r, q_min, q_max, dq_max, dt,
                    has_ff, spin, has_spin, T_ref, twist_ref, dq_r, dq_ff):
@@ -202,16 +243,16 @@ def compliant_step(h, T_des, twist_des, s, Ad, Bd, has_ceiling, ceiling, plane_E
     e[:3] = T_ref[:3, 3] - T_e[:3, 3]
     e[3:] = so3_log(np.dot(T_ref[:3, :3].copy(), R_e.T))
     JJt = np.dot(J, J.T) + damping2
-    dq = np.dot(J.T, np.linalg.solve(JJt, twist_ref + pose_gain * e))
+    dq = np.dot(J.T, gesv(JJt, twist_ref + pose_gain * e))
     res = _limit(dq, q_r, q_min, q_max, dq_max, dt, 0.5, dq_r)
     ff = False
     if has_ff:  # the planned motion's velocity only (J^† of the desired twist)
-        dq_ff[:] = np.dot(J.T, np.linalg.solve(JJt, twist_des))
+        dq_ff[:] = np.dot(J.T, gesv(JJt, twist_des))
         ff = True
     if has_spin:  # the rotation search's own turn rate
         w = np.zeros(6)
         w[3:] = spin
-        spin_ff = np.dot(J.T, np.linalg.solve(JJt, w))
+        spin_ff = np.dot(J.T, gesv(JJt, w))
         if ff:
             dq_ff[:] = dq_ff + spin_ff
         else:
@@ -221,7 +262,7 @@ def compliant_step(h, T_des, twist_des, s, Ad, Bd, has_ceiling, ceiling, plane_E
 
 
 # --- free motion: eq. 15–17 with the posture in the null space -------------------------------------------
-@njit(cache=True)
+@_jit
 def free_step(T_e, J, axis, k, p_target, v_target, K, q, q_posture, posture_gain, damping2,
               q_min, q_max, dq_max, dt, dq_out):
     """``solve_clik(model, q, [AlignmentTask(axis, k), PositionTask(p_target, v_target, K)], dt,
@@ -241,7 +282,7 @@ def free_step(T_e, J, axis, k, p_target, v_target, K, q, q_posture, posture_gain
     # eq. 17: ṗ_r + K (p_r − p_e)
     Js[1:] = J[:3]
     rhs[1:] = v_target + K * (p_target - T_e[:3, 3])
-    dq = np.dot(Js.T, np.linalg.solve(np.dot(Js, Js.T) + damping2, rhs))
+    dq = np.dot(Js.T, gesv(np.dot(Js, Js.T) + damping2, rhs))
     # the posture in the tasks' null space: N = I − J⁺ J (numpy's pinv: SVD, 1e-15 cut-off)
     u, sv, vt = np.linalg.svd(Js, full_matrices=False)
     cutoff = 1e-15 * np.max(sv)
@@ -254,25 +295,25 @@ def free_step(T_e, J, axis, k, p_target, v_target, K, q, q_posture, posture_gain
 
 
 # --- the simulated arm's torque sensor (sim.workcell.Workcell._link_torque) ------------------------------
-@njit(cache=True)
+@_jit
 def link_torque(qfrc_actuator, qfrc_passive, friction, qDeriv, qvel, dq_before, nq, out):
     """τ_J = actuators + passive + joint friction + qDeriv (q̇⁺ − q̇), the arm's nq rows."""
     corr = np.dot(qDeriv, qvel - dq_before)
     out[:] = qfrc_actuator[:nq] + qfrc_passive[:nq] + friction + corr[:nq]
 
 
-@njit(cache=True)
+@_jit
 def contact_force(J, qfrc_constraint, friction, nq):
     """``Workcell.contact_force``'s |h[:3]| with τ_c = Jᵀ h at the tip in least squares
     (J (6, nv) from ``mj_jacSite``, its arm columns)."""
     tau_c = qfrc_constraint[:nq] - friction
     Ja = np.ascontiguousarray(J[:, :nq])
-    h = np.linalg.solve(np.dot(Ja, Ja.T), np.dot(Ja, tau_c))
+    h = gesv(np.dot(Ja, Ja.T), np.dot(Ja, tau_c))
     return math.sqrt(dot3(h[:3], h[:3]))
 
 
 # --- the skill's limits (InsertionSkill._check_limits) ---------------------------------------------------
-@njit(cache=True)
+@_jit
 def limit_values(h_slow, T_tip, center, n_hat, v_tip):
     """(|f|, |m| of the low-passed wrench, the tip's distance from the estimated axis, |v_tip|)."""
     d = T_tip[:3, 3] - center
