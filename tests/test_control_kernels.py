@@ -298,3 +298,42 @@ def test_kernels_compile_without_a_cache_where_numba_has_no_place_for_one():
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]
+
+
+def test_surface_plane_kernels_equal_its_numpy_lines():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        ex, ey = spatial.so3_exp(rng.normal(size=3))[:, :2].T
+        n = np.cross(ex, ey)
+        a, b = SurfacePlane(rng.normal(size=3), ex, ey, n), SurfacePlane(rng.normal(size=3), ex, ey, n)
+        b.origin = a.origin.copy()
+        for k in range(120):
+            T = spatial.transform_from(np.eye(3), a.origin + rng.normal(0, 0.01, 3))
+            p = T[:3, 3]  # a pose's column, as the skill passes the tip
+            a._accumulate(p)
+            a._n += 1
+            if a._n % 50 == 0:
+                a.coef = np.linalg.solve(a.A, a.b)
+            b.add(p)
+            close(b.A, a.A, np.abs(a.A).max())
+            close(b.b, a.b, np.abs(a.b).max() + 1e-9)
+            close(np.r_[b._lo, b._hi], np.r_[a._lo, a._hi], 1.0)
+            close(b.coef, a.coef, np.abs(a.coef).max() + 1e-9)
+            close(b.coordinates(p), a._coordinates(p), 1.0)
+
+
+def test_unchecked_model_calls_equal_the_checked_ones(model):
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        q, dq = random_q(rng), rng.normal(0, 0.5, 7)
+        T, J = model.kinematics(q)
+        T2, J2 = model.kinematics_unchecked(q)
+        assert np.array_equal(T, T2) and np.array_equal(J, J2)
+        assert T2.flags.c_contiguous and J2.flags.c_contiguous  # the layouts the numpy path had
+        M, C, g = model.dynamics(q, dq)
+        M2, C2, g2 = model.dynamics_unchecked(q, dq)
+        M2[np.tril_indices(7, -1)] = M2.T[np.tril_indices(7, -1)]
+        assert np.array_equal(M, M2) and np.array_equal(C, C2) and np.array_equal(g, g2)
+        assert M2.flags.c_contiguous and C2.flags.c_contiguous
+        T3, J3 = model.kinematics_unchecked(q + 0.1)
+        assert np.array_equal(T, T2) and np.array_equal(J, J2)  # fresh arrays, not views into the model's data

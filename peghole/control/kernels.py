@@ -312,6 +312,28 @@ def contact_force(J, qfrc_constraint, friction, nq):
     return math.sqrt(dot3(h[:3], h[:3]))
 
 
+# --- the surface plane the search fits (control.surface.SurfacePlane) ---------------------------------------
+@_jit
+def plane_coordinates(E, origin, coef, p):
+    """``SurfacePlane.coordinates``: (x, y, depth below the fitted plane along n̂)."""
+    c = np.dot(E, p - origin)
+    return c[0], c[1], c[2] - (coef[0] + coef[1] * c[0] + coef[2] * c[1])
+
+
+@_jit
+def plane_accumulate(E, origin, p, lo, hi, A, b):
+    """``SurfacePlane.add``'s sums, in place: the (x, y) extent, A += φ φᵀ, b += φ z with φ = (1, x, y)."""
+    c = np.dot(E, p - origin)
+    x, y, z = c[0], c[1], c[2]
+    lo[0], lo[1] = min(lo[0], x), min(lo[1], y)
+    hi[0], hi[1] = max(hi[0], x), max(hi[1], y)
+    phi = np.array([1.0, x, y])
+    for i in range(3):
+        for j in range(3):
+            A[i, j] += phi[i] * phi[j]
+        b[i] += phi[i] * z
+
+
 # --- the skill's limits (InsertionSkill._check_limits) ---------------------------------------------------
 @_jit
 def limit_values(h_slow, T_tip, center, n_hat, v_tip):
@@ -340,4 +362,7 @@ def warm_up() -> None:
               1e-6 * np.eye(4), lo, hi, dq_max, 1e-3, z7.copy())
     link_torque(np.zeros(9), np.zeros(9), z7.copy(), np.eye(9), np.zeros(9), np.zeros(9), 7, z7.copy())
     contact_force(np.eye(6, 9), np.zeros(9), z7.copy(), 7)
+    for p in (I4[:3, 3], z3.copy()):  # a pose's column (the tip) or an array of its own
+        plane_coordinates(np.eye(3), z3.copy(), z3.copy(), p)
+        plane_accumulate(np.eye(3), z3.copy(), p, z3[:2].copy(), z3[:2].copy(), np.eye(3), z3.copy())
     limit_values(z6.copy(), I4, z3.copy(), np.array([0.0, 0.0, 1.0]), z3.copy())

@@ -9,6 +9,11 @@ import numpy as np
 
 from peghole.spatial import so3_exp
 
+try:  # coordinates and add as compiled kernels at 1 kHz (the same bits as the numpy lines they stand for)
+    from peghole.control import kernels as _kernels
+except ImportError:  # pragma: no cover - an install without numba
+    _kernels = None
+
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation (3, 3) taking unit vector a onto unit vector b (not antiparallel)."""
@@ -46,20 +51,33 @@ class SurfacePlane:
 
     def coordinates(self, p: np.ndarray) -> tuple[float, float, float]:
         """(x, y, depth below the plane along n̂), metres."""
+        if _kernels is not None and p.dtype == np.float64 and p.shape == (3,):
+            return _kernels.plane_coordinates(self.E, self.origin, self.coef, p)
+        return self._coordinates(p)
+
+    def _coordinates(self, p: np.ndarray) -> tuple[float, float, float]:
+        """``coordinates`` in numpy (the reference of ``kernels.plane_coordinates``)."""
         x, y, z = (self.E @ (p - self.origin)).tolist()
         a, b, c = self.coef.tolist()
         return x, y, z - (a + b * x + c * y)
 
     def add(self, p: np.ndarray) -> None:
+        if _kernels is not None and p.dtype == np.float64 and p.shape == (3,):
+            _kernels.plane_accumulate(self.E, self.origin, p, self._lo, self._hi, self.A, self.b)
+        else:
+            self._accumulate(p)
+        self._n += 1
+        if self._n % 50 == 0:
+            self.coef = np.linalg.solve(self.A, self.b)
+
+    def _accumulate(self, p: np.ndarray) -> None:
+        """``add``'s sums in numpy (the reference of ``kernels.plane_accumulate``)."""
         x, y, z = (self.E @ (p - self.origin)).tolist()
         self._lo = np.minimum(self._lo, (x, y))
         self._hi = np.maximum(self._hi, (x, y))
         phi = np.array([1.0, x, y])
         self.A += np.outer(phi, phi)
         self.b += phi * z
-        self._n += 1
-        if self._n % 50 == 0:
-            self.coef = np.linalg.solve(self.A, self.b)
 
     def well_posed(self, min_samples: int = 300, min_spread_m: float = 0.002) -> bool:
         """Enough samples, spread over at least ``min_spread_m`` in both x and y, to trust the tilt."""

@@ -139,7 +139,6 @@ class FR3Model:
         if payload is not None:
             self._add_payload(payload)
         self.data = self.model.createData()
-        self._oMf = self.data.oMf  # the frames' placements (a view into data)
         self.T_flange_tool = T_flange_tool
         if inertia == "mjcf":  # the MJCF's joint damping and frictionloss, same joint order
             m = load_fr3_mjcf().compile()
@@ -199,15 +198,17 @@ class FR3Model:
     def kinematics_unchecked(self, q: np.ndarray, frame: str = "tool") -> tuple[np.ndarray, np.ndarray]:
         """``kinematics`` for a float64 (7,) q already checked (the 1 kHz loop's own q and q_r)."""
         fid = self._frame_ids[frame]
-        J = pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL_WORLD_ALIGNED).copy()
-        return self._oMf[fid].homogeneous.copy(), J
+        # (Pinocchio hands back fresh C-ordered arrays; the frame's placement is recomputed from
+        # the joint placements this pass left, as the Jacobian's pass itself does: the same bits)
+        J = pin.computeFrameJacobian(self.model, self.data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+        return pin.updateFramePlacement(self.model, self.data, fid).homogeneous, J
 
     def dynamics_unchecked(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``dynamics`` for float64 (7,) q, q̇ already checked, M with crba's upper triangle only (the
         caller fills the lower one: ``control.kernels.observer_wrench``)."""
-        M = pin.crba(self.model, self.data, q).copy()
-        C = pin.computeCoriolisMatrix(self.model, self.data, q, dq).copy()
-        return M, C, pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+        M = pin.crba(self.model, self.data, q)  # fresh C-ordered arrays (not views into data)
+        C = pin.computeCoriolisMatrix(self.model, self.data, q, dq)
+        return M, C, pin.computeGeneralizedGravity(self.model, self.data, q)
 
     def nonlinear_effects(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """C(q, q̇) q̇ + g(q), (nq,) N·m (MuJoCo's ``qfrc_bias``)."""

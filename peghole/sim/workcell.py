@@ -116,9 +116,12 @@ class WorkcellConfig(_Cfg):
 
 
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
-    """Consecutive indices as a slice (a cheaper assignment at 1 kHz), others as they are."""
-    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
-        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    """Evenly spaced indices as a slice (a cheaper assignment at 1 kHz), others as they are."""
+    if len(idx) < 2:
+        return idx
+    step = int(idx[1] - idx[0])
+    if step > 0 and np.array_equal(idx, idx[0] + step * np.arange(len(idx))):
+        return slice(int(idx[0]), int(idx[-1]) + 1, step)
     return idx
 
 
@@ -261,7 +264,7 @@ class Workcell:
     def command(self, q_d: np.ndarray, dq_d: np.ndarray | None = None) -> None:
         """Joint position (and velocity) command for the next period."""
         q_d = np.asarray(q_d, dtype=np.float64)
-        if q_d.shape != (NQ,) or not math.isfinite(float(q_d @ q_d)):
+        if q_d.shape != (NQ,) or not math.isfinite(q_d.dot(q_d)):
             raise RobotError(f"command: q_d must be {NQ} finite joint positions (rad), got {q_d}")
         self._ctrl[self._pos_sl] = q_d
         self._ctrl[self._vel_sl] = 0.0 if dq_d is None else dq_d
