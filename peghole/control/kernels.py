@@ -334,6 +334,18 @@ def plane_accumulate(E, origin, p, lo, hi, A, b):
         b[i] += phi[i] * z
 
 
+# --- the search's desired pose (InsertionSkill._search: eq. 19 in the x_e–y_e plane) ----------------------
+@_jit
+def search_desired(T_des, ex, ey, n_hat, xy, press, w, v_xy, omega):
+    """In place T_des[:3, 3] += ex x + ey y + n̂ press; returns the desired twist
+    [(1 − w)(ex v_x + ey v_y); ω] (a new array)."""
+    T_des[:3, 3] += ex * xy[0] + ey * xy[1] + n_hat * press
+    tw = np.empty(6)
+    tw[:3] = (1.0 - w) * (ex * v_xy[0] + ey * v_xy[1])
+    tw[3:] = omega
+    return tw
+
+
 # --- the skill's limits (InsertionSkill._check_limits) ---------------------------------------------------
 @_jit
 def limit_values(h_slow, T_tip, center, n_hat, v_tip):
@@ -362,6 +374,8 @@ def warm_up() -> None:
               1e-6 * np.eye(4), lo, hi, dq_max, 1e-3, z7.copy())
     link_torque(np.zeros(9), np.zeros(9), z7.copy(), np.eye(9), np.zeros(9), np.zeros(9), 7, z7.copy())
     contact_force(np.eye(6, 9), np.zeros(9), z7.copy(), 7)
+    search_desired(np.eye(4), I4[:3, 0], I4[:3, 1], z3.copy(), np.zeros(2), 0.0, 0.0, np.zeros(2), z3.copy())
+    so3_exp(z3.copy())
     for p in (I4[:3, 3], z3.copy()):  # a pose's column (the tip) or an array of its own
         plane_coordinates(np.eye(3), z3.copy(), z3.copy(), p)
         plane_accumulate(np.eye(3), z3.copy(), p, z3[:2].copy(), z3[:2].copy(), np.eye(3), z3.copy())

@@ -662,7 +662,8 @@ class InsertionSkill:
                 self.n_surface = n_fit
             T_des = T_c.copy()
             if R_target is not None:
-                T_des[:3, :3] = T_c[:3, :3] @ so3_exp(phi_align * min_jerk((self.t - t_align) / 0.3)[0])
+                exp = kernels.so3_exp if self.use_kernels else so3_exp  # (the same bits)
+                T_des[:3, :3] = T_c[:3, :3] @ exp(phi_align * min_jerk((self.t - t_align) / 0.3)[0])
                 if not realigned and self.t - t_align > 0.4:
                     # turned flush: the tip rests a little lower (the face's low edge no longer
                     # holds it up) — measure the surface afresh from here
@@ -677,11 +678,16 @@ class InsertionSkill:
                 spin = self.n_hat * ((psi - psi_prev) / self.dt)
             # eq. 19 in the x_e–y_e plane, F / K_z under the surface (while pausing over a possible
             # hole, as deep under the tip: the press follows the peg down)
-            T_des[:3, 3] += ex * xy[0] + ey * xy[1] + self.n_hat * (s_press + w * max(depth, 0.0))
-            v = (1.0 - w) * (ex * v_xy[0] + ey * v_xy[1])
+            omega = self._zeros3 if spin is None else spin
+            if self.use_kernels:  # the numpy lines below in one kernel
+                twist = kernels.search_desired(T_des, ex, ey, self.n_hat, xy, s_press + w * max(depth, 0.0), w,
+                                               v_xy, omega)
+            else:
+                T_des[:3, 3] += ex * xy[0] + ey * xy[1] + self.n_hat * (s_press + w * max(depth, 0.0))
+                v = (1.0 - w) * (ex * v_xy[0] + ey * v_xy[1])
+                twist = np.concatenate([v, omega])
             self.R_search = T_des[:3, :3]
-            omega = np.zeros(3) if spin is None else spin
-            self._compliant_step(T_des, np.concatenate([v, omega]), ceiling=sc.ceiling_m, spin=spin)
+            self._compliant_step(T_des, twist, ceiling=sc.ceiling_m, spin=spin)
 
     def _engage_and_insert(self) -> float:
         """Hole detected: +engage_m at once, then depth_m along the estimated axis (seed 4.4; the
