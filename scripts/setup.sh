@@ -32,4 +32,8 @@ if [ "$DEV" = "--dev" ]; then
 else
   "$VENV/bin/python" -m pip install -q -e ".[sim]"   # the core (perception) and the simulated cells
 fi
+# the 1 kHz loop's kernels (numba, peghole/control/kernels.py) compiled once into numba's cache
+# (next to the source, or NUMBA_CACHE_DIR): ~30 s of CPU on 2 cores, paid here instead of by the
+# first insertion (or by every test worker) of a fresh checkout; later processes load them in ~0.5 s
+"$VENV/bin/python" -c "from peghole.control.kernels import warm_up; warm_up()"
 echo "[setup] done: $VENV $DEV"
