@@ -11,8 +11,8 @@ difference of each array between two such files, and whether the shapes match.
     python benchmarks/loop_traces.py compare /tmp/before.npz /tmp/after.npz
 
 Cases: the speed benchmark's trial (panel, start above) for seeds 0 and 1, ``peghole insert``'s
-job on the plate (start home, seed 0), the skill tests' plate job (hole p2), and trials 0 and 1 of ``benchmarks/insertion.py``
-(0.5 mm, spiral and Lissajous).
+job on the plate (start home, seed 0), the skill tests' plate job (hole p2), and trials 0 and 1
+of ``benchmarks/insertion.py`` (0.5 mm, spiral and Lissajous).
 """
 
 from __future__ import annotations

@@ -203,7 +203,8 @@ class Workcell:
         # the 1 kHz path: views into mjData (stable for the data's life) and the actuators' slices
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
-        self._qfrc_actuator, self._qfrc_passive, self._qfrc_constraint = d.qfrc_actuator, d.qfrc_passive, d.qfrc_constraint
+        self._qfrc_actuator, self._qfrc_passive = d.qfrc_actuator, d.qfrc_passive
+        self._qfrc_constraint = d.qfrc_constraint
         self._dq_before = np.zeros(m.nv)
         self._pos_sl, self._vel_sl = _as_slice(self._pos_act), _as_slice(self._vel_act)
         self.use_kernels = _kernels is not None
