@@ -786,6 +786,14 @@ class InsertionSkill:
     # --- the state machine ---------------------------------------------------------------------------
     def run(self) -> SkillResult:
         s = self.robot.state()
+        if self.use_kernels:
+            # the kernels are compiled for float64, C-ordered, writable joint vectors (a robot that gives
+            # others runs the numpy code: a new specialization would compile inside the 1 kHz loop), and
+            # loaded from numba's cache (or compiled) here, before the first period, not in it
+            self.use_kernels = all(isinstance(x, np.ndarray) and x.dtype == np.float64 and x.ndim == 1
+                                   and x.flags.c_contiguous and x.flags.writeable for x in (s.q, s.dq, s.tau_J))
+            if self.use_kernels:
+                kernels.warm_up()
         self.observer.reset(s.q, s.dq)  # the interface's state checked once here (shapes, finite);
         check_joint_vector(s.tau_J, self.model.nq, "tau_J")  # per step, robot.command refuses a NaN
         self.q_r = s.q.copy()
