@@ -218,6 +218,10 @@ def test_link_torque_and_contact_force_kernels_equal_the_numpy_lines():
         D, qv, qb = rng.normal(size=(nv, nv)), rng.normal(size=nv), rng.normal(size=nv)
         kernels.link_torque(a, p, fr, D, qv, qb, nq, out)
         close(out, a[:nq] + p[:nq] + fr + (D @ (qv - qb))[:nq], 10.0)
+        efc = np.concatenate([rng.normal(size=2), fr, rng.normal(size=3)])  # 2 equality rows, then the friction
+        out2 = np.zeros(nq)
+        kernels.link_torque_dense(a, p, efc, 2, D.ravel(), nv, qv, qb, nq, out2)
+        close(out2, out, 10.0)
         J, qc = rng.normal(size=(6, nv)), rng.normal(size=nv)
         Ja = J[:, :nq]
         h = np.linalg.solve(Ja @ Ja.T, Ja @ (qc[:nq] - fr))

@@ -303,6 +303,14 @@ def link_torque(qfrc_actuator, qfrc_passive, friction, qDeriv, qvel, dq_before, 
 
 
 @_jit
+def link_torque_dense(qfrc_actuator, qfrc_passive, efc_force, ne, qDeriv, nv, qvel, dq_before, nq, out):
+    """``link_torque`` where the friction rows are the nq arm dofs in order after the ``ne``
+    equality rows of ``efc_force`` and ``qDeriv`` is stored dense (the FR3 cell's case)."""
+    corr = np.dot(qDeriv.reshape((nv, nv)), qvel - dq_before)
+    out[:] = qfrc_actuator[:nq] + qfrc_passive[:nq] + efc_force[ne:ne + nq] + corr[:nq]
+
+
+@_jit
 def contact_force(J, qfrc_constraint, friction, nq):
     """``Workcell.contact_force``'s |h[:3]| with τ_c = Jᵀ h at the tip in least squares
     (J (6, nv) from ``mj_jacSite``, its arm columns)."""
@@ -374,6 +382,7 @@ def warm_up() -> None:
               1e-6 * np.eye(4), lo, hi, dq_max, 1e-3, z7.copy())
     link_torque(np.zeros(9), np.zeros(9), z7.copy(), np.eye(9), np.zeros(9), np.zeros(9), 7, z7.copy())
     contact_force(np.eye(6, 9), np.zeros(9), z7.copy(), 7)
+    link_torque_dense(np.zeros(9), np.zeros(9), np.zeros(9), 2, np.zeros(81), 9, np.zeros(9), np.zeros(9), 7, z7.copy())
     search_desired(np.eye(4), I4[:3, 0], I4[:3, 1], z3.copy(), np.zeros(2), 0.0, 0.0, np.zeros(2), z3.copy())
     so3_exp(z3.copy())
     for p in (I4[:3, 3], z3.copy()):  # a pose's column (the tip) or an array of its own

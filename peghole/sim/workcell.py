@@ -276,9 +276,14 @@ class Workcell:
         if self.use_kernels:  # kernels.link_torque: _link_torque's bits
             dq_before = self._dq_before
             dq_before[:] = self._qvel
-            self._mj.mj_step(self.model, self.data)
-            _kernels.link_torque(self._qfrc_actuator, self._qfrc_passive, self._friction_rows(), self._qderiv_matrix(),
-                                 self._qvel, dq_before, NQ, self._tau_J)
+            d = self.data
+            self._mj.mj_step(self.model, d)
+            if self._qderiv_dense and self._fric_in_order and d.nf == NQ:  # _friction_rows' first branch
+                _kernels.link_torque_dense(self._qfrc_actuator, self._qfrc_passive, d.efc_force, d.ne, d.qDeriv,
+                                           self.model.nv, self._qvel, dq_before, NQ, self._tau_J)
+            else:
+                _kernels.link_torque(self._qfrc_actuator, self._qfrc_passive, self._friction_rows(),
+                                     self._qderiv_matrix(), self._qvel, dq_before, NQ, self._tau_J)
         else:
             dq_before = self.data.qvel.copy()
             self._mj.mj_step(self.model, self.data)
