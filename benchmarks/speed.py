@@ -8,7 +8,8 @@
 (b) ``loop_vs_bare_mujoco``: the 1 kHz insertion loop (``insert_job.run_insert``, start above,
     no recording) against a bare ``mujoco.mj_step`` replay of the commanded control sequence
     (recorded per step during the skill run) on a copy of the same model and state; the replay
-    is checked to end in the same joint state.
+    is checked to end in the same joint state. ``--loop-repeats N``: both N times, interleaved,
+    the best of each (the load on a shared machine moves single runs by ±30 %).
 
 CPU (``time.process_time``) is printed beside wall time, with the load average: on a shared
 machine the ratios are the figures to compare, the absolute times move with the load.
@@ -182,7 +183,7 @@ def replay(tape: ControlTape) -> tuple[Clock, np.ndarray]:
     return c, d.qpos.copy()
 
 
-def loop_vs_bare_mujoco(seed: int) -> dict:
+def loop_vs_bare_mujoco(seed: int, repeats: int = 1) -> dict:
     from peghole.cell.insert_job import InsertJob, run_insert
     from peghole.sim.workcell import Workcell
 
@@ -194,13 +195,20 @@ def loop_vs_bare_mujoco(seed: int) -> dict:
     with Clock() as warm:
         if warm_up is not None:
             warm_up()
-    tape = ControlTape()
-    Workcell.step_hooks.append(tape)
-    try:
-        res = run_insert(job)
-    finally:
-        Workcell.step_hooks.remove(tape)
-    bare, q_end = replay(tape)
+    runs, bares = [], []
+    for _ in range(repeats):  # interleaved, so a load change hits both; the best of each is kept
+        tape = ControlTape()
+        Workcell.step_hooks.append(tape)
+        try:
+            runs.append(run_insert(job))
+        finally:
+            Workcell.step_hooks.remove(tape)
+        bare, q_end = replay(tape)
+        bares.append(bare)
+    res = min(runs, key=lambda r: r.cpu_s)
+    bare = min(bares, key=lambda c: c.cpu)
+    res.wall_s = min(r.wall_s for r in runs)
+    bare.wall = min(c.wall for c in bares)
     n = len(tape.ctrl) + 1
     out = {
         "seed": seed, "steps": n, "sim_s": res.sim_s, "success": res.success, "depth_mm": res.depth_mm,
@@ -212,6 +220,8 @@ def loop_vs_bare_mujoco(seed: int) -> dict:
         "replay_max_qpos_diff": float(np.abs(q_end - tape.final_qpos).max()),
         "real_time_factor_cpu": res.sim_s / res.cpu_s,
         "kernels_first_call_wall_s": warm.wall, "kernels_first_call_cpu_s": warm.cpu,
+        "repeats": repeats, "loop_us_per_step_cpu_all": [r.cpu_s / n * 1e6 for r in runs],
+        "bare_us_per_step_cpu_all": [c.cpu / (n - 1) * 1e6 for c in bares],
     }
     out["ratio_wall"] = out["loop_us_per_step_wall"] / out["bare_us_per_step_wall"]
     out["ratio_cpu"] = out["loop_us_per_step_cpu"] / out["bare_us_per_step_cpu"]
@@ -223,6 +233,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=2, help="perception timings: the best of this many")
     ap.add_argument("--only", choices=("perception", "loop"), default=None)
+    ap.add_argument("--loop-repeats", type=int, default=1, help="the loop and its replay: the best of this many")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     a = ap.parse_args(argv)
     if a.repeats < 1:
@@ -239,8 +250,8 @@ def main(argv=None) -> int:
               f"{p['ratio_cpu']:.2f}x CPU, {p['ratio_wall']:.2f}x wall (target 1.5x); stages {p['pipeline_stages_s']}; "
               f"first call in the process {p['pipeline_first_call_wall_s']:.2f} s wall")
     if a.only in (None, "loop"):
-        lp = report["loop_vs_bare_mujoco"] = loop_vs_bare_mujoco(a.seed)
-        print(f"1 kHz loop (seed {a.seed}, {lp['steps']} steps, inserted {lp['success']}): "
+        lp = report["loop_vs_bare_mujoco"] = loop_vs_bare_mujoco(a.seed, max(1, a.loop_repeats))
+        print(f"1 kHz loop (seed {a.seed}, {lp['steps']} steps, inserted {lp['success']}, best of {lp['repeats']}): "
               f"{lp['loop_us_per_step_cpu']:.0f} us CPU / {lp['loop_us_per_step_wall']:.0f} us wall per step, "
               f"bare mj_step {lp['bare_us_per_step_cpu']:.0f} us CPU / {lp['bare_us_per_step_wall']:.0f} us wall: "
               f"{lp['ratio_cpu']:.2f}x CPU, {lp['ratio_wall']:.2f}x wall (target 2x); "
