@@ -8,8 +8,8 @@ kernels instead, and ``tests/test_control_kernels.py`` checks each against the r
 random inputs.
 
 Same bits, not just close: the insertion's contact simulation amplifies a last-bit change (a
-1e-15 relative change of the wrench moved the joint trace of seed 0 by 1e-6 rad and the forces
-by 0.3 N), so every operation here repeats the reference's in the same order:
+1e-15 relative change of the wrench moved the joint trace of seed 0 by up to 1e-6 rad and the
+estimated force by 0.3 N), so every operation here repeats the reference's in the same order:
 
 * matrix and vector products go through ``np.dot``, which numba sends to the same OpenBLAS
   kernels numpy's ``@`` calls (gemv, gemm; numpy's syrk for ``J @ J.T`` gives gemm's bits), with
