@@ -11,8 +11,9 @@ difference of each array between two such files, and whether the shapes match.
     python benchmarks/loop_traces.py compare /tmp/before.npz /tmp/after.npz
 
 Cases: the speed benchmark's trial (panel, start above) for seeds 0 and 1, ``peghole insert``'s
-job on the plate (start home, seed 0), the skill tests' plate job (hole p2), and trials 0 and 1
-of ``benchmarks/insertion.py`` (0.5 mm, spiral and Lissajous).
+job on the plate (start home, seed 0), the skill tests' plate job (hole p2), a square hole of
+the zoo (the hole-shape tests' job), and trials 0 and 1 of ``benchmarks/insertion.py`` (0.5 mm,
+spiral and Lissajous).
 """
 
 from __future__ import annotations
@@ -40,6 +41,11 @@ def cases():
     yield "plate_p2_test", InsertJob(workpiece="plate", hole="p2", position_error_m=0.003, axis_error_deg=1.0, seed=0,
                                      workcell={"grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}, start="above",
                                      record=True)
+    # a square hole (tests/test_hole_shapes.py): the yaw turn, the rotation search's spin fed forward
+    yield "square_block111", InsertJob.model_validate({
+        "workpiece": "zoo:block:111", "hole": "h1", "seed": 2, "start": "above", "start_yaw_deg": 10.0,
+        "position_error_m": 0.001, "axis_error_deg": 0.5, "yaw_error_deg": 1.5, "record": True,
+        "workcell": {"clearance_m": 0.0002}})
     from insertion import pattern_sets, trial_params
 
     for i in (0, 1):

@@ -15,7 +15,7 @@ import pytest
 from peghole import spatial
 from peghole.control import kernels
 from peghole.control.admittance import AdmittanceFilter, AdmittanceGains
-from peghole.control.clik import AlignmentTask, PositionTask, PostureTask, joint_velocity_bounds, solve_clik
+from peghole.control.clik import AlignmentTask, ClikGains, PositionTask, PostureTask, joint_velocity_bounds, solve_clik
 from peghole.control.observer import MomentumObserver, _wrench, normal_force
 from peghole.control.surface import SurfacePlane, norm
 from peghole.robots import FR3_LIMITS, Q_HOME, FR3Model, Payload
@@ -127,6 +127,29 @@ def test_free_step_kernel_equals_solve_clik_with_alignment_position_and_posture(
             continue
         close(out, ref, np.abs(ref).max())
     assert {kernels.OK, kernels.SCALED, kernels.AXIS_AGAINST} <= seen
+
+
+def test_free_pose_step_kernel_equals_solve_clik_with_a_pose_task_and_posture(model):
+    from peghole.control.clik import PoseTask
+
+    rng = np.random.default_rng(9)
+    lim = model.limits
+    out = np.zeros(7)
+    seen = set()
+    for k in range(200):
+        q = random_q(rng)
+        T_e, J = model.kinematics_unchecked(q)
+        T = spatial.transform_from(spatial.so3_exp(rng.normal(0, 0.05, 3)) @ T_e[:3, :3],
+                                   T_e[:3, 3] + rng.normal(0, 0.003 if k % 3 else 0.05, 3))
+        twist, gain, q_post = rng.normal(0, 0.05, 6), np.array(ClikGains().Lambda), random_q(rng)
+        res = kernels.free_pose_step(T_e, J, T, twist, gain, q, q_post, 2.0, 1e-6 * np.eye(6), lim.q_min, lim.q_max,
+                                     lim.dq_max, 1e-3, out)
+        seen.add(res)
+        if res == kernels.NEEDS_BOUNDED_SOLVE:
+            continue
+        ref = solve_clik(model, q, [PoseTask(T, twist, gain)], 1e-3, posture=PostureTask(q_post, 2.0))
+        close(out, ref, np.abs(ref).max())
+    assert {kernels.OK, kernels.SCALED} <= seen
 
 
 class StillRobot:

@@ -282,6 +282,12 @@ def free_step(T_e, J, axis, k, p_target, v_target, K, q, q_posture, posture_gain
     # eq. 17: ṗ_r + K (p_r − p_e)
     Js[1:] = J[:3]
     rhs[1:] = v_target + K * (p_target - T_e[:3, 3])
+    return _stack_with_posture(Js, rhs, damping2, q, q_posture, posture_gain, q_min, q_max, dq_max, dt, dq_out)
+
+
+@_jit
+def _stack_with_posture(Js, rhs, damping2, q, q_posture, posture_gain, q_min, q_max, dq_max, dt, dq_out):
+    """``solve_clik``'s "stack" with the posture in the tasks' null space, then its limits."""
     dq = np.dot(Js.T, gesv(np.dot(Js, Js.T) + damping2, rhs))
     # the posture in the tasks' null space: N = I − J⁺ J (numpy's pinv: SVD, 1e-15 cut-off)
     u, sv, vt = np.linalg.svd(Js, full_matrices=False)
@@ -289,9 +295,24 @@ def free_step(T_e, J, axis, k, p_target, v_target, K, q, q_posture, posture_gain
     for i in range(sv.shape[0]):
         sv[i] = 1.0 / sv[i] if sv[i] > cutoff else 0.0
     pinv = np.dot(vt.T, sv.reshape(-1, 1) * u.T)
-    N = np.eye(J.shape[1]) - np.dot(pinv, Js)
+    N = np.eye(Js.shape[1]) - np.dot(pinv, Js)
     dq = dq + np.dot(N, posture_gain * (q_posture - q))
     return _limit(dq, q, q_min, q_max, dq_max, dt, 0.5, dq_out)
+
+
+@_jit
+def free_pose_step(T_e, J, T_target, twist_target, gain, q, q_posture, posture_gain, damping2,
+                   q_min, q_max, dq_max, dt, dq_out):
+    """``solve_clik(model, q, [PoseTask(T_target, twist_target, gain)], dt, posture=PostureTask(
+    q_posture, posture_gain))`` from one kinematics pass (T_e, J at q): the free motion over a
+    square/rect hole, its yaw too. ``damping2``: λ² I (6, 6). Returns OK, SCALED or
+    NEEDS_BOUNDED_SOLVE."""
+    # eq. 20: ẋ_r + Λ (x_r − x_e), the orientation error as the rotation vector of R_r R_eᵀ
+    e = np.empty(6)
+    e[:3] = T_target[:3, 3] - T_e[:3, 3]
+    e[3:] = so3_log(np.dot(T_target[:3, :3].copy(), T_e[:3, :3].copy().T))
+    rhs = twist_target + gain * e
+    return _stack_with_posture(J, rhs, damping2, q, q_posture, posture_gain, q_min, q_max, dq_max, dt, dq_out)
 
 
 # --- the simulated arm's torque sensor (sim.workcell.Workcell._link_torque) ------------------------------
@@ -380,6 +401,8 @@ def warm_up() -> None:
                    dq_max, 1e-3, True, z3.copy(), True, np.eye(4), z6.copy(), z7.copy(), z7.copy())
     free_step(I4, J, np.array([0.0, 0.0, 1.0]), 5.0, z3.copy(), z3.copy(), np.ones(3), z7.copy(), z7.copy(), 2.0,
               1e-6 * np.eye(4), lo, hi, dq_max, 1e-3, z7.copy())
+    free_pose_step(I4, J, np.eye(4), z6.copy(), np.ones(6), z7.copy(), z7.copy(), 2.0, 1e-6 * I6, lo, hi, dq_max,
+                   1e-3, z7.copy())
     link_torque(np.zeros(9), np.zeros(9), z7.copy(), np.eye(9), np.zeros(9), np.zeros(9), 7, z7.copy())
     contact_force(np.eye(6, 9), np.zeros(9), z7.copy(), 7)
     link_torque_dense(np.zeros(9), np.zeros(9), np.zeros(9), 2, np.zeros(81), 9, np.zeros(9), np.zeros(9), 7, z7.copy())

@@ -56,7 +56,7 @@ from peghole.control.surface import SurfacePlane, min_jerk, norm, rotation_betwe
 from peghole.errors import ControlError
 from peghole.robots.interface import RobotInterface
 from peghole.robots.model import RobotModel, check_joint_vector
-from peghole.spatial import so3_exp, so3_log
+from peghole.spatial import checked_pose, so3_exp, so3_log
 
 try:  # the compiled loop (numba, a core dependency); without it the numpy code below runs, the same bits
     from peghole.control import kernels
@@ -251,6 +251,23 @@ class InsertionSkill:
     def _free_step(self, p_target: np.ndarray, v_target: np.ndarray, R_target: np.ndarray | None = None) -> None:
         """Free motion (eq. 17): alignment + position tasks, posture in their null space; with
         ``R_target`` (a square/rect hole: the yaw too) one pose task (eq. 20) instead."""
+        if R_target is not None and self.use_kernels:  # kernels.free_pose_step: solve_clik's bits
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R_target, p_target
+            T = checked_pose(T, "PoseTask.T_base_ref")  # (PoseTask.error's check)
+            twist = np.concatenate([v_target, self._zeros3])
+            T_e, J = self._kinematics_raw(self.q_r)
+            lim = self.model.limits
+            res = kernels.free_pose_step(T_e, J, T, twist, self.pose_gain, self.q_r, self.q_posture,
+                                         self.cfg.posture_gain, self._damping2, lim.q_min, lim.q_max, lim.dq_max,
+                                         self.dt, self._dq_r)
+            if res == kernels.NEEDS_BOUNDED_SOLVE:  # a position limit binds: the reference's bounded solve
+                dq_r = solve_clik(self.model, self.q_r, [PoseTask(T, twist, self.pose_gain)], self.dt,
+                                  posture=PostureTask(self.q_posture, self.cfg.posture_gain))
+            else:
+                dq_r = self._dq_r
+            self._act(dq_r, dq_r)
+            return
         if R_target is not None:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R_target, p_target
@@ -402,7 +419,7 @@ class InsertionSkill:
         while True:
             s, ds = min_jerk((self.t - t0) / T)
             p, v = p0 + s * (p1 - p0), (p1 - p0) * ds / T
-            R_t = None if R0 is None else so3_exp(phi * s) @ R0
+            R_t = None if R0 is None else (kernels.so3_exp if self.use_kernels else so3_exp)(phi * s) @ R0
             if self.t - t0 >= T and tol is not None:
                 err = np.linalg.norm(self.T_tip[:3, 3] - p1)
                 ang = np.arccos(np.clip(self.T_tip[:3, 2] @ self.n_hat, -1.0, 1.0))
