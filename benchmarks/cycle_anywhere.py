@@ -5,7 +5,7 @@ nominal placement, on the same seeds.
     .venv/bin/python benchmarks/cycle_anywhere.py --parts zoo:insert:0 --placements anywhere --distractors 2 \
         --full --trials 10                                        # the near-symmetric insert beside 2 objects (#16)
 
-Rows, each ``--trials`` cycles (seeds 0..trials-1): ``plate`` and the near-symmetric
+Rows, each ``--trials`` cycles (seeds seed0 .. seed0 + trials - 1): ``plate`` and the near-symmetric
 ``pocket_block`` (peghole.cad.pocket_block: the half turn looks the same from above), each at
 ``placement: nominal`` (±15 cm, ±20°, the nominal pose as the localization's prior — the
 baseline) and ``placement: anywhere`` (any yaw, ±15 cm, no prior; an ambiguous pose gets the
@@ -69,6 +69,7 @@ def row(records: list[dict]) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--seed0", type=int, default=0, help="the first trial's seed (trials seed0 .. seed0 + trials - 1)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--full", action="store_true", help="the cell's default scan (8 views, 640 x 480)")
     ap.add_argument("--out", type=Path, default=None)
@@ -91,7 +92,7 @@ def main() -> int:
         for placement in a.placements:
             trial = reduced | {"scene": {"workpiece": wp, "placement": placement,
                                          "distractors": a.distractors if placement == "anywhere" else 0}}
-            cfg = CampaignConfig(kind="arm", trials=a.trials, seed=0, trial=trial)
+            cfg = CampaignConfig(kind="arm", trials=a.trials, seed=a.seed0, trial=trial)
             t = time.perf_counter()
             records = run_campaign(cfg, out / f"{name}-{placement}", workers=a.workers)
             rows.append({"part": name, "placement": placement, "wall_s": round(time.perf_counter() - t, 1)} | row(records))
@@ -104,7 +105,7 @@ def main() -> int:
               f"{r['not_found']:>10} {r['inserted']:>4}/{r['holes']:<4} {e:>23} {r['gross']:>7}")
     print("(nominal: the prior-based localization, the baseline; anywhere: no prior, next-best view when ambiguous)")
     report = info | {"wall_s": round(time.perf_counter() - t0, 1), "loadavg_end": os.getloadavg(),
-                     "reduced": not a.full, "trials": a.trials, "distractors": a.distractors,
+                     "reduced": not a.full, "trials": a.trials, "seed0": a.seed0, "distractors": a.distractors,
                      "rows": rows}
     if a.json:
         a.json.write_text(json.dumps(report, indent=2))
