@@ -1,5 +1,5 @@
 """The core install is perception alone: with the simulation, learning and hardware libraries
-unimportable (as in an install without the `sim`, `seg`, `hw` extras), a recorded scan is still
+unimportable (as in an install without the `sim`, `seg`, `hw` extras; numba too), a recorded scan is still
 localized, and a simulated cell says which extra it needs (exit 2), not a traceback."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCKED = ("mujoco", "pinocchio", "franky_sim", "franky", "torch", "ray", "pyrealsense2", "rerun", "OCP")
+BLOCKED = ("mujoco", "pinocchio", "franky_sim", "franky", "torch", "ray", "pyrealsense2", "rerun", "OCP", "numba", "llvmlite")
 
 
 def _run(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
