@@ -304,6 +304,20 @@ def test_merge_voxel_found_on_an_eighth_of_space_meets_the_cap():
     assert any("merged at" in str(x.message) for x in w)
 
 
+def test_voxel_downsample_in_two_threads_is_the_one_sort_bit_for_bit(monkeypatch):
+    """From PARALLEL_VOXEL_POINTS on, voxel_downsample sorts and sums two halves of the key range in
+    two threads: the same cells, centroids and labels, to the bit, as one sort."""
+    rng = np.random.default_rng(1)
+    P = rng.normal(0.0, 0.3, (300_000, 3))
+    labels = rng.integers(0, 20, len(P))
+    monkeypatch.setattr(scan_guard, "PARALLEL_VOXEL_POINTS", 10**12)
+    ref, ref_labels = scan_guard.voxel_downsample(P, 0.01, labels)
+    monkeypatch.setattr(scan_guard, "PARALLEL_VOXEL_POINTS", 1000)
+    out, out_labels = scan_guard.voxel_downsample(P, 0.01, labels)
+    assert len(ref) > 100_000 and np.array_equal(out, ref) and np.array_equal(out_labels, ref_labels)
+    assert np.array_equal(scan_guard.voxel_downsample(P, 0.01), ref)
+
+
 def test_pair_inconsistency_is_in_units_of_the_relative_pose_accuracy():
     """A pair whose ICP result moves its views by 3 mm (about x) or by 1 deg from the robot's
     relative pose is 3 / (√2 · 5) or 1 / (√2 · 1) of the stated 5 mm / 1 deg per view."""

@@ -22,6 +22,8 @@ refusals are ``ScanCheckError`` (a ``SensorError``: exit 2 on the command line).
 
 from __future__ import annotations
 
+import os
+
 import warnings
 
 import numpy as np
@@ -139,12 +141,38 @@ def voxel_downsample(points: np.ndarray, voxel: float, labels: np.ndarray | None
         inv = inv.ravel()
         out = np.column_stack([np.bincount(inv, P[:, k], len(cnt)) for k in range(3)]) / cnt[:, None]
         return (out, np.asarray(labels)[first]) if labels is not None else out
+    if len(P) >= PARALLEL_VOXEL_POINTS and (os.cpu_count() or 1) > 1:
+        # two halves of the key range, each a whole set of cells, sorted and summed in two threads
+        # (numpy's sort and reduceat let go of the GIL): the same cells in the same order with the
+        # same sums, bit for bit, as the one sort below
+        split = np.partition(keys, len(keys) // 2)[len(keys) // 2]
+        low = keys < split
+        halves = [np.flatnonzero(low), np.flatnonzero(~low)]
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(2) as pool:
+            parts = list(pool.map(lambda idx: _cells(P[idx], keys[idx], idx), halves))
+        out = np.vstack([o for o, _ in parts])
+        first = np.concatenate([f for _, f in parts])
+        return (out, np.asarray(labels)[first]) if labels is not None else out
+    out, first = _cells(P, keys, None)
+    return (out, np.asarray(labels)[first]) if labels is not None else out
+
+
+#: from this many points voxel_downsample sorts two halves of the grid in two threads
+PARALLEL_VOXEL_POINTS = 1_000_000
+
+
+def _cells(P: np.ndarray, keys: np.ndarray, index: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell (sorted by key): the centroid of its points, and the index (into ``index``, or
+    into P) of its first point in the stable order."""
     order = np.argsort(keys, kind="stable")
     k = keys[order]
     start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
     cnt = np.diff(np.r_[start, len(k)])
     out = np.add.reduceat(P[order], start, axis=0) / cnt[:, None]
-    return (out, np.asarray(labels)[order[start]]) if labels is not None else out
+    first = order[start]
+    return out, (first if index is None else index[first])
 
 
 def voxel_for_budget(points: np.ndarray, max_points: int) -> float:
