@@ -361,6 +361,11 @@ class InsertionSkill:
             dq_r = self._dq_r
         self._act(dq_r, self._dq_ff if ff else None)
 
+    @property
+    def _so3_exp(self):
+        """``spatial.so3_exp``, or its compiled copy where the loop runs its kernels (the same bits)."""
+        return kernels.so3_exp if self.use_kernels else so3_exp
+
     def _kinematics_generic(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.model.fk(q, "tool"), self.model.jacobian(q, "tool")
 
@@ -419,7 +424,7 @@ class InsertionSkill:
         while True:
             s, ds = min_jerk((self.t - t0) / T)
             p, v = p0 + s * (p1 - p0), (p1 - p0) * ds / T
-            R_t = None if R0 is None else (kernels.so3_exp if self.use_kernels else so3_exp)(phi * s) @ R0
+            R_t = None if R0 is None else self._so3_exp(phi * s) @ R0
             if self.t - t0 >= T and tol is not None:
                 err = np.linalg.norm(self.T_tip[:3, 3] - p1)
                 ang = np.arccos(np.clip(self.T_tip[:3, 2] @ self.n_hat, -1.0, 1.0))
@@ -679,8 +684,7 @@ class InsertionSkill:
                 self.n_surface = n_fit
             T_des = T_c.copy()
             if R_target is not None:
-                exp = kernels.so3_exp if self.use_kernels else so3_exp  # (the same bits)
-                T_des[:3, :3] = T_c[:3, :3] @ exp(phi_align * min_jerk((self.t - t_align) / 0.3)[0])
+                T_des[:3, :3] = T_c[:3, :3] @ self._so3_exp(phi_align * min_jerk((self.t - t_align) / 0.3)[0])
                 if not realigned and self.t - t_align > 0.4:
                     # turned flush: the tip rests a little lower (the face's low edge no longer
                     # holds it up) — measure the surface afresh from here

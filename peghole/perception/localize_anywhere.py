@@ -143,18 +143,6 @@ def _ran_off(T_start: np.ndarray, T_end: np.ndarray, model, max_move_m: float) -
     return float(np.linalg.norm(moved)) > max_move_m
 
 
-def _icp_point_to_point(source, target, T_init: np.ndarray, max_corr_m: tuple[float, ...], iterations: int):
-    """Coarse-to-fine point-to-point ICP (Open3D), one stage per correspondence distance; the last
-    stage's RegistrationResult (``transformation`` = T_target_source)."""
-    from peghole.perception.registration import icp_o3d
-
-    T, r = np.asarray(T_init, float), None
-    for d in max_corr_m:
-        r = icp_o3d(source, target, T, d, iterations, 1e-6, point_to_plane=False)
-        T = np.asarray(r.transformation)
-    return r
-
-
 def _part_sized_clusters(src, dst, v: float, R_base_rest: np.ndarray | None = None) -> list[np.ndarray]:
     """Index arrays of the scene's Euclidean clusters (2.5 voxels) whose horizontal extent could
     hold the model's visible side (0.3 to 1.5 times its diagonal on the table, the part resting
@@ -221,9 +209,9 @@ def register_anywhere(scene_base, model_part, workpiece: Workpiece, R_base_rest:
         if _ran_off(T, np.asarray(r.transformation), models[k][0], max_move):
             # point-to-plane ran off along a surface it cannot see across (a plate standing on its
             # edge, its side seen face-on: the normal equations lose rank and the step is metres,
-            # the built-in plate, benchmark seed 1063); point-to-point from the same start is not degenerate
-            # there
-            r = _icp_point_to_point(src, models[k][0], T, (3 * v, 1.5 * v), 30)
+            # the built-in plate, benchmark seed 1063); point-to-point from the same start is not
+            # degenerate there
+            r = icp_point_to_plane_o3d(src, models[k][0], T, (3 * v, 1.5 * v), 30, method="point_to_point")
         if upright(spatial.invert(r.transformation), rests[k].R_base_rest, cfg.max_rest_tilt_deg)[0]:
             coarse.append((r.fitness - r.inlier_rmse / v, name, np.asarray(r.transformation), float(r.fitness), k,
                            cluster))

@@ -159,7 +159,7 @@ def register_loops(views: list, T_base_cam_robot: list[np.ndarray], cfg: Reconst
     from the chained odometry results and skip the coarsest pass (they start close already);
     with ``"robot"`` from the robot's relative poses."""
     pairs = [(i, j) for i, j in view_pairs(len(views), cfg.loop_closure_gap) if j > i + 1]
-    if cfg.loop_closure_init == "robot" or len(cfg.icp_max_corr_m) < 2:
+    if _loops_from_robot(cfg):
         return _run_pairs([(i, j, views, T_base_cam_robot, cfg) for i, j in pairs], cfg)
     step = {p.target: p.T for p in odometry}  # T_i_(i+1)
 
@@ -181,10 +181,15 @@ def _run_pairs(jobs: list[tuple], cfg: ReconstructConfig) -> list[PairResult]:
         return list(pool.map(lambda a: register_pair(*a), jobs))
 
 
+def _loops_from_robot(cfg: ReconstructConfig) -> bool:
+    """Do the loop closures start from the robot's poses (every pass) rather than the chained odometry?"""
+    return cfg.loop_closure_init == "robot" or len(cfg.icp_max_corr_m) < 2
+
+
 def _in_pair_order(results: list[PairResult], cfg: ReconstructConfig) -> list[PairResult]:
-    """``robot`` initialisation: the pairs in ``view_pairs`` order (the order the pose graph has
-    always had its edges in: the same optimum to the last bit)."""
-    if cfg.loop_closure_init == "robot" or len(cfg.icp_max_corr_m) < 2:
+    """Loop closures from the robot's poses: the pairs in ``view_pairs`` order (the order the pose
+    graph has always had its edges in: the same optimum to the last bit)."""
+    if _loops_from_robot(cfg):
         return sorted(results, key=lambda p: (p.target, p.source))
     return results
 
@@ -192,22 +197,23 @@ def _in_pair_order(results: list[PairResult], cfg: ReconstructConfig) -> list[Pa
 def pair_inconsistency(pairs: list[PairResult], T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> float:
     """The largest move of a pair's ICP result from the robot's relative pose, in units of that
     relative pose's stated accuracy (√2 × robot_sigma_m / _deg: two independent pose errors)."""
-    worst = 0.0
-    for p in pairs:
-        T_rel = spatial.invert(T_base_cam_robot[p.target]) @ T_base_cam_robot[p.source]
-        dt, dr = spatial.pose_error(p.T, T_rel)
-        s = np.sqrt(2.0)
-        worst = max(worst, dt / (s * cfg.robot_sigma_m), float(np.degrees(dr)) / (s * cfg.robot_sigma_deg))
-    return worst
+    T_rel = [spatial.invert(T_base_cam_robot[p.target]) @ T_base_cam_robot[p.source] for p in pairs]
+    s = np.sqrt(2.0)
+    return _worst_move([p.T for p in pairs], T_rel, s * cfg.robot_sigma_m, s * cfg.robot_sigma_deg)
 
 
 def pose_inconsistency(T_in: list[np.ndarray], T_out: list[np.ndarray], cfg: ReconstructConfig) -> float:
     """The largest move of a view (refined against input) in units of the stated input accuracy:
     max over views of max(translation / robot_sigma_m, rotation / robot_sigma_deg)."""
+    return _worst_move(T_in, T_out, cfg.robot_sigma_m, cfg.robot_sigma_deg)
+
+
+def _worst_move(T_a: list[np.ndarray], T_b: list[np.ndarray], sigma_m: float, sigma_deg: float) -> float:
+    """max over the pose pairs of max(translation / sigma_m, rotation / sigma_deg) between them (0 for none)."""
     worst = 0.0
-    for a, b in zip(T_in, T_out):
+    for a, b in zip(T_a, T_b):
         dt, dr = spatial.pose_error(a, b)
-        worst = max(worst, dt / cfg.robot_sigma_m, float(np.degrees(dr)) / cfg.robot_sigma_deg)
+        worst = max(worst, dt / sigma_m, float(np.degrees(dr)) / sigma_deg)
     return worst
 
 
@@ -238,9 +244,13 @@ def voxel_for_cap(points: np.ndarray, voxel: float, max_points: int, fill: float
         n1 = count(v1)
         if abs(n1 - target) < 0.01 * target or n1 == n0:
             break
-        a = np.clip(np.log(n0 / n1) / np.log(v1 / v0), 0.3, 3.0)  # the measured exponent
-        v0, n0, v1 = v1, n1, v1 * (n1 / target) ** (1.0 / a)
+        v0, n0, v1 = v1, n1, v1 * (n1 / target) ** (1.0 / _count_exponent(v0, n0, v1, n1))
     return float(max(voxel, v1))
+
+
+def _count_exponent(v0: float, n0: int, v1: float, n1: int) -> float:
+    """a in cells ~ voxel^-a, measured from two counts (n0 at v0, n1 at v1), within [0.3, 3]."""
+    return float(np.clip(np.log(n0 / n1) / np.log(v1 / v0), 0.3, 3.0))
 
 
 def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, max_points: int):
@@ -273,10 +283,7 @@ def merge_views(clouds_cam: list, T_base_cam: list[np.ndarray], voxel_m: float, 
         tried.append((v, len(P)))
         # points ~ voxel^-a: a = 2 for a surface sampled finer than the voxel; measured from the
         # last two tries once there are two (near the sampling density a falls towards 0.5)
-        a = 2.0
-        if len(tried) > 1:
-            (v0, n0), (v1, n1) = tried[-2:]
-            a = float(np.clip(np.log(n0 / n1) / np.log(v1 / v0), 0.3, 3.0))
+        a = _count_exponent(*tried[-2], *tried[-1]) if len(tried) > 1 else 2.0
         v *= max(1.05, 1.02 * (len(P) / max_points) ** (1.0 / a))
     if v != voxel_m:
         warn(f"the merged cloud would hold more than {max_points} points at {voxel_m * 1e3:.1f} mm: merged at "

@@ -90,7 +90,9 @@ def icp_point_to_plane_o3d(source, target, T_init: np.ndarray, max_corr_m: tuple
     correspondence distance in ``max_corr_m``, each with a Tukey kernel of that width, stopping
     at a relative fitness / RMSE change of 1e-6 or ``iterations``. ``source``/``target``: one
     cloud, or one per stage (a pyramid, coarse first). ``method="generalized"``: Open3D's
-    generalized ICP (plane-to-plane) in every stage instead. Returns the open3d
+    generalized ICP (plane-to-plane) in every stage instead; ``"point_to_point"``: plain
+    least-squares point-to-point (no kernel, no normals: where point-to-plane loses rank on a
+    surface seen face-on, localize_anywhere). Returns the open3d
     RegistrationResult of the last stage (``transformation`` = T_target_source)."""
     import open3d as o3d
 
@@ -104,6 +106,8 @@ def icp_point_to_plane_o3d(source, target, T_init: np.ndarray, max_corr_m: tuple
         if method == "generalized":
             est = reg.TransformationEstimationForGeneralizedICP(kernel=reg.TukeyLoss(k=d))
             result = reg.registration_generalized_icp(src, tgt, d, T, est, crit)
+        elif method == "point_to_point":
+            result = reg.registration_icp(src, tgt, d, T, reg.TransformationEstimationPointToPoint(), crit)
         else:
             est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
             result = reg.registration_icp(src, tgt, d, T, est, crit)

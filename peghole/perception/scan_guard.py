@@ -23,8 +23,8 @@ refusals are ``ScanCheckError`` (a ``SensorError``: exit 2 on the command line).
 from __future__ import annotations
 
 import os
-
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -148,8 +148,6 @@ def voxel_downsample(points: np.ndarray, voxel: float, labels: np.ndarray | None
         split = np.partition(keys, len(keys) // 2)[len(keys) // 2]
         low = keys < split
         halves = [np.flatnonzero(low), np.flatnonzero(~low)]
-        from concurrent.futures import ThreadPoolExecutor
-
         with ThreadPoolExecutor(2) as pool:
             parts = list(pool.map(lambda idx: _cells(P[idx], keys[idx], idx), halves))
         out = np.vstack([o for o, _ in parts])
