@@ -55,3 +55,24 @@ def test_the_rim_weighs_less_where_the_pixels_are_coarse():
     w0 = measure_hole(scan.views, T, hole, HoleMeasureConfig()).confidence
     w1 = measure_hole(scan.views, T, hole, HoleMeasureConfig(rim_floor_px=0.6)).confidence
     assert w1 < w0 - 0.05  # a 0.9 mm floor (0.6 x 1.5 mm footprints) against the 1.2 mm CAD prior
+
+
+def test_a_hole_near_the_parts_edge_is_not_pulled_towards_it():
+    """Rays past the part's edge drop to the table like rays into the hole: that evidence lies
+    beyond the opening's reach and is not the hole's. Ø13.6 mm, its rim 10 mm from the front edge
+    (zoo:bracket:0's h2): 3 mm off towards the edge in every view before, within 0.5 mm now."""
+    box = trimesh.creation.box((0.13, 0.058, 0.009), spatial.transform_from(p=[0, 0, -0.0045]))
+    y = -0.029 + 0.010 + 0.0068
+    drill = trimesh.creation.cylinder(radius=0.0068, height=0.03, sections=64,
+                                      transform=spatial.transform_from(p=[0.03, y, 0]))
+    hole = Hole("edge", np.array([0.03, y, 0.0]), np.array([0.0, 0.0, 1.0]), 0.0136, 0.009)
+    wp = Workpiece("edge", trimesh.boolean.difference([box, drill], engine="manifold"), [hole])
+    scene = SceneConfig(max_offset_m=0.0, max_yaw_deg=0.0, fabrication_m=0.0)
+    plan = ScanPlanConfig(distance_m=0.28, arc_deg=40.0)
+    scan = simulate_scan(wp, scene, CameraConfig(), plan, np.random.default_rng(5), pose_errors=EXACT)
+    T = [v.T_base_cam for v in scan.views]
+    truth = scan.holes_true[0]
+    start = truth.moved(truth.center + [0.001, -0.0005, 0.0])  # the transfer 1.1 mm off
+    est = measure_hole(scan.views, T, start, HoleMeasureConfig(annulus_m=0.008))
+    assert est.source == "rim" and est.n_views >= 6, est.note
+    assert np.linalg.norm(est.hole.center - truth.center) < 0.0005

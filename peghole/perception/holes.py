@@ -176,9 +176,13 @@ def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMea
     # point is (a return from the top of the wall is surface at the rim, not inside it).
     xy = np.where(is_hole[:, None], q[:, :2], p[:, :2])
     use = (is_hole | is_surf) & (np.linalg.norm(xy, axis=1) < outer)
-    if hole.size is not None:  # hole evidence beyond the opening's reach is another drop (a part edge, a step)
+    # Hole evidence beyond the opening's reach is another drop: a part edge, a step (zoo:bracket:0's
+    # h2, 10 mm from the part's front edge, came out 3 mm off towards it in every view).
+    if hole.size is not None:
         reach = rect_signed_distance(xy, np.zeros(2), 0.0, (0.5 * hole.size[0], 0.5 * hole.size[1]))
-        use &= ~is_hole | (reach < cfg.max_shift_m + 0.001)
+    else:
+        reach = np.linalg.norm(xy, axis=1) - r_nom
+    use &= ~is_hole | (reach < cfg.max_shift_m + 0.001)
     q2, hole_flag = xy[use], is_hole[use]
     if hole_flag.sum() < 8 or (~hole_flag).sum() < 30:
         return None
