@@ -105,6 +105,7 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: 
                           "cad_errors_mm": [h["cad_error_mm"] for h in rep["holes"]],
                           "sources": [h["source"] for h in rep["holes"]], "margin": reg.get("margin"),
                           "wall_s": time.perf_counter() - t0,
+                          "close_look": bool(rep.get("close_look", {}).get("taken")),
                           "accepted_wrong": bool(bad and reg.get("pose_found") and not reg.get("ambiguous"))})
         for h in rep["holes"]:
             if not h["localized"] or h["error_mm"] > GROSS_MM:
@@ -191,18 +192,24 @@ def summary_table(out: dict, trials: int) -> None:
     hole error mean / max, median wall time per localization (the cell's whole trial)."""
     print(f"\n== summary over {trials} placements each (gross: > {GROSS_MM:.0f} mm or not localized or not found;"
           " wrong accepted: a gross hole on a pose found and not ambiguous)")
+    print("   mean / max: every localized hole, ambiguous poses included; decided: the holes of poses found and not "
+          "ambiguous; close: trials measured on a close look (peghole.perception.close_look)")
     head = (f"{'workpiece':<15} {'method':<40} {'gross':>8} {'wrong acc':>9} {'ambig':>5} {'not found':>9} "
-            f"{'mean mm':>8} {'max mm':>7} {'s/loc':>6}")
+            f"{'mean mm':>8} {'max mm':>7} {'decided mean/max':>16} {'close':>5} {'s/loc':>6}")
     print(head + "\n" + "-" * len(head))
     for wp, modes in out.items():
         for name, r in modes.items():
             t = r["trials"]
             e = np.array(r["err_mm"])
+            dec = np.array([v for x in t if "errors_mm" in x and not x.get("ambiguous") for v in x["errors_mm"]
+                            if np.isfinite(v)])
+            dec_s = f"{dec.mean():.2f} / {dec.max():.2f}" if len(dec) else "-"
             wall = np.median([x["wall_s"] for x in t]) if t and "wall_s" in t[0] else float("nan")
             print(f"{wp:<15} {name:<40} {str(r['gross']) + '/' + str(r['holes']):>8} "
                   f"{sum(bool(x.get('accepted_wrong')) for x in t):>9} {sum(bool(x.get('ambiguous')) for x in t):>5} "
                   f"{sum('failed' in x for x in t):>9} {e.mean() if len(e) else float('nan'):8.2f} "
-                  f"{e.max() if len(e) else float('nan'):7.2f} {wall:6.1f}")
+                  f"{e.max() if len(e) else float('nan'):7.2f} {dec_s:>16} "
+                  f"{sum(bool(x.get('close_look')) for x in t):>5} {wall:6.1f}")
 
 
 def report(results: dict, trials: int) -> None:

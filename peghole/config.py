@@ -249,6 +249,22 @@ class ScanPlanConfig(_Cfg):
     arc_deg: float = Field(60.0, ge=0, lt=170, description="total sweep of the arc")
     elevation_deg: float = Field(75.0, gt=10, le=90, description="elevation of the arc's middle")
     sweep_axis: Literal["x", "y"] = "x"
+    # the close look (peghole.perception.close_look, issue #16; the localize cell): a part dropped
+    # anywhere is found on a scan that covers the whole placement range; its holes are measured on a
+    # second, closer one centred on the found pose
+    close_look: Literal["auto", "off"] = Field(
+        "auto", description="auto: a part found (not ambiguous) is scanned again, centred on the found pose, from "
+                            "the distance at which its smallest hole's radius spans close_look_radius_px pixels (the "
+                            "part in view, not nearer than close_look_min_distance_m), when that is at least "
+                            "close_look_ratio nearer than the first scan; off: one scan")
+    close_look_radius_px: float = Field(5.0, gt=0, description="pixels across the smallest hole's radius up close")
+    close_look_min_distance_m: float = Field(0.25, gt=0, description="the camera's nearest useful range (D435 at "
+                                             "640 x 480: about 0.17 m min-Z; margin for the arm)")
+    close_look_ratio: float = Field(1.2, gt=1.0, description="the first scan's distance over the close look's "
+                                    "from which a close look is taken")
+    close_look_max_move_m: float = Field(0.01, gt=0, description="a close look's pose this far from the first "
+                                         "scan's is not taken (the first is kept, with a note)")
+    close_look_max_turn_deg: float = Field(5.0, gt=0, description="...nor one turned this far from it, deg")
 
 
 class PreprocessConfig(_Cfg):

@@ -96,7 +96,8 @@ def test_an_ambiguous_pose_is_decided_by_the_next_best_view(tmp_path):
     assert nbv is not None and "telling_px" in nbv and nbv["winner"] == 1, nbv
     assert nbv["outcome"].startswith("decided") and nbv["margin"] < 0.05
     assert any(t["phase"] == "next_best_view" for t in r.timeline)
-    assert not m["pose"]["ambiguous"] and m["draws"]["views"] == 5
+    close = m["close_look"]  # decided, the block is then measured up close (peghole.perception.close_look)
+    assert not m["pose"]["ambiguous"] and m["draws"]["views"] == 5 + (close["views"] if close["taken"] else 0)
     dt, dr = spatial.pose_error(r.T_base_part_estimated, r.T_base_part_true)
     assert dt < 5e-3 and np.degrees(dr) < 1.0, (dt, np.degrees(dr))
     (h,) = m["holes"]

@@ -271,7 +271,8 @@ def localize_record(run) -> dict:
                   "yaw_deg": json_number((dyaw + 180.0) % 360.0 - 180.0, 2)},
         "pose": {k: report["registration"][k] for k in ("pose_found", "ambiguous", "margin")},
         "detail": {"workpiece": report["workpiece"], "registration": report["registration"],
-                   "views_used": report["views_used"], "T_base_part_true": report["T_base_part_true"],
+                   "views_used": report["views_used"], "close_look": report.get("close_look"),
+                   "T_base_part_true": report["T_base_part_true"],
                    "T_base_part_estimated": report["T_base_part_estimated"]},
         "timings_s": dict(report["timings_s"]),
     }
@@ -296,6 +297,12 @@ def localize_show(run, console) -> None:
                   f"(shared, {he['spread']}), robot {pv['translation_m'] * 1e3:.1f} mm / {pv['rotation_deg']:.2f} deg per "
                   f"view; registration fitness {report['registration']['fitness']:.2f}, "
                   f"rmse {report['registration']['rmse_mm']:.2f} mm")
+    close = report.get("close_look") or {}
+    if close.get("taken"):
+        console.print(f"close look: {close['views']} views at {close['distance_m']:.2f} m, the holes measured there "
+                      f"(its pose {close['moved_mm']:.2f} mm / {close['turned_deg']:.2f} deg from the wide scan's)")
+    elif close.get("reason"):
+        console.print(f"no close look: {close['reason']}")
     console.print("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in report["timings_s"].items()))
 
 

@@ -6,7 +6,11 @@
    interface) and captures at each pose. The depth image is ray cast from the *true* camera
    (the simulated flange and the true mount); the pose handed to perception is the one the cell
    believes: forward kinematics of the *measured* joints and the *believed* hand-eye transform.
-3. Perception localizes every hole (``peghole.perception.pipeline.localize``).
+3. Perception localizes every hole (``peghole.perception.pipeline.localize``). A part dropped
+   anywhere (``scene.placement: anywhere``) is found on that scan without a prior; rival poses
+   get one more view (``cycle_nbv.resolve``), and a decided pose a close look: the arm scans it
+   again from where its smallest hole is resolved, along its holes, and they are measured there
+   (``cycle_nbv.close_look``, ``peghole.perception.close_look``).
 4. Per hole: pick its peg from the rack (pre-grasp, down, close, up — the grasp keeps the play
    the peg had in its slot, see ``RackConfig``), move above the estimated hole, and run the
    insertion skill (approach, contact, search, insert, release, retract). A hole that is not
@@ -30,7 +34,7 @@ from peghole import spatial
 from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.cell.cycle_config import CycleJob, HandEyeBelief
-from peghole.cell.cycle_nbv import AMBIGUOUS, needs_view, resolve
+from peghole.cell.cycle_nbv import AMBIGUOUS, close_look, needs_view, resolve
 from peghole.cell.report import json_number
 from peghole.control.motion import ik, ik_any
 from peghole.control.search import yaw_match
@@ -80,6 +84,7 @@ class CycleResult:
     draws: dict = field(default_factory=dict)
     next_best_view: dict | None = None  # the extra view: chosen pose, disagreement, outcome (cycle_nbv.resolve)
     pose: dict | None = None  # pose_found, ambiguous, margin, method of the localization the cycle acted on
+    close_look: dict | None = None  # the part found anywhere, measured up close (cycle_nbv.close_look); None: not
 
     @property
     def robot_total_s(self) -> float:
@@ -115,6 +120,7 @@ class CycleResult:
             "draws": self.draws,
             "pose": self.pose,
             "next_best_view": self.next_best_view,
+            "close_look": self.close_look,
         }
 
 
@@ -189,6 +195,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     from peghole.perception.part_settings import derive
 
     # the scan and perception settings still at their defaults, derived from the part
+    own = (job.scan, job.perception)  # the close look derives its own from these
     scan_cfg, perception_cfg, _ = derive(workpiece, job.camera, job.scene, job.scan, job.perception)
     job = job.model_copy(update={"scan": scan_cfg, "perception": perception_cfg})
     if hardware is None:  # the hard world's contact (sharp peg, friction range, clearance), when switched on
@@ -304,6 +311,12 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
             draws["views"] = len(views) + int("telling_px" in nbv)  # the extra view, when taken
         ambiguous = loc.registration.ambiguous
         compute["next_best_view"] = time.perf_counter() - t
+    close = None
+    if loc is not None and sc.placement == "anywhere" and not ambiguous:  # found: its holes measured up close
+        t = time.perf_counter()
+        loc, close = close_look(arm, job, own, workpiece, loc, T_flange_cam, pc, say)
+        draws["views"] += close.get("views", 0) if close["taken"] else 0
+        compute["close_look"] = time.perf_counter() - t
     estimates = {} if loc is None else {h.name: h for h in loc.holes}
     if ambiguous:
         estimates = {}
@@ -360,7 +373,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     pose = None if loc is None else {"pose_found": bool(loc.registration.pose_found), "ambiguous": ambiguous,
                                      "margin": _finite(loc.registration.margin), "method": loc.registration.method}
     return CycleResult(job, workpiece, part, T_true, None if loc is None or ambiguous else loc.T_base_part, outcomes,
-                       arm.timeline, robot_s, compute, loc, views, draws, nbv, pose)
+                       arm.timeline, robot_s, compute, loc, views, draws, nbv, pose, close)
 
 
 def _finite(x: float) -> float | None:

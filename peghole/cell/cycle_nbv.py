@@ -130,3 +130,43 @@ def view_points(view, centre: np.ndarray, workpiece: Workpiece, table_z: float) 
     P = spatial.apply(view.T_base_cam, points_from_depth(view.depth, view.K)[0])
     r = 0.5 * float(np.linalg.norm(workpiece.mesh.extents)) + 0.01
     return P[(np.linalg.norm(P - centre, axis=1) < r) & (P[:, 2] > table_z + 0.003)]
+
+
+def close_look(arm, job: CycleJob, own: tuple, workpiece: Workpiece, loc, T_flange_cam: np.ndarray, pc,
+               say) -> tuple[object, dict]:
+    """(localization, record): the part found anywhere, scanned again up close along its holes and
+    measured there (``peghole.perception.close_look``); ``own``: the job's scan and perception
+    settings before the part's were derived. The arm goes to every close-look pose it reaches; a
+    move that stops (contact) ends the close look with the views taken so far."""
+    from peghole.control.motion import ik_any
+    from peghole.perception.close_look import close_distance, look_closer, near_settings, rested
+    from peghole.robots import Q_HOME
+
+    part = rested(workpiece, loc.T_base_part, loc.registration.face)
+    near_scan, near_cfg = near_settings(part, job.camera, job.scene, *own, close_distance(part, job.camera, own[0]))
+    # the stated uncertainty of the cell's camera poses, as the first scan's
+    holes = near_cfg.localize.holes.model_copy(update={"pose_sigma_m": pc.localize.holes.pose_sigma_m,
+                                                        "pose_sigma_deg": pc.localize.holes.pose_sigma_deg})
+    near_cfg = near_cfg.model_copy(update={"localize": near_cfg.localize.model_copy(update={"holes": holes})})
+    t0, skipped = arm.t, []
+
+    def capture(T_base_cams: list[np.ndarray]) -> list:
+        views = []
+        for k, T in enumerate(T_base_cams):
+            sol = ik_any(arm.model_free, T @ spatial.invert(T_flange_cam), [arm.q, Q_HOME], frame="flange",
+                         q_posture=Q_HOME)
+            if not sol.converged:
+                skipped.append(k)
+                continue
+            try:
+                arm.move(sol.q, f"close look pose {k}")
+            except RobotError:
+                break
+            arm.hold(job.motion.settle_s)
+            views.append(arm.capture(T_flange_cam))
+        return views
+
+    loc, record = look_closer(loc, workpiece, capture, near_scan, near_cfg, job.scan.distance_m, job.seed,
+                              lambda s: say(f"localize: {s}"))
+    arm.phase("close_look", None, t0)
+    return loc, record | {"skipped": skipped}

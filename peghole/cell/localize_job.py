@@ -51,6 +51,7 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
         job.perception.localize.placement_prior = "none"
     if job.perception.localize.rest_faces == "auto":  # nor a face, when it may lie on any: every stable one is tried
         job.perception.localize.rest_faces = "any_stable" if job.scene.faces == "any_stable" else "nominal"
+    own_scan, own_perception = job.scan, job.perception  # the close look derives its own from these
     if derive_from_part:
         from peghole.perception.part_settings import derive
 
@@ -68,6 +69,16 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
     t_scan = time.perf_counter() - t0
     result = localize(scan.views, workpiece, scan.T_base_part_nominal, job.scene.table_z_m, job.perception,
                       job.seed, progress=say)
+    close = {"taken": False, "reason": "placed at its nominal pose"}
+    if job.scene.placement == "anywhere" and derive_from_part:  # found on the wide scan: measured on a close one
+        from peghole.perception.close_look import close_distance, look_closer, near_settings, rested
+
+        part = rested(workpiece, result.T_base_part, result.registration.face)  # as it lies
+        near = near_settings(part, job.camera, job.scene, own_scan, own_perception,
+                             close_distance(part, job.camera, own_scan))
+        g = np.random.default_rng([job.seed, 1])  # the close look's own draws: the wide scan's stay as they were
+        result, close = look_closer(result, workpiece, lambda T: scan.capture(T, g)[0], *near, job.scan.distance_m,
+                                    job.seed, say)
     scores = score(result, scan, workpiece)
     notes = {h.name: h.note for h in result.holes}
     report = {
@@ -81,6 +92,7 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
                          "competitors": result.registration.competitors},
         "face_true": face_of(workpiece, scan.T_base_part_true),
         "views_used": result.used_views,
+        "close_look": close,
         "timings_s": result.timings_s | {"simulated_scan": t_scan},
         "T_base_part_estimated": result.T_base_part.tolist(),
         "T_base_part_true": scan.T_base_part_true.tolist(),
@@ -105,8 +117,9 @@ def save_localization(run: LocalizeRun, save: Path) -> list[Path]:
     model = o3d.geometry.PointCloud(cached_model_cloud(workpiece, job.perception.localize.model_spacing_m))
     o3d.io.write_point_cloud(str(save / "cad_at_estimated_pose.ply"), model.transform(result.T_base_part))
     out += [save / "reconstruction.ply", save / "cad_at_estimated_pose.ply"]
-    for k, T in zip(result.used_views, result.reconstruction.T_base_cam):  # every 4th point, refined pose
-        v = scan.views[k]
+    close = run.report.get("close_look", {}).get("taken", False)  # the views measured on: the close look's then
+    views = result.views if close else [scan.views[k] for k in result.used_views]
+    for k, v, T in zip(result.used_views, views, result.reconstruction.T_base_cam):  # every 4th point, refined pose
         pts = spatial.apply(T, points_from_depth(v.depth, v.K)[0][::4])
         o3d.io.write_point_cloud(str(save / f"view_{k:02d}.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
         out.append(save / f"view_{k:02d}.ply")

@@ -88,6 +88,11 @@ def part_scale(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig) -
     return PartScale(extent, area, min(h.diameter for h in workpiece.holes), distance, voxel)
 
 
+def arc_for(distance_m: float) -> float:
+    """The scan arc (deg) at ``distance_m``: 40 deg at 0.30 m and nearer, 60 at 0.50 m and beyond."""
+    return round(float(np.interp(distance_m, [0.30, 0.50], [40.0, 60.0])), 2)
+
+
 def _derive(model: BaseModel, values: dict) -> BaseModel:
     """``model`` with ``values`` for the fields still at their class default (the user's win)."""
     fields = type(model).model_fields
@@ -101,8 +106,8 @@ def derive(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig, scan:
     their default-valued fields derived from the part (module docstring); pure."""
     ps = part_scale(workpiece, camera, scene)
     s = ps.s
-    arc = float(np.interp(ps.distance_m, [0.30, 0.50], [40.0, 60.0]))
-    scan = _derive(scan, {"distance_m": round(ps.distance_m, 4), "arc_deg": round(arc, 2)})
+    arc = arc_for(ps.distance_m)
+    scan = _derive(scan, {"distance_m": round(ps.distance_m, 4), "arc_deg": arc})
     n_top = ps.top_area_m2 / ps.voxel_m**2
     pp = _derive(perception.preprocess, {
         "voxel_m": ps.voxel_m, "min_points": int(np.clip(0.1 * n_top, 30, 200)),

@@ -3,7 +3,8 @@ true camera poses, D435-like (or ToF) noise; the robot believes slightly differe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -29,6 +30,10 @@ class SimulatedScan:
     part_true: Workpiece  # part frame, as fabricated
     T_error_shared: np.ndarray  # believed -> true camera, common to all views
     T_base_table: np.ndarray | None = None  # the table's pose (its top at z = 0 of this frame); None: level
+    # more views of the same scene later (the close look, peghole.perception.close_look): believed
+    # T_base_cam list, a generator for their pose errors and noise -> (views, true T_base_cam list)
+    capture: Callable[[list[np.ndarray], np.random.Generator], tuple[list[View], list[np.ndarray]]] | None = \
+        field(default=None, repr=False, compare=False)
 
 
 def tilt_about(point: np.ndarray, rng: np.random.Generator, max_deg: float) -> np.ndarray:
@@ -92,16 +97,22 @@ def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig
         T_base_cam_planned = plan_scan(T_nom, workpiece.mesh.bounds.mean(0), plan)
     # believed = true · E for the shared (hand-eye) and the per-view (robot) error: true = believed · E⁻¹
     E_shared = spatial.invert(pose_errors.hand_eye.draw(rng))  # true = believed · E_shared
-    views, T_true, art = [], [], world.camera_artifacts()
-    for T_b in T_base_cam_planned:
-        T_t = T_b @ E_shared @ spatial.invert(pose_errors.per_view.draw(rng))
-        depth, cos, _ = rs.render(T_t, K)
-        if art.any():  # the hard world's artifacts around the camera's own noise
-            img = apply_artifacts(depth, cos, K.fx, art, rng, lambda z, c=cos: camera.noisy(z, c, K.fx, rng))
-        else:
-            img = camera.noisy(depth, cos, K.fx, rng)
-        views.append(View(img, K, T_b))
-        T_true.append(T_t)
+    art = world.camera_artifacts()
+
+    def capture(T_planned: list[np.ndarray], g: np.random.Generator) -> tuple[list[View], list[np.ndarray]]:
+        views, T_true = [], []
+        for T_b in T_planned:
+            T_t = T_b @ E_shared @ spatial.invert(pose_errors.per_view.draw(g))
+            depth, cos, _ = rs.render(T_t, K)
+            if art.any():  # the hard world's artifacts around the camera's own noise
+                img = apply_artifacts(depth, cos, K.fx, art, g, lambda z, c=cos: camera.noisy(z, c, K.fx, g))
+            else:
+                img = camera.noisy(depth, cos, K.fx, g)
+            views.append(View(img, K, T_b))
+            T_true.append(T_t)
+        return views, T_true
+
+    views, T_true = capture(T_base_cam_planned, rng)
     holes_true = [h.transformed(T_base_part_true) for h in part.holes]
     return SimulatedScan(views, T_true, T_base_part_true, T_nom, holes_true, part, E_shared,
-                         None if np.allclose(T_base_table[:3, :3], np.eye(3)) else T_base_table)
+                         None if np.allclose(T_base_table[:3, :3], np.eye(3)) else T_base_table, capture)
