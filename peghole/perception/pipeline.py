@@ -165,9 +165,9 @@ def localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarray
 
     BLAS runs on one thread meanwhile: its products here are small, and OpenBLAS's extra threads
     doubled the preprocess time on a loaded machine (issue #20), with no numerical change."""
-    from peghole.perception.template import _one_blas_thread
+    from peghole.perception.blas import one_blas_thread
 
-    with _one_blas_thread():
+    with one_blas_thread():
         return _localize(views, workpiece, T_base_nominal, table_z, cfg, seed, progress)
 
 
