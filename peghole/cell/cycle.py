@@ -29,6 +29,7 @@ import numpy as np
 from peghole import spatial
 from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
+from peghole.cell import heap
 from peghole.cell.cycle_config import CycleJob, HandEyeBelief
 from peghole.cell.cycle_nbv import AMBIGUOUS, needs_view, resolve
 from peghole.cell.report import json_number
@@ -275,6 +276,8 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
                            f"(skipped {skipped}); move the part closer or change the scan plan")
     draws["views"] = len(views)
 
+    heap.release(collect=False)  # the scan's moves and renders (a trim: a collection finds nothing here worth 0.1 s)
+
     # --- 3. localize ----------------------------------------------------------------------------------
     pc = job.perception.model_copy(deep=True)
     pc.localize.max_offset_m = max(pc.localize.max_offset_m, sc.max_offset_m)
@@ -311,6 +314,8 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         loc_error = (f"{AMBIGUOUS}: {len(loc.registration.competitors)} distinct poses score within "
                      f"{loc.registration.margin:.3f} of the best ({why}); nothing is inserted into a guess")
 
+    heap.release(collect=False)  # perception's temporaries: the insertions start from a trimmed heap
+
     # --- 4. per hole: pick, insert ------------------------------------------------------------------------
     outcomes = []
     R_down = arm.model_free.fk(Q_HOME, "tool")[:3, :3]
@@ -341,6 +346,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
             out.failure_reason = f"robot: {e}"
             inserted = False
         out.inserted = inserted
+        heap.release(collect=False)  # the workcell rebuilt with this peg and its compile's leftovers
         say(f"{hole.name}: {'inserted' if inserted else 'not inserted: ' + str(out.failure_reason)}")
 
     # --- 5. home -----------------------------------------------------------------------------------------
