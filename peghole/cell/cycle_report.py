@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from peghole.cell import heap
 from peghole.cell.cycle import CycleResult
 
 
@@ -25,17 +26,20 @@ def write_run_folder(result: CycleResult, folder: str | Path) -> list[Path]:
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    heap.release()  # the cycle's workcells (reference cycles) gone before matplotlib's figures come
     out = [folder / "metrics.json"]
     out[0].write_text(json.dumps(result.metrics(), indent=2))
     out.append(write_config(result.job, folder / "config.yaml"))
     out += _clouds(result, folder)
     out += plot_timeline(result, folder / "timeline.png")
+    heap.release()  # matplotlib's figures are reference cycles: freed now, not at a full collection much later
     if result.job.record:
         from peghole.cell.insert_job import write_plots
 
         for h in result.holes:
             if h.traces:
                 out += write_plots(h, folder / h.name)
+                heap.release()  # this hole's three figures
     return out
 
 
