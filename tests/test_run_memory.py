@@ -72,3 +72,34 @@ def test_release_collects_cycles_and_a_trim_alone_does_not():
     finally:
         if enabled:
             gc.enable()
+
+
+def test_new_objects_only_freezes_the_older_objects_and_gives_them_back():
+    class Node:
+        pass
+
+    def cyclic_garbage():
+        a = Node()
+        a.self = a
+        return weakref.ref(a)
+
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        old = cyclic_garbage()
+        with heap.new_objects_only():
+            assert old() is None  # collected on the way in
+            assert gc.get_freeze_count() > 0
+            new = cyclic_garbage()
+            heap.release()
+            assert new() is None  # made inside: still collected
+        assert gc.get_freeze_count() == 0  # the older objects are back in the oldest generation
+        gc.freeze()
+        frozen = gc.get_freeze_count()
+        with heap.new_objects_only():  # someone else's freeze: left as it is
+            pass
+        assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()
+        if enabled:
+            gc.enable()

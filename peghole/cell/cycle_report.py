@@ -22,11 +22,16 @@ from peghole.cell.cycle import CycleResult
 
 
 def write_run_folder(result: CycleResult, folder: str | Path) -> list[Path]:
-    from peghole.config import write_config
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    heap.release()  # the cycle's workcells (reference cycles) gone before matplotlib's figures come
+    # the cycle's garbage (its workcells) collected once; then each release looks at the figures alone
+    with heap.new_objects_only():
+        return _write(result, folder)
+
+
+def _write(result: CycleResult, folder: Path) -> list[Path]:
+    from peghole.config import write_config
+
     out = [folder / "metrics.json"]
     out[0].write_text(json.dumps(result.metrics(), indent=2))
     out.append(write_config(result.job, folder / "config.yaml"))

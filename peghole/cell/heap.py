@@ -7,6 +7,7 @@ numpy's temporaries below the mmap threshold): the resident size only grows from
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import sys
@@ -36,3 +37,20 @@ def release(collect: bool = True) -> None:
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
+
+
+@contextlib.contextmanager
+def new_objects_only():
+    """A block whose ``release()`` calls look only at the objects made inside it: everything older is
+    collected once on the way in and then set aside (``gc.freeze``), so that each collection inside costs
+    milliseconds instead of ~0.1 s; on the way out it rejoins the oldest generation (``gc.unfreeze``).
+    Where objects are already frozen (someone else's freeze) the block changes nothing."""
+    release()
+    if gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
