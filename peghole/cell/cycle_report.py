@@ -17,25 +17,34 @@ from pathlib import Path
 
 import numpy as np
 
+from peghole.cell import heap
 from peghole.cell.cycle import CycleResult
 
 
 def write_run_folder(result: CycleResult, folder: str | Path) -> list[Path]:
-    from peghole.config import write_config
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    # the cycle's garbage (its workcells) collected once; then each release looks at the figures alone
+    with heap.new_objects_only():
+        return _write(result, folder)
+
+
+def _write(result: CycleResult, folder: Path) -> list[Path]:
+    from peghole.config import write_config
+
     out = [folder / "metrics.json"]
     out[0].write_text(json.dumps(result.metrics(), indent=2))
     out.append(write_config(result.job, folder / "config.yaml"))
     out += _clouds(result, folder)
     out += plot_timeline(result, folder / "timeline.png")
+    heap.release()  # matplotlib's figures are reference cycles: freed now, not at a full collection much later
     if result.job.record:
         from peghole.cell.insert_job import write_plots
 
         for h in result.holes:
             if h.traces:
                 out += write_plots(h, folder / h.name)
+                heap.release()  # this hole's three figures
     return out
 
 
