@@ -61,7 +61,7 @@ def test_bracket_with_base_and_wall_swapped_is_never_accepted():
     err = [h["error_mm"] for h in rep["holes"]]
     reg = rep["registration"]
     assert reg["pose_found"] and max(err) < 2.0, (err, reg)
-    assert not reg["ambiguous"] and reg["winner"].endswith("+scan_views"), reg["winner"]
+    assert not reg["ambiguous"] and "+scan_views" in reg["winner"], reg["winner"]  # then +close_look
 
 
 @pytest.mark.slow  # 12 s: the turns ICP-refined on two meshes

@@ -7,14 +7,14 @@ load OpenCV and its own OpenBLAS (~14 MB resident) for a helper: the arm cycle n
 
 from __future__ import annotations
 
-_BLAS = None
+_BLAS: dict[str, object] = {}
 
 
-def one_blas_thread():
-    """A context manager limiting every BLAS loaded in the process to one thread. The controller
-    inspects the loaded libraries once, at the first call (as ``template._one_blas_thread``)."""
-    global _BLAS
-    if _BLAS is None:
+def one_blas_thread(scope: str = "perception"):
+    """A context manager limiting every BLAS loaded in the process to one thread. Each ``scope``'s
+    controller inspects the libraries loaded at its first call: the template matcher has its own
+    (``template._one_blas_thread``), taken once OpenCV and its OpenBLAS are loaded."""
+    if scope not in _BLAS:
         from threadpoolctl import ThreadpoolController
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api="blas")
+        _BLAS[scope] = ThreadpoolController()
+    return _BLAS[scope].limit(limits=1, user_api="blas")

@@ -59,17 +59,13 @@ from scipy.optimize import linear_sum_assignment  # at import, not in the first 
 
 from peghole.errors import PerceptionError
 
-_BLAS = None
-
 
 def _one_blas_thread():
     """BLAS limited to one thread while matching: the products here are small, and OpenBLAS's
     threads cost more than they give on a loaded machine (measured 0.4 ms vs 0.03 ms)."""
-    global _BLAS
-    if _BLAS is None:
-        from threadpoolctl import ThreadpoolController
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api="blas")
+    from peghole.perception.blas import one_blas_thread
+
+    return one_blas_thread("template")
 
 
 class TemplateNotFound(PerceptionError):
