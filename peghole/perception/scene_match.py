@@ -318,6 +318,16 @@ class DistanceField:
         np.clip(idx, 0, self.shape - 1, out=idx)
         return self.flat[idx @ self.strides]
 
+    def at_axes(self, X: np.ndarray) -> np.ndarray:
+        """The lookup of points given axis first, (3, ...): the same cells as ``__call__`` (the
+        same arithmetic per coordinate), 3x faster on the hypothesis grid (long inner loops)."""
+        lin = np.zeros(X.shape[1:], np.int64)
+        for a in range(3):  # per axis: the cell, clipped to the grid, times its stride
+            i = ((X[a] - self.lo[a]) * self.inv).astype(np.int64)
+            np.clip(i, 0, self.shape[a] - 1, out=i)
+            lin += i * self.strides[a]
+        return self.flat[lin]
+
     def within(self, tau: float) -> "DistanceField":
         """The same lookup answering ``distance < tau`` as a boolean."""
         out = object.__new__(DistanceField)
@@ -379,20 +389,29 @@ def coarse_scores(R: np.ndarray, t: np.ndarray, scene: PreparedScene, model: Pre
     Q = np.einsum("rij,kj->rki", R, model.coarse)  # (R, K, 3)
     N = np.einsum("rij,kj->rki", R, model.coarse_normals)
     u = scene.origin - t.reshape(-1, 3).mean(0)
-    front = N @ (u / np.linalg.norm(u)) > 0  # (R, K)
+    rows, cols = np.nonzero(N @ (u / np.linalg.norm(u)) > 0)  # the sensor-facing samples: only they count
+    per_row = np.bincount(rows, minlength=len(R))  # facing samples of each rotation (rows come sorted)
+    ends = np.cumsum(per_row)
+    Qf = np.ascontiguousarray(Q[rows, cols].T)  # (3, F): axis first, for the lookup
+    tt = np.ascontiguousarray(t.transpose(1, 2, 0))  # (P, 3, R)
     if scene.plane is not None:
         n, d = scene.plane[:3], scene.plane[3]
-        hQ = Q @ n  # (R, K)
-        ht = t @ n + d  # (R, P)
+        hQ = (Q @ n)[rows, cols]  # (F,)
+        ht = np.ascontiguousarray((t @ n + d).T)  # (P, R)
+
+    def per_rotation(mask: np.ndarray) -> np.ndarray:  # count of a (F,) mask within each rotation's samples
+        c = np.concatenate([[0], np.cumsum(mask)])
+        return c[ends] - c[ends - per_row]
+
     out = np.zeros(t.shape[:2])
     for j in range(t.shape[1]):
-        covered = covered_at(Q + t[:, j, None, :])
-        f = front
+        covered = covered_at.at_axes(Qf + np.repeat(tt[j], per_row, axis=1))  # the sums of Q + t[:, j, None, :]
+        f = np.ones(len(rows), bool)
         if scene.plane is not None:
-            h = hQ + ht[:, j, None]
-            covered = covered & (h > plane_band)
-            f = front & (np.abs(h) >= plane_band)
-        out[:, j] = (covered & f).sum(1) / np.maximum(f.sum(1), 1)
+            h = hQ + np.repeat(ht[j], per_row)
+            covered &= h > plane_band
+            f = np.abs(h) >= plane_band
+        out[:, j] = per_rotation(covered & f) / np.maximum(per_rotation(f), 1)  # covered facing over facing
     return out
 
 
