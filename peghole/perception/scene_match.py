@@ -82,6 +82,10 @@ class SceneMatchConfig(BaseModel):
     ransac_iterations: int = Field(50000, ge=100)
     finalists_per_cluster: int = Field(6, ge=1, description="best distinct hypotheses per cluster refined by ICP and verified")
     icp_iterations: int = Field(30, ge=1)
+    icp_max_points: int | None = Field(6000, ge=100, description="most scan points in one ICP stage of the finalists' "
+                                       "refinement: more are voxel-downsampled to about this many (a dense scan's "
+                                       "cost); the winner's settling ICP and the verification use every point; "
+                                       "None: every point everywhere")
     settle_distance: float = Field(5.0, gt=0, description="settling ICP: correspondence distance / scan spacing")
     settle_kernel: float = Field(1.5, gt=0, description="settling ICP: Cauchy kernel width / scan spacing")
     verify_m: float | None = Field(None, description="inlier distance of support and RMS; default max(4 mm, 2.5 x scan noise)")
@@ -438,11 +442,23 @@ def _visible(model: PreparedModel, T_scene_model: np.ndarray, scene: PreparedSce
     return vis
 
 
+def thin_to(points: np.ndarray, spacing: float, max_points: int | None) -> np.ndarray:
+    """``points`` (N, 3) of a scanned surface, voxel-downsampled to about ``max_points`` when there
+    are more (a surface's count goes with 1 / voxel^2, so the voxel is spacing x sqrt(N / max));
+    unchanged otherwise."""
+    from peghole.perception.scan_guard import voxel_downsample
+
+    if max_points is None or len(points) <= max_points:
+        return points
+    return voxel_downsample(points, spacing * np.sqrt(len(points) / max_points))
+
+
 def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndarray, model: PreparedModel,
-           cfg: SceneMatchConfig, stages: tuple[float, ...]) -> np.ndarray:
+           cfg: SceneMatchConfig, stages: tuple[float, ...], max_points: int | None = None) -> np.ndarray:
     """Coarse-to-fine point-to-plane ICP (Tukey kernel) of the scan onto the model surface (exact
     normals); only scan points within each stage's distance of the model take part, so clutter
-    beside the part does not pull. After each stage the part is kept above the support plane."""
+    beside the part does not pull; at most about ``max_points`` of them (``thin_to``). After each
+    stage the part is kept above the support plane."""
     T = np.asarray(T_scene_model, float)
     P = np.asarray(scan_points)
     for corr in stages:
@@ -450,8 +466,8 @@ def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
         near = np.linalg.norm(P - centre, axis=1) < 0.5 * model.extent + corr
         if near.sum() < 10:
             return T
-        X = icp_point_to_plane_repeatable(P[near], model.samples, model.normals, model.tree, spatial.invert(T), corr,
-                                          "tukey", corr, cfg.icp_iterations)
+        X = icp_point_to_plane_repeatable(thin_to(P[near], scene.spacing, max_points), model.samples, model.normals,
+                                          model.tree, spatial.invert(T), corr, "tukey", corr, cfg.icp_iterations)
         T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
     return T
 
@@ -619,7 +635,7 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
     tree = cKDTree(scene.objects)
     finals = []
     for score, T, name in starts:
-        T = refine(T, scene, target, model, cfg, stages)
+        T = refine(T, scene, target, model, cfg, stages, cfg.icp_max_points)  # thinned: the settle uses all
         v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)
         finals.append((v.support + v.overlap - v.free_space, T, v, name, score))
     t["refine"] = time.perf_counter() - t1
