@@ -579,26 +579,11 @@ def _close(T_a: np.ndarray, T_b: np.ndarray, centre: np.ndarray, dist: float, an
     return dt < dist and dr < angle_deg
 
 
-def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
-                rng: np.random.Generator) -> MatchResult:
-    """Find the prepared model in the prepared scene (module docstring)."""
-    from scipy.spatial import cKDTree
-
-    t, t0 = {}, time.perf_counter()
-    verify_m = cfg.verify_m or max(0.004, 2.5 * scene.noise)
+def _starts(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig, rng: np.random.Generator,
+            verify_m: float, t: dict, t0: float) -> list[tuple[float, np.ndarray, str]]:
+    """The ICP starts (coarse score, T_scene_model, origin): the best distinct resting hypotheses of
+    every plausible cluster and, where configured, FPFH + RANSAC candidates; timings into ``t``."""
     band = cfg.plane_threshold_m
-    info = {"points_roi": len(scene.points), "points_off_plane": len(scene.objects), "clusters": len(scene.clusters),
-            "spacing_mm": scene.spacing * 1e3, "noise_mm": scene.noise * 1e3, "verify_mm": verify_m * 1e3,
-            "plane": None if scene.plane is None else scene.plane.tolist(), "sensor_origin_m": scene.origin.tolist(),
-            "sensor_origin_known": scene.origin_known, "model_extent_mm": model.extent * 1e3}
-
-    def none(why: str) -> MatchResult:
-        return MatchResult(False, np.eye(4), 0.0, float("inf"), 0.0, 0.0, 0, 0, 0, f"not found: {why}", info, [],
-                           t | {"total": time.perf_counter() - t0})
-
-    if len(scene.objects) < cfg.min_cluster_points:
-        return none(f"only {len(scene.objects)} scan points off the support plane")
-    # 1. Hypotheses, scored against the scan's distance field.
     tau = max(verify_m, scene.spacing)
     from peghole.perception.scan_guard import check_grid_budget  # bounded memory (issue #24)
 
@@ -625,6 +610,33 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
     if not (cfg.resting_hypotheses and scene.plane is not None) or cfg.ransac_with_plane:
         starts += [(float("nan"), T, "ransac") for T in _ransac_candidates(scene, model, cfg, rng)]
     t["ransac"] = time.perf_counter() - t1
+    return starts
+
+
+def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
+                rng: np.random.Generator, memo: dict | None = None) -> MatchResult:
+    """Find the prepared model in the prepared scene (module docstring). ``memo``: a dict shared by
+    calls on one scan with the same model, config (the ROI aside) and seed (scene_regions): a crop
+    already searched reuses its ICP starts and refined poses, verified again with this ROI."""
+    from scipy.spatial import cKDTree
+
+    t, t0 = {}, time.perf_counter()
+    verify_m = cfg.verify_m or max(0.004, 2.5 * scene.noise)
+    band = cfg.plane_threshold_m
+    info = {"points_roi": len(scene.points), "points_off_plane": len(scene.objects), "clusters": len(scene.clusters),
+            "spacing_mm": scene.spacing * 1e3, "noise_mm": scene.noise * 1e3, "verify_mm": verify_m * 1e3,
+            "plane": None if scene.plane is None else scene.plane.tolist(), "sensor_origin_m": scene.origin.tolist(),
+            "sensor_origin_known": scene.origin_known, "model_extent_mm": model.extent * 1e3}
+
+    def none(why: str) -> MatchResult:
+        return MatchResult(False, np.eye(4), 0.0, float("inf"), 0.0, 0.0, 0, 0, 0, f"not found: {why}", info, [],
+                           t | {"total": time.perf_counter() - t0})
+
+    if len(scene.objects) < cfg.min_cluster_points:
+        return none(f"only {len(scene.objects)} scan points off the support plane")
+    # 1. Hypotheses, scored against the scan's distance field (reused for a crop already searched).
+    key = hashlib.sha1(scene.points.tobytes()).hexdigest() if memo is not None else None  # the crop
+    starts, refined = memo[key] if key in (memo or {}) else (_starts(scene, model, cfg, rng, verify_m, t, t0), None)
     if not starts:
         return none(f"no cluster of the scan has the model's size ({model.extent * 1e3:.0f} mm across; "
                     f"{len(scene.clusters)} clusters) - check --units, --roi and the workpiece")
@@ -633,10 +645,13 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
     target = scene.objects
     stages = (3.0 * scene.spacing, 2.0 * scene.spacing, max(verify_m, scene.spacing))
     tree = cKDTree(scene.objects)
+    if refined is None:  # thinned (icp_max_points): the settle uses every point
+        refined = [refine(T, scene, target, model, cfg, stages, cfg.icp_max_points) for _, T, _ in starts]
+    if memo is not None:
+        memo[key] = (starts, refined)
     finals = []
-    for score, T, name in starts:
-        T = refine(T, scene, target, model, cfg, stages, cfg.icp_max_points)  # thinned: the settle uses all
-        v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)
+    for (score, _, name), T in zip(starts, refined):
+        v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)  # with this call's ROI
         finals.append((v.support + v.overlap - v.free_space, T, v, name, score))
     t["refine"] = time.perf_counter() - t1
     finals.sort(key=lambda f: -f[0])
@@ -693,8 +708,9 @@ def ambiguity_verdict(runner: dict, cfg: SceneMatchConfig) -> str:
 
 
 def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg: SceneMatchConfig,
-               rng: np.random.Generator, origin: np.ndarray | None = None) -> MatchResult:
-    """Scan (N, 3) and model mesh (metres) -> MatchResult: prepare both, then match."""
+               rng: np.random.Generator, origin: np.ndarray | None = None, memo: dict | None = None) -> MatchResult:
+    """Scan (N, 3) and model mesh (metres) -> MatchResult: prepare both, then match (``memo``:
+    ``match_model``)."""
     t0 = time.perf_counter()
     V = np.asarray(vertices, float)
     extent = float(np.linalg.norm(V.max(0) - V.min(0)))
@@ -705,6 +721,6 @@ def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg:
     t0 = time.perf_counter()
     model = prepare_model(V, faces, spacing, coarse, cfg)
     t_model = time.perf_counter() - t0
-    r = match_model(scene, model, cfg, rng)
+    r = match_model(scene, model, cfg, rng, memo)
     r.timings_s = {"scene": t_scene, "model": t_model} | r.timings_s
     return r

@@ -75,11 +75,14 @@ def find_model_anywhere(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
     extent = float(np.linalg.norm(V.max(0) - V.min(0)))
     centre = 0.5 * (V.min(0) + V.max(0))
     P = np.asarray(points, float)
+    memo: dict = {}  # a crop searched before (a surface's box holding the whole scan): its refined starts again
+
     def run(roi: tuple[float, ...] | None) -> MatchResult | None:
         inside = P if roi is None else P[np.all((P >= roi[0::2]) & (P <= roi[1::2]), axis=1)]
         if len(inside) < cfg.min_cluster_points:
             return None
-        return find_model(P, V, faces, cfg.model_copy(update={"roi_m": roi}), np.random.default_rng(rng_seed), origin)
+        return find_model(P, V, faces, cfg.model_copy(update={"roi_m": roi}), np.random.default_rng(rng_seed), origin,
+                          memo)
 
     # 2. Every surface's neighbourhood (and the whole scan): a candidate pose each ...
     coarse = [(roi, r) for roi in [None, *support_regions(P, extent, cfg)] if (r := run(roi)) is not None]
