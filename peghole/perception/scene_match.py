@@ -82,10 +82,10 @@ class SceneMatchConfig(BaseModel):
     ransac_iterations: int = Field(50000, ge=100)
     finalists_per_cluster: int = Field(6, ge=1, description="best distinct hypotheses per cluster refined by ICP and verified")
     icp_iterations: int = Field(30, ge=1)
-    icp_max_points: int | None = Field(6000, ge=100, description="most scan points in one ICP stage of the finalists' "
-                                       "refinement: more are voxel-downsampled to about this many (a dense scan's "
-                                       "cost); the winner's settling ICP and the verification use every point; "
-                                       "None: every point everywhere")
+    icp_max_points: int | None = Field(6000, ge=100, description="most scan points in one ICP stage (a dense scan's "
+                                       "cost): more are voxel-downsampled to about this many, except in the winner's "
+                                       "last sharp stage and the verification, which use every point; None: every "
+                                       "point everywhere")
     settle_distance: float = Field(5.0, gt=0, description="settling ICP: correspondence distance / scan spacing")
     settle_kernel: float = Field(1.5, gt=0, description="settling ICP: Cauchy kernel width / scan spacing")
     verify_m: float | None = Field(None, description="inlier distance of support and RMS; default max(4 mm, 2.5 x scan noise)")
@@ -395,7 +395,8 @@ def coarse_scores(R: np.ndarray, t: np.ndarray, scene: PreparedScene, model: Pre
     u = scene.origin - t.reshape(-1, 3).mean(0)
     rows, cols = np.nonzero(N @ (u / np.linalg.norm(u)) > 0)  # the sensor-facing samples: only they count
     per_row = np.bincount(rows, minlength=len(R))  # facing samples of each rotation (rows come sorted)
-    ends = np.cumsum(per_row)
+    has = per_row > 0
+    first = (np.cumsum(per_row) - per_row)[has]  # where each rotation's samples start
     Qf = np.ascontiguousarray(Q[rows, cols].T)  # (3, F): axis first, for the lookup
     tt = np.ascontiguousarray(t.transpose(1, 2, 0))  # (P, 3, R)
     if scene.plane is not None:
@@ -404,8 +405,9 @@ def coarse_scores(R: np.ndarray, t: np.ndarray, scene: PreparedScene, model: Pre
         ht = np.ascontiguousarray((t @ n + d).T)  # (P, R)
 
     def per_rotation(mask: np.ndarray) -> np.ndarray:  # count of a (F,) mask within each rotation's samples
-        c = np.concatenate([[0], np.cumsum(mask)])
-        return c[ends] - c[ends - per_row]
+        c = np.zeros(len(R), np.int64)
+        c[has] = np.add.reduceat(mask, first, dtype=np.int64)
+        return c
 
     out = np.zeros(t.shape[:2])
     for j in range(t.shape[1]):
@@ -476,7 +478,9 @@ def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
            cfg: SceneMatchConfig, stages: tuple[float, ...], verify_m: float) -> np.ndarray:
     """On the scan points the winner explains (within 2 x verify of it), an ICP with a wide
     Cauchy kernel run to convergence - a minimum that does not depend on where in the basin it
-    starts - then the sharp ``refine`` stages from there."""
+    starts - then the sharp ``refine`` stages from there. All but the last stage on at most about
+    ``cfg.icp_max_points`` of the points (``thin_to``: up to 500 Cauchy iterations on a dense
+    scan), the last on every point."""
     import open3d as o3d
 
     T = np.asarray(T_scene_model, float)
@@ -485,10 +489,12 @@ def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
     own = d < 2.0 * verify_m
     if own.sum() < 10:
         return T
-    X = icp_point_to_plane_repeatable(P[own], model.samples, model.normals, model.tree, spatial.invert(T),
-                                      cfg.settle_distance * scene.spacing, "cauchy", cfg.settle_kernel * scene.spacing, 500)
+    X = icp_point_to_plane_repeatable(thin_to(P[own], scene.spacing, cfg.icp_max_points), model.samples,
+                                      model.normals, model.tree, spatial.invert(T), cfg.settle_distance * scene.spacing,
+                                      "cauchy", cfg.settle_kernel * scene.spacing, 500)
     T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
-    return refine(T, scene, P, model, cfg, stages)
+    T = refine(T, scene, P, model, cfg, stages[:-1], cfg.icp_max_points)
+    return refine(T, scene, P, model, cfg, stages[-1:])  # the final pass on every point
 
 
 def _above_plane(T_scene_model: np.ndarray, model: PreparedModel, scene: PreparedScene, band: float) -> np.ndarray:
