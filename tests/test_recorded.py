@@ -333,3 +333,90 @@ def test_pair_inconsistency_is_in_units_of_the_relative_pose_accuracy():
     assert pair_inconsistency(pairs[:1], T, cfg) == pytest.approx(3 / (np.sqrt(2) * 5), rel=1e-6)
     assert pair_inconsistency(pairs, T, cfg) == pytest.approx(1 / np.sqrt(2), rel=1e-6)
     assert pair_inconsistency([], T, cfg) == 0.0
+
+
+# ----------------------------------------------------------------------------- recorded-scan cost (issue #20)
+
+
+def _panel_on_table(seed: int = 0) -> tuple[np.ndarray, np.ndarray, object]:
+    """``table_scan``'s scene with a seeded sample: (points (N, 3), the panel's true pose T_scan_part, the panel)."""
+    import trimesh
+
+    from peghole.cad import load_workpiece
+
+    panel = load_workpiece("panel")
+    g = np.arange(0.0, 0.8, 0.004)
+    X, Y = np.meshgrid(g, g)
+    table = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    S = np.asarray(trimesh.sample.sample_surface(panel.mesh, 30000, seed=seed)[0])
+    t = np.array([0.4, 0.4, 0.0]) - [*S[:, :2].mean(0), S[:, 2].min()]
+    return np.vstack([table, S[S[:, 2] > S[:, 2].min() + 1e-4] + t]), spatial.transform_from(p=t), panel
+
+
+def test_coarse_scores_are_the_direct_formula_bit_for_bit():
+    """The hypothesis scores (axis-first lookups on the sensor-facing samples only) equal, to the
+    bit, the direct formula: covered facing samples over facing samples, per rotation and position."""
+    from peghole.perception import scene_match as sm
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 0.2, (3000, 3)) * [1, 1, 0.3]
+    field = sm.DistanceField(pts, 0.002, 0.008).within(0.004)
+    coarse, normals = rng.uniform(-0.03, 0.03, (200, 3)), rng.normal(size=(200, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    model = type("M", (), {"coarse": coarse, "coarse_normals": normals})()
+    R = np.array([spatial.rotvec_to_matrix(v) for v in rng.normal(size=(12, 3))])
+    t = rng.uniform(0, 0.2, (12, 40, 3)) * [1, 1, 0.2]
+    for plane in (None, np.array([0.0, 0.0, 1.0, -0.01])):
+        scene = type("S", (), {"origin": np.array([0.1, 0.1, 1.0]), "plane": plane})()
+        got = sm.coarse_scores(R, t, scene, model, field, 0.003)
+        Q, N = np.einsum("rij,kj->rki", R, coarse), np.einsum("rij,kj->rki", R, normals)
+        u = scene.origin - t.reshape(-1, 3).mean(0)
+        front = N @ (u / np.linalg.norm(u)) > 0
+        want = np.zeros(t.shape[:2])
+        for j in range(t.shape[1]):
+            covered, f = field(Q + t[:, j, None, :]), front
+            if plane is not None:
+                h = Q @ plane[:3] + (t[:, j] @ plane[:3] + plane[3])[:, None]
+                covered, f = covered & (h > 0.003), front & (np.abs(h) >= 0.003)
+            want[:, j] = (covered & f).sum(1) / np.maximum(f.sum(1), 1)
+        assert np.array_equal(got, want) and 0 < want.max() <= 1
+
+
+def test_thin_to_caps_the_icp_points():
+    """A 4 mm grid of 40000 points thinned to about 6000 (a surface: count ~ 1 / voxel^2); under
+    the cap, or with no cap, the points themselves."""
+    from peghole.perception.scene_match import thin_to
+
+    g = np.arange(0.0, 0.8, 0.004)
+    X, Y = np.meshgrid(g, g)
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    out = thin_to(P, 0.004, 6000)
+    assert 0.8 * 6000 < len(out) < 1.2 * 6000, len(out)
+    assert np.all((out.min(0) >= P.min(0) - 1e-12) & (out.max(0) <= P.max(0) + 1e-12))
+    assert thin_to(P, 0.004, 50_000) is P and thin_to(P, 0.004, None) is P
+
+
+@pytest.mark.slow
+def test_panel_on_a_table_found_at_its_pose_thinned_icp_as_with_every_point():
+    """The panel lying on a 0.8 m table (70k points, 29k on the part): find_model_anywhere (the
+    `--cloud` path) finds it within 0.2 mm / 0.05 deg of where it was put (measured 0.009 mm /
+    0.002 deg); in one ROI, the finalists' ICP thinned to icp_max_points (~2.9k of the 29k points)
+    ends where the same search with every point ends (measured 7e-10 mm / 4e-6 deg; the last sharp
+    stage and the verification use all points), and the flipped rival stays far behind (score
+    margin 0.35 thinned, 0.39 with every point; min_margin is 0.05)."""
+    from peghole.perception.scene_match import SceneMatchConfig, find_model, pose_difference
+    from peghole.perception.scene_regions import find_model_anywhere
+
+    P, T_true, panel = _panel_on_table(0)
+    V, F = np.asarray(panel.mesh.vertices), np.asarray(panel.mesh.faces)
+    centre = 0.5 * (V.min(0) + V.max(0))
+    r = find_model_anywhere(P, V, F, SceneMatchConfig(), 0)
+    dt, dr = pose_difference(r.T_scene_model, T_true, centre)
+    assert r.found and dt < 2e-4 and dr < 0.05, (r.verdict, dt, dr)
+    roi = (-0.01, 0.81, -0.01, 0.81, -0.05, 0.3)
+    thin = find_model(P, V, F, SceneMatchConfig(roi_m=roi), np.random.default_rng(0))
+    full = find_model(P, V, F, SceneMatchConfig(roi_m=roi, icp_max_points=None), np.random.default_rng(0))
+    dt, dr = pose_difference(thin.T_scene_model, full.T_scene_model, centre)
+    assert thin.found and full.found and dt < 1e-4 and dr < 0.1, (dt, dr)
+    assert min(thin.runner_up["score_margin"], full.runner_up["score_margin"]) > 0.2
+    assert abs(thin.support - full.support) < 0.01 and abs(thin.overlap - full.overlap) < 0.01
