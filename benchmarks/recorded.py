@@ -4,6 +4,7 @@
     python benchmarks/recorded.py --scene room --views 20          # Kinect-like room, 640x480
     python benchmarks/recorded.py --scene workcell --views 20      # the panel workcell, D435-like
     python benchmarks/recorded.py --real                           # SICK scan: no ROI, strays, NaN, units
+    python benchmarks/recorded.py --table                          # the panel on a table (issue #20's cost)
     python benchmarks/recorded.py ... --edge-weight measured --json out.json
     python benchmarks/recorded.py ... --config tuned               # the per-scene hand-tuned config
 
@@ -146,6 +147,67 @@ def bench_real(args) -> list[dict]:
     return out
 
 
+def panel_on_table(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """tests/test_recorded.py's table scan (a 0.8 m table at 4 mm, the panel's surface sampled at
+    30000 points lying on it, 70k points), seeded: (points (N, 3) m, the panel's true pose T_scan_part)."""
+    import trimesh
+
+    from peghole import spatial
+    from peghole.cad import load_workpiece
+
+    g = np.arange(0.0, 0.8, 0.004)
+    X, Y = np.meshgrid(g, g)
+    S = np.asarray(trimesh.sample.sample_surface(load_workpiece("panel").mesh, 30000, seed=seed)[0])
+    t = np.array([0.4, 0.4, 0.0]) - [*S[:, :2].mean(0), S[:, 2].min()]
+    P = np.vstack([np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)]), S[S[:, 2] > S[:, 2].min() + 1e-4] + t])
+    return P, spatial.transform_from(p=t)
+
+
+def bench_table(args) -> list[dict]:
+    """`peghole localize --cloud` on the panel-on-a-table scan, as recorded and with 43 % NaN and two
+    stray points (tests/test_recorded.py's memory case), each with the command's defaults and, in
+    the same run, a baseline with every scan point in every ICP (match.icp_max_points: null):
+    wall, CPU (the command's own, wait4), peak RSS, their ratios, and the pose error."""
+    from peghole import spatial
+    from peghole.cad import load_workpiece
+
+    P, T_true = panel_on_table(args.seed)
+    V = np.asarray(load_workpiece("panel").mesh.vertices)
+    centre = 0.5 * (V.min(0) + V.max(0))
+    rng = np.random.default_rng(0)
+    nan = P[rng.permutation(len(P))]
+    nan[rng.random(len(nan)) < 0.43] = np.nan
+    nan = np.vstack([nan, [[5.4, 0.4, 0.0], [0.4, 5.4, 0.3]]])
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        (tmp / "baseline.yaml").write_text(yaml.safe_dump({"workpiece": "panel", "match": {"icp_max_points": None}}))
+        for case, Q in (("as recorded (70k points)", P), ("43 % NaN + 2 strays", nan)):
+            np.save(tmp / "scan.npy", Q)
+            rows = {}
+            for variant, extra in (("peghole", []), ("baseline: every point in every ICP", ["--config",
+                                                                                     str(tmp / "baseline.yaml")])):
+                r = run_measured([sys.executable, "-m", "peghole.cli", "localize", "--cloud", str(tmp / "scan.npy"),
+                                  "--workpiece", "panel", "--json", str(tmp / "r.json"), *extra])
+                rep = json.loads((tmp / "r.json").read_text()) if r["rc"] in (0, 1) else {}
+                T = np.asarray(rep.get("T_scan_part", np.eye(4)))
+                dt = float(np.linalg.norm(spatial.apply(T, centre[None]) - spatial.apply(T_true, centre[None])))
+                dr = float(np.degrees(spatial.rotation_angle(T[:3, :3].T @ T_true[:3, :3])))
+                rows[variant] = {"case": case, "variant": variant, "rc": r["rc"], "wall_s": r["wall_s"],
+                                 "cpu_s": r["cpu_s"], "peak_rss_mb": r["peak_rss_mb"], "found": rep.get("found"),
+                                 "error_mm": dt * 1e3, "error_deg": dr,
+                                 "match_s": rep.get("timings_s", {}).get("match")}
+                x = rows[variant]
+                print(f"{case:26s} {variant:36s} rc {x['rc']}  wall {x['wall_s']:6.1f} s  CPU {x['cpu_s']:6.1f} s  "
+                      f"peak {x['peak_rss_mb']:5.0f} MB  error {x['error_mm']:.3f} mm / {x['error_deg']:.3f} deg",
+                      flush=True)
+            a, b = rows.values()
+            print(f"{'':26s} {'ratio peghole / baseline':36s}       wall {a['wall_s'] / b['wall_s']:6.2f}    CPU "
+                  f"{a['cpu_s'] / b['cpu_s']:6.2f}      peak {a['peak_rss_mb'] / b['peak_rss_mb']:5.2f}", flush=True)
+            out += list(rows.values())
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", choices=["room", "workcell"], default="room")
@@ -159,11 +221,15 @@ def main() -> None:
     ap.add_argument("--no-fallback", action="store_true",
                     help="consistency_sigmas 0: keep the all-point alignment however far it moved the views")
     ap.add_argument("--real", action="store_true", help="the SICK scan's memory / tolerance path instead")
+    ap.add_argument("--table", action="store_true", help="the panel-on-a-table scan through localize --cloud, "
+                                                          "beside a baseline with every point in every ICP")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     result = provenance(ROOT)
     if args.real:
         result["real"] = bench_real(args)
+    elif args.table:
+        result["table"] = bench_table(args)
     else:
         r = bench_sequence(args)
         result["sequence"] = r
