@@ -82,6 +82,10 @@ class SceneMatchConfig(BaseModel):
     ransac_iterations: int = Field(50000, ge=100)
     finalists_per_cluster: int = Field(6, ge=1, description="best distinct hypotheses per cluster refined by ICP and verified")
     icp_iterations: int = Field(30, ge=1)
+    icp_max_points: int | None = Field(6000, ge=100, description="most scan points in one ICP stage (a dense scan's "
+                                       "cost): more are voxel-downsampled to about this many, except in the winner's "
+                                       "last sharp stage and the verification, which use every point; None: every "
+                                       "point everywhere")
     settle_distance: float = Field(5.0, gt=0, description="settling ICP: correspondence distance / scan spacing")
     settle_kernel: float = Field(1.5, gt=0, description="settling ICP: Cauchy kernel width / scan spacing")
     verify_m: float | None = Field(None, description="inlier distance of support and RMS; default max(4 mm, 2.5 x scan noise)")
@@ -318,6 +322,16 @@ class DistanceField:
         np.clip(idx, 0, self.shape - 1, out=idx)
         return self.flat[idx @ self.strides]
 
+    def at_axes(self, X: np.ndarray) -> np.ndarray:
+        """The lookup of points given axis first, (3, ...): the same cells as ``__call__`` (the
+        same arithmetic per coordinate), 3x faster on the hypothesis grid (long inner loops)."""
+        lin = np.zeros(X.shape[1:], np.int64)
+        for a in range(3):  # per axis: the cell, clipped to the grid, times its stride
+            i = ((X[a] - self.lo[a]) * self.inv).astype(np.int64)
+            np.clip(i, 0, self.shape[a] - 1, out=i)
+            lin += i * self.strides[a]
+        return self.flat[lin]
+
     def within(self, tau: float) -> "DistanceField":
         """The same lookup answering ``distance < tau`` as a boolean."""
         out = object.__new__(DistanceField)
@@ -379,20 +393,31 @@ def coarse_scores(R: np.ndarray, t: np.ndarray, scene: PreparedScene, model: Pre
     Q = np.einsum("rij,kj->rki", R, model.coarse)  # (R, K, 3)
     N = np.einsum("rij,kj->rki", R, model.coarse_normals)
     u = scene.origin - t.reshape(-1, 3).mean(0)
-    front = N @ (u / np.linalg.norm(u)) > 0  # (R, K)
+    rows, cols = np.nonzero(N @ (u / np.linalg.norm(u)) > 0)  # the sensor-facing samples: only they count
+    per_row = np.bincount(rows, minlength=len(R))  # facing samples of each rotation (rows come sorted)
+    has = per_row > 0
+    first = (np.cumsum(per_row) - per_row)[has]  # where each rotation's samples start
+    Qf = np.ascontiguousarray(Q[rows, cols].T)  # (3, F): axis first, for the lookup
+    tt = np.ascontiguousarray(t.transpose(1, 2, 0))  # (P, 3, R)
     if scene.plane is not None:
         n, d = scene.plane[:3], scene.plane[3]
-        hQ = Q @ n  # (R, K)
-        ht = t @ n + d  # (R, P)
+        hQ = (Q @ n)[rows, cols]  # (F,)
+        ht = np.ascontiguousarray((t @ n + d).T)  # (P, R)
+
+    def per_rotation(mask: np.ndarray) -> np.ndarray:  # count of a (F,) mask within each rotation's samples
+        c = np.zeros(len(R), np.int64)
+        c[has] = np.add.reduceat(mask, first, dtype=np.int64)
+        return c
+
     out = np.zeros(t.shape[:2])
     for j in range(t.shape[1]):
-        covered = covered_at(Q + t[:, j, None, :])
-        f = front
+        covered = covered_at.at_axes(Qf + np.repeat(tt[j], per_row, axis=1))  # the sums of Q + t[:, j, None, :]
+        f = np.ones(len(rows), bool)
         if scene.plane is not None:
-            h = hQ + ht[:, j, None]
-            covered = covered & (h > plane_band)
-            f = front & (np.abs(h) >= plane_band)
-        out[:, j] = (covered & f).sum(1) / np.maximum(f.sum(1), 1)
+            h = hQ + np.repeat(ht[j], per_row)
+            covered &= h > plane_band
+            f = np.abs(h) >= plane_band
+        out[:, j] = per_rotation(covered & f) / np.maximum(per_rotation(f), 1)  # covered facing over facing
     return out
 
 
@@ -419,11 +444,23 @@ def _visible(model: PreparedModel, T_scene_model: np.ndarray, scene: PreparedSce
     return vis
 
 
+def thin_to(points: np.ndarray, spacing: float, max_points: int | None) -> np.ndarray:
+    """``points`` (N, 3) of a scanned surface, voxel-downsampled to about ``max_points`` when there
+    are more (a surface's count goes with 1 / voxel^2, so the voxel is spacing x sqrt(N / max));
+    unchanged otherwise."""
+    from peghole.perception.scan_guard import voxel_downsample
+
+    if max_points is None or len(points) <= max_points:
+        return points
+    return voxel_downsample(points, spacing * np.sqrt(len(points) / max_points))
+
+
 def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndarray, model: PreparedModel,
-           cfg: SceneMatchConfig, stages: tuple[float, ...]) -> np.ndarray:
+           cfg: SceneMatchConfig, stages: tuple[float, ...], max_points: int | None = None) -> np.ndarray:
     """Coarse-to-fine point-to-plane ICP (Tukey kernel) of the scan onto the model surface (exact
     normals); only scan points within each stage's distance of the model take part, so clutter
-    beside the part does not pull. After each stage the part is kept above the support plane."""
+    beside the part does not pull; at most about ``max_points`` of them (``thin_to``). After each
+    stage the part is kept above the support plane."""
     T = np.asarray(T_scene_model, float)
     P = np.asarray(scan_points)
     for corr in stages:
@@ -431,8 +468,8 @@ def refine(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
         near = np.linalg.norm(P - centre, axis=1) < 0.5 * model.extent + corr
         if near.sum() < 10:
             return T
-        X = icp_point_to_plane_repeatable(P[near], model.samples, model.normals, model.tree, spatial.invert(T), corr,
-                                          "tukey", corr, cfg.icp_iterations)
+        X = icp_point_to_plane_repeatable(thin_to(P[near], scene.spacing, max_points), model.samples, model.normals,
+                                          model.tree, spatial.invert(T), corr, "tukey", corr, cfg.icp_iterations)
         T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
     return T
 
@@ -441,7 +478,9 @@ def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
            cfg: SceneMatchConfig, stages: tuple[float, ...], verify_m: float) -> np.ndarray:
     """On the scan points the winner explains (within 2 x verify of it), an ICP with a wide
     Cauchy kernel run to convergence - a minimum that does not depend on where in the basin it
-    starts - then the sharp ``refine`` stages from there."""
+    starts - then the sharp ``refine`` stages from there. All but the last stage on at most about
+    ``cfg.icp_max_points`` of the points (``thin_to``: up to 500 Cauchy iterations on a dense
+    scan), the last on every point."""
     import open3d as o3d
 
     T = np.asarray(T_scene_model, float)
@@ -450,10 +489,12 @@ def settle(T_scene_model: np.ndarray, scene: PreparedScene, scan_points: np.ndar
     own = d < 2.0 * verify_m
     if own.sum() < 10:
         return T
-    X = icp_point_to_plane_repeatable(P[own], model.samples, model.normals, model.tree, spatial.invert(T),
-                                      cfg.settle_distance * scene.spacing, "cauchy", cfg.settle_kernel * scene.spacing, 500)
+    X = icp_point_to_plane_repeatable(thin_to(P[own], scene.spacing, cfg.icp_max_points), model.samples,
+                                      model.normals, model.tree, spatial.invert(T), cfg.settle_distance * scene.spacing,
+                                      "cauchy", cfg.settle_kernel * scene.spacing, 500)
     T = _above_plane(spatial.invert(X), model, scene, cfg.plane_threshold_m)
-    return refine(T, scene, P, model, cfg, stages)
+    T = refine(T, scene, P, model, cfg, stages[:-1], cfg.icp_max_points)
+    return refine(T, scene, P, model, cfg, stages[-1:])  # the final pass on every point
 
 
 def _above_plane(T_scene_model: np.ndarray, model: PreparedModel, scene: PreparedScene, band: float) -> np.ndarray:
@@ -544,26 +585,11 @@ def _close(T_a: np.ndarray, T_b: np.ndarray, centre: np.ndarray, dist: float, an
     return dt < dist and dr < angle_deg
 
 
-def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
-                rng: np.random.Generator) -> MatchResult:
-    """Find the prepared model in the prepared scene (module docstring)."""
-    from scipy.spatial import cKDTree
-
-    t, t0 = {}, time.perf_counter()
-    verify_m = cfg.verify_m or max(0.004, 2.5 * scene.noise)
+def _starts(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig, rng: np.random.Generator,
+            verify_m: float, t: dict, t0: float) -> list[tuple[float, np.ndarray, str]]:
+    """The ICP starts (coarse score, T_scene_model, origin): the best distinct resting hypotheses of
+    every plausible cluster and, where configured, FPFH + RANSAC candidates; timings into ``t``."""
     band = cfg.plane_threshold_m
-    info = {"points_roi": len(scene.points), "points_off_plane": len(scene.objects), "clusters": len(scene.clusters),
-            "spacing_mm": scene.spacing * 1e3, "noise_mm": scene.noise * 1e3, "verify_mm": verify_m * 1e3,
-            "plane": None if scene.plane is None else scene.plane.tolist(), "sensor_origin_m": scene.origin.tolist(),
-            "sensor_origin_known": scene.origin_known, "model_extent_mm": model.extent * 1e3}
-
-    def none(why: str) -> MatchResult:
-        return MatchResult(False, np.eye(4), 0.0, float("inf"), 0.0, 0.0, 0, 0, 0, f"not found: {why}", info, [],
-                           t | {"total": time.perf_counter() - t0})
-
-    if len(scene.objects) < cfg.min_cluster_points:
-        return none(f"only {len(scene.objects)} scan points off the support plane")
-    # 1. Hypotheses, scored against the scan's distance field.
     tau = max(verify_m, scene.spacing)
     from peghole.perception.scan_guard import check_grid_budget  # bounded memory (issue #24)
 
@@ -590,6 +616,33 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
     if not (cfg.resting_hypotheses and scene.plane is not None) or cfg.ransac_with_plane:
         starts += [(float("nan"), T, "ransac") for T in _ransac_candidates(scene, model, cfg, rng)]
     t["ransac"] = time.perf_counter() - t1
+    return starts
+
+
+def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfig,
+                rng: np.random.Generator, memo: dict | None = None) -> MatchResult:
+    """Find the prepared model in the prepared scene (module docstring). ``memo``: a dict shared by
+    calls on one scan with the same model, config (the ROI aside) and seed (scene_regions): a crop
+    already searched reuses its ICP starts and refined poses, verified again with this ROI."""
+    from scipy.spatial import cKDTree
+
+    t, t0 = {}, time.perf_counter()
+    verify_m = cfg.verify_m or max(0.004, 2.5 * scene.noise)
+    band = cfg.plane_threshold_m
+    info = {"points_roi": len(scene.points), "points_off_plane": len(scene.objects), "clusters": len(scene.clusters),
+            "spacing_mm": scene.spacing * 1e3, "noise_mm": scene.noise * 1e3, "verify_mm": verify_m * 1e3,
+            "plane": None if scene.plane is None else scene.plane.tolist(), "sensor_origin_m": scene.origin.tolist(),
+            "sensor_origin_known": scene.origin_known, "model_extent_mm": model.extent * 1e3}
+
+    def none(why: str) -> MatchResult:
+        return MatchResult(False, np.eye(4), 0.0, float("inf"), 0.0, 0.0, 0, 0, 0, f"not found: {why}", info, [],
+                           t | {"total": time.perf_counter() - t0})
+
+    if len(scene.objects) < cfg.min_cluster_points:
+        return none(f"only {len(scene.objects)} scan points off the support plane")
+    # 1. Hypotheses, scored against the scan's distance field (reused for a crop already searched).
+    key = hashlib.sha1(scene.points.tobytes()).hexdigest() if memo is not None else None  # the crop
+    starts, refined = memo[key] if key in (memo or {}) else (_starts(scene, model, cfg, rng, verify_m, t, t0), None)
     if not starts:
         return none(f"no cluster of the scan has the model's size ({model.extent * 1e3:.0f} mm across; "
                     f"{len(scene.clusters)} clusters) - check --units, --roi and the workpiece")
@@ -598,10 +651,13 @@ def match_model(scene: PreparedScene, model: PreparedModel, cfg: SceneMatchConfi
     target = scene.objects
     stages = (3.0 * scene.spacing, 2.0 * scene.spacing, max(verify_m, scene.spacing))
     tree = cKDTree(scene.objects)
+    if refined is None:  # thinned (icp_max_points): the settle uses every point
+        refined = [refine(T, scene, target, model, cfg, stages, cfg.icp_max_points) for _, T, _ in starts]
+    if memo is not None:
+        memo[key] = (starts, refined)
     finals = []
-    for score, T, name in starts:
-        T = refine(T, scene, target, model, cfg, stages)
-        v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)
+    for (score, _, name), T in zip(starts, refined):
+        v = verify(T, scene, model, verify_m, band, tree, cfg.roi_m)  # with this call's ROI
         finals.append((v.support + v.overlap - v.free_space, T, v, name, score))
     t["refine"] = time.perf_counter() - t1
     finals.sort(key=lambda f: -f[0])
@@ -658,8 +714,9 @@ def ambiguity_verdict(runner: dict, cfg: SceneMatchConfig) -> str:
 
 
 def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg: SceneMatchConfig,
-               rng: np.random.Generator, origin: np.ndarray | None = None) -> MatchResult:
-    """Scan (N, 3) and model mesh (metres) -> MatchResult: prepare both, then match."""
+               rng: np.random.Generator, origin: np.ndarray | None = None, memo: dict | None = None) -> MatchResult:
+    """Scan (N, 3) and model mesh (metres) -> MatchResult: prepare both, then match (``memo``:
+    ``match_model``)."""
     t0 = time.perf_counter()
     V = np.asarray(vertices, float)
     extent = float(np.linalg.norm(V.max(0) - V.min(0)))
@@ -670,6 +727,6 @@ def find_model(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cfg:
     t0 = time.perf_counter()
     model = prepare_model(V, faces, spacing, coarse, cfg)
     t_model = time.perf_counter() - t0
-    r = match_model(scene, model, cfg, rng)
+    r = match_model(scene, model, cfg, rng, memo)
     r.timings_s = {"scene": t_scene, "model": t_model} | r.timings_s
     return r
