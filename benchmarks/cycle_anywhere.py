@@ -42,7 +42,7 @@ from peghole.campaign.runner import run_campaign  # noqa: E402
 def row(records: list[dict]) -> dict:
     """Counts and hole errors of one campaign's records."""
     out = {"trials": len(records), "found": 0, "resolved": 0, "refused": 0, "not_found": 0, "errors": 0}
-    err, inserted, n_holes = [], 0, 0
+    err, inserted, n_holes, robot = [], 0, 0, []
     for r in records:
         n_holes += len(r["holes"])
         inserted += sum(bool(h["inserted"]) for h in r["holes"])
@@ -50,6 +50,8 @@ def row(records: list[dict]) -> dict:
             out["errors"] += 1
             continue
         pose, nbv = r["detail"].get("pose"), r["detail"].get("next_best_view")
+        out["close_looks"] = out.get("close_looks", 0) + bool((r["detail"].get("close_look") or {}).get("taken"))
+        robot.append(r["detail"].get("robot_total_s"))
         if pose is None:
             out["not_found"] += 1
         elif pose["ambiguous"]:
@@ -63,7 +65,8 @@ def row(records: list[dict]) -> dict:
     return out | {"inserted": inserted, "holes": n_holes,
                   "error_mean_mm": round(float(e.mean()), 3) if e.size else None,
                   "error_max_mm": round(float(e.max()), 3) if e.size else None,
-                  "gross": int((e > 5.0).sum())}
+                  "gross": int((e > 5.0).sum()),
+                  "robot_s_mean": round(float(np.mean([t for t in robot if t is not None])), 2) if any(robot) else None}
 
 
 def main() -> int:
@@ -79,6 +82,8 @@ def main() -> int:
     ap.add_argument("--distractors", type=int, default=0,
                     help="placement anywhere: this many other objects on the table in every trial")
     ap.add_argument("--placements", nargs="+", default=["nominal", "anywhere"], choices=["nominal", "anywhere"])
+    ap.add_argument("--close-look", nargs="+", default=["auto"], choices=["auto", "off"],
+                    help="placement anywhere: a row per setting of scan.close_look (off: the one-scan baseline)")
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="peghole-cycle-anywhere-"))
     info = provenance(ROOT)
@@ -90,19 +95,24 @@ def main() -> int:
         if name not in a.parts:
             continue
         for placement in a.placements:
-            trial = reduced | {"scene": {"workpiece": wp, "placement": placement,
-                                         "distractors": a.distractors if placement == "anywhere" else 0}}
-            cfg = CampaignConfig(kind="arm", trials=a.trials, seed=a.seed0, trial=trial)
-            t = time.perf_counter()
-            records = run_campaign(cfg, out / f"{name}-{placement}", workers=a.workers)
-            rows.append({"part": name, "placement": placement, "wall_s": round(time.perf_counter() - t, 1)} | row(records))
-            print(f"{name} {placement}: {rows[-1]}", flush=True)
-    print(f"\n{'part':13} {'placement':10} {'found':>6} {'NBV-resolved':>13} {'refused':>8} {'not found':>10} "
-          f"{'inserted':>9} {'hole err mean/max (mm)':>23} {'> 5 mm':>7}")
+            for look in a.close_look if placement == "anywhere" else ["auto"]:
+                trial = reduced | {"scene": {"workpiece": wp, "placement": placement,
+                                             "distractors": a.distractors if placement == "anywhere" else 0}}
+                trial["scan"] = trial.get("scan", {}) | {"close_look": look}
+                cfg = CampaignConfig(kind="arm", trials=a.trials, seed=a.seed0, trial=trial)
+                t = time.perf_counter()
+                label = placement if placement == "nominal" or look == "auto" else f"{placement}, one scan"
+                records = run_campaign(cfg, out / f"{name}-{placement}-{look}", workers=a.workers)
+                rows.append({"part": name, "placement": label, "wall_s": round(time.perf_counter() - t, 1)}
+                            | row(records))
+                print(f"{name} {label}: {rows[-1]}", flush=True)
+    print(f"\n{'part':13} {'placement':19} {'found':>6} {'NBV-resolved':>13} {'refused':>8} {'not found':>10} "
+          f"{'close looks':>12} {'inserted':>9} {'hole err mean/max (mm)':>23} {'> 5 mm':>7} {'robot s':>8}")
     for r in rows:
         e = "—" if r["error_mean_mm"] is None else f"{r['error_mean_mm']:.2f} / {r['error_max_mm']:.2f}"
-        print(f"{r['part']:13} {r['placement']:10} {r['found']:>6} {r['resolved']:>13} {r['refused']:>8} "
-              f"{r['not_found']:>10} {r['inserted']:>4}/{r['holes']:<4} {e:>23} {r['gross']:>7}")
+        print(f"{r['part']:13} {r['placement']:19} {r['found']:>6} {r['resolved']:>13} {r['refused']:>8} "
+              f"{r['not_found']:>10} {r.get('close_looks', 0):>12} {r['inserted']:>4}/{r['holes']:<4} {e:>23} "
+              f"{r['gross']:>7} {r['robot_s_mean'] if r['robot_s_mean'] is not None else '—':>8}")
     print("(nominal: the prior-based localization, the baseline; anywhere: no prior, next-best view when ambiguous)")
     report = info | {"wall_s": round(time.perf_counter() - t0, 1), "loadavg_end": os.getloadavg(),
                      "reduced": not a.full, "trials": a.trials, "seed0": a.seed0, "distractors": a.distractors,

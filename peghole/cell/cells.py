@@ -43,7 +43,7 @@ def arm_record(result) -> dict:
     out = {"holes": holes, "draws": m["draws"],
            "detail": {"robot_s": t["robot"], "robot_total_s": t["robot_total"],
                       "robot_to_first_peg_s": t["robot_to_first_peg"], "next_best_view": m["next_best_view"],
-                      "pose": m["pose"]},
+                      "close_look": m["close_look"], "pose": m["pose"]},
            "timings_s": dict(t["compute"])}
     if m["pose"] is not None:  # the pose the cycle acted on (after the next-best view, when one was taken)
         out["pose"] = {k: m["pose"][k] for k in ("pose_found", "ambiguous", "margin")}

@@ -130,6 +130,12 @@ def print_summary(result: CycleResult, console) -> None:
         t.add_row(h["name"], f(h["error_mm"]), f(h["axis_error_deg"]), *((f(h["yaw_error_deg"]),) if shaped else ()),
                   f(h["search_s"]), "yes" if h["inserted"] else "no", h["failure_reason"] or "")
     console.print(t)
+    close = m.get("close_look") or {}
+    if close.get("taken"):
+        console.print(f"close look: {close['views']} views at {close['distance_m']:.2f} m, the holes measured there "
+                      f"(its pose {close['moved_mm']:.2f} mm / {close['turned_deg']:.2f}° from the first scan's)")
+    elif close.get("reason"):
+        console.print(f"no close look: {close['reason']}")
     tl = Table(title=f"timeline: robot {m['timings_s']['robot_total']:.1f} s, "
                      f"compute {m['timings_s']['compute'].get('total', 0.0):.1f} s wall")
     tl.add_column("robot phase")
