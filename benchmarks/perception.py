@@ -106,6 +106,8 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: 
                           "sources": [h["source"] for h in rep["holes"]], "margin": reg.get("margin"),
                           "wall_s": time.perf_counter() - t0,
                           "close_look": bool(rep.get("close_look", {}).get("taken")),
+                          "close_look_moved_mm": rep.get("close_look", {}).get("moved_mm"),
+                          "close_look_turned_deg": rep.get("close_look", {}).get("turned_deg"),
                           "accepted_wrong": bool(bad and reg.get("pose_found") and not reg.get("ambiguous"))})
         for h in rep["holes"]:
             if not h["localized"] or h["error_mm"] > GROSS_MM:

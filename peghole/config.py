@@ -262,8 +262,11 @@ class ScanPlanConfig(_Cfg):
                                              "640 x 480: about 0.17 m min-Z; margin for the arm)")
     close_look_ratio: float = Field(1.2, gt=1.0, description="the first scan's distance over the close look's "
                                     "from which a close look is taken")
-    close_look_max_move_m: float = Field(0.01, gt=0, description="a close look's pose this far from the first "
-                                         "scan's is not taken (the first is kept, with a note)")
+    close_look_max_move_m: float = Field(0.003, gt=0, description="a close look's pose this far from the first "
+                                         "scan's is not taken (the first is kept, with a note): the close views "
+                                         "may pin a part less along some direction than the wide scan (the panel "
+                                         "standing on its edge, its ends out of the close view, once slid 4-5 mm; "
+                                         "the close looks that were right moved 0.1-1.1 mm)")
     close_look_max_turn_deg: float = Field(5.0, gt=0, description="...nor one turned this far from it, deg")
 
 
