@@ -265,8 +265,8 @@ class ScanPlanConfig(_Cfg):
     close_look_max_move_m: float = Field(0.003, gt=0, description="a close look's pose this far from the first "
                                          "scan's is not taken (the first is kept, with a note): the close views "
                                          "may pin a part less along some direction than the wide scan (the panel "
-                                         "standing on its edge, its ends out of the close view, once slid 4-5 mm; "
-                                         "the close looks that were right moved 0.1-1.1 mm)")
+                                         "standing on its edge, its ends seen badly up close, slid 4-5 mm; over 30 "
+                                         "panel placements the kept close looks moved 0.07-1.58 mm)")
     close_look_max_turn_deg: float = Field(5.0, gt=0, description="...nor one turned this far from it, deg")
 
 
