@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from peghole.cell.registry import hole_result
-from peghole.cell.report import json_number
+from peghole.cell.report import close_look_line, json_number
 
 # --------------------------------------------------------------------------- arm: the FR3 cycle
 
@@ -297,12 +297,9 @@ def localize_show(run, console) -> None:
                   f"(shared, {he['spread']}), robot {pv['translation_m'] * 1e3:.1f} mm / {pv['rotation_deg']:.2f} deg per "
                   f"view; registration fitness {report['registration']['fitness']:.2f}, "
                   f"rmse {report['registration']['rmse_mm']:.2f} mm")
-    close = report.get("close_look") or {}
-    if close.get("taken"):
-        console.print(f"close look: {close['views']} views at {close['distance_m']:.2f} m, the holes measured there "
-                      f"(its pose {close['moved_mm']:.2f} mm / {close['turned_deg']:.2f} deg from the wide scan's)")
-    elif close.get("reason"):
-        console.print(f"no close look: {close['reason']}")
+    line = close_look_line(report.get("close_look"), "the wide scan's")
+    if line:
+        console.print(line)
     console.print("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in report["timings_s"].items()))
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from peghole.cell import heap
 from peghole.cell.cycle import CycleResult
+from peghole.cell.report import close_look_line
 
 
 def write_run_folder(result: CycleResult, folder: str | Path) -> list[Path]:
@@ -130,12 +131,9 @@ def print_summary(result: CycleResult, console) -> None:
         t.add_row(h["name"], f(h["error_mm"]), f(h["axis_error_deg"]), *((f(h["yaw_error_deg"]),) if shaped else ()),
                   f(h["search_s"]), "yes" if h["inserted"] else "no", h["failure_reason"] or "")
     console.print(t)
-    close = m.get("close_look") or {}
-    if close.get("taken"):
-        console.print(f"close look: {close['views']} views at {close['distance_m']:.2f} m, the holes measured there "
-                      f"(its pose {close['moved_mm']:.2f} mm / {close['turned_deg']:.2f}° from the first scan's)")
-    elif close.get("reason"):
-        console.print(f"no close look: {close['reason']}")
+    line = close_look_line(m.get("close_look"))
+    if line:
+        console.print(line)
     tl = Table(title=f"timeline: robot {m['timings_s']['robot_total']:.1f} s, "
                      f"compute {m['timings_s']['compute'].get('total', 0.0):.1f} s wall")
     tl.add_column("robot phase")

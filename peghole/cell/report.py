@@ -66,6 +66,15 @@ def json_number(x: Any, digits: int = 6) -> float | None:
     return round(float(x), digits)
 
 
+def close_look_line(close: dict | None, first: str = "the first scan's") -> str | None:
+    """One line on a close look (``perception.close_look``'s report), None when there is nothing to say."""
+    close = close or {}
+    if close.get("taken"):
+        return (f"close look: {close['views']} views at {close['distance_m']:.2f} m, the holes measured there "
+                f"(its pose {close['moved_mm']:.2f} mm / {close['turned_deg']:.2f}° from {first})")
+    return f"no close look: {close['reason']}" if close.get("reason") else None
+
+
 def _clean(x: Any) -> Any:
     """JSON-safe: numpy to Python, floats rounded to 6 digits, NaN/inf to None."""
     try:
