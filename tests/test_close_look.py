@@ -72,7 +72,7 @@ def _trial(seed: int, close_look: str):
 def test_a_bracket_on_its_back_has_its_sideways_holes_measured_up_close():
     """Seed 1001: the bracket on its wall's back, the holes' axes horizontal, 1 distractor. The
     wide scan sees the holes edge-on (both the CAD transfer: 1.66 / 0.79 mm measured); the close
-    look, 50 deg from vertical along them at 0.28 m, measures both rims (0.11 / 0.21 mm)."""
+    look, 50 deg from vertical along them at 0.28 m, measures both rims (0.14 / 0.38 mm at c9f5a92)."""
     off = _trial(1001, "off")
     assert off["close_look"]["reason"] == "close look off"
     assert [h["source"] for h in off["holes"]] == ["cad", "cad"]

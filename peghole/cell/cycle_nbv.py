@@ -139,11 +139,10 @@ def close_look(arm, job: CycleJob, own: tuple, workpiece: Workpiece, loc, T_flan
     settings before the part's were derived. The arm goes to every close-look pose it reaches; a
     move that stops (contact) ends the close look with the views taken so far."""
     from peghole.control.motion import ik_any
-    from peghole.perception.close_look import close_distance, look_closer, near_settings, rested
+    from peghole.perception.close_look import close_settings, look_closer
     from peghole.robots import Q_HOME
 
-    part = rested(workpiece, loc.T_base_part, loc.registration.face)
-    near_scan, near_cfg = near_settings(part, job.camera, job.scene, *own, close_distance(part, job.camera, own[0]))
+    part, near_scan, near_cfg = close_settings(loc, workpiece, job.camera, job.scene, *own)
     # the stated uncertainty of the cell's camera poses, as the first scan's
     holes = near_cfg.localize.holes.model_copy(update={"pose_sigma_m": pc.localize.holes.pose_sigma_m,
                                                         "pose_sigma_deg": pc.localize.holes.pose_sigma_deg})
@@ -166,7 +165,7 @@ def close_look(arm, job: CycleJob, own: tuple, workpiece: Workpiece, loc, T_flan
             views.append(arm.capture(T_flange_cam))
         return views
 
-    loc, record = look_closer(loc, workpiece, capture, near_scan, near_cfg, job.scan.distance_m, job.seed,
+    loc, record = look_closer(loc, part, capture, near_scan, near_cfg, job.scan.distance_m, job.seed,
                               lambda s: say(f"localize: {s}"))
     arm.phase("close_look", None, t0)
     return loc, record | {"skipped": skipped}

@@ -71,13 +71,11 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
                       job.seed, progress=say)
     close = {"taken": False, "reason": "placed at its nominal pose"}
     if job.scene.placement == "anywhere" and derive_from_part:  # found on the wide scan: measured on a close one
-        from peghole.perception.close_look import close_distance, look_closer, near_settings, rested
+        from peghole.perception.close_look import close_settings, look_closer
 
-        part = rested(workpiece, result.T_base_part, result.registration.face)  # as it lies
-        near = near_settings(part, job.camera, job.scene, own_scan, own_perception,
-                             close_distance(part, job.camera, own_scan))
+        part, *near = close_settings(result, workpiece, job.camera, job.scene, own_scan, own_perception)
         g = np.random.default_rng([job.seed, 1])  # the close look's own draws: the wide scan's stay as they were
-        result, close = look_closer(result, workpiece, lambda T: scan.capture(T, g)[0], *near, job.scan.distance_m,
+        result, close = look_closer(result, part, lambda T: scan.capture(T, g)[0], *near, job.scan.distance_m,
                                     job.seed, say)
     scores = score(result, scan, workpiece)
     notes = {h.name: h.note for h in result.holes}

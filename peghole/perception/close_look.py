@@ -52,9 +52,9 @@ def close_distance(workpiece: Workpiece, camera: CameraConfig, scan: ScanPlanCon
     return float(max(d_resolve, d_fit, scan.close_look_min_distance_m))
 
 
-def wanted(first: LocalizationResult, scan: ScanPlanConfig, first_distance_m: float, near_m: float) -> str | None:
-    """Why no close look is taken, or None when one is."""
-    reg = first.registration
+def wanted(first: LocalizationResult, near_scan: ScanPlanConfig, first_distance_m: float) -> str | None:
+    """Why no close look is taken, or None when one is (``near_scan``: the close look's plan)."""
+    reg, scan, near_m = first.registration, near_scan, near_scan.distance_m
     if scan.close_look == "off":
         return "close look off"
     if not reg.pose_found or reg.ambiguous:
@@ -126,21 +126,29 @@ def near_settings(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig
     return near_scan, cfg.model_copy(update={"localize": lc})
 
 
-def look_closer(first: LocalizationResult, workpiece: Workpiece, capture: Callable[[list[np.ndarray]], list[View]],
+def close_settings(first: LocalizationResult, workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig,
+                   scan: ScanPlanConfig,
+                   perception: PerceptionConfig) -> tuple[Workpiece, ScanPlanConfig, PerceptionConfig]:
+    """(the part as it was found to lie, the close look's scan plan and perception settings) from
+    the job's own ``scan`` and ``perception`` (before ``part_settings.derive``)."""
+    part = rested(workpiece, first.T_base_part, first.registration.face)
+    return (part, *near_settings(part, camera, scene, scan, perception, close_distance(part, camera, scan)))
+
+
+def look_closer(first: LocalizationResult, part: Workpiece, capture: Callable[[list[np.ndarray]], list[View]],
                 near_scan: ScanPlanConfig, near_cfg: PerceptionConfig, first_distance_m: float, seed: int = 0,
                 progress: Callable[[str], None] | None = None) -> tuple[LocalizationResult, dict]:
-    """(the result to keep, a report of the close look). ``near_scan``, ``near_cfg``: the close
-    look's settings (``near_settings``); ``first_distance_m``: the first scan's distance;
-    ``capture``: the views at the planned T_base_cam list (those it reaches)."""
+    """(the result to keep, a report of the close look). ``part``, ``near_scan``, ``near_cfg``:
+    from ``close_settings``; ``first_distance_m``: the first scan's distance; ``capture``: the
+    views at the planned T_base_cam list (those it reaches)."""
     say = progress or (lambda s: None)
     report = {"taken": False, "distance_m": round(near_scan.distance_m, 4)}
-    why = wanted(first, near_scan, first_distance_m, near_scan.distance_m)
+    why = wanted(first, near_scan, first_distance_m)
     if why is not None:
         return first, report | {"reason": why}
     t0 = time.perf_counter()
     say("close look")
     reg = first.registration
-    part = rested(workpiece, reg.T_base_part, reg.face)
     # 1-2. The part's own scan, centred on where it was found, captured.
     views = capture(close_plan(part, reg.T_base_part, near_scan))
     # 3. Localized around the found pose, the holes measured up close.
