@@ -68,13 +68,15 @@ def seed_config(job: LocalizeJob) -> LocalizeJob:
 
     j = job.model_copy(deep=True)
     j.perception = seed_perception(job.perception)
+    j.next_best_view.enabled = False  # the seed takes no extra view
     return j
 
 
-def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: int = 0, keep_prior: bool = False) -> dict:
-    """``trials`` runs of the localize cell (`peghole run --cell localize`), seeds seed0, seed0+1, ...:
-    the same scans for every config given the same seeds; ``distractors``: seed mod (N + 1) other
-    objects on the table."""
+def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: int = 0, keep_prior: bool = False,
+        seeds: list[int] | None = None) -> dict:
+    """``trials`` runs of the localize cell (`peghole run --cell localize`), seeds seed0, seed0+1, ...
+    (or the given ``seeds``): the same scans for every config given the same seeds;
+    ``distractors``: seed mod (N + 1) other objects on the table."""
     cell = load("localize")
     job = job.model_copy(deep=True)
     job.scene.workpiece = workpiece
@@ -82,7 +84,7 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: 
     err, cad_err, axis, gross, times = [], [], [], 0, {s: [] for s in (*STAGES, "total")}
     per_trial = []
     for k in range(trials):
-        seed = seed0 + k
+        seed = seeds[k] if seeds else seed0 + k
         if distractors:
             job.scene.distractors = seed % (distractors + 1)
         t0 = time.perf_counter()
@@ -105,6 +107,7 @@ def run(job: LocalizeJob, trials: int, seed0: int, workpiece: str, distractors: 
                           "cad_errors_mm": [h["cad_error_mm"] for h in rep["holes"]],
                           "sources": [h["source"] for h in rep["holes"]], "margin": reg.get("margin"),
                           "wall_s": time.perf_counter() - t0,
+                          "next_best_view": (rep.get("next_best_view") or {}).get("outcome"),
                           "close_look": bool(rep.get("close_look", {}).get("taken")),
                           "close_look_moved_mm": rep.get("close_look", {}).get("moved_mm"),
                           "close_look_turned_deg": rep.get("close_look", {}).get("turned_deg"),
@@ -195,9 +198,10 @@ def summary_table(out: dict, trials: int) -> None:
     print(f"\n== summary over {trials} placements each (gross: > {GROSS_MM:.0f} mm or not localized or not found;"
           " wrong accepted: a gross hole on a pose found and not ambiguous)")
     print("   mean / max: every localized hole, ambiguous poses included; decided: the holes of poses found and not "
-          "ambiguous; close: trials measured on a close look (peghole.perception.close_look)")
+          "ambiguous; nbv: ambiguous poses decided by one more view / given one (peghole.perception.next_best_view, a "
+          "free camera); close: trials measured on a close look (peghole.perception.close_look)")
     head = (f"{'workpiece':<15} {'method':<40} {'gross':>8} {'wrong acc':>9} {'ambig':>5} {'not found':>9} "
-            f"{'mean mm':>8} {'max mm':>7} {'decided mean/max':>16} {'close':>5} {'s/loc':>6}")
+            f"{'mean mm':>8} {'max mm':>7} {'decided mean/max':>16} {'nbv':>5} {'close':>5} {'s/loc':>6}")
     print(head + "\n" + "-" * len(head))
     for wp, modes in out.items():
         for name, r in modes.items():
@@ -207,10 +211,12 @@ def summary_table(out: dict, trials: int) -> None:
                             if np.isfinite(v)])
             dec_s = f"{dec.mean():.2f} / {dec.max():.2f}" if len(dec) else "-"
             wall = np.median([x["wall_s"] for x in t]) if t and "wall_s" in t[0] else float("nan")
+            nbv = [x["next_best_view"] for x in t if x.get("next_best_view")]
+            nbv_s = f"{sum(o.startswith('decided') for o in nbv)}/{len(nbv)}"
             print(f"{wp:<15} {name:<40} {str(r['gross']) + '/' + str(r['holes']):>8} "
                   f"{sum(bool(x.get('accepted_wrong')) for x in t):>9} {sum(bool(x.get('ambiguous')) for x in t):>5} "
                   f"{sum('failed' in x for x in t):>9} {e.mean() if len(e) else float('nan'):8.2f} "
-                  f"{e.max() if len(e) else float('nan'):7.2f} {dec_s:>16} "
+                  f"{e.max() if len(e) else float('nan'):7.2f} {dec_s:>16} {nbv_s:>5} "
                   f"{sum(bool(x.get('close_look')) for x in t):>5} {wall:6.1f}")
 
 
@@ -227,6 +233,9 @@ def report(results: dict, trials: int) -> None:
         print(f"  accepted wrong (found, not ambiguous): {sum(t.get('accepted_wrong', False) for t in r['trials'])}; "
               f"ambiguous: {sum(bool(t.get('ambiguous')) for t in r['trials'])}; "
               f"not found: {sum('failed' in t for t in r['trials'])}")
+        for t in r["trials"]:
+            if t.get("next_best_view"):
+                print(f"  seed {t['seed']}: next-best view {t['next_best_view']}; gross holes {t['gross_holes']}")
         faced = [t for t in r["trials"] if t.get("face_true") not in (None, "nominal")]
         if any(t.get("face_true") for t in r["trials"]):
             bad_other = sum(1 for t in faced if t["gross_holes"])
@@ -250,6 +259,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed0", type=int, default=1000)
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="these trial seeds instead of --trials from --seed0 (e.g. the ambiguous ones of a run)")
     ap.add_argument("--workpiece", nargs="+", default=["panel"])
     ap.add_argument("--hand-eye", action="store_true", help="add the shared 1 mm / 0.3 deg camera error")
     ap.add_argument("--seed-size", action="store_true", help="8 views of 480x240 (921,600 points, the seed's size)")
@@ -268,6 +279,8 @@ def main() -> None:
                     help="override a config field, e.g. perception.reconstruct.anchor=fit")
     ap.add_argument("-v", "--verbose", action="store_true", help="print every hole worse than 2 mm")
     args = ap.parse_args()
+    if args.seeds:
+        args.trials = len(args.seeds)
     global args_verbose
     args_verbose = args.verbose
     job = LocalizeJob()
@@ -316,7 +329,7 @@ def main() -> None:
         results = {}
         for name, j in modes:
             t0 = time.perf_counter()
-            results[name] = run(j, args.trials, args.seed0, workpiece, args.distractors,
+            results[name] = run(j, args.trials, args.seed0, workpiece, args.distractors, seeds=args.seeds,
                                 keep_prior=name.startswith(("prior-based", "seed Alg. 1")))
             print(f"  [{name}: {time.perf_counter() - t0:.0f} s wall]", file=sys.stderr)
         if args.world != "hard":

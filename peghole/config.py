@@ -450,6 +450,26 @@ class PerceptionConfig(_Cfg):
     localize: LocalizeConfig = LocalizeConfig()
 
 
+class NextBestViewConfig(_Cfg):
+    """One more view where the prior-free localization leaves the pose ambiguous (issue #16;
+    peghole.perception.next_best_view): candidates on rings around the hypotheses' centre, the
+    one where they disagree most taken (in the cycle the arm's reachable ones, in `peghole
+    localize` a free camera), the hypotheses judged on it."""
+
+    enabled: bool = True
+    min_margin: float = Field(0.05, ge=0, description="taken when the localization's score margin to the best "
+                                                     "distinct pose is below this (or its own min_margin)")
+    distance_m: float | None = Field(None, gt=0.15, le=0.8, description="camera to the part centre; None: the "
+                                     "part's size across the field of view, 0.25 m to the scan's distance")
+    elevations_deg: tuple[float, ...] = Field((35.0, 55.0, 75.0), min_length=1)
+    n_azimuth: int = Field(12, ge=3, le=72, description="candidate directions per elevation")
+    max_hypotheses: int = Field(4, ge=2, description="the winner and its best competitors compared")
+    k_sigma: float = Field(3.0, gt=0, description="depths differ beyond this many depth-noise sigmas")
+    floor_m: float = Field(0.004, ge=0, description="and beyond this (camera pose and pose errors)")
+    min_pixels: int = Field(30, ge=1, description="least telling pixels to decide on")
+    min_lead: float = Field(0.25, gt=0, le=1, description="the winner's agreement over the runner-up's")
+
+
 class LocalizeJob(_Cfg):
     """``peghole localize``: a simulated scan of a randomly placed part, localized."""
 
@@ -460,6 +480,7 @@ class LocalizeJob(_Cfg):
     world: WorldConfig = WorldConfig()
     scan: ScanPlanConfig = ScanPlanConfig()
     perception: PerceptionConfig = PerceptionConfig()
+    next_best_view: NextBestViewConfig = NextBestViewConfig()
 
 
 M = TypeVar("M", bound=BaseModel)

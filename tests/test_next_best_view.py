@@ -60,6 +60,54 @@ def test_the_chosen_view_sees_the_feature_that_tells_a_half_turn_apart():
     assert judge(depth[0], [T_a, T_b], mesh, cams[0], K, 0.0).winner is None
 
 
+def _scene_depth(meshes_at: list, T_base_cam, K) -> np.ndarray:
+    """The z-depth of several meshes at their poses on the table (z = 0), 0 where nothing."""
+    import trimesh
+
+    from peghole.sensors.render import RaycastScene
+
+    rs = RaycastScene()
+    for m, T in meshes_at:
+        rs.add(np.asarray(m.vertices), np.asarray(m.faces), T, "object")
+    slab = trimesh.creation.box((4.0, 4.0, 0.05))
+    rs.add(slab.vertices, slab.faces, spatial.transform_from(p=[0.5, 0.0, -0.025]), "table")
+    d = rs.render(T_base_cam, K)[0]
+    return np.where(np.isfinite(d), d, 0.0)
+
+
+def test_a_look_alike_on_a_larger_box_is_out_and_the_part_lying_clear_wins():
+    """A block and a larger box beside it: the block's model fitted to the box's corner (its top
+    and two sides match) and the block as it lies. The depth alone leaves them close (the box's
+    extra top is 'something in front', not counted against the look-alike); the surround - the
+    table each predicts beside its silhouette - is clear around the block and filled around the
+    look-alike, which is out. With only look-alikes, none wins and the reason says so."""
+    import trimesh
+
+    from peghole.perception.next_best_view import judge_views
+
+    block = trimesh.creation.box((0.05, 0.04, 0.012))
+    block.apply_translation([0.0, 0.0, 0.006])  # its frame on the table
+    box = trimesh.creation.box((0.09, 0.08, 0.012))
+    T_part = spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, 0.3]), [0.45, -0.12, 0.0])
+    T_box = spatial.transform_from(p=[0.55, 0.10, 0.006])
+    T_alike = spatial.transform_from(p=[0.55 - 0.02, 0.10 - 0.02, 0.0])  # the model on the box's corner
+    K = Intrinsics.from_fov(320, 240, 87.0)
+    mid = np.array([0.5, -0.01, 0.0])
+    cams = [spatial.look_at(mid + [-0.1, 0.0, 0.5], mid, up=(1.0, 0.0, 0.0)),
+            spatial.look_at(mid + [0.1, 0.2, 0.45], mid, up=(1.0, 0.0, 0.0))]
+    measured = [_scene_depth([(block, T_part), (box, T_box)], T, K) for T in cams]
+    v = judge_views(measured, [T_alike, T_part], block, cams, K, 0.0)
+    assert v.winner == 1 and "on another object" in v.reason, v
+    # a second look-alike on the same box, turned: neither lies clear
+    T_alike2 = T_alike @ spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, 0.5]))
+    v = judge_views(measured, [T_alike, T_alike2], block, cams, K, 0.0)
+    assert v.winner is None and "not among them" in v.reason, v
+    # two poses of the block lying clear (a half turn): the surround tells nothing, as before
+    T_turn = T_part @ spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.pi]))
+    v = judge_views(measured, [T_part, T_turn], block, cams, K, 0.0)
+    assert "surround" not in v.reason, v
+
+
 def _small_cycle(workpiece: str, seed: int, **scene):
     from peghole.cell.cycle import run_cycle
     from peghole.cell.cycle_config import CycleJob

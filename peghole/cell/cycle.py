@@ -35,7 +35,7 @@ from peghole.cad import load_workpiece
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.cell import heap
 from peghole.cell.cycle_config import CycleJob, HandEyeBelief
-from peghole.cell.cycle_nbv import AMBIGUOUS, close_look, needs_view, resolve
+from peghole.cell.cycle_nbv import AMBIGUOUS, close_look, needs_view, resolve, take_views
 from peghole.cell.report import json_number
 from peghole.control.motion import ik, ik_any
 from peghole.control.search import yaw_match
@@ -264,19 +264,11 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
 
     # --- 2. scan --------------------------------------------------------------------------------------
     say("scan")
-    views, skipped = [], []
     t_scan0 = arm.t
-    for k, T_base_cam in enumerate(plan_scan(T_nom, workpiece.mesh.bounds.mean(0), job.scan)):
-        sol = ik_any(arm.model_free, T_base_cam @ spatial.invert(T_flange_cam), [arm.q, Q_HOME], frame="flange",
-                     q_posture=Q_HOME)
-        if not sol.converged:
-            skipped.append(k)
-            continue
-        arm.move(sol.q, f"scan pose {k}")
-        arm.hold(job.motion.settle_s)
-        t = time.perf_counter()
-        views.append(arm.capture(T_flange_cam))
-        compute["capture"] = compute.get("capture", 0.0) + time.perf_counter() - t
+    views, skipped, capture_s = take_views(arm, T_flange_cam, plan_scan(T_nom, workpiece.mesh.bounds.mean(0), job.scan),
+                                           job.motion.settle_s, "scan pose")
+    if views:
+        compute["capture"] = capture_s
     arm.phase("scan", None, t_scan0)
     if len(views) < 2:
         raise PegholeError(f"scan: only {len(views)} of {job.scan.n_views} scan poses reachable "
@@ -310,7 +302,7 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
     if loc is not None and needs_view(loc, job):  # rival poses: one more view decides, or nothing is inserted
         t = time.perf_counter()
         if job.next_best_view.enabled:
-            loc, nbv = resolve(arm, job, workpiece, loc, T_flange_cam, pc, say)
+            loc, nbv = resolve(arm, job, workpiece, loc, T_flange_cam, pc, say, T_nom)
             draws["views"] = len(views) + int("telling_px" in nbv)  # the extra view, when taken
         ambiguous = loc.registration.ambiguous
         compute["next_best_view"] = time.perf_counter() - t

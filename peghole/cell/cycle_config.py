@@ -7,7 +7,8 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from peghole.config import CameraConfig, PerceptionConfig, PoseError, ScanPlanConfig, SceneConfig, WorldConfig, _Cfg
+from peghole.config import (CameraConfig, NextBestViewConfig, PerceptionConfig, PoseError, ScanPlanConfig, SceneConfig,
+                            WorldConfig, _Cfg)
 from peghole.control.skill_config import SkillConfig
 from peghole.sim.workcell import WorkcellConfig
 
@@ -57,25 +58,6 @@ class MotionConfig(_Cfg):
 #: centred there at the derived distance, still frames the work area, and every scan pose, the
 #: next-best view's candidates and the holes stay within the FR3's reach
 MAX_ANYWHERE_OFFSET_M = 0.15
-
-
-class NextBestViewConfig(_Cfg):
-    """One more view where the prior-free localization leaves the pose ambiguous (issue #16;
-    peghole.perception.next_best_view): candidates on rings around the hypotheses' centre, the
-    reachable one where they disagree most taken with the arm, the hypotheses judged on it."""
-
-    enabled: bool = True
-    min_margin: float = Field(0.05, ge=0, description="taken when the localization's score margin to the best "
-                                                     "distinct pose is below this (or its own min_margin)")
-    distance_m: float | None = Field(None, gt=0.15, le=0.8, description="camera to the part centre; None: the "
-                                     "part's size across the field of view, 0.25 m to the scan's distance")
-    elevations_deg: tuple[float, ...] = Field((35.0, 55.0, 75.0), min_length=1)
-    n_azimuth: int = Field(12, ge=3, le=72, description="candidate directions per elevation")
-    max_hypotheses: int = Field(4, ge=2, description="the winner and its best competitors compared")
-    k_sigma: float = Field(3.0, gt=0, description="depths differ beyond this many depth-noise sigmas")
-    floor_m: float = Field(0.004, ge=0, description="and beyond this (camera pose and pose errors)")
-    min_pixels: int = Field(30, ge=1, description="least telling pixels to decide on")
-    min_lead: float = Field(0.25, gt=0, le=1, description="the winner's agreement over the runner-up's")
 
 
 class CycleJob(_Cfg):

@@ -69,6 +69,9 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
     t_scan = time.perf_counter() - t0
     result = localize(scan.views, workpiece, scan.T_base_part_nominal, job.scene.table_z_m, job.perception,
                       job.seed, progress=say)
+    nbv = None
+    if result.registration.ambiguous and result.registration.competitors and job.next_best_view.enabled:
+        result, nbv = next_best_view(job, workpiece, scan, result, say)  # rival poses: one more view decides
     close = {"taken": False, "reason": "placed at its nominal pose"}
     if job.scene.placement == "anywhere" and derive_from_part:  # found on the wide scan: measured on a close one
         from peghole.perception.close_look import close_settings, look_closer
@@ -90,6 +93,7 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
                          "competitors": result.registration.competitors},
         "face_true": face_of(workpiece, scan.T_base_part_true),
         "views_used": result.used_views,
+        "next_best_view": nbv,
         "close_look": close,
         "timings_s": result.timings_s | {"simulated_scan": t_scan},
         "T_base_part_estimated": result.T_base_part.tolist(),
@@ -97,6 +101,23 @@ def localize_trial(job: LocalizeJob, progress: Callable[[str], None] | None = No
         "config": job.model_dump(mode="json"),
     }
     return LocalizeRun(report, job, workpiece, scan, result)
+
+
+def next_best_view(job: LocalizeJob, workpiece, scan, result, say: Callable[[str], None]) -> tuple[object, dict]:
+    """(localization, record) after one more view of an ambiguous pose: a free camera (every
+    candidate is reachable, unlike the arm's), the same scene and camera errors as the scan, its
+    own draws (the wide scan's and the close look's stay as they were)."""
+    from peghole.perception.next_best_view import look_again, view_distance
+    from peghole.perception.pipeline import look_elsewhere
+
+    nb, cam = job.next_best_view, job.camera
+    g = np.random.default_rng([job.seed, 2])
+    distance = nb.distance_m or view_distance(float(np.max(workpiece.mesh.extents)), cam, job.scan.distance_m)
+    noise = cam.depth_noise() if cam.tof is None else None
+    return look_again(result, workpiece, nb, scan.views[0].K, job.scene.table_z_m, distance,
+                      job.perception.localize.distinct_hole_m, job.perception, lambda Ts: [(T, None) for T in Ts],
+                      lambda T, _: scan.capture([T], g)[0][0], noise, lambda s: say(f"localize: {s}"),
+                      lambda loc: look_elsewhere(loc, workpiece, job.perception, scan.T_base_part_nominal, job.seed))
 
 
 def save_localization(run: LocalizeRun, save: Path) -> list[Path]:

@@ -45,6 +45,7 @@ class Verdict:
     agreement: list[float]
     pixels: int
     reason: str
+    on_other_objects: tuple[int, ...] = ()  # hypotheses whose surround is filled: a larger object's corner
 
 
 def depth_sigma(z: np.ndarray, K: Intrinsics, noise: DepthNoise | None = None) -> np.ndarray:
@@ -144,12 +145,44 @@ def choose_view(T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh, T_base_ca
     return ViewChoice(k, int(scores[k]), float(shares[k]), [int(s) for s in scores])
 
 
+#: the band beside a hypothesis's silhouette (beyond its outline band) where the table it predicts
+#: is checked for other material (m, in the world: about 10-15 px at the scan's distance)
+SURROUND_M = 0.01
+#: a hypothesis with more than this share of its surround filled sits on a larger object: another
+#: object's look-alike (a box the part's model fits a corner of), not the part lying clear
+#: (measured on zoo:insert:0's scans, benchmark seeds 1001-1032: look-alikes 0.20-0.73, the part 0.00)
+CROWDED = 0.15
+#: ... dropped only when another hypothesis's surround is at most this (the part lies clear)
+CLEAR = 0.05
+
+
+def _surround(D: np.ndarray, depth: np.ndarray, on_part: np.ndarray, K: Intrinsics, tol: np.ndarray) -> tuple[int, int]:
+    """(pixels, filled) of one hypothesis's surround in one view: the band ``SURROUND_M`` wide
+    beside its silhouette (outside its outline band) where it predicts the table, with a return;
+    ``filled``: those where the measured depth ``D`` is nearer than that table by more than the
+    tolerance (material beside the part where the hypothesis has none)."""
+    from scipy import ndimage
+
+    if not on_part.any():
+        return 0, 0
+    ys, xs = np.nonzero(on_part)
+    w = max(OUTLINE_PX + 2, int(round(SURROUND_M * K.fx / float(np.median(depth[on_part])))))
+    y0, y1 = max(ys.min() - w - 1, 0), min(ys.max() + w + 2, on_part.shape[0])  # the part's box, grown
+    x0, x1 = max(xs.min() - w - 1, 0), min(xs.max() + w + 2, on_part.shape[1])
+    m = on_part[y0:y1, x0:x1]
+    ring = ndimage.binary_dilation(m, iterations=w) & ~ndimage.binary_dilation(m, iterations=OUTLINE_PX + 1)
+    d, Dm, t = depth[y0:y1, x0:x1], D[y0:y1, x0:x1], tol[y0:y1, x0:x1]
+    ring &= np.isfinite(d) & np.isfinite(Dm)
+    return int(ring.sum()), int((ring & (Dm < d - t)).sum())
+
+
 def _evidence(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh, T_base_cam: np.ndarray,
               K: Intrinsics, table_z: float | None, k_sigma: float, floor_m: float,
-              noise: DepthNoise | None) -> tuple[int, np.ndarray]:
-    """(telling pixels, (n,) how many of them agree with each hypothesis) of one measured view:
-    pixels where any two hypotheses disagree, with a return, not nearer than every hypothesis by
-    more than the tolerance (something else in front: a distractor)."""
+              noise: DepthNoise | None) -> tuple[int, np.ndarray, np.ndarray]:
+    """(telling pixels, (n,) how many of them agree with each hypothesis, (n, 2) each
+    hypothesis's surround pixels and how many are filled) of one measured view: pixels where any
+    two hypotheses disagree, with a return, not nearer than every hypothesis by more than the
+    tolerance (something else in front: a distractor)."""
     depths, on_part = expected_depths(mesh, T_base_parts, T_base_cam, K, table_z)
     tol = _tolerance(depths, K, k_sigma, floor_m, noise)
     D = np.where(np.isfinite(measured) & (measured > 0), measured, np.nan)
@@ -158,7 +191,9 @@ def _evidence(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimes
     occluded = np.isfinite(nearest) & (D < nearest - tol)
     m = differ & np.isfinite(D) & ~occluded
     agree = np.array([int((np.abs(D[m] - np.where(np.isfinite(d[m]), d[m], np.inf)) <= tol[m]).sum()) for d in depths])
-    return int(m.sum()), agree
+    surround = np.array([_surround(D, d, p, K, tol) for d, p in zip(depths, on_part)]) if table_z is not None \
+        else np.zeros((len(depths), 2), int)
+    return int(m.sum()), agree, surround
 
 
 def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh, T_base_cam: np.ndarray,
@@ -168,9 +203,37 @@ def judge(measured: np.ndarray, T_base_parts: list[np.ndarray], mesh: trimesh.Tr
     from ``T_base_cam`` supports. Counted: pixels where any two hypotheses disagree, with a return,
     not nearer than every hypothesis by more than the tolerance (something else in front: a
     distractor). The winner needs at least ``min_pixels`` such pixels and an agreement
-    ``min_lead`` above every other hypothesis's; else no winner (still ambiguous)."""
+    ``min_lead`` above every other hypothesis's; else no winner (still ambiguous). Before that, a
+    hypothesis whose surround (the table it predicts within ``SURROUND_M`` of its silhouette) is
+    more than ``CROWDED`` filled with other material, where another's is at most ``CLEAR``, is
+    out: the part's model fitted to a corner of a larger object; when every hypothesis is crowded,
+    none wins (the part is not among them)."""
     return judge_views([measured], T_base_parts, mesh, [T_base_cam], K, table_z, k_sigma, floor_m, min_pixels,
                        min_lead, noise, "the new view")
+
+
+def _pooled(measured: list[np.ndarray], T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh,
+            T_base_cams: list[np.ndarray], K, table_z: float | None, k_sigma: float, floor_m: float,
+            noise: DepthNoise | None) -> tuple[int, np.ndarray, np.ndarray]:
+    """``_evidence`` summed over the views (``K``: one ``Intrinsics`` or one per view)."""
+    n = len(T_base_parts)
+    Ks = K if isinstance(K, (list, tuple)) else [K] * len(measured)
+    pixels, counts, surround = 0, np.zeros(n, int), np.zeros((n, 2), int)
+    for D, T_cam, K_i in zip(measured, T_base_cams, Ks):
+        p, c, r = _evidence(D, T_base_parts, mesh, T_cam, K_i, table_z, k_sigma, floor_m, noise)
+        pixels, counts, surround = pixels + p, counts + c, surround + r
+    return pixels, counts, surround
+
+
+def surround_filled(measured: list[np.ndarray], T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh,
+                    T_base_cams: list[np.ndarray], K, table_z: float, k_sigma: float = 3.0, floor_m: float = 0.003,
+                    min_pixels: int = 30, noise: DepthNoise | None = None) -> np.ndarray:
+    """(n,) the share of each pose's surround (the table it predicts within ``SURROUND_M`` of its
+    silhouette) that the measured views show filled with other material; nan where fewer than
+    ``min_pixels`` of it are seen. The part lying clear: ~0; its model on a larger object: more
+    than ``CROWDED``."""
+    _, _, surround = _pooled(measured, T_base_parts, mesh, T_base_cams, K, table_z, k_sigma, floor_m, noise)
+    return np.where(surround[:, 0] >= min_pixels, surround[:, 1] / np.maximum(surround[:, 0], 1), np.nan)
 
 
 def judge_views(measured: list[np.ndarray], T_base_parts: list[np.ndarray], mesh: trimesh.Trimesh,
@@ -181,21 +244,36 @@ def judge_views(measured: list[np.ndarray], T_base_parts: list[np.ndarray], mesh
     intrinsics ``K[i]``, or one ``K`` for all), their telling pixels pooled: the scan's own views,
     before an extra one is taken."""
     n = len(T_base_parts)
-    Ks = K if isinstance(K, (list, tuple)) else [K] * len(measured)
-    pixels, counts = 0, np.zeros(n, int)
-    for D, T_cam, K_i in zip(measured, T_base_cams, Ks):
-        p, c = _evidence(D, T_base_parts, mesh, T_cam, K_i, table_z, k_sigma, floor_m, noise)
-        pixels, counts = pixels + p, counts + c
+    pixels, counts, surround = _pooled(measured, T_base_parts, mesh, T_base_cams, K, table_z, k_sigma, floor_m, noise)
+    # a hypothesis whose table is filled with other material, where another lies clear, is a
+    # look-alike on another object: out of the competition
+    filled = surround[:, 1] / np.maximum(surround[:, 0], 1)
+    seen = surround[:, 0] >= min_pixels
+    crowded = seen & (filled > CROWDED)
+    out = crowded if (crowded.any() and np.any(seen & (filled <= CLEAR))) else np.zeros(n, bool)
+    note = "" if not out.any() else (f"; surround filled {', '.join(f'{f:.2f}' for f in filled)}: "
+                                     f"{', '.join(str(i) for i in np.nonzero(out)[0])} on another object")
+    if seen.all() and crowded.all():  # no hypothesis lies clear: the part is not among them
+        return Verdict(None, [0.0] * n, pixels, f"every hypothesis sits on a larger object (surround filled "
+                                                f"{', '.join(f'{f:.2f}' for f in filled)}): the part is not among them",
+                       tuple(range(n)))
+    if out.any() and (~out).sum() == 1:
+        w = int(np.nonzero(~out)[0][0])
+        agree = [float(c / pixels) if pixels else 0.0 for c in counts]
+        return Verdict(w, agree, pixels, f"the only hypothesis with the table clear around it{note}",
+                       tuple(int(i) for i in np.nonzero(out)[0]))
     if pixels == 0:
-        return Verdict(None, [0.0] * n, 0, f"no pixel of {what} tells the hypotheses apart")
-    agree = [float(c / pixels) for c in counts]
+        return Verdict(None, [0.0] * n, 0, f"no pixel of {what} tells the hypotheses apart{note}")
+    agree = [0.0 if out[i] else float(counts[i] / pixels) for i in range(n)]
     order = np.argsort(agree)[::-1]
     lead = agree[order[0]] - (agree[order[1]] if n > 1 else 0.0)
     if pixels < min_pixels:
-        return Verdict(None, agree, pixels, f"only {pixels} telling pixels (need {min_pixels})")
+        return Verdict(None, agree, pixels, f"only {pixels} telling pixels (need {min_pixels}){note}")
     if lead < min_lead:
-        return Verdict(None, agree, pixels, f"agreement {agree[order[0]]:.2f} leads by {lead:.2f} (need {min_lead})")
-    return Verdict(int(order[0]), agree, pixels, f"agreement {agree[order[0]]:.2f}, lead {lead:.2f} on {pixels} pixels")
+        return Verdict(None, agree, pixels,
+                       f"agreement {agree[order[0]]:.2f} leads by {lead:.2f} (need {min_lead}){note}")
+    return Verdict(int(order[0]), agree, pixels,
+                   f"agreement {agree[order[0]]:.2f}, lead {lead:.2f} on {pixels} pixels{note}")
 
 
 def distinct_poses(T_base_parts: list[np.ndarray], workpiece, limit: int, distinct_m: float) -> list[int]:
@@ -231,3 +309,115 @@ def refit(T_base_parts: list[np.ndarray], points_base: np.ndarray, mesh: trimesh
     scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_base, float)))
     return [spatial.invert(np.asarray(icp_point_to_plane_o3d(scene, model, spatial.invert(T), max_corr_m,
                                                              iterations).transformation)) for T in T_base_parts]
+
+
+def view_distance(extent_m: float, camera, scan_distance_m: float) -> float:
+    """Camera to part centre for the extra view: the part's largest side ``extent_m`` across the
+    vertical field of view of ``camera`` (a ``CameraConfig``; close: the telling feature gets
+    pixels), but its near end 5 cm beyond the sensor's near range (a D435 returns nothing closer
+    than 0.2 m), and no farther than the scan."""
+    vfov_half = np.arctan(np.tan(np.radians(0.5 * camera.hfov_deg)) * camera.height / camera.width)
+    near = (camera.depth_noise().min_range_m if camera.tof is None else 0.2) + 0.5 * extent_m + 0.05
+    return float(min(max(extent_m / np.tan(vfov_half), near), max(scan_distance_m, near)))
+
+
+def view_points(view, centre: np.ndarray, workpiece, table_z: float) -> np.ndarray:
+    """The new view's points (base frame) within the part's bounding sphere (+1 cm) around
+    ``centre`` and 3 mm above the table."""
+    from peghole import spatial
+    from peghole.sensors.camera import points_from_depth
+
+    P = spatial.apply(view.T_base_cam, points_from_depth(view.depth, view.K)[0])
+    r = 0.5 * float(np.linalg.norm(workpiece.mesh.extents)) + 0.01
+    return P[(np.linalg.norm(P - centre, axis=1) < r) & (P[:, 2] > table_z + 0.003)]
+
+
+def look_again(loc, workpiece, nb, K: Intrinsics, table_z: float, distance_m: float, distinct_m: float, pc,
+               reach, take, noise: DepthNoise | None = None, say=lambda s: None,
+               elsewhere=None) -> tuple[object, dict]:
+    """(localization, record) of one more view for an ambiguous ``loc`` (issue #16): every
+    competitor refitted like the winner, the view among the candidates ``reach`` keeps where
+    they differ most taken by ``take``, the hypotheses judged on it. ``nb``: the
+    ``NextBestViewConfig``; ``reach(T_base_cams) -> [(T_base_cam, token)]``: the candidates the
+    camera can take (the arm's IK in the cycle, every one for a free camera); ``take(T_base_cam,
+    token) -> View | str``: the view, or why it could not be taken. The localization is decided
+    (``pipeline.settle_pose``) when the evidence picks one hypothesis, else returned as it was;
+    the record's ``outcome`` says which. ``elsewhere(loc) -> loc | None``: when the new view says
+    every hypothesis sits on a larger object, the search again without those objects
+    (``pipeline.look_elsewhere``); its result, if ambiguous, gets one more view in turn."""
+    from peghole import spatial
+    from peghole.perception.pipeline import settle_pose
+    from peghole.perception.scan_plan import candidate_views
+
+    def kept(T_list: list[np.ndarray]) -> list[np.ndarray]:
+        return [np.asarray(T_list[i], float) for i in distinct_poses(T_list, workpiece, nb.max_hypotheses, distinct_m)]
+
+    def settled(T: np.ndarray, by: str) -> object:
+        return settle_pose(loc, workpiece, T, pc, f"{loc.registration.method}+{by}", refine=False)
+
+    # every competitor refitted like the winner (the whole surface on the scan), so they differ in
+    # what they show, not in how well they were fitted; those that converge onto one are one
+    scan = np.asarray(loc.reconstruction.cloud.points)
+    raw = [loc.T_base_part] + [np.asarray(c["T_base_part"], float) for c in loc.registration.competitors]
+    hyps = kept(refit(raw[: 2 * nb.max_hypotheses], scan, workpiece.mesh))
+    margin = loc.registration.margin
+    record = {"hypotheses": len(hyps), "competitors": len(loc.registration.competitors),
+              "margin": round(float(margin), 4) if margin is not None and np.isfinite(margin) else None}
+    rec = loc.reconstruction
+    if len(hyps) > 1 and loc.views:  # hypotheses on a larger object (the scan's views) are out where one lies clear
+        T_cams = rec.T_base_cam if len(rec.T_base_cam) == len(loc.views) else [w.T_base_cam for w in loc.views]
+        filled = surround_filled([w.depth for w in loc.views], hyps, workpiece.mesh, T_cams, [w.K for w in loc.views],
+                                 table_z if rec.table_z is None else rec.table_z, nb.k_sigma, nb.floor_m,
+                                 nb.min_pixels, noise)
+        crowded = filled > CROWDED
+        if np.any(filled <= CLEAR) and crowded.any():
+            record["surround_filled"] = [round(float(f), 3) for f in filled]
+            hyps = [T for T, out in zip(hyps, crowded) if not out]
+    record["T_base_part"] = [np.round(T, 6).tolist() for T in hyps]
+    c_part = workpiece.mesh.bounds.mean(0)  # the rings are centred between the hypotheses' part centres
+    centre = np.mean([spatial.apply(T, c_part[None])[0] for T in hyps], axis=0)
+    if len(hyps) == 1:  # no view needed: the refit takes every competitor onto the winner, or the surround
+        by, how = (("surround", "the others sit on a larger object") if "surround_filled" in record else
+                   ("refit", "the competing poses converge onto the first when refitted"))
+        return settled(hyps[0], by), record | {"winner": 0, "outcome": f"decided: {how}"}
+    cands = candidate_views(centre, distance_m, nb.elevations_deg, nb.n_azimuth)
+    reachable = reach(cands)
+    record["candidates"], record["reachable"] = len(cands), len(reachable)
+    if not reachable:
+        return loc, record | {"outcome": "undecided: no candidate view is reachable"}
+    choice = choose_view(hyps, workpiece.mesh, [T for T, _ in reachable], K, table_z, nb.k_sigma, nb.floor_m, noise)
+    T_cam, token = reachable[choice.index]
+    record |= {"T_base_cam": np.round(T_cam, 6).tolist(), "disagreement_px": choice.score,
+               "disagreement_share": round(choice.share, 4)}
+    if choice.score < nb.min_pixels:
+        return loc, record | {"outcome": f"undecided: the best reachable view tells the poses apart on only "
+                                         f"{choice.score} pixels (need {nb.min_pixels})"}
+    say("next-best view")
+    view = take(T_cam, token)
+    if isinstance(view, str):  # no evidence, nothing decided
+        return loc, record | {"outcome": f"undecided: {view}"}
+    # every hypothesis refitted to the scan and the new view (the whole surface), then judged
+    hyps = kept(refit(hyps, np.vstack([scan, view_points(view, centre, workpiece, table_z)]), workpiece.mesh))
+    record["T_base_part"] = [np.round(T, 6).tolist() for T in hyps]
+    if len(hyps) == 1:  # with the new view's points the rivals converge onto one pose
+        return settled(hyps[0], "next_best_view"), record | {
+            "winner": 0, "outcome": "decided: refitted with the new view, the poses converge onto one"}
+    verdict = judge(view.depth, hyps, workpiece.mesh, view.T_base_cam, K, table_z, nb.k_sigma, nb.floor_m,
+                    nb.min_pixels, nb.min_lead, noise)
+    record |= {"agreement": [round(a, 4) for a in verdict.agreement], "telling_px": verdict.pixels}
+    if verdict.winner is None and elsewhere is not None and len(verdict.on_other_objects) == len(hyps):
+        say("look elsewhere")
+        other = elsewhere(loc)  # every pose on a larger object: the part lies elsewhere, or not at all
+        if other is not None and not other.registration.ambiguous:
+            return other, record | {"outcome": f"decided: looked elsewhere ({verdict.reason}; "
+                                               f"found {other.registration.method})"}
+        if other is not None:
+            other, again = look_again(other, workpiece, nb, K, table_z, distance_m, distinct_m, pc, reach, take,
+                                      noise, say)
+            return other, record | {"elsewhere": again, "outcome": f"{again['outcome'].split(':')[0]}: looked "
+                                                                    f"elsewhere, then {again['outcome']}"}
+    if verdict.winner is None:
+        return loc, record | {"outcome": f"undecided: {verdict.reason}"}
+    kept_pose = "the first pose kept" if verdict.winner == 0 else f"competitor {verdict.winner} chosen"
+    return settled(hyps[verdict.winner], "next_best_view"), record | {
+        "winner": verdict.winner, "outcome": f"decided: {kept_pose} ({verdict.reason})"}

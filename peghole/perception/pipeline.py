@@ -220,21 +220,26 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
     if registration.ambiguous and registration.competitors and cfg.localize.decide_on_scan:
         t0 = time.perf_counter()
         say("decide on the scan's views")
-        result = decide_on_scan(result, workpiece, cfg)
+        result, verdict = decide_on_scan(result, workpiece, cfg)
+        on_others = verdict is not None and len(verdict.on_other_objects) == len(verdict.agreement)
+        if anywhere and result.registration.ambiguous and on_others:  # the part lies elsewhere, or not at all
+            say("look elsewhere")
+            result = look_elsewhere(result, workpiece, cfg, T_base_nominal, seed) or result
         result.timings_s["register"] += time.perf_counter() - t0
         result.timings_s["total"] = sum(result.timings_s[s] for s in STAGES)
     return result
 
 
 def decide_on_scan(loc: LocalizationResult, workpiece: Workpiece, cfg: PerceptionConfig,
-                   max_hypotheses: int = 4) -> LocalizationResult:
+                   max_hypotheses: int = 4) -> tuple[LocalizationResult, object]:
     """An ambiguous pose judged on the scan's own depth images before any extra view is asked for:
     the winner and its competitors refitted to the scan on the whole surface (so they differ in
     what they show, not in how well they were fitted), then the expected depth of each, the table
     plane beside it, compared with every view's measured depth (``next_best_view.judge_views``:
     the pixels where the hypotheses disagree — the table seen through a hole one of them closes —
     away from their outlines and not occluded). A clear verdict settles the pose (refined from the
-    competitor it came from); else the result stays ambiguous, with the verdict's reason."""
+    competitor it came from); else the result stays ambiguous, with the verdict's reason. Returns
+    (result, verdict); the verdict is None when the refit alone decided."""
     import dataclasses
 
     from peghole.perception.next_best_view import distinct_poses, judge_views, refit
@@ -247,7 +252,7 @@ def decide_on_scan(loc: LocalizationResult, workpiece: Workpiece, cfg: Perceptio
     keep = distinct_poses(fitted, workpiece, max_hypotheses, cfg.localize.distinct_hole_m)
     hyps = [fitted[i] for i in keep]
     if len(hyps) == 1:  # refitted, the competitors converge onto the winner
-        return settle_pose(loc, workpiece, raw[0], cfg, f"{reg.method}+refit")
+        return settle_pose(loc, workpiece, raw[0], cfg, f"{reg.method}+refit"), None
     T_cams = loc.reconstruction.T_base_cam if len(loc.reconstruction.T_base_cam) == len(loc.views) else \
         [v.T_base_cam for v in loc.views]
     lc = cfg.localize
@@ -256,8 +261,58 @@ def decide_on_scan(loc: LocalizationResult, workpiece: Workpiece, cfg: Perceptio
                           lc.verdict_min_lead)
     if verdict.winner is None:
         return dataclasses.replace(loc, registration=dataclasses.replace(
-            reg, method=f"{reg.method} (scan views: {verdict.reason})"))
-    return settle_pose(loc, workpiece, raw[keep[verdict.winner]], cfg, f"{reg.method}+scan_views")
+            reg, method=f"{reg.method} (scan views: {verdict.reason})")), verdict
+    return settle_pose(loc, workpiece, raw[keep[verdict.winner]], cfg, f"{reg.method}+scan_views"), verdict
+
+
+def look_elsewhere(loc: LocalizationResult, workpiece: Workpiece, cfg: PerceptionConfig, T_base_nominal: np.ndarray,
+                   seed: int) -> LocalizationResult | None:
+    """A second search when every pose of an ambiguous result sits on a larger object (the
+    surround rule of ``next_best_view.judge_views``: the part's model fitted to a box's corner):
+    the scan's objects those poses touch (Euclidean clusters, 2.5 voxels) are left out and the
+    prior-free search runs on the rest (its faces and rests as the first search's). Its result is
+    taken only when its winner lies clear on the scan's views (its surround filled at most
+    ``next_best_view.CLEAR``); else None (the result stays as it was). It may be ambiguous in
+    turn (among its own competitors: ``decide_on_scan`` is run on it)."""
+    import dataclasses
+
+    from scipy.spatial import cKDTree
+
+    from peghole.perception.next_best_view import CLEAR, surround_filled
+    from peghole.perception.scene_match import euclidean_clusters
+
+    cloud, lc = loc.reconstruction.cloud, cfg.localize
+    P, v = np.asarray(cloud.points), lc.global_voxel_m
+    labels = np.full(len(P), -1)
+    for c, idx in enumerate(euclidean_clusters(P, 2.5 * v, 10)):
+        labels[idx] = c
+    firsts = [loc.T_base_part] + [np.asarray(c["T_base_part"], float) for c in loc.registration.competitors]
+    M, tree, touched = np.asarray(cached_model_cloud(workpiece, lc.model_spacing_m).points), cKDTree(P), set()
+    for T in firsts:  # the objects under the first poses
+        d, i = tree.query(spatial.apply(T, M), distance_upper_bound=2 * v)
+        touched |= set(labels[i[np.isfinite(d)]].tolist()) - {-1}
+    keep = np.nonzero(~np.isin(labels, sorted(touched)))[0]
+    if len(keep) < 100:
+        return None
+    rec = loc.reconstruction
+    rests = candidate_rests(workpiece, T_base_nominal[:3, :3], lc.model_spacing_m, lc.rest_faces, lc.max_rest_tilt_deg)
+    cams = np.array([T[:3, 3] for T in rec.T_base_cam])
+    try:
+        reg = register_anywhere(cloud.select_by_index(keep), rests[0].model, workpiece, T_base_nominal[:3, :3], lc,
+                                seed, cams.mean(0), rests, cams)
+    except RegistrationError:
+        return None
+    T_cams = rec.T_base_cam if len(rec.T_base_cam) == len(loc.views) else [w.T_base_cam for w in loc.views]
+    filled = surround_filled([w.depth for w in loc.views], [reg.T_base_part], workpiece.mesh, T_cams,
+                             [w.K for w in loc.views], rec.table_z, lc.verdict_k_sigma, lc.verdict_floor_m,
+                             lc.verdict_min_pixels)[0]
+    if not filled <= CLEAR:  # it must lie clear (nan: its surround not seen)
+        return None
+    reg = dataclasses.replace(reg, method=f"{reg.method}+elsewhere (surround filled {filled:.2f})")
+    estimates = measure_holes(transfer_holes(workpiece.holes, reg.T_base_part), rec, loc.views, cfg, reg.rmse,
+                              reg.fitness)
+    other = dataclasses.replace(loc, holes=estimates, registration=reg)
+    return decide_on_scan(other, workpiece, cfg)[0] if reg.ambiguous and reg.competitors else other
 
 
 def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View], cfg: PerceptionConfig,
