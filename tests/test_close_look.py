@@ -82,3 +82,25 @@ def test_a_bracket_on_its_back_has_its_sideways_holes_measured_up_close():
     assert [h["source"] for h in on["holes"]] == ["rim", "rim"]
     assert max(h["error_mm"] for h in on["holes"]) < 0.6, [h["error_mm"] for h in on["holes"]]
     assert np.mean([h["error_mm"] for h in on["holes"]]) < np.mean([h["error_mm"] for h in off["holes"]]) - 0.3
+
+
+@pytest.mark.slow
+def test_a_close_look_that_slides_keeps_the_wide_pose_and_measures_the_holes_up_close():
+    """The panel on its -y edge (benchmark seed 1071, ``benchmarks/perception.py --placement
+    anywhere --faces any_stable --distractors 4``): up close its length is poorly constrained and
+    the close registration slides 4.6 mm, beyond ``close_look_max_move_m``. The wide scan's pose
+    is kept and the holes are measured on the close views: 0.61 / 0.61 / 0.52 mm, where the wide
+    scan alone left h1 2.12 mm off (the CAD transfer)."""
+    from peghole.cell.localize_job import localize_trial
+
+    job = LocalizeJob(seed=1071)
+    job.camera_pose.hand_eye = PoseError()
+    job.scene.workpiece, job.scene.placement, job.scene.faces = "panel", "anywhere", "any_stable"
+    job.scene.max_offset_m, job.scene.distractors = 0.25, 1071 % 5
+    rep = localize_trial(job).report
+    close = rep["close_look"]
+    assert close["taken"], close
+    if close["moved_mm"] > job.scan.close_look_max_move_m * 1e3:  # it slid (Open3D's sums pick the basin)
+        assert close["pose_kept"] == "wide" and "close_look_holes" in rep["registration"]["winner"], close
+    errors = [h["error_mm"] for h in rep["holes"]]
+    assert max(errors) < 1.2, errors
