@@ -282,6 +282,8 @@ def look_elsewhere(loc: LocalizationResult, workpiece: Workpiece, cfg: Perceptio
     from peghole.perception.scene_match import euclidean_clusters
 
     cloud, lc = loc.reconstruction.cloud, cfg.localize
+    if lc.placement_prior != "none":  # a pose prior bounds the search to its place: nowhere else to look
+        return None
     P, v = np.asarray(cloud.points), lc.global_voxel_m
     labels = np.full(len(P), -1)
     for c, idx in enumerate(euclidean_clusters(P, 2.5 * v, 10)):
