@@ -303,7 +303,8 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         t = time.perf_counter()
         if job.next_best_view.enabled:
             loc, nbv = resolve(arm, job, workpiece, loc, T_flange_cam, pc, say, T_nom)
-            draws["views"] = len(views) + int("telling_px" in nbv)  # the extra view, when taken
+            # the extra view, when taken (and a second one after looking elsewhere)
+            draws["views"] = len(views) + int("telling_px" in nbv) + int("telling_px" in nbv.get("elsewhere", {}))
         ambiguous = loc.registration.ambiguous
         compute["next_best_view"] = time.perf_counter() - t
     close = None
