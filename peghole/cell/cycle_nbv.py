@@ -17,22 +17,29 @@ from peghole.errors import RobotError
 AMBIGUOUS = "ambiguous pose"
 
 
+def camera_ik(arm, T_base_cam: np.ndarray, T_flange_cam: np.ndarray):
+    """The arm's IK solution that puts the camera at ``T_base_cam`` (the flange at T_base_cam ·
+    T_flange_cam⁻¹), from where it stands or from home, the posture home (as the scan plans its
+    poses)."""
+    from peghole.control.motion import ik_any
+    from peghole.robots import Q_HOME
+
+    return ik_any(arm.model_free, T_base_cam @ spatial.invert(T_flange_cam), [arm.q, Q_HOME], frame="flange",
+                  q_posture=Q_HOME)
+
+
 def take_views(arm, T_flange_cam: np.ndarray, T_base_cams: list[np.ndarray], settle_s: float, label: str,
                stop_on_contact: bool = False) -> tuple[list, list[int], float]:
-    """(views, skipped, capture seconds): the arm moved to each camera pose its IK reaches (the
-    flange at T_base_cam · T_flange_cam⁻¹, from where it stands or from home), settled, and a view
+    """(views, skipped, capture seconds): the arm moved to each camera pose its IK reaches
+    (``camera_ik``), settled, and a view
     captured; ``skipped``: the indices it does not reach. A move that stops (contact) raises, or
     with ``stop_on_contact`` ends the views with those taken so far. The cycle's scan and its close
     look."""
     import time
 
-    from peghole.control.motion import ik_any
-    from peghole.robots import Q_HOME
-
     views, skipped, capture_s = [], [], 0.0
     for k, T in enumerate(T_base_cams):
-        sol = ik_any(arm.model_free, T @ spatial.invert(T_flange_cam), [arm.q, Q_HOME], frame="flange",
-                     q_posture=Q_HOME)
+        sol = camera_ik(arm, T, T_flange_cam)
         if not sol.converged:
             skipped.append(k)
             continue
@@ -56,15 +63,11 @@ def needs_view(loc, job: CycleJob) -> bool:
 
 
 def reachable_views(arm, T_flange_cam: np.ndarray, T_base_cams: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(T_base_cam, q) of the candidates the arm's IK reaches (the flange at T_base_cam ·
-    T_flange_cam⁻¹, from where it stands or from home, as the scan plans its poses)."""
-    from peghole.control.motion import ik_any
-    from peghole.robots import Q_HOME
-
+    """(T_base_cam, q) of the candidates the arm's IK reaches (``camera_ik``) within its joint
+    limits."""
     out = []
     for T in T_base_cams:
-        sol = ik_any(arm.model_free, T @ spatial.invert(T_flange_cam), [arm.q, Q_HOME], frame="flange",
-                     q_posture=Q_HOME)
+        sol = camera_ik(arm, T, T_flange_cam)
         if sol.converged and np.all(sol.q >= arm.limits.q_min) and np.all(sol.q <= arm.limits.q_max):
             out.append((T, sol.q))
     return out
@@ -75,7 +78,7 @@ def resolve(arm, job: CycleJob, workpiece: Workpiece, loc, T_flange_cam: np.ndar
     """(localization, record): the record is ``next_best_view`` of the cycle's report (chosen
     pose, disagreement, outcome); the localization is decided when the new view, taken with the
     arm from a pose its IK reaches, picks one hypothesis (``next_best_view.look_again``)."""
-    from peghole.perception.next_best_view import look_again, view_distance
+    from peghole.perception.next_best_view import look_again, view_terms
     from peghole.perception.pipeline import look_elsewhere
     from peghole.sensors.camera import Intrinsics
 
@@ -93,8 +96,7 @@ def resolve(arm, job: CycleJob, workpiece: Workpiece, loc, T_flange_cam: np.ndar
 
     nb = job.next_best_view
     K = Intrinsics.from_fov(job.camera.width, job.camera.height, job.camera.hfov_deg)
-    noise = job.camera.depth_noise() if job.camera.tof is None else None
-    distance = nb.distance_m or view_distance(float(np.max(workpiece.mesh.extents)), job.camera, job.scan.distance_m)
+    distance, noise = view_terms(nb, job.camera, workpiece, job.scan.distance_m)
     return look_again(loc, workpiece, nb, K, job.scene.table_z_m, distance, pc.localize.distinct_hole_m, pc,
                       lambda Ts: reachable_views(arm, T_flange_cam, Ts), take, noise, say,
                       lambda other: look_elsewhere(other, workpiece, pc, T_base_nominal, job.seed))

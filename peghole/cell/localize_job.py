@@ -107,13 +107,12 @@ def next_best_view(job: LocalizeJob, workpiece, scan, result, say: Callable[[str
     """(localization, record) after one more view of an ambiguous pose: a free camera (every
     candidate is reachable, unlike the arm's), the same scene and camera errors as the scan, its
     own draws (the wide scan's and the close look's stay as they were)."""
-    from peghole.perception.next_best_view import look_again, view_distance
+    from peghole.perception.next_best_view import look_again, view_terms
     from peghole.perception.pipeline import look_elsewhere
 
-    nb, cam = job.next_best_view, job.camera
+    nb = job.next_best_view
     g = np.random.default_rng([job.seed, 2])
-    distance = nb.distance_m or view_distance(float(np.max(workpiece.mesh.extents)), cam, job.scan.distance_m)
-    noise = cam.depth_noise() if cam.tof is None else None
+    distance, noise = view_terms(nb, job.camera, workpiece, job.scan.distance_m)
     return look_again(result, workpiece, nb, scan.views[0].K, job.scene.table_z_m, distance,
                       job.perception.localize.distinct_hole_m, job.perception, lambda Ts: [(T, None) for T in Ts],
                       lambda T, _: scan.capture([T], g)[0][0], noise, lambda s: say(f"localize: {s}"),

@@ -162,6 +162,8 @@ def look_closer(first: LocalizationResult, part: Workpiece, capture: Callable[[l
     dt, dr = spatial.pose_error(near.T_base_part, reg.T_base_part)
     report |= {"views": len(views), "moved_mm": round(dt * 1e3, 3), "turned_deg": round(float(np.degrees(dr)), 3),
                "seconds": round(time.perf_counter() - t0, 3)}
+    timings = dict(first.timings_s) | {"close_look": time.perf_counter() - t0}
+    timings["total"] = first.timings_s["total"] + timings["close_look"]
     if dt > near_scan.close_look_max_move_m or np.degrees(dr) > near_scan.close_look_max_turn_deg:
         # the close registration slid (a long part seen end-on: its length is poorly constrained up close);
         # the wide scan's pose is kept, and its holes are measured on the close views, which the
@@ -169,8 +171,6 @@ def look_closer(first: LocalizationResult, part: Workpiece, capture: Callable[[l
         holes = measure_holes(transfer_holes(part.holes, reg.T_base_part), near.reconstruction, near.views, near_cfg,
                               reg.rmse, reg.fitness)
         kept = dataclasses.replace(reg, method=f"{reg.method}+close_look_holes")
-        timings = dict(first.timings_s) | {"close_look": time.perf_counter() - t0}
-        timings["total"] = first.timings_s["total"] + timings["close_look"]
         return dataclasses.replace(near, holes=holes, registration=kept, timings_s=timings), report | {
             "taken": True, "pose_kept": "wide", "reason": f"its pose is {dt * 1e3:.1f} mm / {np.degrees(dr):.1f} deg "
                                                           "from the wide scan's: the wide scan's pose kept, the holes "
@@ -178,6 +178,4 @@ def look_closer(first: LocalizationResult, part: Workpiece, capture: Callable[[l
     # The wide scan decided which pose it is (found, margin, face, rivals); the close one measures it.
     kept = dataclasses.replace(reg, T_base_part=near.T_base_part, fitness=near.registration.fitness,
                                rmse=near.registration.rmse, method=f"{reg.method}+close_look")
-    timings = dict(first.timings_s) | {"close_look": time.perf_counter() - t0}
-    timings["total"] = first.timings_s["total"] + timings["close_look"]
     return dataclasses.replace(near, registration=kept, timings_s=timings), report | {"taken": True}

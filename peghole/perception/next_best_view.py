@@ -321,6 +321,13 @@ def view_distance(extent_m: float, camera, scan_distance_m: float) -> float:
     return float(min(max(extent_m / np.tan(vfov_half), near), max(scan_distance_m, near)))
 
 
+def view_terms(nb, camera, workpiece, scan_distance_m: float) -> tuple[float, DepthNoise | None]:
+    """(camera to part centre, depth noise model) of the extra view for ``camera`` (a
+    ``CameraConfig``): ``nb.distance_m`` or ``view_distance``; the D435 model, None for a ToF."""
+    distance = nb.distance_m or view_distance(float(np.max(workpiece.mesh.extents)), camera, scan_distance_m)
+    return distance, (camera.depth_noise() if camera.tof is None else None)
+
+
 def view_points(view, centre: np.ndarray, workpiece, table_z: float) -> np.ndarray:
     """The new view's points (base frame) within the part's bounding sphere (+1 cm) around
     ``centre`` and 3 mm above the table."""
@@ -365,10 +372,9 @@ def look_again(loc, workpiece, nb, K: Intrinsics, table_z: float, distance_m: fl
               "margin": round(float(margin), 4) if margin is not None and np.isfinite(margin) else None}
     rec = loc.reconstruction
     if len(hyps) > 1 and loc.views:  # hypotheses on a larger object (the scan's views) are out where one lies clear
-        T_cams = rec.T_base_cam if len(rec.T_base_cam) == len(loc.views) else [w.T_base_cam for w in loc.views]
-        filled = surround_filled([w.depth for w in loc.views], hyps, workpiece.mesh, T_cams, [w.K for w in loc.views],
-                                 table_z if rec.table_z is None else rec.table_z, nb.k_sigma, nb.floor_m,
-                                 nb.min_pixels, noise)
+        filled = surround_filled([w.depth for w in loc.views], hyps, workpiece.mesh, loc.T_base_cam_views,
+                                 [w.K for w in loc.views], table_z if rec.table_z is None else rec.table_z,
+                                 nb.k_sigma, nb.floor_m, nb.min_pixels, noise)
         crowded = filled > CROWDED
         if np.any(filled <= CLEAR) and crowded.any():
             record["surround_filled"] = [round(float(f), 3) for f in filled]

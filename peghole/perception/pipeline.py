@@ -50,6 +50,13 @@ class LocalizationResult:
     def T_base_part(self) -> np.ndarray:
         return self.registration.T_base_part
 
+    @property
+    def T_base_cam_views(self) -> list[np.ndarray]:
+        """The camera pose of each of ``views``: the reconstruction's refined one when it kept
+        every view, else each view's own."""
+        T = self.reconstruction.T_base_cam
+        return T if len(T) == len(self.views) else [v.T_base_cam for v in self.views]
+
     def failed(self) -> list[holes_mod.HoleEstimate]:
         return [h for h in self.holes if not h.localized]
 
@@ -253,12 +260,10 @@ def decide_on_scan(loc: LocalizationResult, workpiece: Workpiece, cfg: Perceptio
     hyps = [fitted[i] for i in keep]
     if len(hyps) == 1:  # refitted, the competitors converge onto the winner
         return settle_pose(loc, workpiece, raw[0], cfg, f"{reg.method}+refit"), None
-    T_cams = loc.reconstruction.T_base_cam if len(loc.reconstruction.T_base_cam) == len(loc.views) else \
-        [v.T_base_cam for v in loc.views]
     lc = cfg.localize
-    verdict = judge_views([v.depth for v in loc.views], hyps, workpiece.mesh, T_cams, [v.K for v in loc.views],
-                          loc.reconstruction.table_z, lc.verdict_k_sigma, lc.verdict_floor_m, lc.verdict_min_pixels,
-                          lc.verdict_min_lead)
+    verdict = judge_views([v.depth for v in loc.views], hyps, workpiece.mesh, loc.T_base_cam_views,
+                          [v.K for v in loc.views], loc.reconstruction.table_z, lc.verdict_k_sigma, lc.verdict_floor_m,
+                          lc.verdict_min_pixels, lc.verdict_min_lead)
     if verdict.winner is None:
         return dataclasses.replace(loc, registration=dataclasses.replace(
             reg, method=f"{reg.method} (scan views: {verdict.reason})")), verdict
@@ -304,8 +309,7 @@ def look_elsewhere(loc: LocalizationResult, workpiece: Workpiece, cfg: Perceptio
                                 seed, cams.mean(0), rests, cams)
     except RegistrationError:
         return None
-    T_cams = rec.T_base_cam if len(rec.T_base_cam) == len(loc.views) else [w.T_base_cam for w in loc.views]
-    filled = surround_filled([w.depth for w in loc.views], [reg.T_base_part], workpiece.mesh, T_cams,
+    filled = surround_filled([w.depth for w in loc.views], [reg.T_base_part], workpiece.mesh, loc.T_base_cam_views,
                              [w.K for w in loc.views], rec.table_z, lc.verdict_k_sigma, lc.verdict_floor_m,
                              lc.verdict_min_pixels)[0]
     if not filled <= CLEAR:  # it must lie clear (nan: its surround not seen)
