@@ -1,15 +1,22 @@
 """Any part: localization and insertion over the procedural zoo, per family, beside today's
 defaults in the same run.
 
-    PYTHONPATH=$PWD .venv/bin/python benchmarks/parts.py --seeds 3 [--families plate,insert]
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/parts.py --seeds 3 [--families plate,insert+shaped]
         [--max-holes 2] [--json PATH] [--no-baseline]
+
+A family ``F+shaped`` is family F's seeds from ``zoo.SHAPED_FROM`` on (``--first-seed`` counts from
+there): blocks and inserts whose holes are a third square or rectangular (yawed); its shaped holes
+are inserted first.
 
 Per family and seed (part ``zoo:FAMILY:SEED``, placed by the seed ±15 cm / ±20 deg, fabrication
 deviation 1.5 mm, the localize cell's camera-pose errors):
 
 * localize — the localize cell with the settings derived from the part
   (peghole.perception.part_settings) and, as the baseline, with the defaults as they were
-  (``derive_from_part=False``). A gross failure: the cell raised, a hole was not localized or
+  (``derive_from_part=False``), both perception alone: the per-view robot error (0.5 mm / 0.15 deg
+  RMS) but no shared hand-eye error. The row ``derived+he`` adds the cell's default shared
+  hand-eye error (1 mm / 0.3 deg RMS), which moves every view alike: at 0.3 m its 0.3 deg alone
+  is 1.6 mm at the part, an error of the calibration that no scan removes. A gross failure: the cell raised, a hole was not localized or
   came out more than 5 mm off. Hole error: every localized hole's 3D error, mm; "CAD only": the
   same holes by the CAD transfer alone.
 * insert — the first ``--max-holes`` holes of the part, each through the insert cell (start
@@ -40,26 +47,42 @@ import cpu_clock  # the machine's facts for the JSON (a sibling module: benchmar
 
 from peghole.cad import zoo
 from peghole.cell.registry import load
-from peghole.config import LocalizeJob
+from peghole.config import LocalizeJob, PoseError
 from peghole.errors import InsertionRefused, PegholeError
 
 GROSS_MM = 5.0
+SHAPED = "+shaped"
+DEFAULT_FAMILIES = (*zoo.FAMILIES, f"block{SHAPED}", f"insert{SHAPED}")
 
 
-def localize_trial(family: str, seed: int, derive: bool) -> dict:
+def zoo_part(family: str, seed: int) -> tuple[str, int]:
+    """(the zoo family, the part's seed) of a row ``family`` (``F`` or ``F+shaped``) at ``seed``."""
+    if family.endswith(SHAPED):
+        return family[: -len(SHAPED)], zoo.SHAPED_FROM + seed
+    return family, seed
+
+
+SETTINGS = {"derived": (True, False), "derived+he": (True, True), "defaults": (False, False)}  # (derive, hand-eye)
+
+
+def localize_trial(family: str, seed: int, settings: str) -> dict:
     from peghole.cell.localize_job import localize_trial as trial
 
-    job = LocalizeJob.model_validate({"seed": seed, "scene": {"workpiece": f"zoo:{family}:{seed}"}})
+    derive, hand_eye = SETTINGS[settings]
+    name, part_seed = zoo_part(family, seed)
+    job = LocalizeJob.model_validate({"seed": part_seed, "scene": {"workpiece": f"zoo:{name}:{part_seed}"}})
+    if not hand_eye:
+        job.camera_pose.hand_eye = PoseError()
     t0 = time.perf_counter()
     try:
         r = trial(job, derive_from_part=derive).report
     except PegholeError as e:
-        return {"family": family, "seed": seed, "derived": derive, "gross": True, "error": str(e)[:300],
+        return {"family": family, "seed": seed, "settings": settings, "gross": True, "error": str(e)[:300],
                 "wall_s": time.perf_counter() - t0, "holes": []}
     holes = [{"name": h["name"], "localized": h["localized"], "error_mm": h["error_mm"],
               "cad_error_mm": h["cad_error_mm"], "source": h["source"]} for h in r["holes"]]
     gross = any((not h["localized"]) or h["error_mm"] > GROSS_MM for h in holes)
-    return {"family": family, "seed": seed, "derived": derive, "gross": gross, "holes": holes,
+    return {"family": family, "seed": seed, "settings": settings, "gross": gross, "holes": holes,
             "fitness": r["registration"]["fitness"], "views": len(r["views_used"]),
             "distance_m": r["config"]["scan"]["distance_m"], "wall_s": time.perf_counter() - t0}
 
@@ -70,15 +93,17 @@ def insert_trials(family: str, seed: int, max_holes: int, baseline: bool) -> lis
     from peghole.sim.workcell import WorkcellConfig
 
     cell = load("insert")
-    wp = zoo.part(family, seed)
-    rng = np.random.default_rng(np.random.SeedSequence([7, seed, zoo.FAMILIES.index(family)]))
+    name, seed = zoo_part(family, seed)
+    wp = zoo.part(name, seed)
+    rng = np.random.default_rng(np.random.SeedSequence([7, seed, zoo.FAMILIES.index(name)]))
     out = []
-    for hole in wp.holes[:max_holes]:
+    for hole in sorted(wp.holes, key=lambda h: h.shape == "round")[:max_holes]:  # shaped holes first
         clearance = round(float(rng.uniform(0.0001, 0.0005)), 5)
-        base = dict(workpiece=f"zoo:{family}:{seed}", hole=hole.name, position_error_m=0.001, axis_error_deg=0.5,
+        base = dict(workpiece=f"zoo:{name}:{seed}", hole=hole.name, position_error_m=0.001, axis_error_deg=0.5,
                     seed=seed, start="above", record=False)
         wc = {"clearance_m": clearance, "grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}
-        rec = {"family": family, "seed": seed, "hole": hole.name, "diameter_mm": hole.diameter * 1e3,
+        rec = {"family": family, "seed": seed, "hole": hole.name, "shape": hole.shape,
+               "diameter_mm": hole.diameter * 1e3,
                "hole_depth_mm": hole.depth * 1e3, "through": hole.through, "clearance_mm": clearance * 1e3}
         try:
             plan_for(hole, WorkcellConfig(**wc), SkillConfig(), wp.mesh)
@@ -120,7 +145,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--families", default=",".join(zoo.FAMILIES))
+    ap.add_argument("--families", default=",".join(DEFAULT_FAMILIES))
     ap.add_argument("--max-holes", type=int, default=2)
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--skip", default="", help="stages to skip: localize, insert")
@@ -133,16 +158,17 @@ def main() -> int:
     for fam in fams:
         for s in seeds:
             if "localize" not in a.skip:
-                for derive in ([True] if a.no_baseline else [True, False]):
-                    loc.append(localize_trial(fam, s, derive))
+                for settings in (["derived", "derived+he"] if a.no_baseline else SETTINGS):
+                    loc.append(localize_trial(fam, s, settings))
                     t = loc[-1]
-                    print(f"localize {fam}:{s} {'derived' if derive else 'defaults'}: "
+                    print(f"localize {fam}:{s} {settings}: "
                           f"{'GROSS ' + t.get('error', '') if t['gross'] else 'ok'} "
                           f"{[round(h['error_mm'], 2) for h in t['holes']]} {t['wall_s']:.1f} s", flush=True)
             if "insert" not in a.skip:
                 for r in insert_trials(fam, s, a.max_holes, not a.no_baseline):
                     ins.append(r)
-                    print(f"insert {fam}:{s} {r['hole']} d{r['diameter_mm']:.1f} {'through' if r['through'] else 'blind'} "
+                    print(f"insert {fam}:{s} {r['hole']} {r['shape']} d{r['diameter_mm']:.1f} "
+                          f"{'through' if r['through'] else 'blind'} "
                           f"{r['hole_depth_mm']:.1f} mm: {'inserted' if r['inserted'] else r['failure']} "
                           f"({r.get('depth_mm', float('nan')):.1f} mm) baseline "
                           f"{r.get('baseline_counted')}/{r.get('baseline_really')} {r['wall_s']:.1f} s", flush=True)
@@ -150,33 +176,34 @@ def main() -> int:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     if loc:
-        print("\nlocalization (zoo:FAMILY:SEED, default scene and camera errors)")
-        print(f"{'family':8} {'settings':9} {'runs':>4} {'gross':>5} {'holes':>5} {'err mean':>8} {'err max':>7} "
+        print("\nlocalization (zoo:FAMILY:SEED; per-view error 0.5 mm / 0.15 deg; +he: shared hand-eye 1 mm / 0.3 deg)")
+        print(f"{'family':13} {'settings':10} {'runs':>4} {'gross':>5} {'holes':>5} {'err mean':>8} {'err max':>7} "
               f"{'CAD only':>8} {'rim used':>8}")
         for fam in fams:
-            for derive in (True, False):
-                ts = [t for t in loc if t["family"] == fam and t["derived"] == derive]
+            for settings in SETTINGS:
+                ts = [t for t in loc if t["family"] == fam and t["settings"] == settings]
                 if not ts:
                     continue
                 hs = [h for t in ts for h in t["holes"] if h["localized"]]
                 e = [h["error_mm"] for h in hs]
-                print(f"{fam:8} {'derived' if derive else 'defaults':9} {len(ts):4d} {sum(t['gross'] for t in ts):5d} "
+                print(f"{fam:13} {settings:10} {len(ts):4d} {sum(t['gross'] for t in ts):5d} "
                       f"{len(hs):5d} {_fmt(e):>8} {(f'{max(e):.2f}' if e else '-'):>7} "
                       f"{_fmt([h['cad_error_mm'] for h in hs]):>8} {sum(h['source'] == 'rim' for h in hs):8d}")
     if ins:
         print("\ninsertion (the hole's own depth; baseline: the seed's 1 + 7 mm, judged at 7 mm)")
-        print(f"{'family':8} {'holes':>5} {'refused@30mm':>12} {'hand refused':>12} {'inserted':>8} {'depth mm':>8} "
-              f"{'baseline counted':>16} {'baseline really':>15}")
+        print(f"{'family':13} {'holes':>5} {'refused@30mm':>12} {'hand refused':>12} {'inserted':>8} {'depth mm':>8} "
+              f"{'baseline counted':>16} {'baseline really':>15} {'shaped in/holes':>15}")
         for fam in fams:
             rs = [r for r in ins if r["family"] == fam]
             if not rs:
                 continue
             base_c = sum(bool(r.get("baseline_counted")) for r in rs)
             base_r = sum(bool(r.get("baseline_really")) for r in rs)
-            print(f"{fam:8} {len(rs):5d} {sum(r['refused_default_grasp'] is not None for r in rs):12d} "
+            print(f"{fam:13} {len(rs):5d} {sum(r['refused_default_grasp'] is not None for r in rs):12d} "
                   f"{sum(bool(r.get('hand_refused')) for r in rs):12d} "
                   f"{sum(r['inserted'] for r in rs):8d} {_fmt([r['depth_mm'] for r in rs if r['inserted']], '{:.1f}'):>8} "
-                  f"{(f'{base_c}' if not a.no_baseline else '-'):>16} {(f'{base_r}' if not a.no_baseline else '-'):>15}")
+                  f"{(f'{base_c}' if not a.no_baseline else '-'):>16} {(f'{base_r}' if not a.no_baseline else '-'):>15} "
+                  f"{sum(r['inserted'] for r in rs if r['shape'] != 'round'):>7}/{sum(r['shape'] != 'round' for r in rs)}")
         n = len(ins)
         tried = [r for r in ins if not r.get("hand_refused")]
         print(f"all: {sum(r['inserted'] for r in tried)}/{len(tried)} inserted to the hole's depth where the hand "
