@@ -68,21 +68,24 @@ def test_plan_through_blind_and_stated_depths():
 
 
 def test_the_spiral_pitch_follows_the_capture_radius():
-    """The spiral's turns at most two capture radii (clearance / 2 + peg chamfer) apart, the search
+    """The spiral's turns at most 1.5 capture radii (clearance / 2 + peg chamfer) apart, the search
     timeout stretched by as much: the default peg (0.5 mm chamfer) keeps the 1 mm pitch down to
-    0.1 mm clearance; the hard world's sharp peg (0.1 mm chamfer) gets 0.7 mm at 0.5 mm clearance
-    and 0.3 mm at 0.1 mm; without a chamfer given (or the ratio off) nothing changes."""
+    0.34 mm clearance and gets 0.83 mm at 0.1 mm; the hard world's sharp peg (0.1 mm chamfer)
+    0.53 mm at 0.5 mm clearance and 0.23 mm at 0.1 mm; without a chamfer given (or the ratio off)
+    nothing changes."""
     sk = SkillConfig()
     hole = Hole("t", depth=0.012, **H)
-    for clearance in (0.0005, 0.0002, 0.0001):  # the default peg: unchanged
+    for clearance in (0.0005, 0.0004):  # the default peg: unchanged down to 0.34 mm clearance
         plan = plan_insertion(hole, 0.010 - clearance, 0.05, 0.03, peg_chamfer_m=0.0005)
         assert plan.skill_config(sk).search == sk.search
+    fine = plan_insertion(hole, 0.0099, 0.05, 0.03, peg_chamfer_m=0.0005).skill_config(sk).search  # 0.1 mm
+    assert fine.spiral.pitch_m == pytest.approx(1.5 * 0.00055) and fine.timeout_s == pytest.approx(10.0 / 0.825)
     sharp = plan_insertion(hole, 0.0095, 0.05, 0.03, peg_chamfer_m=0.0001)
     assert sharp.capture_m == pytest.approx(0.00035)
     search = sharp.skill_config(sk).search
-    assert search.spiral.pitch_m == pytest.approx(0.0007) and search.timeout_s == pytest.approx(10.0 / 0.7)
+    assert search.spiral.pitch_m == pytest.approx(0.000525) and search.timeout_s == pytest.approx(10.0 / 0.525)
     tight = plan_insertion(hole, 0.0099, 0.05, 0.03, peg_chamfer_m=0.0001).skill_config(sk).search
-    assert tight.spiral.pitch_m == pytest.approx(0.0003) and tight.timeout_s == pytest.approx(10.0 / 0.3)
+    assert tight.spiral.pitch_m == pytest.approx(0.000225) and tight.timeout_s == pytest.approx(10.0 / 0.225)
     assert plan_insertion(hole, 0.0095, 0.05, 0.03).skill_config(sk).search == sk.search  # no chamfer given
     off = SkillConfig.model_validate({"search": {"capture_pitch_ratio": None}})
     assert sharp.skill_config(off).search == off.search

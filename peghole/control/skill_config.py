@@ -88,11 +88,14 @@ class SearchConfig(_Cfg):
     # the same disc by an Archimedean spiral of 1 mm pitch (the capture window is ±0.75 mm) at 30 mm/s
     spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.001, speed_m_s=0.03,
                                                                       max_radius_m=0.0075))
-    capture_pitch_ratio: float | None = Field(2.0, gt=0.0, description="a hole's plan sets the spiral's pitch to "
+    capture_pitch_ratio: float | None = Field(1.5, gt=0.0, description="a hole's plan sets the spiral's pitch to "
                                               "at most this times its capture radius (clearance / 2 + the peg's "
-                                              "chamfer; turns one capture diameter apart) and stretches the timeout "
-                                              "by as much (peghole.control.insert_plan); None: the pitch as set. "
-                                              "The default peg (0.5 mm chamfer) keeps 1 mm down to 0.1 mm clearance")
+                                              "chamfer) and stretches the timeout by as much "
+                                              "(peghole.control.insert_plan); None: the pitch as set. The default "
+                                              "peg (0.5 mm chamfer) keeps 1 mm down to 0.34 mm clearance, 0.83 mm "
+                                              "at 0.1 mm. 2 (turns one capture diameter apart) left the tip's true "
+                                              "path 0.57 mm from a Ø6.3 mm hole's centre at 0.14 mm clearance: "
+                                              "benchmarks/parts.py 110/114 -> 113/114")
     press_force_N: float = Field(6.0, gt=0.0, description="pressing force: the desired tip runs F/K_z under the "
                                                           "surface ('some millimetres', seed 4.4)")
     ramp_s: float = Field(0.3, gt=0.0, description="the pattern's amplitude ramps in over this time")
