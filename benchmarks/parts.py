@@ -5,8 +5,9 @@ defaults in the same run.
         [--max-holes 2] [--json PATH] [--no-baseline]
 
 A family ``F+shaped`` is family F's seeds from ``zoo.SHAPED_FROM`` on (``--first-seed`` counts from
-there): blocks and inserts whose holes are a third square or rectangular (yawed); its shaped holes
-are inserted first.
+there): blocks and inserts whose holes are a third square or rectangular (yawed); ``F+keyed`` its
+seeds from ``zoo.KEYED_FROM``, where half the round holes of 8 mm and more have a key slot too. Keyed
+holes are inserted first, then shaped ones.
 
 Per family and seed (part ``zoo:FAMILY:SEED``, placed by the seed ±15 cm / ±20 deg, fabrication
 deviation 1.5 mm, the localize cell's camera-pose errors):
@@ -51,14 +52,15 @@ from peghole.config import LocalizeJob, PoseError
 from peghole.errors import InsertionRefused, PegholeError
 
 GROSS_MM = 5.0
-SHAPED = "+shaped"
-DEFAULT_FAMILIES = (*zoo.FAMILIES, f"block{SHAPED}", f"insert{SHAPED}")
+VARIANTS = {"+shaped": zoo.SHAPED_FROM, "+keyed": zoo.KEYED_FROM}  # a row's suffix: its first part seed
+DEFAULT_FAMILIES = (*zoo.FAMILIES, *(f"{f}{v}" for v in VARIANTS for f in ("block", "insert")))
 
 
 def zoo_part(family: str, seed: int) -> tuple[str, int]:
-    """(the zoo family, the part's seed) of a row ``family`` (``F`` or ``F+shaped``) at ``seed``."""
-    if family.endswith(SHAPED):
-        return family[: -len(SHAPED)], zoo.SHAPED_FROM + seed
+    """(the zoo family, the part's seed) of a row ``family`` (``F``, ``F+shaped``, ``F+keyed``) at ``seed``."""
+    for suffix, first in VARIANTS.items():
+        if family.endswith(suffix):
+            return family[: -len(suffix)], first + seed
     return family, seed
 
 
@@ -97,12 +99,12 @@ def insert_trials(family: str, seed: int, max_holes: int, baseline: bool) -> lis
     wp = zoo.part(name, seed)
     rng = np.random.default_rng(np.random.SeedSequence([7, seed, zoo.FAMILIES.index(name)]))
     out = []
-    for hole in sorted(wp.holes, key=lambda h: h.shape == "round")[:max_holes]:  # shaped holes first
+    for hole in sorted(wp.holes, key=lambda h: (h.key is None, h.shape == "round"))[:max_holes]:  # keyed, shaped first
         clearance = round(float(rng.uniform(0.0001, 0.0005)), 5)
         base = dict(workpiece=f"zoo:{name}:{seed}", hole=hole.name, position_error_m=0.001, axis_error_deg=0.5,
                     seed=seed, start="above", record=False)
         wc = {"clearance_m": clearance, "grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}}
-        rec = {"family": family, "seed": seed, "hole": hole.name, "shape": hole.shape,
+        rec = {"family": family, "seed": seed, "hole": hole.name, "shape": "keyed" if hole.key else hole.shape,
                "diameter_mm": hole.diameter * 1e3,
                "hole_depth_mm": hole.depth * 1e3, "through": hole.through, "clearance_mm": clearance * 1e3}
         try:
@@ -119,7 +121,8 @@ def insert_trials(family: str, seed: int, max_holes: int, baseline: bool) -> lis
             r = cell.run(cell.config.model_validate(base | {"workcell": wc_sized}), seed)
             rec.update(inserted=bool(r.success), depth_mm=r.depth_mm, target_mm=plan.target_m * 1e3,
                        success_depth_mm=plan.success_m * 1e3, failure=r.failure_reason, search_s=r.search_s,
-                       peak_true_force_n=r.peak_true_force_n, stickout_mm=stickout * 1e3)
+                       peak_true_force_n=r.peak_true_force_n, stickout_mm=stickout * 1e3,
+                       key_misalignment_deg=r.key_misalignment_deg)
         except InsertionRefused as e:  # the sized grasp: only the hand's clearance can refuse it
             rec.update(inserted=False, failure=f"refused: {e}", hand_refused="the hand would touch" in str(e))
         rec["wall_s"] = time.perf_counter() - t0
@@ -192,7 +195,7 @@ def main() -> int:
     if ins:
         print("\ninsertion (the hole's own depth; baseline: the seed's 1 + 7 mm, judged at 7 mm)")
         print(f"{'family':13} {'holes':>5} {'refused@30mm':>12} {'hand refused':>12} {'inserted':>8} {'depth mm':>8} "
-              f"{'baseline counted':>16} {'baseline really':>15} {'shaped in/holes':>15}")
+              f"{'baseline counted':>16} {'baseline really':>15} {'keyed+shaped in/holes':>21}")
         for fam in fams:
             rs = [r for r in ins if r["family"] == fam]
             if not rs:
@@ -203,7 +206,7 @@ def main() -> int:
                   f"{sum(bool(r.get('hand_refused')) for r in rs):12d} "
                   f"{sum(r['inserted'] for r in rs):8d} {_fmt([r['depth_mm'] for r in rs if r['inserted']], '{:.1f}'):>8} "
                   f"{(f'{base_c}' if not a.no_baseline else '-'):>16} {(f'{base_r}' if not a.no_baseline else '-'):>15} "
-                  f"{sum(r['inserted'] for r in rs if r['shape'] != 'round'):>7}/{sum(r['shape'] != 'round' for r in rs)}")
+                  f"{sum(r['inserted'] for r in rs if r['shape'] != 'round'):>13}/{sum(r['shape'] != 'round' for r in rs)}")
         n = len(ins)
         tried = [r for r in ins if not r.get("hand_refused")]
         print(f"all: {sum(r['inserted'] for r in tried)}/{len(tried)} inserted to the hole's depth where the hand "

@@ -27,6 +27,13 @@ Accuracy on the built-in parts (64-section cylinders): centre < 0.5 mm, axis < 0
 diameter < 0.2 mm from the annotations (measured far better; see tests/test_cad_detect.py).
 A chamfer or counterbore at the entry is a separate patch: the centre is then reported at the
 top of the cylindrical wall, below the chamfer.
+
+6. A key slot (``key_slot``): a bore whose wall is cut open along its whole length by a
+   rectangular notch has border edges that run along the axis. The notch's two side walls are
+   the planes beside them; the key's direction is the mean of their radial directions, its width
+   the distance between the two walls, its depth how far the walls reach beyond the radius. Only
+   a slot with a wall on each side, narrower than the bore and reaching no more than a radius
+   beyond it, is a key; anything else leaves the bore round.
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from peghole.cad.workpiece import Hole
 from peghole.errors import WorkpieceError
 
 MAX_COVERAGE_GAP = np.radians(60.0)  # largest angular gap between wall faces around the axis
+AXIAL_COS = 0.95  # a border edge this parallel to the axis is a key slot's side, not a rim
 
 
 def smooth_patches(mesh: trimesh.Trimesh, crease_angle: float) -> list[np.ndarray]:
@@ -90,8 +98,10 @@ def wall_ends(mesh: trimesh.Trimesh, faces: np.ndarray, axis: np.ndarray) -> lis
     adj = mesh.face_adjacency
     border = in_wall[adj[:, 0]] != in_wall[adj[:, 1]]
     pairs, edges = adj[border], mesh.face_adjacency_edges[border]
-    outside = np.where(in_wall[pairs[:, 0]], pairs[:, 1], pairs[:, 0])
     v = mesh.vertices
+    rim = ~_axial(v, edges, axis)  # a key slot's sides run along the axis: not an end
+    pairs, edges = pairs[rim], edges[rim]
+    outside = np.where(in_wall[pairs[:, 0]], pairs[:, 1], pairs[:, 0])
     t_edge = 0.5 * (v[edges[:, 0]] + v[edges[:, 1]]) @ axis
     t_wall = v[np.unique(mesh.faces[faces])] @ axis
     high = t_edge > 0.5 * (t_wall.min() + t_wall.max())
@@ -104,6 +114,45 @@ def wall_ends(mesh: trimesh.Trimesh, faces: np.ndarray, axis: np.ndarray) -> lis
         ends.append({"dir": d, "open": float(np.average(agree, weights=lengths[sel])) > 0.0,
                      "verts": np.unique(edges[sel])})
     return ends
+
+
+def _axial(v: np.ndarray, edges: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Which ``edges`` (n, 2) run along ``axis`` (within acos(AXIAL_COS))."""
+    e = v[edges[:, 1]] - v[edges[:, 0]]
+    return np.abs(e @ axis) > AXIAL_COS * np.linalg.norm(e, axis=1)
+
+
+def key_slot(mesh: trimesh.Trimesh, faces: np.ndarray, T_part_cyl: np.ndarray, centre_2d: np.ndarray,
+             r: float) -> tuple[np.ndarray, tuple[float, float]] | None:
+    """Step 6: (the key's direction (3,), part frame, (width, depth beyond the radius)) of a bore
+    wall ``faces`` (axis: T_part_cyl's z, centre_2d and radius r in its xy), or None."""
+    in_wall = np.zeros(len(mesh.faces), bool)
+    in_wall[faces] = True
+    adj = mesh.face_adjacency
+    border = in_wall[adj[:, 0]] != in_wall[adj[:, 1]]
+    pairs, edges = adj[border], mesh.face_adjacency_edges[border]
+    axial = _axial(mesh.vertices, edges, T_part_cyl[:3, 2])
+    if axial.sum() < 2:
+        return None
+    side = np.unique(np.where(in_wall[pairs[axial, 0]], pairs[axial, 1], pairs[axial, 0]))  # the slot's walls
+    T_cyl_part = spatial.invert(T_part_cyl)
+    q = spatial.apply(T_cyl_part, mesh.vertices[np.unique(edges[axial])])[:, :2] - centre_2d
+    x = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x = x.mean(axis=0)
+    if np.linalg.norm(x) < 0.5:  # the sides do not bound one gap
+        return None
+    x /= np.linalg.norm(x)
+    y = np.array([-x[1], x[0]])
+    across = q @ y
+    n_side = spatial.rotate(T_cyl_part, mesh.face_normals[side])
+    if not ((across > 0).any() and (across < 0).any()) or np.abs(n_side[:, :2] @ y).min() < AXIAL_COS:
+        return None  # a wall on each side, both facing across the slot
+    width = float(np.abs(across).mean() * 2.0)
+    w = spatial.apply(T_cyl_part, mesh.vertices[np.unique(mesh.faces[side])])[:, :2] - centre_2d
+    depth = float((w @ x).max() - r)
+    if not (0.0 < width < 2.0 * r and 1e-4 < depth <= r):
+        return None
+    return spatial.rotate(T_part_cyl, np.array([x[0], x[1], 0.0])), (width, depth)
 
 
 def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: float = 0.002,
@@ -137,8 +186,9 @@ def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: 
     out = []
     for i, (_, (kind, h)) in enumerate(both):
         if kind == "round":
-            c, a, d, depth, through = h
-            out.append(Hole(f"hole{i + 1}", c, a, d, depth, through=through))
+            c, a, d, depth, through, key = h
+            slot = {} if key is None else {"x_axis": key[0], "key": key[1]}
+            out.append(Hole(f"hole{i + 1}", c, a, d, depth, through=through, **slot))
         else:
             c, a, size, depth, through, x = h
             out.append(Hole.prismatic(f"hole{i + 1}", c, a, size, depth, x_axis=x, through=through))
@@ -146,9 +196,9 @@ def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: 
 
 
 def _hole_from_patch(mesh: trimesh.Trimesh, faces: np.ndarray, approach: np.ndarray,
-                     max_fit_rms: float) -> tuple[np.ndarray, np.ndarray, float, float, bool] | None:
-    """Steps 2-5 for one patch: (centre (3,), axis (3,), diameter, depth, through) or None if no
-    hole; through: both ends of the wall are open."""
+                     max_fit_rms: float) -> tuple | None:
+    """Steps 2-6 for one patch: (centre (3,), axis (3,), diameter, depth, through, key) or None if
+    no hole; through: both ends of the wall are open; key: ``key_slot``'s or None."""
     normals, areas = mesh.face_normals[faces], mesh.area_faces[faces]
     if areas.sum() <= 0:
         return None
@@ -185,4 +235,5 @@ def _hole_from_patch(mesh: trimesh.Trimesh, faces: np.ndarray, approach: np.ndar
     depth = abs(heights[0] - heights[1])
     if depth <= 0:
         return None
-    return centre, entry["dir"].copy(), 2.0 * r, depth, bool(other["open"])
+    return centre, entry["dir"].copy(), 2.0 * r, depth, bool(other["open"]), key_slot(mesh, faces, T_part_cyl,
+                                                                                      centre_2d, r)

@@ -34,6 +34,15 @@ entry plane (+y when the axis lies within 26° of ±x; ``spatial.frame_from_axis
 reference x itself. A square/rect hole's ``diameter`` is its circumscribed circle's √(w² + h²);
 leave it out (it is computed) or give exactly that.
 
+A keyed round bore (issue #17; the plug issue's slot): ``key: [width, depth]`` in ``units`` — a
+notch in the bore wall ``width`` wide reaching ``depth`` beyond the radius, the bore's whole
+depth — towards ``x_axis`` or ``yaw_deg`` (one of them required)::
+
+      - {name: k1, center: [110, 20, 0], axis: [0, 0, 1], diameter: 12, depth: 15, key: [3, 2],
+         yaw_deg: 90}
+
+A round hole's ``x_axis``/``yaw_deg`` is refused without a key (it would mean nothing).
+
 ``center`` is the centre of the hole's entry circle; ``axis`` the unit vector out of the material.
 Everything is converted to metres on load; every refusal is a WorkpieceError naming the file and
 the fix.
@@ -81,6 +90,7 @@ class HoleSpec(BaseModel):
     height: PositiveFloat | None = None
     x_axis: Vec3 | None = None
     yaw_deg: float | None = Field(None, ge=-360.0, le=360.0, allow_inf_nan=False)
+    key: tuple[PositiveFloat, PositiveFloat] | None = None
 
 
 class WorkpieceSpec(BaseModel):
@@ -106,7 +116,7 @@ def _validation_message(path: Path, err: ValidationError) -> str:
         elif e["type"] == "extra_forbidden":
             fix = ("unknown key (a typo?); allowed keys: name, mesh, units, approach, resting_face, rest_normal, holes; "
                    "per hole: name, center, axis, diameter, depth, through, insert_depth, insert_fraction, "
-                   "shape, size, width, height, x_axis, yaw_deg")
+                   "shape, size, width, height, x_axis, yaw_deg, key")
         elif e["type"] == "missing":
             fix = "this key is required"
         else:
@@ -222,7 +232,12 @@ def _make_hole(yaml_path: Path, spec: HoleSpec, scale: float, units: str,
               insert_fraction=spec.insert_fraction)
     try:
         if spec.shape == "round":
-            return Hole(spec.name, center, axis, _round_diameter(yaml_path, spec) * scale, spec.depth * scale, **kw)
+            slot = {} if spec.key is None else {"key": (spec.key[0] * scale, spec.key[1] * scale),
+                                                "x_axis": _x_axis(yaml_path, spec, axis)}
+            return Hole(spec.name, center, axis, _round_diameter(yaml_path, spec) * scale, spec.depth * scale,
+                        **kw, **slot)
+        if spec.key is not None:
+            raise WorkpieceError(f"hole {spec.name!r}: a key slot is for a round bore, not a {spec.shape} hole")
         w, h = _prismatic_size(yaml_path, spec)
         hole = Hole.prismatic(spec.name, center, axis, (w * scale, h * scale), spec.depth * scale,
                               x_axis=_x_axis(yaml_path, spec, axis), **kw)
@@ -239,11 +254,17 @@ def _make_hole(yaml_path: Path, spec: HoleSpec, scale: float, units: str,
 
 
 def _round_diameter(yaml_path: Path, spec: HoleSpec) -> float:
-    """A round hole's diameter (file units); size, width, height, x_axis and yaw_deg refused."""
-    extra = [k for k in ("size", "width", "height", "x_axis", "yaw_deg") if getattr(spec, k) is not None]
+    """A round hole's diameter (file units); size, width and height refused, x_axis and yaw_deg
+    without a key."""
+    extra = [k for k in ("size", "width", "height") + (("x_axis", "yaw_deg") if spec.key is None else ())
+             if getattr(spec, k) is not None]
     if extra:
         raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: {', '.join(extra)} given for a round hole; "
-                             "add `shape: square` or `shape: rect`, or leave them out")
+                             "add `shape: square` or `shape: rect` (or `key: [width, depth]` for a keyed bore's "
+                             "direction), or leave them out")
+    if spec.key is not None and spec.x_axis is None and spec.yaw_deg is None:
+        raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: a keyed bore needs the key's direction: "
+                             "`x_axis` (part frame) or `yaw_deg` about the axis")
     if spec.diameter is None:
         raise WorkpieceError(f"{yaml_path}: hole {spec.name!r}: a round hole needs `diameter`")
     return spec.diameter
@@ -452,6 +473,7 @@ def save_yaml(workpiece: Workpiece, path: str | os.PathLike, mesh_filename: str 
         "holes": [{"name": h.name, "center": vec(h.center, k), "axis": vec(h.axis),
                    **({"diameter": h.diameter * k} if h.size is None else
                       {"shape": h.shape, "size": [h.size[0] * k, h.size[1] * k], "x_axis": vec(h.x_axis)}),
+                   **({} if h.key is None else {"key": [h.key[0] * k, h.key[1] * k], "x_axis": vec(h.x_axis)}),
                    "depth": h.depth * k, "through": h.through,
                    **({} if h.insert_depth is None else {"insert_depth": h.insert_depth * k}),
                    **({} if h.insert_fraction == 0.8 else {"insert_fraction": h.insert_fraction})}

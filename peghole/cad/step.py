@@ -30,6 +30,10 @@ everything returned is in metres, part frame = the file's frame):
    from the STEP's ``ADVANCED_FACE('name', ...)`` / solid names; holes without a face name are
    ``hole1..N`` by centre x, then y, then z. A second instance of a named hole gets ``_2`` etc.
 
+A bore cut open along its length by a key slot (the gap above ``MAX_GAP_RAD``) is a keyed hole when
+its boundary edges along the axis are the sides of a slot with a planar wall on each side
+(``_key_slot``: direction, width, depth beyond the radius); other partial cylinders stay skipped.
+
 Square and rectangular holes come from the planar faces (``step_prism.py``: two pairs of facing
 walls at right angles, their sides within the diameter range), their entry and depth as above.
 
@@ -71,7 +75,8 @@ CAD_SUFFIXES = STEP_SUFFIXES + IGES_SUFFIXES
 ANGLE_TOL_RAD = 1e-6  # coaxial: axis directions parallel within this
 AXIS_TOL_M = 1e-6  # coaxial: axis lines within this of each other
 FIT_TOL_M = 1e-6  # a free-form face counts as a cylinder/cone when it deviates less than this
-MAX_GAP_RAD = math.radians(30.0)  # a hole wall covers the circle with no larger gap
+MAX_GAP_RAD = math.radians(30.0)  # a hole wall covers the circle with no larger gap (unless a key slot cut it)
+AXIAL_COS = 0.95  # a boundary edge this parallel to a bore's axis is a key slot's side
 DEFAULT_TOLERANCE_M = 5e-5  # tessellation: chord deviation from the exact surface
 MESH_DEFLECTION_FRACTION = 0.75  # BRepMesh overshoots its deflection by up to ~1.2x (measured on the panel)
 DEFAULT_ANGULAR_TOLERANCE_RAD = math.radians(10.0)  # tessellation: normal change per triangle
@@ -558,15 +563,17 @@ def _holes_of_solid(solid, approach: np.ndarray, dist_tol: float, fit_tol: float
             continue
         ref = cyls[0]
         p0, axis, r = ref.p0, ref.axis, min(c.radius for c in cyls)
-        if _max_gap(cyls, p0, axis) > MAX_GAP_RAD:
-            continue  # a partial cylinder: fillet, slot end, cut-open hole
         mem = set(members)
+        key = _key_slot(edge_faces, mem, index, p0, axis, r)
+        if key is None and _max_gap(cyls, p0, axis) > MAX_GAP_RAD:
+            continue  # a partial cylinder: fillet, slot end, cut-open hole
+        slot_sides = {id(e) for e in key[2]} if key else set()
         # Step 4: boundary edges (shared with a face outside the group), by end.
         rims = []  # (points (n, 3), t (n,), edge length, [outside faces], edge)
         t_all = []  # axial extent of the whole group: every edge, and the apex of a cone
         cyl_t = []  # axial coordinates on the cylinder faces' edges
         for edge, faces, ids in edge_faces:
-            if not (ids & mem):
+            if not (ids & mem) or id(edge) in slot_sides:  # a key slot's sides are not rims
                 continue
             if BRep_Tool.Degenerated_s(edge):
                 t_all.append(np.array([(_vec(BRep_Tool.Pnt_s(TopExp.FirstVertex_s(edge))) - p0) @ axis]))
@@ -648,8 +655,51 @@ def _holes_of_solid(solid, approach: np.ndarray, dist_tol: float, fit_tol: float
                     chamfer, chamfer_ang = float(rad.max() - r), abs(float(c.semi_angle))
         raw.append({"centre": centre, "axis": out.copy(), "diameter": 2.0 * r, "depth": depth,
                     "through": through, "chamfer": chamfer, "chamfer_angle": chamfer_ang,
-                    "faces": [cands[i].face for i in members]})
+                    "faces": [cands[i].face for i in members], **({"key": key[:2]} if key else {})})
     return raw
+
+
+def _key_slot(edge_faces: list, mem: set, index: dict, p0: np.ndarray, axis: np.ndarray, r: float):
+    """A bore cut open by a key slot (cad/detect.py's step 6 on the B-rep): the group's boundary
+    edges that run along the axis are the slot's sides, the planes beyond them its walls.
+    (direction (3,), (width, depth beyond the radius) in kernel units, the side edges) or None."""
+    from OCP.BRep import BRep_Tool
+    from OCP.TopAbs import TopAbs_VERTEX
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+
+    sides = []  # (radial offset of the edge (3,), its normal beyond, the wall face, the edge)
+    for edge, faces, ids in edge_faces:
+        if not (ids & mem) or BRep_Tool.Degenerated_s(edge):
+            continue
+        pts = _edge_samples(edge, 5)
+        d = pts[-1] - pts[0]
+        if np.linalg.norm(d) < 1e-9 or abs(d @ axis) < AXIAL_COS * np.linalg.norm(d):
+            continue
+        u = pts.mean(axis=0) - p0
+        for f in faces:
+            if _TKey(f) not in index or index[_TKey(f)] not in mem:
+                sides.append((u - (u @ axis) * axis, _normal_beyond(edge, f), f, edge))
+    if len(sides) < 2 or any(n is None for _, n, _, _ in sides):
+        return None
+    x = sum(u / np.linalg.norm(u) for u, *_ in sides)
+    if np.linalg.norm(x) < 0.5 * len(sides):
+        return None
+    x /= np.linalg.norm(x)
+    y = np.cross(axis, x)
+    across = np.array([u @ y for u, *_ in sides])
+    if not ((across > 0).any() and (across < 0).any()) or min(abs(n @ y) for _, n, _, _ in sides) < AXIAL_COS:
+        return None  # a wall on each side, both facing across the slot
+    reach = []
+    for _, _, f, _ in sides:
+        ex = TopExp_Explorer(f, TopAbs_VERTEX)
+        while ex.More():
+            reach.append(float((_vec(BRep_Tool.Pnt_s(TopoDS.Vertex(ex.Current()))) - p0) @ x))
+            ex.Next()
+    width, depth = float(2.0 * np.abs(across).mean()), max(reach) - r
+    if not (0.0 < width < 2.0 * r and 1e-4 * r < depth <= r):
+        return None
+    return x, (width, depth), [e for *_, e in sides]
 
 
 # ---------------------------------------------------------------------------- tessellation
@@ -801,8 +851,10 @@ def read_step(path: str | os.PathLike, min_diameter: float = DEFAULT_MIN_DIAMETE
             hole = Hole.prismatic(name, h["centre"] * m_per_unit, h["axis"], tuple(np.multiply(h["size"], m_per_unit)),
                                   h["depth"] * m_per_unit, x_axis=h["x_axis"], through=bool(h["through"]))
         else:
+            slot = {} if "key" not in h else {"x_axis": h["key"][0],
+                                              "key": tuple(np.multiply(h["key"][1], m_per_unit))}
             hole = Hole(name, h["centre"] * m_per_unit, h["axis"], h["diameter"] * m_per_unit,
-                        h["depth"] * m_per_unit, through=bool(h["through"]))
+                        h["depth"] * m_per_unit, through=bool(h["through"]), **slot)
         features.append(HoleFeature(
             hole=hole, through=bool(h["through"]), chamfer_m=h["chamfer"] * m_per_unit,
             chamfer_angle_rad=h["chamfer_angle"], entry_diameter_m=(h["diameter"] + 2 * h["chamfer"]) * m_per_unit,

@@ -17,7 +17,9 @@ panel     300-600 x 200-400, 6-10 thick, a rib along one end                  3-
 Holes are round (``Hole.through`` and depth as built); from seed ``SHAPED_FROM`` (100) on, block and
 insert parts make about a third of their holes square or rectangular (side 0.7 of the drawn
 diameter, a rectangle's other side 50-80 % of it, no side under 4 mm, yawed 0-90° / 0-180° about the axis, drawn from
-the part's own second stream) — seeds below 100 are the parts they always were. Placed by rejection sampling with at least
+the part's own second stream) — seeds below 100 are the parts they always were. From seed
+``KEYED_FROM`` (200) on, half of their round holes of Ø8 mm and more also get a key slot (Hole.key: a
+notch in the bore wall 25-35 % of the diameter wide, 1.5-3 mm beyond the radius, turned 0-360°). Placed by rejection sampling with at least
 6 mm of wall to edges, notches and walls and 15 mm between holes. Blind holes are 35-70 % of the part's height
 deep. Every part is a CSG recipe (boxes united, boxes and cylinders cut) built with manifold3d's
 exact booleans (as cad/builtin.py); ``export`` writes it as mesh + holes YAML (and STEP through
@@ -47,6 +49,12 @@ SHAPED_FROM = 100  # block and insert seeds from here on draw square/rect holes 
 SHAPED_SHARE = 1 / 3  # the share of their holes that are square or rectangular
 SIDE_SHARE = 0.7  # a square/rect hole's w side, of the diameter drawn for it (circumscribed ≤ the draw)
 MIN_SIDE_MM = 4.0  # no side below this (a 0.5 mm chamfered peg needs a few mm)
+KEYED_FROM = 200  # block and insert seeds from here on also key some round holes (below: as they were)
+KEYED_SHARE = 0.5  # the share of their round holes of KEYED_MIN_D_MM and more that get a key slot
+KEYED_MIN_D_MM = 8.0
+KEY_WIDTH_SHARE = (0.25, 0.35)  # the slot's width, of the bore's diameter (at least MIN_KEY_MM)
+KEY_DEPTH_MM = (1.5, 3.0)  # how far the slot reaches beyond the bore's radius
+MIN_KEY_MM = 2.0
 
 
 @dataclass
@@ -111,16 +119,35 @@ def _place(rng: np.random.Generator, n: int, diameters: tuple[float, float], reg
     return out
 
 
-def _drill(rec: Recipe, x: float, y: float, d: float, top_z: float, depth: float | None, bottom_z: float) -> None:
-    """A round hole from the face at ``top_z`` down: ``depth`` (blind) or through to ``bottom_z``."""
+def _drill(rec: Recipe, x: float, y: float, d: float, top_z: float, depth: float | None, bottom_z: float,
+           key: tuple[float, float, float] | None = None) -> None:
+    """A round hole from the face at ``top_z`` down: ``depth`` (blind) or through to ``bottom_z``;
+    ``key`` (width, depth beyond the radius, direction rad about +z): a slot in the bore wall, the
+    hole's whole depth."""
     through = depth is None
     z_end = bottom_z - 0.002 if through else top_z - depth
     z_start = top_z + 0.005
     rec.drills.append((np.array([x, y, 0.5 * (z_start + z_end)]), np.array([0.0, 0.0, 1.0]), 0.5 * d,
                        z_start - z_end))
+    slot = {}
+    if key is not None:  # a box from the bore's centre out to radius + depth, ``width`` wide
+        kw, kd, yaw = key
+        R = spatial.rotvec_to_matrix([0.0, 0.0, yaw])
+        reach = 0.5 * d + kd
+        mid = np.array([x, y, 0.5 * (z_start + z_end)]) + R[:, 0] * 0.5 * reach
+        rec.prisms.append((np.array([reach, kw, z_start - z_end]), spatial.transform_from(R, mid)))
+        slot = {"key": (kw, kd), "x_axis": R[:, 0]}
     k = len(rec.holes) + 1
     rec.holes.append(Hole(f"h{k}", np.array([x, y, top_z]), np.array([0.0, 0.0, 1.0]), d,
-                          top_z - bottom_z if through else depth, through=through))
+                          top_z - bottom_z if through else depth, through=through, **slot))
+
+
+def _key(shapes: np.random.Generator, d: float) -> tuple[float, float, float] | None:
+    """A key slot (width, depth, direction rad) for a round bore of diameter ``d``, or None."""
+    if d / MM < KEYED_MIN_D_MM or shapes.uniform() >= KEYED_SHARE:
+        return None
+    kw = max(round(float(shapes.uniform(*KEY_WIDTH_SHARE)) * d / MM, 1), MIN_KEY_MM) * MM
+    return kw, _u(shapes, *KEY_DEPTH_MM), np.radians(round(float(shapes.uniform(0.0, 360.0))))
 
 
 def _cut_prism(rec: Recipe, x: float, y: float, size: tuple[float, float], yaw: float, top_z: float,
@@ -139,10 +166,11 @@ def _cut_prism(rec: Recipe, x: float, y: float, size: tuple[float, float], yaw: 
 
 
 def _hole(rec: Recipe, shapes: np.random.Generator | None, x: float, y: float, d: float, top_z: float,
-          depth: float | None, bottom_z: float) -> None:
-    """A round hole, or (drawn from the part's second stream ``shapes``) a square/rect one."""
+          depth: float | None, bottom_z: float, keyed: bool = False) -> None:
+    """A round hole, or (drawn from the part's second stream ``shapes``) a square/rect one;
+    ``keyed``: a round one may get a key slot (drawn from the same stream, after the shape)."""
     if shapes is None or shapes.uniform() >= SHAPED_SHARE:
-        _drill(rec, x, y, d, top_z, depth, bottom_z)
+        _drill(rec, x, y, d, top_z, depth, bottom_z, _key(shapes, d) if keyed else None)
         return
     w = max(round(SIDE_SHARE * d / MM, 1), MIN_SIDE_MM) * MM
     if shapes.uniform() < 0.5:  # square, yawed within its 90° period
@@ -179,7 +207,7 @@ def block(seed: int) -> Recipe:
     keep = [(-0.5 * sx, -0.5 * sx + step_w, -0.5 * sy, 0.5 * sy)]
     shapes = _shapes("block", seed)
     for x, y, d in _place(rng, int(rng.integers(1, 4)), (4, 20), (-0.5 * sx, 0.5 * sx, -0.5 * sy, 0.5 * sy), keep):
-        _hole(rec, shapes, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4), -h)
+        _hole(rec, shapes, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4), -h, seed >= KEYED_FROM)
     return rec
 
 
@@ -208,7 +236,8 @@ def insert(seed: int) -> Recipe:
     shapes = _shapes("insert", seed)
     for x, y, d in _place(rng, int(rng.integers(1, 3)), (3, 12), (-0.5 * sx, 0.5 * sx, -0.5 * sy, 0.5 * sy), keep):
         blind = bool(rng.uniform() < 0.6)
-        _hole(rec, shapes, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4) if blind else None, -h)
+        _hole(rec, shapes, x, y, d, 0.0, round(float(rng.uniform(0.35, 0.7)) * h, 4) if blind else None, -h,
+              seed >= KEYED_FROM)
     return rec
 
 

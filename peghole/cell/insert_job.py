@@ -80,6 +80,7 @@ class InsertResult:
     traces: dict = field(default_factory=dict, repr=False)
     shape: str = "round"
     yaw_error_deg: float = 0.0  # a square/rect hole's estimate off about the axis (0 for round)
+    key_misalignment_deg: float | None = None  # a keyed bore: the truth, from the slot to the peg's rib at the end
 
     def summary(self) -> dict:
         """JSON-ready fields (no traces)."""
@@ -155,7 +156,8 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
         contact_real_time_factor=sim_contact / max(rec.wall_s(CONTACT_PHASES), 1e-9),
         contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
         traces=rec.traces(lg, estimate) if job.record else {},
-        shape=hole.shape, yaw_error_deg=job.yaw_error_deg if hole.symmetry else 0.0)
+        shape=hole.shape, yaw_error_deg=job.yaw_error_deg if hole.symmetry else 0.0,
+        key_misalignment_deg=cell.key_misalignment_deg())
 
 
 def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None, sigma_m: float | None = None,

@@ -30,6 +30,8 @@ from peghole.config import HoleMeasureConfig
 from peghole.sensors.camera import View
 from peghole.sensors.camera import points_from_depth
 
+KEY_MARGIN_M = 0.001  # a keyed bore's slot: hole evidence within this of its sides is the slot's, not the circle's
+
 
 @dataclass
 class RimFit:
@@ -135,7 +137,9 @@ def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMea
     3. Intersect every pixel's ray with that plane: a return deeper than the plane (the ray went
        into the hole and hit its wall or what lies below) is hole evidence at the crossing point;
        a return on the plane is surface evidence where it lies. Dropouts are no evidence.
-    4. The circle of the hole's diameter that separates the two sets widest is the rim.
+    4. The circle of the hole's diameter that separates the two sets widest is the rim (a keyed
+       bore's slot, where the transferred key points: its hole evidence is left out, the surface
+       beyond the slot's end kept).
     """
     r_nom = 0.5 * hole.diameter
     cam = T_base_cam[:3, 3]
@@ -183,6 +187,8 @@ def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMea
     else:
         reach = np.linalg.norm(xy, axis=1) - r_nom
     use &= ~is_hole | (reach < cfg.max_shift_m + 0.001)
+    if hole.key is not None:  # a keyed bore: a drop in its slot (towards the frame's +x) is not the circle's
+        use &= ~(is_hole & (xy[:, 0] > 0.0) & (np.abs(xy[:, 1]) < 0.5 * hole.key[0] + KEY_MARGIN_M))
     q2, hole_flag = xy[use], is_hole[use]
     if hole_flag.sum() < 8 or (~hole_flag).sum() < 30:
         return None
