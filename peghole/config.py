@@ -249,6 +249,9 @@ class ScanPlanConfig(_Cfg):
     arc_deg: float = Field(60.0, ge=0, lt=170, description="total sweep of the arc")
     elevation_deg: float = Field(75.0, gt=10, le=90, description="elevation of the arc's middle")
     sweep_axis: Literal["x", "y"] = "x"
+    frames_per_view: int = Field(1, ge=1, le=16, description="depth frames averaged per view (the RealSense's "
+                                 "temporal filter, hardware.realsense frames_per_capture): uncorrelated depth noise "
+                                 "drops by the square root; derived from a thin part (perception.part_settings)")
     # the close look (peghole.perception.close_look, issue #16; the localize cell): a part dropped
     # anywhere is found on a scan that covers the whole placement range; its holes are measured on a
     # second, closer one centred on the found pose

@@ -62,3 +62,32 @@ def test_localize_cell_reports_the_effective_settings():
     assert r["config"]["scan"]["distance_m"] == pytest.approx(0.30)
     assert len(r["views_used"]) == 8 and r["registration"]["fitness"] > 0.9
     assert all(h["localized"] and h["error_mm"] < 2.5 for h in r["holes"])
+
+
+def test_a_thin_plate_keeps_its_top_above_the_table_removal():
+    """zoo:plate:5, 3.6 mm thick, scanned at 0.50 m: the table went with everything up to 7.75 mm
+    above it; now 60 % of its height at most, over 4 averaged frames (the range term halved)."""
+    scan, pc, ps = _derive(zoo.part("plate", 5))
+    pp = pc.preprocess
+    assert ps.height_m == pytest.approx(0.0036, abs=1e-6) and scan.distance_m == pytest.approx(0.50)
+    assert scan.frames_per_view == 4 and pp.table_noise_per_m2 == pytest.approx(0.015 / 2)
+    assert pp.table_threshold_m + pp.table_noise_per_m2 * 0.25 == pytest.approx(0.6 * 0.0036)
+    thick = _derive(zoo.part("plate", 2))  # 5.5 mm at 0.43 m: the margin shrinks, one frame
+    assert thick[0].frames_per_view == 1 and thick[1].preprocess.table_noise_per_m2 == 0.015
+    assert thick[1].preprocess.table_threshold_m == pytest.approx(0.6 * 0.0055 - 0.015 * thick[2].distance_m ** 2)
+    tall = _derive(zoo.part("block", 3))[1].preprocess  # stands clear of the table: the defaults
+    assert (tall.table_threshold_m, tall.table_noise_per_m2) == (0.004, 0.015)
+    mine = _derive(zoo.part("plate", 5), scan=ScanPlanConfig(frames_per_view=2))  # the user's count wins...
+    assert mine[0].frames_per_view == 2 and mine[1].preprocess.table_noise_per_m2 == pytest.approx(0.015 / 2**0.5)
+
+
+def test_thin_plates_localize_on_averaged_frames():
+    """Both 3.6 mm plates of the zoo's first ten (seeds 5 and 8: "only 0 of 8 views show the part"
+    before), perception alone, every hole within 1 mm."""
+    from peghole.cell.localize_job import localize_trial
+
+    for seed in (5, 8):
+        job = LocalizeJob.model_validate({"seed": seed, "scene": {"workpiece": f"zoo:plate:{seed}"},
+                                          "camera_pose": {"hand_eye": {"translation_m": 0.0, "rotation_deg": 0.0}}})
+        holes = localize_trial(job).report["holes"]
+        assert all(h["localized"] and h["error_mm"] < 1.0 for h in holes), (seed, holes)

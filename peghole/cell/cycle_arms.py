@@ -139,7 +139,7 @@ class SimArm(_Timeline):
         """Ray cast from where the camera really is (the simulated flange and the true mount); the
         view carries where the cell believes it is (kinematics at the measured joints, believed
         hand-eye). In the hard world the D435's artifacts come around the camera's own noise."""
-        from peghole.sensors.artifacts import apply_artifacts
+        from peghole.sensors.artifacts import captured
         from peghole.sensors.camera import View
 
         if self._camera is None:
@@ -150,10 +150,8 @@ class SimArm(_Timeline):
         T_cam_believed = self.model_free.fk(self.q, "flange") @ T_flange_cam
         depth, cos, _ = scene.render(T_cam_true, K)
         cam, art = self.job.camera, self.job.world.camera_artifacts()
-        if art.any():
-            img = apply_artifacts(depth, cos, K.fx, art, self.rng_camera, lambda z: cam.noisy(z, cos, K.fx, self.rng_camera))
-        else:
-            img = cam.noisy(depth, cos, K.fx, self.rng_camera)
+        img = captured(depth, cos, K.fx, art, self.rng_camera, lambda z: cam.noisy(z, cos, K.fx, self.rng_camera),
+                       self.job.scan.frames_per_view)
         return View(img, K, T_cam_believed)
 
     def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:

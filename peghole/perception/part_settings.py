@@ -15,6 +15,16 @@ annulus. A 40 mm insert seen that way is ~27 pixels across and leaves ~100 voxel
   preprocessing, reconstruction and registration is scaled by ``s = voxel / 4 mm`` (ICP
   correspondence distances not below 4 / 2 mm, the fine registration's 2 mm kept);
 * minimum points per view: a tenth of the top face's voxels, between 30 and 200;
+* a thin part (table removal and frames per view): the table goes with everything up to
+  ``table_threshold_m`` + ``table_noise_per_m2`` · range² above it (4 + 3.75 mm at 0.50 m by
+  default; the range term is ~3 sigma of one frame's depth noise on the table after leveling,
+  1.25 mm at the 0.50 m scan). A part lower than that total / ``TABLE_SHARE`` keeps at most
+  ``TABLE_SHARE`` of its height under the threshold: first the constant margin shrinks; where
+  the range term alone is more, the scan averages n = ⌈(range term / share of the height)²⌉
+  frames per view (at most ``MAX_FRAMES``; ``scan.frames_per_view``, the RealSense's temporal
+  filter) and the range term drops by √n. A 3.6 mm plate at 0.50 m (zoo:plate:5, :8) was removed
+  with the table ("only 0 of 8 views show the part"); with one frame no threshold worked (2.1 mm
+  let ~7 % of the table through, 3.75 mm kept too little of the plate);
 * FPFH voxel: a twelfth of the part's largest side, 3-10 mm; basin-hopping step a quarter of it
   (at most 20 mm);
 * rim annulus: a tenth of the part's largest side, 4-8 mm (a small part's face has no 8 mm
@@ -46,6 +56,8 @@ CLOSE_SCAN_M = 0.45
 CLOSE_SCAN_RIM = {"min_coverage": 0.9, "max_residual_px": 0.3, "rim_floor_px": 0.4}
 REF_VOXEL_M = 0.004  # the default voxel: the scale the other lengths were tuned at
 TARGET_VOXELS = 600  # voxels on the top face the voxel is chosen for
+TABLE_SHARE = 0.6  # the table removal takes at most this share of a thin part's height
+MAX_FRAMES = 8  # frames averaged per view for a thin part at most
 
 
 @dataclass(frozen=True)
@@ -53,6 +65,7 @@ class PartScale:
     """What the settings are derived from (metres)."""
 
     extent_m: float  # largest bounding-box side
+    height_m: float  # the part's height above the table as it lies
     top_area_m2: float  # xy extent product (the face the scan sees)
     smallest_hole_m: float
     distance_m: float  # the scan distance chosen
@@ -85,12 +98,27 @@ def part_scale(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig) -
     focal_px = 0.5 * camera.width / np.tan(np.radians(0.5 * camera.hfov_deg))
     voxel = float(np.clip(np.sqrt(area / TARGET_VOXELS), 0.0015, REF_VOXEL_M))
     voxel = max(voxel, 1.2 * distance / focal_px)
-    return PartScale(extent, area, min(h.diameter for h in workpiece.holes), distance, voxel)
+    return PartScale(extent, float(ext[2]), area, min(h.diameter for h in workpiece.holes), distance, voxel)
 
 
 def arc_for(distance_m: float) -> float:
     """The scan arc (deg) at ``distance_m``: 40 deg at 0.30 m and nearer, 60 at 0.50 m and beyond."""
     return round(float(np.interp(distance_m, [0.30, 0.50], [40.0, 60.0])), 2)
+
+
+def thin_part(ps: PartScale, threshold_m: float, noise_per_m2: float, frames: int | None = None) -> tuple[int, dict]:
+    """(frames per view, the preprocess's table settings to derive) for a part of ``ps.height_m``
+    scanned at ``ps.distance_m`` (module docstring: a thin part); (1, {}) when it stands clear.
+    ``frames``: the count the scan takes (a user's), else the one derived."""
+    allowed = TABLE_SHARE * ps.height_m
+    noise = noise_per_m2 * ps.distance_m**2
+    if threshold_m + noise <= allowed:
+        return frames or 1, {}
+    if frames is None:
+        frames = 1 if noise <= allowed else int(min(MAX_FRAMES, np.ceil((noise / allowed) ** 2 - 1e-9)))
+    noise_per_m2 /= np.sqrt(frames)
+    return frames, {"table_threshold_m": float(max(allowed - noise_per_m2 * ps.distance_m**2, 0.0)),
+                    "table_noise_per_m2": float(noise_per_m2)}
 
 
 def _derive(model: BaseModel, values: dict) -> BaseModel:
@@ -107,11 +135,14 @@ def derive(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig, scan:
     ps = part_scale(workpiece, camera, scene)
     s = ps.s
     arc = arc_for(ps.distance_m)
-    scan = _derive(scan, {"distance_m": round(ps.distance_m, 4), "arc_deg": arc})
+    pp0 = perception.preprocess
+    frames, _ = thin_part(ps, pp0.table_threshold_m, pp0.table_noise_per_m2)
+    scan = _derive(scan, {"distance_m": round(ps.distance_m, 4), "arc_deg": arc, "frames_per_view": frames})
+    _, table = thin_part(ps, pp0.table_threshold_m, pp0.table_noise_per_m2, scan.frames_per_view)  # a user's count wins
     n_top = ps.top_area_m2 / ps.voxel_m**2
-    pp = _derive(perception.preprocess, {
+    pp = _derive(pp0, {
         "voxel_m": ps.voxel_m, "min_points": int(np.clip(0.1 * n_top, 30, 200)),
-        "crop_margin_m": 0.03 * max(s, 0.5)})
+        "crop_margin_m": 0.03 * max(s, 0.5), **table})
     rc = perception.reconstruct
     rc = _derive(rc, {"voxel_m": 0.006 * s, "normal_radius_m": 0.015 * s, "merge_voxel_m": ps.voxel_m,
                       "icp_max_corr_m": (max(0.010 * s, 0.004), max(0.004 * s, 0.002))})

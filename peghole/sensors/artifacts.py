@@ -191,3 +191,23 @@ def apply_artifacts(depth: np.ndarray, cos_incidence: np.ndarray, focal_px: floa
     if shadow is not None:
         out = np.where(shadow, 0.0, out)
     return out
+
+
+def captured(depth: np.ndarray, cos_incidence: np.ndarray, focal_px: float, art: D435Artifacts,
+             rng: np.random.Generator, noisy, frames: int = 1) -> np.ndarray:
+    """The depth image one capture returns for the ideal ``depth``: ``frames`` frames, each the
+    camera's ``noisy`` (z -> z) with ``art``'s switched-on artifacts around it, averaged per
+    pixel over the frames that returned (0 where none did) — the RealSense's temporal filter
+    (``hardware.realsense``: ``frames_per_capture``) as a plain mean. Uncorrelated noise drops by
+    √frames; the unit's bias and the hard world's correlated temporal field do not average away.
+    One frame is drawn exactly as before (the same draws from ``rng``)."""
+    def one() -> np.ndarray:
+        return apply_artifacts(depth, cos_incidence, focal_px, art, rng, noisy) if art.any() else noisy(depth)
+
+    if frames == 1:
+        return one()
+    stack = np.stack([one() for _ in range(frames)])
+    ok = np.isfinite(stack) & (stack > 0)
+    n = ok.sum(axis=0)
+    mean = np.where(ok, stack, 0.0).sum(axis=0) / np.maximum(n, 1)
+    return np.where(n > 0, mean, 0.0).astype(stack.dtype)

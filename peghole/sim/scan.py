@@ -14,7 +14,7 @@ from peghole.cad.resting import footprint_radius
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.config import CameraConfig, CameraPoseErrors, ScanPlanConfig, SceneConfig, WorldConfig
 from peghole.perception.scan_plan import plan_scan
-from peghole.sensors.artifacts import apply_artifacts
+from peghole.sensors.artifacts import captured
 from peghole.sensors.camera import Intrinsics, View
 from peghole.sensors.render import RaycastScene
 from peghole.sim.randomize import anywhere_placement, fabricate, random_distractors, random_placement, resting_pose
@@ -103,11 +103,8 @@ def simulate_scan(workpiece: Workpiece, scene: SceneConfig, camera: CameraConfig
         views, T_true = [], []
         for T_b in T_planned:
             T_t = T_b @ E_shared @ spatial.invert(pose_errors.per_view.draw(g))
-            depth, cos, _ = rs.render(T_t, K)
-            if art.any():  # the hard world's artifacts around the camera's own noise
-                img = apply_artifacts(depth, cos, K.fx, art, g, lambda z, c=cos: camera.noisy(z, c, K.fx, g))
-            else:
-                img = camera.noisy(depth, cos, K.fx, g)
+            depth, cos, _ = rs.render(T_t, K)  # the hard world's artifacts around the camera's own noise
+            img = captured(depth, cos, K.fx, art, g, lambda z, c=cos: camera.noisy(z, c, K.fx, g), plan.frames_per_view)
             views.append(View(img, K, T_b))
             T_true.append(T_t)
         return views, T_true
