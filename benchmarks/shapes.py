@@ -1,9 +1,9 @@
-"""Insertions into square and rectangular holes of the part zoo, round holes of the same parts as
-the baseline in the same run, at each hole's own clearance (issue #17: >= 98 % at 0.1-0.5 mm).
+"""Insertions into square, rectangular and keyed holes of the part zoo (keyed: round bores with a
+key slot, seeds >= 200), round holes of the same parts as the baseline in the same run, at each hole's own clearance (issue #17: >= 98 % at 0.1-0.5 mm).
 
 Per trial (the same draws for every shape at one clearance and trial index): a hole of the shape
 (in turn over ``HOLES``), the estimate off by a position error uniform in a ``--position-mm`` disc,
-an axis error uniform in [0, 1]°, a square/rect hole's yaw off by uniform [0, ``--yaw-deg``]°
+an axis error uniform in [0, 1]°, a square/rect/keyed hole's yaw off by uniform [0, ``--yaw-deg``]°
 (sign drawn), a grasp error (offset uniform in [0, 0.5] mm, tilt in [0, 0.5]°), friction uniform in
 [0.1, 0.4] and the clearance within ±10 % of its nominal value. The arm starts above the estimated
 hole (``start='above'``), as in benchmarks/insertion.py. Prints per shape and clearance: success
@@ -38,6 +38,7 @@ from peghole.config import parse_set  # noqa: E402
 HOLES = {
     "square": (("zoo:block:111", "h1"), ("zoo:block:121", "h1"), ("zoo:insert:125", "h2")),  # 10.1, 8.7, 6.4 mm
     "rect": (("zoo:block:105", "h1"), ("zoo:block:119", "h1"), ("zoo:insert:100", "h2")),  # 13.6x7.7, 10.4x5.5, 7.1x4.3
+    "keyed": (("zoo:block:200", "h1"), ("zoo:block:204", "h1"), ("zoo:insert:217", "h1")),  # Ø12.3, 8.8, 11.6
     "round": (("zoo:block:111", "h2"), ("zoo:block:121", "h2"), ("zoo:insert:100", "h1")),  # Ø5.1, 11.0, 10.0
 }
 

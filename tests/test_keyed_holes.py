@@ -110,3 +110,13 @@ def test_the_insert_cell_turns_the_rib_into_the_slot_and_a_wrong_key_is_retracte
     assert ok.success and ok.depth_mm > 13.5 and abs(ok.key_misalignment_deg) < 4.0  # 0.2 mm a side + the bore's
     wrong = run(30.0, 1)  # the rib 30 deg off the slot: it sits on the face, the search gives up
     assert not wrong.success and wrong.out_of_contact and wrong.depth_mm < 0.0
+
+
+def test_a_keyed_bore_states_the_cad_priors_yaw_sigma():
+    """Its yaw is the CAD's through the pose (the rim fit measures no yaw of a round bore): the
+    search widens its rotation sweep to it, as for a square hole's transfer."""
+    from peghole.config import HoleMeasureConfig
+    from peghole.perception.holes import cad_yaw_sigma
+
+    keyed, plain = zoo.part("block", 200).holes
+    assert cad_yaw_sigma(keyed, HoleMeasureConfig()) == 2.0 and cad_yaw_sigma(plain, HoleMeasureConfig()) is None

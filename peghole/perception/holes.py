@@ -288,5 +288,6 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
 
 
 def cad_yaw_sigma(hole: Hole, cfg: HoleMeasureConfig) -> float | None:
-    """A square/rect hole's yaw sigma from the CAD transfer alone (deg); None for a round hole."""
-    return None if hole.size is None else float(cfg.cad_prior_yaw_sigma_deg)
+    """A square/rect hole's or a keyed bore's yaw sigma from the CAD transfer alone (deg); None
+    for a plain round hole (a keyed bore's yaw is only ever the CAD's through the pose)."""
+    return None if hole.symmetry == 0 else float(cfg.cad_prior_yaw_sigma_deg)
