@@ -66,27 +66,31 @@ def test_localize_cell_reports_the_effective_settings():
 
 def test_a_thin_plate_keeps_its_top_above_the_table_removal():
     """zoo:plate:5, 3.6 mm thick, scanned at 0.50 m: the table went with everything up to 7.75 mm
-    above it; now 60 % of its height at most, over 4 averaged frames (the range term halved)."""
+    above it; now 60 % of its height, over 6 averaged frames (4 sigma of the table's noise, 5 mm
+    for one frame, drops by √6 to 2.04 mm)."""
     scan, pc, ps = _derive(zoo.part("plate", 5))
     pp = pc.preprocess
     assert ps.height_m == pytest.approx(0.0036, abs=1e-6) and scan.distance_m == pytest.approx(0.50)
-    assert scan.frames_per_view == 4 and pp.table_noise_per_m2 == pytest.approx(0.015 / 2)
+    assert scan.frames_per_view == 6 and pp.table_noise_per_m2 == pytest.approx(0.015 / 6**0.5)
     assert pp.table_threshold_m + pp.table_noise_per_m2 * 0.25 == pytest.approx(0.6 * 0.0036)
-    thick = _derive(zoo.part("plate", 2))  # 5.5 mm at 0.43 m: the margin shrinks, one frame
-    assert thick[0].frames_per_view == 1 and thick[1].preprocess.table_noise_per_m2 == 0.015
-    assert thick[1].preprocess.table_threshold_m == pytest.approx(0.6 * 0.0055 - 0.015 * thick[2].distance_m ** 2)
+    mid = _derive(zoo.part("plate", 2))  # 5.5 mm at 0.43 m: 4 sigma of one frame is 3.7 mm > 3.3: two frames
+    total = mid[1].preprocess.table_threshold_m + mid[1].preprocess.table_noise_per_m2 * mid[2].distance_m ** 2
+    assert mid[0].frames_per_view == 2 and total == pytest.approx(0.6 * 0.0055)
     tall = _derive(zoo.part("block", 3))[1].preprocess  # stands clear of the table: the defaults
     assert (tall.table_threshold_m, tall.table_noise_per_m2) == (0.004, 0.015)
-    mine = _derive(zoo.part("plate", 5), scan=ScanPlanConfig(frames_per_view=2))  # the user's count wins...
-    assert mine[0].frames_per_view == 2 and mine[1].preprocess.table_noise_per_m2 == pytest.approx(0.015 / 2**0.5)
+    mine = _derive(zoo.part("plate", 5), scan=ScanPlanConfig(frames_per_view=2))  # the user's count wins, and
+    pp = mine[1].preprocess  # the threshold keeps 4 sigma of two frames' noise: above 60 % of the height
+    assert mine[0].frames_per_view == 2 and pp.table_noise_per_m2 == pytest.approx(0.015 / 2**0.5)
+    assert pp.table_threshold_m + pp.table_noise_per_m2 * 0.25 == pytest.approx(4 / 3 * 0.015 * 0.25 / 2**0.5)
 
 
 def test_thin_plates_localize_on_averaged_frames():
     """Both 3.6 mm plates of the zoo's first ten (seeds 5 and 8: "only 0 of 8 views show the part"
-    before), perception alone, every hole within 1 mm."""
+    before) and the 6.3 mm one (seed 6, which a 3-sigma threshold lost), perception alone, every
+    hole within 1 mm."""
     from peghole.cell.localize_job import localize_trial
 
-    for seed in (5, 8):
+    for seed in (5, 6, 8):
         job = LocalizeJob.model_validate({"seed": seed, "scene": {"workpiece": f"zoo:plate:{seed}"},
                                           "camera_pose": {"hand_eye": {"translation_m": 0.0, "rotation_deg": 0.0}}})
         holes = localize_trial(job).report["holes"]

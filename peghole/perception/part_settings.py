@@ -18,13 +18,14 @@ annulus. A 40 mm insert seen that way is ~27 pixels across and leaves ~100 voxel
 * a thin part (table removal and frames per view): the table goes with everything up to
   ``table_threshold_m`` + ``table_noise_per_m2`` · range² above it (4 + 3.75 mm at 0.50 m by
   default; the range term is ~3 sigma of one frame's depth noise on the table after leveling,
-  1.25 mm at the 0.50 m scan). A part lower than that total / ``TABLE_SHARE`` keeps at most
-  ``TABLE_SHARE`` of its height under the threshold: first the constant margin shrinks; where
-  the range term alone is more, the scan averages n = ⌈(range term / share of the height)²⌉
-  frames per view (at most ``MAX_FRAMES``; ``scan.frames_per_view``, the RealSense's temporal
-  filter) and the range term drops by √n. A 3.6 mm plate at 0.50 m (zoo:plate:5, :8) was removed
-  with the table ("only 0 of 8 views show the part"); with one frame no threshold worked (2.1 mm
-  let ~7 % of the table through, 3.75 mm kept too little of the plate);
+  1.25 mm at the 0.50 m scan). For a part lower than that total / ``TABLE_SHARE`` the total
+  becomes ``TABLE_SHARE`` of its height, but never less than ``TABLE_SIGMAS`` (4) sigma of the
+  table's noise: where one frame's 4 sigma is more, the scan averages n = ⌈(4 sigma / share of
+  the height)²⌉ frames per view (at most ``MAX_FRAMES``; ``scan.frames_per_view``, the
+  RealSense's temporal filter) and sigma drops by √n. A 3.6 mm plate at 0.50 m (zoo:plate:5, :8)
+  was removed with the table ("only 0 of 8 views show the part"); with one frame no threshold
+  worked (2.1 mm let ~7 % of the table through, 3.75 mm kept too little of the plate, and a
+  6.3 mm plate failed at 3.78 mm: the table's 3 sigma);
 * FPFH voxel: a twelfth of the part's largest side, 3-10 mm; basin-hopping step a quarter of it
   (at most 20 mm);
 * rim annulus: a tenth of the part's largest side, 4-8 mm (a small part's face has no 8 mm
@@ -56,7 +57,8 @@ CLOSE_SCAN_M = 0.45
 CLOSE_SCAN_RIM = {"min_coverage": 0.9, "max_residual_px": 0.3, "rim_floor_px": 0.4}
 REF_VOXEL_M = 0.004  # the default voxel: the scale the other lengths were tuned at
 TARGET_VOXELS = 600  # voxels on the top face the voxel is chosen for
-TABLE_SHARE = 0.6  # the table removal takes at most this share of a thin part's height
+TABLE_SHARE = 0.6  # the table removal takes at most this share of a thin part's height...
+TABLE_SIGMAS = 4.0  # ...but never less than this many sigma of the table's depth noise (over the frames averaged)
 MAX_FRAMES = 8  # frames averaged per view for a thin part at most
 
 
@@ -111,14 +113,15 @@ def thin_part(ps: PartScale, threshold_m: float, noise_per_m2: float, frames: in
     scanned at ``ps.distance_m`` (module docstring: a thin part); (1, {}) when it stands clear.
     ``frames``: the count the scan takes (a user's), else the one derived."""
     allowed = TABLE_SHARE * ps.height_m
-    noise = noise_per_m2 * ps.distance_m**2
+    noise = noise_per_m2 * ps.distance_m**2  # ~3 sigma of one frame's table noise
     if threshold_m + noise <= allowed:
         return frames or 1, {}
+    band = TABLE_SIGMAS / 3.0 * noise  # the table's noise band: TABLE_SIGMAS sigma of one frame
     if frames is None:
-        frames = 1 if noise <= allowed else int(min(MAX_FRAMES, np.ceil((noise / allowed) ** 2 - 1e-9)))
-    noise_per_m2 /= np.sqrt(frames)
-    return frames, {"table_threshold_m": float(max(allowed - noise_per_m2 * ps.distance_m**2, 0.0)),
-                    "table_noise_per_m2": float(noise_per_m2)}
+        frames = 1 if band <= allowed else int(min(MAX_FRAMES, np.ceil((band / allowed) ** 2 - 1e-9)))
+    k = noise_per_m2 / np.sqrt(frames)
+    total = max(allowed, band / np.sqrt(frames))
+    return frames, {"table_threshold_m": float(total - k * ps.distance_m**2), "table_noise_per_m2": float(k)}
 
 
 def _derive(model: BaseModel, values: dict) -> BaseModel:
