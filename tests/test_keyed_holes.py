@@ -120,3 +120,35 @@ def test_a_keyed_bore_states_the_cad_priors_yaw_sigma():
 
     keyed, plain = zoo.part("block", 200).holes
     assert cad_yaw_sigma(keyed, HoleMeasureConfig()) == 2.0 and cad_yaw_sigma(plain, HoleMeasureConfig()) is None
+
+
+def test_a_key_far_round_the_wrist_is_taken_turned_in_the_hand_and_goes_in():
+    """zoo:insert:217's key points at -126 deg: held as grasped, joint 7 would go past 120 deg and
+    press against its limit (5 of 18 inserted, 'excessive_moment' at ~3.6 N of contact force);
+    the peg is taken turned by 180 deg instead, as plug A is (the plug cell's rule, one helper).
+    Without the turn this trial fails: excessive_moment (3.04 N·m > 3.0 N·m in search)."""
+    from peghole.cell.insert_job import keyed_grasp_turn
+    from peghole.cell.registry import load
+    from peghole.sim.randomize import resting_pose
+    from peghole.sim.workcell import WorkcellConfig, estimated_hole
+
+    cfg = WorkcellConfig()
+    T_nom = cfg.grasp.nominal_T_flange_tip()
+
+    def est(family, seed):
+        wp = zoo.part(family, seed)
+        T = resting_pose(wp, cfg.part_xy_m, np.radians(cfg.part_yaw_deg), cfg.table_z_m)
+        return estimated_hole(wp.holes[0], T, 0.0, 0.0, np.random.default_rng(0))
+
+    turn = keyed_grasp_turn(T_nom, est("insert", 217), 0.06)
+    assert turn is not None and np.allclose(turn[:3, :3], np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
+    assert keyed_grasp_turn(T_nom, est("block", 200), 0.06) is None  # the key at 9 deg: held as grasped
+    assert keyed_grasp_turn(T_nom, est("block", 100), 0.06) is None  # no key
+    cell = load("insert")
+    r = cell.run(cell.config.model_validate({  # benchmarks/shapes.py's keyed trial 14 at 0.2 mm (seed 1)
+        "workpiece": "zoo:insert:217", "hole": "h1", "position_error_m": 1.760217969505058e-3,
+        "axis_error_deg": 0.5128119648932715, "yaw_error_deg": 1.5192842868881753, "yaw_sigma_deg": 2.0,
+        "seed": 100017, "start": "above", "record": False,
+        "workcell": {"clearance_m": 0.2030289322753694e-3, "friction": 0.2197711553318778,
+                     "grasp": {"offset_m": 0.07058663374363566e-3, "tilt_deg": 0.06977131551105031}}}), 100017)
+    assert r.success and r.depth_mm > 11.0 and abs(r.key_misalignment_deg) < 4.0, r.failure_reason

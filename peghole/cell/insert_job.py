@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from peghole import spatial
 from peghole.control.skill import PHASES, SkillConfig
 from peghole.sim.workcell import WorkcellConfig
 
@@ -119,15 +120,22 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     min_depth_m = plan.success_m if job.min_depth_m is None else job.min_depth_m
     rng_cell, rng_est = _rng_streams(job.seed)
 
-    cell = Workcell(workpiece, hole_name, wcfg, rng_cell)
-    estimate = cell.estimated_hole(job.position_error_m, job.axis_error_deg, rng_est, job.yaw_error_deg)
+    from peghole.sim.randomize import resting_pose
+    from peghole.sim.workcell import estimated_hole
+
+    T_base_part = resting_pose(workpiece, wcfg.part_xy_m, np.radians(wcfg.part_yaw_deg), wcfg.table_z_m)
+    estimate = estimated_hole(hole, T_base_part, job.position_error_m, job.axis_error_deg, rng_est, job.yaw_error_deg)
+    # a keyed bore: the peg taken turned by 180 deg in the hand where the key would need joint 7 far out
+    T_turn = keyed_grasp_turn(wcfg.grasp.nominal_T_flange_tip(), estimate, job.start_above_m)
+    T_tip_true = None if T_turn is None else wcfg.grasp.true_T_flange_tip(rng_cell) @ T_turn  # the cell's own draw
+    cell = Workcell(workpiece, hole_name, wcfg, rng_cell, T_base_part=T_base_part, T_flange_tip_true=T_tip_true)
+    T_nominal = cell.T_flange_tip_nominal if T_turn is None else cell.T_flange_tip_nominal @ T_turn
     # the controller's model: the URDF arm (as on the real robot) with the nominal peg as payload
     peg = cell.scene.peg
     peg_mass = (7850.0 * np.pi * peg.radius**2 * peg.length if peg.half_size is None  # round: the same bits as ever
                 else 7850.0 * peg.cross_section_m2() * peg.length)
-    com = cell.T_flange_tip_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) \
-        + cell.T_flange_tip_nominal[:3, 3]
-    model = FR3Model(T_flange_tool=cell.T_flange_tip_nominal, payload=Payload(peg_mass, com))
+    com = T_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) + T_nominal[:3, 3]
+    model = FR3Model(T_flange_tool=T_nominal, payload=Payload(peg_mass, com))
     q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m, job.start_yaw_deg)
     cell.reset(q0)
 
@@ -158,6 +166,29 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
         traces=rec.traces(lg, estimate) if job.record else {},
         shape=hole.shape, yaw_error_deg=job.yaw_error_deg if hole.symmetry else 0.0,
         key_misalignment_deg=cell.key_misalignment_deg())
+
+
+KEYED_WRIST_DEG = 120.0  # a keyed peg is taken turned by 180 deg when its key would need joint 7 beyond this
+
+
+def keyed_grasp_turn(T_flange_tip: np.ndarray, estimate, start_above_m: float) -> np.ndarray | None:
+    """For a keyed bore's ``estimate``: the turn of the peg in the hand (T, 180 deg about the
+    peg's axis) when, held as ``T_flange_tip``, its key would need joint 7 past
+    ``KEYED_WRIST_DEG`` above the bore (the two-finger grasp holds it either way; joint 7 spans
+    only ±166 deg, and far out a wrist turn presses the joint against its limit: a keyed peg
+    then met 'excessive_moment' with no contact force); None: no turn (or no key)."""
+    from peghole.control.search import yaw_match
+    from peghole.robots import FR3Model
+
+    if getattr(estimate, "key", None) is None:
+        return None
+    probe = FR3Model(T_flange_tool=T_flange_tip)
+    q = _ik_above(probe, estimate, start_above_m)
+    T = probe.fk(q, "tool")
+    need = np.mod(q[6] + yaw_match(T[:3, 0], estimate.x_axis, T[:3, 2], 1) + np.pi, 2 * np.pi) - np.pi
+    if abs(need) <= np.radians(KEYED_WRIST_DEG):
+        return None
+    return spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.pi]))
 
 
 def plan_for(hole, wcfg: WorkcellConfig, skill: SkillConfig, mesh=None, sigma_m: float | None = None,

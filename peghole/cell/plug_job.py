@@ -59,7 +59,7 @@ class PlugJob(BaseModel):
                                          description="for calibration='error': believed vs true camera pose")
     min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
     insert: bool = Field(True, description="run the insertion (False: perception only)")
-    workcell: WorkcellConfig = Field(default_factory=WorkcellConfig)
+    workcell: WorkcellConfig = Field(default_factory=lambda: WorkcellConfig(key_chamfer_m=0.0))  # plug A's sharp rib
     skill: SkillConfig = Field(default_factory=SkillConfig)
     start_above_m: float = Field(0.06, gt=0.005, description="the insertion starts this far above the bore, m")
     start_yaw_deg: float = Field(30.0, ge=0.0, le=90.0, description="the wrist starts this far from the "
@@ -157,8 +157,7 @@ def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, ho
     (base frame; None: the true one); ``obstacles``: the distractors, (name, mesh, T_base) each."""
     from peghole.cad.plugs import plug_b
     from peghole.cad.workpiece import Hole
-    from peghole.cell.insert_job import _ik_above, _Recorder
-    from peghole.control.search import yaw_match
+    from peghole.cell.insert_job import _Recorder, keyed_grasp_turn
     from peghole.control.skill import InsertionSkill
     from peghole.robots import FR3Model, Payload
     from peghole.sim.workcell import Workcell
@@ -171,11 +170,8 @@ def mate(job: PlugJob, T_base_part_true: np.ndarray, hole_center: np.ndarray, ho
     k = spatial.rotvec_to_matrix(a * np.radians(job.key_error_deg)) @ (k - (k @ a) * a)
     est = Hole("bore", np.asarray(hole_center), a, bore.diameter, bore.depth, x_axis=k, key=bore.key)
     # A is taken turned by 180 deg in the hand when its key would need joint 7 past +-120 deg (docstring)
-    probe = FR3Model(T_flange_tool=wcfg.grasp.nominal_T_flange_tip())
-    q = _ik_above(probe, est, job.start_above_m)
-    T = probe.fk(q, "tool")
-    turned = abs(np.mod(q[6] + yaw_match(T[:3, 0], k, T[:3, 2], 1) + np.pi, 2 * np.pi) - np.pi) > np.radians(120.0)
-    T_turn = spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.pi])) if turned else np.eye(4)
+    T_turn = keyed_grasp_turn(wcfg.grasp.nominal_T_flange_tip(), est, job.start_above_m)
+    turned, T_turn = T_turn is not None, np.eye(4) if T_turn is None else T_turn
     T_nominal = wcfg.grasp.nominal_T_flange_tip() @ T_turn
     cell = Workcell(b, "bore", wcfg, rng, T_base_part=T_base_part_true,
                     T_flange_tip_true=wcfg.grasp.true_T_flange_tip(rng) @ T_turn, obstacles=obstacles)

@@ -23,7 +23,9 @@ A keyed bore (``key`` = (width, depth), issue #22) is the ring with a rectangula
 towards the hole frame's +x: the ring boxes that would cross the notch are left out, two cheek
 boxes (their inner faces on the plane x = R, just outside the circle) frame its sides from
 |y| = width/2 outwards, and a back box closes it at x = R + depth; the whole module depth.
-A keyed peg (``PegGeometry.key``) carries a rib along its +x, from its tip face back.
+A keyed peg (``PegGeometry.key``) carries a rib along its +x, from its tip face back; with
+``key_chamfer`` its tip edges (the two sides and the outer face) are chamfered as the peg's tip
+is (a convex mesh), so a rib that comes down within the chamfer of the slot is guided in.
 
 A *peg* is a cylinder (a MuJoCo primitive) with its tip chamfer as a convex frustum mesh: a
 0.5 mm × 45° chamfer lets the peg catch the rim and self-centre as a real chamfered pin does.
@@ -250,12 +252,16 @@ class PegGeometry:
     half_size: tuple[float, float] | None = None
     key: tuple[float, float] | None = None  # a keyed peg's rib (width, outer radius) along +x from the tip face
     key_length: float = 0.03
+    key_chamfer: float = 0.0  # the rib's tip edges chamfered (45°) this much; 0: a sharp box
 
     def __post_init__(self) -> None:
         if self.key is not None and not (0.0 < self.key[0] < self.radius < self.key[1] < self.radius + 0.01
-                                         and self.key_length < self.length):
+                                         and self.key_length < self.length
+                                         and 0.0 <= self.key_chamfer < min(0.5 * self.key[0], self.key_length,
+                                                                           self.key[1] - self.radius)):
             raise ConfigError(f"peg key rib {self.key} m: (width below the radius {self.radius} m, outer radius "
-                              "beyond it by under 10 mm), key_length below the peg's length")
+                              "beyond it by under 10 mm), key_length below the peg's length, key_chamfer below "
+                              "half the rib's width, its length and its reach beyond the peg")
         if not 0.0005 < self.radius < 0.05:
             raise ConfigError(f"peg radius {self.radius} m is outside (0.5 mm, 50 mm); lengths are metres")
         smallest = self.radius if self.half_size is None else min(self.half_size)
@@ -264,6 +270,18 @@ class PegGeometry:
                               f"{smallest} m")
         if self.length <= 2 * self.chamfer:
             raise ConfigError(f"peg length {self.length} m is too short for its chamfer")
+
+    def rib_vertices(self) -> np.ndarray:
+        """(12, 3) vertices of the chamfered key rib in the peg frame: the tip face (z = 0) narrowed
+        by ``key_chamfer`` on its sides and outer edge, the full section ``key_chamfer`` behind it,
+        and the back face at z = −key_length (the rib starts inside the shaft: r_in = r − chamfer)."""
+        (kw, r_out), c = self.key, self.key_chamfer
+        r_in = self.radius - self.chamfer
+
+        def rect(x1, hy, z):
+            return [[r_in, -hy, z], [x1, -hy, z], [x1, hy, z], [r_in, hy, z]]
+        return np.array(rect(r_out - c, 0.5 * kw - c, 0.0) + rect(r_out, 0.5 * kw, -c)
+                        + rect(r_out, 0.5 * kw, -self.key_length), float)
 
     def cross_section_m2(self) -> float:
         """The shaft's cross-section area, m² (π r² for a round peg, w h for a box one)."""
@@ -320,9 +338,17 @@ def add_peg(spec, body, geometry: PegGeometry, material: ContactMaterial, T_body
         r_in = geometry.radius - geometry.chamfer  # inside the shaft: no step at the tip
         rib = body.add_geom()
         rib.name = f"{name}_key"
-        rib.type = mujoco.mjtGeom.mjGEOM_BOX
-        rib.size = [0.5 * (r_out - r_in), 0.5 * kw, 0.5 * geometry.key_length]
-        rib.pos = p + R @ np.array([0.5 * (r_in + r_out), 0.0, -0.5 * geometry.key_length])
+        if geometry.key_chamfer > 0.0:  # a convex mesh with the chamfered tip edges
+            rib_mesh = spec.add_mesh()
+            rib_mesh.name = f"{name}_key_rib"
+            rib_mesh.uservert = geometry.rib_vertices().ravel()
+            rib.type = mujoco.mjtGeom.mjGEOM_MESH
+            rib.meshname = rib_mesh.name
+            rib.pos = p
+        else:
+            rib.type = mujoco.mjtGeom.mjGEOM_BOX
+            rib.size = [0.5 * (r_out - r_in), 0.5 * kw, 0.5 * geometry.key_length]
+            rib.pos = p + R @ np.array([0.5 * (r_in + r_out), 0.0, -0.5 * geometry.key_length])
         rib.quat = q
         geoms.append(rib)
     for g in geoms:

@@ -102,6 +102,9 @@ class WorkcellConfig(_Cfg):
                                    "the slot less this, in width and in reach (plug A's 2.6 mm rib in B's 3.0 mm "
                                    "slot, cad/plugs.py)")
     key_length_m: float = Field(0.03, gt=0.0, lt=0.2, description="a keyed peg's rib length from its tip, m")
+    key_chamfer_m: float = Field(0.0005, ge=0.0, lt=0.002, description="a keyed peg's rib: its tip edges chamfered "
+                                 "45° this much, as the peg's tip (a machined key's lead-in); 0: a sharp box (plug A "
+                                 "of the plug cell, as measured there)")
     dt_s: float = Field(1e-3, gt=0.0, le=0.005)
     visual: bool = Field(False, description="keep the arm's visual meshes (rendering only; +1-2 s to compile)")
     multiccd: bool = Field(True, description="several contact points per convex pair (flat faces, line contacts)")
@@ -163,7 +166,7 @@ class Workcell:
         self.scene = SceneSpec(
             workpiece=workpiece, T_base_part=self.T_base_part,
             peg=PegGeometry(peg_radius, cfg.peg_length_m, cfg.chamfer_m, half_size=peg_half, key=self._peg_key(),
-                            key_length=min(cfg.key_length_m, 0.8 * cfg.peg_length_m)),
+                            key_length=min(cfg.key_length_m, 0.8 * cfg.peg_length_m), key_chamfer=cfg.key_chamfer_m),
             T_flange_peg=self.T_flange_tip_true,
             joint_stiffness=np.asarray(cfg.joint_stiffness), joint_damping=np.asarray(cfg.joint_damping),
             material=ContactMaterial(cfg.friction, tuple(cfg.solref), tuple(cfg.solimp)),
@@ -396,18 +399,25 @@ class Workcell:
 
     def estimated_hole(self, position_error_m: float, axis_error_deg: float,
                        rng: np.random.Generator, yaw_error_deg: float = 0.0) -> Hole:
-        """The hole as a perception estimate would give it (base frame): the true centre moved
-        in the entry plane by ``position_error_m`` in a random direction, the axis tilted by
-        ``axis_error_deg`` about a random in-plane axis; a square/rect hole's x_axis turned by
-        ``yaw_error_deg`` about the axis, the sign drawn last (a round hole draws nothing more)."""
-        T = self.T_base_hole
-        phi = rng.uniform(0.0, 2 * np.pi)
-        c = T[:3, 3] + spatial.rotate(T, np.array([np.cos(phi), np.sin(phi), 0.0])) * position_error_m
-        psi = rng.uniform(0.0, 2 * np.pi)
-        R = spatial.rotvec_to_matrix(spatial.rotate(T, np.array([np.cos(psi), np.sin(psi), 0.0]))
-                                     * np.radians(axis_error_deg))
-        if self.hole.x_axis is None:
-            return self.hole.moved(c, R @ T[:3, 2])
-        est = self.hole.transformed(self.T_base_part).moved(c, R @ T[:3, 2])
-        sign = 1.0 if rng.uniform() < 0.5 else -1.0
-        return est.turned(sign * np.radians(yaw_error_deg))
+        """This cell's hole as a perception estimate would give it (``estimated_hole``)."""
+        return estimated_hole(self.hole, self.T_base_part, position_error_m, axis_error_deg, rng, yaw_error_deg)
+
+
+def estimated_hole(hole: Hole, T_base_part: np.ndarray, position_error_m: float, axis_error_deg: float,
+                   rng: np.random.Generator, yaw_error_deg: float = 0.0) -> Hole:
+    """``hole`` (part frame) of the part at ``T_base_part`` as a perception estimate would give it
+    (base frame): the true centre moved in the entry plane by ``position_error_m`` in a random
+    direction, the axis tilted by ``axis_error_deg`` about a random in-plane axis; a hole with a
+    yaw (square/rect, keyed) has its x_axis turned by ``yaw_error_deg`` about the axis, the sign
+    drawn last (a round hole draws nothing more)."""
+    T = T_base_part @ hole.frame()
+    phi = rng.uniform(0.0, 2 * np.pi)
+    c = T[:3, 3] + spatial.rotate(T, np.array([np.cos(phi), np.sin(phi), 0.0])) * position_error_m
+    psi = rng.uniform(0.0, 2 * np.pi)
+    R = spatial.rotvec_to_matrix(spatial.rotate(T, np.array([np.cos(psi), np.sin(psi), 0.0]))
+                                 * np.radians(axis_error_deg))
+    if hole.x_axis is None:
+        return hole.moved(c, R @ T[:3, 2])
+    est = hole.transformed(T_base_part).moved(c, R @ T[:3, 2])
+    sign = 1.0 if rng.uniform() < 0.5 else -1.0
+    return est.turned(sign * np.radians(yaw_error_deg))
