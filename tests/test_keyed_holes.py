@@ -152,3 +152,17 @@ def test_a_key_far_round_the_wrist_is_taken_turned_in_the_hand_and_goes_in():
         "workcell": {"clearance_m": 0.2030289322753694e-3, "friction": 0.2197711553318778,
                      "grasp": {"offset_m": 0.07058663374363566e-3, "tilt_deg": 0.06977131551105031}}}), 100017)
     assert r.success and r.depth_mm > 11.0 and abs(r.key_misalignment_deg) < 4.0, r.failure_reason
+
+
+@pytest.mark.slow
+def test_the_cycle_takes_a_keyed_peg_turned_and_inserts_it():
+    """The whole assembly on zoo:insert:217 (seed 0, the defaults of `peghole run`): its key at
+    -126 deg; with the peg taken from the rack as held, the wrist turn drove it into the part
+    ('unexpected_contact 171.8 N during approach'); taken turned by 180 deg, both holes go in."""
+    from peghole.cell.cycle import run_cycle
+    from peghole.cell.cycle_config import CycleJob
+
+    m = run_cycle(CycleJob(scene={"workpiece": "zoo:insert:217"}, seed=0)).metrics()
+    holes = {h["name"]: h for h in m["holes"]}
+    assert holes["h1"]["inserted"] and holes["h2"]["inserted"], holes
+    assert holes["h1"]["yaw_error_deg"] < 1.0 and holes["h1"]["error_mm"] < 1.0, holes["h1"]

@@ -418,6 +418,11 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
         out.failure_reason = f"refused: {e}"
         return False
     T_flange_tip_nominal = job.workcell.grasp.nominal_T_flange_tip()
+    from peghole.cell.insert_job import keyed_grasp_turn
+
+    T_turn = keyed_grasp_turn(T_flange_tip_nominal, estimate, mc.start_above_m)  # a key far round the wrist:
+    if T_turn is not None:  # the peg taken from the rack with the wrist turned by 180 deg
+        T_flange_tip_nominal = T_flange_tip_nominal @ T_turn
     tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal)
     # the hole must be reachable before a peg is picked for it
     T_above = _tool_pose_along(estimate.center, estimate.axis, mc.start_above_m, R_down)
@@ -441,7 +446,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
         raise RobotError(f"rack slot {slot} at ({x:.3f}, {y:.3f}) m is out of reach")
     arm.move(q_pre.q, "to the rack")
     arm.move(q_grasp.q, "down to the peg")
-    arm.close_on_peg(hole_cad, out, rng_grasp)
+    arm.close_on_peg(hole_cad, out, rng_grasp, T_turn)
     arm.move(q_pre.q, "up from the rack")
     arm.phase("pick", hole_cad.name, t0)
     # transfer above the estimated hole

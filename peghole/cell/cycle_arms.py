@@ -154,14 +154,17 @@ class SimArm(_Timeline):
                        self.job.scan.frames_per_view)
         return View(img, K, T_cam_believed)
 
-    def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
+    def close_on_peg(self, hole: Hole, out, rng_grasp, T_turn: np.ndarray | None = None) -> None:
         """The fingers close (the arm holds still) and the peg is in the hand as the slot left it
-        (``grasp_from_rack``): the workcell is rebuilt with it, q and the clock carried over."""
+        (``grasp_from_rack``; ``T_turn``: taken with the wrist turned, a keyed peg's 180 deg about
+        its axis): the workcell is rebuilt with it, q and the clock carried over."""
         from peghole.robots.fr3 import T_FLANGE_HAND_TCP
 
         self.hold(self.job.rack.close_s)
         T_flange_tip_true, off, tilt = grasp_from_rack(T_FLANGE_HAND_TCP, self.job.workcell.grasp.stickout_m,
                                                        self.job.rack, rng_grasp)
+        if T_turn is not None:
+            T_flange_tip_true = T_flange_tip_true @ T_turn
         out.grasp_offset_mm, out.grasp_tilt_deg = off * 1e3, tilt
         self.cell = self.build(hole.name, T_flange_tip_true, self.q, self.t)
 
@@ -235,7 +238,8 @@ class HardwareArm(_Timeline):
         depth = self.camera.capture()
         return View(depth, self.camera.intrinsics, self.model_free.fk(self.q, "flange") @ T_flange_cam)
 
-    def close_on_peg(self, hole: Hole, out, rng_grasp) -> None:
+    def close_on_peg(self, hole: Hole, out, rng_grasp, T_turn: np.ndarray | None = None) -> None:
+        """The gripper closes on the peg (the wrist already turned by ``T_turn`` at the pick)."""
         peg_d = hole.diameter - self.job.workcell.clearance_m
         if not self._robot.grasp(peg_d, 20.0):
             raise RobotError(f"no peg for {hole.name} in its rack slot (the gripper closed on nothing)")
