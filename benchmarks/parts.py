@@ -27,7 +27,9 @@ deviation 1.5 mm, the localize cell's camera-pose errors):
   (stick-out target + 13 mm); judged at the hole's success depth. A hole the hand (body and
   fingers, swept down the axis) would touch at every turn is refused ("hand refused"). Baseline: the seed's fixed
   stroke (1 + 7 mm) judged at 7 mm ("counted"), and whether it reached the hole's success
-  depth ("really").
+  depth ("really"). "hand touched": trials where the hand's boxes (body, fingers) held more than
+  1 mm³ of the part at a true pose sampled every 20 ms in contact (the simulated hand collides only
+  with the hole module and the table, so this is measured against the part's mesh afterwards).
 
 Prints one table per stage; ``--json`` writes every trial plus commit, CPU, wall, load and peak
 RSS.
@@ -52,6 +54,7 @@ from peghole.config import LocalizeJob, PoseError
 from peghole.errors import InsertionRefused, PegholeError
 
 GROSS_MM = 5.0
+HAND_TOUCH_MM3 = 1.0  # the hand touched the part: more than this of it inside the hand's boxes at a sampled pose
 VARIANTS = {"+shaped": zoo.SHAPED_FROM, "+keyed": zoo.KEYED_FROM}  # a row's suffix: its first part seed
 DEFAULT_FAMILIES = (*zoo.FAMILIES, *(f"{f}{v}" for v in VARIANTS for f in ("block", "insert")))
 
@@ -122,7 +125,7 @@ def insert_trials(family: str, seed: int, max_holes: int, baseline: bool) -> lis
             rec.update(inserted=bool(r.success), depth_mm=r.depth_mm, target_mm=plan.target_m * 1e3,
                        success_depth_mm=plan.success_m * 1e3, failure=r.failure_reason, search_s=r.search_s,
                        peak_true_force_n=r.peak_true_force_n, stickout_mm=stickout * 1e3,
-                       key_misalignment_deg=r.key_misalignment_deg)
+                       key_misalignment_deg=r.key_misalignment_deg, hand_overlap_mm3=r.hand_overlap_mm3)
         except InsertionRefused as e:  # the sized grasp: only the hand's clearance can refuse it
             rec.update(inserted=False, failure=f"refused: {e}", hand_refused="the hand would touch" in str(e))
         rec["wall_s"] = time.perf_counter() - t0
@@ -195,7 +198,7 @@ def main() -> int:
     if ins:
         print("\ninsertion (the hole's own depth; baseline: the seed's 1 + 7 mm, judged at 7 mm)")
         print(f"{'family':13} {'holes':>5} {'refused@30mm':>12} {'hand refused':>12} {'inserted':>8} {'depth mm':>8} "
-              f"{'baseline counted':>16} {'baseline really':>15} {'keyed+shaped in/holes':>21}")
+              f"{'baseline counted':>16} {'baseline really':>15} {'keyed+shaped in/holes':>21} {'hand touched':>12}")
         for fam in fams:
             rs = [r for r in ins if r["family"] == fam]
             if not rs:
@@ -206,7 +209,8 @@ def main() -> int:
                   f"{sum(bool(r.get('hand_refused')) for r in rs):12d} "
                   f"{sum(r['inserted'] for r in rs):8d} {_fmt([r['depth_mm'] for r in rs if r['inserted']], '{:.1f}'):>8} "
                   f"{(f'{base_c}' if not a.no_baseline else '-'):>16} {(f'{base_r}' if not a.no_baseline else '-'):>15} "
-                  f"{sum(r['inserted'] for r in rs if r['shape'] != 'round'):>13}/{sum(r['shape'] != 'round' for r in rs)}")
+                  f"{sum(r['inserted'] for r in rs if r['shape'] != 'round'):>13}/{sum(r['shape'] != 'round' for r in rs)} "
+                  f"{sum(r.get('hand_overlap_mm3', 0.0) > HAND_TOUCH_MM3 for r in rs):12d}")
         n = len(ins)
         tried = [r for r in ins if not r.get("hand_refused")]
         print(f"all: {sum(r['inserted'] for r in tried)}/{len(tried)} inserted to the hole's depth where the hand "

@@ -230,3 +230,22 @@ def test_cycle_refuses_a_hole_before_motion_and_goes_on(tmp_path):
     picked = {p["hole"] for p in r.timeline if p["phase"] == "pick"}
     assert picked == {"p1"}
     assert r.timeline[-1]["phase"] == "home"
+
+
+def test_the_hands_touch_of_the_part_is_measured_at_its_true_poses():
+    """insert_job.hand_overlap_m3: a 40 mm cube around the TCP holds the fingers' and the body's
+    lower part (> 0); 20 cm above it, nothing; no pose sampled, nothing."""
+    import trimesh
+
+    from peghole import spatial
+    from peghole.cell.insert_job import hand_overlap_m3
+    from peghole.robots.fr3 import T_FLANGE_HAND_TCP
+
+    cube = trimesh.creation.box((0.04, 0.04, 0.04))
+    T_base_part = spatial.transform_from(p=[0.5, 0.0, 0.02])
+    at_cube = T_base_part @ spatial.invert(T_FLANGE_HAND_TCP)  # the TCP at the cube's centre
+    inside = hand_overlap_m3(cube, T_base_part, [at_cube], 0.004)
+    assert 2e-6 < inside < 0.04**3  # two fingers (2.1 x 2.8 x 5.7 cm boxes) at least partly inside
+    above = spatial.transform_from(p=[0.0, 0.0, 0.2]) @ at_cube
+    assert hand_overlap_m3(cube, T_base_part, [above], 0.004) == 0.0
+    assert hand_overlap_m3(cube, T_base_part, [], 0.004) == 0.0

@@ -24,6 +24,7 @@ from peghole.control.skill import PHASES, SkillConfig
 from peghole.sim.workcell import WorkcellConfig
 
 CONTACT_PHASES = ("contact", "search", "engage", "insert", "release")
+HAND_SAMPLE_STEPS = 20  # the hand's true pose against the part every this many control periods in contact
 
 
 class InsertJob(BaseModel):
@@ -82,6 +83,7 @@ class InsertResult:
     shape: str = "round"
     yaw_error_deg: float = 0.0  # a square/rect hole's estimate off about the axis (0 for round)
     key_misalignment_deg: float | None = None  # a keyed bore: the truth, from the slot to the peg's rib at the end
+    hand_overlap_mm3: float = 0.0  # the most of the part inside the hand (body, fingers) at any sampled pose in contact
 
     def summary(self) -> dict:
         """JSON-ready fields (no traces)."""
@@ -149,6 +151,9 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     rec.close()
 
     inserted, out_of_contact, failure, depth_true = judge_insertion(cell, res, min_depth_m)
+    # the simulated hand collides only with the hole module and the table: its touch of the part
+    # is measured here, the hand's boxes against the part's mesh at its true poses in contact
+    overlap = hand_overlap_m3(workpiece.mesh, cell.T_base_part, rec.T_base_flange, cell.scene.finger_opening)
     lg = res.log.arrays()
     in_contact = np.isin(lg["phase"], [PHASES.index(p) for p in CONTACT_PHASES]) if len(lg["t"]) else np.zeros(0, bool)
     peak_est = float(lg["f_abs"][in_contact].max()) if in_contact.any() else 0.0
@@ -165,7 +170,30 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
         contact_cpu_real_time_factor=sim_contact / max(rec.cpu_s(CONTACT_PHASES), 1e-9),
         traces=rec.traces(lg, estimate) if job.record else {},
         shape=hole.shape, yaw_error_deg=job.yaw_error_deg if hole.symmetry else 0.0,
-        key_misalignment_deg=cell.key_misalignment_deg())
+        key_misalignment_deg=cell.key_misalignment_deg(), hand_overlap_mm3=overlap * 1e9)
+
+
+def hand_overlap_m3(mesh, T_base_part: np.ndarray, T_base_flange: list[np.ndarray], opening_m: float) -> float:
+    """The most volume (m³) of the part (``mesh``, part frame, at ``T_base_part``) inside the
+    Franka hand's boxes (``control.insert_plan.hand_boxes``, fingers ``opening_m`` from the peg
+    axis) at any of the flange poses: 0 = the hand never touched the part."""
+    if not T_base_flange:
+        return 0.0
+    import manifold3d
+
+    from peghole.control.insert_plan import hand_boxes
+    from peghole.robots.fr3 import T_FLANGE_HAND_TCP
+
+    solid = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
+    T_part_base = spatial.invert(T_base_part)
+    worst = 0.0
+    for T in T_base_flange:
+        T_part_tcp = T_part_base @ T @ T_FLANGE_HAND_TCP
+        vol = sum(float((solid ^ manifold3d.Manifold.cube(tuple(2 * h), True).transform(
+            (T_part_tcp @ spatial.transform_from(p=c))[:3, :4])).volume()) for h, c in hand_boxes(opening_m))
+        worst = max(worst, vol)
+    return worst
 
 
 KEYED_WRIST_DEG = 120.0  # a keyed peg is taken turned by 180 deg when its key would need joint 7 beyond this
@@ -258,6 +286,8 @@ class _Recorder:
         self.depth_true: list[float] = []
         self.tip_true: list[np.ndarray] = []
         self.q: list[np.ndarray] = []
+        self.T_base_flange: list[np.ndarray] = []  # the true flange every HAND_SAMPLE_STEPS periods in contact
+        self._n = 0
 
     def __call__(self, phase: str) -> None:
         # the clocks are read only when the phase changes: process_time is a system call that
@@ -268,6 +298,9 @@ class _Recorder:
                 self.progress(f"insert: {phase} (robot time {self.cell.time:.2f} s)")
         f = self.cell.contact_force() if self.cell.data.ncon else 0.0
         self.peak_true_force = max(self.peak_true_force, f)
+        self._n += 1
+        if phase in CONTACT_PHASES and self._n % HAND_SAMPLE_STEPS == 0:
+            self.T_base_flange.append(self.cell.true_flange_pose())
         if self.record:
             self.f_true.append(f)
             self.f_true_xyz.append(self._true_force_vector())
