@@ -112,14 +112,16 @@ def test_the_insert_cell_turns_the_rib_into_the_slot_and_a_wrong_key_is_retracte
     assert not wrong.success and wrong.out_of_contact and wrong.depth_mm < 0.0
 
 
-def test_a_keyed_bore_states_the_cad_priors_yaw_sigma():
-    """Its yaw is the CAD's through the pose (the rim fit measures no yaw of a round bore): the
-    search widens its rotation sweep to it, as for a square hole's transfer."""
+def test_a_keyed_bore_states_no_yaw_sigma_of_its_own():
+    """Its yaw is the CAD's through the pose (the rim fit measures no yaw of a round bore); the
+    square transfer's 2 deg, stated for it, widened the sweep and cost more than it found."""
     from peghole.config import HoleMeasureConfig
     from peghole.perception.holes import cad_yaw_sigma
 
     keyed, plain = zoo.part("block", 200).holes
-    assert cad_yaw_sigma(keyed, HoleMeasureConfig()) == 2.0 and cad_yaw_sigma(plain, HoleMeasureConfig()) is None
+    square = next(h for h in zoo.part("block", 111).holes if h.shape == "square")
+    cfg = HoleMeasureConfig()
+    assert cad_yaw_sigma(keyed, cfg) is None and cad_yaw_sigma(plain, cfg) is None and cad_yaw_sigma(square, cfg) == 2.0
 
 
 def test_a_key_far_round_the_wrist_is_taken_turned_in_the_hand_and_goes_in():

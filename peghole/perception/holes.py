@@ -288,6 +288,9 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
 
 
 def cad_yaw_sigma(hole: Hole, cfg: HoleMeasureConfig) -> float | None:
-    """A square/rect hole's or a keyed bore's yaw sigma from the CAD transfer alone (deg); None
-    for a plain round hole (a keyed bore's yaw is only ever the CAD's through the pose)."""
-    return None if hole.symmetry == 0 else float(cfg.cad_prior_yaw_sigma_deg)
+    """A square/rect hole's yaw sigma from the CAD transfer alone (deg); None for a round hole,
+    keyed or not. A keyed bore's yaw is the CAD's through the registered pose (0.01-0.2 deg off in
+    the arm cycle); stating the square transfer's 2 deg widened its rotation sweep to ±6 deg and
+    cost more than it found: benchmarks/shapes.py keyed, 59/60 inserted at 1.3-1.5 s mean without
+    it, 55/60 at 5.6-7.4 s with it (commit 666db86)."""
+    return None if hole.size is None else float(cfg.cad_prior_yaw_sigma_deg)
