@@ -249,3 +249,35 @@ def test_the_hands_touch_of_the_part_is_measured_at_its_true_poses():
     above = spatial.transform_from(p=[0.0, 0.0, 0.2]) @ at_cube
     assert hand_overlap_m3(cube, T_base_part, [above], 0.004) == 0.0
     assert hand_overlap_m3(cube, T_base_part, [], 0.004) == 0.0
+
+
+def test_the_hands_turn_is_the_middle_of_the_longest_free_run():
+    from peghole.control.insert_plan import hand_turn_deg
+
+    assert hand_turn_deg((60.0, 75.0, 90.0, 105.0, 120.0)) == 90.0  # zoo:bracket:0 h1: the wall at 0 deg
+    assert hand_turn_deg(tuple(range(0, 180, 15))) is None and hand_turn_deg(None) is None  # any turn clears
+    assert hand_turn_deg((150.0, 165.0, 0.0, 15.0, 30.0)) == 0.0  # a run through 0 (mod 180)
+    assert hand_turn_deg((0.0, 15.0, 90.0, 165.0)) == 0.0  # the longer of two runs
+
+
+@pytest.mark.slow
+def test_the_hand_is_turned_clear_of_a_wall_beside_the_hole():
+    """zoo:bracket:0 turned 90 deg on the table: the wall 12-40 mm beside its holes stands where the
+    hand's wrist yaw from the IK puts the fingers (the simulated hand passes through the part: 2552
+    mm³ of it inside the hand's boxes, 'inserted'); turned to the free run's middle, none."""
+    import peghole.cell.insert_job as ij
+    from peghole.cell.registry import load
+
+    cell = load("insert")
+    job = cell.config.model_validate({"workpiece": "zoo:bracket:0", "hole": "h1", "position_error_m": 0.001,
+                                      "axis_error_deg": 0.5, "seed": 0, "start": "above", "record": False,
+                                      "workcell": {"clearance_m": 0.0003, "part_yaw_deg": 90.0}})
+    r = cell.run(job, 0)
+    assert r.success and r.hand_overlap_mm3 == 0.0
+    keep = ij.hand_x_for
+    try:
+        ij.hand_x_for = lambda *a, **k: None  # the wrist as the IK leaves it
+        blind = cell.run(job, 0)
+    finally:
+        ij.hand_x_for = keep
+    assert blind.hand_overlap_mm3 > 1000.0

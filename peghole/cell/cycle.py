@@ -62,6 +62,7 @@ class HoleOutcome:
     peak_true_force_n: float = float("nan")
     grasp_offset_mm: float = float("nan")
     grasp_tilt_deg: float = float("nan")
+    hand_overlap_mm3: float = float("nan")  # the most of the part inside the hand at a sampled true pose in contact
     failure_reason: str | None = None
     center_m: list[float] | None = None  # the estimated entry centre, base frame
     axis: list[float] | None = None  # the estimated axis
@@ -112,7 +113,7 @@ class CycleResult:
                        "search_s": num(h.search_s), "depth_mm": num(h.depth_mm),
                        "peak_force_n": num(h.peak_force_n), "peak_true_force_n": num(h.peak_true_force_n),
                        "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
-                       "failure_reason": h.failure_reason, "center_m": h.center_m, "axis": h.axis}
+                       "hand_overlap_mm3": num(h.hand_overlap_mm3), "failure_reason": h.failure_reason, "center_m": h.center_m, "axis": h.axis}
                       for h in self.holes],
             "timings_s": {"robot": {k: round(v, 3) for k, v in self.robot_s.items()},
                           "robot_total": round(self.robot_total_s, 3),
@@ -172,6 +173,23 @@ def _tool_pose_along(center: np.ndarray, axis: np.ndarray, height: float, R_hint
     x = R_hint[:, 0] - (R_hint[:, 0] @ z) * z
     x /= np.linalg.norm(x)
     return spatial.transform_from(np.column_stack([x, np.cross(z, x), z]), center + height * axis)
+
+
+def _tool_for_hand(hand_x: np.ndarray, axis: np.ndarray, R_down: np.ndarray, T_flange_tool: np.ndarray) -> np.ndarray:
+    """The tool's orientation (base frame, z into the hole along -``axis``) that puts the hand's x
+    (its TCP frame's) along ``hand_x``, of the two ways round the one nearer ``R_down``."""
+    from peghole.robots.fr3 import T_FLANGE_HAND_TCP
+
+    z = -axis / np.linalg.norm(axis)
+    R_tcp_tool = (spatial.invert(T_FLANGE_HAND_TCP) @ T_flange_tool)[:3, :3]
+    best = None
+    for sign in (1.0, -1.0):
+        hx = sign * (hand_x - (hand_x @ z) * z)
+        hx /= np.linalg.norm(hx)
+        R_tool = np.column_stack([hx, np.cross(z, hx), z]) @ R_tcp_tool
+        if best is None or R_tool[:, 0] @ R_down[:, 0] > best[:, 0] @ R_down[:, 0]:
+            best = R_tool
+    return best
 
 
 def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hardware=None) -> CycleResult:
@@ -347,7 +365,8 @@ def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hard
         say(f"{hole.name}: pick")
         try:
             inserted = _pick_and_insert(arm, job, i, hole, est.hole, out, rng["grasp"], R_down, say, workpiece.mesh,
-                                        est.sigma_m if np.isfinite(est.sigma_m) else None, est.yaw_sigma_deg)
+                                        est.sigma_m if np.isfinite(est.sigma_m) else None, est.yaw_sigma_deg,
+                                        loc.T_base_part)
         except RobotError as e:
             out.failure_reason = f"robot: {e}"
             inserted = False
@@ -405,7 +424,7 @@ def _lift(arm, height: float) -> np.ndarray:
 
 def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
                      rng_grasp, R_down, say, mesh=None, sigma_m: float | None = None,
-                     yaw_sigma_deg: float | None = None) -> bool:
+                     yaw_sigma_deg: float | None = None, T_base_part: np.ndarray | None = None) -> bool:
     from peghole.cell.insert_job import plan_for
     from peghole.control.skill import InsertionSkill
     from peghole.errors import InsertionRefused
@@ -424,9 +443,14 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     if T_turn is not None:  # the peg taken from the rack with the wrist turned by 180 deg
         T_flange_tip_nominal = T_flange_tip_nominal @ T_turn
     tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal)
+    # a round hole with something beside it: the hand turned about the axis to where it clears the part
+    from peghole.cell.insert_job import hand_x_for
+
+    hand_x = None if T_base_part is None else hand_x_for(plan, hole_cad, T_base_part)
+    R_hint = R_down if hand_x is None else _tool_for_hand(hand_x, estimate.axis, R_down, T_flange_tip_nominal)
     # the hole must be reachable before a peg is picked for it
-    T_above = _tool_pose_along(estimate.center, estimate.axis, mc.start_above_m, R_down)
-    T_at = _tool_pose_along(estimate.center, estimate.axis, -plan.target_m, R_down)
+    T_above = _tool_pose_along(estimate.center, estimate.axis, mc.start_above_m, R_hint)
+    T_at = _tool_pose_along(estimate.center, estimate.axis, -plan.target_m, R_hint)
     from peghole.robots import Q_HOME
 
     sol_above = ik_any(tip_model, T_above, [arm.q, Q_HOME])

@@ -177,12 +177,16 @@ class SimArm(_Timeline):
         return _Recorder(self.cell, record)
 
     def judge(self, res, rec, estimate: Hole, out, min_depth_m: float) -> bool:
-        """The truth on the insertion: depth (at least ``min_depth_m``), released, out of contact."""
-        from peghole.cell.insert_job import judge_insertion
+        """The truth on the insertion: depth (at least ``min_depth_m``), released, out of contact;
+        the hand's touch of the part."""
+        from peghole.cell.insert_job import hand_overlap_m3, judge_insertion
 
         inserted, _, failure, depth = judge_insertion(self.cell, res, min_depth_m)
         out.failure_reason, out.depth_mm = failure, depth * 1e3
         out.peak_true_force_n = float(rec.peak_true_force)
+        # the simulated hand collides only with the hole modules and the table: its touch of the part measured
+        out.hand_overlap_mm3 = 1e9 * hand_overlap_m3(self.part.mesh, self.T_base_part, rec.T_base_flange,
+                                                     self.cell.scene.finger_opening)
         if self.job.record:
             out.traces = rec.traces(res.log.arrays(), estimate)
         return inserted

@@ -138,7 +138,8 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
                 else 7850.0 * peg.cross_section_m2() * peg.length)
     com = T_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) + T_nominal[:3, 3]
     model = FR3Model(T_flange_tool=T_nominal, payload=Payload(peg_mass, com))
-    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m, job.start_yaw_deg)
+    q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m, job.start_yaw_deg,
+                                                      hand_x_for(plan, hole, T_base_part))
     cell.reset(q0)
 
     rec = _Recorder(cell, job.record, progress)
@@ -245,11 +246,14 @@ def judge_insertion(cell, res, min_depth_m: float) -> tuple[bool, bool, str | No
     return inserted, out_of_contact, failure, float(depth_true)
 
 
-def _ik_above(model, estimate, height: float, yaw_deg: float | None = None) -> np.ndarray:
+def _ik_above(model, estimate, height: float, yaw_deg: float | None = None,
+              hand_x: np.ndarray | None = None) -> np.ndarray:
     """A joint configuration with the (believed) tip ``height`` above the estimated hole along its
     axis, peg aligned (eq. 17 iterated offline from the home pose); with ``yaw_deg`` and a
     square/rect estimate, the last joint turned so that the peg's w side lies ``yaw_deg`` from the
-    nearest equivalent of the hole's x_axis (joint 7's axis is the peg's: the flange z)."""
+    nearest equivalent of the hole's x_axis (joint 7's axis is the peg's: the flange z); with
+    ``hand_x`` (base frame) and a round estimate, turned so the hand's x (its TCP frame's) lies
+    along it, either way round (the hand's turn that clears the part: ``hand_turn_deg``)."""
     from peghole.control.clik import AlignmentTask, PositionTask, PostureTask, solve_clik
     from peghole.control.search import yaw_match
     from peghole.robots import Q_HOME
@@ -264,7 +268,28 @@ def _ik_above(model, estimate, height: float, yaw_deg: float | None = None) -> n
         # joint 7 turns the tool about its z = n̂ (right hand): turn it by the match, less the wanted offset
         q = q.copy()
         q[6] += yaw_match(T[:3, 0], estimate.x_axis, T[:3, 2], estimate.symmetry) - np.radians(yaw_deg)
+    elif hand_x is not None and not estimate.symmetry:
+        from peghole.robots.fr3 import T_FLANGE_HAND_TCP
+
+        T = model.fk(q, "tool")
+        x_hand = (model.fk(q, "flange") @ T_FLANGE_HAND_TCP)[:3, 0]
+        q = q.copy()
+        q[6] += yaw_match(x_hand, np.asarray(hand_x, float), T[:3, 2], 2)
     return q
+
+
+def hand_x_for(plan, hole, T_base_part: np.ndarray) -> np.ndarray | None:
+    """The hand's x (base frame) at the turn about the hole axis that clears the part
+    (``control.insert_plan.hand_turn_deg`` of the plan's free turns, in the CAD hole frame, the
+    part at ``T_base_part``); None for a hole with a yaw of its own (its peg's turn is the hole's)
+    or where any turn clears."""
+    from peghole.control.insert_plan import hand_turn_deg
+
+    turn = hand_turn_deg(plan.free_yaws_deg)
+    if turn is None or hole.symmetry:
+        return None
+    t = np.radians(turn)
+    return spatial.rotate(T_base_part @ hole.frame(), np.array([np.cos(t), np.sin(t), 0.0]))
 
 
 class _Recorder:

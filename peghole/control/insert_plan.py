@@ -250,6 +250,30 @@ def hand_collisions(mesh, hole: Hole, target_m: float, stickout_m: float, openin
     return out
 
 
+def hand_turn_deg(free_yaws_deg) -> float | None:
+    """The turn of the hand about the hole axis (deg, in the hole frame, mod 180: the hand is
+    symmetric under a half turn) to insert at: the middle of the longest run of free turns
+    (``check_hand_clearance``'s, every 15 deg), so the hand keeps the most room on either side;
+    None when the hand was not checked or every turn is free (any turn will do)."""
+    if free_yaws_deg is None:
+        return None
+    free = sorted({float(y) % 180.0 for y in free_yaws_deg})
+    step = 15.0
+    if len(free) * step >= 180.0:
+        return None
+    runs, start, prev = [], free[0], free[0]  # runs of consecutive free turns, the circle closed at 180
+    for y in free[1:]:
+        if y - prev > step + 1e-9:
+            runs.append((start, prev))
+            start = y
+        prev = y
+    runs.append((start, prev))
+    if len(runs) > 1 and runs[0][0] < 1e-9 and runs[-1][1] > 180.0 - step - 1e-9:  # wraps through 0
+        runs = [(runs[-1][0], runs[0][1] + 180.0)] + runs[1:-1]
+    a, b = max(runs, key=lambda r: r[1] - r[0])
+    return (0.5 * (a + b)) % 180.0
+
+
 def check_hand_clearance(mesh, hole: Hole, plan: InsertionPlan, stickout_m: float, peg_diameter_m: float,
                          gripper: GripperSpec = FRANKA_HAND) -> list[float]:
     """The yaws (deg, about the hole axis) at which the hand clears the part all the way in;
