@@ -92,7 +92,8 @@ def localize_trial(family: str, seed: int, settings: str) -> dict:
             "distance_m": r["config"]["scan"]["distance_m"], "wall_s": time.perf_counter() - t0}
 
 
-def insert_trials(family: str, seed: int, max_holes: int, baseline: bool, part_yaw_deg: float = 0.0) -> list[dict]:
+def insert_trials(family: str, seed: int, max_holes: int, baseline: bool, part_yaw_deg: float = 0.0,
+                  hand_turn: bool = True) -> list[dict]:
     from peghole.cell.insert_job import plan_for
     from peghole.control.skill_config import SkillConfig
     from peghole.sim.workcell import WorkcellConfig
@@ -105,7 +106,7 @@ def insert_trials(family: str, seed: int, max_holes: int, baseline: bool, part_y
     for hole in sorted(wp.holes, key=lambda h: (h.key is None, h.shape == "round"))[:max_holes]:  # keyed, shaped first
         clearance = round(float(rng.uniform(0.0001, 0.0005)), 5)
         base = dict(workpiece=f"zoo:{name}:{seed}", hole=hole.name, position_error_m=0.001, axis_error_deg=0.5,
-                    seed=seed, start="above", record=False)
+                    seed=seed, start="above", record=False, hand_turn=hand_turn)
         wc = {"clearance_m": clearance, "grasp": {"offset_m": 0.0005, "tilt_deg": 0.5}, "part_yaw_deg": part_yaw_deg}
         rec = {"family": family, "seed": seed, "hole": hole.name, "shape": "keyed" if hole.key else hole.shape,
                "diameter_mm": hole.diameter * 1e3,
@@ -156,6 +157,7 @@ def main() -> int:
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--skip", default="", help="stages to skip: localize, insert")
     ap.add_argument("--part-yaw-deg", type=float, default=0.0, help="insert: the part turned this much on the table")
+    ap.add_argument("--no-hand-turn", action="store_true", help="insert: the wrist as the IK leaves it (hand_turn off)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     fams = [f for f in a.families.split(",") if f]
@@ -172,7 +174,7 @@ def main() -> int:
                           f"{'GROSS ' + t.get('error', '') if t['gross'] else 'ok'} "
                           f"{[round(h['error_mm'], 2) for h in t['holes']]} {t['wall_s']:.1f} s", flush=True)
             if "insert" not in a.skip:
-                for r in insert_trials(fam, s, a.max_holes, not a.no_baseline, a.part_yaw_deg):
+                for r in insert_trials(fam, s, a.max_holes, not a.no_baseline, a.part_yaw_deg, not a.no_hand_turn):
                     ins.append(r)
                     print(f"insert {fam}:{s} {r['hole']} {r['shape']} d{r['diameter_mm']:.1f} "
                           f"{'through' if r['through'] else 'blind'} "

@@ -265,7 +265,6 @@ def test_the_hand_is_turned_clear_of_a_wall_beside_the_hole():
     """zoo:bracket:0 turned 90 deg on the table: the wall 12-40 mm beside its holes stands where the
     hand's wrist yaw from the IK puts the fingers (the simulated hand passes through the part: 2552
     mm³ of it inside the hand's boxes, 'inserted'); turned to the free run's middle, none."""
-    import peghole.cell.insert_job as ij
     from peghole.cell.registry import load
 
     cell = load("insert")
@@ -274,10 +273,5 @@ def test_the_hand_is_turned_clear_of_a_wall_beside_the_hole():
                                       "workcell": {"clearance_m": 0.0003, "part_yaw_deg": 90.0}})
     r = cell.run(job, 0)
     assert r.success and r.hand_overlap_mm3 == 0.0
-    keep = ij.hand_x_for
-    try:
-        ij.hand_x_for = lambda *a, **k: None  # the wrist as the IK leaves it
-        blind = cell.run(job, 0)
-    finally:
-        ij.hand_x_for = keep
+    blind = cell.run(job.model_copy(update={"hand_turn": False}), 0)  # the wrist as the IK leaves it
     assert blind.hand_overlap_mm3 > 1000.0

@@ -55,6 +55,9 @@ class InsertJob(BaseModel):
     start_yaw_deg: float | None = Field(None, ge=-180.0, le=180.0, description="for start='above' and a square/rect "
                                         "hole: the peg starts turned this far about the axis from the hole's "
                                         "believed yaw (the skill turns it back); None: as the IK leaves it")
+    hand_turn: bool = Field(True, description="for start='above' and a round hole where the hand check finds some "
+                            "turns about the axis blocked by the part: the hand starts at the middle of the longest "
+                            "free run (control.insert_plan.hand_turn_deg); false: the wrist as the IK leaves it")
     record: bool = Field(True, description="keep the per-period traces (plots); off for benchmarks")
 
 
@@ -139,7 +142,7 @@ def run_insert(job: InsertJob, progress=None) -> InsertResult:
     com = T_nominal[:3, :3] @ np.array([0.0, 0.0, -0.5 * cell.scene.peg.length]) + T_nominal[:3, 3]
     model = FR3Model(T_flange_tool=T_nominal, payload=Payload(peg_mass, com))
     q0 = Q_HOME if job.start == "home" else _ik_above(model, estimate, job.start_above_m, job.start_yaw_deg,
-                                                      hand_x_for(plan, hole, T_base_part))
+                                                      hand_x_for(plan, hole, T_base_part) if job.hand_turn else None)
     cell.reset(q0)
 
     rec = _Recorder(cell, job.record, progress)
