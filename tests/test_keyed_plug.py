@@ -108,3 +108,14 @@ def test_distractors_become_static_obstacles_in_the_workcell():
     assert g.contype[0] == WORK_BIT and g.conaffinity[0] == ROBOT_BIT
     mujoco.mj_forward(cell.model, cell.data)
     assert np.allclose(cell.data.geom_xpos[g.id], [0.56, 0.0, 0.015], atol=1e-3)  # the hull's centre
+
+
+def test_plug_as_rib_stays_sharp_whatever_the_workcell_section_sets():
+    """The arm cell's keyed pegs have a chamfered rib (workcell.key_chamfer_m 0.5 mm); plug A's is
+    sharp as measured, also when a job's workcell section sets other fields, unless it says so."""
+    from peghole.cell.plug_job import PlugJob
+
+    assert PlugJob().workcell.key_chamfer_m == 0.0
+    assert PlugJob.model_validate({"workcell": {"clearance_m": 0.0003}}).workcell.key_chamfer_m == 0.0
+    assert PlugJob.model_validate({"workcell": {"key_chamfer_m": 0.0005}}).workcell.key_chamfer_m == 0.0005
+    assert PlugJob.model_validate(PlugJob().model_dump()).workcell.key_chamfer_m == 0.0

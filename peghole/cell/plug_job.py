@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Callable, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from peghole import spatial
 from peghole.config import PoseError
@@ -67,6 +67,13 @@ class PlugJob(BaseModel):
     distractors_in_workcell: bool = Field(True, description="the scene's distractors in MuJoCo too (convex hulls)")
     key_error_deg: float = Field(0.0, ge=-180.0, le=180.0, description="added to the perceived key angle "
                                  "(about the bore axis) before the skill gets it: a deliberately wrong key (tests)")
+
+    @field_validator("workcell")
+    @classmethod
+    def _sharp_rib(cls, wc: WorkcellConfig) -> WorkcellConfig:
+        """Plug A's rib is sharp (as cad/plugs.py draws it and as the cell was measured) unless the
+        job says otherwise: a ``workcell`` section that leaves ``key_chamfer_m`` out keeps 0."""
+        return wc if "key_chamfer_m" in wc.model_fields_set else wc.model_copy(update={"key_chamfer_m": 0.0})
 
 
 def believed_camera(job: PlugJob, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
