@@ -124,6 +124,7 @@ def test_a_keyed_bore_states_no_yaw_sigma_of_its_own():
     assert cad_yaw_sigma(keyed, cfg) is None and cad_yaw_sigma(plain, cfg) is None and cad_yaw_sigma(square, cfg) == 2.0
 
 
+@pytest.mark.slow
 def test_a_key_far_round_the_wrist_is_taken_turned_in_the_hand_and_goes_in():
     """zoo:insert:217's key points at -126 deg: held as grasped, joint 7 would go past 120 deg and
     press against its limit (5 of 18 inserted, 'excessive_moment' at ~3.6 N of contact force);

@@ -84,6 +84,7 @@ def test_a_thin_plate_keeps_its_top_above_the_table_removal():
     assert pp.table_threshold_m + pp.table_noise_per_m2 * 0.25 == pytest.approx(4 / 3 * 0.015 * 0.25 / 2**0.5)
 
 
+@pytest.mark.slow
 def test_thin_plates_localize_on_averaged_frames():
     """Both 3.6 mm plates of the zoo's first ten (seeds 5 and 8: "only 0 of 8 views show the part"
     before) and the 6.3 mm one (seed 6, which a 3-sigma threshold lost), perception alone, every
