@@ -137,22 +137,36 @@ def key_slot(mesh: trimesh.Trimesh, faces: np.ndarray, T_part_cyl: np.ndarray, c
     side = np.unique(np.where(in_wall[pairs[axial, 0]], pairs[axial, 1], pairs[axial, 0]))  # the slot's walls
     T_cyl_part = spatial.invert(T_part_cyl)
     q = spatial.apply(T_cyl_part, mesh.vertices[np.unique(edges[axial])])[:, :2] - centre_2d
-    x = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x = x.mean(axis=0)
+    n_side = spatial.rotate(T_cyl_part, mesh.face_normals[side])[:, :2]
+    w = spatial.apply(T_cyl_part, mesh.vertices[np.unique(mesh.faces[side])])[:, :2] - centre_2d
+    slot = slot_geometry(q, n_side, w, r, 1e-4)
+    if slot is None:
+        return None
+    x, width, depth = slot
+    return spatial.rotate(T_part_cyl, np.array([x[0], x[1], 0.0])), (width, depth)
+
+
+def slot_geometry(radial: np.ndarray, normals: np.ndarray, wall: np.ndarray, r: float,
+                  min_depth: float) -> tuple[np.ndarray, float, float] | None:
+    """Step 6's geometry in the plane across a bore's axis (2D, the bore's centre at the origin;
+    the mesh's and the B-rep's, cad/step.py): ``radial`` (n, 2) points on the slot's side edges,
+    ``normals`` (m, 2) its walls' normals, ``wall`` (k, 2) the walls' vertices. (the key's
+    direction (2,), width, depth beyond ``r``), or None when they make no slot: a wall on each
+    side of the direction, both facing across it, narrower than the bore, reaching more than
+    ``min_depth`` and at most a radius beyond it."""
+    x = (radial / np.linalg.norm(radial, axis=1, keepdims=True)).mean(axis=0)
     if np.linalg.norm(x) < 0.5:  # the sides do not bound one gap
         return None
     x /= np.linalg.norm(x)
-    y = np.array([-x[1], x[0]])
-    across = q @ y
-    n_side = spatial.rotate(T_cyl_part, mesh.face_normals[side])
-    if not ((across > 0).any() and (across < 0).any()) or np.abs(n_side[:, :2] @ y).min() < AXIAL_COS:
+    y = np.array([-x[1], x[0]])  # axis × x
+    across = radial @ y
+    if not ((across > 0).any() and (across < 0).any()) or np.abs(normals @ y).min() < AXIAL_COS:
         return None  # a wall on each side, both facing across the slot
     width = float(np.abs(across).mean() * 2.0)
-    w = spatial.apply(T_cyl_part, mesh.vertices[np.unique(mesh.faces[side])])[:, :2] - centre_2d
-    depth = float((w @ x).max() - r)
-    if not (0.0 < width < 2.0 * r and 1e-4 < depth <= r):
+    depth = float((wall @ x).max() - r)
+    if not (0.0 < width < 2.0 * r and min_depth < depth <= r):
         return None
-    return spatial.rotate(T_part_cyl, np.array([x[0], x[1], 0.0])), (width, depth)
+    return x, width, depth
 
 
 def detect_holes(mesh: trimesh.Trimesh, approach=(0.0, 0.0, 1.0), min_diameter: float = 0.002,

@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from peghole.cad.detect import slot_geometry
 from peghole.cad.workpiece import Hole, Workpiece
 from peghole.errors import WorkpieceError
 
@@ -660,8 +661,9 @@ def _holes_of_solid(solid, approach: np.ndarray, dist_tol: float, fit_tol: float
 
 
 def _key_slot(edge_faces: list, mem: set, index: dict, p0: np.ndarray, axis: np.ndarray, r: float):
-    """A bore cut open by a key slot (cad/detect.py's step 6 on the B-rep): the group's boundary
-    edges that run along the axis are the slot's sides, the planes beyond them its walls.
+    """A bore cut open by a key slot (cad/detect.py's step 6 on the B-rep, its geometry
+    ``detect.slot_geometry``): the group's boundary edges that run along the axis are the slot's
+    sides, the planes beyond them its walls.
     (direction (3,), (width, depth beyond the radius) in kernel units, the side edges) or None."""
     from OCP.BRep import BRep_Tool
     from OCP.TopAbs import TopAbs_VERTEX
@@ -682,24 +684,21 @@ def _key_slot(edge_faces: list, mem: set, index: dict, p0: np.ndarray, axis: np.
                 sides.append((u - (u @ axis) * axis, _normal_beyond(edge, f), f, edge))
     if len(sides) < 2 or any(n is None for _, n, _, _ in sides):
         return None
-    x = sum(u / np.linalg.norm(u) for u, *_ in sides)
-    if np.linalg.norm(x) < 0.5 * len(sides):
-        return None
-    x /= np.linalg.norm(x)
-    y = np.cross(axis, x)
-    across = np.array([u @ y for u, *_ in sides])
-    if not ((across > 0).any() and (across < 0).any()) or min(abs(n @ y) for _, n, _, _ in sides) < AXIAL_COS:
-        return None  # a wall on each side, both facing across the slot
-    reach = []
+    e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    E = np.stack([e1, np.cross(axis, e1)])  # the plane across the axis: rows e1, e2 = axis × e1
+    wall = []
     for _, _, f, _ in sides:
         ex = TopExp_Explorer(f, TopAbs_VERTEX)
         while ex.More():
-            reach.append(float((_vec(BRep_Tool.Pnt_s(TopoDS.Vertex(ex.Current()))) - p0) @ x))
+            wall.append(_vec(BRep_Tool.Pnt_s(TopoDS.Vertex(ex.Current()))) - p0)
             ex.Next()
-    width, depth = float(2.0 * np.abs(across).mean()), max(reach) - r
-    if not (0.0 < width < 2.0 * r and 1e-4 * r < depth <= r):
+    slot = slot_geometry(np.array([u for u, *_ in sides]) @ E.T, np.array([n for _, n, _, _ in sides]) @ E.T,
+                         np.array(wall) @ E.T, r, 1e-4 * r)
+    if slot is None:
         return None
-    return x, (width, depth), [e for *_, e in sides]
+    x, width, depth = slot
+    return x @ E, (width, depth), [e for *_, e in sides]
 
 
 # ---------------------------------------------------------------------------- tessellation

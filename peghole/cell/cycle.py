@@ -113,7 +113,8 @@ class CycleResult:
                        "search_s": num(h.search_s), "depth_mm": num(h.depth_mm),
                        "peak_force_n": num(h.peak_force_n), "peak_true_force_n": num(h.peak_true_force_n),
                        "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
-                       "hand_overlap_mm3": num(h.hand_overlap_mm3), "failure_reason": h.failure_reason, "center_m": h.center_m, "axis": h.axis}
+                       "hand_overlap_mm3": num(h.hand_overlap_mm3), "failure_reason": h.failure_reason,
+                       "center_m": h.center_m, "axis": h.axis}
                       for h in self.holes],
             "timings_s": {"robot": {k: round(v, 3) for k, v in self.robot_s.items()},
                           "robot_total": round(self.robot_total_s, 3),
@@ -425,7 +426,7 @@ def _lift(arm, height: float) -> np.ndarray:
 def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Hole, out: HoleOutcome,
                      rng_grasp, R_down, say, mesh=None, sigma_m: float | None = None,
                      yaw_sigma_deg: float | None = None, T_base_part: np.ndarray | None = None) -> bool:
-    from peghole.cell.insert_job import plan_for
+    from peghole.cell.insert_job import hand_x_for, keyed_grasp_turn, plan_for
     from peghole.control.skill import InsertionSkill
     from peghole.errors import InsertionRefused
     from peghole.robots import FR3Model, Payload
@@ -437,15 +438,11 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
         out.failure_reason = f"refused: {e}"
         return False
     T_flange_tip_nominal = job.workcell.grasp.nominal_T_flange_tip()
-    from peghole.cell.insert_job import keyed_grasp_turn
-
     T_turn = keyed_grasp_turn(T_flange_tip_nominal, estimate, mc.start_above_m)  # a key far round the wrist:
     if T_turn is not None:  # the peg taken from the rack with the wrist turned by 180 deg
         T_flange_tip_nominal = T_flange_tip_nominal @ T_turn
     tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal)
     # a round hole with something beside it: the hand turned about the axis to where it clears the part
-    from peghole.cell.insert_job import hand_x_for
-
     hand_x = None if T_base_part is None else hand_x_for(plan, hole_cad, T_base_part)
     R_hint = R_down if hand_x is None else _tool_for_hand(hand_x, estimate.axis, R_down, T_flange_tip_nominal)
     # the hole must be reachable before a peg is picked for it

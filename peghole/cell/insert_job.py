@@ -183,21 +183,11 @@ def hand_overlap_m3(mesh, T_base_part: np.ndarray, T_base_flange: list[np.ndarra
     axis) at any of the flange poses: 0 = the hand never touched the part."""
     if not T_base_flange:
         return 0.0
-    import manifold3d
-
-    from peghole.control.insert_plan import hand_boxes
+    from peghole.control.insert_plan import hand_inside_m3, part_solid
     from peghole.robots.fr3 import T_FLANGE_HAND_TCP
 
-    solid = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
-                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
-    T_part_base = spatial.invert(T_base_part)
-    worst = 0.0
-    for T in T_base_flange:
-        T_part_tcp = T_part_base @ T @ T_FLANGE_HAND_TCP
-        vol = sum(float((solid ^ manifold3d.Manifold.cube(tuple(2 * h), True).transform(
-            (T_part_tcp @ spatial.transform_from(p=c))[:3, :4])).volume()) for h, c in hand_boxes(opening_m))
-        worst = max(worst, vol)
-    return worst
+    solid, T_part_base = part_solid(mesh), spatial.invert(T_base_part)
+    return max(hand_inside_m3(solid, T_part_base @ T @ T_FLANGE_HAND_TCP, opening_m) for T in T_base_flange)
 
 
 KEYED_WRIST_DEG = 120.0  # a keyed peg is taken turned by 180 deg when its key would need joint 7 beyond this
@@ -212,7 +202,7 @@ def keyed_grasp_turn(T_flange_tip: np.ndarray, estimate, start_above_m: float) -
     from peghole.control.search import yaw_match
     from peghole.robots import FR3Model
 
-    if getattr(estimate, "key", None) is None:
+    if estimate.key is None:
         return None
     probe = FR3Model(T_flange_tool=T_flange_tip)
     q = _ik_above(probe, estimate, start_above_m)

@@ -59,7 +59,7 @@ class PlugJob(BaseModel):
                                          description="for calibration='error': believed vs true camera pose")
     min_depth_m: float = Field(0.007, gt=0.0, description="true depth that counts as inserted, m")
     insert: bool = Field(True, description="run the insertion (False: perception only)")
-    workcell: WorkcellConfig = Field(default_factory=lambda: WorkcellConfig(key_chamfer_m=0.0))  # plug A's sharp rib
+    workcell: WorkcellConfig = Field(default_factory=WorkcellConfig, validate_default=True)  # plug A's sharp rib
     skill: SkillConfig = Field(default_factory=SkillConfig)
     start_above_m: float = Field(0.06, gt=0.005, description="the insertion starts this far above the bore, m")
     start_yaw_deg: float = Field(30.0, ge=0.0, le=90.0, description="the wrist starts this far from the "

@@ -224,12 +224,9 @@ def hand_collisions(mesh, hole: Hole, target_m: float, stickout_m: float, openin
     the hand fully inserted (the tip ``target_m`` in) and every position on the way down the
     axis (``APPROACH_SWEEP_M``): each box is extended back along the axis by the sweep. The hand
     is symmetric under a half turn, so yaws in [0, 180) cover every grasp. 0 = no contact."""
-    import manifold3d
-
     from peghole import spatial
 
-    solid = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
-                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
+    solid = part_solid(mesh)
     T_part_hole = hole.frame()
     # TCP frame: z along -axis (into the hole), at the tip less the stick-out
     flip = spatial.transform_from(spatial.rotvec_to_matrix([np.pi, 0.0, 0.0]))
@@ -237,17 +234,35 @@ def hand_collisions(mesh, hole: Hole, target_m: float, stickout_m: float, openin
     for yaw in yaws_deg:
         T_hole_tcp = (spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.radians(yaw)]),
                                              [0.0, 0.0, stickout_m - target_m]) @ flip)
-        T_part_tcp = T_part_hole @ T_hole_tcp
-        vol = 0.0
-        for half, centre in hand_boxes(opening_m):
-            h = half.copy()
-            h[2] += 0.5 * APPROACH_SWEEP_M
-            c = centre - np.array([0.0, 0.0, 0.5 * APPROACH_SWEEP_M])
-            T = T_part_tcp @ spatial.transform_from(p=c)
-            box = manifold3d.Manifold.cube(tuple(2 * h), True).transform(T[:3, :4])
-            vol += float((solid ^ box).volume())
-        out[float(yaw)] = vol
+        out[float(yaw)] = hand_inside_m3(solid, T_part_hole @ T_hole_tcp, opening_m, APPROACH_SWEEP_M)
     return out
+
+
+def part_solid(mesh):
+    """The part's mesh (part frame) as a manifold3d solid, for ``hand_inside_m3``."""
+    import manifold3d
+
+    return manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                                               tri_verts=np.asarray(mesh.faces, np.uint32)))
+
+
+def hand_inside_m3(solid, T_part_tcp: np.ndarray, opening_m: float, sweep_m: float = 0.0) -> float:
+    """Volume (m³) of the part ``solid`` (``part_solid``) inside the hand's boxes (``hand_boxes``)
+    with the TCP at ``T_part_tcp``, each box extended back along the TCP's z by ``sweep_m`` (the
+    way down the axis)."""
+    import manifold3d
+
+    from peghole import spatial
+
+    vol = 0.0
+    for half, centre in hand_boxes(opening_m):
+        h = half.copy()
+        h[2] += 0.5 * sweep_m
+        c = centre - np.array([0.0, 0.0, 0.5 * sweep_m])
+        T = T_part_tcp @ spatial.transform_from(p=c)
+        box = manifold3d.Manifold.cube(tuple(2 * h), True).transform(T[:3, :4])
+        vol += float((solid ^ box).volume())
+    return vol
 
 
 def hand_turn_deg(free_yaws_deg) -> float | None:
