@@ -420,3 +420,59 @@ def test_panel_on_a_table_found_at_its_pose_thinned_icp_as_with_every_point():
     assert thin.found and full.found and dt < 1e-4 and dr < 0.1, (dt, dr)
     assert min(thin.runner_up["score_margin"], full.runner_up["score_margin"]) > 0.2
     assert abs(thin.support - full.support) < 0.01 and abs(thin.overlap - full.overlap) < 0.01
+
+
+def test_point_to_plane_information_is_the_residuals_jacobian_and_open3d_order():
+    """J = [q × n, n] is the derivative of r = n·(exp(ω) q + t − q) (central differences); summed
+    over the three axis normals it is Open3D's point-to-point information (the same order:
+    rotation, translation); on one plane it holds nothing along the plane nor about its normal."""
+    from peghole.perception.reconstruct import information_from_correspondences, information_point_to_plane
+
+    rng = np.random.default_rng(3)
+    q, n = rng.normal(size=(1, 3)), rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    J = information_point_to_plane(q, n[None], np.array([[0, 0]]))
+    h, num = 1e-6, np.zeros(6)
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        r = [n @ (spatial.apply(spatial.transform_from_rotvec(s * d[:3], s * d[3:]), q)[0] - q[0]) for s in (1, -1)]
+        num[k] = (r[0] - r[1]) / (2 * h)
+    assert np.allclose(J, np.outer(num, num), atol=1e-8)
+    P = rng.normal(size=(50, 3))
+    corr = np.column_stack([np.arange(50), np.arange(50)])
+    axes = sum(information_point_to_plane(P, np.tile(e, (50, 1)), corr) for e in np.eye(3))
+    assert np.allclose(axes, information_from_correspondences(P, corr), atol=1e-9)
+    flat = np.column_stack([rng.uniform(-1, 1, (200, 2)), np.zeros(200)])
+    I = information_point_to_plane(flat, np.tile([0.0, 0.0, 1.0], (200, 1)), np.column_stack([np.arange(200)] * 2))
+    null = np.eye(6)[[2, 3, 4]]  # turn about z, translation along x and y
+    assert np.abs(null @ I @ null.T).max() < 1e-12 and np.linalg.matrix_rank(I) == 3
+
+
+def test_measured_weights_keep_a_slide_along_a_plane_out_of_the_poses():
+    """Two views of a plate 0.5 m away whose pair result slid 6 mm along it (what noisy far points
+    do to ICP on a plane): with the measured (point-to-plane) weights the refined poses keep the
+    input's in-plane position (the pair says nothing there); Open3D's point-to-point information,
+    isotropic in translation, takes most of the slide into the poses."""
+    import open3d as o3d
+
+    from peghole.config import ReconstructConfig
+    from peghole.perception.reconstruct import optimise_graph, prepare_view, register_pair
+
+    g = np.linspace(-0.2, 0.2, 80)
+    X, Y = np.meshgrid(g, g)
+    plate = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, 0.5)])  # camera frame, facing the camera
+    T_in = [np.eye(4), spatial.transform_from(p=[0.02, 0.0, 0.0])]
+    clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(spatial.apply(spatial.invert(T), plate)))
+              for T in T_in]
+    cfg = ReconstructConfig(voxel_m=0.01, icp_max_corr_m=(0.02,), robot_sigma_m=0.005, robot_sigma_deg=1.0,
+                            edge_weight="measured")
+    views = [prepare_view(c, cfg) for c in clouds]
+    pair = register_pair(0, 1, views, T_in, cfg)
+    pair.T = pair.T @ spatial.transform_from(p=[0.006, 0.0, 0.0])  # slid along the plate
+    moved = {}
+    for weight in ("measured", "constant"):
+        T_out, _, _ = optimise_graph([pair], T_in, cfg.model_copy(update={"edge_weight": weight, "icp_noise_m": 0.01}))
+        moved[weight] = abs((spatial.invert(T_out[0]) @ T_out[1])[0, 3] - 0.02)
+    assert moved["measured"] < 0.3e-3, moved  # measured 0 mm
+    assert moved["constant"] > 2e-3, moved  # measured ~6 mm

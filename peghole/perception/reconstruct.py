@@ -5,9 +5,10 @@ point-to-plane ICP (``registration.icp_point_to_plane_o3d``, eq. 3-5) runs on th
 views, started from the robot's camera poses (odometry edges i -> i+1 and loop closures i -> i+k), the pairs in parallel threads (Open3D's
 ICP releases the GIL). A pose graph is optimised with a line process (Open3D's implementation
 of Choi et al., the seed's ref. [27]); each edge is weighted by its pair's own ICP information
-matrix and measured residual (``edge_weight="measured"``: Σ JᵀJ over the correspondences over
-the inlier RMS², so a pair that slides along a plane is weak only along the plane), or by one
-constant noise for every pair (``"constant"``, ``icp_noise_m``). The optimised graph is tied to
+matrix and measured residual (``edge_weight="measured"``: Σ JᵀJ of the point-to-plane residuals
+over the correspondences over their RMS², so a pair that slides along a plane is weak only along
+the plane), or by Open3D's point-to-point information over one constant noise for every pair
+(``"constant"``, ``icp_noise_m``: isotropic in translation whatever the surface). The optimised graph is tied to
 *all* n robot poses (not only view 0), and the views merged (eq. 7) on a voxel grid with a point
 cap, so the merged cloud's memory is bounded whatever the views hold.
 """
@@ -37,6 +38,8 @@ class PairResult:
     rmse: float  # RMS of the point-to-plane residuals at the correspondences (m)
     correspondences: int
     information: np.ndarray  # (6, 6) Σ JᵀJ over the correspondences (Open3D's convention: unit noise)
+    # (6, 6) Σ JᵀJ of the point-to-plane residuals at the correspondences (unit noise; the same order)
+    information_plane: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
 
 
 @dataclass
@@ -66,15 +69,27 @@ def information_from_correspondences(target_points: np.ndarray, correspondences:
     return np.einsum("nki,nkj->ij", J, J)
 
 
+def information_point_to_plane(target_points: np.ndarray, target_normals: np.ndarray,
+                               correspondences: np.ndarray) -> np.ndarray:
+    """(6, 6) Σ JᵀJ of the point-to-plane residuals r = n·(ω × q + t) at the corresponding target
+    points q (normals n), in Open3D's order (rotation ω, translation t): J = [q × n, n] (eq. 3
+    linearised about the ICP result). Points on one plane leave the in-plane translations and the turn about the
+    normal with no information, as they leave ICP with nothing to hold them."""
+    k = np.asarray(correspondences)[:, 1]
+    q, n = np.asarray(target_points)[k], np.asarray(target_normals)[k]
+    J = np.hstack([np.cross(q, n), n])
+    return J.T @ J
+
+
 def edge_information(pair: PairResult, cfg: ReconstructConfig) -> np.ndarray:
-    """The pose-graph information of a pair (module docstring): its Σ JᵀJ over the measured
-    residual variance (``measured``, the RMS floored at ``icp_rmse_floor_m`` and inflated by
-    ``icp_correlation``: neighbouring correspondences share their error), or over one constant
-    noise (``constant``)."""
+    """The pose-graph information of a pair (module docstring): its point-to-plane Σ JᵀJ over the
+    measured residual variance (``measured``, the RMS floored at ``icp_rmse_floor_m`` and inflated
+    by ``icp_correlation``: neighbouring correspondences share their error), or Open3D's
+    point-to-point Σ JᵀJ over one constant noise (``constant``)."""
     if cfg.edge_weight == "constant":
         return pair.information / cfg.icp_noise_m**2
     sigma = max(pair.rmse, cfg.icp_rmse_floor_m)
-    return pair.information / (sigma**2 * cfg.icp_correlation)
+    return pair.information_plane / (sigma**2 * cfg.icp_correlation)
 
 
 def fit_poses_rigidly(T_src: list[np.ndarray], T_dst: list[np.ndarray], depth: float = 0.5) -> np.ndarray:
@@ -141,11 +156,12 @@ def register_pair(i: int, j: int, views: list, T_base_cam_robot: list[np.ndarray
         return PairResult(j, i, T, float(res.fitness), float("inf"), len(corr), np.zeros((6, 6)))
     tgt = views[i][-1]
     info = information_from_correspondences(np.asarray(tgt.points), corr)
+    info_plane = information_point_to_plane(np.asarray(tgt.points), np.asarray(tgt.normals), corr)
     # The measured residual: point-to-plane distances at the correspondences (the point-to-point
     # inlier RMS is dominated by the voxel spacing, not by the fit).
     p_src = spatial.apply(T, np.asarray(views[j][-1].points)[corr[:, 0]])
     r = np.sum((p_src - np.asarray(tgt.points)[corr[:, 1]]) * np.asarray(tgt.normals)[corr[:, 1]], axis=1)
-    return PairResult(j, i, T, float(res.fitness), float(np.sqrt(np.mean(r**2))), len(corr), info)
+    return PairResult(j, i, T, float(res.fitness), float(np.sqrt(np.mean(r**2))), len(corr), info, info_plane)
 
 
 def register_odometry(views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> list[PairResult]:
