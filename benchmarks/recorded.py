@@ -100,7 +100,10 @@ def bench_sequence(args) -> dict:
             return {"scene": args.scene, "run": run}
         rep = json.loads((tmp / "r.json").read_text())
         T_out = [np.asarray(T) for T in rep["T_base_cam_refined"]]
-    e_in, e_out, e_al = pose_errors(T_in, T_true), pose_errors(T_out, T_true), pose_errors(T_out, T_true, align=True)
+    # the gauge fitted at the scene's distance: the views' median depth (room ~2.5 m, workcell ~0.5 m)
+    depth = float(np.median(np.concatenate([np.asarray(c)[:, 2] for c in clouds])))
+    e_in, e_out = pose_errors(T_in, T_true), pose_errors(T_out, T_true)
+    e_al = pose_errors(T_out, T_true, align=True, depth_m=depth)
 
     def stats(e):
         return {"max_mm": float(e[0].max() * 1e3), "mean_mm": float(e[0].mean() * 1e3), "max_deg": float(e[1].max()),
@@ -112,7 +115,9 @@ def bench_sequence(args) -> dict:
             "timings_s": rep["timings_s"], "peak_rss_mb": run["peak_rss_mb"], "merged_points": rep["merged_points"],
             "input_error": stats(e_in), "refined_error": stats(e_out), "refined_error_gauge_aligned": stats(e_al),
             "registered_depth_quantile": rep["registered_depth_quantile"], "odometry_input_move": odometry_moves(rep),
-            "config": cfg["reconstruct"]}
+            "gauge_depth_m": depth, "config": cfg["reconstruct"],
+            "T_true": [T.tolist() for T in T_true], "T_input": [T.tolist() for T in T_in],
+            "T_refined": [T.tolist() for T in T_out]}
 
 
 def odometry_moves(rep: dict) -> dict:
@@ -238,6 +243,7 @@ def main() -> None:
                   f"{r['edge_weight']} weights: "
                   f"alignment {r['alignment_s']:.1f} s (command {r['command_wall_s']:.1f} s wall, {r['command_cpu_s']:.1f} s CPU, "
                   f"peak {r['peak_rss_mb']:.0f} MB)")
+            print(f"  (gauge fitted {r['gauge_depth_m']:.2f} m in front of the cameras: the views' median depth)")
             for k in ("input_error", "refined_error", "refined_error_gauge_aligned"):
                 e = r[k]
                 print(f"  {k:28s} max {e['max_mm']:6.2f} mm {e['max_deg']:6.3f} deg   mean {e['mean_mm']:6.2f} mm "

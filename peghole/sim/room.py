@@ -98,13 +98,16 @@ def simulate_recording(n_views: int = 20, rng: np.random.Generator | None = None
     return RecordedViews(clouds, T_true, T_in, K)
 
 
-def pose_errors(T_est: list[np.ndarray], T_true: list[np.ndarray], align: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def pose_errors(T_est: list[np.ndarray], T_true: list[np.ndarray], align: bool = False,
+                depth_m: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Per view (translation error m, rotation error deg); ``align``: after the best rigid map of
-    the estimated trajectory onto the true one (the gauge that no scan can tell)."""
+    the estimated trajectory onto the true one (the gauge that no scan can tell), fitted on
+    points ``depth_m`` in front of every camera: the scene's distance (a fit at 2 m in front of a
+    camera 0.5 m from its scene weighs turns by a lever the scene does not have)."""
     if align:
         from peghole.perception.reconstruct import fit_poses_rigidly
 
-        G = fit_poses_rigidly(T_est, T_true, depth=2.0)
+        G = fit_poses_rigidly(T_est, T_true, depth=depth_m)
         T_est = [G @ T for T in T_est]
     e = [spatial.pose_error(a, b) for a, b in zip(T_est, T_true)]
     return np.array([x[0] for x in e]), np.degrees([x[1] for x in e])
