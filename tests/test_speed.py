@@ -66,6 +66,22 @@ def test_height_map_by_open3d_is_trimesh_ray_casting_bit_for_bit():
     assert top_surface(wp, cell)[2][0, 0] == lo[2]
 
 
+def test_height_maps_stay_bounded_when_every_trial_fabricates_its_part():
+    """A campaign fabricates a new part per trial: the height-map cache keeps at most 16 maps, and
+    a map asked again after the cache was cleared is the same map."""
+    from peghole.cad import load_workpiece
+    from peghole.sim import scene
+    from peghole.sim.randomize import fabricate
+
+    wp = load_workpiece("plate")
+    first = scene.top_surface(wp, 0.004)[2]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        scene.top_surface(fabricate(wp, rng, 0.0015), 0.004)
+        assert len(scene._HEIGHT_CACHE) <= 16
+    assert np.array_equal(scene.top_surface(wp, 0.004)[2], first)
+
+
 def test_model_grid_is_built_once_per_model_cloud_and_fpfh_only_for_ransac():
     import open3d as o3d
 

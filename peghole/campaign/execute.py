@@ -165,7 +165,12 @@ def _checked(out: object) -> dict:
 def execute_trial(spec: dict) -> dict:
     """Run one trial. ``spec``: ``trial`` (index), ``seed``, ``kind``, ``config`` (the kind's
     config as a dict, without its seed). Never raises for a failing trial: the record's
-    ``status`` is "ok" or "error" (with ``failure_reason`` and ``traceback``)."""
+    ``status`` is "ok" or "error" (with ``failure_reason`` and ``traceback``). The garbage of the
+    worker's last trial is collected and the heap trimmed first (``cell.heap.release``), so a
+    trial's peak is its own, not its own on top of what the last one left."""
+    from peghole.cell.heap import release
+
+    release()
     scope = "trial" if reset_peak_rss() else "process"
     t0 = time.perf_counter()
     rec: dict = {"trial": spec["trial"], "seed": spec["seed"], "kind": spec["kind"], "status": "ok",

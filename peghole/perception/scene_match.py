@@ -270,6 +270,8 @@ def prepare_model(vertices: np.ndarray, faces: np.ndarray, spacing: float, coars
            cfg.stable_poses, cfg.min_stable_probability)
     if key in _MODEL_CACHE:
         return _MODEL_CACHE[key]
+    if len(_MODEL_CACHE) >= 16:  # bounded whatever parts a campaign draws
+        _MODEL_CACHE.clear()
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
     mesh.compute_triangle_normals()
     samples, normals = _sample_surface(mesh, spacing)

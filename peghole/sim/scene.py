@@ -75,11 +75,13 @@ _HEIGHT_CACHE: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 def top_surface(workpiece: Workpiece, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Height map of the part's top surface in its own frame: (xs (ncol,), ys (nrow,),
     heights (nrow, ncol)), metres; cells the part does not cover get the part's lowest z.
-    Cached per mesh and cell size within the process (``_height_map``)."""
+    Cached per mesh and cell size within the process (``_height_map``; at most 16 maps)."""
     mesh = workpiece.mesh
     key = hashlib.sha1(np.asarray(mesh.vertices).tobytes() + np.asarray(mesh.faces).tobytes()
                        + np.float64(cell).tobytes()).hexdigest()
     if key not in _HEIGHT_CACHE:
+        if len(_HEIGHT_CACHE) >= 16:  # a campaign fabricates a new part every trial: bounded, not a leak
+            _HEIGHT_CACHE.clear()
         _HEIGHT_CACHE[key] = _height_map(mesh, cell)
     xs, ys, H = _HEIGHT_CACHE[key]
     return xs, ys, H.copy()
