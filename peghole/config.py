@@ -289,6 +289,10 @@ class PreprocessConfig(_Cfg):
     max_table_tilt_deg: float = Field(5.0, gt=0, le=30, description="fitted: a steeper fitted table is an error")
     level_min_points: int = Field(3000, ge=100)
     level_tukey_m: float = Field(0.006, gt=0, description="robust scale of the table-plane fit")
+    shadow_angle_deg: float = Field(
+        0.0, ge=0, lt=90, description="mixed (flying) pixels out of every view's depth image first: a pixel whose "
+                                      "segment to an image neighbour lies within this angle of its viewing ray "
+                                      "(perception.depth_filter; 0 = off)")
     voxel_m: float = Field(0.004, gt=0)
     sor_neighbors: int = Field(10, ge=2)
     sor_std_ratio: float = Field(2.0, gt=0)

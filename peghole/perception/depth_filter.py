@@ -1,0 +1,51 @@
+"""Mixed ("flying") pixels out of a depth image: the shadow-point test on the image grid.
+
+At a depth edge a stereo camera's matching window straddles the near and the far surface, and
+the pixel returns a depth somewhere between them (Giancola et al. 2018, sec. 5.3): a streak of
+points along the viewing rays. Seen from the camera, such a point and its image neighbours form
+a segment almost parallel to its ray — no real surface the camera can measure looks like that.
+The test (the "shadow" or "veil" point filter of laser scanners, here over the image's four
+neighbours): a pixel is dropped when the segment to any valid neighbour lies within
+``min_angle_deg`` of its ray. A surface seen at more than 90° − ``min_angle_deg`` of incidence
+goes with it (the camera's grazing returns, which the dropouts already thin), and so does the
+one-pixel rim on either side of every real depth edge: the rim of a round hole is lost all round,
+so its centre does not move.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from peghole.sensors.camera import Intrinsics, View
+
+
+def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float) -> np.ndarray:
+    """(H, W) bool: valid pixels (depth > 0, finite) with a valid 4-neighbour whose segment from
+    the pixel's point makes an angle below ``min_angle_deg`` with the pixel's viewing ray."""
+    z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float64)
+    valid = z > 0
+    h, w = z.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    P = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=-1)  # camera frame, m
+    ray = P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-12)
+    cos_min = np.cos(np.radians(min_angle_deg))
+    out = np.zeros_like(valid)
+    for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        # neighbour (v + dv, u + du) of every pixel; pixels on the border have none that way
+        src = (slice(max(0, -dv), h - max(0, dv)), slice(max(0, -du), w - max(0, du)))
+        dst = (slice(max(0, dv), h - max(0, -dv)), slice(max(0, du), w - max(0, -du)))
+        d = P[dst] - P[src]
+        n = np.linalg.norm(d, axis=-1)
+        cos = np.abs(np.sum(d * ray[src], axis=-1)) / np.maximum(n, 1e-12)
+        out[src] |= valid[src] & valid[dst] & (cos > cos_min)
+    return out
+
+
+def without_shadow_pixels(view: View, min_angle_deg: float) -> View:
+    """The view with its shadow pixels (``shadow_pixels``) set to no return (0)."""
+    mask = shadow_pixels(view.depth, view.K, min_angle_deg)
+    if not mask.any():
+        return view
+    depth = np.array(view.depth, dtype=np.float64, copy=True)
+    depth[mask] = 0.0
+    return View(depth, view.K, view.T_base_cam)
