@@ -291,8 +291,10 @@ class PreprocessConfig(_Cfg):
     level_tukey_m: float = Field(0.006, gt=0, description="robust scale of the table-plane fit")
     shadow_angle_deg: float = Field(
         0.0, ge=0, lt=90, description="mixed (flying) pixels out of every view's depth image first: a pixel whose "
-                                      "segment to an image neighbour lies within this angle of its viewing ray "
-                                      "(perception.depth_filter; 0 = off)")
+                                      "segment to an image neighbour lies within this angle of its viewing ray and "
+                                      "reaches more than shadow_jump_m along it (perception.depth_filter; 0 = off)")
+    shadow_jump_m: float = Field(0.003, gt=0, description="the shortest streak along a ray the filter takes for "
+                                                          "mixed pixels (a noisy surface's neighbours differ less)")
     voxel_m: float = Field(0.004, gt=0)
     sor_neighbors: int = Field(10, ge=2)
     sor_std_ratio: float = Field(2.0, gt=0)

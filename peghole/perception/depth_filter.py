@@ -5,9 +5,11 @@ the pixel returns a depth somewhere between them (Giancola et al. 2018, sec. 5.3
 points along the viewing rays. Seen from the camera, such a point and its image neighbours form
 a segment almost parallel to its ray — no real surface the camera can measure looks like that.
 The test (the "shadow" or "veil" point filter of laser scanners, here over the image's four
-neighbours): a pixel is dropped when the segment to any valid neighbour lies within
-``min_angle_deg`` of its ray. A surface seen at more than 90° − ``min_angle_deg`` of incidence
-goes with it (the camera's grazing returns, which the dropouts already thin), and so does the
+neighbours): a pixel is dropped when the segment to a valid neighbour lies within
+``min_angle_deg`` of its ray and is longer along the ray than ``min_jump_m`` (so a noisy surface,
+whose neighbours differ by the noise, is not taken for a streak). A surface seen at more than
+about 90° − ``min_angle_deg`` of incidence goes with it where its neighbours differ by more
+than the jump (the camera's grazing returns, which the dropouts already thin), and so does the
 one-pixel rim on either side of every real depth edge: the rim of a round hole is lost all round,
 so its centre does not move.
 """
@@ -19,9 +21,10 @@ import numpy as np
 from peghole.sensors.camera import Intrinsics, View
 
 
-def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float) -> np.ndarray:
+def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float, min_jump_m: float = 0.003) -> np.ndarray:
     """(H, W) bool: valid pixels (depth > 0, finite) with a valid 4-neighbour whose segment from
-    the pixel's point makes an angle below ``min_angle_deg`` with the pixel's viewing ray."""
+    the pixel's point makes an angle below ``min_angle_deg`` with the pixel's viewing ray and
+    reaches more than ``min_jump_m`` along it."""
     z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float64)
     valid = z > 0
     h, w = z.shape
@@ -36,14 +39,14 @@ def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float) -> np.
         dst = (slice(max(0, dv), h - max(0, -dv)), slice(max(0, du), w - max(0, -du)))
         d = P[dst] - P[src]
         n = np.linalg.norm(d, axis=-1)
-        cos = np.abs(np.sum(d * ray[src], axis=-1)) / np.maximum(n, 1e-12)
-        out[src] |= valid[src] & valid[dst] & (cos > cos_min)
+        along = np.abs(np.sum(d * ray[src], axis=-1))
+        out[src] |= valid[src] & valid[dst] & (along > cos_min * n) & (along > min_jump_m)
     return out
 
 
-def without_shadow_pixels(view: View, min_angle_deg: float) -> View:
+def without_shadow_pixels(view: View, min_angle_deg: float, min_jump_m: float = 0.003) -> View:
     """The view with its shadow pixels (``shadow_pixels``) set to no return (0)."""
-    mask = shadow_pixels(view.depth, view.K, min_angle_deg)
+    mask = shadow_pixels(view.depth, view.K, min_angle_deg, min_jump_m)
     if not mask.any():
         return view
     depth = np.array(view.depth, dtype=np.float64, copy=True)
