@@ -8,8 +8,8 @@ of Choi et al., the seed's ref. [27]); each edge is weighted by its pair's own I
 matrix and measured residual (``edge_weight="measured"``: Σ JᵀJ of the point-to-plane residuals
 over the correspondences over their RMS², so a pair that slides along a plane is weak only along
 the plane), or by Open3D's point-to-point information over one constant noise for every pair
-(``"constant"``, ``icp_noise_m``: isotropic in translation whatever the surface). The optimised graph is tied to
-*all* n robot poses (not only view 0), and the views merged (eq. 7) on a voxel grid with a point
+(``"constant"``, ``icp_noise_m``: isotropic in translation whatever the surface). The optimised
+graph is tied to *all* n robot poses (not only view 0), and the views merged (eq. 7) on a voxel grid with a point
 cap, so the merged cloud's memory is bounded whatever the views hold.
 """
 
@@ -73,8 +73,8 @@ def information_point_to_plane(target_points: np.ndarray, target_normals: np.nda
                                correspondences: np.ndarray) -> np.ndarray:
     """(6, 6) Σ JᵀJ of the point-to-plane residuals r = n·(ω × q + t) at the corresponding target
     points q (normals n), in Open3D's order (rotation ω, translation t): J = [q × n, n] (eq. 3
-    linearised about the ICP result). Points on one plane leave the in-plane translations and the turn about the
-    normal with no information, as they leave ICP with nothing to hold them."""
+    linearised about the ICP result). Points on one plane leave the in-plane translations and the
+    turn about the normal with no information, as they leave ICP with nothing to hold them."""
     k = np.asarray(correspondences)[:, 1]
     q, n = np.asarray(target_points)[k], np.asarray(target_normals)[k]
     J = np.hstack([np.cross(q, n), n])
