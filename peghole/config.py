@@ -295,6 +295,8 @@ class PreprocessConfig(_Cfg):
                                       "reaches more than shadow_jump_m along it (perception.depth_filter; 0 = off)")
     shadow_jump_m: float = Field(0.003, gt=0, description="the shortest streak along a ray the filter takes for "
                                                           "mixed pixels (a noisy surface's neighbours differ less)")
+    shadow_keep_neighbours: int = Field(0, ge=0, le=4, description="a pixel with at least this many image neighbours "
+                                        "on its own surface is kept (real edges keep their rims; 0 = none kept)")
     voxel_m: float = Field(0.004, gt=0)
     sor_neighbors: int = Field(10, ge=2)
     sor_std_ratio: float = Field(2.0, gt=0)

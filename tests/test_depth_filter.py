@@ -60,3 +60,17 @@ def test_a_hole_rim_is_lost_all_round():
     assert m.sum() > 20
     uu, vv = u[m].mean(), v[m].mean()
     assert abs(uu - c[0]) < 0.25 and abs(vv - c[1]) < 0.25, (uu, vv, c)
+
+
+def test_keeping_pixels_with_surface_neighbours_keeps_clean_rims():
+    """keep_neighbours: a clean step's straight edges keep every pixel with 2 (the plain test drops
+    the rim on both sides); on the simulator's streaks at its hard-world rate (half the band's
+    pixels mixed) 3 still removes nine in ten."""
+    z = _plane(0.5)
+    z[160:320, 220:420] = 0.47
+    assert shadow_pixels(z, K, 15.0).sum() > 1000  # the rims: measured 1436
+    assert shadow_pixels(z, K, 15.0, keep_neighbours=2).sum() == 0
+    mixed = flying_pixels(z, 0.01, 2, 0.5, np.random.default_rng(1))
+    off = (np.abs(mixed - 0.5) > 0.003) & (np.abs(mixed - 0.47) > 0.003)
+    left = off & ~shadow_pixels(mixed, K, 15.0, keep_neighbours=3)
+    assert left.sum() <= 0.1 * off.sum(), (left.sum(), off.sum())  # measured 68 of 1175

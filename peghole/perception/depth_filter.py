@@ -11,7 +11,9 @@ whose neighbours differ by the noise, is not taken for a streak). A surface seen
 about 90° − ``min_angle_deg`` of incidence goes with it where its neighbours differ by more
 than the jump (the camera's grazing returns, which the dropouts already thin), and so does the
 one-pixel rim on either side of every real depth edge: the rim of a round hole is lost all round,
-so its centre does not move.
+so its centre does not move. ``keep_neighbours`` > 0 keeps a pixel that has at least that many
+neighbours on its own surface (segments that are no streak): a real edge's pixels have two or
+three, a mixed pixel in a streak mostly none or one — the rims stay, some streak pixels too.
 """
 
 from __future__ import annotations
@@ -21,10 +23,12 @@ import numpy as np
 from peghole.sensors.camera import Intrinsics, View
 
 
-def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float, min_jump_m: float = 0.003) -> np.ndarray:
+def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float, min_jump_m: float = 0.003,
+                  keep_neighbours: int = 0) -> np.ndarray:
     """(H, W) bool: valid pixels (depth > 0, finite) with a valid 4-neighbour whose segment from
     the pixel's point makes an angle below ``min_angle_deg`` with the pixel's viewing ray and
-    reaches more than ``min_jump_m`` along it."""
+    reaches more than ``min_jump_m`` along it (a streak), unless ``keep_neighbours`` > 0 of its
+    valid neighbours are no streak."""
     z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float64)
     valid = z > 0
     h, w = z.shape
@@ -32,7 +36,8 @@ def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float, min_ju
     P = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=-1)  # camera frame, m
     ray = P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-12)
     cos_min = np.cos(np.radians(min_angle_deg))
-    out = np.zeros_like(valid)
+    streaks = np.zeros(z.shape, np.int8)  # per pixel: neighbours along a streak, and on its surface
+    surface = np.zeros(z.shape, np.int8)
     for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
         # neighbour (v + dv, u + du) of every pixel; pixels on the border have none that way
         src = (slice(max(0, -dv), h - max(0, dv)), slice(max(0, -du), w - max(0, du)))
@@ -40,13 +45,17 @@ def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float, min_ju
         d = P[dst] - P[src]
         n = np.linalg.norm(d, axis=-1)
         along = np.abs(np.sum(d * ray[src], axis=-1))
-        out[src] |= valid[src] & valid[dst] & (along > cos_min * n) & (along > min_jump_m)
-    return out
+        both = valid[src] & valid[dst]
+        streak = both & (along > cos_min * n) & (along > min_jump_m)
+        streaks[src] += streak
+        surface[src] += both & ~streak
+    return valid & (streaks > 0) & ((keep_neighbours == 0) | (surface < keep_neighbours))
 
 
-def without_shadow_pixels(view: View, min_angle_deg: float, min_jump_m: float = 0.003) -> View:
+def without_shadow_pixels(view: View, min_angle_deg: float, min_jump_m: float = 0.003,
+                          keep_neighbours: int = 0) -> View:
     """The view with its shadow pixels (``shadow_pixels``) set to no return (0)."""
-    mask = shadow_pixels(view.depth, view.K, min_angle_deg, min_jump_m)
+    mask = shadow_pixels(view.depth, view.K, min_angle_deg, min_jump_m, keep_neighbours)
     if not mask.any():
         return view
     depth = np.array(view.depth, dtype=np.float64, copy=True)

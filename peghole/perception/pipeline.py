@@ -191,7 +191,8 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
         from peghole.perception.depth_filter import without_shadow_pixels
 
         pp = cfg.preprocess
-        views = [without_shadow_pixels(v, pp.shadow_angle_deg, pp.shadow_jump_m) for v in views]
+        views = [without_shadow_pixels(v, pp.shadow_angle_deg, pp.shadow_jump_m, pp.shadow_keep_neighbours)
+                 for v in views]
     # 1-2. Preprocess every view, reconstruct. Without a prior the whole work area is searched and
     #      the table height is fitted from the scan.
     anywhere = cfg.localize.placement_prior == "none"
