@@ -20,24 +20,27 @@ from __future__ import annotations
 
 import numpy as np
 
-from peghole.sensors.camera import Intrinsics, View
+from peghole.sensors.camera import Intrinsics, View, points_from_depth
 
 
 def shadow_pixels(depth: np.ndarray, K: Intrinsics, min_angle_deg: float, min_jump_m: float = 0.003,
                   keep_neighbours: int = 0) -> np.ndarray:
-    """(H, W) bool: valid pixels (depth > 0, finite) with a valid 4-neighbour whose segment from
+    """(H, W) bool: valid pixels (as ``points_from_depth`` counts them) with a valid 4-neighbour whose segment from
     the pixel's point makes an angle below ``min_angle_deg`` with the pixel's viewing ray and
     reaches more than ``min_jump_m`` along it (a streak), unless ``keep_neighbours`` > 0 of its
     valid neighbours are no streak."""
-    z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float64)
-    valid = z > 0
-    h, w = z.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    P = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=-1)  # camera frame, m
+    h, w = K.height, K.width
+    pts, idx = points_from_depth(depth, K)  # the camera's back-projection, laid back on the image grid
+    P = np.zeros((h * w, 3))
+    P[idx] = pts
+    P = P.reshape(h, w, 3)
+    valid = np.zeros(h * w, bool)
+    valid[idx] = True
+    valid = valid.reshape(h, w)
     ray = P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-12)
     cos_min = np.cos(np.radians(min_angle_deg))
-    streaks = np.zeros(z.shape, np.int8)  # per pixel: neighbours along a streak, and on its surface
-    surface = np.zeros(z.shape, np.int8)
+    streaks = np.zeros((h, w), np.int8)  # per pixel: neighbours along a streak, and on its surface
+    surface = np.zeros((h, w), np.int8)
     for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
         # neighbour (v + dv, u + du) of every pixel; pixels on the border have none that way
         src = (slice(max(0, -dv), h - max(0, dv)), slice(max(0, -du), w - max(0, du)))
