@@ -468,11 +468,12 @@ def test_measured_weights_keep_a_slide_along_a_plane_out_of_the_poses():
     cfg = ReconstructConfig(voxel_m=0.01, icp_max_corr_m=(0.02,), robot_sigma_m=0.005, robot_sigma_deg=1.0,
                             edge_weight="measured")
     views = [prepare_view(c, cfg) for c in clouds]
-    pair = register_pair(0, 1, views, T_in, cfg)
-    pair.T = pair.T @ spatial.transform_from(p=[0.006, 0.0, 0.0])  # slid along the plate
     moved = {}
-    for weight in ("measured", "constant"):
-        T_out, _, _ = optimise_graph([pair], T_in, cfg.model_copy(update={"edge_weight": weight, "icp_noise_m": 0.01}))
+    for weight in ("measured", "constant"):  # the weight decides which information the pair carries
+        cfg_w = cfg.model_copy(update={"edge_weight": weight, "icp_noise_m": 0.01})
+        pair = register_pair(0, 1, views, T_in, cfg_w)
+        pair.T = pair.T @ spatial.transform_from(p=[0.006, 0.0, 0.0])  # slid along the plate
+        T_out, _, _ = optimise_graph([pair], T_in, cfg_w)
         moved[weight] = abs((spatial.invert(T_out[0]) @ T_out[1])[0, 3] - 0.02)
     assert moved["measured"] < 0.3e-3, moved  # measured 0 mm
     assert moved["constant"] > 2e-3, moved  # measured ~6 mm

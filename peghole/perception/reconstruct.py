@@ -37,9 +37,9 @@ class PairResult:
     fitness: float
     rmse: float  # RMS of the point-to-plane residuals at the correspondences (m)
     correspondences: int
-    information: np.ndarray  # (6, 6) Σ JᵀJ over the correspondences (Open3D's convention: unit noise)
-    # (6, 6) Σ JᵀJ of the point-to-plane residuals at the correspondences (unit noise; the same order)
-    information_plane: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    # (6, 6) Σ JᵀJ over the correspondences, unit noise, Open3D's order: of the point-to-plane
+    # residuals for edge_weight "measured", Open3D's point-to-point ones for "constant"
+    information: np.ndarray
 
 
 @dataclass
@@ -89,7 +89,7 @@ def edge_information(pair: PairResult, cfg: ReconstructConfig) -> np.ndarray:
     if cfg.edge_weight == "constant":
         return pair.information / cfg.icp_noise_m**2
     sigma = max(pair.rmse, cfg.icp_rmse_floor_m)
-    return pair.information_plane / (sigma**2 * cfg.icp_correlation)
+    return pair.information / (sigma**2 * cfg.icp_correlation)
 
 
 def fit_poses_rigidly(T_src: list[np.ndarray], T_dst: list[np.ndarray], depth: float = 0.5) -> np.ndarray:
@@ -155,13 +155,13 @@ def register_pair(i: int, j: int, views: list, T_base_cam_robot: list[np.ndarray
     if len(corr) < 6:
         return PairResult(j, i, T, float(res.fitness), float("inf"), len(corr), np.zeros((6, 6)))
     tgt = views[i][-1]
-    info = information_from_correspondences(np.asarray(tgt.points), corr)
-    info_plane = information_point_to_plane(np.asarray(tgt.points), np.asarray(tgt.normals), corr)
+    info = (information_point_to_plane(np.asarray(tgt.points), np.asarray(tgt.normals), corr)
+            if cfg.edge_weight == "measured" else information_from_correspondences(np.asarray(tgt.points), corr))
     # The measured residual: point-to-plane distances at the correspondences (the point-to-point
     # inlier RMS is dominated by the voxel spacing, not by the fit).
     p_src = spatial.apply(T, np.asarray(views[j][-1].points)[corr[:, 0]])
     r = np.sum((p_src - np.asarray(tgt.points)[corr[:, 1]]) * np.asarray(tgt.normals)[corr[:, 1]], axis=1)
-    return PairResult(j, i, T, float(res.fitness), float(np.sqrt(np.mean(r**2))), len(corr), info, info_plane)
+    return PairResult(j, i, T, float(res.fitness), float(np.sqrt(np.mean(r**2))), len(corr), info)
 
 
 def register_odometry(views: list, T_base_cam_robot: list[np.ndarray], cfg: ReconstructConfig) -> list[PairResult]:
