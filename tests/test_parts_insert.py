@@ -251,6 +251,34 @@ def test_the_hands_touch_of_the_part_is_measured_at_its_true_poses():
     assert hand_overlap_m3(cube, T_base_part, [], 0.004) == 0.0
 
 
+def test_the_hands_volume_over_many_poses_is_the_whole_parts_boolean():
+    """insert_plan.hand_inside_many_m3 cuts the part to each box's reach once: at every pose it
+    gives the volume of the whole part inside the box (manifold3d on the uncut part), to 1e-12
+    relative, for poses that touch the part (> 0), graze it and clear it (0)."""
+    import manifold3d
+    import trimesh
+
+    from peghole.control.insert_plan import hand_boxes, hand_inside_many_m3, part_solid
+
+    cube = trimesh.creation.box((0.04, 0.04, 0.04))
+    solid = part_solid(cube)
+    poses = [spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.1 * i, 0.3 * i]), [0.002 * i, 0.0, 0.025 * i])
+             for i in range(10)]
+    got = hand_inside_many_m3(solid, poses, 0.004, sweep_m=0.01)
+    want = []
+    for T in poses:  # the direct formula: each box against the whole part
+        v = 0.0
+        for half, centre in hand_boxes(0.004):
+            h = half + np.array([0.0, 0.0, 0.005])
+            T_box = T @ spatial.transform_from(p=centre - np.array([0.0, 0.0, 0.005]))
+            v += (solid ^ manifold3d.Manifold.cube(tuple(2 * h), True).transform(T_box[:3, :4])).volume()
+        want.append(v)
+    want = np.array(want)
+    assert (want > 1e-7).sum() >= 3 and (want == 0.0).sum() >= 2  # both kinds of pose are in the set
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert hand_inside_many_m3(solid, [], 0.004).shape == (0,)
+
+
 def test_the_hands_turn_is_the_middle_of_the_longest_free_run():
     from peghole.control.insert_plan import hand_turn_deg
 

@@ -183,11 +183,12 @@ def hand_overlap_m3(mesh, T_base_part: np.ndarray, T_base_flange: list[np.ndarra
     axis) at any of the flange poses: 0 = the hand never touched the part."""
     if not T_base_flange:
         return 0.0
-    from peghole.control.insert_plan import hand_inside_m3, part_solid
+    from peghole.control.insert_plan import hand_inside_many_m3, part_solid
     from peghole.robots.fr3 import T_FLANGE_HAND_TCP
 
-    solid, T_part_base = part_solid(mesh), spatial.invert(T_base_part)
-    return max(hand_inside_m3(solid, T_part_base @ T @ T_FLANGE_HAND_TCP, opening_m) for T in T_base_flange)
+    T_part_base = spatial.invert(T_base_part)
+    T_part_tcp = [T_part_base @ T @ T_FLANGE_HAND_TCP for T in T_base_flange]
+    return float(hand_inside_many_m3(part_solid(mesh), T_part_tcp, opening_m).max())
 
 
 KEYED_WRIST_DEG = 120.0  # a keyed peg is taken turned by 180 deg when its key would need joint 7 beyond this

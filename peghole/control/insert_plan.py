@@ -230,12 +230,10 @@ def hand_collisions(mesh, hole: Hole, target_m: float, stickout_m: float, openin
     T_part_hole = hole.frame()
     # TCP frame: z along -axis (into the hole), at the tip less the stick-out
     flip = spatial.transform_from(spatial.rotvec_to_matrix([np.pi, 0.0, 0.0]))
-    out = {}
-    for yaw in yaws_deg:
-        T_hole_tcp = (spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.radians(yaw)]),
-                                             [0.0, 0.0, stickout_m - target_m]) @ flip)
-        out[float(yaw)] = hand_inside_m3(solid, T_part_hole @ T_hole_tcp, opening_m, APPROACH_SWEEP_M)
-    return out
+    T_part_tcp = [T_part_hole @ spatial.transform_from(spatial.rotvec_to_matrix([0.0, 0.0, np.radians(yaw)]),
+                                                       [0.0, 0.0, stickout_m - target_m]) @ flip for yaw in yaws_deg]
+    vols = hand_inside_many_m3(solid, T_part_tcp, opening_m, APPROACH_SWEEP_M)
+    return {float(yaw): float(v) for yaw, v in zip(yaws_deg, vols)}
 
 
 def part_solid(mesh):
@@ -250,18 +248,40 @@ def hand_inside_m3(solid, T_part_tcp: np.ndarray, opening_m: float, sweep_m: flo
     """Volume (m³) of the part ``solid`` (``part_solid``) inside the hand's boxes (``hand_boxes``)
     with the TCP at ``T_part_tcp``, each box extended back along the TCP's z by ``sweep_m`` (the
     way down the axis)."""
+    return float(hand_inside_many_m3(solid, [T_part_tcp], opening_m, sweep_m)[0])
+
+
+_BOX_SIGNS = np.array([[a, b, c] for a in (-1.0, 1.0) for b in (-1.0, 1.0) for c in (-1.0, 1.0)])
+
+
+def hand_inside_many_m3(solid, T_part_tcp, opening_m: float, sweep_m: float = 0.0) -> np.ndarray:
+    """``hand_inside_m3`` at each of the TCP poses ``T_part_tcp`` (a list of 4x4): (n,) m³.
+
+    Per box, the part is first cut to the box's reach over all poses (the axis-aligned bounds
+    of its corners, 1 mm more), once: a box's intersection with the part is its intersection
+    with that piece (the box lies inside the bounds), but costs a few hundred triangles instead
+    of the part's tens of thousands (the panel, 217 poses in contact: 2.5 s -> 0.14 s)."""
     import manifold3d
 
     from peghole import spatial
 
-    vol = 0.0
+    poses = [np.asarray(T, float) for T in T_part_tcp]
+    vol = np.zeros(len(poses))
+    if not poses:
+        return vol
     for half, centre in hand_boxes(opening_m):
         h = half.copy()
         h[2] += 0.5 * sweep_m
-        c = centre - np.array([0.0, 0.0, 0.5 * sweep_m])
-        T = T_part_tcp @ spatial.transform_from(p=c)
-        box = manifold3d.Manifold.cube(tuple(2 * h), True).transform(T[:3, :4])
-        vol += float((solid ^ box).volume())
+        T_part_box = [T @ spatial.transform_from(p=centre - np.array([0.0, 0.0, 0.5 * sweep_m])) for T in poses]
+        corners = np.vstack([spatial.apply(T, _BOX_SIGNS * h) for T in T_part_box])
+        lo, hi = corners.min(axis=0) - 1e-3, corners.max(axis=0) + 1e-3
+        reach = manifold3d.Manifold.cube(tuple(hi - lo), False).translate(tuple(lo))
+        piece = manifold3d.Manifold((solid ^ reach).to_mesh())  # evaluated once, not again in every box's CSG
+        if piece.is_empty():
+            continue
+        for i, T in enumerate(T_part_box):
+            box = manifold3d.Manifold.cube(tuple(2 * h), True).transform(T[:3, :4])
+            vol[i] += float((piece ^ box).volume())
     return vol
 
 
