@@ -18,7 +18,8 @@ alone on (with the table fitted too). Hard and ablation rows set
 ``perception.preprocess.table_plane: fitted`` (``--table-plane known`` to keep the level table).
 ``--reduced``: the tests' cycle size (plate, 4 views of 320 x 240, 20k RANSAC iterations, no
 traces). Rows print insertion success, hole error mean / max, search time mean / max (inserted
-holes), the failures and the workers' peak memory; ``--json`` writes them with commit, CPU, wall
+holes) with the insertion rate's exact 95 % interval, the failures and the workers' peak memory
+(``--no-nominal``: the hard rows alone); ``--json`` writes them with commit, CPU, wall
 time and load average.
 """
 
@@ -32,6 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import binomtest
 
 from peghole.campaign.config import CampaignConfig
 from peghole.campaign.runner import run_campaign
@@ -110,8 +112,13 @@ def summarize(records: list[dict]) -> dict:
     def num(x):
         return round(float(x), 3) if np.isfinite(x) else None
 
-    return {"cycles": len(records), "inserted": sum(bool(h["inserted"]) for h in holes), "holes": n_holes,
+    inserted = sum(bool(h["inserted"]) for h in holes)
+    # the rate's 95 % interval (Clopper-Pearson, exact): what so many holes can tell of it
+    ci = binomtest(inserted, n_holes).proportion_ci(0.95, "exact") if n_holes else None
+    return {"cycles": len(records), "inserted": inserted, "holes": n_holes,
+            "inserted_ci95": [round(ci.low, 4), round(ci.high, 4)] if ci else None,
             "error_mean_mm": num(err.mean()) if err.size else None, "error_max_mm": num(err.max()) if err.size else None,
+            "error_p95_mm": num(np.percentile(err, 95)) if err.size else None,
             "search_mean_s": num(search.mean()) if search.size else None,
             "search_max_s": num(search.max()) if search.size else None, "failures": fails,
             "peak_rss_mb": max((r["resources"].get("peak_rss_mb") or 0.0) for r in records) if records else 0.0}
@@ -124,6 +131,8 @@ def run_world_rows(a, base_trial: dict, out: Path) -> int:
     info, rows, t0 = provenance(Path(__file__).resolve().parents[1]), [], time.perf_counter()
     for name, over in world_rows(a.ablation, a.table_plane):
         if a.only and name not in ("nominal", "hard (all on)") and not any(name.endswith(k) for k in a.only):
+            continue
+        if a.no_nominal and name == "nominal":
             continue
         cfg = CampaignConfig(kind="arm", trials=a.trials, seed=a.seed, trial=_merge(base_trial, over))
         t = time.perf_counter()
@@ -138,7 +147,8 @@ def run_world_rows(a, base_trial: dict, out: Path) -> int:
         e = "—" if r["error_mean_mm"] is None else f"{r['error_mean_mm']:.2f} / {r['error_max_mm']:.2f}"
         srch = "—" if r["search_mean_s"] is None else f"{r['search_mean_s']:.2f} / {r['search_max_s']:.2f}"
         ins = f"{100 * r['inserted'] / max(r['holes'], 1):.0f} % ({r['inserted']}/{r['holes']})"
-        print(f"{r['row']:30} {ins:>14} {e:>23} {srch:>20} {r['wall_s']:>6.0f}s")
+        ci = "" if not r["inserted_ci95"] else f"  95 % CI {100 * r['inserted_ci95'][0]:.1f}-{100 * r['inserted_ci95'][1]:.1f} %"
+        print(f"{r['row']:30} {ins:>14} {e:>23} {srch:>20} {r['wall_s']:>6.0f}s{ci}")
     for r in rows:
         if r["failures"]:
             print(f"  {r['row']}: " + ", ".join(f"{k} x{v}" for k, v in r["failures"].items()))
@@ -162,6 +172,8 @@ def main() -> int:
     ap.add_argument("--world", default="nominal", choices=["nominal", "hard"],
                     help="hard: the nominal and the hard world side by side (issue #18)")
     ap.add_argument("--ablation", action="store_true", help="with --world hard: also each effect alone on")
+    ap.add_argument("--no-nominal", action="store_true",
+                    help="--world hard: leave out the nominal row (e.g. a long run of the hard world alone)")
     ap.add_argument("--only", nargs="+", default=[], metavar="SWITCH", help="ablation rows of these switches only")
     ap.add_argument("--table-plane", default="fitted", choices=["fitted", "known"],
                     help="the hard and ablation rows' perception.preprocess.table_plane")
