@@ -367,6 +367,13 @@ class HoleMeasureConfig(_Cfg):
     max_residual_m: float = Field(0.0008, gt=0, description="RMS of evidence on the wrong side of the fitted rim")
     bins: int = Field(36, ge=8)
     rim_floor_sigma_m: float = Field(0.0003, gt=0, description="error the views' rim fits share (camera poses)")
+    view_bias: Literal["fitted", "off"] = Field("fitted", description="each view's rim leans towards its camera by "
+                                                "β footprints x sin(incidence): β fitted over the scan's holes and "
+                                                "views and taken out (perception.holes.view_bias), or not")
+    view_bias_max: float = Field(4.0, ge=0, description="β at most this (pixel footprints)")
+    view_bias_prior: float = Field(1.0, ge=0, description="β's prior mean (footprints): the rim fit's own lean on "
+                                   "simulated D435 scans without sensor artefacts (1.02 +- 0.30)")
+    view_bias_prior_sd: float = Field(0.5, gt=0, description="β's prior standard deviation (footprints)")
     cad_prior_sigma_m: float = Field(0.0012, gt=0, description="hole position scatter of the CAD transfer: fabrication + registration")
     # the stated uncertainty of each hole (peghole.perception.uncertainty, issue #18): what the search scales with
     cad_prior_yaw_sigma_deg: float = Field(2.0, gt=0, le=45, description="a square/rect hole's yaw scatter of the "

@@ -76,3 +76,63 @@ def test_a_hole_near_the_parts_edge_is_not_pulled_towards_it():
     est = measure_hole(scan.views, T, start, HoleMeasureConfig(annulus_m=0.008))
     assert est.source == "rim" and est.n_views >= 6, est.note
     assert np.linalg.norm(est.hole.center - truth.center) < 0.0005
+
+
+def _fit(i, centre, footprint, view_dir):
+    from peghole.perception.holes import RimFit
+
+    return RimFit(i, np.asarray(centre, float), 0.006, 0.0, 1.0, footprint, 0.0, np.asarray(view_dir, float))
+
+
+def test_the_views_shared_rim_bias_is_recovered_jointly_over_the_holes():
+    """perception.holes.view_bias on centres built as c_h + β · footprint · view_dir: β = 0.8
+    exactly (no noise) from three holes' views on several sides, whatever the prior; views all from
+    one side of each hole tell β nothing: the prior's 1.0 (the noise is the residual variance); off: 0."""
+    from peghole.perception.holes import view_bias
+
+    rng = np.random.default_rng(0)
+    cfg = HoleMeasureConfig()
+    sets, one_sided = [], []
+    for h in range(3):
+        c = rng.normal(0, 0.05, 3) * [1, 1, 0]
+        dirs = [0.5 * np.array([np.cos(a), np.sin(a), 0.0]) for a in np.linspace(0, 2 * np.pi, 7)[:-1] + h]
+        sets.append([_fit(i, c + 0.8 * 0.0015 * d, 0.0015, d) for i, d in enumerate(dirs)])
+        side = [0.5 * np.array([1.0, 0.0, 0.0])] * 5  # same direction: β and c_h cannot be told apart
+        noise = rng.normal(0, 2e-4, (5, 3))
+        one_sided.append([_fit(i, c + 0.8 * 0.0015 * d + e, 0.0015, d) for i, (d, e) in enumerate(zip(side, noise))])
+    assert abs(view_bias(sets, cfg) - 0.8) < 1e-9
+    assert abs(view_bias(sets, cfg.model_copy(update={"view_bias_prior": 3.0})) - 0.8) < 1e-9
+    assert abs(view_bias(one_sided, cfg) - 1.0) < 1e-9
+    assert view_bias(sets, cfg.model_copy(update={"view_bias": "off"})) == 0.0
+    assert view_bias([[]], cfg) == 1.0  # no views: the prior
+
+
+def test_each_views_rim_leans_towards_its_camera_and_the_lean_is_taken_out():
+    """The Ø12 mm hole of the plate, simulated D435 scan at 0.5 m, exact camera poses: every
+    view's rim centre lies towards its camera (in the entry plane), 0.47 mm on average; the
+    views' β (fitted on this hole's 8 views) takes the lean out (|mean| < 0.1 mm) and brings the
+    fused centre closer to the truth."""
+    from peghole.perception.holes import fuse_rim, rim_fits, view_bias
+
+    wp = _plate()
+    scene = SceneConfig(max_offset_m=0.0, max_yaw_deg=0.0, fabrication_m=0.0)
+    scan = simulate_scan(wp, scene, CameraConfig(), ScanPlanConfig(distance_m=0.5), np.random.default_rng(3),
+                         pose_errors=EXACT)
+    T = [v.T_base_cam for v in scan.views]
+    truth = [h for h in scan.holes_true if h.name == "large"][0]
+    cfg = HoleMeasureConfig()
+    fits = rim_fits(scan.views, T, truth, cfg)
+    assert len(fits) == 8
+
+    def lean(beta):  # mean shift towards the camera, in the entry plane (m)
+        out = []
+        for f in fits:
+            d = f.center_base - beta * f.footprint * f.view_dir - truth.center
+            out.append((d - (d @ truth.axis) * truth.axis) @ f.view_dir / np.linalg.norm(f.view_dir))
+        return float(np.mean(out))
+
+    beta = view_bias([fits], cfg)
+    assert lean(0.0) > 3e-4 and 0.5 < beta < 1.5
+    assert abs(lean(beta)) < 1e-4
+    err = [np.linalg.norm(fuse_rim(fits, truth, cfg, b).hole.center - truth.center) for b in (0.0, beta)]
+    assert err[1] < err[0]

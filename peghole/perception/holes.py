@@ -20,7 +20,7 @@ hole's radius spans at least ``min_radius_px`` pixels there and the fit's misfit
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -42,6 +42,9 @@ class RimFit:
     coverage: float  # share of angle bins with a rim point
     footprint: float = float("nan")  # pixel size on the surface at the hole (m): the view's resolution there
     yaw: float = 0.0  # a square/rect rim's turn about the axis from the transferred hole's x_axis (rad)
+    # the unit vector from the hole to the camera, its part in the entry plane (base frame; length sin of the
+    # incidence): the direction a view's rim comes out shifted along (``view_bias``)
+    view_dir: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def resolves(self, radius: float, cfg: HoleMeasureConfig) -> bool:
         """The view resolves the rim: the hole's radius spans ``min_radius_px`` pixels and the
@@ -213,7 +216,8 @@ def fit_rim_in_view(view: View, T_base_cam: np.ndarray, hole: Hole, cfg: HoleMea
     radius = float(np.median(r[near])) if near.any() else float("nan")
     z = np.array([c[0], c[1], 1.0, c[0] ** 2, c[0] * c[1], c[1] ** 2]) @ quad
     center_base = spatial.apply(T_base_hole, np.array([[c[0], c[1], z]]))[0]
-    return RimFit(index, center_base, radius, resid, coverage, footprint, yaw)
+    u = to_cam / np.linalg.norm(to_cam)
+    return RimFit(index, center_base, radius, resid, coverage, footprint, yaw, u - (u @ hole.axis) * hole.axis)
 
 
 @dataclass
@@ -236,8 +240,9 @@ class HoleEstimate:
         return self.source != "not_covered"
 
 
-def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole, cfg: HoleMeasureConfig) -> HoleEstimate:
-    """Combine per-view rim fits of one (transferred) hole into the final estimate."""
+def rim_fits(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole, cfg: HoleMeasureConfig) -> list[RimFit]:
+    """The views' rim fits of one (transferred) hole that count: seen well (coverage, misfit),
+    resolved (``RimFit.resolves``) and within ``max_shift_m`` of the transfer."""
     fits = []
     for i, (v, T) in enumerate(zip(views, T_base_cam)):
         f = fit_rim_in_view(v, T, hole_cad, cfg, i)
@@ -248,13 +253,78 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
         if np.linalg.norm(f.center_base - hole_cad.center) > cfg.max_shift_m:
             continue
         fits.append(f)
+    return fits
+
+
+GATE_M = 0.0015  # a view's rim centre further than this from the views' median is an outlier
+
+
+def _gated(C: np.ndarray) -> np.ndarray:
+    """The views whose centres lie within ``GATE_M`` of their median (a boolean mask)."""
+    return np.linalg.norm(C - np.median(C, axis=0), axis=1) < GATE_M
+
+
+def view_bias(fit_sets: list[list[RimFit]], cfg: HoleMeasureConfig) -> float:
+    """β of the views' shared rim bias: a view's rim centre comes out shifted towards the camera
+    by β · footprint · sin(incidence), along the view direction in the entry plane
+    (``RimFit.view_dir``). Fitted jointly over every hole of the scan (``fit_sets``, a list of
+    fits per hole): centre_ih = c_h + β g_ih, g = footprint · view_dir, least squares with a free
+    c_h per hole on the gated views, with a normal prior β ~ N(``view_bias_prior``,
+    ``view_bias_prior_sd``²) weighed against the residual variance; gated again after the
+    correction and refitted once. Clipped to [0, ``view_bias_max``]: the bias is towards the camera.
+
+    Why: the separating circle's evidence is one-sided in an oblique view — the far wall's top
+    returns lie within the surface band and count as surface at the rim; mixed pixels (a D435's
+    flying pixels) sit only at the near rim's depth edge — so every view's circle leans towards
+    its camera. Measured on simulated D435 scans of the panel (the views' centres against the
+    truth, 8 seeds): β = 1.02 ± 0.30 nominal, 1.36 ± 0.44 with flying pixels, 0.79 ± 0.26 in the
+    hard world; the prior is the nominal figure, the method's own. Views from several sides tell
+    β from the centres; views from one side leave it near the prior."""
+    if cfg.view_bias != "fitted":
+        return 0.0
+    beta0, var0 = cfg.view_bias_prior, cfg.view_bias_prior_sd**2
+    beta = 0.0
+    for _ in range(2):  # gated on the raw centres, then on the corrected ones
+        num = den = 0.0
+        res, n_obs, n_par = [], 0, 1
+        for fits in fit_sets:
+            if len(fits) < 2:
+                continue
+            C = np.array([f.center_base for f in fits])
+            G = np.array([f.footprint * f.view_dir for f in fits])
+            inl = _gated(C - beta * G)
+            if inl.sum() < 2:
+                continue
+            dC, dG = C[inl] - C[inl].mean(0), G[inl] - G[inl].mean(0)  # c_h eliminated
+            num, den = num + float(np.sum(dC * dG)), den + float(np.sum(dG * dG))
+            res.append((dC, dG))
+            n_obs, n_par = n_obs + 3 * int(inl.sum()), n_par + 3
+        if den <= 0.0 or n_obs <= n_par:  # nothing tells β: the prior's
+            return float(np.clip(beta0, 0.0, cfg.view_bias_max))
+        b_ls = num / den
+        s2 = sum(float(np.sum((dC - b_ls * dG) ** 2)) for dC, dG in res) / (n_obs - n_par)  # residual variance
+        lam = s2 / var0  # the prior's weight in the normal equations
+        beta = float(np.clip((num + lam * beta0) / (den + lam), 0.0, cfg.view_bias_max))
+    return beta
+
+
+def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole, cfg: HoleMeasureConfig,
+                 beta: float | None = None) -> HoleEstimate:
+    """Combine per-view rim fits of one (transferred) hole into the final estimate; ``beta``: the
+    views' rim bias (``view_bias``; None: fitted on this hole's own views)."""
+    fits = rim_fits(views, T_base_cam, hole_cad, cfg)
+    return fuse_rim(fits, hole_cad, cfg, view_bias([fits], cfg) if beta is None else beta)
+
+
+def fuse_rim(fits: list[RimFit], hole_cad: Hole, cfg: HoleMeasureConfig, beta: float = 0.0) -> HoleEstimate:
+    """One hole's estimate from its views' rim fits (``rim_fits``), each centre corrected by the
+    views' rim bias ``beta`` (``view_bias``), fused with the CAD transfer."""
     if len(fits) < cfg.min_views:
         return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(fits), float("nan"),
                             f"rim resolved in {len(fits)} view(s) (need {cfg.min_views}); CAD transfer kept",
                             cfg.cad_prior_sigma_m, cad_yaw_sigma(hole_cad, cfg))
-    C = np.array([f.center_base for f in fits])
-    med = np.median(C, axis=0)
-    inl = np.linalg.norm(C - med, axis=1) < 0.0015
+    C = np.array([f.center_base - beta * f.footprint * f.view_dir for f in fits])
+    inl = _gated(C)
     C = C[inl]
     if len(C) < cfg.min_views:
         return HoleEstimate(hole_cad.name, hole_cad, "cad", 0.5, len(C), float("nan"),
@@ -274,6 +344,8 @@ def measure_hole(views: list[View], T_base_cam: list[np.ndarray], hole_cad: Hole
     center = w * rim + (1.0 - w) * hole_cad.center
     hole = hole_cad.moved(center)
     note = f"rim fitted in {len(C)} view(s), weight {w:.2f} against the CAD transfer"
+    if beta > 0.0:
+        note += f", view bias {beta:.2f} footprints corrected"
     sigma = float(np.sqrt(var_rim * var_cad / (var_rim + var_cad)))  # the fused estimate's own (inverse-variance)
     yaw_sigma = None
     if hole_cad.size is not None:  # the yaw fused with the same weight: the rim's turn, scaled

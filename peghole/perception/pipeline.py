@@ -187,7 +187,8 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
         raise SensorError("no views given; the scan captured nothing")
     say = progress or (lambda s: None)
     t = {}
-    if cfg.preprocess.shadow_angle_deg > 0:  # 0. mixed pixels out of the depth images (depth_filter)
+    raw_views = views
+    if cfg.preprocess.shadow_angle_deg > 0:  # 0. mixed pixels out of the clouds' depth images (depth_filter)
         from peghole.perception.depth_filter import without_shadow_pixels
 
         pp = cfg.preprocess
@@ -209,6 +210,8 @@ def _localize(views: list[View], workpiece: Workpiece, T_base_nominal: np.ndarra
         if anywhere and "views show the part" in str(e):
             raise RegistrationError(f"not found: nothing stands on the table in the work area ({e})") from e
         raise
+    if cfg.preprocess.shadow_angle_deg > 0:  # the filter served the clouds; the rims and the checks on the views
+        views = [View(r.depth, v.K, v.T_base_cam) for r, v in zip(raw_views, views)]  # read the raw images
     # 3. Register to the CAD and transfer the holes (Algorithm 1).
     t0 = time.perf_counter()
     say("register")
@@ -337,18 +340,21 @@ def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View]
     merged = np.asarray(rec.cloud.points)
     estimates = []
     hc = cfg.localize.holes
+    near = {h.name: np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012 for h in transferred}
+    measured = [h for h in transferred if hc.enabled and not opens_towards_table(h.axis) and near[h.name].sum() >= 20]
+    fits = {h.name: holes_mod.rim_fits(used_views, rec.T_base_cam, h, hc) for h in measured}
+    beta = holes_mod.view_bias(list(fits.values()), hc)  # the views' rim bias, shared by every hole of the scan
     for h in transferred:
-        near = np.linalg.norm(merged - h.center, axis=1) < 0.5 * h.diameter + 0.012
         if opens_towards_table(h.axis) and h.through and cfg.localize.holes.enabled:
-            estimates.append(_measure_far_end(h, merged, used_views, rec, cfg))
+            estimates.append(_measure_far_end(h, merged, used_views, rec, cfg, beta))
         elif opens_towards_table(h.axis):  # the part lies on it: nothing to measure, nothing to reach
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE,
                                                     hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc)))
-        elif near.sum() < 20:
+        elif near[h.name].sum() < 20:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "not_covered", 0.0, 0, float("nan"),
                                                     "the scan has no points around this hole; add a view that sees it"))
         elif cfg.localize.holes.enabled:
-            estimates.append(holes_mod.measure_hole(used_views, rec.T_base_cam, h, cfg.localize.holes))
+            estimates.append(holes_mod.fuse_rim(fits[h.name], h, hc, beta))
         else:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off",
                                                     hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc)))
@@ -356,7 +362,7 @@ def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View]
 
 
 def _measure_far_end(h, merged: np.ndarray, used_views: list[View], rec: Reconstruction,
-                     cfg: PerceptionConfig) -> holes_mod.HoleEstimate:
+                     cfg: PerceptionConfig, beta: float | None = None) -> holes_mod.HoleEstimate:
     """A through hole that opens towards the table, measured at its far end (centre ``depth``
     along -axis, opening along -axis): the entry moved by the far rim's shift (fabrication moves
     the bore rigidly, peghole.sim.randomize.fabricate), else the CAD transfer."""
@@ -366,7 +372,7 @@ def _measure_far_end(h, merged: np.ndarray, used_views: list[View], rec: Reconst
     cad = (hc.cad_prior_sigma_m, holes_mod.cad_yaw_sigma(h, hc))  # the transfer's own stated sigma
     if near.sum() < 20:
         return holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), FACES_TABLE, *cad)
-    m = holes_mod.measure_hole(used_views, rec.T_base_cam, far, hc)
+    m = holes_mod.measure_hole(used_views, rec.T_base_cam, far, hc, beta)
     if m.source != "rim":
         return holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), f"{FACES_TABLE} ({m.note})", *cad)
     return holes_mod.HoleEstimate(h.name, h.moved(h.center + (m.hole.center - far.center)), "rim", m.confidence,
