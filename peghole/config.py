@@ -7,11 +7,11 @@ names carry their unit (``_m``, ``_deg``, ``_s``); values are SI except where th
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, TypeVar
+from typing import Literal, TypeVar, get_args
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from peghole.errors import ConfigError
 from peghole.sensors.artifacts import D435Artifacts
@@ -20,6 +20,18 @@ from peghole.sensors.noise import DepthNoise, TofNoise
 
 class _Cfg(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _yaml_off(cls, v, info):
+        """YAML reads a bare off / on (and no / yes) as a boolean: a choice field whose options
+        include "off" or "on" takes the word back (``--set scan.close_look=off``)."""
+        if isinstance(v, bool):
+            options = get_args(cls.model_fields[info.field_name].annotation)
+            word = "on" if v else "off"
+            if word in options:
+                return word
+        return v
 
 
 class CameraConfig(_Cfg):

@@ -438,3 +438,24 @@ def test_the_default_run_folder_is_claimed_too(place):
     assert r.exit_code == 2 and "already holds files" in " ".join(r.output.split())
     assert _files(place) == before
     assert os.path.exists(place / "runs" / "insert-0" / "result.json")
+
+
+def test_a_choice_of_off_given_through_yaml_is_the_word_not_a_boolean():
+    """YAML reads a bare off as False: ``--set scan.close_look=off`` and
+    ``--set perception.localize.holes.view_bias=off`` take "off", in a YAML file and on assignment;
+    a boolean field stays a boolean and a bool where no option is a word is still refused."""
+    import pydantic
+    import yaml
+
+    from peghole.config import HoleMeasureConfig, LocalizeJob, ScanPlanConfig, parse_set
+
+    path, value = parse_set("perception.localize.holes.view_bias=off")
+    assert value is False
+    assert HoleMeasureConfig(view_bias=value).view_bias == "off"
+    assert ScanPlanConfig.model_validate(yaml.safe_load("close_look: off")).close_look == "off"
+    job = LocalizeJob()
+    job.scan.close_look = False
+    assert job.scan.close_look == "off"
+    assert HoleMeasureConfig(enabled=False).enabled is False
+    with pytest.raises(pydantic.ValidationError):
+        HoleMeasureConfig(view_bias=True)  # "on" is not an option
