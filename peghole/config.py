@@ -24,8 +24,8 @@ class _Cfg(BaseModel):
     @field_validator("*", mode="before")
     @classmethod
     def _yaml_off(cls, v, info):
-        """YAML reads a bare off / on (and no / yes) as a boolean: a choice field whose options
-        include "off" or "on" takes the word back (``--set scan.close_look=off``)."""
+        """YAML reads a bare off / on as a boolean: a choice field whose options include "off"
+        or "on" takes the word back (``--set scan.close_look=off``)."""
         if isinstance(v, bool):
             options = get_args(cls.model_fields[info.field_name].annotation)
             word = "on" if v else "off"

@@ -24,36 +24,36 @@ def _plate():
     return Workpiece("rim", trimesh.boolean.difference([box, *drills], engine="manifold"), holes)
 
 
+def _plate_scan(distance: float):
+    """The plate, placed exactly as drawn, scanned from ``distance`` with exact camera poses:
+    (views, their poses, the true holes by name)."""
+    scene = SceneConfig(max_offset_m=0.0, max_yaw_deg=0.0, fabrication_m=0.0)
+    scan = simulate_scan(_plate(), scene, CameraConfig(), ScanPlanConfig(distance_m=distance),
+                         np.random.default_rng(3), pose_errors=EXACT)
+    return scan.views, [v.T_base_cam for v in scan.views], {h.name: h for h in scan.holes_true}
+
+
 @pytest.mark.parametrize("distance", [0.50, 0.30])
 def test_a_hole_the_views_do_not_resolve_keeps_the_cad_transfer(distance):
     """Ø3 mm: 1.0 px of radius at 0.50 m, 1.7 px at 0.30 m (need 2): the CAD transfer; Ø12 mm
     (4-7 px) is measured, within 0.5 mm of the truth."""
-    wp = _plate()
-    scene = SceneConfig(max_offset_m=0.0, max_yaw_deg=0.0, fabrication_m=0.0)
-    scan = simulate_scan(wp, scene, CameraConfig(), ScanPlanConfig(distance_m=distance), np.random.default_rng(3),
-                         pose_errors=EXACT)
-    T = [v.T_base_cam for v in scan.views]
-    truth = {h.name: h for h in scan.holes_true}
+    views, T, truth = _plate_scan(distance)
     cfg = HoleMeasureConfig()
-    small = measure_hole(scan.views, T, truth["small"], cfg)
+    small = measure_hole(views, T, truth["small"], cfg)
     assert small.source == "cad" and "resolved in 0 view" in small.note
-    large = measure_hole(scan.views, T, truth["large"].moved(truth["large"].center + [0.001, 0.0005, 0.0]), cfg)
+    large = measure_hole(views, T, truth["large"].moved(truth["large"].center + [0.001, 0.0005, 0.0]), cfg)
     assert large.source == "rim" and large.n_views >= 4
     assert np.linalg.norm(large.hole.center - truth["large"].center) < 0.0006
     # the same views asked for more than they can give: the rim's misfit limit in pixel footprints
-    strict = measure_hole(scan.views, T, truth["large"], cfg.model_copy(update={"max_residual_px": 1e-6}))
+    strict = measure_hole(views, T, truth["large"], cfg.model_copy(update={"max_residual_px": 1e-6}))
     assert strict.source == "cad"
 
 
 def test_the_rim_weighs_less_where_the_pixels_are_coarse():
-    wp = _plate()
-    scene = SceneConfig(max_offset_m=0.0, max_yaw_deg=0.0, fabrication_m=0.0)
-    scan = simulate_scan(wp, scene, CameraConfig(), ScanPlanConfig(distance_m=0.5), np.random.default_rng(3),
-                         pose_errors=EXACT)
-    T = [v.T_base_cam for v in scan.views]
-    hole = [h for h in scan.holes_true if h.name == "large"][0]
-    w0 = measure_hole(scan.views, T, hole, HoleMeasureConfig()).confidence
-    w1 = measure_hole(scan.views, T, hole, HoleMeasureConfig(rim_floor_px=0.6)).confidence
+    views, T, truth = _plate_scan(0.5)
+    hole = truth["large"]
+    w0 = measure_hole(views, T, hole, HoleMeasureConfig()).confidence
+    w1 = measure_hole(views, T, hole, HoleMeasureConfig(rim_floor_px=0.6)).confidence
     assert w1 < w0 - 0.05  # a 0.9 mm floor (0.6 x 1.5 mm footprints) against the 1.2 mm CAD prior
 
 
@@ -114,14 +114,10 @@ def test_each_views_rim_leans_towards_its_camera_and_the_lean_is_taken_out():
     fused centre closer to the truth."""
     from peghole.perception.holes import fuse_rim, rim_fits, view_bias
 
-    wp = _plate()
-    scene = SceneConfig(max_offset_m=0.0, max_yaw_deg=0.0, fabrication_m=0.0)
-    scan = simulate_scan(wp, scene, CameraConfig(), ScanPlanConfig(distance_m=0.5), np.random.default_rng(3),
-                         pose_errors=EXACT)
-    T = [v.T_base_cam for v in scan.views]
-    truth = [h for h in scan.holes_true if h.name == "large"][0]
+    views, T, holes = _plate_scan(0.5)
+    truth = holes["large"]
     cfg = HoleMeasureConfig()
-    fits = rim_fits(scan.views, T, truth, cfg)
+    fits = rim_fits(views, T, truth, cfg)
     assert len(fits) == 8
 
     def lean(beta):  # mean shift towards the camera, in the entry plane (m)

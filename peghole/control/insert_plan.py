@@ -237,25 +237,20 @@ def hand_collisions(mesh, hole: Hole, target_m: float, stickout_m: float, openin
 
 
 def part_solid(mesh):
-    """The part's mesh (part frame) as a manifold3d solid, for ``hand_inside_m3``."""
+    """The part's mesh (part frame) as a manifold3d solid, for ``hand_inside_many_m3``."""
     import manifold3d
 
     return manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
 
 
-def hand_inside_m3(solid, T_part_tcp: np.ndarray, opening_m: float, sweep_m: float = 0.0) -> float:
-    """Volume (m³) of the part ``solid`` (``part_solid``) inside the hand's boxes (``hand_boxes``)
-    with the TCP at ``T_part_tcp``, each box extended back along the TCP's z by ``sweep_m`` (the
-    way down the axis)."""
-    return float(hand_inside_many_m3(solid, [T_part_tcp], opening_m, sweep_m)[0])
-
-
 _BOX_SIGNS = np.array([[a, b, c] for a in (-1.0, 1.0) for b in (-1.0, 1.0) for c in (-1.0, 1.0)])
 
 
 def hand_inside_many_m3(solid, T_part_tcp, opening_m: float, sweep_m: float = 0.0) -> np.ndarray:
-    """``hand_inside_m3`` at each of the TCP poses ``T_part_tcp`` (a list of 4x4): (n,) m³.
+    """Volume (m³) of the part ``solid`` (``part_solid``) inside the hand's boxes (``hand_boxes``)
+    at each of the TCP poses ``T_part_tcp`` (a list of 4x4): (n,), each box extended back along
+    the TCP's z by ``sweep_m`` (the way down the axis).
 
     Per box, the part is first cut to the box's reach over all poses (the axis-aligned bounds
     of its corners, 1 mm more), once: a box's intersection with the part is its intersection

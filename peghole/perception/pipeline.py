@@ -353,7 +353,7 @@ def measure_holes(transferred: list, rec: Reconstruction, used_views: list[View]
         elif near[h.name].sum() < 20:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "not_covered", 0.0, 0, float("nan"),
                                                     "the scan has no points around this hole; add a view that sees it"))
-        elif cfg.localize.holes.enabled:
+        elif h.name in fits:  # measured: seen, facing up, direct measurement on
             estimates.append(holes_mod.fuse_rim(fits[h.name], h, hc, beta))
         else:
             estimates.append(holes_mod.HoleEstimate(h.name, h, "cad", 0.5, 0, float("nan"), "direct measurement off",
