@@ -109,7 +109,10 @@ def test_an_8_mm_error_is_found_with_the_scaled_search_and_not_without():
     assert scaled["success"], scaled["failure_reason"]
     assert 5.0 < scaled["search_s"] < 21.4  # beyond the 7.5 mm spiral's 5.9 s, within the 21.4 s budget
     fixed = cell.summary(cell.run(cell.configure(sets=base), 3))
-    assert not fixed["success"] and fixed["failure_reason"].startswith("timeout (search, 10.0 s)")
+    # not found: the 10 s budget runs out, or the peg, held over the rim's dips, presses past the force limit
+    # (measured: 31.0 N > 30 N once the pause episodes ride over gaps in the suspicion; a timeout before)
+    assert not fixed["success"]
+    assert fixed["failure_reason"].startswith(("timeout (search, 10.0 s)", "excessive_force")), fixed["failure_reason"]
 
 
 def _largest_gap(params, radius_m: float) -> float:

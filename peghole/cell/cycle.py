@@ -37,7 +37,7 @@ from peghole.cell import heap
 from peghole.cell.cycle_config import CycleJob, HandEyeBelief
 from peghole.cell.cycle_nbv import AMBIGUOUS, close_look, needs_view, resolve, take_views
 from peghole.cell.report import json_number
-from peghole.control.motion import ik, ik_any
+from peghole.control.motion import ik, ik_any, joint_margin_rad
 from peghole.control.search import yaw_match
 from peghole.errors import PegholeError, RobotError
 
@@ -450,8 +450,15 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     T_at = _tool_pose_along(estimate.center, estimate.axis, -plan.target_m, R_hint)
     from peghole.robots import Q_HOME
 
-    sol_above = ik_any(tip_model, T_above, [arm.q, Q_HOME])
-    if not (sol_above.converged and ik(tip_model, T_at, sol_above.q).converged):
+    m = mc.joint_margin_rad  # (a start on a joint limit leaves the approach no room)
+    sol_above = ik_any(tip_model, T_above, [arm.q, Q_HOME], min_margin_rad=m)
+    sol_at = ik(tip_model, T_at, sol_above.q)
+    if sol_above.converged and sol_at.converged and joint_margin_rad(tip_model, sol_at.q) < m:
+        alt = ik(tip_model, T_above, Q_HOME)  # the bottom on a limit: the start from home, if its bottom has room
+        alt_at = ik(tip_model, T_at, alt.q) if alt.converged else alt
+        if alt_at.converged and joint_margin_rad(tip_model, alt_at.q) > joint_margin_rad(tip_model, sol_at.q):
+            sol_above, sol_at = alt, alt_at
+    if not (sol_above.converged and sol_at.converged):
         out.failure_reason = (f"unreachable (the tip cannot reach {mc.start_above_m * 1e3:.0f} mm above the hole "
                               f"or its bottom; closest {sol_above.position_error_m * 1e3:.1f} mm)")
         return False
@@ -460,7 +467,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     x, y = rc.first_slot_xy_m[0] + slot * rc.slot_pitch_m, rc.first_slot_xy_m[1]
     T_grasp = spatial.transform_from(R_down, [x, y, rc.floor_z_m])
     T_pre = spatial.transform_from(R_down, [x, y, rc.floor_z_m + rc.above_m])
-    q_pre, q_grasp = ik_any(tip_model, T_pre, [arm.q, Q_HOME]), None
+    q_pre, q_grasp = ik_any(tip_model, T_pre, [arm.q, Q_HOME], min_margin_rad=m), None
     if q_pre.converged:
         q_grasp = ik(tip_model, T_grasp, q_pre.q)
     if q_grasp is None or not q_grasp.converged:
@@ -472,7 +479,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     arm.phase("pick", hole_cad.name, t0)
     # transfer above the estimated hole
     t0 = arm.t
-    arm.move(ik_any(tip_model, T_above, [arm.q, sol_above.q]).q, "to the hole")
+    arm.move(ik_any(tip_model, T_above, [arm.q, sol_above.q], min_margin_rad=m).q, "to the hole")
     arm.phase("transfer", hole_cad.name, t0)
     # the insertion skill, on the controller's model of the arm with the nominal peg as payload
     r, length = arm.peg_radius(hole_cad), job.workcell.peg_length_m

@@ -52,6 +52,9 @@ class MotionConfig(_Cfg):
     settle_s: float = Field(0.15, ge=0.0, description="hold before each capture")
     start_above_m: float = Field(0.08, gt=0.01, description="each insertion starts this far above the "
                                                             "estimated hole, along its axis")
+    joint_margin_rad: float = Field(0.2, ge=0.0, le=0.5, description="the pick and the hole's start and bottom "
+                                    "poses keep every joint this far inside its limits where another IK start "
+                                    "allows it (an approach with joint 1 on its limit stalled above the hole), rad")
 
 
 #: the farthest a part dropped anywhere may lie from the nominal place (x and y): the scan plan,

@@ -53,18 +53,35 @@ def ik(model: RobotModel, T_base_target: np.ndarray, q_seed: np.ndarray, *, fram
     return IKResult(q, p_err, a_err, bool(p_err < tol_m and a_err < tol_deg))
 
 
-def ik_any(model: RobotModel, T_base_target: np.ndarray, seeds: list[np.ndarray], **kw) -> IKResult:
+def joint_margin_rad(model: RobotModel, q: np.ndarray) -> float:
+    """How close (rad) the nearest joint of ``q`` comes to its position limits (negative: beyond)."""
+    lim = model.limits
+    q = np.asarray(q, dtype=np.float64)
+    return float(min(np.min(q - lim.q_min), np.min(lim.q_max - q)))
+
+
+def ik_any(model: RobotModel, T_base_target: np.ndarray, seeds: list[np.ndarray], *,
+           min_margin_rad: float = -np.inf, **kw) -> IKResult:
     """``ik`` from each seed in turn (the current configuration first, then e.g. home); the first
-    that converges, else the closest. A local solver from one seed misses reachable poses when
-    the arm stands far from them in joint space."""
-    best = None
+    that converges with every joint at least ``min_margin_rad`` inside its limits, else the
+    converged one with the widest margin, else the closest. A local solver from one seed misses
+    reachable poses when the arm stands far from them in joint space, and from an arm wound
+    round (joints 1 and 3 turned opposite, near their limits) it stays wound: a solution on a
+    limit leaves the compliant motion after it no room (issue #18: an approach stalled 2.4 mm
+    above the hole with joint 1 on its limit)."""
+    best, best_margin = None, -np.inf
+    closest = None
     for q in seeds:
         sol = ik(model, T_base_target, q, **kw)
         if sol.converged:
-            return sol
-        if best is None or sol.position_error_m < best.position_error_m:
-            best = sol
-    return best
+            margin = joint_margin_rad(model, sol.q)
+            if margin >= min_margin_rad:
+                return sol
+            if margin > best_margin:
+                best, best_margin = sol, margin
+        elif closest is None or sol.position_error_m < closest.position_error_m:
+            closest = sol
+    return best if best is not None else closest
 
 
 def move_duration(q0: np.ndarray, q1: np.ndarray, limits: JointLimits, speed_factor: float = 0.5,

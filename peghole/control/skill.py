@@ -556,6 +556,7 @@ class InsertionSkill:
         tau = 0.0  # the pattern's own clock: it stops while a suspected hole is probed
         pause = cooldown = best = t_best = 0.0
         w = 0.0  # 0: the desired follows the pattern; 1: it follows the tip sideways
+        gap = 0.0  # how long the suspicion has been gone within a pause episode
         count = low = 0
         settled = False
         xy_prev, tau_prev, xy_pause = np.zeros(2), -1.0, np.zeros(2)
@@ -609,7 +610,15 @@ class InsertionSkill:
                 suspect = False
             # a pause episode lasts pause_s, longer while the peg keeps going down (at most 1 s);
             # after one the pattern runs at least cooldown_s before the next
-            if suspect and cooldown <= 0.0:
+            # a pause episode rides over short gaps in the suspicion (a bouncing peg's impacts: the
+            # force comes back for ~20 ms at a time), so it runs to its end instead of restarting, and
+            # over any gap while the tip is still sinking (a sharp peg's edge going in: the force is back
+            # long before the dip reaches pause_drop_m)
+            sinking = (sc.pause_hold_sinking and pause > 0.0 and depth > 0.3 * sc.pause_drop_m
+                       and self.t - t_best < 0.05)
+            held = suspect or (pause > 0.0 and (gap < sc.pause_gap_s or sinking))
+            gap = 0.0 if suspect else gap + self.dt
+            if held and cooldown <= 0.0:
                 if pause == 0.0:
                     best, t_best = depth, self.t
                 elif depth > best + 2e-5:

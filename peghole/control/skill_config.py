@@ -105,6 +105,10 @@ class SearchConfig(_Cfg):
     pause_drop_m: float = Field(0.0001, gt=0.0, description="a smaller drop pauses the pattern (possible hole)")
     pause_s: float = Field(0.25, ge=0.0, description="pause per suspected hole (longer while the peg still sinks)")
     cooldown_s: float = Field(0.1, ge=0.0, description="the pattern runs at least this long between pauses, s")
+    pause_gap_s: float = Field(0.04, ge=0.0, description="a pause episode goes on through gaps in the suspicion "
+                               "up to this long (a bouncing peg's impacts, ~20 ms each; 0: every gap ends it), s")
+    pause_hold_sinking: bool = Field(True, description="a pause episode goes on through any gap while the tip still "
+                                     "sinks (a sharp peg's edge going in: the force is back before the dip is deep)")
     ceiling_m: float = Field(0.0003, ge=0.0, description="the compliant reference stays at most this far above "
                              "the surface (a knock on the rim does not launch the peg)")
     pause_force_ratio: float = Field(0.3, ge=0.0, lt=1.0, description="…or when the force along n̂ falls "
