@@ -412,6 +412,9 @@ class LocalizeConfig(_Cfg):
     finalists: int = Field(3, ge=1, description="distinct coarse results refined at full resolution")
     slide_m: float = Field(0.02, ge=0, description="basin-hopping step around the best registration")
     finalist_voxel_m: float = Field(0.006, ge=0, description="scene resolution of finalists and hops (0 = full)")
+    finalist_model_voxel_m: float = Field(0.003, ge=0, description="the model's resolution for finalists and hops "
+                                          "(0 = the model cloud itself; its KD-tree is built at every ICP pass); the "
+                                          "winner's last ICP uses the full model")
     skip_ransac_fitness: float = Field(0.9, ge=0, le=1, description="auto: a hypothesis this good makes RANSAC unnecessary")
     min_fitness: float = Field(0.7, ge=0, le=1, description="share of the scene within verify_distance of the model to accept")
     verify_distance_m: float = Field(0.004, gt=0)

@@ -127,6 +127,23 @@ def _model_down(model_part, voxel_m: float):
     return hit[1], hit[2]
 
 
+def _model_thinned(model_part, voxel_m: float):
+    """The model cloud on a ``voxel_m`` grid with its own (CAD) normals averaged per cell and
+    renormalized, once per model cloud; ``voxel_m`` 0: the model itself."""
+    if voxel_m <= 0:
+        return model_part
+    key = (id(model_part), "thin", voxel_m)
+    hit = _MODEL_DOWN.get(key)
+    if hit is None or hit[0] is not model_part:
+        if len(_MODEL_DOWN) > 8:
+            _MODEL_DOWN.clear()
+        down = model_part.voxel_down_sample(voxel_m)
+        if down.has_normals():
+            down.normalize_normals()
+        hit = _MODEL_DOWN[key] = (model_part, down, {})
+    return hit[1]
+
+
 def plausible(T_base_part: np.ndarray, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> tuple[bool, str]:
     """Is the pose one a person could have dropped the part in? (offset and tilt bounds)."""
     dxy = np.abs(T_base_part[:2, 3] - T_base_nominal[:2, 3]).max()
@@ -226,8 +243,10 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
 
     scene_mid = scene_base.voxel_down_sample(cfg.finalist_voxel_m) if cfg.finalist_voxel_m > 0 else scene_base
 
+    model_mid = _model_thinned(model_part, cfg.finalist_model_voxel_m)
+
     def refine(name: str, T: np.ndarray, fit: float) -> None:
-        r = icp_point_to_plane_o3d(scene_mid, model_part, T, cfg.icp_max_corr_m, cfg.icp_iterations)
+        r = icp_point_to_plane_o3d(scene_mid, model_mid, T, cfg.icp_max_corr_m, cfg.icp_iterations)
         finalists.append((r.fitness - r.inlier_rmse / d, name, r, fit))
 
     starts: list[tuple[str, np.ndarray, float]] = []
@@ -245,7 +264,7 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
         slide = spatial.transform_from(p=[dx * cfg.slide_m, dy * cfg.slide_m, 0.0])
         refine(f"{name0}+hop{k}", slide @ np.asarray(r0.transformation), fit0)
     _, name, res, coarse_fit = max(finalists, key=lambda f: f[0])
-    if scene_mid is not scene_base:  # the winner, refined on the full-resolution scene
+    if scene_mid is not scene_base or model_mid is not model_part:  # the winner, refined at full resolution
         res = icp_point_to_plane_o3d(scene_base, model_part, res.transformation, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
     T_base_part = spatial.invert(res.transformation)
     ok, why = plausible(T_base_part, T_base_nominal, cfg)

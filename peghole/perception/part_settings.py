@@ -156,7 +156,8 @@ def derive(workpiece: Workpiece, camera: CameraConfig, scene: SceneConfig, scan:
         rim |= CLOSE_SCAN_RIM
     holes = _derive(lc.holes, rim)
     lc = _derive(lc, {"global_voxel_m": g, "slide_m": min(0.02, 0.25 * ps.extent_m),
-                      "finalist_voxel_m": 0.006 * s, "model_spacing_m": float(np.clip(0.5 * ps.voxel_m, 0.001, 0.002)),
+                      "finalist_voxel_m": 0.006 * s, "finalist_model_voxel_m": 0.003 * s,
+                      "model_spacing_m": float(np.clip(0.5 * ps.voxel_m, 0.001, 0.002)),
                       "icp_max_corr_m": (max(0.010 * s, 0.004), max(0.004 * s, 0.002), 0.002)})
     lc = lc.model_copy(update={"holes": holes})
     return scan, perception.model_copy(update={"preprocess": pp, "reconstruct": rc, "localize": lc}), ps
