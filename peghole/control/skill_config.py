@@ -48,7 +48,10 @@ def _default_search_admittance() -> AdmittanceGains:
 
 class ApproachConfig(_Cfg):
     above_m: float = Field(0.05, gt=0.0, description="first waypoint: this far above the hole along its axis, m")
-    standoff_m: float = Field(0.003, gt=0.0, description="where the guarded descent starts, above the surface, m")
+    standoff_m: float = Field(0.005, gt=0.0, description="where the guarded descent starts, above the estimated "
+                              "surface, m: more than the estimate's error along the axis (hard world: 0.80 mm mean, "
+                              "3.09 mm max over 600 holes) plus the last segment's overshoot; at 3 mm a hole 1.98 mm "
+                              "off along its axis met the tip in free motion (19.3 N, hard trial 119)")
     speed_m_s: float = Field(0.4, gt=0.0, le=1.0, description="peak tip speed, m/s")
     final_speed_m_s: float = Field(0.1, gt=0.0, le=1.0, description="peak tip speed of the last segment, down to "
                                    "the standoff: on a stretched arm 0.4 m/s overshoots it by ~3 mm")
