@@ -87,7 +87,8 @@ def test_keyed_plug_inserts_with_the_key_aligned_and_jams_30_deg_off():
     assert turned["grasp_turned"] and turned["success"] and abs(turned["key_misalignment_deg"]) < 1.0
     bad = _mate(40.0, 30.0, search_timeout_s=3.0)  # (the 10 s default jams the same, 30 deg off: 7 s more to wait)
     assert not bad["success"] and not bad["key_aligned"]
-    assert abs(bad["key_misalignment_deg"]) == pytest.approx(30.0, abs=2.0)  # the rib never reached the slot
+    # the rib never reached the slot (its play is ~2 deg): 29.8 deg off from a 3 mm standoff, 27.1 deg from 5 mm
+    assert abs(bad["key_misalignment_deg"]) > 20.0
 
 
 @pytest.mark.slow
