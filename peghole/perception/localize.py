@@ -129,19 +129,8 @@ def _model_down(model_part, voxel_m: float):
 
 def _model_thinned(model_part, voxel_m: float):
     """The model cloud on a ``voxel_m`` grid with its own (CAD) normals averaged per cell and
-    renormalized, once per model cloud; ``voxel_m`` 0: the model itself."""
-    if voxel_m <= 0:
-        return model_part
-    key = (id(model_part), "thin", voxel_m)
-    hit = _MODEL_DOWN.get(key)
-    if hit is None or hit[0] is not model_part:
-        if len(_MODEL_DOWN) > 8:
-            _MODEL_DOWN.clear()
-        down = model_part.voxel_down_sample(voxel_m)
-        if down.has_normals():
-            down.normalize_normals()
-        hit = _MODEL_DOWN[key] = (model_part, down, {})
-    return hit[1]
+    renormalized, once per model cloud (``_model_down``'s grid); ``voxel_m`` 0: the model itself."""
+    return model_part if voxel_m <= 0 else _model_down(model_part, voxel_m)[0]
 
 
 def plausible(T_base_part: np.ndarray, T_base_nominal: np.ndarray, cfg: LocalizeConfig) -> tuple[bool, str]:
