@@ -10,6 +10,11 @@
     (recorded per step during the skill run) on a copy of the same model and state; the replay
     is checked to end in the same joint state. ``--loop-repeats N``: both N times, interleaved,
     the best of each (the load on a shared machine moves single runs by ±30 %).
+(c) ``run_vs_robot_time``: ``peghole run --seed S`` (the main job, one full cycle on the default
+    panel, its run folder written) as its own process: its CPU (user + sys), wall and peak RSS
+    against the robot time the cycle took (metrics.json): the target is CPU <= robot time / 3 and
+    <= 600 MB. This figure is absolute, not a ratio: this VM's speed itself moves by up to 2x within
+    minutes, so read it beside (b)'s bare ``mj_step`` time of the same run, the machine's gauge.
 
 CPU (``time.process_time``) is printed beside wall time, with the load average: on a shared
 machine the ratios are the figures to compare, the absolute times move with the load.
@@ -137,6 +142,38 @@ def perception_vs_primitives(seed: int, repeats: int) -> dict:
     return out
 
 
+# ----------------------------------------------------------------------------- (c) peghole run
+
+
+def run_vs_robot_time(seed: int, repeats: int = 1) -> dict:
+    """``peghole run --seed seed`` in a child process ``repeats`` times: CPU, wall, peak RSS, robot time."""
+    import subprocess
+    import tempfile
+
+    runs = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            w0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-m", "peghole.cli", "run", "--seed", str(seed), "--out",
+                                   str(Path(tmp) / "run")], capture_output=True, text=True)
+            wall = time.perf_counter() - w0
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if proc.returncode != 0:
+                raise RuntimeError(f"peghole run failed ({proc.returncode}): {proc.stderr[-2000:]}")
+            metrics = json.loads((Path(tmp) / "run" / "metrics.json").read_text())
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        robot = float(metrics["timings_s"]["robot_total"])
+        runs.append({"cpu_s": cpu, "user_s": after.ru_utime - before.ru_utime,
+                     "sys_s": after.ru_stime - before.ru_stime, "wall_s": wall, "robot_s": robot,
+                     "inserted": metrics["inserted"], "holes": metrics["holes_total"],
+                     # the largest child's peak (Linux: kB); each run is this process's only child then
+                     "peak_rss_mb": after.ru_maxrss / 1024.0})
+    best = min(runs, key=lambda r: r["cpu_s"])
+    return best | {"seed": seed, "repeats": repeats, "cpu_per_robot_s": best["cpu_s"] / best["robot_s"],
+                   "cpu_s_all": [round(r["cpu_s"], 2) for r in runs]}
+
+
 # ----------------------------------------------------------------------------- (b) the 1 kHz loop
 
 
@@ -232,8 +269,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=2, help="perception timings: the best of this many")
-    ap.add_argument("--only", choices=("perception", "loop"), default=None)
+    ap.add_argument("--only", choices=("perception", "loop", "run"), default=None)
     ap.add_argument("--loop-repeats", type=int, default=1, help="the loop and its replay: the best of this many")
+    ap.add_argument("--run-repeats", type=int, default=1, help="peghole run: the best of this many")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     a = ap.parse_args(argv)
     if a.repeats < 1:
@@ -257,6 +295,12 @@ def main(argv=None) -> int:
               f"{lp['ratio_cpu']:.2f}x CPU, {lp['ratio_wall']:.2f}x wall (target 2x); "
               f"replay ends {lp['replay_max_qpos_diff']:.1e} rad from the run; kernels' first calls (numba's cache "
               f"or a compile, once per process, not in the loop's time) {lp['kernels_first_call_cpu_s']:.2f} s CPU")
+    if a.only in (None, "run"):
+        r = report["run_vs_robot_time"] = run_vs_robot_time(a.seed, max(1, a.run_repeats))
+        print(f"peghole run --seed {a.seed} (best of {r['repeats']}): {r['cpu_s']:.1f} s CPU (user {r['user_s']:.1f} + "
+              f"sys {r['sys_s']:.1f}) / {r['wall_s']:.1f} s wall for {r['robot_s']:.1f} s of robot time: "
+              f"{r['cpu_per_robot_s']:.2f} x robot time (target 0.33), peak RSS {r['peak_rss_mb']:.0f} MB (target 600), "
+              f"{r['inserted']}/{r['holes']} inserted; all runs' CPU {r['cpu_s_all']}")
     report |= {"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0,
                "load_average_end": load_average(), "peak_rss_mb": peak_rss_mb()}
     print(f"total {report['cpu_s']:.1f} s CPU / {report['wall_s']:.1f} s wall, peak RSS {report['peak_rss_mb']:.0f} MB, "
