@@ -99,6 +99,8 @@ def summarize(records: list[dict]) -> dict:
     n_holes = sum(len(r["holes"]) or n_part for r in records)
     search = np.array([h["search_s"] for h in holes if h["inserted"] and h["search_s"] is not None])
     err = np.array([h["error_mm"] for h in holes if h["error_mm"] is not None])
+    # the true tip's offset from the true axis at the standoff: what the search had to make up
+    arrival = np.array([h["arrival_mm"] for h in holes if h.get("arrival_mm") is not None])
     fails: dict[str, int] = {}
     for r in records:
         if r["status"] != "ok":
@@ -119,6 +121,9 @@ def summarize(records: list[dict]) -> dict:
             "inserted_ci95": [round(ci.low, 4), round(ci.high, 4)] if ci else None,
             "error_mean_mm": num(err.mean()) if err.size else None, "error_max_mm": num(err.max()) if err.size else None,
             "error_p95_mm": num(np.percentile(err, 95)) if err.size else None,
+            "arrival_mean_mm": num(arrival.mean()) if arrival.size else None,
+            "arrival_p95_mm": num(np.percentile(arrival, 95)) if arrival.size else None,
+            "arrival_max_mm": num(arrival.max()) if arrival.size else None,
             "search_mean_s": num(search.mean()) if search.size else None,
             "search_max_s": num(search.max()) if search.size else None, "failures": fails,
             "peak_rss_mb": max((r["resources"].get("peak_rss_mb") or 0.0) for r in records) if records else 0.0}
@@ -149,6 +154,10 @@ def run_world_rows(a, base_trial: dict, out: Path) -> int:
         ins = f"{100 * r['inserted'] / max(r['holes'], 1):.0f} % ({r['inserted']}/{r['holes']})"
         ci = "" if not r["inserted_ci95"] else f"  95 % CI {100 * r['inserted_ci95'][0]:.1f}-{100 * r['inserted_ci95'][1]:.1f} %"
         print(f"{r['row']:30} {ins:>14} {e:>23} {srch:>20} {r['wall_s']:>6.0f}s{ci}")
+    for r in rows:
+        if r["arrival_mean_mm"] is not None:  # everything the search had to make up, at the standoff
+            print(f"  {r['row']}: the true tip {r['arrival_mean_mm']:.2f} mm mean / {r['arrival_p95_mm']:.2f} p95 / "
+                  f"{r['arrival_max_mm']:.2f} max off the true hole axis as the descent began")
     for r in rows:
         if r["failures"]:
             print(f"  {r['row']}: " + ", ".join(f"{k} x{v}" for k, v in r["failures"].items()))
@@ -197,6 +206,8 @@ def main() -> int:
     n_holes = sum(len(r["holes"]) or n_part for r in records)
     search = np.array([h["search_s"] for h in holes if h["inserted"] and h["search_s"] is not None])
     err = np.array([h["error_mm"] for h in holes if h["error_mm"] is not None])
+    # the true tip's offset from the true axis at the standoff: what the search had to make up
+    arrival = np.array([h["arrival_mm"] for h in holes if h.get("arrival_mm") is not None])
     vision = np.array([r["timings_s"].get("perception", np.nan) for r in ok])
     first = np.array([r["detail"].get("robot_to_first_peg_s") or np.nan for r in ok])
     cycle = np.array([r["detail"].get("robot_total_s", np.nan) for r in ok])
@@ -209,6 +220,8 @@ def main() -> int:
         ("search time mean / max", SEED["search_mean"], f"{search.mean():.2f} / {search.max():.2f} s" if search.size else "—"),
         ("hole error mean / max", f"{SEED['error_mean']} / {SEED['error_max']}",
          f"{err.mean():.2f} / {err.max():.2f} mm" if err.size else "—"),
+        ("tip off the true axis at standoff", "—",
+         f"{arrival.mean():.2f} / {arrival.max():.2f} mm" if arrival.size else "—"),
         ("vision compute (wall, 2 cores)", SEED["vision"], f"{np.nanmean(vision):.1f} s mean"),
         ("robot time to the first peg", SEED["first_peg"], f"{np.nanmean(first):.1f} s mean"),
         ("robot time, whole 3-hole cycle", SEED["cycle"], f"{np.nanmean(cycle):.1f} s mean, {np.nanmax(cycle):.1f} max"),

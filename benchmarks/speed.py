@@ -299,7 +299,8 @@ def main(argv=None) -> int:
         r = report["run_vs_robot_time"] = run_vs_robot_time(a.seed, max(1, a.run_repeats))
         print(f"peghole run --seed {a.seed} (best of {r['repeats']}): {r['cpu_s']:.1f} s CPU (user {r['user_s']:.1f} + "
               f"sys {r['sys_s']:.1f}) / {r['wall_s']:.1f} s wall for {r['robot_s']:.1f} s of robot time: "
-              f"{r['cpu_per_robot_s']:.2f} x robot time (target 0.33), peak RSS {r['peak_rss_mb']:.0f} MB (target 600), "
+              f"{r['cpu_per_robot_s']:.2f} x robot time (target 0.33), "
+              f"peak RSS {r['peak_rss_mb']:.0f} MB (target 600), "
               f"{r['inserted']}/{r['holes']} inserted; all runs' CPU {r['cpu_s_all']}")
     report |= {"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0,
                "load_average_end": load_average(), "peak_rss_mb": peak_rss_mb()}

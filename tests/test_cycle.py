@@ -40,6 +40,9 @@ def test_reduced_cycle_on_plate_inserts_every_peg(plate_cycle, tmp_path):
         assert h["error_mm"] < 4.0  # 4 views of 320x240 and a 1 mm / 0.3° hand-eye error believed
         assert h["depth_mm"] >= 7.0
         assert 0.5 < h["sigma_mm"] < 5.0  # the stated uncertainty: the 1 mm / 0.3° hand-eye's share and the hole's
+        # at the standoff the true tip is off the true axis by the estimate's in-plane error and the grasp's
+        # offset together (this world's arm has no kinematic error): within their sum, a few tenths for the rest
+        assert abs(h["arrival_mm"] - h["plane_error_mm"]) <= h["grasp_offset_mm"] + 0.3, h
     # robot time adds up phase by phase, and the timeline is continuous and ends at home
     tl = r.timeline
     assert tl[0]["phase"] == "scan" and tl[-1]["phase"] == "home"

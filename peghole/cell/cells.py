@@ -37,6 +37,7 @@ def arm_record(result) -> dict:
                          yaw_error_deg=json_number(h["yaw_error_deg"]),
                          failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
                          peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"],
+                         arrival_mm=json_number(h.get("arrival_mm")),
                          center_m=h["center_m"], axis=h["axis"], sigma_mm=json_number(h.get("sigma_mm")))
              for h in m["holes"]]
     t = m["timings_s"]

@@ -61,6 +61,9 @@ class HoleOutcome:
     peak_force_n: float = float("nan")  # estimated (observer)
     peak_true_force_n: float = float("nan")
     grasp_offset_mm: float = float("nan")
+    # the true peg tip's distance from the true hole axis at the standoff, as the guarded descent began:
+    # what the search had to make up (localization, hand-eye, the arm's kinematics, the grasp together)
+    arrival_mm: float = float("nan")
     grasp_tilt_deg: float = float("nan")
     hand_overlap_mm3: float = float("nan")  # the most of the part inside the hand at a sampled true pose in contact
     failure_reason: str | None = None
@@ -113,6 +116,7 @@ class CycleResult:
                        "search_s": num(h.search_s), "depth_mm": num(h.depth_mm),
                        "peak_force_n": num(h.peak_force_n), "peak_true_force_n": num(h.peak_true_force_n),
                        "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
+                       "arrival_mm": num(h.arrival_mm),
                        "hand_overlap_mm3": num(h.hand_overlap_mm3), "failure_reason": h.failure_reason,
                        "center_m": h.center_m, "axis": h.axis}
                       for h in self.holes],

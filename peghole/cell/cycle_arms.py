@@ -184,6 +184,7 @@ class SimArm(_Timeline):
         inserted, _, failure, depth = judge_insertion(self.cell, res, min_depth_m)
         out.failure_reason, out.depth_mm = failure, depth * 1e3
         out.peak_true_force_n = float(rec.peak_true_force)
+        out.arrival_mm = float(rec.arrival_offset_m) * 1e3
         # the simulated hand collides only with the hole modules and the table: its touch of the part measured
         out.hand_overlap_mm3 = 1e9 * hand_overlap_m3(self.part.mesh, self.T_base_part, rec.T_base_flange,
                                                      self.cell.scene.finger_opening)

@@ -306,6 +306,9 @@ class _Recorder:
         self.tip_true: list[np.ndarray] = []
         self.q: list[np.ndarray] = []
         self.T_base_flange: list[np.ndarray] = []  # the true flange every HAND_SAMPLE_STEPS periods in contact
+        # the true tip's distance from the true hole axis as the guarded descent begins (m): what the
+        # search must make up, every error on the way in (localization, hand-eye, kinematics, grasp)
+        self.arrival_offset_m = float("nan")
         self._n = 0
 
     def __call__(self, phase: str) -> None:
@@ -313,6 +316,8 @@ class _Recorder:
         # costs ~0.8 ms in this sandbox, more than a physics step
         if self._last is None or phase != self._last[0]:
             self._close_phase(phase)
+            if phase == "contact" and not np.isfinite(self.arrival_offset_m):
+                self.arrival_offset_m = self.cell.lateral_offset()
             if self.progress is not None:
                 self.progress(f"insert: {phase} (robot time {self.cell.time:.2f} s)")
         f = self.cell.contact_force() if self.cell.data.ncon else 0.0
