@@ -267,6 +267,23 @@ def test_campaign_report_reads_without_the_papers_in_chromium(tmp_path):
         assert w > 100 and h > 100, dom.images
 
 
+def test_campaign_summary_gives_the_arrival_offset_where_the_cell_measures_it(tmp_path):
+    from peghole.campaign.config import CampaignConfig
+    from peghole.campaign.report import summarize, write_report
+
+    recs = _records()
+    assert summarize(recs)["arrival_mm"] is None  # a cell without it (localize, plug): no row
+    row = "true tip off the true hole axis at the standoff"
+    assert row not in write_report(tmp_path / "a", CampaignConfig(kind="probe", trials=3), recs).read_text()
+    for i, r in enumerate(recs):
+        for k, h in enumerate(r["holes"]):
+            h["arrival_mm"] = 0.5 + i + 0.25 * k  # 0.5 ... 2.75 mm; every hole, failed ones too
+    a = summarize(recs)["arrival_mm"]
+    assert (a["mean"], a["min"], a["max"]) == pytest.approx((1.625, 0.5, 2.75))
+    text = write_report(tmp_path / "b", CampaignConfig(kind="probe", trials=3), recs).read_text()
+    assert row in text and "1.62 / 0.50 / 2.75" in text
+
+
 # --------------------------------------------------------------------------- progress
 
 

@@ -46,6 +46,8 @@ def summarize(records: list[dict]) -> dict:
     ok = [h for h in holes if h["success"]]
     errs = [e for h in ok if (e := position_error(h)) is not None]
     searches = [h["search_s"] for h in ok if h.get("search_s") is not None]
+    # an insertion's true tip off the true axis at the standoff (the arm cell): what its search had to make up
+    arrivals = [h["arrival_mm"] for h in holes if h.get("arrival_mm") is not None]
     compute = [r["timings_s"]["total"] for r in records if "total" in r.get("timings_s", {})]
     rss = [r["resources"]["peak_rss_mb"] for r in records if r.get("resources", {}).get("peak_rss_mb")]
     status: dict[str, int] = {}
@@ -64,6 +66,7 @@ def summarize(records: list[dict]) -> dict:
         "trials_all_holes": sum(1 for r in records if r.get("holes") and all(h["success"] for h in r["holes"])),
         "position_error_mm": stats(errs),
         "search_s": stats(searches),
+        "arrival_mm": stats(arrivals),
         "compute_s": stats(compute),
         "peak_rss_mb": stats(rss),
         "code_versions": sorted({c for r in records if (c := r.get("resources", {}).get("code"))}),
@@ -292,6 +295,8 @@ def write_report(out: str | Path, cfg: CampaignConfig, records: list[dict]) -> P
         ["trials with every hole done", f"{s['trials_all_holes']} of {s['trials']}"],
         ["position error [mm] mean / min / max", DASH if err is None else f"{err['mean']:.2f} / {err['min']:.2f} / {err['max']:.2f}"],
         ["search duration [s] mean / min / max", DASH if srch is None else f"{srch['mean']:.2f} / {srch['min']:.2f} / {srch['max']:.2f}"],
+        *([["true tip off the true hole axis at the standoff [mm] mean / min / max",
+            f"{arr['mean']:.2f} / {arr['min']:.2f} / {arr['max']:.2f}"]] if (arr := s.get("arrival_mm")) else []),
         ["compute per trial [s] mean / max", DASH if comp is None else f"{comp['mean']:.2f} / {comp['max']:.2f}"],
         ["peak resident memory per trial [MiB] max", DASH if rss is None else f"{rss['max']:.0f}"],
         ["seeds", f"{cfg.seed} … {cfg.seed + cfg.trials - 1} (trial i runs with seed {cfg.seed} + i)"],
