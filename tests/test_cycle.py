@@ -49,8 +49,14 @@ def test_reduced_cycle_on_plate_inserts_every_peg(plate_cycle, tmp_path):
     assert all(abs(a["t_end_s"] - b["t_start_s"]) < 2e-3 for a, b in zip(tl, tl[1:]))
     assert sum(m["timings_s"]["robot"].values()) == pytest.approx(m["timings_s"]["robot_total"], abs=0.01)
     assert 5.0 < m["timings_s"]["robot_total"] < 60.0
-    from peghole.cell.cycle_report import write_run_folder
+    from rich.console import Console
 
+    from peghole.cell.cycle_report import print_summary, write_run_folder
+
+    console = Console(record=True, width=200)
+    print_summary(r, console)
+    shown = console.export_text()
+    assert "tip off axis (mm)" in shown and all(f"{h['arrival_mm']:.2f}" in shown for h in m["holes"])
     files = write_run_folder(r, tmp_path / "run")
     names = {f.name for f in files}
     assert {"metrics.json", "config.yaml", "reconstruction.ply", "reconstruction_error.png", "timeline.png"} <= names

@@ -120,8 +120,9 @@ def print_summary(result: CycleResult, console) -> None:
     m = result.metrics()
     t = Table(title=f"{result.workpiece.name}, seed {result.job.seed}: {m['inserted']}/{m['holes_total']} inserted")
     shaped = any(h["yaw_error_deg"] is not None for h in m["holes"])  # a yaw column where a hole has a yaw
+    # the true tip's distance from the true axis at the standoff: what the search had to make up
     for col in ("hole", "position error (mm)", "axis error (°)", *(("yaw error (°)",) if shaped else ()),
-                "search (s)", "inserted", "why not"):
+                "tip off axis (mm)", "search (s)", "inserted", "why not"):
         t.add_column(col)
 
     def f(x, d=2):
@@ -129,7 +130,7 @@ def print_summary(result: CycleResult, console) -> None:
 
     for h in m["holes"]:
         t.add_row(h["name"], f(h["error_mm"]), f(h["axis_error_deg"]), *((f(h["yaw_error_deg"]),) if shaped else ()),
-                  f(h["search_s"]), "yes" if h["inserted"] else "no", h["failure_reason"] or "")
+                  f(h.get("arrival_mm")), f(h["search_s"]), "yes" if h["inserted"] else "no", h["failure_reason"] or "")
     console.print(t)
     line = close_look_line(m.get("close_look"))
     if line:
