@@ -27,12 +27,10 @@ class Region:
 
 def check_view(view: View, index: int) -> np.ndarray:
     """The view's valid points (N, 3) in the camera frame; SensorError for empty/NaN views."""
-    depth = np.asarray(view.depth, dtype=np.float64)
     spatial.check_transform(view.T_base_cam, f"view {index} T_base_cam")
-    finite = np.isfinite(depth)
-    if not finite.any():
+    pts, _ = points_from_depth(view.depth, view.K)  # NaN and inf are no return there (as 0 is)
+    if len(pts) == 0 and not np.isfinite(np.asarray(view.depth, dtype=np.float64)).any():
         raise SensorError(f"view {index}: the depth image is all NaN/inf; check the camera stream")
-    pts, _ = points_from_depth(np.where(finite, depth, 0.0), view.K)
     if len(pts) == 0:
         raise SensorError(f"view {index}: the depth image has no valid pixel (all zeros); "
                           "check the exposure, range and that the camera is connected")
@@ -100,11 +98,15 @@ def level_on_table(view: View, table_z: float, cfg: PreprocessConfig, index: int
     target = np.array([0.0, 0.0, table_z]) if plane is None else np.asarray(plane, dtype=np.float64)
     p_cam = check_view(view, index) if p_cam is None else p_cam
     R, t = view.T_base_cam[:3, :3], view.T_base_cam[:3, 3]
-    p_base = p_cam @ R.T + t
-    near = np.abs(p_base[:, 2] - p_base[:, :2] @ target[:2] - target[2]) < cfg.level_band_m
-    if near.sum() < cfg.level_min_points:
+    # The band from the base z alone (and x, y only for a tilted plane); the ~20k points the fit
+    # takes moved to the base frame, not the whole image.
+    h = p_cam @ R[2] + (t[2] - target[2])
+    if plane is not None:
+        h -= (p_cam @ R[:2].T + t[:2]) @ target[:2]
+    near = np.flatnonzero(np.abs(h) < cfg.level_band_m)
+    if len(near) < cfg.level_min_points:
         return view.T_base_cam, None
-    P = p_base[near][:: max(1, int(near.sum()) // 20000)]
+    P = p_cam[near[:: max(1, len(near) // 20000)]] @ R.T + t
     # Robust plane z = a x + b y + c in the believed base frame (Tukey-weighted least squares
     # started from the target table, deterministic): the part's feet in the band get no weight.
     coef, w = fit_height_plane_tukey(P, target, cfg.level_tukey_m, 8)
