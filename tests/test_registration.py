@@ -129,6 +129,25 @@ def test_height_plane_ignores_what_stands_on_it():
     assert np.all(w[4000:] == 0.0)
 
 
+def test_height_plane_agrees_with_lstsq_and_survives_no_weight():
+    """The fit solves its 3 x 3 normal equations: the same plane as lstsq on the weighted N x 3
+    system (to 1e-12 on this one); points all beyond the Tukey width of the start leave no weight,
+    and the minimum-norm answer (0, 0, 0) comes back as lstsq's did, not a singular-matrix error."""
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(-0.4, 0.4, (3000, 2))
+    P = np.column_stack([xy, 0.005 * xy[:, 0] + 0.2 + rng.normal(scale=0.001, size=len(xy))])
+    coef, w = reg.fit_height_plane_tukey(P, np.array([0.0, 0.0, 0.2]), 0.004, 1)
+    A = np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
+    u = (P[:, 2] - 0.2) / 0.004
+    w0 = np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+    ref = np.linalg.lstsq(A * w0[:, None], P[:, 2] * w0, rcond=None)[0]
+    np.testing.assert_allclose(coef, ref, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(w, w0)
+    coef, w = reg.fit_height_plane_tukey(P, np.array([0.0, 0.0, 0.5]), 0.004)
+    assert np.all(w == 0.0)
+    np.testing.assert_array_equal(coef, [0.0, 0.0, 0.0])
+
+
 def test_spacing_and_noise_of_a_noisy_grid():
     """A 2 mm grid with 0.3 mm of normal noise: spacing 2 mm (within 5 %), surface noise of the
     order of the noise (the RMS about a local plane fit, below the noise: the fit absorbs some)."""
