@@ -174,6 +174,22 @@ def test_deterministic_insertion_into_the_plate_succeeds():
 
 
 @pytest.mark.slow
+def test_a_peg_creeping_in_a_tight_rough_bore_gets_its_push_back_and_seats():
+    """The panel's steepest hole at 0.1 mm clearance, a sharp peg, friction 0.6 (the hard world's
+    contact): near the target the spring's push faded with a desired held at the target, and the peg
+    crept. Before the late push (LATE_PUSH_S) this seed timed out at 16.5 of 18 mm after 3.95 s of
+    insert, and 9 of the 11 other seeds × frictions (0.45, 0.6) of the scratch sweep ran to the same
+    3.95 s timeout before they counted as seated; with it all 12 seated in 1.65-2.19 s."""
+    job = InsertJob(hole="h3", seed=2, start="above", record=False, position_error_m=0.0008, axis_error_deg=1.0,
+                    workcell={"friction": 0.6, "clearance_m": 0.0001, "chamfer_m": 0.0001})
+    r = run_insert(job)
+    assert r.success, r.failure_reason
+    ins = next(p for p in r.timeline if p["phase"] == "insert")
+    assert ins["t_end_s"] - ins["t_start_s"] < 3.0  # robot time: the old run hit the 3.95 s timeout
+    assert 16.5 < r.depth_mm < 18.5  # the 18 mm target (success at 16 mm), not past it
+
+
+@pytest.mark.slow
 def test_hole_20_mm_away_times_out_and_ends_retracted():
     job = InsertJob(**(PLATE_JOB | {"position_error_m": 0.020, "skill": {"search": {"pattern": "spiral"}}}))
     job.skill.search.timeout_s = 3.0

@@ -65,6 +65,9 @@ except ImportError:  # pragma: no cover - an install without numba
 
 
 # --- results ------------------------------------------------------------------------------------------
+#: an insertion still short of its target this long after its ramp gets its whole push back (_engage_and_insert)
+LATE_PUSH_S = 0.3
+
 PHASES = ("approach", "contact", "search", "engage", "insert", "release", "retract", "done")
 
 
@@ -771,10 +774,15 @@ class InsertionSkill:
                 raise _Failure(f"timeout (insert, at {depth * 1e3:.1f} mm of {target * 1e3:.1f} mm)")
             self._check_limits()
             T_des = T0.copy()
-            # the desired leads by F/K_z to push through wall friction, never past the target
+            # the desired leads by F/K_z to push through wall friction, not past the target; a peg still
+            # short of it LATE_PUSH_S after the ramp (a tight, rough bore: the spring's push fades as the
+            # peg creeps towards a desired held at the target) gets the whole push back, the desired
+            # going on to the target + F/K_z over 0.1 s (the loop stops at the target)
             s_des = s + min(tau / 0.1, 1.0) * push
-            if s_des >= target:
-                s_des, v = target, 0.0
+            late_s = tau - T_move - LATE_PUSH_S
+            cap = target if late_s < 0.0 else target + min(late_s / 0.1, 1.0) * push
+            if s_des >= cap:
+                s_des, v = cap, 0.0
             T_des[:3, 3] += n_in * s_des
             self._compliant_step(T_des, np.concatenate([n_in * v, np.zeros(3)]))
 
