@@ -200,7 +200,16 @@ def _tool_for_hand(hand_x: np.ndarray, axis: np.ndarray, R_down: np.ndarray, T_f
 def run_cycle(job: CycleJob, progress: Callable[[str], None] | None = None, hardware=None) -> CycleResult:
     """One cycle (module doc). ``hardware``: ``(robot, camera)`` of a real cell (``peghole.hardware``)
     instead of the simulated one. Raises ``PegholeError`` only when the cycle cannot start (bad
-    part, scan impossible); per-hole failures are outcomes."""
+    part, scan impossible); per-hole failures are outcomes. BLAS runs on one thread throughout, as
+    in a campaign worker: the cycle's products are small, and once OpenBLAS's pool has started its
+    idle thread spins beside the 1 kHz loops (``perception.blas``)."""
+    from peghole.perception.blas import one_blas_thread
+
+    with one_blas_thread("cell"):
+        return _run_cycle(job, progress, hardware)
+
+
+def _run_cycle(job: CycleJob, progress: Callable[[str], None] | None, hardware) -> CycleResult:
     from peghole.cad.resting import footprint_radius, own_rest
     from peghole.cell.cycle_arms import HardwareArm, SimArm
     from peghole.perception.pipeline import localize

@@ -101,7 +101,15 @@ def _rng_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
 
 def run_insert(job: InsertJob, progress=None) -> InsertResult:
     """Build the cell, perturb the estimate, run the skill, collect the truth (see module doc).
-    ``progress(stage)`` hears each phase of the skill as it starts."""
+    ``progress(stage)`` hears each phase of the skill as it starts. BLAS on one thread throughout
+    (``cycle.run_cycle``: its idle pool thread spins beside the loop otherwise)."""
+    from peghole.perception.blas import one_blas_thread
+
+    with one_blas_thread("cell"):
+        return _run_insert(job, progress)
+
+
+def _run_insert(job: InsertJob, progress=None) -> InsertResult:
     from peghole.cad import load_workpiece
     from peghole.control.skill import InsertionSkill
     from peghole.robots import Q_HOME, FR3Model, Payload
