@@ -61,10 +61,10 @@ class HoleOutcome:
     peak_force_n: float = float("nan")  # estimated (observer)
     peak_true_force_n: float = float("nan")
     grasp_offset_mm: float = float("nan")
+    grasp_tilt_deg: float = float("nan")
     # the true peg tip's distance from the true hole axis at the standoff, as the guarded descent began:
     # what the search had to make up (localization, hand-eye, the arm's kinematics, the grasp together)
     arrival_mm: float = float("nan")
-    grasp_tilt_deg: float = float("nan")
     hand_overlap_mm3: float = float("nan")  # the most of the part inside the hand at a sampled true pose in contact
     failure_reason: str | None = None
     center_m: list[float] | None = None  # the estimated entry centre, base frame
