@@ -287,6 +287,22 @@ def test_campaign_summary_gives_the_arrival_offset_where_the_cell_measures_it(tm
 # --------------------------------------------------------------------------- progress
 
 
+def test_a_trials_stages_are_kept_in_order_until_it_finishes(tmp_path, monkeypatch):
+    """The stage file holds every stage so far (one line each): a watcher that polls misses none."""
+    from peghole.campaign import stages
+
+    monkeypatch.delenv(stages.ENV, raising=False)
+    assert stages.reporter(3) is None  # no campaign listening: nothing written
+    monkeypatch.setenv(stages.ENV, str(tmp_path))
+    report = stages.reporter(3)
+    for st in ("scan", "p1: search\n(2 s)", "p1: insert"):
+        report(st)
+    assert stages.history(tmp_path) == {3: ["scan", "p1: search (2 s)", "p1: insert"]}
+    assert stages.running(tmp_path) == {3: "p1: insert"}
+    stages.finished(tmp_path, 3)
+    assert stages.running(tmp_path) == {} and list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.slow
 def test_campaign_prints_the_stage_of_running_trials(tmp_path):
     """Piped (no terminal): a plain line per stage of each running trial, beside the finished ones."""
@@ -299,9 +315,10 @@ def test_campaign_prints_the_stage_of_running_trials(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     staged = re.findall(r"trial seed (\d+): (\S.*)", r.stderr)
     assert {s for s, _ in staged} == {"0", "1"}, r.stderr[-3000:]
-    # the stages are polled: on a loaded machine the first ones may pass between two polls
-    stages = {"localize", "scan", "preprocess", "reconstruct", "register", "holes"}
-    assert any(any(w in stage for w in stages) for _, stage in staged), staged
+    # polled, but drained when a trial ends: a fast trial on a loaded machine still shows every stage, in order
+    for seed in ("0", "1"):
+        seq = [stage for s, stage in staged if s == seed]
+        assert seq == ["scan", "preprocess", "reconstruct", "register", "holes"], (seed, seq)
     assert "trial   0 (seed 0)" in r.stdout and "trial   1 (seed 1)" in r.stdout
 
 

@@ -69,10 +69,11 @@ def campaign_command(
         plain = not console.is_terminal
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                    _StageColumn(stage_dir))
-        with _PlainStages(stage_dir, plain), Progress(*columns, console=console, transient=True, disable=plain) as bar:
+        with _PlainStages(stage_dir, plain) as watcher, Progress(*columns, console=console, transient=True, disable=plain) as bar:
             task = bar.add_task(f"{cfg.kind} trials", total=cfg.trials, completed=min(done, cfg.trials))
 
             def on_record(r: dict) -> None:
+                watcher.drain(r["seed"])  # its last stages, before its file goes
                 stages.finished(stage_dir, r["seed"])
                 ok = sum(h["success"] for h in r["holes"])
                 res = r.get("resources", {})
@@ -128,27 +129,39 @@ def _StageColumn(folder: Path):
 
 
 class _PlainStages:
-    """Without a terminal: one plain line (stderr) whenever a running trial reaches a new stage."""
+    """Without a terminal: one plain line (stderr) for each stage a running trial reaches.
+
+    Polled twice a second; ``drain`` prints what a trial reached since the last poll before its
+    stage file goes (a trial that ends between two polls still shows all its stages).
+    """
 
     def __init__(self, folder: Path, active: bool) -> None:
         import threading
+        import time
 
         self.folder, self.active, self.stop = folder, active, threading.Event()
+        self.lock, self.printed, self.t0 = threading.Lock(), {}, time.perf_counter()
         self.thread = threading.Thread(target=self._watch, daemon=True)
 
-    def _watch(self) -> None:
+    def _print_new(self, seed: int | None = None) -> None:
         import sys
         import time
 
-        from peghole.campaign.stages import running
+        from peghole.campaign.stages import history
 
-        seen: dict[int, str] = {}
-        t0 = time.perf_counter()
-        while not self.stop.wait(1.0):
-            for seed, stage in sorted(running(self.folder).items()):
-                if seen.get(seed) != stage:
-                    seen[seed] = stage
-                    print(f"[{time.perf_counter() - t0:6.1f} s] trial seed {seed}: {stage}", file=sys.stderr, flush=True)
+        with self.lock:
+            for s, lines in sorted(history(self.folder, seed).items()):
+                for stage in lines[self.printed.get(s, 0):]:
+                    print(f"[{time.perf_counter() - self.t0:6.1f} s] trial seed {s}: {stage}", file=sys.stderr, flush=True)
+                self.printed[s] = max(self.printed.get(s, 0), len(lines))
+
+    def _watch(self) -> None:
+        while not self.stop.wait(0.5):
+            self._print_new()
+
+    def drain(self, seed: int) -> None:
+        if self.active:
+            self._print_new(seed)
 
     def __enter__(self):
         if self.active:
