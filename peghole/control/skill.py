@@ -173,6 +173,7 @@ class InsertionSkill:
         self.p_surface: np.ndarray | None = None
         self.n_surface: np.ndarray | None = None  # the fitted surface normal (into it), once known
         self.R_search: np.ndarray | None = None  # the desired orientation at the end of the search
+        self._tip_memo: tuple | None = None  # (T_tip, surface, its fit, the tip on it): _depth, _tip_on_plane
         kin = getattr(model, "kinematics", None)  # one pass for fk and J where the model offers it
         self._kinematics = (lambda q: kin(q, "tool")) if kin is not None else self._kinematics_generic
         # the 1 kHz loop's hot path (``use_kernels``, on by default): per period one model call,
@@ -214,6 +215,7 @@ class InsertionSkill:
             self.periods_slipped += periods - 1
         self._t_robot = s.t
         self.t, self.q, self.dq = s.t - self._t_slipped, s.q, s.dq
+        self._tip_memo = None  # a new tip (a model may hand back its T_tip buffer refilled)
         if self.use_kernels:  # eq. 9 and eq. 12 in one kernel (kernels.observer_wrench)
             obs = self.observer
             M, C, g = self._dynamics_raw(s.q, s.dq)
@@ -401,8 +403,20 @@ class InsertionSkill:
         """Measured tip below the surface: the plane fitted during the search, or before it the
         plane through the expected/contact point with normal n̂, m."""
         if self.plane is not None:
-            return self.plane.coordinates(self.T_tip[:3, 3])[2]
-        return float((self.T_tip[:3, 3] - self.p_surface) @ self.n_hat)
+            return self._tip_on_plane()[2]
+        memo = self._tip_memo  # (the loop and the log ask for it in the same period)
+        if memo is None or memo[0] is not self.T_tip or memo[1] is not self.p_surface:
+            memo = self._tip_memo = (self.T_tip, self.p_surface, None,
+                                     float((self.T_tip[:3, 3] - self.p_surface) @ self.n_hat))
+        return memo[3]
+
+    def _tip_on_plane(self) -> tuple[float, float, float]:
+        """``plane.coordinates`` of the measured tip: computed once per period and fit of the plane
+        (the search's loop, the insertion's and the log all ask for it)."""
+        plane, memo = self.plane, self._tip_memo
+        if memo is None or memo[0] is not self.T_tip or memo[1] is not plane or memo[2] is not plane.coef:
+            memo = self._tip_memo = (self.T_tip, plane, plane.coef, plane.coordinates(self.T_tip[:3, 3]))
+        return memo[3]
 
     def _enter(self, phase: str, note: str = "") -> float:
         if self.timeline:
@@ -588,14 +602,14 @@ class InsertionSkill:
         st_path = spiral_path_m(st_radius, sc.spiral.pitch_m) if st_step and st_radius > 0.0 else 0.0
         st_next, st_hold = (st_step or 0.0), 0.0
         while True:
-            x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
+            x, y, depth = self._tip_on_plane()
             if not settled and s_press >= press and tau >= sc.ramp_s:
                 # the press has built up: a slightly compliant surface has given way a little
                 # under it; that is no drop — the surface is where the tip rests now
                 settled = True
                 if abs(depth) < 0.5 * sc.drop_m:
                     self.plane = SurfacePlane(self.T_tip[:3, 3], ex, ey, self.n_hat)
-                    x, y, depth = self.plane.coordinates(self.T_tip[:3, 3])
+                    x, y, depth = self._tip_on_plane()
             if R_target is not None and not realigned:
                 depth = min(depth, 0.0)  # turning flush: the tip settles, that is no drop
             count = count + 1 if depth > sc.drop_m else 0

@@ -202,13 +202,16 @@ class Workcell:
         self._fric = np.zeros(m.nv)
         self._fric_in_order = False
         self._jac = np.zeros((6, m.nv))
+        self._jacp, self._jacr = self._jac[:3], self._jac[3:]  # mj_jacSite's two outputs, views into _jac
         self._released = False
         # the 1 kHz path: views into mjData (stable for the data's life) and the actuators' slices
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._qfrc_actuator, self._qfrc_passive = d.qfrc_actuator, d.qfrc_passive
         self._qfrc_constraint = d.qfrc_constraint
+        self._q_arm, self._dq_arm = d.qpos[:NQ], d.qvel[:NQ]
         self._dq_before = np.zeros(m.nv)
+        self._qDeriv, self._nv = d.qDeriv, int(m.nv)  # (qDeriv's size is fixed: nD)
         self._pos_sl, self._vel_sl = _as_slice(self._pos_act), _as_slice(self._vel_act)
         self.use_kernels = _kernels is not None
         self.T_base_hole = self.T_base_part @ self.hole.frame()  # the truth: centre and axis
@@ -261,9 +264,10 @@ class Workcell:
     def state(self) -> RobotState:
         """q, q̇, τ_J (noisy, biased) and time, as the FR3 reports them."""
         noise_Nm = self.config.torque_sensor.noise_Nm
-        noise = self._rng.normal(0.0, noise_Nm, NQ) if noise_Nm else 0.0
-        return RobotState(self._qpos[:NQ].copy(), self._qvel[:NQ].copy(), self._tau_J + self._tau_bias + noise,
-                          float(self.data.time))
+        tau = self._tau_J + self._tau_bias
+        if noise_Nm:  # (τ_J + bias) + noise, as ever: the same bits with one array fewer
+            tau += self._rng.normal(0.0, noise_Nm, NQ)
+        return RobotState(self._q_arm.copy(), self._dq_arm.copy(), tau, self.data.time)
 
     def command(self, q_d: np.ndarray, dq_d: np.ndarray | None = None) -> None:
         """Joint position (and velocity) command for the next period."""
@@ -282,8 +286,8 @@ class Workcell:
             d = self.data
             self._mj.mj_step(self.model, d)
             if self._qderiv_dense and self._fric_in_order and d.nf == NQ:  # _friction_rows' first branch
-                _kernels.link_torque_dense(self._qfrc_actuator, self._qfrc_passive, d.efc_force, d.ne, d.qDeriv,
-                                           self.model.nv, self._qvel, dq_before, NQ, self._tau_J)
+                _kernels.link_torque_dense(self._qfrc_actuator, self._qfrc_passive, d.efc_force, d.ne, self._qDeriv,
+                                           self._nv, self._qvel, dq_before, NQ, self._tau_J)
             else:
                 _kernels.link_torque(self._qfrc_actuator, self._qfrc_passive, self._friction_rows(),
                                      self._qderiv_matrix(), self._qvel, dq_before, NQ, self._tau_J)
@@ -291,8 +295,9 @@ class Workcell:
             dq_before = self.data.qvel.copy()
             self._mj.mj_step(self.model, self.data)
             self._tau_J = self._link_torque(dq_before)
-        for hook in Workcell.step_hooks:
-            hook(self)
+        if Workcell.step_hooks:
+            for hook in Workcell.step_hooks:
+                hook(self)
 
     def release(self) -> None:
         """Open the gripper: the peg stays where it is (it becomes part of the scene's truth) and
@@ -366,8 +371,10 @@ class Workcell:
             return 0.0
         J = self._jac
         if self.use_kernels:  # kernels.contact_force: the numpy lines below, the same bits
-            self._mj.mj_jacSite(self.model, d, J[:3], J[3:], self._tip_site)
-            return _kernels.contact_force(J, self._qfrc_constraint, self._friction_rows(), NQ)
+            self._mj.mj_jacSite(self.model, d, self._jacp, self._jacr, self._tip_site)
+            ne = d.ne  # the friction rows as _friction_rows gives them: in order, read in place
+            friction = (d.efc_force[ne:ne + NQ] if d.nf == NQ and self._fric_in_order else self._friction_rows())
+            return _kernels.contact_force(J, self._qfrc_constraint, friction, NQ)
         tau_c = d.qfrc_constraint[:NQ] - self._friction_rows()
         self._mj.mj_jacSite(self.model, d, J[:3], J[3:], self._tip_site)
         Ja = J[:, :NQ]
