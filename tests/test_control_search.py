@@ -86,20 +86,3 @@ def test_bad_parameters():
     with pytest.raises(ControlError, match="K_z"):
         press_depth_m(1.0, 0.0)
     assert LissajousParams(omega_x_rad_s=1.0, omega_y_rad_s=np.pi).period_s() is None
-
-
-def test_a_tip_caught_dipped_on_a_far_rim_is_a_possible_hole_a_sliding_or_level_one_is_not():
-    """search.possible_hole: hard trial 3's h1 (d0e187b), the sharp peg 0.10-0.16 mm off the true
-    axis, 57-87 um dipped, sliding at 1-2 mm/s against the pattern's 11 mm/s: it never reached
-    the 100 um pause drop, and the search timed out at 44 s."""
-    from peghole.control.search import possible_hole
-
-    args = dict(f_n=6.0, f_press=6.0, pause_drop_m=1e-4, force_ratio=0.3, stall_ratio=0.3, threshold_N=1.0)
-    assert possible_hole(87e-6, v_tip=0.0015, v_pattern=0.011, **args)  # caught on the far rim
-    assert not possible_hole(87e-6, v_tip=0.011, v_pattern=0.011, **args)  # dipped but sliding on
-    assert not possible_hole(30e-6, v_tip=0.0, v_pattern=0.011, **args)  # stalled on the surface (friction)
-    assert not possible_hole(87e-6, v_tip=0.0, v_pattern=0.0, **args)  # the pattern itself waits (a yaw station)
-    assert not possible_hole(87e-6, v_tip=0.0015, v_pattern=0.011, **(args | {"stall_ratio": 0.0}))  # off
-    assert possible_hole(120e-6, v_tip=0.011, v_pattern=0.011, **args)  # the drop itself
-    assert possible_hole(0.0, v_tip=0.011, v_pattern=0.011, **(args | {"f_n": 1.0}))  # the surface gives way
-    assert not possible_hole(-5e-5, v_tip=0.011, v_pattern=0.011, **(args | {"f_n": 1.0}))  # ... as it lifts: a bounce

@@ -144,22 +144,3 @@ def yaw_oscillation(t: float | np.ndarray, amplitude_rad: float, frequency_hz: f
     t = np.asarray(t, dtype=np.float64)
     ramp = np.minimum(t / ramp_s, 1.0) if ramp_s > 0.0 else 1.0
     return amplitude_rad * ramp * np.sin(2 * np.pi * frequency_hz * t)
-
-
-def possible_hole(depth_m: float, f_n: float, f_press: float, v_tip: float, v_pattern: float, pause_drop_m: float,
-                  force_ratio: float, stall_ratio: float, threshold_N: float) -> bool:
-    """Does the tip suggest a hole under it, worth pausing the pattern for (seed 4.4's drop, and two
-    signs that come before it)? ``depth_m``: the tip below the contact plane; ``f_n``: the estimated
-    force along n̂; ``f_press``: the press force built up so far; ``v_tip``: the tip's speed and
-    ``v_pattern`` the pattern's (m/s, before any pause).
-
-    - the tip dips by ``pause_drop_m``;
-    - the surface under it gives way: the force along n̂ collapses below ``force_ratio`` of the press
-      (~20 ms before the dip shows), while the tip is not lifting (a collapse as it lifts is a bounce);
-    - a sharp peg over a hole's edge: it tilts in by half ``pause_drop_m`` and its far edge holds
-      the tip, which slides at less than ``stall_ratio`` of the pattern's speed (0: off).
-    """
-    dips = depth_m > pause_drop_m
-    gives_way = f_press > 2 * threshold_N and depth_m > -2e-5 and f_n < force_ratio * f_press
-    caught = depth_m > 0.5 * pause_drop_m and v_pattern > 0.0 and v_tip < stall_ratio * v_pattern
-    return bool(dips or gives_way or caught)

@@ -48,7 +48,7 @@ from peghole.control.clik import (AlignmentTask, PoseTask, PositionTask, Posture
 from peghole.control.linalg import solve
 from peghole.control.observer import (MAX_BRIDGED_PERIODS, MomentumObserver, _wrench, normal_force,  # noqa: F401
                                       wrench_from_torque)
-from peghole.control.search import lissajous, possible_hole, spiral, yaw_match, yaw_oscillation
+from peghole.control.search import lissajous, spiral, yaw_match, yaw_oscillation
 from peghole.control.search_plan import spiral_path_m
 from peghole.control.skill_config import (ApproachConfig, ContactConfig, InsertConfig, LimitsConfig,  # noqa: F401
                                           ReleaseConfig, RetractConfig, SearchConfig, SkillConfig)
@@ -616,11 +616,16 @@ class InsertionSkill:
             count = count + 1 if depth > sc.drop_m else 0
             if count >= sc.n_confirm:
                 return self.t
-            # a possible hole: the tip dips, the surface under it gives way, or the tip is caught
-            # dipped on a hole's far rim (search.possible_hole)
+            # a possible hole: the tip dips, or the surface under it gives way (the force along
+            # n̂ collapses while sliding, ~20 ms before the dip shows)
             f_press = k_z * s_press  # the press force built up so far
-            suspect = possible_hole(depth, self.f_n, f_press, norm(self.v_tip), v_pattern, sc.pause_drop_m,
-                                    sc.pause_force_ratio, sc.pause_stall_ratio, self.cfg.contact.threshold_N)
+            # (a force that collapses while the tip lifts is a bounce, not a hole)
+            suspect = depth > sc.pause_drop_m or (f_press > 2 * self.cfg.contact.threshold_N and depth > -2e-5
+                                                   and self.f_n < sc.pause_force_ratio * f_press)
+            # (a sharp peg over a hole's edge: it tilts in short of pause_drop_m and its far edge
+            # holds the tip while the pattern runs on: dipped, and stalled against the pattern's speed)
+            suspect = suspect or (depth > 0.5 * sc.pause_drop_m and v_pattern > 0.0
+                                  and norm(self.v_tip) < sc.pause_stall_ratio * v_pattern)
             # where a pause already looked and found no hole, a new one is not worth the time (a peg
             # straddling the rim dips at every step: the pattern would never run)
             # (a local look probes round the pause it was started by: that one bars nothing meanwhile)
