@@ -578,7 +578,7 @@ class InsertionSkill:
         settled = False
         xy_prev, tau_prev, xy_pause = np.zeros(2), -1.0, np.zeros(2)
         xy_global = np.zeros(2)
-        local, n_local = None, 0  # [centre (2,), clock (s), where the pattern was, its pause's tabu entry] of a local look
+        local, n_local = None, 0  # [centre (2,), clock (s), where the pattern was] of a local look
         local_T = sc.local_spiral.duration_s()
         R_target = None  # the orientation flush with the fitted surface, once the fit is good
         tabu: list[np.ndarray] = []  # where pauses found nothing (plane coordinates, m)
@@ -601,7 +601,6 @@ class InsertionSkill:
         st_radius = min(self.cfg.yaw_station_radius_m or 0.0, sc.spiral.max_radius_m)
         st_path = spiral_path_m(st_radius, sc.spiral.pitch_m) if st_step and st_radius > 0.0 else 0.0
         st_next, st_hold = (st_step or 0.0), 0.0
-        v_pattern = 0.0  # the pattern's speed before this period (m/s; before the pause, while one runs)
         while True:
             x, y, depth = self._tip_on_plane()
             if not settled and s_press >= press and tau >= sc.ramp_s:
@@ -622,15 +621,9 @@ class InsertionSkill:
             # (a force that collapses while the tip lifts is a bounce, not a hole)
             suspect = depth > sc.pause_drop_m or (f_press > 2 * self.cfg.contact.threshold_N and depth > -2e-5
                                                    and self.f_n < sc.pause_force_ratio * f_press)
-            # (a sharp peg over a hole's edge: it tilts in short of pause_drop_m and its far edge
-            # holds the tip while the pattern runs on: dipped, and stalled against the pattern's speed)
-            suspect = suspect or (depth > 0.5 * sc.pause_drop_m and v_pattern > 0.0
-                                  and norm(self.v_tip) < sc.pause_stall_ratio * v_pattern)
             # where a pause already looked and found no hole, a new one is not worth the time (a peg
             # straddling the rim dips at every step: the pattern would never run)
-            # (a local look probes round the pause it was started by: that one bars nothing meanwhile)
-            if suspect and pause == 0.0 and any(norm(np.array([x, y]) - q) < sc.tabu_m for q in tabu
-                                                if local is None or q is not local[3]):
+            if suspect and pause == 0.0 and tabu and min(norm(np.array([x, y]) - q) for q in tabu) < sc.tabu_m:
                 suspect = False
             # a pause episode lasts pause_s, longer while the peg keeps going down (at most 1 s);
             # after one the pattern runs at least cooldown_s before the next
@@ -652,10 +645,10 @@ class InsertionSkill:
                 if pause > 1.0 or (pause > pause_s and not progressing):
                     pause, cooldown = 0.0, sc.cooldown_s
                     tabu.append(xy_pause.copy())
-                    if best > 0.5 * sc.pause_drop_m and n_local < sc.local_max and local is None:
-                        # the peg dipped (or stalled dipped) but did not go in: the hole is within a
-                        # millimetre or so; look there on a small, slow spiral before the pattern goes on
-                        local, n_local = [xy_pause.copy(), 0.0, xy_global.copy(), tabu[-1]], n_local + 1
+                    if best > sc.pause_drop_m and n_local < sc.local_max and local is None:
+                        # the peg dipped but did not go in: the hole is within a millimetre or so;
+                        # look there on a small, slow spiral before the pattern goes on
+                        local, n_local = [xy_pause.copy(), 0.0, xy_global.copy()], n_local + 1
             else:
                 pause = 0.0
                 cooldown -= self.dt
@@ -700,8 +693,6 @@ class InsertionSkill:
                     local = None
             moving = tau_prev != tau or local is not None
             v_xy = (xy - xy_prev) / self.dt if moving else np.zeros(2)
-            if pause == 0.0:  # the speed the pattern asks of the tip (held through a pause: a stalled tip stays suspect)
-                v_pattern = norm(v_xy)
             xy_prev, tau_prev = xy, tau
             if w > 0.0:  # the desired onto the tip (within 1.5 mm of where the pause began)
                 tip_xy = np.array([x, y])

@@ -114,9 +114,6 @@ class SearchConfig(_Cfg):
                                      "sinks (a sharp peg's edge going in: the force is back before the dip is deep)")
     ceiling_m: float = Field(0.0003, ge=0.0, description="the compliant reference stays at most this far above "
                              "the surface (a knock on the rim does not launch the peg)")
-    pause_stall_ratio: float = Field(0.3, ge=0.0, lt=1.0, description="…or when the tip, dipped by half "
-                                     "pause_drop_m, slides at less than this share of the pattern's speed (a sharp "
-                                     "peg's edge caught on the far rim of the hole it dips into; 0: off)")
     pause_force_ratio: float = Field(0.3, ge=0.0, lt=1.0, description="…or when the force along n̂ falls "
                                      "below this share of the press force")
     local_spiral: SpiralParams = Field(default_factory=lambda: SpiralParams(pitch_m=0.0004, speed_m_s=0.01,
