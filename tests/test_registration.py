@@ -180,34 +180,3 @@ def test_verify_along_rays_counts_support_and_seen_through_points():
     assert v["rmse"] < 1e-6
     v = reg.verify_along_rays(rs, np.vstack([top, under, beside]), origin, 0.004)
     assert v["region"] == 400 and v["support"] == pytest.approx(0.75) and v["free_space"] == pytest.approx(0.25)
-
-
-# --------------------------------------------------------------------------- basin hops (perception.localize)
-
-
-def _washboard(x_half: float, period: float = 0.02, spacing: float = 0.002):
-    """A corrugated strip z = 3 mm sin(2 pi x / period), |y| <= 20 mm: a basin every period along x."""
-    x, y = np.meshgrid(np.arange(-x_half, x_half + 1e-9, spacing), np.arange(-0.02, 0.02 + 1e-9, spacing))
-    k = 2 * np.pi / period
-    P = np.column_stack([x.ravel(), y.ravel(), 0.003 * np.sin(k * x.ravel())])
-    N = np.column_stack([-0.003 * k * np.cos(k * x.ravel()), np.zeros(x.size), np.ones(x.size)])
-    return P, N / np.linalg.norm(N, axis=1, keepdims=True)
-
-
-def test_a_hop_into_another_basin_is_refined_one_back_into_the_winners_is_not():
-    """The winner one period off on a washboard: the hop back (-x) lands in the true basin and is
-    kept, its start at the truth; from the true pose on a bump every hop falls back and none is."""
-    from peghole.perception.localize import distinct_hops
-
-    P_model, N_model = _washboard(0.08)
-    scene, model = _cloud(_washboard(0.03)[0]), _cloud(P_model, N_model)
-    T0 = spatial.transform_from(p=[0.02, 0.0, 0.0])  # T_part_base: the scene read one period along
-    hops = dict(distinct_hops(scene, model, T0, 0.02, 0.004))
-    assert 1 in hops and np.allclose(hops[1], np.eye(4), atol=1e-12), sorted(hops)
-    # a dome on a plane: no second basin within 20 mm, so no hop is worth a refinement
-    x, y = np.meshgrid(np.arange(-0.06, 0.06, 0.002), np.arange(-0.06, 0.06, 0.002))
-    z = np.where(x**2 + y**2 < 0.03**2, np.sqrt(np.clip(0.03**2 - x**2 - y**2, 0, None)), 0.0)
-    dome = _cloud(np.column_stack([x.ravel(), y.ravel(), z.ravel()]))
-    dome.estimate_normals()
-    dome.orient_normals_to_align_with_direction([0.0, 0.0, 1.0])
-    assert distinct_hops(dome, dome, np.eye(4), 0.02, 0.01) == []

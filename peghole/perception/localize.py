@@ -165,25 +165,6 @@ def _close(T_a: np.ndarray, T_b: np.ndarray, dist: float = 0.004, angle_deg: flo
     return dt < dist and np.degrees(dr) < angle_deg
 
 
-def distinct_hops(src, dst, T0: np.ndarray, slide_m: float, voxel_m: float) -> list[tuple[int, np.ndarray]]:
-    """The basin hops around ``T0`` (T_part_base) worth refining: (k, start) for the starts slid
-    by +-``slide_m`` along the part's x and y whose coarse ICP (the hypotheses', on the ``voxel_m``
-    grids ``src`` and ``dst``) lands outside T0's own basin there (T0's coarse ICP, 4 mm / 1 deg).
-    A hop that falls back into T0's basin would refine to T0 again (all of them do, on every
-    nominal and hard panel scan of the 20-placement benchmark), so it costs a coarse ICP only.
-    (The winner's full-resolution refinement keeps both its passes: with the finest alone a hard
-    scan's hole ended 5 mm off, d0e187b.)"""
-    corr = (3 * voxel_m, 1.5 * voxel_m)
-    T0_coarse = np.asarray(icp_point_to_plane_o3d(src, dst, T0, corr, 30).transformation)
-    out = []
-    for k, (dx, dy) in enumerate(((1, 0), (-1, 0), (0, 1), (0, -1))):
-        T_start = spatial.transform_from(p=[dx * slide_m, dy * slide_m, 0.0]) @ T0
-        T_hop = np.asarray(icp_point_to_plane_o3d(src, dst, T_start, corr, 30).transformation)
-        if not _close(T_hop, T0_coarse):
-            out.append((k, T_start))
-    return out
-
-
 def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: LocalizeConfig, seed: int,
                     viewpoint_base: np.ndarray | None = None) -> Registration:
     """T_base_part from the merged scene cloud (base frame) and the model cloud (part frame).
@@ -265,15 +246,14 @@ def register_to_cad(scene_base, model_part, T_base_nominal: np.ndarray, cfg: Loc
             starts.append((name, T, fit))
     for name, T, fit in starts:
         refine(name, T, fit)
-    # Basin hopping around the winner (a smooth shell lets ICP settle a couple of centimetres
-    # off): the hops that land in a basin of their own are refined (finalists and hops at
-    # ``finalist_voxel_m``, the winner at full resolution) and compete on the fine score.
+    # Basin hopping around the winner: slid by +-slide_m along the part's x and y (a smooth
+    # shell lets ICP settle a couple of centimetres off), re-refined (finalists and hops at ``finalist_voxel_m``, the winner at full resolution).
     _, name0, r0, fit0 = max(finalists, key=lambda f: f[0])
-    for k, T_start in distinct_hops(src, dst, np.asarray(r0.transformation), cfg.slide_m, v):
-        refine(f"{name0}+hop{k}", T_start, fit0)
+    for k, (dx, dy) in enumerate(((1, 0), (-1, 0), (0, 1), (0, -1))):
+        slide = spatial.transform_from(p=[dx * cfg.slide_m, dy * cfg.slide_m, 0.0])
+        refine(f"{name0}+hop{k}", slide @ np.asarray(r0.transformation), fit0)
     _, name, res, coarse_fit = max(finalists, key=lambda f: f[0])
-    # the winner at full resolution: the finest pass only (it converged at the coarser ones on the finalists' grid)
-    if scene_mid is not scene_base or model_mid is not model_part:
+    if scene_mid is not scene_base or model_mid is not model_part:  # the winner, refined at full resolution
         res = icp_point_to_plane_o3d(scene_base, model_part, res.transformation, cfg.icp_max_corr_m[-2:], cfg.icp_iterations)
     T_base_part = spatial.invert(res.transformation)
     ok, why = plausible(T_base_part, T_base_nominal, cfg)
