@@ -295,9 +295,8 @@ class Workcell:
             dq_before = self.data.qvel.copy()
             self._mj.mj_step(self.model, self.data)
             self._tau_J = self._link_torque(dq_before)
-        if Workcell.step_hooks:
-            for hook in Workcell.step_hooks:
-                hook(self)
+        for hook in Workcell.step_hooks:
+            hook(self)
 
     def release(self) -> None:
         """Open the gripper: the peg stays where it is (it becomes part of the scene's truth) and
@@ -372,9 +371,7 @@ class Workcell:
         J = self._jac
         if self.use_kernels:  # kernels.contact_force: the numpy lines below, the same bits
             self._mj.mj_jacSite(self.model, d, self._jacp, self._jacr, self._tip_site)
-            ne = d.ne  # the friction rows as _friction_rows gives them: in order, read in place
-            friction = (d.efc_force[ne:ne + NQ] if d.nf == NQ and self._fric_in_order else self._friction_rows())
-            return _kernels.contact_force(J, self._qfrc_constraint, friction, NQ)
+            return _kernels.contact_force(J, self._qfrc_constraint, self._friction_rows(), NQ)
         tau_c = d.qfrc_constraint[:NQ] - self._friction_rows()
         self._mj.mj_jacSite(self.model, d, J[:3], J[3:], self._tip_site)
         Ja = J[:, :NQ]
@@ -382,18 +379,19 @@ class Workcell:
         return float(np.linalg.norm(h[:3]))
 
     def _friction_rows(self) -> np.ndarray:
-        """Joint friction torques of the last step (the frictionloss rows: one per dof)."""
+        """Joint friction torques of the last step (the frictionloss rows: one per dof), as a view
+        to read at once (mjData's rows or a scratch buffer: the next step or call overwrites it)."""
         d = self.data
         ne, nf = d.ne, d.nf
         if nf == NQ and self._fric_in_order:  # one row per arm dof, in dof order (checked once)
-            return d.efc_force[ne:ne + nf].copy()
+            return d.efc_force[ne:ne + nf]
         out = self._fric
         out[:] = 0.0
         if nf:
             ids = d.efc_id[ne:ne + nf]
             out[ids] = d.efc_force[ne:ne + nf]
             self._fric_in_order = nf == NQ and bool(np.array_equal(ids, np.arange(NQ)))
-        return out[:NQ].copy()
+        return out[:NQ]
 
     def robot_in_contact(self) -> bool:
         """True when any robot geom (links, hand, fingers, held peg) touches the part or table."""
