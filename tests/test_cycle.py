@@ -72,7 +72,8 @@ def test_believed_hand_eye_is_off_by_the_configured_error():
     job.hand_eye.error = PoseError(translation_m=0.002, rotation_deg=0.5, spread="fixed")
     T_true = np.eye(4)
     T_true[:3, 3] = [0.05, -0.05, 0.03]
-    T, info = believed_hand_eye(T_true, job.hand_eye, np.random.default_rng(3))
+    T, info, session = believed_hand_eye(T_true, job.hand_eye, np.random.default_rng(3))
+    assert session is None
     assert info["source"] == "assumed"
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) == pytest.approx(0.002 * np.sqrt(1.0), abs=3e-4)
     angle = np.degrees(np.arccos(np.clip((np.trace(T_true[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
@@ -133,7 +134,7 @@ def test_cycle_calibrates_its_hand_eye_against_a_mount_off_the_drawing():
     rng = np.random.default_rng(4)
     T_true = true_hand_eye(NOMINAL_T_FLANGE_CAM, job.hand_eye, rng)
     assert np.linalg.norm(T_true[:3, 3] - NOMINAL_T_FLANGE_CAM[:3, 3]) == pytest.approx(0.003, abs=1e-9)
-    T, info = believed_hand_eye(T_true, job.hand_eye, rng)
+    T, info, session = believed_hand_eye(T_true, job.hand_eye, rng)
     assert info["source"] == "calibrate"
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 3e-4
     angle = np.degrees(np.arccos(np.clip((np.trace(T_true[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))

@@ -38,7 +38,8 @@ def arm_record(result) -> dict:
                          failure_reason=h["failure_reason"], source=h["source"], depth_mm=h["depth_mm"],
                          peak_force_n=h["peak_force_n"], grasp_offset_mm=h["grasp_offset_mm"],
                          arrival_mm=json_number(h.get("arrival_mm")),
-                         center_m=h["center_m"], axis=h["axis"], sigma_mm=json_number(h.get("sigma_mm")))
+                         center_m=h["center_m"], axis=h["axis"], sigma_mm=json_number(h.get("sigma_mm")),
+                         true_center_m=h.get("true_center_m"), true_axis=h.get("true_axis"))
              for h in m["holes"]]
     t = m["timings_s"]
     out = {"holes": holes, "draws": m["draws"],

@@ -42,7 +42,7 @@ from peghole.control.search import yaw_match
 from peghole.errors import PegholeError, RobotError
 
 #: independent random streams of one cycle, by purpose
-_STREAMS = ("placement", "fabrication", "hand_eye", "camera", "cell", "grasp", "friction", "tilt", "kinematics")
+_STREAMS = ("placement", "fabrication", "hand_eye", "camera", "cell", "grasp", "friction", "tilt", "kinematics", "tare")
 
 
 @dataclass
@@ -69,6 +69,8 @@ class HoleOutcome:
     failure_reason: str | None = None
     center_m: list[float] | None = None  # the estimated entry centre, base frame
     axis: list[float] | None = None  # the estimated axis
+    true_center_m: list[float] | None = None  # simulation: the true entry centre (base frame), for signed errors
+    true_axis: list[float] | None = None  # simulation: the true axis
     timeline: list[dict] = field(default_factory=list)  # the skill's phases, robot time (s)
     traces: dict = field(default_factory=dict, repr=False)
 
@@ -118,7 +120,8 @@ class CycleResult:
                        "grasp_offset_mm": num(h.grasp_offset_mm), "grasp_tilt_deg": num(h.grasp_tilt_deg),
                        "arrival_mm": num(h.arrival_mm),
                        "hand_overlap_mm3": num(h.hand_overlap_mm3), "failure_reason": h.failure_reason,
-                       "center_m": h.center_m, "axis": h.axis}
+                       "center_m": h.center_m, "axis": h.axis,
+                       "true_center_m": h.true_center_m, "true_axis": h.true_axis}
                       for h in self.holes],
             "timings_s": {"robot": {k: round(v, 3) for k, v in self.robot_s.items()},
                           "robot_total": round(self.robot_total_s, 3),
@@ -147,8 +150,9 @@ def true_hand_eye(T_flange_cam_nominal: np.ndarray, he_cfg: HandEyeBelief, rng: 
 
 
 def believed_hand_eye(T_flange_cam_true: np.ndarray, he_cfg: HandEyeBelief, rng: np.random.Generator,
-                      drive=None) -> tuple[np.ndarray, dict]:
-    """T_flange_cam the cell believes, and what the calibration reported: from the calibration
+                      drive=None) -> tuple[np.ndarray, dict, tuple | None]:
+    """T_flange_cam the cell believes, what the calibration reported, and the simulated session
+    ((``HandEyeReport``, ``SimHandEyeData``), None unless calibrated here): from the calibration
     file, from a simulated calibration run, or the truth off by the configured error (exact
     magnitudes, random directions)."""
     if he_cfg.mode == "file":
@@ -157,18 +161,42 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, he_cfg: HandEyeBelief, rng:
 
         if not he_cfg.calibration_file:
             raise ConfigError("hand_eye.mode: file needs hand_eye.calibration_file")
-        return np.asarray(load_calibration(he_cfg.calibration_file).T_flange_cam, float), {"source": "file"}
+        return np.asarray(load_calibration(he_cfg.calibration_file).T_flange_cam, float), {"source": "file"}, None
     if he_cfg.mode == "calibrate":
         from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
 
-        rep, _, truth = calibrate_in_sim(SimCalibrationConfig(mount="in-hand"), rng, T_mount_true=T_flange_cam_true,
-                                         drive=drive)
+        rep, data, truth = calibrate_in_sim(SimCalibrationConfig(mount="in-hand"), rng, T_mount_true=T_flange_cam_true,
+                                            drive=drive)
         return np.asarray(rep.result.X, float), {
             "source": "calibrate", "method": rep.method, "E_mm": round(float(rep.E_m * 1e3), 4),
             "removed": list(rep.removed),
             "translation_error_mm": round(truth["translation_error_mm"], 4),
-            "rotation_error_deg": round(truth["rotation_error_deg"], 4)}
-    return T_flange_cam_true @ he_cfg.error.draw(rng), {"source": "assumed"}
+            "rotation_error_deg": round(truth["rotation_error_deg"], 4)}, (rep, data)
+    return T_flange_cam_true @ he_cfg.error.draw(rng), {"source": "assumed"}, None
+
+
+def measure_tare(arm, session: tuple, rng: np.random.Generator) -> tuple[float, dict]:
+    """The depth camera's tare on the hand-eye session's board (``calibration.tare``): at every
+    station the arm's depth frame of the board, the board's pose from PnP on its image; returns
+    the disparity offset to take out (px) and what to report of it, with the simulated truth."""
+    from peghole.calibration.tare import tare_from_board
+    from peghole.sensors.artifacts import bias_offset_px
+
+    rep, data = session
+    samples = {s.name: s for s in data.samples}
+    depths, poses, K = [], [], None
+    for name, T_cam_board in zip(rep.names, rep.T_cam_target):
+        s = samples[name]
+        z, K = arm.board_depth(spatial.invert(s.T_base_cam_true) @ s.T_base_target_true, rng)
+        depths.append(z)
+        poses.append(T_cam_board)
+    art = arm.job.world.camera_artifacts()
+    tare = tare_from_board(depths, poses, K, data.cfg.target.size_m, art.baseline_m)
+    true_px = bias_offset_px(art.bias_at_1m_m, K.fx, art.baseline_m) if art.depth_bias else 0.0
+    return tare.offset_px, {
+        "offset_px": round(tare.offset_px, 5), "std_px": round(tare.spread_px, 5), "views": len(tare.per_view_px),
+        "depth_mm_at_0.5m": round(tare.depth_offset_m(0.5, K.fx, art.baseline_m) * 1e3, 4),
+        "true_offset_px": round(true_px, 5)}
 
 
 def _tool_pose_along(center: np.ndarray, axis: np.ndarray, height: float, R_hint: np.ndarray) -> np.ndarray:
@@ -280,15 +308,21 @@ def _run_cycle(job: CycleJob, progress: Callable[[str], None] | None, hardware) 
         arm = HardwareArm(job, *hardware)
     compute["build_cell"] = time.perf_counter() - t
     t, t_cal0 = time.perf_counter(), arm.t
-    T_flange_cam, he_info = believed_hand_eye(getattr(arm, "T_flange_cam_true", None), job.hand_eye, rng["hand_eye"],
-                                              drive=arm.drive_and_report)
+    T_flange_cam, he_info, session = believed_hand_eye(getattr(arm, "T_flange_cam_true", None), job.hand_eye,
+                                                       rng["hand_eye"], drive=arm.drive_and_report)
     if job.hand_eye.mode == "calibrate":
         compute["hand_eye_calibration"] = time.perf_counter() - t
         arm.phase("calibration", None, t_cal0)
         if hardware is None:  # now the part is put down; the arm and its clock go on
+            tare_px = 0.0
+            if job.hand_eye.tare and job.camera.tof is None:  # a stereo camera's depth offset, on the same board
+                t = time.perf_counter()
+                tare_px, he_info["tare"] = measure_tare(arm, session, rng["tare"])
+                compute["depth_tare"] = time.perf_counter() - t
             cal = arm
             arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t, others=others, **hard)
             arm.T_flange_cam_true, arm.timeline, arm.sim_wall = cal.T_flange_cam_true, cal.timeline, cal.sim_wall
+            arm.tare_px = tare_px
     if hardware is None:
         T_true_mount = arm.T_flange_cam_true
         he_info["error_mm"] = round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_true_mount[:3, 3]) * 1e3), 3)
@@ -416,6 +450,7 @@ def _score(out: HoleOutcome, est, true_hole: Hole) -> None:
     d = est.hole.center - true_hole.center
     out.error_mm = float(np.linalg.norm(d) * 1e3)
     out.plane_error_mm = float(np.linalg.norm(d - (d @ true_hole.axis) * true_hole.axis) * 1e3)
+    out.true_center_m, out.true_axis = [float(v) for v in true_hole.center], [float(v) for v in true_hole.axis]
     out.axis_error_deg = float(np.degrees(spatial.angle_between(est.hole.axis, true_hole.axis)))
     out.yaw_error_deg = yaw_error_deg(est.hole, true_hole)
 

@@ -62,6 +62,7 @@ class SimArm(_Timeline):
         self.cell = self.build(part_true.holes[0].name, None, q=Q_HOME if q0 is None else q0, t0=t0)
         self.T_flange_cam_true = self.cell.scene.T_flange_camera
         self._camera = None
+        self.tare_px = 0.0  # the depth's disparity offset the cell measured (calibration.tare), taken out of every frame
 
     def build(self, hole_name: str, T_flange_tip_true, q, t0):
         from peghole.sim.workcell import Workcell
@@ -152,7 +153,27 @@ class SimArm(_Timeline):
         cam, art = self.job.camera, self.job.world.camera_artifacts()
         img = captured(depth, cos, K.fx, art, self.rng_camera, lambda z: cam.noisy(z, cos, K.fx, self.rng_camera),
                        self.job.scan.frames_per_view)
+        if self.tare_px:
+            from peghole.calibration.tare import untare
+
+            img = untare(img, self.tare_px, K.fx, art.baseline_m)
         return View(img, K, T_cam_believed)
+
+    def board_depth(self, T_cam_board_true: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, object]:
+        """The depth frame (and the depth camera's intrinsics) of a calibration board seen from
+        ``T_cam_board_true``: the board's plane, ray cast analytically like the board's image, through
+        the same camera noise, artifacts and frame averaging as a scan view, with draws from ``rng``."""
+        from peghole.calibration.tare import pixel_rays, plane_depth
+        from peghole.sensors.artifacts import captured
+        from peghole.sensors.camera import Intrinsics
+
+        cam, art = self.job.camera, self.job.world.camera_artifacts()
+        K = Intrinsics.from_fov(cam.width, cam.height, cam.hfov_deg)
+        depth = plane_depth(T_cam_board_true, K)
+        rays = pixel_rays(K)
+        cos = np.abs(rays @ T_cam_board_true[:3, 2]) / np.linalg.norm(rays, axis=-1)
+        img = captured(depth, cos, K.fx, art, rng, lambda z: cam.noisy(z, cos, K.fx, rng), self.job.scan.frames_per_view)
+        return img, K
 
     def close_on_peg(self, hole: Hole, out, rng_grasp, T_turn: np.ndarray | None = None) -> None:
         """The fingers close (the arm holds still) and the peg is in the hand as the slot left it

@@ -28,6 +28,9 @@ class HandEyeBelief(_Cfg):
     error: PoseError = Field(PoseError(translation_m=0.001, rotation_deg=0.3, spread="fixed"),
                              description="assumed: believed vs true hand-eye")
     calibration_file: str | None = Field(None, description="file: YAML from `peghole calibrate hand-eye`")
+    tare: bool = Field(True, description="calibrate: also measure the stereo depth's disparity offset on the same "
+                       "board (the D400's tare: PnP gives the board's plane, the depth frames' median disparity "
+                       "against it the offset) and take it out of every scan frame; `calibration.tare`")
 
 
 class RackConfig(_Cfg):
