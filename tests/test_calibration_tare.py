@@ -128,3 +128,14 @@ def test_the_cell_measures_its_tare_on_the_hand_eye_board_and_takes_it_out_of_it
         disparity[tare] = float(trim_mean(fB / view.depth[ok] - fB / z_ideal[ok], 0.1))
     assert disparity[0.0] == pytest.approx(info["true_offset_px"], abs=0.004)  # the unit's offset, as it is
     assert disparity[offset] == pytest.approx(info["true_offset_px"] - offset, abs=0.004)  # taken out
+
+
+def test_tare_refuses_an_offset_no_unit_drifts_to():
+    with pytest.raises(CalibrationError, match=r"\+0\.800 px"):
+        tare_from_views([0.8, 0.8, 0.81])
+    # the board measured at twice its size reads far nearer than its plane: refused, not applied
+    z = np.full((48, 64), 0.25)
+    d = view_offset_px(z, np.full((48, 64), 0.5), 337.0, 0.05)
+    assert d == pytest.approx(16.85 * 2)
+    with pytest.raises(CalibrationError, match="board's size"):
+        tare_from_views([d] * 3)

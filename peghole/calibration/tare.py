@@ -29,6 +29,9 @@ from peghole.sensors.camera import Intrinsics
 MIN_PIXELS = 500
 #: and the tare needs this many such views
 MIN_VIEWS = 3
+#: an offset beyond this is no unit's drift (a D400 within its datasheet's 2 % at 2 m stays under
+#: 0.2 px at f B = 16.9 px m) but a wrong board size or a misread frame: refused
+MAX_OFFSET_PX = 0.5
 #: the share of a view's pixel differences cut from each tail before their mean
 TRIM = 0.1
 #: the share of the board's size kept clear of its edges (the depth's flying pixels live there)
@@ -91,12 +94,15 @@ def view_offset_px(z_measured: np.ndarray, z_predicted: np.ndarray, focal_px: fl
 
 def tare_from_views(offsets_px: list[float | None]) -> Tare:
     """The tare over the views that counted: the median of their offsets. Raises when fewer than
-    ``MIN_VIEWS`` did."""
+    ``MIN_VIEWS`` did, or when the offset is beyond ``MAX_OFFSET_PX``."""
     d = np.array([o for o in offsets_px if o is not None], float)
     if d.size < MIN_VIEWS:
         raise CalibrationError(f"depth tare: {d.size} view(s) showed the board with depth "
                                f"(>= {MIN_PIXELS} pixels each); at least {MIN_VIEWS} are needed")
     med = float(np.median(d))
+    if abs(med) > MAX_OFFSET_PX:
+        raise CalibrationError(f"depth tare: the board reads {med:+.3f} px of disparity off its PnP plane, beyond "
+                               f"{MAX_OFFSET_PX} px: check the board's size and the depth frames' units")
     mad = 1.4826 * float(np.median(np.abs(d - med)))
     return Tare(med, tuple(float(x) for x in d), mad / np.sqrt(d.size))
 

@@ -25,6 +25,7 @@ job's seed through independent streams.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -316,8 +317,14 @@ def _run_cycle(job: CycleJob, progress: Callable[[str], None] | None, hardware) 
         if hardware is None:  # now the part is put down; the arm and its clock go on
             tare_px = 0.0
             if job.hand_eye.tare and job.camera.tof is None:  # a stereo camera's depth offset, on the same board
+                from peghole.errors import CalibrationError
+
                 t = time.perf_counter()
-                tare_px, he_info["tare"] = measure_tare(arm, session, rng["tare"])
+                try:
+                    tare_px, he_info["tare"] = measure_tare(arm, session, rng["tare"])
+                except CalibrationError as e:  # the scan goes on with the depth as the camera gives it
+                    warnings.warn(f"{e}; no tare taken out", stacklevel=2)
+                    he_info["tare"] = {"skipped": str(e)}
                 compute["depth_tare"] = time.perf_counter() - t
             cal = arm
             arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t, others=others, **hard)
