@@ -20,7 +20,10 @@ alone on (with the table fitted too). Hard and ablation rows set
 traces). Rows print insertion success, hole error mean / max, search time mean / max (inserted
 holes) with the insertion rate's exact 95 % interval, the failures and the workers' peak memory
 (``--no-nominal``: the hard rows alone); ``--json`` writes them with commit, CPU, wall
-time and load average.
+time and load average. ``--methods ours seed-controller seed-registration`` adds, for the nominal
+and hard rows, seed 000 as published beside ours on the same trial seeds: its controller (Table 1,
+the approach through the admittance, eq. 19; ``--controller seed``) or its Algorithm 1
+(``--registration seed``); each sets its whole section over the ``--set`` overrides.
 """
 
 from __future__ import annotations
@@ -76,6 +79,22 @@ def _switch(path: str) -> dict:
         node = node.setdefault(p, {})
     node[leaf] = True
     return out
+
+
+#: --methods: the section each puts over the trial (``cell.registry``'s --controller / --registration)
+METHODS = ("ours", "seed-controller", "seed-registration")
+
+
+def method_section(method: str) -> dict:
+    """The trial section that runs ``method``: nothing for ours, seed 000's whole skill or
+    perception section as published for the seed's."""
+    from peghole.cell.registry import controller_skill, registration_perception
+
+    if method == "seed-controller":
+        return {"skill": controller_skill("seed")}
+    if method == "seed-registration":
+        return {"perception": registration_perception("seed")}
+    return {}
 
 
 def world_rows(ablation: bool, table_plane: str) -> list[tuple[str, dict]]:
@@ -134,26 +153,31 @@ def run_world_rows(a, base_trial: dict, out: Path) -> int:
     from peghole.campaign.execute import provenance
 
     info, rows, t0 = provenance(Path(__file__).resolve().parents[1]), [], time.perf_counter()
-    for name, over in world_rows(a.ablation, a.table_plane):
-        if a.only and name not in ("nominal", "hard (all on)") and not any(name.endswith(k) for k in a.only):
+    runs = [(name if m == "ours" else f"{name}, {m}", over, m) for name, over in world_rows(a.ablation, a.table_plane)
+            for m in a.methods if m == "ours" or name in ("nominal", "hard (all on)")]
+    for name, over, method in runs:
+        world = name.split(", seed-")[0]
+        if a.only and world not in ("nominal", "hard (all on)") and not any(world.endswith(k) for k in a.only):
             continue
-        if a.no_nominal and name == "nominal":
+        if a.no_nominal and world == "nominal":
             continue
-        cfg = CampaignConfig(kind="arm", trials=a.trials, seed=a.seed, trial=_merge(base_trial, over))
+        trial = _merge(_merge(base_trial, method_section(method)), over)
+        cfg = CampaignConfig(kind="arm", trials=a.trials, seed=a.seed, trial=trial)
         t = time.perf_counter()
         folder = out / name.replace(" ", "_").replace(",", "").replace("(", "").replace(")", "")
         rec = summarize(run_campaign(cfg, folder, workers=a.workers, resume=a.resume, report=False))
-        rows.append({"row": name, "trial": over, "wall_s": round(time.perf_counter() - t, 1)} | rec)
+        rows.append({"row": name, "method": method, "trial": over, "wall_s": round(time.perf_counter() - t, 1)} | rec)
         print(f"{name}: {rows[-1]}", flush=True)
-    print(f"\n{'world':30} {'inserted':>14} {'hole err mean/max (mm)':>23} {'search mean/max (s)':>20} {'wall':>7}")
-    print(f"{'seed 000 (real FR3)':30} {SEED['success']:>14} {SEED['error_mean'] + ' / ' + SEED['error_max']:>23} "
+    w = max([30] + [len(r["row"]) for r in rows])
+    print(f"\n{'world':{w}} {'inserted':>14} {'hole err mean/max (mm)':>23} {'search mean/max (s)':>20} {'wall':>7}")
+    print(f"{'seed 000 (real FR3)':{w}} {SEED['success']:>14} {SEED['error_mean'] + ' / ' + SEED['error_max']:>23} "
           f"{SEED['search_mean']:>20}")
     for r in rows:
         e = "—" if r["error_mean_mm"] is None else f"{r['error_mean_mm']:.2f} / {r['error_max_mm']:.2f}"
         srch = "—" if r["search_mean_s"] is None else f"{r['search_mean_s']:.2f} / {r['search_max_s']:.2f}"
         ins = f"{100 * r['inserted'] / max(r['holes'], 1):.0f} % ({r['inserted']}/{r['holes']})"
         ci = "" if not r["inserted_ci95"] else f"  95 % CI {100 * r['inserted_ci95'][0]:.1f}-{100 * r['inserted_ci95'][1]:.1f} %"
-        print(f"{r['row']:30} {ins:>14} {e:>23} {srch:>20} {r['wall_s']:>6.0f}s{ci}")
+        print(f"{r['row']:{w}} {ins:>14} {e:>23} {srch:>20} {r['wall_s']:>6.0f}s{ci}")
     for r in rows:
         if r["arrival_mean_mm"] is not None:  # everything the search had to make up, at the standoff
             print(f"  {r['row']}: the true tip {r['arrival_mean_mm']:.2f} mm mean / {r['arrival_p95_mm']:.2f} p95 / "
@@ -188,6 +212,9 @@ def main() -> int:
                     help="the hard and ablation rows' perception.preprocess.table_plane")
     ap.add_argument("--reduced", action="store_true", help="the tests' cycle size (plate, 4 views of 320 x 240)")
     ap.add_argument("--json", type=Path, default=None, help="--world hard: write the rows as JSON")
+    ap.add_argument("--methods", nargs="+", default=["ours"], choices=METHODS,
+                    help="--world hard: also seed 000 as published (its controller, its registration) on the "
+                         "nominal and hard rows")
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="peghole-cycle-bench-"))
     trial = _merge(REDUCED if a.reduced else {}, {"skill": {"search": {"pattern": a.pattern}}})
