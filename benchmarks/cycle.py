@@ -153,10 +153,10 @@ def run_world_rows(a, base_trial: dict, out: Path) -> int:
     from peghole.campaign.execute import provenance
 
     info, rows, t0 = provenance(Path(__file__).resolve().parents[1]), [], time.perf_counter()
-    runs = [(name if m == "ours" else f"{name}, {m}", over, m) for name, over in world_rows(a.ablation, a.table_plane)
-            for m in a.methods if m == "ours" or name in ("nominal", "hard (all on)")]
-    for name, over, method in runs:
-        world = name.split(", seed-")[0]
+    runs = [(world if m == "ours" else f"{world}, {m}", world, over, m)
+            for world, over in world_rows(a.ablation, a.table_plane)
+            for m in a.methods if m == "ours" or world in ("nominal", "hard (all on)")]
+    for name, world, over, method in runs:
         if a.only and world not in ("nominal", "hard (all on)") and not any(world.endswith(k) for k in a.only):
             continue
         if a.no_nominal and world == "nominal":

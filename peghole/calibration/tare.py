@@ -23,6 +23,8 @@ import numpy as np
 from scipy.stats import trim_mean
 
 from peghole.errors import CalibrationError
+from peghole.sensors import optics
+from peghole.sensors.artifacts import disparity_offset
 from peghole.sensors.camera import Intrinsics
 
 #: a view counts only with this many board pixels that returned depth
@@ -54,9 +56,10 @@ class Tare:
 
 
 def pixel_rays(K: Intrinsics) -> np.ndarray:
-    """(H, W, 3) rays K^-1 [u, v, 1] through every pixel centre."""
-    u, v = np.meshgrid(np.arange(K.width, dtype=float), np.arange(K.height, dtype=float))
-    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
+    """(H, W, 3) rays K^-1 [u, v, 1] through every pixel centre (``sensors.optics.pixel_rays``'
+    cached grid, no lens)."""
+    xy = optics.pixel_rays(K.width, K.height, tuple(K.K.ravel()), (0.0,) * 5, 1)
+    return np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=-1)
 
 
 def plane_depth(T_cam_plane: np.ndarray, K: Intrinsics, size_m: tuple[float, float] | None = None,
@@ -117,11 +120,9 @@ def tare_from_board(depths: list[np.ndarray], T_cam_board: list[np.ndarray], K: 
 
 
 def untare(z: np.ndarray, offset_px: float, focal_px: float, baseline_m: float) -> np.ndarray:
-    """The depth image with the offset taken out of its disparity: z' = f B / (f B / z - d0);
-    0 (no return) stays 0, and a pixel whose corrected disparity is not positive becomes 0."""
+    """The depth image with the offset taken out of its disparity: z' = f B / (f B / z - d0)
+    (``sensors.artifacts.disparity_offset`` by -d0); 0 (no return) stays 0, and a pixel whose
+    corrected disparity is not positive becomes 0."""
     if offset_px == 0.0:
         return z
-    fB = focal_px * baseline_m
-    valid = (z > 0) & np.isfinite(z)
-    d = fB / np.where(valid, z, 1.0) - offset_px
-    return np.where(valid & (d > 0), fB / np.maximum(d, 1e-12), 0.0).astype(z.dtype, copy=False)
+    return disparity_offset(z, focal_px, baseline_m, -offset_px)

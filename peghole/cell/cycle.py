@@ -40,7 +40,7 @@ from peghole.cell.cycle_nbv import AMBIGUOUS, close_look, needs_view, resolve, t
 from peghole.cell.report import json_number
 from peghole.control.motion import ik, ik_any, joint_margin_rad
 from peghole.control.search import yaw_match
-from peghole.errors import PegholeError, RobotError
+from peghole.errors import CalibrationError, PegholeError, RobotError
 
 #: independent random streams of one cycle, by purpose
 _STREAMS = ("placement", "fabrication", "hand_eye", "camera", "cell", "grasp", "friction", "tilt", "kinematics", "tare")
@@ -317,8 +317,6 @@ def _run_cycle(job: CycleJob, progress: Callable[[str], None] | None, hardware) 
         if hardware is None:  # now the part is put down; the arm and its clock go on
             tare_px = 0.0
             if job.hand_eye.tare and job.camera.tof is None:  # a stereo camera's depth offset, on the same board
-                from peghole.errors import CalibrationError
-
                 t = time.perf_counter()
                 try:
                     tare_px, he_info["tare"] = measure_tare(arm, session, rng["tare"])

@@ -29,7 +29,7 @@ class HandEyeBelief(_Cfg):
                              description="assumed: believed vs true hand-eye")
     calibration_file: str | None = Field(None, description="file: YAML from `peghole calibrate hand-eye`")
     tare: bool = Field(True, description="calibrate: also measure the stereo depth's disparity offset on the same "
-                       "board (the D400's tare: PnP gives the board's plane, the depth frames' median disparity "
+                       "board (the D400's tare: PnP gives the board's plane, the depth frames' trimmed-mean disparity "
                        "against it the offset) and take it out of every scan frame; `calibration.tare`")
 
 
