@@ -108,7 +108,10 @@ class FR3Model:
         finger_position_m: float = 0.04,
         payload: Payload | None = None,
         limits: JointLimits = FR3_LIMITS,
+        kinematics=None,
     ) -> None:
+        """``kinematics``: the arm's calibrated geometry (``robots.kinematic_errors.ArmKinematics``,
+        from ``calibration.arm_kinematics``) in place of the URDF's; None: the URDF's nominal one."""
         if not 0.0 <= finger_position_m <= 0.04:
             raise RobotError(f"finger_position_m={finger_position_m} is outside [0, 0.04] m (each finger's "
                              "opening, metres — not the total width in mm)")
@@ -128,6 +131,9 @@ class FR3Model:
             raise RobotError(f"the FR3 URDF gave joints {list(self.model.names[1:])}; expected {ARM_JOINTS}")
         if armature is not None:
             self.model.armature = check_joint_vector(armature, NQ, "armature")
+        self.geometry = kinematics  # the calibrated ArmKinematics, or None (the URDF's)
+        if kinematics is not None:
+            self._set_kinematics(kinematics)
         self.inertia_source = inertia
         self._limits = limits
         self._j7 = self.model.getJointId("fr3_joint7")
@@ -246,6 +252,21 @@ class FR3Model:
             return self._frame_ids[frame]
         except KeyError:
             raise RobotError(f"unknown frame {frame!r}; FR3Model knows {list(self._frame_ids)}") from None
+
+    def _set_kinematics(self, kin) -> None:
+        """Joint i's placement in its parent: the body offset ``kin.body_pos[i]`` and rotation
+        ``kin.body_quat[i]``, turned by −``kin.joint_ref[i]`` about the joint's own z — a reading q_i
+        then turns the link by q_i − joint_ref_i, the zero offset of ``kinematic_errors`` (the link's
+        inertia and frames, expressed in the joint frame, go with it)."""
+        from peghole.robots.kinematic_errors import ArmKinematics, _quat_matrix
+
+        if not isinstance(kin, ArmKinematics):
+            raise RobotError(f"kinematics must be an ArmKinematics, got {type(kin).__name__}")
+        for i, name in enumerate(ARM_JOINTS):
+            a = -float(kin.joint_ref[i])
+            Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+            self.model.jointPlacements[self.model.getJointId(name)] = pin.SE3(
+                _quat_matrix(np.asarray(kin.body_quat[i], float)) @ Rz, np.asarray(kin.body_pos[i], float))
 
     def _add_payload(self, payload: Payload) -> None:
         if not payload.mass_kg >= 0.0:

@@ -74,6 +74,24 @@ def chain_fk(kin: ArmKinematics, q: np.ndarray) -> np.ndarray:
     return T @ spatial.transform_from(p=FLANGE_POS)
 
 
+def chain_fk_many(kin: ArmKinematics, qs: np.ndarray) -> np.ndarray:
+    """``chain_fk`` at many readings ``qs`` (M, 7) at once: (M, 4, 4)."""
+    qs = np.atleast_2d(np.asarray(qs, np.float64))
+    M = len(qs)
+    T = np.broadcast_to(np.eye(4), (M, 4, 4)).copy()
+    for i in range(7):
+        a = qs[:, i] - kin.joint_ref[i]
+        c, s = np.cos(a), np.sin(a)
+        B = np.zeros((M, 4, 4))
+        R0 = _quat_matrix(kin.body_quat[i])
+        Rz = np.zeros((M, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+        B[:, :3, :3] = R0 @ Rz
+        B[:, :3, 3], B[:, 3, 3] = kin.body_pos[i], 1.0
+        T = T @ B
+    return T @ spatial.transform_from(p=FLANGE_POS)
+
+
 def flange_errors(true: ArmKinematics, believed: ArmKinematics, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per configuration (N, 7): the flange position error (m) and rotation error (rad) of the arm
     ``true`` against the model ``believed`` at the same joint readings."""
