@@ -159,20 +159,28 @@ class SimSample:
     T_base_cam_true: np.ndarray
     T_base_target_true: np.ndarray
     corruption: str = ""
+    q_read: np.ndarray | None = None  # the joint readings where the arm settled (None: q, a stand-in that jumps there)
+
+    @property
+    def q_measured(self) -> np.ndarray:
+        return self.q if self.q_read is None else self.q_read
 
 
 def capture_session(joint_configs: Sequence[np.ndarray], move: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                     capture: Callable[[np.ndarray], np.ndarray], mount: Mount, T_mount_true: np.ndarray,
                     T_base_target_true: Callable[[], np.ndarray], names: Sequence[str] | None = None) -> list[SimSample]:
-    """Visit each configuration: move, place the camera by the true mount, capture."""
+    """Visit each configuration: move, place the camera by the true mount, capture. ``move(q)``
+    returns (T_base_flange true, reported) or also the joint readings where the arm settled."""
     check_mount(mount)
     out = []
     for k, q in enumerate(joint_configs):
-        T_true, T_reported = move(np.asarray(q, np.float64))
+        moved = move(np.asarray(q, np.float64))
+        T_true, T_reported = moved[0], moved[1]
         T_base_cam = T_true @ T_mount_true if mount == "in-hand" else T_mount_true
         image = capture(T_base_cam)
         name = names[k] if names is not None else f"view_{k:02d}"
-        out.append(SimSample(name, np.asarray(q).copy(), T_reported, image, T_true, T_base_cam, T_base_target_true()))
+        out.append(SimSample(name, np.asarray(q).copy(), T_reported, image, T_true, T_base_cam, T_base_target_true(),
+                             q_read=None if len(moved) < 3 else np.asarray(moved[2], np.float64).copy()))
     return out
 
 
@@ -212,7 +220,7 @@ def simulate_hand_eye(cfg: SimCalibrationConfig, rng: np.random.Generator, model
                       drive: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> SimHandEyeData:
     """Plan, drive, capture (and corrupt) a hand-eye session. The true mount is the nominal one
     off by ``mount_error_m``/``_deg``, or ``T_mount_true`` when the caller (the assembly cycle)
-    owns the truth. ``drive(q) -> (T_base_flange_true, T_base_flange_reported)`` moves a real
+    owns the truth. ``drive(q) -> (T_base_flange_true, T_base_flange_reported[, q_read])`` moves a real
     (simulated) arm there — the MuJoCo workcell of the cycle; by default the kinematic stand-in
     jumps there and reports its pose with ``robot_noise``."""
     model = model or FR3Model()
@@ -239,14 +247,16 @@ def simulate_hand_eye(cfg: SimCalibrationConfig, rng: np.random.Generator, model
     state = {"k": 0}
 
     def move(q):
+        q_read = None
         if drive is None:
             T_t, T_r = cell.move(q)
         else:
-            T_t, T_r = drive(q)
+            T_t, T_r, *rest = drive(q)
+            q_read = rest[0] if rest else None
             cell.T_base_flange_true = T_t
         if kinds.get(state["k"]) == "robot_pose":  # the reported pose is off
             T_r = offset_pose(T_r, rng, rng.uniform(*cfg.corrupt_pose_m), np.radians(rng.uniform(*cfg.corrupt_pose_deg)))
-        return T_t, T_r
+        return (T_t, T_r) if q_read is None else (T_t, T_r, q_read)
 
     def capture(T_base_cam):
         k = state["k"]
