@@ -233,6 +233,13 @@ def hand_eye_command(
     out: Path | None = typer.Option(None, help="write the calibration YAML (and a PNG of its figures beside it)"),
     save_images: Path | None = typer.Option(None, help="simulation: write images + robot_poses.yaml to this folder"),
     json_path: Path | None = typer.Option(None, "--json", help="write method, errors, E and removed samples as JSON"),
+    arm_kinematics: bool | None = typer.Option(None, "--arm-kinematics/--no-arm-kinematics", help="images: also "
+                                               "calibrate the arm's own geometry (every joint's zero and link offset, "
+                                               "a prior of an uncalibrated FR3) with X on the same images, from each "
+                                               "pose's joints_rad; default: on where the pose file has them (and "
+                                               "in simulation with --arm-errors)"),
+    arm_errors: bool = typer.Option(False, "--arm-errors", help="simulation (--arm mujoco): the arm is an "
+                                    "uncalibrated FR3 (the hard world's joint zero and link errors, drawn by --seed)"),
 ) -> None:
     """Hand-eye calibration: every OpenCV method refined, leave-one-out filtering of bad stations, the error E and the result."""
     import warnings
@@ -286,8 +293,20 @@ def hand_eye_command(
                 stage = (f"simulated session: the {arm} arm through {poses} poses, capturing, detecting the "
                          "target, solving every method and refining")
                 with _stage(console, stage):
+                    true_kin = None
+                    if arm_errors:
+                        from peghole.config import KinematicErrors
+                        from peghole.robots.kinematic_errors import ArmKinematics, perturbed_kinematics
+
+                        if arm != "mujoco":
+                            raise PegholeError("--arm-errors needs --arm mujoco (the kinematic stand-in is exact)")
+                        true_kin = perturbed_kinematics(ArmKinematics.nominal(),
+                                                        np.random.default_rng([seed, 0xA12]), KinematicErrors())
                     rep, data, truth = calibrate_in_sim(cfg, np.random.default_rng(seed), he_cfg=he_cfg, K=K,
-                                                        dist=dist, drive=sim_arm_drive(arm, seed))
+                                                        dist=dist, drive=sim_arm_drive(arm, seed, true_kin))
+                    joints = {s.name: s.q_measured for s in data.samples}
+                    if arm_kinematics is None:
+                        arm_kinematics = arm_errors
                 if save_images is not None:
                     import cv2
 
@@ -295,7 +314,8 @@ def hand_eye_command(
                     for s in data.samples:
                         cv2.imwrite(str(save_images / f"{s.name}.png"), s.image)
                     io.save_robot_poses(save_images / "robot_poses.yaml",
-                                        {f"{s.name}.png": s.T_base_flange for s in data.samples})
+                                        {f"{s.name}.png": s.T_base_flange for s in data.samples},
+                                        {f"{s.name}.png": s.q_measured for s in data.samples})
             else:
                 default_target = None
                 if robot_poses is None:
@@ -319,6 +339,10 @@ def hand_eye_command(
                 with _stage(console, "solving every AX = XB method, refining each, filtering stations"):
                     rep = calibrate_hand_eye(dets, pose_map, mount.value, image_size=image_size_of(imgs), K=K,
                                              dist=dist, cfg=he_cfg)
+                if arm_kinematics is None:  # on where every pose carries its joint readings
+                    arm_kinematics = _has_joints(robot_poses)
+                joints = io.load_joint_readings(robot_poses) if arm_kinematics else {}
+            kin_fit = _arm_geometry(console, rep, joints) if arm_kinematics else None
         _show_warnings(caught, console)
     except (PegholeError, ValidationError) as e:
         _fail(e)
@@ -365,7 +389,7 @@ def hand_eye_command(
     x_name = "T_flange_cam" if mount == MountOpt.in_hand else "T_base_cam"
     from scipy.spatial.transform import Rotation
 
-    X = rep.result.X
+    X = rep.result.X if kin_fit is None else kin_fit.X
     console.print(f"{x_name}: t = {np.round(X[:3, 3] * 1e3, 2).tolist()} mm, rotvec = "
                   f"{np.round(np.degrees(Rotation.from_matrix(X[:3, :3]).as_rotvec()), 3).tolist()} deg; "
                   f"E = {rep.E_m * 1e3:.3f} mm ({rep.method})")
@@ -386,6 +410,12 @@ def hand_eye_command(
                       f"{truth['rotation_error_deg']:.4f}° (nominal CAD mount: "
                       f"{truth['nominal_translation_error_mm']:.2f} mm, "
                       f"{truth['nominal_rotation_error_deg']:.3f}°)")
+    if kin_fit is not None:
+        doc["arm_kinematics"] = kin_fit.summary()
+        if sim and true_kin is not None:
+            doc["arm_kinematics"]["true_joint_offset_deg"] = np.round(np.degrees(true_kin.joint_ref), 4).tolist()
+            dX = kin_fit.X[:3, 3] - data.T_mount_true[:3, 3]
+            doc["arm_kinematics"]["translation_error_mm"] = float(np.linalg.norm(dX) * 1e3)
     if not sim:  # real data: is the target's printed size right? (the robot carries the metric scale)
         from peghole.calibration.pipeline import check_target_scale
 
@@ -410,11 +440,51 @@ def hand_eye_command(
         w, h = (rep.intrinsics.intrinsics.width, rep.intrinsics.intrinsics.height) if rep.intrinsics else \
             (cal.intrinsics.width, cal.intrinsics.height)
         Kc = Intrinsics(w, h, rep.K[0, 0], rep.K[1, 1], rep.K[0, 2], rep.K[1, 2])
-        io.save_calibration(out, intrinsics=Kc, dist=rep.dist, mount=mount.value, method=rep.method, X=rep.result.X,
-                            Y=rep.result.Y, figures=fig, samples=rep.names, intrinsics_info=intr_info)
+        io.save_calibration(out, intrinsics=Kc, dist=rep.dist, mount=mount.value, method=rep.method,
+                            X=X, Y=rep.result.Y if kin_fit is None else kin_fit.Y, figures=fig, samples=rep.names,
+                            intrinsics_info=intr_info, arm_kinematics=None if kin_fit is None else kin_fit.kinematics,
+                            arm_figures=None if kin_fit is None else doc["arm_kinematics"])
         png = io.plot_report(rep, out.with_suffix(".png"))
         console.print(f"wrote {out} and {png}")
     _write_json(json_path, doc)
+
+
+def _has_joints(robot_poses: Path) -> bool:
+    from peghole.calibration import io
+    from peghole.errors import CalibrationError
+
+    try:
+        io.load_joint_readings(robot_poses)
+    except CalibrationError:
+        return False
+    return True
+
+
+def _arm_geometry(console, rep, joints: dict):
+    """The arm's joint zeros and link offsets with X on the kept stations' images (``--arm-kinematics``)."""
+    import numpy as np
+
+    from peghole.calibration.arm_kinematics import calibrate_kinematics
+    from peghole.config import KinematicErrors
+    from peghole.errors import PegholeError
+
+    names = list(rep.kept_names or rep.names)
+    missing = [n for n in names if n not in joints]
+    if missing:
+        raise PegholeError(f"--arm-kinematics: no joint readings for {', '.join(missing[:5])}"
+                           + (" ..." if len(missing) > 5 else "") + " (joints_rad in the robot-pose YAML)")
+    prior = KinematicErrors()  # an uncalibrated FR3's accuracy class (config.KinematicErrors)
+    with _stage(console, f"calibrating the arm's geometry with X on {len(names)} stations"):
+        fit = calibrate_kinematics(rep.result.X, rep.result.Y, np.array([joints[n] for n in names]),
+                                   [rep.detections[n].image_points for n in names],
+                                   [rep.detections[n].object_points for n in names], rep.K, rep.dist,
+                                   joint_sigma_deg=prior.joint_offset_deg, link_sigma_m=prior.link_offset_m,
+                                   mount=rep.mount)
+    console.print(f"arm geometry: chain reprojection {fit.rms_px_nominal:.3f} px (nominal arm) -> {fit.rms_px:.3f} px "
+                  f"(detector noise {fit.px_sigma:.3f} px); joint zeros "
+                  + ", ".join(f"{d:+.4f}±{s:.4f}°" for d, s in zip(fit.joint_offset_deg, fit.sigma_joint_deg))
+                  + f"; the flange moves {fit.flange_change_mm:.3f} mm RMS over the stations")
+    return fit
 
 
 def _stage(console, text: str):

@@ -27,6 +27,10 @@
       point_to_point_error_mm: {mean, max}   # when check views exist
       translation_error_mm / rotation_error_deg  # simulation only, against the true mount
     samples: [names]
+    arm_kinematics:                # with --arm-kinematics: the arm's own geometry (calibration.arm_kinematics)
+      joint_zero_offset_deg: [7]   # true angle = reading − offset
+      link_offset_mm: [[dx, dy, dz] x 7]   # each body's offset in its parent, added to the FR3's
+      figures: {rms_px, rms_px_nominal, sigma_joint_deg, ...}
 
 **Real data** for ``peghole calibrate ... --images DIR --robot-poses FILE``:
 
@@ -35,7 +39,9 @@
 * ``FILE`` gives, per image, the flange pose in the robot base frame (``T_base_flange``: what the
   robot reports for its flange / tool0 when the image was taken), metres and a unit quaternion:
 
-  - YAML: ``poses: [{image: img_00.png, translation_m: [x, y, z], quaternion_xyzw: [qx, qy, qz, qw]}, ...]``
+  - YAML: ``poses: [{image: img_00.png, translation_m: [x, y, z], quaternion_xyzw: [qx, qy, qz, qw]}, ...]``;
+    each entry may also hold ``joints_rad: [q1, ..., q7]``, the joint readings there (what
+    ``--arm-kinematics`` calibrates the arm's geometry from)
   - CSV with the header ``image,x_m,y_m,z_m,qx,qy,qz,qw``
   - ROS-Industrial calibration (rct) ``cal_data.yaml``: ``data: [{pose: poses/0.yaml, image:
     images/0.png}, ...]``, each pose file holding ``x, y, z, qx, qy, qz, qw``; paths relative to the
@@ -116,6 +122,7 @@ class Calibration:
     figures: dict[str, Any] = field(default_factory=dict)
     samples: list[str] = field(default_factory=list)
     intrinsics_info: dict[str, Any] = field(default_factory=dict)
+    arm_kinematics: Any = None  # robots.kinematic_errors.ArmKinematics, when the file holds the arm's geometry
 
     @property
     def T_flange_cam(self) -> np.ndarray:
@@ -147,8 +154,10 @@ def intrinsics_to_dict(K: Intrinsics, dist: np.ndarray, **info: Any) -> dict[str
 def save_calibration(path: str | Path, *, intrinsics: Intrinsics | None, dist: np.ndarray | None,
                      mount: str | None = None, method: str | None = None, X: np.ndarray | None = None,
                      Y: np.ndarray | None = None, figures: Mapping[str, Any] | None = None,
-                     samples: list[str] | None = None, intrinsics_info: Mapping[str, Any] | None = None) -> Path:
-    """Write a calibration file (format in the module docstring)."""
+                     samples: list[str] | None = None, intrinsics_info: Mapping[str, Any] | None = None,
+                     arm_kinematics=None, arm_figures: Mapping[str, Any] | None = None) -> Path:
+    """Write a calibration file (format in the module docstring). ``arm_kinematics``: the arm's
+    calibrated geometry (``ArmKinematics``), written as offsets from the FR3's nominal one."""
     doc: dict[str, Any] = {"peghole_calibration": FORMAT_VERSION}
     if mount is not None:
         if X is None:
@@ -163,6 +172,14 @@ def save_calibration(path: str | Path, *, intrinsics: Intrinsics | None, dist: n
     doc["figures"] = _plain(dict(figures or {}))
     if samples is not None:
         doc["samples"] = list(samples)
+    if arm_kinematics is not None:
+        from peghole.robots.kinematic_errors import ArmKinematics
+
+        nom = ArmKinematics.nominal()
+        doc["arm_kinematics"] = {
+            "joint_zero_offset_deg": [float(v) for v in np.degrees(arm_kinematics.joint_ref - nom.joint_ref)],
+            "link_offset_mm": [[float(v) for v in row] for row in (arm_kinematics.body_pos - nom.body_pos) * 1e3],
+            "figures": _plain(dict(arm_figures or {}))}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(doc, sort_keys=False, allow_unicode=True))
@@ -179,7 +196,7 @@ def load_calibration(path: str | Path) -> Calibration:
     if not isinstance(doc, dict) or doc.get("peghole_calibration") != FORMAT_VERSION:
         raise CalibrationError(f"{path} is not a peghole calibration file (no 'peghole_calibration: {FORMAT_VERSION}')")
     known = {"peghole_calibration", "mount", "method", "intrinsics", "figures", "samples",
-             "T_flange_cam", "T_base_target", "T_base_cam", "T_flange_target"}
+             "T_flange_cam", "T_base_target", "T_base_cam", "T_flange_target", "arm_kinematics"}
     extra = set(doc) - known
     if extra:
         raise CalibrationError(f"{path}: unknown keys {sorted(extra)}")
@@ -205,8 +222,29 @@ def load_calibration(path: str | Path) -> Calibration:
         X = pose_from_dict(doc[x_name], f"{path}:{x_name}")
         if y_name in doc:
             Y = pose_from_dict(doc[y_name], f"{path}:{y_name}")
+    kin = _arm_kinematics(doc["arm_kinematics"], path) if "arm_kinematics" in doc else None
     return Calibration(intr, dist, mount, doc.get("method"), X, Y, doc.get("figures") or {},
-                       list(doc.get("samples") or []), info)
+                       list(doc.get("samples") or []), info, kin)
+
+
+def _arm_kinematics(d: Any, path: Path):
+    """The file's arm geometry: the FR3's nominal one with the stored offsets."""
+    from peghole.robots.kinematic_errors import ArmKinematics
+
+    try:
+        dq = np.radians(np.asarray(d["joint_zero_offset_deg"], np.float64).reshape(7))
+        dp = np.asarray(d["link_offset_mm"], np.float64).reshape(7, 3) * 1e-3
+    except (KeyError, TypeError, ValueError) as e:
+        raise CalibrationError(f"{path}: arm_kinematics needs joint_zero_offset_deg (7 numbers) and link_offset_mm "
+                               f"(7 x 3) ({e})") from None
+    if not (np.isfinite(dq).all() and np.isfinite(dp).all()):
+        raise CalibrationError(f"{path}: arm_kinematics holds a non-finite number")
+    if np.abs(np.degrees(dq)).max() > 1.0 or np.abs(dp).max() > 0.005:
+        raise CalibrationError(f"{path}: arm_kinematics offsets of {np.abs(np.degrees(dq)).max():.3f} deg / "
+                               f"{np.abs(dp).max() * 1e3:.2f} mm are beyond any FR3's calibration (1 deg, 5 mm): "
+                               "is this the right file?")
+    nom = ArmKinematics.nominal()
+    return ArmKinematics(nom.body_pos + dp, nom.body_quat.copy(), nom.joint_ref + dq)
 
 
 def _plain(x: Any) -> Any:
@@ -296,8 +334,35 @@ def _poses_csv(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def save_robot_poses(path: str | Path, poses: Mapping[str, np.ndarray]) -> Path:
-    """Write poses in the YAML format above (``.csv``: the CSV format)."""
+def load_joint_readings(path: str | Path) -> dict[str, np.ndarray]:
+    """The joint readings (7,) rad per image name from a robot-pose YAML's ``joints_rad`` entries."""
+    path = Path(path)
+    if path.suffix.lower() == ".csv":
+        raise CalibrationError(f"{path}: joint readings come from the YAML pose format's joints_rad entries; "
+                               "write the poses as YAML")
+    doc = yaml.safe_load(path.read_text()) if path.is_file() else None
+    entries = doc.get("poses") if isinstance(doc, dict) else None
+    if not isinstance(entries, list):
+        raise CalibrationError(f"{path}: no 'poses:' list to read joints_rad from")
+    out = {}
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict) or "joints_rad" not in e:
+            raise CalibrationError(f"{path}: poses[{i}] has no joints_rad (7 joint readings, rad): the arm's "
+                                   "geometry is calibrated from the joint readings at every station")
+        try:
+            q = np.asarray(e["joints_rad"], np.float64).reshape(7)
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{path}: poses[{i}] joints_rad must be 7 numbers (rad)") from None
+        if not np.isfinite(q).all() or np.abs(q).max() > 2 * np.pi:
+            raise CalibrationError(f"{path}: poses[{i}] joints_rad {q.tolist()} are not joint angles in radians")
+        out[Path(str(e["image"])).name] = q
+    return out
+
+
+def save_robot_poses(path: str | Path, poses: Mapping[str, np.ndarray],
+                     joints: Mapping[str, np.ndarray] | None = None) -> Path:
+    """Write poses in the YAML format above (``.csv``: the CSV format); ``joints``: each image's
+    joint readings (rad) as ``joints_rad`` (YAML only)."""
     path = Path(path)
     if path.suffix.lower() == ".csv":
         with path.open("w", newline="") as f:
@@ -307,8 +372,13 @@ def save_robot_poses(path: str | Path, poses: Mapping[str, np.ndarray]) -> Path:
                 d = pose_to_dict(T)
                 w.writerow([name, *d["translation_m"], *d["quaternion_xyzw"]])
         return path
-    path.write_text(yaml.safe_dump({"poses": [{"image": n, **pose_to_dict(T)} for n, T in poses.items()]},
-                                   sort_keys=False))
+    entries = []
+    for n, T in poses.items():
+        e = {"image": n, **pose_to_dict(T)}
+        if joints is not None and n in joints:
+            e["joints_rad"] = [float(v) for v in np.asarray(joints[n]).ravel()]
+        entries.append(e)
+    path.write_text(yaml.safe_dump({"poses": entries}, sort_keys=False))
     return path
 
 

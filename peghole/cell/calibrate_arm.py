@@ -8,9 +8,10 @@ It lives in ``cell/`` because it builds the cycle's arm; ``calibration`` itself 
 from __future__ import annotations
 
 
-def sim_arm_drive(arm: str, seed: int):
+def sim_arm_drive(arm: str, seed: int, kinematics=None):
     """``drive(q)`` of the simulated FR3 (the MuJoCo workcell on an empty table), or None for the
-    kinematic stand-in."""
+    kinematic stand-in; ``kinematics``: the simulated arm's own geometry (an uncalibrated arm,
+    ``robots.kinematic_errors.ArmKinematics``; None: nominal)."""
     from peghole.errors import PegholeError
 
     if arm == "kinematic":
@@ -27,4 +28,4 @@ def sim_arm_drive(arm: str, seed: int):
     part = load_workpiece("plate")  # the workcell needs a part: it lies 3 m away, off the table
     rng_cell, rng_cam = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xCA1,))).spawn(2)
     return SimArm(CycleJob(scene={"workpiece": "plate"}), part, spatial.transform_from(p=[3.0, 0.0, -1.0]), rng_cell,
-                  rng_cam).drive_and_report
+                  rng_cam, kinematics=kinematics).drive_and_report

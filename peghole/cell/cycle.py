@@ -176,6 +176,33 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, he_cfg: HandEyeBelief, rng:
     return T_flange_cam_true @ he_cfg.error.draw(rng), {"source": "assumed"}, None
 
 
+def calibrate_arm_geometry(session: tuple, he_cfg: HandEyeBelief, true_kinematics=None):
+    """The arm's joint zeros and link offsets with the hand-eye, on the session's board images
+    (``calibration.arm_kinematics``): (its ArmKinematics, T_flange_cam refined with it, what to
+    report; in simulation with the flange error against ``true_kinematics`` before and after)."""
+    from peghole.calibration.arm_kinematics import calibrate_kinematics
+
+    rep, data = session
+    names = list(rep.kept_names or rep.names)
+    S = {s.name: s for s in data.samples}
+    fit = calibrate_kinematics(rep.result.X, rep.result.Y, np.array([S[n].q_measured for n in names]),
+                               [rep.detections[n].image_points for n in names],
+                               [rep.detections[n].object_points for n in names], rep.K, rep.dist,
+                               joint_sigma_deg=he_cfg.kinematics_joint_sigma_deg,
+                               link_sigma_m=he_cfg.kinematics_link_sigma_m, mount=rep.mount)
+    info = fit.summary()
+    if true_kinematics is not None:  # simulation: the flange over the cycle's 50 fixed configurations
+        from peghole.robots.fr3 import FR3_LIMITS
+        from peghole.robots.kinematic_errors import ArmKinematics, flange_errors, random_configurations
+
+        qs = random_configurations(np.random.default_rng(0), 50, FR3_LIMITS.q_min, FR3_LIMITS.q_max)
+        for key, kin in (("flange_error_rms_mm_nominal", ArmKinematics.nominal()), ("flange_error_rms_mm", fit.kinematics)):
+            pos, _ = flange_errors(true_kinematics, kin, qs)
+            info[key] = round(float(np.sqrt(np.mean(pos ** 2)) * 1e3), 4)
+        info["true_joint_offset_deg"] = np.round(np.degrees(true_kinematics.joint_ref), 4).tolist()
+    return fit.kinematics, fit.X, info
+
+
 def measure_tare(arm, session: tuple, rng: np.random.Generator) -> tuple[float, dict]:
     """The depth camera's tare on the hand-eye session's board (``calibration.tare``): at every
     station the arm's depth frame of the board, the board's pose from PnP on its image; returns
@@ -311,9 +338,23 @@ def _run_cycle(job: CycleJob, progress: Callable[[str], None] | None, hardware) 
     t, t_cal0 = time.perf_counter(), arm.t
     T_flange_cam, he_info, session = believed_hand_eye(getattr(arm, "T_flange_cam_true", None), job.hand_eye,
                                                        rng["hand_eye"], drive=arm.drive_and_report)
+    kin_believed = None  # the arm's geometry the cell moves and poses the camera with (None: nominal)
+    if job.hand_eye.mode == "file":  # a calibration file may carry the arm's geometry too (--arm-kinematics)
+        from peghole.calibration.io import load_calibration
+
+        kin_believed = load_calibration(job.hand_eye.calibration_file).arm_kinematics
+        if kin_believed is not None:
+            he_info["kinematics"] = {"source": "file"}
     if job.hand_eye.mode == "calibrate":
         compute["hand_eye_calibration"] = time.perf_counter() - t
         arm.phase("calibration", None, t_cal0)
+        if job.hand_eye.kinematics and session is not None:  # the arm's own geometry, on the same images
+            from peghole.robots.kinematic_errors import ArmKinematics
+
+            t = time.perf_counter()
+            true_kin = None if hardware is not None else (arm.kinematics or ArmKinematics.nominal())
+            kin_believed, T_flange_cam, he_info["kinematics"] = calibrate_arm_geometry(session, job.hand_eye, true_kin)
+            compute["arm_kinematics"] = time.perf_counter() - t
         if hardware is None:  # now the part is put down; the arm and its clock go on
             tare_px = 0.0
             if job.hand_eye.tare and job.camera.tof is None:  # a stereo camera's depth offset, on the same board
@@ -328,6 +369,8 @@ def _run_cycle(job: CycleJob, progress: Callable[[str], None] | None, hardware) 
             arm = SimArm(job, part, T_true, rng["cell"], rng["camera"], q0=cal.q, t0=cal.t, others=others, **hard)
             arm.T_flange_cam_true, arm.timeline, arm.sim_wall = cal.T_flange_cam_true, cal.timeline, cal.sim_wall
             arm.tare_px = tare_px
+    if kin_believed is not None:
+        arm.believe_kinematics(kin_believed)
     if hardware is None:
         T_true_mount = arm.T_flange_cam_true
         he_info["error_mm"] = round(float(np.linalg.norm(T_flange_cam[:3, 3] - T_true_mount[:3, 3]) * 1e3), 3)
@@ -494,7 +537,7 @@ def _pick_and_insert(arm, job: CycleJob, slot: int, hole_cad: Hole, estimate: Ho
     T_turn = keyed_grasp_turn(T_flange_tip_nominal, estimate, mc.start_above_m)  # a key far round the wrist:
     if T_turn is not None:  # the peg taken from the rack with the wrist turned by 180 deg
         T_flange_tip_nominal = T_flange_tip_nominal @ T_turn
-    tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal)
+    tip_model = FR3Model(T_flange_tool=T_flange_tip_nominal, kinematics=arm.believed_kinematics)
     # a round hole with something beside it: the hand turned about the axis to where it clears the part
     hand_x = None if T_base_part is None else hand_x_for(plan, hole_cad, T_base_part)
     R_hint = R_down if hand_x is None else _tool_for_hand(hand_x, estimate.axis, R_down, T_flange_tip_nominal)

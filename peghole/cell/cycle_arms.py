@@ -30,9 +30,18 @@ class _Timeline:
         from peghole.robots import FR3Model
 
         self.model_free = FR3Model()  # the hand TCP as tool: free moves and the camera chain
+        self.believed_kinematics = None  # the arm's geometry the cell believes (None: the URDF's)
         self.limits = self.model_free.limits
         self.timeline: list[dict] = []
         self.sim_wall = 0.0
+
+    def believe_kinematics(self, kin) -> None:
+        """From now on move, aim and pose the camera with the calibrated geometry ``kin``
+        (``calibration.arm_kinematics``): the free-motion model and every controller model."""
+        from peghole.robots import FR3Model
+
+        self.believed_kinematics = kin
+        self.model_free = FR3Model(kinematics=kin)
 
     def phase(self, name: str, hole: str | None, t0: float) -> None:
         self.timeline.append({"phase": name, "hole": hole, "t_start_s": round(t0, 4), "t_end_s": round(self.t, 4)})
@@ -92,7 +101,7 @@ class SimArm(_Timeline):
         inertia (the workcell's τ_J is the actuator torque of a model with rotors)."""
         from peghole.robots import FR3Model
 
-        return FR3Model(T_flange_tool=T_flange_tool, payload=payload)
+        return FR3Model(T_flange_tool=T_flange_tool, payload=payload, kinematics=self.believed_kinematics)
 
     def move(self, q1: np.ndarray, what: str) -> None:
         """Joint-space minimum-jerk move to q1 at the configured share of the FR3 limits; refuses
@@ -118,9 +127,10 @@ class SimArm(_Timeline):
             self.cell.step()
         self.sim_wall += time.perf_counter() - w0
 
-    def drive_and_report(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def drive_and_report(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For a calibration session: move to q, settle, and return the true flange pose (the
-        simulator's) and the one the robot reports (its kinematics at the measured joints).
+        simulator's), the one the robot reports (its kinematics at the measured joints) and those
+        joint readings.
         Between poses the hand goes up, across and down (a straight joint-space move between two
         views of a board on the table can sweep the fingers into the table)."""
         from peghole.control.motion import ik_any
@@ -134,7 +144,8 @@ class SimArm(_Timeline):
                 self.move(sol.q, "calibration: up")
         self.move(q, "calibration pose")
         self.hold(self.job.motion.settle_s)
-        return self.cell.true_flange_pose(), self.model_free.fk(self.q, "flange")
+        q_read = self.q
+        return self.cell.true_flange_pose(), self.model_free.fk(q_read, "flange"), q_read
 
     def capture(self, T_flange_cam: np.ndarray):
         """Ray cast from where the camera really is (the simulated flange and the true mount); the
@@ -242,7 +253,7 @@ class HardwareArm(_Timeline):
         from peghole.robots import FR3Model
 
         return FR3Model(T_flange_tool=T_flange_tool, payload=payload,
-                        armature=getattr(self._robot, "controller_armature", None))
+                        armature=getattr(self._robot, "controller_armature", None), kinematics=self.believed_kinematics)
 
     def move(self, q1: np.ndarray, what: str) -> None:
         self._check_target(q1, what)

@@ -31,6 +31,13 @@ class HandEyeBelief(_Cfg):
     tare: bool = Field(True, description="calibrate: also measure the stereo depth's disparity offset on the same "
                        "board (the D400's tare: PnP gives the board's plane, the depth frames' trimmed-mean disparity "
                        "against it the offset) and take it out of every scan frame; `calibration.tare`")
+    kinematics: bool = Field(True, description="calibrate: also calibrate the arm's own geometry (every joint's zero "
+                             "and link offset) with the hand-eye on the same board images, and move, aim and "
+                             "pose the camera with it; `calibration.arm_kinematics`")
+    kinematics_joint_sigma_deg: float = Field(0.03, gt=0.0, le=1.0, description="kinematics: the prior, the "
+                                              "std of an uncalibrated arm's joint zero offsets (deg)")
+    kinematics_link_sigma_m: float = Field(0.00012, gt=0.0, le=0.002, description="kinematics: the prior, "
+                                           "the std of each axis of each link offset (m)")
 
 
 class RackConfig(_Cfg):
