@@ -166,8 +166,10 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, he_cfg: HandEyeBelief, rng:
     if he_cfg.mode == "calibrate":
         from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
 
-        rep, data, truth = calibrate_in_sim(SimCalibrationConfig(mount="in-hand"), rng, T_mount_true=T_flange_cam_true,
-                                            drive=drive)
+        from peghole.calibration.poses import PosePlanConfig
+
+        cfg = SimCalibrationConfig(mount="in-hand", poses=PosePlanConfig(n_poses=he_cfg.stations))
+        rep, data, truth = calibrate_in_sim(cfg, rng, T_mount_true=T_flange_cam_true, drive=drive)
         return np.asarray(rep.result.X, float), {
             "source": "calibrate", "method": rep.method, "E_mm": round(float(rep.E_m * 1e3), 4),
             "removed": list(rep.removed),

@@ -31,6 +31,7 @@ class HandEyeBelief(_Cfg):
     tare: bool = Field(True, description="calibrate: also measure the stereo depth's disparity offset on the same "
                        "board (the D400's tare: PnP gives the board's plane, the depth frames' trimmed-mean disparity "
                        "against it the offset) and take it out of every scan frame; `calibration.tare`")
+    stations: int = Field(20, ge=8, le=60, description="calibrate: the board stations of the simulated session")
     kinematics: bool = Field(True, description="calibrate: also calibrate the arm's own geometry (every joint's zero "
                              "and link offset) with the hand-eye on the same board images, and move, aim and "
                              "pose the camera with it; `calibration.arm_kinematics`")
