@@ -171,3 +171,24 @@ def test_cli_calibrates_an_uncalibrated_arm_and_the_real_data_path_gives_the_sam
     r3 = runner.invoke(calibrate_app, ["hand-eye", "--images", str(data), "--robot-poses", str(tmp_path / "nq.yaml"),
                                        "--arm-kinematics"])
     assert r3.exit_code == 2 and "joints_rad" in r3.output
+
+
+def test_a_cell_that_believes_a_calibrated_arm_moves_and_poses_its_camera_with_it():
+    from peghole.cad import load_workpiece
+    from peghole.calibration.sim import NOMINAL_T_FLANGE_CAM
+    from peghole.cell.cycle_arms import SimArm
+    from peghole.cell.cycle_config import CycleJob
+
+    kin = _arm(6)
+    arm = SimArm(CycleJob(scene={"workpiece": "plate"}), load_workpiece("plate"),
+                 spatial.transform_from(p=[3.0, 0.0, -1.0]), np.random.default_rng(1), np.random.default_rng(2),
+                 kinematics=kin)
+    before = arm.capture(NOMINAL_T_FLANGE_CAM).T_base_cam
+    arm.believe_kinematics(kin)
+    q = arm.q
+    view = arm.capture(NOMINAL_T_FLANGE_CAM)
+    np.testing.assert_allclose(view.T_base_cam, chain_fk(kin, q) @ NOMINAL_T_FLANGE_CAM, atol=1e-9)
+    # the believed camera is now where the arm really holds it (the simulated arm is this arm)
+    T_true = arm.cell.true_flange_pose() @ NOMINAL_T_FLANGE_CAM
+    assert spatial.pose_error(view.T_base_cam, T_true)[0] < 1e-5 < spatial.pose_error(before, T_true)[0]
+    assert arm.controller_model(np.eye(4)).geometry is kin and arm.model_free.geometry is kin
