@@ -1,6 +1,8 @@
 """An uncalibrated FR3's geometry (issue #18's hard world): per-joint zero offsets and link offset
 errors, drawn once per run, applied to the *simulated* arm only; the controller, the IK and the
-camera chain keep the nominal model (``FR3Model``), as a real cell that was never calibrated does.
+camera chain keep the nominal model (``FR3Model``), as a real cell that was never calibrated does,
+unless the cell calibrates the arm on its hand-eye board (``calibration.arm_kinematics``; then
+``FR3Model(kinematics=...)`` carries the estimate).
 
 The nominal chain is franky-sim's ``fr3.xml`` (the MJCF the workcell steps; its kinematics agree
 with the URDF's, ``tests/test_kinematic_errors.py`` checks it against ``FR3Model``): link i's body
