@@ -192,3 +192,15 @@ def test_a_cell_that_believes_a_calibrated_arm_moves_and_poses_its_camera_with_i
     T_true = arm.cell.true_flange_pose() @ NOMINAL_T_FLANGE_CAM
     assert spatial.pose_error(view.T_base_cam, T_true)[0] < 1e-5 < spatial.pose_error(before, T_true)[0]
     assert arm.controller_model(np.eye(4)).geometry is kin and arm.model_free.geometry is kin
+
+
+def test_what_the_board_cannot_see_is_one_motion_of_the_base():
+    from peghole.robots.kinematic_errors import unseen_base_motion
+
+    true = _arm(7)
+    believed = ArmKinematics(true.body_pos.copy(), true.body_quat.copy(), true.joint_ref.copy())
+    believed.body_pos[0], believed.joint_ref[0] = ArmKinematics.nominal().body_pos[0], 0.0  # link 1, joint 1 unseen
+    G = unseen_base_motion(true, believed)
+    assert spatial.pose_error(G, np.eye(4))[0] > 1e-5  # a real motion
+    for q in np.random.default_rng(8).uniform(-1.5, 1.5, (5, 7)):
+        assert spatial.pose_error(chain_fk(true, q), G @ chain_fk(believed, q))[0] < 1e-12

@@ -202,6 +202,11 @@ def calibrate_arm_geometry(session: tuple, he_cfg: HandEyeBelief, true_kinematic
             pos, _ = flange_errors(true_kinematics, kin, qs)
             info[key] = round(float(np.sqrt(np.mean(pos ** 2)) * 1e3), 4)
         info["true_joint_offset_deg"] = np.round(np.degrees(true_kinematics.joint_ref), 4).tolist()
+        # what one board cannot see: joint 1's zero and link 1's offset move board and arm together,
+        # so true T_base_flange = G T_base_flange believed (G about joint 1's axis; the rest calibrated)
+        from peghole.robots.kinematic_errors import unseen_base_motion
+
+        info["T_true_believed_unseen"] = np.round(unseen_base_motion(true_kinematics, fit.kinematics), 9).tolist()
     return fit.kinematics, fit.X, info
 
 

@@ -94,6 +94,17 @@ def chain_fk_many(kin: ArmKinematics, qs: np.ndarray) -> np.ndarray:
     return T @ spatial.transform_from(p=FLANGE_POS)
 
 
+def unseen_base_motion(true: ArmKinematics, believed: ArmKinematics) -> np.ndarray:
+    """G with chain_fk(true, q) ≈ G chain_fk(believed, q) when links 2-7 agree: joint 1's zero and
+    link 1's offset, which a camera on the arm looking at a fixed target cannot tell from a move of
+    the target (joint 1's axis is the base z): G = Tr(p1) Rz(−Δq1) Tr(−p̂1)."""
+    a = -float(true.joint_ref[0] - believed.joint_ref[0])
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    R1t, R1b = _quat_matrix(true.body_quat[0]), _quat_matrix(believed.body_quat[0])
+    return (spatial.transform_from(R1t @ Rz, true.body_pos[0])
+            @ spatial.invert(spatial.transform_from(R1b, believed.body_pos[0])))
+
+
 def flange_errors(true: ArmKinematics, believed: ArmKinematics, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per configuration (N, 7): the flange position error (m) and rotation error (rad) of the arm
     ``true`` against the model ``believed`` at the same joint readings."""
