@@ -252,7 +252,7 @@ def hand_eye_command(
     from peghole.calibration import io
     from peghole.calibration.intrinsics import image_size_of
     from peghole.calibration.pipeline import HandEyeConfig, calibrate_hand_eye, report_figures
-    from peghole.errors import PegholeError
+    from peghole.errors import CalibrationError, PegholeError
 
     console = Console()
     truth = None
@@ -339,9 +339,14 @@ def hand_eye_command(
                 with _stage(console, "solving every AX = XB method, refining each, filtering stations"):
                     rep = calibrate_hand_eye(dets, pose_map, mount.value, image_size=image_size_of(imgs), K=K,
                                              dist=dist, cfg=he_cfg)
-                if arm_kinematics is None:  # on where every pose carries its joint readings
-                    arm_kinematics = _has_joints(robot_poses)
-                joints = io.load_joint_readings(robot_poses) if arm_kinematics else {}
+                joints = {}
+                if arm_kinematics is not False:  # asked for, or (None) on where every pose carries its readings
+                    try:
+                        joints = io.load_joint_readings(robot_poses)
+                    except CalibrationError:
+                        if arm_kinematics:
+                            raise
+                    arm_kinematics = bool(joints)
             kin_fit = _arm_geometry(console, rep, joints) if arm_kinematics else None
         _show_warnings(caught, console)
     except (PegholeError, ValidationError) as e:
@@ -447,17 +452,6 @@ def hand_eye_command(
         png = io.plot_report(rep, out.with_suffix(".png"))
         console.print(f"wrote {out} and {png}")
     _write_json(json_path, doc)
-
-
-def _has_joints(robot_poses: Path) -> bool:
-    from peghole.calibration import io
-    from peghole.errors import CalibrationError
-
-    try:
-        io.load_joint_readings(robot_poses)
-    except CalibrationError:
-        return False
-    return True
 
 
 def _arm_geometry(console, rep, joints: dict):

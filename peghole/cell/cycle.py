@@ -164,9 +164,8 @@ def believed_hand_eye(T_flange_cam_true: np.ndarray, he_cfg: HandEyeBelief, rng:
             raise ConfigError("hand_eye.mode: file needs hand_eye.calibration_file")
         return np.asarray(load_calibration(he_cfg.calibration_file).T_flange_cam, float), {"source": "file"}, None
     if he_cfg.mode == "calibrate":
-        from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
-
         from peghole.calibration.poses import PosePlanConfig
+        from peghole.calibration.sim import SimCalibrationConfig, calibrate_in_sim
 
         cfg = SimCalibrationConfig(mount="in-hand", poses=PosePlanConfig(n_poses=he_cfg.stations))
         rep, data, truth = calibrate_in_sim(cfg, rng, T_mount_true=T_flange_cam_true, drive=drive)
@@ -190,22 +189,17 @@ def calibrate_arm_geometry(session: tuple, he_cfg: HandEyeBelief, true_kinematic
     fit = calibrate_kinematics(rep.result.X, rep.result.Y, np.array([S[n].q_measured for n in names]),
                                [rep.detections[n].image_points for n in names],
                                [rep.detections[n].object_points for n in names], rep.K, rep.dist,
-                               joint_sigma_deg=he_cfg.kinematics_joint_sigma_deg,
-                               link_sigma_m=he_cfg.kinematics_link_sigma_m, mount=rep.mount)
+                               joint_sigma_deg=he_cfg.kinematics_prior.joint_offset_deg,
+                               link_sigma_m=he_cfg.kinematics_prior.link_offset_m, mount=rep.mount)
     info = fit.summary()
     if true_kinematics is not None:  # simulation: the flange over the cycle's 50 fixed configurations
-        from peghole.robots.fr3 import FR3_LIMITS
-        from peghole.robots.kinematic_errors import ArmKinematics, flange_errors, random_configurations
+        from peghole.robots.kinematic_errors import ArmKinematics, flange_error_rms, unseen_base_motion
 
-        qs = random_configurations(np.random.default_rng(0), 50, FR3_LIMITS.q_min, FR3_LIMITS.q_max)
         for key, kin in (("flange_error_rms_mm_nominal", ArmKinematics.nominal()), ("flange_error_rms_mm", fit.kinematics)):
-            pos, _ = flange_errors(true_kinematics, kin, qs)
-            info[key] = round(float(np.sqrt(np.mean(pos ** 2)) * 1e3), 4)
+            info[key] = round(flange_error_rms(true_kinematics, kin)[0], 4)
         info["true_joint_offset_deg"] = np.round(np.degrees(true_kinematics.joint_ref), 4).tolist()
         # what one board cannot see: joint 1's zero and link 1's offset move board and arm together,
         # so true T_base_flange = G T_base_flange believed (G about joint 1's axis; the rest calibrated)
-        from peghole.robots.kinematic_errors import unseen_base_motion
-
         info["T_true_believed_unseen"] = np.round(unseen_base_motion(true_kinematics, fit.kinematics), 9).tolist()
     return fit.kinematics, fit.X, info
 

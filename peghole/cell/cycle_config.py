@@ -7,8 +7,8 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from peghole.config import (CameraConfig, NextBestViewConfig, PerceptionConfig, PoseError, ScanPlanConfig, SceneConfig,
-                            WorldConfig, _Cfg)
+from peghole.config import (CameraConfig, KinematicErrors, NextBestViewConfig, PerceptionConfig, PoseError,
+                            ScanPlanConfig, SceneConfig, WorldConfig, _Cfg)
 from peghole.control.skill_config import SkillConfig
 from peghole.sim.workcell import WorkcellConfig
 
@@ -35,10 +35,9 @@ class HandEyeBelief(_Cfg):
     kinematics: bool = Field(True, description="calibrate: also calibrate the arm's own geometry (every joint's zero "
                              "and link offset) with the hand-eye on the same board images, and move, aim and "
                              "pose the camera with it; `calibration.arm_kinematics`")
-    kinematics_joint_sigma_deg: float = Field(0.03, gt=0.0, le=1.0, description="kinematics: the prior, the "
-                                              "std of an uncalibrated arm's joint zero offsets (deg)")
-    kinematics_link_sigma_m: float = Field(0.00012, gt=0.0, le=0.002, description="kinematics: the prior, "
-                                           "the std of each axis of each link offset (m)")
+    kinematics_prior: KinematicErrors = Field(default_factory=KinematicErrors, description="kinematics: the "
+                                              "prior, an uncalibrated arm's accuracy class (its joint_offset_deg and "
+                                              "link_offset_m; `enabled` plays no part here)")
 
 
 class RackConfig(_Cfg):

@@ -63,13 +63,9 @@ def arm_kinematics(world: WorldConfig, rng: np.random.Generator):
     cfg = world.kinematic_errors()
     if cfg is None:
         return None, {}
-    from peghole.robots.fr3 import FR3_LIMITS
-    from peghole.robots.kinematic_errors import ArmKinematics, flange_errors, perturbed_kinematics, random_configurations
+    from peghole.robots.kinematic_errors import ArmKinematics, flange_error_rms, perturbed_kinematics
 
     nominal = ArmKinematics.nominal()
     kin = perturbed_kinematics(nominal, rng, cfg)
-    # a fixed set of configurations (not from the run's streams) to state this arm's size
-    qs = random_configurations(np.random.default_rng(0), 50, FR3_LIMITS.q_min, FR3_LIMITS.q_max)
-    pos, rot = flange_errors(kin, nominal, qs)
-    return kin, {"flange_error_rms_mm": round(float(np.sqrt(np.mean(pos**2)) * 1e3), 3),
-                 "flange_rotation_rms_deg": round(float(np.degrees(np.sqrt(np.mean(rot**2)))), 4)}
+    pos_mm, rot_deg = flange_error_rms(kin, nominal)
+    return kin, {"flange_error_rms_mm": round(pos_mm, 3), "flange_rotation_rms_deg": round(rot_deg, 4)}

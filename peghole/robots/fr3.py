@@ -258,15 +258,14 @@ class FR3Model:
         ``kin.body_quat[i]``, turned by −``kin.joint_ref[i]`` about the joint's own z — a reading q_i
         then turns the link by q_i − joint_ref_i, the zero offset of ``kinematic_errors`` (the link's
         inertia and frames, expressed in the joint frame, go with it)."""
-        from peghole.robots.kinematic_errors import ArmKinematics, _quat_matrix
+        from peghole.robots.kinematic_errors import ArmKinematics, _quat_matrix, rot_z
 
         if not isinstance(kin, ArmKinematics):
             raise RobotError(f"kinematics must be an ArmKinematics, got {type(kin).__name__}")
         for i, name in enumerate(ARM_JOINTS):
-            a = -float(kin.joint_ref[i])
-            Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
             self.model.jointPlacements[self.model.getJointId(name)] = pin.SE3(
-                _quat_matrix(np.asarray(kin.body_quat[i], float)) @ Rz, np.asarray(kin.body_pos[i], float))
+                _quat_matrix(np.asarray(kin.body_quat[i], float)) @ rot_z(-float(kin.joint_ref[i])),
+                np.asarray(kin.body_pos[i], float))
 
     def _add_payload(self, payload: Payload) -> None:
         if not payload.mass_kg >= 0.0:

@@ -64,16 +64,16 @@ def _quat_matrix(q: np.ndarray) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
+def rot_z(a: float) -> np.ndarray:
+    """The rotation by ``a`` rad about z (3, 3): a joint's turn about its own axis."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def chain_fk(kin: ArmKinematics, q: np.ndarray) -> np.ndarray:
     """T_base_flange of the chain ``kin`` at joint readings ``q`` (7,): body by body, its offset and
     rotation in the parent, then its joint's turn about z by q_i − joint_ref_i."""
-    T = np.eye(4)
-    for i in range(7):
-        a = float(q[i] - kin.joint_ref[i])
-        c, s = np.cos(a), np.sin(a)
-        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        T = T @ spatial.transform_from(_quat_matrix(kin.body_quat[i]) @ Rz, kin.body_pos[i])
-    return T @ spatial.transform_from(p=FLANGE_POS)
+    return chain_fk_many(kin, np.asarray(q, np.float64)[None])[0]
 
 
 def chain_fk_many(kin: ArmKinematics, qs: np.ndarray) -> np.ndarray:
@@ -98,8 +98,7 @@ def unseen_base_motion(true: ArmKinematics, believed: ArmKinematics) -> np.ndarr
     """G with chain_fk(true, q) ≈ G chain_fk(believed, q) when links 2-7 agree: joint 1's zero and
     link 1's offset, which a camera on the arm looking at a fixed target cannot tell from a move of
     the target (joint 1's axis is the base z): G = Tr(p1) Rz(−Δq1) Tr(−p̂1)."""
-    a = -float(true.joint_ref[0] - believed.joint_ref[0])
-    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    Rz = rot_z(-float(true.joint_ref[0] - believed.joint_ref[0]))
     R1t, R1b = _quat_matrix(true.body_quat[0]), _quat_matrix(believed.body_quat[0])
     return (spatial.transform_from(R1t @ Rz, true.body_pos[0])
             @ spatial.invert(spatial.transform_from(R1b, believed.body_pos[0])))
@@ -110,6 +109,17 @@ def flange_errors(true: ArmKinematics, believed: ArmKinematics, qs: np.ndarray) 
     ``true`` against the model ``believed`` at the same joint readings."""
     errors = np.array([spatial.pose_error(chain_fk(true, q), chain_fk(believed, q)) for q in qs])
     return errors[:, 0], errors[:, 1]
+
+
+def flange_error_rms(true: ArmKinematics, believed: ArmKinematics) -> tuple[float, float]:
+    """How far ``believed`` puts the flange from ``true``: RMS position (mm) and rotation (deg)
+    over 50 fixed configurations uniform within the FR3's joint limits (seed 0, not a run's
+    stream), the figure each cycle states its arm by."""
+    from peghole.robots.fr3 import FR3_LIMITS
+
+    qs = random_configurations(np.random.default_rng(0), 50, FR3_LIMITS.q_min, FR3_LIMITS.q_max)
+    pos, rot = flange_errors(true, believed, qs)
+    return float(np.sqrt(np.mean(pos**2)) * 1e3), float(np.degrees(np.sqrt(np.mean(rot**2))))
 
 
 def random_configurations(rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
